@@ -1,0 +1,17 @@
+# The two commands of the README. Both set up .venv first (fast when nothing changed).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+DEMO_OUT ?= out/demo
+
+.PHONY: setup demo test test-all
+setup:
+	@scripts/setup.sh
+
+demo: setup
+	$(PY) -m dexvla data demo --out $(DEMO_OUT)
+
+test: setup
+	$(PY) -m pytest -n 2 -q
+
+test-all: setup
+	$(PY) -m pytest -n 2 -q -m "slow or not slow"

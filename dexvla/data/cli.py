@@ -1,0 +1,217 @@
+"""``dexvla data ...``: inspect, check, summarise, convert and generate Dexdata datasets."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from .errors import DexdataError
+from .meta import RGB_CODECS, VideoSettings
+from .transforms import ACTION_MODES, NORM_METHODS
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("data", help="Dexdata datasets: info, validate, stats, convert, generate, demo",
+                       description="Work with Dexdata datasets (mp4 per camera per episode + one jsonl line "
+                                   "per frame).")
+    dsub = p.add_subparsers(dest="data_cmd", metavar="COMMAND", required=True)
+
+    q = dsub.add_parser("info", help="episodes, frames, cameras, resolutions, dims, duration, size on disk")
+    q.add_argument("dataset", type=Path)
+    q.add_argument("--json", action="store_true", help="print the summary as JSON")
+    q.set_defaults(func=_info)
+
+    q = dsub.add_parser("validate", help="check every line and every referenced file; changes nothing",
+                        description="Check every jsonl line and every referenced video/image. Prints one "
+                                    "'path:line: message' per problem and exits 1 if there is any.")
+    q.add_argument("dataset", type=Path)
+    q.add_argument("--deep", action="store_true", help="decode every frame of every video (slow)")
+    q.add_argument("--no-warnings", action="store_true", help="do not print warnings")
+    q.set_defaults(func=_validate)
+
+    q = dsub.add_parser("stats", help="write norm_stats.json (min, max, mean, std, q01, q99 of state and action)",
+                        description="Streaming statistics of state and of actions as the model sees them "
+                                    "(chunked to --horizon steps, after the --action-mode transform).")
+    q.add_argument("dataset", type=Path)
+    q.add_argument("--out", type=Path, help="output file (default: DATASET/norm_stats.json)")
+    q.add_argument("--action-mode", choices=ACTION_MODES, default="delta",
+                   help="actions as absolute values, per-step deltas, or relative to the current state "
+                        "(default: delta)")
+    q.add_argument("--horizon", type=int, default=16, help="action chunk length (default: 16)")
+    q.add_argument("--method", choices=NORM_METHODS, default="quantile",
+                   help="normalization the statistics are meant for (recorded in the file; default: quantile)")
+    q.add_argument("--max-frames", type=int, default=5_000_000,
+                   help="above this many frames, use whole episodes drawn with --seed (default: 5000000)")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_stats)
+
+    q = dsub.add_parser("convert", help="convert a LeRobot (v3.0) dataset to Dexdata",
+                        description="Convert a LeRobot dataset (v3.0 layout) to Dexdata. Video segments are "
+                                    "copied without re-encoding where they start on a keyframe.")
+    q.add_argument("source", type=Path)
+    q.add_argument("dest", type=Path)
+    q.add_argument("--from", dest="fmt", choices=["lerobot"], default="lerobot", help="source format")
+    q.add_argument("--episodes", help="comma-separated episode indices (default: all)")
+    _video_args(q)
+    q.set_defaults(func=_convert)
+
+    q = dsub.add_parser("generate", help="write procedural pick-and-place episodes (for trying things out)")
+    q.add_argument("dest", type=Path)
+    _gen_args(q)
+    _video_args(q)
+    q.set_defaults(func=_generate)
+
+    q = dsub.add_parser("demo", help="generate a dataset, then validate, summarise, compute stats and load it",
+                        description="End-to-end tour of the data layer on a dataset it generates.")
+    q.add_argument("--out", type=Path, default=Path("out/demo"), help="folder for the demo dataset")
+    _gen_args(q, episodes=12, length=80)
+    q.add_argument("--workers", type=int, default=2, help="DataLoader workers (default: 2)")
+    q.set_defaults(func=_demo)
+
+
+def _video_args(q: argparse.ArgumentParser) -> None:
+    d = VideoSettings()
+    q.add_argument("--codec", choices=RGB_CODECS, default=d.codec, help=f"video codec (default: {d.codec})")
+    q.add_argument("--crf", type=int, default=d.crf, help=f"quality, lower is better (default: {d.crf})")
+    q.add_argument("--gop", type=int, default=d.gop, help=f"keyframe interval in frames (default: {d.gop})")
+
+
+def _gen_args(q: argparse.ArgumentParser, episodes: int = 8, length: int = 60) -> None:
+    q.add_argument("--episodes", type=int, default=episodes, help=f"episodes (default: {episodes})")
+    q.add_argument("--length", type=int, default=length, help=f"frames per episode (default: {length})")
+    q.add_argument("--size", type=int, nargs=2, default=[224, 224], metavar=("H", "W"), help="image size")
+    q.add_argument("--depth", action="store_true", help="also record a depth view of cam_high")
+    q.add_argument("--seed", type=int, default=0)
+
+
+def _settings(args: argparse.Namespace) -> VideoSettings:
+    return VideoSettings(codec=args.codec, crf=args.crf, gop=args.gop)
+
+
+def _info(args: argparse.Namespace) -> int:
+    from .info import dataset_info, format_info
+
+    info = dataset_info(args.dataset)
+    print(json.dumps(info, indent=1) if args.json else format_info(info))
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from .validate import validate
+
+    rep = validate(args.dataset, deep=args.deep, progress=sys.stderr.isatty())
+    for p in rep.problems:
+        print(p)
+    if not args.no_warnings:
+        for w in rep.warnings:
+            print(f"{w.path}:{w.line}: warning: {w.message}")
+    verdict = "OK" if rep.ok else f"{len(rep.problems)} problem(s)"
+    print(f"{args.dataset}: {verdict} ({rep.episodes} episodes, {rep.frames} frames, {rep.videos} videos checked)",
+          file=sys.stderr)
+    return 0 if rep.ok else 1
+
+
+def _stats(args: argparse.Namespace) -> int:
+    from .reader import DexdataReader
+    from .stats import NORM_STATS_FILE, compute_norm_stats
+
+    if args.horizon < 1:
+        raise DexdataError("--horizon", "must be >= 1")
+    reader = DexdataReader(args.dataset)
+    ns = compute_norm_stats(reader, action_mode=args.action_mode, horizon=args.horizon, method=args.method,
+                            max_frames=args.max_frames, seed=args.seed, progress=sys.stderr.isatty())
+    out = args.out or (args.dataset / NORM_STATS_FILE)
+    ns.save(out)
+    src = ns.source or {}
+    print(f"wrote {out} ({src.get('frames')} frames of {src.get('episodes')} episodes"
+          + (", sampled" if src.get("sampled") else "") + ")")
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from .convert.lerobot import convert_lerobot
+
+    eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
+    rep = convert_lerobot(args.source, args.dest, video=_settings(args), episodes=eps, progress=sys.stderr.isatty())
+    print(f"converted {rep.episodes} episodes ({rep.frames} frames) to {args.dest}: {rep.videos_copied} videos "
+          f"copied as they were, {rep.videos_reencoded} re-encoded"
+          + (f"; skipped {', '.join(rep.skipped_features)}" if rep.skipped_features else ""))
+    return 0
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from .synthetic import write_synthetic
+
+    write_synthetic(args.dest, episodes=args.episodes, length=args.length, seed=args.seed, size=tuple(args.size),
+                    depth=args.depth, video=_settings(args), progress=sys.stderr.isatty())
+    print(f"wrote {args.episodes} episodes of {args.length} frames to {args.dest}")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .info import dataset_info, format_info
+    from .reader import DexdataReader
+    from .stats import compute_norm_stats
+    from .synthetic import write_synthetic
+    from .torch_dataset import DexDataset, make_loader
+    from .transforms import Chunk, DeltaActions, Normalize, PadDims, Pipeline
+    from .validate import validate
+
+    tty = sys.stderr.isatty()
+    root = args.out
+    if root.exists():
+        if not (root / "meta.json").exists() or (root / "meta.json").read_text().find("dexvla.data.synthetic") < 0:
+            raise DexdataError(root, "exists and is not a demo dataset; choose another --out")
+        shutil.rmtree(root)
+    print(f"== 1. generate {args.episodes} episodes x {args.length} frames (2 views {args.size[0]}x{args.size[1]}"
+          + (" + depth" if args.depth else "") + f") into {root}")
+    t0 = time.perf_counter()
+    write_synthetic(root, episodes=args.episodes, length=args.length, seed=args.seed, size=tuple(args.size),
+                    depth=args.depth, progress=tty)
+    print(f"   {time.perf_counter() - t0:.1f} s")
+    print("== 2. validate")
+    rep = validate(root, progress=tty)
+    for p in rep.problems:
+        print("  ", p)
+    print(f"   {'OK' if rep.ok else 'FAILED'}: {rep.episodes} episodes, {rep.frames} frames, {rep.videos} videos")
+    if not rep.ok:
+        return 1
+    print("== 3. info")
+    print("\n".join("   " + ln for ln in format_info(dataset_info(root)).splitlines()))
+    print("== 4. norm stats (delta actions, horizon 16)")
+    reader = DexdataReader(root)
+    ns = compute_norm_stats(reader, action_mode="delta", horizon=16, progress=tty)
+    ns.save(root / "norm_stats.json")
+    a = ns.stats["action"]
+    print(f"   wrote {root / 'norm_stats.json'}; action q01 {a.q01.round(3).tolist()}")
+    print(f"   action q99 {a.q99.round(3).tolist()}")
+    print(f"== 5. load training batches ({args.workers} workers, chunk 16, quantile-normalized, padded to 16 dims)")
+    m = reader.meta
+    pipe = Pipeline([Chunk(16), DeltaActions("delta", m.non_delta_dims, m.periodic_dims, m.periodic_range),
+                     Normalize(ns.stats), PadDims(16)])
+    ds = DexDataset(reader, pipe)
+    loader = make_loader(ds, batch_size=16, num_workers=args.workers)
+    t0 = time.perf_counter()
+    n = 0
+    batch = None
+    for batch in loader:
+        n += len(batch["prompt"])
+    dt = time.perf_counter() - t0
+    assert batch is not None
+    shapes = {k: tuple(v.shape) for k, v in batch["images"].items()}
+    print(f"   {n} samples in {dt:.2f} s ({n / dt:.0f} samples/s, worker start-up included)")
+    print(f"   batch: images {shapes} uint8, state {tuple(batch['state'].shape)}, actions "
+          f"{tuple(batch['actions'].shape)}, action_dim_mask {batch['action_dim_mask'][0].int().tolist()}")
+    ep, t = int(batch["episode"][0]), int(batch["frame"][0])
+    table = reader.table(ep)
+    inv = pipe.inverse({"actions": batch["actions"][0].numpy(), "state": table.state[t],
+                        "action_dim_mask": batch["action_dim_mask"][0].numpy()})["actions"]
+    truth = table.action[t: t + 16]
+    err = float(abs(inv[: len(truth)] - truth).max())
+    print(f"   inverse pipeline: chunk -> {inv.shape[1]}-dim absolute actions, max error {err:.1e} vs the dataset")
+    print(f"done: {root}")
+    return 0

@@ -1,0 +1,276 @@
+"""LeRobot dataset (v3.0 layout) -> Dexdata.
+
+v3.0 layout: ``meta/info.json`` (features, fps, path templates), ``meta/tasks.parquet`` (task strings),
+``meta/episodes/chunk-*/file-*.parquet`` (one row per episode: length, data file, and per video key
+the file and the [from_timestamp, to_timestamp) segment inside it), ``data/chunk-*/file-*.parquet``
+(frames), ``videos/<key>/chunk-*/file-*.mp4`` (many episodes per file).
+
+Each episode's video segment is copied packet by packet into its own mp4 (no re-encoding) when it
+starts on a keyframe and the copy has exactly the episode's frames; otherwise it is decoded and
+re-encoded with the target dataset's video settings. ``observation.state`` becomes ``state``,
+``action`` stays ``action``, the task string becomes ``prompt``, every other non-index feature is kept
+under its own name as an extra key, and camera names drop the ``observation.images.`` prefix.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from ..errors import DexdataError
+from ..meta import CameraSpec, DatasetMeta, VideoSettings
+from ..video import frame_array
+from ..writer import DexdataWriter
+
+INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+IMAGE_PREFIX = "observation.images."
+
+
+@dataclass
+class ConvertReport:
+    episodes: int = 0
+    frames: int = 0
+    videos_copied: int = 0
+    videos_reencoded: int = 0
+    skipped_features: list[str] = field(default_factory=list)
+
+
+def _names(feature: dict[str, Any]) -> list[str] | None:
+    names = feature.get("names")
+    if isinstance(names, dict):  # {"motors": [...]} in some datasets
+        names = [n for v in names.values() for n in (v if isinstance(v, list) else [v])]
+    if isinstance(names, list) and all(isinstance(n, str) for n in names):
+        return names
+    return None
+
+
+def _read_info(src: Path) -> dict[str, Any]:
+    path = src / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DexdataError(path, "missing: not a LeRobot dataset") from None
+    except json.JSONDecodeError as e:
+        raise DexdataError(path, f"not valid JSON: {e}") from None
+    version = info.get("codebase_version")
+    if version != "v3.0":
+        raise DexdataError(path, f"codebase_version is {version!r}; only the v3.0 layout is supported (convert "
+                                 f"older datasets with LeRobot's v2.1 -> v3.0 script first)")
+    for key in ("fps", "features", "data_path"):
+        if key not in info:
+            raise DexdataError(path, f"missing {key!r}")
+    return info
+
+
+def _column(table: pa.Table, name: str, where: Path) -> np.ndarray:
+    if name not in table.column_names:
+        raise DexdataError(where, f"no column {name!r}")
+    col = table.column(name).combine_chunks()
+    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(col), -1) if len(col) else flat.reshape(0, 0)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def _read_tasks(src: Path) -> dict[int, str]:
+    path = src / "meta" / "tasks.parquet"
+    if not path.exists():
+        raise DexdataError(path, "missing")
+    t = pq.read_table(path)
+    idx = t.column("task_index").to_pylist()
+    names = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
+    if names is None:
+        raise DexdataError(path, "no task column ('task' or the pandas index)")
+    return dict(zip(idx, t.column(names).to_pylist()))
+
+
+def _read_episodes(src: Path) -> list[dict[str, Any]]:
+    files = sorted((src / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise DexdataError(src / "meta" / "episodes", "no episode metadata files")
+    rows: list[dict[str, Any]] = []
+    for f in files:
+        t = pq.read_table(f, columns=[c for c in pq.read_schema(f).names if not c.startswith("stats/")])
+        rows.extend(t.to_pylist())
+    return sorted(rows, key=lambda r: r["episode_index"])
+
+
+def _segment_frames(container, stream, t0: float, t1: float, fps: float) -> tuple[list, bool]:
+    """Packets (decode order) of the frames with t0 <= time < t1; and whether the first is a keyframe."""
+    tb = float(stream.time_base)
+    half = 0.5 / fps
+    container.seek(max(int((t0 - half) / tb), 0), stream=stream, backward=True, any_frame=False)
+    packets = []
+    for p in container.demux(stream):
+        if p.pts is None or not p.size:
+            continue
+        ts = p.pts * tb
+        if p.dts is not None and p.dts * tb >= t1 - half and ts >= t1 - half:
+            break
+        if t0 - half <= ts < t1 - half:
+            packets.append(p)
+    first_key = bool(packets) and packets[0].is_keyframe
+    return packets, first_key
+
+
+def _copy_segment(video: Path, t0: float, t1: float, fps: float, length: int, out: Path) -> bool:
+    """Copy an episode's packets into ``out`` without re-encoding; False when that cannot be exact."""
+    with av.open(str(video)) as inp:
+        stream = inp.streams.video[0]
+        packets, first_key = _segment_frames(inp, stream, t0, t1, fps)
+        if len(packets) != length or not first_key:
+            return False
+        base = min(p.pts for p in packets)
+        base_dts = min(p.dts if p.dts is not None else p.pts for p in packets)
+        shift = min(base, base_dts)
+        with av.open(str(out), "w", format="mp4") as dst:
+            ostream = dst.add_stream_from_template(stream, opaque=True)
+            for p in packets:
+                p.pts -= shift
+                if p.dts is not None:
+                    p.dts -= shift
+                p.stream = ostream
+                dst.mux(p)
+    with av.open(str(out)) as chk:
+        n = sum(1 for _ in chk.decode(video=0))
+    return n == length
+
+
+def _decode_segment(video: Path, t0: float, t1: float, fps: float, size: tuple[int, int]) -> Iterator[np.ndarray]:
+    half = 0.5 / fps
+    with av.open(str(video)) as inp:
+        stream = inp.streams.video[0]
+        tb = float(stream.time_base)
+        inp.seek(max(int((t0 - half) / tb), 0), stream=stream, backward=True, any_frame=False)
+        for frame in inp.decode(stream):
+            ts = frame.pts * tb
+            if ts < t0 - half:
+                continue
+            if ts >= t1 - half:
+                break
+            yield frame_array(frame, size)
+
+
+def _decode_image_cell(cell: Any, src: Path) -> np.ndarray:
+    """An image stored in parquet ({'bytes': ..., 'path': ...}) as uint8 HxWx3."""
+    data = cell.get("bytes") if isinstance(cell, dict) else None
+    if data is None and isinstance(cell, dict) and cell.get("path"):
+        data = (src / cell["path"]).read_bytes()
+    if data is None:
+        raise DexdataError(src, "image cell holds neither bytes nor a path")
+    with av.open(io.BytesIO(data)) as c:
+        return frame_array(next(c.decode(video=0)))
+
+
+def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | None = None,
+                    episodes: list[int] | None = None, progress: bool = True) -> ConvertReport:
+    src, dst = Path(src), Path(dst)
+    info = _read_info(src)
+    feats: dict[str, dict[str, Any]] = info["features"]
+    fps = float(info["fps"])
+    rep = ConvertReport()
+    cam_feats = {k: v for k, v in feats.items() if v.get("dtype") in ("video", "image")}
+    for k, v in list(cam_feats.items()):
+        if v.get("info", {}).get("video.is_depth_map"):
+            rep.skipped_features.append(k)
+            del cam_feats[k]
+    cams = []
+    for k, v in cam_feats.items():
+        shape = v.get("shape", [])
+        names = v.get("names") or ["height", "width", "channels"]
+        dims = dict(zip(names, shape)) if len(names) == len(shape) else {}
+        h, w = dims.get("height", shape[0] if shape else 0), dims.get("width", shape[1] if len(shape) > 1 else 0)
+        cams.append(CameraSpec(k.removeprefix(IMAGE_PREFIX), int(h), int(w)))
+    if STATE_KEY not in feats:
+        raise DexdataError(src / "meta" / "info.json", f"no {STATE_KEY!r} feature")
+    extra_feats = [k for k, v in feats.items() if k not in cam_feats and k not in rep.skipped_features
+                   and k not in (STATE_KEY, ACTION_KEY, *INDEX_FEATURES)]
+    state_names = _names(feats[STATE_KEY])
+    action_names = _names(feats[ACTION_KEY]) if ACTION_KEY in feats else None
+    meta = DatasetMeta(
+        fps=fps, cameras=cams, robot=info.get("robot_type"),
+        state_dim=int(np.prod(feats[STATE_KEY].get("shape", [len(state_names or [])]))),
+        action_dim=int(np.prod(feats[ACTION_KEY]["shape"])) if ACTION_KEY in feats else None,
+        state_names=state_names, action_names=action_names, video=video or VideoSettings(),
+        extra={"source": {"format": "lerobot", "codebase_version": info["codebase_version"], "path": str(src)}})
+    tasks = _read_tasks(src)
+    ep_rows = _read_episodes(src)
+    if episodes is not None:
+        wanted = set(episodes)
+        ep_rows = [r for r in ep_rows if r["episode_index"] in wanted]
+    data_cache: dict[Path, pa.Table] = {}
+    with DexdataWriter(dst, meta) as writer, tempfile.TemporaryDirectory(prefix=".convert-", dir=dst) as tmpdir:
+        for row in tqdm(ep_rows, desc="episodes", unit="ep", disable=not progress, leave=False):
+            _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_cache, writer, Path(tmpdir), rep)
+    return rep
+
+
+def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_cache, writer, tmpdir, rep) -> None:
+    idx = int(row["episode_index"])
+    data_path = src / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+    if data_path not in data_cache:
+        data_cache.clear()  # episodes are sorted, so each data file is read once
+        if not data_path.exists():
+            raise DexdataError(data_path, f"missing (episode {idx})")
+        data_cache[data_path] = pq.read_table(data_path)
+    table = data_cache[data_path]
+    ep_col = _column(table, "episode_index", data_path)
+    rows = np.flatnonzero(ep_col == idx)
+    if len(rows) != int(row["length"]):
+        raise DexdataError(data_path, f"episode {idx} has {len(rows)} frames, meta/episodes says {row['length']}")
+    rows = rows[np.argsort(_column(table, "frame_index", data_path)[rows], kind="stable")]
+    sub = table.take(pa.array(rows))
+    state = _column(sub, STATE_KEY, data_path).astype(np.float32).reshape(len(rows), -1)
+    action = (_column(sub, ACTION_KEY, data_path).astype(np.float32).reshape(len(rows), -1)
+              if ACTION_KEY in sub.column_names else None)
+    task_idx = _column(sub, "task_index", data_path) if "task_index" in sub.column_names else None
+    extras = {k: sub.column(k).to_pylist() for k in extra_feats if k in sub.column_names}
+    n = len(rows)
+    streams: dict[str, Iterator[np.ndarray]] = {}
+    with writer.episode(name=f"ep_{idx:06d}", meta={"lerobot_episode_index": idx}) as ep:
+        for cam in meta.cameras:
+            key = IMAGE_PREFIX + cam.name if IMAGE_PREFIX + cam.name in cam_feats else cam.name
+            if cam_feats[key]["dtype"] == "image":
+                cells = sub.column(key).to_pylist()
+                streams[cam.name] = (_decode_image_cell(c, src) for c in cells)
+                rep.videos_reencoded += 1
+                continue
+            vpath = src / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                                                    file_index=row[f"videos/{key}/file_index"])
+            if not vpath.exists():
+                raise DexdataError(vpath, f"missing (episode {idx}, {key})")
+            t0, t1 = float(row[f"videos/{key}/from_timestamp"]), float(row[f"videos/{key}/to_timestamp"])
+            out = tmpdir / f"{cam.name}-{idx}.mp4"
+            try:
+                copied = _copy_segment(vpath, t0, t1, meta.fps, n, out)
+            except (av.error.FFmpegError, ValueError):
+                copied = False
+            if copied:
+                ep.attach_video(cam.name, out)
+                rep.videos_copied += 1
+            else:
+                out.unlink(missing_ok=True)
+                streams[cam.name] = _decode_segment(vpath, t0, t1, meta.fps, (cam.height, cam.width))
+                rep.videos_reencoded += 1
+        for t in range(n):
+            try:
+                images = {name: next(it) for name, it in streams.items()}
+            except StopIteration:
+                raise DexdataError(src, f"episode {idx}: a video segment ends before frame {t}") from None
+            prompt = tasks.get(int(task_idx[t]), "") if task_idx is not None else ""
+            ep.add_frame(images=images, state=state[t], action=action[t] if action is not None else None,
+                         prompt=prompt, **{k: v[t] for k, v in extras.items()})
+    rep.episodes += 1
+    rep.frames += n

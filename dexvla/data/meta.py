@@ -1,0 +1,201 @@
+"""Dataset-level metadata of a Dexdata dataset: ``<dataset>/meta.json``.
+
+``meta.json`` is the durable record of what the writer knew (fps, robot, cameras, state/action names,
+non-delta and periodic dims, per-episode metadata such as scene/task/seed). ``jsonl/index_cache.json``
+copies it under ``meta_data`` together with the frame counts, so Dexbotic-style readers find it
+there; the cache can be deleted at any time and is rebuilt from ``meta.json`` and the jsonl files.
+
+Datasets written by other tools may lack ``meta.json``; :func:`infer_meta` then derives what can be
+derived from the first line of the first episode (camera keys, dims).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import DexdataError
+
+META_FILE = "meta.json"
+FORMAT_VERSION = 1
+RGB_CODECS = ("h264", "h264-lossless", "hevc", "av1")
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """How RGB views are encoded. Depth views are always lossless FFV1 (16-bit grey)."""
+
+    codec: str = "h264"  # h264 (libx264, yuv420p) | h264-lossless (libx264rgb, crf 0) | hevc | av1
+    crf: int = 20
+    gop: int = 10  # keyframe interval: smaller = faster random access, larger files
+    preset: str = "veryfast"
+
+    def __post_init__(self) -> None:
+        if self.codec not in RGB_CODECS:
+            raise DexdataError("video settings", f"codec {self.codec!r} is not one of {', '.join(RGB_CODECS)}")
+        if self.gop < 1:
+            raise DexdataError("video settings", f"gop must be >= 1, got {self.gop}")
+        if not 0 <= self.crf <= 63:
+            raise DexdataError("video settings", f"crf must be in 0..63, got {self.crf}")
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera view. ``key`` is the jsonl key of its image entry (``images_1``, ...)."""
+
+    name: str
+    height: int
+    width: int
+    key: str = ""
+    depth: bool = False  # a depth view is recorded beside the RGB view (key ``depths_N``)
+    depth_scale: float = 1000.0  # stored uint16 value = metres * depth_scale (mm by default)
+
+    @property
+    def depth_key(self) -> str:
+        return self.key.replace("images_", "depths_", 1)
+
+
+@dataclass
+class DatasetMeta:
+    fps: float
+    cameras: list[CameraSpec]
+    state_dim: int | None = None
+    action_dim: int | None = None
+    state_names: list[str] | None = None
+    action_names: list[str] | None = None
+    robot: str | None = None
+    non_delta_dims: list[int] = field(default_factory=list)  # dims kept absolute by delta transforms (grippers)
+    periodic_dims: list[int] = field(default_factory=list)  # angle dims whose differences wrap
+    periodic_range: float = 2 * math.pi
+    video: VideoSettings = field(default_factory=VideoSettings)
+    episodes: dict[str, dict[str, Any]] = field(default_factory=dict)  # per-episode metadata (scene, task, seed, ...)
+    extra: dict[str, Any] = field(default_factory=dict)  # anything else; preserved
+    inferred: bool = False  # True when no meta.json exists and this was derived from the data
+
+    def __post_init__(self) -> None:
+        self.cameras = assign_camera_keys(self.cameras)
+        if self.state_names is not None and self.state_dim is None:
+            self.state_dim = len(self.state_names)
+        if self.action_names is not None and self.action_dim is None:
+            self.action_dim = len(self.action_names)
+        if self.action_dim is None and self.state_dim is not None:
+            self.action_dim = self.state_dim
+        check_meta(self, META_FILE)
+
+    def camera(self, name_or_key: str) -> CameraSpec:
+        for cam in self.cameras:
+            if name_or_key in (cam.name, cam.key):
+                return cam
+        raise DexdataError(META_FILE, f"no camera {name_or_key!r}; cameras are {[c.name for c in self.cameras]}")
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"format": "dexdata", "version": FORMAT_VERSION}
+        for k, v in asdict(self).items():
+            if k in ("extra", "inferred"):
+                continue
+            out[k] = v
+        out.update(self.extra)
+        return out
+
+    @classmethod
+    def from_json(cls, data: Any, where: str = META_FILE) -> DatasetMeta:
+        if not isinstance(data, dict):
+            raise DexdataError(where, "must hold a JSON object")
+        data = dict(data)
+        data.pop("format", None)
+        version = data.pop("version", FORMAT_VERSION)
+        if version != FORMAT_VERSION:
+            raise DexdataError(where, f"format version {version} is not supported (this reader knows {FORMAT_VERSION})")
+        known = {f for f in cls.__dataclass_fields__ if f not in ("extra", "inferred")}
+        kwargs = {k: data.pop(k) for k in list(data) if k in known}
+        if "fps" not in kwargs:
+            raise DexdataError(where, "missing 'fps'")
+        try:
+            cams = kwargs.get("cameras", [])
+            if not isinstance(cams, list):
+                raise TypeError("'cameras' must be a list")
+            kwargs["cameras"] = [CameraSpec(**c) for c in cams]
+            if "video" in kwargs:
+                kwargs["video"] = VideoSettings(**kwargs["video"])
+            return cls(**kwargs, extra=data)
+        except TypeError as e:
+            raise DexdataError(where, f"bad field: {e}") from None
+
+
+def assign_camera_keys(cameras: list[CameraSpec]) -> list[CameraSpec]:
+    """Give each camera without a key the next free ``images_N`` key, in order."""
+    out = []
+    used = {c.key for c in cameras if c.key}
+    n = 1
+    for cam in cameras:
+        if not cam.key:
+            while f"images_{n}" in used:
+                n += 1
+            cam = CameraSpec(**{**asdict(cam), "key": f"images_{n}"})
+            used.add(cam.key)
+        out.append(cam)
+    return out
+
+
+def check_meta(meta: DatasetMeta, where: str) -> None:
+    """Raise DexdataError on metadata that contradicts itself."""
+    if not (isinstance(meta.fps, (int, float)) and math.isfinite(meta.fps) and meta.fps > 0):
+        raise DexdataError(where, f"fps must be a positive number, got {meta.fps!r}")
+    names = [c.name for c in meta.cameras]
+    keys = [c.key for c in meta.cameras]
+    for label, vals in (("camera name", names), ("camera key", keys)):
+        dup = {v for v in vals if vals.count(v) > 1}
+        if dup:
+            raise DexdataError(where, f"duplicate {label} {sorted(dup)[0]!r}")
+    for cam in meta.cameras:
+        if not cam.name or "/" in cam.name or cam.name.startswith("."):
+            raise DexdataError(where, f"bad camera name {cam.name!r}")
+        if not cam.key.startswith("images_"):
+            raise DexdataError(where, f"camera {cam.name!r}: key must start with 'images_', got {cam.key!r}")
+        if not (isinstance(cam.height, int) and isinstance(cam.width, int) and cam.height > 0 and cam.width > 0):
+            raise DexdataError(where, f"camera {cam.name!r}: bad resolution {cam.width}x{cam.height}")
+        if cam.depth and not cam.depth_scale > 0:
+            raise DexdataError(where, f"camera {cam.name!r}: depth_scale must be > 0")
+    for label, names_, dim in (("state", meta.state_names, meta.state_dim), ("action", meta.action_names, meta.action_dim)):
+        if names_ is not None and dim is not None and len(names_) != dim:
+            raise DexdataError(where, f"{label}_names has {len(names_)} names but {label}_dim is {dim}")
+    for label, dims in (("non_delta_dims", meta.non_delta_dims), ("periodic_dims", meta.periodic_dims)):
+        for d in dims:
+            if not isinstance(d, int) or d < 0 or (meta.action_dim is not None and d >= meta.action_dim):
+                raise DexdataError(where, f"{label} holds {d!r}, outside the action's {meta.action_dim} dims")
+    if set(meta.non_delta_dims) & set(meta.periodic_dims):
+        raise DexdataError(where, "a dim cannot be both non-delta and periodic")
+    if not meta.periodic_range > 0:
+        raise DexdataError(where, "periodic_range must be > 0")
+
+
+def read_meta(root: Path) -> DatasetMeta | None:
+    """The dataset's meta.json, or None if it has none."""
+    path = Path(root) / META_FILE
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DexdataError(path, f"not valid JSON: {e}") from None
+    return DatasetMeta.from_json(data, str(path))
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename: readers see old or new, never half."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_meta(root: Path, meta: DatasetMeta) -> None:
+    write_json_atomic(Path(root) / META_FILE, meta.to_json())

@@ -1,0 +1,205 @@
+"""Normalization statistics: streaming computation over a dataset, and ``norm_stats.json``.
+
+``norm_stats.json``::
+
+    {"norm_stats": {"state": {"min", "max", "mean", "std", "q01", "q99"}, "action": {...}},
+     "method": "quantile", "action_mode": "delta", "horizon": 16, "non_delta_dims": [6],
+     "periodic_dims": [], "source": {"dataset": ..., "frames": N, "episodes": E, "sampled": false}}
+
+Action statistics describe actions as the model sees them: after chunking to ``horizon`` steps and
+the delta/relative transform, over every non-padded chunk position. Means and stds are exact (float64
+sums merged per batch); quantiles come from a per-dim histogram of 4096 bins whose range doubles as new
+data arrives (bins merge pairwise, so no count is ever re-guessed), interpolated within a bin: their
+error is below one bin width, i.e. < (max - min) / 2048.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from .errors import DexdataError
+from .meta import write_json_atomic
+from .transforms import ACTION_MODES, NORM_METHODS, KeyStats, chunk_episode, to_delta
+
+NORM_STATS_FILE = "norm_stats.json"
+
+
+class RunningStats:
+    """Streaming per-dim min, max, mean, std and quantiles of vectors."""
+
+    def __init__(self, bins: int = 4096):
+        if bins < 2 or bins % 2:
+            raise ValueError("bins must be an even number >= 2")
+        self.bins = bins
+        self.count = 0
+        self._mean = self._m2 = self._min = self._max = None
+        self._lo = self._width = self._hist = None
+
+    def update(self, x: np.ndarray) -> None:
+        """Add a batch ``x[N, D]``."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2:
+            raise ValueError(f"expected [N, D], got shape {x.shape}")
+        if len(x) == 0:
+            return
+        if self._mean is None:
+            d = x.shape[1]
+            self._mean, self._m2 = np.zeros(d), np.zeros(d)
+            self._min, self._max = np.full(d, np.inf), np.full(d, -np.inf)
+            self._hist = np.zeros((d, self.bins), dtype=np.int64)
+            lo, hi = x.min(0), x.max(0)
+            span = np.maximum(hi - lo, np.maximum(np.abs(lo), 1.0) * 1e-6)
+            self._lo, self._width = lo, span * (1 + 1e-9) / self.bins
+        elif x.shape[1] != len(self._mean):
+            raise ValueError(f"expected {len(self._mean)} dims, got {x.shape[1]}")
+        # Chan et al.'s merge of (count, mean, M2): exact in float64 even when |mean| >> std
+        n_b = len(x)
+        mean_b = x.mean(0)
+        m2_b = np.square(x - mean_b).sum(0)
+        n = self.count + n_b
+        delta = mean_b - self._mean
+        self._mean = self._mean + delta * (n_b / n)
+        self._m2 = self._m2 + m2_b + np.square(delta) * (self.count * n_b / n)
+        self._min = np.minimum(self._min, x.min(0))
+        self._max = np.maximum(self._max, x.max(0))
+        self.count = n
+        self._grow(x.min(0), x.max(0))
+        idx = np.floor((x - self._lo) / self._width).astype(np.int64)
+        np.clip(idx, 0, self.bins - 1, out=idx)
+        for d in range(x.shape[1]):
+            self._hist[d] += np.bincount(idx[:, d], minlength=self.bins)
+
+    def _grow(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Double the range of dims whose histogram does not cover [lo, hi], merging bin pairs."""
+        half = self.bins // 2
+        for d in range(len(lo)):
+            while lo[d] < self._lo[d] or hi[d] >= self._lo[d] + self._width[d] * self.bins:
+                merged = self._hist[d].reshape(half, 2).sum(1)
+                self._hist[d] = 0
+                if lo[d] < self._lo[d]:  # extend leftwards: old range becomes the right half
+                    self._hist[d, half:] = merged
+                    self._lo[d] -= self._width[d] * self.bins
+                else:
+                    self._hist[d, :half] = merged
+                self._width[d] *= 2
+
+    def quantile(self, q: float) -> np.ndarray:
+        if self.count == 0:
+            raise ValueError("no data")
+        cdf = np.cumsum(self._hist, axis=1)
+        target = q * self.count
+        out = np.empty(len(cdf))
+        for d in range(len(cdf)):
+            b = int(np.searchsorted(cdf[d], target, side="left"))
+            b = min(b, self.bins - 1)
+            before = cdf[d, b - 1] if b else 0
+            inside = self._hist[d, b]
+            frac = (target - before) / inside if inside else 0.5
+            out[d] = self._lo[d] + (b + frac) * self._width[d]
+        return np.clip(out, self._min, self._max)
+
+    def result(self) -> KeyStats:
+        if self.count == 0:
+            raise ValueError("no data")
+        return KeyStats(min=self._min, max=self._max, mean=self._mean, std=np.sqrt(self._m2 / self.count),
+                        q01=self.quantile(0.01), q99=self.quantile(0.99))
+
+
+@dataclass
+class NormStats:
+    stats: dict[str, KeyStats]
+    method: str = "quantile"
+    action_mode: str = "absolute"
+    horizon: int = 1
+    non_delta_dims: Sequence[int] = ()
+    periodic_dims: Sequence[int] = ()
+    source: dict[str, Any] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"norm_stats": {k: v.to_json() for k, v in self.stats.items()}, "method": self.method,
+                "action_mode": self.action_mode, "horizon": self.horizon,
+                "non_delta_dims": list(self.non_delta_dims), "periodic_dims": list(self.periodic_dims),
+                "source": self.source or {}}
+
+    def save(self, path: str | Path) -> None:
+        write_json_atomic(Path(path), self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> NormStats:
+        path = Path(path)
+        if path.is_dir():
+            path = path / NORM_STATS_FILE
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise DexdataError(path, "missing: run `dexvla data stats DATASET`") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DexdataError(path, f"not valid JSON: {e}") from None
+        if not isinstance(data, dict) or not isinstance(data.get("norm_stats"), dict):
+            raise DexdataError(path, "expected an object with a 'norm_stats' object")
+        stats = {}
+        for key, val in data["norm_stats"].items():
+            if not isinstance(val, dict):
+                raise DexdataError(path, f"norm_stats.{key} must be an object")
+            missing = [f for f in KeyStats.FIELDS if f not in val]
+            if missing:
+                raise DexdataError(path, f"norm_stats.{key} lacks {', '.join(missing)}")
+            try:
+                stats[key] = KeyStats(**{f: val[f] for f in KeyStats.FIELDS})
+            except (TypeError, ValueError) as e:
+                raise DexdataError(path, f"norm_stats.{key}: {e}") from None
+        method = data.get("method", "quantile")
+        if method not in NORM_METHODS:
+            raise DexdataError(path, f"method {method!r} is not one of {NORM_METHODS}")
+        mode = data.get("action_mode", "absolute")
+        if mode not in ACTION_MODES:
+            raise DexdataError(path, f"action_mode {mode!r} is not one of {ACTION_MODES}")
+        return cls(stats=stats, method=method, action_mode=mode, horizon=int(data.get("horizon", 1)),
+                   non_delta_dims=list(data.get("non_delta_dims", [])),
+                   periodic_dims=list(data.get("periodic_dims", [])), source=data.get("source"))
+
+
+def compute_norm_stats(reader, action_mode: str = "absolute", horizon: int = 1, method: str = "quantile",
+                       max_frames: int | None = 5_000_000, seed: int = 0, progress: bool = True) -> NormStats:
+    """Statistics of ``state`` and of actions as the model sees them, over the whole dataset or, when
+    it holds more than ``max_frames`` frames, over whole episodes drawn at random with ``seed``."""
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"action mode must be one of {ACTION_MODES}, got {action_mode!r}")
+    meta = reader.meta
+    order = list(range(reader.num_episodes))
+    sampled = max_frames is not None and len(reader) > max_frames
+    if sampled:
+        rng = np.random.default_rng(seed)
+        rng.shuffle(order)
+        chosen, total = [], 0
+        for ep in order:
+            if total >= max_frames:
+                break
+            chosen.append(ep)
+            total += reader.episodes[ep].frames
+        order = sorted(chosen)
+    state_rs, action_rs = RunningStats(), RunningStats()
+    frames = 0
+    for ep in tqdm(order, desc="norm stats", unit="ep", disable=not progress, leave=False):
+        table = reader.table(ep)
+        chunks, is_pad = chunk_episode(table.action, horizon)
+        rel = to_delta(chunks, table.state, action_mode, meta.non_delta_dims, meta.periodic_dims,
+                       meta.periodic_range)
+        action_rs.update(rel[~is_pad])
+        if table.state.shape[1]:
+            state_rs.update(table.state)
+        frames += len(table)
+    stats = {"action": action_rs.result()}
+    if state_rs.count:
+        stats["state"] = state_rs.result()
+    return NormStats(
+        stats=stats, method=method, action_mode=action_mode, horizon=horizon,
+        non_delta_dims=list(meta.non_delta_dims), periodic_dims=list(meta.periodic_dims),
+        source={"dataset": str(reader.root), "episodes": len(order), "frames": frames, "sampled": sampled,
+                **({"seed": seed, "max_frames": max_frames, "total_frames": len(reader)} if sampled else {})})

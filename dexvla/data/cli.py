@@ -163,8 +163,9 @@ def _demo(args: argparse.Namespace) -> int:
 
     tty = sys.stderr.isatty()
     root = args.out
-    if root.exists():
-        if not (root / "meta.json").exists() or (root / "meta.json").read_text().find("dexvla.data.synthetic") < 0:
+    if root.exists() and any(root.iterdir()):
+        meta_file = root / "meta.json"
+        if not meta_file.exists() or "dexvla.data.synthetic" not in meta_file.read_text(encoding="utf-8"):
             raise DexdataError(root, "exists and is not a demo dataset; choose another --out")
         shutil.rmtree(root)
     print(f"== 1. generate {args.episodes} episodes x {args.length} frames (2 views {args.size[0]}x{args.size[1]}"

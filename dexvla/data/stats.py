@@ -7,10 +7,11 @@
      "periodic_dims": [], "source": {"dataset": ..., "frames": N, "episodes": E, "sampled": false}}
 
 Action statistics describe actions as the model sees them: after chunking to ``horizon`` steps and
-the delta/relative transform, over every non-padded chunk position. Means and stds are exact (float64
-sums merged per batch); quantiles come from a per-dim histogram of 4096 bins whose range doubles as new
-data arrives (bins merge pairwise, so no count is ever re-guessed), interpolated within a bin: their
-error is below one bin width, i.e. < (max - min) / 2048.
+the delta/relative transform, over every non-padded chunk position. Means and stds are exact in
+float64 (per-batch moments merged with Chan et al.'s formula). Quantiles are exact (``np.quantile``)
+while the values seen fit a buffer of ``exact_limit`` rows; past it they come from a per-dim histogram
+of 4096 bins, seeded with the buffer's range and doubled as new data arrives (bins merge pairwise, so no
+count is ever re-guessed), interpolated within a bin: the error is below one bin width.
 """
 
 from __future__ import annotations
@@ -33,12 +34,14 @@ NORM_STATS_FILE = "norm_stats.json"
 class RunningStats:
     """Streaming per-dim min, max, mean, std and quantiles of vectors."""
 
-    def __init__(self, bins: int = 4096):
+    def __init__(self, bins: int = 4096, exact_limit: int = 200_000):
         if bins < 2 or bins % 2:
             raise ValueError("bins must be an even number >= 2")
         self.bins = bins
+        self.exact_limit = exact_limit
         self.count = 0
         self._mean = self._m2 = self._min = self._max = None
+        self._buffer: list[np.ndarray] | None = []  # raw rows until exact_limit, then None
         self._lo = self._width = self._hist = None
 
     def update(self, x: np.ndarray) -> None:
@@ -52,10 +55,6 @@ class RunningStats:
             d = x.shape[1]
             self._mean, self._m2 = np.zeros(d), np.zeros(d)
             self._min, self._max = np.full(d, np.inf), np.full(d, -np.inf)
-            self._hist = np.zeros((d, self.bins), dtype=np.int64)
-            lo, hi = x.min(0), x.max(0)
-            span = np.maximum(hi - lo, np.maximum(np.abs(lo), 1.0) * 1e-6)
-            self._lo, self._width = lo, span * (1 + 1e-9) / self.bins
         elif x.shape[1] != len(self._mean):
             raise ValueError(f"expected {len(self._mean)} dims, got {x.shape[1]}")
         # Chan et al.'s merge of (count, mean, M2): exact in float64 even when |mean| >> std
@@ -69,11 +68,31 @@ class RunningStats:
         self._min = np.minimum(self._min, x.min(0))
         self._max = np.maximum(self._max, x.max(0))
         self.count = n
+        if self._buffer is not None:
+            self._buffer.append(x)
+            if self.count <= self.exact_limit:
+                return
+            x = np.concatenate(self._buffer)  # too many to keep: switch to the histogram
+            self._buffer = None
+            lo, hi = x.min(0), x.max(0)
+            span = np.maximum(hi - lo, np.maximum(np.abs(lo), 1.0) * 1e-6)
+            self._lo, self._width = lo, span * (1 + 1e-9) / self.bins
+            self._hist = np.zeros((x.shape[1], self.bins), dtype=np.int64)
         self._grow(x.min(0), x.max(0))
         idx = np.floor((x - self._lo) / self._width).astype(np.int64)
         np.clip(idx, 0, self.bins - 1, out=idx)
         for d in range(x.shape[1]):
             self._hist[d] += np.bincount(idx[:, d], minlength=self.bins)
+
+    @property
+    def exact(self) -> bool:
+        """True while quantiles are computed from every value seen."""
+        return self._buffer is not None
+
+    @property
+    def bin_width(self) -> np.ndarray | None:
+        """Per-dim histogram bin width (the bound on quantile error), None while exact."""
+        return None if self._width is None else self._width.copy()
 
     def _grow(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Double the range of dims whose histogram does not cover [lo, hi], merging bin pairs."""
@@ -92,6 +111,8 @@ class RunningStats:
     def quantile(self, q: float) -> np.ndarray:
         if self.count == 0:
             raise ValueError("no data")
+        if self._buffer is not None:
+            return np.quantile(np.concatenate(self._buffer), q, axis=0)
         cdf = np.cumsum(self._hist, axis=1)
         target = q * self.count
         out = np.empty(len(cdf))

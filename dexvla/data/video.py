@@ -84,6 +84,7 @@ class VideoEncoder:
             stream.options = {"crf": str(s.crf), "preset": s.preset,
                               "x265-params": f"keyint={s.gop}:min-keyint={s.gop}:log-level=error"}
         else:  # av1
+            os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
             stream = self._container.add_stream("libsvtav1", rate=rate)
             stream.pix_fmt = "yuv420p"
             stream.options = {"crf": str(s.crf), "g": str(s.gop), "preset": "8", "svtav1-params": "log-level=0"}
@@ -189,6 +190,10 @@ class VideoDecoder:
     def __len__(self) -> int:
         return len(self._pts)
 
+    @property
+    def closed(self) -> bool:
+        return self._container is None
+
     def _seek(self, pts: int) -> None:
         self._container.seek(pts, stream=self._stream, backward=True, any_frame=False)
         self._frames = self._container.decode(self._stream)
@@ -283,13 +288,12 @@ class DecoderCache:
             return dec, self._locks[path]
 
     def frames(self, path: Path, indices: list[int], size: tuple[int, int] | None = None) -> list[np.ndarray]:
-        dec, lock = self._get(str(path))
-        with lock:
-            return dec.get_many(indices, size)
-
-    def num_frames(self, path: Path) -> int:
-        dec, lock = self._get(str(path))
-        return len(dec)
+        while True:
+            dec, lock = self._get(str(path))
+            with lock:
+                if dec.closed:  # evicted by another thread between lookup and lock: open it again
+                    continue
+                return dec.get_many(indices, size)
 
     def close(self) -> None:
         with self._lock:

@@ -1,0 +1,35 @@
+"""Builders and checks shared by the data-layer tests."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from dexvla.data.meta import VideoSettings
+from dexvla.data.synthetic import write_synthetic
+
+
+def make_dataset(root: Path, episodes: int = 3, length: int = 20, size: tuple[int, int] = (64, 80),
+                 depth: bool = False, store_actions: bool = False, seed: int = 0,
+                 video: VideoSettings | None = None) -> Path:
+    """A small procedural dataset (2 views) written by the real writer."""
+    return write_synthetic(root, episodes=episodes, length=length, seed=seed, size=size, depth=depth,
+                           store_actions=store_actions, video=video, progress=False)
+
+
+def tree_snapshot(root: Path) -> dict[str, tuple]:
+    """Every file and symlink under root: (size, mtime_ns, sha256) -- to prove nothing changed."""
+    out = {}
+    for dirpath, dirs, files in os.walk(root):
+        for name in dirs + files:
+            p = Path(dirpath) / name
+            rel = str(p.relative_to(root))
+            if p.is_symlink():
+                out[rel] = ("link", os.readlink(p))
+            elif p.is_file():
+                st = p.stat()
+                out[rel] = (st.st_size, st.st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
+            else:
+                out[rel] = ("dir",)
+    return out

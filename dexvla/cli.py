@@ -33,6 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except Exception as e:  # a bug, not bad input: say so in one line (DEXVLA_DEBUG=1 shows the traceback)
+        if os.environ.get("DEXVLA_DEBUG"):
+            raise
+        print(f"error: unexpected {type(e).__name__}: {e} (a bug: please report it; DEXVLA_DEBUG=1 shows the "
+              f"traceback)", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -89,7 +89,9 @@ def _numbers(v: Any) -> str | None:
         return f"must be a list of numbers, got {type(v).__name__}"
     for x in v:
         if isinstance(x, bool) or not isinstance(x, (int, float)):
-            return f"must be a list of numbers, holds {x!r}"
+            return f"must be a list of numbers, holds {str(x)[:40]!r}"
+        if isinstance(x, int) and abs(x) > 3.4e38:
+            return f"holds a number beyond float32 range ({str(x)[:20]}...)"
         if not math.isfinite(x):
             return f"holds a non-finite value ({x})"
     return None
@@ -134,7 +136,10 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
             problem(lineno, "not UTF-8 text")
             continue
         except json.JSONDecodeError as e:
-            problem(lineno, f"invalid JSON: {e.msg} at column {e.colno}")
+            problem(lineno, f"invalid JSON: {e.msg.removesuffix(' at')} (column {e.colno})")
+            continue
+        except RecursionError:
+            problem(lineno, "invalid JSON: nested too deeply")
             continue
         if not isinstance(rec, dict):
             problem(lineno, f"a line must be a JSON object, got {type(rec).__name__}")
@@ -185,8 +190,8 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
                 bad = True
                 continue
             fidx = ent.get("frame_idx", -1 if kind == "image" else None)
-            if kind == "video" and (isinstance(fidx, bool) or not isinstance(fidx, int) or fidx < 0):
-                problem(lineno, f"{key}.frame_idx must be a non-negative integer, got {fidx!r}")
+            if kind == "video" and (isinstance(fidx, bool) or not isinstance(fidx, int) or not 0 <= fidx < 2**62):
+                problem(lineno, f"{key}.frame_idx must be a non-negative integer, got {str(fidx)[:40]}")
                 bad = True
                 continue
             entries[key] = (kind, url, fidx)

@@ -13,14 +13,13 @@ rebuilt by counting lines (no JSON parsing), and written back unless the caller 
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .errors import DexdataError
-from .meta import META_FILE, write_json_atomic
+from .meta import META_FILE, read_json, write_json_atomic
 from .paths import INDEX_CACHE, JSONL_DIR
 
 
@@ -113,9 +112,9 @@ def read_cache(root: Path) -> tuple[dict | None, str | None]:
     if not path.exists():
         return None, "missing"
     try:
-        cache = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        return None, f"corrupt: not valid JSON ({e})"
+        cache = read_json(path, "cache")
+    except DexdataError as e:
+        return None, f"corrupt: {e.message}"
     problem = cache_problem(root, cache)
     return (cache, problem)
 

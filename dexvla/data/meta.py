@@ -31,14 +31,18 @@ class VideoSettings:
 
     codec: str = "h264"  # h264 (libx264, yuv420p) | h264-lossless (libx264rgb, crf 0) | hevc | av1
     crf: int = 20
-    gop: int = 10  # keyframe interval: smaller = faster random access, larger files
+    gop: int = 8  # keyframe interval: smaller = faster random access, larger files
     preset: str = "veryfast"
+    bframes: int = 0  # B-frames delay a random frame by the reordering depth: ~1.5x slower access, ~1% smaller
+    fast_decode: bool = True  # x264/x265 "fastdecode" tune: ~1.7x faster decoding for ~10% more bytes
 
     def __post_init__(self) -> None:
         if self.codec not in RGB_CODECS:
             raise DexdataError("video settings", f"codec {self.codec!r} is not one of {', '.join(RGB_CODECS)}")
         if self.gop < 1:
             raise DexdataError("video settings", f"gop must be >= 1, got {self.gop}")
+        if self.bframes < 0:
+            raise DexdataError("video settings", f"bframes must be >= 0, got {self.bframes}")
         if not 0 <= self.crf <= 63:
             raise DexdataError("video settings", f"crf must be in 0..63, got {self.crf}")
 
@@ -122,7 +126,7 @@ class DatasetMeta:
             if "video" in kwargs:
                 kwargs["video"] = VideoSettings(**kwargs["video"])
             return cls(**kwargs, extra=data)
-        except TypeError as e:
+        except (TypeError, ValueError, OverflowError) as e:
             raise DexdataError(where, f"bad field: {e}") from None
 
 
@@ -143,8 +147,12 @@ def assign_camera_keys(cameras: list[CameraSpec]) -> list[CameraSpec]:
 
 def check_meta(meta: DatasetMeta, where: str) -> None:
     """Raise DexdataError on metadata that contradicts itself."""
-    if not (isinstance(meta.fps, (int, float)) and math.isfinite(meta.fps) and meta.fps > 0):
-        raise DexdataError(where, f"fps must be a positive number, got {meta.fps!r}")
+    fps = meta.fps
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 1e6:
+        raise DexdataError(where, f"fps must be a positive number, got {str(fps)[:40]}")
+    for label, dim in (("state_dim", meta.state_dim), ("action_dim", meta.action_dim)):
+        if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 0):
+            raise DexdataError(where, f"{label} must be a non-negative integer, got {dim!r}")
     names = [c.name for c in meta.cameras]
     keys = [c.key for c in meta.cameras]
     for label, vals in (("camera name", names), ("camera key", keys)):
@@ -178,11 +186,19 @@ def read_meta(root: Path) -> DatasetMeta | None:
     path = Path(root) / META_FILE
     if not path.exists():
         return None
+    return DatasetMeta.from_json(read_json(path, "metadata"), str(path))
+
+
+def read_json(path: Path, what: str) -> Any:
+    """A JSON file's content; any reason it cannot be read becomes a DexdataError naming the file."""
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(Path(path).read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DexdataError(path, f"not valid JSON: {e}") from None
-    return DatasetMeta.from_json(data, str(path))
+        raise DexdataError(path, f"{what} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise DexdataError(path, f"{what} is not valid JSON: nested too deeply") from None
+    except OSError as e:
+        raise DexdataError(path, f"cannot read: {e.strerror or e}") from None
 
 
 def write_json_atomic(path: Path, data: Any) -> None:

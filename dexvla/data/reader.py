@@ -183,6 +183,8 @@ class DexdataReader:
 def _load_image(path: Path, size: tuple[int, int] | None) -> np.ndarray:
     """A still image (PNG/JPEG) as uint8 HxWx3 (via FFmpeg's image decoders)."""
     with av.open(str(path)) as c:
+        if not c.streams.video:
+            raise ValueError("holds no picture")
         return frame_array(next(c.decode(video=0)), size)
 
 

@@ -16,7 +16,6 @@ count is ever re-guessed), interpolated within a bin: the error is below one bin
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -25,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .errors import DexdataError
-from .meta import write_json_atomic
+from .meta import read_json, write_json_atomic
 from .transforms import ACTION_MODES, NORM_METHODS, KeyStats, chunk_episode, to_delta
 
 NORM_STATS_FILE = "norm_stats.json"
@@ -156,12 +155,9 @@ class NormStats:
         path = Path(path)
         if path.is_dir():
             path = path / NORM_STATS_FILE
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise DexdataError(path, "missing: run `dexvla data stats DATASET`") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise DexdataError(path, f"not valid JSON: {e}") from None
+        if not path.exists():
+            raise DexdataError(path, "missing: run `dexvla data stats DATASET`")
+        data = read_json(path, "norm stats")
         if not isinstance(data, dict) or not isinstance(data.get("norm_stats"), dict):
             raise DexdataError(path, "expected an object with a 'norm_stats' object")
         stats = {}

@@ -80,7 +80,7 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
 
     cameras = {c.key: c for c in meta.cameras} if meta else {}
     depth_cams = {c.depth_key: c for c in meta.cameras if c.depth} if meta else {}
-    videos: dict[str, _VideoUse] = {}
+    videos: dict[tuple[str, str], _VideoUse] = {}  # by (url, key): a file used as two views is checked as each
     for f in tqdm(files, desc="episodes", unit="ep", disable=not progress, leave=False):
         where = rel(JSONL_DIR, f)
         parsed = parse_episode(root, root / JSONL_DIR / f, f[: -len(".jsonl")], collect=True, report_as=where)
@@ -92,13 +92,13 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
             if meta is not None:
                 _check_against_meta(t, meta, where, rep)
         for line, key, kind, url, fidx in parsed.refs:
-            use = videos.get(url)
+            use = videos.get((url, key))
             if use is None:
-                use = videos[url] = _VideoUse((where, line), key, kind)
+                use = videos[(url, key)] = _VideoUse((where, line), key, kind)
             if fidx > use.max_frame[0]:
                 use.max_frame = (fidx, where, line)
 
-    for url, use in tqdm(videos.items(), desc="media", unit="file", disable=not progress, leave=False):
+    for (url, _key), use in tqdm(videos.items(), desc="media", unit="file", disable=not progress, leave=False):
         _check_media(root, url, use, cameras, depth_cams, deep, rep)
         rep.videos += use.kind == "video"
     return rep
@@ -132,12 +132,19 @@ def _check_media(root: Path, url: str, use: _VideoUse, cameras: dict, depth_cams
                  rep: Report) -> None:
     where, line = use.first
     path = root / VIDEO_DIR / url
-    if not path.exists():
+    try:
+        exists = path.is_file()
+    except OSError as e:  # e.g. a name too long for the file system
+        rep.problems.append(Problem(where, line, f"{use.key}: {VIDEO_DIR}/{url[:80]} cannot be opened: {e.strerror}"))
+        return
+    if not exists:
         rep.problems.append(Problem(where, line, f"{use.key}: {VIDEO_DIR}/{url} does not exist"))
         return
     if use.kind == "image":
         try:
             with av.open(str(path)) as c:
+                if not c.streams.video:
+                    raise ValueError("no picture in it")
                 next(c.decode(video=0))
         except (av.error.FFmpegError, StopIteration, OSError, ValueError) as e:
             rep.problems.append(Problem(where, line, f"{use.key}: {VIDEO_DIR}/{url} is not a readable image ({e})"))

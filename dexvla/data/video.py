@@ -70,24 +70,23 @@ class VideoEncoder:
 
     def _add_rgb_stream(self, rate: Fraction, s: VideoSettings, width: int, height: int):
         odd = width % 2 or height % 2  # 4:2:0 needs even sizes; odd ones get 4:4:4
-        if s.codec == "h264-lossless":
-            stream = self._container.add_stream("libx264rgb", rate=rate)
-            stream.pix_fmt = "rgb24"
-            stream.options = {"crf": "0", "preset": s.preset, "g": str(s.gop)}
-        elif s.codec == "h264":
-            stream = self._container.add_stream("libx264", rate=rate)
-            stream.pix_fmt = "yuv444p" if odd else "yuv420p"
-            stream.options = {"crf": str(s.crf), "preset": s.preset, "g": str(s.gop)}
+        if s.codec in ("h264", "h264-lossless"):
+            lossless = s.codec == "h264-lossless"
+            stream = self._container.add_stream("libx264rgb" if lossless else "libx264", rate=rate)
+            stream.pix_fmt = "rgb24" if lossless else ("yuv444p" if odd else "yuv420p")
+            stream.options = {"crf": "0" if lossless else str(s.crf), "preset": s.preset, "g": str(s.gop),
+                              "bf": str(s.bframes), **({"tune": "fastdecode"} if s.fast_decode and not lossless else {})}
         elif s.codec == "hevc":
             stream = self._container.add_stream("libx265", rate=rate)
             stream.pix_fmt = "yuv444p" if odd else "yuv420p"
-            stream.options = {"crf": str(s.crf), "preset": s.preset,
-                              "x265-params": f"keyint={s.gop}:min-keyint={s.gop}:log-level=error"}
+            stream.options = {"crf": str(s.crf), "preset": s.preset, **({"tune": "fastdecode"} if s.fast_decode else {}),
+                              "x265-params": f"keyint={s.gop}:min-keyint={s.gop}:bframes={s.bframes}:log-level=error"}
         else:  # av1
             os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise
             stream = self._container.add_stream("libsvtav1", rate=rate)
             stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": str(s.crf), "g": str(s.gop), "preset": "8", "svtav1-params": "log-level=0"}
+            stream.options = {"crf": str(s.crf), "g": str(s.gop), "preset": "8",
+                              "svtav1-params": f"fast-decode={int(s.fast_decode)}"}
         return stream
 
     def write(self, frame: np.ndarray) -> None:

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from ..errors import DexdataError
-from ..meta import CameraSpec, DatasetMeta, VideoSettings
+from ..meta import CameraSpec, DatasetMeta, VideoSettings, read_json
 from ..video import frame_array
 from ..writer import DexdataWriter
 
@@ -58,12 +58,11 @@ def _names(feature: dict[str, Any]) -> list[str] | None:
 
 def _read_info(src: Path) -> dict[str, Any]:
     path = src / "meta" / "info.json"
-    try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DexdataError(path, "missing: not a LeRobot dataset") from None
-    except json.JSONDecodeError as e:
-        raise DexdataError(path, f"not valid JSON: {e}") from None
+    if not path.exists():
+        raise DexdataError(path, "missing: not a LeRobot dataset")
+    info = read_json(path, "LeRobot info")
+    if not isinstance(info, dict):
+        raise DexdataError(path, "must hold a JSON object")
     version = info.get("codebase_version")
     if version != "v3.0":
         raise DexdataError(path, f"codebase_version is {version!r}; only the v3.0 layout is supported (convert "

@@ -23,7 +23,9 @@ index inside the file is a multiple of ``gop``. With ``image_storage="image"`` t
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -59,6 +61,7 @@ class LeRobotV3Dataset:
     image_storage: str
     episodes_per_file: int
     gop: int
+    encode_per_episode: bool = False
     starts: list[int] = field(default_factory=list)  # global index of each episode's first frame
 
     @property
@@ -81,7 +84,7 @@ class LeRobotV3Dataset:
         return first, first + self.lengths[episode]
 
     def starts_on_keyframe(self, episode: int) -> bool:
-        return self.segment(episode)[0] % self.gop == 0
+        return self.encode_per_episode or self.segment(episode)[0] % self.gop == 0
 
 
 def synthetic_frames(n_episodes: int = 3, lengths: int | Sequence[int] = 12, seed: int = 0,
@@ -187,6 +190,37 @@ def _stats_type(stat: str, is_image: bool, is_int: bool) -> pa.DataType:
     return pa.list_(pa.int64() if is_int and stat in ("min", "max") else pa.float64())
 
 
+def _encode_joined(path: Path, episodes: list[list[np.ndarray]], width: int, height: int, fps: float,
+                   settings: VideoSettings) -> None:
+    """Encode each episode into its own mp4, then join them without re-encoding (LeRobot's concat)."""
+    with tempfile.TemporaryDirectory(prefix=".episodes-", dir=path.parent) as tmp:
+        parts = []
+        for i, frames in enumerate(episodes):
+            part = Path(tmp) / f"episode-{i}.mp4"
+            with VideoEncoder(part, width, height, fps, settings) as enc:
+                for img in frames:
+                    enc.write(img)
+            parts.append(part)
+        with av.open(str(path), "w", format="mp4") as out:
+            ostream = None
+            elapsed = Fraction(0)  # seconds written so far
+            for part, frames in zip(parts, episodes):
+                with av.open(str(part)) as inp:
+                    istream = inp.streams.video[0]
+                    if ostream is None:
+                        ostream = out.add_stream_from_template(istream, opaque=True)
+                    shift = int(elapsed / istream.time_base)
+                    for packet in inp.demux(istream):
+                        if packet.size == 0:
+                            continue
+                        packet.pts += shift
+                        if packet.dts is not None:
+                            packet.dts += shift
+                        packet.stream = ostream
+                        out.mux(packet)
+                elapsed += Fraction(len(frames)) / Fraction(fps).limit_denominator(1001)
+
+
 # ---------------------------------------------------------------------------------------------- writer
 
 def write_lerobot_v3(root: str | Path, episodes: list[list[dict[str, Any]]] | None = None, *,
@@ -194,8 +228,8 @@ def write_lerobot_v3(root: str | Path, episodes: list[list[dict[str, Any]]] | No
                      size: tuple[int, int] = (32, 48), fps: float = 10, codec: str = "av1", gop: int = 2,
                      crf: int = 30, image_storage: str = "video", extra_features: dict[str, dict] | None = None,
                      robot_type: str | None = None, state_names: list[str] | None = None,
-                     action_names: list[str] | None = None, episodes_per_file: int | None = None
-                     ) -> LeRobotV3Dataset:
+                     action_names: list[str] | None = None, episodes_per_file: int | None = None,
+                     encode_per_episode: bool = False) -> LeRobotV3Dataset:
     """Write a LeRobot v3.0 dataset at ``root`` (which must not hold one yet).
 
     ``episodes`` lists each episode's frames: dicts with ``images`` ({camera: uint8 HxWx3}), ``state``,
@@ -203,7 +237,12 @@ def write_lerobot_v3(root: str | Path, episodes: list[list[dict[str, Any]]] | No
     (e.g. ``"next.reward": np.float32(0.5)``; its feature spec is inferred unless ``extra_features``
     gives it). Without ``episodes``, :func:`synthetic_frames` (``n_episodes``, ``lengths``, ``seed``,
     ``size``) makes them. ``episodes_per_file`` splits data and videos into several files
-    (default: everything in file-000)."""
+    (default: everything in file-000).
+
+    By default each video file is one encode of its episodes back to back, so an episode starts on a
+    keyframe only where its first frame falls on the ``gop`` grid. ``encode_per_episode`` encodes every
+    episode on its own and joins the files packet by packet (timestamps shifted), as LeRobot does:
+    every episode then starts on a keyframe."""
     if image_storage not in ("video", "image"):
         raise ValueError(f"image_storage must be 'video' or 'image', got {image_storage!r}")
     root = Path(root)
@@ -305,10 +344,15 @@ def write_lerobot_v3(root: str | Path, episodes: list[list[dict[str, Any]]] | No
             for file_i in range(0, len(episodes), n_per_file):
                 path = root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=file_i // n_per_file)
                 path.parent.mkdir(parents=True, exist_ok=True)
-                with VideoEncoder(path, int(w), int(h), fps, settings) as enc:
-                    for e in range(file_i, min(file_i + n_per_file, len(episodes))):
-                        for fr in episodes[e]:
-                            enc.write(np.asarray(fr["images"][cam], dtype=np.uint8))
+                group = [[np.asarray(fr["images"][cam], dtype=np.uint8) for fr in episodes[e]]
+                         for e in range(file_i, min(file_i + n_per_file, len(episodes)))]
+                if encode_per_episode:
+                    _encode_joined(path, group, int(w), int(h), fps, settings)
+                else:
+                    with VideoEncoder(path, int(w), int(h), fps, settings) as enc:
+                        for frames in group:
+                            for img in frames:
+                                enc.write(img)
                 pix_fmt = pix_fmt or probe(path)["pix_fmt"]
         for key in cam_keys:
             features[key]["info"] = {
@@ -392,4 +436,4 @@ def write_lerobot_v3(root: str | Path, episodes: list[list[dict[str, Any]]] | No
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4), encoding="utf-8")
     return LeRobotV3Dataset(root=root, fps=fps, episodes=episodes, tasks=tasks, camera_keys=cam_keys,
                             features=features, image_storage=image_storage, episodes_per_file=n_per_file, gop=gop,
-                            starts=starts)
+                            encode_per_episode=encode_per_episode, starts=starts)

@@ -69,7 +69,7 @@ def test_meta_json_change_makes_the_cache_stale(ds):
 
 
 @pytest.mark.parametrize("content, reason", [
-    ("{not json", "corrupt: not valid JSON"),
+    ("{not json", "corrupt: cache is not valid JSON"),
     ('{"data": []}', "corrupt: expected"),
     ('{"meta_data": {}, "data": {"ep_000001.jsonl": 6, "ep_000002.jsonl": 6, "ep_000003.jsonl": 6}}',
      "stale: written by a tool that records no file stats"),

@@ -108,7 +108,7 @@ def test_norm_stats_file_round_trip_and_errors(tmp_path):
     with pytest.raises(DexdataError, match=r"bad\.json: norm_stats\.action lacks q99"):
         NormStats.load(tmp_path / "bad.json")
     (tmp_path / "bad.json").write_text("{")
-    with pytest.raises(DexdataError, match="not valid JSON"):
+    with pytest.raises(DexdataError, match="norm stats is not valid JSON"):
         NormStats.load(tmp_path / "bad.json")
     with pytest.raises(DexdataError, match="missing: run `dexvla data stats"):
         NormStats.load(tmp_path / "nothing.json")

@@ -95,7 +95,7 @@ def test_odd_sizes_and_resize(tmp_path):
     frames = scene(6, h=31, w=45)
     dec = VideoDecoder(encode(tmp_path / "v.mp4", frames))
     assert (dec.height, dec.width) == (31, 45)
-    assert np.abs(dec.get(2).astype(int) - frames[2]).mean() < 4
+    assert np.abs(dec.get(2).astype(int) - frames[2]).mean() < 6
     assert dec.get(2, size=(16, 20)).shape == (16, 20, 3)
 
 

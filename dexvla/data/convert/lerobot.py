@@ -83,11 +83,20 @@ def _column(table: pa.Table, name: str, where: Path) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
+def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:
+        raise DexdataError(path, f"not a readable parquet file: {e}") from None
+
+
 def _read_tasks(src: Path) -> dict[int, str]:
     path = src / "meta" / "tasks.parquet"
     if not path.exists():
         raise DexdataError(path, "missing")
-    t = pq.read_table(path)
+    t = _read_parquet(path)
+    if "task_index" not in t.column_names:
+        raise DexdataError(path, "no 'task_index' column")
     idx = t.column("task_index").to_pylist()
     names = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
     if names is None:
@@ -101,9 +110,21 @@ def _read_episodes(src: Path) -> list[dict[str, Any]]:
         raise DexdataError(src / "meta" / "episodes", "no episode metadata files")
     rows: list[dict[str, Any]] = []
     for f in files:
-        t = pq.read_table(f, columns=[c for c in pq.read_schema(f).names if not c.startswith("stats/")])
-        rows.extend(t.to_pylist())
+        names = _read_parquet(f).column_names
+        for r in _read_parquet(f, columns=[c for c in names if not c.startswith("stats/")]).to_pylist():
+            rows.append(_EpisodeRow(r, f))
     return sorted(rows, key=lambda r: r["episode_index"])
+
+
+class _EpisodeRow(dict):
+    """One row of meta/episodes; a missing column is an error naming the file it came from."""
+
+    def __init__(self, row: dict[str, Any], path: Path):
+        super().__init__(row)
+        self.path = path
+
+    def __missing__(self, key: str) -> Any:
+        raise DexdataError(self.path, f"no column {key!r}")
 
 
 def _segment_frames(container, stream, t0: float, t1: float, fps: float) -> tuple[list, bool]:
@@ -207,8 +228,12 @@ def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | Non
     tasks = _read_tasks(src)
     ep_rows = _read_episodes(src)
     if episodes is not None:
-        wanted = set(episodes)
-        ep_rows = [r for r in ep_rows if r["episode_index"] in wanted]
+        have = {r["episode_index"] for r in ep_rows}
+        missing = sorted(set(episodes) - have)
+        if missing:
+            raise DexdataError(src / "meta" / "episodes", f"no episode {', '.join(map(str, missing))} "
+                                                          f"(the dataset has {len(have)}: {min(have)}..{max(have)})")
+        ep_rows = [r for r in ep_rows if r["episode_index"] in set(episodes)]
     data_cache: dict[Path, pa.Table] = {}
     with DexdataWriter(dst, meta) as writer, tempfile.TemporaryDirectory(prefix=".convert-", dir=dst) as tmpdir:
         for row in tqdm(ep_rows, desc="episodes", unit="ep", disable=not progress, leave=False):
@@ -223,7 +248,7 @@ def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_c
         data_cache.clear()  # episodes are sorted, so each data file is read once
         if not data_path.exists():
             raise DexdataError(data_path, f"missing (episode {idx})")
-        data_cache[data_path] = pq.read_table(data_path)
+        data_cache[data_path] = _read_parquet(data_path)
     table = data_cache[data_path]
     ep_col = _column(table, "episode_index", data_path)
     rows = np.flatnonzero(ep_col == idx)
@@ -237,13 +262,17 @@ def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_c
     task_idx = _column(sub, "task_index", data_path) if "task_index" in sub.column_names else None
     extras = {k: sub.column(k).to_pylist() for k in extra_feats if k in sub.column_names}
     n = len(rows)
-    streams: dict[str, Iterator[np.ndarray]] = {}
+    if task_idx is not None:
+        unknown = sorted({int(i) for i in task_idx} - set(tasks))
+        if unknown:
+            raise DexdataError(src / "meta" / "tasks.parquet", f"has no task {unknown[0]} (used by episode {idx})")
+    streams: dict[str, tuple[Path, Iterator[np.ndarray]]] = {}  # camera -> (source file, frames)
     with writer.episode(name=f"ep_{idx:06d}", meta={"lerobot_episode_index": idx}) as ep:
         for cam in meta.cameras:
             key = IMAGE_PREFIX + cam.name if IMAGE_PREFIX + cam.name in cam_feats else cam.name
             if cam_feats[key]["dtype"] == "image":
                 cells = sub.column(key).to_pylist()
-                streams[cam.name] = (_decode_image_cell(c, src) for c in cells)
+                streams[cam.name] = (data_path, (_decode_image_cell(c, src) for c in cells))
                 rep.videos_reencoded += 1
                 continue
             vpath = src / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
@@ -261,14 +290,18 @@ def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_c
                 rep.videos_copied += 1
             else:
                 out.unlink(missing_ok=True)
-                streams[cam.name] = _decode_segment(vpath, t0, t1, meta.fps, (cam.height, cam.width))
+                streams[cam.name] = (vpath, _decode_segment(vpath, t0, t1, meta.fps, (cam.height, cam.width)))
                 rep.videos_reencoded += 1
         for t in range(n):
-            try:
-                images = {name: next(it) for name, it in streams.items()}
-            except StopIteration:
-                raise DexdataError(src, f"episode {idx}: a video segment ends before frame {t}") from None
-            prompt = tasks.get(int(task_idx[t]), "") if task_idx is not None else ""
+            images = {}
+            for name, (where, frames) in streams.items():
+                try:
+                    images[name] = next(frames)
+                except StopIteration:
+                    raise DexdataError(where, f"ends before frame {t} of episode {idx} ({name})") from None
+                except (av.error.FFmpegError, OSError, ValueError) as e:
+                    raise DexdataError(where, f"cannot decode frame {t} of episode {idx} ({name}): {e}") from None
+            prompt = tasks[int(task_idx[t])] if task_idx is not None else ""
             ep.add_frame(images=images, state=state[t], action=action[t] if action is not None else None,
                          prompt=prompt, **{k: v[t] for k, v in extras.items()})
     rep.episodes += 1

@@ -412,9 +412,9 @@ def test_version_error_says_what_to_do(src_copy, tmp_path):
     assert not (tmp_path / "dst").exists()  # refused before anything was written
 
 
-# ---------------------------------------------------------------------------------------------- known bugs
-# Strict xfails: each documents a converter bug found while writing these tests (see the reasons); when
-# the converter is fixed the test passes and the marker must go.
+# ---------------------------------------------------------------------------------------------- bad sources
+# Damaged or inconsistent sources: each gives a DexdataError naming the file at fault (once: tracebacks,
+# or a silent success with nothing converted).
 
 def _junk_video(src: Path) -> str:
     rel = "videos/observation.images.cam_wrist/chunk-000/file-000.mp4"
@@ -454,11 +454,6 @@ def _short_video(src: Path) -> str:
     return rel
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="BUG: unreadable source files escape as av/pyarrow/KeyError exceptions instead of "
-                          "DexdataError (dexvla/data/convert/lerobot.py: _decode_segment's av.open at line 153 "
-                          "is not guarded; pq.read_table at lines 105 and 227 are not guarded; "
-                          "row[f'videos/{key}/chunk_index'] at line 250 raises KeyError), so `dexvla data convert` shows a traceback")
 @pytest.mark.parametrize("damage", [_junk_video, _junk_data, _junk_episodes, _no_video_columns],
                          ids=["truncated-mp4", "junk-data-parquet", "junk-episodes-parquet", "no-video-columns"])
 def test_unreadable_source_files_give_dexdata_errors(src_copy, tmp_path, capsys, damage):
@@ -467,8 +462,6 @@ def test_unreadable_source_files_give_dexdata_errors(src_copy, tmp_path, capsys,
     assert capsys.readouterr().err.startswith(f"error: {src_copy / rel}: ")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a video with too few frames for an episode is reported against the "
-                                       "dataset folder, not the mp4 (lerobot.py line 271: DexdataError(src, ...))")
 def test_short_video_names_the_video(src_copy, tmp_path):
     rel = _short_video(src_copy)
     with pytest.raises(DexdataError) as exc:
@@ -477,9 +470,6 @@ def test_short_video_names_the_video(src_copy, tmp_path):
     assert exc.value.where == str(src_copy / rel)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: episodes= naming an episode the dataset lacks is ignored: the "
-                                       "conversion 'succeeds' with 0 episodes (lerobot.py lines 211-212 filter "
-                                       "silently) and leaves a dataset that validate() rejects")
 def test_unknown_episode_index_is_an_error(source, tmp_path):
     with pytest.raises(DexdataError, match="5"):
         convert_lerobot(source.root, tmp_path / "dst", episodes=[5], progress=False)

@@ -8,8 +8,8 @@ lines and no traceback; and nothing under the dataset may change (validation wri
 Breakers that edit jsonl files or meta.json rebuild the index cache afterwards, so that each fault is
 reported on its own and not also as a stale cache; the cache faults break the cache deliberately.
 
-Faults the validator does not (yet) handle are kept out of the corpus: see the strict ``xfail`` tests at
-the end of this module.
+Faults that once crashed the validator (huge numbers, over-long names, folders where files belong, deep
+nesting, a non-picture "image") are at the end of this module.
 """
 
 from __future__ import annotations

@@ -211,7 +211,8 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
                 problem(lineno, f"{has} 'action' unlike line {first['line']}: all lines of an episode must agree")
                 continue
             if sig["action_dim"] != first["action_dim"]:
-                problem(lineno, f"action has {sig['action_dim']} values, line {first['line']} has {first['action_dim']}")
+                problem(lineno, f"action has {sig['action_dim']} values, line {first['line']} has "
+                                f"{first['action_dim']}")
                 continue
             if sig["media"] != first["media"]:
                 problem(lineno, f"media keys {sig['media']} differ from line {first['line']}'s {first['media']}")

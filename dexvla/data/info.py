@@ -74,7 +74,8 @@ def format_info(info: dict[str, Any]) -> str:
         f"fps         {info['fps']:g}" + ("" if info["fps_known"] else "  (assumed: no meta.json)"),
         f"duration    {dur / 60:.1f} min ({dur:.1f} s)",
         f"robot       {info['robot'] or '-'}",
-        f"state       {info['state_dim']} dims" + (f": {', '.join(info['state_names'])}" if info["state_names"] else ""),
+        f"state       {info['state_dim']} dims" + (f": {', '.join(info['state_names'])}" if info["state_names"]
+                                                    else ""),
         f"action      {info['action_dim']} dims" + (f": {', '.join(info['action_names'])}" if info["action_names"]
                                                      else ""),
         f"non-delta   {info['non_delta_dims'] or '-'}   periodic {info['periodic_dims'] or '-'}",

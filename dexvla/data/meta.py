@@ -168,7 +168,8 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
             raise DexdataError(where, f"camera {cam.name!r}: bad resolution {cam.width}x{cam.height}")
         if cam.depth and not cam.depth_scale > 0:
             raise DexdataError(where, f"camera {cam.name!r}: depth_scale must be > 0")
-    for label, names_, dim in (("state", meta.state_names, meta.state_dim), ("action", meta.action_names, meta.action_dim)):
+    for label, names_, dim in (("state", meta.state_names, meta.state_dim),
+                               ("action", meta.action_names, meta.action_dim)):
         if names_ is not None and dim is not None and len(names_) != dim:
             raise DexdataError(where, f"{label}_names has {len(names_)} names but {label}_dim is {dim}")
     for label, dims in (("non_delta_dims", meta.non_delta_dims), ("periodic_dims", meta.periodic_dims)):

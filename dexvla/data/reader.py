@@ -108,7 +108,8 @@ class DexdataReader:
         return t
 
     # ---- media ----
-    def _media(self, table: EpisodeTable, key: str, frames: list[int], size: tuple[int, int] | None) -> list[np.ndarray]:
+    def _media(self, table: EpisodeTable, key: str, frames: list[int], size: tuple[int, int] | None
+               ) -> list[np.ndarray]:
         col: MediaColumn | None = table.media.get(key)
         if col is None:
             raise DexdataError(table.path, f"episode has no {key!r}; it has {sorted(table.media)}")

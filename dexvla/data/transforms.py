@@ -103,6 +103,17 @@ def _delta_dims(d: int, non_delta: Sequence[int]) -> np.ndarray:
     return mask
 
 
+def _chunk_and_state(chunk: np.ndarray, state: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray, int]:
+    if mode not in ACTION_MODES:
+        raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
+    chunk = np.asarray(chunk, dtype=np.float32)
+    state = np.asarray(state, dtype=np.float32)
+    d = chunk.shape[-1]
+    if state.shape[-1] < d:
+        raise DexdataError("actions", f"{mode} actions need a state with >= {d} dims, got {state.shape[-1]}")
+    return chunk, state, d
+
+
 def to_delta(actions: np.ndarray, state: np.ndarray, mode: str, non_delta: Sequence[int] = (),
              periodic: Sequence[int] = (), period: float = 2 * math.pi) -> np.ndarray:
     """Express absolute chunks ``actions[..., T, D]`` against ``state[..., D]``.
@@ -116,13 +127,7 @@ def to_delta(actions: np.ndarray, state: np.ndarray, mode: str, non_delta: Seque
     [-period/2, period/2)."""
     if mode == "absolute":
         return actions
-    if mode not in ACTION_MODES:
-        raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
-    actions = np.asarray(actions, dtype=np.float32)
-    state = np.asarray(state, dtype=np.float32)
-    d = actions.shape[-1]
-    if state.shape[-1] < d:
-        raise DexdataError("actions", f"delta actions need a state with >= {d} dims, got {state.shape[-1]}")
+    actions, state, d = _chunk_and_state(actions, state, mode)
     ref = np.broadcast_to(state[..., None, :d], actions.shape)
     if mode == "delta":
         ref = np.concatenate([ref[..., :1, :], actions[..., :-1, :]], axis=-2)
@@ -140,11 +145,7 @@ def from_delta(chunk: np.ndarray, state: np.ndarray, mode: str, non_delta: Seque
     """The inverse of :func:`to_delta`; periodic dims come back wrapped into [-period/2, period/2)."""
     if mode == "absolute":
         return chunk
-    if mode not in ACTION_MODES:
-        raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
-    chunk = np.asarray(chunk, dtype=np.float32)
-    state = np.asarray(state, dtype=np.float32)
-    d = chunk.shape[-1]
+    chunk, state, d = _chunk_and_state(chunk, state, mode)
     moving = _delta_dims(d, non_delta)
     steps = np.where(moving, chunk, 0.0)
     if mode == "delta":

@@ -74,12 +74,14 @@ class VideoEncoder:
             lossless = s.codec == "h264-lossless"
             stream = self._container.add_stream("libx264rgb" if lossless else "libx264", rate=rate)
             stream.pix_fmt = "rgb24" if lossless else ("yuv444p" if odd else "yuv420p")
+            tune = {"tune": "fastdecode"} if s.fast_decode and not lossless else {}  # CABAC matters when lossless
             stream.options = {"crf": "0" if lossless else str(s.crf), "preset": s.preset, "g": str(s.gop),
-                              "bf": str(s.bframes), **({"tune": "fastdecode"} if s.fast_decode and not lossless else {})}
+                              "bf": str(s.bframes), **tune}
         elif s.codec == "hevc":
             stream = self._container.add_stream("libx265", rate=rate)
             stream.pix_fmt = "yuv444p" if odd else "yuv420p"
-            stream.options = {"crf": str(s.crf), "preset": s.preset, **({"tune": "fastdecode"} if s.fast_decode else {}),
+            tune = {"tune": "fastdecode"} if s.fast_decode else {}
+            stream.options = {"crf": str(s.crf), "preset": s.preset, **tune,
                               "x265-params": f"keyint={s.gop}:min-keyint={s.gop}:bframes={s.bframes}:log-level=error"}
         else:  # av1
             os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner per encoder otherwise

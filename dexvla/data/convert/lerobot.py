@@ -15,7 +15,6 @@ under its own name as an extra key, and camera names drop the ``observation.imag
 from __future__ import annotations
 
 import io
-import json
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path

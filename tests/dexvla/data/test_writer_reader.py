@@ -60,7 +60,8 @@ def test_round_trip(tmp_path):
         np.testing.assert_array_equal(table.state, np.stack([f["state"] for f in frames]))  # bit-exact
         for t, f in enumerate(frames):
             imgs = r.images(e, t)
-            assert np.abs(imgs["images_1"].astype(int) - f["images"]["top"]).mean() < 6  # 4:2:0 chroma on tiny saturated images
+            # 4:2:0 chroma subsampling costs a few levels on tiny, colourful images
+            assert np.abs(imgs["images_1"].astype(int) - f["images"]["top"]).mean() < 6
             assert np.abs(imgs["images_2"].astype(int) - f["images"]["wrist"]).mean() < 6
             d = r.depths(e, t)["depths_1"]
             assert np.abs(d - f["depths"]["top"]).max() <= 0.0005 + 1e-6  # 1 mm steps
@@ -222,7 +223,8 @@ def test_reader_errors_name_the_file(tmp_path):
         write_episode(w, 3, rng)
     (tmp_path / "ds" / "video" / "top" / "ep_000001.mp4").unlink()
     r = DexdataReader(tmp_path / "ds")
-    with pytest.raises(DexdataError, match=r"top/ep_000001\.mp4: missing \(referenced by ep_000001\.jsonl as images_1\)"):
+    with pytest.raises(DexdataError, match=r"top/ep_000001\.mp4: missing \(referenced by ep_000001\.jsonl as "
+                                           r"images_1\)"):
         r.images(0, 1)
     jl = tmp_path / "ds" / "jsonl" / "ep_000001.jsonl"
     jl.write_text(jl.read_text().replace('"state":[', '"state":["x",', 1))

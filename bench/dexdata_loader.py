@@ -4,10 +4,11 @@
     .venv/bin/python bench/dexdata_loader.py --lerobot-python none  # only the sequential-decode baseline
 
 Both datasets hold the same procedural episodes (2 views, 224x224, 10 fps), written by each library's
-own writer with its defaults (Dexdata: H.264 crf 20, keyframe every 10 frames; LeRobot 0.4.4: AV1 crf 30,
-keyframe every 2 frames). A training sample is 2 images + the state + a 16-step action chunk, drawn
+own writer with its defaults (Dexdata: H.264 crf 20, keyframe every 8 frames, no B-frames, fastdecode;
+LeRobot 0.4.4: AV1 crf 30, keyframe every 2 frames). A training sample is 2 images + the state + a 16-step action chunk, drawn
 uniformly at random with replacement, batch 8, 2 DataLoader workers; rounds alternate between the two
-loaders and the median is reported. The baseline decodes the same frames sequentially with plain PyAV.
+loaders and the median is reported. The baseline decodes the same frames sequentially with plain PyAV,
+one decoding thread (as Dexdata's decoders use).
 """
 
 from __future__ import annotations
@@ -67,9 +68,11 @@ def sequential_decode(root: Path, samples: int) -> float:
     n, t0 = 0, time.perf_counter()
     for f in files:
         with av.open(str(f)) as a, av.open(str(root / "video" / "cam_wrist" / f.name)) as b:
+            for c in (a, b):
+                c.streams.video[0].codec_context.thread_count = 1
             for fa, fb in zip(a.decode(video=0), b.decode(video=0)):
-                fa.to_ndarray(format="rgb24")
-                fb.to_ndarray(format="rgb24")
+                fa.to_ndarray(format="rgb24", threads=1)
+                fb.to_ndarray(format="rgb24", threads=1)
                 n += 1
                 if n >= samples:
                     return n / (time.perf_counter() - t0)
@@ -123,9 +126,13 @@ def main() -> None:
         py = None
     work = args.work
     dex, lr = work / "dexdata", work / "lerobot"
+    marker = work / ".dexdata-bench"
     if work.exists():
+        if any(work.iterdir()) and not marker.exists():
+            sys.exit(f"{work} exists and was not made by this benchmark; choose another --work")
         shutil.rmtree(work)
     work.mkdir(parents=True)
+    marker.touch()
 
     t0 = time.perf_counter()
     write_synthetic(dex, episodes=args.episodes, length=args.length, seed=args.seed, size=size, progress=False)

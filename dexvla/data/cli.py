@@ -135,7 +135,10 @@ def _stats(args: argparse.Namespace) -> int:
 def _convert(args: argparse.Namespace) -> int:
     from .convert.lerobot import convert_lerobot
 
-    eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
+    try:
+        eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
+    except ValueError:
+        raise DexdataError("--episodes", f"expected comma-separated episode indices, got {args.episodes!r}") from None
     rep = convert_lerobot(args.source, args.dest, video=_settings(args), episodes=eps, progress=sys.stderr.isatty())
     print(f"converted {rep.episodes} episodes ({rep.frames} frames) to {args.dest}: {rep.videos_copied} videos "
           f"copied as they were, {rep.videos_reencoded} re-encoded"
@@ -163,6 +166,8 @@ def _demo(args: argparse.Namespace) -> int:
 
     tty = sys.stderr.isatty()
     root = args.out
+    if root.exists() and not root.is_dir():
+        raise DexdataError(root, "exists and is not a folder; choose another --out")
     if root.exists() and any(root.iterdir()):
         meta_file = root / "meta.json"
         if not meta_file.exists() or "dexvla.data.synthetic" not in meta_file.read_text(encoding="utf-8"):

@@ -28,6 +28,7 @@ from .paths import url_problem
 RESERVED_KEYS = ("state", "action", "prompt", "is_robot")
 MEDIA_PREFIXES = ("images_", "depths_")
 MEDIA_TYPES = ("video", "image")
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def is_media_key(key: str) -> bool:
@@ -90,10 +91,10 @@ def _numbers(v: Any) -> str | None:
     for x in v:
         if isinstance(x, bool) or not isinstance(x, (int, float)):
             return f"must be a list of numbers, holds {str(x)[:40]!r}"
-        if isinstance(x, int) and abs(x) > 3.4e38:
-            return f"holds a number beyond float32 range ({str(x)[:20]}...)"
-        if not math.isfinite(x):
+        if isinstance(x, float) and not math.isfinite(x):
             return f"holds a non-finite value ({x})"
+        if abs(x) > _F32_MAX:
+            return f"holds a number beyond float32 range ({str(x)[:20]})"
     return None
 
 
@@ -124,10 +125,10 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
     url_ok: dict[str, str | None] = {}
     pos = 0
     lineno = 0
-    for line_bytes in raw.splitlines(keepends=True):
+    for line_bytes in raw.split(b"\n"):  # "\n" only, as index.count_lines counts them
         lineno += 1
         start = pos
-        pos += len(line_bytes)
+        pos += len(line_bytes) + 1
         if not line_bytes.strip():
             continue
         try:
@@ -189,7 +190,7 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
                 problem(lineno, f"{key}: {msg}")
                 bad = True
                 continue
-            fidx = ent.get("frame_idx", -1 if kind == "image" else None)
+            fidx = ent.get("frame_idx") if kind == "video" else -1  # a still image has no frame index
             if kind == "video" and (isinstance(fidx, bool) or not isinstance(fidx, int) or not 0 <= fidx < 2**62):
                 problem(lineno, f"{key}.frame_idx must be a non-negative integer, got {str(fidx)[:40]}")
                 bad = True
@@ -230,7 +231,7 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
                 continue
             col["url_index"].append(col["urls"].setdefault(url, len(col["urls"])))
             col["frame_idx"].append(fidx)
-    if lineno == 0 or not prompts and not out.problems:
+    if not prompts and not out.problems:
         problem(0, "empty episode: no lines")
     if out.problems or not prompts:
         return out
@@ -251,7 +252,7 @@ def parse_episode(root: Path, path: Path, name: str, collect: bool = False, repo
     out.table = EpisodeTable(
         name=name, path=Path(path), state=state_arr, action=action_arr, action_stored=first["action"],
         prompts=prompts, is_robot=np.asarray(robots, dtype=bool), media=cols,
-        line_offsets=np.asarray(offsets + [pos], dtype=np.int64))
+        line_offsets=np.asarray(offsets + [len(raw)], dtype=np.int64))
     return out
 
 

@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from .errors import DexdataError
-from .meta import META_FILE, read_json, write_json_atomic
+from .fsio import write_json_atomic
+from .meta import META_FILE, read_json
 from .paths import INDEX_CACHE, JSONL_DIR
 
 

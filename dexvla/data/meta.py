@@ -1,8 +1,10 @@
 """Dataset-level metadata of a Dexdata dataset: ``<dataset>/meta.json``.
 
 ``meta.json`` is the durable record of what the writer knew (fps, robot, cameras, state/action names,
-non-delta and periodic dims, per-episode metadata such as scene/task/seed). ``jsonl/index_cache.json``
-copies it under ``meta_data`` together with the frame counts, so Dexbotic-style readers find it
+non-delta and periodic dims, video settings). Per-episode metadata (scene, task, seed, where the
+actions came from) goes to ``episodes.jsonl``, one record appended per committed episode (the last
+record of a name wins), so a commit costs O(1) however large the dataset. ``jsonl/index_cache.json``
+copies meta.json under ``meta_data`` together with the frame counts, so Dexbotic-style readers find it
 there; the cache can be deleted at any time and is rebuilt from ``meta.json`` and the jsonl files.
 
 Datasets written by other tools may lack ``meta.json``; :func:`infer_meta` then derives what can be
@@ -13,14 +15,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import DexdataError
+from .fsio import append_line, write_json_atomic
 
 META_FILE = "meta.json"
+EPISODES_FILE = "episodes.jsonl"
 FORMAT_VERSION = 1
 RGB_CODECS = ("h264", "h264-lossless", "hevc", "av1")
 
@@ -76,7 +79,7 @@ class DatasetMeta:
     periodic_dims: list[int] = field(default_factory=list)  # angle dims whose differences wrap
     periodic_range: float = 2 * math.pi
     video: VideoSettings = field(default_factory=VideoSettings)
-    episodes: dict[str, dict[str, Any]] = field(default_factory=dict)  # per-episode metadata (scene, task, seed, ...)
+    episodes: dict[str, dict[str, Any]] = field(default_factory=dict)  # from episodes.jsonl: scene, task, seed...
     extra: dict[str, Any] = field(default_factory=dict)  # anything else; preserved
     inferred: bool = False  # True when no meta.json exists and this was derived from the data
 
@@ -99,7 +102,7 @@ class DatasetMeta:
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"format": "dexdata", "version": FORMAT_VERSION}
         for k, v in asdict(self).items():
-            if k in ("extra", "inferred"):
+            if k in ("extra", "inferred", "episodes"):
                 continue
             out[k] = v
         out.update(self.extra)
@@ -114,7 +117,7 @@ class DatasetMeta:
         version = data.pop("version", FORMAT_VERSION)
         if version != FORMAT_VERSION:
             raise DexdataError(where, f"format version {version} is not supported (this reader knows {FORMAT_VERSION})")
-        known = {f for f in cls.__dataclass_fields__ if f not in ("extra", "inferred")}
+        known = {f for f in cls.__dataclass_fields__ if f not in ("extra", "inferred", "episodes")}
         kwargs = {k: data.pop(k) for k in list(data) if k in known}
         if "fps" not in kwargs:
             raise DexdataError(where, "missing 'fps'")
@@ -122,10 +125,16 @@ class DatasetMeta:
             cams = kwargs.get("cameras", [])
             if not isinstance(cams, list):
                 raise TypeError("'cameras' must be a list")
+            if not all(isinstance(c, dict) for c in cams):
+                raise TypeError("each camera must be an object")
             kwargs["cameras"] = [CameraSpec(**c) for c in cams]
             if "video" in kwargs:
+                if not isinstance(kwargs["video"], dict):
+                    raise TypeError("'video' must be an object")
                 kwargs["video"] = VideoSettings(**kwargs["video"])
             return cls(**kwargs, extra=data)
+        except DexdataError as e:  # from check_meta: name the file it came from
+            raise DexdataError(where, e.message) from None
         except (TypeError, ValueError, OverflowError) as e:
             raise DexdataError(where, f"bad field: {e}") from None
 
@@ -160,8 +169,10 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
         if dup:
             raise DexdataError(where, f"duplicate {label} {sorted(dup)[0]!r}")
     for cam in meta.cameras:
-        if not cam.name or "/" in cam.name or cam.name.startswith("."):
+        if not isinstance(cam.name, str) or not cam.name or "/" in cam.name or cam.name.startswith("."):
             raise DexdataError(where, f"bad camera name {cam.name!r}")
+        if cam.name.endswith("_depth"):  # video/<name>_depth/ holds the depth view of camera <name>
+            raise DexdataError(where, f"camera name {cam.name!r}: names may not end in '_depth'")
         if not cam.key.startswith("images_"):
             raise DexdataError(where, f"camera {cam.name!r}: key must start with 'images_', got {cam.key!r}")
         if not (isinstance(cam.height, int) and isinstance(cam.width, int) and cam.height > 0 and cam.width > 0):
@@ -170,6 +181,8 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
             raise DexdataError(where, f"camera {cam.name!r}: depth_scale must be > 0")
     for label, names_, dim in (("state", meta.state_names, meta.state_dim),
                                ("action", meta.action_names, meta.action_dim)):
+        if names_ is not None and not (isinstance(names_, list) and all(isinstance(n, str) for n in names_)):
+            raise DexdataError(where, f"{label}_names must be a list of strings")
         if names_ is not None and dim is not None and len(names_) != dim:
             raise DexdataError(where, f"{label}_names has {len(names_)} names but {label}_dim is {dim}")
     for label, dims in (("non_delta_dims", meta.non_delta_dims), ("periodic_dims", meta.periodic_dims)):
@@ -178,16 +191,52 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
                 raise DexdataError(where, f"{label} holds {d!r}, outside the action's {meta.action_dim} dims")
     if set(meta.non_delta_dims) & set(meta.periodic_dims):
         raise DexdataError(where, "a dim cannot be both non-delta and periodic")
-    if not meta.periodic_range > 0:
-        raise DexdataError(where, "periodic_range must be > 0")
+    if isinstance(meta.periodic_range, bool) or not isinstance(meta.periodic_range, (int, float)) \
+            or not meta.periodic_range > 0:
+        raise DexdataError(where, "periodic_range must be a number > 0")
+    if meta.robot is not None and not isinstance(meta.robot, str):
+        raise DexdataError(where, f"robot must be a string, got {meta.robot!r}")
 
 
 def read_meta(root: Path) -> DatasetMeta | None:
-    """The dataset's meta.json, or None if it has none."""
+    """The dataset's meta.json (with per-episode records from episodes.jsonl), or None if it has none."""
     path = Path(root) / META_FILE
     if not path.exists():
         return None
-    return DatasetMeta.from_json(read_json(path, "metadata"), str(path))
+    meta = DatasetMeta.from_json(read_json(path, "metadata"), str(path))
+    meta.episodes = read_episode_records(root)
+    return meta
+
+
+def read_episode_records(root: Path) -> dict[str, dict[str, Any]]:
+    """Per-episode records from episodes.jsonl: {"episode": name, ...}; the last record of a name wins.
+
+    A torn last line (a crash while appending) is skipped; a bad line elsewhere is an error."""
+    path = Path(root) / EPISODES_FILE
+    if not path.exists():
+        return {}
+    try:
+        lines = path.read_bytes().split(b"\n")
+    except OSError as e:
+        raise DexdataError(path, f"cannot read: {e.strerror or e}") from None
+    out: dict[str, dict[str, Any]] = {}
+    for i, raw in enumerate(lines, 1):
+        if not raw.strip():
+            continue
+        try:
+            rec = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
+            if i == len(lines):  # no newline after it: the append was cut short
+                continue
+            raise DexdataError(path, "episode record is not valid JSON", i) from None
+        if not isinstance(rec, dict) or not isinstance(rec.get("episode"), str):
+            raise DexdataError(path, "episode record must be an object with a string 'episode'", i)
+        out[rec.pop("episode")] = rec
+    return out
+
+
+def append_episode_record(root: Path, name: str, record: dict[str, Any]) -> None:
+    append_line(Path(root) / EPISODES_FILE, json.dumps({"episode": name, **record}, separators=(",", ":")))
 
 
 def read_json(path: Path, what: str) -> Any:
@@ -202,17 +251,23 @@ def read_json(path: Path, what: str) -> Any:
         raise DexdataError(path, f"cannot read: {e.strerror or e}") from None
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename: readers see old or new, never half."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_meta(root: Path, meta: DatasetMeta) -> None:
     write_json_atomic(Path(root) / META_FILE, meta.to_json())
+
+
+def merge_meta(old: DatasetMeta, new: DatasetMeta, where: str = META_FILE) -> DatasetMeta:
+    """The metadata of a dataset that ``new`` appends to: what the two share must agree; what only one of
+    them sets is kept; the dataset's own video settings stay (episodes record theirs where they differ)."""
+    for attr in ("fps", "cameras", "non_delta_dims", "periodic_dims", "periodic_range"):
+        if getattr(old, attr) != getattr(new, attr):
+            raise DexdataError(where, f"the dataset's {attr} is {getattr(old, attr)!r}, the writer's "
+                                      f"{getattr(new, attr)!r}")
+    merged = {}
+    for attr in ("state_dim", "action_dim", "state_names", "action_names", "robot"):
+        a, b = getattr(old, attr), getattr(new, attr)
+        if a is not None and b is not None and a != b:
+            raise DexdataError(where, f"the dataset's {attr} is {a!r}, the writer's {b!r}")
+        merged[attr] = a if a is not None else b
+    return DatasetMeta(fps=old.fps, cameras=old.cameras, non_delta_dims=old.non_delta_dims,
+                       periodic_dims=old.periodic_dims, periodic_range=old.periodic_range, video=old.video,
+                       episodes=old.episodes, extra={**old.extra, **new.extra}, **merged)

@@ -36,11 +36,3 @@ def url_problem(root: Path, url: object) -> str | None:
     if os.path.commonpath([real_root, real]) != real_root:
         return f"url {url!r} resolves (through a symlink) to {real}, outside the dataset"
     return None
-
-
-def resolve_url(root: Path, url: str) -> Path:
-    """The absolute path of a media url; raises ValueError with the reason for an unsafe one."""
-    problem = url_problem(root, url)
-    if problem:
-        raise ValueError(problem)
-    return Path(root) / VIDEO_DIR / url

@@ -13,19 +13,18 @@ decoders.
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 from typing import Any
 
 import av
 import numpy as np
 
-from .episode import EpisodeTable, MediaColumn, load_episode, parse_episode
+from .episode import EpisodeTable, MediaColumn, load_episode
 from .errors import DexdataError
 from .index import EpisodeRef, list_jsonl, load_index
 from .meta import CameraSpec, DatasetMeta, read_meta
 from .paths import VIDEO_DIR
-from .video import DecoderCache, frame_array
+from .video import DecoderCache, probe, read_image
 
 
 def infer_meta(root: Path) -> DatasetMeta:
@@ -39,9 +38,11 @@ def infer_meta(root: Path) -> DatasetMeta:
         col = table.media[key]
         h = w = 0
         if col.kind == "video":
-            from .video import probe
-
-            info = probe(Path(root) / VIDEO_DIR / col.urls[0])
+            path = Path(root) / VIDEO_DIR / col.urls[0]
+            try:
+                info = probe(path)
+            except (av.error.FFmpegError, OSError, ValueError) as e:
+                raise DexdataError(path, f"cannot read it to infer the camera size (no meta.json): {e}") from None
             h, w = info["height"], info["width"]
         cams.append(CameraSpec(name=key, height=max(h, 1), width=max(w, 1), key=key,
                                depth=key.replace("images_", "depths_", 1) in table.media))
@@ -60,18 +61,12 @@ class DexdataReader:
         self._starts = np.cumsum([0] + [e.frames for e in self.episodes], dtype=np.int64)
         self._by_name = {e.name: i for i, e in enumerate(self.episodes)}
         self._tables: dict[int, EpisodeTable] = {}
-        self._lock = threading.Lock()
         self.decoders = DecoderCache(max_open_videos)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_tables"] = {}  # workers parse what they touch; the index travels
-        del state["_lock"]
         return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._lock = threading.Lock()
 
     # ---- index ----
     def __len__(self) -> int:
@@ -103,8 +98,7 @@ class DexdataReader:
             if len(t) != ref.frames:
                 raise DexdataError(ref.jsonl, f"has {len(t)} frames, the index says {ref.frames}: delete "
                                               f"jsonl/index_cache.json or reopen the dataset")
-            with self._lock:
-                self._tables[ep] = t
+            self._tables[ep] = t  # a dict store is atomic; two threads parsing at once store equal tables
         return t
 
     # ---- media ----
@@ -123,7 +117,7 @@ class DexdataReader:
                 if col.kind == "video":
                     imgs = self.decoders.frames(path, [int(col.frame_idx[frames[i]]) for i in slots], size)
                 else:
-                    imgs = [_load_image(path, size)] * len(slots)
+                    imgs = [read_image(path, size)] * len(slots)
             except FileNotFoundError:
                 raise DexdataError(path, f"missing (referenced by {table.path.name} as {key})") from None
             except IndexError as e:
@@ -181,12 +175,4 @@ class DexdataReader:
         self.decoders.close()
 
 
-def _load_image(path: Path, size: tuple[int, int] | None) -> np.ndarray:
-    """A still image (PNG/JPEG) as uint8 HxWx3 (via FFmpeg's image decoders)."""
-    with av.open(str(path)) as c:
-        if not c.streams.video:
-            raise ValueError("holds no picture")
-        return frame_array(next(c.decode(video=0)), size)
-
-
-__all__ = ["DexdataReader", "infer_meta", "parse_episode"]
+__all__ = ["DexdataReader", "infer_meta"]

@@ -24,7 +24,9 @@ import numpy as np
 from tqdm import tqdm
 
 from .errors import DexdataError
-from .meta import read_json, write_json_atomic
+from .fsio import write_json_atomic
+from .meta import read_json
+from .reader import DexdataReader
 from .transforms import ACTION_MODES, NORM_METHODS, KeyStats, chunk_episode, to_delta
 
 NORM_STATS_FILE = "norm_stats.json"
@@ -171,23 +173,35 @@ class NormStats:
                 stats[key] = KeyStats(**{f: val[f] for f in KeyStats.FIELDS})
             except (TypeError, ValueError) as e:
                 raise DexdataError(path, f"norm_stats.{key}: {e}") from None
-        method = data.get("method", "quantile")
+        # what the action statistics describe: guessing it would normalize deltas with absolute stats
+        missing = [k for k in ("method", "action_mode", "horizon") if k not in data]
+        if missing:
+            raise DexdataError(path, f"lacks {', '.join(missing)} (say what the statistics describe, as "
+                                     f"`dexvla data stats` writes them)")
+        method, mode, horizon = data["method"], data["action_mode"], data["horizon"]
         if method not in NORM_METHODS:
             raise DexdataError(path, f"method {method!r} is not one of {NORM_METHODS}")
-        mode = data.get("action_mode", "absolute")
         if mode not in ACTION_MODES:
             raise DexdataError(path, f"action_mode {mode!r} is not one of {ACTION_MODES}")
-        return cls(stats=stats, method=method, action_mode=mode, horizon=int(data.get("horizon", 1)),
-                   non_delta_dims=list(data.get("non_delta_dims", [])),
-                   periodic_dims=list(data.get("periodic_dims", [])), source=data.get("source"))
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise DexdataError(path, f"horizon must be a positive integer, got {horizon!r}")
+        dims = {}
+        for key in ("non_delta_dims", "periodic_dims"):
+            val = data.get(key, [])
+            if not isinstance(val, list) or not all(isinstance(d, int) and not isinstance(d, bool) for d in val):
+                raise DexdataError(path, f"{key} must be a list of integers")
+            dims[key] = val
+        return cls(stats=stats, method=method, action_mode=mode, horizon=horizon, source=data.get("source"), **dims)
 
 
-def compute_norm_stats(reader, action_mode: str = "absolute", horizon: int = 1, method: str = "quantile",
+def compute_norm_stats(reader: DexdataReader, action_mode: str = "absolute", horizon: int = 1, method: str = "quantile",
                        max_frames: int | None = 5_000_000, seed: int = 0, progress: bool = True) -> NormStats:
     """Statistics of ``state`` and of actions as the model sees them, over the whole dataset or, when
     it holds more than ``max_frames`` frames, over whole episodes drawn at random with ``seed``."""
     if action_mode not in ACTION_MODES:
         raise ValueError(f"action mode must be one of {ACTION_MODES}, got {action_mode!r}")
+    if max_frames is not None and max_frames < 1:
+        raise DexdataError("max_frames", f"must be >= 1, got {max_frames}")
     meta = reader.meta
     order = list(range(reader.num_episodes))
     sampled = max_frames is not None and len(reader) > max_frames
@@ -212,6 +226,8 @@ def compute_norm_stats(reader, action_mode: str = "absolute", horizon: int = 1, 
         if table.state.shape[1]:
             state_rs.update(table.state)
         frames += len(table)
+    if action_rs.count == 0:
+        raise DexdataError(reader.root, "no frames to compute statistics from")
     stats = {"action": action_rs.result()}
     if state_rs.count:
         stats["state"] = state_rs.result()

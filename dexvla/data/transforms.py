@@ -40,34 +40,33 @@ class Transform(Protocol):
 
 
 # ---------------------------------------------------------------- chunking
-def chunk_episode(actions: np.ndarray, horizon: int, pad: str = "last") -> tuple[np.ndarray, np.ndarray]:
-    """All chunks of an episode: ``chunks[t, k] = actions[t + k]``, with the tail padded.
-
-    Returns (float32[N, T, D], is_pad bool[N, T]). ``pad="last"`` repeats the final action (the robot
-    holds still), ``"zero"`` fills zeros."""
+def _gather_chunks(actions: np.ndarray, starts: np.ndarray, horizon: int, pad: str) -> tuple[np.ndarray, np.ndarray]:
+    """Chunks ``actions[t : t + horizon]`` for each start t, the tail padded (the one padding rule)."""
     if pad not in PAD_MODES:
         raise ValueError(f"pad must be one of {PAD_MODES}, got {pad!r}")
     n = len(actions)
-    idx = np.arange(n)[:, None] + np.arange(horizon)[None, :]
+    if n == 0:
+        raise ValueError("no actions to chunk")
+    idx = starts[:, None] + np.arange(horizon)[None, :]
     is_pad = idx >= n
-    chunks = actions[np.minimum(idx, n - 1)]
+    chunks = actions[np.minimum(idx, n - 1)]  # "last": repeat the final action (the robot holds still)
     if pad == "zero":
         chunks = np.where(is_pad[..., None], 0.0, chunks)
     return chunks.astype(np.float32, copy=False), is_pad
 
 
+def chunk_episode(actions: np.ndarray, horizon: int, pad: str = "last") -> tuple[np.ndarray, np.ndarray]:
+    """All chunks of an episode: ``chunks[t, k] = actions[t + k]``, with the tail padded.
+
+    Returns (float32[N, T, D], is_pad bool[N, T]). ``pad="last"`` repeats the final action (the robot
+    holds still), ``"zero"`` fills zeros."""
+    return _gather_chunks(np.asarray(actions), np.arange(len(actions)), horizon, pad)
+
+
 def pad_window(window: np.ndarray, horizon: int, pad: str = "last") -> tuple[np.ndarray, np.ndarray]:
     """One chunk from the (possibly shorter) window of future actions that exist."""
-    if pad not in PAD_MODES:
-        raise ValueError(f"pad must be one of {PAD_MODES}, got {pad!r}")
-    n = len(window)
-    if n == 0:
-        raise ValueError("empty action window")
-    is_pad = np.arange(horizon) >= n
-    if n >= horizon:
-        return np.asarray(window[:horizon], dtype=np.float32), is_pad
-    fill = window[-1:] if pad == "last" else np.zeros_like(window[:1])
-    return np.concatenate([window, np.repeat(fill, horizon - n, axis=0)]).astype(np.float32), is_pad
+    chunks, is_pad = _gather_chunks(np.asarray(window), np.zeros(1, dtype=np.int64), horizon, pad)
+    return chunks[0], is_pad[0]
 
 
 @dataclass
@@ -317,15 +316,21 @@ class PadDims:
         return out
 
     def inverse(self, sample: Sample, source_dim: int | None = None) -> Sample:
+        """Gather the source dims back from ``actions[..., dim]``: by ``index`` when given, else by the
+        sample's ``action_dim_mask`` (1-D, or batched with equal rows) or ``source_dim``."""
         out = dict(sample)
         x = np.asarray(sample["actions"], dtype=np.float32)
-        if "action_dim_mask" in sample:
-            idx = np.flatnonzero(sample["action_dim_mask"])
+        if self.index is not None:
+            idx = self._index(len(self.index))
+        elif "action_dim_mask" in sample:
+            mask = np.asarray(sample["action_dim_mask"], dtype=bool).reshape(-1, self.dim)
+            if not (mask == mask[0]).all():
+                raise DexdataError("PadDims", "the batch mixes dim layouts; invert each sample on its own")
+            idx = np.flatnonzero(mask[0])
+        elif source_dim is not None:
+            idx = self._index(source_dim)
         else:
-            d = source_dim if source_dim is not None else (len(self.index) if self.index is not None else None)
-            if d is None:
-                raise DexdataError("PadDims", "inverse needs action_dim_mask or the source dim")
-            idx = self._index(d)
+            raise DexdataError("PadDims", "inverse needs action_dim_mask or the source dim")
         out["actions"] = x[..., idx]
         return out
 

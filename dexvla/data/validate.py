@@ -18,11 +18,11 @@ from tqdm import tqdm
 
 from .episode import Problem, parse_episode
 from .errors import DexdataError
+from .fsio import leftovers
 from .index import list_jsonl, read_cache
 from .meta import META_FILE, DatasetMeta, read_meta
 from .paths import INDEX_CACHE, JSONL_DIR, VIDEO_DIR
-from .video import DEPTH_PIX_FMT, VideoDecoder
-from .writer import TMP_MARK
+from .video import DEPTH_PIX_FMT, VideoDecoder, read_image
 
 
 @dataclass
@@ -60,8 +60,8 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
     meta: DatasetMeta | None = None
     try:
         meta = read_meta(root)
-    except DexdataError as e:
-        rep.problems.append(Problem(rel(META_FILE), 1, e.message))
+    except DexdataError as e:  # meta.json, or a record of episodes.jsonl
+        rep.problems.append(Problem(e.where, e.line if e.line is not None else 1, e.message))
     if meta is None and not (root / META_FILE).exists():
         rep.warnings.append(Problem(rel(META_FILE), 0, "missing: fps, names and non-delta dims are unknown"))
     try:
@@ -72,11 +72,9 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
     if not files:
         rep.problems.append(Problem(rel(JSONL_DIR), 0, "no episode files (*.jsonl)"))
     _check_cache(root, rel, rep)
-    for dirpath, _dirs, fns in os.walk(root):
-        for fn in fns:
-            if fn.startswith(".") and TMP_MARK in fn:
-                rep.warnings.append(Problem(os.path.join(shown, os.path.relpath(os.path.join(dirpath, fn), root)), 0,
-                                            "temporary file of an interrupted write (the next writer removes it)"))
+    for path in leftovers(root):
+        rep.warnings.append(Problem(os.path.join(shown, os.path.relpath(path, root)), 0,
+                                    "temporary file of an interrupted write (the next writer removes it)"))
 
     cameras = {c.key: c for c in meta.cameras} if meta else {}
     depth_cams = {c.depth_key: c for c in meta.cameras if c.depth} if meta else {}
@@ -142,11 +140,8 @@ def _check_media(root: Path, url: str, use: _VideoUse, cameras: dict, depth_cams
         return
     if use.kind == "image":
         try:
-            with av.open(str(path)) as c:
-                if not c.streams.video:
-                    raise ValueError("no picture in it")
-                next(c.decode(video=0))
-        except (av.error.FFmpegError, StopIteration, OSError, ValueError) as e:
+            read_image(path)
+        except (av.error.FFmpegError, OSError, ValueError) as e:
             rep.problems.append(Problem(where, line, f"{use.key}: {VIDEO_DIR}/{url} is not a readable image ({e})"))
         return
     try:

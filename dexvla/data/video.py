@@ -16,6 +16,7 @@ import threading
 from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
+from typing import BinaryIO
 
 import av
 import numpy as np
@@ -43,6 +44,17 @@ def frame_array(frame: av.VideoFrame, size: tuple[int, int] | None = None) -> np
     if "height" in kw:
         kw["interpolation"] = "BILINEAR"
     return frame.to_ndarray(format="rgb24", **kw)
+
+
+def read_image(source: Path | BinaryIO, size: tuple[int, int] | None = None) -> np.ndarray:
+    """A still image (PNG, JPEG, ... through FFmpeg's decoders; a path or a binary file object) as uint8
+    HxWx3; ValueError if it holds none."""
+    with av.open(str(source) if isinstance(source, (str, Path)) else source) as c:
+        if not c.streams.video:
+            raise ValueError("holds no picture")
+        for frame in c.decode(video=0):
+            return frame_array(frame, size)
+    raise ValueError("holds no picture")
 
 
 class VideoEncoder:
@@ -135,6 +147,26 @@ class VideoEncoder:
             self.abort()
 
 
+FrameTable = tuple[np.ndarray, np.ndarray]  # per frame (presentation order): pts, pts of its keyframe
+
+
+def _scan(container, stream) -> FrameTable:
+    """Demux (no decoding) to map frame index -> pts and the keyframe each frame decodes from."""
+    pts, key = [], []
+    for packet in container.demux(stream):
+        if packet.pts is not None and packet.size:
+            pts.append(packet.pts)
+            key.append(packet.is_keyframe)
+    order = np.argsort(pts, kind="stable")
+    pts_arr = np.asarray(pts, dtype=np.int64)[order]
+    keys = np.asarray(key, dtype=bool)[order]
+    if not len(keys):
+        return pts_arr, pts_arr
+    keys[0] = True  # a stream always decodes from its first packet
+    key_idx = np.maximum.accumulate(np.where(keys, np.arange(len(keys)), 0))
+    return pts_arr, pts_arr[key_idx]
+
+
 class VideoDecoder:
     """Random access to the frames of one video file.
 
@@ -142,7 +174,9 @@ class VideoDecoder:
     serialises access per decoder.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, table: FrameTable | None = None):
+        """``table``: the file's (pts, keyframe pts) per frame from an earlier :attr:`table`, which saves
+        demuxing the whole file again."""
         self.path = Path(path)
         self._container = av.open(str(self.path), "r")
         try:
@@ -152,25 +186,16 @@ class VideoDecoder:
             # One decoding thread: FFmpeg's thread pools do not survive fork (freeing an inherited
             # threaded codec context in a DataLoader worker hangs), and parallelism comes from workers.
             self._stream.codec_context.thread_count = 1
-            pts, key = [], []
-            for packet in self._container.demux(self._stream):
-                if packet.pts is not None and packet.size:
-                    pts.append(packet.pts)
-                    key.append(packet.is_keyframe)
-            order = np.argsort(pts, kind="stable")
-            self._pts = np.asarray(pts, dtype=np.int64)[order]
-            keys = np.asarray(key, dtype=bool)[order]
-            if len(self._pts) and not keys[0]:
-                keys[0] = True  # a stream always decodes from its first packet
-            # for each frame, the pts of the last keyframe at or before it
-            key_idx = np.maximum.accumulate(np.where(keys, np.arange(len(keys)), 0)) if len(keys) else keys
-            self._key_pts = self._pts[key_idx] if len(keys) else self._pts
+            self._pts, self._key_pts = table if table is not None else _scan(self._container, self._stream)
             self._frames = None
-            self._last_pts: int | None = None
-            self._seek(int(self._pts[0]) if len(self._pts) else 0)
+            self._last_pts: int | None = None  # None: the next access seeks
         except Exception:
             self._container.close()
             raise
+
+    @property
+    def table(self) -> FrameTable:
+        return self._pts, self._key_pts
 
     @property
     def codec(self) -> str:
@@ -247,35 +272,55 @@ class DecoderCache:
 
     Each process gets its own decoders: after a fork the child drops the ones it inherited (their file
     offsets are shared with the parent) and opens its own on first use. Pickling drops them too, so a
-    reader can be sent to DataLoader workers.
+    reader can be sent to DataLoader workers. Frame tables outlive their decoders (many more are kept,
+    keyed by file size and mtime), so reopening an evicted video does not demux it again.
     """
 
-    def __init__(self, max_open: int = 64):
+    def __init__(self, max_open: int = 64, max_tables: int = 16384):
         self.max_open = max_open
+        self.max_tables = max_tables
         self._init()
 
     def _init(self) -> None:
         self._pid = os.getpid()
         self._decoders: OrderedDict[str, VideoDecoder] = OrderedDict()
         self._locks: dict[str, threading.Lock] = {}
+        self._tables: OrderedDict[str, tuple[tuple[int, int], FrameTable]] = OrderedDict()
         self._lock = threading.Lock()
 
     def __getstate__(self) -> dict:
-        return {"max_open": self.max_open}
+        return {"max_open": self.max_open, "max_tables": self.max_tables}
 
     def __setstate__(self, state: dict) -> None:
-        self.max_open = state["max_open"]
+        self.max_open, self.max_tables = state["max_open"], state["max_tables"]
         self._init()
 
-    def _get(self, path: str) -> tuple[VideoDecoder, threading.Lock]:
+    def _check_pid(self) -> None:
         if self._pid != os.getpid():
             self._init()  # inherited through fork: never touch the parent's open files
+
+    def _open(self, path: str) -> VideoDecoder:
+        st = os.stat(path)
+        stamp = (st.st_size, st.st_mtime_ns)
+        with self._lock:
+            cached = self._tables.get(path)
+        table = cached[1] if cached is not None and cached[0] == stamp else None
+        dec = VideoDecoder(Path(path), table)
+        if table is None:
+            with self._lock:
+                self._tables[path] = (stamp, dec.table)
+                while len(self._tables) > self.max_tables:
+                    self._tables.popitem(last=False)
+        return dec
+
+    def _get(self, path: str) -> tuple[VideoDecoder, threading.Lock]:
+        self._check_pid()
         with self._lock:
             dec = self._decoders.get(path)
             if dec is not None:
                 self._decoders.move_to_end(path)
                 return dec, self._locks[path]
-        dec = VideoDecoder(Path(path))
+        dec = self._open(path)
         with self._lock:
             if path in self._decoders:  # another thread opened it meanwhile
                 dec.close()
@@ -297,11 +342,16 @@ class DecoderCache:
                 return dec.get_many(indices, size)
 
     def close(self) -> None:
+        """Close every decoder (each under its lock, so no thread is cut off mid-decode)."""
+        self._check_pid()
         with self._lock:
-            for dec in self._decoders.values():
-                dec.close()
+            items = list(self._decoders.items())
             self._decoders.clear()
+            locks = dict(self._locks)
             self._locks.clear()
+        for path, dec in items:
+            with locks[path]:
+                dec.close()
 
 
 def probe(path: Path) -> dict:

@@ -9,9 +9,11 @@
 
 Frames stream into the encoders as they arrive (nothing is buffered per episode but the jsonl lines).
 An episode becomes visible to readers only when its jsonl file is renamed into place, after its
-videos are complete: a crash mid-episode leaves hidden temporary files and no half episode. Leftover
-temporary files are removed the next time a writer opens the dataset. One writer per dataset at a
-time (a lock file enforces it).
+videos are complete: a crash mid-episode leaves hidden temporary files and no half episode. (When an
+episode is overwritten, its old jsonl is hidden before any video is replaced, so readers see the old
+episode, then none, then the new one.) Leftover temporary files are removed the next time a writer
+opens the dataset. One writer per dataset at a time (a lock file enforces it); one writer may have
+several episodes open at once.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import fcntl
 import json
 import os
 import re
-import shutil
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -28,22 +30,22 @@ import numpy as np
 
 from .episode import RESERVED_KEYS, is_media_key
 from .errors import DexdataError
+from .fsio import fsync_file, leftovers, link_or_copy, tmp_name, write_json_atomic, write_synced
 from .index import build_cache, list_jsonl
-from .meta import DatasetMeta, read_meta, write_json_atomic, write_meta
+from .meta import DatasetMeta, append_episode_record, merge_meta, read_meta, write_meta
 from .paths import INDEX_CACHE, JSONL_DIR, VIDEO_DIR, video_rel
 from .video import VideoEncoder, probe
 
 LOCK_FILE = ".dexdata-write.lock"
-TMP_MARK = ".tmp-"
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 
 def _f32_list(values: Any, what: str) -> list[float]:
     """A vector as shortest float32 decimal values (reads back bit-exact as float32)."""
-    arr = np.asarray(values, dtype=np.float32).reshape(-1)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} holds NaN or inf: {arr.tolist()}")
-    return [float(str(x)) for x in arr]
+    arr = np.asarray(values, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > np.finfo(np.float32).max):
+        raise ValueError(f"{what} holds NaN, inf or values beyond float32: {arr.tolist()}")
+    return [float(str(x)) for x in arr.astype(np.float32)]
 
 
 def _jsonable(value: Any) -> Any:
@@ -58,18 +60,6 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class EpisodeWriter:
     """Collects one episode; committed on a clean exit of its ``with`` block, discarded on an exception."""
 
@@ -77,11 +67,12 @@ class EpisodeWriter:
         self.dataset = dataset
         self.name = name
         self.prompt = prompt
-        self.meta = _jsonable(meta) if meta else None
+        self.meta = meta  # per-episode metadata; may be filled in until commit
         self._lines: list[str] = []
         self._has_action: bool | None = None
+        self._state_dim: int | None = None
         self._encoders: dict[tuple[str, bool], tuple[VideoEncoder, Path, Path]] = {}
-        self._attached: dict[tuple[str, bool], tuple[Path, Path]] = {}  # finished videos moved in whole
+        self._attached: dict[tuple[str, bool], Path] = {}  # finished videos, moved in at commit
         self._done = self._aborted = False
 
     def _final_path(self, camera: str, depth: bool) -> Path:
@@ -95,23 +86,22 @@ class EpisodeWriter:
             m = self.dataset.meta
             cam = m.camera(camera)
             final = self._final_path(camera, depth)
-            tmp = _tmp_name(final)
-            slot = (VideoEncoder(tmp, cam.width, cam.height, m.fps, m.video, depth=depth), tmp, final)
+            tmp = tmp_name(final)
+            slot = (VideoEncoder(tmp, cam.width, cam.height, m.fps, m.video if self.dataset.video is None
+                                 else self.dataset.video, depth=depth), tmp, final)
             self._encoders[(camera, depth)] = slot
         return slot[0]
 
     def attach_video(self, camera: str, src: Path, depth: bool = False) -> None:
-        """Use a finished video file (moved in, not re-encoded) as this episode's view of ``camera``.
-
-        Its frame count must equal the episode's frame count at commit; ``add_frame`` then takes no
-        image for that camera."""
+        """Use a finished video file (moved in at commit, not re-encoded) as this episode's view of
+        ``camera``. Its frame count must equal the episode's frame count; ``add_frame`` then takes no
+        image for that camera. On abort the file stays where it is."""
         if self._lines or (camera, depth) in self._encoders:
             raise DexdataError(f"episode {self.name}", "attach videos before adding frames")
         self.dataset.meta.camera(camera)
-        final = self._final_path(camera, depth)
-        tmp = _tmp_name(final)
-        shutil.move(str(src), tmp)
-        self._attached[(camera, depth)] = (tmp, final)
+        if not Path(src).is_file():
+            raise DexdataError(src, "no such video file to attach")
+        self._attached[(camera, depth)] = Path(src)
 
     def __len__(self) -> int:
         return len(self._lines)
@@ -153,7 +143,8 @@ class EpisodeWriter:
                 if cam.name in depths:
                     d = np.asarray(depths[cam.name], dtype=np.float64)
                     if d.shape != (cam.height, cam.width):
-                        raise ValueError(f"depth of {cam.name} is {list(d.shape)}, expected {[cam.height, cam.width]}")
+                        raise ValueError(f"depth of {cam.name} is {list(d.shape)}, expected "
+                                         f"{[cam.height, cam.width]}")
                     if not np.all(np.isfinite(d)) or d.min(initial=0) < 0:
                         raise ValueError(f"depth of {cam.name} holds negative, NaN or inf values")
                     dep[cam.name] = np.clip(np.rint(d * cam.depth_scale), 0, 65535).astype(np.uint16)
@@ -167,6 +158,9 @@ class EpisodeWriter:
                     raise ValueError(f"state has {len(line['state'])} values, the dataset's state_dim is {m.state_dim}")
             elif is_robot:
                 raise ValueError("robot frames need a state")
+            n_state = len(line.get("state", []))
+            if self._state_dim is not None and n_state != self._state_dim:
+                raise ValueError(f"state has {n_state} values, earlier frames of the episode have {self._state_dim}")
             if action is not None:
                 line["action"] = _f32_list(action, "action")
                 if m.action_dim is not None and len(line["action"]) != m.action_dim:
@@ -189,6 +183,7 @@ class EpisodeWriter:
             self.abort()  # an encoder failed part-way through the frame: the episode cannot be kept
             raise
         self._has_action = action is not None
+        self._state_dim = n_state
         self._lines.append(text)
 
     def commit(self) -> None:
@@ -200,38 +195,51 @@ class EpisodeWriter:
             self.abort()
             raise DexdataError(f"episode {self.name}", "no frames were added")
         ds = self.dataset
+        jsonl = ds.root / JSONL_DIR / f"{self.name}.jsonl"
+        staged: list[tuple[Path, Path]] = []  # (temporary file, final place)
+        staged_jsonl = tmp_name(jsonl)
         try:
-            for enc, tmp, _final in self._encoders.values():
+            if jsonl.exists() and not ds.overwrite_episodes:
+                raise DexdataError(jsonl, "episode exists (overwrite_episodes=False)")
+            for enc, tmp, final in self._encoders.values():
                 enc.close()
-                _fsync(tmp)
-            for (camera, _depth), (tmp, _final) in self._attached.items():
-                n = probe(tmp)["frames"]
+                fsync_file(tmp)
+                staged.append((tmp, final))
+            for (camera, depth), src in self._attached.items():
+                n = probe(src)["frames"]
                 if n != len(self._lines):
                     raise DexdataError(f"episode {self.name}", f"the attached video of {camera} has {n} frames, "
                                                                f"the episode {len(self._lines)}")
+                final = self._final_path(camera, depth)
+                tmp = tmp_name(final)
+                link_or_copy(src, tmp)
+                staged.append((tmp, final))
+            jsonl.parent.mkdir(parents=True, exist_ok=True)
+            write_synced(staged_jsonl, "\n".join(self._lines) + "\n")
         except BaseException:
+            for tmp in [t for t, _ in staged] + [staged_jsonl]:
+                tmp.unlink(missing_ok=True)
             self.abort()
             raise
-        for tmp, final in [(t, f) for _e, t, f in self._encoders.values()] + list(self._attached.values()):
+        if jsonl.exists():  # overwrite: hide the old episode before any of its videos is replaced
+            os.replace(jsonl, tmp_name(jsonl))
+        for tmp, final in staged:
             os.replace(tmp, final)
-        jsonl = ds.root / JSONL_DIR / f"{self.name}.jsonl"
-        jsonl.parent.mkdir(parents=True, exist_ok=True)
-        tmp = _tmp_name(jsonl)
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write("\n".join(self._lines) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        ds._episode_committing(self.name, self.meta, bool(self._has_action))
-        os.replace(tmp, jsonl)  # the commit point: from here readers see the episode
+        ds._episode_committing(self.name, _jsonable(self.meta) if self.meta else None, bool(self._has_action))
+        os.replace(staged_jsonl, jsonl)  # the commit point: from here readers see the episode
+        for src in self._attached.values():
+            src.unlink(missing_ok=True)
+        for old in jsonl.parent.glob(f".{jsonl.name}.tmp-*"):
+            old.unlink(missing_ok=True)
         self._done = True
+        ds._open.discard(self.name)
 
     def abort(self) -> None:
         for enc, tmp, _final in self._encoders.values():
             enc.abort()
             tmp.unlink(missing_ok=True)
-        for tmp, _final in self._attached.values():
-            tmp.unlink(missing_ok=True)
         self._done = self._aborted = True
+        self.dataset._open.discard(self.name)
 
     def __enter__(self) -> EpisodeWriter:
         return self
@@ -244,69 +252,71 @@ class EpisodeWriter:
 
 
 class DexdataWriter:
-    """Create a dataset, or append episodes to one whose meta.json agrees with ``meta``."""
+    """Create a dataset, or append episodes to one whose metadata agrees with ``meta``."""
 
     def __init__(self, root: str | Path, meta: DatasetMeta, overwrite_episodes: bool = False):
         self.root = Path(root)
         self.overwrite_episodes = overwrite_episodes
+        if self.root.exists() and not self.root.is_dir():
+            raise DexdataError(self.root, "exists and is not a folder")
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / JSONL_DIR).mkdir(exist_ok=True)
         (self.root / VIDEO_DIR).mkdir(exist_ok=True)
-        self._lock_fd = os.open(self.root / LOCK_FILE, os.O_CREAT | os.O_RDWR, 0o644)
+        self._lock_fd: int | None = os.open(self.root / LOCK_FILE, os.O_CREAT | os.O_RDWR, 0o644)
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(self._lock_fd)
+            self._lock_fd = None
             raise DexdataError(self.root, "another writer has this dataset open") from None
         try:
             existing = read_meta(self.root)
+            # the settings new episodes are encoded with, where they differ from the dataset's record
+            self.video = None
             if existing is not None:
-                self._check_compatible(existing, meta)
-                meta.episodes = {**existing.episodes, **meta.episodes}
+                merged = merge_meta(existing, meta, str(self.root / "meta.json"))
+                if meta.video != existing.video:
+                    self.video = meta.video
+                meta = merged
             elif list_jsonl(self.root):
                 raise DexdataError(self.root, "holds episodes but no meta.json; refusing to mix in new ones")
             self.meta = meta
-            self._remove_leftovers()
+            for path in leftovers(self.root):  # we hold the lock, so no writer owns these
+                path.unlink()
             write_meta(self.root, self.meta)
         except BaseException:
             self._unlock()
             raise
+        self._open: set[str] = set()
         self.episodes_written: list[str] = []
 
-    @staticmethod
-    def _check_compatible(old: DatasetMeta, new: DatasetMeta) -> None:
-        for attr in ("fps", "cameras", "state_dim", "action_dim", "non_delta_dims", "periodic_dims"):
-            if getattr(old, attr) != getattr(new, attr):
-                raise DexdataError("meta.json", f"the dataset's {attr} is {getattr(old, attr)!r}, "
-                                                f"the writer's {getattr(new, attr)!r}")
-
-    def _remove_leftovers(self) -> None:
-        """Temporary files of interrupted writes (we hold the lock, so no writer owns them)."""
-        for dirpath, _dirs, files in os.walk(self.root):
-            for fn in files:
-                if fn.startswith(".") and TMP_MARK in fn:
-                    os.unlink(os.path.join(dirpath, fn))
-
     def next_name(self) -> str:
-        taken = {Path(p).stem for p in list_jsonl(self.root)}
+        taken = {p[: -len(".jsonl")] for p in list_jsonl(self.root)} | self._open
         n = 1 + max((int(m.group(1)) for s in taken if (m := re.fullmatch(r"ep_(\d+)", s))), default=0)
         return f"ep_{n:06d}"
 
     def episode(self, name: str | None = None, prompt: str | None = None,
                 meta: dict[str, Any] | None = None) -> EpisodeWriter:
         """Start an episode (named ``ep_NNNNNN`` in order unless ``name`` is given)."""
+        if self._lock_fd is None:
+            raise DexdataError(self.root, "the writer is closed")
         name = name or self.next_name()
         if not _NAME_RE.match(name):
             raise DexdataError(name, "episode names use letters, digits, '_', '.' and '-' and do not start with '.'")
+        if name in self._open:
+            raise DexdataError(name, "an episode of this name is already open")
         if (self.root / JSONL_DIR / f"{name}.jsonl").exists() and not self.overwrite_episodes:
             raise DexdataError(self.root / JSONL_DIR / f"{name}.jsonl", "episode exists (overwrite_episodes=False)")
+        self._open.add(name)
         return EpisodeWriter(self, name, prompt, meta)
 
     def _episode_committing(self, name: str, meta: dict[str, Any] | None, has_action: bool) -> None:
-        entry = dict(meta or {})
-        entry["action_source"] = "stored" if has_action else "next_state"
-        self.meta.episodes[name] = entry
-        write_meta(self.root, self.meta)
+        record = dict(meta or {})
+        record["action_source"] = "stored" if has_action else "next_state"
+        if self.video is not None:
+            record["video"] = asdict(self.video)
+        append_episode_record(self.root, name, record)
+        self.meta.episodes[name] = record
         self.episodes_written.append(name)
 
     def _unlock(self) -> None:

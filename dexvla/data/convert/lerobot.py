@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from ..errors import DexdataError
 from ..meta import CameraSpec, DatasetMeta, VideoSettings, read_json
-from ..video import frame_array
+from ..video import frame_array, read_image
 from ..writer import DexdataWriter
 
 INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -69,6 +69,19 @@ def _read_info(src: Path) -> dict[str, Any]:
     for key in ("fps", "features", "data_path"):
         if key not in info:
             raise DexdataError(path, f"missing {key!r}")
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 1e6:
+        raise DexdataError(path, f"fps must be a positive number, got {fps!r}")
+    feats = info["features"]
+    if not isinstance(feats, dict) or not all(isinstance(v, dict) for v in feats.values()):
+        raise DexdataError(path, "features must map names to objects")
+    for name, feat in feats.items():
+        if name in (STATE_KEY, ACTION_KEY) or feat.get("dtype") in ("video", "image"):
+            shape = feat.get("shape")
+            if not (isinstance(shape, list) and shape and all(isinstance(d, int) and d > 0 for d in shape)):
+                raise DexdataError(path, f"features.{name}.shape must be a list of positive integers, got {shape!r}")
+    if any(f.get("dtype") == "video" for f in feats.values()) and not isinstance(info.get("video_path"), str):
+        raise DexdataError(path, "has video features but no 'video_path' template")
     return info
 
 
@@ -174,6 +187,8 @@ def _decode_segment(video: Path, t0: float, t1: float, fps: float, size: tuple[i
         tb = float(stream.time_base)
         inp.seek(max(int((t0 - half) / tb), 0), stream=stream, backward=True, any_frame=False)
         for frame in inp.decode(stream):
+            if frame.pts is None:
+                raise ValueError("a frame has no timestamp")
             ts = frame.pts * tb
             if ts < t0 - half:
                 continue
@@ -189,8 +204,10 @@ def _decode_image_cell(cell: Any, src: Path) -> np.ndarray:
         data = (src / cell["path"]).read_bytes()
     if data is None:
         raise DexdataError(src, "image cell holds neither bytes nor a path")
-    with av.open(io.BytesIO(data)) as c:
-        return frame_array(next(c.decode(video=0)))
+    try:
+        return read_image(io.BytesIO(data))
+    except (av.error.FFmpegError, ValueError) as e:
+        raise ValueError(f"an image cell is not a readable image: {e}") from None
 
 
 def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | None = None,
@@ -223,7 +240,9 @@ def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | Non
         state_dim=int(np.prod(feats[STATE_KEY].get("shape", [len(state_names or [])]))),
         action_dim=int(np.prod(feats[ACTION_KEY]["shape"])) if ACTION_KEY in feats else None,
         state_names=state_names, action_names=action_names, video=video or VideoSettings(),
-        extra={"source": {"format": "lerobot", "codebase_version": info["codebase_version"], "path": str(src)}})
+        extra={"source": {"format": "lerobot", "codebase_version": info["codebase_version"], "path": str(src),
+                          "video_codecs": {k.removeprefix(IMAGE_PREFIX): v.get("info", {}).get("video.codec")
+                                           for k, v in cam_feats.items() if v.get("dtype") == "video"}}})
     tasks = _read_tasks(src)
     ep_rows = _read_episodes(src)
     if episodes is not None:
@@ -266,12 +285,14 @@ def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_c
         if unknown:
             raise DexdataError(src / "meta" / "tasks.parquet", f"has no task {unknown[0]} (used by episode {idx})")
     streams: dict[str, tuple[Path, Iterator[np.ndarray]]] = {}  # camera -> (source file, frames)
-    with writer.episode(name=f"ep_{idx:06d}", meta={"lerobot_episode_index": idx}) as ep:
+    how: dict[str, str] = {}  # per camera: "copied" (packets kept, source codec) or "re-encoded"
+    with writer.episode(name=f"ep_{idx:06d}", meta={"lerobot_episode_index": idx, "videos": how}) as ep:
         for cam in meta.cameras:
             key = IMAGE_PREFIX + cam.name if IMAGE_PREFIX + cam.name in cam_feats else cam.name
             if cam_feats[key]["dtype"] == "image":
                 cells = sub.column(key).to_pylist()
                 streams[cam.name] = (data_path, (_decode_image_cell(c, src) for c in cells))
+                how[cam.name] = "re-encoded"
                 rep.videos_reencoded += 1
                 continue
             vpath = src / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
@@ -284,6 +305,7 @@ def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_c
                 copied = _copy_segment(vpath, t0, t1, meta.fps, n, out)
             except (av.error.FFmpegError, ValueError):
                 copied = False
+            how[cam.name] = "copied" if copied else "re-encoded"
             if copied:
                 ep.attach_video(cam.name, out)
                 rep.videos_copied += 1

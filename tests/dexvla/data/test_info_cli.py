@@ -72,3 +72,11 @@ def test_demo_runs_end_to_end(tmp_path):
     res = run("data", "demo", "--out", str(tmp_path / "other"))
     assert res.returncode == 2 and "not a demo dataset" in res.stderr
     assert (tmp_path / "other" / "precious.txt").read_text() == "keep me"
+
+
+def test_bad_arguments_are_named(tmp_path, capsys):
+    assert main(["data", "convert", str(tmp_path), str(tmp_path / "d"), "--episodes", "a,b"]) == 2
+    assert "--episodes: expected comma-separated episode indices" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert main(["data", "demo", "--out", str(tmp_path / "file")]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err

@@ -122,3 +122,20 @@ def test_cli_writes_norm_stats(tmp_path, capsys):
     assert ns.action_mode == "relative" and ns.horizon == 4
     assert main(["data", "stats", str(tmp_path / "missing")]) == 2
     assert "error: " in capsys.readouterr().err
+
+
+def test_norm_stats_must_say_what_they_describe(tmp_path):
+    st = {"min": [0], "max": [1], "mean": [0.5], "std": [0.1], "q01": [0], "q99": [1]}
+    (tmp_path / "n.json").write_text(json.dumps({"norm_stats": {"action": st}}))
+    with pytest.raises(DexdataError, match="lacks method, action_mode, horizon"):
+        NormStats.load(tmp_path / "n.json")
+    (tmp_path / "n.json").write_text(json.dumps({"norm_stats": {"action": st}, "method": "quantile",
+                                                 "action_mode": "delta", "horizon": "x"}))
+    with pytest.raises(DexdataError, match="horizon must be a positive integer"):
+        NormStats.load(tmp_path / "n.json")
+
+
+def test_stats_of_nothing_is_an_error(tmp_path, capsys):
+    root = make_dataset(tmp_path / "ds", episodes=1, length=4, size=(16, 16))
+    assert main(["data", "stats", str(root), "--max-frames", "0"]) == 2
+    assert "max_frames: must be >= 1" in capsys.readouterr().err

@@ -170,3 +170,17 @@ def test_full_pipeline_inverts_on_real_samples(tmp_path):
         diff = back[valid] - truth
         diff[:, 5] = (diff[:, 5] + math.pi) % (2 * math.pi) - math.pi  # yaw is periodic
         assert np.abs(diff).max() < 1e-4
+
+
+def test_pad_dims_inverse_keeps_the_index_order_and_takes_batches():
+    pad = PadDims(8, index=[3, 0, 1])
+    out = pad({"state": np.array([1.0, 2.0, 3.0]), "actions": np.array([[1.0, 2.0, 3.0]])})
+    assert out["actions"][0, [3, 0, 1]].tolist() == [1.0, 2.0, 3.0]
+    np.testing.assert_array_equal(pad.inverse(out)["actions"], [[1.0, 2.0, 3.0]])
+    plain = PadDims(8)
+    batch = {"actions": np.arange(2 * 4 * 8, dtype=np.float32).reshape(2, 4, 8),
+             "action_dim_mask": np.tile(np.r_[[True] * 5, [False] * 3], (2, 1))}
+    assert plain.inverse(batch)["actions"].shape == (2, 4, 5)
+    batch["action_dim_mask"][1, 4] = False
+    with pytest.raises(DexdataError, match="mixes dim layouts"):
+        plain.inverse(batch)

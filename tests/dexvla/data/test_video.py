@@ -152,3 +152,17 @@ def test_decoding_after_fork_does_not_hang(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], timeout=60, capture_output=True, text=True,
                          env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     assert res.returncode == 0, res.stderr
+
+
+def test_frame_tables_outlive_evicted_decoders(tmp_path):
+    a, b = encode(tmp_path / "a.mp4", scene(6)), encode(tmp_path / "b.mp4", scene(6))
+    cache = DecoderCache(max_open=1)
+    cache.frames(a, [1])
+    first = cache._decoders[str(a)].table
+    cache.frames(b, [1])  # evicts a
+    assert str(a) not in cache._decoders
+    cache.frames(a, [2])
+    assert cache._decoders[str(a)].table[0] is first[0]  # reused, not demuxed again
+    encode(a, scene(9))  # rewritten: new size/mtime, new table
+    cache.frames(b, [0])
+    assert len(cache.frames(a, [8])) == 1 and len(cache._decoders[str(a)].table[0]) == 9

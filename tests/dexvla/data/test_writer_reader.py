@@ -123,8 +123,9 @@ def test_incompatible_append_and_second_writer_are_refused(tmp_path):
     (dict(images={"top": smooth(32, 48, 0)}), "images for"),
     (dict(images={"top": smooth(32, 40, 0), "wrist": smooth(24, 24, 0)}), r"image of top is uint8\[32, 40, 3\]"),
     (dict(state=[np.nan] * 5), "state holds NaN"),
+    (dict(state=[1e39] + [0.0] * 4), "state holds NaN, inf or values beyond float32"),
     (dict(state=[1.0] * 4), "state has 4 values"),
-    (dict(action=[np.inf] * 5), "action holds NaN or inf"),
+    (dict(action=[np.inf] * 5), "action holds NaN, inf or values beyond float32"),
     (dict(prompt=None), "no prompt"),
     (dict(state=None), "robot frames need a state"),
     (dict(action=[0.0] * 5), "every frame of an episode has an action or none"),
@@ -155,7 +156,8 @@ def test_exception_inside_episode_discards_it(tmp_path):
     files = sorted(p.name for p in (tmp_path / "ds").rglob("*") if p.is_file())
     assert not [f for f in files if ".tmp-" in f]
     assert DexdataReader(tmp_path / "ds").num_episodes == 1
-    assert "ep_000002" not in json.loads((tmp_path / "ds" / "meta.json").read_text())["episodes"]
+    records = [json.loads(line)["episode"] for line in (tmp_path / "ds" / "episodes.jsonl").read_text().splitlines()]
+    assert records == ["ep_000001"]
 
 
 def test_killed_writer_leaves_no_half_episode(tmp_path):
@@ -260,3 +262,143 @@ def test_threads_share_one_reader(tmp_path):
         got = list(pool.map(lambda i: (i, r2.images(*r2.locate(int(i)))["images_1"]), order))
     assert time.time() - t0 < 60
     assert all(np.array_equal(img, ref[int(i)]) for i, img in got)
+
+
+def test_overwrite_hides_the_old_episode_before_replacing_its_videos(tmp_path, monkeypatch):
+    """A crash between replacing videos and renaming the new jsonl must not pair old lines with new videos."""
+    rng = np.random.default_rng(0)
+    with DexdataWriter(tmp_path / "ds", meta()) as w:
+        write_episode(w, 10, rng)
+        write_episode(w, 6, rng)
+    real_replace = os.replace
+    calls = []
+
+    def crash_after_first_video(src, dst):
+        real_replace(src, dst)
+        calls.append(dst)
+        if str(dst).endswith(".mp4"):
+            raise OSError("power cut")
+
+    with DexdataWriter(tmp_path / "ds", meta(), overwrite_episodes=True) as w:
+        monkeypatch.setattr(os, "replace", crash_after_first_video)
+        with pytest.raises(OSError, match="power cut"):
+            write_episode(w, 3, rng, name="ep_000001")
+        monkeypatch.setattr(os, "replace", real_replace)
+    r = DexdataReader(tmp_path / "ds")
+    assert [e.name for e in r.episodes] == ["ep_000002"]  # the overwritten one is hidden, not mixed
+    assert validate(tmp_path / "ds", progress=False).ok
+    with DexdataWriter(tmp_path / "ds", meta(), overwrite_episodes=True) as w:
+        write_episode(w, 3, rng, name="ep_000001")
+    r = DexdataReader(tmp_path / "ds")
+    assert len(r) == 9 and r.images(0, 2)["images_1"].shape == (32, 48, 3)
+    assert validate(tmp_path / "ds", progress=False).ok
+    assert not [p for p in (tmp_path / "ds").rglob("*") if ".tmp-" in p.name]
+
+
+def test_overwrite_replaces_an_episode(tmp_path):
+    rng = np.random.default_rng(0)
+    with DexdataWriter(tmp_path / "ds", meta()) as w:
+        write_episode(w, 10, rng)
+    with DexdataWriter(tmp_path / "ds", meta(), overwrite_episodes=True) as w:
+        frames = write_episode(w, 4, rng, name="ep_000001", meta={"take": 2})
+    r = DexdataReader(tmp_path / "ds")
+    assert len(r) == 4 and r.meta.episodes["ep_000001"]["take"] == 2
+    np.testing.assert_array_equal(r.table(0).state, np.stack([f["state"] for f in frames]))
+    assert validate(tmp_path / "ds", progress=False).ok
+
+
+def test_episodes_open_at_once_get_their_own_names(tmp_path):
+    rng = np.random.default_rng(0)
+    small = {"top": smooth(32, 48, 0), "wrist": smooth(24, 24, 0)}
+    with DexdataWriter(tmp_path / "ds", meta()) as w:
+        a, b = w.episode(prompt="a"), w.episode(prompt="b")
+        assert (a.name, b.name) == ("ep_000001", "ep_000002")
+        with pytest.raises(DexdataError, match="already open"):
+            w.episode(name="ep_000001")
+        for ep, n in ((a, 3), (b, 5)):
+            for _ in range(n):
+                ep.add_frame(images=small, state=rng.normal(size=5))
+        b.commit()
+        a.commit()
+    r = DexdataReader(tmp_path / "ds")
+    assert [(e.name, e.frames) for e in r.episodes] == [("ep_000001", 3), ("ep_000002", 5)]
+    assert r.table(1).prompts[0] == "b" and validate(tmp_path / "ds", progress=False).ok
+
+
+def test_appending_keeps_the_dataset_metadata(tmp_path):
+    rng = np.random.default_rng(0)
+    full = meta(robot="panda", extra={"calib": {"cam": 1}})
+    with DexdataWriter(tmp_path / "ds", full) as w:
+        write_episode(w, 2, rng)
+    bare = DatasetMeta(fps=10, cameras=[CameraSpec("top", 32, 48), CameraSpec("wrist", 24, 24)],
+                       non_delta_dims=[4], extra={"operator": "kim"})
+    with DexdataWriter(tmp_path / "ds", bare) as w:
+        write_episode(w, 2, rng)
+    m = DexdataReader(tmp_path / "ds").meta
+    assert (m.robot, m.state_names, m.extra) == ("panda", [f"s{i}" for i in range(5)],
+                                                  {"calib": {"cam": 1}, "operator": "kim"})
+    with pytest.raises(DexdataError, match="periodic_range"):
+        DexdataWriter(tmp_path / "ds", meta(periodic_range=1.0))
+    with pytest.raises(DexdataError, match="robot is 'panda'"):
+        DexdataWriter(tmp_path / "ds", meta(robot="ur5e"))
+
+
+def test_append_with_other_video_settings_records_them_per_episode(tmp_path):
+    rng = np.random.default_rng(0)
+    with DexdataWriter(tmp_path / "ds", meta()) as w:
+        write_episode(w, 2, rng)
+    with DexdataWriter(tmp_path / "ds", meta(video=VideoSettings(gop=2, crf=30))) as w:
+        write_episode(w, 2, rng)
+    m = DexdataReader(tmp_path / "ds").meta
+    assert m.video == VideoSettings() and "video" not in m.episodes["ep_000001"]
+    assert m.episodes["ep_000002"]["video"]["gop"] == 2
+
+
+def test_attach_video_leaves_the_source_on_abort(tmp_path):
+    from dexvla.data.video import VideoEncoder
+
+    src = tmp_path / "ready.mp4"
+    with VideoEncoder(src, 48, 32, 10) as enc:
+        enc.write(smooth(32, 48, 0))
+    with DexdataWriter(tmp_path / "ds", meta()) as w:
+        with pytest.raises(RuntimeError):
+            with w.episode() as ep:
+                ep.attach_video("top", src)
+                ep.add_frame(images={"wrist": smooth(24, 24, 0)}, state=[0] * 5, prompt="p")
+                raise RuntimeError("stop")
+        assert src.exists()
+        with w.episode() as ep:
+            ep.attach_video("top", src)
+            ep.add_frame(images={"wrist": smooth(24, 24, 0)}, state=[0] * 5, prompt="p")
+    assert not src.exists()  # moved in at commit
+    assert validate(tmp_path / "ds", progress=False).ok
+
+
+def test_camera_names_cannot_collide_with_depth_folders():
+    with pytest.raises(DexdataError, match="may not end in '_depth'"):
+        DatasetMeta(fps=10, cameras=[CameraSpec("a", 8, 8, depth=True), CameraSpec("a_depth", 8, 8)])
+
+
+def test_state_dims_stay_fixed_within_an_episode(tmp_path):
+    with DexdataWriter(tmp_path / "ds", DatasetMeta(fps=10, cameras=[CameraSpec("top", 32, 48)])) as w:
+        with w.episode(prompt="p") as ep:
+            ep.add_frame(images={"top": smooth(32, 48, 0)}, state=[1.0, 2.0])
+            with pytest.raises(DexdataError, match="state has 0 values, earlier frames of the episode have 2"):
+                ep.add_frame(images={"top": smooth(32, 48, 1)}, is_robot=False)
+            ep.add_frame(images={"top": smooth(32, 48, 1)}, state=[1.0, 2.0], is_robot=False)
+    assert validate(tmp_path / "ds", progress=False).ok
+
+
+def test_episode_records_survive_a_torn_append_but_not_garbage(tmp_path):
+    rng = np.random.default_rng(0)
+    with DexdataWriter(tmp_path / "ds", meta()) as w:
+        write_episode(w, 2, rng, meta={"seed": 4})
+    log = tmp_path / "ds" / "episodes.jsonl"
+    with open(log, "a") as f:
+        f.write('{"episode": "ep_000009", "se')  # a crash while appending
+    assert DexdataReader(tmp_path / "ds").meta.episodes["ep_000001"]["seed"] == 4
+    log.write_text('{"episode": "ep_000001"}\nnot json\n{"episode": "ep_000002"}\n')
+    with pytest.raises(DexdataError, match=r"episodes\.jsonl:2: episode record is not valid JSON"):
+        DexdataReader(tmp_path / "ds")
+    rep = validate(tmp_path / "ds", progress=False)
+    assert [(p.path.endswith("episodes.jsonl"), p.line) for p in rep.problems] == [(True, 2)]

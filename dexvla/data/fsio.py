@@ -1,0 +1,79 @@
+"""Crash-safe file writes: temporary names, fsync, atomic rename, and finding what a crash left behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any, Iterator
+
+TMP_MARK = ".tmp-"
+
+
+def tmp_name(path: Path) -> Path:
+    """A hidden sibling of ``path``, unique to this process and call, marked as temporary."""
+    path = Path(path)
+    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def is_leftover(name: str) -> bool:
+    return name.startswith(".") and TMP_MARK in name
+
+
+def leftovers(root: Path) -> Iterator[Path]:
+    """Temporary files under ``root`` (of writes that never finished, or of ones in progress)."""
+    for dirpath, _dirs, files in os.walk(root):
+        for fn in files:
+            if is_leftover(fn):
+                yield Path(dirpath) / fn
+
+
+def fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_synced(path: Path, text: str) -> None:
+    """Write ``text`` and fsync it (no rename: for files that are renamed into place later)."""
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: readers see old or new, never half."""
+    path = Path(path)
+    tmp = tmp_name(path)
+    try:
+        write_synced(tmp, text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def link_or_copy(src: Path, dst: Path) -> None:
+    """Put a copy of ``src`` at ``dst`` (a hard link where the file system allows), fsynced."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
+        fsync_file(dst)
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
+
+
+def append_line(path: Path, line: str) -> None:
+    """Append one line and fsync it (a torn last line from a crash is skipped by readers)."""
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())

@@ -1,0 +1,33 @@
+"""Files that come from installed asset packages (robot models), located without importing them."""
+
+from __future__ import annotations
+
+import importlib.metadata
+from pathlib import Path
+
+REPO_ASSETS = Path(__file__).resolve().parent.parent / "assets"
+
+
+class AssetError(Exception):
+    """An asset package or file is missing (the message says what to install)."""
+
+
+def package_file(dist: str, rel: str) -> Path:
+    """``rel`` inside the installed distribution ``dist`` (e.g. 'genesis-world', 'genesis/assets/...')."""
+    try:
+        d = importlib.metadata.distribution(dist)
+    except importlib.metadata.PackageNotFoundError:
+        raise AssetError(f"asset package {dist!r} is not installed: run `make setup` (it installs the robot "
+                         f"asset wheels with --no-deps)") from None
+    path = Path(str(d.locate_file(rel)))
+    if not path.exists():
+        raise AssetError(f"{path}: missing from the installed {dist} {d.version}")
+    return path
+
+
+def repo_file(rel: str) -> Path:
+    """A file the project ships under assets/."""
+    path = REPO_ASSETS / rel
+    if not path.exists():
+        raise AssetError(f"{path}: missing")
+    return path

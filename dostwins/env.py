@@ -1,0 +1,114 @@
+"""The twin environment: a task in its scene with a robot, a controller and cameras (plain Python API).
+
+    env = TwinEnv("pick_cube", robot="panda", controller="ee_delta")
+    obs = env.reset(seed=3)          # {"images": {"front": HxWx3, "wrist": ...}, "state": float32[D], "prompt": str}
+    obs, reward, terminated, truncated, info = env.step(action)   # info["success"], info["progress"]
+
+Physics runs at the scene's timestep (500 Hz by default); each ``step`` is one control step of
+``1 / task.control_hz`` seconds. ``dostwins.gym`` wraps this class as a ``gymnasium.Env``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from .assets import REPO_ASSETS
+from .render.mesh import MeshRenderer
+from .robots.controllers import Controller, make_controller
+from .robots.drive import JointDrive
+from .robots.ik import RobotIK
+from .robots.spec import ROBOT_PREFIX
+from .scene.build import Scene
+from .scene.spec import load_scene
+from .tasks.base import Task, get_task
+
+DEFAULT_CONTROLLER = "ee_delta"
+
+
+class TwinEnv:
+    def __init__(self, task: str | Task, robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
+                 views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
+                 render: bool = True, calibration: str | Path | None = None):
+        self.task: Task = get_task(task)() if isinstance(task, str) else task
+        robot = robot or self.task.robots[0]
+        if robot not in self.task.robots:
+            raise ValueError(f"task {self.task.id!r} runs on {', '.join(self.task.robots)}, not {robot!r}")
+        self.scene = Scene(load_scene(REPO_ASSETS / "scenes" / self.task.scene), robot=robot, calibration=calibration)
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.robot = self.scene.robot
+        self.ik = RobotIK(self.robot)
+        self.controller: Controller = make_controller(controller, self.scene.binding, self.ik)
+        self.drive = JointDrive(self.model, self.scene.binding, self.scene.calibration.delay_s)
+        self.substeps = max(1, int(round(1.0 / (self.task.control_hz * self.model.opt.timestep))))
+        self.views = self._views(views or self.task.views, image_size)
+        self.renderer = MeshRenderer(self.model, {cam: size for cam, size in self.views.values()}) if render else None
+        self.home_ee = self.ik.forward(self.scene.binding.home)
+        self.steps = 0
+        self.prompt = ""
+        self.rng = np.random.default_rng()
+
+    def _views(self, names: tuple[str, ...], size: tuple[int, int] | None) -> dict[str, tuple[str, tuple[int, int]]]:
+        """Observation view name -> (model camera, (width, height))."""
+        out = {}
+        for v in names:
+            if v in self.robot.wrist_cameras:
+                cam = ROBOT_PREFIX + self.robot.wrist_cameras[v]
+            elif mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, v) >= 0:
+                cam = v
+            else:
+                raise KeyError(f"no view {v!r}: the scene's cameras are {[c.name for c in self.scene.spec.cameras]}, "
+                               f"the robot's wrist views {list(self.robot.wrist_cameras)}")
+            out[v] = (cam, tuple(size) if size else self.scene.cameras.get(v, (224, 224)))
+        return out
+
+    # ---- episode
+    def reset(self, seed: int | None = None) -> dict[str, Any]:
+        self.rng = np.random.default_rng(seed)
+        self.task.vars = {}
+        self.task.reset(self, self.rng)
+        self.prompt = self.task.prompt(self.rng)
+        self.controller.reset(self.data)
+        self.drive.reset()
+        b = self.scene.binding
+        hold = self.data.ctrl[b.arm_actuators].copy(), self.data.ctrl[b.grip_actuators].copy()
+        self.drive.run(self.data, *hold, self.substeps)  # let objects settle under the home pose
+        self.data.time = 0.0
+        self.steps = 0
+        return self.observation()
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        arm, grip = self.controller.targets(self.data, action)
+        self.drive.run(self.data, arm, grip, self.substeps)
+        self.steps += 1
+        self.task.on_step(self)
+        success = bool(self.task.success(self))
+        info = {"success": success, "progress": self.task.progress(self), "steps": self.steps}
+        truncated = self.steps >= self.task.horizon and not success
+        return self.observation(), float(success), success, truncated, info
+
+    # ---- observations
+    def observation(self) -> dict[str, Any]:
+        images = {}
+        if self.renderer is not None:
+            images = {v: self.renderer.rgb(self.data, cam) for v, (cam, _size) in self.views.items()}
+        return {"images": images, "state": self.controller.state(self.data), "prompt": self.prompt}
+
+    def sim_state(self) -> dict[str, Any]:
+        """What exact replay needs, for the ``sim`` key of recorded Dexdata lines."""
+        b = self.scene.binding
+        return {"t": round(float(self.data.time), 6), "qpos": self.data.qpos.tolist(), "qvel": self.data.qvel.tolist(),
+                "ctrl": self.data.ctrl.tolist(),
+                "ee": [np.r_[b.ee_pose(self.data, i)[0], b.ee_pose(self.data, i)[1]].tolist() for i in range(len(b.arms))],
+                "objects": {n: np.r_[self.scene.object_pose(self.data, n)].tolist() for n in self.scene.objects}}
+
+    def expert(self):
+        return self.task.expert(self)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()

@@ -1,0 +1,79 @@
+"""Mesh rendering of scene cameras with MuJoCo's OpenGL renderer (EGL or OSMesa off screen).
+
+Policy cameras render without shadows, reflections or multisampling (about 10x cheaper on CPU
+renderers). One ``mujoco.Renderer`` is kept per image size; RGB, depth (metres) and segmentation
+(geom ids, -1 for background) come from the same scene update.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+
+class MeshRenderer:
+    def __init__(self, model: mujoco.MjModel, sizes: dict[str, tuple[int, int]], geom_groups: tuple[int, ...] = (0, 1, 2)):
+        self.model = model
+        self.sizes = dict(sizes)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.option = mujoco.MjvOption()
+        for g in range(6):
+            self.option.geomgroup[g] = 1 if g in geom_groups else 0
+        for name in self.sizes:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
+                raise KeyError(f"no camera {name!r}; cameras are "
+                               f"{[model.camera(i).name for i in range(model.ncam)]}")
+
+    def _renderer(self, size: tuple[int, int]) -> mujoco.Renderer:
+        r = self._renderers.get(size)
+        if r is None:
+            w, h = size
+            if w > self.model.vis.global_.offwidth or h > self.model.vis.global_.offheight:
+                self.model.vis.global_.offwidth = max(w, self.model.vis.global_.offwidth)
+                self.model.vis.global_.offheight = max(h, self.model.vis.global_.offheight)
+            try:
+                r = self._renderers[size] = mujoco.Renderer(self.model, height=h, width=w)
+            except mujoco.FatalError as e:
+                raise RuntimeError(f"cannot render off screen ({e}); import dostwins before mujoco, or set "
+                                   f"MUJOCO_GL=egl (or osmesa) before Python starts") from None
+        return r
+
+    def _update(self, r: mujoco.Renderer, data: mujoco.MjData, camera: str) -> None:
+        r.update_scene(data, camera=camera, scene_option=self.option)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            r.scene.flags[flag] = 0
+
+    def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        r = self._renderer(self.sizes[camera])
+        self._update(r, data, camera)
+        return r.render()
+
+    def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        r = self._renderer(self.sizes[camera])
+        r.enable_depth_rendering()
+        try:
+            self._update(r, data, camera)
+            return r.render().astype(np.float32)
+        finally:
+            r.disable_depth_rendering()
+
+    def segmentation(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """Geom id per pixel (-1 where no geom is seen)."""
+        r = self._renderer(self.sizes[camera])
+        r.enable_segmentation_rendering()
+        try:
+            self._update(r, data, camera)
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        ids = seg[..., 0].astype(np.int32)
+        return np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1)
+
+    def render_all(self, data: mujoco.MjData, cameras: list[str] | None = None) -> dict[str, np.ndarray]:
+        return {c: self.rgb(data, c) for c in (cameras or list(self.sizes))}
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()

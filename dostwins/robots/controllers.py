@@ -1,0 +1,251 @@
+"""Controllers: an action per control step -> position targets for the arm joints and the grippers.
+
+Every controller has the same interface. The action holds, per arm in the robot's order, the arm part
+then one gripper value in [0 (closed), 1 (open)]:
+
+- ``joint``: absolute joint position targets (rad), tracked by the joints' position actuators (PD);
+- ``ee_delta``: a change of the tool centre point's pose from where it is now, in the robot's base frame:
+  dx, dy, dz (m) and a rotation vector (rad); solved to joint targets with differential IK (mink);
+- ``ee_abs``: the tool centre point's pose in the base frame: x, y, z (m), roll, pitch, yaw (rad).
+
+Each also says what state it records (joint positions + gripper for ``joint``; tool pose as xyz + rpy
++ gripper for the end-effector controllers), what its actions mean for Dexdata, and how to turn an
+end-effector target into its own action (``action_for``), which the scripted experts use so that
+demonstrations come out in any controller's action space.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+
+import mujoco
+import numpy as np
+
+from ..geometry import euler_to_quat, quat_conj, quat_mul, quat_to_euler, quat_to_rotvec, rotvec_to_quat
+from .binding import RobotBinding
+from .ik import RobotIK
+
+EE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+class Controller(ABC):
+    name: str
+    meaning: str  # how a chunk of these actions reads in Dexdata: "absolute" or "delta"
+
+    def __init__(self, binding: RobotBinding, ik: RobotIK):
+        self.binding = binding
+        self.ik = ik
+        self.model = binding.model
+
+    # ---- layout
+    @abstractmethod
+    def arm_action_names(self, arm: int) -> list[str]: ...
+
+    def arm_state_names(self, arm: int) -> list[str]:
+        return list(EE_NAMES)
+
+    def _names(self, per_arm) -> list[str]:
+        out = []
+        for i, a in enumerate(self.binding.arms):
+            p = "" if a.spec.name == "arm" else f"{a.spec.name}/"
+            out += [p + n for n in per_arm(i)] + [p + "gripper"]
+        return out
+
+    def action_names(self) -> list[str]:
+        return self._names(self.arm_action_names)
+
+    def state_names(self) -> list[str]:
+        return self._names(self.arm_state_names)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names())
+
+    def gripper_dims(self) -> list[int]:
+        return [i for i, n in enumerate(self.action_names()) if n.endswith("gripper")]
+
+    def state(self, data: mujoco.MjData) -> np.ndarray:
+        return np.concatenate([np.r_[self.arm_state(data, i), self.binding.gripper_opening(data, i)]
+                               for i in range(len(self.binding.arms))]).astype(np.float32)
+
+    @abstractmethod
+    def arm_state(self, data: mujoco.MjData, arm: int) -> np.ndarray: ...
+
+    def periodic_dims(self) -> list[int]:
+        return []
+
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = [], []
+        for i in range(len(self.binding.arms)):
+            a_lo, a_hi = self.arm_bounds(i)
+            lo += [*a_lo, 0.0]
+            hi += [*a_hi, 1.0]
+        return np.asarray(lo, dtype=np.float32), np.asarray(hi, dtype=np.float32)
+
+    @abstractmethod
+    def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+    # ---- control
+    def reset(self, data: mujoco.MjData) -> None:
+        pass
+
+    def split(self, action: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """The action as (arm parts, gripper commands); raises ValueError on a bad shape or non-finite values."""
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"{self.name} action has {action.size} values, expected {self.action_dim} "
+                             f"({', '.join(self.action_names())})")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"{self.name} action holds NaN or inf")
+        lo, hi = self.action_bounds()
+        action = np.clip(action, lo, hi)
+        parts, grips, i = [], [], 0
+        for a in self.binding.arms:
+            k = len(self.arm_action_names(len(parts)))
+            parts.append(action[i: i + k])
+            grips.append(action[i + k])
+            i += k + 1
+        return parts, np.asarray(grips)
+
+    @abstractmethod
+    def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
+        """Joint position targets of all arms for the arm parts of an action."""
+
+    def targets(self, data: mujoco.MjData, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(arm joint targets, gripper actuator controls) for one control step."""
+        parts, grips = self.split(action)
+        return self.arm_targets(data, parts), self.binding.gripper_ctrl(grips)
+
+    @abstractmethod
+    def action_for(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]],
+                   grips: list[float]) -> np.ndarray:
+        """The action that drives each arm's tool to ``ee_targets`` [(xyz, wxyz), base frame]."""
+
+    def _ik_targets(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        return self.ik.solve(self.binding.joint_positions(data), ee_targets)
+
+    @staticmethod
+    def _pack(parts: list[np.ndarray], grips: list[float]) -> np.ndarray:
+        return np.concatenate([np.r_[p, g] for p, g in zip(parts, grips, strict=True)]).astype(np.float32)
+
+
+class JointPositionController(Controller):
+    name = "joint"
+    meaning = "absolute"
+
+    def arm_action_names(self, arm: int) -> list[str]:
+        return [j.split("/")[-1] for j in self.binding.arms[arm].spec.joints]
+
+    def arm_state_names(self, arm: int) -> list[str]:
+        return self.arm_action_names(arm)
+
+    def arm_state(self, data: mujoco.MjData, arm: int) -> np.ndarray:
+        return data.qpos[self.binding.arms[arm].qpos]
+
+    def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
+        a = self.binding.arms[arm]
+        r = self.model.actuator_ctrlrange[a.actuators]
+        limited = self.model.actuator_ctrllimited[a.actuators].astype(bool)
+        lo = np.where(limited, r[:, 0], -math.pi)
+        hi = np.where(limited, r[:, 1], math.pi)
+        return lo, hi
+
+    def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(parts)
+
+    def action_for(self, data, ee_targets, grips) -> np.ndarray:
+        q = self._ik_targets(data, ee_targets)
+        parts, i = [], 0
+        for a in self.binding.arms:
+            parts.append(q[i: i + a.n])
+            i += a.n
+        return self._pack(parts, grips)
+
+
+class EEDeltaController(Controller):
+    name = "ee_delta"
+    meaning = "delta"
+
+    def __init__(self, binding: RobotBinding, ik: RobotIK, max_step: float = 0.05, max_turn: float = 0.3):
+        super().__init__(binding, ik)
+        self.max_step, self.max_turn = max_step, max_turn
+
+    def arm_action_names(self, arm: int) -> list[str]:
+        return ["dx", "dy", "dz", "drx", "dry", "drz"]
+
+    def arm_state(self, data, arm) -> np.ndarray:
+        return _ee_state(self.binding, data, arm)
+
+    def periodic_dims(self) -> list[int]:
+        return _ee_periodic(self)
+
+    def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
+        b = np.r_[[self.max_step] * 3, [self.max_turn] * 3]
+        return -b, b
+
+    def arm_targets(self, data, parts) -> np.ndarray:
+        targets = []
+        for i, p in enumerate(parts):
+            pos, quat = self.binding.ee_pose(data, i)
+            targets.append((pos + p[:3], quat_mul(rotvec_to_quat(p[3:6]), quat)))
+        return self._ik_targets(data, targets)
+
+    def action_for(self, data, ee_targets, grips) -> np.ndarray:
+        parts = []
+        for i, (tpos, tquat) in enumerate(ee_targets):
+            pos, quat = self.binding.ee_pose(data, i)
+            d = np.asarray(tpos) - pos
+            n = np.linalg.norm(d)
+            if n > self.max_step:
+                d *= self.max_step / n
+            r = quat_to_rotvec(quat_mul(tquat, quat_conj(quat)))
+            a = np.linalg.norm(r)
+            if a > self.max_turn:
+                r *= self.max_turn / a
+            parts.append(np.r_[d, r])
+        return self._pack(parts, grips)
+
+
+class EEAbsoluteController(Controller):
+    name = "ee_abs"
+    meaning = "absolute"
+
+    def arm_action_names(self, arm: int) -> list[str]:
+        return list(EE_NAMES)
+
+    def arm_state(self, data, arm) -> np.ndarray:
+        return _ee_state(self.binding, data, arm)
+
+    def periodic_dims(self) -> list[int]:
+        return _ee_periodic(self)
+
+    def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
+        return (np.r_[[-2.0] * 3, [-math.pi] * 3], np.r_[[2.0] * 3, [math.pi] * 3])
+
+    def arm_targets(self, data, parts) -> np.ndarray:
+        return self._ik_targets(data, [(p[:3], euler_to_quat(p[3:6])) for p in parts])
+
+    def action_for(self, data, ee_targets, grips) -> np.ndarray:
+        return self._pack([np.r_[np.asarray(p), quat_to_euler(q)] for p, q in ee_targets], grips)
+
+
+def _ee_state(binding: RobotBinding, data: mujoco.MjData, arm: int) -> np.ndarray:
+    pos, quat = binding.ee_pose(data, arm)
+    return np.r_[pos, quat_to_euler(quat)]
+
+
+def _ee_periodic(ctrl: Controller) -> list[int]:
+    names = ctrl.state_names()
+    return [i for i, n in enumerate(names) if n.split("/")[-1] in ("roll", "pitch", "yaw")]
+
+
+CONTROLLERS = {c.name: c for c in (JointPositionController, EEDeltaController, EEAbsoluteController)}
+
+
+def make_controller(name: str, binding: RobotBinding, ik: RobotIK) -> Controller:
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise KeyError(f"no controller {name!r}; controllers are {', '.join(CONTROLLERS)}") from None
+    return cls(binding, ik)

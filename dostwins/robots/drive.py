@@ -1,0 +1,40 @@
+"""Joint drive: hands controller targets to the actuators after the calibrated delay, and steps physics.
+
+Targets change only at control steps, so a control step is one or two ``mj_step(nstep=...)`` calls (the
+switch to the delayed target may fall inside the period): physics runs at its own rate with no Python
+work per substep.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import mujoco
+import numpy as np
+
+from .binding import RobotBinding
+
+
+class JointDrive:
+    def __init__(self, model: mujoco.MjModel, binding: RobotBinding, delay_s: float = 0.0):
+        self.model = model
+        self.actuators = np.concatenate([binding.arm_actuators, binding.grip_actuators])
+        self.delay_steps = int(round(delay_s / model.opt.timestep))
+        self._pending: deque[tuple[int, np.ndarray]] = deque()
+        self._step = 0
+
+    def reset(self) -> None:
+        self._pending.clear()
+        self._step = 0
+
+    def run(self, data: mujoco.MjData, arm_targets: np.ndarray, grip_ctrl: np.ndarray, substeps: int) -> None:
+        """Issue new targets now and advance physics by ``substeps`` steps."""
+        self._pending.append((self._step + self.delay_steps, np.concatenate([arm_targets, grip_ctrl])))
+        left = substeps
+        while left > 0:
+            while self._pending and self._pending[0][0] <= self._step:
+                data.ctrl[self.actuators] = self._pending.popleft()[1]
+            n = left if not self._pending else min(left, self._pending[0][0] - self._step)
+            mujoco.mj_step(self.model, data, nstep=n)
+            self._step += n
+            left -= n

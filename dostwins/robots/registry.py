@@ -1,0 +1,31 @@
+"""The robot registry: ``register_robot`` at import of ``dostwins.robots.library``; ``get_robot`` by name."""
+
+from __future__ import annotations
+
+from .spec import RobotSpec
+
+_ROBOTS: dict[str, RobotSpec] = {}
+
+
+def register_robot(spec: RobotSpec) -> RobotSpec:
+    if spec.name in _ROBOTS:
+        raise ValueError(f"robot {spec.name!r} is registered twice")
+    _ROBOTS[spec.name] = spec
+    return spec
+
+
+def _load() -> None:
+    from . import library  # noqa: F401  (registers the shipped robots)
+
+
+def get_robot(name: str) -> RobotSpec:
+    _load()
+    try:
+        return _ROBOTS[name]
+    except KeyError:
+        raise KeyError(f"no robot {name!r}; robots are {', '.join(sorted(_ROBOTS))}") from None
+
+
+def robot_names() -> list[str]:
+    _load()
+    return sorted(_ROBOTS)

@@ -1,0 +1,282 @@
+"""SceneSpec -> mujoco.MjSpec -> compiled model, and the per-episode reset (layout and randomization).
+
+Only features MuJoCo Warp also has are used: primitive and (convex) mesh geoms, free/slide/hinge joints,
+position actuators, elliptic friction cones, the implicitfast integrator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ..assets import REPO_ASSETS
+from ..geometry import euler_to_quat, look_at_quat, quat_mul, rotvec_to_quat
+from ..robots.binding import RobotBinding
+from ..robots.calibration import Calibration
+from ..robots.registry import get_robot
+from ..robots.spec import ROBOT_PREFIX, RobotSpec
+from .cameras import apply_camera_calibration, camera_from_calibration
+from .spec import CameraSpec, GeomSpec, ObjectSpec, SceneError, SceneSpec
+
+REPO = REPO_ASSETS.parent
+_GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+         "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+         "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID, "mesh": mujoco.mjtGeom.mjGEOM_MESH}
+OPTION_FIELDS = ("timestep", "integrator", "cone", "impratio", "iterations", "ls_iterations", "noslip_iterations",
+                 "tolerance", "solver", "jacobian", "gravity")
+
+
+@dataclass
+class ObjectBinding:
+    spec: ObjectSpec
+    body: int
+    qpos: int | None  # address of the free joint's qpos (7 values) or of the fixed body's joint
+    dof: int | None
+    geoms: np.ndarray
+    rest_z: float  # z of the body origin when resting on the table
+
+
+class Scene:
+    """A compiled twin scene. ``reset(data, rng)`` puts the robot home and draws a new layout."""
+
+    def __init__(self, spec: SceneSpec, robot: str | None = None, calibration: str | Path | None = None):
+        self.spec = spec
+        self.robot: RobotSpec = get_robot(robot or spec.robot.name)
+        self.base_pos, self.base_quat = self._base_pose()
+        mj = self._mjspec()
+        try:
+            self.model = mj.compile()
+        except ValueError as e:
+            raise SceneError(f"{spec.source}: does not compile: {e}") from None
+        self.model.vis.quality.offsamples = 0  # multisampling costs ~10x on CPU renderers
+        cal_path = calibration or (spec.robot.calibration if robot in (None, spec.robot.name) else None)
+        self.calibration = (Calibration.load(_resolve(cal_path), self.robot) if cal_path
+                            else Calibration.read(self.model, self.robot))
+        self.calibration.apply(self.model, self.robot)
+        self.binding = RobotBinding(self.model, self.robot, self.base_pos, self.base_quat)
+        self.objects = {o.name: self._bind_object(o) for o in spec.objects}
+        self.cameras = self._camera_list()
+        self._nominal = {"cam_pos": self.model.cam_pos.copy(), "cam_quat": self.model.cam_quat.copy(),
+                         "light": self.model.light_diffuse.copy(), "rgba": self.model.geom_rgba.copy()}
+
+    # ---------------------------------------------------------------------------------------------- build
+    def _base_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        m = self.spec.robot
+        h = self.spec.table.height
+        if m.pos is not None and (self.spec.robot.name == self.robot.name):
+            pos = np.asarray(m.pos, dtype=np.float64)
+        else:
+            pos = np.asarray(self.robot.base_offset, dtype=np.float64) + [0, 0, h]
+        yaw = m.yaw if (m.yaw is not None and self.spec.robot.name == self.robot.name) else self.robot.base_yaw
+        return pos, euler_to_quat([0, 0, yaw])
+
+    def _mjspec(self) -> mujoco.MjSpec:
+        s = self.spec
+        mj = mujoco.MjSpec()
+        mj.modelname = s.name
+        o = mj.option
+        o.timestep = s.timestep
+        o.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        o.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+        o.impratio = 10.0
+        mj.visual.headlight.ambient = [0.35, 0.35, 0.35]
+        mj.visual.headlight.diffuse = [0.4, 0.4, 0.4]
+        mj.visual.quality.shadowsize = 0
+        mj.visual.map.znear = 0.01
+        wb = mj.worldbody
+        wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05], rgba=[0.35, 0.37, 0.4, 1])
+        tx, ty = s.table.size
+        wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[tx / 2, ty / 2, 0.025],
+                    pos=[0, 0, s.table.height - 0.025], rgba=s.table.rgba, friction=s.table.friction)
+        for i, light in enumerate(s.lights):
+            wb.add_light(name=f"light{i}", pos=light.pos, dir=light.dir, diffuse=light.diffuse,
+                         type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL if light.directional
+                         else mujoco.mjtLightType.mjLIGHT_SPOT, castshadow=False)
+        robot = self.robot.build()
+        for f in OPTION_FIELDS:  # the scene's physics options win; say so to the attach step
+            setattr(robot.option, f, getattr(o, f))
+        frame = wb.add_frame(pos=self.base_pos, quat=self.base_quat)
+        mj.attach(robot, frame=frame, prefix=ROBOT_PREFIX)
+        for mount in self.robot.cameras:
+            mj.body(ROBOT_PREFIX + mount.body).add_camera(name=ROBOT_PREFIX + mount.name, pos=mount.pos,
+                                                          quat=mount.quat, fovy=mount.fovy)
+        for obj in s.objects:
+            self._add_object(mj, obj)
+        for cam in s.cameras:
+            self._add_camera(mj, cam)
+        return mj
+
+    def _add_object(self, mj: mujoco.MjSpec, obj: ObjectSpec) -> None:
+        h = self.spec.table.height
+        pos = list(obj.pos) + ([] if len(obj.pos) == 3 else [h + _rest_height(obj)])
+        body = mj.worldbody.add_body(name=obj.name, pos=pos, quat=euler_to_quat(obj.euler))
+        if not obj.fixed:
+            body.add_freejoint(name=f"{obj.name}/free")
+        elif obj.joint is not None:
+            j = obj.joint
+            body.add_joint(name=f"{obj.name}/joint", type=mujoco.mjtJoint.mjJNT_SLIDE if j.type == "slide"
+                           else mujoco.mjtJoint.mjJNT_HINGE, axis=j.axis, stiffness=j.stiffness,
+                           damping=j.damping, springref=j.springref,
+                           **({"range": j.range, "limited": mujoco.mjtLimited.mjLIMITED_TRUE} if j.range else {}))
+        volumes = [_volume(g) for g in obj.geoms]
+        total = sum(volumes)
+        for k, (g, vol) in enumerate(zip(obj.geoms, volumes, strict=True)):
+            kw = {}
+            if g.shape == "mesh":
+                mesh_name = f"{obj.name}/mesh{k}"
+                mj.add_mesh(name=mesh_name, file=str(_resolve(g.mesh, under_assets=True)))
+                kw["meshname"] = mesh_name
+            else:
+                kw["size"] = (g.size + [0, 0, 0])[:3]
+            if obj.mass is not None and not obj.fixed:
+                kw["mass"] = obj.mass * (vol / total if total > 0 else 1 / len(obj.geoms))
+            body.add_geom(name=g.name and f"{obj.name}/{g.name}" or f"{obj.name}/geom{k}", type=_GEOM[g.shape],
+                          pos=g.pos, quat=euler_to_quat(g.euler), rgba=g.rgba,
+                          friction=g.friction or obj.friction, condim=4 if not obj.fixed else 3,
+                          contype=1 if g.collide else 0, conaffinity=1 if g.collide else 0, **kw)
+
+    def _add_camera(self, mj: mujoco.MjSpec, cam: CameraSpec) -> None:
+        cam = camera_from_calibration(cam, REPO) if cam.calibration else cam
+        parent = mj.worldbody if cam.body is None else mj.body(cam.body)
+        pos = cam.pos or [0.0, 0.0, 0.0]
+        if cam.quat is not None:
+            quat = cam.quat
+        elif cam.lookat is not None:
+            quat = look_at_quat(pos, cam.lookat, cam.up)
+        else:
+            quat = [1.0, 0.0, 0.0, 0.0]
+        c = parent.add_camera(name=cam.name, pos=pos, quat=quat)
+        apply_camera_calibration(c, cam)
+
+    def _bind_object(self, obj: ObjectSpec) -> ObjectBinding:
+        m = self.model
+        b = m.body(obj.name).id
+        jnt = m.body_jntadr[b]
+        qpos = int(m.jnt_qposadr[jnt]) if jnt >= 0 else None
+        dof = int(m.jnt_dofadr[jnt]) if jnt >= 0 else None
+        geoms = np.flatnonzero(m.geom_bodyid == b)
+        return ObjectBinding(obj, b, qpos, dof, geoms, self.spec.table.height + _rest_height(obj))
+
+    def _camera_list(self) -> dict[str, tuple[int, int]]:
+        """Every camera the scene renders from, with its (width, height)."""
+        out = {c.name: tuple(c.size) for c in self.spec.cameras}
+        default = next(iter(out.values()), (224, 224))
+        for i in range(self.model.ncam):
+            name = self.model.camera(i).name
+            if name not in out:
+                out[name] = default
+        return out
+
+    # ---------------------------------------------------------------------------------------------- reset
+    def reset(self, data: mujoco.MjData, rng: np.random.Generator, layout: dict[str, tuple] | None = None) -> None:
+        """Robot home, objects at ``layout`` ({name: (x, y, yaw)}) or drawn from their randomize ranges,
+        colours, lights and camera poses jittered as the scene says. Deterministic given ``rng``."""
+        m = self.model
+        mujoco.mj_resetData(m, data)
+        self.binding.set_home(data)
+        for name, ob in self.objects.items():
+            o = ob.spec
+            if o.fixed:
+                continue
+            if layout is not None and name in layout:
+                x, y, yaw = layout[name]
+            else:
+                x, y, yaw = self.sample_pose(o, rng)
+            self.place(data, name, x, y, yaw)
+        self._randomize_looks(rng)
+        mujoco.mj_forward(m, data)
+
+    def sample_pose(self, o: ObjectSpec, rng: np.random.Generator) -> tuple[float, float, float]:
+        x, y = o.pos[0], o.pos[1]
+        r = o.randomize
+        if r.xy is not None:
+            x += rng.uniform(r.xy[0][0], r.xy[1][0])
+            y += rng.uniform(r.xy[0][1], r.xy[1][1])
+        yaw = o.euler[2] + (rng.uniform(*r.yaw) if r.yaw is not None else 0.0)
+        return float(x), float(y), float(yaw)
+
+    def place(self, data: mujoco.MjData, name: str, x: float, y: float, yaw: float, z: float | None = None) -> None:
+        ob = self.objects[name]
+        if ob.qpos is None or ob.spec.fixed:
+            raise ValueError(f"object {name!r} is fixed")
+        data.qpos[ob.qpos: ob.qpos + 3] = [x, y, ob.rest_z if z is None else z]
+        base = euler_to_quat(ob.spec.euler[:2] + [0.0])
+        data.qpos[ob.qpos + 3: ob.qpos + 7] = quat_mul(euler_to_quat([0, 0, yaw]), base)
+        data.qvel[ob.dof: ob.dof + 6] = 0
+
+    def _randomize_looks(self, rng: np.random.Generator) -> None:
+        m, nom, r = self.model, self._nominal, self.spec.randomize
+        m.geom_rgba[:] = nom["rgba"]
+        for ob in self.objects.values():
+            if ob.spec.randomize.rgba:
+                c = ob.spec.randomize.rgba[int(rng.integers(len(ob.spec.randomize.rgba)))]
+                m.geom_rgba[ob.geoms] = c
+        if r.table_rgba:
+            m.geom_rgba[m.geom("table").id] = r.table_rgba[int(rng.integers(len(r.table_rgba)))]
+        m.light_diffuse[:] = nom["light"] * (1 + r.light * rng.uniform(-1, 1, (m.nlight, 1)))
+        m.cam_pos[:] = nom["cam_pos"]
+        m.cam_quat[:] = nom["cam_quat"]
+        for name in (c.name for c in self.spec.cameras if c.body is None):
+            i = m.camera(name).id
+            if r.camera_pos:
+                m.cam_pos[i] += rng.normal(0, r.camera_pos, 3)
+            if r.camera_rot:
+                m.cam_quat[i] = quat_mul(rotvec_to_quat(rng.normal(0, r.camera_rot, 3)), m.cam_quat[i])
+
+    # ---------------------------------------------------------------------------------------------- queries
+    def object_pose(self, data: mujoco.MjData, name: str) -> tuple[np.ndarray, np.ndarray]:
+        b = self.objects[name].body
+        return data.xpos[b].copy(), data.xquat[b].copy()
+
+
+def _resolve(path: str | Path, under_assets: bool = False) -> Path:
+    p = Path(path)
+    if p.is_absolute():
+        return p
+    base = REPO_ASSETS if under_assets else REPO
+    return base / p
+
+
+def _rest_height(o: ObjectSpec) -> float:
+    """Height of the body origin above the table when the object rests on it (lowest geom point)."""
+    lo = math.inf
+    for g in o.geoms:
+        gz = g.pos[2]
+        if g.shape == "box":
+            half = g.size[2]
+        elif g.shape in ("sphere",):
+            half = g.size[0]
+        elif g.shape in ("cylinder", "capsule"):
+            half = g.size[1] + (g.size[0] if g.shape == "capsule" else 0.0)
+        elif g.shape == "ellipsoid":
+            half = g.size[2]
+        else:
+            half = _mesh_half_height(g)
+        lo = min(lo, gz - half)
+    return -lo if lo < math.inf else 0.0
+
+
+def _mesh_half_height(g: GeomSpec) -> float:
+    import trimesh
+
+    mesh = trimesh.load(_resolve(g.mesh, under_assets=True), force="mesh")
+    return float(-mesh.bounds[0][2])
+
+
+def _volume(g: GeomSpec) -> float:
+    s = g.size
+    if g.shape == "box":
+        return 8 * s[0] * s[1] * s[2]
+    if g.shape == "sphere":
+        return 4 / 3 * math.pi * s[0] ** 3
+    if g.shape == "cylinder":
+        return math.pi * s[0] ** 2 * 2 * s[1]
+    if g.shape == "capsule":
+        return math.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * math.pi * s[0] ** 3
+    if g.shape == "ellipsoid":
+        return 4 / 3 * math.pi * s[0] * s[1] * s[2]
+    return 1e-4  # meshes: the caller spreads mass by volume; treat as a small part

@@ -1,0 +1,84 @@
+"""Camera intrinsics and calibration files.
+
+A camera is a pinhole with either a vertical field of view (``fovy``, square pixels, centred principal
+point) or full intrinsics ``[fx, fy, cx, cy]`` in pixels (x right, y down, origin at the top-left pixel
+corner). A calibration file overrides what the scene says::
+
+    # calibration/cameras/front.toml
+    size = [640, 480]
+    intrinsics = [615.2, 615.0, 321.4, 238.9]
+    pos = [0.92, 0.01, 1.31]         # world frame (or the parent body's, for mounted cameras)
+    quat = [0.61, 0.35, 0.36, 0.61]  # (w, x, y, z); or lookat = [...]
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from .spec import CameraSpec, SceneError
+
+CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up")
+
+
+def camera_from_calibration(cam: CameraSpec, root: Path) -> CameraSpec:
+    path = Path(cam.calibration)
+    path = path if path.is_absolute() else root / path
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such camera calibration (camera {cam.name!r})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: not valid TOML: {e}") from None
+    unknown = set(data) - set(CALIBRATION_FIELDS)
+    if unknown:
+        raise SceneError(f"{path}: unknown fields {sorted(unknown)} (fields: {', '.join(CALIBRATION_FIELDS)})")
+    if "quat" in data:
+        data.setdefault("lookat", None)
+    out = replace(cam, **data)
+    if out.intrinsics is not None and len(out.intrinsics) != 4:
+        raise SceneError(f"{path}: intrinsics must be [fx, fy, cx, cy]")
+    return out
+
+
+def apply_camera_calibration(c, cam: CameraSpec) -> None:
+    """Set a MjsCamera's projection from ``cam`` (fovy, or fx/fy/cx/cy with the camera's resolution)."""
+    w, h = cam.size
+    if cam.intrinsics is None:
+        c.fovy = float(cam.fovy)
+        return
+    fx, fy, cx, cy = (float(v) for v in cam.intrinsics)
+    c.resolution = [w, h]
+    c.sensor_size = [float(w), float(h)]  # one length unit per pixel: focal lengths are then in pixels
+    c.focal_length = [fx, fy]
+    # MuJoCo's principal point is an offset from the image centre, with y up
+    c.principal_length = [cx - w / 2.0, h / 2.0 - cy]
+
+
+def intrinsics_matrix(model: mujoco.MjModel, camera: int, width: int, height: int) -> np.ndarray:
+    """The 3x3 pinhole matrix K (pixels; x right, y down) of a compiled camera rendered at width x height."""
+    sx, sy = model.cam_sensorsize[camera]
+    if sx > 0 and sy > 0:  # intrinsic camera
+        fx_len, fy_len = model.cam_intrinsic[camera, :2]
+        px, py = model.cam_intrinsic[camera, 2:]
+        fx, fy = fx_len * width / sx, fy_len * height / sy
+        cx, cy = width / 2.0 + px * width / sx, height / 2.0 - py * height / sy
+    else:
+        fy = height / (2.0 * math.tan(math.radians(model.cam_fovy[camera]) / 2.0))
+        fx, cx, cy = fy, width / 2.0, height / 2.0
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def project(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int,
+            points: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (u right, v down) of world points seen by ``camera`` (pinhole, no distortion)."""
+    R = data.cam_xmat[camera].reshape(3, 3)  # columns: camera x, y, z in world; it looks along -z
+    p = (np.asarray(points, dtype=np.float64) - data.cam_xpos[camera]) @ R
+    K = intrinsics_matrix(model, camera, width, height)
+    x, y, z = p[..., 0], -p[..., 1], -p[..., 2]  # to x right, y down, z forward
+    return np.stack([K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]], axis=-1)

@@ -1,0 +1,306 @@
+"""A twin scene as data: robot, fixtures, objects, cameras, lights and per-episode randomization.
+
+Scenes are TOML files under ``assets/scenes/`` (or the same structure built in Python). Units are metres,
+kilograms, radians; positions are in the world frame (z up, the table top at ``table.height``)::
+
+    name = "pick_cube"
+    [table]
+    size = [0.8, 1.0]              # x, y extent
+    height = 0.75
+    [robot]
+    name = "panda"                 # from the robot registry; base pose defaults to the robot's own offset
+    calibration = "calibration/panda/default.toml"    # optional, relative to the repository
+    [[objects]]
+    name = "cube"
+    shape = "box"                  # box | sphere | cylinder | capsule | ellipsoid | mesh
+    size = [0.02, 0.02, 0.02]      # MuJoCo geom sizes (half-extents for boxes)
+    mass = 0.05
+    rgba = [0.8, 0.1, 0.1, 1]
+    pos = [0.0, 0.0]               # x, y on the table (z: resting on the table) unless z is given
+    [objects.randomize]
+    xy = [[-0.1, -0.1], [0.1, 0.1]]   # offset range added to pos
+    yaw = [-3.14, 3.14]
+    rgba = [[0.8, 0.1, 0.1, 1], [0.1, 0.6, 0.1, 1]]   # one is drawn per episode
+    [[cameras]]
+    name = "front"
+    size = [224, 224]              # width, height
+    fovy = 50                      # or intrinsics = [fx, fy, cx, cy] in pixels
+    pos = [0.9, 0.0, 1.3]
+    lookat = [0.0, 0.0, 0.75]
+    [randomize]
+    light = 0.2                    # relative jitter of light intensity
+    camera_pos = 0.01              # metres of camera position jitter (std)
+    camera_rot = 0.01              # radians of camera orientation jitter (std)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+SHAPES = ("box", "sphere", "cylinder", "capsule", "ellipsoid", "mesh")
+
+
+class SceneError(ValueError):
+    """A scene file or structure that cannot be used; the message names the file and field."""
+
+
+@dataclass
+class Randomize:
+    xy: list[list[float]] | None = None  # [[dx_lo, dy_lo], [dx_hi, dy_hi]]
+    yaw: list[float] | None = None  # [lo, hi]
+    rgba: list[list[float]] | None = None  # choices
+
+
+@dataclass
+class GeomSpec:
+    shape: str
+    size: list[float]
+    pos: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    euler: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rgba: list[float] = field(default_factory=lambda: [0.6, 0.6, 0.6, 1.0])
+    mesh: str | None = None  # file under assets/ for shape = "mesh"
+    collide: bool = True
+    friction: list[float] | None = None
+    name: str | None = None
+
+
+@dataclass
+class JointSpec:
+    type: str = "slide"  # slide | hinge
+    axis: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])
+    range: list[float] | None = None
+    stiffness: float = 0.0
+    damping: float = 0.0
+    springref: float = 0.0
+
+
+@dataclass
+class ObjectSpec:
+    """A body on the table: movable (a free joint) unless ``fixed``; one or more geoms."""
+
+    name: str
+    shape: str | None = None  # shorthand for one geom
+    size: list[float] | None = None
+    mesh: str | None = None
+    geoms: list[GeomSpec] = field(default_factory=list)
+    mass: float | None = None  # total mass (spread over the geoms by volume); None = density 1000
+    rgba: list[float] = field(default_factory=lambda: [0.6, 0.6, 0.6, 1.0])
+    friction: list[float] = field(default_factory=lambda: [1.0, 0.005, 0.0001])
+    pos: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    euler: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    fixed: bool = False
+    joint: JointSpec | None = None  # for fixed bodies that move (buttons, drawers)
+    randomize: Randomize = field(default_factory=Randomize)
+
+
+@dataclass
+class CameraSpec:
+    name: str
+    size: list[int] = field(default_factory=lambda: [224, 224])  # width, height
+    fovy: float | None = 50.0
+    intrinsics: list[float] | None = None  # fx, fy, cx, cy (pixels)
+    pos: list[float] | None = None
+    lookat: list[float] | None = None
+    quat: list[float] | None = None  # (w, x, y, z), instead of lookat
+    up: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])
+    body: str | None = None  # attach to a body (pose then in its frame)
+    calibration: str | None = None  # TOML overriding intrinsics / pose (dostwins.scene.cameras)
+
+
+@dataclass
+class LightSpec:
+    pos: list[float] = field(default_factory=lambda: [0.0, 0.0, 3.0])
+    dir: list[float] = field(default_factory=lambda: [0.0, 0.0, -1.0])
+    diffuse: list[float] = field(default_factory=lambda: [0.7, 0.7, 0.7])
+    directional: bool = True
+
+
+@dataclass
+class RobotMount:
+    name: str = "panda"
+    pos: list[float] | None = None  # base position; default: the robot's offset from the table centre
+    yaw: float | None = None
+    calibration: str | None = None
+
+
+@dataclass
+class TableSpec:
+    size: list[float] = field(default_factory=lambda: [0.8, 1.0])
+    height: float = 0.75
+    rgba: list[float] = field(default_factory=lambda: [0.55, 0.42, 0.3, 1.0])
+    friction: list[float] = field(default_factory=lambda: [1.0, 0.005, 0.0001])
+
+
+@dataclass
+class SceneRandomize:
+    light: float = 0.0
+    camera_pos: float = 0.0
+    camera_rot: float = 0.0
+    table_rgba: list[list[float]] | None = None
+
+
+@dataclass
+class SceneSpec:
+    name: str
+    robot: RobotMount = field(default_factory=RobotMount)
+    table: TableSpec = field(default_factory=TableSpec)
+    objects: list[ObjectSpec] = field(default_factory=list)
+    cameras: list[CameraSpec] = field(default_factory=list)
+    lights: list[LightSpec] = field(default_factory=lambda: [LightSpec()])
+    randomize: SceneRandomize = field(default_factory=SceneRandomize)
+    timestep: float = 0.002
+    source: str = "<python>"
+
+    def object(self, name: str) -> ObjectSpec:
+        for o in self.objects:
+            if o.name == name:
+                return o
+        raise KeyError(f"scene {self.name!r} has no object {name!r}")
+
+
+# ------------------------------------------------------------------------------------------------ loading
+_NESTED = {"randomize", "robot", "table", "joint"}
+
+
+def _build(cls, data: Any, where: str):
+    """A dataclass from a dict, refusing unknown keys and obviously wrong types (message names the field)."""
+    if not isinstance(data, dict):
+        raise SceneError(f"{where}: expected a table, got {type(data).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    kwargs = {}
+    for key, val in data.items():
+        if key not in known:
+            raise SceneError(f"{where}.{key}: unknown field (fields: {', '.join(known)})")
+        sub = _SUBTYPES.get((cls.__name__, key))
+        if sub is not None:
+            if isinstance(val, list) and key in ("objects", "cameras", "lights", "geoms"):
+                val = [_build(sub, v, f"{where}.{key}[{i}]") for i, v in enumerate(val)]
+            else:
+                val = _build(sub, val, f"{where}.{key}")
+        kwargs[key] = val
+    try:
+        obj = cls(**kwargs)
+    except TypeError as e:
+        raise SceneError(f"{where}: {e}") from None
+    return obj
+
+
+_SUBTYPES = {
+    ("SceneSpec", "robot"): RobotMount, ("SceneSpec", "table"): TableSpec, ("SceneSpec", "objects"): ObjectSpec,
+    ("SceneSpec", "cameras"): CameraSpec, ("SceneSpec", "lights"): LightSpec,
+    ("SceneSpec", "randomize"): SceneRandomize, ("ObjectSpec", "geoms"): GeomSpec,
+    ("ObjectSpec", "randomize"): Randomize, ("ObjectSpec", "joint"): JointSpec,
+}
+
+
+def _vec(v: Any, n: int | tuple[int, ...], where: str) -> None:
+    ok_len = (n,) if isinstance(n, int) else n
+    if not (isinstance(v, list) and len(v) in ok_len and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                             and math.isfinite(x) for x in v)):
+        raise SceneError(f"{where}: expected {' or '.join(map(str, ok_len))} numbers, got {v!r}")
+
+
+def check_scene(s: SceneSpec) -> SceneSpec:
+    """Raise SceneError naming the field for anything that would not compile or make sense."""
+    w = s.source
+    if not isinstance(s.name, str) or not s.name:
+        raise SceneError(f"{w}: name must be a non-empty string")
+    if not (isinstance(s.timestep, (int, float)) and 0 < s.timestep <= 0.01):
+        raise SceneError(f"{w}: timestep must be in (0, 0.01] s, got {s.timestep!r}")
+    _vec(s.table.size, 2, f"{w}: table.size")
+    if not (isinstance(s.table.height, (int, float)) and 0 < s.table.height < 2):
+        raise SceneError(f"{w}: table.height must be in (0, 2) m")
+    names = set()
+    for i, o in enumerate(s.objects):
+        at = f"{w}: objects[{i}]"
+        if not isinstance(o.name, str) or not o.name or "/" in o.name:
+            raise SceneError(f"{at}.name: must be a non-empty string without '/'")
+        if o.name in names:
+            raise SceneError(f"{at}.name: {o.name!r} is used twice")
+        names.add(o.name)
+        if o.shape is not None:
+            if o.geoms:
+                raise SceneError(f"{at}: give either shape/size or geoms, not both")
+            o.geoms = [GeomSpec(shape=o.shape, size=o.size or [], mesh=o.mesh, rgba=o.rgba, friction=o.friction)]
+        if not o.geoms:
+            raise SceneError(f"{at}: needs shape/size or geoms")
+        for j, g in enumerate(o.geoms):
+            gat = f"{at}.geoms[{j}]"
+            if g.shape not in SHAPES:
+                raise SceneError(f"{gat}.shape: {g.shape!r} is not one of {', '.join(SHAPES)}")
+            if g.shape == "mesh":
+                if not isinstance(g.mesh, str):
+                    raise SceneError(f"{gat}.mesh: a mesh shape needs a mesh file")
+            else:
+                _vec(g.size, {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "ellipsoid": 3}[g.shape], f"{gat}.size")
+                if any(x <= 0 for x in g.size):
+                    raise SceneError(f"{gat}.size: sizes must be > 0")
+            _vec(g.pos, 3, f"{gat}.pos")
+            _vec(g.euler, 3, f"{gat}.euler")
+            _vec(g.rgba, 4, f"{gat}.rgba")
+        _vec(o.pos, (2, 3), f"{at}.pos")
+        _vec(o.euler, 3, f"{at}.euler")
+        _vec(o.friction, 3, f"{at}.friction")
+        if o.mass is not None and not (isinstance(o.mass, (int, float)) and o.mass > 0):
+            raise SceneError(f"{at}.mass: must be > 0")
+        if o.joint is not None and not o.fixed:
+            raise SceneError(f"{at}.joint: only fixed bodies take a joint (movable ones are free)")
+        if o.joint is not None and o.joint.type not in ("slide", "hinge"):
+            raise SceneError(f"{at}.joint.type: must be slide or hinge")
+        r = o.randomize
+        if r.xy is not None and not (isinstance(r.xy, list) and len(r.xy) == 2):
+            raise SceneError(f"{at}.randomize.xy: expected [[dx_lo, dy_lo], [dx_hi, dy_hi]]")
+        if r.xy is not None:
+            for k in range(2):
+                _vec(r.xy[k], 2, f"{at}.randomize.xy[{k}]")
+        if r.yaw is not None:
+            _vec(r.yaw, 2, f"{at}.randomize.yaw")
+        if r.rgba is not None:
+            for k, c in enumerate(r.rgba):
+                _vec(c, 4, f"{at}.randomize.rgba[{k}]")
+    cams = set()
+    for i, c in enumerate(s.cameras):
+        at = f"{w}: cameras[{i}]"
+        if not isinstance(c.name, str) or not c.name:
+            raise SceneError(f"{at}.name: must be a non-empty string")
+        if c.name in cams:
+            raise SceneError(f"{at}.name: {c.name!r} is used twice")
+        cams.add(c.name)
+        if not (isinstance(c.size, list) and len(c.size) == 2 and all(isinstance(x, int) and 8 <= x <= 4096
+                                                                      for x in c.size)):
+            raise SceneError(f"{at}.size: expected [width, height] in pixels (8..4096), got {c.size!r}")
+        if c.intrinsics is not None:
+            _vec(c.intrinsics, 4, f"{at}.intrinsics")
+        elif not (isinstance(c.fovy, (int, float)) and 1 <= c.fovy <= 170):
+            raise SceneError(f"{at}.fovy: must be in [1, 170] degrees")
+        if c.body is None and c.pos is None and c.calibration is None:
+            raise SceneError(f"{at}: a world camera needs pos (and lookat or quat)")
+        if c.pos is not None:
+            _vec(c.pos, 3, f"{at}.pos")
+        if c.lookat is not None:
+            _vec(c.lookat, 3, f"{at}.lookat")
+        if c.quat is not None:
+            _vec(c.quat, 4, f"{at}.quat")
+    if not isinstance(s.robot.name, str):
+        raise SceneError(f"{w}: robot.name must be a string")
+    return s
+
+
+def scene_from_dict(data: dict[str, Any], source: str = "<python>") -> SceneSpec:
+    spec = _build(SceneSpec, {**data, "source": source}, source)
+    return check_scene(spec)
+
+
+def load_scene(path: str | Path) -> SceneSpec:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such scene file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: not valid TOML: {e}") from None
+    return scene_from_dict(data, str(path))

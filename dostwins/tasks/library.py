@@ -1,0 +1,101 @@
+"""The shipped tasks: pick_cube, stack_cube, fruits_in_basket, set_plates, push_buttons, aloha_transfer_cube."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .base import Task, register_task
+from .expert import Expert, grasp_yaw, top_down, world_to_base
+
+if TYPE_CHECKING:
+    from ..env import TwinEnv
+
+COLORS = {"red": (0.85, 0.15, 0.15, 1.0), "green": (0.15, 0.7, 0.2, 1.0), "blue": (0.15, 0.3, 0.85, 1.0),
+          "yellow": (0.9, 0.75, 0.1, 1.0)}
+
+
+def _paint(env: TwinEnv, name: str, rgba) -> None:
+    env.model.geom_rgba[env.scene.objects[name].geoms] = rgba
+
+
+def _pick(ex: Expert, env: TwinEnv, name: str, arm: int = 0, above: float = 0.10, lift: float = 0.12,
+          symmetry: float = math.pi / 2, grasp_dz: float = 0.0) -> None:
+    """Above the object, down to it, close, lift: poses computed when each segment starts."""
+
+    def at(dz: float):
+        def f(env: TwinEnv):
+            pos, quat = env.scene.object_pose(env.data, name)
+            yaw = grasp_yaw(env, arm, quat, symmetry)
+            p = world_to_base(env, pos) + [0, 0, dz + grasp_dz]
+            return _only(env, arm, (p, top_down(env, arm, yaw)))
+        return f
+
+    ex.move(at(above), grips=ex.with_grip(arm, 1.0), speed=0.3)
+    ex.move(at(0.0), grips=ex.with_grip(arm, 1.0), speed=0.12, hold=1)
+    ex.grip(ex.with_grip(arm, 0.0), steps=5)
+    ex.move(lambda env: _only(env, arm, _lifted_pose(env, arm, lift)), grips=ex.with_grip(arm, 0.0), speed=0.2)
+
+
+def _lifted_pose(env: TwinEnv, arm: int, dz: float):
+    p, q = env.scene.binding.ee_pose(env.data, arm)
+    return p + [0, 0, dz], q
+
+
+def _only(env: TwinEnv, arm: int, pose):
+    out = [None] * len(env.scene.binding.arms)
+    out[arm] = pose
+    return out
+
+
+def _place(ex: Expert, env: TwinEnv, target_world, arm: int = 0, above: float = 0.10, release_dz: float = 0.0,
+           yaw: float | None = None) -> None:
+    """Carry what the arm holds above ``target_world`` (x, y, z of the held object's centre), lower, release."""
+
+    def at(dz: float):
+        def f(env: TwinEnv):
+            tw = target_world(env) if callable(target_world) else np.asarray(target_world, dtype=np.float64)
+            p_tcp, q_tcp = env.scene.binding.ee_pose(env.data, arm)
+            q = q_tcp if yaw is None else top_down(env, arm, yaw)
+            return _only(env, arm, (world_to_base(env, tw) + [0, 0, dz + release_dz], q))
+        return f
+
+    ex.move(at(above), grips=ex.with_grip(arm, 0.0), speed=0.3)
+    ex.move(at(0.0), grips=ex.with_grip(arm, 0.0), speed=0.1, hold=2)
+    ex.grip(ex.with_grip(arm, 1.0), steps=4)
+    ex.move(lambda env: _only(env, arm, _lifted_pose(env, arm, above)), grips=ex.with_grip(arm, 1.0), speed=0.25)
+
+
+def _tcp_dist(env: TwinEnv, name: str, arm: int = 0) -> float:
+    b = env.scene.binding
+    return float(np.linalg.norm(env.data.site_xpos[b.arms[arm].site] - env.scene.object_pose(env.data, name)[0]))
+
+
+# ---------------------------------------------------------------------------------------------- pick_cube
+@register_task
+class PickCube(Task):
+    id = "pick_cube"
+    scene = "pick_cube.toml"
+    description = "pick up the cube and lift it"
+    horizon = 80
+    prompts = ("pick up the {color} cube", "lift the {color} cube", "grab the {color} cube and lift it up")
+
+    def reset(self, env, rng):
+        super().reset(env, rng)
+        color = list(COLORS)[int(rng.integers(len(COLORS)))]
+        _paint(env, "cube", COLORS[color])
+        self.vars = {"color": color}
+
+    def success(self, env) -> bool:
+        return self.lifted(env, "cube", 0.05)
+
+    def progress(self, env):
+        return {"reached": float(_tcp_dist(env, "cube") < 0.03), "lifted_1cm": float(self.lifted(env, "cube", 0.01)),
+                "lifted": float(self.success(env))}
+
+    def expert(self, env) -> Expert:
+        ex = Expert(env)
+        _pick(ex, env, "cube", lift=0.15)
+        return ex

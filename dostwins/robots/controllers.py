@@ -164,12 +164,34 @@ class JointPositionController(Controller):
 
 
 class EEDeltaController(Controller):
+    """Deltas move a commanded tool pose (not the measured one), so a zero action holds the arm where it
+    was told to be: position actuators sag under gravity, and re-anchoring on the measured pose every
+    step would let that sag accumulate. The commanded pose is pulled back to within ``max_lag`` of the
+    measured one (contact, an unreachable target), so it never winds up far from the arm."""
+
     name = "ee_delta"
     meaning = "delta"
 
-    def __init__(self, binding: RobotBinding, ik: RobotIK, max_step: float = 0.05, max_turn: float = 0.3):
+    def __init__(self, binding: RobotBinding, ik: RobotIK, max_step: float = 0.05, max_turn: float = 0.3,
+                 max_lag: float = 0.03):
         super().__init__(binding, ik)
-        self.max_step, self.max_turn = max_step, max_turn
+        self.max_step, self.max_turn, self.max_lag = max_step, max_turn, max_lag
+        self._targets: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def reset(self, data: mujoco.MjData) -> None:
+        self._targets = [self.binding.ee_pose(data, i) for i in range(len(self.binding.arms))]
+
+    def commanded(self, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
+        """The commanded tool pose of ``arm``, no further than ``max_lag`` from the measured pose."""
+        if not self._targets:
+            self.reset(data)
+        pos, quat = self._targets[arm]
+        mpos, _mquat = self.binding.ee_pose(data, arm)
+        lag = pos - mpos
+        n = np.linalg.norm(lag)
+        if n > self.max_lag:
+            pos = mpos + lag * (self.max_lag / n)
+        return pos, quat
 
     def arm_action_names(self, arm: int) -> list[str]:
         return ["dx", "dy", "dz", "drx", "dry", "drz"]
@@ -187,14 +209,15 @@ class EEDeltaController(Controller):
     def arm_targets(self, data, parts) -> np.ndarray:
         targets = []
         for i, p in enumerate(parts):
-            pos, quat = self.binding.ee_pose(data, i)
+            pos, quat = self.commanded(data, i)
             targets.append((pos + p[:3], quat_mul(rotvec_to_quat(p[3:6]), quat)))
+        self._targets = targets
         return self._ik_targets(data, targets)
 
     def action_for(self, data, ee_targets, grips) -> np.ndarray:
         parts = []
         for i, (tpos, tquat) in enumerate(ee_targets):
-            pos, quat = self.binding.ee_pose(data, i)
+            pos, quat = self.commanded(data, i)
             d = np.asarray(tpos) - pos
             n = np.linalg.norm(d)
             if n > self.max_step:

@@ -31,9 +31,18 @@ def _strip(spec: mujoco.MjSpec) -> mujoco.MjSpec:
 PANDA_XML = ("genesis-world", "genesis/assets/xml/franka_emika_panda/panda.xml")
 
 
+PANDA_GRIP_KP = 2000.0  # N/m on the finger tendon: ~40 N when closed on a 4 cm object (the real hand: 70 N)
+
+
 def _build_panda() -> mujoco.MjSpec:
     spec = _strip(mujoco.MjSpec.from_file(str(package_file(*PANDA_XML))))
     spec.body("hand").add_site(name="tcp", pos=[0, 0, 0.1034], size=[0.005, 0.005, 0.005], group=4)
+    # The model's finger drive (kp 100) squeezes with ~2 N, which lets held objects slip when the arm
+    # moves; same position semantics (ctrl 0..255 -> 0..0.04 m per finger), a stiffer spring.
+    grip = spec.actuator("actuator8")
+    grip.gainprm[0] = 0.04 / 255 * PANDA_GRIP_KP
+    grip.biasprm[1] = -PANDA_GRIP_KP
+    grip.biasprm[2] = -0.1 * PANDA_GRIP_KP ** 0.5 * 10
     return spec
 
 
@@ -69,6 +78,7 @@ def _build_ur5e() -> mujoco.MjSpec:
     gripper = _strip(mujoco.MjSpec.from_file(str(package_file(*ROBOTIQ_XML))))
     gripper.option.integrator = spec.option.integrator
     gripper.body("hand").add_site(name="tcp", pos=[0, 0, 0.155], size=[0.005, 0.005, 0.005], group=4)
+    gripper.actuator("gripper").forcerange = [-40.0, 40.0]  # the model's +-5 N lets objects slip; a 2F-85 grips 20-235 N
     spec.attach(gripper, site=spec.site("attachment_site"), prefix="2f85/")
     return spec
 

@@ -178,17 +178,26 @@ class Scene:
         m = self.model
         mujoco.mj_resetData(m, data)
         self.binding.set_home(data)
-        for name, ob in self.objects.items():
-            o = ob.spec
-            if o.fixed:
-                continue
-            if layout is not None and name in layout:
-                x, y, yaw = layout[name]
-            else:
-                x, y, yaw = self.sample_pose(o, rng)
+        poses = self.sample_layout(rng)
+        poses.update(layout or {})
+        for name, (x, y, yaw) in poses.items():
             self.place(data, name, x, y, yaw)
         self._randomize_looks(rng)
         mujoco.mj_forward(m, data)
+
+    def sample_layout(self, rng: np.random.Generator, tries: int = 200) -> dict[str, tuple[float, float, float]]:
+        """Poses of every movable object from its randomize ranges, redrawn until they keep the scene's
+        ``min_separation`` (the last draw is kept if none does within ``tries``)."""
+        movable = [ob.spec for ob in self.objects.values() if not ob.spec.fixed]
+        sep = self.spec.randomize.min_separation
+        poses: dict[str, tuple[float, float, float]] = {}
+        for _ in range(tries):
+            poses = {o.name: self.sample_pose(o, rng) for o in movable}
+            xy = np.array([p[:2] for p in poses.values()]).reshape(-1, 2)
+            d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
+            if not len(xy) or d.min() >= sep:
+                break
+        return poses
 
     def sample_pose(self, o: ObjectSpec, rng: np.random.Generator) -> tuple[float, float, float]:
         x, y = o.pos[0], o.pos[1]
@@ -231,6 +240,23 @@ class Scene:
     def object_pose(self, data: mujoco.MjData, name: str) -> tuple[np.ndarray, np.ndarray]:
         b = self.objects[name].body
         return data.xpos[b].copy(), data.xquat[b].copy()
+
+    def touching(self, data: mujoco.MjData, name: str) -> set[str]:
+        """Names of the bodies in contact with object ``name`` now."""
+        m = self.model
+        b = self.objects[name].body
+        out = set()
+        for c in data.contact[: data.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if b1 == b:
+                out.add(m.body(b2).name)
+            elif b2 == b:
+                out.add(m.body(b1).name)
+        return out
+
+    def held(self, data: mujoco.MjData, name: str) -> bool:
+        """Whether the robot touches object ``name``."""
+        return any(n.startswith(ROBOT_PREFIX) for n in self.touching(data, name))
 
 
 def _resolve(path: str | Path, under_assets: bool = False) -> Path:

@@ -141,6 +141,7 @@ class SceneRandomize:
     camera_pos: float = 0.0
     camera_rot: float = 0.0
     table_rgba: list[list[float]] | None = None
+    min_separation: float = 0.0  # movable objects' centres at least this far apart (xy), by rejection
 
 
 @dataclass
@@ -163,9 +164,6 @@ class SceneSpec:
 
 
 # ------------------------------------------------------------------------------------------------ loading
-_NESTED = {"randomize", "robot", "table", "joint"}
-
-
 def _build(cls, data: Any, where: str):
     """A dataclass from a dict, refusing unknown keys and obviously wrong types (message names the field)."""
     if not isinstance(data, dict):

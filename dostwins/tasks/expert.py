@@ -39,6 +39,7 @@ class Expert:
         self.segments: deque[Segment] = deque()
         self._path: list[list[Pose]] | None = None
         self._grips: list[float] = [1.0] * len(env.scene.binding.arms)
+        self._hold: list[Pose] | None = None
         self._i = 0
 
     # ---- building plans
@@ -75,9 +76,11 @@ class Expert:
         for (sp, sq), (gp, gq) in zip(starts, goals, strict=True):
             n = max(n, math.ceil(np.linalg.norm(gp - sp) / (seg.speed * dt)),
                     math.ceil(quat_distance(sq, gq) / (seg.turn_speed * dt)))
+        n += n // 3  # room for easing in and out (smoothstep: no velocity jump at either end)
         path = []
         for k in range(1, n + 1):
             u = k / n
+            u = u * u * (3.0 - 2.0 * u)
             path.append([(sp + (gp - sp) * u, _slerp(sq, gq, u)) for (sp, sq), (gp, gq) in zip(starts, goals,
                                                                                                  strict=True)])
         path += [path[-1]] * seg.hold
@@ -88,13 +91,14 @@ class Expert:
             self._path = None
             if self.segments:
                 self._plan(self.segments.popleft())
-        if self._path is None:  # plan finished: hold the last pose
-            targets = [env.scene.binding.ee_pose(env.data, i) for i in range(len(self._grips))]
+        if self._path is None:  # plan finished: hold the last target (or where the tool is, if none)
+            targets = self._hold or [env.scene.binding.ee_pose(env.data, i) for i in range(len(self._grips))]
         else:
             targets = self._path[self._i]
             self._i += 1
             if self._i >= len(self._path) and not self.segments:
                 self._path = None
+        self._hold = targets
         return env.controller.action_for(env.data, targets, self._grips)
 
 

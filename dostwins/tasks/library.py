@@ -22,7 +22,7 @@ def _paint(env: TwinEnv, name: str, rgba) -> None:
 
 
 def _pick(ex: Expert, env: TwinEnv, name: str, arm: int = 0, above: float = 0.10, lift: float = 0.12,
-          symmetry: float = math.pi / 2, grasp_dz: float = 0.0) -> None:
+          symmetry: float = math.pi / 2, grasp_dz: float = 0.008) -> None:
     """Above the object, down to it, close, lift: poses computed when each segment starts."""
 
     def at(dz: float):
@@ -50,19 +50,23 @@ def _only(env: TwinEnv, arm: int, pose):
     return out
 
 
-def _place(ex: Expert, env: TwinEnv, target_world, arm: int = 0, above: float = 0.10, release_dz: float = 0.0,
-           yaw: float | None = None) -> None:
-    """Carry what the arm holds above ``target_world`` (x, y, z of the held object's centre), lower, release."""
+def _place(ex: Expert, env: TwinEnv, held: str, target_world, arm: int = 0, above: float = 0.10,
+           release_dz: float = 0.0, yaw: float | None = None) -> None:
+    """Carry the held object so that its centre comes above ``target_world`` (world xyz, or a function of
+    the env), lower it there, release. The tool moves by where the object sits in the grasp, not by
+    where the tool is, so an off-centre grasp still lands the object on target."""
 
     def at(dz: float):
         def f(env: TwinEnv):
             tw = target_world(env) if callable(target_world) else np.asarray(target_world, dtype=np.float64)
-            p_tcp, q_tcp = env.scene.binding.ee_pose(env.data, arm)
+            b = env.scene.binding
+            p_tcp, q_tcp = b.ee_pose(env.data, arm)
+            offset = world_to_base(env, env.scene.object_pose(env.data, held)[0]) - p_tcp
             q = q_tcp if yaw is None else top_down(env, arm, yaw)
-            return _only(env, arm, (world_to_base(env, tw) + [0, 0, dz + release_dz], q))
+            return _only(env, arm, (world_to_base(env, tw) - offset + [0, 0, dz + release_dz], q))
         return f
 
-    ex.move(at(above), grips=ex.with_grip(arm, 0.0), speed=0.3)
+    ex.move(at(above), grips=ex.with_grip(arm, 0.0), speed=0.2)
     ex.move(at(0.0), grips=ex.with_grip(arm, 0.0), speed=0.1, hold=2)
     ex.grip(ex.with_grip(arm, 1.0), steps=4)
     ex.move(lambda env: _only(env, arm, _lifted_pose(env, arm, above)), grips=ex.with_grip(arm, 1.0), speed=0.25)
@@ -98,4 +102,42 @@ class PickCube(Task):
     def expert(self, env) -> Expert:
         ex = Expert(env)
         _pick(ex, env, "cube", lift=0.15)
+        return ex
+
+
+# ---------------------------------------------------------------------------------------------- stack_cube
+@register_task
+class StackCube(Task):
+    id = "stack_cube"
+    scene = "stack_cube.toml"
+    description = "stack one cube on the other"
+    horizon = 110
+    prompts = ("stack the {top} cube on the {bottom} cube", "put the {top} cube on top of the {bottom} cube",
+               "place the {top} cube onto the {bottom} one")
+
+    def reset(self, env, rng):
+        super().reset(env, rng)
+        top, bottom = (str(c) for c in rng.choice(list(COLORS), size=2, replace=False))
+        _paint(env, "cube_a", COLORS[top])
+        _paint(env, "cube_b", COLORS[bottom])
+        self.vars = {"top": top, "bottom": bottom}
+
+    def _stacked(self, env) -> bool:
+        a, _ = env.scene.object_pose(env.data, "cube_a")
+        b, _ = env.scene.object_pose(env.data, "cube_b")
+        return bool(np.linalg.norm(a[:2] - b[:2]) < 0.02 and 0.03 < a[2] - b[2] < 0.05)
+
+    def success(self, env) -> bool:
+        # on top and resting there: the robot no longer touches it
+        return self._stacked(env) and not env.scene.held(env.data, "cube_a")
+
+    def progress(self, env):
+        return {"lifted": float(self.lifted(env, "cube_a", 0.03) or self._stacked(env)),
+                "stacked": float(self._stacked(env)), "released": float(self.success(env))}
+
+    def expert(self, env) -> Expert:
+        ex = Expert(env)
+        _pick(ex, env, "cube_a", lift=0.12)
+        _place(ex, env, "cube_a", lambda env: env.scene.object_pose(env.data, "cube_b")[0] + [0, 0, 0.042],
+               above=0.06, release_dz=0.004)
         return ex

@@ -77,7 +77,7 @@ def _build_ur5e() -> mujoco.MjSpec:
     spec = _strip(mujoco.MjSpec.from_file(str(package_file(*UR5E_XML))))
     gripper = _strip(mujoco.MjSpec.from_file(str(package_file(*ROBOTIQ_XML))))
     gripper.option.integrator = spec.option.integrator
-    gripper.body("hand").add_site(name="tcp", pos=[0, 0, 0.155], size=[0.005, 0.005, 0.005], group=4)
+    gripper.body("hand").add_site(name="tcp", pos=[0, 0, 0.145], size=[0.005, 0.005, 0.005], group=4)
     gripper.actuator("gripper").forcerange = [-40.0, 40.0]  # the model's +-5 N lets objects slip; a 2F-85 grips 20-235 N
     spec.attach(gripper, site=spec.site("attachment_site"), prefix="2f85/")
     return spec

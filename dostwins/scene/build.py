@@ -61,7 +61,8 @@ class Scene:
         self.objects = {o.name: self._bind_object(o) for o in spec.objects}
         self.cameras = self._camera_list()
         self._nominal = {"cam_pos": self.model.cam_pos.copy(), "cam_quat": self.model.cam_quat.copy(),
-                         "light": self.model.light_diffuse.copy(), "rgba": self.model.geom_rgba.copy()}
+                         "light": self.model.light_diffuse.copy(), "rgba": self.model.geom_rgba.copy(),
+                         "body_pos": self.model.body_pos.copy(), "body_quat": self.model.body_quat.copy()}
 
     # ---------------------------------------------------------------------------------------------- build
     def _base_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -134,9 +135,11 @@ class Scene:
                 kw["size"] = (g.size + [0, 0, 0])[:3]
             if obj.mass is not None and not obj.fixed:
                 kw["mass"] = obj.mass * (vol / total if total > 0 else 1 / len(obj.geoms))
+            if obj.solref is not None:
+                kw["solref"] = obj.solref
             body.add_geom(name=g.name and f"{obj.name}/{g.name}" or f"{obj.name}/geom{k}", type=_GEOM[g.shape],
                           pos=g.pos, quat=euler_to_quat(g.euler), rgba=g.rgba,
-                          friction=g.friction or obj.friction, condim=4 if not obj.fixed else 3,
+                          friction=g.friction or obj.friction, condim=6 if not obj.fixed else 3,
                           contype=1 if g.collide else 0, conaffinity=1 if g.collide else 0, **kw)
 
     def _add_camera(self, mj: mujoco.MjSpec, cam: CameraSpec) -> None:
@@ -177,18 +180,24 @@ class Scene:
         colours, lights and camera poses jittered as the scene says. Deterministic given ``rng``."""
         m = self.model
         mujoco.mj_resetData(m, data)
+        m.body_pos[:] = self._nominal["body_pos"]
+        m.body_quat[:] = self._nominal["body_quat"]
         self.binding.set_home(data)
         poses = self.sample_layout(rng)
         poses.update(layout or {})
         for name, (x, y, yaw) in poses.items():
-            self.place(data, name, x, y, yaw)
+            if self.objects[name].spec.fixed:
+                self.move_fixed(name, x, y, yaw)
+            else:
+                self.place(data, name, x, y, yaw)
         self._randomize_looks(rng)
         mujoco.mj_forward(m, data)
 
     def sample_layout(self, rng: np.random.Generator, tries: int = 200) -> dict[str, tuple[float, float, float]]:
         """Poses of every movable object from its randomize ranges, redrawn until they keep the scene's
         ``min_separation`` (the last draw is kept if none does within ``tries``)."""
-        movable = [ob.spec for ob in self.objects.values() if not ob.spec.fixed]
+        movable = [ob.spec for ob in self.objects.values() if not ob.spec.fixed or ob.spec.randomize.xy is not None
+                   or ob.spec.randomize.yaw is not None]
         sep = self.spec.randomize.min_separation
         poses: dict[str, tuple[float, float, float]] = {}
         for _ in range(tries):
@@ -216,6 +225,13 @@ class Scene:
         base = euler_to_quat(ob.spec.euler[:2] + [0.0])
         data.qpos[ob.qpos + 3: ob.qpos + 7] = quat_mul(euler_to_quat([0, 0, yaw]), base)
         data.qvel[ob.dof: ob.dof + 6] = 0
+
+    def move_fixed(self, name: str, x: float, y: float, yaw: float) -> None:
+        """Move a fixed body (a basket, a button panel) for this episode: a model change, no joint."""
+        ob = self.objects[name]
+        self.model.body_pos[ob.body, :2] = [x, y]
+        self.model.body_quat[ob.body] = quat_mul(euler_to_quat([0, 0, yaw]),
+                                                 euler_to_quat(ob.spec.euler[:2] + [0.0]))
 
     def _randomize_looks(self, rng: np.random.Generator) -> None:
         m, nom, r = self.model, self._nominal, self.spec.randomize

@@ -89,7 +89,8 @@ class ObjectSpec:
     geoms: list[GeomSpec] = field(default_factory=list)
     mass: float | None = None  # total mass (spread over the geoms by volume); None = density 1000
     rgba: list[float] = field(default_factory=lambda: [0.6, 0.6, 0.6, 1.0])
-    friction: list[float] = field(default_factory=lambda: [1.0, 0.005, 0.0001])
+    friction: list[float] = field(default_factory=lambda: [1.0, 0.005, 0.001])  # slide, torsion, roll
+    solref: list[float] | None = None  # contact (timeconst, dampratio); smaller = stiffer (MuJoCo default 0.02, 1)
     pos: list[float] = field(default_factory=lambda: [0.0, 0.0])
     euler: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     fixed: bool = False
@@ -243,6 +244,8 @@ def check_scene(s: SceneSpec) -> SceneSpec:
         _vec(o.pos, (2, 3), f"{at}.pos")
         _vec(o.euler, 3, f"{at}.euler")
         _vec(o.friction, 3, f"{at}.friction")
+        if o.solref is not None:
+            _vec(o.solref, 2, f"{at}.solref")
         if o.mass is not None and not (isinstance(o.mass, (int, float)) and o.mass > 0):
             raise SceneError(f"{at}.mass: must be > 0")
         if o.joint is not None and not o.fixed:

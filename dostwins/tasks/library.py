@@ -22,13 +22,14 @@ def _paint(env: TwinEnv, name: str, rgba) -> None:
 
 
 def _pick(ex: Expert, env: TwinEnv, name: str, arm: int = 0, above: float = 0.10, lift: float = 0.12,
-          symmetry: float = math.pi / 2, grasp_dz: float = 0.008) -> None:
-    """Above the object, down to it, close, lift: poses computed when each segment starts."""
+          symmetry: float | None = math.pi / 2, grasp_dz: float = 0.008) -> None:
+    """Above the object, down to it, close, lift: poses computed when each segment starts.
+    ``symmetry`` None: round objects, grasped at the home yaw."""
 
     def at(dz: float):
         def f(env: TwinEnv):
             pos, quat = env.scene.object_pose(env.data, name)
-            yaw = grasp_yaw(env, arm, quat, symmetry)
+            yaw = grasp_yaw(env, arm, quat, symmetry) if symmetry else 0.0
             p = world_to_base(env, pos) + [0, 0, dz + grasp_dz]
             return _only(env, arm, (p, top_down(env, arm, yaw)))
         return f
@@ -51,7 +52,7 @@ def _only(env: TwinEnv, arm: int, pose):
 
 
 def _place(ex: Expert, env: TwinEnv, held: str, target_world, arm: int = 0, above: float = 0.10,
-           release_dz: float = 0.0, yaw: float | None = None) -> None:
+           release_dz: float = 0.0, yaw: float | None = None, speed: float = 0.2) -> None:
     """Carry the held object so that its centre comes above ``target_world`` (world xyz, or a function of
     the env), lower it there, release. The tool moves by where the object sits in the grasp, not by
     where the tool is, so an off-centre grasp still lands the object on target."""
@@ -66,7 +67,7 @@ def _place(ex: Expert, env: TwinEnv, held: str, target_world, arm: int = 0, abov
             return _only(env, arm, (world_to_base(env, tw) - offset + [0, 0, dz + release_dz], q))
         return f
 
-    ex.move(at(above), grips=ex.with_grip(arm, 0.0), speed=0.2)
+    ex.move(at(above), grips=ex.with_grip(arm, 0.0), speed=speed)
     ex.move(at(0.0), grips=ex.with_grip(arm, 0.0), speed=0.1, hold=2)
     ex.grip(ex.with_grip(arm, 1.0), steps=4)
     ex.move(lambda env: _only(env, arm, _lifted_pose(env, arm, above)), grips=ex.with_grip(arm, 1.0), speed=0.25)
@@ -140,4 +141,40 @@ class StackCube(Task):
         _pick(ex, env, "cube_a", lift=0.12)
         _place(ex, env, "cube_a", lambda env: env.scene.object_pose(env.data, "cube_b")[0] + [0, 0, 0.042],
                above=0.06, release_dz=0.004)
+        return ex
+
+
+# ---------------------------------------------------------------------------------------------- fruits_in_basket
+@register_task
+class FruitsInBasket(Task):
+    id = "fruits_in_basket"
+    scene = "fruits_in_basket.toml"
+    description = "put the apple, the lemon and the pear into the basket"
+    horizon = 300
+    prompts = ("put the fruits in the basket", "arrange the fruits in the basket", "place all the fruit into the basket")
+    FRUITS = ("apple", "lemon", "pear")
+    INNER = 0.075  # half-size of the basket's inside
+
+    def _in_basket(self, env, name: str) -> bool:
+        b = env.data.xpos[env.scene.objects["basket"].body]
+        p, _ = env.scene.object_pose(env.data, name)
+        return bool(np.all(np.abs(p[:2] - b[:2]) < self.INNER) and p[2] < b[2] + 0.07)
+
+    def success(self, env) -> bool:
+        return all(self._in_basket(env, f) and not env.scene.held(env.data, f) for f in self.FRUITS)
+
+    def progress(self, env):
+        inside = [self._in_basket(env, f) for f in self.FRUITS]
+        return {"in_basket": float(np.mean(inside)), **{f"{f}_in": float(i) for f, i in zip(self.FRUITS, inside)}}
+
+    def expert(self, env) -> Expert:
+        ex = Expert(env)
+        spots = {"apple": (-0.035, -0.035), "lemon": (0.035, -0.035), "pear": (0.0, 0.035)}
+        # pinch round fruit at its widest: a squeeze above or below the equator pushes it out of the fingers
+        widest = {"apple": -0.005, "lemon": -0.004, "pear": -0.01}
+        for fruit in self.FRUITS:
+            _pick(ex, env, fruit, symmetry=math.pi if fruit == "lemon" else None, grasp_dz=widest[fruit], lift=0.14)
+            dx, dy = spots[fruit]
+            _place(ex, env, fruit, lambda env, dx=dx, dy=dy: env.data.xpos[env.scene.objects["basket"].body]
+                   + [dx, dy, 0.045], above=0.10)
         return ex

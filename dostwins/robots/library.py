@@ -108,6 +108,7 @@ register_robot(RobotSpec(
 # ---------------------------------------------------------------------------------------------- ALOHA
 ALOHA_XML = ("gym-aloha", "gym_aloha/assets/bimanual_viperx_transfer_cube.xml")
 VX300S_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+VX300S_FINGER_KP = 1000.0
 
 
 def _build_aloha() -> mujoco.MjSpec:
@@ -124,6 +125,9 @@ def _build_aloha() -> mujoco.MjSpec:
     names = [f"vx300s_{s}/{j}" for s in ("left", "right") for j in (*VX300S_JOINTS, "left_finger", "right_finger")]
     for act, name in zip(spec.actuators, names, strict=True):
         act.name = name  # the source file leaves its actuators unnamed
+        if name.endswith("_finger"):  # kp 200 squeezes with ~3 N and objects creep out; ~14 N like the real servos
+            act.gainprm[0] = VX300S_FINGER_KP
+            act.biasprm[1] = -VX300S_FINGER_KP
     return spec
 
 

@@ -114,7 +114,8 @@ class Scene:
     def _add_object(self, mj: mujoco.MjSpec, obj: ObjectSpec) -> None:
         h = self.spec.table.height
         pos = list(obj.pos) + ([] if len(obj.pos) == 3 else [h + _rest_height(obj)])
-        body = mj.worldbody.add_body(name=obj.name, pos=pos, quat=euler_to_quat(obj.euler))
+        parent = mj.worldbody if obj.parent is None else mj.body(obj.parent)
+        body = parent.add_body(name=obj.name, pos=pos, quat=euler_to_quat(obj.euler))
         if not obj.fixed:
             body.add_freejoint(name=f"{obj.name}/free")
         elif obj.joint is not None:

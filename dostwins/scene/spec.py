@@ -95,6 +95,7 @@ class ObjectSpec:
     euler: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     fixed: bool = False
     joint: JointSpec | None = None  # for fixed bodies that move (buttons, drawers)
+    parent: str | None = None  # attach to another (fixed) object; pos is then [x, y, z] in its frame
     randomize: Randomize = field(default_factory=Randomize)
 
 
@@ -248,6 +249,11 @@ def check_scene(s: SceneSpec) -> SceneSpec:
             _vec(o.solref, 2, f"{at}.solref")
         if o.mass is not None and not (isinstance(o.mass, (int, float)) and o.mass > 0):
             raise SceneError(f"{at}.mass: must be > 0")
+        if o.parent is not None:
+            if o.parent not in names or not any(p.name == o.parent and p.fixed for p in s.objects):
+                raise SceneError(f"{at}.parent: {o.parent!r} is not a fixed object listed before it")
+            if not o.fixed or len(o.pos) != 3:
+                raise SceneError(f"{at}: an attached object is fixed and gives pos = [x, y, z] in its parent's frame")
         if o.joint is not None and not o.fixed:
             raise SceneError(f"{at}.joint: only fixed bodies take a joint (movable ones are free)")
         if o.joint is not None and o.joint.type not in ("slide", "hinge"):

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .base import Task, register_task
+from ..geometry import axis_angle_quat, quat_mul, quat_to_mat
 from .expert import Expert, grasp_yaw, top_down, world_to_base
 
 if TYPE_CHECKING:
@@ -177,4 +178,198 @@ class FruitsInBasket(Task):
             dx, dy = spots[fruit]
             _place(ex, env, fruit, lambda env, dx=dx, dy=dy: env.data.xpos[env.scene.objects["basket"].body]
                    + [dx, dy, 0.045], above=0.10)
+        return ex
+
+
+# ---------------------------------------------------------------------------------------------- set_plates
+@register_task
+class SetPlates(Task):
+    id = "set_plates"
+    scene = "set_plates.toml"
+    description = "put a plate on each of the two marks"
+    horizon = 200
+    prompts = ("set the plates on the marks", "put each plate on a blue mark", "place the two plates on the marked spots")
+    PLATES = ("plate_a", "plate_b")
+    MARKS = ("mark_a", "mark_b")
+    TOL = 0.025
+
+    def _assignment(self, env) -> list[tuple[str, str]]:
+        """Plates to marks, nearest pairing first (any plate may go on any mark)."""
+        pos = {n: env.data.xpos[env.scene.objects[n].body][:2] for n in (*self.PLATES, *self.MARKS)}
+        a = float(np.linalg.norm(pos["plate_a"] - pos["mark_a"]) + np.linalg.norm(pos["plate_b"] - pos["mark_b"]))
+        b = float(np.linalg.norm(pos["plate_a"] - pos["mark_b"]) + np.linalg.norm(pos["plate_b"] - pos["mark_a"]))
+        return [("plate_a", "mark_a"), ("plate_b", "mark_b")] if a <= b else [("plate_a", "mark_b"),
+                                                                              ("plate_b", "mark_a")]
+
+    def _on_mark(self, env, plate: str, mark: str) -> bool:
+        p = env.scene.object_pose(env.data, plate)[0]
+        m = env.data.xpos[env.scene.objects[mark].body]
+        return bool(np.linalg.norm(p[:2] - m[:2]) < self.TOL and p[2] < env.scene.objects[plate].rest_z + 0.01)
+
+    def success(self, env) -> bool:
+        return all(self._on_mark(env, p, m) and not env.scene.held(env.data, p) for p, m in self._assignment(env))
+
+    def progress(self, env):
+        return {"on_marks": float(np.mean([self._on_mark(env, p, m) for p, m in self._assignment(env)]))}
+
+    def expert(self, env) -> Expert:
+        ex = Expert(env)
+        for plate, mark in self._assignment(env):
+            _pick(ex, env, plate, symmetry=None, grasp_dz=0.0, lift=0.10)
+            _place(ex, env, plate, lambda env, mark=mark, plate=plate: env.data.xpos[env.scene.objects[mark].body]
+                   + [0, 0, env.scene.objects[plate].rest_z - env.scene.spec.table.height + 0.004], above=0.08)
+        return ex
+
+
+# ---------------------------------------------------------------------------------------------- push_buttons
+@register_task
+class PushButtons(Task):
+    id = "push_buttons"
+    scene = "push_buttons.toml"
+    description = "press three buttons in a given order (they spring back: remember which are done)"
+    horizon = 160
+    needs_memory = True
+    prompts = ("press the {0}, {1} and {2} buttons in that order", "push the {0} button, then the {1}, then the {2}",
+               "press {0}, then {1}, then {2}")
+    BUTTONS = ("button_0", "button_1", "button_2")
+    COLORS = ("red", "green", "blue")
+    DOWN, UP = -0.008, -0.004  # joint positions that count as pressed / released again
+
+    def reset(self, env, rng):
+        super().reset(env, rng)
+        colors = [str(c) for c in rng.permutation(self.COLORS)]  # which button wears which colour
+        for b, c in zip(self.BUTTONS, colors, strict=True):
+            _paint(env, b, COLORS[c])
+        self.color_of = dict(zip(self.BUTTONS, colors, strict=True))
+        self.order = [str(c) for c in rng.permutation(self.COLORS)]
+        self.vars = {"order": self.order}
+        self.presses: list[str] = []
+        self._down = {b: False for b in self.BUTTONS}
+
+    def prompt(self, rng):
+        template = self.prompts[int(rng.integers(len(self.prompts)))]
+        return template.format(*self.order)
+
+    def _depth(self, env, b: str) -> float:
+        return float(env.data.qpos[env.scene.objects[b].qpos])
+
+    def on_step(self, env) -> None:
+        for b in self.BUTTONS:
+            d = self._depth(env, b)
+            if not self._down[b] and d < self.DOWN:
+                self._down[b] = True
+                self.presses.append(self.color_of[b])
+            elif self._down[b] and d > self.UP:
+                self._down[b] = False
+
+    def _correct(self) -> int:
+        n = 0
+        for got, want in zip(self.presses, self.order):
+            if got != want:
+                break
+            n += 1
+        return n
+
+    def success(self, env) -> bool:
+        return self.presses == self.order
+
+    def progress(self, env):
+        wrong = len(self.presses) > self._correct()
+        return {"correct_presses": self._correct() / 3.0, "wrong_press": float(wrong)}
+
+    def expert(self, env) -> Expert:
+        ex = Expert(env)
+        button_of = {c: b for b, c in self.color_of.items()}
+        ex.grip([0.0], steps=3)  # fingers together: press with the fingertips
+
+        def over(b: str, dz: float):
+            def f(env):
+                p = env.data.xpos[env.scene.objects[b].body] + [0, 0, 0.006 + dz]  # top of the button
+                return [(world_to_base(env, p), top_down(env, 0, 0.0))]
+            return f
+
+        for color in self.order:
+            b = button_of[color]
+            ex.move(over(b, 0.05), grips=[0.0], speed=0.25)
+            ex.move(over(b, -0.011), grips=[0.0], speed=0.08, hold=2)
+            ex.move(over(b, 0.05), grips=[0.0], speed=0.15)
+        return ex
+
+
+# ---------------------------------------------------------------------------------------------- aloha_handover
+@register_task
+class AlohaHandover(Task):
+    id = "aloha_handover"
+    scene = "aloha_handover.toml"
+    description = "ALOHA: pick the bar with the right arm and hand it over to the left arm"
+    robots = ("aloha",)
+    views = ("top", "left_wrist", "right_wrist")
+    horizon = 150
+    prompts = ("hand the bar over to the left arm", "pass the bar from the right gripper to the left gripper",
+               "transfer the orange bar to the left hand")
+    LEFT, RIGHT = 0, 1
+    END = 0.048  # how far from the bar's centre each gripper holds it (the fingers must not meet)
+
+    def _holders(self, env) -> set[str]:
+        return {("left" if "vx300s_left" in n else "right") for n in env.scene.touching(env.data, "bar")
+                if n.startswith("robot/")}
+
+    def success(self, env) -> bool:
+        return self._holders(env) == {"left"} and self.lifted(env, "bar", 0.08)
+
+    def progress(self, env):
+        h = self._holders(env)
+        return {"right_lifted": float("right" in h and self.lifted(env, "bar", 0.05)),
+                "both_hold": float(h == {"left", "right"}), "left_only": float(self.success(env))}
+
+    def _bar_end(self, env, sign: float) -> tuple[np.ndarray, float]:
+        """World position of a point END along the bar's axis (sign +1: the +x end), and the bar's yaw."""
+        p, q = env.scene.object_pose(env.data, "bar")
+        axis = quat_to_mat(q)[:, 0]
+        return p + sign * self.END * axis, math.atan2(axis[1], axis[0])
+
+    def expert(self, env) -> Expert:
+        ex = Expert(env)
+        L, R = self.LEFT, self.RIGHT
+        home_l, home_r = env.home_ee[L][1], env.home_ee[R][1]
+        # the right gripper points down (its tool axis -z); the left one stays level, pointing at +x
+        down_r = quat_mul(axis_angle_quat([0, 1, 0], -math.pi / 2), home_r)
+        level_l = quat_mul(axis_angle_quat([0, 1, 0], -0.1), home_l)
+        meet = np.array([0.0, 0.0, env.scene.spec.table.height + 0.22])
+
+        def right_at(dz: float):
+            def f(env):
+                p, yaw = self._bar_end(env, +1.0)
+                q = quat_mul(axis_angle_quat([0, 0, 1], yaw), down_r)
+                return [None, (world_to_base(env, p + [0, 0, dz]), q)]
+            return f
+
+        ex.move(right_at(0.08), grips=[1.0, 1.0], speed=0.3)
+        ex.move(right_at(0.004), grips=[1.0, 1.0], speed=0.12, hold=1)
+        ex.grip([1.0, 0.0], steps=6)
+
+        def carry(env):
+            _, q = env.scene.binding.ee_pose(env.data, R)
+            p_bar, _ = self._bar_end(env, +1.0)
+            tcp = env.scene.binding.ee_pose(env.data, R)[0]
+            offset = world_to_base(env, p_bar) - tcp
+            # bring the bar's +x end to meet + (END, 0, 0): the bar's centre then sits at meet
+            return [None, (world_to_base(env, meet + [self.END, 0, 0]) - offset, q)]
+
+        ex.move(lambda env: [None, (env.scene.binding.ee_pose(env.data, R)[0] + [0, 0, 0.1],
+                                    env.scene.binding.ee_pose(env.data, R)[1])], grips=[1.0, 0.0], speed=0.2)
+        ex.move(carry, grips=[1.0, 0.0], speed=0.2, hold=2)
+
+        def left_at(dx: float):
+            def f(env):
+                p, _ = self._bar_end(env, -1.0)
+                return [(world_to_base(env, p + [dx, 0, 0]), level_l), None]
+            return f
+
+        ex.move(left_at(-0.08), grips=[1.0, 0.0], speed=0.3)
+        ex.move(left_at(0.0), grips=[1.0, 0.0], speed=0.1, hold=1)
+        ex.grip([0.0, 0.0], steps=6)
+        ex.grip([0.0, 1.0], steps=5)
+        ex.move(lambda env: [None, (env.scene.binding.ee_pose(env.data, R)[0] + [0, 0, 0.08],
+                                    env.scene.binding.ee_pose(env.data, R)[1])], grips=[0.0, 1.0], speed=0.2)
         return ex

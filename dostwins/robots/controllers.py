@@ -8,6 +8,9 @@ then one gripper value in [0 (closed), 1 (open)]:
   dx, dy, dz (m) and a rotation vector (rad); solved to joint targets with differential IK (mink);
 - ``ee_abs``: the tool centre point's pose in the base frame: x, y, z (m), roll, pitch, yaw (rad).
 
+Orientations as Euler angles (states, ``ee_abs`` actions) are relative to the arm's home tool
+orientation, so a tool pointing down at the table reads (0, 0, 0), far from the +-pi wrap.
+
 Each also says what state it records (joint positions + gripper for ``joint``; tool pose as xyz + rpy
 + gripper for the end-effector controllers), what its actions mean for Dexdata, and how to turn an
 end-effector target into its own action (``action_for``), which the scripted experts use so that
@@ -37,6 +40,7 @@ class Controller(ABC):
         self.binding = binding
         self.ik = ik
         self.model = binding.model
+        self.ref_quats = [q for _p, q in ik.forward(binding.home)]  # home tool orientations (base frame)
 
     # ---- layout
     @abstractmethod
@@ -197,7 +201,7 @@ class EEDeltaController(Controller):
         return ["dx", "dy", "dz", "drx", "dry", "drz"]
 
     def arm_state(self, data, arm) -> np.ndarray:
-        return _ee_state(self.binding, data, arm)
+        return _ee_state(self, data, arm)
 
     def periodic_dims(self) -> list[int]:
         return _ee_periodic(self)
@@ -238,7 +242,7 @@ class EEAbsoluteController(Controller):
         return list(EE_NAMES)
 
     def arm_state(self, data, arm) -> np.ndarray:
-        return _ee_state(self.binding, data, arm)
+        return _ee_state(self, data, arm)
 
     def periodic_dims(self) -> list[int]:
         return _ee_periodic(self)
@@ -247,15 +251,21 @@ class EEAbsoluteController(Controller):
         return (np.r_[[-2.0] * 3, [-math.pi] * 3], np.r_[[2.0] * 3, [math.pi] * 3])
 
     def arm_targets(self, data, parts) -> np.ndarray:
-        return self._ik_targets(data, [(p[:3], euler_to_quat(p[3:6])) for p in parts])
+        return self._ik_targets(data, [(p[:3], quat_mul(self.ref_quats[i], euler_to_quat(p[3:6])))
+                                       for i, p in enumerate(parts)])
 
     def action_for(self, data, ee_targets, grips) -> np.ndarray:
-        return self._pack([np.r_[np.asarray(p), quat_to_euler(q)] for p, q in ee_targets], grips)
+        return self._pack([np.r_[np.asarray(p), _rel_euler(self, i, q)] for i, (p, q) in enumerate(ee_targets)],
+                          grips)
 
 
-def _ee_state(binding: RobotBinding, data: mujoco.MjData, arm: int) -> np.ndarray:
-    pos, quat = binding.ee_pose(data, arm)
-    return np.r_[pos, quat_to_euler(quat)]
+def _rel_euler(ctrl: Controller, arm: int, quat: np.ndarray) -> np.ndarray:
+    return quat_to_euler(quat_mul(quat_conj(ctrl.ref_quats[arm]), quat))
+
+
+def _ee_state(ctrl: Controller, data: mujoco.MjData, arm: int) -> np.ndarray:
+    pos, quat = ctrl.binding.ee_pose(data, arm)
+    return np.r_[pos, _rel_euler(ctrl, arm, quat)]
 
 
 def _ee_periodic(ctrl: Controller) -> list[int]:

@@ -13,6 +13,16 @@ from typing import Callable
 import mujoco
 
 ROBOT_PREFIX = "robot/"
+OPTION_FIELDS = ("timestep", "integrator", "cone", "impratio", "iterations", "ls_iterations", "noslip_iterations",
+                 "tolerance", "solver", "jacobian", "gravity")
+
+
+def align_for_attach(parent: mujoco.MjSpec, child: mujoco.MjSpec) -> None:
+    """Give ``child`` the physics options and near plane of ``parent`` before ``parent.attach(child)``:
+    the parent's values win either way; this only keeps the attach step from warning about it."""
+    for f in OPTION_FIELDS:
+        setattr(child.option, f, getattr(parent.option, f))
+    child.visual.map.znear = parent.visual.map.znear
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from ..geometry import euler_to_quat, look_at_quat, quat_mul, rotvec_to_quat
 from ..robots.binding import RobotBinding
 from ..robots.calibration import Calibration
 from ..robots.registry import get_robot
-from ..robots.spec import ROBOT_PREFIX, RobotSpec
+from ..robots.spec import ROBOT_PREFIX, RobotSpec, align_for_attach
 from .cameras import apply_camera_calibration, camera_from_calibration
 from .spec import CameraSpec, GeomSpec, ObjectSpec, SceneError, SceneSpec
 
@@ -26,8 +26,6 @@ REPO = REPO_ASSETS.parent
 _GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
          "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
          "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID, "mesh": mujoco.mjtGeom.mjGEOM_MESH}
-OPTION_FIELDS = ("timestep", "integrator", "cone", "impratio", "iterations", "ls_iterations", "noslip_iterations",
-                 "tolerance", "solver", "jacobian", "gravity")
 
 
 @dataclass
@@ -98,8 +96,7 @@ class Scene:
                          type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL if light.directional
                          else mujoco.mjtLightType.mjLIGHT_SPOT, castshadow=False)
         robot = self.robot.build()
-        for f in OPTION_FIELDS:  # the scene's physics options win; say so to the attach step
-            setattr(robot.option, f, getattr(o, f))
+        align_for_attach(mj, robot)  # the scene's physics options win
         frame = wb.add_frame(pos=self.base_pos, quat=self.base_quat)
         mj.attach(robot, frame=frame, prefix=ROBOT_PREFIX)
         for mount in self.robot.cameras:

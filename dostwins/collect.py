@@ -1,0 +1,217 @@
+"""``dostwins collect``: run a task's scripted expert and record successful episodes as Dexdata.
+
+Episode ``i`` of a run uses seed ``seed + i``; it is written as ``ep_<i>`` with its seed, task, robot,
+controller and scene in the dataset's per-episode records. Every attempt (success or not) is logged in
+``<out>/collect_log.jsonl``, so re-running the same command skips what is done and a failed expert
+episode is counted, not retried and not written. With ``workers > 1`` episodes run in worker processes
+that simulate, render and encode their own videos; the parent only commits them to the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import shutil
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from dexvla.data.errors import DexdataError
+from dexvla.data.fsio import append_line
+from dexvla.data.meta import CameraSpec, DatasetMeta, VideoSettings, read_meta
+from dexvla.data.video import VideoEncoder
+from dexvla.data.writer import DexdataWriter
+
+LOG_FILE = "collect_log.jsonl"
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    robot: str | None = None
+    controller: str = "ee_delta"
+    episodes: int = 10
+    seed: int = 0
+    image_size: tuple[int, int] | None = None  # (width, height); None: the scene's camera sizes
+    views: tuple[str, ...] | None = None
+    record_sim: bool = True  # the per-line "sim" key (what exact replay needs)
+
+
+@dataclass
+class CollectReport:
+    attempted: int = 0
+    succeeded: int = 0
+    failed: int = 0
+    skipped: int = 0  # done by an earlier run
+    seconds: float = 0.0
+    failures: list[dict[str, Any]] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------- worker side
+_ENV = None
+
+
+def _env(cfg: CollectConfig):
+    global _ENV
+    if _ENV is None:
+        from .env import TwinEnv
+
+        _ENV = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
+                       image_size=cfg.image_size)
+    return _ENV
+
+
+def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
+    """The Dexdata metadata of a collection run (builds an env without rendering to read the layout)."""
+    from .env import TwinEnv
+
+    env = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
+                  image_size=cfg.image_size, render=False)
+    c = env.controller
+    cams = [CameraSpec(v, size[1], size[0]) for v, (_cam, size) in env.views.items()]
+    state_names, action_names = c.state_names(), c.action_names()
+    return DatasetMeta(
+        fps=env.task.control_hz, cameras=cams, robot=env.robot.name, state_names=state_names,
+        action_names=action_names, non_delta_dims=c.gripper_dims(),
+        periodic_dims=[i for i in c.periodic_dims() if i < len(action_names)] if c.meaning != "delta" else [],
+        video=VideoSettings(),
+        extra={"collect": {"task": cfg.task, "robot": env.robot.name, "controller": cfg.controller,
+                           "views": list(env.views), "image_size": list(cfg.image_size) if cfg.image_size else None},
+               "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
+
+
+def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
+    """Simulate one expert episode; on success its videos are encoded under ``workdir``."""
+    try:
+        env = _env(cfg)
+        seed = cfg.seed + index
+        t0 = time.perf_counter()
+        obs = env.reset(seed)
+        expert = env.expert()
+        out = Path(workdir) / f"ep{index}"
+        out.mkdir(parents=True, exist_ok=True)
+        encoders = {v: VideoEncoder(out / f"{v}.mp4", size[0], size[1], env.task.control_hz)
+                    for v, (_cam, size) in env.views.items()}
+        lines = []
+        info: dict[str, Any] = {"success": False, "progress": {}}
+        try:
+            for _ in range(env.task.horizon):
+                action = expert.act(env)
+                for v, enc in encoders.items():
+                    enc.write(obs["images"][v])
+                line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
+                        "prompt": obs["prompt"]}
+                if cfg.record_sim:
+                    line["sim"] = env.sim_state()
+                lines.append(line)
+                obs, _r, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+        finally:
+            for enc in encoders.values():
+                enc.close()
+        result = {"index": index, "seed": seed, "success": bool(info["success"]), "steps": len(lines),
+                  "progress": info["progress"], "seconds": round(time.perf_counter() - t0, 3)}
+        if not result["success"]:
+            shutil.rmtree(out, ignore_errors=True)
+            result["reason"] = "the expert did not succeed within the horizon"
+            return result
+        result.update(videos={v: str(out / f"{v}.mp4") for v in encoders}, lines=lines,
+                      episode_meta={"seed": seed, "task": cfg.task, "robot": env.robot.name,
+                                    "controller": cfg.controller, "scene": env.scene.spec.name,
+                                    "variables": env.task.vars})
+        return result
+    except Exception as e:  # a crash in one episode is recorded; the run goes on
+        return {"index": index, "seed": cfg.seed + index, "success": False, "steps": 0,
+                "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
+
+
+# ---------------------------------------------------------------------------------------------- parent side
+def _done(out: Path) -> dict[int, dict]:
+    """Attempts an earlier run logged (a torn last line, from a crash while appending, is ignored)."""
+    path = out / LOG_FILE
+    if not path.exists():
+        return {}
+    lines = path.read_text(encoding="utf-8").splitlines()
+    done = {}
+    for i, raw in enumerate(lines, 1):
+        if not raw.strip():
+            continue
+        try:
+            rec = json.loads(raw)
+            done[int(rec["index"])] = rec
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            if i != len(lines):
+                raise DexdataError(path, "not a collect log line", i) from None
+    return done
+
+
+def _check_same_run(out: Path, meta: DatasetMeta) -> None:
+    old = read_meta(out)
+    if old is None:
+        return
+    before, now = old.extra.get("collect"), meta.extra.get("collect")
+    if before != now:
+        raise DexdataError(out / "meta.json", f"was collected with {before}, this run asks for {now}; "
+                                              f"use another --out")
+
+
+def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: bool = True) -> CollectReport:
+    out = Path(out)
+    if cfg.episodes < 1:
+        raise ValueError("episodes must be >= 1")
+    meta = dataset_meta(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_same_run(out, meta)
+    done = _done(out)
+    todo = [i for i in range(cfg.episodes) if i not in done]
+    rep = CollectReport(skipped=cfg.episodes - len(todo))
+    t0 = time.perf_counter()
+    with DexdataWriter(out, meta) as writer, tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
+        results = _results(cfg, todo, work, workers)
+        bar = tqdm(total=len(todo), desc=f"collect {cfg.task}", unit="ep", disable=not progress)
+        for res in results:
+            rep.attempted += 1
+            if res["success"]:
+                _commit(writer, meta, res)
+                rep.succeeded += 1
+            else:
+                rep.failed += 1
+                rep.failures.append({k: res[k] for k in ("index", "seed", "reason") if k in res})
+            log = {k: res[k] for k in ("index", "seed", "success", "steps", "seconds", "progress", "reason")
+                   if k in res}
+            append_line(out / LOG_FILE, json.dumps(log))
+            bar.update(1)
+            bar.set_postfix(ok=rep.succeeded, failed=rep.failed)
+        bar.close()
+    rep.seconds = time.perf_counter() - t0
+    return rep
+
+
+def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int):
+    if workers <= 1 or len(todo) <= 1:
+        for i in todo:
+            yield run_episode(cfg, i, work)
+        return
+    ctx = mp.get_context("spawn")  # fresh processes: no inherited GL or FFmpeg state
+    with ctx.Pool(workers) as pool:
+        yield from pool.imap_unordered(_run_star, [(cfg, i, work) for i in todo])
+
+
+def _run_star(args) -> dict[str, Any]:
+    return run_episode(*args)
+
+
+def _commit(writer: DexdataWriter, meta: DatasetMeta, res: dict[str, Any]) -> None:
+    with writer.episode(name=f"ep_{res['index']:06d}", meta=res["episode_meta"]) as ep:
+        for view, path in res["videos"].items():
+            ep.attach_video(view, Path(path))
+        for line in res["lines"]:
+            extra = {"sim": line["sim"]} if "sim" in line else {}
+            ep.add_frame(images={}, state=line["state"], action=line["action"], prompt=line["prompt"], **extra)

@@ -1,0 +1,84 @@
+"""Gymnasium environments over :class:`dostwins.env.TwinEnv`.
+
+    import gymnasium as gym
+    import dostwins.gym  # registers the ids
+    env = gym.make("dostwins/PickCube-v0", robot="panda", controller="ee_delta")
+
+Observation: ``{"images": {view: uint8 HxWx3}, "state": float32[D], "prompt": str}``; action: the
+controller's command (``Box``); reward 1 on the step that succeeds; ``terminated`` on success,
+``truncated`` at the task's horizon; ``info["success"]`` and ``info["progress"]`` every step.
+"""
+
+from __future__ import annotations
+
+import string
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from .env import DEFAULT_CONTROLLER, TwinEnv
+from .tasks.base import get_task, task_ids
+
+PROMPT_CHARS = string.ascii_letters + string.digits + " ,.'-!?"
+
+
+class TwinGymEnv(gymnasium.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, task: str = "pick_cube", robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
+                 views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
+                 render_mode: str | None = None):
+        self.env = TwinEnv(task, robot=robot, controller=controller, views=views, image_size=image_size)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": self.env.task.control_hz}
+        c = self.env.controller
+        lo, hi = c.action_bounds()
+        self.action_space = spaces.Box(lo, hi, dtype=np.float32)
+        images = spaces.Dict({v: spaces.Box(0, 255, (size[1], size[0], 3), dtype=np.uint8)
+                              for v, (_cam, size) in self.env.views.items()})
+        self.observation_space = spaces.Dict({
+            "images": images,
+            "state": spaces.Box(-10.0, 10.0, (len(c.state_names()),), dtype=np.float32),  # m, rad, gripper 0..1
+            "prompt": spaces.Text(max_length=256, charset=PROMPT_CHARS),
+        })
+        self._last: dict[str, Any] | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # one seed draws the whole episode; without one, gymnasium's own generator picks it
+        episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
+        self._last = self.env.reset(episode_seed)
+        return self._last, {"prompt": self._last["prompt"], "seed": episode_seed}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        self._last = obs
+        return obs, reward, terminated, truncated, info
+
+    def render(self):
+        if self._last is None or not self._last["images"]:
+            return None
+        return next(iter(self._last["images"].values()))
+
+    def close(self):
+        self.env.close()
+
+
+def gym_id(task_id: str) -> str:
+    return "dostwins/" + "".join(p.capitalize() for p in task_id.split("_")) + "-v0"
+
+
+def register_all() -> list[str]:
+    ids = []
+    for tid in task_ids():
+        gid = gym_id(tid)
+        if gid not in gymnasium.registry:
+            gymnasium.register(id=gid, entry_point=TwinGymEnv, kwargs={"task": tid},
+                               max_episode_steps=get_task(tid).horizon)
+        ids.append(gid)
+    return ids
+
+
+register_all()

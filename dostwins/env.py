@@ -99,12 +99,31 @@ class TwinEnv:
         return {"images": images, "state": self.controller.state(self.data), "prompt": self.prompt}
 
     def sim_state(self) -> dict[str, Any]:
-        """What exact replay needs, for the ``sim`` key of recorded Dexdata lines."""
-        b = self.scene.binding
-        return {"t": round(float(self.data.time), 6), "qpos": self.data.qpos.tolist(), "qvel": self.data.qvel.tolist(),
-                "ctrl": self.data.ctrl.tolist(),
-                "ee": [np.r_[b.ee_pose(self.data, i)[0], b.ee_pose(self.data, i)[1]].tolist() for i in range(len(b.arms))],
-                "objects": {n: np.r_[self.scene.object_pose(self.data, n)].tolist() for n in self.scene.objects}}
+        """What exact replay needs, for the ``sim`` key of recorded Dexdata lines: MuJoCo's integration
+        state (time, qpos, qvel, act, warm start, ctrl, ...), the controller's and drive's carried state,
+        and, for reading, joint positions, end-effector poses and object poses."""
+        b, m, d = self.scene.binding, self.model, self.data
+        full = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, full, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return {"t": round(float(d.time), 6), "qpos": d.qpos.tolist(), "qvel": d.qvel.tolist(), "ctrl": d.ctrl.tolist(),
+                "ee": [np.r_[b.ee_pose(d, i)[0], b.ee_pose(d, i)[1]].tolist() for i in range(len(b.arms))],
+                "objects": {n: np.r_[self.scene.object_pose(d, n)].tolist() for n in self.scene.objects},
+                "state": full.tolist(), "controller": self.controller.internal_state(),
+                "drive": self.drive.internal_state(), "step": self.steps}
+
+    def set_sim_state(self, s: dict[str, Any]) -> None:
+        """Restore a :meth:`sim_state` (after ``reset`` with the episode's seed, which sets the layout's
+        model-side changes: colours, lights, moved fixtures)."""
+        m, d = self.model, self.data
+        full = np.asarray(s["state"], dtype=np.float64)
+        if full.size != mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION):
+            raise ValueError(f"sim state has {full.size} values, this model's integration state "
+                             f"{mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)}")
+        mujoco.mj_setState(m, d, full, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        self.controller.set_internal_state(s.get("controller"))
+        self.drive.set_internal_state(s.get("drive", []))
+        self.steps = int(s.get("step", self.steps))
 
     def expert(self):
         return self.task.expert(self)

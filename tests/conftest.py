@@ -7,6 +7,7 @@ import os
 import pytest
 
 os.environ.setdefault("SVT_LOG", "1")  # quiet the AV1 encoder's banner
+os.environ.setdefault("MUJOCO_GL", "egl")  # before any test module imports mujoco (dostwins sets it too)
 
 
 def _cuda() -> bool:

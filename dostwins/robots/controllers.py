@@ -94,6 +94,13 @@ class Controller(ABC):
     def reset(self, data: mujoco.MjData) -> None:
         pass
 
+    def internal_state(self) -> list | None:
+        """What the controller carries between steps (for exact replay); None if nothing."""
+        return None
+
+    def set_internal_state(self, state: list | None) -> None:
+        pass
+
     def split(self, action: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The action as (arm parts, gripper commands); raises ValueError on a bad shape or non-finite values."""
         action = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -184,6 +191,13 @@ class EEDeltaController(Controller):
 
     def reset(self, data: mujoco.MjData) -> None:
         self._targets = [self.binding.ee_pose(data, i) for i in range(len(self.binding.arms))]
+
+    def internal_state(self) -> list | None:
+        return [np.r_[p, q].tolist() for p, q in self._targets]
+
+    def set_internal_state(self, state: list | None) -> None:
+        self._targets = [(np.asarray(t[:3], dtype=np.float64), np.asarray(t[3:], dtype=np.float64))
+                         for t in (state or [])]
 
     def commanded(self, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
         """The commanded tool pose of ``arm``, no further than ``max_lag`` from the measured pose."""

@@ -27,6 +27,13 @@ class JointDrive:
         self._pending.clear()
         self._step = 0
 
+    def internal_state(self) -> list:
+        """Targets issued but not yet applied: [[steps until applied, *controls], ...]."""
+        return [[due - self._step, *ctrl.tolist()] for due, ctrl in self._pending]
+
+    def set_internal_state(self, state: list) -> None:
+        self._pending = deque((self._step + int(s[0]), np.asarray(s[1:], dtype=np.float64)) for s in state)
+
     def run(self, data: mujoco.MjData, arm_targets: np.ndarray, grip_ctrl: np.ndarray, substeps: int) -> None:
         """Issue new targets now and advance physics by ``substeps`` steps."""
         self._pending.append((self._step + self.delay_steps, np.concatenate([arm_targets, grip_ctrl])))

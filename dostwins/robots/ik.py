@@ -17,7 +17,9 @@ class RobotIK:
     pose keeps redundant arms (the Panda's 7th joint) away from odd configurations.
     """
 
-    def __init__(self, robot: RobotSpec, posture_cost: float = 1e-2, damping: float = 1e-3):
+    def __init__(self, robot: RobotSpec, posture_cost: float | None = None, damping: float = 1e-3):
+        if posture_cost is None:  # only redundant arms need the pull home; it biases 6-DoF solutions
+            posture_cost = 1e-2 if max(len(a.joints) for a in robot.arms) > 6 else 1e-4
         spec = robot.build()
         self.model = spec.compile()
         self.robot = robot

@@ -56,8 +56,9 @@ def apply_camera_calibration(c, cam: CameraSpec) -> None:
     c.resolution = [w, h]
     c.sensor_size = [float(w), float(h)]  # one length unit per pixel: focal lengths are then in pixels
     c.focal_length = [fx, fy]
-    # MuJoCo's principal point is an offset from the image centre, with y up
-    c.principal_length = [cx - w / 2.0, h / 2.0 - cy]
+    # MuJoCo's principal point is an offset of the frustum from the image centre, measured with the
+    # opposite sign of the pixel offset in both axes (checked against renders in tests)
+    c.principal_length = [w / 2.0 - cx, h / 2.0 - cy]
 
 
 def intrinsics_matrix(model: mujoco.MjModel, camera: int, width: int, height: int) -> np.ndarray:
@@ -67,7 +68,7 @@ def intrinsics_matrix(model: mujoco.MjModel, camera: int, width: int, height: in
         fx_len, fy_len = model.cam_intrinsic[camera, :2]
         px, py = model.cam_intrinsic[camera, 2:]
         fx, fy = fx_len * width / sx, fy_len * height / sy
-        cx, cy = width / 2.0 + px * width / sx, height / 2.0 - py * height / sy
+        cx, cy = width / 2.0 - px * width / sx, height / 2.0 - py * height / sy
     else:
         fy = height / (2.0 * math.tan(math.radians(model.cam_fovy[camera]) / 2.0))
         fx, cx, cy = fy, width / 2.0, height / 2.0

@@ -1,0 +1,94 @@
+"""`dostwins collect`: datasets that validate, resume, dropped failures, worker processes, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dexvla.data.errors import DexdataError
+from dexvla.data.reader import DexdataReader
+from dexvla.data.validate import validate
+from dostwins.collect import CollectConfig, collect
+from dostwins.tasks.library import PickCube
+
+SMALL = (48, 40)
+
+
+def test_collect_writes_a_valid_dataset_and_resumes(tmp_path):
+    out = tmp_path / "pick"
+    cfg = CollectConfig(task="pick_cube", episodes=2, seed=5, image_size=SMALL)
+    rep = collect(cfg, out, workers=2, progress=False)
+    assert (rep.succeeded, rep.failed, rep.skipped) == (2, 0, 0)
+    rv = validate(out, progress=False)
+    assert rv.ok, [str(p) for p in rv.problems]
+    r = DexdataReader(out)
+    assert [e.name for e in r.episodes] == ["ep_000000", "ep_000001"]
+    m = r.meta
+    assert m.state_names == ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+    assert m.action_names == ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"] and m.non_delta_dims == [6]
+    assert [c.name for c in m.cameras] == ["front", "wrist"] and (m.cameras[0].width, m.cameras[0].height) == SMALL
+    assert m.extra["action_meaning"] == "delta" and m.episodes["ep_000001"]["seed"] == 6
+    t = r.table(0)
+    assert t.action_stored and "cube" in t.prompts[0]
+    line = t.line(3)
+    assert set(line["sim"]) >= {"qpos", "qvel", "ctrl", "ee", "objects", "state"}
+    img = r.images(0, 3)["images_1"]
+    assert img.shape == (40, 48, 3) and img.std() > 5
+    # the last frames hold the cube up: the recorded episode ends in success
+    assert line["sim"]["objects"]["cube"][2] < t.line(len(t) - 1)["sim"]["objects"]["cube"][2] - 0.03
+    rep = collect(CollectConfig(task="pick_cube", episodes=3, seed=5, image_size=SMALL), out, progress=False)
+    assert (rep.succeeded, rep.skipped) == (1, 2)
+    assert DexdataReader(out).num_episodes == 3
+
+
+def test_failed_expert_episodes_are_counted_not_written(tmp_path, monkeypatch):
+    monkeypatch.setattr(PickCube, "horizon", 6)  # too short for the expert to lift the cube
+    out = tmp_path / "short"
+    rep = collect(CollectConfig(task="pick_cube", episodes=2, image_size=SMALL), out, progress=False)
+    assert (rep.succeeded, rep.failed) == (0, 2)
+    assert rep.failures[0]["reason"].startswith("the expert did not succeed")
+    log = [json.loads(x) for x in (out / "collect_log.jsonl").read_text().splitlines()]
+    assert [x["success"] for x in log] == [False, False]
+    assert not list((out / "jsonl").glob("*.jsonl"))
+    rep = collect(CollectConfig(task="pick_cube", episodes=2, image_size=SMALL), out, progress=False)
+    assert (rep.attempted, rep.skipped) == (0, 2)  # not retried
+
+
+def test_a_different_run_into_the_same_folder_is_refused(tmp_path):
+    out = tmp_path / "d"
+    collect(CollectConfig(task="pick_cube", episodes=1, image_size=SMALL), out, progress=False)
+    with pytest.raises(DexdataError, match="was collected with"):
+        collect(CollectConfig(task="pick_cube", episodes=1, controller="joint", image_size=SMALL), out,
+                progress=False)
+
+
+def test_joint_controller_datasets_train_with_delta_transforms(tmp_path):
+    from dexvla.data.stats import compute_norm_stats
+
+    out = tmp_path / "joint"
+    collect(CollectConfig(task="pick_cube", robot="widowx", controller="joint", episodes=1, image_size=SMALL),
+            out, progress=False)
+    r = DexdataReader(out)
+    assert r.meta.action_names[:2] == ["joint_0", "joint_1"] and r.meta.extra["action_meaning"] == "absolute"
+    ns = compute_norm_stats(r, "delta", horizon=4, progress=False)
+    assert np.all(np.isfinite(ns.stats["action"].q99))
+
+
+def test_cli(tmp_path):
+    run = lambda *a: subprocess.run([sys.executable, "-m", "dostwins", *a], capture_output=True, text=True,  # noqa: E731
+                                    timeout=300)
+    res = run("tasks")
+    assert res.stdout.split() == ["aloha_handover", "fruits_in_basket", "pick_cube", "push_buttons", "set_plates",
+                                  "stack_cube"]
+    res = run("robots")
+    assert res.stdout.split() == ["aloha", "panda", "ur5e", "widowx"]
+    assert "Franka" in run("robots", "-v").stdout and "needs memory" in run("tasks", "-v").stdout
+    res = run("collect", "--task", "pick_cube", "--episodes", "1", "--out", str(tmp_path / "c"), "--size", "48", "40")
+    assert res.returncode == 0, res.stderr
+    assert "1 episodes written, 0 failed" in res.stdout
+    res = run("collect", "--task", "fly", "--episodes", "1", "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and res.stderr.startswith("error: no task 'fly'") and "Traceback" not in res.stderr

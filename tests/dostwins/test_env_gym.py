@@ -1,0 +1,74 @@
+"""The environment API: observations, Gymnasium's checker, rendering views, replay state."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dostwins.gym  # noqa: F401  (registers the ids)
+from dostwins.env import TwinEnv
+from dostwins.gym import gym_id
+
+
+def test_ids_are_registered():
+    assert gym_id("pick_cube") == "dostwins/PickCube-v0"
+    for tid in ("PickCube", "StackCube", "FruitsInBasket", "SetPlates", "PushButtons", "AlohaHandover"):
+        assert f"dostwins/{tid}-v0" in gym.registry
+
+
+@pytest.mark.parametrize("gid, kw", [("dostwins/PickCube-v0", {}), ("dostwins/AlohaHandover-v0", {}),
+                                     ("dostwins/StackCube-v0", {"robot": "widowx", "controller": "joint"})])
+def test_gymnasium_env_checker_passes(gid, kw):
+    env = gym.make(gid, image_size=(48, 40), **kw)
+    check_env(env.unwrapped, skip_render_check=False)
+    obs, info = env.reset(seed=4)
+    assert env.observation_space.contains(obs) and isinstance(info["prompt"], str)
+    obs, r, term, trunc, info = env.step(env.action_space.sample())
+    assert env.observation_space.contains(obs) and "success" in info and "progress" in info
+    assert env.render().shape == (40, 48, 3)
+    env.close()
+
+
+def test_observation_views_and_sizes():
+    env = TwinEnv("aloha_handover", image_size=(64, 48))
+    obs = env.reset(0)
+    assert set(obs["images"]) == {"top", "left_wrist", "right_wrist"}
+    assert all(im.shape == (48, 64, 3) and im.dtype == np.uint8 for im in obs["images"].values())
+    assert obs["state"].shape == (14,) and obs["state"].dtype == np.float32
+    assert len(env.controller.state_names()) == 14 and env.controller.state_names()[6] == "left/gripper"
+    with pytest.raises(KeyError, match="no view 'side'"):
+        TwinEnv("pick_cube", views=("side",))
+
+
+def test_images_change_with_the_scene():
+    env = TwinEnv("pick_cube", image_size=(64, 64))
+    a = env.reset(0)["images"]["front"]
+    b = env.reset(1)["images"]["front"]
+    assert a.std() > 10 and np.abs(a.astype(int) - b).mean() > 0.5  # another layout/colour/light
+
+
+def test_sim_state_holds_what_replay_needs():
+    env = TwinEnv("stack_cube", render=False)
+    env.reset(0)
+    s = env.sim_state()
+    assert len(s["qpos"]) == env.model.nq and len(s["qvel"]) == env.model.nv and len(s["ctrl"]) == env.model.nu
+    assert set(s["objects"]) == {"cube_a", "cube_b"} and len(s["ee"][0]) == 7
+    # restoring the recorded state reproduces the next steps exactly
+    expert = env.expert()
+    for _ in range(12):
+        env.step(expert.act(env))
+    s = env.sim_state()
+    actions = []
+    for _ in range(5):
+        a = expert.act(env)
+        actions.append(a)
+        env.step(a)
+    after = env.data.qpos.copy()
+    replay = TwinEnv("stack_cube", render=False)
+    replay.reset(0)
+    replay.set_sim_state(s)
+    for a in actions:
+        replay.step(a)
+    np.testing.assert_array_equal(replay.data.qpos, after)

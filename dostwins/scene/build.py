@@ -57,6 +57,7 @@ class Scene:
         self.calibration.apply(self.model, self.robot)
         self.binding = RobotBinding(self.model, self.robot, self.base_pos, self.base_quat)
         self.objects = {o.name: self._bind_object(o) for o in spec.objects}
+        self._body_names = [self.model.body(i).name for i in range(self.model.nbody)]
         self.cameras = self._camera_list()
         self._nominal = {"cam_pos": self.model.cam_pos.copy(), "cam_quat": self.model.cam_quat.copy(),
                          "light": self.model.light_diffuse.copy(), "rgba": self.model.geom_rgba.copy(),
@@ -257,16 +258,12 @@ class Scene:
 
     def touching(self, data: mujoco.MjData, name: str) -> set[str]:
         """Names of the bodies in contact with object ``name`` now."""
-        m = self.model
         b = self.objects[name].body
-        out = set()
-        for c in data.contact[: data.ncon]:
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if b1 == b:
-                out.add(m.body(b2).name)
-            elif b2 == b:
-                out.add(m.body(b1).name)
-        return out
+        if data.ncon == 0:
+            return set()
+        pairs = self.model.geom_bodyid[data.contact.geom[: data.ncon]]  # (ncon, 2) body ids
+        others = np.concatenate([pairs[pairs[:, 0] == b, 1], pairs[pairs[:, 1] == b, 0]])
+        return {self._body_names[i] for i in set(others.tolist())}
 
     def held(self, data: mujoco.MjData, name: str) -> bool:
         """Whether the robot touches object ``name``."""

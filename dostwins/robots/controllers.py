@@ -80,12 +80,15 @@ class Controller(ABC):
         return []
 
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = [], []
-        for i in range(len(self.binding.arms)):
-            a_lo, a_hi = self.arm_bounds(i)
-            lo += [*a_lo, 0.0]
-            hi += [*a_hi, 1.0]
-        return np.asarray(lo, dtype=np.float32), np.asarray(hi, dtype=np.float32)
+        if getattr(self, "_bounds", None) is None:  # fixed per controller: computed once
+            lo, hi = [], []
+            for i in range(len(self.binding.arms)):
+                a_lo, a_hi = self.arm_bounds(i)
+                lo += [*a_lo, 0.0]
+                hi += [*a_hi, 1.0]
+            self._bounds = np.asarray(lo, dtype=np.float32), np.asarray(hi, dtype=np.float32)
+            self._sizes = [len(self.arm_action_names(i)) for i in range(len(self.binding.arms))]
+        return self._bounds
 
     @abstractmethod
     def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]: ...
@@ -112,8 +115,7 @@ class Controller(ABC):
         lo, hi = self.action_bounds()
         action = np.clip(action, lo, hi)
         parts, grips, i = [], [], 0
-        for a in self.binding.arms:
-            k = len(self.arm_action_names(len(parts)))
+        for k in self._sizes:
             parts.append(action[i: i + k])
             grips.append(action[i + k])
             i += k + 1

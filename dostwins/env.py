@@ -32,7 +32,7 @@ DEFAULT_CONTROLLER = "ee_delta"
 class TwinEnv:
     def __init__(self, task: str | Task, robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
                  views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
-                 render: bool = True, calibration: str | Path | None = None):
+                 render: bool = True, calibration: str | Path | None = None, depth: bool = False):
         self.task: Task = get_task(task)() if isinstance(task, str) else task
         robot = robot or self.task.robots[0]
         if robot not in self.task.robots:
@@ -47,6 +47,7 @@ class TwinEnv:
         self.substeps = max(1, int(round(1.0 / (self.task.control_hz * self.model.opt.timestep))))
         self.views = self._views(views or self.task.views, image_size)
         self.renderer = MeshRenderer(self.model, {cam: size for cam, size in self.views.values()}) if render else None
+        self.depth = depth and render
         self.home_ee = self.ik.forward(self.scene.binding.home)
         self.steps = 0
         self.prompt = ""
@@ -93,10 +94,15 @@ class TwinEnv:
 
     # ---- observations
     def observation(self) -> dict[str, Any]:
+        """``images`` (view -> uint8 HxWx3), ``state``, ``prompt``; with ``depth``, ``depths`` (view -> float32
+        HxW metres along the view axis)."""
         images = {}
         if self.renderer is not None:
             images = {v: self.renderer.rgb(self.data, cam) for v, (cam, _size) in self.views.items()}
-        return {"images": images, "state": self.controller.state(self.data), "prompt": self.prompt}
+        obs = {"images": images, "state": self.controller.state(self.data), "prompt": self.prompt}
+        if self.depth:
+            obs["depths"] = {v: self.renderer.depth(self.data, cam) for v, (cam, _size) in self.views.items()}
+        return obs
 
     def sim_state(self) -> dict[str, Any]:
         """What exact replay needs, for the ``sim`` key of recorded Dexdata lines: MuJoCo's integration

@@ -125,3 +125,14 @@ def test_physics_and_control_rates_are_independent():
     t0 = env.data.time
     env.step(np.r_[env.scene.binding.home, 1.0])
     assert env.data.time - t0 == pytest.approx(0.1)
+
+
+def test_shipped_calibration_file_matches_the_model():
+    from dostwins.assets import REPO_ASSETS
+
+    path = REPO_ASSETS.parent / "calibration" / "panda" / "menagerie.toml"
+    plain = TwinEnv("pick_cube", robot="panda", render=False)
+    calibrated = TwinEnv("pick_cube", robot="panda", render=False, calibration=path)
+    for field in ("actuator_gainprm", "actuator_biasprm", "dof_damping", "dof_armature", "dof_frictionloss"):
+        np.testing.assert_array_equal(getattr(plain.model, field), getattr(calibrated.model, field))
+    assert calibrated.scene.calibration.source == str(path)

@@ -72,3 +72,11 @@ def test_sim_state_holds_what_replay_needs():
     for a in actions:
         replay.step(a)
     np.testing.assert_array_equal(replay.data.qpos, after)
+
+
+def test_depth_views():
+    env = TwinEnv("pick_cube", image_size=(64, 48), depth=True)
+    obs = env.reset(0)
+    d = obs["depths"]["front"]
+    assert d.shape == (48, 64) and d.dtype == np.float32
+    assert 0.3 < float(np.median(d)) < 1.5  # the table, about a metre from the overhead camera

@@ -29,7 +29,6 @@ sys.path.insert(0, str(REPO))
 
 import dostwins  # noqa: E402,F401  (MUJOCO_GL before mujoco)
 import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
 
 
 def env_vs_raw(task: str, robot: str, controller: str, steps: int, rounds: int) -> dict:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import importlib.metadata
+import tomllib
 from pathlib import Path
+from typing import Any
 
 REPO_ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
@@ -31,3 +33,15 @@ def repo_file(rel: str) -> Path:
     if not path.exists():
         raise AssetError(f"{path}: missing")
     return path
+
+
+def read_toml(path: Path, error: type[Exception], what: str) -> dict[str, Any]:
+    """A TOML file's content; a missing, unreadable or malformed file raises ``error`` naming it."""
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"{path}: cannot read: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{path}: not valid TOML: {e}") from None

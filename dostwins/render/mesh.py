@@ -12,7 +12,8 @@ import numpy as np
 
 
 class MeshRenderer:
-    def __init__(self, model: mujoco.MjModel, sizes: dict[str, tuple[int, int]], geom_groups: tuple[int, ...] = (0, 1, 2)):
+    def __init__(self, model: mujoco.MjModel, sizes: dict[str, tuple[int, int]],
+                 geom_groups: tuple[int, ...] = (0, 1, 2)):
         self.model = model
         self.sizes = dict(sizes)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}

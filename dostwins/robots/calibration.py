@@ -16,12 +16,12 @@ A calibration file (TOML, under ``calibration/<robot>/``) overrides what the rob
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import mujoco
 
+from ..assets import read_toml
 from .spec import ROBOT_PREFIX, RobotSpec
 
 JOINT_FIELDS = ("kp", "kv", "damping", "armature", "frictionloss")
@@ -41,12 +41,7 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path, robot: RobotSpec | None = None) -> Calibration:
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise CalibrationError(f"{path}: no such calibration file") from None
-        except tomllib.TOMLDecodeError as e:
-            raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+        data = read_toml(path, CalibrationError, "calibration file")
         name = data.get("robot")
         if not isinstance(name, str):
             raise CalibrationError(f"{path}: needs robot = \"<name>\"")

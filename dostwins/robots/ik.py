@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import mink
-import mujoco
 import numpy as np
 
 from .spec import RobotSpec
@@ -37,6 +36,15 @@ class RobotIK:
         self.q_home = q_home
         self.posture.set_target(q_home)
 
+    def _full_q(self, q_arms: np.ndarray) -> np.ndarray:
+        """The IK model's configuration with the arms at ``q_arms`` (fingers and the rest at home)."""
+        q = self.q_home.copy()
+        i = 0
+        for idx in self._qpos:
+            q[idx] = q_arms[i: i + len(idx)]
+            i += len(idx)
+        return q
+
     def arm_q(self, q_full: np.ndarray) -> np.ndarray:
         return np.concatenate([q_full[idx] for idx in self._qpos])
 
@@ -45,12 +53,7 @@ class RobotIK:
         """Arm joint positions reaching ``targets`` [(xyz, wxyz) per arm, base frame], starting at ``q_arms``.
 
         Returns the best joint positions found within ``iterations`` steps (the target may be out of reach)."""
-        q = self.q_home.copy()
-        i = 0
-        for idx in self._qpos:
-            q[idx] = q_arms[i: i + len(idx)]
-            i += len(idx)
-        self.configuration.update(q)
+        self.configuration.update(self._full_q(q_arms))
         for task, (pos, quat) in zip(self.tasks, targets, strict=True):
             task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(np.asarray(quat, dtype=np.float64)),
                                                                    np.asarray(pos, dtype=np.float64)))
@@ -66,12 +69,7 @@ class RobotIK:
 
     def forward(self, q_arms: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Tool centre point poses (base frame) of each arm at ``q_arms``."""
-        q = self.q_home.copy()
-        i = 0
-        for idx in self._qpos:
-            q[idx] = q_arms[i: i + len(idx)]
-            i += len(idx)
-        self.configuration.update(q)
+        self.configuration.update(self._full_q(q_arms))
         out = []
         for arm in self.robot.arms:
             T = self.configuration.get_transform_frame_to_world(arm.ee_site, "site")

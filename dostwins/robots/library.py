@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import math
 
 import mujoco
 
@@ -79,7 +78,8 @@ def _build_ur5e() -> mujoco.MjSpec:
     spec.option.cone, spec.option.impratio = gripper.option.cone, gripper.option.impratio  # the gripper's contacts
     align_for_attach(spec, gripper)
     gripper.body("hand").add_site(name="tcp", pos=[0, 0, 0.145], size=[0.005, 0.005, 0.005], group=4)
-    gripper.actuator("gripper").forcerange = [-40.0, 40.0]  # the model's +-5 N lets objects slip; a 2F-85 grips 20-235 N
+    # the model's +-5 N lets held objects slip; a real 2F-85 grips with 20-235 N
+    gripper.actuator("gripper").forcerange = [-40.0, 40.0]
     spec.attach(gripper, site=spec.site("attachment_site"), prefix="2f85/")
     return spec
 

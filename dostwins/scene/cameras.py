@@ -14,13 +14,13 @@ corner). A calibration file overrides what the scene says::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from ..assets import read_toml
 from .spec import CameraSpec, SceneError
 
 CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up")
@@ -29,12 +29,7 @@ CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up
 def camera_from_calibration(cam: CameraSpec, root: Path) -> CameraSpec:
     path = Path(cam.calibration)
     path = path if path.is_absolute() else root / path
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SceneError(f"{path}: no such camera calibration (camera {cam.name!r})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, SceneError, f"camera calibration (camera {cam.name!r})")
     unknown = set(data) - set(CALIBRATION_FIELDS)
     if unknown:
         raise SceneError(f"{path}: unknown fields {sorted(unknown)} (fields: {', '.join(CALIBRATION_FIELDS)})")

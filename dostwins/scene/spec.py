@@ -36,10 +36,11 @@ kilograms, radians; positions are in the world frame (z up, the table top at ``t
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+from ..assets import read_toml
 
 SHAPES = ("box", "sphere", "cylinder", "capsule", "ellipsoid", "mesh")
 
@@ -236,7 +237,8 @@ def check_scene(s: SceneSpec) -> SceneSpec:
                 if not isinstance(g.mesh, str):
                     raise SceneError(f"{gat}.mesh: a mesh shape needs a mesh file")
             else:
-                _vec(g.size, {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "ellipsoid": 3}[g.shape], f"{gat}.size")
+                n = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "ellipsoid": 3}[g.shape]
+                _vec(g.size, n, f"{gat}.size")
                 if any(x <= 0 for x in g.size):
                     raise SceneError(f"{gat}.size: sizes must be > 0")
             _vec(g.pos, 3, f"{gat}.pos")
@@ -304,10 +306,4 @@ def scene_from_dict(data: dict[str, Any], source: str = "<python>") -> SceneSpec
 
 def load_scene(path: str | Path) -> SceneSpec:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SceneError(f"{path}: no such scene file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{path}: not valid TOML: {e}") from None
-    return scene_from_dict(data, str(path))
+    return scene_from_dict(read_toml(path, SceneError, "scene file"), str(path))

@@ -152,7 +152,8 @@ class FruitsInBasket(Task):
     scene = "fruits_in_basket.toml"
     description = "put the apple, the lemon and the pear into the basket"
     horizon = 300
-    prompts = ("put the fruits in the basket", "arrange the fruits in the basket", "place all the fruit into the basket")
+    prompts = ("put the fruits in the basket", "arrange the fruits in the basket",
+               "place all the fruit into the basket")
     FRUITS = ("apple", "lemon", "pear")
     INNER = 0.075  # half-size of the basket's inside
 
@@ -188,7 +189,8 @@ class SetPlates(Task):
     scene = "set_plates.toml"
     description = "put a plate on each of the two marks"
     horizon = 200
-    prompts = ("set the plates on the marks", "put each plate on a blue mark", "place the two plates on the marked spots")
+    prompts = ("set the plates on the marks", "put each plate on a blue mark",
+               "place the two plates on the marked spots")
     PLATES = ("plate_a", "plate_b")
     MARKS = ("mark_a", "mark_b")
     TOL = 0.025

@@ -7,8 +7,8 @@ Both datasets hold the same procedural episodes (2 views, 224x224, 10 fps), writ
 own writer with its defaults (Dexdata: H.264 crf 20, keyframe every 8 frames, no B-frames, fastdecode;
 LeRobot 0.4.4: AV1 crf 30, keyframe every 2 frames). A training sample is 2 images + the state + a
 16-step action chunk, drawn uniformly at random with replacement, batch 8, 2 DataLoader workers;
-rounds alternate between the two loaders and the median is reported. The baseline decodes the same frames sequentially with plain PyAV,
-one decoding thread (as Dexdata's decoders use).
+rounds alternate between the two loaders and the median is reported. The baseline decodes the same
+frames sequentially with plain PyAV, one decoding thread (as Dexdata's decoders use).
 """
 
 from __future__ import annotations

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 import shutil
 import tempfile
 import time
@@ -29,6 +31,7 @@ from dexvla.data.video import VideoEncoder
 from dexvla.data.writer import DexdataWriter
 
 LOG_FILE = "collect_log.jsonl"
+EXPERT_FAILED = "the expert did not succeed within the horizon"
 
 
 @dataclass(frozen=True)
@@ -54,17 +57,18 @@ class CollectReport:
 
 
 # ---------------------------------------------------------------------------------------------- worker side
-_ENV = None
+_ENVS: dict[tuple, object] = {}  # per process: one env per (task, robot, controller, views, size)
 
 
 def _env(cfg: CollectConfig):
-    global _ENV
-    if _ENV is None:
+    key = (cfg.task, cfg.robot, cfg.controller, cfg.views, cfg.image_size)
+    if key not in _ENVS:
         from .env import TwinEnv
 
-        _ENV = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
-                       image_size=cfg.image_size)
-    return _ENV
+        _ENVS.clear()
+        _ENVS[key] = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
+                             image_size=cfg.image_size)
+    return _ENVS[key]
 
 
 def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
@@ -82,7 +86,8 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
         periodic_dims=[i for i in c.periodic_dims() if i < len(action_names)] if c.meaning != "delta" else [],
         video=VideoSettings(),
         extra={"collect": {"task": cfg.task, "robot": env.robot.name, "controller": cfg.controller,
-                           "views": list(env.views), "image_size": list(cfg.image_size) if cfg.image_size else None},
+                           "views": list(env.views), "image_size": list(cfg.image_size) if cfg.image_size else None,
+                           "seed": cfg.seed, "record_sim": cfg.record_sim},
                "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 
@@ -107,10 +112,12 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
                     enc.write(obs["images"][v])
                 line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
                         "prompt": obs["prompt"]}
-                if cfg.record_sim:
-                    line["sim"] = env.sim_state()
-                lines.append(line)
+                sim = env.sim_state() if cfg.record_sim else None
                 obs, _r, terminated, truncated, info = env.step(action)
+                if sim is not None:  # the state the action was taken in, and the joint targets it became
+                    sim["target"] = np.concatenate(env.last_targets).tolist()
+                    line["sim"] = sim
+                lines.append(line)
                 if terminated or truncated:
                     break
         finally:
@@ -120,7 +127,7 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
                   "progress": info["progress"], "seconds": round(time.perf_counter() - t0, 3)}
         if not result["success"]:
             shutil.rmtree(out, ignore_errors=True)
-            result["reason"] = "the expert did not succeed within the horizon"
+            result["reason"] = EXPERT_FAILED
             return result
         result.update(videos={v: str(out / f"{v}.mp4") for v in encoders}, lines=lines,
                       episode_meta={"seed": seed, "task": cfg.task, "robot": env.robot.name,
@@ -166,32 +173,44 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
     out = Path(out)
     if cfg.episodes < 1:
         raise ValueError("episodes must be >= 1")
+    if cfg.seed < 0:
+        raise ValueError(f"seed must be >= 0, got {cfg.seed}")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder")
     meta = dataset_meta(cfg)
     out.mkdir(parents=True, exist_ok=True)
     _check_same_run(out, meta)
-    done = _done(out)
-    todo = [i for i in range(cfg.episodes) if i not in done]
+    done = {i for i, r in _done(out).items() if r.get("success") or r.get("reason") == EXPERT_FAILED}
+    done |= {int(p.stem[3:]) for p in (out / "jsonl").glob("ep_*.jsonl") if p.stem[3:].isdigit()}  # written
+    todo = [i for i in range(cfg.episodes) if i not in done]  # crashed attempts are retried
     rep = CollectReport(skipped=cfg.episodes - len(todo))
     t0 = time.perf_counter()
-    with DexdataWriter(out, meta) as writer, tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
-        results = _results(cfg, todo, work, workers)
-        bar = tqdm(total=len(todo), desc=f"collect {cfg.task}", unit="ep", disable=not progress)
-        for res in results:
-            rep.attempted += 1
-            if res["success"]:
-                _commit(writer, meta, res)
-                rep.succeeded += 1
-            else:
-                rep.failed += 1
-                rep.failures.append({k: res[k] for k in ("index", "seed", "reason") if k in res})
-            log = {k: res[k] for k in ("index", "seed", "success", "steps", "seconds", "progress", "reason")
-                   if k in res}
-            append_line(out / LOG_FILE, json.dumps(log))
-            bar.update(1)
-            bar.set_postfix(ok=rep.succeeded, failed=rep.failed)
-        bar.close()
+    with DexdataWriter(out, meta) as writer:  # holds the dataset's lock: earlier runs' scratch folders are ours
+        for stale in out.glob(".collect-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        with tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
+            _collect_into(writer, meta, cfg, todo, work, workers, progress, out, rep)
     rep.seconds = time.perf_counter() - t0
     return rep
+
+
+def _collect_into(writer, meta, cfg, todo, work, workers, progress, out, rep) -> None:
+    results = _results(cfg, todo, work, workers)
+    bar = tqdm(total=len(todo), desc=f"collect {cfg.task}", unit="ep", disable=not progress)
+    for res in results:
+        rep.attempted += 1
+        if res["success"]:
+            _commit(writer, meta, res)
+            rep.succeeded += 1
+        else:
+            rep.failed += 1
+            rep.failures.append({k: res[k] for k in ("index", "seed", "reason") if k in res})
+        log = {k: res[k] for k in ("index", "seed", "success", "steps", "seconds", "progress", "reason")
+               if k in res}
+        append_line(out / LOG_FILE, json.dumps(log))
+        bar.update(1)
+        bar.set_postfix(ok=rep.succeeded, failed=rep.failed)
+    bar.close()
 
 
 def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int):
@@ -199,13 +218,17 @@ def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int):
         for i in todo:
             yield run_episode(cfg, i, work)
         return
-    ctx = mp.get_context("spawn")  # fresh processes: no inherited GL or FFmpeg state
-    with ctx.Pool(workers) as pool:
-        yield from pool.imap_unordered(_run_star, [(cfg, i, work) for i in todo])
-
-
-def _run_star(args) -> dict[str, Any]:
-    return run_episode(*args)
+    # fresh processes (spawn): no inherited GL or FFmpeg state; a worker that dies (a segfault in a
+    # native library) fails its episodes instead of hanging the run
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_episode, cfg, i, work): i for i in todo}
+        for fut in as_completed(futures):
+            try:
+                yield fut.result()
+            except BrokenProcessPool:
+                i = futures[fut]
+                yield {"index": i, "seed": cfg.seed + i, "success": False, "steps": 0,
+                       "reason": "the worker process died (it is retried on the next run)"}
 
 
 def _commit(writer: DexdataWriter, meta: DatasetMeta, res: dict[str, Any]) -> None:

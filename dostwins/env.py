@@ -49,6 +49,10 @@ class TwinEnv:
         self.renderer = MeshRenderer(self.model, {cam: size for cam, size in self.views.values()}) if render else None
         self.depth = depth and render
         self.home_ee = self.ik.forward(self.scene.binding.home)
+        hz = self.task.sample_hz
+        self._sample_every = max(1, int(round(1.0 / (hz * self.model.opt.timestep)))) if hz else 0
+        self._state_size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
+        self.last_targets: tuple[np.ndarray, np.ndarray] | None = None
         self.steps = 0
         self.prompt = ""
         self.rng = np.random.default_rng()
@@ -64,7 +68,7 @@ class TwinEnv:
             else:
                 raise KeyError(f"no view {v!r}: the scene's cameras are {[c.name for c in self.scene.spec.cameras]}, "
                                f"the robot's wrist views {list(self.robot.wrist_cameras)}")
-            out[v] = (cam, tuple(size) if size else self.scene.cameras.get(v, (224, 224)))
+            out[v] = (cam, tuple(size) if size else self.scene.cameras[cam])
         return out
 
     # ---- episode
@@ -80,11 +84,20 @@ class TwinEnv:
         self.drive.run(self.data, *hold, self.substeps)  # let objects settle under the home pose
         self.data.time = 0.0
         self.steps = 0
+        self.last_targets = None
         return self.observation()
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         arm, grip = self.controller.targets(self.data, action)
-        self.drive.run(self.data, arm, grip, self.substeps)
+        self.last_targets = (arm, grip)  # the joint and gripper targets this action became
+        chunk = self._sample_every or self.substeps
+        done = 0
+        while done < self.substeps:  # tasks that watch fast events (button taps) sample between chunks
+            n = min(chunk, self.substeps - done)
+            self.drive.run(self.data, arm, grip, n, issue=done == 0)
+            done += n
+            if self._sample_every:
+                self.task.on_sample(self)
         self.steps += 1
         self.task.on_step(self)
         success = bool(self.task.success(self))
@@ -109,26 +122,26 @@ class TwinEnv:
         state (time, qpos, qvel, act, warm start, ctrl, ...), the controller's and drive's carried state,
         and, for reading, joint positions, end-effector poses and object poses."""
         b, m, d = self.scene.binding, self.model, self.data
-        full = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        full = np.empty(self._state_size)
         mujoco.mj_getState(m, d, full, mujoco.mjtState.mjSTATE_INTEGRATION)
+        ee = [np.r_[b.ee_pose(d, i)].tolist() for i in range(len(b.arms))]
         return {"t": round(float(d.time), 6), "qpos": d.qpos.tolist(), "qvel": d.qvel.tolist(), "ctrl": d.ctrl.tolist(),
-                "ee": [np.r_[b.ee_pose(d, i)[0], b.ee_pose(d, i)[1]].tolist() for i in range(len(b.arms))],
-                "objects": {n: np.r_[self.scene.object_pose(d, n)].tolist() for n in self.scene.objects},
+                "ee": ee, "objects": {n: np.r_[self.scene.object_pose(d, n)].tolist() for n in self.scene.objects},
                 "state": full.tolist(), "controller": self.controller.internal_state(),
-                "drive": self.drive.internal_state(), "step": self.steps}
+                "drive": self.drive.internal_state(), "task": self.task.internal_state(), "step": self.steps}
 
     def set_sim_state(self, s: dict[str, Any]) -> None:
         """Restore a :meth:`sim_state` (after ``reset`` with the episode's seed, which sets the layout's
         model-side changes: colours, lights, moved fixtures)."""
         m, d = self.model, self.data
         full = np.asarray(s["state"], dtype=np.float64)
-        if full.size != mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION):
-            raise ValueError(f"sim state has {full.size} values, this model's integration state "
-                             f"{mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)}")
+        if full.size != self._state_size:
+            raise ValueError(f"sim state has {full.size} values, this model's integration state {self._state_size}")
         mujoco.mj_setState(m, d, full, mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(m, d)
         self.controller.set_internal_state(s.get("controller"))
         self.drive.set_internal_state(s.get("drive", []))
+        self.task.set_internal_state(s.get("task"))
         self.steps = int(s.get("step", self.steps))
 
     def expert(self):

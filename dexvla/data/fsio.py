@@ -72,8 +72,18 @@ def write_json_atomic(path: Path, data: Any) -> None:
 
 
 def append_line(path: Path, line: str) -> None:
-    """Append one line and fsync it (a torn last line from a crash is skipped by readers)."""
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(line + "\n")
+    """Append one line and fsync it. A torn last line (a crash while appending) is cut off first, so
+    it never ends up in the middle of the file; readers skip a torn last line."""
+    path = Path(path)
+    with open(path, "a+b") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size:
+            f.seek(max(0, size - 1))
+            if f.read(1) != b"\n":  # find the last complete line and drop what follows it
+                f.seek(0)
+                data = f.read()
+                f.truncate(data.rfind(b"\n") + 1)
+        f.seek(0, os.SEEK_END)
+        f.write(line.encode("utf-8") + b"\n")
         f.flush()
         os.fsync(f.fileno())

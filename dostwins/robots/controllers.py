@@ -4,8 +4,9 @@ Every controller has the same interface. The action holds, per arm in the robot'
 then one gripper value in [0 (closed), 1 (open)]:
 
 - ``joint``: absolute joint position targets (rad), tracked by the joints' position actuators (PD);
-- ``ee_delta``: a change of the tool centre point's pose from where it is now, in the robot's base frame:
-  dx, dy, dz (m) and a rotation vector (rad); solved to joint targets with differential IK (mink);
+- ``ee_delta``: a change of the commanded tool pose: dx, dy, dz (m, robot base frame) and a rotation
+  vector (rad) about axes of the arm's home tool frame, so that for small turns drx, dry, drz move the
+  state's roll, pitch, yaw the same way; solved to joint targets with differential IK (mink);
 - ``ee_abs``: the tool centre point's pose in the base frame: x, y, z (m), roll, pitch, yaw (rad).
 
 Orientations as Euler angles (states, ``ee_abs`` actions) are relative to the arm's home tool
@@ -186,9 +187,9 @@ class EEDeltaController(Controller):
     meaning = "delta"
 
     def __init__(self, binding: RobotBinding, ik: RobotIK, max_step: float = 0.05, max_turn: float = 0.3,
-                 max_lag: float = 0.03):
+                 max_lag: float = 0.03, max_lag_turn: float = 0.3):
         super().__init__(binding, ik)
-        self.max_step, self.max_turn, self.max_lag = max_step, max_turn, max_lag
+        self.max_step, self.max_turn, self.max_lag, self.max_lag_turn = max_step, max_turn, max_lag, max_lag_turn
         self._targets: list[tuple[np.ndarray, np.ndarray]] = []
 
     def reset(self, data: mujoco.MjData) -> None:
@@ -202,16 +203,26 @@ class EEDeltaController(Controller):
                          for t in (state or [])]
 
     def commanded(self, data: mujoco.MjData, arm: int) -> tuple[np.ndarray, np.ndarray]:
-        """The commanded tool pose of ``arm``, no further than ``max_lag`` from the measured pose."""
+        """The commanded tool pose of ``arm``, no further than ``max_lag`` (m) and ``max_lag_turn`` (rad)
+        from the measured pose."""
         if not self._targets:
             self.reset(data)
         pos, quat = self._targets[arm]
-        mpos, _mquat = self.binding.ee_pose(data, arm)
+        mpos, mquat = self.binding.ee_pose(data, arm)
         lag = pos - mpos
         n = np.linalg.norm(lag)
         if n > self.max_lag:
             pos = mpos + lag * (self.max_lag / n)
+        turn = quat_to_rotvec(quat_mul(quat, quat_conj(mquat)))
+        a = np.linalg.norm(turn)
+        if a > self.max_lag_turn:
+            quat = quat_mul(rotvec_to_quat(turn * (self.max_lag_turn / a)), mquat)
         return pos, quat
+
+    def _to_base(self, arm: int, r: np.ndarray) -> np.ndarray:
+        """A rotation as a unit quaternion in the base frame, from a rotation vector in the home tool frame."""
+        ref = self.ref_quats[arm]
+        return quat_mul(quat_mul(ref, rotvec_to_quat(r)), quat_conj(ref))
 
     def arm_action_names(self, arm: int) -> list[str]:
         return ["dx", "dy", "dz", "drx", "dry", "drz"]
@@ -230,7 +241,7 @@ class EEDeltaController(Controller):
         targets = []
         for i, p in enumerate(parts):
             pos, quat = self.commanded(data, i)
-            targets.append((pos + p[:3], quat_mul(rotvec_to_quat(p[3:6]), quat)))
+            targets.append((pos + p[:3], quat_mul(self._to_base(i, p[3:6]), quat)))
         self._targets = targets
         return self._ik_targets(data, targets)
 
@@ -242,7 +253,8 @@ class EEDeltaController(Controller):
             n = np.linalg.norm(d)
             if n > self.max_step:
                 d *= self.max_step / n
-            r = quat_to_rotvec(quat_mul(tquat, quat_conj(quat)))
+            ref = self.ref_quats[i]  # the turn, expressed about the home tool frame's axes
+            r = quat_to_rotvec(quat_mul(quat_mul(quat_conj(ref), quat_mul(tquat, quat_conj(quat))), ref))
             a = np.linalg.norm(r)
             if a > self.max_turn:
                 r *= self.max_turn / a

@@ -34,9 +34,12 @@ class JointDrive:
     def set_internal_state(self, state: list) -> None:
         self._pending = deque((self._step + int(s[0]), np.asarray(s[1:], dtype=np.float64)) for s in state)
 
-    def run(self, data: mujoco.MjData, arm_targets: np.ndarray, grip_ctrl: np.ndarray, substeps: int) -> None:
-        """Issue new targets now and advance physics by ``substeps`` steps."""
-        self._pending.append((self._step + self.delay_steps, np.concatenate([arm_targets, grip_ctrl])))
+    def run(self, data: mujoco.MjData, arm_targets: np.ndarray, grip_ctrl: np.ndarray, substeps: int,
+            issue: bool = True) -> None:
+        """Issue new targets now (unless ``issue`` is False: a later part of the same control period) and
+        advance physics by ``substeps`` steps."""
+        if issue:
+            self._pending.append((self._step + self.delay_steps, np.concatenate([arm_targets, grip_ctrl])))
         left = substeps
         while left > 0:
             while self._pending and self._pending[0][0] <= self._step:

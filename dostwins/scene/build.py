@@ -7,20 +7,21 @@ position actuators, elliptic friction cones, the implicitfast integrator.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from ..assets import REPO_ASSETS
-from ..geometry import euler_to_quat, look_at_quat, quat_mul, rotvec_to_quat
+from ..geometry import euler_to_quat, look_at_quat, quat_mul, quat_to_mat, rotvec_to_quat
 from ..robots.binding import RobotBinding
 from ..robots.calibration import Calibration
 from ..robots.registry import get_robot
 from ..robots.spec import ROBOT_PREFIX, RobotSpec, align_for_attach
 from .cameras import apply_camera_calibration, camera_from_calibration
-from .spec import CameraSpec, GeomSpec, ObjectSpec, SceneError, SceneSpec
+from .spec import CameraSpec, GeomSpec, ObjectSpec, SceneError, SceneSpec, check_scene
 
 REPO = REPO_ASSETS.parent
 _GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
@@ -42,13 +43,16 @@ class Scene:
     """A compiled twin scene. ``reset(data, rng)`` puts the robot home and draws a new layout."""
 
     def __init__(self, spec: SceneSpec, robot: str | None = None, calibration: str | Path | None = None):
+        check_scene(spec)
+        # cameras as calibrated: their files override the scene (size, intrinsics, pose)
+        spec = replace(spec, cameras=[camera_from_calibration(c, REPO) if c.calibration else c for c in spec.cameras])
         self.spec = spec
         self.robot: RobotSpec = get_robot(robot or spec.robot.name)
         self.base_pos, self.base_quat = self._base_pose()
-        mj = self._mjspec()
         try:
+            mj = self._mjspec()
             self.model = mj.compile()
-        except ValueError as e:
+        except (ValueError, TypeError) as e:  # MuJoCo's own message: still say which scene
             raise SceneError(f"{spec.source}: does not compile: {e}") from None
         self.model.vis.quality.offsamples = 0  # multisampling costs ~10x on CPU renderers
         cal_path = calibration or (spec.robot.calibration if robot in (None, spec.robot.name) else None)
@@ -110,6 +114,9 @@ class Scene:
         return mj
 
     def _add_object(self, mj: mujoco.MjSpec, obj: ObjectSpec) -> None:
+        for g in obj.geoms:
+            if g.shape == "mesh":
+                _mesh_path(g, obj.name, self.spec.source)  # a clear error before anything reads it
         h = self.spec.table.height
         pos = list(obj.pos) + ([] if len(obj.pos) == 3 else [h + _rest_height(obj)])
         parent = mj.worldbody if obj.parent is None else mj.body(obj.parent)
@@ -128,7 +135,7 @@ class Scene:
             kw = {}
             if g.shape == "mesh":
                 mesh_name = f"{obj.name}/mesh{k}"
-                mj.add_mesh(name=mesh_name, file=str(_resolve(g.mesh, under_assets=True)))
+                mj.add_mesh(name=mesh_name, file=str(_mesh_path(g, obj.name, self.spec.source)))
                 kw["meshname"] = mesh_name
             else:
                 kw["size"] = (g.size + [0, 0, 0])[:3]
@@ -142,8 +149,9 @@ class Scene:
                           contype=1 if g.collide else 0, conaffinity=1 if g.collide else 0, **kw)
 
     def _add_camera(self, mj: mujoco.MjSpec, cam: CameraSpec) -> None:
-        cam = camera_from_calibration(cam, REPO) if cam.calibration else cam
         parent = mj.worldbody if cam.body is None else mj.body(cam.body)
+        if parent is None:
+            raise SceneError(f"{self.spec.source}: camera {cam.name!r}: no body {cam.body!r} to mount it on")
         pos = cam.pos or [0.0, 0.0, 0.0]
         if cam.quat is not None:
             quat = cam.quat
@@ -193,19 +201,19 @@ class Scene:
         mujoco.mj_forward(m, data)
 
     def sample_layout(self, rng: np.random.Generator, tries: int = 200) -> dict[str, tuple[float, float, float]]:
-        """Poses of every movable object from its randomize ranges, redrawn until they keep the scene's
-        ``min_separation`` (the last draw is kept if none does within ``tries``)."""
-        movable = [ob.spec for ob in self.objects.values() if not ob.spec.fixed or ob.spec.randomize.xy is not None
-                   or ob.spec.randomize.yaw is not None]
+        """Poses of the objects placed on the table (movable ones, and fixed ones with randomize ranges; not
+        attached parts) from their ranges, redrawn until they keep the scene's ``min_separation``."""
+        placed = [ob.spec for ob in self.objects.values() if ob.spec.parent is None and (
+            not ob.spec.fixed or ob.spec.randomize.xy is not None or ob.spec.randomize.yaw is not None)]
         sep = self.spec.randomize.min_separation
-        poses: dict[str, tuple[float, float, float]] = {}
         for _ in range(tries):
-            poses = {o.name: self.sample_pose(o, rng) for o in movable}
+            poses = {o.name: self.sample_pose(o, rng) for o in placed}
             xy = np.array([p[:2] for p in poses.values()]).reshape(-1, 2)
             d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
             if not len(xy) or d.min() >= sep:
-                break
-        return poses
+                return poses
+        raise SceneError(f"{self.spec.source}: no layout keeps objects {sep} m apart in {tries} draws; widen the "
+                         f"randomize ranges or lower min_separation")
 
     def sample_pose(self, o: ObjectSpec, rng: np.random.Generator) -> tuple[float, float, float]:
         x, y = o.pos[0], o.pos[1]
@@ -279,29 +287,50 @@ def _resolve(path: str | Path, under_assets: bool = False) -> Path:
 
 
 def _rest_height(o: ObjectSpec) -> float:
-    """Height of the body origin above the table when the object rests on it (lowest geom point)."""
+    """Height of the body origin above the table when the object rests on it: minus the lowest point of
+    its geoms, with the object's and the geoms' orientations applied."""
+    R_body = quat_to_mat(euler_to_quat(o.euler[:2] + [0.0]))  # yaw does not change heights
     lo = math.inf
     for g in o.geoms:
-        gz = g.pos[2]
-        if g.shape == "box":
-            half = g.size[2]
-        elif g.shape in ("sphere",):
-            half = g.size[0]
-        elif g.shape in ("cylinder", "capsule"):
-            half = g.size[1] + (g.size[0] if g.shape == "capsule" else 0.0)
-        elif g.shape == "ellipsoid":
-            half = g.size[2]
-        else:
-            half = _mesh_half_height(g)
-        lo = min(lo, gz - half)
+        R = R_body @ quat_to_mat(euler_to_quat(g.euler))
+        z0 = float((R_body @ np.asarray(g.pos, dtype=np.float64))[2])
+        lo = min(lo, z0 - _half_height(g, R))
     return -lo if lo < math.inf else 0.0
 
 
-def _mesh_half_height(g: GeomSpec) -> float:
+def _half_height(g: GeomSpec, R: np.ndarray) -> float:
+    """How far a geom reaches below its centre, oriented by R (columns: its axes in the world)."""
+    s, zc = g.size, R[2]  # zc[i]: world z of the geom's axis i
+    if g.shape == "box":
+        return float(sum(abs(zc[i]) * s[i] for i in range(3)))
+    if g.shape == "sphere":
+        return float(s[0])
+    if g.shape in ("cylinder", "capsule"):
+        r, h = s[0], s[1]
+        side = r * math.sqrt(max(0.0, 1.0 - zc[2] ** 2))
+        return float(abs(zc[2]) * h + (r if g.shape == "capsule" else side))
+    if g.shape == "ellipsoid":
+        return float(math.sqrt(sum((zc[i] * s[i]) ** 2 for i in range(3))))
+    return _mesh_half_height(g, R)
+
+
+def _mesh_path(g: GeomSpec, obj: str, source: str) -> Path:
+    path = _resolve(g.mesh, under_assets=True)
+    if not path.is_file():
+        raise SceneError(f"{source}: object {obj!r}: no mesh file {path}")
+    return path
+
+
+@lru_cache(maxsize=64)
+def _mesh_vertices(path: str) -> np.ndarray:
     import trimesh
 
-    mesh = trimesh.load(_resolve(g.mesh, under_assets=True), force="mesh")
-    return float(-mesh.bounds[0][2])
+    return np.asarray(trimesh.load(path, force="mesh").vertices, dtype=np.float64)
+
+
+def _mesh_half_height(g: GeomSpec, R: np.ndarray) -> float:
+    v = _mesh_vertices(str(_resolve(g.mesh, under_assets=True)))
+    return float(-(v @ R.T)[:, 2].min())
 
 
 def _volume(g: GeomSpec) -> float:

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from ..assets import read_toml
-from .spec import CameraSpec, SceneError
+from .spec import CameraSpec, SceneError, check_camera
 
 CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up")
 
@@ -33,11 +33,16 @@ def camera_from_calibration(cam: CameraSpec, root: Path) -> CameraSpec:
     unknown = set(data) - set(CALIBRATION_FIELDS)
     if unknown:
         raise SceneError(f"{path}: unknown fields {sorted(unknown)} (fields: {', '.join(CALIBRATION_FIELDS)})")
-    if "quat" in data:
-        data.setdefault("lookat", None)
-    out = replace(cam, **data)
-    if out.intrinsics is not None and len(out.intrinsics) != 4:
-        raise SceneError(f"{path}: intrinsics must be [fx, fy, cx, cy]")
+    if "quat" in data and "lookat" in data:
+        raise SceneError(f"{path}: give quat or lookat, not both")
+    if "quat" in data:  # what the file says wins over the scene's way of aiming the camera
+        data["lookat"] = None
+    if "lookat" in data:
+        data["quat"] = None
+    if "intrinsics" in data:
+        data["fovy"] = None
+    out = replace(cam, **data, calibration=None)
+    check_camera(out, f"{path}")
     return out
 
 

@@ -205,31 +205,85 @@ def _vec(v: Any, n: int | tuple[int, ...], where: str) -> None:
         raise SceneError(f"{where}: expected {' or '.join(map(str, ok_len))} numbers, got {v!r}")
 
 
+def _num(v: Any, where: str, lo: float = -math.inf, hi: float = math.inf, strict_lo: bool = False) -> None:
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v <= hi
+    ok = ok and (v > lo if strict_lo else v >= lo)
+    if not ok:
+        raise SceneError(f"{where}: expected a number in {'(' if strict_lo else '['}{lo}, {hi}], got {v!r}")
+
+
+def _list_of(v: Any, where: str) -> list:
+    if not isinstance(v, list):
+        raise SceneError(f"{where}: expected a list ([[...]] tables in TOML), got {type(v).__name__}")
+    return v
+
+
+def check_camera(c: CameraSpec, at: str) -> None:
+    """The checks a camera passes, from a scene or from a calibration file."""
+    if not isinstance(c.name, str) or not c.name or c.name.startswith("robot/"):
+        raise SceneError(f"{at}.name: must be a non-empty string not starting with 'robot/' (robot cameras)")
+    if not (isinstance(c.size, list) and len(c.size) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                                  and 8 <= x <= 4096 for x in c.size)):
+        raise SceneError(f"{at}.size: expected [width, height] in pixels (8..4096), got {c.size!r}")
+    if c.intrinsics is not None:
+        _vec(c.intrinsics, 4, f"{at}.intrinsics")
+        if c.intrinsics[0] <= 0 or c.intrinsics[1] <= 0:
+            raise SceneError(f"{at}.intrinsics: fx and fy must be > 0")
+    else:
+        _num(c.fovy, f"{at}.fovy", 1, 170)
+    if c.body is None and c.pos is None and c.calibration is None:
+        raise SceneError(f"{at}: a world camera needs pos (and lookat or quat)")
+    if c.body is not None and not isinstance(c.body, str):
+        raise SceneError(f"{at}.body: must be a body name")
+    if c.pos is not None:
+        _vec(c.pos, 3, f"{at}.pos")
+    if c.lookat is not None:
+        _vec(c.lookat, 3, f"{at}.lookat")
+        if c.pos is not None and math.dist(c.pos, c.lookat) < 1e-6:
+            raise SceneError(f"{at}.lookat: equals pos (no view direction)")
+    if c.quat is not None:
+        _vec(c.quat, 4, f"{at}.quat")
+        if math.hypot(*c.quat) < 1e-9:
+            raise SceneError(f"{at}.quat: zero quaternion")
+    _vec(c.up, 3, f"{at}.up")
+
+
 def check_scene(s: SceneSpec) -> SceneSpec:
-    """Raise SceneError naming the field for anything that would not compile or make sense."""
+    """Raise SceneError naming the field for anything that would not compile or make sense. Shorthand
+    objects (``shape``/``size``) are expanded into ``geoms``; checking twice is harmless."""
     w = s.source
     if not isinstance(s.name, str) or not s.name:
         raise SceneError(f"{w}: name must be a non-empty string")
-    if not (isinstance(s.timestep, (int, float)) and 0 < s.timestep <= 0.01):
-        raise SceneError(f"{w}: timestep must be in (0, 0.01] s, got {s.timestep!r}")
+    _num(s.timestep, f"{w}: timestep", 0, 0.01, strict_lo=True)
     _vec(s.table.size, 2, f"{w}: table.size")
-    if not (isinstance(s.table.height, (int, float)) and 0 < s.table.height < 2):
-        raise SceneError(f"{w}: table.height must be in (0, 2) m")
-    names = set()
-    for i, o in enumerate(s.objects):
+    _num(s.table.height, f"{w}: table.height", 0, 2, strict_lo=True)
+    _vec(s.table.rgba, 4, f"{w}: table.rgba")
+    _vec(s.table.friction, 3, f"{w}: table.friction")
+    if not isinstance(s.robot.name, str):
+        raise SceneError(f"{w}: robot.name must be a string")
+    if s.robot.pos is not None:
+        _vec(s.robot.pos, 3, f"{w}: robot.pos")
+    if s.robot.yaw is not None:
+        _num(s.robot.yaw, f"{w}: robot.yaw")
+    if s.robot.calibration is not None and not isinstance(s.robot.calibration, str):
+        raise SceneError(f"{w}: robot.calibration must be a file path")
+    names: set[str] = set()
+    fixed: set[str] = set()
+    for i, o in enumerate(_list_of(s.objects, f"{w}: objects")):
         at = f"{w}: objects[{i}]"
         if not isinstance(o.name, str) or not o.name or "/" in o.name:
             raise SceneError(f"{at}.name: must be a non-empty string without '/'")
         if o.name in names:
             raise SceneError(f"{at}.name: {o.name!r} is used twice")
-        names.add(o.name)
         if o.shape is not None:
             if o.geoms:
                 raise SceneError(f"{at}: give either shape/size or geoms, not both")
             o.geoms = [GeomSpec(shape=o.shape, size=o.size or [], mesh=o.mesh, rgba=o.rgba, friction=o.friction)]
+            o.shape = o.size = o.mesh = None
         if not o.geoms:
             raise SceneError(f"{at}: needs shape/size or geoms")
-        for j, g in enumerate(o.geoms):
+        geom_names = set()
+        for j, g in enumerate(_list_of(o.geoms, f"{at}.geoms")):
             gat = f"{at}.geoms[{j}]"
             if g.shape not in SHAPES:
                 raise SceneError(f"{gat}.shape: {g.shape!r} is not one of {', '.join(SHAPES)}")
@@ -244,58 +298,71 @@ def check_scene(s: SceneSpec) -> SceneSpec:
             _vec(g.pos, 3, f"{gat}.pos")
             _vec(g.euler, 3, f"{gat}.euler")
             _vec(g.rgba, 4, f"{gat}.rgba")
+            if g.friction is not None:
+                _vec(g.friction, 3, f"{gat}.friction")
+            if g.name is not None:
+                if not isinstance(g.name, str) or g.name in geom_names:
+                    raise SceneError(f"{gat}.name: {g.name!r} is not a new name within the object")
+                geom_names.add(g.name)
         _vec(o.pos, (2, 3), f"{at}.pos")
         _vec(o.euler, 3, f"{at}.euler")
+        _vec(o.rgba, 4, f"{at}.rgba")
         _vec(o.friction, 3, f"{at}.friction")
         if o.solref is not None:
             _vec(o.solref, 2, f"{at}.solref")
-        if o.mass is not None and not (isinstance(o.mass, (int, float)) and o.mass > 0):
-            raise SceneError(f"{at}.mass: must be > 0")
+        if o.mass is not None:
+            _num(o.mass, f"{at}.mass", 0, strict_lo=True)
         if o.parent is not None:
-            if o.parent not in names or not any(p.name == o.parent and p.fixed for p in s.objects):
+            if o.parent not in fixed:
                 raise SceneError(f"{at}.parent: {o.parent!r} is not a fixed object listed before it")
             if not o.fixed or len(o.pos) != 3:
                 raise SceneError(f"{at}: an attached object is fixed and gives pos = [x, y, z] in its parent's frame")
-        if o.joint is not None and not o.fixed:
-            raise SceneError(f"{at}.joint: only fixed bodies take a joint (movable ones are free)")
-        if o.joint is not None and o.joint.type not in ("slide", "hinge"):
-            raise SceneError(f"{at}.joint.type: must be slide or hinge")
+        if o.joint is not None:
+            j = o.joint
+            if not o.fixed:
+                raise SceneError(f"{at}.joint: only fixed bodies take a joint (movable ones are free)")
+            if j.type not in ("slide", "hinge"):
+                raise SceneError(f"{at}.joint.type: must be slide or hinge")
+            _vec(j.axis, 3, f"{at}.joint.axis")
+            if math.hypot(*j.axis) < 1e-9:
+                raise SceneError(f"{at}.joint.axis: zero axis")
+            if j.range is not None:
+                _vec(j.range, 2, f"{at}.joint.range")
+                if j.range[0] >= j.range[1]:
+                    raise SceneError(f"{at}.joint.range: expected [lo, hi] with lo < hi")
+            for k in ("stiffness", "damping"):
+                _num(getattr(j, k), f"{at}.joint.{k}", 0)
+            _num(j.springref, f"{at}.joint.springref")
         r = o.randomize
-        if r.xy is not None and not (isinstance(r.xy, list) and len(r.xy) == 2):
-            raise SceneError(f"{at}.randomize.xy: expected [[dx_lo, dy_lo], [dx_hi, dy_hi]]")
         if r.xy is not None:
+            if not (isinstance(r.xy, list) and len(r.xy) == 2):
+                raise SceneError(f"{at}.randomize.xy: expected [[dx_lo, dy_lo], [dx_hi, dy_hi]]")
             for k in range(2):
                 _vec(r.xy[k], 2, f"{at}.randomize.xy[{k}]")
         if r.yaw is not None:
             _vec(r.yaw, 2, f"{at}.randomize.yaw")
         if r.rgba is not None:
-            for k, c in enumerate(r.rgba):
+            for k, c in enumerate(_list_of(r.rgba, f"{at}.randomize.rgba")):
                 _vec(c, 4, f"{at}.randomize.rgba[{k}]")
+        names.add(o.name)
+        if o.fixed:
+            fixed.add(o.name)
     cams = set()
-    for i, c in enumerate(s.cameras):
+    for i, c in enumerate(_list_of(s.cameras, f"{w}: cameras")):
         at = f"{w}: cameras[{i}]"
-        if not isinstance(c.name, str) or not c.name:
-            raise SceneError(f"{at}.name: must be a non-empty string")
+        check_camera(c, at)
         if c.name in cams:
             raise SceneError(f"{at}.name: {c.name!r} is used twice")
         cams.add(c.name)
-        if not (isinstance(c.size, list) and len(c.size) == 2 and all(isinstance(x, int) and 8 <= x <= 4096
-                                                                      for x in c.size)):
-            raise SceneError(f"{at}.size: expected [width, height] in pixels (8..4096), got {c.size!r}")
-        if c.intrinsics is not None:
-            _vec(c.intrinsics, 4, f"{at}.intrinsics")
-        elif not (isinstance(c.fovy, (int, float)) and 1 <= c.fovy <= 170):
-            raise SceneError(f"{at}.fovy: must be in [1, 170] degrees")
-        if c.body is None and c.pos is None and c.calibration is None:
-            raise SceneError(f"{at}: a world camera needs pos (and lookat or quat)")
-        if c.pos is not None:
-            _vec(c.pos, 3, f"{at}.pos")
-        if c.lookat is not None:
-            _vec(c.lookat, 3, f"{at}.lookat")
-        if c.quat is not None:
-            _vec(c.quat, 4, f"{at}.quat")
-    if not isinstance(s.robot.name, str):
-        raise SceneError(f"{w}: robot.name must be a string")
+    for i, light in enumerate(_list_of(s.lights, f"{w}: lights")):
+        for k in ("pos", "dir", "diffuse"):
+            _vec(getattr(light, k), 3, f"{w}: lights[{i}].{k}")
+    r = s.randomize
+    for k in ("light", "camera_pos", "camera_rot", "min_separation"):
+        _num(getattr(r, k), f"{w}: randomize.{k}", 0)
+    if r.table_rgba is not None:
+        for k, c in enumerate(_list_of(r.table_rgba, f"{w}: randomize.table_rgba")):
+            _vec(c, 4, f"{w}: randomize.table_rgba[{k}]")
     return s
 
 

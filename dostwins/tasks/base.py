@@ -33,6 +33,7 @@ class Task:
     horizon: ClassVar[int] = 120  # control steps
     prompts: ClassVar[tuple[str, ...]] = ()
     needs_memory: ClassVar[bool] = False
+    sample_hz: ClassVar[float | None] = None  # call on_sample this often within a control step (fast events)
 
     def __init__(self) -> None:
         self.vars: dict[str, Any] = {}  # what reset drew (colours, order, ...): part of the prompt
@@ -55,6 +56,16 @@ class Task:
 
     def on_step(self, env: TwinEnv) -> None:
         """Called after every control step (tasks that track events, such as button presses)."""
+
+    def on_sample(self, env: TwinEnv) -> None:
+        """Called ``sample_hz`` times a second during physics (when ``sample_hz`` is set)."""
+
+    def internal_state(self) -> dict | None:
+        """What the task tracks during an episode beyond the simulator (for exact replay)."""
+        return None
+
+    def set_internal_state(self, state: dict | None) -> None:
+        pass
 
     def expert(self, env: TwinEnv) -> Expert:
         raise NotImplementedError

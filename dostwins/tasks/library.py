@@ -1,4 +1,4 @@
-"""The shipped tasks: pick_cube, stack_cube, fruits_in_basket, set_plates, push_buttons, aloha_transfer_cube."""
+"""The shipped tasks: pick_cube, stack_cube, fruits_in_basket, set_plates, push_buttons, aloha_handover."""
 
 from __future__ import annotations
 
@@ -231,8 +231,9 @@ class PushButtons(Task):
     description = "press three buttons in a given order (they spring back: remember which are done)"
     horizon = 160
     needs_memory = True
-    prompts = ("press the {0}, {1} and {2} buttons in that order", "push the {0} button, then the {1}, then the {2}",
-               "press {0}, then {1}, then {2}")
+    prompts = ("press the {first}, {second} and {third} buttons in that order",
+               "push the {first} button, then the {second}, then the {third}",
+               "press {first}, then {second}, then {third}")
     BUTTONS = ("button_0", "button_1", "button_2")
     COLORS = ("red", "green", "blue")
     DOWN, UP = -0.008, -0.004  # joint positions that count as pressed / released again
@@ -244,18 +245,23 @@ class PushButtons(Task):
             _paint(env, b, COLORS[c])
         self.color_of = dict(zip(self.BUTTONS, colors, strict=True))
         self.order = [str(c) for c in rng.permutation(self.COLORS)]
-        self.vars = {"order": self.order}
+        self.vars = {"first": self.order[0], "second": self.order[1], "third": self.order[2]}
         self.presses: list[str] = []
         self._down = {b: False for b in self.BUTTONS}
-
-    def prompt(self, rng):
-        template = self.prompts[int(rng.integers(len(self.prompts)))]
-        return template.format(*self.order)
 
     def _depth(self, env, b: str) -> float:
         return float(env.data.qpos[env.scene.objects[b].qpos])
 
-    def on_step(self, env) -> None:
+    sample_hz = 200.0  # a tap shorter than a control period still counts
+
+    def internal_state(self):
+        return {"presses": list(self.presses), "down": dict(self._down)}
+
+    def set_internal_state(self, state):
+        if state:
+            self.presses, self._down = list(state["presses"]), dict(state["down"])
+
+    def on_sample(self, env) -> None:
         for b in self.BUTTONS:
             d = self._depth(env, b)
             if not self._down[b] and d < self.DOWN:

@@ -92,3 +92,41 @@ def test_cli(tmp_path):
     assert "1 episodes written, 0 failed" in res.stdout
     res = run("collect", "--task", "fly", "--episodes", "1", "--out", str(tmp_path / "x"))
     assert res.returncode == 2 and res.stderr.startswith("error: no task 'fly'") and "Traceback" not in res.stderr
+
+
+def test_two_runs_in_one_process_use_their_own_settings(tmp_path):
+    collect(CollectConfig(task="pick_cube", episodes=1, image_size=SMALL), tmp_path / "a", progress=False)
+    collect(CollectConfig(task="pick_cube", robot="widowx", controller="joint", episodes=1, image_size=SMALL),
+            tmp_path / "b", progress=False)
+    r = DexdataReader(tmp_path / "b")
+    assert r.meta.robot == "widowx" and r.meta.episodes["ep_000000"]["robot"] == "widowx"
+    line = r.table(0).line(0)
+    assert len(line["sim"]["qpos"]) == 15  # the WidowX scene (8 robot + 7 cube), not the Panda's 16
+    np.testing.assert_allclose(line["state"][:6], line["sim"]["qpos"][:6], atol=1e-6)  # joint states
+    assert len(line["sim"]["target"]) == 7  # the targets this line's action became (6 joints + gripper)
+    np.testing.assert_allclose(line["sim"]["target"][:6], line["action"][:6], atol=1e-6)
+
+
+def test_crashes_are_retried_and_a_torn_log_is_repaired(tmp_path):
+    out = tmp_path / "r"
+    collect(CollectConfig(task="pick_cube", episodes=1, image_size=SMALL), out, progress=False)
+    log = out / "collect_log.jsonl"
+    with open(log, "a") as f:
+        f.write(json.dumps({"index": 1, "seed": 1, "success": False, "reason": "RuntimeError: EGL went away"}) + "\n")
+        f.write('{"index": 2, "se')  # killed while appending
+    rep = collect(CollectConfig(task="pick_cube", episodes=3, image_size=SMALL), out, progress=False)
+    assert (rep.skipped, rep.succeeded) == (1, 2)  # the crash (1) and the torn record (2) are done again
+    assert [json.loads(x)["index"] for x in log.read_text().splitlines()] == [0, 1, 1, 2]
+    assert DexdataReader(out).num_episodes == 3
+
+
+def test_changing_the_seed_of_a_run_is_refused(tmp_path):
+    out = tmp_path / "s"
+    collect(CollectConfig(task="pick_cube", episodes=1, seed=0, image_size=SMALL), out, progress=False)
+    with pytest.raises(DexdataError, match="'seed': 0"):
+        collect(CollectConfig(task="pick_cube", episodes=2, seed=7, image_size=SMALL), out, progress=False)
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        collect(CollectConfig(task="pick_cube", episodes=1, seed=-1), tmp_path / "neg", progress=False)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="exists and is not a folder"):
+        collect(CollectConfig(task="pick_cube", episodes=1), tmp_path / "file", progress=False)

@@ -80,3 +80,17 @@ def test_depth_views():
     d = obs["depths"]["front"]
     assert d.shape == (48, 64) and d.dtype == np.float32
     assert 0.3 < float(np.median(d)) < 1.5  # the table, about a metre from the overhead camera
+
+
+def test_task_state_travels_with_the_sim_state():
+    env = TwinEnv("push_buttons", render=False)
+    env.reset(2)
+    expert = env.expert()
+    while not env.task.presses:
+        env.step(expert.act(env))
+    s = env.sim_state()
+    assert s["task"]["presses"] == env.task.presses
+    other = TwinEnv("push_buttons", render=False)
+    other.reset(2)
+    other.set_sim_state(s)
+    assert other.task.presses == env.task.presses and other.task.success(other) == env.task.success(env)

@@ -60,9 +60,19 @@ def test_camera_calibration_file_overrides_the_scene(tmp_path):
     c = m.camera("c").id
     np.testing.assert_allclose(m.cam_pos[c], [0.55, 0.05, 1.25])
     np.testing.assert_allclose(intrinsics_matrix(m, c, 224, 160)[[0, 1, 0, 1], [0, 1, 2, 2]], [210, 205, 115, 78])
-    cal.write_text("fov = 3\n")
-    with pytest.raises(SceneError, match=r"c\.toml: unknown fields \['fov'\]"):
-        ball_scene({"calibration": str(cal)})
+    cal.write_text("size = [320, 240]\nintrinsics = [300.0, 300.0, 160.0, 120.0]\n")
+    scene = ball_scene({"fovy": 50, "quat": [1, 0, 0, 0], "calibration": str(cal)})
+    assert scene.cameras["c"] == (320, 240)  # the file's size is what renders
+    cal.write_text("lookat = [0.1, 0.0, 0.75]\n")  # the file's lookat wins over the scene's quat
+    scene = ball_scene({"fovy": 50, "quat": [1, 0, 0, 0], "calibration": str(cal)})
+    assert not np.allclose(scene.model.cam_quat[scene.model.camera("c").id], [1, 0, 0, 0])
+    for text, match in [("fov = 3\n", r"c\.toml: unknown fields \['fov'\]"),
+                        ("quat = [1, 0, 0, 0]\nlookat = [0, 0, 0]\n", "quat or lookat, not both"),
+                        ("intrinsics = [0.0, 100.0, 50.0, 50.0]\n", "fx and fy must be > 0"),
+                        ("size = [640]\n", r"size: expected \[width, height\]")]:
+        cal.write_text(text)
+        with pytest.raises(SceneError, match=match):
+            ball_scene({"calibration": str(cal)})
 
 
 def test_layouts_are_seeded_and_keep_their_distance():
@@ -80,6 +90,21 @@ def test_layouts_are_seeded_and_keep_their_distance():
         dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(4)
         assert dist.min() >= 0.13 - 1e-9
     assert not np.allclose(d1.xpos[scene.objects["basket"].body], basket)  # the fixed basket moves per episode
+
+
+def test_rotated_objects_rest_on_the_table():
+    scene = Scene(scene_from_dict({"name": "r", "robot": {"name": "widowx"}, "objects": [
+        {"name": "can", "shape": "cylinder", "size": [0.03, 0.06], "euler": [1.5707963, 0, 0], "pos": [0.1, 0.0]},
+        {"name": "box", "shape": "box", "size": [0.05, 0.01, 0.02], "euler": [1.5707963, 0, 0.4],
+         "pos": [-0.1, 0.1]}]}))
+    d = mujoco.MjData(scene.model)
+    scene.reset(d, np.random.default_rng(0))
+    z0 = {n: d.xpos[scene.objects[n].body][2] for n in ("can", "box")}
+    assert z0["can"] == pytest.approx(0.75 + 0.03, abs=1e-6)  # lying on its side: its radius up
+    assert z0["box"] == pytest.approx(0.75 + 0.01, abs=1e-6)  # on its 0.05 x 0.02 face
+    mujoco.mj_step(scene.model, d, nstep=300)
+    for n, z in z0.items():
+        assert abs(d.xpos[scene.objects[n].body][2] - z) < 0.003, n
 
 
 def test_objects_rest_on_the_table():
@@ -101,9 +126,26 @@ def test_objects_rest_on_the_table():
      r"objects\[1\]\.name: 'a' is used twice"),
     ({"cameras": [{"name": "c", "size": [224, 224], "fovy": 500, "pos": [1, 0, 1]}]}, r"cameras\[0\]\.fovy"),
     ({"cameras": [{"name": "c", "size": [224]}]}, r"cameras\[0\]\.size: expected \[width, height\]"),
-    ({"timestep": 0.5}, "timestep must be in"),
+    ({"timestep": 0.5}, "timestep: expected a number in"),
     ({"objects": [{"name": "b", "shape": "sphere", "size": [0.01], "parent": "nope", "fixed": True,
                    "pos": [0, 0, 0]}]}, r"objects\[0\]\.parent: 'nope' is not a fixed object"),
+    ({"objects": [{"name": "b", "shape": "sphere", "size": [0.01], "parent": "b", "fixed": True,
+                   "pos": [0, 0, 0]}]}, r"objects\[0\]\.parent: 'b' is not a fixed object listed before it"),
+    ({"lights": [{"pos": [0, 1]}]}, r"lights\[0\]\.pos: expected 3 numbers"),
+    ({"randomize": {"light": "x"}}, r"randomize\.light: expected a number"),
+    ({"randomize": {"camera_pos": -1.0}}, r"randomize\.camera_pos: expected a number in \[0"),
+    ({"randomize": {"table_rgba": [[1, 0]]}}, r"randomize\.table_rgba\[0\]: expected 4 numbers"),
+    ({"table": {"rgba": [1, 0, 0]}}, r"table\.rgba: expected 4 numbers"),
+    ({"robot": {"name": "panda", "pos": [0, 0]}}, r"robot\.pos: expected 3 numbers"),
+    ({"robot": {"name": "panda", "yaw": "a"}}, r"robot\.yaw: expected a number"),
+    ({"objects": [{"name": "k", "shape": "box", "size": [0.1, 0.1, 0.1], "fixed": True,
+                   "joint": {"axis": [0, 0, 0]}}]}, r"objects\[0\]\.joint\.axis: zero axis"),
+    ({"objects": [{"name": "k", "shape": "box", "size": [0.1, 0.1, 0.1], "friction": [1, 0]}]},
+     r"objects\[0\]\.(geoms\[0\]\.)?friction: expected 3 numbers"),
+    ({"cameras": {"name": "c"}}, r"cameras: expected a list"),
+    ({"cameras": [{"name": "robot/wrist", "pos": [1, 0, 1]}]}, r"cameras\[0\]\.name: must be .* not starting"),
+    ({"cameras": [{"name": "c", "pos": [1, 0, 1], "lookat": [1, 0, 1]}]}, r"cameras\[0\]\.lookat: equals pos"),
+    ({"cameras": [{"name": "c", "pos": [1, 0, 1], "intrinsics": [0, 1, 1, 1]}]}, "fx and fy must be > 0"),
 ])
 def test_bad_scenes_name_the_field(change, match):
     with pytest.raises(SceneError, match=match):
@@ -116,3 +158,16 @@ def test_scene_file_errors(tmp_path):
     (tmp_path / "s.toml").write_text("name = \n")
     with pytest.raises(SceneError, match=r"s\.toml: not valid TOML"):
         load_scene(tmp_path / "s.toml")
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"cameras": [{"name": "c", "body": "nowhere", "pos": [0, 0, 0]}]}, "camera 'c': no body 'nowhere'"),
+    ({"objects": [{"name": "m", "shape": "mesh", "mesh": "objects/none.obj"}]}, "object 'm': no mesh file"),
+    ({"objects": [{"name": "a", "shape": "sphere", "size": [0.02], "randomize": {"xy": [[0, 0], [0.001, 0.001]]}},
+                  {"name": "b", "shape": "sphere", "size": [0.02], "randomize": {"xy": [[0, 0], [0.001, 0.001]]}}],
+      "randomize": {"min_separation": 0.1}}, "no layout keeps objects 0.1 m apart"),
+])
+def test_build_errors_name_the_scene(change, match):
+    with pytest.raises(SceneError, match=match):
+        scene = Scene(scene_from_dict({"name": "x", "robot": {"name": "widowx"}, **change}, "x.toml"))
+        scene.reset(mujoco.MjData(scene.model), np.random.default_rng(0))

@@ -397,6 +397,10 @@ def test_episode_records_survive_a_torn_append_but_not_garbage(tmp_path):
     with open(log, "a") as f:
         f.write('{"episode": "ep_000009", "se')  # a crash while appending
     assert DexdataReader(tmp_path / "ds").meta.episodes["ep_000001"]["seed"] == 4
+    with DexdataWriter(tmp_path / "ds", meta()) as w:  # the next append cuts the torn tail off first
+        write_episode(w, 2, rng, meta={"seed": 5})
+    assert [json.loads(x)["episode"] for x in log.read_text().splitlines()] == ["ep_000001", "ep_000002"]
+    assert DexdataReader(tmp_path / "ds").meta.episodes["ep_000002"]["seed"] == 5
     log.write_text('{"episode": "ep_000001"}\nnot json\n{"episode": "ep_000002"}\n')
     with pytest.raises(DexdataError, match=r"episodes\.jsonl:2: episode record is not valid JSON"):
         DexdataReader(tmp_path / "ds")

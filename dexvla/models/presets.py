@@ -1,0 +1,118 @@
+"""Named model configs for the LLMs and vision towers, and the one place that turns a name or a
+local folder into a ``transformers`` module.
+
+A model field names either a preset below (a random init from that config: what tests, CPU demos and
+throughput benchmarks use) or a local HF folder (``from_pretrained``: what users with real weights do).
+Nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from transformers import (AutoConfig, AutoModelForCausalLM, CLIPVisionConfig, CLIPVisionModel, PretrainedConfig,
+                          PreTrainedModel, Qwen2Config, Qwen3Config, SiglipVisionConfig, SiglipVisionModel)
+
+LLM_PRESETS: dict[str, dict[str, Any]] = {
+    # CPU-sized: trains in minutes on two cores
+    "qwen2-tiny": dict(family="qwen2", hidden_size=128, intermediate_size=384, num_hidden_layers=4,
+                       num_attention_heads=4, num_key_value_heads=2, tie_word_embeddings=True),
+    "qwen3-tiny": dict(family="qwen3", hidden_size=128, intermediate_size=384, num_hidden_layers=4,
+                       num_attention_heads=4, num_key_value_heads=2, head_dim=32, tie_word_embeddings=True),
+    # the published shapes (random init here; load real weights from a folder)
+    "qwen2.5-0.5b": dict(family="qwen2", hidden_size=896, intermediate_size=4864, num_hidden_layers=24,
+                         num_attention_heads=14, num_key_value_heads=2, tie_word_embeddings=True,
+                         rope_theta=1_000_000.0, vocab_size=151_936),
+    "qwen2.5-1.5b": dict(family="qwen2", hidden_size=1536, intermediate_size=8960, num_hidden_layers=28,
+                         num_attention_heads=12, num_key_value_heads=2, tie_word_embeddings=True,
+                         rope_theta=1_000_000.0, vocab_size=151_936),
+    "qwen3-0.6b": dict(family="qwen3", hidden_size=1024, intermediate_size=3072, num_hidden_layers=28,
+                       num_attention_heads=16, num_key_value_heads=8, head_dim=128, tie_word_embeddings=True,
+                       rope_theta=1_000_000.0, vocab_size=151_936),
+}
+
+VISION_PRESETS: dict[str, dict[str, Any]] = {
+    "siglip-tiny": dict(family="siglip", hidden_size=128, intermediate_size=384, num_hidden_layers=2,
+                        num_attention_heads=4, patch_size=16),
+    "clip-tiny": dict(family="clip", hidden_size=128, intermediate_size=384, num_hidden_layers=2,
+                      num_attention_heads=4, patch_size=16),
+    "siglip-base": dict(family="siglip", hidden_size=768, intermediate_size=3072, num_hidden_layers=12,
+                        num_attention_heads=12, patch_size=16),
+    "clip-base": dict(family="clip", hidden_size=768, intermediate_size=3072, num_hidden_layers=12,
+                      num_attention_heads=12, patch_size=16),
+    "clip-large": dict(family="clip", hidden_size=1024, intermediate_size=4096, num_hidden_layers=24,
+                       num_attention_heads=16, patch_size=14),
+}
+
+_LLM_CONFIGS = {"qwen2": Qwen2Config, "qwen3": Qwen3Config}
+_VISION = {"siglip": (SiglipVisionConfig, SiglipVisionModel), "clip": (CLIPVisionConfig, CLIPVisionModel)}
+# per-family pixel normalization (what each tower was trained with)
+IMAGE_MEAN_STD = {"siglip": ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5)),
+                  "clip": ((0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711))}
+
+
+def is_folder(name: str) -> bool:
+    return (Path(name) / "config.json").is_file()
+
+
+def _unknown(kind: str, name: str, presets: dict) -> ValueError:
+    return ValueError(f"{kind} {name!r} is neither a preset ({', '.join(presets)}) nor a local HF folder "
+                      f"with a config.json")
+
+
+def llm_config(name: str, vocab_size: int) -> PretrainedConfig:
+    """The config of LLM ``name`` (a preset or a folder); presets take the tokenizer's vocab size."""
+    if is_folder(name):
+        return AutoConfig.from_pretrained(name, local_files_only=True)
+    if name not in LLM_PRESETS:
+        raise _unknown("llm", name, LLM_PRESETS)
+    kw = dict(LLM_PRESETS[name])
+    family = kw.pop("family")
+    kw["vocab_size"] = max(vocab_size, kw.get("vocab_size", 0))
+    return _LLM_CONFIGS[family](**kw)
+
+
+def build_llm(name: str, vocab_size: int, attn_implementation: str = "sdpa") -> PreTrainedModel:
+    """A causal LM: weights from a folder, or a random init of a preset, with room for ``vocab_size`` tokens."""
+    if is_folder(name):
+        model = AutoModelForCausalLM.from_pretrained(name, local_files_only=True, dtype=torch.float32,
+                                                     attn_implementation=attn_implementation)
+    else:
+        cfg = llm_config(name, vocab_size)
+        cfg._attn_implementation = attn_implementation
+        model = AutoModelForCausalLM.from_config(cfg)
+    if model.get_input_embeddings().num_embeddings < vocab_size:
+        model.resize_token_embeddings(vocab_size, mean_resizing=False)
+    return model
+
+
+def vision_family(name: str) -> str:
+    if is_folder(name):
+        cfg = AutoConfig.from_pretrained(name, local_files_only=True)
+        family = getattr(cfg, "model_type", "").replace("_vision_model", "")
+    elif name in VISION_PRESETS:
+        family = VISION_PRESETS[name]["family"]
+    else:
+        raise _unknown("vision tower", name, VISION_PRESETS)
+    if family not in _VISION:
+        raise ValueError(f"vision tower {name!r}: model type {family!r} is not one of {sorted(_VISION)}")
+    return family
+
+
+def build_vision(name: str, image_size: int) -> tuple[PreTrainedModel, str]:
+    """(vision model, family): a SigLIP or CLIP vision tower from a folder or a preset at ``image_size``.
+
+    A folder holding a full CLIP/SigLIP model (text + vision) loads its vision half."""
+    family = vision_family(name)
+    cfg_cls, model_cls = _VISION[family]
+    if is_folder(name):
+        model = model_cls.from_pretrained(name, local_files_only=True, dtype=torch.float32)
+        if model.config.image_size != image_size:
+            raise ValueError(f"vision tower {name!r} takes {model.config.image_size}px images; set "
+                             f"model.image_size={model.config.image_size}")
+        return model, family
+    kw = dict(VISION_PRESETS[name])
+    kw.pop("family")
+    return model_cls(cfg_cls(image_size=image_size, **kw)), family

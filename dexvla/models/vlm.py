@@ -1,0 +1,146 @@
+"""DexboticVLM: vision tower + projector + causal LLM, with image tokens spliced into the prompt.
+
+The processor expands each prompt's ``<image>`` into ``V * N`` ``IMAGE_PAD`` ids (V views, N patches
+a view); :meth:`DexboticVLM.embed` scatters the projected image features into those slots, so one
+batched LLM forward covers every sample. Sequences are left-padded: the last position of every row
+is its final prompt token (the ``<|action|>`` query), whatever the prompt's length. Position ids
+count valid tokens only.
+
+Attention is causal by default; policies pass a block mask from :func:`block_mask` for prefix-LM
+(pi0) and parallel-decoding (OFT) layouts.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+from transformers import DynamicCache, PreTrainedModel
+
+from .presets import build_llm
+from .projector import build_projector
+from .vision import VisionTower
+
+
+@dataclass
+class VLMConfig:
+    """Which towers make the VLM. ``llm`` / ``vision``: a preset name or a local HF folder."""
+
+    llm: str = "qwen2-tiny"
+    vision: str = "siglip-tiny"
+    projector: str = "mlp2x_gelu"
+    image_size: int = 224
+    attn_implementation: str = "sdpa"
+
+
+def positions(attention_mask: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+    """Position ids counting valid tokens only (left padding gets position 0), offset by ``start`` [B]."""
+    pos = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
+    return pos if start is None else pos + start[:, None]
+
+
+def block_mask(valid: torch.Tensor, new_block: torch.Tensor) -> torch.Tensor:
+    """A [B, 1, L, L] boolean attention mask (True = may attend) for block-causal layouts.
+
+    ``valid`` [B, L] marks real tokens; ``new_block`` [L] or [B, L] is 1 where a token starts a new
+    block. Token i sees token j when j's block is not after i's: all ones = causal, a zero run = a
+    bidirectional block (pi0's prefix, OFT's action slots). Every token sees itself, so padded rows
+    never softmax over nothing."""
+    blocks = torch.broadcast_to(new_block, valid.shape).long().cumsum(-1)
+    mask = (blocks[:, None, :] <= blocks[:, :, None]) & valid[:, None, :] & valid[:, :, None]
+    eye = torch.eye(valid.shape[1], dtype=torch.bool, device=valid.device)
+    return (mask | eye)[:, None]
+
+
+def cache_kwarg(model: nn.Module) -> str:
+    """The name under which this transformers version's decoder takes a KV cache."""
+    params = inspect.signature(model.forward).parameters
+    return "cache" if "cache" in params else "past_key_values"
+
+
+def new_cache(config: Any) -> DynamicCache:
+    try:
+        return DynamicCache(config=config)
+    except TypeError:  # older transformers
+        return DynamicCache()
+
+
+def cache_layer(cache: DynamicCache, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(keys, values) [B, kv_heads, L, head_dim] of layer i, after RoPE."""
+    layer = cache.layers[i]
+    return layer.keys, layer.values
+
+
+class DexboticVLM(nn.Module):
+    def __init__(self, cfg: VLMConfig, vocab_size: int, image_pad_id: int):
+        super().__init__()
+        self.cfg = cfg
+        self.vision = VisionTower(cfg.vision, cfg.image_size)
+        self.llm: PreTrainedModel = build_llm(cfg.llm, vocab_size, cfg.attn_implementation)
+        self.projector = build_projector(cfg.projector, self.vision.hidden_size, self.hidden_size)
+        self.image_pad_id = image_pad_id
+        self._cache_kw = cache_kwarg(self.llm.model)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.llm.config.hidden_size
+
+    @property
+    def tokens_per_image(self) -> int:
+        return self.vision.tokens_per_image
+
+    @property
+    def decoder(self) -> nn.Module:
+        """The LLM without its LM head (hidden states out)."""
+        return self.llm.model
+
+    def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
+        return self.llm.get_input_embeddings()(input_ids)
+
+    def embed(self, input_ids: torch.Tensor, images: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+        """Token embeddings [B, L, H] with image features in the IMAGE_PAD slots.
+
+        ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids."""
+        embeds = self.embed_tokens(input_ids)
+        feats = self.projector(self.vision(images, film=film)).to(embeds.dtype)
+        slots = input_ids == self.image_pad_id
+        per_row = slots.sum(-1)
+        if not bool((per_row == feats.shape[1]).all()):
+            raise ValueError(f"prompts hold {per_row.tolist()} image slots, the images give {feats.shape[1]} "
+                             f"tokens a sample (views x {self.tokens_per_image})")
+        return embeds.masked_scatter(slots[..., None], feats)
+
+    def forward(self, embeds: torch.Tensor, attention_mask: torch.Tensor, position_ids: torch.Tensor | None = None,
+                mask_4d: torch.Tensor | None = None, cache: DynamicCache | None = None) -> torch.Tensor:
+        """Last hidden states [B, L, H]. ``mask_4d`` (see :func:`block_mask`) replaces the causal mask;
+        ``cache`` (a DynamicCache) is filled with every layer's keys and values."""
+        if position_ids is None:
+            position_ids = positions(attention_mask)
+        kw: dict[str, Any] = {"inputs_embeds": embeds, "position_ids": position_ids,
+                              "attention_mask": mask_4d if mask_4d is not None else attention_mask,
+                              "use_cache": cache is not None}
+        if cache is not None:
+            kw[self._cache_kw] = cache
+        return self.decoder(**kw).last_hidden_state
+
+    def logits(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.llm.get_output_embeddings()(hidden)
+
+    def decode_step(self, embeds: torch.Tensor, attention_mask: torch.Tensor, position_ids: torch.Tensor,
+                    cache: DynamicCache) -> torch.Tensor:
+        """One incremental step: ``embeds`` [B, 1, H] appended after what ``cache`` holds; the mask
+        covers the cached tokens and the new one. Returns the new token's hidden state [B, 1, H]."""
+        out = self.decoder(inputs_embeds=embeds, attention_mask=attention_mask, position_ids=position_ids,
+                           use_cache=True, **{self._cache_kw: cache})
+        return out.last_hidden_state
+
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        return {"vision": list(self.vision.parameters()), "projector": list(self.projector.parameters()),
+                "llm": list(self.llm.parameters())}
+
+    def enable_gradient_checkpointing(self) -> None:
+        self.llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        self.vision.model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})

@@ -1,0 +1,146 @@
+"""What every dexvla policy shares: its config base, the model base class, the masked action loss and
+the registry.
+
+A policy = a config dataclass (``<Name>Config``, the Exp's ``model`` field) + an ``nn.Module`` built on
+:class:`~dexvla.models.vlm.DexboticVLM` + the shared :class:`~dexvla.policies.processor.Processor`.
+Models see normalized, dim-padded actions ``[B, T, D]``: ``forward(batch) -> (loss, metrics)`` for
+training, ``predict(batch) -> [B, T, D]`` for inference.
+
+Hybrid arms: actions are padded to ``action_dim`` (16: two 7-dim arms + grippers) with a per-sample
+``action_dim_mask``; :func:`masked_action_loss` averages only over real dims of real (not padded) steps,
+so single-arm and dual-arm episodes train one model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from transformers import PreTrainedTokenizerBase
+
+from ..models.tokenizer import IMAGE_PAD, add_special_tokens, token_id
+from ..models.vlm import DexboticVLM, VLMConfig
+
+Batch = dict[str, Any]
+
+
+@dataclass
+class PolicyConfig:
+    """Fields every policy has. ``horizon`` is the action chunk length T, ``action_dim`` the padded D."""
+
+    vlm: VLMConfig = field(default_factory=VLMConfig)
+    horizon: int = 16
+    action_dim: int = 16
+    freeze: list[str] = field(default_factory=list)  # of: vision, projector, llm, head
+    gradient_checkpointing: bool = False
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"model.horizon must be >= 1, got {self.horizon}")
+        if self.action_dim < 1:
+            raise ValueError(f"model.action_dim must be >= 1, got {self.action_dim}")
+        bad = [f for f in self.freeze if f not in PARAM_GROUPS]
+        if bad:
+            raise ValueError(f"model.freeze: {bad} not among {PARAM_GROUPS}")
+
+
+PARAM_GROUPS = ("vision", "projector", "llm", "head")
+
+
+def masked_action_loss(err: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """Mean of ``err`` [B, T, D] over real dims (``action_dim_mask`` [B, D]) of real steps (not
+    ``action_is_pad`` [B, T]); all dims / steps count where the batch lacks the masks."""
+    b, t, d = err.shape
+    w = torch.ones((b, t, d), device=err.device, dtype=err.dtype)
+    if "action_dim_mask" in batch:
+        w = w * batch["action_dim_mask"].to(err.device, err.dtype)[:, None, :]
+    if "action_is_pad" in batch:
+        w = w * (~batch["action_is_pad"].to(err.device, torch.bool)).to(err.dtype)[:, :, None]
+    return (err * w).sum() / w.sum().clamp(min=1.0)
+
+
+class VLAPolicy(nn.Module):
+    """Base class. Subclasses set ``name`` and ``config_class``, build their head in ``__init__`` and
+    implement ``forward`` and ``predict``."""
+
+    name: ClassVar[str] = ""
+    config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+
+    def __init__(self, cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase):
+        super().__init__()
+        self.cfg = cfg
+        self.vlm = DexboticVLM(cfg.vlm, len(tokenizer), token_id(tokenizer, IMAGE_PAD))
+        if cfg.gradient_checkpointing:
+            self.vlm.enable_gradient_checkpointing()
+
+    @classmethod
+    def prepare_tokenizer(cls, tokenizer: PreTrainedTokenizerBase, cfg: PolicyConfig) -> PreTrainedTokenizerBase:
+        """Add the special tokens this policy needs (before building the model)."""
+        return add_special_tokens(tokenizer)
+
+    # ---- what subclasses implement
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def head_modules(self) -> list[nn.Module]:
+        """The modules that are not the VLM (the action head)."""
+        return [m for n, m in self.named_children() if n != "vlm"]
+
+    def reset(self) -> None:
+        """A new episode starts (stateless policies do nothing)."""
+
+    # ---- shared plumbing
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        groups = self.vlm.param_groups()
+        groups["head"] = [p for m in self.head_modules() for p in m.parameters()]
+        return groups
+
+    def apply_freeze(self) -> None:
+        groups = self.param_groups()
+        for name in self.cfg.freeze:
+            for p in groups[name]:
+                p.requires_grad_(False)
+
+    def prefix(self, batch: Batch, film: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images."""
+        ids = batch["input_ids"].to(self.device)
+        mask = batch["attention_mask"].to(self.device)
+        return self.vlm.embed(ids, batch["pixels"].to(self.device), film=film), mask
+
+    def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``."""
+        embeds, mask = self.prefix(batch)
+        return self.vlm(embeds, mask), mask
+
+
+POLICIES: dict[str, type[VLAPolicy]] = {}
+
+
+def register_policy(cls: type[VLAPolicy]) -> type[VLAPolicy]:
+    if not cls.name:
+        raise ValueError(f"{cls.__name__} has no name")
+    if cls.name in POLICIES and POLICIES[cls.name] is not cls:
+        raise ValueError(f"policy {cls.name!r} is registered twice")
+    POLICIES[cls.name] = cls
+    return cls
+
+
+def policy_class(name: str) -> type[VLAPolicy]:
+    from . import cogact, discrete, memvla, oft, pi0  # noqa: F401  (registers them)
+
+    if name not in POLICIES:
+        raise KeyError(f"unknown policy {name!r}; known: {', '.join(sorted(POLICIES))}")
+    return POLICIES[name]
+
+

@@ -106,11 +106,24 @@ class VLAPolicy(nn.Module):
         groups["head"] = [p for m in self.head_modules() for p in m.parameters()]
         return groups
 
+    uses_lm_head: ClassVar[bool] = False
+
+    def unused_parameters(self) -> list[nn.Parameter]:
+        """Parameters no output depends on (an untied LM head the policy never reads); they are frozen so
+        no gradient is awaited for them (DDP) and no optimizer state is kept."""
+        head = self.vlm.llm.get_output_embeddings()
+        if self.uses_lm_head or head.weight is self.vlm.llm.get_input_embeddings().weight:
+            return []
+        return list(head.parameters())
+
     def apply_freeze(self) -> None:
+        """Freeze the groups named in ``cfg.freeze`` and the unused parameters."""
         groups = self.param_groups()
         for name in self.cfg.freeze:
             for p in groups[name]:
                 p.requires_grad_(False)
+        for p in self.unused_parameters():
+            p.requires_grad_(False)
 
     def prefix(self, batch: Batch, film: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images."""
@@ -134,6 +147,23 @@ def register_policy(cls: type[VLAPolicy]) -> type[VLAPolicy]:
         raise ValueError(f"policy {cls.name!r} is registered twice")
     POLICIES[cls.name] = cls
     return cls
+
+
+def build_policy(cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, name: str | None = None) -> VLAPolicy:
+    """The policy for ``cfg`` (its class found by config type, or by ``name``), with freezing applied.
+    ``tokenizer`` must have been through the class's ``prepare_tokenizer``."""
+    cls = policy_class(name) if name else policy_for_config(cfg)
+    policy = cls(cfg, tokenizer)
+    policy.apply_freeze()
+    return policy
+
+
+def policy_for_config(cfg: PolicyConfig) -> type[VLAPolicy]:
+    policy_class("cogact")  # registers all
+    for cls in POLICIES.values():
+        if type(cfg) is cls.config_class:
+            return cls
+    raise KeyError(f"no policy takes a {type(cfg).__name__}")
 
 
 def policy_class(name: str) -> type[VLAPolicy]:

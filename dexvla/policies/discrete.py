@@ -42,6 +42,7 @@ def decode_bins(bins: torch.Tensor, n_bins: int) -> torch.Tensor:
 class DiscretePolicy(VLAPolicy):
     name = "discrete"
     config_class = DiscreteConfig
+    uses_lm_head = True
 
     def __init__(self, cfg: DiscreteConfig, tokenizer: PreTrainedTokenizerBase):
         super().__init__(cfg, tokenizer)

@@ -1,0 +1,91 @@
+"""CogACT: the VLM's cognition feature conditions a diffusion-transformer action head.
+
+The prompt ends with the ``<|action|>`` query; its last hidden state is the cognition feature ``c``. A DiT
+(:mod:`dexvla.models.dit`, sizes S/B/L) predicts the noise in a noisy chunk given ``c`` and the diffusion
+step; training is DDPM (``diffusion_steps``, squared-cosine schedule, epsilon MSE) with each VLM forward
+reused for ``repeated_diffusion_steps`` noise draws, inference is DDIM (``ddim_steps``) with
+classifier-free guidance (``cfg_scale``; the condition is dropped with probability ``cfg_dropout`` in
+training so the head learns the unconditional branch too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from transformers import PreTrainedTokenizerBase
+
+from ..models.diffusion import NoiseSchedule
+from ..models.dit import DiT, dit_config
+from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
+
+
+@dataclass
+class CogACTConfig(PolicyConfig):
+    horizon: int = 16
+    dit_size: str = "B"  # tiny | S | B | L
+    diffusion_steps: int = 100
+    noise_schedule: str = "squaredcos_cap_v2"
+    ddim_steps: int = 10
+    cfg_scale: float = 1.5
+    cfg_dropout: float = 0.1
+    repeated_diffusion_steps: int = 4
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.repeated_diffusion_steps < 1:
+            raise ValueError(f"model.repeated_diffusion_steps must be >= 1, got {self.repeated_diffusion_steps}")
+
+
+@register_policy
+class CogACTPolicy(VLAPolicy):
+    name = "cogact"
+    config_class = CogACTConfig
+
+    def __init__(self, cfg: CogACTConfig, tokenizer: PreTrainedTokenizerBase):
+        super().__init__(cfg, tokenizer)
+        self.head = DiT(dit_config(cfg.dit_size, cfg.action_dim, cfg.horizon, self.vlm.hidden_size,
+                                   class_dropout=cfg.cfg_dropout, memory_dim=self.memory_dim()))
+        self.schedule = NoiseSchedule(cfg.diffusion_steps, cfg.noise_schedule)
+
+    def memory_dim(self) -> int | None:
+        """Width of the tokens the DiT cross-attends to (None: no cross-attention)."""
+        return None
+
+    def diffusion_loss(self, cond: torch.Tensor, batch: Batch, memory: torch.Tensor | None = None) -> torch.Tensor:
+        """Epsilon-MSE of the head on ``repeated_diffusion_steps`` noise draws per sample."""
+        actions = batch["actions"].to(self.device).float()
+        r = self.cfg.repeated_diffusion_steps
+        x0 = actions.repeat(r, 1, 1)
+        cond = cond.repeat(r, 1)
+        memory = memory.repeat(r, 1, 1) if memory is not None else None
+        t = self.schedule.sample_timesteps(x0.shape[0], device=self.device)
+        noise = torch.randn_like(x0)
+        x_t = self.schedule.add_noise(x0, noise, t)
+        eps = self.head(x_t.to(cond.dtype), t, cond, memory=memory).float()
+        err = F.mse_loss(eps, noise, reduction="none").view(r, *actions.shape).mean(0)
+        return masked_action_loss(err, batch)
+
+    def sample(self, cond: torch.Tensor, memory: torch.Tensor | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDIM-sample a chunk [B, T, D] for conditions ``cond`` [B, H] (with CFG when cfg_scale != 1)."""
+        def denoise(x_t: torch.Tensor, t: torch.Tensor, drop: torch.Tensor) -> torch.Tensor:
+            reps = x_t.shape[0] // cond.shape[0]
+            mem = memory.repeat(reps, 1, 1) if memory is not None else None
+            return self.head(x_t, t, cond.repeat(reps, 1), memory=mem, drop_cond=drop)
+
+        shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
+        return self.schedule.ddim_sample(denoise, shape, steps=self.cfg.ddim_steps, generator=generator,
+                                         device=self.device, dtype=cond.dtype, cfg_scale=self.cfg.cfg_scale)
+
+    def cognition(self, batch: Batch) -> torch.Tensor:
+        hidden, _ = self.encode(batch)
+        return hidden[:, -1]
+
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        return self.diffusion_loss(self.cognition(batch), batch), {}
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.sample(self.cognition(batch), generator=generator)

@@ -1,0 +1,134 @@
+"""MemoryVLA: CogACT plus a per-episode perceptual/cognitive memory.
+
+Per frame the VLM gives the cognitive token (the ``<|action|>`` query's last hidden state) and
+``per_tokens`` perceptual tokens (the frame's projected image tokens pooled by learned queries). Before
+the DiT runs, :class:`~dexvla.models.memory.EpisodicMemory` retrieves from the episode's earlier entries
+(cross-attention with age encoding), fuses the result in through a gate, and stores the current entry
+(consolidating the most similar adjacent entries past ``mem_length``). The DiT is conditioned on the
+fused cognitive token and cross-attends to the fused perceptual tokens.
+
+Training runs groups of ``group_size`` consecutive frames of one episode (a batch holds
+``batch_size / group_size`` such groups, frames in time order); the memory is reset per group and the
+frames step through it in order. At inference the memory lives across calls and ``reset()`` (a new
+episode) clears it; a batch row whose ``episode_start`` is True is cleared before its step. Entries are
+stamped with the batch's ``frame`` (the episode step the observation belongs to, as in training) when
+given, else with a per-call counter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from transformers import PreTrainedTokenizerBase
+
+from ..models.memory import EpisodicMemory, MemoryConfig
+from .base import Batch, register_policy
+from .cogact import CogACTConfig, CogACTPolicy
+
+
+@dataclass
+class MemVLAConfig(CogACTConfig):
+    per_tokens: int = 4
+    mem_length: int = 16
+    retrieval_layers: int = 2
+    memory_heads: int = 4
+    use_timestep_pe: bool = True
+    fusion: str = "gate"  # gate | add
+    consolidate: str = "tome"  # tome | fifo
+    group_size: int = 16
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.group_size < 1:
+            raise ValueError(f"model.group_size must be >= 1, got {self.group_size}")
+
+
+class PerceptualPool(nn.Module):
+    """Learned queries attend over a frame's image tokens [B, N, H] -> K perceptual tokens [B, K, H]."""
+
+    def __init__(self, dim: int, tokens: int, heads: int):
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(tokens, dim) * 0.02)
+        self.norm = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        kv = self.norm(x)
+        q = self.queries[None].expand(x.shape[0], -1, -1).to(x.dtype)
+        return self.attn(q, kv, kv, need_weights=False)[0]
+
+
+@register_policy
+class MemVLAPolicy(CogACTPolicy):
+    name = "memvla"
+    config_class = MemVLAConfig
+
+    def __init__(self, cfg: MemVLAConfig, tokenizer: PreTrainedTokenizerBase):
+        super().__init__(cfg, tokenizer)
+        h = self.vlm.hidden_size
+        self.pool = PerceptualPool(h, cfg.per_tokens, cfg.memory_heads)
+        self.memory = EpisodicMemory(MemoryConfig(
+            dim=h, per_tokens=cfg.per_tokens, mem_length=cfg.mem_length, retrieval_layers=cfg.retrieval_layers,
+            heads=cfg.memory_heads, use_timestep_pe=cfg.use_timestep_pe, fusion=cfg.fusion,
+            consolidate=cfg.consolidate))
+        self._live_rows = 0
+        self._t = torch.zeros(0)
+
+    def memory_dim(self) -> int:
+        return self.vlm.hidden_size  # the DiT cross-attends to the fused perceptual tokens
+
+    def tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(cognitive [B, H], perceptual [B, K, H]) of every frame of the batch."""
+        embeds, mask = self.prefix(batch)
+        hidden = self.vlm(embeds, mask)
+        slots = batch["input_ids"].to(self.device) == self.vlm.image_pad_id
+        image = embeds[slots].view(embeds.shape[0], -1, embeds.shape[-1])
+        return hidden[:, -1], self.pool(image)
+
+
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        cog, per = self.tokens(batch)
+        g = self.cfg.group_size
+        n = cog.shape[0]
+        if n % g:
+            raise ValueError(f"a MemoryVLA batch holds whole groups: batch of {n} frames, group_size {g}")
+        e = n // g
+        if "frame" not in batch:
+            raise KeyError("MemoryVLA training needs each sample's 'frame' index")
+        times = batch["frame"].to(self.device).float().view(e, g)
+        cog_g, per_g = cog.view(e, g, *cog.shape[1:]), per.view(e, g, *per.shape[1:])
+        self.memory.reset(e, device=self.device, dtype=cog.dtype)
+        fused_c, fused_p = [], []
+        for k in range(g):  # frames in time order through the group's memory
+            c, p = self.memory.step(cog_g[:, k], per_g[:, k], times[:, k])
+            fused_c.append(c)
+            fused_p.append(p)
+        self.memory.reset(0, device=self.device, dtype=cog.dtype)
+        cond = torch.stack(fused_c, dim=1).reshape(n, -1)
+        mem = torch.stack(fused_p, dim=1).reshape(n, *per.shape[1:])
+        return self.diffusion_loss(cond, batch, memory=mem), {}
+
+    def reset(self) -> None:
+        self.memory.reset(0)
+        self._live_rows = 0
+        self._t = torch.zeros(0)
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One control step of B running episodes; the memory carries over to the next call."""
+        cog, per = self.tokens(batch)
+        b = cog.shape[0]
+        if self._live_rows != b:
+            self.memory.reset(b, device=self.device, dtype=cog.dtype)
+            self._live_rows = b
+            self._t = torch.zeros(b, device=self.device)
+        elif "episode_start" in batch:
+            start = batch["episode_start"].to(self.device, torch.bool)
+            self.memory.reset_rows(start)
+            self._t = torch.where(start, 0.0, self._t)
+        times = batch["frame"].to(self.device).float() if "frame" in batch else self._t
+        c, p = self.memory.step(cog, per, times)
+        self._t = times + 1
+        return self.sample(c, memory=p, generator=generator)

@@ -1,0 +1,126 @@
+"""pi0: a flow-matching action expert sharing attention with the VLM.
+
+Sequence: prefix = images + prompt (one bidirectional block), then the suffix = a state token (its own
+block: it sees the prefix and itself) and ``horizon`` action tokens (a bidirectional block that sees
+everything before it). The VLM runs over the prefix; the expert (:mod:`dexvla.models.flow`) runs over
+the suffix attending to the prefix's per-layer keys and values. Action tokens embed the noisy chunk
+together with the flow time (concatenated with a sine-cosine time embedding, then a 2-layer MLP); the
+expert's outputs at the action tokens are the predicted velocity. Inference: the prefix once, then
+``flow_steps`` Euler steps of the expert alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import PreTrainedTokenizerBase
+
+from ..models.flow import ActionExpert, PrefixKV, euler_sample, expert_shape, flow_target, sample_time, sincos_embedding
+from ..models.vlm import block_mask, positions
+from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
+
+
+@dataclass
+class Pi0Config(PolicyConfig):
+    horizon: int = 50
+    expert_hidden: int = 0  # 0: half the LLM's width
+    expert_intermediate: int = 0  # 0: 4x the expert's width
+    flow_steps: int = 10
+    time_alpha: float = 1.5  # t ~ Beta(time_alpha, time_beta)
+    time_beta: float = 1.0
+    use_state: bool = True
+
+
+@register_policy
+class Pi0Policy(VLAPolicy):
+    name = "pi0"
+    config_class = Pi0Config
+
+    def __init__(self, cfg: Pi0Config, tokenizer: PreTrainedTokenizerBase):
+        super().__init__(cfg, tokenizer)
+        s = expert_shape(self.vlm.llm.config, cfg.expert_hidden, cfg.expert_intermediate)
+        self.expert = ActionExpert(s, gradient_checkpointing=cfg.gradient_checkpointing)
+        w, d = s.hidden, cfg.action_dim
+        self.state_in = nn.Linear(d, w)
+        self.action_in = nn.Linear(d, w)
+        self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
+        self.action_out = nn.Linear(w, d)
+
+    def unused_parameters(self) -> list[nn.Parameter]:
+        """Of the LLM's last layer the expert reads only keys and values: its queries, output projection
+        and MLP, and the final norm, feed nothing."""
+        last = self.vlm.decoder.layers[-1]
+        used = {id(p) for m in (last.self_attn.k_proj, last.self_attn.v_proj, last.input_layernorm,
+                                getattr(last.self_attn, "k_norm", None)) if m is not None for p in m.parameters()}
+        dead = [p for p in last.parameters() if id(p) not in used] + list(self.vlm.decoder.norm.parameters())
+        return super().unused_parameters() + dead
+
+    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
+        """Run the VLM over the bidirectional prefix; returns per-layer (k, v) and the prefix mask."""
+        embeds, mask = self.prefix(batch)
+        new_block = torch.zeros(mask.shape[1], dtype=torch.long, device=self.device)
+        new_block[0] = 1
+        with PrefixKV(self.vlm.decoder) as kv:
+            self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))
+        return kv.layers(self.expert.shape.head_dim), mask
+
+    def _suffix_layout(self, prefix_mask: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """The suffix queries' [B, 1, S, P + S] mask and their rotary tables."""
+        b, p = prefix_mask.shape
+        n_state = int(self.cfg.use_state)
+        s = n_state + self.cfg.horizon
+        valid = torch.cat([prefix_mask, torch.ones((b, s), dtype=torch.bool, device=self.device)], dim=1)
+        new_block = torch.zeros(p + s, dtype=torch.long, device=self.device)
+        new_block[0] = 1
+        new_block[p] = 1  # the state token's block (or the actions' when there is no state token)
+        new_block[p + n_state] = 1
+        mask = block_mask(valid, new_block)[:, :, p:]
+        pos = positions(valid)[:, p:]
+        rotary = self.vlm.decoder.rotary_emb
+        cos, sin = rotary(torch.zeros(1, device=self.device, dtype=self._dtype()), pos)
+        return mask, (cos, sin)
+
+    def _dtype(self) -> torch.dtype:
+        return self.action_in.weight.dtype
+
+    def _velocity(self, x: torch.Tensor, t: torch.Tensor, state: torch.Tensor, kv: list, mask: torch.Tensor,
+                  rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        w = self.expert.shape.hidden
+        a = self.action_in(x)
+        temb = sincos_embedding(t, w).to(a.dtype)[:, None].expand(-1, a.shape[1], -1)
+        tokens = self.time_mlp(torch.cat([a, temb], dim=-1))
+        if self.cfg.use_state:
+            tokens = torch.cat([self.state_in(state)[:, None], tokens], dim=1)
+        out = self.expert(tokens, kv, rope, mask)
+        return self.action_out(out[:, -self.cfg.horizon:]).float()
+
+    def _state(self, batch: Batch) -> torch.Tensor:
+        if not self.cfg.use_state:
+            return torch.zeros(0)
+        if "state" not in batch:
+            raise KeyError("pi0 with use_state needs the batch's 'state'")
+        return batch["state"].to(self.device, self._dtype())
+
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        actions = batch["actions"].to(self.device).float()
+        kv, pmask = self._prefix(batch)
+        mask, rope = self._suffix_layout(pmask)
+        noise = torch.randn_like(actions)
+        t = sample_time(actions.shape[0], self.device, alpha=self.cfg.time_alpha, beta=self.cfg.time_beta)
+        x_t, u = flow_target(actions, noise, t)
+        v = self._velocity(x_t.to(self._dtype()), t, self._state(batch), kv, mask, rope)
+        loss = masked_action_loss(F.mse_loss(v, u, reduction="none"), batch)
+        return loss, {}
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        kv, pmask = self._prefix(batch)
+        mask, rope = self._suffix_layout(pmask)
+        state = self._state(batch)
+        b = pmask.shape[0]
+        noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
+        return euler_sample(lambda x, t: self._velocity(x.to(self._dtype()), t, state, kv, mask, rope),
+                            noise, self.cfg.flow_steps)

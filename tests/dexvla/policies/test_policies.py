@@ -1,0 +1,78 @@
+"""Every policy: a training step reaches every trainable parameter, predict gives [B, T, D] and is
+deterministic under a seeded generator, and a few steps on one batch cut the loss."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dexvla.policies.base import POLICIES, policy_class
+
+from .helpers import batch, tiny_policy
+
+NAMES = ["discrete", "cogact", "oft", "pi0", "memvla"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_registry_knows_every_policy():
+    policy_class("cogact")
+    assert sorted(POLICIES) == sorted(NAMES)
+    with pytest.raises(KeyError, match="unknown policy 'nope'"):
+        policy_class("nope")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_gradients_reach_every_trainable_parameter(name):
+    policy, proc = tiny_policy(name, **({"use_film": True} if name == "oft" else {}))
+    loss, _ = policy(batch(proc))
+    assert torch.isfinite(loss)
+    loss.backward()
+    missing = [n for n, p in policy.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, missing
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_predict_shape_and_determinism(name):
+    policy, proc = tiny_policy(name)
+    policy.eval()
+    b = batch(proc, n=2)
+    outs = []
+    for _ in range(2):
+        policy.reset()
+        outs.append(policy.predict(b, generator=torch.Generator().manual_seed(3)))
+    assert outs[0].shape == (2, 4, 16)
+    assert torch.isfinite(outs[0]).all()
+    torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_loss_falls_on_one_batch(name):
+    torch.manual_seed(0)
+    policy, proc = tiny_policy(name)
+    b = batch(proc)
+    opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(25):
+        loss, _ = policy(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert sum(losses[-5:]) / 5 < 0.7 * sum(losses[:5]) / 5, losses
+
+
+def test_freeze_groups():
+    policy, proc = tiny_policy("cogact", freeze=["vision", "llm"])
+    policy.apply_freeze()
+    groups = policy.param_groups()
+    assert all(not p.requires_grad for p in groups["vision"] + groups["llm"])
+    assert all(p.requires_grad for p in groups["projector"] + groups["head"])
+    n_all = sum(1 for _ in policy.parameters())
+    assert sum(len(g) for g in groups.values()) == n_all  # the groups partition the parameters

@@ -6,7 +6,8 @@ A sample is a dict. The stages read and write these keys:
 - ``action_is_pad``: bool[T] (True where the chunk ran past the episode's end);
 - ``state_dim_mask`` / ``action_dim_mask``: bool[D'] (True on real dims after :class:`PadDims`).
 
-Training runs ``pipeline(sample)`` on what the reader returns. At inference the model's output chunk
+Training runs ``pipeline(sample)`` on what the reader returns. An observation at inference (no
+``actions``) goes through the same stages, which then transform the state alone. The model's output chunk
 goes back through ``pipeline.inverse({"actions": chunk, "state": raw_state})``: each stage's inverse
 runs in reverse order and maps ``actions`` back towards raw robot actions, using the raw observation
 ``state`` where a stage needs it (delta / relative actions). The usual order is
@@ -83,6 +84,8 @@ class Chunk:
             raise ValueError(f"pad must be one of {PAD_MODES}, got {self.pad!r}")
 
     def __call__(self, sample: Sample) -> Sample:
+        if "actions" not in sample:  # an observation at inference
+            return sample
         out = dict(sample)
         out["actions"], out["action_is_pad"] = pad_window(np.asarray(sample["actions"]), self.horizon, self.pad)
         return out
@@ -173,6 +176,8 @@ class DeltaActions:
         return {"non_delta": self.non_delta_dims, "periodic": self.periodic_dims, "period": self.period}
 
     def __call__(self, sample: Sample) -> Sample:
+        if "actions" not in sample:
+            return sample
         out = dict(sample)
         out["actions"] = to_delta(sample["actions"], sample["state"], self.mode, **self._kw())
         return out
@@ -264,6 +269,8 @@ class Normalize:
     def __call__(self, sample: Sample) -> Sample:
         out = dict(sample)
         for key in self.keys:
+            if key == "actions" and key not in sample:
+                continue
             x = np.asarray(sample[key], dtype=np.float32)
             self._check(key, x)
             c, h = self._params[key]
@@ -309,10 +316,17 @@ class PadDims:
         mask[idx] = True
         return out, mask
 
+    def mask(self, d: int) -> np.ndarray:
+        """The dim mask of a ``d``-dim source vector: True where its dims land."""
+        mask = np.zeros(self.dim, dtype=bool)
+        mask[self._index(d)] = True
+        return mask
+
     def __call__(self, sample: Sample) -> Sample:
         out = dict(sample)
         out["state"], out["state_dim_mask"] = self._pad(np.asarray(sample["state"], dtype=np.float32))
-        out["actions"], out["action_dim_mask"] = self._pad(np.asarray(sample["actions"], dtype=np.float32))
+        if "actions" in sample:
+            out["actions"], out["action_dim_mask"] = self._pad(np.asarray(sample["actions"], dtype=np.float32))
         return out
 
     def inverse(self, sample: Sample, source_dim: int | None = None) -> Sample:

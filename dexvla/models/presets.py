@@ -88,6 +88,31 @@ def build_llm(name: str, vocab_size: int, attn_implementation: str = "sdpa") -> 
     return model
 
 
+def llm_from_arch(config: dict[str, Any], attn_implementation: str = "sdpa") -> PreTrainedModel:
+    """A randomly initialized LLM of the architecture a checkpoint recorded (its weights load after)."""
+    family = config.get("model_type")
+    if family not in _LLM_CONFIGS:
+        cfg = AutoConfig.for_model(**config)
+    else:
+        cfg = _LLM_CONFIGS[family](**{k: v for k, v in config.items() if k != "model_type"})
+    cfg._attn_implementation = attn_implementation
+    return AutoModelForCausalLM.from_config(cfg)
+
+
+def vision_from_arch(config: dict[str, Any]) -> tuple[PreTrainedModel, str]:
+    """A randomly initialized vision tower of a recorded architecture."""
+    family = str(config.get("model_type", "")).replace("_vision_model", "")
+    if family not in _VISION:
+        raise ValueError(f"recorded vision tower type {config.get('model_type')!r} is not one of {sorted(_VISION)}")
+    cfg_cls, model_cls = _VISION[family]
+    return model_cls(cfg_cls(**{k: v for k, v in config.items() if k != "model_type"})), family
+
+
+def architecture(model: PreTrainedModel) -> dict[str, Any]:
+    """A module's config as a JSON-able dict (what a checkpoint records to rebuild it without its source)."""
+    return model.config.to_dict()
+
+
 def vision_family(name: str) -> str:
     if is_folder(name):
         cfg = AutoConfig.from_pretrained(name, local_files_only=True)

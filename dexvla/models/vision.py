@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .presets import IMAGE_MEAN_STD, build_vision
+from .presets import IMAGE_MEAN_STD, build_vision, vision_from_arch
 
 
 def _encoder_layers(model: nn.Module) -> nn.ModuleList:
@@ -40,9 +40,9 @@ def _drop_unused(model: nn.Module, family: str, layers: nn.ModuleList) -> None:
 
 
 class VisionTower(nn.Module):
-    def __init__(self, name: str, image_size: int):
+    def __init__(self, name: str, image_size: int, arch: dict | None = None):
         super().__init__()
-        self.model, self.family = build_vision(name, image_size)
+        self.model, self.family = vision_from_arch(arch) if arch else build_vision(name, image_size)
         self.image_size = image_size
         mean, std = IMAGE_MEAN_STD[self.family]
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1) * 255.0, persistent=False)

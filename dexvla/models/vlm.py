@@ -20,13 +20,14 @@ import torch
 from torch import nn
 from transformers import DynamicCache, PreTrainedModel
 
-from .presets import build_llm
+from ..fields import Config
+from .presets import architecture, build_llm, llm_from_arch
 from .projector import build_projector
 from .vision import VisionTower
 
 
 @dataclass
-class VLMConfig:
+class VLMConfig(Config):
     """Which towers make the VLM. ``llm`` / ``vision``: a preset name or a local HF folder."""
 
     llm: str = "qwen2-tiny"
@@ -75,11 +76,16 @@ def cache_layer(cache: DynamicCache, i: int) -> tuple[torch.Tensor, torch.Tensor
 
 
 class DexboticVLM(nn.Module):
-    def __init__(self, cfg: VLMConfig, vocab_size: int, image_pad_id: int):
+    def __init__(self, cfg: VLMConfig, vocab_size: int, image_pad_id: int, arch: dict | None = None):
+        """``arch`` (from :meth:`architecture`): rebuild the towers from recorded configs instead of the
+        presets / folders named in ``cfg`` (loading a checkpoint; its weights are loaded after)."""
         super().__init__()
         self.cfg = cfg
-        self.vision = VisionTower(cfg.vision, cfg.image_size)
-        self.llm: PreTrainedModel = build_llm(cfg.llm, vocab_size, cfg.attn_implementation)
+        self.vision = VisionTower(cfg.vision, cfg.image_size, arch=arch["vision"] if arch else None)
+        if arch:
+            self.llm: PreTrainedModel = llm_from_arch(arch["llm"], cfg.attn_implementation)
+        else:
+            self.llm = build_llm(cfg.llm, vocab_size, cfg.attn_implementation)
         self.projector = build_projector(cfg.projector, self.vision.hidden_size, self.hidden_size)
         self.image_pad_id = image_pad_id
         self._cache_kw = cache_kwarg(self.llm.model)
@@ -87,6 +93,10 @@ class DexboticVLM(nn.Module):
     @property
     def hidden_size(self) -> int:
         return self.llm.config.hidden_size
+
+    def architecture(self) -> dict:
+        """The towers' configs, enough to rebuild this VLM without the folders it came from."""
+        return {"llm": architecture(self.llm), "vision": architecture(self.vision.model)}
 
     @property
     def tokens_per_image(self) -> int:

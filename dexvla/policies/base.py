@@ -21,6 +21,7 @@ from torch import nn
 
 from transformers import PreTrainedTokenizerBase
 
+from ..fields import Config
 from ..models.tokenizer import IMAGE_PAD, add_special_tokens, token_id
 from ..models.vlm import DexboticVLM, VLMConfig
 
@@ -28,7 +29,7 @@ Batch = dict[str, Any]
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(Config):
     """Fields every policy has. ``horizon`` is the action chunk length T, ``action_dim`` the padded D."""
 
     vlm: VLMConfig = field(default_factory=VLMConfig)
@@ -69,10 +70,10 @@ class VLAPolicy(nn.Module):
     name: ClassVar[str] = ""
     config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
 
-    def __init__(self, cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase):
+    def __init__(self, cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
         super().__init__()
         self.cfg = cfg
-        self.vlm = DexboticVLM(cfg.vlm, len(tokenizer), token_id(tokenizer, IMAGE_PAD))
+        self.vlm = DexboticVLM(cfg.vlm, len(tokenizer), token_id(tokenizer, IMAGE_PAD), arch=arch)
         if cfg.gradient_checkpointing:
             self.vlm.enable_gradient_checkpointing()
 
@@ -149,11 +150,10 @@ def register_policy(cls: type[VLAPolicy]) -> type[VLAPolicy]:
     return cls
 
 
-def build_policy(cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, name: str | None = None) -> VLAPolicy:
-    """The policy for ``cfg`` (its class found by config type, or by ``name``), with freezing applied.
-    ``tokenizer`` must have been through the class's ``prepare_tokenizer``."""
-    cls = policy_class(name) if name else policy_for_config(cfg)
-    policy = cls(cfg, tokenizer)
+def build_policy(cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None) -> VLAPolicy:
+    """The policy for ``cfg`` (its class found by config type), with freezing applied. ``tokenizer`` must
+    have been through the class's ``prepare_tokenizer``; ``arch`` rebuilds recorded towers (checkpoints)."""
+    policy = policy_for_config(cfg)(cfg, tokenizer, arch=arch)
     policy.apply_freeze()
     return policy
 

@@ -43,8 +43,8 @@ class CogACTPolicy(VLAPolicy):
     name = "cogact"
     config_class = CogACTConfig
 
-    def __init__(self, cfg: CogACTConfig, tokenizer: PreTrainedTokenizerBase):
-        super().__init__(cfg, tokenizer)
+    def __init__(self, cfg: CogACTConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
+        super().__init__(cfg, tokenizer, arch)
         self.head = DiT(dit_config(cfg.dit_size, cfg.action_dim, cfg.horizon, self.vlm.hidden_size,
                                    class_dropout=cfg.cfg_dropout, memory_dim=self.memory_dim()))
         self.schedule = NoiseSchedule(cfg.diffusion_steps, cfg.noise_schedule)

@@ -44,8 +44,8 @@ class DiscretePolicy(VLAPolicy):
     config_class = DiscreteConfig
     uses_lm_head = True
 
-    def __init__(self, cfg: DiscreteConfig, tokenizer: PreTrainedTokenizerBase):
-        super().__init__(cfg, tokenizer)
+    def __init__(self, cfg: DiscreteConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
+        super().__init__(cfg, tokenizer, arch)
         self.n_bins = cfg.n_bins
         self.token_start = action_token_ids(tokenizer, cfg.n_bins)[0]
 

@@ -65,8 +65,8 @@ class MemVLAPolicy(CogACTPolicy):
     name = "memvla"
     config_class = MemVLAConfig
 
-    def __init__(self, cfg: MemVLAConfig, tokenizer: PreTrainedTokenizerBase):
-        super().__init__(cfg, tokenizer)
+    def __init__(self, cfg: MemVLAConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
+        super().__init__(cfg, tokenizer, arch)
         h = self.vlm.hidden_size
         self.pool = PerceptualPool(h, cfg.per_tokens, cfg.memory_heads)
         self.memory = EpisodicMemory(MemoryConfig(

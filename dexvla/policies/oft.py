@@ -38,8 +38,8 @@ class OFTPolicy(VLAPolicy):
     name = "oft"
     config_class = OFTConfig
 
-    def __init__(self, cfg: OFTConfig, tokenizer: PreTrainedTokenizerBase):
-        super().__init__(cfg, tokenizer)
+    def __init__(self, cfg: OFTConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
+        super().__init__(cfg, tokenizer, arch)
         h = self.vlm.hidden_size
         self.slots = nn.Parameter(torch.randn(cfg.horizon, h) * 0.02)
         self.head = MLPResNet(h, cfg.head_hidden or h, cfg.action_dim, cfg.head_blocks)

@@ -39,8 +39,8 @@ class Pi0Policy(VLAPolicy):
     name = "pi0"
     config_class = Pi0Config
 
-    def __init__(self, cfg: Pi0Config, tokenizer: PreTrainedTokenizerBase):
-        super().__init__(cfg, tokenizer)
+    def __init__(self, cfg: Pi0Config, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
+        super().__init__(cfg, tokenizer, arch)
         s = expert_shape(self.vlm.llm.config, cfg.expert_hidden, cfg.expert_intermediate)
         self.expert = ActionExpert(s, gradient_checkpointing=cfg.gradient_checkpointing)
         w, d = s.hidden, cfg.action_dim

@@ -1,0 +1,150 @@
+"""The in-process policy: a checkpoint behind ``reset()`` / ``act(observation) -> ActionChunk``.
+
+``act`` runs the same stages as training, in the same code: the observation's state goes through the
+Exp's transforms (normalize, pad), the processor tokenizes the prompt and stacks the views, the model
+predicts a normalized chunk, and ``pipeline.inverse`` maps it back to the dataset's action space (the
+chunk's meaning is ``absolute``: actions as the dataset recorded them, ready for the robot's controller).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.stats import NORM_STATS_FILE, NormStats
+from ..data.transforms import PadDims
+from ..fields import from_dict
+from ..models.tokenizer import load_tokenizer
+from .base import VLAPolicy, build_policy, policy_class
+
+ACTION_MEANINGS = ("absolute", "delta", "relative")
+
+
+@dataclass
+class Observation:
+    """One step's input: camera images (by camera name or dataset key, uint8 HxWx3), the robot state,
+    the instruction; ``step`` is the episode step it belongs to (MemoryVLA stamps its memory with it)."""
+
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    prompt: str
+    step: int | None = None
+
+
+@dataclass
+class ActionChunk:
+    """``actions`` float32 [T, D] with their meaning and which dims are grippers (absolute 0..1)."""
+
+    actions: np.ndarray
+    meaning: str = "absolute"
+    gripper_dims: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.meaning not in ACTION_MEANINGS:
+            raise ValueError(f"action meaning must be one of {ACTION_MEANINGS}, got {self.meaning!r}")
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r} asked for, but CUDA is not available")
+    return torch.device(device)
+
+
+class Policy:
+    """A trained dexvla checkpoint, ready to act. Build with :meth:`from_checkpoint`."""
+
+    def __init__(self, model: VLAPolicy, exp: Any, dataset: dict[str, Any], tokenizer: Any, stats: NormStats,
+                 seed: int = 0):
+        from ..exp.base import DatasetInfo
+
+        self.model = model.eval()
+        self.exp = exp
+        self.info = from_dict(DatasetInfo, dataset, "exp.json dataset", base=DatasetInfo({}, 0, 0, [], [], 0.0))
+        self.cameras = dict(self.info.cameras)  # name -> dataset key, in model order
+        self.pipeline = exp.build_pipeline(stats, self.info)
+        pads = [st for st in self.pipeline.stages if isinstance(st, PadDims)]
+        if len(pads) != 1:
+            raise ValueError("the Exp's pipeline must hold one PadDims stage")
+        self.pad = pads[0]
+        self.processor = exp.build_processor(tokenizer, model, list(self.cameras.values()))
+        self.generator = torch.Generator(device=model.device).manual_seed(seed)
+        self.gripper_dims = list(self.info.non_delta_dims)
+
+    @classmethod
+    def from_checkpoint(cls, folder: str | Path, device: str = "auto", seed: int = 0) -> Policy:
+        """Load a checkpoint folder (safetensors + JSON only); EMA weights are used when it has them."""
+        from ..exp.base import load_exp
+        from ..train import checkpoint as ckpt
+
+        folder = Path(folder)
+        exp, saved = load_exp(folder)
+        model_json = ckpt.read_json_file(folder, "config.json")
+        if "dataset" not in saved:
+            raise ValueError(f"{folder / 'exp.json'}: lacks the 'dataset' section")
+        tokenizer = load_tokenizer(folder)
+        cls_ = policy_class(model_json.get("policy", ""))
+        cfg = from_dict(cls_.config_class, model_json.get("model", {}), f"{folder / 'config.json'}: model")
+        exp.model = cfg
+        model = build_policy(cfg, tokenizer, arch=model_json.get("architecture"))
+        ckpt.load_model_weights(folder, model, prefer_ema=True)
+        model.to(resolve_device(device))
+        stats = NormStats.load(folder / NORM_STATS_FILE)
+        return cls(model, exp, saved["dataset"], tokenizer, stats, seed=seed)
+
+    @property
+    def horizon(self) -> int:
+        return self.model.cfg.horizon
+
+    @property
+    def image_size(self) -> int:
+        return self.model.cfg.vlm.image_size
+
+    def reset(self) -> None:
+        """A new episode (clears MemoryVLA's memory)."""
+        self.model.reset()
+
+    def _images(self, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = {}
+        for name, key in self.cameras.items():
+            if key in images:
+                out[key] = images[key]
+            elif name in images:
+                out[key] = images[name]
+            else:
+                raise KeyError(f"observation lacks camera {name!r} (key {key!r}); it has {sorted(images)}")
+        return out
+
+    def batch(self, observations: list[Observation]) -> dict[str, Any]:
+        """The model batch for a list of observations (the training stages, minus the action targets)."""
+        samples = []
+        for obs in observations:
+            state = np.asarray(obs.state, dtype=np.float32).reshape(-1)
+            if state.shape[0] != self.info.state_dim:
+                raise ValueError(f"state has {state.shape[0]} dims, the policy was trained on {self.info.state_dim}")
+            sample = self.pipeline({"state": state, "images": self._images(obs.images), "prompt": obs.prompt})
+            sample["action_dim_mask"] = self.pad.mask(self.info.action_dim)
+            sample = self.processor(sample)
+            if obs.step is not None:
+                sample["frame"] = np.int64(obs.step)
+            samples.append(sample)
+        return self.processor.collate(samples)
+
+    @torch.no_grad()
+    def act_batch(self, observations: list[Observation]) -> list[ActionChunk]:
+        batch = self.batch(observations)
+        pred = self.model.predict(batch, generator=self.generator).float().cpu().numpy()
+        chunks = []
+        for i, obs in enumerate(observations):
+            raw = self.pipeline.inverse({"actions": pred[i], "state": np.asarray(obs.state, np.float32).reshape(-1),
+                                         "action_dim_mask": batch["action_dim_mask"][i].numpy()})
+            chunks.append(ActionChunk(np.asarray(raw["actions"], dtype=np.float32), "absolute", self.gripper_dims))
+        return chunks
+
+    def act(self, obs: Observation) -> ActionChunk:
+        return self.act_batch([obs])[0]

@@ -1,0 +1,174 @@
+"""The training loop: plain PyTorch, 1..N processes (DDP or FSDP2 through :mod:`dexvla.train.dist`).
+
+One optimizer step = ``grad_accum`` micro-batches (gradient sync only on the last), then clipping,
+AdamW, the schedule and the EMA. bf16 autocast on GPU, fp32 on the CPU. Every ``log_every`` steps the
+losses of the interval are averaged over processes and written to the progress bar, to
+``metrics.jsonl`` and to TensorBoard when it is installed; every ``save_every`` steps (and at the end) a
+checkpoint is written and the callbacks run on it.
+
+Resuming restores weights, optimizer, schedule, EMA, every RNG and the data position (epoch and
+batches into it): on the CPU a resumed run reproduces the uninterrupted run's losses bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Protocol
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from ..exp.config import TrainerConfig
+from . import dist
+from .optim import EMA
+
+
+class Callback(Protocol):
+    """Runs on rank 0 after every checkpoint; what it returns is logged (e.g. twin success rates)."""
+
+    def on_checkpoint(self, step: int, path: Path) -> dict[str, float] | None: ...
+
+
+@dataclass
+class LoopState:
+    step: int = 0  # optimizer steps done
+    epoch: int = 0
+    batches_into_epoch: int = 0
+    samples_seen: int = 0  # over all processes
+
+    def to_json(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class ResumableSampler(torch.utils.data.Sampler[int]):
+    """Wraps a sharded sampler (with ``set_epoch``) so the next pass can start ``skip`` indices in
+    (resuming mid-epoch without decoding what was already trained on)."""
+
+    def __init__(self, base: Any):
+        self.base = base
+        self.skip = 0
+
+    def start(self, epoch: int, skip: int) -> None:
+        self.base.set_epoch(epoch)
+        self.skip = skip
+
+    def __iter__(self) -> Iterator[int]:
+        idx = list(self.base)[self.skip:]
+        self.skip = 0
+        return iter(idx)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+
+def autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
+    """bf16 autocast where the precision asks for it (auto: on CUDA only)."""
+    bf16 = precision == "bf16" or (precision == "auto" and device.type == "cuda")
+    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+
+class MetricsLog:
+    """metrics.jsonl (+ TensorBoard when installed), rank 0 only."""
+
+    def __init__(self, output_dir: Path, enabled: bool, tensorboard: bool):
+        self.path = output_dir / "metrics.jsonl"
+        self.enabled = enabled
+        self.writer = None
+        if enabled and tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.writer = SummaryWriter(str(output_dir / "tensorboard"))
+            except ImportError:
+                pass
+
+    def write(self, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"step": step, **values}) + "\n")
+        if self.writer is not None:
+            for k, v in values.items():
+                self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.DataLoader, sampler: ResumableSampler,
+               optimizer: torch.optim.Optimizer, scheduler: Any, cfg: TrainerConfig, info: dist.DistInfo,
+               output_dir: Path, save: Callable[[LoopState], Path], state: LoopState, ema: EMA | None = None,
+               callbacks: list[Callback] = ()) -> LoopState:
+    """Train ``model`` (``policy`` wrapped for DDP/FSDP) until ``cfg.max_steps``; returns the final state.
+
+    ``save(state)`` writes a checkpoint (called on every rank: FSDP gathers collectively; only rank 0
+    writes) and returns its folder."""
+    log = MetricsLog(output_dir, info.is_main, cfg.tensorboard)
+    batch_size = loader.batch_size or 1
+    per_epoch = len(loader)
+    if per_epoch == 0:
+        raise ValueError(f"the dataset gives no full batch of {batch_size} per process: lower trainer.batch_size")
+    sampler.start(state.epoch, state.batches_into_epoch * batch_size)
+    batches = iter(loader)
+    bar = tqdm(total=cfg.max_steps, initial=state.step, desc="train", unit="step", dynamic_ncols=True,
+               disable=not (cfg.progress and info.is_main))
+    window: dict[str, list[float]] = {}
+    t_window, samples_window = time.perf_counter(), 0
+    model.train()
+    try:
+        while state.step < cfg.max_steps:
+            optimizer.zero_grad(set_to_none=True)
+            for micro in range(cfg.grad_accum):
+                if state.batches_into_epoch >= per_epoch:
+                    state.epoch, state.batches_into_epoch = state.epoch + 1, 0
+                    sampler.start(state.epoch, 0)
+                    batches = iter(loader)
+                batch = next(batches)
+                state.batches_into_epoch += 1
+                sync = micro == cfg.grad_accum - 1 or not isinstance(model, nn.parallel.DistributedDataParallel)
+                with (contextlib.nullcontext() if sync else model.no_sync()), autocast(info.device, cfg.precision):
+                    loss, metrics = model(batch)
+                    (loss / cfg.grad_accum).backward()
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"step {state.step}: the loss is {float(loss)}")
+                window.setdefault("loss", []).append(float(loss.detach()))
+                for k, v in metrics.items():
+                    window.setdefault(k, []).append(float(v))
+                n = batch["input_ids"].shape[0] * info.world_size
+                samples_window += n
+                state.samples_seen += n
+            if cfg.max_grad_norm > 0:
+                norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+                window.setdefault("grad_norm", []).append(float(norm))
+            optimizer.step()
+            scheduler.step()
+            if ema is not None:
+                ema.update(policy)
+            state.step += 1
+            bar.update(1)
+            if state.step % cfg.log_every == 0 or state.step == cfg.max_steps:
+                values = dist.all_reduce_mean({k: sum(v) / len(v) for k, v in window.items()}, info)
+                elapsed = time.perf_counter() - t_window
+                values["lr"] = optimizer.param_groups[0]["lr"]
+                values["samples_per_s"] = samples_window / max(elapsed, 1e-9)
+                log.write(state.step, values)
+                bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}",
+                                sps=f"{values['samples_per_s']:.1f}")
+                window, t_window, samples_window = {}, time.perf_counter(), 0
+            if state.step % cfg.save_every == 0 or state.step == cfg.max_steps:
+                path = save(state)
+                if info.is_main:
+                    for cb in callbacks:
+                        result = cb.on_checkpoint(state.step, path)
+                        if result:
+                            log.write(state.step, {k: float(v) for k, v in result.items()})
+                dist.barrier(info)
+    finally:
+        bar.close()
+        log.close()
+    return state

@@ -1,0 +1,86 @@
+"""Optimizer, learning-rate schedule and EMA for the training loop.
+
+Parameter groups follow the policy's modules (vision, projector, llm, head), each with its own peak
+learning rate; biases and norm weights (1-D tensors) get no weight decay. The schedule is a linear
+warmup over ``warmup_steps`` then cosine / linear decay to ``min_lr_ratio`` of the peak at ``max_steps``
+(or constant).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..exp.config import OptimizerConfig
+from ..policies.base import VLAPolicy
+
+
+def param_groups(policy: VLAPolicy, cfg: OptimizerConfig) -> list[dict]:
+    """AdamW groups: one per (module, decay / no decay) that has trainable parameters."""
+    groups = []
+    for module, params in policy.param_groups().items():
+        lr = getattr(cfg, f"{module}_lr")
+        lr = cfg.lr if lr is None else lr
+        trainable = [p for p in params if p.requires_grad]
+        decay = [p for p in trainable if p.ndim >= 2]
+        no_decay = [p for p in trainable if p.ndim < 2]
+        for name, ps, wd in ((module, decay, cfg.weight_decay), (f"{module}.no_decay", no_decay, 0.0)):
+            if ps:
+                groups.append({"name": name, "params": ps, "lr": lr, "weight_decay": wd})
+    if not groups:
+        raise ValueError("nothing to train: every parameter is frozen (model.freeze)")
+    return groups
+
+
+def make_optimizer(policy: VLAPolicy, cfg: OptimizerConfig) -> torch.optim.AdamW:
+    groups = param_groups(policy, cfg)
+    fused = all(p.is_cuda for g in groups for p in g["params"])
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(cfg.betas[0], cfg.betas[1]), eps=cfg.eps,
+                             **({"fused": True} if fused else {}))
+
+
+def lr_factor(step: int, cfg: OptimizerConfig, max_steps: int) -> float:
+    """The multiplier of every group's peak learning rate at optimizer step ``step``."""
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "constant":
+        return 1.0
+    span = max(max_steps - cfg.warmup_steps, 1)
+    progress = min(max(step - cfg.warmup_steps, 0) / span, 1.0)
+    shape = 0.5 * (1 + math.cos(math.pi * progress)) if cfg.schedule == "cosine" else 1 - progress
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * shape
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimizerConfig,
+                   max_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg, max_steps))
+
+
+class EMA:
+    """Exponential moving average of the trainable parameters, kept in float32 beside the model."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        for n, p in model.named_parameters():
+            if n in self.shadow:
+                self.shadow[n].lerp_(p.detach().float(), 1.0 - self.decay)
+
+    def state_dict(self, model: nn.Module) -> dict[str, torch.Tensor]:
+        """The model's full state dict with the averaged parameters in place of the live ones."""
+        state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        for n, v in self.shadow.items():
+            state[n] = v.to(state[n].dtype)
+        return state
+
+    def load(self, tensors: dict[str, torch.Tensor]) -> None:
+        missing = sorted(set(self.shadow) - set(tensors))
+        if missing:
+            raise ValueError(f"EMA state lacks {missing[:3]}{'...' if len(missing) > 3 else ''}")
+        for n in self.shadow:
+            self.shadow[n].copy_(tensors[n])

@@ -1,0 +1,137 @@
+"""Assemble a training run from an Exp: data, tokenizer, policy, optimizer, checkpoints; then the loop.
+
+Stages in order: process setup -> dataset + norm stats -> tokenizer -> policy -> data pipeline +
+processor + loader -> optimizer + schedule (+ EMA) -> resume -> :func:`dexvla.train.loop.train_loop`.
+Rank 0 computes what every rank needs (norm stats, the tiny tokenizer) and writes it to the output
+folder first; the other ranks read it from there.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from ..data.stats import NORM_STATS_FILE, NormStats
+from ..data.torch_dataset import DexDataset
+from ..data.transforms import Pipeline
+from ..fields import to_dict
+from ..models.tokenizer import load_tokenizer
+from ..policies.base import VLAPolicy
+from ..policies.processor import Processor
+from . import checkpoint as ckpt
+from . import dist
+from .loop import LoopState, ResumableSampler, train_loop
+from .optim import EMA, make_optimizer, make_scheduler
+
+if TYPE_CHECKING:
+    from ..exp.base import BaseExp, DatasetInfo
+
+log = logging.getLogger("dexvla.train")
+TOKENIZER_DIR = "tokenizer"
+
+
+def fsdp_units(policy: VLAPolicy) -> tuple[type, ...]:
+    """The layer classes FSDP shards one by one: the LLM's and vision tower's layers, the head's blocks."""
+    kinds = {type(layer) for layer in policy.vlm.decoder.layers} | {type(layer) for layer in policy.vlm.vision.layers}
+    for m in policy.head_modules():
+        for sub in m.modules():
+            if isinstance(sub, torch.nn.ModuleList):
+                kinds |= {type(x) for x in sub}
+    return tuple(kinds)
+
+
+def _shared_setup(exp: BaseExp, info: dist.DistInfo) -> tuple[Any, NormStats, Any, DatasetInfo]:
+    """(reader, norm stats, tokenizer, dataset info), computed on rank 0 and read by the others."""
+    from ..exp.base import DatasetInfo
+
+    out = exp.output_dir
+    reader = exp.open_dataset()
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        stats = exp.norm_stats(reader)
+        if not (out / NORM_STATS_FILE).exists():
+            stats.save(out / NORM_STATS_FILE)
+        tok_dir = out / TOKENIZER_DIR
+        if not (tok_dir / "tokenizer_config.json").exists():
+            exp.build_tokenizer(reader).save_pretrained(str(tok_dir))
+    dist.barrier(info)
+    stats = NormStats.load(out / NORM_STATS_FILE)
+    tokenizer = load_tokenizer(out / TOKENIZER_DIR)
+    return reader, stats, tokenizer, DatasetInfo.of(reader, exp.image_keys(reader))
+
+
+def run_training(exp: BaseExp, resume: bool = False) -> Path:
+    """Train ``exp``; returns the final checkpoint folder."""
+    info = dist.setup(exp.trainer.device)
+    dist.seed_everything(exp.trainer.seed, info)
+    out = exp.output_dir
+    resume_from = ckpt.latest_checkpoint(out) if resume else None
+    if resume and resume_from is None:
+        dist.log(f"--resume: no checkpoint under {out}; starting fresh")
+    reader, stats, tokenizer, dinfo = _shared_setup(exp, info)
+
+    torch.manual_seed(exp.trainer.seed)  # the same initial weights on every rank
+    policy = exp.build_policy(tokenizer).to(info.device)
+    arch = policy.vlm.architecture()
+    pipeline = exp.build_pipeline(stats, dinfo)
+    processor = exp.build_processor(tokenizer, policy, list(dinfo.cameras.values()))
+    s = exp.model.vlm.image_size
+    dataset = DexDataset(reader, with_processor(pipeline, processor), image_keys=list(dinfo.cameras.values()),
+                         image_size=(s, s))
+    sampler = ResumableSampler(exp.build_sampler(reader, info))
+    loader = exp.build_loader(dataset, sampler, processor)
+
+    optimizer = make_optimizer(policy, exp.optimizer)
+    scheduler = make_scheduler(optimizer, exp.optimizer, exp.trainer.max_steps)
+    ema = EMA(policy, exp.trainer.ema_decay) if exp.trainer.ema_decay > 0 else None
+    state = LoopState()
+    if resume_from is not None:
+        ckpt.load_model_weights(resume_from, policy)
+        restored = ckpt.load_trainer_state(resume_from, optimizer=optimizer, scheduler=scheduler)
+        state = LoopState(**{k: restored[k] for k in LoopState().to_json()})
+        if ema is not None and "ema" in restored:
+            ema.load(restored["ema"])
+        dist.log(f"resumed from {resume_from} at step {state.step}")
+    model = dist.wrap_model(policy, info, strategy=exp.trainer.strategy, fsdp_modules=fsdp_units(policy),
+                            mixed_precision=torch.bfloat16 if info.device.type == "cuda" else None)
+
+    exp_json = exp.to_json(dinfo)
+    model_json = {"policy": exp_json["policy"], "model": to_dict(exp.model), "architecture": arch}
+
+    def save(st: LoopState) -> Path:
+        weights = full_state_dict(model, policy, info)
+        path = out / f"{ckpt.CHECKPOINT_PREFIX}{st.step:08d}"
+        if info.is_main:
+            path = ckpt.save_checkpoint(
+                out, st.step, model=policy, state_dict=weights, model_config=model_json, exp_config=exp_json,
+                tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, optimizer=optimizer, scheduler=scheduler,
+                ema_state=ema.state_dict(policy) if ema is not None else None, state=st.to_json(),
+                save_total_limit=exp.trainer.save_total_limit or None)
+        return path
+
+    n_params = sum(p.numel() for p in policy.parameters())
+    n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    dist.log(f"{exp_json['policy']}: {n_params / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trained), "
+             f"{len(reader)} frames, {info.world_size} process(es) on {info.device}")
+    state = train_loop(model, policy, loader, sampler, optimizer, scheduler, exp.trainer, info, out, save, state,
+                       ema=ema, callbacks=exp.callbacks())
+    final = out / f"{ckpt.CHECKPOINT_PREFIX}{state.step:08d}"
+    dist.barrier(info)
+    return final
+
+
+def with_processor(pipeline: Pipeline, processor: Processor) -> Pipeline:
+    """The data transforms, then the processor (tokenize + stack views), as the dataset's one pipeline."""
+    return Pipeline(list(pipeline.stages) + [processor])
+
+
+def full_state_dict(model: torch.nn.Module, policy: VLAPolicy, info: dist.DistInfo) -> dict[str, torch.Tensor] | None:
+    """The whole model's weights on rank 0 (gathered from FSDP shards; None means: read the policy)."""
+    if not info.distributed or isinstance(model, torch.nn.parallel.DistributedDataParallel) or model is policy:
+        return None
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+    return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))

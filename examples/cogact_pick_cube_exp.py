@@ -1,0 +1,28 @@
+"""CogACT on the pick_cube twin, sized for a laptop CPU (tiny Qwen2 + SigLIP, DiT-tiny, 96 px views).
+
+    dostwins collect --task pick_cube --controller ee_abs --episodes 50 --size 96 96 --workers 2 \\
+        --out data/pick_cube_abs
+    python examples/cogact_pick_cube_exp.py --task train
+    python examples/cogact_pick_cube_exp.py --task inference
+
+Swap in real weights with ``--set model.vlm.llm=/path/to/Qwen2.5-0.5B --set model.vlm.vision=/path/to/siglip
+--set tokenizer.path=/path/to/Qwen2.5-0.5B`` (local folders) and a bigger head (``model.dit_size=B``).
+"""
+
+from dataclasses import dataclass, field
+
+from dexvla.exp import CogACTConfig, CogACTExp, DataConfig, OptimizerConfig, TrainerConfig, VLMConfig
+
+
+@dataclass
+class PickCubeCogACTExp(CogACTExp):
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
+        output_dir="runs/cogact_pick_cube", max_steps=3000, batch_size=16, save_every=500, log_every=20))
+    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=3e-4, warmup_steps=100))
+    data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
+    model: CogACTConfig = field(default_factory=lambda: CogACTConfig(
+        vlm=VLMConfig(image_size=96), dit_size="tiny", horizon=8))
+
+
+if __name__ == "__main__":
+    PickCubeCogACTExp.main()

@@ -193,9 +193,9 @@ def apply_override(cfg: Any, assignment: str) -> None:
     obj = cfg
     with _untracked():
         for i, part in enumerate(parts[:-1]):
-            if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
+            obj = getattr(obj, part, None) if part in {f.name for f in dataclasses.fields(obj)} else None
+            if not dataclasses.is_dataclass(obj):
                 raise ValueError(f"--set {path}: {'.'.join(parts[:i + 1])} is not a config section")
-            obj = getattr(obj, part)
         leaf = parts[-1]
         names = {f.name for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else set()
         if leaf not in names:

@@ -92,7 +92,10 @@ class Policy:
         cfg = from_dict(cls_.config_class, model_json.get("model", {}), f"{folder / 'config.json'}: model")
         exp.model = cfg
         model = build_policy(cfg, tokenizer, arch=model_json.get("architecture"))
-        ckpt.load_model_weights(folder, model, prefer_ema=True)
+        ckpt.load_model_weights(folder, model)
+        if (folder / ckpt.TRAINER_STATE / ckpt.EMA_FILE).exists():  # deploy the averaged weights
+            ema = ckpt.load_trainer_state(folder, restore_rng=False)["ema"]
+            model.load_state_dict(ema, strict=True)
         model.to(resolve_device(device))
         stats = NormStats.load(folder / NORM_STATS_FILE)
         return cls(model, exp, saved["dataset"], tokenizer, stats, seed=seed)

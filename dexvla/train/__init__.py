@@ -1,0 +1,1 @@
+"""Training: the training loop, distributed set-up and checkpoints."""

@@ -1,0 +1,26 @@
+"""OpenVLA-OFT on the pick_cube twin, sized for a laptop CPU (tiny Qwen2 + SigLIP, 96 px views).
+
+    dostwins collect --task pick_cube --controller ee_abs --episodes 50 --size 96 96 --workers 2 \\
+        --out data/pick_cube_abs
+    python examples/oft_pick_cube_exp.py --task train
+
+The whole 8-step chunk comes out of one forward pass (parallel decoding) with the robot state as a
+proprio token; add ``--set model.use_film=true`` to steer the vision tower with the instruction (FiLM).
+"""
+
+from dataclasses import dataclass, field
+
+from dexvla.exp import DataConfig, OFTConfig, OFTExp, OptimizerConfig, TrainerConfig, VLMConfig
+
+
+@dataclass
+class PickCubeOFTExp(OFTExp):
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
+        output_dir="runs/oft_pick_cube", max_steps=3000, batch_size=16, save_every=500, log_every=20))
+    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=3e-4, warmup_steps=100))
+    data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
+    model: OFTConfig = field(default_factory=lambda: OFTConfig(vlm=VLMConfig(image_size=96), horizon=8))
+
+
+if __name__ == "__main__":
+    PickCubeOFTExp.main()

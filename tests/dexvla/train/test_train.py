@@ -1,0 +1,155 @@
+"""Training end to end on data collected in a twin: checkpoints, metrics, bit-exact resume, reload."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dexvla.exp import CogACTConfig, CogACTExp, DataConfig, MemVLAConfig, MemVLAExp, TrainerConfig, VLMConfig
+from dexvla.exp.base import load_exp
+from dexvla.policies.runtime import Observation, Policy
+from dexvla.train.checkpoint import list_checkpoints
+
+
+@dataclass
+class TinyCogACT(CogACTExp):
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
+        max_steps=6, batch_size=4, save_every=3, log_every=1, progress=False, tensorboard=False))
+    data: DataConfig = field(default_factory=lambda: DataConfig(num_workers=0))
+    model: CogACTConfig = field(default_factory=lambda: CogACTConfig(
+        vlm=VLMConfig(image_size=32), dit_size="tiny", horizon=4, repeated_diffusion_steps=2))
+
+
+class Interrupt(Exception):
+    pass
+
+
+class StopAt:
+    """A callback that kills the run after the checkpoint of ``step``."""
+
+    def __init__(self, step: int):
+        self.step = step
+
+    def on_checkpoint(self, step: int, path: Path) -> None:
+        if step == self.step:
+            raise Interrupt(step)
+
+
+def make_exp(cls, dataset: Path, out: Path, **trainer):
+    exp = cls()
+    exp.data.dataset_path = str(dataset)
+    exp.trainer.output_dir = str(out)
+    for k, v in trainer.items():
+        setattr(exp.trainer, k, v)
+    exp.optimizer.lr = 1e-3
+    return exp
+
+
+def losses(out: Path) -> dict[int, float]:
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if "loss" in r}
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_train_writes_checkpoints_and_metrics(twin_dataset, tmp_path):
+    exp = make_exp(TinyCogACT, twin_dataset, tmp_path / "run", save_total_limit=0)
+    final = exp.train()
+    assert final.name == "checkpoint-00000006"
+    assert [p.name for p in list_checkpoints(tmp_path / "run")] == ["checkpoint-00000003", "checkpoint-00000006"]
+    for name in ("model.safetensors", "config.json", "exp.json", "norm_stats.json", "tokenizer_config.json",
+                 "trainer_state/state.json"):
+        assert (final / name).exists(), name
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert all(np.isfinite(r["loss"]) and r["lr"] > 0 and r["samples_per_s"] > 0 for r in rows)
+    loaded, saved = load_exp(final)
+    assert type(loaded) is TinyCogACT and loaded.model == exp.model and saved["dataset"]["cameras"]
+
+
+def test_resume_is_bit_exact(twin_dataset, tmp_path):
+    straight = make_exp(TinyCogACT, twin_dataset, tmp_path / "a")
+    straight.train()
+
+    broken = make_exp(TinyCogACT, twin_dataset, tmp_path / "b")
+    broken.callbacks = lambda: [StopAt(3)]
+    with pytest.raises(Interrupt):
+        broken.train()
+    resumed = make_exp(TinyCogACT, twin_dataset, tmp_path / "b")
+    resumed.train(resume=True)
+
+    la, lb = losses(tmp_path / "a"), losses(tmp_path / "b")
+    assert la == lb  # every step's loss, before and after the interruption, bit for bit
+    wa = load_file(str(tmp_path / "a" / "checkpoint-00000006" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "b" / "checkpoint-00000006" / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_checkpoint_reload_gives_identical_actions(twin_dataset, tmp_path):
+    from dexvla.data.reader import DexdataReader
+
+    exp = make_exp(TinyCogACT, twin_dataset, tmp_path / "run", max_steps=3)
+    final = exp.train()
+    reader = DexdataReader(twin_dataset)
+    s = reader.sample(0, 5, image_keys=[c.key for c in reader.meta.cameras])
+    obs = Observation(images={c.name: s["images"][c.key] for c in reader.meta.cameras}, state=s["state"],
+                      prompt=s["prompt"])
+    chunks = []
+    for _ in range(2):
+        policy = Policy.from_checkpoint(final, device="cpu", seed=7)
+        chunks.append(policy.act(obs))
+    a, b = chunks
+    assert a.actions.shape == (4, reader.meta.action_dim) and a.meaning == "absolute"
+    assert a.gripper_dims == reader.meta.non_delta_dims
+    np.testing.assert_array_equal(a.actions, b.actions)
+    with pytest.raises(KeyError, match="lacks camera"):
+        policy.act(Observation(images={}, state=s["state"], prompt="x"))
+    with pytest.raises(ValueError, match="state has 3 dims"):
+        policy.act(Observation(images=obs.images, state=np.zeros(3), prompt="x"))
+
+
+def test_memvla_trains_on_frame_groups(twin_dataset, tmp_path):
+    @dataclass
+    class TinyMem(MemVLAExp):
+        trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
+            max_steps=2, batch_size=4, save_every=2, log_every=1, progress=False, tensorboard=False))
+        data: DataConfig = field(default_factory=lambda: DataConfig(num_workers=0))
+        model: MemVLAConfig = field(default_factory=lambda: MemVLAConfig(
+            vlm=VLMConfig(image_size=32), dit_size="tiny", horizon=4, group_size=2, per_tokens=2))
+
+    exp = make_exp(TinyMem, twin_dataset, tmp_path / "mem")
+    final = exp.train()
+    policy = Policy.from_checkpoint(final, device="cpu")
+    from dexvla.data.reader import DexdataReader
+
+    reader = DexdataReader(twin_dataset)
+    s = reader.sample(0, 0, image_keys=[c.key for c in reader.meta.cameras])
+    obs = Observation(images=s["images"], state=s["state"], prompt=s["prompt"], step=0)
+    batch = policy.batch([obs])
+
+    def predict():
+        return policy.model.predict(batch, generator=torch.Generator().manual_seed(0))
+
+    first = predict()
+    assert len(policy.model.memory.bank) == 1
+    predict()  # the same frame again, now recalled from memory
+    assert len(policy.model.memory.bank) == 2
+    policy.reset()
+    assert len(policy.model.memory.bank) == 0
+    torch.testing.assert_close(predict(), first, rtol=0, atol=0)
+    assert policy.act(obs).actions.shape == (4, reader.meta.action_dim)
+    exp.trainer.batch_size = 3
+    with pytest.raises(ValueError, match="multiple of model.group_size"):
+        exp.build_sampler(reader, None)

@@ -179,8 +179,8 @@ class BaseExp(Config):
 
     # ------------------------------------------------------------ serialization
     def to_json(self, dataset: DatasetInfo | None = None) -> dict[str, Any]:
-        out = {"exp": f"{type(self).__module__}:{type(self).__qualname__}", "policy": policy_for_config(self.model).name,
-               "config": to_dict(self)}
+        out = {"exp": f"{type(self).__module__}:{type(self).__qualname__}",
+               "policy": policy_for_config(self.model).name, "config": to_dict(self)}
         if dataset is not None:
             out["dataset"] = to_dict(dataset)
         return out

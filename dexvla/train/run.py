@@ -106,7 +106,8 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
         path = out / f"{ckpt.CHECKPOINT_PREFIX}{st.step:08d}"
         if info.is_main:
             path = ckpt.save_checkpoint(
-                out, st.step, model=policy if weights is None else weights, model_config=model_json, exp_config=exp_json,
+                out, st.step, model=policy if weights is None else weights, model_config=model_json,
+                exp_config=exp_json,
                 tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, optimizer=optimizer, scheduler=scheduler,
                 ema_state=ema.state_dict(policy) if ema is not None else None, state=st.to_json(),
                 save_total_limit=exp.trainer.save_total_limit or None)

@@ -26,3 +26,11 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def twin_dataset(tmp_path_factory):
+    """Three pick_cube episodes (32 px views), collected once per test process."""
+    from .twins import collect_twin
+
+    return collect_twin(tmp_path_factory.mktemp("twin") / "pick_cube")

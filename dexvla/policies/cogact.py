@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from transformers import PreTrainedTokenizerBase
 
 from ..models.diffusion import NoiseSchedule
-from ..models.dit import DiT, dit_config
+from ..models.dit import DIT_SIZES, DiT, dit_config
 from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
 
 
@@ -34,6 +34,10 @@ class CogACTConfig(PolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.dit_size not in DIT_SIZES:
+            raise ValueError(f"model.dit_size: unknown DiT size {self.dit_size!r} (one of {', '.join(DIT_SIZES)})")
+        if self.ddim_steps < 1 or self.diffusion_steps < 1:
+            raise ValueError("model.ddim_steps and model.diffusion_steps must be >= 1")
         if self.repeated_diffusion_steps < 1:
             raise ValueError(f"model.repeated_diffusion_steps must be >= 1, got {self.repeated_diffusion_steps}")
 

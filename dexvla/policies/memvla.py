@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from transformers import PreTrainedTokenizerBase
 
-from ..models.memory import EpisodicMemory, MemoryConfig
+from ..models.memory import CONSOLIDATIONS, FUSIONS, EpisodicMemory, MemoryConfig
 from .base import Batch, register_policy
 from .cogact import CogACTConfig, CogACTPolicy
 
@@ -43,6 +43,8 @@ class MemVLAConfig(CogACTConfig):
         super().__post_init__()
         if self.group_size < 1:
             raise ValueError(f"model.group_size must be >= 1, got {self.group_size}")
+        if self.fusion not in FUSIONS or self.consolidate not in CONSOLIDATIONS:
+            raise ValueError(f"model.fusion must be one of {FUSIONS} and model.consolidate one of {CONSOLIDATIONS}")
 
 
 class PerceptualPool(nn.Module):

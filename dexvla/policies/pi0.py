@@ -33,6 +33,13 @@ class Pi0Config(PolicyConfig):
     time_beta: float = 1.0
     use_state: bool = True
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.flow_steps < 1:
+            raise ValueError(f"model.flow_steps must be >= 1, got {self.flow_steps}")
+        if self.time_alpha <= 0 or self.time_beta <= 0:
+            raise ValueError("model.time_alpha and model.time_beta must be > 0")
+
 
 @register_policy
 class Pi0Policy(VLAPolicy):

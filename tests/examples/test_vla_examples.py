@@ -1,0 +1,97 @@
+"""The five policy Exp scripts: a tiny run of each (train, norm_stats, inference) through the command-line
+interface, proving every config field of every Exp is read; and (slow) each policy's loss falls 10x
+within a few minutes on data collected in a twin."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from dexvla.exp.base import BaseExp
+from dexvla.fields import all_fields, track_reads
+
+from ..twins import collect_twin
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+SCRIPTS = {"discrete": "discrete_pick_cube_exp.py", "cogact": "cogact_pick_cube_exp.py", "oft": "oft_pick_cube_exp.py",
+           "pi0": "pi0_pick_cube_exp.py", "memvla": "memvla_push_buttons_exp.py"}
+TINY = ["trainer.batch_size=4", "trainer.save_every=2", "trainer.log_every=1", "trainer.progress=false",
+        "data.num_workers=0", "model.vlm.image_size=32", "inference.num_samples=2", "optimizer.warmup_steps=1"]
+TINY_MODEL = {"memvla": ["model.group_size=2"], "pi0": ["model.horizon=4"]}
+
+
+def exp_class(policy: str) -> type[BaseExp]:
+    path = EXAMPLES / SCRIPTS[policy]
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    classes = [v for v in vars(module).values() if isinstance(v, type) and issubclass(v, BaseExp)
+               and v.__module__ == module.__name__]
+    assert len(classes) == 1, classes
+    return classes[0]
+
+
+def args(*sets: str) -> list[str]:
+    return [a for s in sets for a in ("--set", s)]
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("policy", sorted(SCRIPTS))
+def test_example_runs_and_reads_every_field(policy, twin_dataset, tmp_path, capsys):
+    cls = exp_class(policy)
+    common = [f"data.dataset_path={twin_dataset}", f"trainer.output_dir={tmp_path / 'run'}", "trainer.max_steps=2",
+              *TINY, *TINY_MODEL.get(policy, [])]
+    with track_reads() as reads:
+        assert cls.main(["--task", "norm_stats", *args(*common)]) == 0
+        assert cls.main(["--task", "train", *args(*common)]) == 0
+        assert cls.main(["--task", "inference", *args(*common)]) == 0
+    out = capsys.readouterr().out
+    result = json.loads(out[out.index("{"):out.rindex("}") + 1])
+    assert result["samples"] == 2 and result["first_action_mae"] >= 0
+    assert (tmp_path / "run" / "checkpoint-00000002" / "model.safetensors").exists()
+    unread = [path for path, owner, name in all_fields(cls) if (owner, name) not in reads]
+    assert not unread, f"config fields nothing reads: {unread}"
+
+
+def test_print_config_and_bad_overrides(capsys):
+    cls = exp_class("cogact")
+    assert cls.main(["--print-config", "--set", "optimizer.lr=0.5"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["policy"] == "cogact" and printed["config"]["optimizer"]["lr"] == 0.5
+    for bad, message in [("trainer.nope=1", "unknown field 'nope'"), ("model.dit_size=Q", "unknown DiT size"),
+                         ("trainer.max_steps=ten", "expected an integer")]:
+        with pytest.raises(SystemExit):
+            cls.main(["--print-config", "--set", bad])
+        assert message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ slow: the loss falls 10x
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("collected")
+    return {"pick_cube": collect_twin(root / "pick_cube", "pick_cube", episodes=30, size=96),
+            "push_buttons": collect_twin(root / "push_buttons", "push_buttons", episodes=30, size=96)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", sorted(SCRIPTS))
+def test_loss_falls_tenfold(policy, collected, tmp_path):
+    cls = exp_class(policy)
+    task = "push_buttons" if policy == "memvla" else "pick_cube"
+    out = tmp_path / "run"
+    assert cls.main(["--task", "train", *args(f"data.dataset_path={collected[task]}", f"trainer.output_dir={out}",
+                                              "trainer.progress=false", "trainer.log_every=50")]) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    first, last = rows[0]["loss"], min(r["loss"] for r in rows[-3:])
+    assert last <= first / 10, f"{policy}: loss {first:.4f} -> {last:.4f}"

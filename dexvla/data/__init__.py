@@ -7,9 +7,16 @@ statistics), ``torch_dataset`` (Dataset + collate), ``validate``, ``info``, ``co
 ``synthetic`` (procedural episodes for demos and tests), ``cli`` (``dexvla data ...``).
 """
 
-from .errors import DexdataError
-from .meta import CameraSpec, DatasetMeta, VideoSettings
-from .reader import DexdataReader
-from .writer import DexdataWriter
+from importlib import import_module
+from typing import Any
 
-__all__ = ["CameraSpec", "DatasetMeta", "DexdataError", "DexdataReader", "DexdataWriter", "VideoSettings"]
+_EXPORTS = {"DexdataError": "errors", "CameraSpec": "meta", "DatasetMeta": "meta", "VideoSettings": "meta",
+            "DexdataReader": "reader", "DexdataWriter": "writer"}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    """Import on first use, so that the transforms and stats load without the video stack (PyAV)."""
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -26,8 +26,10 @@ from tqdm import tqdm
 from .errors import DexdataError
 from .fsio import write_json_atomic
 from .meta import read_json
-from .reader import DexdataReader
 from .transforms import ACTION_MODES, NORM_METHODS, KeyStats, chunk_episode, to_delta
+
+if TYPE_CHECKING:
+    from .reader import DexdataReader
 
 NORM_STATS_FILE = "norm_stats.json"
 

@@ -19,9 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from .reader import DexdataReader
-from .transforms import Pipeline
-
-TENSOR_KEYS = ("state", "actions", "action_is_pad", "state_dim_mask", "action_dim_mask")
+from .transforms import TENSOR_KEYS, Pipeline
 
 
 class DexDataset(Dataset):

@@ -32,6 +32,7 @@ ACTION_MODES = ("absolute", "delta", "relative")
 PAD_MODES = ("last", "zero")
 NORM_METHODS = ("quantile", "minmax", "zscore")
 Sample = dict[str, Any]
+TENSOR_KEYS = ("state", "actions", "action_is_pad", "state_dim_mask", "action_dim_mask")  # array-valued keys
 
 
 class Transform(Protocol):

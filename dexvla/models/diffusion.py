@@ -124,7 +124,7 @@ class NoiseSchedule(nn.Module):
     def ddim_sample(self, model_fn: Denoiser, shape: Sequence[int], steps: int = 10,
                     generator: torch.Generator | None = None, device: torch.device | str | None = None,
                     dtype: torch.dtype = torch.float32, cfg_scale: float = 1.0, eta: float = 0.0,
-                    clip_x0: float | None = 1.0) -> torch.Tensor:
+                    clip_x0: float | None = 1.0, noise: torch.Tensor | None = None) -> torch.Tensor:
         """Draw ``x0 [shape]`` with DDIM (Song et al. 2021) over ``ddim_timesteps(steps)``; float32.
 
         Starts from ``x ~ N(0, I)`` (drawn with ``generator``, which must live on ``device``; ``device``
@@ -137,7 +137,8 @@ class NoiseSchedule(nn.Module):
 
         ``eta = 0`` is deterministic DDIM; ``eta = 1`` matches DDPM's ancestral noise. When clipping changes
         ``x0_hat``, ``eps`` is recomputed from it so the update stays consistent. ``clip_x0=None`` disables
-        clipping (actions normalized to about [-1, 1] want the default).
+        clipping (actions normalized to about [-1, 1] want the default). ``noise`` gives the starting ``x``
+        instead of drawing it (replaying a captured CUDA graph).
 
         ``model_fn(x_t, t, drop_cond)`` (see ``Denoiser``) gets ``x_t`` in ``dtype`` and ``t`` as long[N].
         Without guidance (``cfg_scale == 1``) it is called once per step on the B rows, ``drop_cond`` all
@@ -154,7 +155,12 @@ class NoiseSchedule(nn.Module):
         if guided:
             drop_cond = torch.cat([drop_cond, ~drop_cond])
 
-        x = torch.randn(tuple(shape), generator=generator, device=device, dtype=torch.float32)
+        if noise is None:
+            x = torch.randn(tuple(shape), generator=generator, device=device, dtype=torch.float32)
+        elif tuple(noise.shape) != tuple(shape):
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, the sample {tuple(shape)}")
+        else:
+            x = noise.to(device=device, dtype=torch.float32)
         timesteps = self.ddim_timesteps(steps).tolist()
         for i, t in enumerate(timesteps):
             a_t = a_bar[t]

@@ -249,7 +249,8 @@ class DiT(nn.Module):
             raise ValueError("memory given, but the DiT was built without memory_dim")
         if t.dim() == 0:
             t = t.expand(b)
-        cond = self.t_embed(timestep_embedding(t, TIMESTEP_FREQ_DIM)) + self.c_embed(self.condition(c, drop_cond))
+        temb = timestep_embedding(t, TIMESTEP_FREQ_DIM).to(self.x_embed.weight.dtype)
+        cond = self.t_embed(temb) + self.c_embed(self.condition(c, drop_cond))
         h = self.x_embed(x) + self.pos_embed[:, :n]
         for block in self.blocks:
             h = block(h, cond, memory, memory_mask)

@@ -56,6 +56,11 @@ def block_mask(valid: torch.Tensor, new_block: torch.Tensor) -> torch.Tensor:
     return (mask | eye)[:, None]
 
 
+def capturing() -> bool:
+    """True while a CUDA graph is being captured (no host synchronization allowed)."""
+    return torch.cuda.is_available() and torch.cuda.is_current_stream_capturing()
+
+
 def cache_kwarg(model: nn.Module) -> str:
     """The name under which this transformers version's decoder takes a KV cache."""
     params = inspect.signature(model.forward).parameters
@@ -118,7 +123,7 @@ class DexboticVLM(nn.Module):
         feats = self.projector(self.vision(images, film=film)).to(embeds.dtype)
         slots = input_ids == self.image_pad_id
         per_row = slots.sum(-1)
-        if not bool((per_row == feats.shape[1]).all()):
+        if not capturing() and not bool((per_row == feats.shape[1]).all()):
             raise ValueError(f"prompts hold {per_row.tolist()} image slots, the images give {feats.shape[1]} "
                              f"tokens a sample (views x {self.tokens_per_image})")
         return embeds.masked_scatter(slots[..., None], feats)

@@ -23,7 +23,7 @@ from transformers import PreTrainedTokenizerBase
 
 from ..fields import Config
 from ..models.tokenizer import IMAGE_PAD, add_special_tokens, token_id
-from ..models.vlm import DexboticVLM, VLMConfig
+from ..models.vlm import DexboticVLM, VLMConfig, block_mask
 
 Batch = dict[str, Any]
 
@@ -87,7 +87,10 @@ class VLAPolicy(nn.Module):
         raise NotImplementedError
 
     @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized, padded actions [B, T, D]. Sampling policies draw their starting noise from
+        ``generator`` or take it as ``noise`` [B, T, D]; deterministic ones ignore both."""
         raise NotImplementedError
 
     def head_modules(self) -> list[nn.Module]:
@@ -108,6 +111,7 @@ class VLAPolicy(nn.Module):
         return groups
 
     uses_lm_head: ClassVar[bool] = False
+    static_masks: bool = False  # build causal masks here (no data-dependent branches: CUDA-graph capture)
 
     def unused_parameters(self) -> list[nn.Parameter]:
         """Parameters no output depends on (an untied LM head the policy never reads); they are frozen so
@@ -135,7 +139,8 @@ class VLAPolicy(nn.Module):
     def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``."""
         embeds, mask = self.prefix(batch)
-        return self.vlm(embeds, mask), mask
+        mask_4d = block_mask(mask, torch.ones_like(mask[0], dtype=torch.long)) if self.static_masks else None
+        return self.vlm(embeds, mask, mask_4d=mask_4d), mask
 
 
 POLICIES: dict[str, type[VLAPolicy]] = {}

@@ -72,7 +72,7 @@ class CogACTPolicy(VLAPolicy):
         return masked_action_loss(err, batch)
 
     def sample(self, cond: torch.Tensor, memory: torch.Tensor | None = None,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+               generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
         """DDIM-sample a chunk [B, T, D] for conditions ``cond`` [B, H] (with CFG when cfg_scale != 1)."""
         def denoise(x_t: torch.Tensor, t: torch.Tensor, drop: torch.Tensor) -> torch.Tensor:
             reps = x_t.shape[0] // cond.shape[0]
@@ -81,7 +81,8 @@ class CogACTPolicy(VLAPolicy):
 
         shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
         return self.schedule.ddim_sample(denoise, shape, steps=self.cfg.ddim_steps, generator=generator,
-                                         device=self.device, dtype=cond.dtype, cfg_scale=self.cfg.cfg_scale)
+                                         device=self.device, dtype=cond.dtype, cfg_scale=self.cfg.cfg_scale,
+                                         noise=noise)
 
     def cognition(self, batch: Batch) -> torch.Tensor:
         hidden, _ = self.encode(batch)
@@ -91,5 +92,6 @@ class CogACTPolicy(VLAPolicy):
         return self.diffusion_loss(self.cognition(batch), batch), {}
 
     @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
-        return self.sample(self.cognition(batch), generator=generator)
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        return self.sample(self.cognition(batch), generator=generator, noise=noise)

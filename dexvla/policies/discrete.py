@@ -92,7 +92,8 @@ class DiscretePolicy(VLAPolicy):
         return loss, {"token_acc": float(acc)}
 
     @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
         embeds, mask = self.prefix(batch)
         cache = new_cache(self.vlm.llm.config)
         hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]

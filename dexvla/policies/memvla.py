@@ -118,7 +118,8 @@ class MemVLAPolicy(CogACTPolicy):
         self._t = torch.zeros(0)
 
     @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
         """One control step of B running episodes; the memory carries over to the next call."""
         cog, per = self.tokens(batch)
         b = cog.shape[0]
@@ -133,4 +134,4 @@ class MemVLAPolicy(CogACTPolicy):
         times = batch["frame"].to(self.device).float() if "frame" in batch else self._t
         c, p = self.memory.step(cog, per, times)
         self._t = times + 1
-        return self.sample(c, memory=p, generator=generator)
+        return self.sample(c, memory=p, generator=generator, noise=noise)

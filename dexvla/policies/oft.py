@@ -86,5 +86,6 @@ class OFTPolicy(VLAPolicy):
         return masked_action_loss(F.l1_loss(pred, target, reduction="none"), batch), {}
 
     @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
         return self._actions(batch)

@@ -123,11 +123,13 @@ class Pi0Policy(VLAPolicy):
         return loss, {}
 
     @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
         kv, pmask = self._prefix(batch)
         mask, rope = self._suffix_layout(pmask)
         state = self._state(batch)
         b = pmask.shape[0]
-        noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
+        if noise is None:
+            noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
         return euler_sample(lambda x, t: self._velocity(x.to(self._dtype()), t, state, kv, mask, rope),
                             noise, self.cfg.flow_steps)

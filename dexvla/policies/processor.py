@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from transformers import PreTrainedTokenizerBase
 
-from ..data.torch_dataset import TENSOR_KEYS
+from ..data.transforms import TENSOR_KEYS
 from ..models.tokenizer import ACTION_QUERY, IMAGE_PAD, IMAGE_TOKEN, token_id
 
 log = logging.getLogger(__name__)
@@ -54,6 +54,13 @@ class Processor:
     @property
     def image_tokens(self) -> int:
         return self.tokens_per_image * len(self.image_keys)
+
+    @property
+    def max_length(self) -> int:
+        """The longest sequence :meth:`tokenize` can give (what fixed-layout batches pad to)."""
+        before = self.template.split(IMAGE_TOKEN)[0]
+        pre = len(self.tokenizer(before, add_special_tokens=False)["input_ids"]) if before else 0
+        return max(pre, self.max_prompt_tokens) + self.image_tokens + 1
 
     def tokenize(self, prompt: str) -> list[int]:
         before, after = self.template.format(prompt=prompt).split(IMAGE_TOKEN)
@@ -94,9 +101,10 @@ class Processor:
     def inverse(self, sample: dict[str, Any]) -> dict[str, Any]:
         return sample
 
-    def collate(self, samples: list[dict[str, Any]]) -> dict[str, Any]:
-        """A batch: left-padded ``input_ids`` + ``attention_mask``, stacked ``pixels`` and tensors."""
-        n = max(len(s["input_ids"]) for s in samples)
+    def collate(self, samples: list[dict[str, Any]], pad_to: int | None = None) -> dict[str, Any]:
+        """A batch: left-padded ``input_ids`` + ``attention_mask`` (to the longest sample, or ``pad_to``),
+        stacked ``pixels`` and tensors."""
+        n = max([len(s["input_ids"]) for s in samples] + [pad_to or 0])
         ids = torch.full((len(samples), n), self.pad_id, dtype=torch.long)
         mask = torch.zeros((len(samples), n), dtype=torch.bool)
         for i, s in enumerate(samples):

@@ -20,6 +20,7 @@ from ..data.transforms import PadDims
 from ..fields import from_dict
 from ..models.tokenizer import load_tokenizer
 from .base import VLAPolicy, build_policy, policy_class
+from .graphed import GRAPHABLE, GraphedPredict
 
 ACTION_MEANINGS = ("absolute", "delta", "relative")
 
@@ -60,7 +61,7 @@ class Policy:
     """A trained dexvla checkpoint, ready to act. Build with :meth:`from_checkpoint`."""
 
     def __init__(self, model: VLAPolicy, exp: Any, dataset: dict[str, Any], tokenizer: Any, stats: NormStats,
-                 seed: int = 0):
+                 seed: int = 0, cuda_graphs: bool = True):
         from ..exp.base import DatasetInfo
 
         self.model = model.eval()
@@ -75,10 +76,14 @@ class Policy:
         self.processor = exp.build_processor(tokenizer, model, list(self.cameras.values()))
         self.generator = torch.Generator(device=model.device).manual_seed(seed)
         self.gripper_dims = list(self.info.non_delta_dims)
+        self.use_graphs = cuda_graphs and model.device.type == "cuda" and model.name in GRAPHABLE
+        self.graphs: dict[tuple, GraphedPredict] = {}
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path, device: str = "auto", seed: int = 0) -> Policy:
-        """Load a checkpoint folder (safetensors + JSON only); EMA weights are used when it has them."""
+    def from_checkpoint(cls, folder: str | Path, device: str = "auto", seed: int = 0, cuda_graphs: bool = True,
+                        dtype: torch.dtype | None = None) -> Policy:
+        """Load a checkpoint folder (safetensors + JSON only); EMA weights are used when it has them. On a GPU
+        the model runs in ``dtype`` (default bf16) and, where it can, as captured CUDA graphs."""
         from ..exp.base import load_exp
         from ..train import checkpoint as ckpt
 
@@ -96,9 +101,10 @@ class Policy:
         if (folder / ckpt.TRAINER_STATE / ckpt.EMA_FILE).exists():  # deploy the averaged weights
             ema = ckpt.load_trainer_state(folder, restore_rng=False)["ema"]
             model.load_state_dict(ema, strict=True)
-        model.to(resolve_device(device))
+        dev = resolve_device(device)
+        model.to(dev, dtype=dtype or (torch.bfloat16 if dev.type == "cuda" else torch.float32))
         stats = NormStats.load(folder / NORM_STATS_FILE)
-        return cls(model, exp, saved["dataset"], tokenizer, stats, seed=seed)
+        return cls(model, exp, saved["dataset"], tokenizer, stats, seed=seed, cuda_graphs=cuda_graphs)
 
     @property
     def horizon(self) -> int:
@@ -136,12 +142,20 @@ class Policy:
             if obs.step is not None:
                 sample["frame"] = np.int64(obs.step)
             samples.append(sample)
-        return self.processor.collate(samples)
+        return self.processor.collate(samples, pad_to=self.processor.max_length if self.use_graphs else None)
+
+    def _predict(self, batch: dict[str, Any]) -> torch.Tensor:
+        if not self.use_graphs:
+            return self.model.predict(batch, generator=self.generator)
+        key = tuple(batch["input_ids"].shape)
+        if key not in self.graphs:
+            self.graphs[key] = GraphedPredict(self.model, batch)
+        return self.graphs[key](batch, generator=self.generator)
 
     @torch.no_grad()
     def act_batch(self, observations: list[Observation]) -> list[ActionChunk]:
         batch = self.batch(observations)
-        pred = self.model.predict(batch, generator=self.generator).float().cpu().numpy()
+        pred = self._predict(batch).float().cpu().numpy()
         chunks = []
         for i, obs in enumerate(observations):
             raw = self.pipeline.inverse({"actions": pred[i], "state": np.asarray(obs.state, np.float32).reshape(-1),

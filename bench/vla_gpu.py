@@ -1,0 +1,193 @@
+"""GPU figures of issue #4, in one run: CogACT training throughput and MFU (0.5B Qwen2.5-class LLM, SigLIP-base
+tower, DiT-B head, 224 px, bf16), and inference latency per action chunk for CogACT (10 DDIM steps with CFG)
+and pi0 (10 Euler steps over the cached prefix), eager and as one CUDA graph.
+
+    python bench/vla_gpu.py --out results.json [--batch 32 64] [--steps 20]
+
+Models are random inits of the published shapes (no weights are downloaded); speed does not depend on the
+values. FLOPs per training step are counted by torch's FlopCounterMode over a real step (forward + backward:
+matmuls and attention), MFU = FLOPs / step time / the GPU's dense bf16 peak. Prints each figure's ratio to
+the issue's goal (MFU >= 35%, CogACT latency <= 25 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dexvla.models.tokenizer import train_tiny_tokenizer  # noqa: E402
+from dexvla.models.vlm import VLMConfig  # noqa: E402
+from dexvla.policies.base import build_policy, policy_for_config  # noqa: E402
+from dexvla.policies.cogact import CogACTConfig  # noqa: E402
+from dexvla.policies.graphed import GraphedPredict  # noqa: E402
+from dexvla.policies.pi0 import Pi0Config  # noqa: E402
+from dexvla.policies.processor import Processor  # noqa: E402
+from dexvla.train.optim import make_optimizer  # noqa: E402
+from dexvla.exp.config import OptimizerConfig  # noqa: E402
+
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+VLM = VLMConfig(llm="qwen2.5-0.5b", vision="siglip-base", image_size=224)
+TINY_VLM = VLMConfig(image_size=224)  # --tiny: check the script itself on a CPU
+DEV = "cuda" if torch.cuda.is_available() else "cpu"
+PROMPTS = ["pick up the red cube and put it in the basket", "stack the green cube on the blue cube",
+           "press the buttons in order: red, green, blue", "put the fruits in the basket"]
+
+
+def peak_flops() -> float:
+    if DEV == "cpu":
+        return float("nan")
+    name = torch.cuda.get_device_name()
+    for key, val in PEAK_BF16.items():
+        if key in name:
+            return val
+    return float("nan")
+
+
+def make(cfg, tok):  # noqa: ANN001, ANN201
+    cls = policy_for_config(cfg)
+    tok = cls.prepare_tokenizer(tok, cfg)
+    torch.manual_seed(0)
+    policy = build_policy(cfg, tok)
+    proc = Processor(tok, ["main"], policy.vlm.tokens_per_image, cfg.vlm.image_size)
+    return policy, proc
+
+
+def batch_of(proc: Processor, cfg, n: int, seed: int = 0, pad_to: int | None = None) -> dict:  # noqa: ANN001
+    rng = np.random.default_rng(seed)
+    samples = [proc({"images": {"main": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)},
+                     "prompt": PROMPTS[i % len(PROMPTS)],
+                     "state": rng.uniform(-1, 1, cfg.action_dim).astype(np.float32),
+                     "actions": rng.uniform(-1, 1, (cfg.horizon, cfg.action_dim)).astype(np.float32),
+                     "action_is_pad": np.zeros(cfg.horizon, dtype=bool),
+                     "action_dim_mask": np.arange(cfg.action_dim) < 7}) for i in range(n)]
+    b = proc.collate(samples, pad_to=pad_to)
+    return {k: v.to(DEV) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+
+
+def cuda_time(fn, reps: int) -> list[float]:  # noqa: ANN001
+    out = []
+    sync = torch.cuda.synchronize if DEV == "cuda" else (lambda: None)
+    for _ in range(reps):
+        sync()
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_model: bool = False) -> dict:  # noqa: ANN001
+    cfg = CogACTConfig(vlm=vlm, dit_size="B", horizon=16)
+    policy, proc = make(cfg, tok)
+    policy.to(DEV).train()
+    opt = make_optimizer(policy, OptimizerConfig(lr=1e-5))
+    batch = batch_of(proc, cfg, batch_size)
+    fwd = torch.compile(policy) if compile_model else policy
+
+    def step() -> None:
+        with torch.autocast(DEV, dtype=torch.bfloat16):
+            loss, _ = fwd(batch)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    for _ in range(3):
+        step()
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        step()
+    flops = counter.get_total_flops()
+    times = cuda_time(step, steps)
+    t = statistics.median(times)
+    mem = torch.cuda.max_memory_allocated() / 2**30 if DEV == "cuda" else float("nan")
+    params = sum(p.numel() for p in policy.parameters())
+    del policy, opt
+    if DEV == "cuda":
+        torch.cuda.empty_cache()
+    mfu = flops / t / peak_flops()
+    return {"batch": batch_size, "seq_len": int(batch["input_ids"].shape[1]), "params_M": params / 1e6,
+            "step_ms": 1000 * t, "samples_per_s": batch_size / t, "tflops_per_step": flops / 1e12,
+            "achieved_tflops": flops / t / 1e12, "mfu": mfu, "max_mem_GiB": mem, "compiled": compile_model}
+
+
+def latency(cfg, tok, reps: int) -> dict:  # noqa: ANN001
+    policy, proc = make(cfg, tok)
+    policy.to(DEV, torch.bfloat16).eval()
+    batch = batch_of(proc, cfg, 1, pad_to=proc.max_length)
+    g = torch.Generator(device=DEV).manual_seed(0)
+    eager = cuda_time(lambda: policy.predict(batch, generator=g), reps)
+    if DEV == "cpu":
+        return {"policy": policy.name, "eager_ms": 1000 * statistics.median(eager[1:])}
+    graphed = GraphedPredict(policy, batch)
+    replay = cuda_time(lambda: graphed(batch, generator=g), reps)
+    noise = torch.randn((1, cfg.horizon, cfg.action_dim), device=DEV)
+    policy.static_masks = True
+    a = policy.predict(batch, noise=noise)
+    graphed.noise.copy_(noise)
+    graphed.graph.replay()
+    diff = float((graphed.out.float() - a.float()).abs().max())
+    out = {"policy": policy.name, "horizon": cfg.horizon, "seq_len": int(batch["input_ids"].shape[1]),
+           "eager_ms": 1000 * statistics.median(eager[5:]), "graph_ms": 1000 * statistics.median(replay[5:]),
+           "graph_vs_eager_max_abs_diff": diff}
+    del policy, graphed
+    torch.cuda.empty_cache()
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="vla_gpu.json")
+    ap.add_argument("--batch", type=int, nargs="+", default=[32, 64])
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--reps", type=int, default=50)
+    ap.add_argument("--compile", action="store_true", help="also time the training step under torch.compile")
+    ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--tiny", action="store_true", help="tiny presets (a CPU check of this script)")
+    args = ap.parse_args()
+    vlm = TINY_VLM if args.tiny else VLM
+    torch.backends.cuda.matmul.allow_tf32 = True
+    import transformers
+
+    res: dict = {"gpu": torch.cuda.get_device_name() if DEV == "cuda" else "cpu", "torch": torch.__version__,
+                 "transformers": transformers.__version__, "peak_bf16_tflops": peak_flops() / 1e12,
+                 "train": [], "latency": []}
+    tok = train_tiny_tokenizer(PROMPTS, vocab_size=1024)
+
+    def dump() -> None:
+        Path(args.out).write_text(json.dumps(res, indent=2))
+
+    for cfg in (CogACTConfig(vlm=vlm, dit_size="B", horizon=16), Pi0Config(vlm=vlm, horizon=50)):
+        r = latency(cfg, tok, args.reps)
+        res["latency"].append(r)
+        if DEV == "cpu":
+            print(r)
+            continue
+        print(f"latency {r['policy']}: eager {r['eager_ms']:.1f} ms, CUDA graph {r['graph_ms']:.1f} ms "
+              f"(goal 25 ms: {25 / r['graph_ms']:.2f}x), max diff {r['graph_vs_eager_max_abs_diff']:.2e}", flush=True)
+        dump()
+    if not args.skip_train:
+        for b in args.batch:
+            for comp in ([False, True] if args.compile else [False]):
+                r = train_speed(vlm, b, args.steps, tok, comp)
+                res["train"].append(r)
+                print(f"train cogact-0.5B batch {b}{' compiled' if comp else ''}: {r['step_ms']:.0f} ms/step, "
+                      f"{r['samples_per_s']:.0f} samples/s, {r['achieved_tflops']:.0f} TFLOP/s, MFU {100 * r['mfu']:.1f}% "
+                      f"(goal 35%: {r['mfu'] / 0.35:.2f}x), {r['max_mem_GiB']:.1f} GiB", flush=True)
+                dump()
+    dump()
+
+
+if __name__ == "__main__":
+    main()

@@ -113,9 +113,6 @@ def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_model:
     t = statistics.median(times)
     mem = torch.cuda.max_memory_allocated() / 2**30 if DEV == "cuda" else float("nan")
     params = sum(p.numel() for p in policy.parameters())
-    del policy, opt
-    if DEV == "cuda":
-        torch.cuda.empty_cache()
     mfu = flops / t / peak_flops()
     return {"batch": batch_size, "seq_len": int(batch["input_ids"].shape[1]), "params_M": params / 1e6,
             "step_ms": 1000 * t, "samples_per_s": batch_size / t, "tflops_per_step": flops / 1e12,
@@ -141,8 +138,6 @@ def latency(cfg, tok, reps: int) -> dict:  # noqa: ANN001
     out = {"policy": policy.name, "horizon": cfg.horizon, "seq_len": int(batch["input_ids"].shape[1]),
            "eager_ms": 1000 * statistics.median(eager[5:]), "graph_ms": 1000 * statistics.median(replay[5:]),
            "graph_vs_eager_max_abs_diff": diff}
-    del policy, graphed
-    torch.cuda.empty_cache()
     return out
 
 
@@ -171,6 +166,8 @@ def main() -> None:
     for cfg in (CogACTConfig(vlm=vlm, dit_size="B", horizon=16), Pi0Config(vlm=vlm, horizon=50)):
         r = latency(cfg, tok, args.reps)
         res["latency"].append(r)
+        if DEV == "cuda":
+            torch.cuda.empty_cache()
         if DEV == "cpu":
             print(r)
             continue
@@ -180,10 +177,13 @@ def main() -> None:
     if not args.skip_train:
         for b in args.batch:
             for comp in ([False, True] if args.compile else [False]):
+                if DEV == "cuda":
+                    torch.cuda.empty_cache()
                 r = train_speed(vlm, b, args.steps, tok, comp)
                 res["train"].append(r)
                 print(f"train cogact-0.5B batch {b}{' compiled' if comp else ''}: {r['step_ms']:.0f} ms/step, "
-                      f"{r['samples_per_s']:.0f} samples/s, {r['achieved_tflops']:.0f} TFLOP/s, MFU {100 * r['mfu']:.1f}% "
+                      f"{r['samples_per_s']:.0f} samples/s, {r['achieved_tflops']:.0f} TFLOP/s, "
+                      f"MFU {100 * r['mfu']:.1f}% "
                       f"(goal 35%: {r['mfu'] / 0.35:.2f}x), {r['max_mem_GiB']:.1f} GiB", flush=True)
                 dump()
     dump()

@@ -90,7 +90,8 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     state = LoopState()
     if resume_from is not None:
         ckpt.load_model_weights(resume_from, policy)
-        restored = ckpt.load_trainer_state(resume_from, optimizer=optimizer, scheduler=scheduler)
+        has_opt = (resume_from / ckpt.TRAINER_STATE / "optimizer.json").exists()
+        restored = ckpt.load_trainer_state(resume_from, optimizer=optimizer if has_opt else None, scheduler=scheduler)
         state = LoopState(**{k: restored[k] for k in LoopState().to_json()})
         if ema is not None and "ema" in restored:
             ema.load(restored["ema"])
@@ -98,6 +99,11 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     model = dist.wrap_model(policy, info, strategy=exp.trainer.strategy, fsdp_modules=fsdp_units(policy),
                             mixed_precision=torch.bfloat16 if info.device.type == "cuda" else None)
 
+    # FSDP shards the optimizer state across ranks; checkpoints then keep weights, schedule, RNG and data
+    # position, and a resumed run restarts the AdamW moments.
+    sharded = exp.trainer.strategy == "fsdp" and info.distributed
+    if sharded:
+        dist.log("fsdp: checkpoints hold full weights but not the sharded optimizer state")
     exp_json = exp.to_json(dinfo)
     model_json = {"policy": exp_json["policy"], "model": to_dict(exp.model), "architecture": arch}
 
@@ -108,7 +114,8 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
             path = ckpt.save_checkpoint(
                 out, st.step, model=policy if weights is None else weights, model_config=model_json,
                 exp_config=exp_json,
-                tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, optimizer=optimizer, scheduler=scheduler,
+                tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, optimizer=None if sharded else optimizer,
+                scheduler=scheduler,
                 ema_state=ema.state_dict(policy) if ema is not None else None, state=st.to_json(),
                 save_total_limit=exp.trainer.save_total_limit or None)
         return path

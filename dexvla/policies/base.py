@@ -51,16 +51,29 @@ class PolicyConfig(Config):
 PARAM_GROUPS = ("vision", "projector", "llm", "head")
 
 
-def masked_action_loss(err: torch.Tensor, batch: Batch) -> torch.Tensor:
-    """Mean of ``err`` [B, T, D] over real dims (``action_dim_mask`` [B, D]) of real steps (not
-    ``action_is_pad`` [B, T]); all dims / steps count where the batch lacks the masks."""
-    b, t, d = err.shape
-    w = torch.ones((b, t, d), device=err.device, dtype=err.dtype)
+def loss_weights(batch: Batch, shape: tuple[int, int, int], device: torch.device,
+                 dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """[B, T, D] weights of the action loss: 1 on real dims (``action_dim_mask`` [B, D]) of real steps (not
+    ``action_is_pad`` [B, T]); all ones where the batch lacks the masks."""
+    b, t, d = shape
+    w = torch.ones((b, t, d), device=device, dtype=dtype)
     if "action_dim_mask" in batch:
-        w = w * batch["action_dim_mask"].to(err.device, err.dtype)[:, None, :]
+        w = w * batch["action_dim_mask"].to(device, dtype)[:, None, :]
     if "action_is_pad" in batch:
-        w = w * (~batch["action_is_pad"].to(err.device, torch.bool)).to(err.dtype)[:, :, None]
+        w = w * (~batch["action_is_pad"].to(device, torch.bool)).to(dtype)[:, :, None]
+    return w
+
+
+def masked_action_loss(err: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """Mean of ``err`` [B, T, D] under :func:`loss_weights` (real dims of real steps)."""
+    w = loss_weights(batch, tuple(err.shape), err.device, err.dtype)
     return (err * w).sum() / w.sum().clamp(min=1.0)
+
+
+def batch_loss_weight(batch: Batch, horizon: int, action_dim: int) -> float:
+    """The total weight :func:`masked_action_loss` divides by for this batch (how many real targets)."""
+    n = batch["input_ids"].shape[0]
+    return float(loss_weights(batch, (n, horizon, action_dim), torch.device("cpu")).sum().clamp(min=1.0))
 
 
 class VLAPolicy(nn.Module):

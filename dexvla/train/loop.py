@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from ..exp.config import TrainerConfig
 from . import dist
+from ..policies.base import batch_loss_weight
 from .optim import EMA
 
 
@@ -70,6 +71,18 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
     """bf16 autocast where the precision asks for it (auto: on CUDA only)."""
     bf16 = precision == "bf16" or (precision == "auto" and device.type == "cuda")
     return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+
+def global_share(batch: dict, policy: nn.Module, info: dist.DistInfo) -> float:
+    """The factor that turns this rank's masked-mean loss into its share of the mean over every rank's
+    targets: ranks whose batches hold different numbers of real targets (padded steps, single- and dual-arm
+    samples) then give exactly the gradient of one process training on the union of their batches."""
+    if not info.distributed:
+        return 1.0
+    w = batch_loss_weight(batch, policy.cfg.horizon, policy.cfg.action_dim)
+    total = torch.tensor([w], dtype=torch.float64, device=info.device)
+    torch.distributed.all_reduce(total)
+    return w * info.world_size / float(total)
 
 
 class MetricsLog:
@@ -131,8 +144,10 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
                 batch = next(batches)
                 state.batches_into_epoch += 1
                 sync = micro == cfg.grad_accum - 1 or not isinstance(model, nn.parallel.DistributedDataParallel)
+                scale = global_share(batch, policy, info)
                 with (contextlib.nullcontext() if sync else model.no_sync()), autocast(info.device, cfg.precision):
                     loss, metrics = model(batch)
+                    loss = loss * scale
                     (loss / cfg.grad_accum).backward()
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"step {state.step}: the loss is {float(loss)}")

@@ -42,8 +42,8 @@ def test_two_process_ddp_matches_single_process(twin_dataset, tmp_path):
     assert (tmp_path / "ddp" / "checkpoint-00000002" / "model.safetensors").exists()
     assert len(_losses(tmp_path / "ddp")) == 2  # one line per step: rank 0 alone writes
 
-    single = subprocess.run([sys.executable, str(EXAMPLE), "--task", "train", *_sets(twin_dataset, tmp_path / "one", 4)],
-                            capture_output=True, text=True, timeout=600, env=env)
+    cmd = [sys.executable, str(EXAMPLE), "--task", "train", *_sets(twin_dataset, tmp_path / "one", 4)]
+    single = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert single.returncode == 0, single.stderr[-3000:]
     ddp, one = _losses(tmp_path / "ddp"), _losses(tmp_path / "one")
     assert ddp[0] == pytest.approx(one[0], rel=1e-4)

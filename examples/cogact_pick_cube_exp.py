@@ -17,8 +17,8 @@ from dexvla.exp import CogACTConfig, CogACTExp, DataConfig, OptimizerConfig, Tra
 @dataclass
 class PickCubeCogACTExp(CogACTExp):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        output_dir="runs/cogact_pick_cube", max_steps=3000, batch_size=16, save_every=500, log_every=20))
-    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=3e-4, warmup_steps=100))
+        output_dir="runs/cogact_pick_cube", max_steps=2000, batch_size=16, save_every=500, log_every=20))
+    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=1e-3, warmup_steps=100))
     data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
     model: CogACTConfig = field(default_factory=lambda: CogACTConfig(
         vlm=VLMConfig(image_size=96), dit_size="tiny", horizon=8))

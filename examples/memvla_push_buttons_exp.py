@@ -16,8 +16,8 @@ from dexvla.exp import DataConfig, MemVLAConfig, MemVLAExp, OptimizerConfig, Tra
 @dataclass
 class PushButtonsMemVLAExp(MemVLAExp):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        output_dir="runs/memvla_push_buttons", max_steps=3000, batch_size=16, save_every=500, log_every=20))
-    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=3e-4, warmup_steps=100))
+        output_dir="runs/memvla_push_buttons", max_steps=2000, batch_size=16, save_every=500, log_every=20))
+    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=1e-3, warmup_steps=100))
     data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/push_buttons_abs"))
     model: MemVLAConfig = field(default_factory=lambda: MemVLAConfig(
         vlm=VLMConfig(image_size=96), dit_size="tiny", horizon=8, group_size=8))

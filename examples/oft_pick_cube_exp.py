@@ -16,8 +16,8 @@ from dexvla.exp import DataConfig, OFTConfig, OFTExp, OptimizerConfig, TrainerCo
 @dataclass
 class PickCubeOFTExp(OFTExp):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        output_dir="runs/oft_pick_cube", max_steps=3000, batch_size=16, save_every=500, log_every=20))
-    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=3e-4, warmup_steps=100))
+        output_dir="runs/oft_pick_cube", max_steps=2000, batch_size=16, save_every=500, log_every=20))
+    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=1e-3, warmup_steps=100))
     data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
     model: OFTConfig = field(default_factory=lambda: OFTConfig(vlm=VLMConfig(image_size=96), horizon=8))
 

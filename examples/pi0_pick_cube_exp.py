@@ -16,9 +16,9 @@ from dexvla.exp import DataConfig, OptimizerConfig, Pi0Config, Pi0Exp, TrainerCo
 @dataclass
 class PickCubePi0Exp(Pi0Exp):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        output_dir="runs/pi0_pick_cube", max_steps=3000, batch_size=16, save_every=500, log_every=20))
+        output_dir="runs/pi0_pick_cube", max_steps=2000, batch_size=16, save_every=500, log_every=20))
     optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(
-        lr=3e-4, betas=[0.9, 0.95], warmup_steps=100))
+        lr=1e-3, betas=[0.9, 0.95], warmup_steps=100))
     data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
     model: Pi0Config = field(default_factory=lambda: Pi0Config(vlm=VLMConfig(image_size=96), horizon=16))
 

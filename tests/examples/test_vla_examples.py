@@ -91,7 +91,7 @@ def test_loss_falls_tenfold(policy, collected, tmp_path):
     task = "push_buttons" if policy == "memvla" else "pick_cube"
     out = tmp_path / "run"
     assert cls.main(["--task", "train", *args(f"data.dataset_path={collected[task]}", f"trainer.output_dir={out}",
-                                              "trainer.progress=false", "trainer.log_every=50")]) == 0
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    first, last = rows[0]["loss"], min(r["loss"] for r in rows[-3:])
+                                              "trainer.progress=false", "trainer.log_every=1")]) == 0
+    losses = [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    first, last = sum(losses[:10]) / 10, sum(losses[-100:]) / 100  # the first 10 steps, the last 100
     assert last <= first / 10, f"{policy}: loss {first:.4f} -> {last:.4f}"

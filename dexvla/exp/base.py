@@ -66,6 +66,9 @@ class DatasetInfo:
     non_delta_dims: list[int]
     periodic_dims: list[int]
     periodic_range: float
+    action_meaning: str = "absolute"  # how the dataset's actions read: absolute, delta (per step), relative
+    controller: str = ""  # the controller that consumes them (twin datasets record it), e.g. "ee_abs"
+    robot: str = ""
 
     @classmethod
     def of(cls, reader: DexdataReader, image_keys: list[str]) -> DatasetInfo:
@@ -74,7 +77,9 @@ class DatasetInfo:
         table = reader.table(0)
         return cls(cameras={names[k]: k for k in image_keys}, state_dim=int(table.state.shape[1]),
                    action_dim=int(table.action.shape[1]), non_delta_dims=list(meta.non_delta_dims),
-                   periodic_dims=list(meta.periodic_dims), periodic_range=float(meta.periodic_range))
+                   periodic_dims=list(meta.periodic_dims), periodic_range=float(meta.periodic_range),
+                   action_meaning=str(meta.extra.get("action_meaning", "absolute")),
+                   controller=str(meta.extra.get("collect", {}).get("controller", "")), robot=meta.robot or "")
 
 
 @dataclass

@@ -110,8 +110,18 @@ class VLAPolicy(nn.Module):
         """The modules that are not the VLM (the action head)."""
         return [m for n, m in self.named_children() if n != "vlm"]
 
+    stateful: ClassVar[bool] = False  # carries state from step to step of an episode
+
     def reset(self) -> None:
         """A new episode starts (stateless policies do nothing)."""
+
+    def session_state(self) -> Any:
+        """The episode state a server parks while it runs another client's episode (stateless: None)."""
+        return None
+
+    def load_session_state(self, state: Any) -> None:
+        """Resume a parked episode state (``None``: a fresh episode)."""
+        self.reset()
 
     # ---- shared plumbing
     @property

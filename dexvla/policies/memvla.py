@@ -18,6 +18,7 @@ given, else with a per-call counter.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -112,10 +113,24 @@ class MemVLAPolicy(CogACTPolicy):
         mem = torch.stack(fused_p, dim=1).reshape(n, *per.shape[1:])
         return self.diffusion_loss(cond, batch, memory=mem), {}
 
+    stateful = True
+
     def reset(self) -> None:
         self.memory.reset(0)
         self._live_rows = 0
         self._t = torch.zeros(0)
+
+    def session_state(self) -> dict[str, Any]:
+        bank = self.memory.bank  # its tensors are replaced, never written in place: references suffice
+        return {"bank": (bank.cog, bank.per, bank.timesteps, bank._lengths), "rows": self._live_rows, "t": self._t}
+
+    def load_session_state(self, state: dict[str, Any] | None) -> None:
+        if state is None:
+            self.reset()
+            return
+        bank = self.memory.bank
+        bank.cog, bank.per, bank.timesteps, bank._lengths = state["bank"]
+        self._live_rows, self._t = state["rows"], state["t"]
 
     @torch.no_grad()
     def predict(self, batch: Batch, generator: torch.Generator | None = None,

@@ -2,8 +2,8 @@
 
 ``act`` runs the same stages as training, in the same code: the observation's state goes through the
 Exp's transforms (normalize, pad), the processor tokenizes the prompt and stacks the views, the model
-predicts a normalized chunk, and ``pipeline.inverse`` maps it back to the dataset's action space (the
-chunk's meaning is ``absolute``: actions as the dataset recorded them, ready for the robot's controller).
+predicts a normalized chunk, and ``pipeline.inverse`` maps it back to the dataset's action space: actions as
+the dataset recorded them, ready for the controller it names; the chunk's meaning is the dataset's.
 """
 
 from __future__ import annotations
@@ -49,6 +49,30 @@ class ActionChunk:
             raise ValueError(f"action meaning must be one of {ACTION_MEANINGS}, got {self.meaning!r}")
 
 
+@dataclass
+class PolicyInfo:
+    """What a client needs to drive a policy (``GET /v1/info``): the chunk's shape and meaning, which dims
+    are grippers, the cameras in the order ``/process_frame`` images map to, the image size the model
+    consumes (other sizes are resized), and the controller and robot the actions were recorded for."""
+
+    policy: str
+    model: str
+    action_dim: int
+    state_dim: int
+    horizon: int
+    meaning: str
+    gripper_dims: list[int]
+    cameras: list[str]
+    image_size: list[int]
+    controller: str = ""
+    robot: str = ""
+    stateful: bool = False
+
+    def __post_init__(self) -> None:
+        if self.meaning not in ACTION_MEANINGS:
+            raise ValueError(f"action meaning must be one of {ACTION_MEANINGS}, got {self.meaning!r}")
+
+
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -66,16 +90,16 @@ class Policy:
 
         self.model = model.eval()
         self.exp = exp
-        self.info = from_dict(DatasetInfo, dataset, "exp.json dataset", base=DatasetInfo({}, 0, 0, [], [], 0.0))
-        self.cameras = dict(self.info.cameras)  # name -> dataset key, in model order
-        self.pipeline = exp.build_pipeline(stats, self.info)
+        self.dataset = from_dict(DatasetInfo, dataset, "exp.json dataset", base=DatasetInfo({}, 0, 0, [], [], 0.0))
+        self.cameras = dict(self.dataset.cameras)  # name -> dataset key, in model order
+        self.pipeline = exp.build_pipeline(stats, self.dataset)
         pads = [st for st in self.pipeline.stages if isinstance(st, PadDims)]
         if len(pads) != 1:
             raise ValueError("the Exp's pipeline must hold one PadDims stage")
         self.pad = pads[0]
         self.processor = exp.build_processor(tokenizer, model, list(self.cameras.values()))
         self.generator = torch.Generator(device=model.device).manual_seed(seed)
-        self.gripper_dims = list(self.info.non_delta_dims)
+        self.gripper_dims = list(self.dataset.non_delta_dims)
         self.use_graphs = cuda_graphs and model.device.type == "cuda" and model.name in GRAPHABLE
         self.graphs: dict[tuple, GraphedPredict] = {}
 
@@ -114,9 +138,29 @@ class Policy:
     def image_size(self) -> int:
         return self.model.cfg.vlm.image_size
 
+    @property
+    def stateful(self) -> bool:
+        """Whether the policy carries state between steps of an episode (MemoryVLA's memory)."""
+        return self.model.stateful
+
+    def info(self) -> PolicyInfo:
+        name = self.exp.to_json()["exp"] if self.exp is not None else self.model.name
+        return PolicyInfo(policy=self.model.name, model=name, action_dim=self.dataset.action_dim,
+                          state_dim=self.dataset.state_dim, horizon=self.horizon, meaning=self.dataset.action_meaning,
+                          gripper_dims=self.gripper_dims, cameras=list(self.cameras),
+                          image_size=[self.image_size, self.image_size], controller=self.dataset.controller,
+                          robot=self.dataset.robot, stateful=self.stateful)
+
     def reset(self) -> None:
         """A new episode (clears MemoryVLA's memory)."""
         self.model.reset()
+
+    def session_state(self) -> Any:
+        """The per-episode state to park while another episode runs (``None`` for stateless policies)."""
+        return self.model.session_state()
+
+    def load_session_state(self, state: Any) -> None:
+        self.model.load_session_state(state)
 
     def _images(self, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = {}
@@ -134,10 +178,10 @@ class Policy:
         samples = []
         for obs in observations:
             state = np.asarray(obs.state, dtype=np.float32).reshape(-1)
-            if state.shape[0] != self.info.state_dim:
-                raise ValueError(f"state has {state.shape[0]} dims, the policy was trained on {self.info.state_dim}")
+            if state.shape[0] != self.dataset.state_dim:
+                raise ValueError(f"state has {state.shape[0]} dims, the policy was trained on {self.dataset.state_dim}")
             sample = self.pipeline({"state": state, "images": self._images(obs.images), "prompt": obs.prompt})
-            sample["action_dim_mask"] = self.pad.mask(self.info.action_dim)
+            sample["action_dim_mask"] = self.pad.mask(self.dataset.action_dim)
             sample = self.processor(sample)
             if obs.step is not None:
                 sample["frame"] = np.int64(obs.step)
@@ -160,7 +204,8 @@ class Policy:
         for i, obs in enumerate(observations):
             raw = self.pipeline.inverse({"actions": pred[i], "state": np.asarray(obs.state, np.float32).reshape(-1),
                                          "action_dim_mask": batch["action_dim_mask"][i].numpy()})
-            chunks.append(ActionChunk(np.asarray(raw["actions"], dtype=np.float32), "absolute", self.gripper_dims))
+            chunks.append(ActionChunk(np.asarray(raw["actions"], dtype=np.float32), self.dataset.action_meaning,
+                                      self.gripper_dims))
         return chunks
 
     def act(self, obs: Observation) -> ActionChunk:

@@ -1,0 +1,264 @@
+"""The wire format of the inference service, shared by the server and :class:`~dexvla.serve.client.DexClient`.
+
+Two request styles reach the same policy:
+
+- ``POST /process_frame`` (Dexbotic's): a multipart form with ``text``, one or more ``image`` files (PNG or
+  JPEG, in the policy's camera order), optional ``states`` (a JSON list of numbers) and
+  ``episode_first_frame`` (``'True'``/``'False'``). The answer is ``{"response": [[...], ...]}``.
+- ``POST /v1/act``: one typed observation as JSON or msgpack (``Content-Type: application/json`` or
+  ``application/msgpack``)::
+
+      {"prompt": str, "state": [float], "images": {camera: image}, "session": str (optional),
+       "reset": bool (optional; true on an episode's first frame), "step": int (optional)}
+
+  where an ``image`` is ``{"format": "png"|"jpeg", "data": bytes}`` or ``{"format": "raw", "shape":
+  [H, W, 3], "data": bytes}`` (uint8, row-major); in JSON ``data`` is base64. The answer (in the request's
+  format) is ``{"actions": [[...]], "meaning": "absolute"|"delta"|"relative", "gripper_dims": [...],
+  "horizon": T, "timings": {...}}``.
+
+Everything here raises :class:`RequestError` (an HTTP status and a one-line message) on bad input.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+MSGPACK_TYPES = (MSGPACK, "application/x-msgpack")
+IMAGE_FORMATS = ("png", "jpeg")
+
+
+class RequestError(Exception):
+    """A request the server refuses: ``status`` (4xx) and a message naming the field at fault."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+@dataclass
+class Limits:
+    """What one request may hold."""
+
+    max_request_bytes: int = 32 * 1024 * 1024
+    max_images: int = 8
+    max_image_pixels: int = 4096 * 4096
+    max_state_dims: int = 1024
+    max_prompt_chars: int = 4096
+
+
+# ---------------------------------------------------------------------------------------------- images
+def decode_image(raw: bytes, where: str, limits: Limits) -> np.ndarray:
+    """PNG/JPEG bytes -> uint8 HxWx3; the size is checked from the header before any pixel is decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not raw:
+        raise RequestError(400, f"{where}: empty image")
+    try:
+        img = Image.open(io.BytesIO(raw))
+        if img.format not in ("PNG", "JPEG"):
+            raise RequestError(415, f"{where}: image format {img.format} not accepted (PNG or JPEG)")
+        w, h = img.size
+        if w * h > limits.max_image_pixels:
+            raise RequestError(413, f"{where}: image of {w}x{h} pixels exceeds the limit of {limits.max_image_pixels}")
+        img.load()
+        arr = np.asarray(img.convert("RGB") if img.mode != "RGB" else img, dtype=np.uint8)
+    except RequestError:
+        raise
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise RequestError(400, f"{where}: not a readable PNG/JPEG image ({e})") from None
+    return np.ascontiguousarray(arr)
+
+
+def encode_image(image: np.ndarray, fmt: str = "png", quality: int = 95) -> bytes:
+    """uint8 HxWx3 -> PNG (lossless, default) or JPEG bytes."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format=fmt.upper(),
+                                                           **({"quality": quality} if fmt == "jpeg" else {}))
+    return buf.getvalue()
+
+
+def _typed_image(entry: Any, where: str, limits: Limits, b64: bool) -> np.ndarray:
+    if not isinstance(entry, dict):
+        raise RequestError(400, f"{where}: an image is an object with 'format' and 'data'")
+    fmt, data = entry.get("format"), entry.get("data")
+    if b64:
+        if not isinstance(data, str):
+            raise RequestError(400, f"{where}.data: a base64 string expected")
+        try:
+            data = base64.b64decode(data, validate=True)
+        except ValueError:
+            raise RequestError(400, f"{where}.data: not valid base64") from None
+    if not isinstance(data, (bytes, bytearray)):
+        raise RequestError(400, f"{where}.data: bytes expected")
+    if fmt in IMAGE_FORMATS:
+        return decode_image(bytes(data), where, limits)
+    if fmt != "raw":
+        raise RequestError(400, f"{where}.format: one of {', '.join(IMAGE_FORMATS)}, raw; got {fmt!r}")
+    shape = entry.get("shape")
+    if (not isinstance(shape, list) or len(shape) != 3 or shape[2] != 3
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in shape)):
+        raise RequestError(400, f"{where}.shape: [H, W, 3] of positive integers expected, got {shape!r}")
+    if shape[0] * shape[1] > limits.max_image_pixels:
+        raise RequestError(413, f"{where}: image of {shape[1]}x{shape[0]} pixels exceeds the limit")
+    if len(data) != shape[0] * shape[1] * 3:
+        raise RequestError(400, f"{where}.data: {len(data)} bytes, shape {shape} needs {shape[0] * shape[1] * 3}")
+    return np.frombuffer(bytes(data), dtype=np.uint8).reshape(shape)
+
+
+def raw_image(image: np.ndarray) -> dict[str, Any]:
+    """The msgpack form of an image that needs no decoding: ``{"format": "raw", "shape", "data"}``."""
+    a = np.ascontiguousarray(image, dtype=np.uint8)
+    return {"format": "raw", "shape": list(a.shape), "data": a.tobytes()}
+
+
+# ---------------------------------------------------------------------------------------------- fields
+def parse_state(value: Any, where: str, limits: Limits) -> np.ndarray:
+    if isinstance(value, (str, bytes)):
+        try:
+            value = json.loads(value)
+        except ValueError:
+            raise RequestError(400, f"{where}: not valid JSON") from None
+    if not isinstance(value, list) or not value:
+        raise RequestError(400, f"{where}: a non-empty list of numbers expected")
+    if len(value) > limits.max_state_dims:
+        raise RequestError(413, f"{where}: {len(value)} values exceed the limit of {limits.max_state_dims}")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise RequestError(400, f"{where}: every entry must be a number")
+    arr = np.asarray(value, dtype=np.float32)
+    if not np.isfinite(arr).all():
+        raise RequestError(400, f"{where}: NaN or infinite value")
+    return arr
+
+
+def parse_flag(value: Any, where: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    if value in ("True", "true", "1"):
+        return True
+    if value in ("False", "false", "0", None, ""):
+        return False
+    raise RequestError(400, f"{where}: 'True' or 'False' expected, got {value!r}")
+
+
+def parse_prompt(value: Any, where: str, limits: Limits) -> str:
+    if not isinstance(value, str):
+        raise RequestError(400, f"{where}: a string expected")
+    if len(value) > limits.max_prompt_chars:
+        raise RequestError(413, f"{where}: {len(value)} characters exceed the limit of {limits.max_prompt_chars}")
+    return value
+
+
+@dataclass
+class ActRequest:
+    """A parsed observation (either request style), ready for the inference queue."""
+
+    prompt: str
+    images: list[np.ndarray] | dict[str, np.ndarray]  # in camera order (process_frame) or by camera name
+    state: np.ndarray | None
+    reset: bool = False
+    session: str = ""
+    step: int | None = None
+
+
+def parse_process_frame(form: Any, files: Any, limits: Limits) -> ActRequest:
+    """A Dexbotic ``/process_frame`` form (werkzeug MultiDicts)."""
+    if "text" not in form:
+        raise RequestError(400, "form field 'text' (the instruction) is missing")
+    images = files.getlist("image")
+    if not images:
+        raise RequestError(400, "no 'image' file in the form")
+    if len(images) > limits.max_images:
+        raise RequestError(413, f"{len(images)} images exceed the limit of {limits.max_images}")
+    arrays = [decode_image(f.read(), f"image {i} ({f.filename or 'unnamed'})", limits) for i, f in enumerate(images)]
+    state = parse_state(form["states"], "field 'states'", limits) if form.get("states") else None
+    return ActRequest(prompt=parse_prompt(form["text"], "field 'text'", limits), images=arrays, state=state,
+                      reset=parse_flag(form.get("episode_first_frame"), "field 'episode_first_frame'"))
+
+
+def decode_body(body: bytes, content_type: str) -> dict[str, Any]:
+    """A JSON or msgpack body -> its top-level object."""
+    kind = content_type.split(";")[0].strip().lower()
+    try:
+        if kind in MSGPACK_TYPES:
+            import msgpack
+
+            obj = msgpack.unpackb(body, raw=False, strict_map_key=True)
+        elif kind == JSON or kind == "":
+            obj = json.loads(body)
+        else:
+            raise RequestError(415, f"Content-Type {content_type!r}: use {JSON} or {MSGPACK}")
+    except RequestError:
+        raise
+    except Exception as e:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
+        raise RequestError(400, f"body is not valid {'msgpack' if kind in MSGPACK_TYPES else 'JSON'} ({e})") from None
+    if not isinstance(obj, dict):
+        raise RequestError(400, "body must be an object")
+    return obj
+
+
+def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
+    """A ``/v1/act`` observation object (``b64``: images' data is base64, as in JSON)."""
+    known = {"prompt", "state", "images", "session", "reset", "step"}
+    unknown = sorted(set(obj) - known)
+    if unknown:
+        raise RequestError(400, f"unknown field(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}")
+    for name in ("prompt", "images"):
+        if name not in obj:
+            raise RequestError(400, f"field {name!r} is missing")
+    images = obj["images"]
+    if not isinstance(images, dict) or not images:
+        raise RequestError(400, "field 'images': an object camera -> image expected")
+    if len(images) > limits.max_images:
+        raise RequestError(413, f"{len(images)} images exceed the limit of {limits.max_images}")
+    arrays = {str(k): _typed_image(v, f"images.{k}", limits, b64) for k, v in images.items()}
+    session = obj.get("session", "")
+    if not isinstance(session, str) or len(session) > 256:
+        raise RequestError(400, "field 'session': a string of at most 256 characters expected")
+    step = obj.get("step")
+    if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
+        raise RequestError(400, f"field 'step': a non-negative integer expected, got {step!r}")
+    state = parse_state(obj["state"], "field 'state'", limits) if obj.get("state") is not None else None
+    return ActRequest(prompt=parse_prompt(obj["prompt"], "field 'prompt'", limits), images=arrays, state=state,
+                      reset=parse_flag(obj.get("reset", False), "field 'reset'"), session=session, step=step)
+
+
+def encode_body(obj: dict[str, Any], kind: str) -> bytes:
+    if kind in MSGPACK_TYPES:
+        import msgpack
+
+        return msgpack.packb(obj, use_bin_type=True)
+    return json.dumps(obj, allow_nan=False).encode()
+
+
+def check_actions(actions: Any, horizon: int | None = None, action_dim: int | None = None) -> np.ndarray:
+    """A chunk from any server -> float32 [T, D]; raises ``ValueError`` naming what is wrong (wrong shape,
+    non-numbers, NaN/inf) so callers can fail an episode with the reason."""
+    try:
+        arr = np.asarray(actions, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ValueError("actions are not a rectangular list of numbers") from None
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"actions must be [T, D], got shape {list(arr.shape)}")
+    if action_dim is not None and arr.shape[1] != action_dim:
+        raise ValueError(f"actions have {arr.shape[1]} dims, the server's info says {action_dim}")
+    if horizon is not None and arr.shape[0] > horizon:
+        raise ValueError(f"chunk of {arr.shape[0]} actions exceeds the announced horizon {horizon}")
+    if not np.isfinite(arr).all():
+        raise ValueError("actions hold NaN or infinite values")
+    return arr
+
+
+def finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None

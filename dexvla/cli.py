@@ -12,11 +12,13 @@ from .data.errors import DexdataError
 
 def build_parser() -> argparse.ArgumentParser:
     from .data import cli as data_cli
+    from .serve import cli as serve_cli
 
     p = argparse.ArgumentParser(prog="dexvla", description="dexvla: Vision-Language-Action toolbox.")
     p.add_argument("--version", action="version", version=f"dexvla {__version__}")
     sub = p.add_subparsers(dest="cmd", metavar="GROUP", required=True)
     data_cli.add_parser(sub)
+    serve_cli.add_parser(sub)
     return p
 
 

@@ -1,4 +1,5 @@
-"""BaseExp: one experiment = its config sections + the tasks that run it (train, inference, norm_stats).
+"""BaseExp: one experiment = its config sections + the tasks that run it (train, inference = serve, check,
+norm_stats).
 
     @dataclass
     class MyExp(CogACTExp):
@@ -45,7 +46,7 @@ from .config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, 
 
 log = logging.getLogger("dexvla.exp")
 EXP_FILE = "exp.json"
-TASKS = ("train", "inference", "norm_stats")
+TASKS = ("train", "inference", "check", "norm_stats")
 EXPS: dict[str, type[BaseExp]] = {}
 
 
@@ -197,16 +198,37 @@ class BaseExp(Config):
 
         return run_training(self, resume=resume)
 
-    def run_inference(self) -> dict[str, float]:
-        """Load the checkpoint and check it on dataset frames: mean absolute error of the first action
-        against the recorded one, and the latency per chunk."""
-        from ..policies.runtime import Observation, Policy
+    def load_policy(self) -> Any:
+        """The runtime Policy of ``inference.checkpoint`` (default: the newest checkpoint of this Exp)."""
+        from ..policies.runtime import Policy
         from ..train.checkpoint import latest_checkpoint
 
         folder = Path(self.inference.checkpoint) if self.inference.checkpoint else latest_checkpoint(self.output_dir)
         if folder is None:
             raise FileNotFoundError(f"{self.output_dir}: no checkpoint (train first or set inference.checkpoint)")
-        policy = Policy.from_checkpoint(folder, device=self.inference.device, seed=self.inference.seed)
+        return Policy.from_checkpoint(folder, device=self.inference.device, seed=self.inference.seed), folder
+
+    def build_server(self) -> Any:
+        """The inference server of ``--task inference`` (not started)."""
+        from ..serve.server import PolicyServer, ServeConfig
+
+        inf = self.inference
+        policy, _ = self.load_policy()
+        return PolicyServer(policy, ServeConfig(host=inf.host, port=inf.port, token=inf.token,
+                                                max_batch=inf.max_batch, batch_wait_ms=inf.batch_wait_ms))
+
+    def run_inference(self) -> None:
+        """``--task inference``: serve the checkpoint until interrupted."""
+        server = self.build_server()
+        print(f"serving {server.info.policy} on {server.url}", flush=True)
+        server.serve_forever()
+
+    def run_check(self) -> dict[str, float]:
+        """``--task check``: run the checkpoint on dataset frames: mean absolute error of the first action
+        against the recorded one, and the latency per chunk."""
+        from ..policies.runtime import Observation
+
+        policy, folder = self.load_policy()
         reader = self.open_dataset()
         rng = np.random.default_rng(self.inference.seed)
         picks = rng.choice(len(reader), size=min(self.inference.num_samples, len(reader)), replace=False)
@@ -252,6 +274,8 @@ class BaseExp(Config):
             exp.train(resume=args.resume)
         elif args.task == "inference":
             exp.run_inference()
+        elif args.task == "check":
+            exp.run_check()
         else:
             path = exp.output_dir / NORM_STATS_FILE
             exp.run_norm_stats()

@@ -118,10 +118,15 @@ class TokenizerConfig(Config):
 
 @dataclass
 class InferenceConfig(Config):
-    """``--task inference``: the checkpoint to load ("" = the newest under trainer.output_dir), where to
-    run it, and how many dataset frames to check it on."""
+    """``--task inference`` serves a checkpoint ("" = the newest under trainer.output_dir) on ``host:port``
+    (see ``dexvla serve``); ``--task check`` runs it on ``num_samples`` dataset frames instead."""
 
     checkpoint: str = ""
     device: str = "auto"
     seed: int = 0
     num_samples: int = 16
+    host: str = "127.0.0.1"
+    port: int = 8000
+    token: str = ""  # bearer token clients must send ("" = none)
+    max_batch: int = 1  # >1: dynamic batching of concurrent requests
+    batch_wait_ms: float = 2.0

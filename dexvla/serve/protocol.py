@@ -217,6 +217,7 @@ def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
     for name in ("prompt", "images"):
         if name not in obj:
             raise RequestError(400, f"field {name!r} is missing")
+    prompt = parse_prompt(obj["prompt"], "field 'prompt'", limits)
     images = obj["images"]
     if not isinstance(images, dict) or not images:
         raise RequestError(400, "field 'images': an object camera -> image expected")
@@ -230,7 +231,7 @@ def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
     if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
         raise RequestError(400, f"field 'step': a non-negative integer expected, got {step!r}")
     state = parse_state(obj["state"], "field 'state'", limits) if obj.get("state") is not None else None
-    return ActRequest(prompt=parse_prompt(obj["prompt"], "field 'prompt'", limits), images=arrays, state=state,
+    return ActRequest(prompt=prompt, images=arrays, state=state,
                       reset=parse_flag(obj.get("reset", False), "field 'reset'"), session=session, step=step)
 
 

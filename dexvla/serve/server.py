@@ -22,10 +22,11 @@ import queue
 import socket
 import threading
 import time
+import weakref
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from werkzeug.exceptions import HTTPException
@@ -157,6 +158,9 @@ class _Handler(WSGIRequestHandler):
         if log.isEnabledFor(logging.DEBUG):
             super().log_request(code, size)
 
+    def log_error(self, format: str, *args: Any) -> None:  # malformed HTTP: answered 400, logged quietly
+        log.debug("%s: " + format, self.address_string(), *args)
+
 
 class _PooledServer(BaseWSGIServer):
     """Werkzeug's WSGI server with a bounded pool of connection threads instead of one thread per client."""
@@ -165,9 +169,10 @@ class _PooledServer(BaseWSGIServer):
     daemon_threads = True
 
     def __init__(self, host: str, port: int, app: Any, threads: int, idle_timeout_s: float):
-        handler = type("Handler", (_Handler,), {"timeout": idle_timeout_s})
-        super().__init__(host, port, app, handler=handler)
         self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="dexvla-http")
+        handler = type("Handler", (_Handler,), {"timeout": idle_timeout_s})
+        with socket.create_server((host, port), backlog=128) as sock:  # OSError here: the caller says why
+            super().__init__(host, port, app, handler=handler, fd=sock.fileno())
 
     def process_request(self, request: Any, client_address: Any) -> None:
         self.pool.submit(self._handle, request, client_address)
@@ -183,12 +188,11 @@ class _PooledServer(BaseWSGIServer):
     def handle_error(self, request: Any, client_address: Any) -> None:
         log.debug("connection from %s ended with an error", client_address, exc_info=True)
 
-    def server_close(self) -> None:
-        super().server_close()
-        self.pool.shutdown(wait=False, cancel_futures=True)
 
 
 class PolicyServer:
+    live: ClassVar[weakref.WeakSet] = weakref.WeakSet()  # servers of this process (tests stop them by it)
+
     def __init__(self, policy: Servable, config: ServeConfig | None = None):
         self.policy = policy
         self.config = config or ServeConfig()
@@ -200,6 +204,7 @@ class PolicyServer:
         self.http.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.thread: threading.Thread | None = None
         self.requests = 0
+        PolicyServer.live.add(self)
 
     @property
     def port(self) -> int:
@@ -238,6 +243,7 @@ class PolicyServer:
 
     def close(self) -> None:
         self.http.server_close()
+        self.http.pool.shutdown(wait=False, cancel_futures=True)
         self.queue.close()
 
     def __enter__(self) -> PolicyServer:

@@ -1,18 +1,26 @@
-"""The five policy Exp scripts: a tiny run of each (train, norm_stats, inference) through the command-line
-interface, proving every config field of every Exp is read; and (slow) each policy's loss falls 10x
-within a few minutes on data collected in a twin."""
+"""The five policy Exp scripts: a tiny run of each (norm_stats, train, check, inference = a real server that
+answers a Dexbotic request) through the command-line interface, proving every config field of every Exp is
+read; and (slow) each policy's loss falls 10x within a few minutes on data collected in a twin."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import socket
+import threading
+import time
 from pathlib import Path
+
+import numpy as np
 
 import pytest
 import torch
 
+from dexvla.data.reader import DexdataReader
 from dexvla.exp.base import BaseExp
 from dexvla.fields import all_fields, track_reads
+from dexvla.serve.client import PolicyClient
+from dexvla.serve.server import PolicyServer
 
 from ..twins import collect_twin
 
@@ -55,13 +63,48 @@ def test_example_runs_and_reads_every_field(policy, twin_dataset, tmp_path, caps
     with track_reads() as reads:
         assert cls.main(["--task", "norm_stats", *args(*common)]) == 0
         assert cls.main(["--task", "train", *args(*common)]) == 0
-        assert cls.main(["--task", "inference", *args(*common)]) == 0
-    out = capsys.readouterr().out
+        assert cls.main(["--task", "check", *args(*common)]) == 0
+        out = capsys.readouterr().out
+        response = serve_and_ask(cls, common, twin_dataset)
     result = json.loads(out[out.index("{"):out.rindex("}") + 1])
     assert result["samples"] == 2 and result["first_action_mae"] >= 0
+    horizon = 4 if policy == "pi0" else cls().model.horizon
+    action_dim = DexdataReader(twin_dataset).table(0).action.shape[1]
+    assert response.shape == (horizon, action_dim) and np.isfinite(response).all()
     assert (tmp_path / "run" / "checkpoint-00000002" / "model.safetensors").exists()
     unread = [path for path, owner, name in all_fields(cls) if (owner, name) not in reads]
     assert not unread, f"config fields nothing reads: {unread}"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve_and_ask(cls: type[BaseExp], common: list[str], dataset: Path) -> np.ndarray:
+    """``--task inference`` in a thread; one Dexbotic /process_frame request with a dataset frame; stop."""
+    port = free_port()
+    before = set(PolicyServer.live)
+    thread = threading.Thread(target=cls.main, args=(["--task", "inference", *args(*common, f"inference.port={port}")],),
+                              daemon=True)
+    thread.start()
+    client = PolicyClient(f"http://127.0.0.1:{port}", timeout=30)
+    deadline = time.monotonic() + 60
+    while not client.health():
+        assert thread.is_alive() and time.monotonic() < deadline, "the inference server did not come up"
+        time.sleep(0.05)
+    reader = DexdataReader(dataset)
+    keys = {c.name: c.key for c in reader.meta.cameras}
+    s = reader.sample(0, 0, image_keys=list(keys.values()))
+    try:
+        images = [s["images"][keys[name]] for name in client.info().cameras]  # in the policy's camera order
+        return client.process_frame(images, s["prompt"], s["state"], first=True)
+    finally:
+        client.close()
+        for server in set(PolicyServer.live) - before:
+            server.shutdown()
+        thread.join(timeout=10)
 
 
 def test_print_config_and_bad_overrides(capsys):

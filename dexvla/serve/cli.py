@@ -1,0 +1,77 @@
+"""``dexvla serve``: put a checkpoint (or a scripted / mean-action policy) behind the inference service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+from .server import DEFAULT_PORT, PolicyServer, ServeConfig
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="serve a checkpoint over HTTP (/process_frame, /v1/act, /v1/info, /healthz)",
+                       description="Serve a policy over HTTP: Dexbotic's POST /process_frame, typed POST /v1/act "
+                                   "(JSON or msgpack), GET /v1/info and GET /healthz. Binds 127.0.0.1 unless told "
+                                   "otherwise. Prints 'serving ... on URL' once it accepts requests.")
+    p.add_argument("checkpoint", nargs="?", type=Path, help="checkpoint folder (from training)")
+    p.add_argument("--mean-action", action="store_true",
+                   help="serve the checkpoint's mean action instead of its model (the baseline to beat)")
+    p.add_argument("--scripted", metavar="JSON", help="serve a scripted policy (dexvla.serve.scripted.ScriptedSpec "
+                                                      "fields as JSON) instead of a checkpoint; for testing clients")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default: {DEFAULT_PORT}; 0: any free one)")
+    p.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""),
+                   help="require 'Authorization: Bearer TOKEN' (default: $DEXVLA_TOKEN; none if unset)")
+    p.add_argument("--threads", type=int, default=32, help="connection threads (default: 32)")
+    p.add_argument("--max-batch", type=int, default=1, help="batch up to N concurrent requests (default: 1)")
+    p.add_argument("--batch-wait-ms", type=float, default=2.0, help="how long a batch waits to fill (default: 2)")
+    p.add_argument("--max-request-mb", type=float, default=32.0, help="largest request body (default: 32 MB)")
+    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise (default: 0)")
+    p.add_argument("--no-cuda-graphs", action="store_true", help="run the model eagerly on a GPU")
+    p.add_argument("-v", "--verbose", action="store_true", help="log every request")
+    p.set_defaults(func=_serve)
+
+
+def load_servable(args: argparse.Namespace):  # noqa: ANN201
+    from .scripted import MeanActionPolicy, ScriptedPolicy
+
+    if args.scripted is not None:
+        if args.checkpoint is not None or args.mean_action:
+            raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action")
+        return ScriptedPolicy.from_json(args.scripted)
+    if args.checkpoint is None:
+        raise ValueError("give a CHECKPOINT folder (or --scripted JSON)")
+    if not args.checkpoint.is_dir():
+        raise FileNotFoundError(f"{args.checkpoint}: not a checkpoint folder")
+    if args.mean_action:
+        return MeanActionPolicy.from_checkpoint(args.checkpoint)
+    from ..policies.runtime import Policy
+
+    return Policy.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
+                                  cuda_graphs=not args.no_cuda_graphs)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from .protocol import Limits
+
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    try:
+        policy = load_servable(args)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,
+                      max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
+                      limits=Limits(max_request_bytes=int(args.max_request_mb * 1024 * 1024)))
+    try:
+        server = PolicyServer(policy, cfg)
+    except OSError as e:
+        print(f"error: cannot bind {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    print(f"serving {server.info.policy} ({server.info.model}) on {server.url}", flush=True)
+    server.serve_forever()
+    return 0

@@ -1,4 +1,4 @@
-"""The ``dostwins`` command: robots, tasks, data collection."""
+"""The ``dostwins`` command: robots, tasks, data collection, evaluation."""
 
 from __future__ import annotations
 
@@ -40,6 +40,35 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the scene's)")
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
     q.set_defaults(func=_collect)
+
+    q = sub.add_parser("eval", help="score a checkpoint or a policy server on a suite (or: eval compare A B)",
+                       description="Evaluate SUBMISSION (a checkpoint folder, served in a child process, or the "
+                                   "http:// URL of a running policy server) on a suite of seeded twin episodes. "
+                                   "Every finished episode is appended to OUT/episodes.jsonl, so re-running the "
+                                   "command resumes; OUT/results.json and OUT/report.html hold the summary. "
+                                   "`dostwins eval compare A B` puts two results (folders or results.json) "
+                                   "side by side.")
+    q.add_argument("submission", nargs="?", help="checkpoint folder or http://HOST:PORT (or 'compare')")
+    q.add_argument("compare_with", nargs="*", metavar="RESULTS", help="with 'compare': the two results to compare")
+    q.add_argument("--suite", default="demo", help="suite name (default: demo; see --list-suites)")
+    q.add_argument("--list-suites", action="store_true", help="list the suites and exit")
+    q.add_argument("--episodes", type=int, help="episodes per suite entry (default: the suite's)")
+    q.add_argument("--seed", type=int, help="seed of the first episode (default: the suite's, 100000)")
+    q.add_argument("--workers", type=int, default=1, help="parallel twin processes (default: 1)")
+    q.add_argument("--out", type=Path, help="results folder (default: eval/<suite>)")
+    q.add_argument("--scheme", default="sync", choices=["sync", "temporal", "adaptive", "rtc"],
+                   help="how chunks become actions (default: sync)")
+    q.add_argument("--replan", type=int, help="sync: actions executed per chunk (default: the whole chunk)")
+    q.add_argument("--step-timeout", type=float, default=30.0, help="seconds one chunk may take (default: 30)")
+    q.add_argument("--connect-timeout", type=float, default=30.0,
+                   help="seconds to wait for an unreachable server before failing an episode (default: 30)")
+    q.add_argument("--max-steps", type=int, help="cap every episode at N steps (default: the task's horizon)")
+    q.add_argument("--mean-action", action="store_true", help="checkpoint: score its mean-action baseline instead")
+    q.add_argument("--device", default="auto", help="checkpoint: device to serve it on (default: auto)")
+    q.add_argument("--controller", default="", help="override the controller the policy's info names")
+    q.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""), help="bearer token of the server")
+    q.add_argument("--no-video", action="store_true", help="do not record episode videos")
+    q.set_defaults(func=_eval)
     return p
 
 
@@ -90,6 +119,55 @@ def _collect(args) -> int:
           f"{rep.seconds:.1f} s ({rate:.1f} episodes/min)")
     for f in rep.failures:
         print(f"  failed: episode {f['index']} (seed {f['seed']}): {f.get('reason', '')}")
+    return 0
+
+
+def _eval(args) -> int:
+    from .eval import EvalConfig, compare, evaluate, for_checkpoint, load_results, success_table
+    from .eval.suites import SUITES
+
+    if args.list_suites:
+        for name, suite in SUITES.items():
+            n = sum(e.episodes for e in suite.entries)
+            print(f"{name}: {suite.description} ({n} episodes: "
+                  f"{', '.join(f'{e.task} x{e.episodes}' for e in suite.entries)})")
+        return 0
+    if args.submission is None:
+        print("error: give a SUBMISSION (checkpoint folder or http:// URL), or --list-suites", file=sys.stderr)
+        return 2
+    if args.submission == "compare":
+        if len(args.compare_with) != 2:
+            print("error: eval compare takes two results (folders or results.json)", file=sys.stderr)
+            return 2
+        a, b = (load_results(Path(p)) for p in args.compare_with)
+        print(compare(a, b, tuple(Path(p).name for p in args.compare_with)))
+        return 0
+    if args.compare_with:
+        print(f"error: unexpected arguments {' '.join(args.compare_with)}", file=sys.stderr)
+        return 2
+    cfg = EvalConfig(suite=args.suite, episodes=args.episodes, seed=args.seed, workers=args.workers,
+                     scheme=args.scheme, replan=args.replan, step_timeout=args.step_timeout,
+                     connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
+                     max_steps=args.max_steps,
+                     token=args.token)
+    out = args.out or Path("eval") / args.suite
+    out.mkdir(parents=True, exist_ok=True)
+    if args.submission.startswith(("http://", "https://")):
+        submission = args.submission
+        server = None
+    else:
+        server = submission = for_checkpoint(args.submission, mean_action=args.mean_action, device=args.device,
+                                             log_path=out / "server.log")
+    try:
+        results = evaluate(submission, out, cfg, progress=sys.stderr.isatty())
+    except ConnectionError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if server is not None:
+            server.stop()
+    print(success_table(results, f"{args.suite}: {results['meta'].get('policy', '')}"))
+    print(f"wrote {out / 'results.json'} and {out / 'report.html'}")
     return 0
 
 

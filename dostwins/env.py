@@ -32,12 +32,15 @@ DEFAULT_CONTROLLER = "ee_delta"
 class TwinEnv:
     def __init__(self, task: str | Task, robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
                  views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
-                 render: bool = True, calibration: str | Path | None = None, depth: bool = False):
+                 render: bool = True, calibration: str | Path | None = None, depth: bool = False,
+                 scene: str | Path | None = None):
         self.task: Task = get_task(task)() if isinstance(task, str) else task
         robot = robot or self.task.robots[0]
         if robot not in self.task.robots:
             raise ValueError(f"task {self.task.id!r} runs on {', '.join(self.task.robots)}, not {robot!r}")
-        self.scene = Scene(load_scene(REPO_ASSETS / "scenes" / self.task.scene), robot=robot, calibration=calibration)
+        # scene: a variant of the task's scene (a file under assets/scenes/, or a path); default the task's own
+        self.scene = Scene(load_scene(REPO_ASSETS / "scenes" / (scene or self.task.scene)), robot=robot,
+                           calibration=calibration)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
         self.robot = self.scene.robot

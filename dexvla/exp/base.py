@@ -70,6 +70,7 @@ class DatasetInfo:
     action_meaning: str = "absolute"  # how the dataset's actions read: absolute, delta (per step), relative
     controller: str = ""  # the controller that consumes them (twin datasets record it), e.g. "ee_abs"
     robot: str = ""
+    camera_sizes: dict[str, list[int]] = field(default_factory=dict)  # camera name -> [height, width] recorded
 
     @classmethod
     def of(cls, reader: DexdataReader, image_keys: list[str]) -> DatasetInfo:
@@ -80,7 +81,8 @@ class DatasetInfo:
                    action_dim=int(table.action.shape[1]), non_delta_dims=list(meta.non_delta_dims),
                    periodic_dims=list(meta.periodic_dims), periodic_range=float(meta.periodic_range),
                    action_meaning=str(meta.extra.get("action_meaning", "absolute")),
-                   controller=str(meta.extra.get("collect", {}).get("controller", "")), robot=meta.robot or "")
+                   controller=str(meta.extra.get("collect", {}).get("controller", "")), robot=meta.robot or "",
+                   camera_sizes={c.name: [c.height, c.width] for c in meta.cameras if c.key in image_keys})
 
 
 @dataclass

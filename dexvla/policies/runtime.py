@@ -67,6 +67,7 @@ class PolicyInfo:
     controller: str = ""
     robot: str = ""
     stateful: bool = False
+    camera_sizes: dict[str, list[int]] = field(default_factory=dict)  # as recorded: camera -> [height, width]
 
     def __post_init__(self) -> None:
         if self.meaning not in ACTION_MEANINGS:
@@ -149,7 +150,8 @@ class Policy:
                           state_dim=self.dataset.state_dim, horizon=self.horizon, meaning=self.dataset.action_meaning,
                           gripper_dims=self.gripper_dims, cameras=list(self.cameras),
                           image_size=[self.image_size, self.image_size], controller=self.dataset.controller,
-                          robot=self.dataset.robot, stateful=self.stateful)
+                          robot=self.dataset.robot, stateful=self.stateful,
+                          camera_sizes=dict(self.dataset.camera_sizes))
 
     def reset(self) -> None:
         """A new episode (clears MemoryVLA's memory)."""

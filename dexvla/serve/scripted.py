@@ -39,6 +39,8 @@ class ScriptedSpec:
     gripper: float = 1.0
     cameras: list[str] = field(default_factory=lambda: ["main"])
     image_size: int = 64
+    camera_size: list[int] = field(default_factory=list)  # [height, width] the cameras record ([]: unknown)
+    controller: str = ""  # the controller the actions are for ("" = unknown)
     fault: str = ""
     fault_after: int = 0
     hang_s: float = 3600.0
@@ -74,7 +76,9 @@ class ScriptedPolicy:
         s = self.spec
         return PolicyInfo(policy="scripted", model="scripted", action_dim=s.state_dim, state_dim=s.state_dim,
                           horizon=s.horizon, meaning=s.meaning, gripper_dims=list(s.gripper_dims),
-                          cameras=list(s.cameras), image_size=[s.image_size, s.image_size], stateful=s.stateful)
+                          cameras=list(s.cameras), image_size=[s.image_size, s.image_size], stateful=s.stateful,
+                          controller=s.controller,
+                          camera_sizes={c: list(s.camera_size) for c in s.cameras} if s.camera_size else {})
 
     def reset(self) -> None:
         self.steps = 0
@@ -190,4 +194,4 @@ def _checkpoint_info(folder: Path) -> PolicyInfo:
     return PolicyInfo(policy=str(model.get("policy", "")), model=str(saved.get("exp", "")), action_dim=ds.action_dim,
                       state_dim=ds.state_dim, horizon=int(cfg.get("horizon", 1)), meaning=ds.action_meaning,
                       gripper_dims=list(ds.non_delta_dims), cameras=list(ds.cameras), image_size=[size, size],
-                      controller=ds.controller, robot=ds.robot)
+                      controller=ds.controller, robot=ds.robot, camera_sizes=dict(ds.camera_sizes))

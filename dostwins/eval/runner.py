@@ -1,0 +1,270 @@
+"""Run a suite's episodes against a policy server, in worker processes, recording each episode as it ends.
+
+Each episode: wait until the server answers (up to ``connect_timeout``), reset the twin with the episode's
+seed, then step it with the actions a :class:`~dexvla.serve.client.DexClient` makes of the server's chunks
+until the task succeeds or its horizon runs out. Whatever the policy does wrong ends its episode with a
+reason and never the evaluation: ``timeout`` (no answer within ``step_timeout``), ``connection lost``
+(the server died mid-episode), ``server error`` (a 5xx/4xx answer), ``malformed actions`` (wrong shape,
+NaN). ``unreachable`` (no server at the episode's start) is the only failure that resume runs again.
+
+The twin's controller comes from the server's ``/v1/info``: the controller the actions were recorded for;
+chunks whose meaning is ``delta`` or ``relative`` are integrated into absolute targets by the client, so
+those run on the absolute counterpart (``ee_delta`` -> ``ee_abs``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dexvla.policies.runtime import PolicyInfo
+from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
+
+from .results import append_record, read_records, summarize, write_results
+from .submission import ServerProcess, wait_healthy
+from .suites import Episode, get_suite
+
+log = logging.getLogger("dostwins.eval")
+META_FILE = "eval.json"
+ABSOLUTE_OF = {"ee_delta": "ee_abs"}
+DEFAULT_CONTROLLER = "ee_abs"
+
+
+@dataclass
+class EvalConfig:
+    suite: str = "demo"
+    episodes: int | None = None  # per suite entry (default: the suite's)
+    seed: int | None = None  # first episode seed (default: the suite's)
+    workers: int = 1
+    scheme: str = "sync"  # DexClient execution scheme
+    replan: int | None = None  # sync: actions executed per chunk (default: the whole chunk)
+    step_timeout: float = 30.0  # seconds one chunk may take
+    connect_timeout: float = 30.0  # seconds to wait for an unreachable server before an episode
+    video: bool = True
+    max_steps: int | None = None  # cap every episode (default: the task's horizon); for quick checks
+    controller: str = ""  # override the controller the server's info names
+    token: str = ""
+
+    def __post_init__(self) -> None:
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+
+@dataclass
+class TwinSetup:
+    """What every episode's twin is built with (the same for a whole evaluation)."""
+
+    controller: str
+    views: tuple[str, ...]
+    size: tuple[int, int] | None  # (width, height) of every view, as the policy's data was recorded
+
+
+def twin_setup(info: PolicyInfo, controller: str = "") -> TwinSetup:
+    c = controller or info.controller or DEFAULT_CONTROLLER
+    if info.meaning != "absolute":
+        c = ABSOLUTE_OF.get(c, c)
+    sizes = [info.camera_sizes[v] for v in info.cameras if v in info.camera_sizes]
+    return TwinSetup(c, tuple(info.cameras), (int(sizes[0][1]), int(sizes[0][0])) if sizes else None)
+
+
+# ---------------------------------------------------------------------------------------------- one episode
+_ENVS: dict[tuple, Any] = {}
+
+
+def _env(ep: Episode, setup: TwinSetup):  # noqa: ANN202
+    from ..env import TwinEnv
+
+    key = (ep.task, ep.robot, ep.scene, setup.controller, setup.views, setup.size)
+    if key not in _ENVS:
+        _ENVS.clear()  # one twin per worker at a time
+        _ENVS[key] = TwinEnv(ep.task, robot=ep.robot, controller=setup.controller, views=setup.views,
+                             image_size=setup.size, scene=ep.scene or None)
+    return _ENVS[key]
+
+
+def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str) -> dict[str, Any]:
+    """One episode, always returning its record (the policy's failures become the record's ``failure``)."""
+    rec: dict[str, Any] = {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {},
+                           "failure": None, "infra": False, "video": None, "url": url}
+    t_start = time.perf_counter()
+    if not wait_healthy(url, cfg.connect_timeout, cfg.token):
+        rec.update(failure=f"unreachable: no policy server answered at {url} within {cfg.connect_timeout:g} s",
+                   infra=True, wall_s=time.perf_counter() - t_start)
+        return rec
+    env = _env(ep, setup)
+    action_dim = len(env.controller.action_names())
+    session = f"{ep.key}-{time.time_ns()}"
+    client = None
+    frames: list[np.ndarray] = []
+    policy_s = env_s = 0.0
+    try:
+        client = DexClient(PolicyClient(url, cfg.token, cfg.step_timeout, session=session), cfg.scheme,
+                           replan=cfg.replan)
+        obs = env.reset(seed=ep.seed)
+        view = setup.views[0]
+        for step in range(min(env.task.horizon, cfg.max_steps or env.task.horizon)):
+            if cfg.video:
+                frames.append(obs["images"][view])
+            t0 = time.perf_counter()
+            try:
+                action = client.act(obs)
+            except TimeoutError:
+                raise _Fail(f"timeout: no chunk within {cfg.step_timeout:g} s at step {step}") from None
+            except ServerError as e:
+                raise _Fail(f"server error: {e} at step {step}") from None
+            except ValueError as e:
+                raise _Fail(f"malformed actions: {e} at step {step}") from None
+            except OSError as e:
+                raise _Fail(f"connection lost: {type(e).__name__}: {e} at step {step}") from None
+            policy_s += time.perf_counter() - t0
+            if action.shape != (action_dim,):
+                raise _Fail(f"malformed actions: {action.shape[0]} dims, the twin's {setup.controller} controller "
+                            f"takes {action_dim} at step {step}")
+            t0 = time.perf_counter()
+            obs, _, done, truncated, info = env.step(action)
+            env_s += time.perf_counter() - t0
+            rec.update(steps=step + 1, success=bool(info["success"]),
+                       progress={k: float(v) for k, v in info["progress"].items()})
+            if done or truncated:
+                break
+    except _Fail as e:
+        rec["failure"] = str(e)
+    except (ServerError, OSError, ValueError) as e:  # before the first step: /v1/info unreadable or gone
+        rec["failure"] = f"connection lost: {type(e).__name__}: {e} before the first step"
+    finally:
+        if client is not None:
+            client.close()
+    n = max(rec["steps"], 1)
+    rec.update(policy_ms=1000 * policy_s / n, env_ms=1000 * env_s / n, wall_s=time.perf_counter() - t_start)
+    if cfg.video and frames:
+        rec["video"] = _write_video(Path(out), ep, frames, env.task.control_hz)
+    return rec
+
+
+class _Fail(Exception):
+    pass
+
+
+def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -> str:
+    from dexvla.data.video import VideoEncoder
+
+    rel = Path("videos") / (ep.key.replace("/", "_") + ".mp4")
+    (out / rel.parent).mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    with VideoEncoder(out / rel, w - w % 2, h - h % 2, fps) as enc:
+        for f in frames:
+            enc.write(np.ascontiguousarray(f[: h - h % 2, : w - w % 2]))
+    return str(rel)
+
+
+# ---------------------------------------------------------------------------------------------- a suite
+def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig | None = None,
+             progress: bool = True) -> dict[str, Any]:
+    """Evaluate a server URL or a :class:`ServerProcess` on ``cfg.suite``; resumes what ``out`` holds.
+    Returns the results (also written to ``out/results.json`` and ``out/report.html``)."""
+    from .report import write_report
+
+    cfg = cfg or EvalConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    suite = get_suite(cfg.suite)
+    episodes = suite.episodes(cfg.episodes, cfg.seed)
+    server = submission if isinstance(submission, ServerProcess) else None
+    url = server.ensure() if server else str(submission)
+    if not wait_healthy(url, cfg.connect_timeout, cfg.token):
+        raise ConnectionError(f"no policy server answers at {url}")
+    info = PolicyClient(url, cfg.token, cfg.step_timeout).info()
+    setup = twin_setup(info, cfg.controller)
+    meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
+            "twin": asdict(setup), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
+            "submission": " ".join(server.args) if server else url}
+    _check_same_evaluation(out, meta)
+    done = read_records(out)
+    todo = [e for e in episodes if e.key not in done or done[e.key].get("infra")]
+    log.info("%s: %d episodes, %d to run (%d done)", suite.name, len(episodes), len(todo), len(episodes) - len(todo))
+    bar = _bar(len(episodes), len(episodes) - len(todo), progress)
+
+    def finished(rec: dict[str, Any]) -> None:
+        append_record(out, rec)
+        done[rec["key"]] = rec
+        if bar is not None:
+            ok = sum(bool(done[e.key]["success"]) for e in episodes if e.key in done)
+            bar.set_postfix_str(f"success {ok}/{sum(e.key in done for e in episodes)}")
+            bar.update(1)
+        if server and rec["failure"] and rec["failure"].split(":")[0] in ("timeout", "connection lost"):
+            server.stop()  # a hung or dead server we own: the next episode gets a fresh one
+
+    try:
+        if cfg.workers == 1:
+            for ep in todo:
+                try:
+                    rec = run_episode(ep, server.ensure() if server else url, setup, cfg, str(out))
+                except Exception as e:
+                    rec = _evaluator_error(ep, e)
+                finished(rec)
+        else:
+            _run_pool(todo, server, url, setup, cfg, out, finished)
+    finally:
+        if bar is not None:
+            bar.close()
+    records = [done[e.key] for e in episodes if e.key in done]
+    results = summarize(records, {k: meta[k] for k in ("suite", "scheme", "submission", "twin")} |
+                        {"policy": info.policy, "model": info.model})
+    write_results(out, results)
+    write_report(out, results)
+    return results
+
+
+def _run_pool(todo, server, url, setup, cfg, out, finished) -> None:  # noqa: ANN001
+    pending: dict[Future, Episode] = {}
+    queue = list(todo)
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+        while queue or pending:
+            while queue and len(pending) < cfg.workers:
+                ep = queue.pop(0)
+                pending[pool.submit(run_episode, ep, server.ensure() if server else url, setup, cfg, str(out))] = ep
+            ready, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in ready:
+                ep = pending.pop(fut)
+                try:
+                    rec = fut.result()
+                except Exception as e:
+                    rec = _evaluator_error(ep, e)
+                finished(rec)
+
+
+def _evaluator_error(ep: Episode, e: Exception) -> dict[str, Any]:
+    """The record of an episode the evaluator itself failed to run (a bug, not the policy's doing): logged,
+    recorded, run again on resume."""
+    log.error("episode %s: evaluator error", ep.key, exc_info=e)
+    return {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {}, "video": None,
+            "failure": f"evaluator error: {type(e).__name__}: {e}", "infra": True}
+
+
+def _check_same_evaluation(out: Path, meta: dict[str, Any]) -> None:
+    path = out / META_FILE
+    if path.exists():
+        old = json.loads(path.read_text())
+        for k in ("suite", "episodes", "submission", "max_steps"):
+            if old.get(k) != meta.get(k):
+                raise ValueError(f"{out}: holds an evaluation with another {k} ({path}); use a new --out")
+    else:
+        path.write_text(json.dumps(meta, indent=2))
+
+
+def _bar(total: int, initial: int, on: bool):  # noqa: ANN202
+    if not on:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="episodes", unit="ep", dynamic_ncols=True)

@@ -1,0 +1,109 @@
+"""What is evaluated: the URL of a running policy server, or a checkpoint folder the evaluator serves in a
+process of its own (``python -m dexvla serve``), restarting it when it dies."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from dexvla.serve.client import PolicyClient
+
+log = logging.getLogger("dostwins.eval")
+
+
+class ServerProcess:
+    """A ``dexvla serve`` child process on a free port; :meth:`ensure` restarts it if it has exited."""
+
+    def __init__(self, args: list[str], start_timeout: float = 300.0, max_restarts: int = 10,
+                 log_path: Path | None = None):
+        self.args = list(args)
+        self.start_timeout = start_timeout
+        self.max_restarts = max_restarts
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+        self.url = ""
+        self.restarts = -1
+        self.lock = threading.Lock()
+
+    def start(self) -> str:
+        self.restarts += 1
+        if self.restarts > self.max_restarts:
+            raise RuntimeError(f"the policy server died {self.restarts} times; giving up")
+        err = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen([sys.executable, "-m", "dexvla", "serve", "--port", "0", *self.args],
+                                     stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+        if self.log_path:
+            err.close()
+        line = _readline(self.proc, self.start_timeout)
+        if not line.startswith("serving "):
+            self.stop()
+            tail = self.log_path.read_text()[-2000:] if self.log_path and self.log_path.exists() else ""
+            raise RuntimeError(f"the policy server did not start ({' '.join(self.args)}): {line.strip() or tail}")
+        self.url = line.rsplit(" on ", 1)[1].strip()
+        log.info("policy server %s at %s", "started" if self.restarts == 0 else "restarted", self.url)
+        return self.url
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def ensure(self) -> str:
+        """The server's URL, restarting it first if it has exited (or stopped answering)."""
+        with self.lock:
+            if self.alive() and PolicyClient(self.url, timeout=5).health():
+                return self.url
+            self.stop()
+            return self.start()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def __enter__(self) -> ServerProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _readline(proc: subprocess.Popen, timeout: float) -> str:
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(proc.stdout.readline()), daemon=True)
+    t.start()
+    t.join(timeout)
+    if not out:
+        proc.kill()
+        return f"no answer within {timeout:.0f} s"
+    return out[0]
+
+
+def for_checkpoint(folder: str | Path, mean_action: bool = False, device: str = "auto",
+                   log_path: Path | None = None) -> ServerProcess:
+    folder = Path(folder)
+    if not (folder / "exp.json").exists():
+        raise FileNotFoundError(f"{folder}: not a checkpoint folder (no exp.json)")
+    args = [str(folder), "--device", device] + (["--mean-action"] if mean_action else [])
+    return ServerProcess(args, log_path=log_path)
+
+
+def wait_healthy(url: str, timeout: float, token: str = "") -> bool:
+    client = PolicyClient(url, token=token, timeout=min(5.0, timeout))
+    deadline = time.monotonic() + timeout
+    while True:
+        if client.health():
+            client.close()
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.25)

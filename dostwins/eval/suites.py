@@ -1,0 +1,79 @@
+"""Evaluation suites: named, fixed lists of episodes (task, robot, scene variant, seed).
+
+A suite's episode list is known before anything runs, so an evaluation can be resumed and two submissions
+scored on exactly the same episodes. Evaluation seeds start at 100000, away from the seeds ``dostwins
+collect`` uses for demonstrations (0, 1, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+EVAL_SEED = 100_000
+
+
+@dataclass(frozen=True)
+class Episode:
+    task: str
+    robot: str
+    scene: str  # "" = the task's own scene; else a scene file under assets/scenes/ (a variant)
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}/{self.robot}/{self.scene or 'default'}/{self.seed}"
+
+
+@dataclass(frozen=True)
+class SuiteEntry:
+    task: str
+    robot: str = ""  # "" = the task's first robot
+    scene: str = ""
+    episodes: int = 20
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    description: str
+    entries: tuple[SuiteEntry, ...] = field(default_factory=tuple)
+
+    def episodes(self, n: int | None = None, seed: int | None = None) -> list[Episode]:
+        """The suite's episodes: ``n`` per entry (default: the entry's count) from seed ``seed`` (default
+        :data:`EVAL_SEED`), in a fixed order."""
+        from ..tasks.base import get_task
+
+        out = []
+        for e in self.entries:
+            task = get_task(e.task)
+            robot = e.robot or task.robots[0]
+            count = e.episodes if n is None else n
+            first = EVAL_SEED if seed is None else seed
+            out += [Episode(e.task, robot, e.scene, first + i) for i in range(count)]
+        return out
+
+
+SUITES: dict[str, Suite] = {}
+
+
+def register_suite(suite: Suite) -> Suite:
+    if suite.name in SUITES:
+        raise ValueError(f"suite {suite.name!r} is already registered")
+    SUITES[suite.name] = suite
+    return suite
+
+
+def get_suite(name: str) -> Suite:
+    if name not in SUITES:
+        raise KeyError(f"no suite {name!r}; suites: {', '.join(sorted(SUITES))}")
+    return SUITES[name]
+
+
+register_suite(Suite("demo", "pick up the cube with the Panda (the README's end-to-end demo)",
+                     (SuiteEntry("pick_cube", "panda", episodes=20),)))
+register_suite(Suite("pick_cube", "pick up the cube, every robot that can",
+                     (SuiteEntry("pick_cube", "panda", episodes=50), SuiteEntry("pick_cube", "ur5e", episodes=50))))
+register_suite(Suite("tabletop", "the single-arm tabletop tasks with the Panda",
+                     tuple(SuiteEntry(t, "panda", episodes=20) for t in
+                           ("pick_cube", "stack_cube", "fruits_in_basket", "set_plates", "push_buttons"))))
+register_suite(Suite("bimanual", "ALOHA's handover", (SuiteEntry("aloha_handover", "aloha", episodes=20),)))

@@ -160,9 +160,6 @@ def _eval(args) -> int:
                                              log_path=out / "server.log")
     try:
         results = evaluate(submission, out, cfg, progress=sys.stderr.isatty())
-    except ConnectionError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     finally:
         if server is not None:
             server.stop()
@@ -180,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (DexdataError, AssetError, SceneError, KeyError, ValueError) as e:
+    except (DexdataError, AssetError, SceneError, KeyError, ValueError, FileNotFoundError, ConnectionError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"error: {msg}", file=sys.stderr)
         return 2

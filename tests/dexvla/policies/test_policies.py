@@ -76,3 +76,30 @@ def test_freeze_groups():
     assert all(p.requires_grad for p in groups["projector"] + groups["head"])
     n_all = sum(1 for _ in policy.parameters())
     assert sum(len(g) for g in groups.values()) == n_all  # the groups partition the parameters
+
+
+def test_memvla_session_state_parks_and_resumes_an_episode():
+    """A server interleaving two episodes (park A, run B, resume A) gives A the chunks it gets alone."""
+    policy, proc = tiny_policy("memvla")
+    policy.eval()
+    frames = [batch(proc, n=1, seed=s) for s in range(4)]
+
+    def run(b):
+        return policy.predict(b, generator=torch.Generator().manual_seed(0))
+
+    policy.reset()
+    alone = [run(frames[0]), run(frames[1])]
+    policy.reset()
+    first = run(frames[0])
+    parked = policy.session_state()
+    policy.load_session_state(None)  # episode B from scratch
+    run(frames[2])
+    run(frames[3])
+    policy.load_session_state(parked)
+    second = run(frames[1])
+    torch.testing.assert_close(first, alone[0])
+    torch.testing.assert_close(second, alone[1])
+    assert policy.memory.bank._lengths.tolist() == [2]  # A's two frames, none of B's
+    policy.load_session_state(None)
+    run(frames[1])
+    assert policy.memory.bank._lengths.tolist() == [1]

@@ -1,0 +1,162 @@
+"""The evaluator against real policy servers (scripted policies in child processes or threads) on real twin
+episodes: records and resume, isolation from crashing / hanging / garbage-answering policies, restarts of a
+server it owns, results with Wilson intervals, the report and compare."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
+from dexvla.serve.server import PolicyServer, ServeConfig
+from dostwins.cli import main as dostwins_main
+from dostwins.eval import EvalConfig, ServerProcess, evaluate, get_suite, wilson
+from dostwins.eval.results import read_records
+
+HOLD = {"state_dim": 7, "horizon": 8, "rate": 0.0, "gripper_dims": [6], "gripper": 1.0, "cameras": ["front", "wrist"],
+        "camera_size": [32, 32], "controller": "ee_abs"}
+FAST = {"episodes": 4, "max_steps": 24, "video": False}  # 3 chunks per episode
+
+
+def spec(**kw) -> ScriptedSpec:
+    return ScriptedSpec(**{**HOLD, **kw})
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve_process(port: int, **kw) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "dexvla", "serve", "--port", str(port), "--scripted",
+                             json.dumps({**HOLD, **kw})], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert proc.stdout.readline().startswith("serving")
+    return proc
+
+
+def failures(out):
+    recs = read_records(out)
+    return {r["seed"] - 100_000: (r["failure"] or "").split(":")[0] for r in recs.values()}
+
+
+def test_wilson_interval():
+    assert wilson(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-4)
+    assert wilson(5, 10) == pytest.approx((0.23659, 0.76341), abs=1e-4)
+    assert wilson(20, 20) == pytest.approx((0.83887, 1.0), abs=1e-4)
+    assert wilson(0, 0) == (0.0, 1.0)
+
+
+def test_suites_are_fixed_up_front():
+    a, b = get_suite("tabletop").episodes(), get_suite("tabletop").episodes()
+    assert a == b and len(a) == 100 and len({e.key for e in a}) == 100
+    assert [e.seed for e in get_suite("demo").episodes(3, seed=7)] == [7, 8, 9]
+    with pytest.raises(KeyError, match="no suite 'nope'"):
+        get_suite("nope")
+
+
+def test_server_killed_mid_suite_then_resume(tmp_path):
+    """A URL submission whose server dies during episode 2: 1 is recorded done, 2 failed with the reason, 3-4
+    unreachable; after a restart the evaluation resumes and runs 3-4 only."""
+    port = free_port()
+    proc = serve_process(port, fault="crash", fault_after=4)  # dies on its 5th chunk: episode 2, step 8
+    out = tmp_path / "ev"
+    try:
+        first = evaluate(f"http://127.0.0.1:{port}", out, EvalConfig(**FAST, connect_timeout=1.0), progress=False)
+    finally:
+        proc.kill()
+    assert failures(out) == {0: "", 1: "connection lost", 2: "unreachable", 3: "unreachable"}
+    assert first["tasks"]["pick_cube"]["failures"] == {"connection lost": 1, "unreachable": 2}
+    lines_before = (out / "episodes.jsonl").read_text().splitlines()
+    proc = serve_process(port)
+    try:
+        evaluate(f"http://127.0.0.1:{port}", out, EvalConfig(**FAST, connect_timeout=5.0), progress=False)
+    finally:
+        proc.kill()
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert lines[:4] == lines_before and len(lines) == 6  # episodes 0 and 1 were not run again
+    assert failures(out) == {0: "", 1: "connection lost", 2: "", 3: ""}
+    results = json.loads((out / "results.json").read_text())
+    assert results["tasks"]["pick_cube"]["episodes"] == 4
+    recs = read_records(out)
+    steps = {r["seed"]: r["steps"] for r in recs.values()}
+    assert steps[100_000] == 24 and steps[100_001] == 8
+
+
+def test_owned_server_is_restarted_after_a_crash_and_a_hang(tmp_path):
+    crash = ServerProcess(["--scripted", json.dumps({**HOLD, "fault": "crash", "fault_after": 4})])
+    try:
+        evaluate(crash, tmp_path / "crash", EvalConfig(**FAST), progress=False)
+    finally:
+        crash.stop()
+    # every restart serves 4 good chunks: episode 0 (3 chunks) passes, 1 dies at its 2nd chunk, 2 passes, ...
+    assert failures(tmp_path / "crash") == {0: "", 1: "connection lost", 2: "", 3: "connection lost"}
+    assert crash.restarts == 1  # after episode 1 (episode 3 is the last)
+    hang = ServerProcess(["--scripted", json.dumps({**HOLD, "fault": "hang", "fault_after": 4})])
+    t0 = time.monotonic()
+    try:
+        evaluate(hang, tmp_path / "hang", EvalConfig(**FAST, step_timeout=1.0), progress=False)
+    finally:
+        hang.stop()
+    assert failures(tmp_path / "hang") == {0: "", 1: "timeout", 2: "", 3: "timeout"}
+    assert time.monotonic() - t0 < 60
+
+
+@pytest.mark.parametrize("fault,reason", [("nan", "malformed actions"), ("shape", "malformed actions"),
+                                          ("error", "server error")])
+def test_garbage_answers_fail_their_episode(tmp_path, fault, reason):
+    server = PolicyServer(ScriptedPolicy(spec(fault=fault, fault_after=4)), ServeConfig(port=0)).start()
+    try:
+        evaluate(server.url, tmp_path, EvalConfig(**FAST), progress=False)
+    finally:
+        server.shutdown()
+    got = failures(tmp_path)
+    assert got[0] == "" and all(got[i] == reason for i in (1, 2, 3)), got
+    rec = read_records(tmp_path)["pick_cube/panda/default/100001"]
+    assert "at step 8" in rec["failure"] and not rec["infra"]
+
+
+def test_two_workers_match_one_and_report_compare(tmp_path, capsys):
+    server = PolicyServer(ScriptedPolicy(spec(rate=0.004)), ServeConfig(port=0)).start()
+    try:
+        one = evaluate(server.url, tmp_path / "one", EvalConfig(**{**FAST, "video": True}), progress=False)
+        two = evaluate(server.url, tmp_path / "two", EvalConfig(**FAST, workers=2), progress=False)
+    finally:
+        server.shutdown()
+
+    def table(r):
+        return [(e["seed"], e["success"], e["steps"], e["progress"]) for e in r["tasks"]["pick_cube"]["table"]]
+
+    assert table(one) == table(two)
+    html = (tmp_path / "one" / "report.html").read_text()
+    assert "<svg" in html and "pick_cube" in html and html.count("<video") == 2
+    video = json.loads((tmp_path / "one" / "results.json").read_text())["tasks"]["pick_cube"]["table"][0]["video"]
+    from dexvla.data.video import VideoDecoder
+
+    assert len(VideoDecoder(tmp_path / "one" / video)) == 24
+    assert dostwins_main(["eval", "compare", str(tmp_path / "one"), str(tmp_path / "two")]) == 0
+    printed = capsys.readouterr().out
+    assert "pick_cube" in printed and "+0.0%" in printed and "overlap" in printed
+
+
+def test_eval_cli_errors(tmp_path, capsys):
+    assert dostwins_main(["eval", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a checkpoint folder" in capsys.readouterr().err
+    assert dostwins_main(["eval", "http://127.0.0.1:9", "--out", str(tmp_path / "o"), "--connect-timeout", "0.5"]) == 2
+    assert "no policy server answers" in capsys.readouterr().err
+    assert dostwins_main(["eval", "compare", str(tmp_path)]) == 2
+    assert dostwins_main(["eval", "http://x:1", "--suite", "nope", "--out", str(tmp_path / "o")]) == 2
+    assert "no suite 'nope'" in capsys.readouterr().err
+    server = PolicyServer(ScriptedPolicy(spec()), ServeConfig(port=0)).start()
+    try:  # the folder holds another evaluation
+        out = tmp_path / "same"
+        evaluate(server.url, out, EvalConfig(**FAST), progress=False)
+        with pytest.raises(ValueError, match="another episodes"):
+            evaluate(server.url, out, EvalConfig(**{**FAST, "episodes": 2}), progress=False)
+    finally:
+        server.shutdown()

@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", type=Path, required=True, help="dataset folder (created or resumed)")
     q.add_argument("--workers", type=int, default=1, help="parallel worker processes (default: 1)")
     q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the scene's)")
+    q.add_argument("--scene", help="a variant of the task's scene: a file under assets/scenes/ or a path")
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
     q.set_defaults(func=_collect)
 
@@ -112,7 +113,7 @@ def _collect(args) -> int:
         return 2
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=tuple(args.size) if args.size else None,
-                        record_sim=not args.no_sim)
+                        record_sim=not args.no_sim, scene=args.scene)
     rep = collect(cfg, args.out, workers=args.workers, progress=sys.stderr.isatty())
     rate = rep.attempted / rep.seconds * 60 if rep.seconds > 0 else 0.0
     print(f"{args.out}: {rep.succeeded} episodes written, {rep.failed} failed (dropped), {rep.skipped} already done; "

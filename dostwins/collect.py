@@ -44,6 +44,7 @@ class CollectConfig:
     image_size: tuple[int, int] | None = None  # (width, height); None: the scene's camera sizes
     views: tuple[str, ...] | None = None
     record_sim: bool = True  # the per-line "sim" key (what exact replay needs)
+    scene: str | None = None  # a variant of the task's scene (file under assets/scenes/); None: the task's
 
 
 @dataclass
@@ -61,13 +62,13 @@ _ENVS: dict[tuple, object] = {}  # per process: one env per (task, robot, contro
 
 
 def _env(cfg: CollectConfig):
-    key = (cfg.task, cfg.robot, cfg.controller, cfg.views, cfg.image_size)
+    key = (cfg.task, cfg.robot, cfg.controller, cfg.views, cfg.image_size, cfg.scene)
     if key not in _ENVS:
         from .env import TwinEnv
 
         _ENVS.clear()
         _ENVS[key] = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
-                             image_size=cfg.image_size)
+                             image_size=cfg.image_size, scene=cfg.scene)
     return _ENVS[key]
 
 
@@ -76,7 +77,7 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
     from .env import TwinEnv
 
     env = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
-                  image_size=cfg.image_size, render=False)
+                  image_size=cfg.image_size, render=False, scene=cfg.scene)
     c = env.controller
     cams = [CameraSpec(v, size[1], size[0]) for v, (_cam, size) in env.views.items()]
     state_names, action_names = c.state_names(), c.action_names()
@@ -87,7 +88,8 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
         video=VideoSettings(),
         extra={"collect": {"task": cfg.task, "robot": env.robot.name, "controller": cfg.controller,
                            "views": list(env.views), "image_size": list(cfg.image_size) if cfg.image_size else None,
-                           "seed": cfg.seed, "record_sim": cfg.record_sim},
+                           "seed": cfg.seed, "record_sim": cfg.record_sim,
+                           **({"scene_file": cfg.scene} if cfg.scene else {})},
                "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 

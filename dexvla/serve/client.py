@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ..policies.runtime import ActionChunk, Observation, PolicyInfo
+from ..policies.types import ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, MSGPACK, check_actions, encode_image, raw_image
 
 SCHEMES = ("sync", "temporal", "adaptive", "rtc")

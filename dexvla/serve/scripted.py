@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..policies.runtime import ActionChunk, Observation, PolicyInfo
+from ..policies.types import ActionChunk, Observation, PolicyInfo
 
 FAULTS = ("", "nan", "shape", "crash", "hang", "error")
 

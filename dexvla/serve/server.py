@@ -33,7 +33,7 @@ from werkzeug.exceptions import HTTPException
 from werkzeug.serving import BaseWSGIServer, WSGIRequestHandler
 from werkzeug.wrappers import Request, Response
 
-from ..policies.runtime import ActionChunk, Observation, PolicyInfo
+from ..policies.types import ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, MSGPACK_TYPES, ActRequest, Limits, RequestError, decode_body, encode_body, \
     parse_act, parse_process_frame
 

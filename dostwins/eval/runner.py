@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dexvla.policies.runtime import PolicyInfo
+from dexvla.policies.types import PolicyInfo
 from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
 
 from .results import append_record, read_records, summarize, write_results

@@ -69,8 +69,8 @@ def get_suite(name: str) -> Suite:
     return SUITES[name]
 
 
-register_suite(Suite("demo", "pick up the cube with the Panda (the README's end-to-end demo)",
-                     (SuiteEntry("pick_cube", "panda", episodes=20),)))
+register_suite(Suite("demo", "pick up the cube with the Panda, narrow layout (the README's end-to-end demo)",
+                     (SuiteEntry("pick_cube", "panda", "pick_cube_demo.toml", episodes=20),)))
 register_suite(Suite("pick_cube", "pick up the cube, every robot that can",
                      (SuiteEntry("pick_cube", "panda", episodes=50), SuiteEntry("pick_cube", "ur5e", episodes=50))))
 register_suite(Suite("tabletop", "the single-arm tabletop tasks with the Panda",

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dexvla.policies.runtime import Observation
+from dexvla.policies.types import Observation
 from dexvla.serve.client import DexClient, PolicyClient, ServerError
 from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
 from dexvla.serve.server import PolicyServer, ServeConfig

@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from dexvla.policies.runtime import Observation
+from dexvla.policies.types import Observation
 from dexvla.serve.client import PolicyClient, multipart
 from dexvla.serve.protocol import Limits, encode_image, raw_image
 from dexvla.serve.scripted import ScriptedSpec

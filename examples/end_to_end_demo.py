@@ -1,0 +1,84 @@
+"""The whole loop on a laptop CPU: demonstrations from a twin, a small VLA trained on them, the checkpoint
+submitted to the twin evaluator, and its success rate against the mean-action baseline.
+
+    python examples/end_to_end_demo.py [--out out/demo] [--episodes 60] [--steps 2000] [--eval-episodes 20]
+
+Each stage is the command a user would type (printed as it runs), so the demo doubles as a walkthrough:
+
+1. ``dostwins collect``: the scripted expert picks up the cube (narrow-layout variant of ``pick_cube``),
+   recorded as a Dexdata dataset with absolute end-effector actions and 96x96 views;
+2. ``python examples/oft_pick_cube_exp.py --task train``: OpenVLA-OFT with a tiny Qwen2 + SigLIP from
+   scratch (parallel decoding of 8-step chunks, robot state as a proprio token);
+3. ``dostwins eval CHECKPOINT --suite demo``: 20 seeded episodes no demonstration used, served through
+   the inference service; then the same for ``--mean-action`` (the policy's mean action at every step);
+4. ``dostwins eval compare``: the two side by side. ``OUT/eval/policy/report.html`` has plots and videos.
+
+Re-running resumes every stage (collected episodes, the trained checkpoint, finished eval episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def stage(title: str, cmd: list[str]) -> float:
+    print(f"\n== {title}\n$ {' '.join(cmd)}", flush=True)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    took = time.perf_counter() - t0
+    print(f"   ({took:.0f} s)", flush=True)
+    return took
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="where everything goes (default: out/demo)")
+    p.add_argument("--episodes", type=int, default=60, help="demonstrations to collect (default: 60)")
+    p.add_argument("--steps", type=int, default=2000, help="training steps (default: 2000)")
+    p.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes (default: 20)")
+    p.add_argument("--workers", type=int, default=2, help="processes for collection and evaluation (default: 2)")
+    args = p.parse_args(argv)
+    out = args.out.resolve()
+    py, dostwins = sys.executable, [sys.executable, "-m", "dostwins"]
+    times = {}
+    data, run = out / "data", out / "run"
+    times["collect"] = stage("collect demonstrations in the twin", [
+        *dostwins, "collect", "--task", "pick_cube", "--scene", "pick_cube_demo.toml", "--controller", "ee_abs",
+        "--episodes", str(args.episodes), "--size", "96", "96", "--workers", str(args.workers), "--no-sim",
+        "--out", str(data)])
+    checkpoint = run / f"checkpoint-{args.steps:08d}"
+    train = [py, str(HERE / "oft_pick_cube_exp.py"), "--task", "train", "--set", f"data.dataset_path={data}",
+             "--set", f"trainer.output_dir={run}", "--set", f"trainer.max_steps={args.steps}",
+             "--set", f"trainer.save_every={args.steps}"]
+    if checkpoint.exists():
+        print(f"\n== train: {checkpoint} exists, skipping")
+    else:
+        times["train"] = stage("train OpenVLA-OFT (tiny) on the CPU", train + (["--resume"] if run.exists() else []))
+    evals = {}
+    for name, extra in (("policy", []), ("mean_action", ["--mean-action"])):
+        dest = out / "eval" / name
+        times[f"eval {name}"] = stage(f"evaluate: {name.replace('_', ' ')}", [
+            *dostwins, "eval", str(checkpoint), "--suite", "demo", "--episodes", str(args.eval_episodes),
+            "--workers", str(args.workers), "--device", "cpu", "--out", str(dest), *extra])
+        evals[name] = json.loads((dest / "results.json").read_text())["overall"]
+    stage("compare", [*dostwins, "eval", "compare", str(out / "eval" / "mean_action"), str(out / "eval" / "policy")])
+    pol, base = evals["policy"], evals["mean_action"]
+    print(f"\ntrained policy: {pol['success_rate']:.0%} success ({pol['successes']}/{pol['episodes']}); "
+          f"mean-action baseline: {base['success_rate']:.0%} ({base['successes']}/{base['episodes']})")
+    print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
+    print(f"report: {out / 'eval' / 'policy' / 'report.html'}")
+    summary = {"policy": pol, "mean_action": base, "seconds": times, "beats_baseline":
+               pol["success_rate"] > base["success_rate"]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -8,7 +8,7 @@ setup:
 	@scripts/setup.sh
 
 demo: setup
-	$(PY) -m dexvla data demo --out $(DEMO_OUT)
+	$(PY) examples/end_to_end_demo.py --out $(DEMO_OUT)
 
 test: setup
 	$(PY) -m pytest -n 2 -q

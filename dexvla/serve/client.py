@@ -83,7 +83,8 @@ class PolicyClient:
             self.conn.close()
             self.conn = None
 
-    def request(self, method: str, path: str, body: bytes | None = None, content_type: str = JSON) -> tuple[int, str, bytes]:
+    def request(self, method: str, path: str, body: bytes | None = None,
+                content_type: str = JSON) -> tuple[int, str, bytes]:
         headers = {"X-Session-Id": self.session}
         if body is not None:
             headers["Content-Type"] = content_type
@@ -167,13 +168,15 @@ class PolicyClient:
         return chunk, dict(obj.get("timings") or {})
 
     def process_frame(self, images: list[np.ndarray], text: str, states: np.ndarray | None = None,
-                      first: bool = False) -> np.ndarray:
-        """Dexbotic's request: PNG images in camera order -> ``response`` as float32 [T, D]."""
+                      first: bool = False, encoded: list[bytes] | None = None) -> np.ndarray:
+        """Dexbotic's request: PNG images in camera order (or ``encoded`` PNG/JPEG bytes) -> ``response`` as
+        float32 [T, D]."""
         boundary = uuid.uuid4().hex
         parts = [("text", None, text.encode()), ("episode_first_frame", None, b"True" if first else b"False")]
         if states is not None:
             parts.append(("states", None, json.dumps(np.asarray(states, np.float32).tolist()).encode()))
-        parts += [("image", f"image_{i}.png", encode_image(im)) for i, im in enumerate(images)]
+        files = encoded if encoded is not None else [encode_image(im) for im in images]
+        parts += [("image", f"image_{i}.png", data) for i, data in enumerate(files)]
         body = multipart(parts, boundary)
         obj = self._decoded(*self.request("POST", "/process_frame", body, f"multipart/form-data; boundary={boundary}"))
         return check_actions(obj.get("response"))

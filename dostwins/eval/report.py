@@ -76,8 +76,8 @@ def render(results: dict[str, Any]) -> str:
                    "<th>steps</th><th>progress</th><th>failure</th></tr>")
         for r in t["table"]:
             prog = ", ".join(f"{k} {v:.2f}" for k, v in (r.get("progress") or {}).items())
-            out.append(f"<tr><td>{r['seed']}</td><td>{html.escape(r['robot'])}</td><td>{'yes' if r['success'] else 'no'}"
-                       f"</td><td>{r['steps']}</td><td>{html.escape(prog)}</td>"
+            out.append(f"<tr><td>{r['seed']}</td><td>{html.escape(r['robot'])}</td>"
+                       f"<td>{'yes' if r['success'] else 'no'}</td><td>{r['steps']}</td><td>{html.escape(prog)}</td>"
                        f"<td>{html.escape(r.get('failure') or '')}</td></tr>")
         out.append("</table></details>")
     out.append("</body></html>")

@@ -86,8 +86,8 @@ def serve_and_ask(cls: type[BaseExp], common: list[str], dataset: Path) -> np.nd
     """``--task inference`` in a thread; one Dexbotic /process_frame request with a dataset frame; stop."""
     port = free_port()
     before = set(PolicyServer.live)
-    thread = threading.Thread(target=cls.main, args=(["--task", "inference", *args(*common, f"inference.port={port}")],),
-                              daemon=True)
+    argv = ["--task", "inference", *args(*common, f"inference.port={port}")]
+    thread = threading.Thread(target=cls.main, args=(argv,), daemon=True)
     thread.start()
     client = PolicyClient(f"http://127.0.0.1:{port}", timeout=30)
     deadline = time.monotonic() + 60

@@ -11,7 +11,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 
 import msgpack
 import numpy as np
@@ -186,8 +185,8 @@ def test_routes_methods_sizes_token_and_truncated_bodies():
             s.sendall(b"\x00\x01 garbage\r\n\r\n")
             s.recv(1000)
         # a form whose multipart framing is broken
-        status, out = post(server, "/process_frame", b"--b0undary\r\nContent-Disp", "multipart/form-data; boundary=b0undary",
-                           headers=auth)
+        status, out = post(server, "/process_frame", b"--b0undary\r\nContent-Disp",
+                           "multipart/form-data; boundary=b0undary", headers=auth)
         assert 400 <= status < 500
         status, out = post(server, "/process_frame", *form(), headers=auth)
         assert status == 200

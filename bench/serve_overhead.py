@@ -1,0 +1,136 @@
+"""Inference-service overhead on loopback (issue #5), with a ratio against a Flask server of the kind Dexbotic
+runs (its ``/process_frame`` handled by Flask's threaded development server, same image decoding).
+
+    python bench/serve_overhead.py [--requests 300] [--clients 16]
+
+The policy is the scripted one (its model time, ~0.01 ms, is subtracted), so what is measured is the service:
+HTTP, multipart or msgpack parsing, PNG decoding of one 224x224 image, validation, the inference queue, and
+the answer. Reports the median round trip minus model time for one client, and requests/s with N concurrent
+clients (each with its own keep-alive connection).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dexvla.policies.types import Observation  # noqa: E402
+from dexvla.serve.client import PolicyClient  # noqa: E402
+from dexvla.serve.protocol import decode_image, encode_image, Limits  # noqa: E402
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec  # noqa: E402
+from dexvla.serve.server import PolicyServer, ServeConfig  # noqa: E402
+
+SPEC = ScriptedSpec(state_dim=7, horizon=16, gripper_dims=[6], cameras=["front"])
+IMAGE = np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
+STATE = np.linspace(-0.5, 0.5, 7).astype(np.float32)
+
+
+def flask_peer(port: int) -> threading.Thread:
+    """A Dexbotic-style Flask app: request.form / request.files, PIL decode, the same scripted policy."""
+    import logging
+
+    from flask import Flask, jsonify, request
+    from werkzeug.serving import make_server
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    app, policy = Flask("peer"), ScriptedPolicy(SPEC)
+
+    @app.route("/process_frame", methods=["POST"])
+    def process_frame():  # noqa: ANN202
+        images = [decode_image(f.read(), "image", Limits()) for f in request.files.getlist("image")]
+        states = np.asarray(json.loads(request.form["states"]), np.float32)
+        chunk = policy.act_batch([Observation({"front": images[0]}, states, request.form["text"])])[0]
+        return jsonify({"response": chunk.actions.tolist()})
+
+    server = make_server("127.0.0.1", port, app, threaded=True)
+    t = threading.Thread(target=server.serve_forever, daemon=True)
+    t.start()
+    return t
+
+
+def one_client(call, n: int) -> list[float]:
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        model_ms = call()
+        times.append((time.perf_counter() - t0) * 1000 - model_ms)
+    return times
+
+
+def concurrent(make_call, clients: int, seconds: float) -> float:
+    counts = [0] * clients
+    stop = time.perf_counter() + seconds
+
+    def run(i: int) -> None:
+        call = make_call()
+        while time.perf_counter() < stop:
+            call()
+            counts[i] += 1
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    return sum(counts) / seconds
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--requests", type=int, default=300)
+    p.add_argument("--clients", type=int, default=16)
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--out", type=Path)
+    a = p.parse_args()
+    png = encode_image(IMAGE)
+    server = PolicyServer(ScriptedPolicy(SPEC), ServeConfig(port=0)).start()
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        peer_port = s.getsockname()[1]
+    flask_peer(peer_port)
+    obs = Observation({"front": IMAGE}, STATE, "pick up the cube")
+
+    def act_call(client: PolicyClient):  # noqa: ANN202
+        return lambda: client.act(obs)[1]["model_ms"]
+
+    def frame_call(client: PolicyClient):  # noqa: ANN202
+        def call() -> float:
+            client.process_frame([], "pick up the cube", STATE, encoded=[png])
+            return 0.0
+        return call
+
+    rows = {}
+    for name, url, make in (("v1/act (msgpack, raw image)", server.url, act_call),
+                            ("process_frame (dexvla)", server.url, frame_call),
+                            ("process_frame (Flask peer)", f"http://127.0.0.1:{peer_port}", frame_call)):
+        c = PolicyClient(url)
+        if "Flask" in name:
+            c._info = server.info  # the peer has no /v1/info; the client only needs it for /v1/act
+        make(c)()  # warm up
+        lat = one_client(make(c), a.requests)
+        rps = concurrent(lambda: make(PolicyClient(url)), a.clients, a.seconds)
+        rows[name] = {"overhead_ms_median": statistics.median(lat), "overhead_ms_p90": float(np.percentile(lat, 90)),
+                      "rps_concurrent": rps}
+        print(f"{name:32s} overhead median {rows[name]['overhead_ms_median']:.2f} ms (p90 "
+              f"{rows[name]['overhead_ms_p90']:.2f}), {a.clients} clients {rps:.0f} req/s", flush=True)
+    ours, peer = rows["process_frame (dexvla)"], rows["process_frame (Flask peer)"]
+    print(f"process_frame vs Flask peer: overhead {peer['overhead_ms_median'] / ours['overhead_ms_median']:.2f}x "
+          f"lower, throughput {ours['rps_concurrent'] / peer['rps_concurrent']:.2f}x")
+    print(f"goal: overhead <= 2 ms: v1/act {rows['v1/act (msgpack, raw image)']['overhead_ms_median']:.2f} ms, "
+          f"process_frame {ours['overhead_ms_median']:.2f} ms (client-side PNG encoding excluded)")
+    if a.out:
+        a.out.write_text(json.dumps(rows, indent=2))
+    server.shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -4,9 +4,11 @@ runs (its ``/process_frame`` handled by Flask's threaded development server, sam
     python bench/serve_overhead.py [--requests 300] [--clients 16]
 
 The policy is the scripted one (its model time, ~0.01 ms, is subtracted), so what is measured is the service:
-HTTP, multipart or msgpack parsing, PNG decoding of one 224x224 image, validation, the inference queue, and
-the answer. Reports the median round trip minus model time for one client, and requests/s with N concurrent
-clients (each with its own keep-alive connection).
+HTTP, multipart or msgpack parsing, PNG decoding of one 224x224 image (random pixels: the largest PNG),
+validation, the inference queue, and the answer. Both servers run in processes of their own (``dexvla serve
+--scripted`` and this file with ``--peer PORT``); clients build their requests once (client-side PNG
+encoding is not the service's). Reports the median round trip minus model time for one client, and
+requests/s with N concurrent clients (each with its own keep-alive connection).
 """
 
 from __future__ import annotations
@@ -27,14 +29,13 @@ from dexvla.policies.types import Observation  # noqa: E402
 from dexvla.serve.client import PolicyClient  # noqa: E402
 from dexvla.serve.protocol import decode_image, encode_image, Limits  # noqa: E402
 from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec  # noqa: E402
-from dexvla.serve.server import PolicyServer, ServeConfig  # noqa: E402
 
 SPEC = ScriptedSpec(state_dim=7, horizon=16, gripper_dims=[6], cameras=["front"])
 IMAGE = np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
 STATE = np.linspace(-0.5, 0.5, 7).astype(np.float32)
 
 
-def flask_peer(port: int) -> threading.Thread:
+def flask_peer(port: int) -> None:
     """A Dexbotic-style Flask app: request.form / request.files, PIL decode, the same scripted policy."""
     import logging
 
@@ -52,9 +53,8 @@ def flask_peer(port: int) -> threading.Thread:
         return jsonify({"response": chunk.actions.tolist()})
 
     server = make_server("127.0.0.1", port, app, threaded=True)
-    t = threading.Thread(target=server.serve_forever, daemon=True)
-    t.start()
-    return t
+    print("serving", flush=True)
+    server.serve_forever()
 
 
 def one_client(call, n: int) -> list[float]:
@@ -88,15 +88,28 @@ def main() -> None:
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--out", type=Path)
+    p.add_argument("--peer", type=int, help=argparse.SUPPRESS)
     a = p.parse_args()
+    if a.peer:
+        flask_peer(a.peer)
+        return
     png = encode_image(IMAGE)
-    server = PolicyServer(ScriptedPolicy(SPEC), ServeConfig(port=0)).start()
     import socket
+    import subprocess
 
+    from dataclasses import asdict
+
+    from dostwins.eval.submission import ServerProcess
+
+    server = ServerProcess(["--scripted", json.dumps(asdict(SPEC))])
+    url = server.start()
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         peer_port = s.getsockname()[1]
-    flask_peer(peer_port)
+    peer_proc = subprocess.Popen([sys.executable, __file__, "--peer", str(peer_port)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.DEVNULL, text=True)
+    assert peer_proc.stdout.readline().startswith("serving")
+    info = PolicyClient(url).info()
     obs = Observation({"front": IMAGE}, STATE, "pick up the cube")
 
     def act_call(client: PolicyClient):  # noqa: ANN202
@@ -109,15 +122,14 @@ def main() -> None:
         return call
 
     rows = {}
-    for name, url, make in (("v1/act (msgpack, raw image)", server.url, act_call),
-                            ("process_frame (dexvla)", server.url, frame_call),
-                            ("process_frame (Flask peer)", f"http://127.0.0.1:{peer_port}", frame_call)):
-        c = PolicyClient(url)
-        if "Flask" in name:
-            c._info = server.info  # the peer has no /v1/info; the client only needs it for /v1/act
+    for name, where, make in (("v1/act (msgpack, raw image)", url, act_call),
+                              ("process_frame (dexvla)", url, frame_call),
+                              ("process_frame (Flask peer)", f"http://127.0.0.1:{peer_port}", frame_call)):
+        c = PolicyClient(where)
+        c._info = info  # the peer has no /v1/info (only /v1/act needs it)
         make(c)()  # warm up
         lat = one_client(make(c), a.requests)
-        rps = concurrent(lambda: make(PolicyClient(url)), a.clients, a.seconds)
+        rps = concurrent(lambda: make(PolicyClient(where)), a.clients, a.seconds)
         rows[name] = {"overhead_ms_median": statistics.median(lat), "overhead_ms_p90": float(np.percentile(lat, 90)),
                       "rps_concurrent": rps}
         print(f"{name:32s} overhead median {rows[name]['overhead_ms_median']:.2f} ms (p90 "
@@ -129,7 +141,8 @@ def main() -> None:
           f"process_frame {ours['overhead_ms_median']:.2f} ms (client-side PNG encoding excluded)")
     if a.out:
         a.out.write_text(json.dumps(rows, indent=2))
-    server.shutdown()
+    server.stop()
+    peer_proc.terminate()
 
 
 if __name__ == "__main__":

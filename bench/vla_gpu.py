@@ -149,6 +149,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--compile", action="store_true", help="also time the training step under torch.compile")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--tiny", action="store_true", help="tiny presets (a CPU check of this script)")
     args = ap.parse_args()
     vlm = TINY_VLM if args.tiny else VLM
@@ -163,7 +164,8 @@ def main() -> None:
     def dump() -> None:
         Path(args.out).write_text(json.dumps(res, indent=2))
 
-    for cfg in (CogACTConfig(vlm=vlm, dit_size="B", horizon=16), Pi0Config(vlm=vlm, horizon=50)):
+    for cfg in () if args.skip_latency else (CogACTConfig(vlm=vlm, dit_size="B", horizon=16),
+                                             Pi0Config(vlm=vlm, horizon=50)):
         r = latency(cfg, tok, args.reps)
         res["latency"].append(r)
         if DEV == "cuda":

@@ -28,21 +28,23 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, Sequence
 
 import numpy as np
 import torch
 
 from ..data.errors import DexdataError
-from ..data.reader import DexdataReader
 from ..data.stats import NORM_STATS_FILE, NormStats, compute_norm_stats
-from ..data.torch_dataset import DexDataset
 from ..data.transforms import Chunk, DeltaActions, Normalize, PadDims, Pipeline
 from ..fields import Config, apply_override, from_dict, to_dict
 from ..models.tokenizer import load_tokenizer, train_tiny_tokenizer
 from ..policies.base import PolicyConfig, VLAPolicy, build_policy, policy_for_config
 from ..policies.processor import Processor
 from .config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, TokenizerConfig, TrainerConfig
+
+if TYPE_CHECKING:  # reading datasets needs PyAV; serving a checkpoint does not
+    from ..data.reader import DexdataReader
+    from ..data.torch_dataset import DexDataset
 
 log = logging.getLogger("dexvla.exp")
 EXP_FILE = "exp.json"
@@ -107,6 +109,8 @@ class BaseExp(Config):
         if not self.data.dataset_path:
             raise ValueError("data.dataset_path is empty: point it at a Dexdata folder "
                              "(--set data.dataset_path=DIR; `dostwins collect` or `dexvla data generate` make one)")
+        from ..data.reader import DexdataReader
+
         return DexdataReader(self.data.dataset_path)
 
     def image_keys(self, reader: DexdataReader) -> list[str]:

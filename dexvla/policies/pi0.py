@@ -68,8 +68,7 @@ class Pi0Policy(VLAPolicy):
     def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
         """Run the VLM over the bidirectional prefix; returns per-layer (k, v) and the prefix mask."""
         embeds, mask = self.prefix(batch)
-        new_block = torch.zeros(mask.shape[1], dtype=torch.long, device=self.device)
-        new_block[0] = 1
+        new_block = (torch.arange(mask.shape[1], device=self.device) == 0).long()  # no host copy: graph-safe
         with PrefixKV(self.vlm.decoder) as kv:
             self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))
         return kv.layers(self.expert.shape.head_dim), mask
@@ -80,10 +79,9 @@ class Pi0Policy(VLAPolicy):
         n_state = int(self.cfg.use_state)
         s = n_state + self.cfg.horizon
         valid = torch.cat([prefix_mask, torch.ones((b, s), dtype=torch.bool, device=self.device)], dim=1)
-        new_block = torch.zeros(p + s, dtype=torch.long, device=self.device)
-        new_block[0] = 1
-        new_block[p] = 1  # the state token's block (or the actions' when there is no state token)
-        new_block[p + n_state] = 1
+        idx = torch.arange(p + s, device=self.device)  # block starts built on the device: graph-safe
+        # blocks: the prefix, the state token (or the actions when there is none), the actions
+        new_block = ((idx == 0) | (idx == p) | (idx == p + n_state)).long()
         mask = block_mask(valid, new_block)[:, :, p:]
         pos = positions(valid)[:, p:]
         rotary = self.vlm.decoder.rotary_emb

@@ -295,6 +295,7 @@ class PolicyServer:
     def _process_frame(self, request: Request) -> Response:
         if not (request.mimetype or "").startswith("multipart/form-data"):
             raise RequestError(415, f"/process_frame takes multipart/form-data, not {request.mimetype or 'nothing'}")
+        request.get_data(cache=True)  # one read of the body, then the form parser works in memory (faster)
         req = parse_process_frame(request.form, request.files, self.config.limits)
         if len(req.images) != len(self.info.cameras):
             raise RequestError(400, f"{len(req.images)} image(s) sent, the policy takes {len(self.info.cameras)} "

@@ -93,7 +93,6 @@ def main() -> None:
     if a.peer:
         flask_peer(a.peer)
         return
-    png = encode_image(IMAGE)
     import socket
     import subprocess
 
@@ -110,35 +109,44 @@ def main() -> None:
                                  stderr=subprocess.DEVNULL, text=True)
     assert peer_proc.stdout.readline().startswith("serving")
     info = PolicyClient(url).info()
-    obs = Observation({"front": IMAGE}, STATE, "pick up the cube")
+    from dostwins.env import TwinEnv
 
-    def act_call(client: PolicyClient):  # noqa: ANN202
-        return lambda: client.act(obs)[1]["model_ms"]
-
-    def frame_call(client: PolicyClient):  # noqa: ANN202
-        def call() -> float:
-            client.process_frame([], "pick up the cube", STATE, encoded=[png])
-            return 0.0
-        return call
-
+    twin = TwinEnv("pick_cube", controller="ee_abs", views=("front",), image_size=(224, 224))
+    frame = twin.reset(seed=0)["images"]["front"]
+    frames = {"random pixels, PNG": (IMAGE, "png"), "twin camera frame, PNG": (frame, "png"),
+              "twin camera frame, JPEG q95": (frame, "jpeg")}
     rows = {}
-    for name, where, make in (("v1/act (msgpack, raw image)", url, act_call),
-                              ("process_frame (dexvla)", url, frame_call),
-                              ("process_frame (Flask peer)", f"http://127.0.0.1:{peer_port}", frame_call)):
-        c = PolicyClient(where)
-        c._info = info  # the peer has no /v1/info (only /v1/act needs it)
-        make(c)()  # warm up
-        lat = one_client(make(c), a.requests)
-        rps = concurrent(lambda: make(PolicyClient(where)), a.clients, a.seconds)
-        rows[name] = {"overhead_ms_median": statistics.median(lat), "overhead_ms_p90": float(np.percentile(lat, 90)),
-                      "rps_concurrent": rps}
-        print(f"{name:32s} overhead median {rows[name]['overhead_ms_median']:.2f} ms (p90 "
-              f"{rows[name]['overhead_ms_p90']:.2f}), {a.clients} clients {rps:.0f} req/s", flush=True)
-    ours, peer = rows["process_frame (dexvla)"], rows["process_frame (Flask peer)"]
-    print(f"process_frame vs Flask peer: overhead {peer['overhead_ms_median'] / ours['overhead_ms_median']:.2f}x "
-          f"lower, throughput {ours['rps_concurrent'] / peer['rps_concurrent']:.2f}x")
-    print(f"goal: overhead <= 2 ms: v1/act {rows['v1/act (msgpack, raw image)']['overhead_ms_median']:.2f} ms, "
-          f"process_frame {ours['overhead_ms_median']:.2f} ms (client-side PNG encoding excluded)")
+    for label, (image, fmt) in frames.items():
+        png = encode_image(image, fmt)
+        obs = Observation({"front": image}, STATE, "pick up the cube")
+
+        def act_call(client: PolicyClient):  # noqa: ANN202
+            return lambda: client.act(obs)[1]["model_ms"]
+
+        def frame_call(client: PolicyClient):  # noqa: ANN202
+            def call() -> float:
+                client.process_frame([], "pick up the cube", STATE, encoded=[png])
+                return 0.0
+            return call
+
+        print(f"-- 224x224 {label} ({len(png) / 1024:.0f} KiB)")
+        for name, where, make in (("v1/act (msgpack, raw image)", url, act_call),
+                                  ("process_frame (dexvla)", url, frame_call),
+                                  ("process_frame (Flask peer)", f"http://127.0.0.1:{peer_port}", frame_call)):
+            c = PolicyClient(where)
+            c._info = info  # the peer has no /v1/info (only /v1/act needs it)
+            make(c)()  # warm up
+            lat = one_client(make(c), a.requests)
+            rps = concurrent(lambda: make(PolicyClient(where)), a.clients, a.seconds)
+            row = rows[f"{label}: {name}"] = {"overhead_ms_median": statistics.median(lat),
+                                              "overhead_ms_p90": float(np.percentile(lat, 90)), "rps_concurrent": rps}
+            print(f"{name:32s} overhead median {row['overhead_ms_median']:.2f} ms (p90 {row['overhead_ms_p90']:.2f}), "
+                  f"{a.clients} clients {rps:.0f} req/s", flush=True)
+        ours, peer = rows[f"{label}: process_frame (dexvla)"], rows[f"{label}: process_frame (Flask peer)"]
+        act = rows[f"{label}: v1/act (msgpack, raw image)"]
+        print(f"process_frame vs Flask peer: overhead {peer['overhead_ms_median'] / ours['overhead_ms_median']:.2f}x "
+              f"lower, throughput {ours['rps_concurrent'] / peer['rps_concurrent']:.2f}x; goal <= 2 ms: v1/act "
+              f"{act['overhead_ms_median']:.2f} ms, process_frame {ours['overhead_ms_median']:.2f} ms")
     if a.out:
         a.out.write_text(json.dumps(rows, indent=2))
     server.stop()

@@ -8,6 +8,7 @@ collect`` uses for demonstrations (0, 1, ...).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 EVAL_SEED = 100_000
 
@@ -21,7 +22,8 @@ class Episode:
 
     @property
     def key(self) -> str:
-        return f"{self.task}/{self.robot}/{self.scene or 'default'}/{self.seed}"
+        scene = Path(self.scene).stem if self.scene else "default"
+        return f"{self.task}/{self.robot}/{scene}/{self.seed}"
 
 
 @dataclass(frozen=True)

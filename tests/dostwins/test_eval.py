@@ -117,7 +117,7 @@ def test_garbage_answers_fail_their_episode(tmp_path, fault, reason):
         server.shutdown()
     got = failures(tmp_path)
     assert got[0] == "" and all(got[i] == reason for i in (1, 2, 3)), got
-    rec = read_records(tmp_path)["pick_cube/panda/default/100001"]
+    rec = read_records(tmp_path)["pick_cube/panda/pick_cube_demo/100001"]
     assert "at step 8" in rec["failure"] and not rec["infra"]
 
 

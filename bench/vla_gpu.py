@@ -38,6 +38,7 @@ PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 VLM = VLMConfig(llm="qwen2.5-0.5b", vision="siglip-base", image_size=224)
 TINY_VLM = VLMConfig(image_size=224)  # --tiny: check the script itself on a CPU
 DEV = "cuda" if torch.cuda.is_available() else "cpu"
+PROFILE = False
 PROMPTS = ["pick up the red cube and put it in the basket", "stack the green cube on the blue cube",
            "press the buttons in order: red, green, blue", "put the fruits in the basket"]
 
@@ -91,7 +92,7 @@ def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_model:
     policy.to(DEV).train()
     opt = make_optimizer(policy, OptimizerConfig(lr=1e-5))
     batch = batch_of(proc, cfg, batch_size)
-    fwd = torch.compile(policy) if compile_model else policy
+    fwd = torch.compile(policy, dynamic=False) if compile_model else policy
 
     def step() -> None:
         with torch.autocast(DEV, dtype=torch.bfloat16):
@@ -103,6 +104,14 @@ def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_model:
 
     for _ in range(3):
         step()
+    if PROFILE:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            for _ in range(3):
+                step()
+            torch.cuda.synchronize()
+        print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=70))
     from torch.utils.flop_counter import FlopCounterMode
 
     counter = FlopCounterMode(display=False)
@@ -150,8 +159,11 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true", help="also time the training step under torch.compile")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="print the training step's top CUDA kernels")
     ap.add_argument("--tiny", action="store_true", help="tiny presets (a CPU check of this script)")
     args = ap.parse_args()
+    global PROFILE
+    PROFILE = args.profile
     vlm = TINY_VLM if args.tiny else VLM
     torch.backends.cuda.matmul.allow_tf32 = True
     import transformers

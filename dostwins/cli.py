@@ -42,6 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
     q.set_defaults(func=_collect)
 
+    from dexvla.serve.client import SCHEMES
+
+    from .eval.runner import EvalConfig
+    from .eval.suites import EVAL_SEED
+
+    d = EvalConfig()
     q = sub.add_parser("eval", help="score a checkpoint or a policy server on a suite (or: eval compare A B)",
                        description="Evaluate SUBMISSION (a checkpoint folder, served in a child process, or the "
                                    "http:// URL of a running policy server) on a suite of seeded twin episodes. "
@@ -51,18 +57,20 @@ def build_parser() -> argparse.ArgumentParser:
                                    "side by side.")
     q.add_argument("submission", nargs="?", help="checkpoint folder or http://HOST:PORT (or 'compare')")
     q.add_argument("compare_with", nargs="*", metavar="RESULTS", help="with 'compare': the two results to compare")
-    q.add_argument("--suite", default="demo", help="suite name (default: demo; see --list-suites)")
+    q.add_argument("--suite", default=d.suite, help=f"suite name (default: {d.suite}; see --list-suites)")
     q.add_argument("--list-suites", action="store_true", help="list the suites and exit")
     q.add_argument("--episodes", type=int, help="episodes per suite entry (default: the suite's)")
-    q.add_argument("--seed", type=int, help="seed of the first episode (default: the suite's, 100000)")
-    q.add_argument("--workers", type=int, default=1, help="parallel twin processes (default: 1)")
+    q.add_argument("--seed", type=int, help=f"seed of the first episode (default: {EVAL_SEED})")
+    q.add_argument("--workers", type=int, default=d.workers, help=f"parallel twin processes (default: {d.workers})")
     q.add_argument("--out", type=Path, help="results folder (default: eval/<suite>)")
-    q.add_argument("--scheme", default="sync", choices=["sync", "temporal", "adaptive", "rtc"],
-                   help="how chunks become actions (default: sync)")
+    q.add_argument("--scheme", default=d.scheme, choices=SCHEMES,
+                   help=f"how chunks become actions (default: {d.scheme})")
     q.add_argument("--replan", type=int, help="sync: actions executed per chunk (default: the whole chunk)")
-    q.add_argument("--step-timeout", type=float, default=30.0, help="seconds one chunk may take (default: 30)")
-    q.add_argument("--connect-timeout", type=float, default=30.0,
-                   help="seconds to wait for an unreachable server before failing an episode (default: 30)")
+    q.add_argument("--step-timeout", type=float, default=d.step_timeout,
+                   help=f"seconds one chunk may take (default: {d.step_timeout:g})")
+    q.add_argument("--connect-timeout", type=float, default=d.connect_timeout,
+                   help=f"seconds to wait for an unreachable server before failing an episode (default: "
+                        f"{d.connect_timeout:g})")
     q.add_argument("--max-steps", type=int, help="cap every episode at N steps (default: the task's horizon)")
     q.add_argument("--mean-action", action="store_true", help="checkpoint: score its mean-action baseline instead")
     q.add_argument("--device", default="auto", help="checkpoint: device to serve it on (default: auto)")

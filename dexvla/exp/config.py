@@ -11,6 +11,9 @@ from dataclasses import dataclass, field
 from ..data.transforms import ACTION_MODES, NORM_METHODS, PAD_MODES
 from ..fields import Config
 from ..policies.processor import DEFAULT_TEMPLATE
+from ..serve.server import ServeConfig
+
+_SERVE = ServeConfig()  # the server's defaults are the inference section's
 
 PRECISIONS = ("auto", "fp32", "bf16")
 STRATEGIES = ("ddp", "fsdp")
@@ -125,8 +128,8 @@ class InferenceConfig(Config):
     device: str = "auto"
     seed: int = 0
     num_samples: int = 16
-    host: str = "127.0.0.1"
-    port: int = 8000
-    token: str = ""  # bearer token clients must send ("" = none)
-    max_batch: int = 1  # >1: dynamic batching of concurrent requests
-    batch_wait_ms: float = 2.0
+    host: str = _SERVE.host
+    port: int = _SERVE.port
+    token: str = _SERVE.token  # bearer token clients must send ("" = none)
+    max_batch: int = _SERVE.max_batch  # >1: dynamic batching of concurrent requests
+    batch_wait_ms: float = _SERVE.batch_wait_ms

@@ -8,10 +8,11 @@ import os
 import sys
 from pathlib import Path
 
-from .server import DEFAULT_PORT, PolicyServer, ServeConfig
+from .server import PolicyServer, ServeConfig
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    d = ServeConfig()
     p = sub.add_parser("serve", help="serve a checkpoint over HTTP (/process_frame, /v1/act, /v1/info, /healthz)",
                        description="Serve a policy over HTTP: Dexbotic's POST /process_frame, typed POST /v1/act "
                                    "(JSON or msgpack), GET /v1/info and GET /healthz. Binds 127.0.0.1 unless told "
@@ -21,14 +22,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="serve the checkpoint's mean action instead of its model (the baseline to beat)")
     p.add_argument("--scripted", metavar="JSON", help="serve a scripted policy (dexvla.serve.scripted.ScriptedSpec "
                                                       "fields as JSON) instead of a checkpoint; for testing clients")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default: {DEFAULT_PORT}; 0: any free one)")
+    p.add_argument("--host", default=d.host, help=f"address to bind (default: {d.host})")
+    p.add_argument("--port", type=int, default=d.port, help=f"port (default: {d.port}; 0: any free one)")
     p.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""),
                    help="require 'Authorization: Bearer TOKEN' (default: $DEXVLA_TOKEN; none if unset)")
-    p.add_argument("--threads", type=int, default=32, help="connection threads (default: 32)")
-    p.add_argument("--max-batch", type=int, default=1, help="batch up to N concurrent requests (default: 1)")
-    p.add_argument("--batch-wait-ms", type=float, default=2.0, help="how long a batch waits to fill (default: 2)")
-    p.add_argument("--max-request-mb", type=float, default=32.0, help="largest request body (default: 32 MB)")
+    p.add_argument("--threads", type=int, default=d.threads, help=f"connection threads (default: {d.threads})")
+    p.add_argument("--max-batch", type=int, default=d.max_batch,
+                   help=f"batch up to N concurrent requests (default: {d.max_batch})")
+    p.add_argument("--batch-wait-ms", type=float, default=d.batch_wait_ms,
+                   help=f"how long a batch waits to fill (default: {d.batch_wait_ms:g})")
+    mb = d.limits.max_request_bytes / 2**20
+    p.add_argument("--max-request-mb", type=float, default=mb, help=f"largest request body (default: {mb:g} MiB)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise (default: 0)")
     p.add_argument("--no-cuda-graphs", action="store_true", help="run the model eagerly on a GPU")
@@ -66,7 +70,7 @@ def _serve(args: argparse.Namespace) -> int:
         return 2
     cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,
                       max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
-                      limits=Limits(max_request_bytes=int(args.max_request_mb * 1024 * 1024)))
+                      limits=Limits(max_request_bytes=int(args.max_request_mb * 2**20)))
     try:
         server = PolicyServer(policy, cfg)
     except OSError as e:

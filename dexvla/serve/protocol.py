@@ -24,7 +24,6 @@ from __future__ import annotations
 import base64
 import io
 import json
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -259,7 +258,3 @@ def check_actions(actions: Any, horizon: int | None = None, action_dim: int | No
     if not np.isfinite(arr).all():
         raise ValueError("actions hold NaN or infinite values")
     return arr
-
-
-def finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None

@@ -99,7 +99,7 @@ class InferenceQueue:
         self.jobs.put(None)
         self.thread.join(timeout=10)
 
-    def _gather(self, first: _Job) -> list[_Job] | None:
+    def _gather(self, first: _Job) -> list[_Job]:
         batch = [first]
         deadline = time.perf_counter() + self.wait_s
         while len(batch) < self.max_batch:
@@ -203,7 +203,6 @@ class PolicyServer:
                                   self.config.idle_timeout_s)
         self.http.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.thread: threading.Thread | None = None
-        self.requests = 0
         PolicyServer.live.add(self)
 
     @property
@@ -265,7 +264,6 @@ class PolicyServer:
             response = _error(e.code or 400, f"{e.name}: {e.description}")
         except Exception as e:  # the policy failed on a valid request
             response = _error(500, f"policy failed: {type(e).__name__}: {e}")
-        self.requests += 1
         return response(environ, start_response)
 
     def _route(self, request: Request) -> Response:

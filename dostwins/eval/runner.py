@@ -187,7 +187,7 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
     setup = twin_setup(info, cfg.controller)
     meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
             "twin": asdict(setup), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
-            "submission": " ".join(server.args) if server else url}
+            "submission": server.identity if server else url}
     _check_same_evaluation(out, meta)
     done = read_records(out)
     todo = [e for e in episodes if e.key not in done or done[e.key].get("infra")]

@@ -29,6 +29,7 @@ class ServerProcess:
         self.url = ""
         self.restarts = -1
         self.lock = threading.Lock()
+        self.identity = " ".join(self.args)  # what an evaluation folder records as its submission
 
     def start(self) -> str:
         self.restarts += 1
@@ -94,7 +95,9 @@ def for_checkpoint(folder: str | Path, mean_action: bool = False, device: str = 
     if not (folder / "exp.json").exists():
         raise FileNotFoundError(f"{folder}: not a checkpoint folder (no exp.json)")
     args = [str(folder), "--device", device] + (["--mean-action"] if mean_action else [])
-    return ServerProcess(args, log_path=log_path)
+    proc = ServerProcess(args, log_path=log_path)
+    proc.identity = str(folder.resolve()) + (" --mean-action" if mean_action else "")  # the device is not part of it
+    return proc
 
 
 def wait_healthy(url: str, timeout: float, token: str = "") -> bool:

@@ -30,3 +30,17 @@ def test_checkpoints_are_scored_during_training(twin_dataset, tmp_path):
     logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     twin = [m for m in logged if "twin/success" in m]
     assert twin and twin[-1]["twin/pick_cube/success"] == 0.0 and twin[-1]["step"] == 2
+    # the same checkpoint as a `dostwins eval` submission (served in a child process), resumed on another
+    # device setting, and its mean-action baseline
+    from dostwins.cli import main as dostwins_main
+
+    ev = tmp_path / "ev"
+    common = ["--suite", "demo", "--episodes", "2", "--max-steps", "4", "--no-video"]
+    assert dostwins_main(["eval", str(ckpt), *common, "--device", "auto", "--out", str(ev)]) == 0
+    assert dostwins_main(["eval", str(ckpt), *common, "--device", "cpu", "--out", str(ev)]) == 0
+    assert len((ev / "episodes.jsonl").read_text().splitlines()) == 2  # nothing ran twice
+    assert all(r["failure"] is None for r in read_records(ev).values())
+    base = tmp_path / "base"
+    assert dostwins_main(["eval", str(ckpt), *common, "--mean-action", "--out", str(base)]) == 0
+    results = json.loads((base / "results.json").read_text())
+    assert results["meta"]["policy"] == "mean_action" and results["overall"]["episodes"] == 2

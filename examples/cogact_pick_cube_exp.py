@@ -3,7 +3,9 @@
     dostwins collect --task pick_cube --controller ee_abs --episodes 50 --size 96 96 --workers 2 \\
         --out data/pick_cube_abs
     python examples/cogact_pick_cube_exp.py --task train
-    python examples/cogact_pick_cube_exp.py --task inference
+    python examples/cogact_pick_cube_exp.py --task check       # first-action error and latency on dataset frames
+    python examples/cogact_pick_cube_exp.py --task inference   # serve it on 127.0.0.1:8000
+    dostwins eval runs/cogact_pick_cube/checkpoint-00002000 --suite demo --workers 2
 
 Swap in real weights with ``--set model.vlm.llm=/path/to/Qwen2.5-0.5B --set model.vlm.vision=/path/to/siglip
 --set tokenizer.path=/path/to/Qwen2.5-0.5B`` (local folders) and a bigger head (``model.dit_size=B``).

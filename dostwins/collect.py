@@ -58,18 +58,11 @@ class CollectReport:
 
 
 # ---------------------------------------------------------------------------------------------- worker side
-_ENVS: dict[tuple, object] = {}  # per process: one env per (task, robot, controller, views, size)
+def _env(cfg: CollectConfig):  # noqa: ANN202
+    from .env import cached_env
 
-
-def _env(cfg: CollectConfig):
-    key = (cfg.task, cfg.robot, cfg.controller, cfg.views, cfg.image_size, cfg.scene)
-    if key not in _ENVS:
-        from .env import TwinEnv
-
-        _ENVS.clear()
-        _ENVS[key] = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
-                             image_size=cfg.image_size, scene=cfg.scene)
-    return _ENVS[key]
+    return cached_env(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
+                      image_size=cfg.image_size, scene=cfg.scene)
 
 
 def dataset_meta(cfg: CollectConfig) -> DatasetMeta:

@@ -29,6 +29,19 @@ from .tasks.base import Task, get_task
 DEFAULT_CONTROLLER = "ee_delta"
 
 
+_CACHED: dict[tuple, TwinEnv] = {}
+
+
+def cached_env(task: str, **kwargs: Any) -> TwinEnv:
+    """The process's TwinEnv for these arguments, built once and reused across episodes (worker processes of
+    collection and evaluation); other arguments replace it (one twin per process at a time)."""
+    key = (task, tuple(sorted(kwargs.items())))
+    if key not in _CACHED:
+        _CACHED.clear()
+        _CACHED[key] = TwinEnv(task, **kwargs)
+    return _CACHED[key]
+
+
 class TwinEnv:
     def __init__(self, task: str | Task, robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
                  views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,

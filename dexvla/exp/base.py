@@ -40,6 +40,7 @@ from ..fields import Config, apply_override, from_dict, to_dict
 from ..models.tokenizer import load_tokenizer, train_tiny_tokenizer
 from ..policies.base import PolicyConfig, VLAPolicy, build_policy, policy_for_config
 from ..policies.processor import Processor
+from ..policies.types import PolicyInfo
 from .config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, TokenizerConfig, TrainerConfig
 
 if TYPE_CHECKING:  # reading datasets needs PyAV; serving a checkpoint does not
@@ -85,6 +86,13 @@ class DatasetInfo:
                    action_meaning=str(meta.extra.get("action_meaning", "absolute")),
                    controller=str(meta.extra.get("collect", {}).get("controller", "")), robot=meta.robot or "",
                    camera_sizes={c.name: [c.height, c.width] for c in meta.cameras if c.key in image_keys})
+
+    def policy_info(self, policy: str, model: str, horizon: int, image_size: int, stateful: bool = False) -> PolicyInfo:
+        """What a server announces of a policy trained on this data (``GET /v1/info``)."""
+        return PolicyInfo(policy=policy, model=model, action_dim=self.action_dim, state_dim=self.state_dim,
+                          horizon=horizon, meaning=self.action_meaning, gripper_dims=list(self.non_delta_dims),
+                          cameras=list(self.cameras), image_size=[image_size, image_size], controller=self.controller,
+                          robot=self.robot, stateful=stateful, camera_sizes=dict(self.camera_sizes))
 
 
 @dataclass

@@ -96,12 +96,7 @@ class Policy:
 
     def info(self) -> PolicyInfo:
         name = self.exp.to_json()["exp"] if self.exp is not None else self.model.name
-        return PolicyInfo(policy=self.model.name, model=name, action_dim=self.dataset.action_dim,
-                          state_dim=self.dataset.state_dim, horizon=self.horizon, meaning=self.dataset.action_meaning,
-                          gripper_dims=self.gripper_dims, cameras=list(self.cameras),
-                          image_size=[self.image_size, self.image_size], controller=self.dataset.controller,
-                          robot=self.dataset.robot, stateful=self.stateful,
-                          camera_sizes=dict(self.dataset.camera_sizes))
+        return self.dataset.policy_info(self.model.name, name, self.horizon, self.image_size, self.stateful)
 
     def reset(self) -> None:
         """A new episode (clears MemoryVLA's memory)."""

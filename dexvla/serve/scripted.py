@@ -190,8 +190,5 @@ def _checkpoint_info(folder: Path) -> PolicyInfo:
     ds = from_dict(DatasetInfo, saved["dataset"], f"{folder / 'exp.json'}: dataset",
                    base=DatasetInfo({}, 0, 0, [], [], 0.0))
     cfg = model.get("model", {})
-    size = int(cfg.get("vlm", {}).get("image_size", 224))
-    return PolicyInfo(policy=str(model.get("policy", "")), model=str(saved.get("exp", "")), action_dim=ds.action_dim,
-                      state_dim=ds.state_dim, horizon=int(cfg.get("horizon", 1)), meaning=ds.action_meaning,
-                      gripper_dims=list(ds.non_delta_dims), cameras=list(ds.cameras), image_size=[size, size],
-                      controller=ds.controller, robot=ds.robot, camera_sizes=dict(ds.camera_sizes))
+    return ds.policy_info(str(model.get("policy", "")), str(saved.get("exp", "")), int(cfg.get("horizon", 1)),
+                          int(cfg.get("vlm", {}).get("image_size", 224)))

@@ -78,24 +78,16 @@ def twin_setup(info: PolicyInfo, controller: str = "") -> TwinSetup:
 
 
 # ---------------------------------------------------------------------------------------------- one episode
-_ENVS: dict[tuple, Any] = {}
-
-
 def _env(ep: Episode, setup: TwinSetup):  # noqa: ANN202
-    from ..env import TwinEnv
+    from ..env import cached_env
 
-    key = (ep.task, ep.robot, ep.scene, setup.controller, setup.views, setup.size)
-    if key not in _ENVS:
-        _ENVS.clear()  # one twin per worker at a time
-        _ENVS[key] = TwinEnv(ep.task, robot=ep.robot, controller=setup.controller, views=setup.views,
-                             image_size=setup.size, scene=ep.scene or None)
-    return _ENVS[key]
+    return cached_env(ep.task, robot=ep.robot, controller=setup.controller, views=setup.views,
+                      image_size=setup.size, scene=ep.scene or None)
 
 
 def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str) -> dict[str, Any]:
     """One episode, always returning its record (the policy's failures become the record's ``failure``)."""
-    rec: dict[str, Any] = {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {},
-                           "failure": None, "infra": False, "video": None, "url": url}
+    rec = _record(ep, url=url)
     t_start = time.perf_counter()
     if not wait_healthy(url, cfg.connect_timeout, cfg.token):
         rec.update(failure=f"unreachable: no policy server answered at {url} within {cfg.connect_timeout:g} s",
@@ -247,8 +239,13 @@ def _evaluator_error(ep: Episode, e: Exception) -> dict[str, Any]:
     """The record of an episode the evaluator itself failed to run (a bug, not the policy's doing): logged,
     recorded, run again on resume."""
     log.error("episode %s: evaluator error", ep.key, exc_info=e)
-    return {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {}, "video": None,
-            "failure": f"evaluator error: {type(e).__name__}: {e}", "infra": True}
+    return _record(ep, failure=f"evaluator error: {type(e).__name__}: {e}", infra=True)
+
+
+def _record(ep: Episode, **fields: Any) -> dict[str, Any]:
+    """An episode's record before (or without) running it: not a success, no steps."""
+    return {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {}, "failure": None,
+            "infra": False, "video": None, **fields}
 
 
 def _check_same_evaluation(out: Path, meta: dict[str, Any]) -> None:

@@ -1,0 +1,564 @@
+"""EWA splatting of 3D gaussians as Warp kernels, on the CPU device and on CUDA.
+
+The pipeline follows the reference 3DGS tile rasterizer (and gsplat's conventions, so images agree):
+
+1. ``project``: every (view, gaussian) pair. The gaussian's body-local centre, rotation and SH
+   coefficients are posed with its body (``body_pos``/``body_quat`` of the view's world), moved into
+   the camera frame (OpenCV: x right, y down, z forward), and projected with the pinhole Jacobian
+   (clamped 30% beyond the field of view) to a 2D covariance blurred by ``eps2d``. Splats outside
+   ``near``..``far``, with opacity below 1/255 or off-image are culled. The pixel rectangle where its
+   alpha can reach 1/255 gives the tiles it touches. The colour is its SH evaluated along the viewing
+   direction expressed in the body frame (the same as rotating the coefficients with the body).
+2. prefix sum of the tile counts; ``emit``: one (tile, depth) key per (gaussian, tile) pair.
+3. radix sort of the keys: per tile, gaussians front to back.
+4. ``tile_ranges``: where each tile's run of keys starts and ends.
+5. rasterize: front-to-back alpha compositing with alpha = min(0.999, o exp(-d^T conic d / 2)),
+   skipping alpha < 1/255, stopping before the transmittance falls to 1e-4. In ``hybrid`` mode
+   compositing also stops at the mesh depth of the pixel and the mesh colour fills the remaining
+   transmittance. On CUDA one thread shades one pixel; on the CPU one thread walks a whole tile and
+   touches only the pixels inside each gaussian's rectangle (the same arithmetic per pixel, far less
+   work when gaussians are small).
+
+Outputs per view: RGB, expected depth (normalised by alpha), median depth (where the transmittance
+crosses 0.5) and alpha, as float32 arrays of shape (V, H, W[, 3]).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .sh import C0, C1, C2, C3
+
+# Warp kernels read module-level floats as constants (not tuples)
+C2_0, C2_1, C2_2, C2_3, C2_4 = C2
+C3_0, C3_1, C3_2, C3_3, C3_4, C3_5, C3_6 = C3
+
+TILE = 16
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.999
+T_MIN = 1e-4
+EDGE = 0.01  # pixels: margin of the per-row ellipse bounds over float rounding
+DEPTH_TICKS = 1e6  # sort keys hold depth in micrometres (32 bits: up to 4.29 km)
+
+# ---- device functions --------------------------------------------------------------------------
+
+
+@wp.func
+def sh_color(sh: wp.array2d(dtype=wp.vec3), g: int, degree: int, d: wp.vec3) -> wp.vec3:
+    c = C0 * sh[g, 0]
+    if degree >= 1:
+        x = d[0]
+        y = d[1]
+        z = d[2]
+        c = c - C1 * y * sh[g, 1] + C1 * z * sh[g, 2] - C1 * x * sh[g, 3]
+        if degree >= 2:
+            xx = x * x
+            yy = y * y
+            zz = z * z
+            c = (c + C2_0 * x * y * sh[g, 4] + C2_1 * y * z * sh[g, 5]
+                 + C2_2 * (2.0 * zz - xx - yy) * sh[g, 6] + C2_3 * x * z * sh[g, 7]
+                 + C2_4 * (xx - yy) * sh[g, 8])
+            if degree >= 3:
+                c = (c + C3_0 * y * (3.0 * xx - yy) * sh[g, 9] + C3_1 * x * y * z * sh[g, 10]
+                     + C3_2 * y * (4.0 * zz - xx - yy) * sh[g, 11]
+                     + C3_3 * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[g, 12]
+                     + C3_4 * x * (4.0 * zz - xx - yy) * sh[g, 13] + C3_5 * z * (xx - yy) * sh[g, 14]
+                     + C3_6 * x * (xx - 3.0 * yy) * sh[g, 15])
+    c = c + wp.vec3(0.5, 0.5, 0.5)
+    return wp.vec3(wp.max(c[0], 0.0), wp.max(c[1], 0.0), wp.max(c[2], 0.0))
+
+
+# ---- 1. projection -----------------------------------------------------------------------------
+
+# One projected gaussian: centre (x, y) in pixels, conic (A, B, C) of the blurred 2D covariance,
+# opacity, colour (r, g, b), camera depth z, half-height in pixels of its alpha >= 1/255 ellipse and
+# that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). One record, one cache line.
+vec12 = wp.types.vector(length=12, dtype=wp.float32)
+P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL = range(12)
+
+
+@wp.kernel
+def project(
+    means: wp.array(dtype=wp.vec3), quats: wp.array(dtype=wp.quat), scales: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float), sh: wp.array2d(dtype=wp.vec3), body: wp.array(dtype=int), degree: int,
+    body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.quat),
+    view_world: wp.array(dtype=int), view_rot: wp.array(dtype=wp.mat33), view_pos: wp.array(dtype=wp.vec3),
+    intrinsics: wp.array(dtype=wp.vec4), width: int, height: int, tiles_x: int, tiles_y: int,
+    near: float, far: float, eps2d: float,
+    out: wp.array2d(dtype=vec12), out_rect: wp.array2d(dtype=wp.vec4i), out_count: wp.array(dtype=int),
+):
+    v, g = wp.tid()
+    n = means.shape[0]
+    out_count[v * n + g] = 0
+    w = view_world[v]
+    b = body[g]
+    bq = body_quat[w, b]
+    p_world = body_pos[w, b] + wp.quat_rotate(bq, means[g])
+    R = view_rot[v]  # world -> camera
+    cam_world = view_pos[v]  # camera centre in the world
+    p = R * (p_world - cam_world)
+    z = p[2]
+    op = opacities[g]
+    if z < near or z > far or op < ALPHA_MIN:
+        return
+    # camera covariance (R Rg S)(R Rg S)^T of the posed gaussian
+    M = R * wp.quat_to_matrix(bq * quats[g]) * wp.diag(scales[g])
+    cov_c = M * wp.transpose(M)
+    k = intrinsics[v]
+    fx = k[0]
+    fy = k[1]
+    cx = k[2]
+    cy = k[3]
+    lim_xp = (float(width) - cx) / fx + 0.15 * float(width) / fx
+    lim_xn = cx / fx + 0.15 * float(width) / fx
+    lim_yp = (float(height) - cy) / fy + 0.15 * float(height) / fy
+    lim_yn = cy / fy + 0.15 * float(height) / fy
+    tx = z * wp.clamp(p[0] / z, -lim_xn, lim_xp)
+    ty = z * wp.clamp(p[1] / z, -lim_yn, lim_yp)
+    j0 = wp.vec3(fx / z, 0.0, -fx * tx / (z * z))  # rows of the projection's Jacobian
+    j1 = wp.vec3(0.0, fy / z, -fy * ty / (z * z))
+    a = wp.dot(j0, cov_c * j0) + eps2d
+    bb = wp.dot(j0, cov_c * j1)
+    c = wp.dot(j1, cov_c * j1) + eps2d
+    det = a * c - bb * bb
+    if det <= 0.0:
+        return
+    mx = fx * p[0] / z + cx
+    my = fy * p[1] / z + cy
+    level = wp.log(op / ALPHA_MIN)
+    extend = wp.min(3.33, wp.sqrt(2.0 * level))
+    rx = wp.ceil(extend * wp.sqrt(a))
+    ry = wp.ceil(extend * wp.sqrt(c))
+    if mx + rx <= 0.0 or mx - rx >= float(width) or my + ry <= 0.0 or my - ry >= float(height):
+        return
+    x0 = wp.clamp(int(wp.floor((mx - rx) / float(TILE))), 0, tiles_x)
+    x1 = wp.clamp(int(wp.ceil((mx + rx) / float(TILE))), 0, tiles_x)
+    y0 = wp.clamp(int(wp.floor((my - ry) / float(TILE))), 0, tiles_y)
+    y1 = wp.clamp(int(wp.ceil((my + ry) / float(TILE))), 0, tiles_y)
+    count = (x1 - x0) * (y1 - y0)
+    if count <= 0:
+        return
+    # SH along the viewing direction, expressed in the gaussian's body frame
+    col = sh_color(sh, g, degree, wp.quat_rotate_inv(bq, wp.normalize(p_world - cam_world)))
+    rec = vec12()
+    rec[P_X] = mx
+    rec[P_Y] = my
+    rec[P_A] = c / det
+    rec[P_B] = -bb / det
+    rec[P_C] = a / det
+    rec[P_OP] = op
+    rec[P_R] = col[0]
+    rec[P_G] = col[1]
+    rec[P_BL] = col[2]
+    rec[P_Z] = z
+    rec[P_RY] = wp.sqrt(2.0 * level * c)
+    rec[P_LEVEL] = level
+    out[v, g] = rec
+    out_rect[v, g] = wp.vec4i(x0, y0, x1, y1)
+    out_count[v * n + g] = count
+
+
+# ---- 2-4. keys, sorting, tile ranges -----------------------------------------------------------
+
+
+@wp.kernel
+def total_count(counts: wp.array(dtype=int), offsets: wp.array(dtype=int), out: wp.array(dtype=int)):
+    last = counts.shape[0] - 1
+    out[0] = offsets[last] + counts[last]
+
+
+@wp.kernel
+def emit(
+    counts: wp.array(dtype=int), offsets: wp.array(dtype=int), rect: wp.array2d(dtype=wp.vec4i),
+    proj: wp.array2d(dtype=vec12), tiles_x: int, tiles_per_view: int,
+    keys: wp.array(dtype=wp.int64), values: wp.array(dtype=int),
+):
+    v, g = wp.tid()
+    n = proj.shape[1]
+    i = v * n + g
+    if counts[i] == 0:
+        return
+    r = rect[v, g]
+    q = wp.int64(wp.min(proj[v, g][P_Z] * DEPTH_TICKS, 4.29e9))
+    base = offsets[i]
+    for ty in range(r[1], r[3]):
+        for tx in range(r[0], r[2]):
+            tile = wp.int64(v * tiles_per_view + ty * tiles_x + tx)
+            keys[base] = (tile << wp.int64(32)) | q
+            values[base] = i
+            base += 1
+
+
+@wp.kernel
+def tile_ranges(keys: wp.array(dtype=wp.int64), count: int, starts: wp.array(dtype=int),
+                ends: wp.array(dtype=int)):
+    i = wp.tid()
+    tile = int(keys[i] >> wp.int64(32))
+    if i == 0:
+        starts[tile] = 0
+    else:
+        prev = int(keys[i - 1] >> wp.int64(32))
+        if prev != tile:
+            ends[prev] = i
+            starts[tile] = i
+    if i == count - 1:
+        ends[tile] = count
+
+
+# ---- 5. compositing ----------------------------------------------------------------------------
+
+
+@wp.func
+def finish_pixel(v: int, py: int, px: int, T: float, rgb: wp.vec3, dsum: float, median: float,
+                 background: wp.vec3, hybrid: int, mesh_depth: wp.array3d(dtype=float),
+                 mesh_rgb: wp.array3d(dtype=wp.vec3),
+                 out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
+                 out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float)):
+    d = dsum
+    alpha = 1.0 - T
+    med = median
+    behind = background
+    if hybrid != 0:
+        md = mesh_depth[v, py, px]
+        if md < 1e30:
+            behind = mesh_rgb[v, py, px]
+            d = d + T * md
+            if med == 0.0:
+                med = md
+            alpha = 1.0
+    out_rgb[v, py, px] = rgb + T * behind
+    if alpha > 1e-6:
+        out_depth[v, py, px] = d / alpha
+    else:
+        out_depth[v, py, px] = 0.0
+    out_median[v, py, px] = med
+    out_alpha[v, py, px] = alpha
+
+
+@wp.func
+def splat_alpha(rec: vec12, px: int, py: int) -> float:
+    """The alpha of a projected gaussian at a pixel centre; 0 where gsplat's rules skip it."""
+    dx = rec[P_X] - (float(px) + 0.5)
+    dy = rec[P_Y] - (float(py) + 0.5)
+    sigma = 0.5 * (rec[P_A] * dx * dx + rec[P_C] * dy * dy) + rec[P_B] * dx * dy
+    if sigma < 0.0 or sigma > rec[P_LEVEL]:
+        return 0.0
+    a = wp.min(ALPHA_MAX, rec[P_OP] * wp.exp(-sigma))
+    if a < ALPHA_MIN:
+        return 0.0
+    return a
+
+
+@wp.kernel
+def rasterize_pixels(
+    starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
+    proj: wp.array2d(dtype=vec12),
+    width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
+    hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
+    out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
+    out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
+):
+    """One thread per pixel; the threads of a tile are consecutive, so they read the same gaussians."""
+    t = wp.tid()
+    local = t % (TILE * TILE)
+    tile_global = t // (TILE * TILE)
+    v = tile_global // tiles_per_view
+    tile = tile_global % tiles_per_view
+    px = (tile % tiles_x) * TILE + local % TILE
+    py = (tile // tiles_x) * TILE + local // TILE
+    if px >= width or py >= height:
+        return
+    n = proj.shape[1]
+    limit = float(1e38)
+    if hybrid != 0:
+        limit = mesh_depth[v, py, px]
+    T = float(1.0)
+    color = wp.vec3(0.0, 0.0, 0.0)
+    dsum = float(0.0)
+    median = float(0.0)
+    for i in range(starts[tile_global], ends[tile_global]):
+        rec = proj[v, values[i] - v * n]
+        z = rec[P_Z]
+        if z > limit:
+            break
+        a = splat_alpha(rec, px, py)
+        if a == 0.0:
+            continue
+        nT = T * (1.0 - a)
+        if nT <= T_MIN:
+            break
+        w = a * T
+        color = color + w * wp.vec3(rec[P_R], rec[P_G], rec[P_BL])
+        dsum = dsum + w * z
+        if median == 0.0 and nT < 0.5:
+            median = z
+        T = nT
+    finish_pixel(v, py, px, T, color, dsum, median, background, hybrid, mesh_depth, mesh_rgb,
+                 out_rgb, out_depth, out_median, out_alpha)
+
+
+@wp.kernel
+def rasterize_tiles(
+    starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
+    proj: wp.array2d(dtype=vec12),
+    width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
+    hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
+    state: wp.array2d(dtype=wp.vec4), state_depth: wp.array2d(dtype=wp.vec2),
+    out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
+    out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
+):
+    """One thread per tile, for the CPU: each gaussian visits only the pixels inside its ellipse.
+
+    Per pixel of the tile, ``state`` holds (transmittance, r, g, b) -- the transmittance negative once
+    the pixel is done -- and ``state_depth`` (depth sum, median depth).
+    """
+    tile_global = wp.tid()
+    v = tile_global // tiles_per_view
+    tile = tile_global % tiles_per_view
+    x0 = (tile % tiles_x) * TILE
+    y0 = (tile // tiles_x) * TILE
+    x1 = wp.min(x0 + TILE, width)
+    y1 = wp.min(y0 + TILE, height)
+    n = proj.shape[1]
+    for k in range(TILE * TILE):
+        state[tile_global, k] = wp.vec4(1.0, 0.0, 0.0, 0.0)
+        state_depth[tile_global, k] = wp.vec2(0.0, 0.0)
+    remaining = (x1 - x0) * (y1 - y0)
+    for i in range(starts[tile_global], ends[tile_global]):
+        if remaining == 0:
+            break
+        rec = proj[v, values[i] - v * n]
+        mx = rec[P_X]
+        my = rec[P_Y]
+        A = rec[P_A]
+        B = rec[P_B]
+        z = rec[P_Z]
+        ry = rec[P_RY]
+        C = rec[P_C]
+        op = rec[P_OP]
+        level = rec[P_LEVEL]
+        col = wp.vec3(rec[P_R], rec[P_G], rec[P_BL])
+        # rows, then per row the pixels, where sigma <= level (a quadratic in dx), with a small margin
+        gy0 = wp.max(y0, int(wp.ceil(my - ry - 0.5 - EDGE)))
+        gy1 = wp.min(y1, int(wp.floor(my + ry - 0.5 + EDGE)) + 1)
+        q = B * B - A * C
+        two_a_level = 2.0 * A * level
+        for py in range(gy0, gy1):
+            dy = my - (float(py) + 0.5)
+            disc = q * dy * dy + two_a_level
+            if disc < 0.0:
+                continue
+            sq = wp.sqrt(disc)
+            gx0 = wp.max(x0, int(wp.ceil(mx - 0.5 - (sq - B * dy) / A - EDGE)))
+            gx1 = wp.min(x1, int(wp.floor(mx - 0.5 + (sq + B * dy) / A + EDGE)) + 1)
+            row = (py - y0) * TILE - x0
+            for px in range(gx0, gx1):
+                k = row + px
+                s = state[tile_global, k]
+                T = s[0]
+                if T < 0.0:
+                    continue
+                if hybrid != 0:
+                    if z > mesh_depth[v, py, px]:
+                        state[tile_global, k] = wp.vec4(-T, s[1], s[2], s[3])
+                        remaining -= 1
+                        continue
+                dx = mx - (float(px) + 0.5)
+                sigma = 0.5 * (A * dx * dx + C * dy * dy) + B * dx * dy
+                if sigma < 0.0 or sigma > level:
+                    continue
+                a = wp.min(ALPHA_MAX, op * wp.exp(-sigma))
+                if a < ALPHA_MIN:
+                    continue
+                nT = T * (1.0 - a)
+                if nT <= T_MIN:
+                    state[tile_global, k] = wp.vec4(-T, s[1], s[2], s[3])
+                    remaining -= 1
+                    continue
+                w = a * T
+                state[tile_global, k] = wp.vec4(nT, s[1] + w * col[0], s[2] + w * col[1], s[3] + w * col[2])
+                sd = state_depth[tile_global, k]
+                med = sd[1]
+                if med == 0.0 and nT < 0.5:
+                    med = z
+                state_depth[tile_global, k] = wp.vec2(sd[0] + w * z, med)
+    for py in range(y0, y1):
+        for px in range(x0, x1):
+            k = (py - y0) * TILE + (px - x0)
+            s = state[tile_global, k]
+            sd = state_depth[tile_global, k]
+            finish_pixel(v, py, px, wp.abs(s[0]), wp.vec3(s[1], s[2], s[3]), sd[0], sd[1], background, hybrid,
+                         mesh_depth, mesh_rgb, out_rgb, out_depth, out_median, out_alpha)
+
+
+# ---- host side ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Frames:
+    """Rendered views: rgb (V, H, W, 3), depth / median_depth / alpha (V, H, W), float32 numpy."""
+    rgb: np.ndarray
+    depth: np.ndarray
+    median_depth: np.ndarray
+    alpha: np.ndarray
+    intersections: int
+
+    def rgb_uint8(self) -> np.ndarray:
+        return (np.clip(self.rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+@dataclass
+class Views:
+    """V camera views: world-to-camera rotations (V,3,3) in the OpenCV frame (x right, y down, z forward),
+    camera centres in the world (V,3), pinhole intrinsics (V,4) as fx, fy, cx, cy in pixels, and the world
+    each view looks into (V,) (index into the first axis of the body poses)."""
+    rot: np.ndarray
+    pos: np.ndarray
+    intrinsics: np.ndarray
+    world: np.ndarray
+
+    @staticmethod
+    def from_viewmats(viewmats: np.ndarray, Ks: np.ndarray, world: np.ndarray | None = None) -> "Views":
+        """From 4x4 world-to-camera matrices (OpenCV frame) and 3x3 K matrices."""
+        viewmats = np.asarray(viewmats, np.float64).reshape(-1, 4, 4)
+        Ks = np.asarray(Ks, np.float64).reshape(-1, 3, 3)
+        R = viewmats[:, :3, :3]
+        pos = -np.einsum("vji,vj->vi", R, viewmats[:, :3, 3])
+        intr = np.stack([Ks[:, 0, 0], Ks[:, 1, 1], Ks[:, 0, 2], Ks[:, 1, 2]], axis=1)
+        world = np.zeros(len(R), np.int32) if world is None else np.asarray(world, np.int32)
+        return Views(R, pos, intr, world)
+
+
+def _xyzw(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, np.float32)
+    return np.ascontiguousarray(q[..., [1, 2, 3, 0]])
+
+
+class SplatRasterizer:
+    """Renders one splat set (body-local gaussians, each bound to a body index) from many views.
+
+    ``device`` is a Warp device name ("cpu", "cuda:0"); the per-tile CPU kernel is used on the CPU and
+    the per-pixel kernel on CUDA unless ``per_pixel`` says otherwise.
+    """
+
+    def __init__(self, splats, body: np.ndarray | None = None, device: str | None = None,
+                 near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, per_pixel: bool | None = None):
+        from .splats import Splats
+
+        if not isinstance(splats, Splats):
+            raise TypeError("splats must be a dostwins.render.splats.Splats")
+        wp.init()
+        self.device = wp.get_device(device)
+        self.per_pixel = self.device.is_cuda if per_pixel is None else bool(per_pixel)
+        self.n = len(splats)
+        self.degree = splats.sh_degree
+        body = np.zeros(self.n, np.int32) if body is None else np.asarray(body, np.int32)
+        if body.shape != (self.n,):
+            raise ValueError(f"body must have one entry per gaussian ({self.n}), got {body.shape}")
+        self.nbody_min = int(body.max()) + 1 if self.n else 1
+        self.near, self.far, self.eps2d = float(near), float(far), float(eps2d)
+        d = self.device
+        self.means = wp.array(splats.means, dtype=wp.vec3, device=d)
+        self.quats = wp.array(_xyzw(splats.quats), dtype=wp.quat, device=d)
+        self.scales = wp.array(splats.scales, dtype=wp.vec3, device=d)
+        self.opacities = wp.array(splats.opacities, dtype=float, device=d)
+        self.sh = wp.array(splats.sh, dtype=wp.vec3, device=d)
+        self.body = wp.array(body, dtype=int, device=d)
+        self._buffers: dict[str, wp.array] = {}
+        self._key_capacity = 0
+
+    def _buffer(self, name: str, shape: tuple, dtype) -> wp.array:
+        a = self._buffers.get(name)
+        if a is None or a.shape != shape:
+            a = self._buffers[name] = wp.empty(shape, dtype=dtype, device=self.device)
+        return a
+
+    def render(self, views: Views, width: int, height: int, body_pos: np.ndarray | None = None,
+               body_quat: np.ndarray | None = None, background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+               mesh_depth: np.ndarray | None = None, mesh_rgb: np.ndarray | None = None) -> Frames:
+        """Render ``views`` at width x height.
+
+        ``body_pos`` (W, nbody, 3) and ``body_quat`` (W, nbody, 4, w x y z) pose the bodies in each world
+        (MuJoCo's ``data.xpos``/``data.xquat``); without them every body sits at the origin (world-frame
+        splats). ``mesh_depth`` (V, H, W; z depth in metres, inf where empty) and ``mesh_rgb`` (V, H, W, 3
+        in [0, 1]) composite a mesh rendering behind and between the splats.
+        """
+        d = self.device
+        V = len(views.rot)
+        if body_pos is None:
+            body_pos = np.zeros((1, self.nbody_min, 3), np.float32)
+            body_quat = np.tile(np.array([1.0, 0, 0, 0], np.float32), (1, self.nbody_min, 1))
+        body_pos = np.asarray(body_pos, np.float32)
+        body_quat = np.asarray(body_quat, np.float32)
+        if body_pos.ndim == 2:
+            body_pos, body_quat = body_pos[None], body_quat[None]
+        if body_pos.shape[1] < self.nbody_min or body_quat.shape[:2] != body_pos.shape[:2]:
+            raise ValueError(f"body poses {body_pos.shape}/{body_quat.shape} do not cover the "
+                             f"{self.nbody_min} bodies the splats are bound to")
+        if views.world.max(initial=0) >= body_pos.shape[0]:
+            raise ValueError(f"a view looks into world {int(views.world.max())} but poses are given for "
+                             f"{body_pos.shape[0]} worlds")
+        tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
+        tpv = tiles_x * tiles_y
+        n = self.n
+        bp = wp.array(body_pos, dtype=wp.vec3, device=d)
+        bq = wp.array(_xyzw(body_quat), dtype=wp.quat, device=d)
+        vw = wp.array(views.world.astype(np.int32), dtype=int, device=d)
+        vr = wp.array(np.asarray(views.rot, np.float32), dtype=wp.mat33, device=d)
+        vp = wp.array(np.asarray(views.pos, np.float32), dtype=wp.vec3, device=d)
+        vk = wp.array(np.asarray(views.intrinsics, np.float32), dtype=wp.vec4, device=d)
+        proj = self._buffer("proj", (V, n), vec12)
+        rect = self._buffer("rect", (V, n), wp.vec4i)
+        counts = self._buffer("counts", (V * n,), int)
+        offsets = self._buffer("offsets", (V * n,), int)
+        total = self._buffer("total", (1,), int)
+        wp.launch(project, dim=(V, n), device=d, inputs=[
+            self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree, bp, bq,
+            vw, vr, vp, vk, width, height, tiles_x, tiles_y, self.near, self.far, self.eps2d,
+            proj, rect, counts])
+        wp.utils.array_scan(counts, offsets, inclusive=False)
+        wp.launch(total_count, dim=1, device=d, inputs=[counts, offsets, total])
+        count = int(total.numpy()[0])
+        if count > self._key_capacity:
+            self._key_capacity = int(count * 1.25) + 1024
+            self._buffers["keys"] = wp.empty(2 * self._key_capacity, dtype=wp.int64, device=d)
+            self._buffers["values"] = wp.empty(2 * self._key_capacity, dtype=int, device=d)
+        keys, values = self._buffers["keys"], self._buffers["values"]
+        starts = self._buffer("starts", (V * tpv,), int)
+        ends = self._buffer("ends", (V * tpv,), int)
+        starts.zero_()
+        ends.zero_()
+        if count:
+            wp.launch(emit, dim=(V, n), device=d, inputs=[counts, offsets, rect, proj, tiles_x, tpv, keys, values])
+            end_bit = 32 + max(1, int(V * tpv - 1).bit_length())
+            wp.utils.radix_sort_pairs(keys, values, count, end_bit=end_bit)
+            wp.launch(tile_ranges, dim=count, device=d, inputs=[keys, count, starts, ends])
+        hybrid = mesh_depth is not None
+        if hybrid:
+            if mesh_rgb is None:
+                raise ValueError("mesh_depth needs mesh_rgb")
+            md = wp.array(np.ascontiguousarray(np.asarray(mesh_depth, np.float32).reshape(V, height, width)),
+                          dtype=float, device=d)
+            mc = wp.array(np.ascontiguousarray(np.asarray(mesh_rgb, np.float32).reshape(V, height, width, 3)),
+                          dtype=wp.vec3, device=d)
+        else:
+            md = self._buffer("md0", (1, 1, 1), float)
+            mc = self._buffer("mc0", (1, 1, 1), wp.vec3)
+        o_rgb = wp.empty((V, height, width), dtype=wp.vec3, device=d)
+        o_depth = wp.empty((V, height, width), dtype=float, device=d)
+        o_med = wp.empty((V, height, width), dtype=float, device=d)
+        o_alpha = wp.empty((V, height, width), dtype=float, device=d)
+        bg = wp.vec3(*(float(c) for c in background))
+        common = [width, height, tiles_x, tpv, bg, int(hybrid), md, mc, o_rgb, o_depth, o_med, o_alpha]
+        if self.per_pixel:
+            wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
+                      inputs=[starts, ends, values, proj] + common)
+        else:
+            state = self._buffer("state", (V * tpv, TILE * TILE), wp.vec4)
+            state_depth = self._buffer("state_depth", (V * tpv, TILE * TILE), wp.vec2)
+            wp.launch(rasterize_tiles, dim=V * tpv, device=d,
+                      inputs=[starts, ends, values, proj] + common[:8] + [state, state_depth] + common[8:])
+        return Frames(o_rgb.numpy(), o_depth.numpy(), o_med.numpy(), o_alpha.numpy(), count)

@@ -32,6 +32,9 @@ import warp as wp
 
 from .sh import C0, C1, C2, C3
 
+# forward rendering only; -O3 on the CPU too (the kernels are loop-heavy)
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
 # Warp kernels read module-level floats as constants (not tuples)
 C2_0, C2_1, C2_2, C2_3, C2_4 = C2
 C3_0, C3_1, C3_2, C3_3, C3_4, C3_5, C3_6 = C3
@@ -95,8 +98,13 @@ def project(
     out_count[v * n + g] = 0
     w = view_world[v]
     b = body[g]
-    bq = body_quat[w, b]
-    p_world = body_pos[w, b] + wp.quat_rotate(bq, means[g])
+    bq = wp.quat_identity()
+    p_world = means[g]
+    q_world = quats[g]
+    if b != 0:  # body 0 is the world: its splats are already in place
+        bq = body_quat[w, b]
+        p_world = body_pos[w, b] + wp.quat_rotate(bq, p_world)
+        q_world = bq * q_world
     R = view_rot[v]  # world -> camera
     cam_world = view_pos[v]  # camera centre in the world
     p = R * (p_world - cam_world)
@@ -105,7 +113,7 @@ def project(
     if z < near or z > far or op < ALPHA_MIN:
         return
     # camera covariance (R Rg S)(R Rg S)^T of the posed gaussian
-    M = R * wp.quat_to_matrix(bq * quats[g]) * wp.diag(scales[g])
+    M = R * wp.quat_to_matrix(q_world) * wp.diag(scales[g])
     cov_c = M * wp.transpose(M)
     k = intrinsics[v]
     fx = k[0]
@@ -142,7 +150,10 @@ def project(
     if count <= 0:
         return
     # SH along the viewing direction, expressed in the gaussian's body frame
-    col = sh_color(sh, g, degree, wp.quat_rotate_inv(bq, wp.normalize(p_world - cam_world)))
+    dirn = wp.normalize(p_world - cam_world)
+    if b != 0:
+        dirn = wp.quat_rotate_inv(bq, dirn)
+    col = sh_color(sh, g, degree, dirn)
     rec = vec12()
     rec[P_X] = mx
     rec[P_Y] = my
@@ -300,20 +311,24 @@ def rasterize_pixels(
                  out_rgb, out_depth, out_median, out_alpha)
 
 
+# per pixel of a tile while compositing: transmittance (negative once done), r, g, b, depth sum, median
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
+
+
 @wp.kernel
 def rasterize_tiles(
     starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
     proj: wp.array2d(dtype=vec12),
     width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
     hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
-    state: wp.array2d(dtype=wp.vec4), state_depth: wp.array2d(dtype=wp.vec2),
+    state: wp.array2d(dtype=vec6), done_rows: wp.array2d(dtype=int),
     out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
     out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
 ):
     """One thread per tile, for the CPU: each gaussian visits only the pixels inside its ellipse.
 
-    Per pixel of the tile, ``state`` holds (transmittance, r, g, b) -- the transmittance negative once
-    the pixel is done -- and ``state_depth`` (depth sum, median depth).
+    ``state`` holds each pixel's running sums; ``done_rows`` one bit per finished pixel of each tile
+    row, so that spans whose pixels are all done are skipped at once.
     """
     tile_global = wp.tid()
     v = tile_global // tiles_per_view
@@ -324,50 +339,60 @@ def rasterize_tiles(
     y1 = wp.min(y0 + TILE, height)
     n = proj.shape[1]
     for k in range(TILE * TILE):
-        state[tile_global, k] = wp.vec4(1.0, 0.0, 0.0, 0.0)
-        state_depth[tile_global, k] = wp.vec2(0.0, 0.0)
+        state[tile_global, k] = vec6(1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for k in range(TILE):
+        done_rows[tile_global, k] = 0
     remaining = (x1 - x0) * (y1 - y0)
     for i in range(starts[tile_global], ends[tile_global]):
         if remaining == 0:
             break
         rec = proj[v, values[i] - v * n]
-        mx = rec[P_X]
-        my = rec[P_Y]
+        mx = rec[P_X] - 0.5 - float(x0)  # centre relative to the first pixel centre of the tile
+        my = rec[P_Y] - 0.5 - float(y0)
         A = rec[P_A]
         B = rec[P_B]
+        C = rec[P_C]
         z = rec[P_Z]
         ry = rec[P_RY]
-        C = rec[P_C]
         op = rec[P_OP]
         level = rec[P_LEVEL]
-        col = wp.vec3(rec[P_R], rec[P_G], rec[P_BL])
+        inv_a = 1.0 / A
         # rows, then per row the pixels, where sigma <= level (a quadratic in dx), with a small margin
-        gy0 = wp.max(y0, int(wp.ceil(my - ry - 0.5 - EDGE)))
-        gy1 = wp.min(y1, int(wp.floor(my + ry - 0.5 + EDGE)) + 1)
+        ly0 = wp.max(0, int(wp.ceil(my - ry - EDGE)))
+        ly1 = wp.min(y1 - y0, int(wp.floor(my + ry + EDGE)) + 1)
         q = B * B - A * C
         two_a_level = 2.0 * A * level
-        for py in range(gy0, gy1):
-            dy = my - (float(py) + 0.5)
+        for ly in range(ly0, ly1):
+            dy = my - float(ly)
             disc = q * dy * dy + two_a_level
             if disc < 0.0:
                 continue
             sq = wp.sqrt(disc)
-            gx0 = wp.max(x0, int(wp.ceil(mx - 0.5 - (sq - B * dy) / A - EDGE)))
-            gx1 = wp.min(x1, int(wp.floor(mx - 0.5 + (sq + B * dy) / A + EDGE)) + 1)
-            row = (py - y0) * TILE - x0
-            for px in range(gx0, gx1):
-                k = row + px
+            lx0 = wp.max(0, int(wp.ceil(mx - (sq - B * dy) * inv_a - EDGE)))
+            lx1 = wp.min(x1 - x0, int(wp.floor(mx + (sq + B * dy) * inv_a + EDGE)) + 1)
+            if lx1 <= lx0:
+                continue
+            span = ((1 << lx1) - 1) & ~((1 << lx0) - 1)
+            done = done_rows[tile_global, ly]
+            if (done & span) == span:
+                continue
+            cdy = 0.5 * C * dy * dy
+            bdy = B * dy
+            for lx in range(lx0, lx1):
+                k = ly * TILE + lx
                 s = state[tile_global, k]
                 T = s[0]
                 if T < 0.0:
                     continue
                 if hybrid != 0:
-                    if z > mesh_depth[v, py, px]:
-                        state[tile_global, k] = wp.vec4(-T, s[1], s[2], s[3])
+                    if z > mesh_depth[v, y0 + ly, x0 + lx]:
+                        s[0] = -T
+                        state[tile_global, k] = s
+                        done = done | (1 << lx)
                         remaining -= 1
                         continue
-                dx = mx - (float(px) + 0.5)
-                sigma = 0.5 * (A * dx * dx + C * dy * dy) + B * dx * dy
+                dx = mx - float(lx)
+                sigma = (0.5 * A * dx + bdy) * dx + cdy
                 if sigma < 0.0 or sigma > level:
                     continue
                 a = wp.min(ALPHA_MAX, op * wp.exp(-sigma))
@@ -375,22 +400,22 @@ def rasterize_tiles(
                     continue
                 nT = T * (1.0 - a)
                 if nT <= T_MIN:
-                    state[tile_global, k] = wp.vec4(-T, s[1], s[2], s[3])
+                    s[0] = -T
+                    state[tile_global, k] = s
+                    done = done | (1 << lx)
                     remaining -= 1
                     continue
                 w = a * T
-                state[tile_global, k] = wp.vec4(nT, s[1] + w * col[0], s[2] + w * col[1], s[3] + w * col[2])
-                sd = state_depth[tile_global, k]
-                med = sd[1]
+                med = s[5]
                 if med == 0.0 and nT < 0.5:
                     med = z
-                state_depth[tile_global, k] = wp.vec2(sd[0] + w * z, med)
+                state[tile_global, k] = vec6(nT, s[1] + w * rec[P_R], s[2] + w * rec[P_G], s[3] + w * rec[P_BL],
+                                             s[4] + w * z, med)
+            done_rows[tile_global, ly] = done
     for py in range(y0, y1):
         for px in range(x0, x1):
-            k = (py - y0) * TILE + (px - x0)
-            s = state[tile_global, k]
-            sd = state_depth[tile_global, k]
-            finish_pixel(v, py, px, wp.abs(s[0]), wp.vec3(s[1], s[2], s[3]), sd[0], sd[1], background, hybrid,
+            s = state[tile_global, (py - y0) * TILE + (px - x0)]
+            finish_pixel(v, py, px, wp.abs(s[0]), wp.vec3(s[1], s[2], s[3]), s[4], s[5], background, hybrid,
                          mesh_depth, mesh_rgb, out_rgb, out_depth, out_median, out_alpha)
 
 
@@ -432,6 +457,20 @@ class Views:
         return Views(R, pos, intr, world)
 
 
+def spatial_order(points: np.ndarray, group: np.ndarray, bits: int = 10) -> np.ndarray:
+    """Indices sorting points by group, then along a Morton (Z-order) curve of their positions."""
+    if len(points) == 0:
+        return np.zeros(0, np.int64)
+    p = np.asarray(points, np.float64)
+    lo, hi = p.min(0), p.max(0)
+    q = ((p - lo) / np.maximum(hi - lo, 1e-12) * ((1 << bits) - 1)).astype(np.uint64)
+    code = np.zeros(len(p), np.uint64)
+    for b in range(bits):
+        for axis in range(3):
+            code |= ((q[:, axis] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + axis)
+    return np.lexsort((code, np.asarray(group)))
+
+
 def _xyzw(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float32)
     return np.ascontiguousarray(q[..., [1, 2, 3, 0]])
@@ -460,6 +499,10 @@ class SplatRasterizer:
             raise ValueError(f"body must have one entry per gaussian ({self.n}), got {body.shape}")
         self.nbody_min = int(body.max()) + 1 if self.n else 1
         self.near, self.far, self.eps2d = float(near), float(far), float(eps2d)
+        # gaussians near each other in space are kept near each other in memory: a tile's gaussians
+        # then come from a few cache lines instead of all over the array
+        order = spatial_order(splats.means, body)
+        splats, body = splats.subset(order), body[order]
         d = self.device
         self.means = wp.array(splats.means, dtype=wp.vec3, device=d)
         self.quats = wp.array(_xyzw(splats.quats), dtype=wp.quat, device=d)
@@ -468,7 +511,7 @@ class SplatRasterizer:
         self.sh = wp.array(splats.sh, dtype=wp.vec3, device=d)
         self.body = wp.array(body, dtype=int, device=d)
         self._buffers: dict[str, wp.array] = {}
-        self._key_capacity = 0
+        self._key_capacity = -1
 
     def _buffer(self, name: str, shape: tuple, dtype) -> wp.array:
         a = self._buffers.get(name)
@@ -495,6 +538,10 @@ class SplatRasterizer:
         body_quat = np.asarray(body_quat, np.float32)
         if body_pos.ndim == 2:
             body_pos, body_quat = body_pos[None], body_quat[None]
+        norm = np.linalg.norm(body_quat, axis=-1, keepdims=True)
+        if body_quat.shape[-1:] != (4,) or not np.all(norm > 0):
+            raise ValueError("body_quat must hold non-zero (w, x, y, z) quaternions")
+        body_quat = body_quat / norm
         if body_pos.shape[1] < self.nbody_min or body_quat.shape[:2] != body_pos.shape[:2]:
             raise ValueError(f"body poses {body_pos.shape}/{body_quat.shape} do not cover the "
                              f"{self.nbody_min} bodies the splats are bound to")
@@ -557,8 +604,8 @@ class SplatRasterizer:
             wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
                       inputs=[starts, ends, values, proj] + common)
         else:
-            state = self._buffer("state", (V * tpv, TILE * TILE), wp.vec4)
-            state_depth = self._buffer("state_depth", (V * tpv, TILE * TILE), wp.vec2)
+            state = self._buffer("state", (V * tpv, TILE * TILE), vec6)
+            done_rows = self._buffer("done_rows", (V * tpv, TILE), int)
             wp.launch(rasterize_tiles, dim=V * tpv, device=d,
-                      inputs=[starts, ends, values, proj] + common[:8] + [state, state_depth] + common[8:])
+                      inputs=[starts, ends, values, proj] + common[:8] + [state, done_rows] + common[8:])
         return Frames(o_rgb.numpy(), o_depth.numpy(), o_med.numpy(), o_alpha.numpy(), count)

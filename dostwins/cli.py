@@ -1,4 +1,4 @@
-"""The ``dostwins`` command: robots, tasks, data collection, evaluation."""
+"""The ``dostwins`` command: robots, tasks, data collection, evaluation, rendering."""
 
 from __future__ import annotations
 
@@ -42,6 +42,21 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
     q.set_defaults(func=_collect)
 
+    q = sub.add_parser("render", help="render one frame of a twin scene's camera (mesh, splat or hybrid)",
+                       description="Render one camera of a twin scene to a PNG: mesh (MuJoCo's renderer), splat "
+                                   "(gaussian splats: the scene's scans, and splats made from the meshes of every "
+                                   "other body) or hybrid (scans as splats, the rest as meshes, composited by "
+                                   "depth). The scene is reset with --seed first (layout and randomization).")
+    q.add_argument("scene", help="scene name under assets/scenes/ (e.g. pick_cube) or a scene .toml path")
+    q.add_argument("--camera", help="camera name (default: the scene's first camera)")
+    q.add_argument("--mode", choices=["mesh", "splat", "hybrid"], help="render mode (default: the camera's own)")
+    q.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
+    q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the camera's)")
+    q.add_argument("--out", type=Path, required=True, help="RGB image to write (.png)")
+    q.add_argument("--depth", type=Path, help="also write depth as a 16-bit PNG in millimetres")
+    q.add_argument("--device", help="Warp device for splats: cpu or cuda:0 (default: Warp's default)")
+    q.set_defaults(func=_render)
+
     from dexvla.serve.client import SCHEMES
 
     from .eval.runner import EvalConfig
@@ -79,6 +94,45 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-video", action="store_true", help="do not record episode videos")
     q.set_defaults(func=_eval)
     return p
+
+
+def _render(args) -> int:
+    import mujoco
+    import numpy as np
+    from PIL import Image
+
+    from .assets import REPO_ASSETS
+    from .render.twin import TwinRenderer
+    from .scene.build import Scene
+    from .scene.spec import load_scene
+
+    path = Path(args.scene)
+    if not path.suffix:
+        path = REPO_ASSETS / "scenes" / f"{args.scene}.toml"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such scene (names are files under {REPO_ASSETS / 'scenes'})")
+    scene = Scene(load_scene(path))
+    camera = args.camera or (scene.spec.cameras[0].name if scene.spec.cameras else None)
+    if camera is None or camera not in scene.cameras:
+        raise KeyError(f"no camera {camera!r} in {path}; cameras: {', '.join(scene.cameras)}")
+    size = tuple(args.size) if args.size else scene.cameras[camera]
+    data = mujoco.MjData(scene.model)
+    scene.reset(data, np.random.default_rng(args.seed))
+    renderer = TwinRenderer(scene, {camera: size}, args.mode, device=args.device)
+    try:
+        rgb = renderer.rgb(data, camera)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(rgb).save(args.out)
+        print(f"{args.out}: {size[0]}x{size[1]} {renderer.modes[camera]} render of {camera!r}"
+              + (f" ({renderer.splat_count} splats)" if renderer.splat_count else ""))
+        if args.depth:
+            mm = np.clip(np.nan_to_num(renderer.depth(data, camera), posinf=0.0) * 1000.0, 0, 65535)
+            args.depth.parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(mm.astype(np.uint16)).save(args.depth)
+            print(f"{args.depth}: depth in millimetres (16-bit)")
+    finally:
+        renderer.close()
+    return 0
 
 
 def _robots(args) -> int:

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from .assets import REPO_ASSETS
-from .render.mesh import MeshRenderer
+from .render.twin import TwinRenderer
 from .robots.controllers import Controller, make_controller
 from .robots.drive import JointDrive
 from .robots.ik import RobotIK
@@ -46,7 +46,7 @@ class TwinEnv:
     def __init__(self, task: str | Task, robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
                  views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
                  render: bool = True, calibration: str | Path | None = None, depth: bool = False,
-                 scene: str | Path | None = None):
+                 scene: str | Path | None = None, render_mode: str | None = None, render_device: str | None = None):
         self.task: Task = get_task(task)() if isinstance(task, str) else task
         robot = robot or self.task.robots[0]
         if robot not in self.task.robots:
@@ -62,7 +62,9 @@ class TwinEnv:
         self.drive = JointDrive(self.model, self.scene.binding, self.scene.calibration.delay_s)
         self.substeps = max(1, int(round(1.0 / (self.task.control_hz * self.model.opt.timestep))))
         self.views = self._views(views or self.task.views, image_size)
-        self.renderer = MeshRenderer(self.model, {cam: size for cam, size in self.views.values()}) if render else None
+        # cameras render as the scene says (mesh, splat or hybrid per camera) unless render_mode sets one for all
+        self.renderer = TwinRenderer(self.scene, {cam: size for cam, size in self.views.values()}, render_mode,
+                                     device=render_device) if render else None
         self.depth = depth and render
         self.home_ee = self.ik.forward(self.scene.binding.home)
         hz = self.task.sample_hz

@@ -11,6 +11,9 @@ import mujoco
 import numpy as np
 
 
+HIDDEN_GROUP = 5  # geom group no camera draws (policy cameras show groups 0-2)
+
+
 class MeshRenderer:
     def __init__(self, model: mujoco.MjModel, sizes: dict[str, tuple[int, int]],
                  geom_groups: tuple[int, ...] = (0, 1, 2)):
@@ -39,25 +42,41 @@ class MeshRenderer:
                                    f"MUJOCO_GL=egl (or osmesa) before Python starts") from None
         return r
 
-    def _update(self, r: mujoco.Renderer, data: mujoco.MjData, camera: str) -> None:
-        r.update_scene(data, camera=camera, scene_option=self.option)
+    def _update(self, r: mujoco.Renderer, data: mujoco.MjData, camera: str, hide: np.ndarray | None = None) -> None:
+        if hide is not None and len(hide):
+            # leave these geoms out of this frame: move them to a group the option does not draw
+            groups = self.model.geom_group[hide].copy()
+            self.model.geom_group[hide] = HIDDEN_GROUP
+            try:
+                r.update_scene(data, camera=camera, scene_option=self.option)
+            finally:
+                self.model.geom_group[hide] = groups
+        else:
+            r.update_scene(data, camera=camera, scene_option=self.option)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX):
             r.scene.flags[flag] = 0
 
-    def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+    def rgb(self, data: mujoco.MjData, camera: str, hide: np.ndarray | None = None) -> np.ndarray:
+        """uint8 (H, W, 3); ``hide``: geom ids left out of the frame."""
         r = self._renderer(self.sizes[camera])
-        self._update(r, data, camera)
+        self._update(r, data, camera, hide)
         return r.render()
 
-    def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+    def depth(self, data: mujoco.MjData, camera: str, hide: np.ndarray | None = None,
+              empty: float | None = None) -> np.ndarray:
+        """float32 (H, W) z depth in metres; where no geom is seen, the far plane, or ``empty`` if given."""
         r = self._renderer(self.sizes[camera])
         r.enable_depth_rendering()
         try:
-            self._update(r, data, camera)
-            return r.render().astype(np.float32)
+            self._update(r, data, camera, hide)
+            d = r.render().astype(np.float32)
         finally:
             r.disable_depth_rendering()
+        if empty is not None:
+            far = self.model.vis.map.zfar * self.model.stat.extent
+            d[d >= far * 0.999] = empty
+        return d
 
     def segmentation(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """Geom id per pixel (-1 where no geom is seen)."""

@@ -501,8 +501,8 @@ class SplatRasterizer:
         self.near, self.far, self.eps2d = float(near), float(far), float(eps2d)
         # gaussians near each other in space are kept near each other in memory: a tile's gaussians
         # then come from a few cache lines instead of all over the array
-        order = spatial_order(splats.means, body)
-        splats, body = splats.subset(order), body[order]
+        self.order = spatial_order(splats.means, body)
+        splats, body = splats.subset(self.order), body[self.order]
         d = self.device
         self.means = wp.array(splats.means, dtype=wp.vec3, device=d)
         self.quats = wp.array(_xyzw(splats.quats), dtype=wp.quat, device=d)
@@ -512,6 +512,13 @@ class SplatRasterizer:
         self.body = wp.array(body, dtype=int, device=d)
         self._buffers: dict[str, wp.array] = {}
         self._key_capacity = -1
+
+    def set_colors(self, sh: np.ndarray) -> None:
+        """Replace the SH coefficients (N, K, 3), in the order the splats were given."""
+        sh = np.asarray(sh, np.float32)
+        if sh.shape != (self.n, (self.degree + 1) ** 2, 3):
+            raise ValueError(f"sh must be {(self.n, (self.degree + 1) ** 2, 3)}, got {sh.shape}")
+        self.sh.assign(np.ascontiguousarray(sh[self.order]))
 
     def _buffer(self, name: str, shape: tuple, dtype) -> wp.array:
         a = self._buffers.get(name)
@@ -587,8 +594,8 @@ class SplatRasterizer:
         if hybrid:
             if mesh_rgb is None:
                 raise ValueError("mesh_depth needs mesh_rgb")
-            md = wp.array(np.ascontiguousarray(np.asarray(mesh_depth, np.float32).reshape(V, height, width)),
-                          dtype=float, device=d)
+            md = np.nan_to_num(np.asarray(mesh_depth, np.float32).reshape(V, height, width), nan=3e38, posinf=3e38)
+            md = wp.array(np.ascontiguousarray(md), dtype=float, device=d)
             mc = wp.array(np.ascontiguousarray(np.asarray(mesh_rgb, np.float32).reshape(V, height, width, 3)),
                           dtype=wp.vec3, device=d)
         else:

@@ -200,6 +200,23 @@ class Scene:
         self._randomize_looks(rng)
         mujoco.mj_forward(m, data)
 
+    def nominal_data(self) -> mujoco.MjData:
+        """A new MjData with the robot home and every object at its nominal pose, no randomization (the
+        configuration world-frame scans are captured in). The model is left as it was."""
+        m, d = self.model, mujoco.MjData(self.model)
+        saved = m.body_pos.copy(), m.body_quat.copy()
+        try:
+            m.body_pos[:] = self._nominal["body_pos"]
+            m.body_quat[:] = self._nominal["body_quat"]
+            self.binding.set_home(d)
+            for name, ob in self.objects.items():
+                if not ob.spec.fixed:
+                    self.place(d, name, ob.spec.pos[0], ob.spec.pos[1], ob.spec.euler[2])
+            mujoco.mj_forward(m, d)
+        finally:
+            m.body_pos[:], m.body_quat[:] = saved
+        return d
+
     def sample_layout(self, rng: np.random.Generator, tries: int = 200) -> dict[str, tuple[float, float, float]]:
         """Poses of the objects placed on the table (movable ones, and fixed ones with randomize ranges; not
         attached parts) from their ranges, redrawn until they keep the scene's ``min_separation``."""

@@ -112,6 +112,19 @@ class CameraSpec:
     up: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])
     body: str | None = None  # attach to a body (pose then in its frame)
     calibration: str | None = None  # TOML overriding intrinsics / pose (dostwins.scene.cameras)
+    mode: str = "mesh"  # mesh (MuJoCo's renderer), splat (gaussian splats) or hybrid (both, by depth)
+
+
+RENDER_MODES = ("mesh", "splat", "hybrid")
+
+
+@dataclass
+class SplatSpec:
+    """A 3DGS .ply bound to the world (static background) or to a body of the compiled scene."""
+    path: str  # relative to assets/ (or absolute)
+    body: str = "world"  # "world", an object name, or a robot body ("robot/<link>")
+    frame: str = "body"  # the .ply's coordinates: "body" (the body's own frame) or "world" (captured
+    #                      with the scene at its nominal layout and the robot at home)
 
 
 @dataclass
@@ -156,6 +169,7 @@ class SceneSpec:
     cameras: list[CameraSpec] = field(default_factory=list)
     lights: list[LightSpec] = field(default_factory=lambda: [LightSpec()])
     randomize: SceneRandomize = field(default_factory=SceneRandomize)
+    splats: list[SplatSpec] = field(default_factory=list)
     timestep: float = 0.002
     source: str = "<python>"
 
@@ -178,7 +192,7 @@ def _build(cls, data: Any, where: str):
             raise SceneError(f"{where}.{key}: unknown field (fields: {', '.join(known)})")
         sub = _SUBTYPES.get((cls.__name__, key))
         if sub is not None:
-            if isinstance(val, list) and key in ("objects", "cameras", "lights", "geoms"):
+            if isinstance(val, list) and key in ("objects", "cameras", "lights", "geoms", "splats"):
                 val = [_build(sub, v, f"{where}.{key}[{i}]") for i, v in enumerate(val)]
             else:
                 val = _build(sub, val, f"{where}.{key}")
@@ -193,7 +207,7 @@ def _build(cls, data: Any, where: str):
 _SUBTYPES = {
     ("SceneSpec", "robot"): RobotMount, ("SceneSpec", "table"): TableSpec, ("SceneSpec", "objects"): ObjectSpec,
     ("SceneSpec", "cameras"): CameraSpec, ("SceneSpec", "lights"): LightSpec,
-    ("SceneSpec", "randomize"): SceneRandomize, ("ObjectSpec", "geoms"): GeomSpec,
+    ("SceneSpec", "randomize"): SceneRandomize, ("SceneSpec", "splats"): SplatSpec, ("ObjectSpec", "geoms"): GeomSpec,
     ("ObjectSpec", "randomize"): Randomize, ("ObjectSpec", "joint"): JointSpec,
 }
 
@@ -246,6 +260,8 @@ def check_camera(c: CameraSpec, at: str) -> None:
         if math.hypot(*c.quat) < 1e-9:
             raise SceneError(f"{at}.quat: zero quaternion")
     _vec(c.up, 3, f"{at}.up")
+    if c.mode not in RENDER_MODES:
+        raise SceneError(f"{at}.mode: {c.mode!r} is not one of {', '.join(RENDER_MODES)}")
 
 
 def check_scene(s: SceneSpec) -> SceneSpec:
@@ -357,6 +373,16 @@ def check_scene(s: SceneSpec) -> SceneSpec:
     for i, light in enumerate(_list_of(s.lights, f"{w}: lights")):
         for k in ("pos", "dir", "diffuse"):
             _vec(getattr(light, k), 3, f"{w}: lights[{i}].{k}")
+    for i, sp in enumerate(_list_of(s.splats, f"{w}: splats")):
+        at = f"{w}: splats[{i}]"
+        if not isinstance(sp.path, str) or not sp.path.endswith(".ply"):
+            raise SceneError(f"{at}.path: expected a .ply file, got {sp.path!r}")
+        if not isinstance(sp.body, str) or not sp.body:
+            raise SceneError(f"{at}.body: expected 'world', an object name or 'robot/<body>'")
+        if sp.body != "world" and not sp.body.startswith("robot/") and sp.body not in names:
+            raise SceneError(f"{at}.body: {sp.body!r} is not 'world', an object of the scene or 'robot/<body>'")
+        if sp.frame not in ("body", "world"):
+            raise SceneError(f"{at}.frame: must be 'body' or 'world', got {sp.frame!r}")
     r = s.randomize
     for k in ("light", "camera_pos", "camera_rot", "min_separation"):
         _num(getattr(r, k), f"{w}: randomize.{k}", 0)

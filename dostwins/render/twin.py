@@ -1,0 +1,222 @@
+"""A twin scene's cameras rendered as meshes, gaussian splats, or both composited by depth.
+
+Each camera has a mode (the scene's ``cameras[].mode``, or one given for all):
+
+- ``mesh``: MuJoCo's OpenGL renderer (``MeshRenderer``).
+- ``splat``: gaussian splats only. Bodies the scene gives a scan for (``[[splats]]``) show the scan;
+  every other visible body gets splats made from its meshes (``meshsplat``), so any scene renders.
+- ``hybrid``: the scene's scans as splats, and the bodies without a scan drawn by the mesh renderer;
+  the two are composited per pixel by depth, so an unscanned robot still occludes the scanned cell.
+
+Splats are stored in their body's frame and posed every frame from ``data.xpos``/``data.xquat``
+(SH colour turns with the body). Colours of splats made from meshes follow the geoms' rgba, so a
+scene's colour randomization shows in splat mode too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ..assets import REPO_ASSETS
+from ..scene.cameras import intrinsics_matrix
+from ..scene.spec import RENDER_MODES, SceneError
+from .mesh import MeshRenderer
+from .splats import SH_C0, Splats, read_ply
+
+DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
+DEFAULT_MAX_SPLATS = 100_000
+_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo camera axes (x right, y up, looking along -z) -> OpenCV
+
+
+@dataclass
+class SceneSplats:
+    """All splats of a scene in body frames, one body id per gaussian, and for the splats made from
+    meshes their geom (-1 for scanned splats), colour when made and the geom rgba it was made from."""
+    splats: Splats
+    body: np.ndarray
+    geom: np.ndarray
+    made_rgb: np.ndarray
+    made_rgba: np.ndarray
+
+
+def scan_splats(scene, nominal: mujoco.MjData | None = None) -> list[tuple[int, Splats]]:
+    """The scene's ``[[splats]]`` as (body id, splats in the body's frame)."""
+    from .binding import SplatBinding
+
+    model = scene.model
+    out = []
+    for i, sp in enumerate(scene.spec.splats):
+        where = f"{scene.spec.source}: splats[{i}]"
+        body = 0 if sp.body == "world" else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, sp.body)
+        if body < 0:
+            raise SceneError(f"{where}.body: no body {sp.body!r} in the compiled scene")
+        path = Path(sp.path) if Path(sp.path).is_absolute() else REPO_ASSETS / sp.path
+        try:
+            s = read_ply(path)
+        except ValueError as e:
+            raise SceneError(f"{where}.path: {e}") from None
+        if sp.frame == "world" and body != 0:
+            if nominal is None:
+                nominal = scene.nominal_data()
+            s = SplatBinding.from_world(model, nominal, s, np.full(len(s), body, np.int32)).local
+        out.append((body, s))
+    return out
+
+
+def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
+                max_splats: int = DEFAULT_MAX_SPLATS) -> tuple[Splats, np.ndarray, np.ndarray, np.ndarray]:
+    """Splats made from the visual geoms of ``bodies``: (splats in body frames, body ids, geom ids, rgba),
+    with the colour shaded once by the scene's lights at the nominal pose (splats carry no lighting)."""
+    from .meshsplat import sample_surfaces, splats_from_samples
+
+    model = scene.model
+    samples = sample_surfaces(model, spacing, bodies=bodies, max_samples=max_splats)
+    if not len(samples):
+        return Splats(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 1, 3))), \
+            np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 4), np.float32)
+    _, normals = samples.in_world(scene.nominal_data())
+    shade = lambert(model, normals)
+    shaded = samples.rgba.copy()
+    shaded[:, :3] = np.clip(samples.rgba[:, :3] * shade[:, None], 0.0, 1.0)
+    parts = splats_from_samples(type(samples)(samples.body, samples.geom, samples.points, samples.normals,
+                                              shaded, samples.spacing))
+    order = np.concatenate([np.flatnonzero(samples.body == b) for b, _ in parts])
+    return (Splats.concat([s for _, s in parts]), samples.body[order].astype(np.int32),
+            samples.geom[order].astype(np.int32), samples.rgba[order])
+
+
+def lambert(model: mujoco.MjModel, normals: np.ndarray) -> np.ndarray:
+    """A diffuse shading factor per world normal from the model's lights and headlight."""
+    shade = np.full(len(normals), float(np.mean(model.vis.headlight.ambient)) + 0.5 *
+                    float(np.mean(model.vis.headlight.diffuse)))
+    for i in range(model.nlight):
+        d = model.light_dir[i] / max(np.linalg.norm(model.light_dir[i]), 1e-9)
+        shade += float(np.mean(model.light_diffuse[i])) * np.maximum(0.0, normals @ -d)
+        shade += float(np.mean(model.light_ambient[i]))
+    return np.clip(shade, 0.2, 1.5)
+
+
+class TwinRenderer:
+    """Renders the cameras of a compiled ``Scene``: ``rgb(data, camera)``, ``depth(data, camera)``.
+
+    ``sizes`` maps model camera names to (width, height); ``modes`` maps them to mesh/splat/hybrid
+    (default: the scene's camera modes, mesh for robot cameras), or one mode string for all.
+    ``device`` is the Warp device of the splat rasterizer ("cpu", "cuda:0"; default Warp's).
+    """
+
+    def __init__(self, scene, sizes: dict[str, tuple[int, int]], modes: dict[str, str] | str | None = None,
+                 device: str | None = None, spacing: float = DEFAULT_SPACING, max_splats: int = DEFAULT_MAX_SPLATS):
+        self.scene = scene
+        self.model = scene.model
+        self.sizes = dict(sizes)
+        declared = {c.name: c.mode for c in scene.spec.cameras}
+        if isinstance(modes, str) or modes is None:
+            self.modes = {c: (modes or declared.get(c, "mesh")) for c in self.sizes}
+        else:
+            self.modes = {c: modes.get(c, declared.get(c, "mesh")) for c in self.sizes}
+        for cam, mode in self.modes.items():
+            if mode not in RENDER_MODES:
+                raise ValueError(f"camera {cam!r}: render mode {mode!r} is not one of {', '.join(RENDER_MODES)}")
+        self.mesh = MeshRenderer(self.model, self.sizes)
+        self._device, self._spacing, self._max = device, spacing, max_splats
+        self._raster = None
+        self._splats: SceneSplats | None = None
+        self._hidden = np.zeros(0, np.int32)
+        self._last: tuple | None = None
+        if any(m != "mesh" for m in self.modes.values()):
+            self._build_splats()
+
+    # ---- splats
+    def _build_splats(self) -> None:
+        from .raster import SplatRasterizer
+
+        scans = scan_splats(self.scene)
+        scanned = sorted({b for b, _ in scans})
+        parts = [s for _, s in scans]
+        body = [np.full(len(s), b, np.int32) for b, s in scans]
+        geom = [np.full(len(s), -1, np.int32) for _, s in scans]
+        rgba = [np.ones((len(s), 4), np.float32) for _, s in scans]
+        if "splat" in self.modes.values():
+            others = [b for b in range(self.model.nbody) if b not in scanned]
+            s, b, g, c = mesh_splats(self.scene, others, self._spacing, self._max)
+            if len(s):
+                parts, body, geom, rgba = parts + [s], body + [b], geom + [g], rgba + [c]
+        if not sum(len(p) for p in parts):  # hybrid without scans: the meshes are the whole picture
+            self.modes = {c: "mesh" if m == "hybrid" else m for c, m in self.modes.items()}
+            return
+        splats = Splats.concat(parts)
+        self._splats = SceneSplats(splats, np.concatenate(body), np.concatenate(geom), splats.rgb.copy(),
+                                   np.concatenate(rgba))
+        # in hybrid mode the mesh renderer leaves out the bodies that have scans
+        self._hidden = np.flatnonzero(np.isin(self.model.geom_bodyid, scanned)).astype(np.int32)
+        self._generated = self._splats.geom >= 0
+        self._rgba_now: np.ndarray | None = None
+        self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device)
+
+    def _update_colors(self) -> None:
+        """Splats made from meshes take the geoms' current rgba (scenes randomize colours per episode)."""
+        s = self._splats
+        gen = self._generated
+        if not gen.any():
+            return
+        now = self.model.geom_rgba[s.geom[gen]].astype(np.float32)
+        if self._rgba_now is not None and np.array_equal(now, self._rgba_now):
+            return
+        self._rgba_now = now
+        made = s.made_rgba[gen, :3]
+        ratio = np.where(made > 1e-6, now[:, :3] / np.maximum(made, 1e-6), 1.0)
+        s.splats.sh[gen, 0] = (np.clip(s.made_rgb[gen] * ratio, 0.0, 1.0) - 0.5) / SH_C0
+        self._raster.set_colors(s.splats.sh)
+
+    def _render_splats(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        key = (camera, id(data), data.time, data.qpos.tobytes(), self.model.geom_rgba.tobytes(),
+               self.model.cam_pos.tobytes(), self.model.cam_quat.tobytes(), self.model.body_pos.tobytes())
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        from .raster import Views
+
+        self._update_colors()
+        w, h = self.sizes[camera]
+        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        R_wc = data.cam_xmat[cam].reshape(3, 3) @ _CV
+        K = intrinsics_matrix(self.model, cam, w, h)
+        views = Views(R_wc.T[None], data.cam_xpos[cam][None].copy(),
+                      np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
+        mesh_depth = mesh_rgb = None
+        if self.modes[camera] == "hybrid":
+            mesh_rgb = self.mesh.rgb(data, camera, hide=self._hidden).astype(np.float32)[None] / 255.0
+            mesh_depth = self.mesh.depth(data, camera, hide=self._hidden, empty=np.inf)[None]
+        f = self._raster.render(views, w, h, body_pos=data.xpos, body_quat=data.xquat,
+                                mesh_depth=mesh_depth, mesh_rgb=mesh_rgb)
+        out = (f.rgb_uint8()[0], f.depth[0])
+        self._last = (key, out)
+        return out
+
+    # ---- the MeshRenderer interface
+    def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        if self.modes[camera] == "mesh":
+            return self.mesh.rgb(data, camera)
+        return self._render_splats(data, camera)[0]
+
+    def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """z depth in metres (splat modes: 0 where nothing is seen)."""
+        if self.modes[camera] == "mesh":
+            return self.mesh.depth(data, camera)
+        return self._render_splats(data, camera)[1]
+
+    def segmentation(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        return self.mesh.segmentation(data, camera)
+
+    def render_all(self, data: mujoco.MjData, cameras: list[str] | None = None) -> dict[str, np.ndarray]:
+        return {c: self.rgb(data, c) for c in (cameras or list(self.sizes))}
+
+    @property
+    def splat_count(self) -> int:
+        return 0 if self._splats is None else len(self._splats.splats)
+
+    def close(self) -> None:
+        self.mesh.close()

@@ -33,7 +33,8 @@ import warp as wp
 from .sh import C0, C1, C2, C3
 
 # forward rendering only; -O3 on the CPU too (the kernels are loop-heavy)
-wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+wp.set_module_options({"enable_backward": False, "optimization_level": 3,
+                       "cpu_compiler_flags": "-march=native -ffast-math -Wno-nan-infinity-disabled"})
 
 # Warp kernels read module-level floats as constants (not tuples)
 C2_0, C2_1, C2_2, C2_3, C2_4 = C2
@@ -250,6 +251,18 @@ def finish_pixel(v: int, py: int, px: int, T: float, rgb: wp.vec3, dsum: float, 
 
 
 @wp.func
+def exp_neg(x: float) -> float:
+    """exp(-x) for 0 <= x <= 6 (the range alpha >= 1/255 allows), relative error < 5e-6: a degree-6
+    Taylor polynomial at x / 16, squared four times. Much cheaper than expf on the CPU."""
+    y = x * 0.0625
+    p = 1.0 - y * (1.0 - y * (0.5 - y * (0.16666667 - y * (0.041666668 - y * (0.008333334 - y * 0.0013888889)))))
+    p = p * p
+    p = p * p
+    p = p * p
+    return p * p
+
+
+@wp.func
 def splat_alpha(rec: vec12, px: int, py: int) -> float:
     """The alpha of a projected gaussian at a pixel centre; 0 where gsplat's rules skip it."""
     dx = rec[P_X] - (float(px) + 0.5)
@@ -257,7 +270,7 @@ def splat_alpha(rec: vec12, px: int, py: int) -> float:
     sigma = 0.5 * (rec[P_A] * dx * dx + rec[P_C] * dy * dy) + rec[P_B] * dx * dy
     if sigma < 0.0 or sigma > rec[P_LEVEL]:
         return 0.0
-    a = wp.min(ALPHA_MAX, rec[P_OP] * wp.exp(-sigma))
+    a = wp.min(ALPHA_MAX, rec[P_OP] * exp_neg(sigma))
     if a < ALPHA_MIN:
         return 0.0
     return a
@@ -395,7 +408,7 @@ def rasterize_tiles(
                 sigma = (0.5 * A * dx + bdy) * dx + cdy
                 if sigma < 0.0 or sigma > level:
                     continue
-                a = wp.min(ALPHA_MAX, op * wp.exp(-sigma))
+                a = wp.min(ALPHA_MAX, op * exp_neg(sigma))
                 if a < ALPHA_MIN:
                     continue
                 nT = T * (1.0 - a)

@@ -24,7 +24,7 @@ def render_reference(splats: Splats, viewmat: np.ndarray, K: np.ndarray, width: 
     """One view of world-frame ``splats``; ``viewmat`` is 4x4 world-to-camera (OpenCV frame), K is 3x3."""
     from gsplat.cuda import _torch_impl as G
 
-    t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+    t = lambda a: torch.tensor(np.asarray(a), dtype=dtype)  # noqa: E731
     means, quats, scales = t(splats.means), t(splats.quats), t(splats.scales)
     opac, sh = t(splats.opacities), t(splats.sh)
     vm, Ks = t(viewmat)[None], t(K)[None]

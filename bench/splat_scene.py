@@ -11,21 +11,22 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
 from dostwins.render.raster import Views
 from dostwins.render.splats import Splats
-from dostwins.scene.build import Scene
-from dostwins.scene.cameras import intrinsics_matrix
-from dostwins.scene.spec import load_scene
 
 SCENE = "assets/scenes/pick_cube.toml"
 CAMERA = "front"
 
 
 def build(n_splats: int, worlds: int, size: tuple[int, int], seed: int = 0) -> dict[str, np.ndarray]:
+    import mujoco
+
     from dostwins.render.twin import mesh_splats
+    from dostwins.scene.build import Scene
+    from dostwins.scene.cameras import intrinsics_matrix
+    from dostwins.scene.spec import load_scene
 
     scene = Scene(load_scene(Path(__file__).resolve().parent.parent / SCENE))
     splats, body, _, _ = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.003, max_splats=n_splats)

@@ -17,13 +17,15 @@ vectorised per body group (numpy GEMMs), batched over worlds by :meth:`SplatBind
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-import mujoco
 import numpy as np
 
 from .sh import band_slice, sh_rotation
 from .splats import SplatError, Splats, quat_matrices
+
+if TYPE_CHECKING:  # posing splats needs no MuJoCo; only resolving body names does
+    import mujoco
 
 
 class BindingError(SplatError):
@@ -140,6 +142,8 @@ class SplatBinding:
 
 def body_names(model: mujoco.MjModel) -> tuple[str, ...]:
     """The model's body names by id (unnamed bodies get ``""``; body 0 is ``"world"``)."""
+    import mujoco
+
     return tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(model.nbody))
 
 
@@ -151,6 +155,8 @@ def resolve_body(model: mujoco.MjModel, body: str | int) -> int:
                                f"(ids 0..{model.nbody - 1})")
         return int(body)
     if isinstance(body, str):
+        import mujoco
+
         b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
         if b < 0:
             known = [n for n in body_names(model) if n]

@@ -437,7 +437,8 @@ def rasterize_tiles(
 
 @dataclass
 class Frames:
-    """Rendered views: rgb (V, H, W, 3), depth / median_depth / alpha (V, H, W), float32 numpy."""
+    """Rendered views: rgb (V, H, W, 3), depth / median_depth / alpha (V, H, W), float32 numpy arrays (or
+    Warp arrays on the render device when rendered with ``to_host=False``)."""
     rgb: np.ndarray
     depth: np.ndarray
     median_depth: np.ndarray
@@ -541,13 +542,15 @@ class SplatRasterizer:
 
     def render(self, views: Views, width: int, height: int, body_pos: np.ndarray | None = None,
                body_quat: np.ndarray | None = None, background: tuple[float, float, float] = (0.0, 0.0, 0.0),
-               mesh_depth: np.ndarray | None = None, mesh_rgb: np.ndarray | None = None) -> Frames:
+               mesh_depth: np.ndarray | None = None, mesh_rgb: np.ndarray | None = None,
+               to_host: bool = True) -> Frames:
         """Render ``views`` at width x height.
 
         ``body_pos`` (W, nbody, 3) and ``body_quat`` (W, nbody, 4, w x y z) pose the bodies in each world
         (MuJoCo's ``data.xpos``/``data.xquat``); without them every body sits at the origin (world-frame
         splats). ``mesh_depth`` (V, H, W; z depth in metres, inf where empty) and ``mesh_rgb`` (V, H, W, 3
-        in [0, 1]) composite a mesh rendering behind and between the splats.
+        in [0, 1]) composite a mesh rendering behind and between the splats. ``to_host=False`` leaves the
+        images on the device as Warp arrays (``wp.to_torch`` shares them with PyTorch).
         """
         d = self.device
         V = len(views.rot)
@@ -628,4 +631,6 @@ class SplatRasterizer:
             done_rows = self._buffer("done_rows", (V * tpv, TILE), int)
             wp.launch(rasterize_tiles, dim=V * tpv, device=d,
                       inputs=[starts, ends, values, proj] + common[:8] + [state, done_rows] + common[8:])
+        if not to_host:
+            return Frames(o_rgb, o_depth, o_med, o_alpha, count)
         return Frames(o_rgb.numpy(), o_depth.numpy(), o_med.numpy(), o_alpha.numpy(), count)

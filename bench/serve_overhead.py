@@ -1,14 +1,21 @@
 """Inference-service overhead on loopback (issue #5), with a ratio against a Flask server of the kind Dexbotic
 runs (its ``/process_frame`` handled by Flask's threaded development server, same image decoding).
 
-    python bench/serve_overhead.py [--requests 300] [--clients 16]
+    python bench/serve_overhead.py [--requests 300] [--clients 16] [--seconds 5]
 
 The policy is the scripted one (its model time, ~0.01 ms, is subtracted), so what is measured is the service:
 HTTP, multipart or msgpack parsing, PNG decoding of one 224x224 image (random pixels: the largest PNG),
 validation, the inference queue, and the answer. Both servers run in processes of their own (``dexvla serve
 --scripted`` and this file with ``--peer PORT``); clients build their requests once (client-side PNG
 encoding is not the service's). Reports the median round trip minus model time for one client, and
-requests/s with N concurrent clients (each with its own keep-alive connection).
+requests/s with N concurrent clients. Two clients send ``/process_frame``:
+
+- ``PolicyClient`` (dexvla's own, ``http.client``): one HTTP/1.1 connection per client, kept alive while the
+  server allows it (ours does; werkzeug's development server, the peer's, closes every connection), the same
+  multipart body as ``requests`` builds. Its own cost is small, so its figure is the service overhead.
+- ``requests.post(files=..., data=...)``, exactly what Dexbotic's clients call: a new connection per request
+  and the library's own per-request work. ``requests.get /healthz`` (which costs the server almost nothing)
+  is printed as that client's floor.
 """
 
 from __future__ import annotations
@@ -82,6 +89,18 @@ def concurrent(make_call, clients: int, seconds: float) -> float:
     return sum(counts) / seconds
 
 
+def requests_floor(url: str, n: int) -> dict[str, float]:
+    """``requests.get`` of ``/healthz``: what the requests client costs by itself (new connection each time)."""
+    import requests
+
+    def call() -> float:
+        assert requests.get(f"{url}/healthz").status_code == 200
+        return 0.0
+
+    lat = one_client(call, n)
+    return {"overhead_ms_median": statistics.median(lat), "overhead_ms_p90": float(np.percentile(lat, 90))}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--requests", type=int, default=300)
@@ -95,6 +114,8 @@ def main() -> None:
         return
     import socket
     import subprocess
+
+    import requests
 
     from dataclasses import asdict
 
@@ -116,37 +137,59 @@ def main() -> None:
     frames = {"random pixels, PNG": (IMAGE, "png"), "twin camera frame, PNG": (frame, "png"),
               "twin camera frame, JPEG q95": (frame, "jpeg")}
     rows = {}
+    rows["requests.get /healthz (client floor)"] = floor = requests_floor(url, a.requests)
+    print(f"requests.get /healthz round trip (the requests client's own floor): median "
+          f"{floor['overhead_ms_median']:.2f} ms (p90 {floor['overhead_ms_p90']:.2f})")
+    peer_url = f"http://127.0.0.1:{peer_port}"
     for label, (image, fmt) in frames.items():
         png = encode_image(image, fmt)
         obs = Observation({"front": image}, STATE, "pick up the cube")
 
-        def act_call(client: PolicyClient):  # noqa: ANN202
+        def act_call(where: str):  # noqa: ANN202
+            client = PolicyClient(where)
+            client._info = info
             return lambda: client.act(obs)[1]["model_ms"]
 
-        def frame_call(client: PolicyClient):  # noqa: ANN202
+        def frame_call(where: str):  # noqa: ANN202
+            client = PolicyClient(where)
+
             def call() -> float:
                 client.process_frame([], "pick up the cube", STATE, encoded=[png])
+                return 0.0
+            return call
+
+        def requests_call(where: str):  # noqa: ANN202
+            files = [("image", ("image_0.png", png, f"image/{fmt}"))]
+            data = {"text": "pick up the cube", "states": json.dumps(STATE.tolist()), "episode_first_frame": "False"}
+
+            def call() -> float:
+                r = requests.post(f"{where}/process_frame", files=files, data=data)
+                assert r.status_code == 200 and len(r.json()["response"]) == SPEC.horizon, r.text
                 return 0.0
             return call
 
         print(f"-- 224x224 {label} ({len(png) / 1024:.0f} KiB)")
         for name, where, make in (("v1/act (msgpack, raw image)", url, act_call),
                                   ("process_frame (dexvla)", url, frame_call),
-                                  ("process_frame (Flask peer)", f"http://127.0.0.1:{peer_port}", frame_call)):
-            c = PolicyClient(where)
-            c._info = info  # the peer has no /v1/info (only /v1/act needs it)
-            make(c)()  # warm up
-            lat = one_client(make(c), a.requests)
-            rps = concurrent(lambda: make(PolicyClient(where)), a.clients, a.seconds)
+                                  ("process_frame (Flask peer)", peer_url, frame_call),
+                                  ("process_frame (dexvla, requests.post)", url, requests_call),
+                                  ("process_frame (Flask peer, requests.post)", peer_url, requests_call)):
+            make(where)()  # warm up
+            lat = one_client(make(where), a.requests)
+            rps = concurrent(lambda: make(where), a.clients, a.seconds)
             row = rows[f"{label}: {name}"] = {"overhead_ms_median": statistics.median(lat),
                                               "overhead_ms_p90": float(np.percentile(lat, 90)), "rps_concurrent": rps}
-            print(f"{name:32s} overhead median {row['overhead_ms_median']:.2f} ms (p90 {row['overhead_ms_p90']:.2f}), "
+            print(f"{name:42s} overhead median {row['overhead_ms_median']:.2f} ms (p90 {row['overhead_ms_p90']:.2f}), "
                   f"{a.clients} clients {rps:.0f} req/s", flush=True)
-        ours, peer = rows[f"{label}: process_frame (dexvla)"], rows[f"{label}: process_frame (Flask peer)"]
         act = rows[f"{label}: v1/act (msgpack, raw image)"]
-        print(f"process_frame vs Flask peer: overhead {peer['overhead_ms_median'] / ours['overhead_ms_median']:.2f}x "
-              f"lower, throughput {ours['rps_concurrent'] / peer['rps_concurrent']:.2f}x; goal <= 2 ms: v1/act "
-              f"{act['overhead_ms_median']:.2f} ms, process_frame {ours['overhead_ms_median']:.2f} ms")
+        for client in ("", ", requests.post"):
+            ours = rows[f"{label}: process_frame (dexvla{client})"]
+            peer = rows[f"{label}: process_frame (Flask peer{client})"]
+            print(f"process_frame{client or ' (PolicyClient)'} vs Flask peer: overhead "
+                  f"{peer['overhead_ms_median'] / ours['overhead_ms_median']:.2f}x lower, throughput "
+                  f"{ours['rps_concurrent'] / peer['rps_concurrent']:.2f}x")
+        print(f"goal <= 2 ms: v1/act {act['overhead_ms_median']:.2f} ms, process_frame "
+              f"{rows[f'{label}: process_frame (dexvla)']['overhead_ms_median']:.2f} ms")
     if a.out:
         a.out.write_text(json.dumps(rows, indent=2))
     server.stop()

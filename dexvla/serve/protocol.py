@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from .multipart import FormError, FormLimits, Part, parse_form
+
 JSON = "application/json"
 MSGPACK = "application/msgpack"
 MSGPACK_TYPES = (MSGPACK, "application/x-msgpack")
@@ -53,6 +55,8 @@ class Limits:
     max_image_pixels: int = 4096 * 4096
     max_state_dims: int = 1024
     max_prompt_chars: int = 4096
+    max_field_bytes: int = 64 * 1024  # a multipart field other than an image
+    max_form_parts: int = 32
 
 
 # ---------------------------------------------------------------------------------------------- images
@@ -171,19 +175,48 @@ class ActRequest:
     step: int | None = None
 
 
-def parse_process_frame(form: Any, files: Any, limits: Limits) -> ActRequest:
-    """A Dexbotic ``/process_frame`` form (werkzeug MultiDicts)."""
-    if "text" not in form:
-        raise RequestError(400, "form field 'text' (the instruction) is missing")
-    images = files.getlist("image")
+FORM_FIELDS = ("text", "states", "episode_first_frame")  # besides the 'image' files; other fields are ignored
+
+
+def parse_process_frame(body: bytes | bytearray, content_type: str, limits: Limits) -> ActRequest:
+    """A Dexbotic ``/process_frame`` body (``multipart/form-data``, as ``requests.post(data=..., files=...)``
+    sends it): at most one of each field, one or more ``image`` parts in camera order."""
+    try:
+        fields, images = _form_fields(parse_form(body, content_type, FormLimits(limits.max_form_parts)), limits)
+        if "text" not in fields:
+            raise RequestError(400, "form field 'text' (the instruction) is missing")
+        prompt = parse_prompt(fields["text"].text("field 'text'"), "field 'text'", limits)
+        states = fields["states"].text("field 'states'") if "states" in fields else ""
+        first = fields["episode_first_frame"].text("field 'episode_first_frame'") if "episode_first_frame" in fields \
+            else None
+    except FormError as e:
+        raise RequestError(e.status, e.message) from None
+    arrays = [decode_image(p.data, f"image {i} ({p.filename or 'unnamed'})", limits) for i, p in enumerate(images)]
+    state = parse_state(states, "field 'states'", limits) if states else None
+    return ActRequest(prompt=prompt, images=arrays, state=state,
+                      reset=parse_flag(first, "field 'episode_first_frame'"))
+
+
+def _form_fields(parts: list[Part], limits: Limits) -> tuple[dict[str, Part], list[Part]]:
+    """The form's named fields (each at most once) and its 'image' parts, with their sizes checked."""
+    fields: dict[str, Part] = {}
+    images: list[Part] = []
+    for part in parts:
+        if part.name == "image":
+            images.append(part)
+            continue
+        if len(part.data) > limits.max_field_bytes:
+            raise RequestError(413, f"field {part.name[:40]!r} of {len(part.data)} bytes exceeds the limit of "
+                                    f"{limits.max_field_bytes}")
+        if part.name in FORM_FIELDS:
+            if part.name in fields:
+                raise RequestError(400, f"field {part.name!r} is given twice")
+            fields[part.name] = part
     if not images:
         raise RequestError(400, "no 'image' file in the form")
     if len(images) > limits.max_images:
         raise RequestError(413, f"{len(images)} images exceed the limit of {limits.max_images}")
-    arrays = [decode_image(f.read(), f"image {i} ({f.filename or 'unnamed'})", limits) for i, f in enumerate(images)]
-    state = parse_state(form["states"], "field 'states'", limits) if form.get("states") else None
-    return ActRequest(prompt=parse_prompt(form["text"], "field 'text'", limits), images=arrays, state=state,
-                      reset=parse_flag(form.get("episode_first_frame"), "field 'episode_first_frame'"))
+    return fields, images
 
 
 def decode_body(body: bytes, content_type: str) -> dict[str, Any]:

@@ -1,12 +1,14 @@
-"""The inference server: a policy behind HTTP on a pool of connection threads and one inference queue.
+"""The inference server: a policy behind HTTP/1.1 (:mod:`dexvla.serve.httpd`: keep-alive connections, one
+thread each) and one inference queue.
 
     server = PolicyServer(Policy.from_checkpoint("ckpt"), port=8000).start()   # background thread
     ...; server.shutdown()
 
-Connection threads (a bounded pool) parse and validate requests, decode images and answer errors; only
-valid observations reach the :class:`InferenceQueue`, whose single worker owns the model. With
-``max_batch > 1`` the worker takes every request waiting (up to ``max_batch``, waiting at most
-``batch_wait_ms`` for more) and runs them as one batch. Stateful policies (MemoryVLA) keep one episode
+Connection threads (at most ``threads`` connections at once) parse and validate requests (``/process_frame``'s
+multipart body with :mod:`dexvla.serve.multipart`), decode images and answer errors; only valid observations
+reach the :class:`InferenceQueue`, whose single worker owns the model. With ``max_batch > 1`` the worker takes
+every request waiting (up to ``max_batch``, waiting at most ``batch_wait_ms`` for more) and runs them as one
+batch. Stateful policies (MemoryVLA) keep one episode
 state per session (the ``session`` field, the ``X-Session-Id`` header, or else the client's address) and run
 one request at a time, swapping the session's state in.
 
@@ -19,21 +21,18 @@ from __future__ import annotations
 
 import logging
 import queue
-import socket
 import threading
 import time
 import weakref
 from collections import OrderedDict
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
-from werkzeug.exceptions import HTTPException
-from werkzeug.serving import BaseWSGIServer, WSGIRequestHandler
-from werkzeug.wrappers import Request, Response
 
 from ..policies.types import ActionChunk, Observation, PolicyInfo
+from .httpd import HttpReply, HttpRequest, HttpServer
 from .protocol import JSON, MSGPACK_TYPES, ActRequest, Limits, RequestError, decode_body, encode_body, \
     parse_act, parse_process_frame
 
@@ -59,7 +58,7 @@ class ServeConfig:
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT  # 0: any free port
     token: str = ""  # bearer token; "" = no authentication
-    threads: int = 32  # connection threads (each keep-alive client holds one)
+    threads: int = 64  # connections served at once (each keep-alive client holds one, with its thread)
     max_batch: int = 1  # >1: dynamic batching of concurrent requests
     batch_wait_ms: float = 2.0
     idle_timeout_s: float = 60.0  # a connection that sends nothing this long is closed
@@ -87,16 +86,25 @@ class InferenceQueue:
         self.sessions: OrderedDict[str, Any] = OrderedDict()
         self.current: str | None = None
         self.batches = 0
+        self.lock = threading.Lock()
+        self.closed = False
         self.thread = threading.Thread(target=self._run, name="dexvla-inference", daemon=True)
         self.thread.start()
 
     def submit(self, obs: Observation, reset: bool, session: str) -> tuple[ActionChunk, dict[str, float]]:
         job = _Job(obs, reset, session, Future())
-        self.jobs.put(job)
+        with self.lock:
+            if self.closed:
+                raise RequestError(503, "the server is shutting down")
+            self.jobs.put(job)
         return job.future.result()
 
     def close(self) -> None:
-        self.jobs.put(None)
+        """Finish the jobs already queued, then stop the worker."""
+        with self.lock:
+            if not self.closed:
+                self.closed = True
+                self.jobs.put(None)
         self.thread.join(timeout=10)
 
     def _gather(self, first: _Job) -> list[_Job]:
@@ -153,43 +161,6 @@ class InferenceQueue:
                                          "batch": len(batch)}))
 
 
-class _Handler(WSGIRequestHandler):
-    def log_request(self, code: int | str = "-", size: int | str = "-") -> None:
-        if log.isEnabledFor(logging.DEBUG):
-            super().log_request(code, size)
-
-    def log_error(self, format: str, *args: Any) -> None:  # malformed HTTP: answered 400, logged quietly
-        log.debug("%s: " + format, self.address_string(), *args)
-
-
-class _PooledServer(BaseWSGIServer):
-    """Werkzeug's WSGI server with a bounded pool of connection threads instead of one thread per client."""
-
-    multithread = True
-    daemon_threads = True
-
-    def __init__(self, host: str, port: int, app: Any, threads: int, idle_timeout_s: float):
-        self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="dexvla-http")
-        handler = type("Handler", (_Handler,), {"timeout": idle_timeout_s})
-        with socket.create_server((host, port), backlog=128) as sock:  # OSError here: the caller says why
-            super().__init__(host, port, app, handler=handler, fd=sock.fileno())
-
-    def process_request(self, request: Any, client_address: Any) -> None:
-        self.pool.submit(self._handle, request, client_address)
-
-    def _handle(self, request: Any, client_address: Any) -> None:
-        try:
-            self.finish_request(request, client_address)
-        except Exception:
-            self.handle_error(request, client_address)
-        finally:
-            self.shutdown_request(request)
-
-    def handle_error(self, request: Any, client_address: Any) -> None:
-        log.debug("connection from %s ended with an error", client_address, exc_info=True)
-
-
-
 class PolicyServer:
     live: ClassVar[weakref.WeakSet] = weakref.WeakSet()  # servers of this process (tests stop them by it)
 
@@ -198,16 +169,15 @@ class PolicyServer:
         self.config = config or ServeConfig()
         self.info = policy.info()
         self.info_json = asdict(self.info)
+        self.http = HttpServer(self.config.host, self.config.port, self._handle, self.config.threads,
+                               self.config.idle_timeout_s, self.config.limits.max_request_bytes)
         self.queue = InferenceQueue(policy, self.config.max_batch, self.config.batch_wait_ms)
-        self.http = _PooledServer(self.config.host, self.config.port, self._wsgi, self.config.threads,
-                                  self.config.idle_timeout_s)
-        self.http.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.thread: threading.Thread | None = None
         PolicyServer.live.add(self)
 
     @property
     def port(self) -> int:
-        return self.http.socket.getsockname()[1]
+        return self.http.port
 
     @property
     def url(self) -> str:
@@ -242,7 +212,6 @@ class PolicyServer:
 
     def close(self) -> None:
         self.http.server_close()
-        self.http.pool.shutdown(wait=False, cancel_futures=True)
         self.queue.close()
 
     def __enter__(self) -> PolicyServer:
@@ -251,22 +220,16 @@ class PolicyServer:
     def __exit__(self, *exc: Any) -> None:
         self.shutdown()
 
-    # ------------------------------------------------------------------ WSGI
-    def _wsgi(self, environ: dict, start_response: Any) -> Any:
-        request = Request(environ)
-        request.max_content_length = self.config.limits.max_request_bytes
-        request.max_form_memory_size = self.config.limits.max_request_bytes
+    # ------------------------------------------------------------------ requests
+    def _handle(self, request: HttpRequest) -> HttpReply:
         try:
-            response = self._route(request)
+            return self._route(request)
         except RequestError as e:
-            response = _error(e.status, e.message)
-        except HTTPException as e:  # werkzeug's own: 413 too large, 400 truncated or malformed body, ...
-            response = _error(e.code or 400, f"{e.name}: {e.description}")
+            return _error(e.status, e.message)
         except Exception as e:  # the policy failed on a valid request
-            response = _error(500, f"policy failed: {type(e).__name__}: {e}")
-        return response(environ, start_response)
+            return _error(500, f"policy failed: {type(e).__name__}: {e}")
 
-    def _route(self, request: Request) -> Response:
+    def _route(self, request: HttpRequest) -> HttpReply:
         routes = {"/healthz": ("GET", self._healthz), "/v1/info": ("GET", self._info),
                   "/v1/act": ("POST", self._act), "/process_frame": ("POST", self._process_frame)}
         if request.path not in routes:
@@ -275,26 +238,25 @@ class PolicyServer:
         if request.method != method:
             raise RequestError(405, f"{request.path} takes {method}, not {request.method}")
         if self.config.token and request.path != "/healthz":
-            if request.headers.get("Authorization", "") != f"Bearer {self.config.token}":
+            if request.headers.get("authorization", "") != f"Bearer {self.config.token}":
                 raise RequestError(401, "missing or wrong bearer token (header 'Authorization: Bearer TOKEN')")
-        if method == "POST" and request.content_length is None and not request.headers.get("Transfer-Encoding"):
+        if method == "POST" and "content-length" not in request.headers and "transfer-encoding" not in request.headers:
             raise RequestError(411, "a POST needs a Content-Length")
         return handler(request)
 
-    def _healthz(self, request: Request) -> Response:
+    def _healthz(self, request: HttpRequest) -> HttpReply:
         return _json({"ok": True, "policy": self.info.policy})
 
-    def _info(self, request: Request) -> Response:
+    def _info(self, request: HttpRequest) -> HttpReply:
         return _json(self.info_json)
 
-    def _session(self, request: Request, given: str = "") -> str:
-        return given or request.headers.get("X-Session-Id", "") or str(request.remote_addr)
+    def _session(self, request: HttpRequest, given: str = "") -> str:
+        return given or request.headers.get("x-session-id", "") or request.peer
 
-    def _process_frame(self, request: Request) -> Response:
-        if not (request.mimetype or "").startswith("multipart/form-data"):
+    def _process_frame(self, request: HttpRequest) -> HttpReply:
+        if not request.mimetype.startswith("multipart/form-data"):
             raise RequestError(415, f"/process_frame takes multipart/form-data, not {request.mimetype or 'nothing'}")
-        request.get_data(cache=True)  # one read of the body, then the form parser works in memory (faster)
-        req = parse_process_frame(request.form, request.files, self.config.limits)
+        req = parse_process_frame(request.body, request.headers["content-type"], self.config.limits)
         if len(req.images) != len(self.info.cameras):
             raise RequestError(400, f"{len(req.images)} image(s) sent, the policy takes {len(self.info.cameras)} "
                                     f"({', '.join(self.info.cameras)}, in that order)")
@@ -302,10 +264,9 @@ class PolicyServer:
         chunk, _ = self._run(req, self._session(request))
         return _json({"response": chunk.actions.tolist()})
 
-    def _act(self, request: Request) -> Response:
-        kind = (request.mimetype or JSON).lower()
-        req = parse_act(decode_body(request.get_data(cache=False), kind), self.config.limits,
-                        b64=kind not in MSGPACK_TYPES)
+    def _act(self, request: HttpRequest) -> HttpReply:
+        kind = request.mimetype or JSON
+        req = parse_act(decode_body(request.body, kind), self.config.limits, b64=kind not in MSGPACK_TYPES)
         missing = [c for c in self.info.cameras if c not in req.images]
         if missing:
             raise RequestError(400, f"field 'images' lacks camera(s) {', '.join(missing)}; the policy takes "
@@ -316,7 +277,7 @@ class PolicyServer:
         body = {"actions": chunk.actions.tolist(), "meaning": chunk.meaning, "gripper_dims": list(chunk.gripper_dims),
                 "horizon": int(chunk.actions.shape[0]), "timings": timings}
         out = MSGPACK_TYPES[0] if kind in MSGPACK_TYPES else JSON
-        return Response(encode_body(body, out), status=200, mimetype=out)
+        return HttpReply(200, encode_body(body, out), out)
 
     def _run(self, req: ActRequest, session: str) -> tuple[ActionChunk, dict[str, float]]:
         state = req.state
@@ -330,9 +291,9 @@ class PolicyServer:
         return self.queue.submit(obs, req.reset, session)
 
 
-def _json(obj: Any, status: int = 200) -> Response:
-    return Response(encode_body(obj, JSON), status=status, mimetype=JSON)
+def _json(obj: Any, status: int = 200) -> HttpReply:
+    return HttpReply(status, encode_body(obj, JSON), JSON)
 
 
-def _error(status: int, message: str) -> Response:
+def _error(status: int, message: str) -> HttpReply:
     return _json({"error": message}, status)

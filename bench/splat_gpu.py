@@ -43,6 +43,35 @@ def timed(fn, reps: int, sync) -> float:
     return float(np.median(times))
 
 
+def stage_times(fn, reps: int) -> dict[str, float]:
+    """Median ms of each kernel launch, scan and sort of ``fn`` (the GPU synchronised around each)."""
+    import warp as wp
+
+    import dostwins.render.raster as R
+
+    acc: dict[str, list[float]] = {}
+    launch, sort, scan = wp.launch, wp.utils.radix_sort_pairs, wp.utils.array_scan
+
+    def timed(name, f):
+        def g(*args, **kw):
+            wp.synchronize()
+            t = time.perf_counter()
+            res = f(*args, **kw)
+            wp.synchronize()
+            acc.setdefault(name, []).append(time.perf_counter() - t)
+            return res
+        return g
+
+    R.wp.launch = lambda kernel, *x, **k: timed(kernel.key, launch)(kernel, *x, **k)
+    wp.utils.radix_sort_pairs, wp.utils.array_scan = timed("sort", sort), timed("scan", scan)
+    try:
+        for _ in range(reps):
+            fn()
+    finally:
+        R.wp.launch, wp.utils.radix_sort_pairs, wp.utils.array_scan = launch, sort, scan
+    return {k: round(float(np.median(v)) * 1e3, 4) for k, v in acc.items()}
+
+
 def posed(local, body, xpos, xquat):
     from dostwins.render.binding import SplatBinding
 
@@ -67,6 +96,7 @@ def main() -> None:
     p.add_argument("--reps", type=int, default=50)
     p.add_argument("--out", type=Path)
     p.add_argument("--device", default="cuda:0", help="Warp device (cpu: a dry run of our side only)")
+    p.add_argument("--stages", action="store_true", help="also time each stage of one 224x224 frame")
     a = p.parse_args()
     import torch
     import warp as wp
@@ -104,6 +134,10 @@ def main() -> None:
     img = run_gsplat()[0][0].clamp(0, 1).cpu().numpy()
     mse = float(np.mean((np.clip(f.rgb[0], 0, 1) - img) ** 2))
     psnr = math.inf if mse == 0 else 10 * math.log10(1 / mse)
+    if a.stages:
+        out["stages_ms"] = stage_times(lambda: r.render(v, W, H, body_pos=xpos[0], body_quat=xquat[0], to_host=False),
+                                       a.reps)
+        print("stages (ms):", out["stages_ms"], flush=True)
     out["frame224"] = {"splats": len(local), "ours_ms": ours * 1e3, "gsplat_ms": peer * 1e3,
                        "ratio_ours_over_gsplat": ours / peer, "psnr_db": psnr, "intersections": f.intersections}
     print(f"224x224, {len(local)} splats: ours {ours * 1e3:.3f} ms, gsplat {peer * 1e3:.3f} ms "

@@ -81,6 +81,8 @@ def sh_color(sh: wp.array2d(dtype=wp.vec3), g: int, degree: int, d: wp.vec3) -> 
 # opacity, colour (r, g, b), camera depth z, half-height in pixels of its alpha >= 1/255 ellipse and
 # that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). One record, one cache line.
 vec12 = wp.types.vector(length=12, dtype=wp.float32)
+# one view: world-to-camera rotation (9, row-major), camera centre (3), fx fy cx cy (4), world index (1)
+vec17 = wp.types.vector(length=17, dtype=wp.float32)
 P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL = range(12)
 
 
@@ -88,26 +90,27 @@ P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL = range(12)
 def project(
     means: wp.array(dtype=wp.vec3), quats: wp.array(dtype=wp.quat), scales: wp.array(dtype=wp.vec3),
     opacities: wp.array(dtype=float), sh: wp.array2d(dtype=wp.vec3), body: wp.array(dtype=int), degree: int,
-    body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.quat),
-    view_world: wp.array(dtype=int), view_rot: wp.array(dtype=wp.mat33), view_pos: wp.array(dtype=wp.vec3),
-    intrinsics: wp.array(dtype=wp.vec4), width: int, height: int, tiles_x: int, tiles_y: int,
+    poses: wp.array2d(dtype=wp.transform), cams: wp.array(dtype=vec17), width: int, height: int,
+    tiles_x: int, tiles_y: int,
     near: float, far: float, eps2d: float,
     out: wp.array2d(dtype=vec12), out_rect: wp.array2d(dtype=wp.vec4i), out_count: wp.array(dtype=int),
 ):
     v, g = wp.tid()
     n = means.shape[0]
     out_count[v * n + g] = 0
-    w = view_world[v]
+    cv = cams[v]
+    w = int(cv[16])
     b = body[g]
     bq = wp.quat_identity()
     p_world = means[g]
     q_world = quats[g]
     if b != 0:  # body 0 is the world: its splats are already in place
-        bq = body_quat[w, b]
-        p_world = body_pos[w, b] + wp.quat_rotate(bq, p_world)
+        tf = poses[w, b]
+        bq = wp.transform_get_rotation(tf)
+        p_world = wp.transform_point(tf, p_world)
         q_world = bq * q_world
-    R = view_rot[v]  # world -> camera
-    cam_world = view_pos[v]  # camera centre in the world
+    R = wp.mat33(cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7], cv[8])  # world -> camera
+    cam_world = wp.vec3(cv[9], cv[10], cv[11])  # camera centre in the world
     p = R * (p_world - cam_world)
     z = p[2]
     op = opacities[g]
@@ -116,11 +119,10 @@ def project(
     # camera covariance (R Rg S)(R Rg S)^T of the posed gaussian
     M = R * wp.quat_to_matrix(q_world) * wp.diag(scales[g])
     cov_c = M * wp.transpose(M)
-    k = intrinsics[v]
-    fx = k[0]
-    fy = k[1]
-    cx = k[2]
-    cy = k[3]
+    fx = cv[12]
+    fy = cv[13]
+    cx = cv[14]
+    cy = cv[15]
     lim_xp = (float(width) - cx) / fx + 0.15 * float(width) / fx
     lim_xn = cx / fx + 0.15 * float(width) / fx
     lim_yp = (float(height) - cy) / fy + 0.15 * float(height) / fy
@@ -220,6 +222,15 @@ def tile_ranges(keys: wp.array(dtype=wp.int64), count: int, starts: wp.array(dty
         ends[tile] = count
 
 
+@wp.kernel
+def gather(values: wp.array(dtype=int), proj: wp.array2d(dtype=vec12), out: wp.array(dtype=vec12)):
+    """The projected records in sorted order, so compositing reads them one after another."""
+    i = wp.tid()
+    gi = values[i]
+    n = proj.shape[1]
+    out[i] = proj[gi // n, gi % n]
+
+
 # ---- 5. compositing ----------------------------------------------------------------------------
 
 
@@ -278,8 +289,7 @@ def splat_alpha(rec: vec12, px: int, py: int) -> float:
 
 @wp.kernel
 def rasterize_pixels(
-    starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vec12),
+    starts: wp.array(dtype=int), ends: wp.array(dtype=int), recs: wp.array(dtype=vec12),
     width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
     hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
     out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
@@ -295,7 +305,6 @@ def rasterize_pixels(
     py = (tile // tiles_x) * TILE + local // TILE
     if px >= width or py >= height:
         return
-    n = proj.shape[1]
     limit = float(1e38)
     if hybrid != 0:
         limit = mesh_depth[v, py, px]
@@ -304,7 +313,7 @@ def rasterize_pixels(
     dsum = float(0.0)
     median = float(0.0)
     for i in range(starts[tile_global], ends[tile_global]):
-        rec = proj[v, values[i] - v * n]
+        rec = recs[i]
         z = rec[P_Z]
         if z > limit:
             break
@@ -331,8 +340,7 @@ vec6 = wp.types.vector(length=6, dtype=wp.float32)
 @wp.kernel
 def rasterize_tiles(
     starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vec12),
-    width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
+    proj: wp.array2d(dtype=vec12), width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
     hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
     state: wp.array2d(dtype=vec6), done_rows: wp.array2d(dtype=int),
     out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
@@ -359,7 +367,7 @@ def rasterize_tiles(
     for i in range(starts[tile_global], ends[tile_global]):
         if remaining == 0:
             break
-        rec = proj[v, values[i] - v * n]
+        rec = proj[v, values[i] - v * n]  # the gaussians' memory order is spatial: no gather needed
         mx = rec[P_X] - 0.5 - float(x0)  # centre relative to the first pixel centre of the tile
         my = rec[P_Y] - 0.5 - float(y0)
         A = rec[P_A]
@@ -574,20 +582,20 @@ class SplatRasterizer:
         tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
         tpv = tiles_x * tiles_y
         n = self.n
-        bp = wp.array(body_pos, dtype=wp.vec3, device=d)
-        bq = wp.array(_xyzw(body_quat), dtype=wp.quat, device=d)
-        vw = wp.array(views.world.astype(np.int32), dtype=int, device=d)
-        vr = wp.array(np.asarray(views.rot, np.float32), dtype=wp.mat33, device=d)
-        vp = wp.array(np.asarray(views.pos, np.float32), dtype=wp.vec3, device=d)
-        vk = wp.array(np.asarray(views.intrinsics, np.float32), dtype=wp.vec4, device=d)
+        # two uploads per call: body poses (p, q xyzw) and the views
+        poses = wp.array(np.concatenate([body_pos, _xyzw(body_quat)], axis=-1), dtype=wp.transform, device=d)
+        cams = wp.array(np.concatenate([np.asarray(views.rot, np.float32).reshape(V, 9),
+                                        np.asarray(views.pos, np.float32).reshape(V, 3),
+                                        np.asarray(views.intrinsics, np.float32).reshape(V, 4),
+                                        views.world.reshape(V, 1).astype(np.float32)], axis=1), dtype=vec17, device=d)
         proj = self._buffer("proj", (V, n), vec12)
         rect = self._buffer("rect", (V, n), wp.vec4i)
         counts = self._buffer("counts", (V * n,), int)
         offsets = self._buffer("offsets", (V * n,), int)
         total = self._buffer("total", (1,), int)
         wp.launch(project, dim=(V, n), device=d, inputs=[
-            self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree, bp, bq,
-            vw, vr, vp, vk, width, height, tiles_x, tiles_y, self.near, self.far, self.eps2d,
+            self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree, poses, cams,
+            width, height, tiles_x, tiles_y, self.near, self.far, self.eps2d,
             proj, rect, counts])
         wp.utils.array_scan(counts, offsets, inclusive=False)
         wp.launch(total_count, dim=1, device=d, inputs=[counts, offsets, total])
@@ -601,11 +609,17 @@ class SplatRasterizer:
         ends = self._buffer("ends", (V * tpv,), int)
         starts.zero_()
         ends.zero_()
+        recs = self._buffer("recs0", (1,), vec12)
         if count:
             wp.launch(emit, dim=(V, n), device=d, inputs=[counts, offsets, rect, proj, tiles_x, tpv, keys, values])
             end_bit = 32 + max(1, int(V * tpv - 1).bit_length())
             wp.utils.radix_sort_pairs(keys, values, count, end_bit=end_bit)
             wp.launch(tile_ranges, dim=count, device=d, inputs=[keys, count, starts, ends])
+            if self.per_pixel:  # records in sorted order: one sequential read per step of a pixel's loop
+                recs = self._buffers.get("recs")
+                if recs is None or recs.shape[0] < count:
+                    recs = self._buffers["recs"] = wp.empty(self._key_capacity, dtype=vec12, device=d)
+                wp.launch(gather, dim=count, device=d, inputs=[values, proj, recs])
         hybrid = mesh_depth is not None
         if hybrid:
             if mesh_rgb is None:
@@ -625,7 +639,7 @@ class SplatRasterizer:
         common = [width, height, tiles_x, tpv, bg, int(hybrid), md, mc, o_rgb, o_depth, o_med, o_alpha]
         if self.per_pixel:
             wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
-                      inputs=[starts, ends, values, proj] + common)
+                      inputs=[starts, ends, recs] + common)
         else:
             state = self._buffer("state", (V * tpv, TILE * TILE), vec6)
             done_rows = self._buffer("done_rows", (V * tpv, TILE), int)

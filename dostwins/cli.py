@@ -57,6 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--device", help="Warp device for splats: cpu or cuda:0 (default: Warp's default)")
     q.set_defaults(func=_render)
 
+    q = sub.add_parser("splat", help="build a twin's appearance from a scanned 3DGS .ply (splat import ...)")
+    ssub = q.add_subparsers(dest="splat_cmd", metavar="SUBCOMMAND", required=True)
+    q = ssub.add_parser("import", help="register a scan to the scene's robot, split it by body, write .ply files",
+                        description="Register a scanned 3DGS .ply of the real cell (its own frame and scale; the "
+                                    "robot at a known joint configuration) to the sim robot's surface, label every "
+                                    "gaussian with the body it lies on (robot links, objects) or the world "
+                                    "(background), and write each group in its body's frame to OUT/<body>.ply, "
+                                    "with the [[splats]] entries for the scene file in OUT/splats.toml.")
+    q.add_argument("scan", type=Path, help="the scanned .ply")
+    q.add_argument("--scene", required=True, help="scene name under assets/scenes/ or a scene .toml path")
+    q.add_argument("--out", type=Path, required=True, help="folder for the per-body .ply files (e.g. under assets/)")
+    q.add_argument("--qpos", type=float, nargs="+", help="the robot's arm joint positions in the scan (default: home)")
+    q.add_argument("--scale", type=float, help="a guess of sim metres per scan unit (default: searched)")
+    q.add_argument("--margin", type=float, default=0.01, help="max distance (m) from a body's surface (default: 0.01)")
+    q.set_defaults(func=_splat_import)
+
     from dexvla.serve.client import SCHEMES
 
     from .eval.runner import EvalConfig
@@ -96,21 +112,46 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _scene_path(name: str) -> Path:
+    from .assets import REPO_ASSETS
+
+    path = Path(name)
+    if not path.suffix:
+        path = REPO_ASSETS / "scenes" / f"{name}.toml"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such scene (names are files under {REPO_ASSETS / 'scenes'})")
+    return path
+
+
+def _splat_import(args) -> int:
+    import numpy as np
+
+    from .render.registration import rotation_angle
+    from .render.scan_import import import_scan
+    from .scene.build import Scene
+    from .scene.spec import load_scene
+
+    scene = Scene(load_scene(_scene_path(args.scene)))
+    r = import_scan(args.scan, scene, args.out, qpos=args.qpos, scale=args.scale, margin=args.margin)
+    g = r.registration
+    print(f"registered {args.scan}: scale {g.scale:.5f}, rotation {np.degrees(rotation_angle(g.R)):.2f} deg, "
+          f"translation {np.round(g.t, 4).tolist()} m, fitness {g.fitness:.3f}, rmse {g.rmse * 1000:.2f} mm")
+    for name, n in sorted(r.counts.items(), key=lambda kv: -kv[1]):
+        print(f"  {n:8d} gaussians -> {r.files[name]} ({name})")
+    print(f"scene entries: {r.toml}")
+    return 0
+
+
 def _render(args) -> int:
     import mujoco
     import numpy as np
     from PIL import Image
 
-    from .assets import REPO_ASSETS
     from .render.twin import TwinRenderer
     from .scene.build import Scene
     from .scene.spec import load_scene
 
-    path = Path(args.scene)
-    if not path.suffix:
-        path = REPO_ASSETS / "scenes" / f"{args.scene}.toml"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such scene (names are files under {REPO_ASSETS / 'scenes'})")
+    path = _scene_path(args.scene)
     scene = Scene(load_scene(path))
     camera = args.camera or (scene.spec.cameras[0].name if scene.spec.cameras else None)
     if camera is None or camera not in scene.cameras:

@@ -35,7 +35,7 @@ _CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo camera axes (x right, y up, looking a
 @dataclass
 class SceneSplats:
     """All splats of a scene in body frames, one body id per gaussian, and for the splats made from
-    meshes their geom (-1 for scanned splats), colour when made and the geom rgba it was made from."""
+    meshes their geom (-1 for scanned splats), their colour when made and the geom's rgba then."""
     splats: Splats
     body: np.ndarray
     geom: np.ndarray
@@ -142,9 +142,10 @@ class TwinRenderer:
         rgba = [np.ones((len(s), 4), np.float32) for _, s in scans]
         if "splat" in self.modes.values():
             others = [b for b in range(self.model.nbody) if b not in scanned]
-            s, b, g, c = mesh_splats(self.scene, others, self._spacing, self._max)
-            if len(s):
-                parts, body, geom, rgba = parts + [s], body + [b], geom + [g], rgba + [c]
+            s, b, g, _ = mesh_splats(self.scene, others, self._spacing, self._max)
+            if len(s):  # the geoms' rgba now: colour changes are applied relative to it
+                made = self.model.geom_rgba[g].astype(np.float32)
+                parts, body, geom, rgba = parts + [s], body + [b], geom + [g], rgba + [made]
         if not sum(len(p) for p in parts):  # hybrid without scans: the meshes are the whole picture
             self.modes = {c: "mesh" if m == "hybrid" else m for c, m in self.modes.items()}
             return

@@ -1,0 +1,72 @@
+"""A scanned splat -> a twin's appearance: register, segment, split by body, write the scene entries.
+
+The scan (a 3DGS ``.ply`` of the real cell, in its own frame and scale) shows the robot at a known joint
+configuration. Its centres are registered to the robot's surface in the sim (similarity transform),
+every gaussian is labelled with the body it lies on (robot links, objects) or the world (background),
+and each group is written in its body's own frame as ``<out>/<body>.ply``, with the ``[[splats]]``
+entries a scene file needs in ``<out>/splats.toml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ..assets import REPO_ASSETS
+from ..robots.spec import ROBOT_PREFIX
+from .binding import SplatBinding
+from .meshsplat import sample_surfaces
+from .registration import Registration, register, rotation_angle, segment
+from .splats import read_ply, write_ply
+
+
+@dataclass
+class ImportResult:
+    registration: Registration
+    counts: dict[str, int]  # body name -> gaussians
+    files: dict[str, Path]  # body name -> .ply written
+    toml: Path
+
+
+def robot_bodies(model: mujoco.MjModel) -> list[int]:
+    return [b for b in range(model.nbody) if (model.body(b).name or "").startswith(ROBOT_PREFIX)]
+
+
+def import_scan(scan_path: str | Path, scene, out: str | Path, qpos: np.ndarray | None = None,
+                scale: float | None = None, margin: float = 0.01, spacing: float = 0.004) -> ImportResult:
+    """Register ``scan_path`` to ``scene``'s robot (at ``qpos``, default home) and write the bound groups."""
+    scan = read_ply(scan_path)
+    data = scene.nominal_data()
+    if qpos is not None:
+        scene.binding.set_home(data, np.asarray(qpos, np.float64))
+        mujoco.mj_forward(scene.model, data)
+    robot = robot_bodies(scene.model)
+    pts, _ = sample_surfaces(scene.model, spacing, bodies=robot).in_world(data)
+    reg = register(scan.means, pts, scale=scale)
+    world = reg.apply(scan)
+    labels = segment(world, scene.model, data, margin=margin)
+    names = tuple(scene.model.body(b).name or f"body{b}" for b in range(scene.model.nbody))
+    names = ("world",) + names[1:]
+    binding = SplatBinding.from_world(scene.model, data, world, labels)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files, counts, entries = {}, {}, []
+    for b in np.unique(binding.body_ids):
+        group = binding.local.subset(np.flatnonzero(binding.body_ids == b))
+        name = names[int(b)]
+        path = write_ply(group, out / (name.replace("/", "_") + ".ply"))
+        files[name], counts[name] = path, len(group)
+        try:
+            rel = path.resolve().relative_to(REPO_ASSETS)
+        except ValueError:
+            rel = path.resolve()
+        entries.append(f'[[splats]]\npath = "{rel}"\nbody = "{name}"\n')
+    toml = out / "splats.toml"
+    header = (f"# from {Path(scan_path).name}: scale {reg.scale:.5f}, rotation {np.degrees(rotation_angle(reg.R)):.2f} "
+              f"deg, translation {np.round(reg.t, 4).tolist()} m, fitness {reg.fitness:.3f}\n"
+              f"# paste these into the scene file (paths are relative to assets/ when the files are under it)\n")
+    toml.write_text(header + "\n".join(entries))
+    return ImportResult(reg, counts, files, toml)

@@ -1,0 +1,101 @@
+"""From a scanned .ply to a twin that renders it: `dostwins splat import`, then the scene's cameras in
+splat and hybrid mode through the normal camera interface, with the scanned robot following the sim."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from dostwins.assets import REPO_ASSETS
+from dostwins.cli import main
+from dostwins.geometry import axis_angle_quat, quat_to_mat
+from dostwins.render.binding import SplatBinding
+from dostwins.render.splats import Splats, read_ply, write_ply
+from dostwins.render.twin import TwinRenderer, mesh_splats
+from dostwins.scene.build import Scene
+from dostwins.scene.spec import load_scene
+
+SCENE = REPO_ASSETS / "scenes" / "pick_cube.toml"
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)) / 255.0 ** 2
+    return math.inf if mse == 0 else 10 * math.log10(1 / mse)
+
+
+@pytest.fixture(scope="module")
+def scanned(tmp_path_factory) -> tuple[Path, Path, Scene, Splats]:
+    """A 'scan' of the pick_cube cell: the sim's own splats at the nominal pose, in a scan frame (scaled,
+    rotated, moved) with 1 mm noise; and its import."""
+    tmp = tmp_path_factory.mktemp("scan")
+    scene = Scene(load_scene(SCENE))
+    local, body, _, _ = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.006, max_splats=40_000)
+    data = scene.nominal_data()
+    names = tuple(scene.model.body(b).name for b in range(scene.model.nbody))
+    world = SplatBinding(local, body, names).posed(data.xpos, data.xquat)
+    rng = np.random.default_rng(0)
+    s, R = 0.6, quat_to_mat(axis_angle_quat(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 2.0))
+    t = np.array([0.4, -1.2, 0.7])
+    scan = Splats((world.means @ R.T * s + t + rng.normal(0, 0.001 * s, world.means.shape)).astype(np.float32),
+                  _quat_mul(axis_angle_quat(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 2.0),
+                            world.quats), world.scales * s, world.opacities, world.sh)
+    scan_path = write_ply(scan, tmp / "cell_scan.ply")
+    out = tmp / "cell"
+    assert main(["splat", "import", str(scan_path), "--scene", str(SCENE), "--out", str(out),
+                 "--scale", "1.6"]) == 0
+    return out, tmp, scene, world
+
+
+def test_import_recovers_the_scan_frame_and_splits_by_body(scanned):
+    out, _, scene, world = scanned
+    entries = tomllib.loads((out / "splats.toml").read_text())["splats"]
+    bodies = {e["body"] for e in entries}
+    assert {"world", "cube"} <= bodies and sum(b.startswith("robot/") for b in bodies) >= 6
+    groups = {e["body"]: read_ply(e["path"]) for e in entries}
+    assert sum(len(g) for g in groups.values()) == len(world)
+    # the cube's group, in the cube's frame, lies on the cube (half size 2 cm)
+    cube = groups["cube"].means
+    assert len(cube) > 50 and np.abs(cube).max() < 0.025 and np.abs(cube).max(axis=1).min() > 0.012
+
+
+def _scene_with(tmp: Path, entries: list[dict], mode: str) -> Scene:
+    text = SCENE.read_text().replace('name = "front"', f'name = "front"\nmode = "{mode}"')
+    for e in entries:
+        text += f'\n[[splats]]\npath = "{Path(e["path"]).resolve()}"\nbody = "{e["body"]}"\n'
+    path = tmp / f"scene_{mode}.toml"
+    path.write_text(text)
+    return Scene(load_scene(path))
+
+
+@pytest.mark.parametrize("mode", ["splat", "hybrid"])
+def test_the_imported_twin_renders_through_the_camera_interface(scanned, mode):
+    out, tmp, _, _ = scanned
+    entries = tomllib.loads((out / "splats.toml").read_text())["splats"]
+    robot_entries = [e for e in entries if e["body"] != "world"] if mode == "hybrid" else entries
+    twin = _scene_with(tmp, robot_entries, mode)
+    plain = Scene(load_scene(SCENE))
+    size = {"front": (96, 96)}
+    data = twin.nominal_data()
+    img = TwinRenderer(twin, size).rgb(data, "front")
+    reference = TwinRenderer(plain, size, "splat", spacing=0.006, max_splats=40_000).rgb(plain.nominal_data(), "front")
+    assert img.shape == (96, 96, 3) and img.std() > 10
+    if mode == "splat":  # everything from the scan: the image of the sim's own splats, re-imported
+        assert psnr(img, reference) > 24
+    # the robot's scan follows the sim: move the arm, the picture changes where the arm is
+    moved = mujoco.MjData(twin.model)
+    twin.binding.set_home(moved, twin.binding.home + np.array([0.6, 0.3, 0, -0.4, 0, 0.3, 0][:len(twin.binding.home)]))
+    mujoco.mj_forward(twin.model, moved)
+    again = TwinRenderer(twin, size).rgb(moved, "front")
+    assert psnr(again, img) < 30
+
+
+def _quat_mul(q: np.ndarray, qs: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = q
+    w2, x2, y2, z2 = np.asarray(qs, np.float64).T
+    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], 1)

@@ -11,10 +11,11 @@ import pytest
 
 from dostwins.geometry import axis_angle_quat as _axis_angle_quat
 from dostwins.geometry import quat_to_mat
+from dostwins.render.binding import quat_mul
 from dostwins.render.raster import SplatRasterizer, Views
 from dostwins.render.reference import render_reference
 from dostwins.render.sh import rotate_sh
-from dostwins.render.splats import Splats, quat_matrices
+from dostwins.render.splats import Splats
 
 W, H = 72, 56
 K = np.array([[80.0, 0.0, 35.7], [0.0, 78.0, 28.2], [0.0, 0.0, 1.0]])
@@ -120,7 +121,7 @@ def test_posing_a_body_equals_rendering_the_posed_splats():
     q = axis_angle_quat(rng.normal(size=3), 0.7)
     p = np.array([0.1, 0.0, 3.0])
     R = quat_to_mat(q)
-    world = Splats(local.means @ R.T + p, _quat_mul(q, local.quats), local.scales, local.opacities,
+    world = Splats(local.means @ R.T + p, quat_mul(q, local.quats), local.scales, local.opacities,
                    rotate_sh(local.sh, R))
     vm = viewmat(np.array([0.4, -0.2, 0.2]), p)
     bound = SplatRasterizer(local, body=np.ones(len(local), np.int32), device="cpu").render(
@@ -202,18 +203,3 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="world 1"):
         r.render(Views.from_viewmats(np.eye(4), K, world=[1]), W, H, body_pos=np.zeros((3, 3)),
                  body_quat=np.tile([1.0, 0, 0, 0], (3, 1)))
-
-
-def _quat_mul(q: np.ndarray, qs: np.ndarray) -> np.ndarray:
-    """q (4,) times each of qs (N, 4), wxyz."""
-    w1, x1, y1, z1 = q
-    w2, x2, y2, z2 = np.asarray(qs, np.float64).T
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], 1)
-
-
-def test_quat_helper_matches_rotation_matrices():
-    q = axis_angle_quat([1, 2, 3], 0.4)
-    qs = np.random.default_rng(0).normal(size=(5, 4))
-    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
-    np.testing.assert_allclose(quat_matrices(_quat_mul(q, qs)), quat_to_mat(q) @ quat_matrices(qs), atol=1e-12)

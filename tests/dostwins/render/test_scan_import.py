@@ -14,7 +14,7 @@ import pytest
 from dostwins.assets import REPO_ASSETS
 from dostwins.cli import main
 from dostwins.geometry import axis_angle_quat, quat_to_mat
-from dostwins.render.binding import SplatBinding
+from dostwins.render.binding import SplatBinding, quat_mul
 from dostwins.render.splats import Splats, read_ply, write_ply
 from dostwins.render.twin import TwinRenderer, mesh_splats
 from dostwins.scene.build import Scene
@@ -42,7 +42,7 @@ def scanned(tmp_path_factory) -> tuple[Path, Path, Scene, Splats]:
     s, R = 0.6, quat_to_mat(axis_angle_quat(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 2.0))
     t = np.array([0.4, -1.2, 0.7])
     scan = Splats((world.means @ R.T * s + t + rng.normal(0, 0.001 * s, world.means.shape)).astype(np.float32),
-                  _quat_mul(axis_angle_quat(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 2.0),
+                  quat_mul(axis_angle_quat(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 2.0),
                             world.quats), world.scales * s, world.opacities, world.sh)
     scan_path = write_ply(scan, tmp / "cell_scan.ply")
     out = tmp / "cell"
@@ -92,10 +92,3 @@ def test_the_imported_twin_renders_through_the_camera_interface(scanned, mode):
     mujoco.mj_forward(twin.model, moved)
     again = TwinRenderer(twin, size).rgb(moved, "front")
     assert psnr(again, img) < 30
-
-
-def _quat_mul(q: np.ndarray, qs: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = q
-    w2, x2, y2, z2 = np.asarray(qs, np.float64).T
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], 1)

@@ -400,11 +400,11 @@ def rasterize_tiles(
             cdy = 0.5 * C * dy * dy
             bdy = B * dy
             for lx in range(lx0, lx1):
+                if (done >> lx) & 1:
+                    continue
                 k = ly * TILE + lx
                 s = state[tile_global, k]
                 T = s[0]
-                if T < 0.0:
-                    continue
                 if hybrid != 0:
                     if z > mesh_depth[v, y0 + ly, x0 + lx]:
                         s[0] = -T

@@ -68,16 +68,16 @@ def scan_splats(scene, nominal: mujoco.MjData | None = None) -> list[tuple[int, 
 
 
 def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
-                max_splats: int = DEFAULT_MAX_SPLATS) -> tuple[Splats, np.ndarray, np.ndarray, np.ndarray]:
-    """Splats made from the visual geoms of ``bodies``: (splats in body frames, body ids, geom ids, rgba),
-    with the colour shaded once by the scene's lights at the nominal pose (splats carry no lighting)."""
+                max_splats: int = DEFAULT_MAX_SPLATS) -> tuple[Splats, np.ndarray, np.ndarray]:
+    """Splats made from the visual geoms of ``bodies``: (splats in body frames, body ids, geom ids), their
+    colour shaded once by the scene's lights at the nominal pose (splats carry no lighting)."""
     from .meshsplat import sample_surfaces, splats_from_samples
 
     model = scene.model
     samples = sample_surfaces(model, spacing, bodies=bodies, max_samples=max_splats)
     if not len(samples):
-        return Splats(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 1, 3))), \
-            np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 4), np.float32)
+        empty = Splats(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 1, 3)))
+        return empty, np.zeros(0, np.int32), np.zeros(0, np.int32)
     _, normals = samples.in_world(scene.nominal_data())
     shade = lambert(model, normals)
     shaded = samples.rgba.copy()
@@ -85,8 +85,8 @@ def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
     parts = splats_from_samples(type(samples)(samples.body, samples.geom, samples.points, samples.normals,
                                               shaded, samples.spacing))
     order = np.concatenate([np.flatnonzero(samples.body == b) for b, _ in parts])
-    return (Splats.concat([s for _, s in parts]), samples.body[order].astype(np.int32),
-            samples.geom[order].astype(np.int32), samples.rgba[order])
+    splats = Splats.concat([s for _, s in parts])
+    return splats, samples.body[order].astype(np.int32), samples.geom[order].astype(np.int32)
 
 
 def lambert(model: mujoco.MjModel, normals: np.ndarray) -> np.ndarray:
@@ -142,7 +142,7 @@ class TwinRenderer:
         rgba = [np.ones((len(s), 4), np.float32) for _, s in scans]
         if "splat" in self.modes.values():
             others = [b for b in range(self.model.nbody) if b not in scanned]
-            s, b, g, _ = mesh_splats(self.scene, others, self._spacing, self._max)
+            s, b, g = mesh_splats(self.scene, others, self._spacing, self._max)
             if len(s):  # the geoms' rgba now: colour changes are applied relative to it
                 made = self.model.geom_rgba[g].astype(np.float32)
                 parts, body, geom, rgba = parts + [s], body + [b], geom + [g], rgba + [made]

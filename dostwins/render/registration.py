@@ -2,42 +2,45 @@
 
 ``register`` estimates the similarity transform ``x_sim = scale * R @ x_scene + t`` from the splat's own
 frame (a reconstruction: arbitrary origin, orientation and scale) to the sim frame (metres), from the
-splat centres and surface samples of the robot at the joint configuration it had when scanned:
+splat centres and surface samples of the robot at the joint configuration it had when scanned. The
+point-cloud work is Open3D's (``open3d.pipelines.registration``):
 
 1. voxel downsampling of both clouds (the scene first brought to roughly sim scale by a scale guess),
-2. PCA normals and FPFH-style descriptors (33-bin histograms of pair angles; the angle features are
-   folded to be invariant to the sign of the normals, which a splat does not orient),
-3. RANSAC over feature correspondences (3-point similarity hypotheses with an edge-length check, counted
-   by agreeing correspondences); the best distinct candidates are re-ranked on the whole clouds by
-   fitness x precision, since self-similar robot parts fool the count alone: the global initial guess,
-4. trimmed point-to-plane ICP with a scale parameter (Gauss-Newton on 7 parameters, the sim side's
-   normals), coarse to fine.
+   normals (PCA over a hybrid radius / k-NN neighbourhood) and FPFH descriptors,
+2. RANSAC over mutual feature correspondences with edge-length and distance checkers (rigid: the scale
+   guess is close enough for three points to agree), then coarse ICP (point-to-point, with scaling):
+   the global initial guess,
+3. fine ICP, point-to-point with scaling (Umeyama) coarse to fine on clouds at voxel / 4, then one
+   rigid point-to-plane pass against the scene's normals.
 
-When the scale is unknown, several scale guesses (log-spaced in ``scale_range``) are tried and the one
-with the best coarse fitness x precision wins. The scene may contain much more than the robot (table, clutter, the
-room): every robot sample should find a scene point, not the other way round, so correspondences and
-fitness are counted from the sim side.
+Open3D does not know that the scene holds much more than the robot (table, clutter, the room), nor the
+scale, so two things are done here. The robot is always the *source* cloud: every robot sample should
+find a scene point, not the other way round, so correspondences and fitness are counted from the sim
+side. And when the scale is unknown, several scale guesses (log-spaced in ``scale_range``) are tried,
+each through steps 1-2; the winner is the one whose coarse alignment scores best on fitness x precision
+on the whole clouds (precision: the share of registered scene points inside the robot's box that lie on
+the robot, low when a wrong scale squeezes clutter onto it; self-similar robot parts fool fitness alone).
 
 ``segment`` labels every gaussian of a registered splat with the body whose visual surface (sampled at
 the pose in an ``MjData``) is nearest within a margin, cleans isolated labels with a k-NN majority vote,
 and gives everything else body 0 (world / background).
-
-Implemented with numpy and scipy's cKDTree (no Open3D: its wheel needs libusb, which CPU machines here
-lack); the steps follow Rusu et al. 2009 (FPFH) and Umeyama 1991 (similarity from point pairs).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
+import open3d as o3d
 from scipy.spatial import cKDTree
 
 from .meshsplat import sample_surfaces
 from .sh import rotate_sh
 from .splats import Splats
+
+_o3dreg = o3d.pipelines.registration
 
 
 # ---------------------------------------------------------------------------------------------- the result
@@ -55,6 +58,18 @@ class Registration:
     fitness: float = 0.0
     rmse: float = 0.0
     info: dict = field(default_factory=dict, compare=False)
+
+    @classmethod
+    def from_matrix(cls, m: np.ndarray, fitness: float = 0.0, rmse: float = 0.0, info: dict | None = None
+                    ) -> "Registration":
+        """The similarity of a 4x4 matrix [[scale R, t], [0, 1]] (scale = cube root of the determinant,
+        R the nearest rotation to the rest)."""
+        m = np.asarray(m, np.float64)
+        scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+        if not np.isfinite(scale) or scale <= 0:
+            raise ValueError(f"not a similarity (determinant {scale ** 3:g}): {m.tolist()}")
+        U, _, Vt = np.linalg.svd(m[:3, :3] / scale)
+        return cls(scale, U @ Vt, m[:3, 3].copy(), fitness, rmse, dict(info or {}))
 
     @property
     def matrix(self) -> np.ndarray:
@@ -101,326 +116,76 @@ def rotation_angle(R: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
 
 
-# ---------------------------------------------------------------------------------------------- point clouds
-def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """The centroid of the points in each occupied cube of side ``voxel`` (same units as the points)."""
-    p = np.asarray(points, np.float64)
-    cell = np.floor(p / voxel).astype(np.int64)
-    cell -= cell.min(0)
-    span = cell.max(0) + 1
-    if float(np.prod(span.astype(np.float64))) < 2.0 ** 62:
-        key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]  # one int64 per cell
-        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    else:
-        _, inv, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    for c in range(3):
-        out[:, c] = np.bincount(inv, weights=p[:, c], minlength=len(counts))
-    return out / counts[:, None]
+# ---------------------------------------------------------------------------------------------- Open3D steps
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64).reshape(-1, 3)))
 
 
-def estimate_normals(points: np.ndarray, radius: float, k: int = 30, tree: cKDTree | None = None) -> np.ndarray:
-    """(N, 3) unit normals (unoriented) from the smallest principal axis of up to ``k`` neighbours within
-    ``radius``; a point with fewer than 3 neighbours gets +z."""
-    p = np.asarray(points, np.float64)
-    tree = tree or cKDTree(p)
-    d, idx = tree.query(p, k=min(k, len(p)), distance_upper_bound=radius)
-    ok = np.isfinite(d)
-    idx = np.where(ok, idx, 0)
-    w = ok.astype(np.float64)
-    cnt = w.sum(1)
-    nb = p[idx]
-    mean = (nb * w[..., None]).sum(1) / cnt[:, None]
-    x = (nb - mean[:, None]) * w[..., None]
-    cov = np.einsum("nki,nkj->nij", x, x)
-    _, vecs = np.linalg.eigh(cov)
-    n = vecs[:, :, 0]
-    n[cnt < 3] = [0.0, 0.0, 1.0]
-    return n
+def _cap(cloud: o3d.geometry.PointCloud, n: int) -> o3d.geometry.PointCloud:
+    """A random subset of at most ``n`` points (Open3D's generator, seeded by ``register``)."""
+    return cloud.random_down_sample(n / len(cloud.points)) if len(cloud.points) > n else cloud
 
 
-def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, k: int = 64, bins: int = 11,
-         tree: cKDTree | None = None, chunk: int = 4096) -> np.ndarray:
-    """(N, 3 * bins) fast point feature histograms with sign-invariant angles.
-
-    For a point s and a neighbour t (d = unit(t - s), u = n_s, v = u x d, w = u x v) the features are
-    |v . n_t|, |u . d| and atan2(|w . n_t|, |u . n_t|) (the usual alpha, phi, theta folded so that flipping
-    either normal leaves them unchanged). SPFH = their histograms over the (up to ``k``) neighbours within
-    ``radius``; FPFH = SPFH(s) + the mean of the neighbours' SPFH weighted by 1 / distance; each block
-    sums to 100. Rows are processed ``chunk`` at a time to bound memory."""
-    p, nrm = np.asarray(points, np.float64), np.asarray(normals, np.float64)
-    tree = tree or cKDTree(p)
-    dist, idx = tree.query(p, k=min(k + 1, len(p)), distance_upper_bound=radius)
-    dist, idx = dist[:, 1:], idx[:, 1:]  # drop the point itself
-    ok = np.isfinite(dist) & (dist > 0)
-    idx = np.where(ok, idx, 0)
-    spfh = np.concatenate([_spfh(p, nrm, i, idx[i:i + chunk], ok[i:i + chunk], bins)
-                           for i in range(0, len(p), chunk)])
-    inv_d = np.where(ok, 1.0 / np.where(ok, dist, 1.0), 0.0)
-    cnt = np.maximum(ok.sum(1, keepdims=True), 1)
-    feat = spfh.copy()
-    for i in range(0, len(p), chunk):
-        sl = slice(i, i + chunk)
-        feat[sl] += np.einsum("nk,nkf->nf", inv_d[sl], spfh[idx[sl]]) / cnt[sl]
-    return _normalize_blocks(feat, bins)
+def _fpfh(cloud: o3d.geometry.PointCloud, voxel: float) -> o3d.pipelines.registration.Feature:
+    """Normals on ``cloud`` (PCA of up to 30 neighbours within 2.5 voxels) and its FPFH descriptors (up to
+    100 neighbours within 5 voxels)."""
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    return _o3dreg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
 
 
-def _spfh(p: np.ndarray, nrm: np.ndarray, start: int, idx: np.ndarray, ok: np.ndarray, bins: int) -> np.ndarray:
-    """Simplified point feature histograms of points start..start+len(idx) (neighbours ``idx``, valid ``ok``)."""
-    n = len(idx)
-    src = slice(start, start + n)
-    d = p[idx] - p[src, None]
-    d /= np.maximum(np.linalg.norm(d, axis=2, keepdims=True), 1e-12)
-    u = np.broadcast_to(nrm[src, None], d.shape)
-    v = np.cross(u, d)
-    v /= np.maximum(np.linalg.norm(v, axis=2, keepdims=True), 1e-12)
-    w = np.cross(u, v)
-    nt = nrm[idx]
-    un = np.einsum("nkc,nkc->nk", u, nt)
-    feats = (np.abs(np.einsum("nkc,nkc->nk", v, nt)), np.abs(np.einsum("nkc,nkc->nk", u, d)),
-             np.arctan2(np.abs(np.einsum("nkc,nkc->nk", w, nt)), np.abs(un)) / (np.pi / 2))
-    rows = np.repeat(np.arange(n), idx.shape[1])
-    wts = ok.reshape(-1).astype(np.float64)
-    h = np.zeros((n, 3 * bins))
-    for j, f in enumerate(feats):
-        b = np.minimum((f * bins).astype(np.int64), bins - 1).reshape(-1) + j * bins
-        h += np.bincount(rows * 3 * bins + b, weights=wts, minlength=n * 3 * bins).reshape(n, 3 * bins)
-    return _normalize_blocks(h, bins)
+def _matrix_scale(m: np.ndarray) -> float:
+    return float(np.cbrt(np.linalg.det(m[:3, :3])))
 
 
-def _normalize_blocks(h: np.ndarray, bins: int) -> np.ndarray:
-    blocks = h.reshape(len(h), -1, bins)
-    s = blocks.sum(2, keepdims=True)
-    return (100.0 * blocks / np.maximum(s, 1e-12)).reshape(h.shape)
-
-
-# ---------------------------------------------------------------------------------------------- transforms
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scaling: bool = True, weights: np.ndarray | None = None
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares similarity ``dst ~ s R src + t`` for batches: src, dst (..., K, 3) -> s (...),
-    R (..., 3, 3), t (..., 3). Without scaling s = 1 (rigid, Kabsch)."""
-    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
-    w = np.ones(src.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
-    w = w / w.sum(-1, keepdims=True)
-    ms, md = np.einsum("...k,...kc->...c", w, src), np.einsum("...k,...kc->...c", w, dst)
-    xs, xd = src - ms[..., None, :], dst - md[..., None, :]
-    cov = np.einsum("...k,...ki,...kj->...ij", w, xd, xs)
-    U, S, Vt = np.linalg.svd(cov)
-    sign = np.sign(np.linalg.det(U @ Vt))
-    sign = np.where(sign == 0, 1.0, sign)
-    D = np.ones(S.shape)
-    D[..., 2] = sign
-    R = np.einsum("...ij,...j,...jk->...ik", U, D, Vt)
-    if with_scaling:
-        var = np.einsum("...k,...kc->...", w, xs * xs)
-        s = (S * D).sum(-1) / np.maximum(var, 1e-300)
-    else:
-        s = np.ones(S.shape[:-1])
-    t = md - s[..., None] * np.einsum("...ij,...j->...i", R, ms)
-    return s, R, t
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
-
-
-# ---------------------------------------------------------------------------------------------- global step
-@dataclass(frozen=True, eq=False)
-class Hypothesis:
-    """A similarity ``dst ~ s R src + t`` and how many correspondences agree with it."""
-
-    s: float
-    R: np.ndarray
-    t: np.ndarray
-    inliers: int
-
-
-def ransac_correspondences(src: np.ndarray, dst: np.ndarray, threshold: float, *, with_scaling: bool,
-                           scale_bounds: tuple[float, float] = (0.8, 1.25), iterations: int = 20000,
-                           batch: int = 2000, keep: int = 8, rng: np.random.Generator) -> list[Hypothesis]:
-    """Distinct similarities ``dst ~ s R src + t`` that most correspondence pairs (src[i], dst[i]) agree
-    with (|s R src + t - dst| < threshold), best first: random 3-pair hypotheses whose edge-length ratios
-    are consistent and within ``scale_bounds``, counted, and the best ``keep`` of them that differ
-    (after a refit on their inliers) returned. Self-similar shapes make the top count unreliable on its
-    own: the caller checks the candidates against the whole clouds."""
-    k = len(src)
-    lo, hi = scale_bounds if with_scaling else (0.9, 1.1)
-    pool: list[tuple[int, float, np.ndarray, np.ndarray]] = []
-    for _ in range(max(1, iterations // batch)):
-        tri = rng.integers(0, k, (batch, 3))  # repeated indices fail the edge-length check
-        a, b = src[tri], dst[tri]
-        la = np.linalg.norm(a - np.roll(a, 1, axis=1), axis=2)
-        lb = np.linalg.norm(b - np.roll(b, 1, axis=1), axis=2)
-        ratio = lb / np.maximum(la, 1e-12)
-        good = (la.min(1) > 2 * threshold) & (ratio.min(1) > 0.9 * lo) & (ratio.max(1) < 1.1 * hi) & \
-            (ratio.max(1) < 1.15 * ratio.min(1))
-        if not good.any():
-            continue
-        s, R, t = umeyama(a[good], b[good], with_scaling)
-        moved = s[:, None, None] * np.einsum("bij,kj->bki", R, src) + t[:, None]
-        count = (np.linalg.norm(moved - dst[None], axis=2) < threshold).sum(1)
-        for j in np.argsort(-count)[:20 * keep]:
-            pool.append((int(count[j]), float(s[j]), R[j], t[j]))
-    if not pool:
-        raise RuntimeError("RANSAC found no consistent hypothesis (too few or degenerate correspondences)")
-    pool.sort(key=lambda h: -h[0])
-    out: list[Hypothesis] = []
-    for _, s, R, t in pool[:40 * keep]:
-        h = _refit(src, dst, s, R, t, threshold, with_scaling, (lo, hi))
-        moved = h.s * src @ h.R.T + h.t
-        if all(np.median(np.linalg.norm(moved - (o.s * src @ o.R.T + o.t), axis=1)) > threshold for o in out):
-            out.append(h)
-        if len(out) == keep:
-            break
-    return sorted(out, key=lambda h: -h.inliers)
-
-
-def _refit(src: np.ndarray, dst: np.ndarray, s: float, R: np.ndarray, t: np.ndarray, threshold: float,
-           with_scaling: bool, bounds: tuple[float, float]) -> Hypothesis:
-    """A hypothesis refitted (Umeyama) on its inliers, three rounds."""
-    for _ in range(3):
-        inl = np.linalg.norm(s * src @ R.T + t - dst, axis=1) < threshold
-        if inl.sum() < 3:
-            break
-        s, R, t = umeyama(src[inl], dst[inl], with_scaling)
-        s = float(np.clip(s, *bounds))
-    inl = np.linalg.norm(s * src @ R.T + t - dst, axis=1) < threshold
-    return Hypothesis(float(s), R, t, int(inl.sum()))
-
-
-def match_features(f_sim: np.ndarray, f_scene: np.ndarray, mutual_min: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (sim, scene) of nearest descriptors, from the sim side; mutual nearest pairs only when
-    there are at least ``mutual_min`` of them."""
-    _, fwd = cKDTree(f_scene).query(f_sim, k=1)
-    _, back = cKDTree(f_sim).query(f_scene, k=1)
-    sim_idx = np.arange(len(f_sim))
-    mutual = back[fwd] == sim_idx
-    if mutual.sum() >= mutual_min:
-        return sim_idx[mutual], fwd[mutual]
-    return sim_idx, fwd
-
-
-# ---------------------------------------------------------------------------------------------- local step
-def icp_similarity(scene: np.ndarray, sim: np.ndarray, sim_normals: np.ndarray, s: float, R: np.ndarray,
-                   t: np.ndarray, thresholds: Sequence[float], *, with_scaling: bool = True, iterations: int = 8,
-                   scene_tree: cKDTree | None = None) -> tuple[float, np.ndarray, np.ndarray]:
-    """Trimmed point-to-plane ICP from (s, R, t): for each sim point, its nearest registered scene point
-    (pairs farther than the current threshold are dropped), Gauss-Newton on rotation (3), translation (3)
-    and log-scale (1) about the inliers' centroid. ``thresholds`` (sim units) are visited in order,
-    ``iterations`` steps each."""
-    tree = scene_tree or cKDTree(scene)
-    for thr in thresholds:
-        for _ in range(iterations):
-            q_back = (sim - t) @ R / s  # sim points in the scene frame: one tree, over the scene
-            d, j = tree.query(q_back, k=1, distance_upper_bound=thr / s)
-            ok = np.isfinite(d)
-            if ok.sum() < 10:
-                break
-            p = s * scene[j[ok]] @ R.T + t
-            q, nq = sim[ok], sim_normals[ok]
-            c = q.mean(0)
-            pc = p - c
-            r = np.einsum("nc,nc->n", p - q, nq)
-            J = np.c_[np.cross(pc, nq), nq, np.einsum("nc,nc->n", pc, nq)]
-            if not with_scaling:
-                J = J[:, :6]
-            hub = np.minimum(1.0, (thr / 3) / np.maximum(np.abs(r), 1e-12))  # Huber weights on plane distance
-            A = J.T @ (J * hub[:, None]) + 1e-9 * np.eye(J.shape[1])
-            x = -np.linalg.solve(A, J.T @ (r * hub))
-            Rw = _rodrigues(x[:3])
-            ds = float(np.exp(x[6])) if with_scaling else 1.0
-            s, R, t = s * ds, Rw @ R, c + ds * Rw @ (t - c) + x[3:6]
-            if np.linalg.norm(x[:3]) < 1e-7 and np.linalg.norm(x[3:6]) < 1e-7 * thr and abs(ds - 1) < 1e-8:
-                break
-    return s, R, t
-
-
-def _fitness(scene_tree: cKDTree, sim: np.ndarray, s: float, R: np.ndarray, t: np.ndarray, thr: float
-             ) -> tuple[float, float]:
-    """(fraction of sim points with a registered scene point within ``thr``, RMS distance of those)."""
-    d, _ = scene_tree.query((sim - t) @ R / s, k=1, distance_upper_bound=thr / s)
-    ok = np.isfinite(d)
-    return float(ok.mean()), float(np.sqrt(np.mean((d[ok] * s) ** 2))) if ok.any() else np.inf
-
-
-def _precision(scene: np.ndarray, sim_tree: cKDTree, s: float, R: np.ndarray, t: np.ndarray, thr: float) -> float:
-    """The fraction of registered scene points inside the sim cloud's box that lie within ``thr`` of it:
-    low when a wrong scale squeezes a large scene into the robot's box."""
-    moved = s * scene @ R.T + t
-    lo, hi = sim_tree.mins, sim_tree.maxes
-    inside = np.all((moved >= lo) & (moved <= hi), axis=1)
+def _precision(scene: o3d.geometry.PointCloud, sim: o3d.geometry.PointCloud, sim_to_scene: np.ndarray,
+               thr: float) -> float:
+    """The fraction of scene points, moved into the sim frame, that lie inside the sim cloud's box and within
+    ``thr`` of it, out of those inside the box: low when a wrong scale squeezes a large scene into the
+    robot's box."""
+    m = np.linalg.inv(sim_to_scene)
+    moved = np.asarray(scene.points) @ m[:3, :3].T + m[:3, 3]
+    inside = np.all((moved >= sim.get_min_bound()) & (moved <= sim.get_max_bound()), axis=1)
     if not inside.any():
         return 0.0
-    d, _ = sim_tree.query(moved[inside], k=1, distance_upper_bound=thr)
-    return float(np.isfinite(d).mean())
+    return float(_o3dreg.evaluate_registration(_cloud(moved[inside]), sim, thr, np.eye(4)).fitness)
 
 
-def _cap(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    return points if len(points) <= n else points[rng.choice(len(points), n, replace=False)]
-
-
-@dataclass
-class _SimCloud:
-    """The sim side at feature resolution: points, normals, descriptors, a tree."""
-
-    points: np.ndarray
-    normals: np.ndarray
-    features: np.ndarray
-    tree: cKDTree
-
-
-def _sim_cloud(sim: np.ndarray, voxel: float) -> _SimCloud:
-    pts = voxel_downsample(sim, voxel)
-    tree = cKDTree(pts)
-    nrm = estimate_normals(pts, 2.5 * voxel, tree=tree)
-    return _SimCloud(pts, nrm, fpfh(pts, nrm, 5 * voxel, tree=tree), tree)
-
-
-def _global_guess(scene: np.ndarray, sim: _SimCloud, g: float, voxel: float, *, with_scaling: bool,
-                  iterations: int, max_points: int, rng: np.random.Generator, refine: int = 3) -> Registration | None:
-    """RANSAC on descriptors with the scene pre-scaled by ``g``; its candidates ranked by fitness x
-    precision on the whole clouds, the best ``refine`` polished by coarse ICP, the best of those kept
-    (its ``fitness`` holds that score, which also ranks scale guesses). None when RANSAC finds nothing."""
-    scene_c = _cap(voxel_downsample(scene, voxel / g) * g, max_points, rng)  # at about sim scale
-    tree = cKDTree(scene_c)
-    f_scene = fpfh(scene_c, estimate_normals(scene_c, 2.5 * voxel, tree=tree), 5 * voxel, tree=tree)
-    i_sim, i_scene = match_features(sim.features, f_scene)
-    try:
-        hyps = ransac_correspondences(scene_c[i_scene], sim.points[i_sim], 1.5 * voxel, with_scaling=with_scaling,
-                                      iterations=iterations, rng=rng)
-    except RuntimeError:
+def _global_guess(scene: np.ndarray, sim: o3d.geometry.PointCloud, sim_features, g: float, voxel: float, *,
+                  with_scaling: bool, iterations: int, max_points: int) -> tuple[float, np.ndarray, dict] | None:
+    """(score, 4x4 sim -> scene similarity, diagnostics) from RANSAC on descriptors with the scene
+    pre-scaled by ``g``, polished by coarse ICP; the score (fitness x precision on the whole clouds) also
+    ranks scale guesses. None when RANSAC finds nothing or ICP leaves the guess's scale (by > 25%: a
+    neighbouring guess covers that scale)."""
+    cloud = _cap(_cloud(scene * g).voxel_down_sample(voxel), max_points)  # at about sim scale
+    dist = 1.5 * voxel
+    # Rigid hypotheses: the guess's scale is within ~12% of the truth, which three points tolerate, and
+    # Open3D draws the three correspondences with replacement: one pair drawn thrice passes the checkers
+    # and, with scaling, gives a scale-0 "similarity" that fits every point. ICP estimates the scale.
+    ransac = _o3dreg.registration_ransac_based_on_feature_matching(
+        sim, cloud, sim_features, _fpfh(cloud, voxel), True, dist,
+        _o3dreg.TransformationEstimationPointToPoint(with_scaling=False), 3,
+        [_o3dreg.CorrespondenceCheckerBasedOnEdgeLength(0.85), _o3dreg.CorrespondenceCheckerBasedOnDistance(dist)],
+        _o3dreg.RANSACConvergenceCriteria(iterations, 0.999))
+    if len(ransac.correspondence_set) < 3:
         return None
-    raw = scene_c / g
-    raw_tree = cKDTree(raw)
-
-    def score(s: float, R: np.ndarray, t: np.ndarray) -> tuple[float, float, float]:
-        fit, _ = _fitness(raw_tree, sim.points, s, R, t, voxel)
-        prec = _precision(raw, sim.tree, s, R, t, voxel)
-        return fit * prec, fit, prec
-
-    ranked = sorted(hyps, key=lambda h: -score(h.s * g, h.R, h.t)[0])[:refine]
-    best: Registration | None = None
-    for h in ranked:
-        s, R, t = icp_similarity(raw, sim.points, sim.normals, h.s * g, h.R, h.t, [3 * voxel, 1.5 * voxel],
-                                 with_scaling=with_scaling, scene_tree=raw_tree)
-        total, fit, prec = score(s, R, t)
-        if best is None or total > best.fitness:
-            best = Registration(float(s), R, t, total, 0.0,
-                                {"scale_guess": float(g), "ransac_inliers": h.inliers, "correspondences": len(i_sim),
-                                 "coarse_fitness": fit, "coarse_precision": prec})
-    return best
+    m = ransac.transformation
+    estimation = _o3dreg.TransformationEstimationPointToPoint(with_scaling=with_scaling)
+    for thr in (3 * voxel, 1.5 * voxel):
+        m = _o3dreg.registration_icp(sim, cloud, thr, m, estimation).transformation
+    s = _matrix_scale(m)
+    if not (np.all(np.isfinite(m)) and 0.8 < s < 1.25):
+        return None
+    fit = _o3dreg.evaluate_registration(sim, cloud, voxel, m).fitness
+    prec = _precision(cloud, sim, m, voxel)
+    info = {"scale_guess": float(g), "ransac_fitness": ransac.fitness,
+            "ransac_inliers": len(ransac.correspondence_set), "coarse_fitness": fit, "coarse_precision": prec}
+    return fit * prec, np.diag([1 / g, 1 / g, 1 / g, 1.0]) @ m, info
 
 
 # ---------------------------------------------------------------------------------------------- register
 def register(scene_points: np.ndarray, sim_points: np.ndarray, *, scale: float | None = None,
              scale_range: tuple[float, float] = (0.5, 2.0), with_scaling: bool = True, voxel: float | None = None,
-             ransac_iterations: int = 20000, seed: int = 0, max_points: int = 40000,
+             ransac_iterations: int = 100000, seed: int = 0, max_points: int = 40000,
              max_icp_points: int = 60000) -> Registration:
     """The similarity taking ``scene_points`` (N, 3; a splat's centres in its own frame) onto
     ``sim_points`` (M, 3; sim-frame surface samples of what the scene must contain, e.g. the robot at
@@ -430,17 +195,27 @@ def register(scene_points: np.ndarray, sim_points: np.ndarray, *, scale: float |
     ``scale_range``, 25% apart, and keep the one whose coarse alignment scores best on fitness x
     precision; with ``with_scaling=False`` the scale stays 1 and this is rigid). ``voxel`` (sim metres;
     default 1/40 of the sim cloud's bounding-box diagonal) sets the feature resolution: normals and
-    descriptors use 2.5 and 5 voxels, RANSAC 1.5 voxels, ICP 3 -> 0.3 voxels, the last steps on clouds at
-    voxel / 4 with the scene cropped to the sim cloud's box. Coarse clouds keep at most ``max_points``
-    (random subset): crop a large scene to the robot's surroundings rather than rely on that.
-    Deterministic given ``seed``."""
+    descriptors use 2.5 and 5 voxels, RANSAC 1.5 voxels (at most ``ransac_iterations``), coarse ICP
+    3 -> 1.5 voxels, the last steps 1 -> 0.3 voxels on clouds at voxel / 4 with the scene cropped to the
+    sim cloud's box. Coarse clouds keep at most ``max_points`` and fine ones ``max_icp_points`` (random
+    subsets): crop a large scene to the robot's surroundings rather than rely on that.
+    Repeatable given ``seed``, which seeds Open3D's generator (to the last digits: Open3D's threads share
+    the generator and reduce in parallel)."""
     scene = np.asarray(scene_points, np.float64).reshape(-1, 3)
     sim = np.asarray(sim_points, np.float64).reshape(-1, 3)
     if len(scene) < 10 or len(sim) < 10:
         raise ValueError(f"need at least 10 points on each side, got {len(scene)} scene and {len(sim)} sim")
     if voxel is None:
         voxel = float(np.linalg.norm(sim.max(0) - sim.min(0))) / 40
-    rng = np.random.default_rng(seed)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # no "too few mutual pairs" notes
+        return _register(scene, sim, scale, scale_range, with_scaling, voxel, ransac_iterations, seed, max_points,
+                         max_icp_points)
+
+
+def _register(scene: np.ndarray, sim: np.ndarray, scale: float | None, scale_range: tuple[float, float],
+              with_scaling: bool, voxel: float, ransac_iterations: int, seed: int, max_points: int,
+              max_icp_points: int) -> Registration:
+    o3d.utility.random.seed(seed)
     if not with_scaling:
         guesses = [1.0]
     elif scale is not None:
@@ -448,26 +223,33 @@ def register(scene_points: np.ndarray, sim_points: np.ndarray, *, scale: float |
     else:
         n = int(np.ceil(np.log(scale_range[1] / scale_range[0]) / np.log(1.25))) + 1
         guesses = [float(g) for g in np.geomspace(scale_range[0], scale_range[1], n)]
-    sim_c = _sim_cloud(_cap(sim, 50 * max_points, rng), voxel)
-    tries = [_global_guess(scene, sim_c, g, voxel, with_scaling=with_scaling, iterations=ransac_iterations,
-                           max_points=max_points, rng=rng) for g in guesses]
+    sim_c = _cap(_cloud(sim), 50 * max_points).voxel_down_sample(voxel)
+    sim_features = _fpfh(sim_c, voxel)
+    tries = [_global_guess(scene, sim_c, sim_features, g, voxel, with_scaling=with_scaling,
+                           iterations=ransac_iterations, max_points=max_points) for g in guesses]
     tries = [r for r in tries if r is not None]
     if not tries:
         raise RuntimeError("registration failed: no scale guess gave a consistent RANSAC hypothesis")
-    best = max(tries, key=lambda r: r.fitness)
+    _, m, info = max(tries, key=lambda r: r[0])
 
-    # fine ICP: both clouds at voxel / 4, the scene cropped to the sim cloud's box (plus margin)
-    sim_f = _cap(voxel_downsample(sim, voxel / 4), max_icp_points, rng)
-    sim_fn = estimate_normals(sim_f, voxel, tree=cKDTree(sim_f))
-    moved = best.transform_points(scene)
+    # fine ICP: both clouds at voxel / 4, the scene cropped to the sim cloud's box (plus margin); the robot
+    # is the source, so distances are in scene units (sim ones / s)
+    s = 1.0 / _matrix_scale(m)
+    sim_f = _cap(_cloud(sim).voxel_down_sample(voxel / 4), max_icp_points)
+    moved = Registration.from_matrix(np.linalg.inv(m)).transform_points(scene)
     near = np.all((moved >= sim.min(0) - 2 * voxel) & (moved <= sim.max(0) + 2 * voxel), axis=1)
-    scene_f = voxel_downsample(scene[near], voxel / 4 / best.scale)
-    fine_tree = cKDTree(scene_f)
-    s, R, t = icp_similarity(scene_f, sim_f, sim_fn, best.scale, best.R, best.t,
-                             [1.0 * voxel, 0.5 * voxel, 0.3 * voxel], with_scaling=with_scaling,
-                             scene_tree=fine_tree)
-    fit, rmse = _fitness(fine_tree, sim_f, s, R, t, 0.3 * voxel)
-    return Registration(float(s), R, t, fit, rmse, {**best.info, "voxel": voxel, "guesses": len(guesses)})
+    scene_f = _cap(_cloud(scene[near]).voxel_down_sample(voxel / 4 / s), max_icp_points)
+    estimation = _o3dreg.TransformationEstimationPointToPoint(with_scaling=with_scaling)
+    criteria = _o3dreg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=50)
+    for thr in (1.0, 0.5, 0.3):
+        m = _o3dreg.registration_icp(sim_f, scene_f, thr * voxel / s, m, estimation, criteria).transformation
+    s = 1.0 / _matrix_scale(m)
+    scene_f.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel / s, max_nn=30))
+    final = _o3dreg.registration_icp(sim_f, scene_f, 0.3 * voxel / s, m,
+                                     _o3dreg.TransformationEstimationPointToPlane(), criteria)
+    reg = Registration.from_matrix(np.linalg.inv(final.transformation), final.fitness, final.inlier_rmse * s,
+                                   {**info, "voxel": voxel, "guesses": len(guesses)})
+    return reg if with_scaling else replace(reg, scale=1.0)
 
 
 # ---------------------------------------------------------------------------------------------- segment

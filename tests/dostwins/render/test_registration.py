@@ -13,8 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from dostwins.render.binding import SplatBinding
 from dostwins.render.meshsplat import sample_surfaces, splats_from_model
-from dostwins.render.registration import (Registration, majority_vote, register, rotation_angle, segment,
-                                          umeyama, voxel_downsample)
+from dostwins.render.registration import Registration, majority_vote, register, rotation_angle, segment
 from dostwins.render.sh import sh_colors
 from dostwins.render.splats import Splats
 from tests.dostwins.helpers import bare_scene
@@ -110,17 +109,18 @@ def _check(r: dict) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- building blocks
-def test_umeyama_recovers_batched_similarities():
-    rng = np.random.default_rng(0)
-    src = rng.normal(size=(5, 20, 3))
-    s = rng.uniform(0.5, 2, 5)
-    R = Rotation.random(5, random_state=1).as_matrix()
-    t = rng.normal(size=(5, 3))
-    dst = s[:, None, None] * np.einsum("bij,bkj->bki", R, src) + t[:, None]
-    s2, R2, t2 = umeyama(src, dst)
-    assert np.allclose(s2, s) and np.allclose(R2, R) and np.allclose(t2, t)
-    _, R3, _ = umeyama(src[0], dst[0] / s[0], with_scaling=False)
-    assert np.allclose(R3, R[0])
+def test_registration_matrix_round_trip():
+    """Open3D's 4x4 results are read back into (scale, R, t); a matrix that is no similarity is refused."""
+    reg = Registration(0.37, Rotation.random(random_state=0).as_matrix(), np.array([1.0, -2.0, 0.5]))
+    back = Registration.from_matrix(reg.matrix, fitness=0.9, rmse=0.01, info={"a": 1})
+    assert np.isclose(back.scale, reg.scale) and np.allclose(back.R, reg.R) and np.allclose(back.t, reg.t)
+    assert (back.fitness, back.rmse, back.info) == (0.9, 0.01, {"a": 1})
+    inv = Registration.from_matrix(np.linalg.inv(reg.matrix))
+    p = np.random.default_rng(1).normal(size=(10, 3))
+    assert np.allclose(inv.transform_points(reg.transform_points(p)), p)
+    assert np.allclose(reg.inverse().matrix, inv.matrix)
+    with pytest.raises(ValueError, match="not a similarity"):
+        Registration.from_matrix(np.diag([1.0, 1.0, -1.0, 1.0]))
 
 
 def test_registration_apply_moves_means_covariances_and_sh():
@@ -141,12 +141,6 @@ def test_registration_apply_moves_means_covariances_and_sh():
     back = reg.inverse().apply(out)
     assert np.allclose(back.means, spl.means, atol=1e-5) and np.allclose(back.covariances(), spl.covariances(),
                                                                            rtol=1e-3, atol=1e-9)
-
-
-def test_voxel_downsample_keeps_one_centroid_per_cell():
-    p = np.array([[0.01, 0.01, 0.01], [0.03, 0.01, 0.01], [0.11, 0.0, 0.0]])
-    out = voxel_downsample(p, 0.1)
-    assert sorted(map(tuple, np.round(out, 6))) == [(0.02, 0.01, 0.01), (0.11, 0.0, 0.0)]
 
 
 def test_majority_vote_cleans_isolated_labels_only():
@@ -186,9 +180,13 @@ def test_recovers_a_random_similarity_and_the_labels(panda):
 
 def test_recovers_a_rigid_transform(panda):
     case = _case(*panda, seed=1)
-    r = _run(case, _random_similarity(np.random.default_rng(11), scaled=False), with_scaling=False)
+    true = _random_similarity(np.random.default_rng(11), scaled=False)
+    r = _run(case, true, with_scaling=False)
     _check(r)
     assert r["reg"].scale == 1.0
+    # seeded: the same answer again (to rounding: Open3D's threads share its generator)
+    again = register(true.inverse().apply(case.world).means, case.sim_points, with_scaling=False)
+    assert np.allclose(again.matrix, r["reg"].matrix, atol=1e-9)
 
 
 @pytest.mark.slow

@@ -24,7 +24,8 @@ def test_cuda_matches_the_cpu_and_gsplat():
     rng = np.random.default_rng(3)
     n = 3000
     s = Splats(rng.uniform([-1, -0.8, 2.0], [1, 0.8, 4.0], (n, 3)), rng.normal(size=(n, 4)),
-               np.exp(rng.uniform(-4.0, -2.3, (n, 3))), rng.uniform(0.05, 0.99, n), rng.normal(scale=0.4, size=(n, 16, 3)))
+               np.exp(rng.uniform(-4.0, -2.3, (n, 3))), rng.uniform(0.05, 0.99, n),
+               rng.normal(scale=0.4, size=(n, 16, 3)))
     vm = np.eye(4)
     views = Views.from_viewmats(vm, K)
     cpu = SplatRasterizer(s, device="cpu").render(views, W, H)

@@ -6,8 +6,8 @@ The scene is the pick_cube twin in splat mode (bench/splat_scene.py: every body'
 bound to the bodies), seen from its front camera. The process is pinned to one core; torch runs one
 thread. The peer is gsplat's PyTorch reference path (projection, SH and tile intersection from
 ``gsplat.cuda._torch_impl``, compositing per tile with tensor ops: gsplat has no CPU compositor) on
-the same splats posed in the world, float32. Prints frames/s of both, the ratio and the PSNR
-between the two images.
+the same splats posed in the world, float32. Prints frames/s of both (ours for colour only, what a
+policy camera needs, and with the depth images too), the ratio and the PSNR between the two images.
 """
 
 from __future__ import annotations
@@ -51,12 +51,16 @@ def main() -> None:
     v = views(z["cam_rot"], z["cam_pos"], z["K"], 1, a.size, a.size, (a.size, a.size))
     r = SplatRasterizer(local, body=body, device="cpu")
     f = r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat)  # compiles / loads the kernels
-    times = []
-    for _ in range(a.reps):
-        t = time.perf_counter()
-        f = r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat)
-        times.append(time.perf_counter() - t)
-    ours = float(np.median(times))
+    def run(depth: bool) -> list[float]:
+        times = []
+        for _ in range(a.reps):
+            t = time.perf_counter()
+            r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat, depth=depth)
+            times.append(time.perf_counter() - t)
+        return times
+
+    times, times_depth = run(False), run(True)  # colour only: what a policy camera needs
+    ours, ours_depth = float(np.median(times)), float(np.median(times_depth))
 
     names = ["world"] + [f"b{i}" for i in range(1, len(xpos))]
     world = SplatBinding(local, body, tuple(names)).posed(xpos, xquat)
@@ -74,11 +78,13 @@ def main() -> None:
     psnr = math.inf if mse == 0 else 10 * math.log10(1 / mse)
     out = {"splats": len(local), "size": a.size, "intersections": f.intersections,
            "coverage": float(f.alpha.mean()), "ours_ms": ours * 1e3, "ours_fps": 1 / ours,
-           "ours_ms_min": min(times) * 1e3, "gsplat_cpu_ms": peer * 1e3, "gsplat_cpu_fps": 1 / peer,
+           "ours_ms_min": min(times) * 1e3, "ours_with_depth_ms": ours_depth * 1e3,
+           "gsplat_cpu_ms": peer * 1e3, "gsplat_cpu_fps": 1 / peer,
            "speedup": peer / ours, "psnr_db": psnr}
     print(f"{len(local)} splats, {a.size}x{a.size}, {f.intersections} tile intersections, "
           f"{out['coverage']:.0%} of pixels covered")
-    print(f"warp rasterizer (1 core): {ours * 1e3:.1f} ms/frame = {1 / ours:.1f} FPS (best {min(times) * 1e3:.1f} ms)")
+    print(f"warp rasterizer (1 core): {ours * 1e3:.1f} ms/frame = {1 / ours:.1f} FPS (best {min(times) * 1e3:.1f} ms); "
+          f"with depth and median depth {ours_depth * 1e3:.1f} ms = {1 / ours_depth:.1f} FPS")
     print(f"gsplat CPU reference path: {peer * 1e3:.0f} ms/frame = {1 / peer:.2f} FPS")
     print(f"ratio: {peer / ours:.0f}x faster; PSNR ours vs gsplat path {psnr:.1f} dB")
     if a.json:

@@ -63,9 +63,9 @@ class TwinEnv:
         self.substeps = max(1, int(round(1.0 / (self.task.control_hz * self.model.opt.timestep))))
         self.views = self._views(views or self.task.views, image_size)
         # cameras render as the scene says (mesh, splat or hybrid per camera) unless render_mode sets one for all
-        self.renderer = TwinRenderer(self.scene, {cam: size for cam, size in self.views.values()}, render_mode,
-                                     device=render_device) if render else None
         self.depth = depth and render
+        self.renderer = TwinRenderer(self.scene, {cam: size for cam, size in self.views.values()}, render_mode,
+                                     device=render_device, depth=self.depth) if render else None
         self.home_ee = self.ik.forward(self.scene.binding.home)
         hz = self.task.sample_hz
         self._sample_every = max(1, int(round(1.0 / (hz * self.model.opt.timestep)))) if hz else 0

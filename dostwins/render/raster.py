@@ -291,7 +291,7 @@ def splat_alpha(rec: vec12, px: int, py: int) -> float:
 def rasterize_pixels(
     starts: wp.array(dtype=int), ends: wp.array(dtype=int), recs: wp.array(dtype=vec12),
     width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
-    hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
+    hybrid: int, with_depth: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
     out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
     out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
 ):
@@ -325,9 +325,10 @@ def rasterize_pixels(
             break
         w = a * T
         color = color + w * wp.vec3(rec[P_R], rec[P_G], rec[P_BL])
-        dsum = dsum + w * z
-        if median == 0.0 and nT < 0.5:
-            median = z
+        if with_depth != 0:
+            dsum = dsum + w * z
+            if median == 0.0 and nT < 0.5:
+                median = z
         T = nT
     finish_pixel(v, py, px, T, color, dsum, median, background, hybrid, mesh_depth, mesh_rgb,
                  out_rgb, out_depth, out_median, out_alpha)
@@ -341,7 +342,7 @@ vec6 = wp.types.vector(length=6, dtype=wp.float32)
 def rasterize_tiles(
     starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
     proj: wp.array2d(dtype=vec12), width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
-    hybrid: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
+    hybrid: int, with_depth: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
     state: wp.array2d(dtype=vec6), done_rows: wp.array2d(dtype=int),
     out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
     out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
@@ -427,11 +428,15 @@ def rasterize_tiles(
                     remaining -= 1
                     continue
                 w = a * T
-                med = s[5]
-                if med == 0.0 and nT < 0.5:
-                    med = z
-                state[tile_global, k] = vec6(nT, s[1] + w * rec[P_R], s[2] + w * rec[P_G], s[3] + w * rec[P_BL],
-                                             s[4] + w * z, med)
+                if with_depth != 0:
+                    med = s[5]
+                    if med == 0.0 and nT < 0.5:
+                        med = z
+                    state[tile_global, k] = vec6(nT, s[1] + w * rec[P_R], s[2] + w * rec[P_G],
+                                                 s[3] + w * rec[P_BL], s[4] + w * z, med)
+                else:
+                    state[tile_global, k] = vec6(nT, s[1] + w * rec[P_R], s[2] + w * rec[P_G],
+                                                 s[3] + w * rec[P_BL], s[4], s[5])
             done_rows[tile_global, ly] = done
     for py in range(y0, y1):
         for px in range(x0, x1):
@@ -551,14 +556,16 @@ class SplatRasterizer:
     def render(self, views: Views, width: int, height: int, body_pos: np.ndarray | None = None,
                body_quat: np.ndarray | None = None, background: tuple[float, float, float] = (0.0, 0.0, 0.0),
                mesh_depth: np.ndarray | None = None, mesh_rgb: np.ndarray | None = None,
-               to_host: bool = True) -> Frames:
+               to_host: bool = True, depth: bool = True) -> Frames:
         """Render ``views`` at width x height.
 
         ``body_pos`` (W, nbody, 3) and ``body_quat`` (W, nbody, 4, w x y z) pose the bodies in each world
         (MuJoCo's ``data.xpos``/``data.xquat``); without them every body sits at the origin (world-frame
         splats). ``mesh_depth`` (V, H, W; z depth in metres, inf where empty) and ``mesh_rgb`` (V, H, W, 3
         in [0, 1]) composite a mesh rendering behind and between the splats. ``to_host=False`` leaves the
-        images on the device as Warp arrays (``wp.to_torch`` shares them with PyTorch).
+        images on the device as Warp arrays (``wp.to_torch`` shares them with PyTorch). ``depth=False``
+        skips the depth sums, cheaper when a camera only feeds a policy: colour and alpha are the same,
+        depth and median_depth are then not meaningful.
         """
         d = self.device
         V = len(views.rot)
@@ -636,7 +643,7 @@ class SplatRasterizer:
         o_med = wp.empty((V, height, width), dtype=float, device=d)
         o_alpha = wp.empty((V, height, width), dtype=float, device=d)
         bg = wp.vec3(*(float(c) for c in background))
-        common = [width, height, tiles_x, tpv, bg, int(hybrid), md, mc, o_rgb, o_depth, o_med, o_alpha]
+        common = [width, height, tiles_x, tpv, bg, int(hybrid), int(depth), md, mc, o_rgb, o_depth, o_med, o_alpha]
         if self.per_pixel:
             wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
                       inputs=[starts, ends, recs] + common)
@@ -644,7 +651,7 @@ class SplatRasterizer:
             state = self._buffer("state", (V * tpv, TILE * TILE), vec6)
             done_rows = self._buffer("done_rows", (V * tpv, TILE), int)
             wp.launch(rasterize_tiles, dim=V * tpv, device=d,
-                      inputs=[starts, ends, values, proj] + common[:8] + [state, done_rows] + common[8:])
+                      inputs=[starts, ends, values, proj] + common[:9] + [state, done_rows] + common[9:])
         if not to_host:
             return Frames(o_rgb, o_depth, o_med, o_alpha, count)
         return Frames(o_rgb.numpy(), o_depth.numpy(), o_med.numpy(), o_alpha.numpy(), count)

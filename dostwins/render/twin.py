@@ -109,7 +109,8 @@ class TwinRenderer:
     """
 
     def __init__(self, scene, sizes: dict[str, tuple[int, int]], modes: dict[str, str] | str | None = None,
-                 device: str | None = None, spacing: float = DEFAULT_SPACING, max_splats: int = DEFAULT_MAX_SPLATS):
+                 device: str | None = None, spacing: float = DEFAULT_SPACING, max_splats: int = DEFAULT_MAX_SPLATS,
+                 depth: bool = False):
         self.scene = scene
         self.model = scene.model
         self.sizes = dict(sizes)
@@ -123,6 +124,7 @@ class TwinRenderer:
                 raise ValueError(f"camera {cam!r}: render mode {mode!r} is not one of {', '.join(RENDER_MODES)}")
         self.mesh = MeshRenderer(self.model, self.sizes)
         self._device, self._spacing, self._max = device, spacing, max_splats
+        self._with_depth = depth  # splat frames also compute depth (else only when depth() asks)
         self._raster = None
         self._splats: SceneSplats | None = None
         self._hidden = np.zeros(0, np.int32)
@@ -173,8 +175,9 @@ class TwinRenderer:
         s.splats.sh[gen, 0] = (np.clip(s.made_rgb[gen] * ratio, 0.0, 1.0) - 0.5) / SH_C0
         self._raster.set_colors(s.splats.sh)
 
-    def _render_splats(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray]:
-        key = (camera, id(data), data.time, data.qpos.tobytes(), self.model.geom_rgba.tobytes(),
+    def _render_splats(self, data: mujoco.MjData, camera: str, depth: bool) -> tuple[np.ndarray, np.ndarray]:
+        depth = depth or self._with_depth
+        key = (camera, depth, id(data), data.time, data.qpos.tobytes(), self.model.geom_rgba.tobytes(),
                self.model.cam_pos.tobytes(), self.model.cam_quat.tobytes(), self.model.body_pos.tobytes())
         if self._last is not None and self._last[0] == key:
             return self._last[1]
@@ -192,7 +195,7 @@ class TwinRenderer:
             mesh_rgb = self.mesh.rgb(data, camera, hide=self._hidden).astype(np.float32)[None] / 255.0
             mesh_depth = self.mesh.depth(data, camera, hide=self._hidden, empty=np.inf)[None]
         f = self._raster.render(views, w, h, body_pos=data.xpos, body_quat=data.xquat,
-                                mesh_depth=mesh_depth, mesh_rgb=mesh_rgb)
+                                mesh_depth=mesh_depth, mesh_rgb=mesh_rgb, depth=depth)
         out = (f.rgb_uint8()[0], f.depth[0])
         self._last = (key, out)
         return out
@@ -201,13 +204,13 @@ class TwinRenderer:
     def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         if self.modes[camera] == "mesh":
             return self.mesh.rgb(data, camera)
-        return self._render_splats(data, camera)[0]
+        return self._render_splats(data, camera, depth=False)[0]
 
     def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """z depth in metres (splat modes: 0 where nothing is seen)."""
         if self.modes[camera] == "mesh":
             return self.mesh.depth(data, camera)
-        return self._render_splats(data, camera)[1]
+        return self._render_splats(data, camera, depth=True)[1]
 
     def segmentation(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         return self.mesh.segmentation(data, camera)

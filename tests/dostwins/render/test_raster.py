@@ -203,3 +203,14 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="world 1"):
         r.render(Views.from_viewmats(np.eye(4), K, world=[1]), W, H, body_pos=np.zeros((3, 3)),
                  body_quat=np.tile([1.0, 0, 0, 0], (3, 1)))
+
+
+@pytest.mark.parametrize("per_pixel", [False, True])
+def test_colour_only_frames_equal_the_full_ones(per_pixel):
+    s = random_scene(np.random.default_rng(9), 1500, 1)
+    r = SplatRasterizer(s, device="cpu", per_pixel=per_pixel)
+    full = r.render(Views.from_viewmats(np.eye(4), K), W, H)
+    fast = r.render(Views.from_viewmats(np.eye(4), K), W, H, depth=False)
+    np.testing.assert_array_equal(fast.rgb, full.rgb)
+    np.testing.assert_array_equal(fast.alpha, full.alpha)
+    assert full.depth.max() > 2.0

@@ -116,17 +116,27 @@ def project(
     op = opacities[g]
     if z < near or z > far or op < ALPHA_MIN:
         return
-    # camera covariance (R Rg S)(R Rg S)^T of the posed gaussian
-    M = R * wp.quat_to_matrix(q_world) * wp.diag(scales[g])
-    cov_c = M * wp.transpose(M)
     fx = cv[12]
     fy = cv[13]
     cx = cv[14]
     cy = cv[15]
+    mx = fx * p[0] / z + cx
+    my = fy * p[1] / z + cy
     lim_xp = (float(width) - cx) / fx + 0.15 * float(width) / fx
     lim_xn = cx / fx + 0.15 * float(width) / fx
     lim_yp = (float(height) - cy) / fy + 0.15 * float(height) / fy
     lim_yn = cy / fy + 0.15 * float(height) / fy
+    # cheap frustum cull first, from a bound on the pixel radius: a row of the projection's Jacobian is at
+    # most f/z * sqrt(1 + lim^2) long, so sqrt(cov2d) <= that * the largest scale + sqrt(eps2d)
+    s = scales[g]
+    lim = wp.max(wp.max(lim_xp, lim_xn), wp.max(lim_yp, lim_yn))
+    jmax = wp.max(fx, fy) / z * wp.sqrt(1.0 + lim * lim)
+    bound = 3.33 * (jmax * wp.max(s[0], wp.max(s[1], s[2])) + wp.sqrt(eps2d)) + 1.0
+    if mx + bound <= 0.0 or mx - bound >= float(width) or my + bound <= 0.0 or my - bound >= float(height):
+        return
+    # camera covariance (R Rg S)(R Rg S)^T of the posed gaussian
+    M = R * wp.quat_to_matrix(q_world) * wp.diag(s)
+    cov_c = M * wp.transpose(M)
     tx = z * wp.clamp(p[0] / z, -lim_xn, lim_xp)
     ty = z * wp.clamp(p[1] / z, -lim_yn, lim_yp)
     j0 = wp.vec3(fx / z, 0.0, -fx * tx / (z * z))  # rows of the projection's Jacobian
@@ -137,8 +147,6 @@ def project(
     det = a * c - bb * bb
     if det <= 0.0:
         return
-    mx = fx * p[0] / z + cx
-    my = fy * p[1] / z + cy
     level = wp.log(op / ALPHA_MIN)
     extend = wp.min(3.33, wp.sqrt(2.0 * level))
     rx = wp.ceil(extend * wp.sqrt(a))

@@ -459,10 +459,10 @@ def rasterize_tiles(
 @dataclass
 class Frames:
     """Rendered views: rgb (V, H, W, 3), depth / median_depth / alpha (V, H, W), float32 numpy arrays (or
-    Warp arrays on the render device when rendered with ``to_host=False``)."""
+    Warp arrays on the render device when rendered with ``to_host=False``; no depths for ``depth=False``)."""
     rgb: np.ndarray
-    depth: np.ndarray
-    median_depth: np.ndarray
+    depth: np.ndarray | None
+    median_depth: np.ndarray | None
     alpha: np.ndarray
     intersections: int
 
@@ -573,7 +573,7 @@ class SplatRasterizer:
         in [0, 1]) composite a mesh rendering behind and between the splats. ``to_host=False`` leaves the
         images on the device as Warp arrays (``wp.to_torch`` shares them with PyTorch). ``depth=False``
         skips the depth sums, cheaper when a camera only feeds a policy: colour and alpha are the same,
-        depth and median_depth are then not meaningful.
+        depth and median_depth are then None (not meaningful on the device).
         """
         d = self.device
         V = len(views.rot)
@@ -662,4 +662,6 @@ class SplatRasterizer:
                       inputs=[starts, ends, values, proj] + common[:9] + [state, done_rows] + common[9:])
         if not to_host:
             return Frames(o_rgb, o_depth, o_med, o_alpha, count)
+        if not depth:
+            return Frames(o_rgb.numpy(), None, None, o_alpha.numpy(), count)
         return Frames(o_rgb.numpy(), o_depth.numpy(), o_med.numpy(), o_alpha.numpy(), count)

@@ -175,7 +175,7 @@ class TwinRenderer:
         s.splats.sh[gen, 0] = (np.clip(s.made_rgb[gen] * ratio, 0.0, 1.0) - 0.5) / SH_C0
         self._raster.set_colors(s.splats.sh)
 
-    def _render_splats(self, data: mujoco.MjData, camera: str, depth: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _render_splats(self, data: mujoco.MjData, camera: str, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         depth = depth or self._with_depth
         key = (camera, depth, id(data), data.time, data.qpos.tobytes(), self.model.geom_rgba.tobytes(),
                self.model.cam_pos.tobytes(), self.model.cam_quat.tobytes(), self.model.body_pos.tobytes())
@@ -196,7 +196,7 @@ class TwinRenderer:
             mesh_depth = self.mesh.depth(data, camera, hide=self._hidden, empty=np.inf)[None]
         f = self._raster.render(views, w, h, body_pos=data.xpos, body_quat=data.xquat,
                                 mesh_depth=mesh_depth, mesh_rgb=mesh_rgb, depth=depth)
-        out = (f.rgb_uint8()[0], f.depth[0])
+        out = (f.rgb_uint8()[0], None if f.depth is None else f.depth[0])
         self._last = (key, out)
         return out
 

@@ -213,4 +213,4 @@ def test_colour_only_frames_equal_the_full_ones(per_pixel):
     fast = r.render(Views.from_viewmats(np.eye(4), K), W, H, depth=False)
     np.testing.assert_array_equal(fast.rgb, full.rgb)
     np.testing.assert_array_equal(fast.alpha, full.alpha)
-    assert full.depth.max() > 2.0
+    assert full.depth.max() > 2.0 and fast.depth is None and fast.median_depth is None

@@ -33,10 +33,11 @@ def main() -> None:
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--reps", type=int, default=30)
     p.add_argument("--peer-reps", type=int, default=1)
+    p.add_argument("--core", type=int, help="the CPU core to pin to (default: the first one allowed)")
     p.add_argument("--json", type=Path, help="also write the figures here")
     a = p.parse_args()
     if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        os.sched_setaffinity(0, {a.core if a.core is not None else sorted(os.sched_getaffinity(0))[0]})
     import torch
 
     torch.set_num_threads(1)

@@ -45,7 +45,11 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
 EDGE = 0.01  # pixels: margin of the per-row ellipse bounds over float rounding
-DEPTH_TICKS = 1e6  # sort keys hold depth in micrometres (32 bits: up to 4.29 km)
+# sort keys: (view, tile) above 24 bits of log depth over [1 mm, 10 km] (steps of 1e-6 relative): fewer
+# radix passes than a 32-bit depth, and nearer always sorts first
+DEPTH_BITS = 24
+LOG_Z0 = -6.907755278982137  # ln(1e-3)
+DEPTH_SCALE = 16777215.0 / 16.11809565095832  # (2^24 - 1) / (ln(1e4) - ln(1e-3))
 
 # ---- device functions --------------------------------------------------------------------------
 
@@ -204,12 +208,12 @@ def emit(
     if counts[i] == 0:
         return
     r = rect[v, g]
-    q = wp.int64(wp.min(proj[v, g][P_Z] * DEPTH_TICKS, 4.29e9))
+    q = wp.int64(wp.clamp((wp.log(proj[v, g][P_Z]) - LOG_Z0) * DEPTH_SCALE, 0.0, 16777215.0))
     base = offsets[i]
     for ty in range(r[1], r[3]):
         for tx in range(r[0], r[2]):
             tile = wp.int64(v * tiles_per_view + ty * tiles_x + tx)
-            keys[base] = (tile << wp.int64(32)) | q
+            keys[base] = (tile << wp.int64(DEPTH_BITS)) | q
             values[base] = i
             base += 1
 
@@ -218,11 +222,11 @@ def emit(
 def tile_ranges(keys: wp.array(dtype=wp.int64), count: int, starts: wp.array(dtype=int),
                 ends: wp.array(dtype=int)):
     i = wp.tid()
-    tile = int(keys[i] >> wp.int64(32))
+    tile = int(keys[i] >> wp.int64(DEPTH_BITS))
     if i == 0:
         starts[tile] = 0
     else:
-        prev = int(keys[i - 1] >> wp.int64(32))
+        prev = int(keys[i - 1] >> wp.int64(DEPTH_BITS))
         if prev != tile:
             ends[prev] = i
             starts[tile] = i
@@ -627,7 +631,7 @@ class SplatRasterizer:
         recs = self._buffer("recs0", (1,), vec12)
         if count:
             wp.launch(emit, dim=(V, n), device=d, inputs=[counts, offsets, rect, proj, tiles_x, tpv, keys, values])
-            end_bit = 32 + max(1, int(V * tpv - 1).bit_length())
+            end_bit = DEPTH_BITS + max(1, int(V * tpv - 1).bit_length())
             wp.utils.radix_sort_pairs(keys, values, count, end_bit=end_bit)
             wp.launch(tile_ranges, dim=count, device=d, inputs=[keys, count, starts, ends])
             if self.per_pixel:  # records in sorted order: one sequential read per step of a pixel's loop

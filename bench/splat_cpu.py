@@ -52,15 +52,15 @@ def main() -> None:
     v = views(z["cam_rot"], z["cam_pos"], z["K"], 1, a.size, a.size, (a.size, a.size))
     r = SplatRasterizer(local, body=body, device="cpu")
     f = r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat)  # compiles / loads the kernels
-    def run(depth: bool) -> list[float]:
-        times = []
-        for _ in range(a.reps):
-            t = time.perf_counter()
-            r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat, depth=depth)
-            times.append(time.perf_counter() - t)
-        return times
+    def once(depth: bool) -> float:
+        t = time.perf_counter()
+        r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat, depth=depth)
+        return time.perf_counter() - t
 
-    times, times_depth = run(False), run(True)  # colour only: what a policy camera needs
+    times, times_depth = [], []
+    for _ in range(a.reps):  # interleaved, so that both see the same machine
+        times.append(once(False))  # colour only: what a policy camera needs
+        times_depth.append(once(True))
     ours, ours_depth = float(np.median(times)), float(np.median(times_depth))
 
     names = ["world"] + [f"b{i}" for i in range(1, len(xpos))]

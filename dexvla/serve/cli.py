@@ -26,7 +26,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=d.port, help=f"port (default: {d.port}; 0: any free one)")
     p.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""),
                    help="require 'Authorization: Bearer TOKEN' (default: $DEXVLA_TOKEN; none if unset)")
-    p.add_argument("--threads", type=int, default=d.threads, help=f"connection threads (default: {d.threads})")
+    p.add_argument("--threads", type=int, default=d.threads,
+                   help=f"requests served at once; idle keep-alive connections hold none (default: {d.threads})")
+    p.add_argument("--max-connections", type=int, default=d.max_connections,
+                   help=f"keep-alive connections kept open (default: {d.max_connections})")
     p.add_argument("--max-batch", type=int, default=d.max_batch,
                    help=f"batch up to N concurrent requests (default: {d.max_batch})")
     p.add_argument("--batch-wait-ms", type=float, default=d.batch_wait_ms,
@@ -69,6 +72,7 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,
+                      max_connections=args.max_connections,
                       max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
                       limits=Limits(max_request_bytes=int(args.max_request_mb * 2**20)))
     try:

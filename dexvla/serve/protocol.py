@@ -27,9 +27,8 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+import multipart
 import numpy as np
-
-from .multipart import FormError, FormLimits, Part, parse_form
 
 JSON = "application/json"
 MSGPACK = "application/msgpack"
@@ -176,31 +175,89 @@ class ActRequest:
 
 
 FORM_FIELDS = ("text", "states", "episode_first_frame")  # besides the 'image' files; other fields are ignored
+MAX_PART_HEADER_BYTES = 8192  # one header line of a form part
+MAX_PART_HEADERS = 8
 
 
-def parse_process_frame(body: bytes | bytearray, content_type: str, limits: Limits) -> ActRequest:
+@dataclass
+class FormPart:
+    name: str
+    filename: str | None  # None: a plain field
+    content_type: str  # "" when the part has none
+    data: bytes
+
+    def text(self, where: str) -> str:
+        try:
+            return self.data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise RequestError(400, f"{where}: not UTF-8 text") from None
+
+
+def parse_form(body: bytes, content_type: str, limits: Limits) -> list[FormPart]:
+    """The parts of a ``multipart/form-data`` body, in order, by the ``multipart`` library's push parser in
+    strict mode: a body without its boundary or cut short, junk after a delimiter, a part without one
+    ``Content-Disposition: form-data; name=...``, more than ``limits.max_form_parts`` parts, more than
+    ``MAX_PART_HEADERS`` headers or a header line over ``MAX_PART_HEADER_BYTES`` in a part are refused with a
+    4xx naming the part where it can. A preamble and an epilogue are ignored (RFC 2046)."""
+    kind, options = multipart.parse_options_header(content_type)
+    if kind != "multipart/form-data":
+        raise RequestError(415, f"multipart/form-data expected, not {kind or 'nothing'}")
+    boundary = options.get("boundary")
+    if not boundary:
+        raise RequestError(400, "Content-Type multipart/form-data lacks its boundary parameter")
+    parts: list[FormPart] = []
+    segment, chunks = None, []
+    try:
+        parser = multipart.PushMultipartParser(
+            boundary, content_length=len(body), max_header_size=MAX_PART_HEADER_BYTES,
+            max_header_count=MAX_PART_HEADERS, max_segment_size=limits.max_request_bytes,
+            max_segment_count=limits.max_form_parts, strict=True)
+        with parser:
+            for event in parser.parse(body):
+                if event is None:
+                    parts.append(FormPart(segment.name, segment.filename, segment.content_type or "",
+                                          chunks[0] if len(chunks) == 1 else b"".join(chunks)))
+                    segment = None
+                elif isinstance(event, multipart.MultipartSegment):
+                    segment, chunks = event, []
+                    if sum(name == "Content-Disposition" for name, _ in segment.headerlist) > 1:
+                        raise RequestError(400, f"multipart body, part {len(parts)}: two Content-Disposition "
+                                                "headers")
+                else:
+                    chunks.append(event)
+    except multipart.MultipartError as e:
+        message = e.args[0] if e.args else type(e).__name__
+        where = "multipart body" + (f", part {len(parts)}" if parts or segment is not None else "") + \
+            (f" ({segment.name!r})" if segment is not None else "")
+        if isinstance(e, multipart.ParserLimitReached):
+            if "segment count" in message:
+                raise RequestError(413, f"more than {limits.max_form_parts} parts in the form") from None
+            raise RequestError(413, f"{where}: {message}") from None
+        hint = " (truncated body?)" if "end of multipart stream" in message else ""
+        raise RequestError(400, f"{where}: {message}{hint}") from None
+    return parts
+
+
+def parse_process_frame(body: bytes, content_type: str, limits: Limits) -> ActRequest:
     """A Dexbotic ``/process_frame`` body (``multipart/form-data``, as ``requests.post(data=..., files=...)``
     sends it): at most one of each field, one or more ``image`` parts in camera order."""
-    try:
-        fields, images = _form_fields(parse_form(body, content_type, FormLimits(limits.max_form_parts)), limits)
-        if "text" not in fields:
-            raise RequestError(400, "form field 'text' (the instruction) is missing")
-        prompt = parse_prompt(fields["text"].text("field 'text'"), "field 'text'", limits)
-        states = fields["states"].text("field 'states'") if "states" in fields else ""
-        first = fields["episode_first_frame"].text("field 'episode_first_frame'") if "episode_first_frame" in fields \
-            else None
-    except FormError as e:
-        raise RequestError(e.status, e.message) from None
+    fields, images = _form_fields(parse_form(body, content_type, limits), limits)
+    if "text" not in fields:
+        raise RequestError(400, "form field 'text' (the instruction) is missing")
+    prompt = parse_prompt(fields["text"].text("field 'text'"), "field 'text'", limits)
+    states = fields["states"].text("field 'states'") if "states" in fields else ""
+    first = fields["episode_first_frame"].text("field 'episode_first_frame'") if "episode_first_frame" in fields \
+        else None
     arrays = [decode_image(p.data, f"image {i} ({p.filename or 'unnamed'})", limits) for i, p in enumerate(images)]
     state = parse_state(states, "field 'states'", limits) if states else None
     return ActRequest(prompt=prompt, images=arrays, state=state,
                       reset=parse_flag(first, "field 'episode_first_frame'"))
 
 
-def _form_fields(parts: list[Part], limits: Limits) -> tuple[dict[str, Part], list[Part]]:
+def _form_fields(parts: list[FormPart], limits: Limits) -> tuple[dict[str, FormPart], list[FormPart]]:
     """The form's named fields (each at most once) and its 'image' parts, with their sizes checked."""
-    fields: dict[str, Part] = {}
-    images: list[Part] = []
+    fields: dict[str, FormPart] = {}
+    images: list[FormPart] = []
     for part in parts:
         if part.name == "image":
             images.append(part)

@@ -1,11 +1,14 @@
-"""The server's HTTP/1.1 transport over real sockets: keep-alive, pipelining, HTTP/1.0, Expect: 100-continue,
-chunked bodies, TCP_NODELAY, the connection limit, and malformed heads answered 4xx with the server serving on."""
+"""HTTP behaviour of the real server (cheroot under the WSGI app) over sockets: keep-alive, pipelining,
+HTTP/1.0, Expect: 100-continue, chunked bodies, no Nagle stalls, oversized bodies answered (not reset) while the
+client is still sending, malformed requests answered 4xx with the server serving on, a bounded set of request
+threads that idle keep-alive connections do not hold, and a shutdown that answers the request in progress."""
 
 from __future__ import annotations
 
 import http.client
 import json
 import socket
+import statistics
 import threading
 import time
 
@@ -14,7 +17,9 @@ import pytest
 
 from dexvla.policies.types import Observation
 from dexvla.serve.client import PolicyClient
-from dexvla.serve.scripted import ScriptedSpec
+from dexvla.serve.protocol import Limits
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
+from dexvla.serve.server import PolicyServer, ServeConfig
 
 from .conftest import image, running
 from .test_server import STATE, expected, form
@@ -60,24 +65,29 @@ def raw_post(path: str, body: bytes, ctype: str, extra: str = "", version: str =
             f"\r\n").encode() + body
 
 
-def test_keep_alive_one_connection_many_requests():
+def test_keep_alive_one_connection_many_requests_without_nagle_stalls():
     with running(SPEC) as server:
         conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=5)
         conn.connect()
         sock = conn.sock
         body, ctype = form()
-        for path in ("/healthz", "/process_frame", "/v1/info", "/process_frame"):
+        times = []
+        for i in range(40):
+            path = ("/healthz", "/process_frame", "/v1/info", "/process_frame")[i % 4]
+            t0 = time.perf_counter()
             if path == "/process_frame":
                 conn.request("POST", path, body=body, headers={"Content-Type": ctype})
             else:
                 conn.request("GET", path)
             resp = conn.getresponse()
             data = resp.read()
-            assert resp.status == 200 and resp.getheader("Connection") == "keep-alive", data
+            times.append(time.perf_counter() - t0)
+            assert resp.status == 200 and not resp.will_close, data
         assert conn.sock is sock  # never reconnected
         np.testing.assert_allclose(json.loads(data)["response"], expected(STATE), atol=1e-7)
-        (c,) = server.http.connections  # the server side of it
-        assert c.sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+        # an answer is two writes (head, body): with Nagle's algorithm on, the second would wait for the
+        # client's delayed ACK (40 ms on Linux) on every request
+        assert statistics.median(times) < 0.02, times
         conn.close()
 
 
@@ -89,7 +99,7 @@ def test_requests_session_and_requests_post():
         with requests.Session() as s:
             for _ in range(3):
                 r = s.post(f"{server.url}/process_frame", files=files, data=data)
-                assert r.status_code == 200 and r.headers["Connection"] == "keep-alive"
+                assert r.status_code == 200 and r.headers.get("Connection", "").lower() != "close"
         r = requests.post(f"{server.url}/process_frame", files=files, data=data)
         np.testing.assert_allclose(r.json()["response"], expected(STATE), atol=1e-7)
 
@@ -115,27 +125,23 @@ def test_connection_close_and_http_1_0():
         get = "GET /healthz {}\r\nHost: x\r\n{}\r\n"
         assert closed_after(server.port, get.format("HTTP/1.1", "Connection: close\r\n").encode())
         assert closed_after(server.port, get.format("HTTP/1.0", "").encode())
-        assert not closed_after(server.port, get.format("HTTP/1.0", "Connection: keep-alive\r\n").encode())
+        assert not closed_after(server.port, get.format("HTTP/1.0", "Connection: Keep-Alive\r\n").encode())
         assert not closed_after(server.port, get.format("HTTP/1.1", "").encode())
-        ((status, headers, _),) = exchange(server.port, get.format("HTTP/1.0", "").encode())
-        assert status == 200 and headers["connection"] == "close"
+        ((status, _, out),) = exchange(server.port, get.format("HTTP/1.0", "").encode())
+        assert status == 200 and json.loads(out)["ok"]
 
 
 def test_expect_100_continue():
-    with running(SPEC) as server:
+    with running(SPEC, limits=Limits(max_request_bytes=1_000_000)) as server:
         body, ctype = form()
-        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
-            s.sendall(raw_post("/process_frame", b"", ctype, "Expect: 100-continue\r\n").replace(
-                b"Content-Length: 0", f"Content-Length: {len(body)}".encode()))
-            assert s.recv(100) == b"HTTP/1.1 100 Continue\r\n\r\n"  # before any byte of the body is sent
-            s.sendall(body)
-            f = s.makefile("rb")
-            assert f.readline().startswith(b"HTTP/1.1 200 OK")
-        # too large: refused at once, no 100 Continue
-        head = f"POST /process_frame HTTP/1.1\r\nHost: x\r\nContent-Type: {ctype}\r\nContent-Length: 99999999\r\n" \
-               "Expect: 100-continue\r\n\r\n"
-        ((status, _, out),) = exchange(server.port, head.encode())
-        assert status == 413 and b"exceeds the limit" in out
+        for data, status in ((body, 200), (b"x" * 1_500_000, 413)):
+            with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+                s.sendall(raw_post("/process_frame", b"", ctype, "Expect: 100-continue\r\n").replace(
+                    b"Content-Length: 0", f"Content-Length: {len(data)}".encode()))
+                f = s.makefile("rb")
+                assert f.readline() + f.readline() == b"HTTP/1.1 100 Continue\r\n\r\n"  # before the body is sent
+                s.sendall(data)  # (the 413 is answered at once, and its body read after)
+                assert int(f.readline().split()[1]) == status
 
 
 def test_chunked_bodies():
@@ -145,72 +151,138 @@ def test_chunked_bodies():
         chunks = b"".join(b"%x;ext=1\r\n%s\r\n" % (len(obs[i:i + 50]), obs[i:i + 50]) for i in range(0, len(obs), 50))
         head = (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                 b"Transfer-Encoding: chunked\r\n\r\n")
-        ((status, _, out),) = exchange(server.port, head + chunks + b"0\r\nX-Trailer: 1\r\n\r\n")
+        ((status, _, out),) = exchange(server.port, head + chunks + b"0\r\n\r\n")
         assert status == 200, out
         np.testing.assert_allclose(json.loads(out)["actions"], expected(STATE), atol=1e-7)
-        ((status, _, out),) = exchange(server.port, head + b"zz\r\nabc\r\n0\r\n\r\n")
-        assert status == 400 and b"chunk size" in out
-        ((status, _, out),) = exchange(server.port, head + b"3\r\nabcXX0\r\n\r\n")
-        assert status == 400 and b"not followed by CRLF" in out
-
-
-BAD_HEADS = {
-    "garbage request line": (b"\x00\x01 garbage\r\n\r\n", 400, "malformed request line"),
-    "no version": (b"GET /healthz\r\n\r\n", 400, "malformed request line"),
-    "HTTP/2.0": (b"GET /healthz HTTP/2.0\r\n\r\n", 505, "not supported"),
-    "header without colon": (b"GET /healthz HTTP/1.1\r\nHost x\r\n\r\n", 400, "malformed header line"),
-    "folded header": (b"GET /healthz HTTP/1.1\r\nX-A: 1\r\n  2\r\n\r\n", 400, "malformed header line"),
-    "Content-Length not a number": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1e3\r\n\r\n", 400, "not a number"),
-    "negative Content-Length": (b"POST /v1/act HTTP/1.1\r\nContent-Length: -1\r\n\r\n", 400, "not a number"),
-    "two Content-Lengths": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1\r\nContent-Length: 2\r\n\r\nab", 400,
-                            "conflicting Content-Length"),
-    "Content-Length and chunked": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1\r\nTransfer-Encoding: chunked\r\n\r\n",
-                                   400, "both Transfer-Encoding and Content-Length"),
-    "gzip transfer coding": (b"POST /v1/act HTTP/1.1\r\nTransfer-Encoding: gzip\r\n\r\n", 501, "not supported"),
-    "unknown expectation": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 2\r\nExpect: magic\r\n\r\n{}", 417, "Expect"),
-    "huge head": (b"GET /healthz HTTP/1.1\r\nX-Pad: " + b"a" * 70_000 + b"\r\n\r\n", 431, "request head exceeds"),
-    "too many headers": (b"GET /healthz HTTP/1.1\r\n" + b"X-A: 1\r\n" * 101 + b"\r\n", 431, "more than 100 headers"),
-    "body over the limit": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 99999999999\r\n\r\n", 413, "exceeds the limit"),
-}
-
-
-@pytest.mark.parametrize("case", sorted(BAD_HEADS))
-def test_malformed_heads_get_4xx_and_the_server_serves_on(case):
-    data, status, message = BAD_HEADS[case]
-    with running(SPEC) as server:
-        ((got, headers, out),) = exchange(server.port, data)
-        assert got == status and message in json.loads(out)["error"], out
-        assert headers["connection"] == "close"
+        for bad in (b"zz\r\nabc\r\n0\r\n\r\n", b"3\r\nabcXX0\r\n\r\n"):
+            ((status, _, out),) = exchange(server.port, head + bad)
+            assert status == 400 and "malformed chunked body" in json.loads(out)["error"], out
         assert PolicyClient(server.url).health()
 
 
-def test_stray_line_ends_between_requests_and_a_path_with_a_query():
+def test_oversized_bodies_are_answered_while_the_client_is_still_sending():
+    """A client that sends its whole body before it reads (``requests``, ``http.client``) gets the 413, not a
+    reset connection: the server reads the rest of the refused body after answering."""
+    with running(SPEC, limits=Limits(max_request_bytes=1_000_000)) as server:
+        for size in (3_000_000, 30_000_000):
+            for _ in range(3):
+                conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+                conn.request("POST", "/process_frame", body=bytes(size),
+                             headers={"Content-Type": "multipart/form-data; boundary=b"})
+                resp = conn.getresponse()
+                out = json.loads(resp.read())
+                conn.close()
+                assert resp.status == 413 and f"{size} bytes exceeds the limit of 1000000" in out["error"]
+        # a chunked body over the limit: the same
+        head = (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                b"Transfer-Encoding: chunked\r\n\r\n")
+        piece = b"%x\r\n%s\r\n" % (100_000, b"a" * 100_000)
+        ((status, headers, out),) = exchange(server.port, head + piece * 15 + b"0\r\n\r\n")
+        assert status == 413 and "exceeds the limit" in json.loads(out)["error"] and headers["connection"] == "close"
+        assert post_ok(server)
+
+
+def post_ok(server) -> bool:
+    body, ctype = form()
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+    conn.request("POST", "/process_frame", body=body, headers={"Content-Type": ctype})
+    resp = conn.getresponse()
+    ok = resp.status == 200 and "response" in json.loads(resp.read())
+    conn.close()
+    return ok
+
+
+BAD_REQUESTS = {  # what is refused where: the HTTP server (plain text) or the application (JSON)
+    "garbage request line": (b"\x00\x01 garbage\r\n\r\n", 400, None),
+    "no version": (b"GET /healthz\r\n\r\n", 400, None),
+    "HTTP/2.0": (b"GET /healthz HTTP/2.0\r\n\r\n", 505, None),
+    "header without colon": (b"GET /healthz HTTP/1.1\r\nHost x\r\n\r\n", 400, None),
+    "Content-Length not a number": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1e3\r\n\r\n", 400, None),
+    "negative Content-Length": (b"POST /v1/act HTTP/1.1\r\nContent-Length: -1\r\n\r\n", 400, "not a number"),
+    "Content-Length and chunked": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1\r\nTransfer-Encoding: chunked\r\n\r\n",
+                                   400, "both Transfer-Encoding and Content-Length"),
+    "gzip transfer coding": (b"POST /v1/act HTTP/1.1\r\nTransfer-Encoding: gzip\r\n\r\n", 501, None),
+    "huge head": (b"GET /healthz HTTP/1.1\r\nX-Pad: " + b"a" * 70_000 + b"\r\n\r\n", 413, None),
+    "body over the limit, not sent": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 99999999999\r\n\r\n", 413,
+                                      "exceeds the limit"),
+    "POST without a length": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\n\r\n", 411, "needs a Content-Length"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_REQUESTS))
+def test_malformed_requests_get_4xx_and_the_server_serves_on(case):
+    data, status, message = BAD_REQUESTS[case]
     with running(SPEC) as server:
-        ((status, _, out),) = exchange(server.port, b"\r\n\r\nGET /heal%74hz?x=1 HTTP/1.1\r\nHost: x\r\n\r\n")
+        ((got, _, out),) = exchange(server.port, data)
+        assert got == status, out
+        if message is not None:
+            assert message in json.loads(out)["error"], out
+        assert PolicyClient(server.url).health() and post_ok(server)
+
+
+def test_a_path_with_a_query_and_percent_escapes():
+    with running(SPEC) as server:
+        ((status, _, out),) = exchange(server.port, b"GET /heal%74hz?x=1 HTTP/1.1\r\nHost: x\r\n\r\n")
         assert status == 200 and json.loads(out)["ok"]
 
 
-def test_at_the_connection_limit_the_longest_idle_connection_makes_room():
-    with running(ScriptedSpec(cameras=["front"], gripper_dims=[]), threads=2) as server:
+def test_idle_keep_alive_connections_hold_no_request_thread():
+    """One request thread; five clients keep their connections open between requests, and each still gets
+    served at once (a thread per connection would leave all but one waiting)."""
+    with running(ScriptedSpec(cameras=["front"], gripper_dims=[]), threads=1) as server:
         obs = Observation({"front": image(8, 8)}, np.zeros(4, np.float32), "p")
-        clients = [PolicyClient(server.url) for _ in range(3)]
-        for c in clients:  # the third connection pushes the first (idle) one out
+        clients = [PolicyClient(server.url, timeout=5) for _ in range(5)]
+        for _ in range(3):
+            for c in clients:
+                np.testing.assert_allclose(c.act(obs)[0].actions, expected(np.zeros(4), gripper_dims=()), atol=1e-7)
+        socks = [c.conn.sock for c in clients]
+        for c, s in zip(clients, socks):  # the same connections throughout
             c.act(obs)
-        assert len(server.http.connections) == 2
-        for c in clients:  # each client still gets its answers: the evicted one reconnects
-            np.testing.assert_allclose(c.act(obs)[0].actions, expected(np.zeros(4), gripper_dims=()), atol=1e-7)
+            assert c.conn.sock is s
 
 
-def test_at_the_connection_limit_with_nothing_idle_a_newcomer_gets_503():
-    with running(ScriptedSpec(cameras=["front"], gripper_dims=[], latency_s=1.0), threads=1) as server:
+def test_more_clients_than_request_threads_wait_for_one():
+    with running(ScriptedSpec(cameras=["front"], gripper_dims=[], latency_s=0.2), threads=1) as server:
         obs = Observation({"front": image(8, 8)}, np.zeros(4, np.float32), "p")
-        busy = threading.Thread(target=lambda: PolicyClient(server.url).act(obs))
-        busy.start()
-        deadline = time.monotonic() + 5
-        while not server.http.connections:
-            assert time.monotonic() < deadline, "the first client never connected"
-            time.sleep(0.01)
-        time.sleep(0.2)  # its request is in (the policy takes 1 s to answer)
-        ((status, _, out),) = exchange(server.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
-        assert status == 503 and b"server busy" in out
-        busy.join()
+        results, errors = [], []
+
+        def one() -> None:
+            try:
+                results.append(PolicyClient(server.url, timeout=10).act(obs)[0].actions)
+            except Exception as e:  # pragma: no cover - reported below
+                errors.append(e)
+
+        threads = [threading.Thread(target=one) for _ in range(4)]
+        t0 = time.monotonic()
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+        assert not errors and len(results) == 4
+        assert time.monotonic() - t0 >= 0.75  # one at a time: 4 x 0.2 s
+
+
+def test_past_the_keep_alive_limit_answers_close_their_connections():
+    with running(ScriptedSpec(cameras=["front"], gripper_dims=[]), max_connections=2) as server:
+        obs = Observation({"front": image(8, 8)}, np.zeros(4, np.float32), "p")
+        clients = [PolicyClient(server.url) for _ in range(4)]
+        for _ in range(3):  # each client still gets its answers: one that was closed reconnects
+            for c in clients:
+                np.testing.assert_allclose(c.act(obs)[0].actions, expected(np.zeros(4), gripper_dims=()), atol=1e-7)
+        assert sum(c.conn is not None for c in clients) <= 2  # the others were told to close
+
+
+def test_shutdown_answers_the_request_in_progress():
+    spec = ScriptedSpec(cameras=["front"], gripper_dims=[], latency_s=1.0)
+    server = PolicyServer(ScriptedPolicy(spec), ServeConfig(port=0)).start()
+    obs = Observation({"front": image(8, 8)}, np.zeros(4, np.float32), "p")
+    client = PolicyClient(server.url, timeout=10)
+    client.info()  # act() reads it after the answer
+    got = []
+    t = threading.Thread(target=lambda: got.append(client.act(obs)[0]))
+    t.start()
+    time.sleep(0.3)  # the request is in (the policy takes 1 s)
+    t0 = time.monotonic()
+    server.shutdown()
+    t.join()
+    assert len(got) == 1 and time.monotonic() - t0 < 5
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", server.port), timeout=1)

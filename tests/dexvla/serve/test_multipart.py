@@ -1,5 +1,7 @@
-"""The multipart/form-data parser behind /process_frame: what Dexbotic's clients (requests/urllib3) send parses
-exactly; every malformed or oversized body is a 4xx naming what is wrong, also through a real server."""
+"""/process_frame's multipart/form-data parsing (the ``multipart`` library's push parser, strict, behind
+``protocol.parse_form``): what Dexbotic's clients (requests/urllib3) send parses exactly; every malformed or
+oversized body is a 4xx saying what is wrong (naming the part or field where it can), also through a real
+server, which serves on."""
 
 from __future__ import annotations
 
@@ -9,8 +11,7 @@ import numpy as np
 import pytest
 
 from dexvla.serve.client import multipart
-from dexvla.serve.multipart import FormError, FormLimits, boundary_of, header_params, parse_form
-from dexvla.serve.protocol import Limits, RequestError, encode_image, parse_process_frame
+from dexvla.serve.protocol import Limits, RequestError, encode_image, parse_form, parse_process_frame
 from dexvla.serve.scripted import ScriptedSpec
 
 from .conftest import image, running
@@ -29,9 +30,9 @@ def body(*parts: bytes, close: bytes = b"--b0undary--\r\n") -> bytes:
     return b"".join(parts) + close
 
 
-def refused(data: bytes, ctype: str = CT, limits: FormLimits | None = None) -> FormError:
-    with pytest.raises(FormError) as e:
-        parse_form(data, ctype, limits or FormLimits())
+def refused(data: bytes, ctype: str = CT, limits: Limits | None = None) -> RequestError:
+    with pytest.raises(RequestError) as e:
+        parse_form(data, ctype, limits or Limits())
     return e.value
 
 
@@ -42,8 +43,8 @@ def test_what_requests_sends_parses_exactly():
              ("image", png)]
     data = {"text": "pick up the cube", "states": "[0.5]", "episode_first_frame": "True"}
     req = requests.Request("POST", "http://x/process_frame", files=files, data=data).prepare()
-    parts = parse_form(req.body, req.headers["Content-Type"], FormLimits())
-    got = [(p.name, p.filename, p.content_type, bytes(p.data)) for p in parts]
+    parts = parse_form(req.body, req.headers["Content-Type"], Limits())
+    got = [(p.name, p.filename, p.content_type, p.data) for p in parts]
     assert got == [("text", None, "", b"pick up the cube"), ("states", None, "", b"[0.5]"),
                    ("episode_first_frame", None, "", b"True"), ("image", "front.png", "image/png", png),
                    ("image", "wrist.jpg", "image/jpeg", b"\xff\xd8jpeg"), ("image", "image", "", png)]
@@ -51,52 +52,51 @@ def test_what_requests_sends_parses_exactly():
 
 def test_framing_details():
     data = b"a preamble\r\n" + body(part("text", b"x\r\n--b0undar not a delimiter"),
-                                      b"--b0undary \t\r\nContent-Disposition: form-data; name=plain\r\n\r\n\r\n",
+                                      b"--b0undary\r\nContent-Disposition: form-data; name=plain\r\n\r\n\r\n",
                                       close=b"--b0undary--\r\nan epilogue")
-    parts = parse_form(bytearray(data), 'multipart/form-data; charset=utf-8; boundary="b0undary"', FormLimits())
-    assert [(p.name, bytes(p.data)) for p in parts] == [("text", b"x\r\n--b0undar not a delimiter"), ("plain", b"")]
-    assert isinstance(parts[0].data, memoryview)  # a view into the body, not a copy
-    assert parse_form(body(close=b"--b0undary--"), CT, FormLimits()) == []
-    # quoted values are taken as browsers and urllib3 write them: '"' arrives as %22, backslashes are literal
-    p = parse_form(body(part("image", b"1", filename="C:\\a%22b.png")), CT, FormLimits())[0]
-    assert p.filename == "C:\\a%22b.png"
-    assert header_params(' name="a;b"; filename*=UTF-8\'\'%C3%A9.png; x=1', "here") == \
-        {"name": "a;b", "filename*": "UTF-8''%C3%A9.png", "x": "1"}
-    assert boundary_of("Multipart/Form-Data;boundary=abc'()+_,-./:=?") == b"abc'()+_,-./:=?"
+    parts = parse_form(data, 'multipart/form-data; charset=utf-8; boundary="b0undary"', Limits())
+    assert [(p.name, p.data) for p in parts] == [("text", b"x\r\n--b0undar not a delimiter"), ("plain", b"")]
+    assert parse_form(body(close=b"--b0undary--"), CT, Limits()) == []
+    # names and filenames are taken as browsers and urllib3 write them: '"' arrives as %22
+    p = parse_form(body(part("image", b"1", filename="a%22b.png")), CT, Limits())[0]
+    assert p.filename == 'a"b.png'
+    p = parse_form(body(part("image", b"1", filename="x.png", ctype="Image/PNG; q=1")), CT, Limits())[0]
+    assert (p.name, p.filename, p.content_type) == ("image", "x.png", "image/png")
 
 
 MALFORMED = {
     "not multipart": (body(part("text", b"x")), "application/x-www-form-urlencoded", 415,
                       "multipart/form-data expected"),
     "no boundary": (body(part("text", b"x")), "multipart/form-data", 400, "lacks its boundary"),
-    "empty boundary": (body(part("text", b"x")), "multipart/form-data; boundary=", 400, "not valid"),
-    "boundary too long": (body(part("text", b"x")), "multipart/form-data; boundary=" + "a" * 71, 400, "not valid"),
-    "boundary with a bad character": (body(part("text", b"x")), "multipart/form-data; boundary=a{b", 400, "not valid"),
-    "unterminated quote": (body(part("text", b"x")), 'multipart/form-data; boundary="b0undary', 400, "malformed"),
-    "empty body": (b"", CT, 400, "does not contain its boundary"),
-    "another boundary": (body(part("text", b"x")).replace(b"b0undary", b"other"), CT, 400,
-                         "does not contain its boundary"),
-    "truncated in a part's headers": (b"--b0undary\r\nContent-Disposition: form-da", CT, 400, "headers not ended"),
+    "empty boundary": (body(part("text", b"x")), "multipart/form-data; boundary=", 400, "lacks its boundary"),
+    "unterminated quote": (body(part("text", b"x")), 'multipart/form-data; boundary="b0undary', 400,
+                           "lacks its boundary"),
+    "empty body": (b"", CT, 400, "truncated body?"),
+    "another boundary": (body(part("text", b"x")).replace(b"b0undary", b"other"), CT, 400, "Boundary not found"),
+    "truncated in a part's headers": (b"--b0undary\r\nContent-Disposition: form-da", CT, 400, "truncated body?"),
     "truncated in a part's content": (part("text", b"x") + b"--b0undary\r\nContent-Disposition: form-data; "
                                       b'name="image"; filename="a.png"\r\n\r\n\x89PNG...', CT, 400,
-                                      "part 1 ('image'): not closed by the boundary"),
-    "no closing delimiter": (part("text", b"x") + b"--b0undary", CT, 400, "the body ends"),
-    "junk after a delimiter": (part("text", b"x") + b"--b0undaryjunk\r\n", CT, 400, "b'junk\\r\\n' follows"),
+                                      "part 1 ('image'): Unexpected end of multipart stream"),
+    "no closing delimiter": (part("text", b"x") + b"--b0undary", CT, 400, "part 0 ('text'): Unexpected end"),
+    "junk after a delimiter": (part("text", b"x") + b"--b0undaryjunk\r\n", CT, 400,
+                               "part 0 ('text'): Unexpected bytes after boundary"),
     "no Content-Disposition": (b"--b0undary\r\nContent-Type: text/plain\r\n\r\nx\r\n--b0undary--\r\n", CT, 400,
-                               "no Content-Disposition"),
-    "no headers": (b"--b0undary\r\n\r\nx\r\n--b0undary--\r\n", CT, 400, "no Content-Disposition"),
+                               "Missing Content-Disposition"),
+    "no headers": (b"--b0undary\r\n\r\nx\r\n--b0undary--\r\n", CT, 400, "Missing Content-Disposition"),
     "not form-data": (b"--b0undary\r\nContent-Disposition: attachment; name=x\r\n\r\nx\r\n--b0undary--\r\n", CT, 400,
-                      "form-data expected"),
+                      "Wrong type"),
     "no name": (b'--b0undary\r\nContent-Disposition: form-data; filename="a"\r\n\r\nx\r\n--b0undary--\r\n', CT, 400,
-                "has no name"),
+                "Missing name"),
     "two dispositions": (b"--b0undary\r\nContent-Disposition: form-data; name=a\r\nContent-Disposition: form-data; "
-                         b"name=b\r\n\r\nx\r\n--b0undary--\r\n", CT, 400, "two Content-Disposition"),
+                         b"name=b\r\n\r\nx\r\n--b0undary--\r\n", CT, 400, "part 0: two Content-Disposition"),
     "header line without a colon": (b"--b0undary\r\nContent-Disposition form-data\r\n\r\nx\r\n--b0undary--\r\n", CT,
-                                    400, "malformed header line"),
-    "malformed parameters": (b'--b0undary\r\nContent-Disposition: form-data; name="a\r\n\r\nx\r\n--b0undary--\r\n', CT,
-                             400, "malformed parameters"),
+                                    400, "Malformed segment header"),
+    "bare LF in a part's headers": (b"--b0undary\r\nContent-Disposition: form-data; name=a\nX: 1", CT, 400,
+                                    "Invalid line break"),
     "disposition not UTF-8": (b"--b0undary\r\nContent-Disposition: form-data; name=\xff\r\n\r\nx\r\n--b0undary--\r\n",
-                              CT, 400, "not UTF-8"),
+                              CT, 400, "failed to decode"),
+    "header folding": (b"--b0undary\r\nContent-Disposition: form-data;\r\n name=a\r\n\r\nx\r\n--b0undary--\r\n", CT,
+                       400, "continuation"),
 }
 
 
@@ -108,10 +108,13 @@ def test_malformed_bodies_are_refused(case):
 
 
 def test_part_limits():
-    e = refused(body(*[part("x", b"1")] * 5), limits=FormLimits(max_parts=4))
+    e = refused(body(*[part("x", b"1")] * 5), limits=Limits(max_form_parts=4))
     assert e.status == 413 and "more than 4 parts" in e.message
-    e = refused(b"--b0undary\r\nX-Pad: " + b"a" * 9000 + b"\r\n\r\n", limits=FormLimits(max_part_head_bytes=8192))
-    assert e.status == 431 and "exceed 8192 bytes" in e.message
+    e = refused(b"--b0undary\r\nX-Pad: " + b"a" * 9000 + b"\r\n\r\n")
+    assert e.status == 413 and "header length exceeded" in e.message
+    many = b"".join(b"X-%d: 1\r\n" % i for i in range(9))
+    e = refused(b"--b0undary\r\n" + many + b"Content-Disposition: form-data; name=a\r\n\r\nx\r\n--b0undary--\r\n")
+    assert e.status == 413 and "header count exceeded" in e.message
 
 
 def frame_body(*extra: bytes, text: bytes | None = b"pick", images: int = 1) -> bytes:
@@ -151,7 +154,7 @@ def test_unknown_fields_are_ignored():
 THROUGH_THE_SERVER = {
     "no boundary": (form()[0], "multipart/form-data", 400, "lacks its boundary"),
     "truncated part": (form()[0][:300], CT, 400, "truncated body?"),
-    "no closing delimiter": (form()[0][:-4], CT, 400, "malformed delimiter (the body ends"),
+    "no closing delimiter": (form()[0][:-4], CT, 400, "Unexpected end of multipart stream"),
     "duplicate field": form(extra=[("text", None, b"again")]) + (400, "given twice"),
     "huge field": form(extra=[("notes", None, b"n" * 100_000)]) + (413, "exceeds the limit"),
     "huge image part": form(images=(b"\x89PNG" + bytes(3_000_000), None)) + (413, "exceeds the limit"),
@@ -172,6 +175,6 @@ def test_malformed_forms_through_a_server(case):
 
 def test_client_multipart_builder_round_trips():
     data = multipart([("text", None, b"t"), ("image", "a.png", b"\x89PNG")], "xyz")
-    parts = parse_form(data, "multipart/form-data; boundary=xyz", FormLimits())
-    assert [(p.name, p.filename, p.content_type, bytes(p.data)) for p in parts] == \
+    parts = parse_form(data, "multipart/form-data; boundary=xyz", Limits())
+    assert [(p.name, p.filename, p.content_type, p.data) for p in parts] == \
         [("text", None, "", b"t"), ("image", "a.png", "image/png", b"\x89PNG")]

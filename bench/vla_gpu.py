@@ -2,7 +2,10 @@
 tower, DiT-B head, 224 px, bf16), and inference latency per action chunk for CogACT (10 DDIM steps with CFG)
 and pi0 (10 Euler steps over the cached prefix), eager and as one CUDA graph.
 
-    python bench/vla_gpu.py --out results.json [--batch 32 64] [--steps 20]
+    python bench/vla_gpu.py --out results.json [--batch 32 64 128] [--steps 20] [--compile none blocks]
+
+The training step is the loop's own (:func:`dexvla.train.loop.train_step`: autocast forward, backward,
+clipping, fused AdamW), eager and with every block compiled (``trainer.compile``, on by default on CUDA).
 
 Models are random inits of the published shapes (no weights are downloaded); speed does not depend on the
 values. FLOPs per training step are counted by torch's FlopCounterMode over a real step (forward + backward:
@@ -31,14 +34,18 @@ from dexvla.policies.cogact import CogACTConfig  # noqa: E402
 from dexvla.policies.graphed import GraphedPredict  # noqa: E402
 from dexvla.policies.pi0 import Pi0Config  # noqa: E402
 from dexvla.policies.processor import Processor  # noqa: E402
+from dexvla.train.compile import compile_blocks  # noqa: E402
 from dexvla.train.optim import make_optimizer  # noqa: E402
-from dexvla.exp.config import OptimizerConfig  # noqa: E402
+from dexvla.exp.config import OptimizerConfig, TrainerConfig  # noqa: E402
+from dexvla.train.dist import DistInfo  # noqa: E402
+from dexvla.train.loop import train_step  # noqa: E402
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 VLM = VLMConfig(llm="qwen2.5-0.5b", vision="siglip-base", image_size=224)
 TINY_VLM = VLMConfig(image_size=224)  # --tiny: check the script itself on a CPU
 DEV = "cuda" if torch.cuda.is_available() else "cpu"
 PROFILE = False
+FLOP_BATCH = 16
 PROMPTS = ["pick up the red cube and put it in the basket", "stack the green cube on the blue cube",
            "press the buttons in order: red, green, blue", "put the fruits in the basket"]
 
@@ -86,38 +93,73 @@ def cuda_time(fn, reps: int) -> list[float]:  # noqa: ANN001
     return out
 
 
-def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_model: bool = False) -> dict:  # noqa: ANN001
+def kernel_kind(name: str) -> str:
+    n = name.lower()
+    for kind, keys in (("gemm", ("gemm", "sm90_xmma", "cutlass", "nvjet", "cublas")),
+                       ("attention", ("flash", "fmha", "attention", "efficient")),
+                       ("optimizer", ("adam", "foreach", "multi_tensor")),
+                       ("triton (fused)", ("triton",)), ("reduce / norm", ("reduce", "norm", "softmax")),
+                       ("copy / cast", ("copy", "cast", "convert")), ("elementwise", ("elementwise", "vectorized"))):
+        if any(k in n for k in keys):
+            return kind
+    return "other"
+
+
+def profile_step(step, label: str) -> None:  # noqa: ANN001
+    """GPU busy time by kernel kind over 3 steps, the top kernels, and the wall time of those steps."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(3):
+            step()
+        torch.cuda.synchronize()
+    wall = (time.perf_counter() - t0) / 3 * 1e3
+    events = [e for e in prof.key_averages() if e.device_type.name == "CUDA" or getattr(e, "self_device_time_total", 0)]
+    kinds: dict[str, float] = {}
+    for e in events:
+        us = getattr(e, "self_device_time_total", 0.0)
+        kinds[kernel_kind(e.key)] = kinds.get(kernel_kind(e.key), 0.0) + us / 3e3
+    busy = sum(kinds.values())
+    print(f"profile {label}: wall {wall:.0f} ms/step (profiled), GPU busy {busy:.0f} ms/step; "
+          + ", ".join(f"{k} {v:.1f}" for k, v in sorted(kinds.items(), key=lambda kv: -kv[1])), flush=True)
+    print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=40, max_name_column_width=90),
+          flush=True)
+
+
+def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_mode: str = "none") -> dict:  # noqa: ANN001
     cfg = CogACTConfig(vlm=vlm, dit_size="B", horizon=16)
     policy, proc = make(cfg, tok)
     policy.to(DEV).train()
     opt = make_optimizer(policy, OptimizerConfig(lr=1e-5))
     batch = batch_of(proc, cfg, batch_size)
-    fwd = torch.compile(policy, dynamic=False) if compile_model else policy
 
-    def step() -> None:
-        with torch.autocast(DEV, dtype=torch.bfloat16):
-            loss, _ = fwd(batch)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
+    info = DistInfo(rank=0, local_rank=0, world_size=1, device=torch.device(DEV), backend=None)
+    trainer = TrainerConfig(precision="auto", max_grad_norm=1.0)
 
-    for _ in range(3):
-        step()
-    if PROFILE:
-        from torch.profiler import ProfilerActivity, profile
+    def step() -> None:  # what the training loop runs for one optimizer step
+        train_step(policy, policy, [batch], opt, trainer, info)
 
-        with profile(activities=[ProfilerActivity.CUDA]) as prof:
-            for _ in range(3):
-                step()
-            torch.cuda.synchronize()
-        print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=70))
     from torch.utils.flop_counter import FlopCounterMode
 
+    # FLOPs are linear in the batch: counted eagerly on a slice of it (the compiled step does the same matmuls;
+    # an eager step of the whole batch would need more memory than the compiled one)
+    small = {k: v[:FLOP_BATCH] if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     counter = FlopCounterMode(display=False)
     with counter:
+        train_step(policy, policy, [small], opt, trainer, info)
+    flops = counter.get_total_flops() * batch_size / min(batch_size, FLOP_BATCH)
+    if compile_mode == "blocks":
+        compile_blocks(policy)
+    if DEV == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    for _ in range(3):
         step()
-    flops = counter.get_total_flops()
+    warmup_s = time.perf_counter() - t0
+    if PROFILE:
+        profile_step(step, f"batch {batch_size}, compile {compile_mode}")
     times = cuda_time(step, steps)
     t = statistics.median(times)
     mem = torch.cuda.max_memory_allocated() / 2**30 if DEV == "cuda" else float("nan")
@@ -125,7 +167,8 @@ def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_model:
     mfu = flops / t / peak_flops()
     return {"batch": batch_size, "seq_len": int(batch["input_ids"].shape[1]), "params_M": params / 1e6,
             "step_ms": 1000 * t, "samples_per_s": batch_size / t, "tflops_per_step": flops / 1e12,
-            "achieved_tflops": flops / t / 1e12, "mfu": mfu, "max_mem_GiB": mem, "compiled": compile_model}
+            "achieved_tflops": flops / t / 1e12, "mfu": mfu, "max_mem_GiB": mem, "compile": compile_mode,
+            "warmup_s": warmup_s}
 
 
 def latency(cfg, tok, reps: int) -> dict:  # noqa: ANN001
@@ -156,7 +199,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, nargs="+", default=[32, 64])
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--reps", type=int, default=50)
-    ap.add_argument("--compile", action="store_true", help="also time the training step under torch.compile")
+    ap.add_argument("--compile", nargs="+", default=["none", "blocks"], choices=["none", "blocks"],
+                    help="how to run the training step: eager (none) and/or each block compiled (blocks, what "
+                         "trainer.compile=auto does on CUDA)")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--profile", action="store_true", help="print the training step's top CUDA kernels")
@@ -190,12 +235,12 @@ def main() -> None:
         dump()
     if not args.skip_train:
         for b in args.batch:
-            for comp in ([False, True] if args.compile else [False]):
+            for comp in args.compile:
                 if DEV == "cuda":
                     torch.cuda.empty_cache()
                 r = train_speed(vlm, b, args.steps, tok, comp)
                 res["train"].append(r)
-                print(f"train cogact-0.5B batch {b}{' compiled' if comp else ''}: {r['step_ms']:.0f} ms/step, "
+                print(f"train cogact-0.5B batch {b}, compile {comp}: {r['step_ms']:.0f} ms/step, "
                       f"{r['samples_per_s']:.0f} samples/s, {r['achieved_tflops']:.0f} TFLOP/s, "
                       f"MFU {100 * r['mfu']:.1f}% "
                       f"(goal 35%: {r['mfu'] / 0.35:.2f}x), {r['max_mem_GiB']:.1f} GiB", flush=True)

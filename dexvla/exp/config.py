@@ -18,6 +18,7 @@ _SERVE = ServeConfig()  # the server's defaults are the inference section's
 PRECISIONS = ("auto", "fp32", "bf16")
 STRATEGIES = ("ddp", "fsdp")
 SCHEDULES = ("cosine", "linear", "constant")
+COMPILE_MODES = ("auto", "blocks", "none")
 
 
 def _check(name: str, value: object, allowed: tuple) -> None:
@@ -42,6 +43,7 @@ class TrainerConfig(Config):
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "auto"  # auto (bf16 autocast on GPU, fp32 on CPU) | fp32 | bf16
     strategy: str = "ddp"  # ddp | fsdp (shards each LLM/vision/expert layer; for models that do not fit a GPU)
+    compile: str = "auto"  # auto (blocks on CUDA, none on the CPU) | blocks (torch.compile each layer) | none
     ema_decay: float = 0.0  # 0: no EMA; else the EMA weights are what the checkpoint's model.safetensors holds
     tensorboard: bool = True  # also log to TensorBoard when it is installed
     progress: bool = True
@@ -49,6 +51,7 @@ class TrainerConfig(Config):
     def __post_init__(self) -> None:
         _check("trainer.precision", self.precision, PRECISIONS)
         _check("trainer.strategy", self.strategy, STRATEGIES)
+        _check("trainer.compile", self.compile, COMPILE_MODES)
         for name in ("max_steps", "batch_size", "grad_accum", "log_every", "save_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"trainer.{name} must be >= 1, got {getattr(self, name)}")

@@ -110,6 +110,16 @@ class VLAPolicy(nn.Module):
         """The modules that are not the VLM (the action head)."""
         return [m for n, m in self.named_children() if n != "vlm"]
 
+    def blocks(self) -> list[nn.Module]:
+        """The repeated layers, in forward order: the vision tower's, the LLM's, then every block list of the
+        head. FSDP shards them one by one; ``trainer.compile`` compiles each of them."""
+        out = list(self.vlm.vision.layers) + list(self.vlm.decoder.layers)
+        for m in self.head_modules():
+            for sub in m.modules():
+                if isinstance(sub, nn.ModuleList):
+                    out.extend(sub)
+        return out
+
     stateful: ClassVar[bool] = False  # carries state from step to step of an episode
 
     def reset(self) -> None:

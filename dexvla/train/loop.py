@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,6 +114,34 @@ class MetricsLog:
             self.writer.close()
 
 
+def train_step(model: nn.Module, policy: nn.Module, micro_batches: list[dict], optimizer: torch.optim.Optimizer,
+               cfg: TrainerConfig, info: dist.DistInfo, step: int = 0) -> dict[str, list[float]]:
+    """One optimizer step: forward and backward over each micro-batch (gradients synchronized on the last
+    only), clipping to ``cfg.max_grad_norm``, the optimizer's update. Returns the step's values to log
+    (``loss`` and the policy's metrics per micro-batch, ``grad_norm``); raises on a non-finite loss before
+    the update, so the weights never take a NaN step."""
+    optimizer.zero_grad(set_to_none=True)
+    values: dict[str, list[float]] = {}
+    for i, batch in enumerate(micro_batches):
+        sync = i == len(micro_batches) - 1 or not isinstance(model, nn.parallel.DistributedDataParallel)
+        scale = global_share(batch, policy, info)
+        with (contextlib.nullcontext() if sync else model.no_sync()), autocast(info.device, cfg.precision):
+            loss, metrics = model(batch)
+            loss = loss * scale
+            (loss / len(micro_batches)).backward()
+        loss = float(loss.detach())
+        if not math.isfinite(loss):
+            raise FloatingPointError(f"step {step}: the loss is {loss}")
+        values.setdefault("loss", []).append(loss)
+        for k, v in metrics.items():
+            values.setdefault(k, []).append(float(v))
+    if cfg.max_grad_norm > 0:
+        norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+        values["grad_norm"] = [float(norm)]
+    optimizer.step()
+    return values
+
+
 def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.DataLoader, sampler: ResumableSampler,
                optimizer: torch.optim.Optimizer, scheduler: Any, cfg: TrainerConfig, info: dist.DistInfo,
                output_dir: Path, save: Callable[[LoopState], Path], state: LoopState, ema: EMA | None = None,
@@ -135,32 +164,19 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
     model.train()
     try:
         while state.step < cfg.max_steps:
-            optimizer.zero_grad(set_to_none=True)
-            for micro in range(cfg.grad_accum):
+            micro_batches = []
+            for _ in range(cfg.grad_accum):
                 if state.batches_into_epoch >= per_epoch:
                     state.epoch, state.batches_into_epoch = state.epoch + 1, 0
                     sampler.start(state.epoch, 0)
                     batches = iter(loader)
-                batch = next(batches)
+                micro_batches.append(next(batches))
                 state.batches_into_epoch += 1
-                sync = micro == cfg.grad_accum - 1 or not isinstance(model, nn.parallel.DistributedDataParallel)
-                scale = global_share(batch, policy, info)
-                with (contextlib.nullcontext() if sync else model.no_sync()), autocast(info.device, cfg.precision):
-                    loss, metrics = model(batch)
-                    loss = loss * scale
-                    (loss / cfg.grad_accum).backward()
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"step {state.step}: the loss is {float(loss)}")
-                window.setdefault("loss", []).append(float(loss.detach()))
-                for k, v in metrics.items():
-                    window.setdefault(k, []).append(float(v))
-                n = batch["input_ids"].shape[0] * info.world_size
+                n = micro_batches[-1]["input_ids"].shape[0] * info.world_size
                 samples_window += n
                 state.samples_seen += n
-            if cfg.max_grad_norm > 0:
-                norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-                window.setdefault("grad_norm", []).append(float(norm))
-            optimizer.step()
+            for k, v in train_step(model, policy, micro_batches, optimizer, cfg, info, state.step).items():
+                window.setdefault(k, []).extend(v)
             scheduler.step()
             if ema is not None:
                 ema.update(policy)

@@ -23,6 +23,7 @@ from ..policies.base import VLAPolicy
 from ..policies.processor import Processor
 from . import checkpoint as ckpt
 from . import dist
+from .compile import compile_blocks, wants_compile
 from .loop import LoopState, ResumableSampler, train_loop
 from .optim import EMA, make_optimizer, make_scheduler
 
@@ -35,12 +36,7 @@ TOKENIZER_DIR = "tokenizer"
 
 def fsdp_units(policy: VLAPolicy) -> tuple[type, ...]:
     """The layer classes FSDP shards one by one: the LLM's and vision tower's layers, the head's blocks."""
-    kinds = {type(layer) for layer in policy.vlm.decoder.layers} | {type(layer) for layer in policy.vlm.vision.layers}
-    for m in policy.head_modules():
-        for sub in m.modules():
-            if isinstance(sub, torch.nn.ModuleList):
-                kinds |= {type(x) for x in sub}
-    return tuple(kinds)
+    return tuple({type(block) for block in policy.blocks()})
 
 
 def _shared_setup(exp: BaseExp, info: dist.DistInfo) -> tuple[Any, NormStats, Any, DatasetInfo]:
@@ -96,6 +92,9 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
         if ema is not None and "ema" in restored:
             ema.load(restored["ema"])
         dist.log(f"resumed from {resume_from} at step {state.step}")
+    if wants_compile(exp.trainer.compile, info.device):
+        dist.log(f"compiling {compile_blocks(policy)} blocks (trainer.compile={exp.trainer.compile}; the first "
+                 "steps are slow)")
     model = dist.wrap_model(policy, info, strategy=exp.trainer.strategy, fsdp_modules=fsdp_units(policy),
                             mixed_precision=torch.bfloat16 if info.device.type == "cuda" else None)
 

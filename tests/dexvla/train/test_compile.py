@@ -1,0 +1,80 @@
+"""Regional compilation (trainer.compile) and the training loop's optimizer step."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dexvla.exp.config import OptimizerConfig, TrainerConfig
+from dexvla.train.compile import compile_blocks, wants_compile
+from dexvla.train.dist import DistInfo
+from dexvla.train.loop import train_step
+from dexvla.train.optim import make_optimizer
+from tests.dexvla.policies.helpers import batch, tiny_policy
+
+CPU = DistInfo(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"), backend=None)
+
+
+@pytest.mark.parametrize("name", ["cogact", "pi0", "memvla"])
+def test_blocks_are_every_repeated_layer(name):
+    policy, _ = tiny_policy(name)
+    blocks = policy.blocks()
+    vision, llm = list(policy.vlm.vision.layers), list(policy.vlm.decoder.layers)
+    assert blocks[:len(vision)] == vision
+    assert blocks[len(vision):len(vision) + len(llm)] == llm
+    head = blocks[len(vision) + len(llm):]
+    assert head and all(any(b is m for h in policy.head_modules() for m in h.modules()) for b in head)
+    assert not any(b is m for b in head for m in policy.vlm.modules())
+    if name == "pi0":
+        assert all(type(b).__name__ == "ExpertLayer" for b in head)
+
+
+def test_compile_modes():
+    assert not wants_compile("auto", torch.device("cpu"))
+    assert wants_compile("auto", torch.device("cuda"))
+    assert wants_compile("blocks", torch.device("cpu"))
+    assert not wants_compile("none", torch.device("cuda"))
+    with pytest.raises(ValueError, match="trainer.compile"):
+        TrainerConfig(compile="jit")
+
+
+def test_train_step_refuses_a_nan_loss_before_the_update():
+    policy, proc = tiny_policy("cogact")
+    policy.train()
+    opt = make_optimizer(policy, OptimizerConfig(lr=1e-2))
+    b = batch(proc, 4)
+    values = train_step(policy, policy, [b, batch(proc, 4, seed=1)], opt, TrainerConfig(), CPU, step=0)
+    assert len(values["loss"]) == 2 and all(math.isfinite(v) for v in values["loss"])
+    assert len(values["grad_norm"]) == 1
+    before = {n: p.detach().clone() for n, p in policy.named_parameters()}
+    b["actions"] = torch.full_like(b["actions"], float("nan"))
+    with pytest.raises(FloatingPointError, match="step 7: the loss is nan"):
+        train_step(policy, policy, [b], opt, TrainerConfig(), CPU, step=7)
+    assert all(torch.equal(before[n], p) for n, p in policy.named_parameters())
+
+
+@pytest.mark.slow
+def test_compiled_blocks_match_eager():
+    """The compiled policy computes the same loss and gradients, and keeps its parameter names."""
+    policy, proc = tiny_policy("cogact")
+    policy.train()
+    b = batch(proc, 4)
+    names = list(policy.state_dict())
+
+    def loss_and_grads():
+        policy.zero_grad(set_to_none=True)
+        torch.manual_seed(0)
+        loss, _ = policy(b)
+        loss.backward()
+        return float(loss), {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+
+    eager_loss, eager_grads = loss_and_grads()
+    assert compile_blocks(policy) == len(policy.blocks())
+    loss, grads = loss_and_grads()
+    assert list(policy.state_dict()) == names
+    assert loss == pytest.approx(eager_loss, rel=1e-5)
+    assert grads.keys() == eager_grads.keys()
+    for n, g in grads.items():
+        torch.testing.assert_close(g, eager_grads[n], rtol=1e-4, atol=1e-6, msg=n)

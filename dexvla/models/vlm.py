@@ -56,6 +56,13 @@ def block_mask(valid: torch.Tensor, new_block: torch.Tensor) -> torch.Tensor:
     return (mask | eye)[:, None]
 
 
+def roll_rows(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Row b of ``x`` [B, L, ...] rotated left by ``shift[b]`` positions (negative: right)."""
+    n = x.shape[1]
+    idx = (torch.arange(n, device=x.device)[None] + shift[:, None]) % n
+    return x.gather(1, idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(x.shape))
+
+
 def capturing() -> bool:
     """True while a CUDA graph is being captured (no host synchronization allowed)."""
     return torch.cuda.is_available() and torch.cuda.is_current_stream_capturing()
@@ -132,6 +139,8 @@ class DexboticVLM(nn.Module):
                 mask_4d: torch.Tensor | None = None, cache: DynamicCache | None = None) -> torch.Tensor:
         """Last hidden states [B, L, H]. ``mask_4d`` (see :func:`block_mask`) replaces the causal mask;
         ``cache`` (a DynamicCache) is filled with every layer's keys and values."""
+        if position_ids is None and mask_4d is None and cache is None:
+            return self._causal(embeds, attention_mask)
         if position_ids is None:
             position_ids = positions(attention_mask)
         kw: dict[str, Any] = {"inputs_embeds": embeds, "position_ids": position_ids,
@@ -140,6 +149,18 @@ class DexboticVLM(nn.Module):
         if cache is not None:
             kw[self._cache_kw] = cache
         return self.decoder(**kw).last_hidden_state
+
+    def _causal(self, embeds: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+        """The plain causal forward of left-padded rows, without a mask: each row is rolled so that its
+        padding comes last (a causal token never sees what follows it), the decoder runs with positions
+        0, 1, 2, ... and no attention mask (SDPA's causal kernel, much faster than a masked one), and the
+        hidden states are rolled back. Real tokens get the same positions and context as with the mask."""
+        pads = (~attention_mask.bool()).sum(-1)
+        n = embeds.shape[1]
+        position_ids = torch.arange(n, device=embeds.device)[None].expand(embeds.shape[0], -1)
+        hidden = self.decoder(inputs_embeds=roll_rows(embeds, pads), position_ids=position_ids,
+                              attention_mask=None, use_cache=False).last_hidden_state
+        return roll_rows(hidden, -pads)
 
     def logits(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.llm.get_output_embeddings()(hidden)

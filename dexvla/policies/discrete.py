@@ -89,7 +89,7 @@ class DiscretePolicy(VLAPolicy):
         loss = masked_action_loss(ce.reshape(b, t, d), batch)
         with torch.no_grad():
             acc = masked_action_loss((logits.argmax(-1) == bins).float().reshape(b, t, d), batch)
-        return loss, {"token_acc": float(acc)}
+        return loss, {"token_acc": acc.detach()}
 
     @torch.no_grad()
     def predict(self, batch: Batch, generator: torch.Generator | None = None,

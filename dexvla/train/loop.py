@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,13 +114,13 @@ class MetricsLog:
 
 
 def train_step(model: nn.Module, policy: nn.Module, micro_batches: list[dict], optimizer: torch.optim.Optimizer,
-               cfg: TrainerConfig, info: dist.DistInfo, step: int = 0) -> dict[str, list[float]]:
+               cfg: TrainerConfig, info: dist.DistInfo) -> dict[str, list[torch.Tensor]]:
     """One optimizer step: forward and backward over each micro-batch (gradients synchronized on the last
-    only), clipping to ``cfg.max_grad_norm``, the optimizer's update. Returns the step's values to log
-    (``loss`` and the policy's metrics per micro-batch, ``grad_norm``); raises on a non-finite loss before
-    the update, so the weights never take a NaN step."""
+    only), clipping to ``cfg.max_grad_norm``, the optimizer's update. Returns the step's values to log as
+    detached tensors (``loss`` and the policy's metrics per micro-batch, ``grad_norm``): nothing here waits
+    for the GPU, so it can run ahead of the kernels it queues (:class:`Window` reads them at log time)."""
     optimizer.zero_grad(set_to_none=True)
-    values: dict[str, list[float]] = {}
+    values: dict[str, list[torch.Tensor]] = {}
     for i, batch in enumerate(micro_batches):
         sync = i == len(micro_batches) - 1 or not isinstance(model, nn.parallel.DistributedDataParallel)
         scale = global_share(batch, policy, info)
@@ -129,17 +128,45 @@ def train_step(model: nn.Module, policy: nn.Module, micro_batches: list[dict], o
             loss, metrics = model(batch)
             loss = loss * scale
             (loss / len(micro_batches)).backward()
-        loss = float(loss.detach())
-        if not math.isfinite(loss):
-            raise FloatingPointError(f"step {step}: the loss is {loss}")
-        values.setdefault("loss", []).append(loss)
+        values.setdefault("loss", []).append(loss.detach())
         for k, v in metrics.items():
-            values.setdefault(k, []).append(float(v))
+            values.setdefault(k, []).append(torch.as_tensor(v).detach())
     if cfg.max_grad_norm > 0:
         norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-        values["grad_norm"] = [float(norm)]
+        values["grad_norm"] = [norm.detach()]
     optimizer.step()
     return values
+
+
+class Window:
+    """The values of the steps since the last log, kept on the device until read.
+
+    :meth:`means` (at log time) and :meth:`check` (before every checkpoint) read them back; a non-finite
+    loss raises ``FloatingPointError`` naming its step, so weights that took a NaN step are never saved."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, list[torch.Tensor]] = {}
+        self.loss_steps: list[int] = []
+        self.checked = 0
+
+    def add(self, step: int, values: dict[str, list[torch.Tensor]]) -> None:
+        self.loss_steps += [step] * len(values.get("loss", []))
+        for k, v in values.items():
+            self.values.setdefault(k, []).extend(v)
+
+    def check(self) -> None:
+        losses = self.values.get("loss", [])[self.checked:]
+        if losses:
+            finite = torch.isfinite(torch.stack([x.float() for x in losses])).tolist()
+            if not all(finite):
+                i = finite.index(False)
+                raise FloatingPointError(f"step {self.loss_steps[self.checked + i]}: the loss is "
+                                         f"{float(losses[i])}")
+            self.checked += len(losses)
+
+    def means(self) -> dict[str, float]:
+        self.check()
+        return {k: float(torch.stack([x.float() for x in v]).mean()) for k, v in self.values.items() if v}
 
 
 def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.DataLoader, sampler: ResumableSampler,
@@ -159,7 +186,7 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
     batches = iter(loader)
     bar = tqdm(total=cfg.max_steps, initial=state.step, desc="train", unit="step", dynamic_ncols=True,
                disable=not (cfg.progress and info.is_main))
-    window: dict[str, list[float]] = {}
+    window = Window()
     t_window, samples_window = time.perf_counter(), 0
     model.train()
     try:
@@ -175,23 +202,23 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
                 n = micro_batches[-1]["input_ids"].shape[0] * info.world_size
                 samples_window += n
                 state.samples_seen += n
-            for k, v in train_step(model, policy, micro_batches, optimizer, cfg, info, state.step).items():
-                window.setdefault(k, []).extend(v)
+            window.add(state.step, train_step(model, policy, micro_batches, optimizer, cfg, info))
             scheduler.step()
             if ema is not None:
                 ema.update(policy)
             state.step += 1
             bar.update(1)
             if state.step % cfg.log_every == 0 or state.step == cfg.max_steps:
-                values = dist.all_reduce_mean({k: sum(v) / len(v) for k, v in window.items()}, info)
+                values = dist.all_reduce_mean(window.means(), info)
                 elapsed = time.perf_counter() - t_window
                 values["lr"] = optimizer.param_groups[0]["lr"]
                 values["samples_per_s"] = samples_window / max(elapsed, 1e-9)
                 log.write(state.step, values)
                 bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}",
                                 sps=f"{values['samples_per_s']:.1f}")
-                window, t_window, samples_window = {}, time.perf_counter(), 0
+                window, t_window, samples_window = Window(), time.perf_counter(), 0
             if state.step % cfg.save_every == 0 or state.step == cfg.max_steps:
+                window.check()
                 path = save(state)
                 if info.is_main:
                     for cb in callbacks:

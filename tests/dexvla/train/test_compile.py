@@ -10,7 +10,7 @@ import torch
 from dexvla.exp.config import OptimizerConfig, TrainerConfig
 from dexvla.train.compile import compile_blocks, wants_compile
 from dexvla.train.dist import DistInfo
-from dexvla.train.loop import train_step
+from dexvla.train.loop import Window, train_step
 from dexvla.train.optim import make_optimizer
 from tests.dexvla.policies.helpers import batch, tiny_policy
 
@@ -40,19 +40,21 @@ def test_compile_modes():
         TrainerConfig(compile="jit")
 
 
-def test_train_step_refuses_a_nan_loss_before_the_update():
+def test_train_step_and_window():
+    """train_step returns device tensors; the window averages them and names the step of a NaN loss."""
     policy, proc = tiny_policy("cogact")
     policy.train()
     opt = make_optimizer(policy, OptimizerConfig(lr=1e-2))
+    window = Window()
+    window.add(3, train_step(policy, policy, [batch(proc, 4), batch(proc, 4, seed=1)], opt, TrainerConfig(), CPU))
+    means = window.means()
+    assert set(means) == {"loss", "grad_norm"} and all(math.isfinite(v) for v in means.values())
     b = batch(proc, 4)
-    values = train_step(policy, policy, [b, batch(proc, 4, seed=1)], opt, TrainerConfig(), CPU, step=0)
-    assert len(values["loss"]) == 2 and all(math.isfinite(v) for v in values["loss"])
-    assert len(values["grad_norm"]) == 1
-    before = {n: p.detach().clone() for n, p in policy.named_parameters()}
     b["actions"] = torch.full_like(b["actions"], float("nan"))
-    with pytest.raises(FloatingPointError, match="step 7: the loss is nan"):
-        train_step(policy, policy, [b], opt, TrainerConfig(), CPU, step=7)
-    assert all(torch.equal(before[n], p) for n, p in policy.named_parameters())
+    window.add(4, train_step(policy, policy, [batch(proc, 4)], opt, TrainerConfig(), CPU))
+    window.add(5, train_step(policy, policy, [b], opt, TrainerConfig(), CPU))
+    with pytest.raises(FloatingPointError, match="step 5: the loss is nan"):
+        window.check()
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dexvla.models.flow import PrefixKV, euler_sample, flow_target, sample_time
-from dexvla.models.vlm import block_mask, cache_layer, new_cache
+from dexvla.models.vlm import block_mask, cache_layer, new_cache, positions, roll_rows
 from dexvla.policies.discrete import decode_bins, encode_bins
 
 from .helpers import batch, samples, tiny_policy
@@ -49,6 +49,37 @@ def test_block_mask_semantics():
     prefix = block_mask(valid, torch.tensor([1, 0, 0, 1, 0]))[0, 0]  # [pad, p, p | a, a]
     assert prefix[1].tolist() == [False, True, True, False, False]  # the prefix is bidirectional, blind to actions
     assert prefix[3].tolist() == [False, True, True, True, True]  # actions see all, each other too
+
+
+def test_roll_rows():
+    x = torch.arange(12.0).view(2, 6, 1)
+    rolled = roll_rows(x, torch.tensor([2, 0]))
+    assert rolled[0, :, 0].tolist() == [2, 3, 4, 5, 0, 1] and torch.equal(rolled[1], x[1])
+    assert torch.equal(roll_rows(rolled, -torch.tensor([2, 0])), x)
+
+
+def test_unmasked_causal_forward_equals_the_masked_one(monkeypatch):
+    """Left-padded rows run without a mask (rolled so padding comes last) and give the masked forward's
+    hidden states at every real token; SDPA then gets no mask and is_causal."""
+    policy, proc = tiny_policy("cogact")
+    policy.eval()
+    embeds, mask = policy.prefix(batch(proc, 4))
+    assert (~mask).any() and mask.all(0).logical_not().any()  # rows of different lengths
+    calls = []
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+
+    def spy(*args, **kw):
+        calls.append((kw.get("attn_mask") is None, kw.get("is_causal", False)))
+        return sdpa(*args, **kw)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
+    with torch.no_grad():
+        fast = policy.vlm(embeds, mask)
+        assert calls and all(c == (True, True) for c in calls)
+        calls.clear()
+        masked = policy.vlm(embeds, mask, position_ids=positions(mask))
+        assert calls and not any(c[0] for c in calls)
+    torch.testing.assert_close(fast[mask], masked[mask], rtol=1e-5, atol=1e-5)
 
 
 def test_prefix_kv_matches_the_llm_cache():

@@ -16,8 +16,8 @@ The pipeline follows the reference 3DGS tile rasterizer (and gsplat's convention
    skipping alpha < 1/255, stopping before the transmittance falls to 1e-4. In ``hybrid`` mode
    compositing also stops at the mesh depth of the pixel and the mesh colour fills the remaining
    transmittance. On CUDA one thread shades one pixel; on the CPU one thread walks a whole tile and
-   touches only the pixels inside each gaussian's rectangle (the same arithmetic per pixel, far less
-   work when gaussians are small).
+   composites each gaussian into the tile rows its ellipse covers, a row of 16 pixels as one vector
+   (the same arithmetic per pixel, in SIMD lanes, with lane masks in place of branches).
 
 Outputs per view: RGB, expected depth (normalised by alpha), median depth (where the transmittance
 crosses 0.5) and alpha, as float32 arrays of shape (V, H, W[, 3]).
@@ -32,9 +32,10 @@ import warp as wp
 
 from .sh import C0, C1, C2, C3
 
-# forward rendering only; -O3 on the CPU too (the kernels are loop-heavy)
-wp.set_module_options({"enable_backward": False, "optimization_level": 3,
-                       "cpu_compiler_flags": "-march=native -ffast-math -Wno-nan-infinity-disabled"})
+# forward rendering only; -O3 on the CPU too (the kernels are loop-heavy), with 16-float vectors in one
+# AVX-512 register where the CPU has them
+wp.set_module_options({"enable_backward": False, "optimization_level": 3, "cpu_compiler_flags":
+                       "-march=native -mprefer-vector-width=512 -ffast-math -Wno-nan-infinity-disabled"})
 
 # Warp kernels read module-level floats as constants (not tuples)
 C2_0, C2_1, C2_2, C2_3, C2_4 = C2
@@ -346,115 +347,153 @@ def rasterize_pixels(
                  out_rgb, out_depth, out_median, out_alpha)
 
 
-# per pixel of a tile while compositing: transmittance (negative once done), r, g, b, depth sum, median
-vec6 = wp.types.vector(length=6, dtype=wp.float32)
+vec16 = wp.types.vector(length=TILE, dtype=wp.float32)
+# rows of a tile in rasterize_rows' state: one vec16 per (channel, tile row)
+ROW_T, ROW_R, ROW_G, ROW_B, ROW_D, ROW_M, ROW_LIVE, ROW_MESH = 0, 1, 2, 3, 4, 5, 6, 7
+ROW_CHANNELS = 8
+
+
+@wp.func(inline=True)
+def exp_neg16(x: vec16) -> vec16:
+    """:func:`exp_neg` on 16 lanes at once, the polynomial in Estrin's form (a shorter dependency chain)."""
+    y = x * 0.0625
+    y2 = wp.cw_mul(y, y)
+    lo = (vec16(1.0) - y) + wp.cw_mul(y2, vec16(0.5) - y * 0.16666667)
+    hi = (vec16(0.041666668) - y * 0.008333334) + y2 * 0.0013888889
+    p = lo + wp.cw_mul(wp.cw_mul(y2, y2), hi)
+    p = wp.cw_mul(p, p)
+    p = wp.cw_mul(p, p)
+    p = wp.cw_mul(p, p)
+    return wp.cw_mul(p, p)
+
+
+@wp.func(inline=True)
+def is_negative(x: vec16) -> vec16:
+    """1 where x < 0, else 0 (lane masks as numbers: the loops stay branch-free, so they vectorize)."""
+    return vec16(0.5) - 0.5 * wp.sign(x)
+
+
+@wp.func(inline=True)
+def row_alpha(dx: vec16, half_a_dx: vec16, b: float, c: float, dy: float, op: float) -> vec16:
+    """A gaussian's alpha along one tile row (before the 1/255 cut): min(0.999, o exp(-sigma))."""
+    sigma = wp.cw_mul(half_a_dx + vec16(b * dy), dx) + vec16(0.5 * c * dy * dy)
+    return wp.min(vec16(ALPHA_MAX), op * exp_neg16(wp.min(sigma, vec16(8.0))))
+
+
+@wp.func(inline=True)
+def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int), t: int, ly: int, a: vec16,
+                  rec: vec12, hybrid: int, with_depth: int) -> int:
+    """Composite one gaussian (alpha ``a`` per lane) into row ``ly`` of tile ``t``; returns how many of the
+    row's pixels finished."""
+    left = row_left[t, ly]
+    if left == 0:
+        return 0
+    ones = vec16(1.0)
+    z = rec[P_Z]
+    live = rows[t, ROW_LIVE * TILE + ly]
+    if hybrid != 0:  # pixels whose mesh surface is nearer than this gaussian are done
+        live = live - wp.cw_mul(live, is_negative(rows[t, ROW_MESH * TILE + ly] - vec16(z)))
+    a = wp.cw_mul(a, wp.cw_mul(live, ones - is_negative(a - vec16(ALPHA_MIN))))
+    T = rows[t, ROW_T * TILE + ly]
+    # a pixel whose transmittance would fall below T_MIN stops before this gaussian
+    keep = ones - is_negative((T - wp.cw_mul(T, a)) - vec16(T_MIN))
+    a = wp.cw_mul(a, keep)
+    w = wp.cw_mul(a, T)
+    if wp.dot(w, ones) == 0.0 and hybrid == 0:
+        return 0
+    nT = T - w
+    rows[t, ROW_T * TILE + ly] = nT
+    rows[t, ROW_R * TILE + ly] = rows[t, ROW_R * TILE + ly] + rec[P_R] * w
+    rows[t, ROW_G * TILE + ly] = rows[t, ROW_G * TILE + ly] + rec[P_G] * w
+    rows[t, ROW_B * TILE + ly] = rows[t, ROW_B * TILE + ly] + rec[P_BL] * w
+    if with_depth != 0:
+        rows[t, ROW_D * TILE + ly] = rows[t, ROW_D * TILE + ly] + z * w
+        med = rows[t, ROW_M * TILE + ly]
+        first = wp.cw_mul(ones - is_negative(-med), is_negative(nT - vec16(0.5)))  # unset, and T < 0.5
+        rows[t, ROW_M * TILE + ly] = med + z * wp.cw_mul(first, is_negative(-w))
+    live = wp.cw_mul(live, keep)
+    rows[t, ROW_LIVE * TILE + ly] = live
+    now = int(wp.dot(live, ones) + 0.5)
+    row_left[t, ly] = now
+    return left - now
 
 
 @wp.kernel
-def rasterize_tiles(
+def rasterize_rows(
     starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
     proj: wp.array2d(dtype=vec12), width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
     hybrid: int, with_depth: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
-    state: wp.array2d(dtype=vec6), done_rows: wp.array2d(dtype=int),
+    rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int),
     out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
     out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
 ):
-    """One thread per tile, for the CPU: each gaussian visits only the pixels inside its ellipse.
+    """One thread per tile, for the CPU: each gaussian updates whole tile rows, 16 pixels as one vector.
 
-    ``state`` holds each pixel's running sums; ``done_rows`` one bit per finished pixel of each tile
-    row, so that spans whose pixels are all done are skipped at once.
+    Per tile row, ``rows`` holds the transmittance, colour sums, depth sum, median depth, which pixels
+    are still compositing (1/0) and the mesh depth; ``row_left`` counts the row's live pixels, so rows
+    that are done are skipped and the tile stops when none is left. The arithmetic is gsplat's, per lane.
     """
     tile_global = wp.tid()
     v = tile_global // tiles_per_view
     tile = tile_global % tiles_per_view
     x0 = (tile % tiles_x) * TILE
     y0 = (tile // tiles_x) * TILE
-    x1 = wp.min(x0 + TILE, width)
-    y1 = wp.min(y0 + TILE, height)
+    nx = wp.min(x0 + TILE, width) - x0
+    ny = wp.min(y0 + TILE, height) - y0
     n = proj.shape[1]
-    for k in range(TILE * TILE):
-        state[tile_global, k] = vec6(1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    for k in range(TILE):
-        done_rows[tile_global, k] = 0
-    remaining = (x1 - x0) * (y1 - y0)
+    cols = vec16(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0)
+    ones = vec16(1.0)
+    live0 = vec16(0.0)
+    for k in range(nx):
+        live0[k] = 1.0
+    for ly in range(TILE):
+        for c in range(ROW_CHANNELS):
+            rows[tile_global, c * TILE + ly] = vec16(0.0)
+        rows[tile_global, ROW_T * TILE + ly] = ones
+        row_left[tile_global, ly] = 0
+        if ly < ny:
+            rows[tile_global, ROW_LIVE * TILE + ly] = live0
+            row_left[tile_global, ly] = nx
+            if hybrid != 0:
+                md = vec16(3e38)
+                for k in range(nx):
+                    md[k] = mesh_depth[v, y0 + ly, x0 + k]
+                rows[tile_global, ROW_MESH * TILE + ly] = md
+    remaining = nx * ny
     for i in range(starts[tile_global], ends[tile_global]):
         if remaining == 0:
             break
         rec = proj[v, values[i] - v * n]  # the gaussians' memory order is spatial: no gather needed
         mx = rec[P_X] - 0.5 - float(x0)  # centre relative to the first pixel centre of the tile
         my = rec[P_Y] - 0.5 - float(y0)
-        A = rec[P_A]
-        B = rec[P_B]
-        C = rec[P_C]
-        z = rec[P_Z]
-        ry = rec[P_RY]
         op = rec[P_OP]
-        level = rec[P_LEVEL]
-        inv_a = 1.0 / A
-        # rows, then per row the pixels, where sigma <= level (a quadratic in dx), with a small margin
-        ly0 = wp.max(0, int(wp.ceil(my - ry - EDGE)))
-        ly1 = wp.min(y1 - y0, int(wp.floor(my + ry + EDGE)) + 1)
-        q = B * B - A * C
-        two_a_level = 2.0 * A * level
-        for ly in range(ly0, ly1):
+        ly0 = wp.max(0, int(wp.ceil(my - rec[P_RY] - EDGE)))
+        ly1 = wp.min(ny, int(wp.floor(my + rec[P_RY] + EDGE)) + 1)
+        dx = vec16(mx) - cols
+        half_a_dx = (0.5 * rec[P_A]) * dx
+        # two rows per step: their exponentials are independent, so the CPU overlaps them
+        ly = ly0
+        while ly < ly1:
             dy = my - float(ly)
-            disc = q * dy * dy + two_a_level
-            if disc < 0.0:
-                continue
-            sq = wp.sqrt(disc)
-            lx0 = wp.max(0, int(wp.ceil(mx - (sq - B * dy) * inv_a - EDGE)))
-            lx1 = wp.min(x1 - x0, int(wp.floor(mx + (sq + B * dy) * inv_a + EDGE)) + 1)
-            if lx1 <= lx0:
-                continue
-            span = ((1 << lx1) - 1) & ~((1 << lx0) - 1)
-            done = done_rows[tile_global, ly]
-            if (done & span) == span:
-                continue
-            cdy = 0.5 * C * dy * dy
-            bdy = B * dy
-            for lx in range(lx0, lx1):
-                if (done >> lx) & 1:
-                    continue
-                k = ly * TILE + lx
-                s = state[tile_global, k]
-                T = s[0]
-                if hybrid != 0:
-                    if z > mesh_depth[v, y0 + ly, x0 + lx]:
-                        s[0] = -T
-                        state[tile_global, k] = s
-                        done = done | (1 << lx)
-                        remaining -= 1
-                        continue
-                dx = mx - float(lx)
-                sigma = (0.5 * A * dx + bdy) * dx + cdy
-                if sigma < 0.0 or sigma > level:
-                    continue
-                a = wp.min(ALPHA_MAX, op * exp_neg(sigma))
-                if a < ALPHA_MIN:
-                    continue
-                nT = T * (1.0 - a)
-                if nT <= T_MIN:
-                    s[0] = -T
-                    state[tile_global, k] = s
-                    done = done | (1 << lx)
-                    remaining -= 1
-                    continue
-                w = a * T
-                if with_depth != 0:
-                    med = s[5]
-                    if med == 0.0 and nT < 0.5:
-                        med = z
-                    state[tile_global, k] = vec6(nT, s[1] + w * rec[P_R], s[2] + w * rec[P_G],
-                                                 s[3] + w * rec[P_BL], s[4] + w * z, med)
-                else:
-                    state[tile_global, k] = vec6(nT, s[1] + w * rec[P_R], s[2] + w * rec[P_G],
-                                                 s[3] + w * rec[P_BL], s[4], s[5])
-            done_rows[tile_global, ly] = done
-    for py in range(y0, y1):
-        for px in range(x0, x1):
-            s = state[tile_global, (py - y0) * TILE + (px - x0)]
-            finish_pixel(v, py, px, wp.abs(s[0]), wp.vec3(s[1], s[2], s[3]), s[4], s[5], background, hybrid,
-                         mesh_depth, mesh_rgb, out_rgb, out_depth, out_median, out_alpha)
+            if ly + 1 < ly1 and row_left[tile_global, ly] + row_left[tile_global, ly + 1] > 0:
+                a0 = row_alpha(dx, half_a_dx, rec[P_B], rec[P_C], dy, op)
+                a1 = row_alpha(dx, half_a_dx, rec[P_B], rec[P_C], dy - 1.0, op)
+                remaining -= composite_row(rows, row_left, tile_global, ly, a0, rec, hybrid, with_depth)
+                remaining -= composite_row(rows, row_left, tile_global, ly + 1, a1, rec, hybrid, with_depth)
+            elif row_left[tile_global, ly] > 0:
+                a0 = row_alpha(dx, half_a_dx, rec[P_B], rec[P_C], dy, op)
+                remaining -= composite_row(rows, row_left, tile_global, ly, a0, rec, hybrid, with_depth)
+            ly += 2
+    for ly in range(ny):
+        T = rows[tile_global, ROW_T * TILE + ly]
+        r = rows[tile_global, ROW_R * TILE + ly]
+        g = rows[tile_global, ROW_G * TILE + ly]
+        b = rows[tile_global, ROW_B * TILE + ly]
+        d = rows[tile_global, ROW_D * TILE + ly]
+        m = rows[tile_global, ROW_M * TILE + ly]
+        for lx in range(nx):
+            finish_pixel(v, y0 + ly, x0 + lx, T[lx], wp.vec3(r[lx], g[lx], b[lx]), d[lx], m[lx], background,
+                         hybrid, mesh_depth, mesh_rgb, out_rgb, out_depth, out_median, out_alpha)
 
 
 # ---- host side ----------------------------------------------------------------------------------
@@ -518,7 +557,7 @@ def _xyzw(q: np.ndarray) -> np.ndarray:
 class SplatRasterizer:
     """Renders one splat set (body-local gaussians, each bound to a body index) from many views.
 
-    ``device`` is a Warp device name ("cpu", "cuda:0"); the per-tile CPU kernel is used on the CPU and
+    ``device`` is a Warp device name ("cpu", "cuda:0"); the per-row CPU kernel is used on the CPU and
     the per-pixel kernel on CUDA unless ``per_pixel`` says otherwise.
     """
 
@@ -660,10 +699,10 @@ class SplatRasterizer:
             wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
                       inputs=[starts, ends, recs] + common)
         else:
-            state = self._buffer("state", (V * tpv, TILE * TILE), vec6)
-            done_rows = self._buffer("done_rows", (V * tpv, TILE), int)
-            wp.launch(rasterize_tiles, dim=V * tpv, device=d,
-                      inputs=[starts, ends, values, proj] + common[:9] + [state, done_rows] + common[9:])
+            rows = self._buffer("rows", (V * tpv, ROW_CHANNELS * TILE), vec16)
+            row_left = self._buffer("row_left", (V * tpv, TILE), int)
+            wp.launch(rasterize_rows, dim=V * tpv, device=d,
+                      inputs=[starts, ends, values, proj] + common[:9] + [rows, row_left] + common[9:])
         if not to_host:
             return Frames(o_rgb, o_depth, o_med, o_alpha, count)
         if not depth:

@@ -35,6 +35,7 @@ def main() -> None:
     p.add_argument("--peer-reps", type=int, default=1)
     p.add_argument("--core", type=int, help="the CPU core to pin to (default: the first one allowed)")
     p.add_argument("--json", type=Path, help="also write the figures here")
+    p.add_argument("--stages", action="store_true", help="also time each stage of a colour-only frame")
     a = p.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {a.core if a.core is not None else sorted(os.sched_getaffinity(0))[0]})
@@ -62,6 +63,12 @@ def main() -> None:
         times.append(once(False))  # colour only: what a policy camera needs
         times_depth.append(once(True))
     ours, ours_depth = float(np.median(times)), float(np.median(times_depth))
+    stages = None
+    if a.stages:
+        from splat_gpu import stage_times
+
+        stages = stage_times(lambda: r.render(v, a.size, a.size, body_pos=xpos, body_quat=xquat, depth=False),
+                             a.reps)
 
     names = ["world"] + [f"b{i}" for i in range(1, len(xpos))]
     world = SplatBinding(local, body, tuple(names)).posed(xpos, xquat)
@@ -81,11 +88,13 @@ def main() -> None:
            "coverage": float(f.alpha.mean()), "ours_ms": ours * 1e3, "ours_fps": 1 / ours,
            "ours_ms_min": min(times) * 1e3, "ours_with_depth_ms": ours_depth * 1e3,
            "gsplat_cpu_ms": peer * 1e3, "gsplat_cpu_fps": 1 / peer,
-           "speedup": peer / ours, "psnr_db": psnr}
+           "speedup": peer / ours, "psnr_db": psnr, "stages_ms": stages}
     print(f"{len(local)} splats, {a.size}x{a.size}, {f.intersections} tile intersections, "
           f"{out['coverage']:.0%} of pixels covered")
     print(f"warp rasterizer (1 core): {ours * 1e3:.1f} ms/frame = {1 / ours:.1f} FPS (best {min(times) * 1e3:.1f} ms); "
           f"with depth and median depth {ours_depth * 1e3:.1f} ms = {1 / ours_depth:.1f} FPS")
+    if stages:
+        print("stages (median ms):", ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
     print(f"gsplat CPU reference path: {peer * 1e3:.0f} ms/frame = {1 / peer:.2f} FPS")
     print(f"ratio: {peer / ours:.0f}x faster; PSNR ours vs gsplat path {psnr:.1f} dB")
     if a.json:

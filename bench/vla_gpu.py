@@ -16,6 +16,7 @@ the issue's goal (MFU >= 35%, CogACT latency <= 25 ms).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import sys
@@ -93,6 +94,20 @@ def cuda_time(fn, reps: int) -> list[float]:  # noqa: ANN001
     return out
 
 
+@contextlib.contextmanager
+def expanded_kv():
+    """Grouped-query attention with its keys/values repeated per head (the counter's SDPA formula wants equal
+    head counts; the FLOPs are the same)."""
+    import transformers.integrations.sdpa_attention as sdpa
+
+    use_gqa = sdpa.use_gqa_in_sdpa
+    sdpa.use_gqa_in_sdpa = lambda *a, **k: False
+    try:
+        yield
+    finally:
+        sdpa.use_gqa_in_sdpa = use_gqa
+
+
 def kernel_kind(name: str) -> str:
     n = name.lower()
     for kind, keys in (("gemm", ("gemm", "sm90_xmma", "cutlass", "nvjet", "cublas")),
@@ -147,7 +162,7 @@ def train_speed(vlm: VLMConfig, batch_size: int, steps: int, tok, compile_mode: 
     # an eager step of the whole batch would need more memory than the compiled one)
     small = {k: v[:FLOP_BATCH] if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     counter = FlopCounterMode(display=False)
-    with counter:
+    with counter, expanded_kv():
         train_step(policy, policy, [small], opt, trainer, info)
     flops = counter.get_total_flops() * batch_size / min(batch_size, FLOP_BATCH)
     if compile_mode == "blocks":

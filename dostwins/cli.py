@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .scene.spec import RENDER_MODES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the scene's)")
     q.add_argument("--scene", help="a variant of the task's scene: a file under assets/scenes/ or a path")
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
+    q.add_argument("--render-mode", choices=RENDER_MODES,
+                   help="render every camera as meshes, gaussian splats or both (default: each camera's own mode)")
     q.set_defaults(func=_collect)
 
     q = sub.add_parser("render", help="render one frame of a twin scene's camera (mesh, splat or hybrid)",
@@ -49,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "depth). The scene is reset with --seed first (layout and randomization).")
     q.add_argument("scene", help="scene name under assets/scenes/ (e.g. pick_cube) or a scene .toml path")
     q.add_argument("--camera", help="camera name (default: the scene's first camera)")
-    q.add_argument("--mode", choices=["mesh", "splat", "hybrid"], help="render mode (default: the camera's own)")
+    q.add_argument("--mode", choices=RENDER_MODES, help="render mode (default: the camera's own)")
     q.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
     q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the camera's)")
     q.add_argument("--out", type=Path, required=True, help="RGB image to write (.png)")
@@ -108,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--controller", default="", help="override the controller the policy's info names")
     q.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""), help="bearer token of the server")
     q.add_argument("--no-video", action="store_true", help="do not record episode videos")
+    q.add_argument("--render-mode", choices=RENDER_MODES,
+                   help="render every camera of the twins as meshes, gaussian splats or both "
+                        "(default: each camera's own mode)")
     q.set_defaults(func=_eval)
     return p
 
@@ -216,7 +222,7 @@ def _collect(args) -> int:
         return 2
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=tuple(args.size) if args.size else None,
-                        record_sim=not args.no_sim, scene=args.scene)
+                        record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode)
     rep = collect(cfg, args.out, workers=args.workers, progress=sys.stderr.isatty())
     rate = rep.attempted / rep.seconds * 60 if rep.seconds > 0 else 0.0
     print(f"{args.out}: {rep.succeeded} episodes written, {rep.failed} failed (dropped), {rep.skipped} already done; "
@@ -252,8 +258,7 @@ def _eval(args) -> int:
     cfg = EvalConfig(suite=args.suite, episodes=args.episodes, seed=args.seed, workers=args.workers,
                      scheme=args.scheme, replan=args.replan, step_timeout=args.step_timeout,
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
-                     max_steps=args.max_steps,
-                     token=args.token)
+                     max_steps=args.max_steps, token=args.token, render_mode=args.render_mode)
     out = args.out or Path("eval") / args.suite
     out.mkdir(parents=True, exist_ok=True)
     if args.submission.startswith(("http://", "https://")):

@@ -45,6 +45,7 @@ class CollectConfig:
     views: tuple[str, ...] | None = None
     record_sim: bool = True  # the per-line "sim" key (what exact replay needs)
     scene: str | None = None  # a variant of the task's scene (file under assets/scenes/); None: the task's
+    render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
 
 
 @dataclass
@@ -62,7 +63,7 @@ def _env(cfg: CollectConfig):  # noqa: ANN202
     from .env import cached_env
 
     return cached_env(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
-                      image_size=cfg.image_size, scene=cfg.scene)
+                      image_size=cfg.image_size, scene=cfg.scene, render_mode=cfg.render_mode)
 
 
 def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
@@ -82,7 +83,8 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
         extra={"collect": {"task": cfg.task, "robot": env.robot.name, "controller": cfg.controller,
                            "views": list(env.views), "image_size": list(cfg.image_size) if cfg.image_size else None,
                            "seed": cfg.seed, "record_sim": cfg.record_sim,
-                           **({"scene_file": cfg.scene} if cfg.scene else {})},
+                           **({"scene_file": cfg.scene} if cfg.scene else {}),
+                           **({"render_mode": cfg.render_mode} if cfg.render_mode else {})},
                "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 

@@ -52,6 +52,7 @@ class EvalConfig:
     max_steps: int | None = None  # cap every episode (default: the task's horizon); for quick checks
     controller: str = ""  # override the controller the server's info names
     token: str = ""
+    render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -67,14 +68,15 @@ class TwinSetup:
     controller: str
     views: tuple[str, ...]
     size: tuple[int, int] | None  # (width, height) of every view, as the policy's data was recorded
+    render_mode: str | None = None  # every camera's render mode (None: the scene's per camera)
 
 
-def twin_setup(info: PolicyInfo, controller: str = "") -> TwinSetup:
+def twin_setup(info: PolicyInfo, controller: str = "", render_mode: str | None = None) -> TwinSetup:
     c = controller or info.controller or DEFAULT_CONTROLLER
     if info.meaning != "absolute":
         c = ABSOLUTE_OF.get(c, c)
     sizes = [info.camera_sizes[v] for v in info.cameras if v in info.camera_sizes]
-    return TwinSetup(c, tuple(info.cameras), (int(sizes[0][1]), int(sizes[0][0])) if sizes else None)
+    return TwinSetup(c, tuple(info.cameras), (int(sizes[0][1]), int(sizes[0][0])) if sizes else None, render_mode)
 
 
 # ---------------------------------------------------------------------------------------------- one episode
@@ -82,7 +84,7 @@ def _env(ep: Episode, setup: TwinSetup):  # noqa: ANN202
     from ..env import cached_env
 
     return cached_env(ep.task, robot=ep.robot, controller=setup.controller, views=setup.views,
-                      image_size=setup.size, scene=ep.scene or None)
+                      image_size=setup.size, scene=ep.scene or None, render_mode=setup.render_mode)
 
 
 def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str) -> dict[str, Any]:
@@ -176,7 +178,7 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
     if not wait_healthy(url, cfg.connect_timeout, cfg.token):
         raise ConnectionError(f"no policy server answers at {url}")
     info = PolicyClient(url, cfg.token, cfg.step_timeout).info()
-    setup = twin_setup(info, cfg.controller)
+    setup = twin_setup(info, cfg.controller, cfg.render_mode)
     meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
             "twin": asdict(setup), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
             "submission": server.identity if server else url}
@@ -252,8 +254,10 @@ def _check_same_evaluation(out: Path, meta: dict[str, Any]) -> None:
     path = out / META_FILE
     if path.exists():
         old = json.loads(path.read_text())
-        for k in ("suite", "episodes", "submission", "max_steps"):
-            if old.get(k) != meta.get(k):
+        new = json.loads(json.dumps(meta))  # tuples as the file holds them
+        old["twin"] = {"render_mode": None, **old.get("twin", {})}  # folders from before render modes
+        for k in ("suite", "episodes", "submission", "max_steps", "twin"):
+            if old.get(k) != new.get(k):
                 raise ValueError(f"{out}: holds an evaluation with another {k} ({path}); use a new --out")
     else:
         path.write_text(json.dumps(meta, indent=2))

@@ -78,6 +78,24 @@ def test_joint_controller_datasets_train_with_delta_transforms(tmp_path):
     assert np.all(np.isfinite(ns.stats["action"].q99))
 
 
+def test_collect_in_splat_mode(tmp_path):
+    """--render-mode splat: every camera renders gaussian splats (made from the meshes here); the dataset
+    records the mode, and a run in another mode is refused in the same folder."""
+    collect(CollectConfig(task="pick_cube", episodes=1, image_size=SMALL), tmp_path / "mesh", progress=False)
+    out = tmp_path / "splat"
+    rep = collect(CollectConfig(task="pick_cube", episodes=1, image_size=SMALL, render_mode="splat"), out,
+                  progress=False)
+    assert rep.succeeded == 1
+    r = DexdataReader(out)
+    assert r.meta.extra["collect"]["render_mode"] == "splat"
+    splat = r.images(0, 0)["images_1"].astype(float)
+    mesh = DexdataReader(tmp_path / "mesh").images(0, 0)["images_1"].astype(float)
+    assert np.abs(splat - mesh).mean() > 5  # another renderer ...
+    assert np.corrcoef(splat.ravel(), mesh.ravel())[0, 1] > 0.6  # ... of the same scene
+    with pytest.raises(DexdataError, match="was collected with"):
+        collect(CollectConfig(task="pick_cube", episodes=2, image_size=SMALL), out, progress=False)
+
+
 def test_cli(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "dostwins", *a], capture_output=True, text=True,  # noqa: E731
                                     timeout=300)

@@ -144,6 +144,24 @@ def test_two_workers_match_one_and_report_compare(tmp_path, capsys):
     assert "pick_cube" in printed and "+0.0%" in printed and "overlap" in printed
 
 
+def test_render_mode_reaches_the_twins_and_is_part_of_the_evaluation(tmp_path):
+    from dostwins import env as twin_env
+
+    server = PolicyServer(ScriptedPolicy(spec()), ServeConfig(port=0)).start()
+    try:
+        quick = {**FAST, "episodes": 1, "max_steps": 8}
+        evaluate(server.url, tmp_path / "e", EvalConfig(**quick, render_mode="splat"), progress=False)
+        (env,) = twin_env._CACHED.values()
+        assert set(env.renderer.modes.values()) == {"splat"} and env.renderer.splat_count > 0
+        meta = json.loads((tmp_path / "e" / "eval.json").read_text())
+        assert meta["twin"]["render_mode"] == "splat"
+        with pytest.raises(ValueError, match="another twin"):  # resuming it in mesh mode would mix renderers
+            evaluate(server.url, tmp_path / "e", EvalConfig(**quick), progress=False)
+        evaluate(server.url, tmp_path / "e", EvalConfig(**quick, render_mode="splat"), progress=False)  # resumes
+    finally:
+        server.shutdown()
+
+
 def test_eval_cli_errors(tmp_path, capsys):
     assert dostwins_main(["eval", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "not a checkpoint folder" in capsys.readouterr().err

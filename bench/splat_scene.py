@@ -25,7 +25,7 @@ def build(n_splats: int, worlds: int, size: tuple[int, int], seed: int = 0) -> d
 
     from dostwins.render.twin import mesh_splats
     from dostwins.scene.build import Scene
-    from dostwins.scene.cameras import intrinsics_matrix
+    from dostwins.scene.cameras import intrinsics_matrix, opencv_rotation
     from dostwins.scene.spec import load_scene
 
     scene = Scene(load_scene(Path(__file__).resolve().parent.parent / SCENE))
@@ -42,11 +42,10 @@ def build(n_splats: int, worlds: int, size: tuple[int, int], seed: int = 0) -> d
         xquat.append(data.xquat.copy())
     scene.reset(data, np.random.default_rng(seed))
     cam = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA)
-    R_wc = data.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
     K = intrinsics_matrix(scene.model, cam, *size)
     return {"means": splats.means, "quats": splats.quats, "scales": splats.scales, "opacities": splats.opacities,
             "sh": splats.sh, "body": body, "xpos": np.array(xpos, np.float32), "xquat": np.array(xquat, np.float32),
-            "cam_rot": R_wc.T, "cam_pos": data.cam_xpos[cam].copy(), "K": K}
+            "cam_rot": opencv_rotation(data, cam), "cam_pos": data.cam_xpos[cam].copy(), "K": K}
 
 
 def load(path: str | Path) -> tuple[Splats, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

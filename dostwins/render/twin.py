@@ -22,14 +22,13 @@ import mujoco
 import numpy as np
 
 from ..assets import REPO_ASSETS
-from ..scene.cameras import intrinsics_matrix
+from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
 from .mesh import MeshRenderer
 from .splats import SH_C0, Splats, read_ply
 
 DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
 DEFAULT_MAX_SPLATS = 100_000
-_CV = np.diag([1.0, -1.0, -1.0])  # MuJoCo camera axes (x right, y up, looking along -z) -> OpenCV
 
 
 @dataclass
@@ -186,9 +185,8 @@ class TwinRenderer:
         self._update_colors()
         w, h = self.sizes[camera]
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        R_wc = data.cam_xmat[cam].reshape(3, 3) @ _CV
         K = intrinsics_matrix(self.model, cam, w, h)
-        views = Views(R_wc.T[None], data.cam_xpos[cam][None].copy(),
+        views = Views(opencv_rotation(data, cam)[None], data.cam_xpos[cam][None].copy(),
                       np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
         mesh_depth = mesh_rgb = None
         if self.modes[camera] == "hybrid":

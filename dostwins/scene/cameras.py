@@ -75,11 +75,16 @@ def intrinsics_matrix(model: mujoco.MjModel, camera: int, width: int, height: in
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def opencv_rotation(data: mujoco.MjData, camera: int) -> np.ndarray:
+    """The world -> camera rotation of ``camera`` in OpenCV axes (x right, y down, z forward). MuJoCo's
+    camera frame has x right, y up and looks along -z; its centre is ``data.cam_xpos[camera]``."""
+    return (data.cam_xmat[camera].reshape(3, 3) * np.array([1.0, -1.0, -1.0])).T
+
+
 def project(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int,
             points: np.ndarray) -> np.ndarray:
     """Pixel coordinates (u right, v down) of world points seen by ``camera`` (pinhole, no distortion)."""
-    R = data.cam_xmat[camera].reshape(3, 3)  # columns: camera x, y, z in world; it looks along -z
-    p = (np.asarray(points, dtype=np.float64) - data.cam_xpos[camera]) @ R
+    p = (np.asarray(points, dtype=np.float64) - data.cam_xpos[camera]) @ opencv_rotation(data, camera).T
     K = intrinsics_matrix(model, camera, width, height)
-    x, y, z = p[..., 0], -p[..., 1], -p[..., 2]  # to x right, y down, z forward
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
     return np.stack([K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]], axis=-1)

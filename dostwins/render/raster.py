@@ -82,6 +82,20 @@ def sh_color(sh: wp.array2d(dtype=wp.vec3), g: int, degree: int, d: wp.vec3) -> 
 
 # ---- 1. projection -----------------------------------------------------------------------------
 
+
+@wp.func
+def diffuse_shade(normal: wp.vec3, bq: wp.quat, lights: wp.array(dtype=wp.vec4), ambient: float) -> float:
+    """Diffuse lighting of a surface splat with body-frame unit ``normal`` on a body turned by ``bq``: ambient
+    plus each directional light's diffuse term (``lights``: direction of travel xyz, intensity w), clamped to
+    [0.2, 1.5]. Splats without a normal (scans: their colours were captured under the real lights) are not lit."""
+    n = wp.quat_rotate(bq, normal)
+    shade = ambient
+    for i in range(lights.shape[0]):
+        light = lights[i]
+        shade += light[3] * wp.max(0.0, -(n[0] * light[0] + n[1] * light[1] + n[2] * light[2]))
+    return wp.clamp(shade, 0.2, 1.5)
+
+
 # One projected gaussian: centre (x, y) in pixels, conic (A, B, C) of the blurred 2D covariance,
 # opacity, colour (r, g, b), camera depth z, half-height in pixels of its alpha >= 1/255 ellipse and
 # that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). One record, one cache line.
@@ -98,6 +112,7 @@ def project(
     poses: wp.array2d(dtype=wp.transform), cams: wp.array(dtype=vec17), width: int, height: int,
     tiles_x: int, tiles_y: int,
     near: float, far: float, eps2d: float,
+    normals: wp.array(dtype=wp.vec3), shaded: int, lights: wp.array(dtype=wp.vec4), ambient: float,
     out: wp.array2d(dtype=vec12), out_rect: wp.array2d(dtype=wp.vec4i), out_count: wp.array(dtype=int),
 ):
     v, g = wp.tid()
@@ -170,6 +185,10 @@ def project(
     if b != 0:
         dirn = wp.quat_rotate_inv(bq, dirn)
     col = sh_color(sh, g, degree, dirn)
+    if shaded != 0:
+        normal = normals[g]
+        if wp.length_sq(normal) > 0.0:  # lit surface colours saturate per splat, as a mesh renderer's fragments
+            col = wp.min(col * diffuse_shade(normal, bq, lights, ambient), wp.vec3(1.0, 1.0, 1.0))
     rec = vec12()
     rec[P_X] = mx
     rec[P_Y] = my
@@ -562,7 +581,8 @@ class SplatRasterizer:
     """
 
     def __init__(self, splats, body: np.ndarray | None = None, device: str | None = None,
-                 near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, per_pixel: bool | None = None):
+                 near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, per_pixel: bool | None = None,
+                 normals: np.ndarray | None = None):
         from .splats import Splats
 
         if not isinstance(splats, Splats):
@@ -588,6 +608,14 @@ class SplatRasterizer:
         self.opacities = wp.array(splats.opacities, dtype=float, device=d)
         self.sh = wp.array(splats.sh, dtype=wp.vec3, device=d)
         self.body = wp.array(body, dtype=int, device=d)
+        self.shaded = normals is not None
+        if self.shaded:
+            normals = np.asarray(normals, np.float32)
+            if normals.shape != (self.n, 3):
+                raise ValueError(f"normals must be ({self.n}, 3), got {normals.shape}")
+            normals = normals[self.order]
+        self.normals = wp.array(normals if self.shaded else np.zeros((1, 3), np.float32), dtype=wp.vec3, device=d)
+        self.set_lights(1.0)
         self._buffers: dict[str, wp.array] = {}
         self._key_capacity = -1
 
@@ -597,6 +625,19 @@ class SplatRasterizer:
         if sh.shape != (self.n, (self.degree + 1) ** 2, 3):
             raise ValueError(f"sh must be {(self.n, (self.degree + 1) ** 2, 3)}, got {sh.shape}")
         self.sh.assign(np.ascontiguousarray(sh[self.order]))
+
+    def set_lights(self, ambient: float, directions: np.ndarray | None = None,
+                   intensities: np.ndarray | None = None) -> None:
+        """The lights that shade splats given ``normals``: an ambient term and directional lights (unit
+        world directions the light travels (L, 3), diffuse intensities (L,))."""
+        d = np.zeros((0, 3), np.float32) if directions is None else np.asarray(directions, np.float32).reshape(-1, 3)
+        k = np.zeros(0, np.float32) if intensities is None else np.asarray(intensities, np.float32).reshape(-1)
+        if len(k) != len(d):
+            raise ValueError(f"{len(d)} light directions but {len(k)} intensities")
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        rows = np.concatenate([d, k[:, None]], axis=1) if len(d) else np.zeros((1, 4), np.float32)
+        self.ambient = float(ambient)
+        self.lights = wp.array(rows.astype(np.float32), dtype=wp.vec4, device=self.device)
 
     def _buffer(self, name: str, shape: tuple, dtype) -> wp.array:
         a = self._buffers.get(name)
@@ -654,6 +695,7 @@ class SplatRasterizer:
         wp.launch(project, dim=(V, n), device=d, inputs=[
             self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree, poses, cams,
             width, height, tiles_x, tiles_y, self.near, self.far, self.eps2d,
+            self.normals, int(self.shaded), self.lights, self.ambient,
             proj, rect, counts])
         wp.utils.array_scan(counts, offsets, inclusive=False)
         wp.launch(total_count, dim=1, device=d, inputs=[counts, offsets, total])

@@ -9,8 +9,9 @@ Each camera has a mode (the scene's ``cameras[].mode``, or one given for all):
   the two are composited per pixel by depth, so an unscanned robot still occludes the scanned cell.
 
 Splats are stored in their body's frame and posed every frame from ``data.xpos``/``data.xquat``
-(SH colour turns with the body). Colours of splats made from meshes follow the geoms' rgba, so a
-scene's colour randomization shows in splat mode too.
+(SH colour turns with the body). Splats made from meshes carry the surface colour and normal and are lit
+in the rasterizer each frame by the scene's lights (so a turning link darkens and brightens as its mesh
+would); their colours follow the geoms' rgba, so a scene's colour randomization shows in splat mode too.
 """
 
 from __future__ import annotations
@@ -66,36 +67,62 @@ def scan_splats(scene, nominal: mujoco.MjData | None = None) -> list[tuple[int, 
     return out
 
 
+@dataclass
+class MadeSplats:
+    """Splats made from meshes, in body frames: their colours are the surfaces' own (unlit), ``normals`` the
+    body-frame surface normals the rasterizer shades them with, frame by frame."""
+    splats: Splats
+    body: np.ndarray
+    geom: np.ndarray
+    normals: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.splats)
+
+    def lit(self, scene, data: mujoco.MjData | None = None) -> Splats:
+        """The splats with their colour shaded once by the scene's lights at the body poses of ``data`` (default
+        the nominal pose), for renderers without per-frame lighting."""
+        data = scene.nominal_data() if data is None else data
+        world = np.einsum("nij,nj->ni", np.asarray(data.xmat).reshape(-1, 3, 3)[self.body], self.normals)
+        out = self.splats.subset(np.arange(len(self.splats)))
+        shade = lambert(scene.model, world, data)[:, None]
+        out.sh[:, 0] = (np.clip(self.splats.rgb * shade, 0.0, 1.0) - 0.5) / SH_C0
+        return out
+
+
 def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
-                max_splats: int = DEFAULT_MAX_SPLATS) -> tuple[Splats, np.ndarray, np.ndarray]:
-    """Splats made from the visual geoms of ``bodies``: (splats in body frames, body ids, geom ids), their
-    colour shaded once by the scene's lights at the nominal pose (splats carry no lighting)."""
+                max_splats: int = DEFAULT_MAX_SPLATS) -> MadeSplats:
+    """Splats made from the visual geoms of ``bodies``, in body frames, with their geoms and normals."""
     from .meshsplat import sample_surfaces, splats_from_samples
 
     model = scene.model
     samples = sample_surfaces(model, spacing, bodies=bodies, max_samples=max_splats)
     if not len(samples):
         empty = Splats(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 1, 3)))
-        return empty, np.zeros(0, np.int32), np.zeros(0, np.int32)
-    _, normals = samples.in_world(scene.nominal_data())
-    shade = lambert(model, normals)
-    shaded = samples.rgba.copy()
-    shaded[:, :3] = np.clip(samples.rgba[:, :3] * shade[:, None], 0.0, 1.0)
-    parts = splats_from_samples(type(samples)(samples.body, samples.geom, samples.points, samples.normals,
-                                              shaded, samples.spacing))
+        return MadeSplats(empty, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32))
+    parts = splats_from_samples(samples)
     order = np.concatenate([np.flatnonzero(samples.body == b) for b, _ in parts])
-    splats = Splats.concat([s for _, s in parts])
-    return splats, samples.body[order].astype(np.int32), samples.geom[order].astype(np.int32)
+    return MadeSplats(Splats.concat([s for _, s in parts]), samples.body[order].astype(np.int32),
+                      samples.geom[order].astype(np.int32), samples.normals[order].astype(np.float32))
 
 
-def lambert(model: mujoco.MjModel, normals: np.ndarray) -> np.ndarray:
-    """A diffuse shading factor per world normal from the model's lights and headlight."""
-    shade = np.full(len(normals), float(np.mean(model.vis.headlight.ambient)) + 0.5 *
-                    float(np.mean(model.vis.headlight.diffuse)))
-    for i in range(model.nlight):
-        d = model.light_dir[i] / max(np.linalg.norm(model.light_dir[i]), 1e-9)
-        shade += float(np.mean(model.light_diffuse[i])) * np.maximum(0.0, normals @ -d)
-        shade += float(np.mean(model.light_ambient[i]))
+def scene_lights(model: mujoco.MjModel, data: mujoco.MjData | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """The lighting splats made from meshes get, as (ambient, directions (L, 3), diffuse intensities (L,)):
+    the headlight's ambient plus half its diffuse and every light's ambient as one term; each light as a
+    directional one along its world direction (``data.light_xdir``; the model's ``light_dir`` without data)."""
+    ambient = float(np.mean(model.vis.headlight.ambient)) + 0.5 * float(np.mean(model.vis.headlight.diffuse))
+    ambient += float(np.sum(np.mean(model.light_ambient, axis=1))) if model.nlight else 0.0
+    dirs = np.asarray(data.light_xdir if data is not None else model.light_dir, np.float64).reshape(-1, 3)
+    return ambient, dirs, np.mean(model.light_diffuse, axis=1) if model.nlight else np.zeros(0)
+
+
+def lambert(model: mujoco.MjModel, normals: np.ndarray, data: mujoco.MjData | None = None) -> np.ndarray:
+    """The diffuse shading factor of :func:`scene_lights` per world normal, clamped to [0.2, 1.5] (what the
+    rasterizer computes per splat each frame)."""
+    ambient, dirs, diffuse = scene_lights(model, data)
+    shade = np.full(len(normals), ambient)
+    for d, k in zip(dirs, diffuse):
+        shade += k * np.maximum(0.0, normals @ -(d / max(np.linalg.norm(d), 1e-9)))
     return np.clip(shade, 0.2, 1.5)
 
 
@@ -141,12 +168,13 @@ class TwinRenderer:
         body = [np.full(len(s), b, np.int32) for b, s in scans]
         geom = [np.full(len(s), -1, np.int32) for _, s in scans]
         rgba = [np.ones((len(s), 4), np.float32) for _, s in scans]
+        normals = [np.zeros((len(s), 3), np.float32) for _, s in scans]  # scans carry their real lighting
         if "splat" in self.modes.values():
             others = [b for b in range(self.model.nbody) if b not in scanned]
-            s, b, g = mesh_splats(self.scene, others, self._spacing, self._max)
-            if len(s):  # the geoms' rgba now: colour changes are applied relative to it
-                made = self.model.geom_rgba[g].astype(np.float32)
-                parts, body, geom, rgba = parts + [s], body + [b], geom + [g], rgba + [made]
+            made = mesh_splats(self.scene, others, self._spacing, self._max)
+            if len(made):  # the geoms' rgba now: colour changes are applied relative to it
+                parts, body, geom = parts + [made.splats], body + [made.body], geom + [made.geom]
+                rgba, normals = rgba + [self.model.geom_rgba[made.geom].astype(np.float32)], normals + [made.normals]
         if not sum(len(p) for p in parts):  # hybrid without scans: the meshes are the whole picture
             self.modes = {c: "mesh" if m == "hybrid" else m for c, m in self.modes.items()}
             return
@@ -157,7 +185,9 @@ class TwinRenderer:
         self._hidden = np.flatnonzero(np.isin(self.model.geom_bodyid, scanned)).astype(np.int32)
         self._generated = self._splats.geom >= 0
         self._rgba_now: np.ndarray | None = None
-        self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device)
+        self._lights: bytes | None = None
+        self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device,
+                                       normals=np.concatenate(normals) if self._generated.any() else None)
 
     def _update_colors(self) -> None:
         """Splats made from meshes take the geoms' current rgba (scenes randomize colours per episode)."""
@@ -183,6 +213,9 @@ class TwinRenderer:
         from .raster import Views
 
         self._update_colors()
+        if self._raster.shaded and self._lights != data.light_xdir.tobytes():
+            self._lights = data.light_xdir.tobytes()
+            self._raster.set_lights(*scene_lights(self.model, data))
         w, h = self.sizes[camera]
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         K = intrinsics_matrix(self.model, cam, w, h)

@@ -214,3 +214,31 @@ def test_colour_only_frames_equal_the_full_ones(per_pixel):
     np.testing.assert_array_equal(fast.rgb, full.rgb)
     np.testing.assert_array_equal(fast.alpha, full.alpha)
     assert full.depth.max() > 2.0 and fast.depth is None and fast.median_depth is None
+
+
+def test_splats_with_normals_are_lit_as_their_body_turns():
+    """A flat splat facing the camera, its normal towards the camera, a light shining away from the
+    camera: lit by ambient + diffuse; turned half a turn about x (same footprint), by ambient only; a
+    splat without a normal (a scan) keeps its colour either way."""
+    flat = Splats(np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]]), np.tile([1.0, 0, 0, 0], (2, 1)),
+                  np.tile([0.05, 0.05, 0.001], (2, 1)), np.array([0.9, 0.9]),
+                  np.tile(((np.array([0.5, 0.4, 0.3]) - 0.5) / 0.28209479177387814)[None, None], (2, 1, 1)))
+    normals = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]])
+    r = SplatRasterizer(flat, body=np.array([1, 1]), device="cpu", normals=normals)
+    r.set_lights(0.3, np.array([[0.0, 0.0, 2.0]]), np.array([0.6]))  # directions are normalized
+    views = Views.from_viewmats(np.eye(4), K)
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 3.0]])  # body 1 three metres in front of the camera
+
+    def centre_rgb(quat, x):
+        f = r.render(views, W, H, body_pos=pos, body_quat=np.stack([[1.0, 0, 0, 0], quat]))
+        u = int(round(K[0, 0] * x / 3.0 + K[0, 2]))
+        return f.rgb[0, int(K[1, 2]), u] / f.alpha[0, int(K[1, 2]), u]
+
+    front = np.array([1.0, 0, 0, 0])
+    back = axis_angle_quat([1, 0, 0], math.pi)
+    np.testing.assert_allclose(centre_rgb(front, 0.0), 0.9 * np.array([0.5, 0.4, 0.3]), rtol=1e-3)
+    np.testing.assert_allclose(centre_rgb(back, 0.0), 0.3 * np.array([0.5, 0.4, 0.3]), rtol=1e-3)
+    np.testing.assert_allclose(centre_rgb(front, 0.3), centre_rgb(back, 0.3), rtol=1e-5)
+    np.testing.assert_allclose(centre_rgb(back, 0.3), [0.5, 0.4, 0.3], rtol=1e-3)
+    with pytest.raises(ValueError, match="normals must be"):
+        SplatRasterizer(flat, device="cpu", normals=np.zeros((3, 3)))

@@ -34,7 +34,8 @@ def scanned(tmp_path_factory) -> tuple[Path, Path, Scene, Splats]:
     rotated, moved) with 1 mm noise; and its import."""
     tmp = tmp_path_factory.mktemp("scan")
     scene = Scene(load_scene(SCENE))
-    local, body, _ = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.006, max_splats=40_000)
+    made = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.006, max_splats=40_000)
+    local, body = made.lit(scene), made.body
     data = scene.nominal_data()
     names = tuple(scene.model.body(b).name for b in range(scene.model.nbody))
     world = SplatBinding(local, body, names).posed(data.xpos, data.xquat)

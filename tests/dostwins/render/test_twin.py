@@ -37,6 +37,40 @@ def test_splat_mode_through_the_env_follows_colour_randomization():
         assert int(np.argmax(pixel)) == int(np.argmax(rgba)), (rgba, pixel)
 
 
+def test_made_splats_are_lit_each_frame():
+    """In splat mode the rasterizer lights the splats made from meshes from their normals, at the bodies'
+    current poses: the same image as colours baked at that pose (MadeSplats.lit), and not the image of colours
+    baked at the nominal pose once the cube has turned."""
+    import mujoco
+
+    from dostwins.render.raster import SplatRasterizer, Views
+    from dostwins.render.twin import TwinRenderer, mesh_splats
+    from dostwins.scene.cameras import intrinsics_matrix, opencv_rotation
+
+    scene = TwinEnv("pick_cube", render_mode="mesh", image_size=(64, 64)).scene
+    size = (64, 64)
+    twin = TwinRenderer(scene, {"front": size}, "splat")
+    made = mesh_splats(scene, list(range(scene.model.nbody)))
+    cam = scene.model.camera("front").id
+    K = intrinsics_matrix(scene.model, cam, *size)
+
+    def baked(splats, data):
+        views = Views(opencv_rotation(data, cam)[None], data.cam_xpos[cam][None].copy(),
+                      np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
+        f = SplatRasterizer(splats, body=made.body, device="cpu").render(views, *size, body_pos=data.xpos,
+                                                                           body_quat=data.xquat)
+        return f.rgb_uint8()[0].astype(float)
+
+    data = scene.nominal_data()
+    np.testing.assert_allclose(twin.rgb(data, "front"), baked(made.lit(scene), data), atol=1.0)
+    adr = scene.model.jnt_qposadr[scene.model.body("cube").jntadr[0]]
+    data.qpos[adr + 3:adr + 7] = [np.cos(np.pi / 8), np.sin(np.pi / 8), 0.0, 0.0]  # 45 degrees about x
+    mujoco.mj_forward(scene.model, data)
+    now = twin.rgb(data, "front").astype(float)
+    np.testing.assert_allclose(now, baked(made.lit(scene, data), data), atol=1.0)
+    assert np.abs(now - baked(made.lit(scene), data)).max() > 10  # the nominal shading would be wrong here
+
+
 def test_hybrid_without_scans_is_the_mesh_render():
     mesh = TwinEnv("pick_cube", render_mode="mesh", image_size=(64, 64))
     hybrid = TwinEnv("pick_cube", render_mode="hybrid", image_size=(64, 64))

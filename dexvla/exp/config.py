@@ -43,7 +43,7 @@ class TrainerConfig(Config):
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "auto"  # auto (bf16 autocast on GPU, fp32 on CPU) | fp32 | bf16
     strategy: str = "ddp"  # ddp | fsdp (shards each LLM/vision/expert layer; for models that do not fit a GPU)
-    compile: str = "auto"  # auto (blocks on CUDA, none on the CPU) | blocks (torch.compile each layer) | none
+    compile: str = "auto"  # auto (blocks on CUDA unless FSDP; none on the CPU) | blocks (compile each layer) | none
     ema_decay: float = 0.0  # 0: no EMA; else the EMA weights are what the checkpoint's model.safetensors holds
     tensorboard: bool = True  # also log to TensorBoard when it is installed
     progress: bool = True

@@ -14,10 +14,11 @@ import torch
 from torch import nn
 
 
-def wants_compile(mode: str, device: torch.device) -> bool:
-    """Whether ``trainer.compile`` = ``mode`` compiles on ``device`` (auto: on CUDA only; compiling for the
-    CPU takes longer than the short runs made there)."""
-    return mode == "blocks" or (mode == "auto" and device.type == "cuda")
+def wants_compile(mode: str, device: torch.device, sharded: bool = False) -> bool:
+    """Whether ``trainer.compile`` = ``mode`` compiles on ``device``. auto: on CUDA, and not when FSDP shards
+    the blocks (``sharded``: its hooks run inside each block's call; "blocks" still asks for it there);
+    never on the CPU, where compiling takes longer than the short runs made there."""
+    return mode == "blocks" or (mode == "auto" and device.type == "cuda" and not sharded)
 
 
 def compile_blocks(policy: nn.Module) -> int:

@@ -92,7 +92,7 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
         if ema is not None and "ema" in restored:
             ema.load(restored["ema"])
         dist.log(f"resumed from {resume_from} at step {state.step}")
-    if wants_compile(exp.trainer.compile, info.device):
+    if wants_compile(exp.trainer.compile, info.device, sharded=exp.trainer.strategy == "fsdp" and info.distributed):
         dist.log(f"compiling {compile_blocks(policy)} blocks (trainer.compile={exp.trainer.compile}; the first "
                  "steps are slow)")
     model = dist.wrap_model(policy, info, strategy=exp.trainer.strategy, fsdp_modules=fsdp_units(policy),

@@ -36,6 +36,8 @@ def test_compile_modes():
     assert wants_compile("auto", torch.device("cuda"))
     assert wants_compile("blocks", torch.device("cpu"))
     assert not wants_compile("none", torch.device("cuda"))
+    assert not wants_compile("auto", torch.device("cuda"), sharded=True)
+    assert wants_compile("blocks", torch.device("cuda"), sharded=True)
     with pytest.raises(ValueError, match="trainer.compile"):
         TrainerConfig(compile="jit")
 

@@ -63,11 +63,6 @@ def roll_rows(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return x.gather(1, idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(x.shape))
 
 
-def capturing() -> bool:
-    """True while a CUDA graph is being captured (no host synchronization allowed)."""
-    return torch.cuda.is_available() and torch.cuda.is_current_stream_capturing()
-
-
 def cache_kwarg(model: nn.Module) -> str:
     """The name under which this transformers version's decoder takes a KV cache."""
     params = inspect.signature(model.forward).parameters
@@ -126,14 +121,20 @@ class DexboticVLM(nn.Module):
         """Token embeddings [B, L, H] with image features in the IMAGE_PAD slots.
 
         ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids."""
+        if input_ids.device.type == "cpu":  # on an accelerator the check would wait for it: see check_slots
+            self.check_slots(input_ids, images.shape[1])
         embeds = self.embed_tokens(input_ids)
         feats = self.projector(self.vision(images, film=film)).to(embeds.dtype)
-        slots = input_ids == self.image_pad_id
-        per_row = slots.sum(-1)
-        if not capturing() and not bool((per_row == feats.shape[1]).all()):
-            raise ValueError(f"prompts hold {per_row.tolist()} image slots, the images give {feats.shape[1]} "
+        return embeds.masked_scatter((input_ids == self.image_pad_id)[..., None], feats)
+
+    def check_slots(self, input_ids: torch.Tensor, views: int) -> None:
+        """Raise unless every row of ``input_ids`` holds one IMAGE_PAD slot per image token of ``views`` views.
+        Callers run it on the host copy of a batch, before it moves to the device."""
+        per_row = (input_ids == self.image_pad_id).sum(-1)
+        expected = views * self.tokens_per_image
+        if not bool((per_row == expected).all()):
+            raise ValueError(f"prompts hold {per_row.tolist()} image slots, the images give {expected} "
                              f"tokens a sample (views x {self.tokens_per_image})")
-        return embeds.masked_scatter(slots[..., None], feats)
 
     def forward(self, embeds: torch.Tensor, attention_mask: torch.Tensor, position_ids: torch.Tensor | None = None,
                 mask_4d: torch.Tensor | None = None, cache: DynamicCache | None = None) -> torch.Tensor:

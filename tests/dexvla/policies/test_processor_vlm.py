@@ -51,6 +51,14 @@ def test_block_mask_semantics():
     assert prefix[3].tolist() == [False, True, True, True, True]  # actions see all, each other too
 
 
+def test_prompts_and_images_must_agree():
+    policy, proc = tiny_policy("cogact")
+    b = batch(proc, 2)
+    b["pixels"] = b["pixels"][:, :1]  # one view, but the prompts hold slots for two
+    with pytest.raises(ValueError, match=r"image slots, the images give \d+ tokens a sample"):
+        policy(b)
+
+
 def test_roll_rows():
     x = torch.arange(12.0).view(2, 6, 1)
     rolled = roll_rows(x, torch.tensor([2, 0]))

@@ -413,13 +413,13 @@ def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int)
     if hybrid != 0:  # pixels whose mesh surface is nearer than this gaussian are done
         live = live - wp.cw_mul(live, is_negative(rows[t, ROW_MESH * TILE + ly] - vec16(z)))
     a = wp.cw_mul(a, wp.cw_mul(live, ones - is_negative(a - vec16(ALPHA_MIN))))
+    if wp.dot(a, ones) == 0.0 and hybrid == 0:  # no pixel of the row takes this gaussian
+        return 0
     T = rows[t, ROW_T * TILE + ly]
-    # a pixel whose transmittance would fall below T_MIN stops before this gaussian
+    # a pixel whose transmittance would fall below T_MIN stops before this gaussian (and is done)
     keep = ones - is_negative((T - wp.cw_mul(T, a)) - vec16(T_MIN))
     a = wp.cw_mul(a, keep)
     w = wp.cw_mul(a, T)
-    if wp.dot(w, ones) == 0.0 and hybrid == 0:
-        return 0
     nT = T - w
     rows[t, ROW_T * TILE + ly] = nT
     rows[t, ROW_R * TILE + ly] = rows[t, ROW_R * TILE + ly] + rec[P_R] * w

@@ -88,6 +88,19 @@ def test_parity_with_the_gsplat_reference(degree):
     assert np.mean(np.abs(ours.median_depth - ref.median_depth) < 1e-3) > 0.99
 
 
+def test_a_gaussian_that_would_end_every_pixel_of_a_row_ends_them():
+    """Three stacked full-frame gaussians: the second would push every pixel's transmittance below 1e-4, so
+    every pixel stops before it, and the third (behind) must not show either: both kernels agree with the
+    closed form (gsplat's rule)."""
+    k = np.array([[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]])
+    s = Splats.from_rgb([[0, 0, 2.0], [0, 0, 2.1], [0, 0, 2.2]], [[1, 0, 0, 0]] * 3, [[50, 50, 1e-4]] * 3,
+                        [0.95, 0.9999, 0.9], [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    for per_pixel in (True, False):
+        f = SplatRasterizer(s, device="cpu", per_pixel=per_pixel).render(Views.from_viewmats(np.eye(4), k), 32, 32)
+        np.testing.assert_allclose(f.rgb[0], np.broadcast_to([0.95, 0.0, 0.0], (32, 32, 3)), atol=1e-3)
+        np.testing.assert_allclose(f.alpha[0], 0.95, atol=1e-3)
+
+
 def test_per_pixel_and_per_tile_kernels_agree():
     rng = np.random.default_rng(5)
     s = random_scene(rng, 2000, 2)

@@ -189,6 +189,12 @@ class TwinRenderer:
         self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device,
                                        normals=np.concatenate(normals) if self._generated.any() else None)
 
+    def _light_key(self, data: mujoco.MjData) -> bytes:
+        """Everything :func:`scene_lights` reads, as one key."""
+        m, head = self.model, self.model.vis.headlight
+        return b"".join(np.asarray(x, np.float64).tobytes() for x in (
+            data.light_xdir, m.light_diffuse, m.light_ambient, head.ambient, head.diffuse))
+
     def _update_colors(self) -> None:
         """Splats made from meshes take the geoms' current rgba (scenes randomize colours per episode)."""
         s = self._splats
@@ -206,15 +212,16 @@ class TwinRenderer:
 
     def _render_splats(self, data: mujoco.MjData, camera: str, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         depth = depth or self._with_depth
+        lights = self._light_key(data)
         key = (camera, depth, id(data), data.time, data.qpos.tobytes(), self.model.geom_rgba.tobytes(),
-               self.model.cam_pos.tobytes(), self.model.cam_quat.tobytes(), self.model.body_pos.tobytes())
+               self.model.cam_pos.tobytes(), self.model.cam_quat.tobytes(), self.model.body_pos.tobytes(), lights)
         if self._last is not None and self._last[0] == key:
             return self._last[1]
         from .raster import Views
 
         self._update_colors()
-        if self._raster.shaded and self._lights != data.light_xdir.tobytes():
-            self._lights = data.light_xdir.tobytes()
+        if self._raster.shaded and self._lights != lights:  # scenes randomize the lights per episode
+            self._lights = lights
             self._raster.set_lights(*scene_lights(self.model, data))
         w, h = self.sizes[camera]
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)

@@ -69,6 +69,9 @@ def test_made_splats_are_lit_each_frame():
     now = twin.rgb(data, "front").astype(float)
     np.testing.assert_allclose(now, baked(made.lit(scene, data), data), atol=1.0)
     assert np.abs(now - baked(made.lit(scene), data)).max() > 10  # the nominal shading would be wrong here
+    scene.model.light_diffuse[:] *= 0.3  # what a scene's light randomization does between episodes
+    np.testing.assert_allclose(twin.rgb(data, "front"), baked(made.lit(scene, data), data), atol=1.0)
+    assert np.abs(twin.rgb(data, "front").astype(float) - now).max() > 10
 
 
 def test_hybrid_without_scans_is_the_mesh_render():

@@ -73,16 +73,17 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
     return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
-def global_share(batch: dict, policy: nn.Module, info: dist.DistInfo) -> float:
+def global_share(batch: dict, policy: nn.Module, info: dist.DistInfo) -> float | torch.Tensor:
     """The factor that turns this rank's masked-mean loss into its share of the mean over every rank's
     targets: ranks whose batches hold different numbers of real targets (padded steps, single- and dual-arm
-    samples) then give exactly the gradient of one process training on the union of their batches."""
+    samples) then give exactly the gradient of one process training on the union of their batches. With
+    several processes it is a float32 tensor on the device (reading the all-reduced total would wait for it)."""
     if not info.distributed:
         return 1.0
     w = batch_loss_weight(batch, policy.cfg.horizon, policy.cfg.action_dim)
     total = torch.tensor([w], dtype=torch.float64, device=info.device)
     torch.distributed.all_reduce(total)
-    return w * info.world_size / float(total)
+    return (w * info.world_size / total[0]).float()
 
 
 class MetricsLog:
@@ -141,28 +142,35 @@ def train_step(model: nn.Module, policy: nn.Module, micro_batches: list[dict], o
 class Window:
     """The values of the steps since the last log, kept on the device until read.
 
-    :meth:`means` (at log time) and :meth:`check` (before every checkpoint) read them back; a non-finite
-    loss raises ``FloatingPointError`` naming its step, so weights that took a NaN step are never saved."""
+    :meth:`means` (at log time) and :meth:`check` (before every checkpoint) read them back; a non-finite loss
+    or gradient norm raises ``FloatingPointError`` naming its step, so weights that took a NaN step are never
+    saved. The gradient norm is the same on every rank (gradients are all-reduced first), so with clipping on
+    every rank stops at the same step, also when only one rank's loss went bad."""
+
+    CHECKED = ("loss", "grad_norm")
 
     def __init__(self) -> None:
         self.values: dict[str, list[torch.Tensor]] = {}
-        self.loss_steps: list[int] = []
-        self.checked = 0
+        self.steps: dict[str, list[int]] = {k: [] for k in self.CHECKED}
+        self.checked = {k: 0 for k in self.CHECKED}
 
     def add(self, step: int, values: dict[str, list[torch.Tensor]]) -> None:
-        self.loss_steps += [step] * len(values.get("loss", []))
+        for k in self.CHECKED:
+            self.steps[k] += [step] * len(values.get(k, []))
         for k, v in values.items():
             self.values.setdefault(k, []).extend(v)
 
     def check(self) -> None:
-        losses = self.values.get("loss", [])[self.checked:]
-        if losses:
-            finite = torch.isfinite(torch.stack([x.float() for x in losses])).tolist()
+        for k in self.CHECKED:
+            new = self.values.get(k, [])[self.checked[k]:]
+            if not new:
+                continue
+            finite = torch.isfinite(torch.stack([x.float() for x in new])).tolist()
             if not all(finite):
                 i = finite.index(False)
-                raise FloatingPointError(f"step {self.loss_steps[self.checked + i]}: the loss is "
-                                         f"{float(losses[i])}")
-            self.checked += len(losses)
+                what = "the loss" if k == "loss" else "the gradient norm"
+                raise FloatingPointError(f"step {self.steps[k][self.checked[k] + i]}: {what} is {float(new[i])}")
+            self.checked[k] += len(new)
 
     def means(self) -> dict[str, float]:
         self.check()

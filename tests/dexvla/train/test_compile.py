@@ -57,6 +57,10 @@ def test_train_step_and_window():
     window.add(5, train_step(policy, policy, [b], opt, TrainerConfig(), CPU))
     with pytest.raises(FloatingPointError, match="step 5: the loss is nan"):
         window.check()
+    window = Window()  # a finite loss whose gradients are not (e.g. another rank's NaN, all-reduced)
+    window.add(8, {"loss": [torch.tensor(0.5)], "grad_norm": [torch.tensor(float("inf"))]})
+    with pytest.raises(FloatingPointError, match="step 8: the gradient norm is inf"):
+        window.check()
 
 
 @pytest.mark.slow

@@ -72,7 +72,7 @@ def test_unmasked_causal_forward_equals_the_masked_one(monkeypatch):
     policy, proc = tiny_policy("cogact")
     policy.eval()
     embeds, mask = policy.prefix(batch(proc, 4))
-    assert (~mask).any() and mask.all(0).logical_not().any()  # rows of different lengths
+    assert (~mask).any() and mask.all(1).any()  # padded rows and a row without padding
     calls = []
     sdpa = torch.nn.functional.scaled_dot_product_attention
 

@@ -120,16 +120,15 @@ class DexboticVLM(nn.Module):
     def embed(self, input_ids: torch.Tensor, images: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
         """Token embeddings [B, L, H] with image features in the IMAGE_PAD slots.
 
-        ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids."""
-        if input_ids.device.type == "cpu":  # on an accelerator the check would wait for it: see check_slots
-            self.check_slots(input_ids, images.shape[1])
+        ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids (:meth:`check_slots`)."""
         embeds = self.embed_tokens(input_ids)
         feats = self.projector(self.vision(images, film=film)).to(embeds.dtype)
         return embeds.masked_scatter((input_ids == self.image_pad_id)[..., None], feats)
 
     def check_slots(self, input_ids: torch.Tensor, views: int) -> None:
         """Raise unless every row of ``input_ids`` holds one IMAGE_PAD slot per image token of ``views`` views.
-        Callers run it on the host copy of a batch, before it moves to the device."""
+        Callers run it on the host copy of a batch, before it moves to the device (on an accelerator the check
+        would wait for it)."""
         per_row = (input_ids == self.image_pad_id).sum(-1)
         expected = views * self.tokens_per_image
         if not bool((per_row == expected).all()):

@@ -166,7 +166,7 @@ class VLAPolicy(nn.Module):
     def prefix(self, batch: Batch, film: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images."""
         ids = batch["input_ids"]
-        if ids.device.type == "cpu" and self.device.type != "cpu":  # checked here, where it costs no sync
+        if ids.device.type == "cpu":  # checked on the host, where it costs no wait for the device
             self.vlm.check_slots(ids, batch["pixels"].shape[1])
         ids = ids.to(self.device)
         mask = batch["attention_mask"].to(self.device)

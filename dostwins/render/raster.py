@@ -45,7 +45,7 @@ TILE = 16
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
-EDGE = 0.01  # pixels: margin of the per-row ellipse bounds over float rounding
+EDGE = 0.01  # pixels: margin of an ellipse's row range over float rounding
 # sort keys: (view, tile) above 24 bits of log depth over [1 mm, 10 km] (steps of 1e-6 relative): fewer
 # radix passes than a 32-bit depth, and nearer always sorts first
 DEPTH_BITS = 24

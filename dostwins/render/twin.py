@@ -106,13 +106,23 @@ def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
                       samples.geom[order].astype(np.int32), samples.normals[order].astype(np.float32))
 
 
+def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int):
+    """The rasterizer's one view (OpenCV pose and pinhole intrinsics) of model camera ``camera`` at ``data``."""
+    from .raster import Views
+
+    K = intrinsics_matrix(model, camera, width, height)
+    return Views(opencv_rotation(data, camera)[None], data.cam_xpos[camera][None].copy(),
+                 np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
+
+
 def scene_lights(model: mujoco.MjModel, data: mujoco.MjData | None = None) -> tuple[float, np.ndarray, np.ndarray]:
     """The lighting splats made from meshes get, as (ambient, directions (L, 3), diffuse intensities (L,)):
     the headlight's ambient plus half its diffuse and every light's ambient as one term; each light as a
-    directional one along its world direction (``data.light_xdir``; the model's ``light_dir`` without data)."""
+    directional one along its unit world direction (``data.light_xdir``; the model's ``light_dir`` without data)."""
     ambient = float(np.mean(model.vis.headlight.ambient)) + 0.5 * float(np.mean(model.vis.headlight.diffuse))
     ambient += float(np.sum(np.mean(model.light_ambient, axis=1))) if model.nlight else 0.0
     dirs = np.asarray(data.light_xdir if data is not None else model.light_dir, np.float64).reshape(-1, 3)
+    dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-9)
     return ambient, dirs, np.mean(model.light_diffuse, axis=1) if model.nlight else np.zeros(0)
 
 
@@ -122,7 +132,7 @@ def lambert(model: mujoco.MjModel, normals: np.ndarray, data: mujoco.MjData | No
     ambient, dirs, diffuse = scene_lights(model, data)
     shade = np.full(len(normals), ambient)
     for d, k in zip(dirs, diffuse):
-        shade += k * np.maximum(0.0, normals @ -(d / max(np.linalg.norm(d), 1e-9)))
+        shade += k * np.maximum(0.0, normals @ -d)
     return np.clip(shade, 0.2, 1.5)
 
 
@@ -217,17 +227,12 @@ class TwinRenderer:
                self.model.cam_pos.tobytes(), self.model.cam_quat.tobytes(), self.model.body_pos.tobytes(), lights)
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        from .raster import Views
-
         self._update_colors()
         if self._raster.shaded and self._lights != lights:  # scenes randomize the lights per episode
             self._lights = lights
             self._raster.set_lights(*scene_lights(self.model, data))
         w, h = self.sizes[camera]
-        cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        K = intrinsics_matrix(self.model, cam, w, h)
-        views = Views(opencv_rotation(data, cam)[None], data.cam_xpos[cam][None].copy(),
-                      np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
+        views = camera_views(self.model, data, mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera), w, h)
         mesh_depth = mesh_rgb = None
         if self.modes[camera] == "hybrid":
             mesh_rgb = self.mesh.rgb(data, camera, hide=self._hidden).astype(np.float32)[None] / 255.0

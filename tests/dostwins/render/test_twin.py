@@ -43,22 +43,18 @@ def test_made_splats_are_lit_each_frame():
     baked at the nominal pose once the cube has turned."""
     import mujoco
 
-    from dostwins.render.raster import SplatRasterizer, Views
-    from dostwins.render.twin import TwinRenderer, mesh_splats
-    from dostwins.scene.cameras import intrinsics_matrix, opencv_rotation
+    from dostwins.render.raster import SplatRasterizer
+    from dostwins.render.twin import TwinRenderer, camera_views, mesh_splats
 
     scene = TwinEnv("pick_cube", render_mode="mesh", image_size=(64, 64)).scene
     size = (64, 64)
     twin = TwinRenderer(scene, {"front": size}, "splat")
     made = mesh_splats(scene, list(range(scene.model.nbody)))
     cam = scene.model.camera("front").id
-    K = intrinsics_matrix(scene.model, cam, *size)
 
     def baked(splats, data):
-        views = Views(opencv_rotation(data, cam)[None], data.cam_xpos[cam][None].copy(),
-                      np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
-        f = SplatRasterizer(splats, body=made.body, device="cpu").render(views, *size, body_pos=data.xpos,
-                                                                           body_quat=data.xquat)
+        f = SplatRasterizer(splats, body=made.body, device="cpu").render(
+            camera_views(scene.model, data, cam, *size), *size, body_pos=data.xpos, body_quat=data.xquat)
         return f.rgb_uint8()[0].astype(float)
 
     data = scene.nominal_data()

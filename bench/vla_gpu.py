@@ -131,11 +131,10 @@ def profile_step(step, label: str) -> None:  # noqa: ANN001
             step()
         torch.cuda.synchronize()
     wall = (time.perf_counter() - t0) / 3 * 1e3
-    events = [e for e in prof.key_averages() if e.device_type.name == "CUDA" or getattr(e, "self_device_time_total", 0)]
     kinds: dict[str, float] = {}
-    for e in events:
-        us = getattr(e, "self_device_time_total", 0.0)
-        kinds[kernel_kind(e.key)] = kinds.get(kernel_kind(e.key), 0.0) + us / 3e3
+    for e in prof.key_averages():  # GPU time per step by kind (CPU-side events have none)
+        kind = kernel_kind(e.key)
+        kinds[kind] = kinds.get(kind, 0.0) + getattr(e, "self_device_time_total", 0.0) / 3e3
     busy = sum(kinds.values())
     print(f"profile {label}: wall {wall:.0f} ms/step (profiled), GPU busy {busy:.0f} ms/step; "
           + ", ".join(f"{k} {v:.1f}" for k, v in sorted(kinds.items(), key=lambda kv: -kv[1])), flush=True)

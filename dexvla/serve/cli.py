@@ -34,8 +34,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help=f"batch up to N concurrent requests (default: {d.max_batch})")
     p.add_argument("--batch-wait-ms", type=float, default=d.batch_wait_ms,
                    help=f"how long a batch waits to fill (default: {d.batch_wait_ms:g})")
+    p.add_argument("--idle-timeout-s", type=float, default=d.idle_timeout_s,
+                   help=f"close a keep-alive connection idle this long (default: {d.idle_timeout_s:g})")
+    p.add_argument("--request-timeout-s", type=float, default=d.request_timeout_s,
+                   help="a request's head and body must arrive within this many seconds of its first byte, else "
+                        f"408 (default: {d.request_timeout_s:g})")
     mb = d.limits.max_request_bytes / 2**20
     p.add_argument("--max-request-mb", type=float, default=mb, help=f"largest request body (default: {mb:g} MiB)")
+    p.add_argument("--max-image-pixels", type=int, default=d.limits.max_image_pixels,
+                   help="largest image (width x height), checked before decoding (default: the larger of Full HD "
+                        "and 16x the policy's largest image)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise (default: 0)")
     p.add_argument("--no-cuda-graphs", action="store_true", help="run the model eagerly on a GPU")
@@ -71,10 +79,16 @@ def _serve(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,
-                      max_connections=args.max_connections,
-                      max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
-                      limits=Limits(max_request_bytes=int(args.max_request_mb * 2**20)))
+    try:
+        cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,
+                          max_connections=args.max_connections, max_batch=args.max_batch,
+                          batch_wait_ms=args.batch_wait_ms, idle_timeout_s=args.idle_timeout_s,
+                          request_timeout_s=args.request_timeout_s,
+                          limits=Limits(max_request_bytes=int(args.max_request_mb * 2**20),
+                                        max_image_pixels=args.max_image_pixels))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     try:
         server = PolicyServer(policy, cfg)
     except OSError as e:

@@ -24,7 +24,8 @@ from __future__ import annotations
 import base64
 import io
 import json
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from typing import Any
 
 import multipart
@@ -45,17 +46,51 @@ class RequestError(Exception):
         self.message = message
 
 
+FULL_HD_PIXELS = 1920 * 1080
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+MAX_STEP = 2**63 - 1  # steps are int64 in the model's inputs
+
+
 @dataclass
 class Limits:
-    """What one request may hold."""
+    """What one request may hold.
+
+    Args:
+        max_request_bytes: the largest request body (413 past it, before it is read when declared).
+        max_images: images in one request.
+        max_image_pixels: width x height of one image, checked from its header before a pixel is decoded;
+            None derives it from the policy (:meth:`for_images`): the larger of Full HD and 16x the largest image
+            the policy consumes or was recorded at.
+        max_state_dims: numbers in the state.
+        max_prompt_chars: characters in the instruction.
+        max_field_bytes: a multipart field other than an image.
+        max_form_parts: parts in a multipart form.
+    """
 
     max_request_bytes: int = 32 * 1024 * 1024
     max_images: int = 8
-    max_image_pixels: int = 4096 * 4096
+    max_image_pixels: int | None = None
     max_state_dims: int = 1024
     max_prompt_chars: int = 4096
-    max_field_bytes: int = 64 * 1024  # a multipart field other than an image
+    max_field_bytes: int = 64 * 1024
     max_form_parts: int = 32
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"Limits.{name} must be a positive integer, got {value!r}")
+
+    def for_images(self, sizes: list[list[int]]) -> Limits:
+        """These limits with ``max_image_pixels`` set: as given, or derived from the policy's image sizes
+        ([height, width] each)."""
+        if self.max_image_pixels is not None:
+            return self
+        largest = max((int(h) * int(w) for h, w in sizes), default=0)
+        return replace(self, max_image_pixels=max(FULL_HD_PIXELS, 16 * largest))
+
+    @property
+    def pixels(self) -> int:
+        return self.max_image_pixels if self.max_image_pixels is not None else FULL_HD_PIXELS
 
 
 # ---------------------------------------------------------------------------------------------- images
@@ -65,18 +100,21 @@ def decode_image(raw: bytes, where: str, limits: Limits) -> np.ndarray:
 
     if not raw:
         raise RequestError(400, f"{where}: empty image")
+    limit = limits.pixels
     try:
-        img = Image.open(io.BytesIO(raw))
-        if img.format not in ("PNG", "JPEG"):
-            raise RequestError(415, f"{where}: image format {img.format} not accepted (PNG or JPEG)")
-        w, h = img.size
-        if w * h > limits.max_image_pixels:
-            raise RequestError(413, f"{where}: image of {w}x{h} pixels exceeds the limit of {limits.max_image_pixels}")
-        img.load()
-        arr = np.asarray(img.convert("RGB") if img.mode != "RGB" else img, dtype=np.uint8)
+        with Image.open(io.BytesIO(raw), formats=("PNG", "JPEG")) as img:  # reads the header only
+            w, h = img.size
+            if w * h > limit:
+                raise RequestError(413, f"{where}: image of {w}x{h} pixels exceeds the limit of {limit}")
+            img.load()
+            arr = np.asarray(img.convert("RGB") if img.mode != "RGB" else img, dtype=np.uint8)
     except RequestError:
         raise
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+    except Image.DecompressionBombError:  # a header past PIL's own limit (only when ours is set above it)
+        raise RequestError(413, f"{where}: image exceeds the limit of {limit} pixels") from None
+    except UnidentifiedImageError:
+        raise RequestError(415, f"{where}: not a PNG or JPEG image") from None
+    except (OSError, ValueError, SyntaxError) as e:
         raise RequestError(400, f"{where}: not a readable PNG/JPEG image ({e})") from None
     return np.ascontiguousarray(arr)
 
@@ -112,8 +150,9 @@ def _typed_image(entry: Any, where: str, limits: Limits, b64: bool) -> np.ndarra
     if (not isinstance(shape, list) or len(shape) != 3 or shape[2] != 3
             or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in shape)):
         raise RequestError(400, f"{where}.shape: [H, W, 3] of positive integers expected, got {shape!r}")
-    if shape[0] * shape[1] > limits.max_image_pixels:
-        raise RequestError(413, f"{where}: image of {shape[1]}x{shape[0]} pixels exceeds the limit")
+    if shape[0] * shape[1] > limits.pixels:
+        raise RequestError(413, f"{where}: image of {shape[1]}x{shape[0]} pixels exceeds the limit of "
+                                f"{limits.pixels}")
     if len(data) != shape[0] * shape[1] * 3:
         raise RequestError(400, f"{where}.data: {len(data)} bytes, shape {shape} needs {shape[0] * shape[1] * 3}")
     return np.frombuffer(bytes(data), dtype=np.uint8).reshape(shape)
@@ -127,21 +166,28 @@ def raw_image(image: np.ndarray) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------- fields
 def parse_state(value: Any, where: str, limits: Limits) -> np.ndarray:
+    """A flat list of finite float32 numbers (or its JSON text) -> float32 array."""
     if isinstance(value, (str, bytes)):
         try:
             value = json.loads(value)
-        except ValueError:
-            raise RequestError(400, f"{where}: not valid JSON") from None
+        except (ValueError, RecursionError):
+            raise RequestError(400, f"{where}: not valid JSON (or nested too deep)") from None
     if not isinstance(value, list) or not value:
         raise RequestError(400, f"{where}: a non-empty list of numbers expected")
     if len(value) > limits.max_state_dims:
         raise RequestError(413, f"{where}: {len(value)} values exceed the limit of {limits.max_state_dims}")
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise RequestError(400, f"{where}: every entry must be a number")
-    arr = np.asarray(value, dtype=np.float32)
-    if not np.isfinite(arr).all():
-        raise RequestError(400, f"{where}: NaN or infinite value")
-    return arr
+    numbers = []
+    for i, v in enumerate(value):
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise RequestError(400, f"{where}[{i}]: a number expected, got {type(v).__name__}")
+        try:
+            f = float(v)
+        except OverflowError:
+            f = float("inf")
+        if not math.isfinite(f) or abs(f) > FLOAT32_MAX:
+            raise RequestError(400, f"{where}[{i}]: NaN, infinite or beyond float32's range")
+        numbers.append(f)
+    return np.asarray(numbers, dtype=np.float32)
 
 
 def parse_flag(value: Any, where: str) -> bool:
@@ -317,8 +363,8 @@ def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
     if not isinstance(session, str) or len(session) > 256:
         raise RequestError(400, "field 'session': a string of at most 256 characters expected")
     step = obj.get("step")
-    if step is not None and (not isinstance(step, int) or isinstance(step, bool) or step < 0):
-        raise RequestError(400, f"field 'step': a non-negative integer expected, got {step!r}")
+    if step is not None and (not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= MAX_STEP):
+        raise RequestError(400, f"field 'step': an integer in 0..2**63-1 expected, got {str(step)[:40]}")
     state = parse_state(obj["state"], "field 'state'", limits) if obj.get("state") is not None else None
     return ActRequest(prompt=prompt, images=arrays, state=state,
                       reset=parse_flag(obj.get("reset", False), "field 'reset'"), session=session, step=step)

@@ -5,6 +5,7 @@ threads that idle keep-alive connections do not hold, and a shutdown that answer
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import socket
@@ -125,23 +126,29 @@ def test_connection_close_and_http_1_0():
         get = "GET /healthz {}\r\nHost: x\r\n{}\r\n"
         assert closed_after(server.port, get.format("HTTP/1.1", "Connection: close\r\n").encode())
         assert closed_after(server.port, get.format("HTTP/1.0", "").encode())
-        assert not closed_after(server.port, get.format("HTTP/1.0", "Connection: Keep-Alive\r\n").encode())
+        # HTTP/1.0's keep-alive extension is not served (h11's rule): the answer comes, then the close
+        assert closed_after(server.port, get.format("HTTP/1.0", "Connection: Keep-Alive\r\n").encode())
         assert not closed_after(server.port, get.format("HTTP/1.1", "").encode())
         ((status, _, out),) = exchange(server.port, get.format("HTTP/1.0", "").encode())
         assert status == 200 and json.loads(out)["ok"]
 
 
 def test_expect_100_continue():
+    """``100 Continue`` comes before the body is sent; a body refused from its declared size gets the 413 instead
+    (the client need not send it at all)."""
     with running(SPEC, limits=Limits(max_request_bytes=1_000_000)) as server:
         body, ctype = form()
-        for data, status in ((body, 200), (b"x" * 1_500_000, 413)):
-            with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
-                s.sendall(raw_post("/process_frame", b"", ctype, "Expect: 100-continue\r\n").replace(
-                    b"Content-Length: 0", f"Content-Length: {len(data)}".encode()))
-                f = s.makefile("rb")
-                assert f.readline() + f.readline() == b"HTTP/1.1 100 Continue\r\n\r\n"  # before the body is sent
-                s.sendall(data)  # (the 413 is answered at once, and its body read after)
-                assert int(f.readline().split()[1]) == status
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+            s.sendall(raw_post("/process_frame", body, ctype, "Expect: 100-continue\r\n")[:-len(body)])
+            f = s.makefile("rb")
+            assert f.readline() + f.readline() == b"HTTP/1.1 100 Continue\r\n\r\n"
+            s.sendall(body)
+            assert int(f.readline().split()[1]) == 200
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+            big = raw_post("/process_frame", b"x" * 1_500_000, ctype, "Expect: 100-continue\r\n")
+            s.sendall(big[:-1_500_000])
+            f = s.makefile("rb")
+            assert int(f.readline().split()[1]) == 413
 
 
 def test_chunked_bodies():
@@ -192,19 +199,27 @@ def post_ok(server) -> bool:
     return ok
 
 
-BAD_REQUESTS = {  # what is refused where: the HTTP server (plain text) or the application (JSON)
-    "garbage request line": (b"\x00\x01 garbage\r\n\r\n", 400, None),
-    "no version": (b"GET /healthz\r\n\r\n", 400, None),
-    "HTTP/2.0": (b"GET /healthz HTTP/2.0\r\n\r\n", 505, None),
-    "header without colon": (b"GET /healthz HTTP/1.1\r\nHost x\r\n\r\n", 400, None),
-    "Content-Length not a number": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1e3\r\n\r\n", 400, None),
-    "negative Content-Length": (b"POST /v1/act HTTP/1.1\r\nContent-Length: -1\r\n\r\n", 400, "not a number"),
-    "Content-Length and chunked": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 1\r\nTransfer-Encoding: chunked\r\n\r\n",
-                                   400, "both Transfer-Encoding and Content-Length"),
-    "gzip transfer coding": (b"POST /v1/act HTTP/1.1\r\nTransfer-Encoding: gzip\r\n\r\n", 501, None),
-    "huge head": (b"GET /healthz HTTP/1.1\r\nX-Pad: " + b"a" * 70_000 + b"\r\n\r\n", 413, None),
-    "body over the limit, not sent": (b"POST /v1/act HTTP/1.1\r\nContent-Length: 99999999999\r\n\r\n", 413,
-                                      "exceeds the limit"),
+BAD_REQUESTS = {  # every refusal is a JSON error; message None: the status alone is checked
+    "garbage request line": (b"\x00\x01 garbage\r\n\r\n", 400, "malformed request"),
+    "no version": (b"GET /healthz\r\n\r\n", 400, "malformed request"),
+    "no Host": (b"GET /healthz HTTP/1.1\r\n\r\n", 400, "Host"),
+    "HTTP/2.0": (b"GET /healthz HTTP/2.0\r\nHost: x\r\n\r\n", 505, "HTTP/2.0 is not served"),
+    "header without colon": (b"GET /healthz HTTP/1.1\r\nHost x\r\n\r\n", 400, "illegal header line"),
+    "Content-Length not a number": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1e3\r\n\r\n", 400,
+                                    "bad Content-Length"),
+    "negative Content-Length": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: -1\r\n\r\n", 400,
+                                "bad Content-Length"),
+    "two Content-Lengths": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1\r\nContent-Length: 2\r\n\r\n",
+                            400, "conflicting Content-Length"),
+    "Content-Length and chunked": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1\r\n"
+                                   b"Transfer-Encoding: chunked\r\n\r\n", 400, "both Transfer-Encoding and Content-Length"),
+    "gzip transfer coding": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: gzip\r\n\r\n", 501,
+                             "Transfer-Encoding"),
+    "huge head in one read": (b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * 70_000 + b"\r\n\r\n", 431,
+                              "exceeds the limit of 65536"),
+    "huge head, never ended": (b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * 300_000, 431, None),
+    "body over the limit, not sent": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 99999999999\r\n\r\n",
+                                      413, "exceeds the limit"),
     "POST without a length": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\n\r\n", 411, "needs a Content-Length"),
 }
 
@@ -215,8 +230,8 @@ def test_malformed_requests_get_4xx_and_the_server_serves_on(case):
     with running(SPEC) as server:
         ((got, _, out),) = exchange(server.port, data)
         assert got == status, out
-        if message is not None:
-            assert message in json.loads(out)["error"], out
+        error = json.loads(out)["error"]
+        assert message is None or message in error, out
         assert PolicyClient(server.url).health() and post_ok(server)
 
 
@@ -268,6 +283,100 @@ def test_past_the_keep_alive_limit_answers_close_their_connections():
             for c in clients:
                 np.testing.assert_allclose(c.act(obs)[0].actions, expected(np.zeros(4), gripper_dims=()), atol=1e-7)
         assert sum(c.conn is not None for c in clients) <= 2  # the others were told to close
+
+
+class SlowSender(threading.Thread):
+    """A client that sends its request one byte every ``interval`` seconds (head, then body) until stopped."""
+
+    def __init__(self, port: int, data: bytes, interval: float = 0.2):
+        super().__init__(daemon=True)
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        self.data, self.interval = data, interval
+        self.stopped = threading.Event()
+        self.answer = b""
+
+    def run(self) -> None:
+        try:
+            for i in range(len(self.data)):
+                if self.stopped.wait(self.interval):
+                    return
+                self.sock.sendall(self.data[i:i + 1])
+        except OSError:  # the server closed it
+            pass
+
+    def read_answer(self) -> bytes:
+        self.sock.settimeout(5)
+        try:
+            while chunk := self.sock.recv(65536):
+                self.answer += chunk
+        except OSError:
+            pass
+        return self.answer
+
+    def stop(self) -> None:
+        self.stopped.set()
+        self.sock.close()
+
+
+def test_slow_senders_cannot_starve_the_others():
+    """Twice as many slow senders as request threads (half dribbling their heads, half their bodies) hold no
+    request thread: valid requests keep being answered within a second; each slow sender gets a 408 and its
+    connection closed once its request's deadline passes."""
+    threads = 4
+    with running(SPEC, threads=threads, request_timeout_s=3.0) as server:
+        body, ctype = form()
+        heads = [SlowSender(server.port, raw_post("/process_frame", body, ctype)) for _ in range(threads)]
+        bodies = []
+        for _ in range(threads):
+            s = SlowSender(server.port, raw_post("/process_frame", body, ctype)[-len(body):])
+            s.sock.sendall(raw_post("/process_frame", body, ctype)[:-len(body)])  # the whole head at once
+            bodies.append(s)
+        slow = heads + bodies
+        try:
+            [s.start() for s in slow]
+            time.sleep(0.5)  # every slow sender is in
+            worst, t_end = 0.0, time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                t0 = time.monotonic()
+                assert post_ok(server)
+                worst = max(worst, time.monotonic() - t0)
+            assert worst < 1.0, worst
+            for s in slow:
+                answer = s.read_answer()  # the deadline (3 s from the first byte) passes: 408, then closed
+                assert answer.startswith(b"HTTP/1.1 408 "), answer[:200]
+                assert b"did not arrive whole within 3 s" in answer
+        finally:
+            [s.stop() for s in slow]
+        assert post_ok(server)
+
+
+def test_a_client_that_never_reads_its_answer_is_dropped():
+    """A client pipelining requests without reading the answers holds its connection only until the answers back
+    up past the deadline (then it is reset); the server serves the others meanwhile."""
+    with running(SPEC, request_timeout_s=1.0) as server:
+        sock = socket.create_connection(("127.0.0.1", server.port), timeout=30)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the answers back up sooner
+        request = b"GET /v1/info HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * 4000 + b"\r\n\r\n"
+
+        def flood() -> None:
+            try:
+                while True:
+                    sock.sendall(request * 50)
+            except OSError:
+                pass
+
+        t = threading.Thread(target=flood, daemon=True)
+        t.start()
+        t_end = time.monotonic() + 15
+        while not server.http.connections and time.monotonic() < t_end:
+            time.sleep(0.05)
+        while server.http.connections and time.monotonic() < t_end:
+            assert post_ok(server)
+        assert not server.http.connections  # the server let go of it
+        with contextlib.suppress(OSError):
+            sock.shutdown(socket.SHUT_RDWR)
+        t.join(timeout=5)
+        sock.close()
 
 
 def test_shutdown_answers_the_request_in_progress():

@@ -8,9 +8,11 @@ import http.client
 import json
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
+import zlib
 
 import msgpack
 import numpy as np
@@ -100,19 +102,40 @@ def _png_of_size(w, h) -> bytes:
     return encode_image(np.zeros((h, w, 3), np.uint8))
 
 
+def png_header(w: int, h: int) -> bytes:
+    """A PNG that declares a w x h RGB image in its header (and carries no pixels): a decompression bomb."""
+    ihdr = b"IHDR" + struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    idat = b"IDAT" + zlib.compress(b"\x00" * 64)
+    chunk = lambda c: struct.pack(">I", len(c) - 4) + c + struct.pack(">I", zlib.crc32(c))  # noqa: E731
+    return b"\x89PNG\r\n\x1a\n" + chunk(ihdr) + chunk(idat) + chunk(b"IEND")
+
+
+def jpeg_header(w: int, h: int) -> bytes:
+    """A real JPEG's header with its frame size patched to w x h (the SOF0 segment's height and width)."""
+    jpg = bytearray(encode_image(np.zeros((8, 8, 3), np.uint8), "jpeg"))
+    sof = jpg.index(b"\xff\xc0")
+    jpg[sof + 5:sof + 9] = struct.pack(">HH", h, w)
+    return bytes(jpg)
+
+
 BAD_FORMS = {
     "no text": (form(text=None), 400, "'text'"),
     "no image": (form(images=()), 400, "no 'image'"),
     "one image of two": (form(images=(None,)), 400, "1 image(s) sent"),
     "states not JSON": (form(states=b"[0.1, oops"), 400, "'states': not valid JSON"),
-    "states not numbers": (form(states=[0.1, "a", 0.3, 0.4]), 400, "every entry must be a number"),
+    "states not numbers": (form(states=[0.1, "a", 0.3, 0.4]), 400, "'states'[1]: a number expected, got str"),
+    "states nested deep": (form(states=b"[" * 5000 + b"]" * 5000), 400, "'states': not valid JSON"),
+    "states int past float32": (form(states=b"[0, 1" + b"0" * 300 + b", 0, 0]"), 400, "'states'[1]: NaN, infinite"),
+    "states float past float32": (form(states=b"[0, 0, 1e39, 0]"), 400, "'states'[2]: NaN, infinite"),
     "states NaN": (form(states=b"[NaN, 0, 0, 0]"), 400, "NaN"),
     "states too few": (form(states=[0.1, 0.2]), 400, "state has 2 values"),
     "no states": (form(states=None), 400, "needs the robot state"),
     "bad flag": (form(first="maybe"), 400, "'episode_first_frame'"),
     "corrupt image": (form(images=(b"\x89PNG\r\n\x1a\nnot really", None)), 400, "not a readable PNG/JPEG"),
     "truncated png": (form(images=(_png_of_size(64, 64)[:60], None)), 400, "not a readable"),
-    "gif": (form(images=(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", None)), 400, "image 0"),
+    "gif": (form(images=(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", None)), 415, "image 0 (0.png): not a PNG or JPEG"),
+    "png bomb header": (form(images=(png_header(20000, 20000), None)), 413, "image 0 (0.png): image exceeds the limit"),
+    "jpeg bomb header": (form(images=(jpeg_header(60000, 60000), None)), 413, "exceeds the limit"),
     "huge image": (form(images=(_png_of_size(3000, 3000), None)), 413, "exceeds the limit"),
     "empty image": (form(images=(b"", None)), 400, "empty image"),
 }
@@ -149,6 +172,20 @@ BAD_ACTS = {
     "xml": (b"<obs/>", "application/xml", 415, "Content-Type"),
     "negative step": (msgpack.packb({"prompt": "p", "state": STATE, "step": -1, "images": {
         "front": raw_image(image(2, 2)), "wrist": raw_image(image(2, 2))}}), "application/msgpack", 400, "'step'"),
+    "step past int64": (msgpack.packb({"prompt": "p", "state": STATE, "step": 2**63, "images": {
+        "front": raw_image(image(2, 2)), "wrist": raw_image(image(2, 2))}}), "application/msgpack", 400,
+        "'step': an integer in 0..2**63-1"),
+    "body nested deep": (b'{"prompt": "p", "state": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "application/json",
+                         400, "not valid JSON"),
+    "state int past float32": (json.dumps({"prompt": "p", "state": [0, 10**300, 0, 0], "images": {
+        c: {"format": "raw", "shape": [1, 1, 3], "data": "AAAA"} for c in ("front", "wrist")}}).encode(),
+                               "application/json", 400, "'state'[1]: NaN, infinite"),
+    "png bomb header": (msgpack.packb({"prompt": "p", "state": STATE, "images": {
+        "front": {"format": "png", "data": png_header(20000, 20000)}, "wrist": raw_image(image(2, 2))}}),
+        "application/msgpack", 413, "images.front: image exceeds the limit"),
+    "raw image past the limit": (msgpack.packb({"prompt": "p", "state": STATE, "images": {
+        "front": {"format": "raw", "shape": [30000, 30000, 3], "data": b""}, "wrist": raw_image(image(2, 2))}}),
+        "application/msgpack", 413, "exceeds the limit"),
 }
 
 
@@ -191,6 +228,35 @@ def test_routes_methods_sizes_token_and_truncated_bodies():
         status, out = post(server, "/process_frame", *form(), headers=auth)
         assert status == 200
         np.testing.assert_allclose(out["response"], expected(STATE), atol=1e-7)
+
+
+def test_with_a_token_every_refusal_is_401_first():
+    """An unauthenticated caller learns nothing of what exists: wrong method, unknown route, oversized body, bad
+    media type all answer 401; two Authorization headers are refused even when both are right."""
+    with running(ScriptedSpec(cameras=["front", "wrist"], gripper_dims=[3]), token="s3cret",
+                 limits=Limits(max_request_bytes=1_000_000)) as server:
+        for request in (b"GET /nope HTTP/1.1\r\nHost: x\r\n\r\n",
+                        b"GET /v1/act HTTP/1.1\r\nHost: x\r\n\r\n",
+                        b"DELETE /v1/info HTTP/1.1\r\nHost: x\r\n\r\n",
+                        b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 99999999999\r\n\r\n",
+                        b"POST /v1/act HTTP/1.1\r\nHost: x\r\n\r\n",
+                        b"POST /v1/act HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer s3cre\r\nContent-Type: text/xml\r\n"
+                        b"Content-Length: 2\r\n\r\n{}",
+                        b"GET /v1/info HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer s3cret\r\n"
+                        b"Authorization: Bearer s3cret\r\n\r\n"):
+            ((status, _, out),) = exchange(server.port, request)
+            assert status == 401, (request, out)
+        ((status, _, out),) = exchange(server.port, b"GET /v1/info HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer s3cret"
+                                                    b"\r\nAuthorization: Bearer s3cret\r\n\r\n")
+        assert "two Authorization headers" in json.loads(out)["error"]
+        assert get(server, "/nope", {"Authorization": "Bearer s3cret"})[0] == 404
+        assert get(server, "/v1/info", {"Authorization": "Bearer s3cret"})[0] == 200
+
+
+def exchange(port: int, data: bytes) -> list[tuple[int, dict, bytes]]:
+    from .test_http import exchange as raw_exchange
+
+    return raw_exchange(port, data)
 
 
 def test_policy_failure_is_500_and_the_server_lives_on():

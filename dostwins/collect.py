@@ -4,17 +4,20 @@ Episode ``i`` of a run uses seed ``seed + i``; it is written as ``ep_<i>`` with 
 controller and scene in the dataset's per-episode records. Every attempt (success or not) is logged in
 ``<out>/collect_log.jsonl``, so re-running the same command skips what is done and a failed expert
 episode is counted, not retried and not written. With ``workers > 1`` episodes run in worker processes
-that simulate, render and encode their own videos; the parent only commits them to the dataset.
+that simulate, render and encode their own videos; the parent only commits them to the dataset. The
+workers exit when the parent dies, even by SIGKILL (:func:`exit_with_parent`).
 """
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 import shutil
 import tempfile
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -25,13 +28,14 @@ import numpy as np
 from tqdm import tqdm
 
 from dexvla.data.errors import DexdataError
-from dexvla.data.fsio import append_line
+from dexvla.data.fsio import BadLine, append_line, read_jsonl
 from dexvla.data.meta import CameraSpec, DatasetMeta, VideoSettings, read_meta
 from dexvla.data.video import VideoEncoder
 from dexvla.data.writer import DexdataWriter
 
 LOG_FILE = "collect_log.jsonl"
 EXPERT_FAILED = "the expert did not succeed within the horizon"
+PARENT_POLL_S = 0.25  # how often a worker checks that the collecting process is still alive
 
 
 @dataclass(frozen=True)
@@ -136,23 +140,39 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
                 "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
 
 
+def exit_with_parent(parent: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Pool initializer: end this worker process as soon as ``parent`` (the pid of the process that started
+    it) is no longer its parent, i.e. the parent died, even by SIGKILL, and the worker was re-parented.
+
+    A spawned worker never sees its queues close (it holds both ends of their pipes), so without this it
+    outlives a killed parent, blocked on a queue, for good. The check runs in a daemon thread; it holds
+    nothing, so the pool's own shutdown is unchanged. (``PR_SET_PDEATHSIG`` would fire when the *thread*
+    that started the worker exits, which a pool does not control.)"""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)  # the scratch files of an episode in progress are removed by the next run
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 # ---------------------------------------------------------------------------------------------- parent side
 def _done(out: Path) -> dict[int, dict]:
     """Attempts an earlier run logged (a torn last line, from a crash while appending, is ignored)."""
     path = out / LOG_FILE
     if not path.exists():
         return {}
-    lines = path.read_text(encoding="utf-8").splitlines()
+    try:
+        records = read_jsonl(path)
+    except BadLine as e:
+        raise DexdataError(path, "not a collect log line", e.line) from None
     done = {}
-    for i, raw in enumerate(lines, 1):
-        if not raw.strip():
-            continue
+    for i, rec in records:
         try:
-            rec = json.loads(raw)
             done[int(rec["index"])] = rec
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            if i != len(lines):
-                raise DexdataError(path, "not a collect log line", i) from None
+        except (KeyError, TypeError, ValueError):
+            raise DexdataError(path, "not a collect log line", i) from None
     return done
 
 
@@ -216,8 +236,10 @@ def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int):
             yield run_episode(cfg, i, work)
         return
     # fresh processes (spawn): no inherited GL or FFmpeg state; a worker that dies (a segfault in a
-    # native library) fails its episodes instead of hanging the run
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+    # native library) fails its episodes instead of hanging the run; workers exit when this process dies
+    # (the resource tracker then sees its pipe close and exits too)
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(run_episode, cfg, i, work): i for i in todo}
         for fut in as_completed(futures):
             try:

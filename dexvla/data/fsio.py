@@ -71,6 +71,33 @@ def write_json_atomic(path: Path, data: Any) -> None:
     write_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
+class BadLine(ValueError):
+    """A line of a JSON-lines file that is not valid JSON (and not a torn last line)."""
+
+    def __init__(self, path: Path, line: int) -> None:
+        self.path, self.line = Path(path), line
+        super().__init__(f"{path}:{line}: not valid JSON")
+
+
+def read_jsonl(path: Path) -> list[tuple[int, Any]]:
+    """The values of a JSON-lines file written with :func:`append_line`, as (1-based line number, value);
+    blank lines are skipped. A last line without its newline that is not valid JSON (a crash while
+    appending) is skipped too; an invalid line anywhere else raises :class:`BadLine`. OSError propagates."""
+    path = Path(path)
+    lines = path.read_bytes().split(b"\n")
+    out = []
+    for i, raw in enumerate(lines, 1):
+        if not raw.strip():
+            continue
+        try:
+            out.append((i, json.loads(raw)))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
+            if i == len(lines):  # no newline after it: the append was cut short
+                continue
+            raise BadLine(path, i) from None
+    return out
+
+
 def append_line(path: Path, line: str) -> None:
     """Append one line and fsync it. A torn last line (a crash while appending) is cut off first, so
     it never ends up in the middle of the file; readers skip a torn last line."""

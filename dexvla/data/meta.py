@@ -2,10 +2,14 @@
 
 ``meta.json`` is the durable record of what the writer knew (fps, robot, cameras, state/action names,
 non-delta and periodic dims, video settings). Per-episode metadata (scene, task, seed, where the
-actions came from) goes to ``episodes.jsonl``, one record appended per committed episode (the last
-record of a name wins), so a commit costs O(1) however large the dataset. ``jsonl/index_cache.json``
-copies meta.json under ``meta_data`` together with the frame counts, so Dexbotic-style readers find it
-there; the cache can be deleted at any time and is rebuilt from ``meta.json`` and the jsonl files.
+actions came from) goes to ``episodes.jsonl``, one record per episode: committing a new episode appends
+its record, so a commit costs O(1) however large the dataset; committing an episode that already has one
+(an overwrite, or a commit redone after a crash between its record and its jsonl) replaces the file
+atomically, and only if the record changed. Readers keep the last record of a name (files of older
+writers may repeat one); ``dexvla data validate`` reports repeats and the next writer removes them.
+``jsonl/index_cache.json`` copies meta.json under ``meta_data`` together with the frame counts, so
+Dexbotic-style readers find it there; the cache can be deleted at any time and is rebuilt from
+``meta.json`` and the jsonl files.
 
 Datasets written by other tools may lack ``meta.json``; :func:`infer_meta` then derives what can be
 derived from the first line of the first episode (camera keys, dims).
@@ -20,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import DexdataError
-from .fsio import append_line, write_json_atomic
+from .fsio import BadLine, append_line, read_jsonl, write_atomic, write_json_atomic
 
 META_FILE = "meta.json"
 EPISODES_FILE = "episodes.jsonl"
@@ -208,35 +212,56 @@ def read_meta(root: Path) -> DatasetMeta | None:
     return meta
 
 
-def read_episode_records(root: Path) -> dict[str, dict[str, Any]]:
-    """Per-episode records from episodes.jsonl: {"episode": name, ...}; the last record of a name wins.
-
-    A torn last line (a crash while appending) is skipped; a bad line elsewhere is an error."""
+def episode_record_lines(root: Path) -> list[tuple[int, str, dict[str, Any]]]:
+    """Every record of episodes.jsonl in file order, as (line number, episode name, record without its
+    ``episode`` key). A torn last line (a crash while appending) is skipped; a bad line elsewhere is an error."""
     path = Path(root) / EPISODES_FILE
     if not path.exists():
-        return {}
+        return []
     try:
-        lines = path.read_bytes().split(b"\n")
+        values = read_jsonl(path)
+    except BadLine as e:
+        raise DexdataError(path, "episode record is not valid JSON", e.line) from None
     except OSError as e:
         raise DexdataError(path, f"cannot read: {e.strerror or e}") from None
-    out: dict[str, dict[str, Any]] = {}
-    for i, raw in enumerate(lines, 1):
-        if not raw.strip():
-            continue
-        try:
-            rec = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
-            if i == len(lines):  # no newline after it: the append was cut short
-                continue
-            raise DexdataError(path, "episode record is not valid JSON", i) from None
+    out = []
+    for i, rec in values:
         if not isinstance(rec, dict) or not isinstance(rec.get("episode"), str):
             raise DexdataError(path, "episode record must be an object with a string 'episode'", i)
-        out[rec.pop("episode")] = rec
+        out.append((i, rec.pop("episode"), rec))
     return out
 
 
+def read_episode_records(root: Path) -> dict[str, dict[str, Any]]:
+    """Per-episode records from episodes.jsonl, name -> record, one per episode: where a name is recorded
+    more than once (by an older writer), its last record. Torn last line and bad lines: as
+    :func:`episode_record_lines`."""
+    return {name: rec for _i, name, rec in episode_record_lines(root)}
+
+
+def duplicate_episode_records(root: Path) -> list[tuple[int, str, int]]:
+    """(line, episode name, line of its first record) for every record of a name recorded on an earlier line."""
+    first: dict[str, int] = {}
+    out = []
+    for i, name, _rec in episode_record_lines(root):
+        if name in first:
+            out.append((i, name, first[name]))
+        else:
+            first[name] = i
+    return out
+
+
+def _record_line(name: str, record: dict[str, Any]) -> str:
+    return json.dumps({"episode": name, **record}, separators=(",", ":"))
+
+
 def append_episode_record(root: Path, name: str, record: dict[str, Any]) -> None:
-    append_line(Path(root) / EPISODES_FILE, json.dumps({"episode": name, **record}, separators=(",", ":")))
+    append_line(Path(root) / EPISODES_FILE, _record_line(name, record))
+
+
+def write_episode_records(root: Path, records: dict[str, dict[str, Any]]) -> None:
+    """Replace episodes.jsonl (atomically) with one record per episode of ``records``, in its order."""
+    write_atomic(Path(root) / EPISODES_FILE, "".join(_record_line(n, r) + "\n" for n, r in records.items()))
 
 
 def read_json(path: Path, what: str) -> Any:

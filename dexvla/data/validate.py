@@ -1,10 +1,11 @@
 """``dexvla data validate``: check every line and every referenced file of a dataset; change nothing.
 
-Each problem is one ``path:line: message`` (line 0 = the file as a whole). Checked: meta.json; the
-index cache (corrupt or stale); every jsonl line (JSON syntax, required keys and types, finite numbers,
-dims and media keys consistent across the episode and with meta.json, urls inside the dataset); every
-referenced video (exists, opens, decodes at the highest referenced frame -- every frame with ``deep``,
-resolution and pixel format as meta.json says, ``frame_idx`` within the video's frame count) and image.
+Each problem is one ``path:line: message`` (line 0 = the file as a whole). Checked: meta.json;
+episodes.jsonl (valid records, one per episode); the index cache (corrupt or stale); every jsonl line
+(JSON syntax, required keys and types, finite numbers, dims and media keys consistent across the episode
+and with meta.json, urls inside the dataset); every referenced video (exists, opens, decodes at the
+highest referenced frame -- every frame with ``deep``, resolution and pixel format as meta.json says,
+``frame_idx`` within the video's frame count) and image.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from .episode import Problem, parse_episode
 from .errors import DexdataError
 from .fsio import leftovers
 from .index import list_jsonl, read_cache
-from .meta import META_FILE, DatasetMeta, read_meta
+from .meta import EPISODES_FILE, META_FILE, DatasetMeta, duplicate_episode_records, read_meta
 from .paths import INDEX_CACHE, JSONL_DIR, VIDEO_DIR
 from .video import DEPTH_PIX_FMT, VideoDecoder, read_image
 
@@ -62,6 +63,15 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
         meta = read_meta(root)
     except DexdataError as e:  # meta.json, or a record of episodes.jsonl
         rep.problems.append(Problem(e.where, e.line if e.line is not None else 1, e.message))
+    try:
+        for line, name, first in duplicate_episode_records(root):
+            rep.problems.append(Problem(rel(EPISODES_FILE), line, f"duplicate record of episode {name!r} (first at "
+                                                                  f"line {first}); readers use the last one, the "
+                                                                  f"next writer drops the others"))
+    except DexdataError as e:  # a bad line: reported above unless meta.json failed first
+        bad = Problem(e.where, e.line if e.line is not None else 1, e.message)
+        if bad not in rep.problems:
+            rep.problems.append(bad)
     if meta is None and not (root / META_FILE).exists():
         rep.warnings.append(Problem(rel(META_FILE), 0, "missing: fps, names and non-delta dims are unknown"))
     try:

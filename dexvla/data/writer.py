@@ -11,9 +11,12 @@ Frames stream into the encoders as they arrive (nothing is buffered per episode 
 An episode becomes visible to readers only when its jsonl file is renamed into place, after its
 videos are complete: a crash mid-episode leaves hidden temporary files and no half episode. (When an
 episode is overwritten, its old jsonl is hidden before any video is replaced, so readers see the old
-episode, then none, then the new one.) Leftover temporary files are removed the next time a writer
-opens the dataset. One writer per dataset at a time (a lock file enforces it); one writer may have
-several episodes open at once.
+episode, then none, then the new one.) The episode's record in ``episodes.jsonl`` is written just
+before that rename, and a commit is idempotent: committing an episode again after a crash between the
+two (as a resumed collection does) leaves one record, not two. Leftover temporary files are removed,
+and repeated records of older writers merged (the last wins), the next time a writer opens the
+dataset. One writer per dataset at a time (a lock file enforces it); one writer may have several
+episodes open at once.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ from .episode import RESERVED_KEYS, is_media_key
 from .errors import DexdataError
 from .fsio import fsync_file, leftovers, link_or_copy, tmp_name, write_json_atomic, write_synced
 from .index import build_cache, list_jsonl
-from .meta import DatasetMeta, append_episode_record, merge_meta, read_meta, write_meta
+from .meta import (DatasetMeta, append_episode_record, episode_record_lines, merge_meta, read_meta,
+                   write_episode_records, write_meta)
 from .paths import INDEX_CACHE, JSONL_DIR, VIDEO_DIR, video_rel
 from .video import VideoEncoder, probe
 
@@ -283,6 +287,10 @@ class DexdataWriter:
             self.meta = meta
             for path in leftovers(self.root):  # we hold the lock, so no writer owns these
                 path.unlink()
+            lines = episode_record_lines(self.root)
+            self._records = {name: rec for _i, name, rec in lines}  # what episodes.jsonl holds, one per episode
+            if len(self._records) < len(lines):  # an older writer recorded an episode twice: keep the last
+                write_episode_records(self.root, self._records)
             write_meta(self.root, self.meta)
         except BaseException:
             self._unlock()
@@ -311,11 +319,22 @@ class DexdataWriter:
         return EpisodeWriter(self, name, prompt, meta)
 
     def _episode_committing(self, name: str, meta: dict[str, Any] | None, has_action: bool) -> None:
+        """Record the episode in episodes.jsonl (before its jsonl is renamed into place: a visible episode
+        always has its record). Idempotent: a crash after this and before the rename leaves the record of
+        an episode nobody sees, and committing that episode again (a resumed collection) keeps one record."""
         record = dict(meta or {})
         record["action_source"] = "stored" if has_action else "next_state"
         if self.video is not None:
             record["video"] = asdict(self.video)
-        append_episode_record(self.root, name, record)
+        record = json.loads(json.dumps(record))  # as it reads back (tuples are lists, keys strings)
+        if name not in self._records:
+            append_episode_record(self.root, name, record)
+            self._records[name] = record
+        elif self._records[name] != record:  # an overwrite: replace the old record, do not add a second
+            records = {n: r for n, r in self._records.items() if n != name}
+            records[name] = record
+            write_episode_records(self.root, records)
+            self._records = records
         self.meta.episodes[name] = record
         self.episodes_written.append(name)
 

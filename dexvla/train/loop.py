@@ -7,7 +7,9 @@ losses of the interval are averaged over processes and written to the progress b
 checkpoint is written and the callbacks run on it.
 
 Resuming restores weights, optimizer, schedule, EMA, every RNG and the data position (epoch and
-batches into it): on the CPU a resumed run reproduces the uninterrupted run's losses bit for bit.
+batches into it): on the CPU a resumed run reproduces the uninterrupted run's losses bit for bit. The
+lines an interrupted run logged after its checkpoint are cut from ``metrics.jsonl`` first
+(:func:`cut_metrics`), so the steps the resumed run does again appear once.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from ..data.fsio import BadLine, append_line, read_jsonl, write_atomic
 from ..exp.config import TrainerConfig
 from . import dist
 from ..policies.base import batch_loss_weight
@@ -86,11 +89,39 @@ def global_share(batch: dict, policy: nn.Module, info: dist.DistInfo) -> float |
     return (w * info.world_size / total[0]).float()
 
 
+METRICS_FILE = "metrics.jsonl"
+
+
+def cut_metrics(path: Path, step: int) -> int:
+    """Drop the lines of a metrics file (``metrics.jsonl``) logged after ``step``: what a run that resumes
+    from the checkpoint of ``step`` logs again. The file is replaced atomically (a torn last line, from a
+    kill while appending, goes too), and only when a line is dropped. Returns how many were; a line that is
+    not a JSON object with an integer ``step`` is a ValueError naming its line."""
+    path = Path(path)
+    if not path.exists():
+        return 0
+    try:
+        rows = read_jsonl(path)
+    except BadLine as e:
+        raise ValueError(f"{path}:{e.line}: not a metrics line (invalid JSON)") from None
+    kept = []
+    for i, row in rows:
+        at = row.get("step") if isinstance(row, dict) else None
+        if isinstance(at, bool) or not isinstance(at, int):
+            raise ValueError(f"{path}:{i}: not a metrics line (no integer 'step')")
+        if at <= step:
+            kept.append(row)
+    if len(kept) < len(rows):
+        write_atomic(path, "".join(json.dumps(row) + "\n" for row in kept))
+    return len(rows) - len(kept)
+
+
 class MetricsLog:
-    """metrics.jsonl (+ TensorBoard when installed), rank 0 only."""
+    """metrics.jsonl (+ TensorBoard when installed), rank 0 only. Each line is appended and fsynced by
+    :func:`dexvla.data.fsio.append_line`, which first cuts off a line torn by a kill."""
 
     def __init__(self, output_dir: Path, enabled: bool, tensorboard: bool):
-        self.path = output_dir / "metrics.jsonl"
+        self.path = output_dir / METRICS_FILE
         self.enabled = enabled
         self.writer = None
         if enabled and tensorboard:
@@ -103,8 +134,7 @@ class MetricsLog:
     def write(self, step: int, values: dict[str, float]) -> None:
         if not self.enabled:
             return
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"step": step, **values}) + "\n")
+        append_line(self.path, json.dumps({"step": step, **values}))
         if self.writer is not None:
             for k, v in values.items():
                 self.writer.add_scalar(k, v, step)

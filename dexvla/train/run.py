@@ -24,7 +24,7 @@ from ..policies.processor import Processor
 from . import checkpoint as ckpt
 from . import dist
 from .compile import compile_blocks, wants_compile
-from .loop import LoopState, ResumableSampler, train_loop
+from .loop import METRICS_FILE, LoopState, ResumableSampler, cut_metrics, train_loop
 from .optim import EMA, make_optimizer, make_scheduler
 
 if TYPE_CHECKING:
@@ -92,6 +92,10 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
         if ema is not None and "ema" in restored:
             ema.load(restored["ema"])
         dist.log(f"resumed from {resume_from} at step {state.step}")
+    if resume and info.is_main:  # the steps after the checkpoint run again: their old lines go
+        dropped = cut_metrics(out / METRICS_FILE, state.step)
+        if dropped:
+            dist.log(f"{METRICS_FILE}: dropped {dropped} line(s) logged after step {state.step}")
     if wants_compile(exp.trainer.compile, info.device, sharded=exp.trainer.strategy == "fsdp" and info.distributed):
         dist.log(f"compiling {compile_blocks(policy)} blocks (trainer.compile={exp.trainer.compile}; the first "
                  "steps are slow)")

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
+import psutil
 import pytest
 
 from dexvla.data.errors import DexdataError
@@ -148,3 +152,48 @@ def test_changing_the_seed_of_a_run_is_refused(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match="exists and is not a folder"):
         collect(CollectConfig(task="pick_cube", episodes=1), tmp_path / "file", progress=False)
+
+
+def _alive(procs: list[psutil.Process]) -> list[psutil.Process]:
+    out = []
+    for p in procs:
+        try:
+            if p.status() != psutil.STATUS_ZOMBIE:
+                out.append(p)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+def test_workers_die_with_a_killed_parent(tmp_path):
+    """SIGKILL of `dostwins collect --workers 2` mid-episode: its workers and the multiprocessing resource
+    tracker go too, within seconds (the workers used to live on, blocked on the pool's queues, and kept the
+    tracker alive)."""
+    out = tmp_path / "k"
+    proc = subprocess.Popen([sys.executable, "-m", "dostwins", "collect", "--task", "pick_cube", "--episodes", "4",
+                             "--workers", "2", "--size", "32", "32", "--no-sim", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    parent = psutil.Process(proc.pid)
+    descendants: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 120
+        # both workers are inside an episode once their scratch folders exist (run_episode makes them)
+        while len(list(out.glob(".collect-*/ep*"))) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, "the workers never started an episode"
+            time.sleep(0.05)
+        descendants = parent.children(recursive=True)
+        workers = [p for p in descendants if "--multiprocessing-fork" in p.cmdline()]
+        assert len(workers) == 2, [p.cmdline() for p in descendants]  # and the resource tracker
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10  # they go within about a second; without the watchdog, never
+        while _alive(descendants) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(descendants), [p.cmdline() for p in _alive(descendants)]
+    finally:
+        for p in [parent, *_alive(descendants)]:
+            try:
+                p.kill()
+            except psutil.NoSuchProcess:
+                pass
+        proc.wait(timeout=10)

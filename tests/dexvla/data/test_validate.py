@@ -39,6 +39,7 @@ EP1 = "jsonl/ep_000001.jsonl"
 EP2 = "jsonl/ep_000002.jsonl"
 CACHE = "jsonl/index_cache.json"
 META = "meta.json"
+EPISODES = "episodes.jsonl"
 LENGTH = 12  # frames per episode
 PROBLEM_LINE = re.compile(r"^(?P<path>.+):(?P<line>\d+): (?P<message>.+)$")
 
@@ -466,6 +467,17 @@ def meta_unknown_camera_field(root):
     edit_meta(root, lambda m: m["cameras"][0].update(focal_length=3.0))
 
 
+# --- episodes.jsonl
+
+@fault("duplicate record of episode 'ep_000002' (first at line 2)", EPISODES, 3)
+def duplicate_episode_record(root):
+    """ep_000002 recorded twice, as a writer before idempotent commits left it when killed at the rename of
+    the episode's jsonl and run again."""
+    last = (root / EPISODES).read_text(encoding="utf-8").splitlines()[-1]
+    with open(root / EPISODES, "a", encoding="utf-8") as f:
+        f.write(last + "\n")
+
+
 # --- the index cache
 
 @fault("corrupt: cache is not valid JSON", CACHE, 1)
@@ -672,6 +684,22 @@ def test_warnings_are_not_problems(ds, capsys):
     assert main(["data", "validate", "--no-warnings", str(ds)]) == 0
     assert capsys.readouterr().out == ""
     assert tmp.exists() and tree_snapshot(ds) == before
+
+
+def test_duplicate_episode_records_read_once_and_the_next_writer_drops_them(ds):
+    from dexvla.data.reader import DexdataReader
+    from dexvla.data.writer import DexdataWriter
+
+    duplicate_episode_record(ds)
+    assert len(read_records(ds, EPISODES)) == 3
+    r = DexdataReader(ds, write_cache=False)
+    assert [e.name for e in r.episodes] == ["ep_000001", "ep_000002"]
+    assert list(r.meta.episodes) == ["ep_000001", "ep_000002"] and r.meta.episodes["ep_000002"]["seed"] == [0, 1]
+    with DexdataWriter(ds, r.meta):  # opening a writer merges the repeats
+        pass
+    assert [x["episode"] for x in read_records(ds, EPISODES)] == ["ep_000001", "ep_000002"]
+    rep = validate(ds, progress=False)
+    assert rep.ok and not rep.warnings, [str(p) for p in rep.problems + rep.warnings]
 
 
 def test_missing_dataset_folder(tmp_path, capsys):

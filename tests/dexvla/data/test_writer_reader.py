@@ -197,6 +197,50 @@ def test_killed_writer_leaves_no_half_episode(tmp_path):
     assert DexdataReader(root).num_episodes == 2
 
 
+def test_commit_redone_after_a_kill_at_its_rename_keeps_one_record(tmp_path):
+    """SIGKILL right before an episode's jsonl is renamed into place, after its record went to episodes.jsonl:
+    the episode is not visible; committing it again (what a resumed collection does) leaves one record."""
+    root = tmp_path / "ds"
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        import numpy as np
+        from dexvla.data.synthetic import synthetic_meta, synthetic_episode
+        from dexvla.data.writer import DexdataWriter
+
+        def kill_at_commit_point(event, args):  # os.replace raises the os.rename audit event
+            if event == "os.rename" and str(args[1]).endswith("jsonl/ep_000002.jsonl"):
+                os.kill(os.getpid(), signal.SIGKILL)
+
+        sys.addaudithook(kill_at_commit_point)
+        rng = np.random.default_rng(0)
+        with DexdataWriter({str(root)!r}, synthetic_meta((32, 32))) as w:
+            for e in range(2):
+                with w.episode(meta={{"seed": e}}) as ep:
+                    for f in synthetic_episode(rng, 4, (32, 32)):
+                        ep.add_frame(images=f["images"], state=f["state"], prompt=f["prompt"])
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    records = root / "episodes.jsonl"
+    assert [json.loads(x)["episode"] for x in records.read_text().splitlines()] == ["ep_000001", "ep_000002"]
+    assert [e.name for e in DexdataReader(root, write_cache=False).episodes] == ["ep_000001"]
+
+    from dexvla.data.synthetic import synthetic_episode, synthetic_meta
+
+    rng = np.random.default_rng(1)
+    for _ in range(2):  # the recovery, and a second commit of the same episode as it is
+        with DexdataWriter(root, synthetic_meta((32, 32)), overwrite_episodes=True) as w:
+            with w.episode(name="ep_000002", meta={"seed": 1}) as ep:
+                for f in synthetic_episode(rng, 4, (32, 32)):
+                    ep.add_frame(images=f["images"], state=f["state"], prompt=f["prompt"])
+        lines = [json.loads(x) for x in records.read_text().splitlines()]
+        assert [(x["episode"], x["seed"]) for x in lines] == [("ep_000001", 0), ("ep_000002", 1)]
+    r = DexdataReader(root)
+    assert [e.name for e in r.episodes] == ["ep_000001", "ep_000002"] and r.meta.episodes["ep_000002"]["seed"] == 1
+    rep = validate(root, progress=False)
+    assert rep.ok and not rep.warnings, [str(p) for p in rep.problems + rep.warnings]
+
+
 def test_attach_video_checks_frame_count(tmp_path):
     from dexvla.data.video import VideoEncoder
 
@@ -303,6 +347,8 @@ def test_overwrite_replaces_an_episode(tmp_path):
         frames = write_episode(w, 4, rng, name="ep_000001", meta={"take": 2})
     r = DexdataReader(tmp_path / "ds")
     assert len(r) == 4 and r.meta.episodes["ep_000001"]["take"] == 2
+    records = [json.loads(x) for x in (tmp_path / "ds" / "episodes.jsonl").read_text().splitlines()]
+    assert [(x["episode"], x.get("take")) for x in records] == [("ep_000001", 2)]  # replaced, not repeated
     np.testing.assert_array_equal(r.table(0).state, np.stack([f["state"] for f in frames]))
     assert validate(tmp_path / "ds", progress=False).ok
 

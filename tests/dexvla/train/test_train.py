@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -95,6 +96,31 @@ def test_resume_is_bit_exact(twin_dataset, tmp_path):
     wa = load_file(str(tmp_path / "a" / "checkpoint-00000006" / "model.safetensors"))
     wb = load_file(str(tmp_path / "b" / "checkpoint-00000006" / "model.safetensors"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_resume_logs_each_step_once(twin_dataset, tmp_path):
+    """A run killed after logging steps past its last checkpoint: resuming cuts metrics.jsonl back to the
+    checkpoint's step (atomically, a torn last line included), so each step is logged once, in order."""
+    from dexvla.train.loop import cut_metrics
+
+    out = tmp_path / "run"
+    make_exp(TinyCogACT, twin_dataset, out, save_every=4, save_total_limit=0).train()
+    metrics = out / "metrics.jsonl"
+    first = [json.loads(line) for line in metrics.read_text().splitlines()]
+    assert [r["step"] for r in first] == [1, 2, 3, 4, 5, 6]
+    # killed while appending step 6's line, before its checkpoint: steps 5 and 6 are logged, 4 is saved
+    shutil.rmtree(out / "checkpoint-00000006")
+    text = metrics.read_text()
+    metrics.write_text(text[: text.rindex("\n", 0, -1) + 1 + 20])
+    make_exp(TinyCogACT, twin_dataset, out, save_every=4, save_total_limit=0).train(resume=True)
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert [r["loss"] for r in rows] == [r["loss"] for r in first]  # 5 and 6 done again, bit for bit
+    assert not [p for p in out.iterdir() if ".tmp-" in p.name]
+
+    metrics.write_text('{"step": 1, "loss": 1.0}\n{"loss": 2.0}\n')
+    with pytest.raises(ValueError, match=r"metrics\.jsonl:2: not a metrics line \(no integer 'step'\)"):
+        cut_metrics(metrics, 1)
 
 
 def test_checkpoint_reload_gives_identical_actions(twin_dataset, tmp_path):

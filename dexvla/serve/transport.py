@@ -153,9 +153,11 @@ class _Connection:
         self.task: asyncio.Task | None = None
 
     async def read(self) -> None:
-        """Feed the next bytes the client sends to the parser (``_Gone`` at its EOF)."""
+        """Feed the next bytes the client sends to the parser; at the client's EOF, ``_Gone`` between requests,
+        h11's ``RemoteProtocolError`` (answered 400) in the middle of one: a client that half-closes after a
+        request cut short still reads why."""
         data = await self.reader.read(READ_BYTES)
-        if not data:
+        if not data and self.h11.their_state is h11.IDLE and not self.h11.trailing_data[0]:
             raise _Gone
         self.h11.receive_data(data)
 

@@ -235,6 +235,21 @@ def test_malformed_requests_get_4xx_and_the_server_serves_on(case):
         assert PolicyClient(server.url).health() and post_ok(server)
 
 
+@pytest.mark.parametrize("cut", ["head", "body"])
+def test_a_request_cut_short_by_a_half_close_gets_400(cut):
+    """A client that ends its side (shutdown(SHUT_WR)) in the middle of a request still reads why."""
+    body, ctype = form()
+    data = raw_post("/process_frame", body, ctype)
+    data = data[:40] if cut == "head" else data[:-100]
+    with running(SPEC) as server:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+            s.sendall(data)
+            s.shutdown(socket.SHUT_WR)
+            answer = s.makefile("rb").read()
+        assert answer.startswith(b"HTTP/1.1 400 ") and b"malformed" in answer, answer
+        assert post_ok(server)
+
+
 def test_a_path_with_a_query_and_percent_escapes():
     with running(SPEC) as server:
         ((status, _, out),) = exchange(server.port, b"GET /heal%74hz?x=1 HTTP/1.1\r\nHost: x\r\n\r\n")

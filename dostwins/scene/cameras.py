@@ -37,7 +37,7 @@ def camera_from_calibration(cam: CameraSpec, root: Path) -> CameraSpec:
         raise SceneError(f"{path}: give quat or lookat, not both")
     if "quat" in data:  # what the file says wins over the scene's way of aiming the camera
         data["lookat"] = None
-    if "lookat" in data:
+    elif "lookat" in data:
         data["quat"] = None
     if "intrinsics" in data:
         data["fovy"] = None

@@ -66,6 +66,14 @@ def test_camera_calibration_file_overrides_the_scene(tmp_path):
     cal.write_text("lookat = [0.1, 0.0, 0.75]\n")  # the file's lookat wins over the scene's quat
     scene = ball_scene({"fovy": 50, "quat": [1, 0, 0, 0], "calibration": str(cal)})
     assert not np.allclose(scene.model.cam_quat[scene.model.camera("c").id], [1, 0, 0, 0])
+    quat = np.array([0.61, 0.35, 0.36, 0.61]) / np.linalg.norm([0.61, 0.35, 0.36, 0.61])
+    cal.write_text(f"pos = [0.9, 0.0, 1.3]\nquat = {quat.tolist()}\n")  # the file's quat wins over the scene's lookat
+    scene = ball_scene({"fovy": 50, "calibration": str(cal)})
+    d = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, d)
+    want = np.zeros(9)
+    mujoco.mju_quat2Mat(want, quat)
+    np.testing.assert_allclose(d.cam_xmat[scene.model.camera("c").id], want, atol=1e-9)
     for text, match in [("fov = 3\n", r"c\.toml: unknown fields \['fov'\]"),
                         ("quat = [1, 0, 0, 0]\nlookat = [0, 0, 0]\n", "quat or lookat, not both"),
                         ("intrinsics = [0.0, 100.0, 50.0, 50.0]\n", "fx and fy must be > 0"),

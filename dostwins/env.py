@@ -32,6 +32,17 @@ DEFAULT_CONTROLLER = "ee_delta"
 _CACHED: dict[tuple, TwinEnv] = {}
 
 
+def update_poses(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Recompute body, geom, site, camera and light poses from the current ``qpos``. ``mj_step`` leaves them as
+    they were at the start of its last substep (it computes them before integrating), so without this the images,
+    end-effector state and success checks of a step would describe the physics one substep before the state it
+    reports, and a recorded state restored later would not render its recorded frame. Touches no integration
+    state: the trajectory is the same with or without it."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_camlight(model, data)
+
+
 def cached_env(task: str, **kwargs: Any) -> TwinEnv:
     """The process's TwinEnv for these arguments, built once and reused across episodes (worker processes of
     collection and evaluation); other arguments replace it (one twin per process at a time)."""
@@ -100,6 +111,7 @@ class TwinEnv:
         b = self.scene.binding
         hold = self.data.ctrl[b.arm_actuators].copy(), self.data.ctrl[b.grip_actuators].copy()
         self.drive.run(self.data, *hold, self.substeps)  # let objects settle under the home pose
+        update_poses(self.model, self.data)
         self.data.time = 0.0
         self.steps = 0
         self.last_targets = None
@@ -116,6 +128,7 @@ class TwinEnv:
             done += n
             if self._sample_every:
                 self.task.on_sample(self)
+        update_poses(self.model, self.data)
         self.steps += 1
         self.task.on_step(self)
         success = bool(self.task.success(self))

@@ -74,6 +74,24 @@ def test_sim_state_holds_what_replay_needs():
     np.testing.assert_array_equal(replay.data.qpos, after)
 
 
+def test_a_restored_state_renders_its_recorded_frame_and_state_exactly():
+    """The images and state a step returns describe the physics state it leaves (not one substep before), so
+    restoring a recorded state reproduces the recorded observation bit for bit."""
+    env = TwinEnv("pick_cube", image_size=(64, 48), views=("front", "wrist"))
+    env.reset(3)
+    expert = env.expert()
+    for _ in range(6):
+        obs, *_ = env.step(expert.act(env))
+    s = env.sim_state()
+    replay = TwinEnv("pick_cube", image_size=(64, 48), views=("front", "wrist"))
+    replay.reset(3)
+    replay.set_sim_state(s)
+    again = replay.observation()
+    np.testing.assert_array_equal(again["state"], obs["state"])
+    for view in ("front", "wrist"):
+        np.testing.assert_array_equal(again["images"][view], obs["images"][view], err_msg=view)
+
+
 def test_depth_views():
     env = TwinEnv("pick_cube", image_size=(64, 48), depth=True)
     obs = env.reset(0)

@@ -135,7 +135,11 @@ class Scene:
             kw = {}
             if g.shape == "mesh":
                 mesh_name = f"{obj.name}/mesh{k}"
-                mj.add_mesh(name=mesh_name, file=str(_mesh_path(g, obj.name, self.spec.source)))
+                path = str(_mesh_path(g, obj.name, self.spec.source))
+                mesh = mj.add_mesh(name=mesh_name, file=path)
+                # the inertia of the volume the mass split used: the mesh's own when closed, else its hull's
+                mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_EXACT if _mesh_volume(path)[1] \
+                    else mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
                 kw["meshname"] = mesh_name
             else:
                 kw["size"] = (g.size + [0, 0, 0])[:3]
@@ -350,7 +354,19 @@ def _mesh_half_height(g: GeomSpec, R: np.ndarray) -> float:
     return float(-(v @ R.T)[:, 2].min())
 
 
+@lru_cache(maxsize=64)
+def _mesh_volume(path: str) -> tuple[float, bool]:
+    """(volume, closed) of a mesh file: the enclosed volume of a watertight mesh, else its convex hull's."""
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh")
+    if mesh.is_watertight and mesh.volume > 0:
+        return float(mesh.volume), True
+    return float(mesh.convex_hull.volume), False
+
+
 def _volume(g: GeomSpec) -> float:
+    """The geom's volume, by which an object's mass is split between its geoms."""
     s = g.size
     if g.shape == "box":
         return 8 * s[0] * s[1] * s[2]
@@ -362,4 +378,4 @@ def _volume(g: GeomSpec) -> float:
         return math.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * math.pi * s[0] ** 3
     if g.shape == "ellipsoid":
         return 4 / 3 * math.pi * s[0] * s[1] * s[2]
-    return 1e-4  # meshes: the caller spreads mass by volume; treat as a small part
+    return _mesh_volume(str(_resolve(g.mesh, under_assets=True)))[0]

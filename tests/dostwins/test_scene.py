@@ -83,6 +83,28 @@ def test_camera_calibration_file_overrides_the_scene(tmp_path):
             ball_scene({"calibration": str(cal)})
 
 
+def test_an_objects_mass_is_split_by_the_true_volumes_of_its_geoms():
+    """A mesh geom (the pear, watertight) and a box in one object: each gets the object's mass in proportion to
+    its volume (the mesh's from trimesh), so the centre of mass and the inertia are where the shapes put them."""
+    import trimesh
+
+    pear = trimesh.load(REPO_ASSETS / "objects" / "pear.obj", force="mesh")
+    box = [0.02, 0.02, 0.02]
+    scene = Scene(scene_from_dict({"name": "m", "robot": {"name": "widowx"}, "objects": [
+        {"name": "thing", "mass": 0.3, "pos": [0.0, 0.0, 0.9], "geoms": [
+            {"shape": "mesh", "mesh": "objects/pear.obj", "size": [], "pos": [0.0, 0.0, 0.0]},
+            {"shape": "box", "size": box, "pos": [0.2, 0.0, 0.0]}]}]}))
+    m = scene.model
+    b = scene.objects["thing"].body
+    v_mesh, v_box = pear.volume, 8 * box[0] * box[1] * box[2]
+    m_mesh, m_box = 0.3 * v_mesh / (v_mesh + v_box), 0.3 * v_box / (v_mesh + v_box)
+    assert m.body_mass[b] == pytest.approx(0.3)
+    com = (m_mesh * np.asarray(pear.center_mass) + m_box * np.array([0.2, 0.0, 0.0])) / 0.3
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.xipos[b] - d.xpos[b], com, atol=1e-6)
+
+
 def test_layouts_are_seeded_and_keep_their_distance():
     scene = Scene(load_scene(REPO_ASSETS / "scenes" / "fruits_in_basket.toml"))
     d1, d2 = mujoco.MjData(scene.model), mujoco.MjData(scene.model)

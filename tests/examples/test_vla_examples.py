@@ -67,13 +67,34 @@ def test_example_runs_and_reads_every_field(policy, twin_dataset, tmp_path, caps
         out = capsys.readouterr().out
         response = serve_and_ask(cls, common, twin_dataset)
     result = json.loads(out[out.index("{"):out.rindex("}") + 1])
-    assert result["samples"] == 2 and result["first_action_mae"] >= 0
+    assert result["samples"] == 2
+    assert result["first_action_mae"] == pytest.approx(first_action_mae(result["checkpoint"], twin_dataset, 2),
+                                                       rel=1e-5, abs=1e-6)
     horizon = 4 if policy == "pi0" else cls().model.horizon
     action_dim = DexdataReader(twin_dataset).table(0).action.shape[1]
     assert response.shape == (horizon, action_dim) and np.isfinite(response).all()
     assert (tmp_path / "run" / "checkpoint-00000002" / "model.safetensors").exists()
     unread = [path for path, owner, name in all_fields(cls) if (owner, name) not in reads]
     assert not unread, f"config fields nothing reads: {unread}"
+
+
+def first_action_mae(checkpoint: str, dataset, n: int, seed: int = 0) -> float:
+    """What ``--task check`` reports, computed here from its definition: the mean absolute error of the first
+    action of the checkpoint's chunk against the recorded action, on ``n`` frames drawn with ``seed``."""
+    from dexvla.policies.runtime import Policy
+    from dexvla.policies.types import Observation
+
+    policy = Policy.from_checkpoint(checkpoint, device="cpu", seed=seed)
+    reader = DexdataReader(dataset)
+    errs = []
+    for index in np.random.default_rng(seed).choice(len(reader), size=n, replace=False):
+        ep, t = reader.locate(int(index))
+        s = reader.sample(ep, t, image_keys=list(policy.cameras.values()))
+        policy.reset()
+        chunk = policy.act(Observation(images=s["images"], state=s["state"], prompt=s["prompt"]))
+        errs.append(np.abs(chunk.actions[0] - s["actions"][0]).mean())
+    assert all(e > 0 for e in errs)
+    return float(np.mean(errs))
 
 
 def free_port() -> int:

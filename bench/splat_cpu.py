@@ -6,8 +6,10 @@ The scene is the pick_cube twin in splat mode (bench/splat_scene.py: every body'
 bound to the bodies), seen from its front camera. The process is pinned to one core; torch runs one
 thread. The peer is gsplat's PyTorch reference path (projection, SH and tile intersection from
 ``gsplat.cuda._torch_impl``, compositing per tile with tensor ops: gsplat has no CPU compositor) on
-the same splats posed in the world, float32. Prints frames/s of both (ours for colour only, what a
-policy camera needs, and with the depth images too), the ratio and the PSNR between the two images.
+the same splats posed in the world, float32: a correctness reference, not a speed peer (gsplat has no CPU
+renderer to race; its reference path composites tile by tile in Python and is timed once, for scale). Prints our
+frames/s (colour only, what a policy camera needs, and with the depth images too) and the PSNR between our image
+and the reference's; the goal is an absolute one (30 FPS on one core), so no speed ratio is claimed.
 """
 
 from __future__ import annotations
@@ -88,15 +90,15 @@ def main() -> None:
            "coverage": float(f.alpha.mean()), "ours_ms": ours * 1e3, "ours_fps": 1 / ours,
            "ours_ms_min": min(times) * 1e3, "ours_with_depth_ms": ours_depth * 1e3,
            "gsplat_cpu_ms": peer * 1e3, "gsplat_cpu_fps": 1 / peer,
-           "speedup": peer / ours, "psnr_db": psnr, "stages_ms": stages}
+           "psnr_db": psnr, "stages_ms": stages}
     print(f"{len(local)} splats, {a.size}x{a.size}, {f.intersections} tile intersections, "
           f"{out['coverage']:.0%} of pixels covered")
     print(f"warp rasterizer (1 core): {ours * 1e3:.1f} ms/frame = {1 / ours:.1f} FPS (best {min(times) * 1e3:.1f} ms); "
           f"with depth and median depth {ours_depth * 1e3:.1f} ms = {1 / ours_depth:.1f} FPS")
     if stages:
         print("stages (median ms):", ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
-    print(f"gsplat CPU reference path: {peer * 1e3:.0f} ms/frame = {1 / peer:.2f} FPS")
-    print(f"ratio: {peer / ours:.0f}x faster; PSNR ours vs gsplat path {psnr:.1f} dB")
+    print(f"PSNR against gsplat's CPU reference path (a correctness reference, not a speed peer; it took "
+          f"{peer:.1f} s/frame): {psnr:.1f} dB")
     if a.json:
         a.json.write_text(json.dumps(out, indent=1))
 

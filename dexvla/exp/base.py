@@ -200,7 +200,8 @@ class BaseExp(Config):
     # ------------------------------------------------------------ serialization
     def to_json(self, dataset: DatasetInfo | None = None) -> dict[str, Any]:
         out = {"exp": f"{type(self).__module__}:{type(self).__qualname__}",
-               "policy": policy_for_config(self.model).name, "config": to_dict(self)}
+               "policy": policy_for_config(self.model).name, "config": to_dict(self),
+               "exp_overrides": exp_overrides(type(self))}
         if dataset is not None:
             out["dataset"] = to_dict(dataset)
         return out
@@ -297,9 +298,44 @@ class BaseExp(Config):
         return 0
 
 
+def exp_overrides(cls: type[BaseExp]) -> list[str]:
+    """The methods ``cls`` defines beyond the registered Exp of its policy (or :class:`BaseExp`): what would be
+    lost if the checkpoint's Exp were rebuilt as that Exp (saved in exp.json, checked by :func:`load_exp`)."""
+    from . import policies  # noqa: F401  (registers the policy Exps)
+
+    bases = set(EXPS.values()) | {BaseExp}
+    names = set()
+    for c in cls.__mro__:
+        if c in bases or c is object:
+            break
+        for name, value in vars(c).items():
+            if isinstance(value, (staticmethod, classmethod, property)) or callable(value):
+                if not (name.startswith("__") and name.endswith("__")) and not isinstance(value, type):
+                    names.add(name)
+    return sorted(names)
+
+
+def _resolve_exp(spec: str) -> type[BaseExp] | None:
+    """The class ``module:qualname`` names, if importable (``__main__``: only when it is the running script's)."""
+    module, _, qualname = spec.partition(":")
+    if not module:
+        return None
+    try:
+        obj: Any = sys.modules["__main__"] if module == "__main__" else importlib.import_module(module)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError, KeyError):
+        return None
+    return obj if isinstance(obj, type) and issubclass(obj, BaseExp) else None
+
+
 def load_exp(folder: str | Path) -> tuple[BaseExp, dict[str, Any]]:
-    """The Exp saved in a checkpoint folder's exp.json (its own class when importable, else the registered
-    Exp of its policy) and the file's other sections (``dataset``)."""
+    """The Exp saved in a checkpoint folder's exp.json and the file's other sections (``dataset``).
+
+    Its own class when importable (a class of the running script counts); else the registered Exp of its policy,
+    which is exact when the class only changed config defaults. A class whose method overrides (exp.json's
+    ``exp_overrides``) would be lost that way is refused with a one-line error saying how to make it importable;
+    a checkpoint that predates the record is rebuilt with a warning."""
     from . import policies  # noqa: F401  (registers the policy Exps)
 
     path = Path(folder) / EXP_FILE
@@ -311,19 +347,21 @@ def load_exp(folder: str | Path) -> tuple[BaseExp, dict[str, Any]]:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
         raise ValueError(f"{path}: expected an object with a 'config' object")
-    cls: type[BaseExp] | None = None
-    module, _, qualname = str(data.get("exp", "")).partition(":")
-    if module and module != "__main__":
-        try:
-            obj: Any = importlib.import_module(module)
-            for part in qualname.split("."):
-                obj = getattr(obj, part)
-            cls = obj if isinstance(obj, type) and issubclass(obj, BaseExp) else None
-        except (ImportError, AttributeError):
-            cls = None
+    spec = str(data.get("exp", ""))
+    cls = _resolve_exp(spec)
     if cls is None:
         policy = data.get("policy")
         if policy not in EXPS:
             raise ValueError(f"{path}: unknown policy {policy!r} (known: {', '.join(sorted(EXPS))})")
         cls = EXPS[policy]
+        lost = data.get("exp_overrides")
+        if lost:
+            raise ValueError(f"{path}: its Exp {spec} overrides {', '.join(lost)}, which cannot be loaded here "
+                             f"(its module is not importable{': it ran as a script' if spec.startswith('__main__') else ''}"
+                             f"); move the class into an importable module (on PYTHONPATH) and train again, or "
+                             f"serve it from its own script (--task inference)")
+        if lost is None and spec and spec != f"{cls.__module__}:{cls.__qualname__}":
+            log.warning("%s: its Exp %s is not importable here; rebuilt as %s.%s, without any methods it overrode "
+                        "(checkpoint saved before exp_overrides were recorded)", path, spec, cls.__module__,
+                        cls.__qualname__)
     return from_dict(cls, data["config"], where=str(path)), data

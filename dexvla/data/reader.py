@@ -13,6 +13,7 @@ decoders.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,11 @@ from .index import EpisodeRef, list_jsonl, load_index
 from .meta import CameraSpec, DatasetMeta, read_meta
 from .paths import VIDEO_DIR
 from .video import DecoderCache, probe, read_image
+
+log = logging.getLogger("dexvla.data")
+
+
+ASSUMED_FPS = 30.0  # the frame rate of a dataset without meta.json (durations only: training does not use it)
 
 
 def infer_meta(root: Path) -> DatasetMeta:
@@ -46,7 +52,7 @@ def infer_meta(root: Path) -> DatasetMeta:
             h, w = info["height"], info["width"]
         cams.append(CameraSpec(name=key, height=max(h, 1), width=max(w, 1), key=key,
                                depth=key.replace("images_", "depths_", 1) in table.media))
-    return DatasetMeta(fps=30.0, cameras=cams, state_dim=table.state.shape[1], action_dim=table.action.shape[1],
+    return DatasetMeta(fps=ASSUMED_FPS, cameras=cams, state_dim=table.state.shape[1], action_dim=table.action.shape[1],
                        inferred=True)
 
 
@@ -57,7 +63,11 @@ class DexdataReader:
             raise DexdataError(self.root, "no such dataset folder")
         meta = read_meta(self.root)
         self.episodes: list[EpisodeRef] = load_index(self.root, meta.to_json() if meta else None, write=write_cache)
-        self.meta: DatasetMeta = meta if meta is not None else infer_meta(self.root)
+        if meta is None:
+            meta = infer_meta(self.root)
+            log.warning("%s: no meta.json: cameras and dims inferred from the first episode; fps, state/action "
+                        "names and non-delta dims unknown (fps %g assumed)", self.root, meta.fps)
+        self.meta: DatasetMeta = meta
         self._starts = np.cumsum([0] + [e.frames for e in self.episodes], dtype=np.int64)
         self._by_name = {e.name: i for i, e in enumerate(self.episodes)}
         self._tables: dict[int, EpisodeTable] = {}

@@ -164,11 +164,15 @@ class BaseExp(Config):
         if stats.action_mode != self.action.mode or stats.horizon != self.model.horizon:
             raise DexdataError(NORM_STATS_FILE, f"describes {stats.action_mode} actions over {stats.horizon} steps, "
                                                 f"the Exp trains {self.action.mode} over {self.model.horizon}")
+        if info.state_dim and "state" not in stats.stats:
+            raise DexdataError(NORM_STATS_FILE, f"has no 'state' statistics, and the dataset's state has "
+                                                f"{info.state_dim} dims (the model would see it unnormalized): rerun "
+                                                "`dexvla data stats` (or --task norm_stats)")
         return Pipeline([
             Chunk(self.model.horizon, pad=self.action.pad),
             DeltaActions(self.action.mode, info.non_delta_dims, info.periodic_dims, info.periodic_range),
             Normalize(stats.stats, self.action.norm_method, clip=self.action.clip,
-                      keys=("state", "actions") if "state" in stats.stats and info.state_dim else ("actions",)),
+                      keys=("state", "actions") if info.state_dim else ("actions",)),
             PadDims(self.model.action_dim, self.action.pad_index or None),
         ])
 

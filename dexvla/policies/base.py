@@ -53,15 +53,16 @@ PARAM_GROUPS = ("vision", "projector", "llm", "head")
 
 def loss_weights(batch: Batch, shape: tuple[int, int, int], device: torch.device,
                  dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """[B, T, D] weights of the action loss: 1 on real dims (``action_dim_mask`` [B, D]) of real steps (not
-    ``action_is_pad`` [B, T]); all ones where the batch lacks the masks."""
+    """[B, T, D] weights of the action loss: 1 on real dims (``action_dim_mask`` [B, D], from the PadDims stage) of
+    real steps (not ``action_is_pad`` [B, T], from the Chunk stage). A batch without either mask is refused: a
+    loss over padding would train silently on it."""
+    for key, stage in (("action_dim_mask", "PadDims"), ("action_is_pad", "Chunk")):
+        if key not in batch:
+            raise KeyError(f"the training batch lacks {key!r} (the {stage} stage of the data pipeline adds it): "
+                           "the loss would count padded targets")
     b, t, d = shape
-    w = torch.ones((b, t, d), device=device, dtype=dtype)
-    if "action_dim_mask" in batch:
-        w = w * batch["action_dim_mask"].to(device, dtype)[:, None, :]
-    if "action_is_pad" in batch:
-        w = w * (~batch["action_is_pad"].to(device, torch.bool)).to(dtype)[:, :, None]
-    return w
+    w = batch["action_dim_mask"].to(device, dtype)[:, None, :].expand(b, t, d)
+    return w * (~batch["action_is_pad"].to(device, torch.bool)).to(dtype)[:, :, None]
 
 
 def masked_action_loss(err: torch.Tensor, batch: Batch) -> torch.Tensor:

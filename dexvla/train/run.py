@@ -66,7 +66,8 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     out = exp.output_dir
     resume_from = ckpt.latest_checkpoint(out) if resume else None
     if resume and resume_from is None:
-        dist.log(f"--resume: no checkpoint under {out}; starting fresh")
+        raise FileNotFoundError(f"--resume: no checkpoint under {out} (train without --resume to start fresh, or set "
+                                "trainer.output_dir to the run to continue)")
     reader, stats, tokenizer, dinfo = _shared_setup(exp, info)
 
     torch.manual_seed(exp.trainer.seed)  # the same initial weights on every rank
@@ -87,6 +88,9 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     if resume_from is not None:
         ckpt.load_model_weights(resume_from, policy)
         has_opt = (resume_from / ckpt.TRAINER_STATE / "optimizer.json").exists()
+        if not has_opt:
+            log.warning("%s holds no optimizer state: resuming with fresh optimizer moments (the run will not "
+                        "match an uninterrupted one)", resume_from)
         restored = ckpt.load_trainer_state(resume_from, optimizer=optimizer if has_opt else None, scheduler=scheduler)
         state = LoopState(**{k: restored[k] for k in LoopState().to_json()})
         if ema is not None and "ema" in restored:

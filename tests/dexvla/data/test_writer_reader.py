@@ -279,12 +279,14 @@ def test_reader_errors_name_the_file(tmp_path):
         r.table(0)
 
 
-def test_dataset_without_meta_json_is_inferred(tmp_path):
+def test_dataset_without_meta_json_is_inferred(tmp_path, caplog):
     rng = np.random.default_rng(0)
     with DexdataWriter(tmp_path / "ds", meta()) as w:
         write_episode(w, 4, rng)
     (tmp_path / "ds" / "meta.json").unlink()
-    r = DexdataReader(tmp_path / "ds")
+    with caplog.at_level("WARNING", logger="dexvla.data"):
+        r = DexdataReader(tmp_path / "ds")
+    assert "no meta.json" in caplog.text and "fps 30 assumed" in caplog.text
     assert r.meta.inferred and [(c.key, c.height, c.width) for c in r.meta.cameras] == [
         ("images_1", 32, 48), ("images_2", 24, 24)]
     assert r.meta.state_dim == 5 and r.images(0, 2)["images_2"].shape == (24, 24, 3)

@@ -110,3 +110,13 @@ def test_padded_targets_may_hold_anything(name):
     junk[~b["action_dim_mask"][:, None, :].expand_as(junk)] = 7.0
     junk[b["action_is_pad"]] = -5.0
     assert torch.equal(loss(policy, b), loss(policy, {**b, "actions": junk}))
+
+
+@pytest.mark.parametrize("key", ["action_dim_mask", "action_is_pad"])
+def test_a_batch_without_its_masks_is_refused(key):
+    """A pipeline that drops a mask must not train on padding silently."""
+    policy, proc = tiny_policy("oft")
+    b = batch(proc, n=2)
+    del b[key]
+    with pytest.raises(KeyError, match=f"lacks '{key}'"):
+        policy(b)

@@ -179,3 +179,23 @@ def test_memvla_trains_on_frame_groups(twin_dataset, tmp_path):
     exp.trainer.batch_size = 3
     with pytest.raises(ValueError, match="multiple of model.group_size"):
         exp.build_sampler(reader, None)
+
+
+def test_resume_without_a_checkpoint_is_refused(twin_dataset, tmp_path):
+    exp = make_exp(TinyCogACT, twin_dataset, tmp_path / "empty")
+    with pytest.raises(FileNotFoundError, match=r"--resume: no checkpoint under .*empty.*without --resume"):
+        exp.train(resume=True)
+    assert not (tmp_path / "empty" / "metrics.jsonl").exists()  # nothing trained
+
+
+def test_norm_stats_without_state_statistics_are_refused(twin_dataset, tmp_path):
+    from dexvla.data.errors import DexdataError
+    from dexvla.data.stats import compute_norm_stats
+    from dexvla.exp.base import DatasetInfo
+
+    exp = make_exp(TinyCogACT, twin_dataset, tmp_path / "run")
+    reader = exp.open_dataset()
+    stats = compute_norm_stats(reader, action_mode=exp.action.mode, horizon=exp.model.horizon, progress=False)
+    del stats.stats["state"]
+    with pytest.raises(DexdataError, match=r"norm_stats.json: has no 'state' statistics.*unnormalized"):
+        exp.build_pipeline(stats, DatasetInfo.of(reader, [c.key for c in reader.meta.cameras]))

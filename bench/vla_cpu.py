@@ -47,21 +47,17 @@ def dataset(root: Path, task: str) -> Path:
 
 def loader_rate(exp: BaseExp, batches: int) -> float:
     """Samples/s of the data loader alone (the same pipeline, processor and workers as training)."""
-    from dexvla.data.torch_dataset import DexDataset
     from dexvla.exp.base import DatasetInfo
     from dexvla.policies.base import build_policy
     from dexvla.train import dist
     from dexvla.train.loop import ResumableSampler
-    from dexvla.train.run import with_processor
 
     reader = exp.open_dataset()
     tok = exp.build_tokenizer(reader)
     policy = build_policy(exp.model, tok)
     info = DatasetInfo.of(reader, exp.image_keys(reader))
     proc = exp.build_processor(tok, policy, list(info.cameras.values()))
-    s = exp.model.vlm.image_size
-    ds = DexDataset(reader, with_processor(exp.build_pipeline(exp.norm_stats(reader), info), proc),
-                    image_keys=list(info.cameras.values()), image_size=(s, s))
+    ds = exp.build_dataset(reader, exp.build_pipeline(exp.norm_stats(reader), info), proc, info)
     sampler = ResumableSampler(exp.build_sampler(reader, dist.setup("cpu")))
     loader = exp.build_loader(ds, sampler, proc)
     it = iter(loader)

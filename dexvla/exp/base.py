@@ -183,6 +183,14 @@ class BaseExp(Config):
         return Processor(tokenizer, image_keys, policy.vlm.tokens_per_image, self.model.vlm.image_size,
                          template=self.tokenizer.prompt_template, max_prompt_tokens=self.tokenizer.max_prompt_tokens)
 
+    def build_dataset(self, reader: DexdataReader, pipeline: Pipeline, processor: Processor,
+                      info: DatasetInfo) -> DexDataset:
+        """The training samples: the model's views decoded at their recorded size, then the data transforms and
+        the processor, which resizes the views to the model's input exactly as it does for a served observation."""
+        from ..data.torch_dataset import DexDataset
+
+        return DexDataset(reader, Pipeline(list(pipeline.stages) + [processor]), image_keys=list(info.cameras.values()))
+
     def build_sampler(self, reader: DexdataReader, info: Any) -> Any:
         from ..train.dist import ShardedSampler
 

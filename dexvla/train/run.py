@@ -15,12 +15,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..data.stats import NORM_STATS_FILE, NormStats
-from ..data.torch_dataset import DexDataset
-from ..data.transforms import Pipeline
 from ..fields import to_dict
 from ..models.tokenizer import load_tokenizer
 from ..policies.base import VLAPolicy
-from ..policies.processor import Processor
 from . import checkpoint as ckpt
 from . import dist
 from .compile import compile_blocks, wants_compile
@@ -75,9 +72,7 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     arch = policy.vlm.architecture()
     pipeline = exp.build_pipeline(stats, dinfo)
     processor = exp.build_processor(tokenizer, policy, list(dinfo.cameras.values()))
-    s = exp.model.vlm.image_size
-    dataset = DexDataset(reader, with_processor(pipeline, processor), image_keys=list(dinfo.cameras.values()),
-                         image_size=(s, s))
+    dataset = exp.build_dataset(reader, pipeline, processor, dinfo)
     sampler = ResumableSampler(exp.build_sampler(reader, info))
     loader = exp.build_loader(dataset, sampler, processor)
 
@@ -136,11 +131,6 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     final = out / f"{ckpt.CHECKPOINT_PREFIX}{state.step:08d}"
     dist.barrier(info)
     return final
-
-
-def with_processor(pipeline: Pipeline, processor: Processor) -> Pipeline:
-    """The data transforms, then the processor (tokenize + stack views), as the dataset's one pipeline."""
-    return Pipeline(list(pipeline.stages) + [processor])
 
 
 def full_state_dict(model: torch.nn.Module, policy: VLAPolicy, info: dist.DistInfo) -> dict[str, torch.Tensor] | None:

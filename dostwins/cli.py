@@ -10,6 +10,8 @@ from pathlib import Path
 from . import __version__
 from .scene.spec import RENDER_MODES
 
+EXIT_NOT_RUN = 4  # `dostwins eval`: episodes left unscored by the infrastructure (see the eval parser's epilog)
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dostwins",
@@ -88,11 +90,22 @@ def build_parser() -> argparse.ArgumentParser:
                                    "Every finished episode is appended to OUT/episodes.jsonl, so re-running the "
                                    "command resumes; OUT/results.json and OUT/report.html hold the summary. "
                                    "`dostwins eval compare A B` puts two results (folders or results.json) "
-                                   "side by side.")
+                                   "side by side.",
+                       epilog=f"Exit status: 0 every episode scored; 2 bad arguments or input (no policy server "
+                              f"at the start, OUT holds another evaluation); 3 an evaluator bug; {EXIT_NOT_RUN} "
+                              f"episodes not run: the policy server at the URL was unreachable or went away (or "
+                              f"the evaluator failed on them); they are reported apart, not counted in the "
+                              f"success rate, and rerunning with --resume runs them; 130 interrupted.")
     q.add_argument("submission", nargs="?", help="checkpoint folder or http://HOST:PORT (or 'compare')")
     q.add_argument("compare_with", nargs="*", metavar="RESULTS", help="with 'compare': the two results to compare")
     q.add_argument("--suite", default=d.suite, help=f"suite name (default: {d.suite}; see --list-suites)")
     q.add_argument("--list-suites", action="store_true", help="list the suites and exit")
+    q.add_argument("--resume", action="store_true",
+                   help="continue the evaluation in OUT (an error if OUT holds none; rerunning the same command "
+                        "without it resumes as well)")
+    q.add_argument("--scripted", metavar="JSON",
+                   help="instead of SUBMISSION, serve a scripted policy (dexvla.serve.scripted.ScriptedSpec fields "
+                        "as JSON) in a child process: checks the evaluator and the twin without a model")
     q.add_argument("--episodes", type=int, help="episodes per suite entry (default: the suite's)")
     q.add_argument("--seed", type=int, help=f"seed of the first episode (default: {EVAL_SEED})")
     q.add_argument("--workers", type=int, default=d.workers, help=f"parallel twin processes (default: {d.workers})")
@@ -103,8 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--step-timeout", type=float, default=d.step_timeout,
                    help=f"seconds one chunk may take (default: {d.step_timeout:g})")
     q.add_argument("--connect-timeout", type=float, default=d.connect_timeout,
-                   help=f"seconds to wait for an unreachable server before failing an episode (default: "
-                        f"{d.connect_timeout:g})")
+                   help=f"seconds to wait for an unreachable server before an episode; a URL's server unreachable "
+                        f"that long ends the evaluation, the episodes left not run (default: {d.connect_timeout:g})")
     q.add_argument("--max-steps", type=int, help="cap every episode at N steps (default: the task's horizon)")
     q.add_argument("--mean-action", action="store_true", help="checkpoint: score its mean-action baseline instead")
     q.add_argument("--device", default="auto", help="checkpoint: device to serve it on (default: auto)")
@@ -233,7 +246,9 @@ def _collect(args) -> int:
 
 
 def _eval(args) -> int:
-    from .eval import EvalConfig, compare, evaluate, for_checkpoint, load_results, success_table
+    from .eval import EvalConfig, ServerProcess, compare, evaluate, for_checkpoint, load_results, success_table
+    from .eval.results import not_run_line
+    from .eval.runner import META_FILE
     from .eval.suites import SUITES
 
     if args.list_suites:
@@ -242,8 +257,11 @@ def _eval(args) -> int:
             print(f"{name}: {suite.description} ({n} episodes: "
                   f"{', '.join(f'{e.task} x{e.episodes}' for e in suite.entries)})")
         return 0
-    if args.submission is None:
+    if args.submission is None and args.scripted is None:
         print("error: give a SUBMISSION (checkpoint folder or http:// URL), or --list-suites", file=sys.stderr)
+        return 2
+    if args.submission is not None and args.scripted is not None:
+        print("error: --scripted serves its own policy: drop SUBMISSION", file=sys.stderr)
         return 2
     if args.submission == "compare":
         if len(args.compare_with) != 2:
@@ -260,8 +278,13 @@ def _eval(args) -> int:
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
                      max_steps=args.max_steps, token=args.token, render_mode=args.render_mode)
     out = args.out or Path("eval") / args.suite
+    if args.resume and not (out / META_FILE).exists():
+        print(f"error: {out}: no evaluation to resume (no {META_FILE})", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
-    if args.submission.startswith(("http://", "https://")):
+    if args.scripted is not None:
+        server = submission = ServerProcess(["--scripted", args.scripted], log_path=out / "server.log")
+    elif args.submission.startswith(("http://", "https://")):
         submission = args.submission
         server = None
     else:
@@ -274,6 +297,10 @@ def _eval(args) -> int:
             server.stop()
     print(success_table(results, f"{args.suite}: {results['meta'].get('policy', '')}"))
     print(f"wrote {out / 'results.json'} and {out / 'report.html'}")
+    line = not_run_line(results)
+    if line:
+        print(line, file=sys.stderr)
+        return EXIT_NOT_RUN
     return 0
 
 

@@ -34,3 +34,11 @@ def twin_dataset(tmp_path_factory):
     from .twins import collect_twin
 
     return collect_twin(tmp_path_factory.mktemp("twin") / "pick_cube")
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A real checkpoint from one step of the real trainer (tiny OFT); tests edit copies of it, never it."""
+    from .checkpoints import train_tiny_checkpoint
+
+    return train_tiny_checkpoint(tmp_path_factory.mktemp("tiny_checkpoint"))

@@ -327,13 +327,20 @@ def exp_overrides(cls: type[BaseExp]) -> list[str]:
     return sorted(names)
 
 
-def _resolve_exp(spec: str) -> type[BaseExp] | None:
-    """The class ``module:qualname`` names, if importable (``__main__``: only when it is the running script's)."""
+INFERENCE_METHODS = ("build_pipeline", "build_processor")  # the Exp methods a checkpoint's policy is rebuilt with
+
+
+def _resolve_exp(spec: str, import_modules: bool) -> type[BaseExp] | None:
+    """The class ``module:qualname`` names, if its module is loaded (``__main__``: the running script) or, with
+    ``import_modules``, importable."""
     module, _, qualname = spec.partition(":")
     if not module:
         return None
     try:
-        obj: Any = sys.modules["__main__"] if module == "__main__" else importlib.import_module(module)
+        if module == "__main__" or not import_modules:
+            obj: Any = sys.modules[module]
+        else:
+            obj = importlib.import_module(module)
         for part in qualname.split("."):
             obj = getattr(obj, part)
     except (ImportError, AttributeError, KeyError):
@@ -341,13 +348,15 @@ def _resolve_exp(spec: str) -> type[BaseExp] | None:
     return obj if isinstance(obj, type) and issubclass(obj, BaseExp) else None
 
 
-def load_exp(folder: str | Path) -> tuple[BaseExp, dict[str, Any]]:
+def load_exp(folder: str | Path, import_modules: bool = True) -> tuple[BaseExp, dict[str, Any]]:
     """The Exp saved in a checkpoint folder's exp.json and the file's other sections (``dataset``).
 
-    Its own class when importable (a class of the running script counts); else the registered Exp of its policy,
-    which is exact when the class only changed config defaults. A class whose method overrides (exp.json's
-    ``exp_overrides``) would be lost that way is refused with a one-line error saying how to make it importable;
-    a checkpoint that predates the record is rebuilt with a warning."""
+    Its own class when importable (a class of the running script counts; with ``import_modules`` False, as for a
+    checkpoint that is not trusted, only modules already loaded are looked in: nothing the checkpoint names is
+    imported); else the registered Exp of its policy, which is exact when the class changed only config defaults
+    or methods serving does not call. A class whose overrides of :data:`INFERENCE_METHODS` (from exp.json's
+    ``exp_overrides``) would be lost that way is refused with a one-line error saying how to make it importable; a
+    checkpoint that predates the record is rebuilt with a warning."""
     from . import policies  # noqa: F401  (registers the policy Exps)
 
     path = Path(folder) / EXP_FILE
@@ -360,13 +369,15 @@ def load_exp(folder: str | Path) -> tuple[BaseExp, dict[str, Any]]:
     if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
         raise ValueError(f"{path}: expected an object with a 'config' object")
     spec = str(data.get("exp", ""))
-    cls = _resolve_exp(spec)
+    cls = _resolve_exp(spec, import_modules)
     if cls is None:
         policy = data.get("policy")
         if policy not in EXPS:
             raise ValueError(f"{path}: unknown policy {policy!r} (known: {', '.join(sorted(EXPS))})")
         cls = EXPS[policy]
         lost = data.get("exp_overrides")
+        if lost is not None:
+            lost = [m for m in lost if m in INFERENCE_METHODS]
         if lost:
             raise ValueError(f"{path}: its Exp {spec} overrides {', '.join(lost)}, which cannot be loaded here "
                              f"(its module is not importable{': it ran as a script' if spec.startswith('__main__') else ''}"

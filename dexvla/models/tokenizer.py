@@ -10,7 +10,8 @@ Special tokens (added when a tokenizer lacks them; the LLM's embeddings are resi
 - ``action_token(i)`` ``<|a_i|>`` for i < ``n_bins``: the discrete policy's action vocabulary.
 
 A tokenizer trained by :func:`train_tiny_tokenizer` is saved with every checkpoint and reloads with
-``AutoTokenizer.from_pretrained(folder)``, like any HF tokenizer folder.
+``AutoTokenizer.from_pretrained(folder)``, like any HF tokenizer folder. :func:`load_tokenizer` refuses a
+folder whose JSON names custom code (``auto_map``) and never lets ``transformers`` run any.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
+
+from ..train.checkpoint import CheckpointError, MissingCheckpointFile, refuse_custom_code
 
 IMAGE_TOKEN = "<image>"
 IMAGE_PAD = "<|image_pad|>"
@@ -54,14 +57,16 @@ def train_tiny_tokenizer(texts: Iterable[str] = (), vocab_size: int = 1024) -> P
 
 
 def load_tokenizer(path: str | Path) -> PreTrainedTokenizerBase:
-    """A tokenizer from a local HF folder (a model's folder or a checkpoint's)."""
+    """A tokenizer from a local HF folder (a model's folder or a checkpoint's). CheckpointError (one line) for a
+    folder that is missing, names custom code (checked first: its code never runs) or holds no tokenizer."""
     path = Path(path)
     if not path.is_dir():
-        raise FileNotFoundError(f"{path}: no tokenizer folder")
+        raise MissingCheckpointFile(f"{path}: no tokenizer folder")
+    refuse_custom_code(path)
     try:
-        return AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+        return AutoTokenizer.from_pretrained(str(path), local_files_only=True, trust_remote_code=False)
     except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: cannot load a tokenizer: {e}") from None
+        raise CheckpointError(f"{path}: cannot load a tokenizer: {' '.join(str(e).split())}") from None
 
 
 def add_special_tokens(tok: PreTrainedTokenizerBase, n_bins: int = 0) -> PreTrainedTokenizerBase:

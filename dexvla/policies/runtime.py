@@ -4,6 +4,10 @@
 Exp's transforms (normalize, pad), the processor tokenizes the prompt and stacks the views, the model
 predicts a normalized chunk, and ``pipeline.inverse`` maps it back to the dataset's action space: actions as
 the dataset recorded them, ready for the controller it names; the chunk's meaning is the dataset's.
+
+Before anything of a checkpoint is loaded, :func:`check_checkpoint` refuses a folder that is damaged (its
+manifest), names custom code, or whose exp.json disagrees with its norm stats: a refusal at load time, one
+line (:class:`~dexvla.train.checkpoint.CheckpointError`), instead of a failure of every request.
 """
 
 from __future__ import annotations
@@ -14,15 +18,63 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..data.errors import DexdataError
 from ..data.stats import NORM_STATS_FILE, NormStats
 from ..data.transforms import PadDims
 from ..fields import from_dict
 from ..models.tokenizer import load_tokenizer
+from ..train import checkpoint as ckpt
+from ..train.checkpoint import CheckpointError
 from .base import VLAPolicy, build_policy, policy_class
 from .graphed import GRAPHABLE, GraphedPredict
 from .types import ACTION_MEANINGS, ActionChunk, Observation, PolicyInfo
 
-__all__ = ["ACTION_MEANINGS", "ActionChunk", "Observation", "Policy", "PolicyInfo", "resolve_device"]
+__all__ = ["ACTION_MEANINGS", "ActionChunk", "CheckpointError", "Observation", "Policy", "PolicyInfo",
+           "check_checkpoint", "resolve_device"]
+
+
+def _named_folders(exp_json: dict[str, Any], model_json: dict[str, Any]) -> list[Path]:
+    """The local HF folders a checkpoint's config names (LLM, vision tower, tokenizer) that exist here."""
+    vlm = model_json.get("model", {}).get("vlm", {}) if isinstance(model_json.get("model"), dict) else {}
+    tok = exp_json.get("config", {}).get("tokenizer", {}) if isinstance(exp_json.get("config"), dict) else {}
+    names = [vlm.get("llm"), vlm.get("vision")] if isinstance(vlm, dict) else []
+    names.append(tok.get("path") if isinstance(tok, dict) else None)
+    return [Path(n) for n in names if isinstance(n, str) and n and Path(n).is_dir()]
+
+
+def check_checkpoint(folder: str | Path, verify: bool = False) -> tuple[dict[str, Any], dict[str, Any], NormStats]:
+    """What a checkpoint folder must pass before anything in it is loaded, in this order: its files match its
+    manifest (sizes; with ``verify`` the sha256 too: :func:`~dexvla.train.checkpoint.check_manifest`); no JSON of
+    it, nor of a local HF folder its config names, names custom code (``auto_map``); exp.json's dataset dims
+    agree with norm_stats.json (``state_dim`` with the state statistics, ``action_dim`` with the action ones).
+    Returns (exp.json, config.json, norm stats); raises CheckpointError (one line) otherwise."""
+    from ..exp.base import DatasetInfo
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ckpt.MissingCheckpointFile(f"{folder}: not a checkpoint folder")
+    ckpt.check_manifest(folder, verify=verify)
+    ckpt.refuse_custom_code(folder)
+    exp_json = ckpt.read_json_file(folder, ckpt.EXP_FILE)
+    model_json = ckpt.read_json_file(folder, ckpt.CONFIG_FILE)
+    for named in _named_folders(exp_json, model_json):
+        ckpt.refuse_custom_code(named)
+    exp_path, stats_path = folder / ckpt.EXP_FILE, folder / NORM_STATS_FILE
+    if not isinstance(exp_json.get("dataset"), dict):
+        raise CheckpointError(f"{exp_path}: lacks the 'dataset' section")
+    ds = from_dict(DatasetInfo, exp_json["dataset"], f"{exp_path}: dataset", base=DatasetInfo({}, 0, 0, [], [], 0.0))
+    try:
+        stats = NormStats.load(stats_path)
+    except DexdataError as e:
+        raise CheckpointError(str(e)) from None
+    if "action" not in stats.stats:
+        raise CheckpointError(f"{stats_path}: no 'action' statistics")
+    for key, field, dim in (("state", "state_dim", ds.state_dim), ("action", "action_dim", ds.action_dim)):
+        if key in stats.stats and stats.stats[key].dim != dim:
+            raise CheckpointError(f"{exp_path}: dataset.{field} is {dim}, but {stats_path} holds {key} statistics of "
+                                  f"{stats.stats[key].dim} dims: the two files do not belong together")
+    return exp_json, model_json, stats
+
 
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
@@ -56,17 +108,16 @@ class Policy:
 
     @classmethod
     def from_checkpoint(cls, folder: str | Path, device: str = "auto", seed: int = 0, cuda_graphs: bool = True,
-                        dtype: torch.dtype | None = None) -> Policy:
-        """Load a checkpoint folder (safetensors + JSON only); EMA weights are used when it has them. On a GPU
-        the model runs in ``dtype`` (default bf16) and, where it can, as captured CUDA graphs."""
+                        dtype: torch.dtype | None = None, verify: bool = False) -> Policy:
+        """Load a checkpoint folder (safetensors + JSON only) once :func:`check_checkpoint` passes it (``verify``:
+        every file's sha256 against the manifest too); EMA weights are used when it has them. On a GPU the model
+        runs in ``dtype`` (default bf16) and, where it can, as captured CUDA graphs. A refused checkpoint raises
+        CheckpointError (one line, naming the file)."""
         from ..exp.base import load_exp
-        from ..train import checkpoint as ckpt
 
         folder = Path(folder)
-        exp, saved = load_exp(folder)
-        model_json = ckpt.read_json_file(folder, "config.json")
-        if "dataset" not in saved:
-            raise ValueError(f"{folder / 'exp.json'}: lacks the 'dataset' section")
+        _, model_json, stats = check_checkpoint(folder, verify=verify)
+        exp, saved = load_exp(folder, import_modules=not verify)  # a checkpoint verified is not trusted
         tokenizer = load_tokenizer(folder)
         cls_ = policy_class(model_json.get("policy", ""))
         cfg = from_dict(cls_.config_class, model_json.get("model", {}), f"{folder / 'config.json'}: model")
@@ -78,7 +129,6 @@ class Policy:
             model.load_state_dict(ema, strict=True)
         dev = resolve_device(device)
         model.to(dev, dtype=dtype or (torch.bfloat16 if dev.type == "cuda" else torch.float32))
-        stats = NormStats.load(folder / NORM_STATS_FILE)
         return cls(model, exp, saved["dataset"], tokenizer, stats, seed=seed, cuda_graphs=cuda_graphs)
 
     @property

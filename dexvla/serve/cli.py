@@ -21,9 +21,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description="Serve a policy over HTTP: Dexbotic's POST /process_frame, typed POST /v1/act "
                                    "(JSON or msgpack), GET /v1/info and GET /healthz. Binds 127.0.0.1 unless told "
                                    "otherwise. Prints 'serving ... on URL' once it accepts requests.")
-    p.add_argument("checkpoint", nargs="?", type=Path, help="checkpoint folder (from training)")
+    p.add_argument("checkpoint", nargs="?", type=Path,
+                   help="checkpoint folder (from training); refused, before anything in it is loaded, when a file "
+                        "is missing or of another size than its manifest.json records, when its JSON names custom "
+                        "code (auto_map), or when exp.json's dims disagree with norm_stats.json")
     p.add_argument("--mean-action", action="store_true",
                    help="serve the checkpoint's mean action instead of its model (the baseline to beat)")
+    p.add_argument("--verify", action="store_true",
+                   help="also check every file's sha256 against the checkpoint's manifest.json (reads the whole "
+                        "folder); refuses a checkpoint saved without a manifest")
     p.add_argument("--scripted", metavar="JSON", help="serve a scripted policy (dexvla.serve.scripted.ScriptedSpec "
                                                       "fields as JSON) instead of a checkpoint; for testing clients")
     p.add_argument("--host", default=d.host, help=f"address to bind (default: {d.host})")
@@ -59,19 +65,19 @@ def load_servable(args: argparse.Namespace):  # noqa: ANN201
     from .scripted import MeanActionPolicy, ScriptedPolicy
 
     if args.scripted is not None:
-        if args.checkpoint is not None or args.mean_action:
-            raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action")
+        if args.checkpoint is not None or args.mean_action or args.verify:
+            raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action / --verify")
         return ScriptedPolicy.from_json(args.scripted)
     if args.checkpoint is None:
         raise ValueError("give a CHECKPOINT folder (or --scripted JSON)")
     if not args.checkpoint.is_dir():
         raise FileNotFoundError(f"{args.checkpoint}: not a checkpoint folder")
     if args.mean_action:
-        return MeanActionPolicy.from_checkpoint(args.checkpoint)
+        return MeanActionPolicy.from_checkpoint(args.checkpoint, verify=args.verify)
     from ..policies.runtime import Policy
 
     return Policy.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
-                                  cuda_graphs=not args.no_cuda_graphs)
+                                  cuda_graphs=not args.no_cuda_graphs, verify=args.verify)
 
 
 def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
@@ -93,10 +99,14 @@ def _serve(args: argparse.Namespace) -> int:
 
     limit_malloc_arenas()
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    from ..data.errors import DexdataError
+    from ..train.checkpoint import CheckpointError
+
     try:
         policy = load_servable(args)
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (CheckpointError, DexdataError, ValueError, FileNotFoundError, KeyError) as e:  # a refused checkpoint
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"error: {msg}", file=sys.stderr)
         return 2
     try:
         cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,

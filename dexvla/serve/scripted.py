@@ -137,18 +137,16 @@ class MeanActionPolicy:
         self.periodic = list(periodic or [])
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path) -> MeanActionPolicy:
-        from ..data.stats import NORM_STATS_FILE, NormStats
+    def from_checkpoint(cls, folder: str | Path, verify: bool = False) -> MeanActionPolicy:
+        """The mean action of a checkpoint that :func:`~dexvla.policies.runtime.check_checkpoint` passes (the same
+        checks as a model's load: manifest, with ``verify`` every file's sha256, no custom code, dims that agree
+        with the norm stats); CheckpointError (one line) otherwise. No model is built."""
+        from ..policies.runtime import check_checkpoint
 
         folder = Path(folder)
-        info = _checkpoint_info(folder)
-        stats = NormStats.load(folder / NORM_STATS_FILE)
-        if "action" not in stats.stats:
-            raise ValueError(f"{folder / NORM_STATS_FILE}: no 'action' statistics")
+        saved, model, stats = check_checkpoint(folder, verify=verify)
+        info = _checkpoint_info(folder, saved, model)
         mean = np.asarray(stats.stats["action"].mean, dtype=np.float32).reshape(-1)
-        if mean.shape != (info.action_dim,):
-            raise ValueError(f"{folder / NORM_STATS_FILE}: action mean has {mean.shape[0]} dims, the policy "
-                             f"{info.action_dim}")
         base = PolicyInfo(**{**info.__dict__, "policy": "mean_action", "model": f"mean action of {folder.name}"})
         return cls(base, mean, stats.action_mode, list(stats.periodic_dims))
 
@@ -177,16 +175,11 @@ class MeanActionPolicy:
         return out
 
 
-def _checkpoint_info(folder: Path) -> PolicyInfo:
-    """A checkpoint's :class:`PolicyInfo` read from its JSON files (no model is built)."""
+def _checkpoint_info(folder: Path, saved: dict[str, Any], model: dict[str, Any]) -> PolicyInfo:
+    """A checkpoint's :class:`PolicyInfo` from its exp.json (``saved``) and config.json (``model``), no model built."""
     from ..exp.base import DatasetInfo
     from ..fields import from_dict
-    from ..train import checkpoint as ckpt
 
-    saved = ckpt.read_json_file(folder, "exp.json")
-    model = ckpt.read_json_file(folder, "config.json")
-    if "dataset" not in saved:
-        raise ValueError(f"{folder / 'exp.json'}: lacks the 'dataset' section")
     ds = from_dict(DatasetInfo, saved["dataset"], f"{folder / 'exp.json'}: dataset",
                    base=DatasetInfo({}, 0, 0, [], [], 0.0))
     cfg = model.get("model", {})

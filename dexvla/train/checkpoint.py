@@ -14,12 +14,18 @@ Layout of ``<output_dir>/checkpoint-<step:08d>/``::
         scheduler.json       LR scheduler state_dict (its JSON-able parts)
         rng.json, rng.safetensors  python, numpy (global + given Generators), torch CPU and CUDA RNG states
         ema.safetensors      EMA weights (when given)
+    manifest.json            every file above with its size and sha256 (see :func:`write_manifest`)
     .complete                written last: a folder without it is not a checkpoint
 
 A save builds the folder under a hidden temporary sibling, fsyncs it and renames it into place, so a
 crash never leaves an incomplete ``checkpoint-*`` folder; an older folder of the same step is replaced
 only once the new one is whole. Readers skip temporary folders; the next save deletes them. One process
 (rank 0) saves into an output dir at a time; this module knows nothing about process groups.
+
+Loading for inference checks a folder first (:func:`check_manifest`: sizes always, sha256 on request;
+:func:`refuse_custom_code`: no ``auto_map``). Every refusal of a checkpoint is a :class:`CheckpointError`
+(a ValueError; :class:`MissingCheckpointFile` for a missing file is a FileNotFoundError as well), one line
+that starts with the file at fault.
 
 Values that JSON cannot hold as they are (tuples, dicts with int keys, numpy arrays, tensors) are
 written as tagged objects ``{"__dexvla__": kind, ...}``; tensors go to the sibling safetensors file and
@@ -28,12 +34,15 @@ the JSON names their key.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
 import random
 import re
 import shutil
-from pathlib import Path
+import stat
+from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -41,7 +50,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from dexvla.data.fsio import fsync_file, is_leftover, tmp_name
+from dexvla.data.fsio import fsync_file, is_leftover, tmp_name, write_atomic
 
 CHECKPOINT_PREFIX = "checkpoint-"
 STEP_DIGITS = 8
@@ -53,11 +62,28 @@ EXP_FILE = "exp.json"
 NORM_STATS_FILE = "norm_stats.json"
 STATE_FILE = "state.json"
 EMA_FILE = "ema.safetensors"
+MANIFEST_FILE = "manifest.json"
+MANIFEST_FORMAT = 1
+# files whose keys are token strings, not settings: never searched for ``auto_map``
+VOCAB_FILES = ("tokenizer.json", "vocab.json", "added_tokens.json")
+CUSTOM_CODE_KEY = "auto_map"
+
+log = logging.getLogger("dexvla.checkpoint")
 
 _NAME_RE = re.compile(re.escape(CHECKPOINT_PREFIX) + r"(\d+)")
 _TAG = "__dexvla__"
 _ALIASES_KEY = "dexvla.aliases"
 _RESERVED_STATE_KEYS = ("ema",)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint (or a model folder it names) that is refused: damaged, inconsistent, asking to run its
+    own code, or holding weights in a format other than safetensors. The message is one line and starts
+    with the file at fault."""
+
+
+class MissingCheckpointFile(CheckpointError, FileNotFoundError):
+    """A file a checkpoint must hold is not there."""
 
 
 class _Unstorable(Exception):
@@ -123,15 +149,15 @@ def read_json_file(folder: str | Path, name: str) -> dict:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: missing") from None
+        raise MissingCheckpointFile(f"{path}: missing") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: cannot read: {_one_line(e)}") from None
+        raise CheckpointError(f"{path}: cannot read: {_one_line(e)}") from None
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: invalid JSON: {_one_line(e)}") from None
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise CheckpointError(f"{path}: invalid JSON: {_one_line(e)}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object, found {type(data).__name__}")
+        raise CheckpointError(f"{path}: expected a JSON object, found {type(data).__name__}")
     return data
 
 
@@ -149,6 +175,151 @@ def _write_config(path: Path, data: Any, what: str) -> None:
     if not isinstance(data, Mapping):
         raise ValueError(f"{path.name}: {what} must be a dict, got {type(data).__name__}")
     _write_json(path, dict(data), what)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the manifest: what a checkpoint held when it was saved
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _saved_files(folder: Path) -> list[str]:
+    """The files under ``folder`` (relative POSIX paths, sorted) that a manifest lists: all but the manifest
+    itself, the completion marker and temporary files of unfinished writes."""
+    found = []
+    for dirpath, dirs, files in os.walk(folder):
+        dirs[:] = [d for d in dirs if not is_leftover(d)]
+        for fn in files:
+            rel = (Path(dirpath) / fn).relative_to(folder).as_posix()
+            if rel not in (MANIFEST_FILE, COMPLETE_MARKER) and not is_leftover(fn):
+                found.append(rel)
+    return sorted(found)
+
+
+def write_manifest(folder: str | Path) -> Path:
+    """Write ``folder/manifest.json``: the name (relative POSIX path), size and sha256 of every file in the
+    checkpoint folder, and return its path. :func:`save_checkpoint` calls it last before the ``.complete``
+    marker; call it by hand only to re-seal a checkpoint after editing it on purpose (the edit is then
+    trusted as if it had been saved so).
+
+    What it covers: every file of the folder at that moment, ``trainer_state/`` included (optimizer,
+    scheduler, RNG, EMA weights): a checkpoint is checked whole, and a copy whose ``trainer_state/`` was
+    deleted is refused like any other one missing files. FSDP runs save the same one folder (rank 0 writes
+    the gathered full weights; the sharded optimizer state is not saved), so there are no per-rank shard
+    files; a file of any other name the folder holds is listed like the rest. Not covered: the manifest
+    itself, ``.complete`` and files added to the folder later (e.g. a twin evaluation's ``twin_eval/``):
+    they are neither listed nor checked, except that the checkpoint's own files (weights, config.json,
+    exp.json, norm_stats.json) must be listed where they exist."""
+    folder = Path(folder)
+    files = {}
+    for rel in _saved_files(folder):
+        path = folder / rel
+        files[rel] = {"size": path.stat().st_size, "sha256": _sha256(path)}
+    path = folder / MANIFEST_FILE
+    write_atomic(path, json.dumps({"format": MANIFEST_FORMAT, "files": files}, indent=1) + "\n")
+    return path
+
+
+def _read_manifest(folder: Path) -> dict[str, tuple[int, str]]:
+    """relative path -> (size, sha256) of ``folder/manifest.json``; CheckpointError if it is malformed."""
+    path = folder / MANIFEST_FILE
+    doc = read_json_file(folder, MANIFEST_FILE)
+    if doc.get("format") != MANIFEST_FORMAT or not isinstance(doc.get("files"), dict):
+        raise CheckpointError(f"{path}: not a format-{MANIFEST_FORMAT} manifest (expected 'format' and 'files')")
+    entries = {}
+    for rel, entry in doc["files"].items():
+        parts = PurePosixPath(rel).parts
+        if not rel or PurePosixPath(rel).is_absolute() or ".." in parts or "\\" in rel:
+            raise CheckpointError(f"{path}: {rel!r} is not a path inside the checkpoint")
+        size = entry.get("size") if isinstance(entry, dict) else None
+        digest = entry.get("sha256") if isinstance(entry, dict) else None
+        if isinstance(size, bool) or not isinstance(size, int) or size < 0 or not isinstance(digest, str) \
+                or not re.fullmatch(r"[0-9a-f]{64}", digest):
+            raise CheckpointError(f"{path}: the entry of {rel!r} needs a 'size' (bytes) and a 'sha256' (64 hex digits)")
+        entries[rel] = (size, digest)
+    return entries
+
+
+def check_manifest(folder: str | Path, verify: bool = False) -> bool:
+    """Check a checkpoint folder's files against its manifest before anything in it is loaded.
+
+    Always: every listed file is there with the size recorded (a missing, truncated or grown file is a
+    :class:`CheckpointError` naming it), and the checkpoint's own files are listed. With ``verify``, every
+    listed file's sha256 as well (reads the whole folder). A folder without ``manifest.json`` (saved
+    before checkpoints recorded one) passes with a logged warning, and is refused with ``verify``. Returns
+    whether the folder had a manifest."""
+    folder = Path(folder)
+    path = folder / MANIFEST_FILE
+    if not path.is_file():
+        if verify:
+            raise CheckpointError(f"{path}: missing, so the checkpoint cannot be verified (saved before checkpoints "
+                                  f"recorded a manifest; dexvla.train.checkpoint.write_manifest seals one you trust)")
+        log.warning("%s: no %s (saved before checkpoints recorded one): its files are not checked", folder,
+                    MANIFEST_FILE)
+        return False
+    entries = _read_manifest(folder)
+    for name in (MODEL_FILE, CONFIG_FILE, EXP_FILE, NORM_STATS_FILE):
+        if name not in entries and (folder / name).exists():
+            raise CheckpointError(f"{folder / name}: not in {MANIFEST_FILE} (added after the checkpoint was saved?)")
+    for rel, (size, _) in entries.items():
+        file = folder / rel
+        try:
+            st = file.stat()
+        except FileNotFoundError:
+            raise MissingCheckpointFile(f"{file}: missing ({MANIFEST_FILE} lists it)") from None
+        if not stat.S_ISREG(st.st_mode):
+            raise CheckpointError(f"{file}: not a file ({MANIFEST_FILE} lists a file of {size} bytes)")
+        if st.st_size != size:
+            how = "truncated" if st.st_size < size else "larger than saved"
+            raise CheckpointError(f"{file}: {st.st_size} bytes, {MANIFEST_FILE} records {size} ({how}: the file "
+                                  f"is damaged)")
+    if verify:
+        for rel, (_, digest) in entries.items():
+            got = _sha256(folder / rel)
+            if got != digest:
+                raise CheckpointError(f"{folder / rel}: sha256 {got[:16]}... differs from {digest[:16]}... that "
+                                      f"{MANIFEST_FILE} records (the file is damaged)")
+    return True
+
+
+# ----------------------------------------------------------------------------------------------------------
+# custom code
+
+
+def _find_key(value: Any, key: str, where: str = "") -> str | None:
+    """The dotted path of the first dict entry named ``key`` anywhere in ``value``, or None."""
+    if isinstance(value, dict):
+        if key in value:
+            return _join(where, key)
+        items: Any = value.items()
+    elif isinstance(value, list):
+        items = enumerate(value)
+    else:
+        return None
+    for k, v in items:
+        found = _find_key(v, key, _join(where, k))
+        if found is not None:
+            return found
+    return None
+
+
+def refuse_custom_code(folder: str | Path) -> None:
+    """Raise :class:`CheckpointError` if a JSON file of ``folder`` (a checkpoint, or an HF model or tokenizer
+    folder) names custom code: an ``auto_map`` entry at any depth of a config/tokenizer JSON file (the
+    vocabularies in ``VOCAB_FILES``, whose keys are tokens, are not searched). ``transformers`` would import
+    the Python files it names; dexvla never runs a checkpoint's code, so such a folder is refused before
+    anything in it is read by ``transformers``."""
+    folder = Path(folder)
+    for path in sorted(folder.glob("*.json")):
+        if path.name in VOCAB_FILES or path.name == MANIFEST_FILE or not path.is_file():
+            continue
+        found = _find_key(read_json_file(folder, path.name), CUSTOM_CODE_KEY)
+        if found is not None:
+            raise CheckpointError(f"{path}: names custom code ({found}); dexvla never runs a checkpoint's or a model "
+                                  f"folder's Python: refused")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -250,15 +421,15 @@ def _read_encoded(folder: Path, stem: str, *, kind: str) -> Any:
     path = folder / f"{stem}.json"
     doc = read_json_file(folder, f"{stem}.json")
     if doc.get("kind") != kind:
-        raise ValueError(f"{path}: holds the state of a {doc.get('kind')!r}, not of a {kind!r}")
+        raise CheckpointError(f"{path}: holds the state of a {doc.get('kind')!r}, not of a {kind!r}")
     if "value" not in doc:
-        raise ValueError(f"{path}: no 'value' field")
+        raise CheckpointError(f"{path}: no 'value' field")
     tensor_path = folder / f"{stem}.safetensors"
     tensors = _read_tensors(tensor_path) if tensor_path.exists() else {}
     try:
         return _decode(doc["value"], tensors)
     except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{path}: malformed entry: {_one_line(e)}") from None
+        raise CheckpointError(f"{path}: malformed entry: {_one_line(e)}") from None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -315,20 +486,20 @@ def _write_tensors(path: Path, tensors: Mapping[str, torch.Tensor]) -> None:
 def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
     """All tensors of a safetensors file on the CPU, aliases (tied names) pointing at the same tensor."""
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing")
+        raise MissingCheckpointFile(f"{path}: missing")
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             metadata = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{path}: not a readable safetensors file: {_one_line(e)}") from None
+        raise CheckpointError(f"{path}: not a readable safetensors file: {_one_line(e)}") from None
     if _ALIASES_KEY in metadata:
         try:
             aliases = json.loads(metadata[_ALIASES_KEY])
             for alias, target in aliases.items():
                 tensors[alias] = tensors[target]
         except (json.JSONDecodeError, AttributeError, KeyError, TypeError) as e:
-            raise ValueError(f"{path}: bad alias table in the metadata: {_one_line(e)}") from None
+            raise CheckpointError(f"{path}: bad alias table in the metadata: {_one_line(e)}") from None
     return tensors
 
 
@@ -371,7 +542,7 @@ def load_model_weights(folder: str | Path, model: torch.nn.Module, strict: bool 
     if mismatched:
         problems.append(f"shape mismatches: {_names(mismatched)}")
     if problems:
-        raise ValueError(f"{path}: does not fit {type(model).__name__}: " + "; ".join(problems))
+        raise CheckpointError(f"{path}: does not fit {type(model).__name__}: " + "; ".join(problems))
     with torch.no_grad():
         model.load_state_dict({k: v for k, v in tensors.items() if k in expected}, strict=False)
 
@@ -402,9 +573,10 @@ def _check_generators(state: dict[str, Any], generators: Sequence[np.random.Gene
                       path: Path) -> list:
     saved = state.get("generators") or []
     if not isinstance(saved, list):
-        raise ValueError(f"{path}: 'generators' is not a list")
+        raise CheckpointError(f"{path}: 'generators' is not a list")
     if generators is not None and len(saved) != len(generators):
-        raise ValueError(f"{path}: holds {len(saved)} numpy Generator state(s), {len(generators)} generator(s) given")
+        raise CheckpointError(f"{path}: holds {len(saved)} numpy Generator state(s), {len(generators)} "
+                              f"generator(s) given")
     return saved
 
 
@@ -415,12 +587,12 @@ def _restore_rng(state: dict[str, Any], generators: Sequence[np.random.Generator
         np.random.set_state(state["numpy"])
         torch.set_rng_state(state["torch"])
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{path}: bad RNG state: {_one_line(e)}") from None
+        raise CheckpointError(f"{path}: bad RNG state: {_one_line(e)}") from None
     for i, (g, s) in enumerate(zip(generators or [], saved)):
         try:
             _bit_generator(g, i).state = s
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{path}: generators[{i}]: {_one_line(e)}") from None
+            raise CheckpointError(f"{path}: generators[{i}]: {_one_line(e)}") from None
     cuda = state.get("cuda") or []
     if cuda and torch.cuda.is_available():
         for i in range(min(len(cuda), torch.cuda.device_count())):
@@ -563,7 +735,8 @@ def save_checkpoint(
     hold are dropped), the RNG states (python, numpy's global one and ``generators``, torch CPU and
     every CUDA device), ``ema_state`` and ``state.json`` (``step``, ``epoch``, ``samples_seen`` and
     any other JSON-able keys of ``state``). Without it (a weights-only save) those arguments are
-    ignored.
+    ignored. ``manifest.json`` (:func:`write_manifest`) is written last but the ``.complete`` marker: every
+    file's size and sha256, which loaders check with :func:`check_manifest`.
 
     An existing checkpoint of the same step is replaced once the new one is complete. ``save_total_limit``
     N > 0 then deletes the oldest complete checkpoints so that at most N remain, never the one just
@@ -592,6 +765,7 @@ def save_checkpoint(
         if trainer_state:
             _write_trainer_state(tmp / TRAINER_STATE, step, optimizer=optimizer, scheduler=scheduler,
                                  ema_state=ema_state, state=state, generators=generators)
+        write_manifest(tmp)  # last but the marker: it lists everything above
         _sync_tree(tmp)
         marker = tmp / COMPLETE_MARKER
         _write_json(marker, {"step": step, "trainer_state": bool(trainer_state)}, "marker")
@@ -628,13 +802,13 @@ def load_trainer_state(
     folder = Path(folder)
     ts = folder / TRAINER_STATE
     if not is_complete(folder):
-        raise ValueError(f"{folder}: incomplete checkpoint (no {COMPLETE_MARKER} marker, or files missing)")
+        raise CheckpointError(f"{folder}: incomplete checkpoint (no {COMPLETE_MARKER} marker, or files missing)")
     if not ts.is_dir():
-        raise FileNotFoundError(f"{ts}: missing (a weights-only checkpoint cannot resume training)")
+        raise MissingCheckpointFile(f"{ts}: missing (a weights-only checkpoint cannot resume training)")
     state = read_json_file(ts, STATE_FILE)
     for key in ("step", "epoch", "samples_seen"):
         if key not in state:
-            raise ValueError(f"{ts / STATE_FILE}: no {key!r} field")
+            raise CheckpointError(f"{ts / STATE_FILE}: no {key!r} field")
     opt_state = sched_state = rng = None
     if optimizer is not None:
         opt_state = _read_encoded(ts, "optimizer", kind=type(optimizer).__name__)
@@ -643,7 +817,7 @@ def load_trainer_state(
     if restore_rng:
         rng = _read_encoded(ts, "rng", kind="rng")
         if not isinstance(rng, dict):
-            raise ValueError(f"{ts / 'rng.json'}: expected an object")
+            raise CheckpointError(f"{ts / 'rng.json'}: expected an object")
         _check_generators(rng, generators, ts / "rng.json")
     ema = _read_tensors(ts / EMA_FILE) if (ts / EMA_FILE).exists() else None
 
@@ -651,12 +825,12 @@ def load_trainer_state(
         try:
             optimizer.load_state_dict(opt_state)
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise ValueError(f"{ts / 'optimizer.json'}: does not fit the optimizer: {_one_line(e)}") from None
+            raise CheckpointError(f"{ts / 'optimizer.json'}: does not fit the optimizer: {_one_line(e)}") from None
     if scheduler is not None:
         try:
             scheduler.load_state_dict(sched_state)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
-            raise ValueError(f"{ts / 'scheduler.json'}: does not fit the scheduler: {_one_line(e)}") from None
+            raise CheckpointError(f"{ts / 'scheduler.json'}: does not fit the scheduler: {_one_line(e)}") from None
     if rng is not None:
         _restore_rng(rng, generators, ts / "rng.json")
     if ema is not None:

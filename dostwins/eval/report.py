@@ -1,11 +1,14 @@
 """``report.html``: per task, the success rate with its 95% interval (an SVG plot), mean progress, failure
-reasons, and the videos of the best and worst episodes. One self-contained file beside ``videos/``."""
+reasons, and the videos of the best and worst episodes; apart from those, the episodes not run (an
+unreachable policy server, an evaluator error). One self-contained file beside ``videos/``."""
 
 from __future__ import annotations
 
 import html
 from pathlib import Path
 from typing import Any
+
+from .results import not_run_count
 
 REPORT_FILE = "report.html"
 SAMPLES = 2  # best and worst episodes shown per task
@@ -28,8 +31,8 @@ def _plot(tasks: dict[str, Any]) -> str:
                      f'<rect x="{left}" y="{y}" width="{width * t["success_rate"]:.1f}" height="18" fill="#4c78a8"/>'
                      f'<line x1="{left + width * lo:.1f}" y1="{y + 9}" x2="{left + width * hi:.1f}" y2="{y + 9}" '
                      f'stroke="#222" stroke-width="2"/>'
-                     f'<text x="{left + width + 8}" y="{y + 14}" font-size="12">{t["success_rate"]:.0%} '
-                     f'(n={t["episodes"]})</text>')
+                     f'<text x="{left + width + 8}" y="{y + 14}" font-size="12">'
+                     f'{format(t["success_rate"], ".0%") if t["episodes"] else "-"} (n={t["episodes"]})</text>')
     parts.append("</svg>")
     return "".join(parts)
 
@@ -58,11 +61,11 @@ def render(results: dict[str, Any]) -> str:
            f"<h1>Evaluation: suite {html.escape(str(meta.get('suite', '')))}</h1>",
            f"<p>policy <b>{html.escape(str(meta.get('policy', '')))}</b> ({html.escape(str(meta.get('model', '')))})"
            f", scheme {html.escape(str(meta.get('scheme', '')))}; overall success {o['success_rate']:.1%} "
-           f"[{o['ci95'][0]:.1%}, {o['ci95'][1]:.1%}] over {o['episodes']} episodes.</p>",
+           f"[{o['ci95'][0]:.1%}, {o['ci95'][1]:.1%}] over {o['episodes']} episodes.{_not_run_note(o)}</p>",
            _plot(results["tasks"])]
     for name, t in results["tasks"].items():
         out.append(f"<h2>{html.escape(name)}</h2><p>success {t['success_rate']:.1%} (95% CI {t['ci95'][0]:.1%} - "
-                   f"{t['ci95'][1]:.1%}), {t['successes']}/{t['episodes']}</p>")
+                   f"{t['ci95'][1]:.1%}), {t['successes']}/{t['episodes']}{_not_run_note(t)}</p>")
         if t["mean_progress"]:
             out.append("<p>mean progress: " + ", ".join(f"{html.escape(k)} {v:.2f}" for k, v in
                                                        t["mean_progress"].items()) + "</p>")
@@ -80,8 +83,23 @@ def render(results: dict[str, Any]) -> str:
                        f"<td>{'yes' if r['success'] else 'no'}</td><td>{r['steps']}</td><td>{html.escape(prog)}</td>"
                        f"<td>{html.escape(r.get('failure') or '')}</td></tr>")
         out.append("</table></details>")
+        if not_run_count(t):
+            out.append("<details><summary>episodes not run</summary><table><tr><th>seed</th><th>robot</th>"
+                       "<th>why</th></tr>")
+            out += [f"<tr><td>{r['seed']}</td><td>{html.escape(r['robot'])}</td>"
+                    f"<td>{html.escape(r.get('infra_error') or '')}</td></tr>" for r in t["not_run"]["table"]]
+            out.append("</table></details>")
     out.append("</body></html>")
     return "\n".join(out)
+
+
+def _not_run_note(t: dict[str, Any]) -> str:
+    """What the success rate does not count: the episodes not run, with their reasons."""
+    if not not_run_count(t):
+        return ""
+    why = ", ".join(f"{html.escape(k)} x{v}" for k, v in t["not_run"]["reasons"].items())
+    return (f" <b>{not_run_count(t)} episodes not run</b> ({why}; not counted: rerun with --resume "
+            f"to score them).")
 
 
 def write_report(out: Path, results: dict[str, Any]) -> Path:

@@ -3,9 +3,15 @@
 Each episode: wait until the server answers (up to ``connect_timeout``), reset the twin with the episode's
 seed, then step it with the actions a :class:`~dexvla.serve.client.DexClient` makes of the server's chunks
 until the task succeeds or its horizon runs out. Whatever the policy does wrong ends its episode with a
-reason and never the evaluation: ``timeout`` (no answer within ``step_timeout``), ``connection lost``
-(the server died mid-episode), ``server error`` (a 5xx/4xx answer), ``malformed actions`` (wrong shape,
-NaN). ``unreachable`` (no server at the episode's start) is the only failure that resume runs again.
+reason (the record's ``failure``) and never the evaluation: ``timeout`` (no answer within
+``step_timeout``), ``connection lost`` (a server the evaluator runs died mid-episode: it is restarted for
+the next one), ``server error`` (a 5xx/4xx answer), ``malformed actions`` (wrong shape, NaN).
+
+What is not the policy's doing leaves its episode unscored (the record's ``infra_error``; not counted in
+the success rate, run again on resume): ``unreachable`` (no server at the episode's start within
+``connect_timeout``), ``connection lost`` when the submission is a URL (a server someone else runs went
+away mid-episode), ``evaluator error``. Once a URL's server is unreachable the evaluation stops: the
+episodes left are recorded ``not attempted`` rather than each waiting ``connect_timeout`` for it.
 
 The twin's controller comes from the server's ``/v1/info``: the controller the actions were recorded for;
 chunks whose meaning is ``delta`` or ``relative`` are integrated into absolute targets by the client, so
@@ -28,7 +34,7 @@ import numpy as np
 from dexvla.policies.types import PolicyInfo
 from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
 
-from .results import append_record, read_records, summarize, write_results
+from .results import append_record, read_records, reason_kind, summarize, write_results
 from .submission import ServerProcess, wait_healthy
 from .suites import Episode, get_suite
 
@@ -87,14 +93,18 @@ def _env(ep: Episode, setup: TwinSetup):  # noqa: ANN202
                       image_size=setup.size, scene=ep.scene or None, render_mode=setup.render_mode)
 
 
-def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str) -> dict[str, Any]:
-    """One episode, always returning its record (the policy's failures become the record's ``failure``)."""
+def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str,
+                owned: bool = False) -> dict[str, Any]:
+    """One episode, always returning its record: the policy's failures become its ``failure``, a server
+    that cannot be reached its ``infra_error`` (so does one that goes away mid-episode unless ``owned``:
+    the evaluator runs that server, so its death is the submission's crash)."""
     rec = _record(ep, url=url)
     t_start = time.perf_counter()
     if not wait_healthy(url, cfg.connect_timeout, cfg.token):
-        rec.update(failure=f"unreachable: no policy server answered at {url} within {cfg.connect_timeout:g} s",
-                   infra=True, wall_s=time.perf_counter() - t_start)
+        rec.update(infra_error=f"unreachable: no policy server answered at {url} within {cfg.connect_timeout:g} s",
+                   wall_s=time.perf_counter() - t_start)
         return rec
+    lost = "failure" if owned else "infra_error"
     env = _env(ep, setup)
     action_dim = len(env.controller.action_names())
     session = f"{ep.key}-{time.time_ns()}"
@@ -119,7 +129,7 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
             except ValueError as e:
                 raise _Fail(f"malformed actions: {e} at step {step}") from None
             except OSError as e:
-                raise _Fail(f"connection lost: {type(e).__name__}: {e} at step {step}") from None
+                raise _Fail(f"connection lost: {type(e).__name__}: {e} at step {step}", lost) from None
             policy_s += time.perf_counter() - t0
             if action.shape != (action_dim,):
                 raise _Fail(f"malformed actions: {action.shape[0]} dims, the twin's {setup.controller} controller "
@@ -132,9 +142,9 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
             if done or truncated:
                 break
     except _Fail as e:
-        rec["failure"] = str(e)
+        rec[e.field] = str(e)
     except (ServerError, OSError, ValueError) as e:  # before the first step: /v1/info unreadable or gone
-        rec["failure"] = f"connection lost: {type(e).__name__}: {e} before the first step"
+        rec[lost] = f"connection lost: {type(e).__name__}: {e} before the first step"
     finally:
         if client is not None:
             client.close()
@@ -146,7 +156,9 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
 
 
 class _Fail(Exception):
-    pass
+    def __init__(self, reason: str, field: str = "failure"):
+        super().__init__(reason)
+        self.field = field  # the record's "failure" (the policy's) or "infra_error"
 
 
 def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -> str:
@@ -184,9 +196,10 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
             "submission": server.identity if server else url}
     _check_same_evaluation(out, meta)
     done = read_records(out)
-    todo = [e for e in episodes if e.key not in done or done[e.key].get("infra")]
+    todo = [e for e in episodes if e.key not in done or done[e.key]["infra_error"]]
     log.info("%s: %d episodes, %d to run (%d done)", suite.name, len(episodes), len(todo), len(episodes) - len(todo))
     bar = _bar(len(episodes), len(episodes) - len(todo), progress)
+    gone: list[str] = []  # a URL's server found unreachable (the episode): the rest is not attempted
 
     def finished(rec: dict[str, Any]) -> None:
         append_record(out, rec)
@@ -195,19 +208,16 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
             ok = sum(bool(done[e.key]["success"]) for e in episodes if e.key in done)
             bar.set_postfix_str(f"success {ok}/{sum(e.key in done for e in episodes)}")
             bar.update(1)
-        if server and rec["failure"] and rec["failure"].split(":")[0] in ("timeout", "connection lost"):
+        if server and reason_kind(rec["failure"]) in ("timeout", "connection lost"):
             server.stop()  # a hung or dead server we own: the next episode gets a fresh one
+        if not server and reason_kind(rec["infra_error"]) == "unreachable":
+            gone.append(rec["key"])
 
     try:
-        if cfg.workers == 1:
-            for ep in todo:
-                try:
-                    rec = run_episode(ep, server.ensure() if server else url, setup, cfg, str(out))
-                except Exception as e:
-                    rec = _evaluator_error(ep, e)
-                finished(rec)
-        else:
-            _run_pool(todo, server, url, setup, cfg, out, finished)
+        run = _run_serial if cfg.workers == 1 else _run_pool
+        for ep in run(todo, server, url, setup, cfg, out, finished, lambda: bool(gone)):
+            finished(_record(ep, url=url, infra_error=f"unreachable: not attempted, the policy server at {url} "
+                                                      f"was unreachable at episode {gone[0]}"))
     finally:
         if bar is not None:
             bar.close()
@@ -219,14 +229,29 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
     return results
 
 
-def _run_pool(todo, server, url, setup, cfg, out, finished) -> None:  # noqa: ANN001
+def _run_serial(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
+    """Runs ``todo`` in this process until ``stopped()``; returns the episodes not attempted."""
+    for i, ep in enumerate(todo):
+        if stopped():
+            return todo[i:]
+        try:
+            rec = run_episode(ep, server.ensure() if server else url, setup, cfg, str(out), server is not None)
+        except Exception as e:
+            rec = _evaluator_error(ep, e)
+        finished(rec)
+    return []
+
+
+def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
+    """Runs ``todo`` in ``cfg.workers`` processes, none started once ``stopped()``; returns those not attempted."""
     pending: dict[Future, Episode] = {}
     queue = list(todo)
     with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-        while queue or pending:
-            while queue and len(pending) < cfg.workers:
+        while pending or (queue and not stopped()):
+            while queue and len(pending) < cfg.workers and not stopped():
                 ep = queue.pop(0)
-                pending[pool.submit(run_episode, ep, server.ensure() if server else url, setup, cfg, str(out))] = ep
+                pending[pool.submit(run_episode, ep, server.ensure() if server else url, setup, cfg, str(out),
+                                    server is not None)] = ep
             ready, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in ready:
                 ep = pending.pop(fut)
@@ -235,19 +260,20 @@ def _run_pool(todo, server, url, setup, cfg, out, finished) -> None:  # noqa: AN
                 except Exception as e:
                     rec = _evaluator_error(ep, e)
                 finished(rec)
+    return queue
 
 
 def _evaluator_error(ep: Episode, e: Exception) -> dict[str, Any]:
     """The record of an episode the evaluator itself failed to run (a bug, not the policy's doing): logged,
     recorded, run again on resume."""
     log.error("episode %s: evaluator error", ep.key, exc_info=e)
-    return _record(ep, failure=f"evaluator error: {type(e).__name__}: {e}", infra=True)
+    return _record(ep, infra_error=f"evaluator error: {type(e).__name__}: {e}")
 
 
 def _record(ep: Episode, **fields: Any) -> dict[str, Any]:
     """An episode's record before (or without) running it: not a success, no steps."""
     return {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {}, "failure": None,
-            "infra": False, "video": None, **fields}
+            "infra_error": None, "video": None, **fields}
 
 
 def _check_same_evaluation(out: Path, meta: dict[str, Any]) -> None:

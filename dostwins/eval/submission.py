@@ -13,7 +13,10 @@ from pathlib import Path
 
 from dexvla.serve.client import PolicyClient
 
+from .child import spawn_tied, stop_group
+
 log = logging.getLogger("dostwins.eval")
+EXIT_REFUSED = 2  # `dexvla serve`'s exit status for bad arguments or a refused checkpoint
 
 
 class ServerProcess:
@@ -37,14 +40,23 @@ class ServerProcess:
             raise RuntimeError(f"the policy server died {self.restarts} times; giving up")
         err = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen([sys.executable, "-m", "dexvla", "serve", "--port", "0", *self.args],
-                                     stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+        # tied to this process: it dies with the evaluator, even a SIGKILLed one (see child.py)
+        self.proc = spawn_tied([sys.executable, "-m", "dexvla", "serve", "--port", "0", *self.args],
+                               stdout=subprocess.PIPE, stderr=err, text=True, env=env)
         if self.log_path:
             err.close()
         line = _readline(self.proc, self.start_timeout)
         if not line.startswith("serving "):
+            if not line:  # its stdout closed: it is exiting; let it, so that its exit status is known
+                try:
+                    self.proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    pass
             self.stop()
             tail = self.log_path.read_text()[-2000:] if self.log_path and self.log_path.exists() else ""
+            refusal = _last_error(tail) if self.proc.poll() == EXIT_REFUSED else ""
+            if refusal:  # `dexvla serve` refused its input (a bad checkpoint: say which file), it did not crash
+                raise ValueError(f"the policy server refused to start ({' '.join(self.args)}): {refusal}")
             raise RuntimeError(f"the policy server did not start ({' '.join(self.args)}): {line.strip() or tail}")
         self.url = line.rsplit(" on ", 1)[1].strip()
         log.info("policy server %s at %s", "started" if self.restarts == 0 else "restarted", self.url)
@@ -62,13 +74,8 @@ class ServerProcess:
             return self.start()
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is not None:
+            stop_group(self.proc, timeout=10)
 
     def __enter__(self) -> ServerProcess:
         self.start()
@@ -89,12 +96,21 @@ def _readline(proc: subprocess.Popen, timeout: float) -> str:
     return out[0]
 
 
+def _last_error(text: str) -> str:
+    """The last ``error: ...`` line a ``dexvla serve`` wrote to its log, without the prefix ("" if none)."""
+    lines = [ln for ln in text.splitlines() if ln.startswith("error: ")]
+    return lines[-1][len("error: "):].strip() if lines else ""
+
+
 def for_checkpoint(folder: str | Path, mean_action: bool = False, device: str = "auto",
                    log_path: Path | None = None) -> ServerProcess:
+    """The server of a submitted checkpoint folder. It is served with ``--verify``: every file's sha256 must
+    match the checkpoint's manifest.json (a checkpoint saved without one is refused), checked again at every
+    restart; a refused checkpoint is a ValueError naming the file (the server's one-line error)."""
     folder = Path(folder)
     if not (folder / "exp.json").exists():
         raise FileNotFoundError(f"{folder}: not a checkpoint folder (no exp.json)")
-    args = [str(folder), "--device", device] + (["--mean-action"] if mean_action else [])
+    args = [str(folder), "--device", device, "--verify"] + (["--mean-action"] if mean_action else [])
     proc = ServerProcess(args, log_path=log_path)
     proc.identity = str(folder.resolve()) + (" --mean-action" if mean_action else "")  # the device is not part of it
     return proc

@@ -60,32 +60,22 @@ def test_suites_are_fixed_up_front():
         get_suite("nope")
 
 
-def test_server_killed_mid_suite_then_resume(tmp_path):
-    """A URL submission whose server dies during episode 2: 1 is recorded done, 2 failed with the reason, 3-4
-    unreachable; after a restart the evaluation resumes and runs 3-4 only."""
+def test_url_server_gone_with_two_workers_is_not_the_policys_failure(tmp_path):
+    """A URL's server that dies at its first chunk, episodes on two workers: whichever way each episode meets the
+    dead server (mid-episode, at its start, or not attempted), none is scored and all run again on resume. (One
+    worker, the CLI's exit status and the resume itself: test_eval_hardening.py.)"""
     port = free_port()
-    proc = serve_process(port, fault="crash", fault_after=4)  # dies on its 5th chunk: episode 2, step 8
-    out = tmp_path / "ev"
+    proc = serve_process(port, fault="crash", fault_after=0)
     try:
-        first = evaluate(f"http://127.0.0.1:{port}", out, EvalConfig(**FAST, connect_timeout=1.0), progress=False)
+        results = evaluate(f"http://127.0.0.1:{port}", tmp_path, EvalConfig(**FAST, workers=2, connect_timeout=1.0),
+                           progress=False)
     finally:
         proc.kill()
-    assert failures(out) == {0: "", 1: "connection lost", 2: "unreachable", 3: "unreachable"}
-    assert first["tasks"]["pick_cube"]["failures"] == {"connection lost": 1, "unreachable": 2}
-    lines_before = (out / "episodes.jsonl").read_text().splitlines()
-    proc = serve_process(port)
-    try:
-        evaluate(f"http://127.0.0.1:{port}", out, EvalConfig(**FAST, connect_timeout=5.0), progress=False)
-    finally:
-        proc.kill()
-    lines = (out / "episodes.jsonl").read_text().splitlines()
-    assert lines[:4] == lines_before and len(lines) == 6  # episodes 0 and 1 were not run again
-    assert failures(out) == {0: "", 1: "connection lost", 2: "", 3: ""}
-    results = json.loads((out / "results.json").read_text())
-    assert results["tasks"]["pick_cube"]["episodes"] == 4
-    recs = read_records(out)
-    steps = {r["seed"]: r["steps"] for r in recs.values()}
-    assert steps[100_000] == 24 and steps[100_001] == 8
+        proc.wait()
+    recs = read_records(tmp_path).values()
+    assert len(recs) == 4 and all(r["failure"] is None for r in recs)
+    assert {(r["infra_error"] or "").split(":")[0] for r in recs} <= {"connection lost", "unreachable"}
+    assert results["overall"]["episodes"] == 0 and results["overall"]["not_run"]["episodes"] == 4
 
 
 def test_owned_server_is_restarted_after_a_crash_and_a_hang(tmp_path):
@@ -118,7 +108,7 @@ def test_garbage_answers_fail_their_episode(tmp_path, fault, reason):
     got = failures(tmp_path)
     assert got[0] == "" and all(got[i] == reason for i in (1, 2, 3)), got
     rec = read_records(tmp_path)["pick_cube/panda/pick_cube_demo/100001"]
-    assert "at step 8" in rec["failure"] and not rec["infra"]
+    assert "at step 8" in rec["failure"] and rec["infra_error"] is None
 
 
 def test_two_workers_match_one_and_report_compare(tmp_path, capsys):

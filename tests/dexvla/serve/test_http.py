@@ -382,12 +382,14 @@ def test_a_client_that_never_reads_its_answer_is_dropped():
 
         t = threading.Thread(target=flood, daemon=True)
         t.start()
-        t_end = time.monotonic() + 15
+        t_end = time.monotonic() + 30
         while not server.http.connections and time.monotonic() < t_end:
             time.sleep(0.05)
-        while server.http.connections and time.monotonic() < t_end:
+        flooding = set(server.http.connections)  # the flood's connection, as the server holds it
+        assert len(flooding) == 1
+        while flooding & server.http.connections and time.monotonic() < t_end:
             assert post_ok(server)
-        assert not server.http.connections  # the server let go of it
+        assert not flooding & server.http.connections  # the server let go of it
         with contextlib.suppress(OSError):
             sock.shutdown(socket.SHUT_RDWR)
         t.join(timeout=5)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
+import logging
 import math
 import random
 import shutil
@@ -18,12 +20,17 @@ from torch import nn
 from dexvla.train import checkpoint as ck
 from dexvla.train.checkpoint import (
     CHECKPOINT_PREFIX,
+    CheckpointError,
+    MissingCheckpointFile,
+    check_manifest,
     latest_checkpoint,
     list_checkpoints,
     load_model_weights,
     load_trainer_state,
     read_json_file,
+    refuse_custom_code,
     save_checkpoint,
+    write_manifest,
 )
 
 MODEL_CONFIG = {"name": "tiny", "dims": [4, 4, 2]}
@@ -174,8 +181,9 @@ def test_layout_tied_weights_stored_once_and_dtypes_kept(tmp_path):
     folder = save_checkpoint(tmp_path, 0, model=model, model_config=MODEL_CONFIG, exp_config=EXP_CONFIG,
                              ema_state=ema, state={"extra": [1, 2]})
     names = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
-    assert names == [".complete", "config.json", "exp.json", "model.safetensors", "trainer_state/ema.safetensors",
-                     "trainer_state/rng.json", "trainer_state/rng.safetensors", "trainer_state/state.json"]
+    assert names == [".complete", "config.json", "exp.json", "manifest.json", "model.safetensors",
+                     "trainer_state/ema.safetensors", "trainer_state/rng.json", "trainer_state/rng.safetensors",
+                     "trainer_state/state.json"]
     with safe_open(str(folder / "model.safetensors"), framework="pt") as f:
         assert "0.weight" in f.keys() and "3.weight" not in f.keys()
         assert json.loads(f.metadata()["dexvla.aliases"]) == {"3.weight": "0.weight"}
@@ -323,6 +331,92 @@ def test_norm_stats_from_dict_and_from_path(tmp_path):
     with pytest.raises(ValueError, match="stats.json: invalid JSON"):
         weights_only(tmp_path / "c", 1, norm_stats=src)
     assert list_checkpoints(tmp_path / "c") == [] and list((tmp_path / "c").iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the manifest
+
+
+def test_manifest_lists_every_file_with_its_size_and_sha256(tmp_path):
+    from dexvla.models.tokenizer import train_tiny_tokenizer
+
+    seed_all(0)
+    model, opt, sched, gen = make_training(0)
+    train(model, opt, sched, gen, 1)
+    folder = save(tmp_path, 1, model, opt, sched, gen, tokenizer=train_tiny_tokenizer(["pick"], vocab_size=300),
+                  norm_stats={"norm_stats": {}}, ema_state=dict(model.state_dict()))
+    doc = json.loads((folder / "manifest.json").read_text())
+    on_disk = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+    assert sorted(doc["files"]) == [n for n in on_disk if n not in ("manifest.json", ".complete")]
+    assert {"model.safetensors", "tokenizer.json", "trainer_state/optimizer.safetensors",
+            "trainer_state/ema.safetensors"} <= set(doc["files"])
+    for name, entry in doc["files"].items():
+        data = (folder / name).read_bytes()
+        assert entry == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}, name
+    assert check_manifest(folder, verify=True)
+    (folder / "twin_eval").mkdir()  # what is added to a checkpoint later is not checked
+    (folder / "twin_eval" / "episodes.jsonl").write_text("{}\n")
+    assert check_manifest(folder, verify=True)
+
+
+def test_manifest_refuses_missing_truncated_grown_and_corrupted_files(tmp_path):
+    seed_all(0)
+    model, opt, sched, gen = make_training(0)
+    folder = save(tmp_path, 1, model, opt, sched, gen)
+    weights = folder / "model.safetensors"
+    original = weights.read_bytes()
+
+    weights.write_bytes(original[:-8])
+    truncated = r"model.safetensors: \d+ bytes, manifest.json records \d+ \(truncated"
+    with pytest.raises(CheckpointError, match=truncated) as e:
+        check_manifest(folder)
+    assert str(weights) in str(e.value) and "\n" not in str(e.value)
+    weights.write_bytes(original + b"x")
+    with pytest.raises(CheckpointError, match="larger than saved"):
+        check_manifest(folder)
+
+    corrupted = bytearray(original)
+    corrupted[-1] ^= 1
+    weights.write_bytes(bytes(corrupted))
+    assert check_manifest(folder)  # same size: only the sha256 tells
+    with pytest.raises(CheckpointError, match=r"model.safetensors: sha256 [0-9a-f]{16}\.\.\. differs") as e:
+        check_manifest(folder, verify=True)
+    assert "\n" not in str(e.value)
+    weights.write_bytes(original)
+
+    (folder / "trainer_state" / "optimizer.safetensors").unlink()  # trainer_state/ is part of the checkpoint
+    with pytest.raises(MissingCheckpointFile, match="optimizer.safetensors: missing"):
+        check_manifest(folder)
+    assert isinstance(MissingCheckpointFile("x"), FileNotFoundError)
+    write_manifest(folder)  # a deliberate change, sealed again
+    assert check_manifest(folder, verify=True)
+
+    (folder / "norm_stats.json").write_text("{}")  # one of the checkpoint's own files, added afterwards
+    with pytest.raises(CheckpointError, match="norm_stats.json: not in manifest.json"):
+        check_manifest(folder)
+    (folder / "norm_stats.json").unlink()
+    (folder / "manifest.json").write_text('{"format": 1, "files": {"../x": {"size": 1, "sha256": "0"}}}')
+    with pytest.raises(CheckpointError, match="not a path inside the checkpoint"):
+        check_manifest(folder)
+
+
+def test_a_checkpoint_without_a_manifest_warns_and_fails_verification(tmp_path, caplog):
+    folder = weights_only(tmp_path, 1)
+    (folder / "manifest.json").unlink()  # as checkpoints were saved before manifests
+    with caplog.at_level(logging.WARNING, logger="dexvla.checkpoint"):
+        assert check_manifest(folder) is False
+    assert "no manifest.json" in caplog.text and str(folder) in caplog.text
+    with pytest.raises(CheckpointError, match="manifest.json: missing, so the checkpoint cannot be verified"):
+        check_manifest(folder, verify=True)
+
+
+def test_custom_code_is_found_at_any_depth_of_a_config_file(tmp_path):
+    (tmp_path / "tokenizer.json").write_text(json.dumps({"model": {"vocab": {"auto_map": 7}}}))  # a token, not code
+    (tmp_path / "config.json").write_text(json.dumps({"architecture": {"llm": {"hidden_size": 4}}}))
+    refuse_custom_code(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"architecture": {"llm": {"auto_map": {"AutoModel": "m.M"}}}}))
+    with pytest.raises(CheckpointError, match=r"config.json: names custom code \(architecture.llm.auto_map\)"):
+        refuse_custom_code(tmp_path)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -95,7 +95,10 @@ register_robot(RobotSpec(
         ee_site="2f85/tcp",
         gripper=GripperSpec(actuators=("2f85/gripper",), open_ctrl=(0.077,), closed_ctrl=(0.0,),
                             finger_joints=("2f85/left_driver_joint", "2f85/right_driver_joint"),
-                            finger_open=(0.0026, 0.0026), finger_closed=(0.824, 0.824)),
+                            finger_open=(0.0026, 0.0026), finger_closed=(0.824, 0.824),
+                            # the linkage's driven joints are not on the fingertips: the pads grip (their
+                            # geoms have priority, so their friction is the contacts')
+                            finger_bodies=("2f85/left_pad", "2f85/right_pad")),
         home=(-1.5708, -1.9, 1.9, -1.5708, -1.5708, 0.0),
     ),),
     build=_build_ur5e,

@@ -35,6 +35,8 @@ class GripperSpec:
     finger_joints: tuple[str, ...]  # joints whose positions measure the opening
     finger_open: tuple[float, ...]  # their positions when fully open
     finger_closed: tuple[float, ...]  # and when fully closed (nothing between the fingers)
+    # bodies whose collision geoms touch what is gripped (pads, fingertips); default: the finger joints' bodies
+    finger_bodies: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

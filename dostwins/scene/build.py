@@ -15,15 +15,16 @@ import mujoco
 import numpy as np
 
 from ..assets import REPO_ASSETS
-from ..geometry import euler_to_quat, look_at_quat, quat_mul, quat_to_mat, rotvec_to_quat
+from ..geometry import euler_to_quat, quat_mul, quat_to_mat, rotvec_to_quat
 from ..robots.binding import RobotBinding
 from ..robots.calibration import Calibration
 from ..robots.registry import get_robot
 from ..robots.spec import ROBOT_PREFIX, RobotSpec, align_for_attach
-from .cameras import apply_camera_calibration, camera_from_calibration
+from .cameras import apply_camera_calibration, camera_from_calibration, camera_pose
+from .paths import find_file, resolve_paths
+from .robot_cameras import calibrate_robot_cameras
 from .spec import CameraSpec, GeomSpec, ObjectSpec, SceneError, SceneSpec, check_scene
 
-REPO = REPO_ASSETS.parent
 _GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
          "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
          "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID, "mesh": mujoco.mjtGeom.mjGEOM_MESH}
@@ -43,22 +44,36 @@ class Scene:
     """A compiled twin scene. ``reset(data, rng)`` puts the robot home and draws a new layout."""
 
     def __init__(self, spec: SceneSpec, robot: str | None = None, calibration: str | Path | None = None):
+        """``robot`` replaces the scene's robot (the scene's base pose, controller and camera calibrations
+        are then left out: they are the scene robot's); ``calibration`` replaces the scene's controller
+        calibration file (a relative path: the working directory, then the repository root)."""
         check_scene(spec)
+        spec = resolve_paths(spec)  # calibration paths: the scene file's folder, then the repository
         # cameras as calibrated: their files override the scene (size, intrinsics, pose)
-        spec = replace(spec, cameras=[camera_from_calibration(c, REPO) if c.calibration else c for c in spec.cameras])
+        spec = replace(spec, cameras=[camera_from_calibration(c) if c.calibration else c for c in spec.cameras])
         self.spec = spec
         self.robot: RobotSpec = get_robot(robot or spec.robot.name)
+        own_robot = robot in (None, spec.robot.name)
+        self._robot_cameras = spec.robot.cameras if own_robot else {}
+        self._robot_camera_sizes: dict[str, tuple[int, int]] = {}
         self.base_pos, self.base_quat = self._base_pose()
         try:
             mj = self._mjspec()
             self.model = mj.compile()
+        except SceneError:  # ours already names the scene and field
+            raise
         except (ValueError, TypeError) as e:  # MuJoCo's own message: still say which scene
             raise SceneError(f"{spec.source}: does not compile: {e}") from None
         self.model.vis.quality.offsamples = 0  # multisampling costs ~10x on CPU renderers
-        cal_path = calibration or (spec.robot.calibration if robot in (None, spec.robot.name) else None)
-        self.calibration = (Calibration.load(_resolve(cal_path), self.robot) if cal_path
-                            else Calibration.read(self.model, self.robot))
-        self.calibration.apply(self.model, self.robot)
+        if calibration is not None:
+            cal_path = find_file(calibration, Path.cwd(), "calibration argument")
+        else:
+            cal_path = spec.robot.calibration if own_robot else None
+        if cal_path:
+            self.calibration = Calibration.load(cal_path, self.robot)
+            self.calibration.apply(self.model, self.robot)
+        else:  # the model's own values: nothing to write back
+            self.calibration = Calibration.read(self.model, self.robot)
         self.binding = RobotBinding(self.model, self.robot, self.base_pos, self.base_quat)
         self.objects = {o.name: self._bind_object(o) for o in spec.objects}
         self._body_names = [self.model.body(i).name for i in range(self.model.nbody)]
@@ -87,12 +102,13 @@ class Scene:
         o.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
         o.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
         o.impratio = 10.0
-        mj.visual.headlight.ambient = [0.35, 0.35, 0.35]
-        mj.visual.headlight.diffuse = [0.4, 0.4, 0.4]
+        mj.visual.headlight.ambient = s.headlight.ambient
+        mj.visual.headlight.diffuse = s.headlight.diffuse
+        mj.visual.headlight.specular = s.headlight.specular
         mj.visual.quality.shadowsize = 0
         mj.visual.map.znear = 0.01
         wb = mj.worldbody
-        wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05], rgba=[0.35, 0.37, 0.4, 1])
+        wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05], rgba=s.floor.rgba)
         tx, ty = s.table.size
         wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[tx / 2, ty / 2, 0.025],
                     pos=[0, 0, s.table.height - 0.025], rgba=s.table.rgba, friction=s.table.friction)
@@ -107,6 +123,8 @@ class Scene:
         for mount in self.robot.cameras:
             mj.body(ROBOT_PREFIX + mount.body).add_camera(name=ROBOT_PREFIX + mount.name, pos=mount.pos,
                                                           quat=mount.quat, fovy=mount.fovy)
+        self._robot_camera_sizes = calibrate_robot_cameras(mj, self.robot, self._robot_cameras,
+                                                           self._default_camera_size(), s.source)
         for obj in s.objects:
             self._add_object(mj, obj)
         for cam in s.cameras:
@@ -156,13 +174,7 @@ class Scene:
         parent = mj.worldbody if cam.body is None else mj.body(cam.body)
         if parent is None:
             raise SceneError(f"{self.spec.source}: camera {cam.name!r}: no body {cam.body!r} to mount it on")
-        pos = cam.pos or [0.0, 0.0, 0.0]
-        if cam.quat is not None:
-            quat = cam.quat
-        elif cam.lookat is not None:
-            quat = look_at_quat(pos, cam.lookat, cam.up)
-        else:
-            quat = [1.0, 0.0, 0.0, 0.0]
+        pos, quat = camera_pose(cam)
         c = parent.add_camera(name=cam.name, pos=pos, quat=quat)
         apply_camera_calibration(c, cam)
 
@@ -175,10 +187,15 @@ class Scene:
         geoms = np.flatnonzero(m.geom_bodyid == b)
         return ObjectBinding(obj, b, qpos, dof, geoms, self.spec.table.height + _rest_height(obj))
 
+    def _default_camera_size(self) -> tuple[int, int]:
+        """The render size of a camera that gives none (robot cameras): the first scene camera's."""
+        return tuple(self.spec.cameras[0].size) if self.spec.cameras else (224, 224)
+
     def _camera_list(self) -> dict[str, tuple[int, int]]:
         """Every camera the scene renders from, with its (width, height)."""
         out = {c.name: tuple(c.size) for c in self.spec.cameras}
-        default = next(iter(out.values()), (224, 224))
+        out.update(self._robot_camera_sizes)
+        default = self._default_camera_size()
         for i in range(self.model.ncam):
             name = self.model.camera(i).name
             if name not in out:
@@ -299,12 +316,10 @@ class Scene:
         return any(n.startswith(ROBOT_PREFIX) for n in self.touching(data, name))
 
 
-def _resolve(path: str | Path, under_assets: bool = False) -> Path:
+def _asset_path(path: str | Path) -> Path:
+    """A mesh file: relative to assets/ unless absolute."""
     p = Path(path)
-    if p.is_absolute():
-        return p
-    base = REPO_ASSETS if under_assets else REPO
-    return base / p
+    return p if p.is_absolute() else REPO_ASSETS / p
 
 
 def _rest_height(o: ObjectSpec) -> float:
@@ -336,7 +351,7 @@ def _half_height(g: GeomSpec, R: np.ndarray) -> float:
 
 
 def _mesh_path(g: GeomSpec, obj: str, source: str) -> Path:
-    path = _resolve(g.mesh, under_assets=True)
+    path = _asset_path(g.mesh)
     if not path.is_file():
         raise SceneError(f"{source}: object {obj!r}: no mesh file {path}")
     return path
@@ -350,7 +365,7 @@ def _mesh_vertices(path: str) -> np.ndarray:
 
 
 def _mesh_half_height(g: GeomSpec, R: np.ndarray) -> float:
-    v = _mesh_vertices(str(_resolve(g.mesh, under_assets=True)))
+    v = _mesh_vertices(str(_asset_path(g.mesh)))
     return float(-(v @ R.T)[:, 2].min())
 
 
@@ -378,4 +393,4 @@ def _volume(g: GeomSpec) -> float:
         return math.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * math.pi * s[0] ** 3
     if g.shape == "ellipsoid":
         return 4 / 3 * math.pi * s[0] * s[1] * s[2]
-    return _mesh_volume(str(_resolve(g.mesh, under_assets=True)))[0]
+    return _mesh_volume(str(_asset_path(g.mesh)))[0]

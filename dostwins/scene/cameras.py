@@ -9,6 +9,10 @@ corner). A calibration file overrides what the scene says::
     intrinsics = [615.2, 615.0, 321.4, 238.9]
     pos = [0.92, 0.01, 1.31]         # world frame (or the parent body's, for mounted cameras)
     quat = [0.61, 0.35, 0.36, 0.61]  # (w, x, y, z); or lookat = [...]
+
+Scene cameras name theirs in ``[[cameras]] calibration``; cameras the robot carries (the wrist camera) in
+``[robot.cameras.<name>] calibration`` (dostwins.scene.robot_cameras), with the pose in the frame of the
+body the camera is mounted on.
 """
 
 from __future__ import annotations
@@ -16,40 +20,72 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
 
 from ..assets import read_toml
+from ..geometry import look_at_quat
 from .spec import CameraSpec, SceneError, check_camera
 
 CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up")
 
 
-def camera_from_calibration(cam: CameraSpec, root: Path) -> CameraSpec:
-    path = Path(cam.calibration)
-    path = path if path.is_absolute() else root / path
-    data = read_toml(path, SceneError, f"camera calibration (camera {cam.name!r})")
+def read_camera_calibration(path: Path, camera: str) -> dict[str, Any]:
+    """The fields of a camera calibration file (checked for unknown fields and a double orientation)."""
+    data = read_toml(path, SceneError, f"camera calibration (camera {camera!r})")
     unknown = set(data) - set(CALIBRATION_FIELDS)
     if unknown:
         raise SceneError(f"{path}: unknown fields {sorted(unknown)} (fields: {', '.join(CALIBRATION_FIELDS)})")
     if "quat" in data and "lookat" in data:
         raise SceneError(f"{path}: give quat or lookat, not both")
-    if "quat" in data:  # what the file says wins over the scene's way of aiming the camera
+    return data
+
+
+def override_camera(cam: CameraSpec, data: dict[str, Any], where: str) -> CameraSpec:
+    """``cam`` with the calibration fields in ``data`` (no calibration file left): what ``data`` says wins over
+    the camera's way of aiming (quat or lookat) and of projecting (intrinsics or fovy)."""
+    data = dict(data)
+    if "quat" in data:
         data["lookat"] = None
     elif "lookat" in data:
         data["quat"] = None
     if "intrinsics" in data:
         data["fovy"] = None
+    elif "fovy" in data:
+        data["intrinsics"] = None
     out = replace(cam, **data, calibration=None)
-    check_camera(out, f"{path}")
+    check_camera(out, where)
     return out
+
+
+def camera_from_calibration(cam: CameraSpec, root: Path | None = None) -> CameraSpec:
+    """``cam`` as its calibration file says (a relative path is taken under ``root``, default the working
+    directory; scenes resolve theirs first: dostwins.scene.paths)."""
+    path = Path(cam.calibration)
+    path = path if path.is_absolute() or root is None else root / path
+    return override_camera(cam, read_camera_calibration(path, cam.name), str(path))
+
+
+def camera_pose(cam: CameraSpec) -> tuple[list[float], list[float]]:
+    """(pos, quat) of a camera in its parent's frame, from pos and quat or lookat (default: at the origin,
+    looking down the parent's -z)."""
+    pos = list(cam.pos or [0.0, 0.0, 0.0])
+    if cam.quat is not None:
+        return pos, list(cam.quat)
+    if cam.lookat is not None:
+        return pos, list(look_at_quat(pos, cam.lookat, cam.up))
+    return pos, [1.0, 0.0, 0.0, 0.0]
 
 
 def apply_camera_calibration(c, cam: CameraSpec) -> None:
     """Set a MjsCamera's projection from ``cam`` (fovy, or fx/fy/cx/cy with the camera's resolution)."""
     w, h = cam.size
+    c.focal_pixel = [0.0, 0.0]  # MuJoCo's other ways of stating the projection: none on a new camera, but a
+    c.principal_pixel = [0.0, 0.0]  # robot model's own camera may use them
     if cam.intrinsics is None:
+        c.sensor_size = [0.0, 0.0]  # no sensor: fovy is what projects
         c.fovy = float(cam.fovy)
         return
     fx, fy, cx, cy = (float(v) for v in cam.intrinsics)

@@ -9,7 +9,9 @@ kilograms, radians; positions are in the world frame (z up, the table top at ``t
     height = 0.75
     [robot]
     name = "panda"                 # from the robot registry; base pose defaults to the robot's own offset
-    calibration = "calibration/panda/default.toml"    # optional, relative to the repository
+    calibration = "panda_drive.toml"   # optional controller calibration (dostwins.robots.calibration)
+    [robot.cameras.wrist]          # optional: a camera the robot carries, by view name or model camera name
+    calibration = "wrist.toml"     # same fields as a scene camera's calibration; pose in the mount body's frame
     [[objects]]
     name = "cube"
     shape = "box"                  # box | sphere | cylinder | capsule | ellipsoid | mesh
@@ -27,10 +29,21 @@ kilograms, radians; positions are in the world frame (z up, the table top at ``t
     fovy = 50                      # or intrinsics = [fx, fy, cx, cy] in pixels
     pos = [0.9, 0.0, 1.3]
     lookat = [0.0, 0.0, 0.75]
+    [floor]
+    rgba = [0.35, 0.37, 0.4, 1]    # the default
+    [headlight]                    # the light at every camera (defaults shown); 0s turn it off
+    ambient = [0.35, 0.35, 0.35]
+    diffuse = [0.4, 0.4, 0.4]
+    specular = [0.5, 0.5, 0.5]     # mesh renders only (splats have no highlights)
     [randomize]
     light = 0.2                    # relative jitter of light intensity
     camera_pos = 0.01              # metres of camera position jitter (std)
     camera_rot = 0.01              # radians of camera orientation jitter (std)
+
+File paths: calibration files (``cameras[].calibration``, ``robot.calibration``, ``robot.cameras.*.calibration``)
+are looked up relative to the scene file's folder, then relative to the repository root (so
+``"calibration/panda/menagerie.toml"`` works from any scene); a scene built in Python has the working directory
+as its folder. Mesh and splat files are relative to ``assets/`` (or absolute).
 """
 
 from __future__ import annotations
@@ -136,11 +149,42 @@ class LightSpec:
 
 
 @dataclass
+class RobotCameraSpec:
+    """Calibration of a camera the robot carries (``[robot.cameras.<name>]``, the name a view name such as
+    ``wrist`` or the camera's name in the robot model): any calibration field, given here and/or in a
+    calibration file (the file wins). Poses are in the frame of the body the camera is mounted on."""
+
+    size: list[int] | None = None
+    fovy: float | None = None
+    intrinsics: list[float] | None = None
+    pos: list[float] | None = None
+    quat: list[float] | None = None
+    lookat: list[float] | None = None
+    up: list[float] | None = None
+    calibration: str | None = None
+
+
+@dataclass
 class RobotMount:
     name: str = "panda"
     pos: list[float] | None = None  # base position; default: the robot's offset from the table centre
     yaw: float | None = None
     calibration: str | None = None
+    cameras: dict[str, RobotCameraSpec] = field(default_factory=dict)
+
+
+@dataclass
+class FloorSpec:
+    rgba: list[float] = field(default_factory=lambda: [0.35, 0.37, 0.4, 1.0])
+
+
+@dataclass
+class HeadlightSpec:
+    """MuJoCo's headlight: a light at every camera, on top of the scene's lights."""
+
+    ambient: list[float] = field(default_factory=lambda: [0.35, 0.35, 0.35])
+    diffuse: list[float] = field(default_factory=lambda: [0.4, 0.4, 0.4])
+    specular: list[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
 
 
 @dataclass
@@ -170,8 +214,11 @@ class SceneSpec:
     lights: list[LightSpec] = field(default_factory=lambda: [LightSpec()])
     randomize: SceneRandomize = field(default_factory=SceneRandomize)
     splats: list[SplatSpec] = field(default_factory=list)
+    floor: FloorSpec = field(default_factory=FloorSpec)
+    headlight: HeadlightSpec = field(default_factory=HeadlightSpec)
     timestep: float = 0.002
     source: str = "<python>"
+    folder: str | None = None  # the scene file's folder (set by load_scene): where relative paths are looked up
 
     def object(self, name: str) -> ObjectSpec:
         for o in self.objects:
@@ -191,7 +238,13 @@ def _build(cls, data: Any, where: str):
         if key not in known:
             raise SceneError(f"{where}.{key}: unknown field (fields: {', '.join(known)})")
         sub = _SUBTYPES.get((cls.__name__, key))
-        if sub is not None:
+        by_name = _NAMED_TABLES.get((cls.__name__, key))
+        if by_name is not None:
+            if not isinstance(val, dict):
+                raise SceneError(f"{where}.{key}: expected tables by name ({by_name[1]} in TOML), "
+                                 f"got {type(val).__name__}")
+            val = {name: _build(by_name[0], v, f"{where}.{key}.{name}") for name, v in val.items()}
+        elif sub is not None:
             if isinstance(val, list) and key in ("objects", "cameras", "lights", "geoms", "splats"):
                 val = [_build(sub, v, f"{where}.{key}[{i}]") for i, v in enumerate(val)]
             else:
@@ -208,8 +261,10 @@ _SUBTYPES = {
     ("SceneSpec", "robot"): RobotMount, ("SceneSpec", "table"): TableSpec, ("SceneSpec", "objects"): ObjectSpec,
     ("SceneSpec", "cameras"): CameraSpec, ("SceneSpec", "lights"): LightSpec,
     ("SceneSpec", "randomize"): SceneRandomize, ("SceneSpec", "splats"): SplatSpec, ("ObjectSpec", "geoms"): GeomSpec,
-    ("ObjectSpec", "randomize"): Randomize, ("ObjectSpec", "joint"): JointSpec,
+    ("ObjectSpec", "randomize"): Randomize, ("ObjectSpec", "joint"): JointSpec, ("SceneSpec", "floor"): FloorSpec,
+    ("SceneSpec", "headlight"): HeadlightSpec,
 }
+_NAMED_TABLES = {("RobotMount", "cameras"): (RobotCameraSpec, "[robot.cameras.<name>]")}  # {name: table} fields
 
 
 def _vec(v: Any, n: int | tuple[int, ...], where: str) -> None:
@@ -217,6 +272,12 @@ def _vec(v: Any, n: int | tuple[int, ...], where: str) -> None:
     if not (isinstance(v, list) and len(v) in ok_len and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                              and math.isfinite(x) for x in v)):
         raise SceneError(f"{where}: expected {' or '.join(map(str, ok_len))} numbers, got {v!r}")
+
+
+def _colour(v: Any, n: int, where: str) -> None:
+    _vec(v, n, where)
+    if not all(0 <= x <= 1 for x in v):
+        raise SceneError(f"{where}: expected {n} numbers in [0, 1], got {v!r}")
 
 
 def _num(v: Any, where: str, lo: float = -math.inf, hi: float = math.inf, strict_lo: bool = False) -> None:
@@ -235,7 +296,10 @@ def _list_of(v: Any, where: str) -> list:
 def check_camera(c: CameraSpec, at: str) -> None:
     """The checks a camera passes, from a scene or from a calibration file."""
     if not isinstance(c.name, str) or not c.name or c.name.startswith("robot/"):
-        raise SceneError(f"{at}.name: must be a non-empty string not starting with 'robot/' (robot cameras)")
+        raise SceneError(f"{at}.name: must be a non-empty string not starting with 'robot/' (a camera the robot "
+                         f"carries is calibrated under [robot.cameras.<name>])")
+    if c.calibration is not None and not isinstance(c.calibration, str):
+        raise SceneError(f"{at}.calibration: must be a file path")
     if not (isinstance(c.size, list) and len(c.size) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
                                                                   and 8 <= x <= 4096 for x in c.size)):
         raise SceneError(f"{at}.size: expected [width, height] in pixels (8..4096), got {c.size!r}")
@@ -264,6 +328,20 @@ def check_camera(c: CameraSpec, at: str) -> None:
         raise SceneError(f"{at}.mode: {c.mode!r} is not one of {', '.join(RENDER_MODES)}")
 
 
+def check_robot_camera(name: str, rc: RobotCameraSpec, at: str) -> None:
+    """The checks a robot camera's calibration passes in a scene (its name is checked against the robot when
+    the scene is built)."""
+    if not isinstance(name, str) or not name or name.startswith("robot/"):
+        raise SceneError(f"{at}: name the camera as a view (wrist) or as in the robot model, without 'robot/'")
+    if rc.quat is not None and rc.lookat is not None:
+        raise SceneError(f"{at}: give quat or lookat, not both")
+    as_camera = CameraSpec(name=name, size=[224, 224] if rc.size is None else rc.size,
+                           fovy=50.0 if rc.fovy is None else rc.fovy, intrinsics=rc.intrinsics, pos=rc.pos,
+                           quat=rc.quat, lookat=rc.lookat, up=[0.0, 0.0, 1.0] if rc.up is None else rc.up,
+                           body="<robot>", calibration=rc.calibration)
+    check_camera(as_camera, at)
+
+
 def check_scene(s: SceneSpec) -> SceneSpec:
     """Raise SceneError naming the field for anything that would not compile or make sense. Shorthand
     objects (``shape``/``size``) are expanded into ``geoms``; checking twice is harmless."""
@@ -283,6 +361,13 @@ def check_scene(s: SceneSpec) -> SceneSpec:
         _num(s.robot.yaw, f"{w}: robot.yaw")
     if s.robot.calibration is not None and not isinstance(s.robot.calibration, str):
         raise SceneError(f"{w}: robot.calibration must be a file path")
+    if not isinstance(s.robot.cameras, dict):
+        raise SceneError(f"{w}: robot.cameras: expected tables by name ([robot.cameras.<name>])")
+    for key, rc in s.robot.cameras.items():
+        check_robot_camera(key, rc, f"{w}: robot.cameras.{key}")
+    _colour(s.floor.rgba, 4, f"{w}: floor.rgba")
+    for k in ("ambient", "diffuse", "specular"):
+        _colour(getattr(s.headlight, k), 3, f"{w}: headlight.{k}")
     names: set[str] = set()
     fixed: set[str] = set()
     for i, o in enumerate(_list_of(s.objects, f"{w}: objects")):
@@ -392,11 +477,13 @@ def check_scene(s: SceneSpec) -> SceneSpec:
     return s
 
 
-def scene_from_dict(data: dict[str, Any], source: str = "<python>") -> SceneSpec:
-    spec = _build(SceneSpec, {**data, "source": source}, source)
+def scene_from_dict(data: dict[str, Any], source: str = "<python>", folder: str | Path | None = None) -> SceneSpec:
+    """A checked scene from its TOML structure; ``source`` names it in errors, ``folder`` is where its relative
+    file paths are looked up first (default: the working directory when the scene is built)."""
+    spec = _build(SceneSpec, {**data, "source": source, "folder": None if folder is None else str(folder)}, source)
     return check_scene(spec)
 
 
 def load_scene(path: str | Path) -> SceneSpec:
     path = Path(path)
-    return scene_from_dict(read_toml(path, SceneError, "scene file"), str(path))
+    return scene_from_dict(read_toml(path, SceneError, "scene file"), str(path), folder=path.resolve().parent)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -11,6 +12,9 @@ from dostwins.env import TwinEnv
 from dostwins.geometry import axis_angle_quat, quat_distance, quat_mul
 from dostwins.robots.calibration import Calibration, CalibrationError
 from dostwins.robots import get_robot
+from dostwins.robots.gripper_drive import finger_geoms, gripper_actuators
+
+from .helpers import bare_scene
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +122,69 @@ def test_calibration_round_trip_and_errors(tmp_path):
         Calibration.load(tmp_path / "none.toml", panda)
 
 
+@pytest.mark.parametrize("robot", ["panda", "ur5e"])  # a finger tendon 0..255; a linkage tendon with an offset
+def test_gripper_calibration_sets_the_drive_and_the_finger_friction(tmp_path, robot):
+    plain = bare_scene(robot)
+    spec = get_robot(robot)
+    a = int(gripper_actuators(plain.model, spec)[0])
+    kp, kv = (float(k * -plain.model.actuator_biasprm[a, i]) for k, i in ((1.5, 1), (1.25, 2)))
+    cal = tmp_path / "cal.toml"
+    cal.write_text(f'robot = "{robot}"\n[gripper]\nkp = {kp!r}\nkv = {kv!r}\nforcerange = [-20.0, 20.0]\n'
+                   'finger_friction = [1.6, 0.01, 0.0002]\n')
+    scene = bare_scene(robot, robot_calibration=cal)
+    m, m0 = scene.model, plain.model
+    assert (m.actuator_biasprm[a, 1], m.actuator_biasprm[a, 2]) == (-kp, -kv)
+    assert m.actuator_forcelimited[a] and list(m.actuator_forcerange[a]) == [-20.0, 20.0]
+    # a command means the same finger position: the command -> target map scales with kp
+    np.testing.assert_allclose(m.actuator_gainprm[a, 0], 1.5 * m0.actuator_gainprm[a, 0])
+    np.testing.assert_allclose(m.actuator_biasprm[a, 0], 1.5 * m0.actuator_biasprm[a, 0])
+    fingers = finger_geoms(m, spec)
+    assert len(fingers) >= 2
+    np.testing.assert_array_equal(m.geom_friction[fingers], np.tile([1.6, 0.01, 0.0002], (len(fingers), 1)))
+    others = np.setdiff1d(np.arange(m.ngeom), fingers)
+    np.testing.assert_array_equal(m.geom_friction[others], m0.geom_friction[others])
+    # stepped: closing on nothing pushes at the force limit; half open settles where it did before
+    openings, forces = [], []
+    for sc in (scene, plain):
+        d = mujoco.MjData(sc.model)
+        sc.reset(d, np.random.default_rng(0))
+        d.ctrl[sc.binding.grip_actuators] = sc.binding.gripper_ctrl(np.zeros(1))
+        f = []
+        for _ in range(50):
+            mujoco.mj_step(sc.model, d, nstep=2)
+            f.append(abs(d.actuator_force[a]))
+        forces.append(max(f))
+        d.ctrl[sc.binding.grip_actuators] = sc.binding.gripper_ctrl(np.full(1, 0.5))
+        mujoco.mj_step(sc.model, d, nstep=1000)
+        openings.append(sc.binding.gripper_opening(d, 0))
+    assert forces[0] == pytest.approx(20.0) and forces[1] > 20.0
+    assert 0.2 < openings[0] < 0.8 and openings[0] == pytest.approx(openings[1], abs=0.03)
+    # read back as the file says, and written out so that it reads back the same
+    back = Calibration.read(m, spec)
+    assert back.gripper == {"kp": kp, "kv": kv, "forcerange": [-20.0, 20.0], "finger_friction": [1.6, 0.01, 0.0002]}
+    (tmp_path / "back.toml").write_text(back.to_toml())
+    again = Calibration.load(tmp_path / "back.toml", spec)
+    assert again.gripper == back.gripper and again.joints == back.joints
+
+
+def test_gripper_calibration_errors_name_the_file_and_field(tmp_path):
+    panda = get_robot("panda")
+    for text, match in [("[gripper]\nkd = 1.0\n", r"bad\.toml: gripper\.kd: unknown \(fields: kp, kv, forcerange, "
+                                                   r"finger_friction\)"),
+                        ("[grippers]\nkp = 1.0\n", r"bad\.toml: grippers: unknown field \(fields: robot, delay_s, "
+                                                    r"joints, gripper\)"),
+                        ("gripper = 3\n", r"bad\.toml: \[gripper\] must be a table"),
+                        ("[gripper]\nkp = 0\n", r"bad\.toml: gripper\.kp must be a number > 0, got 0"),
+                        ("[gripper]\nkv = -1.0\n", r"gripper\.kv must be a number >= 0"),
+                        ("[gripper]\nforcerange = [5.0, -5.0]\n", r"gripper\.forcerange must be \[lo, hi\] with "
+                                                                   r"lo < hi"),
+                        ("[gripper]\nfinger_friction = [1.0, 0.1]\n", r"gripper\.finger_friction must be \[slide, "
+                                                                        r"torsion, roll\]")]:
+        (tmp_path / "bad.toml").write_text('robot = "panda"\n' + text)
+        with pytest.raises(CalibrationError, match=match):
+            Calibration.load(tmp_path / "bad.toml", panda)
+
+
 def test_physics_and_control_rates_are_independent():
     env = TwinEnv("pick_cube", robot="widowx", controller="joint", render=False)
     assert env.model.opt.timestep == 0.002 and env.task.control_hz == 10 and env.substeps == 50
@@ -133,6 +200,7 @@ def test_shipped_calibration_file_matches_the_model():
     path = REPO_ASSETS.parent / "calibration" / "panda" / "menagerie.toml"
     plain = TwinEnv("pick_cube", robot="panda", render=False)
     calibrated = TwinEnv("pick_cube", robot="panda", render=False, calibration=path)
-    for field in ("actuator_gainprm", "actuator_biasprm", "dof_damping", "dof_armature", "dof_frictionloss"):
+    for field in ("actuator_gainprm", "actuator_biasprm", "actuator_forcerange", "actuator_forcelimited",
+                  "dof_damping", "dof_armature", "dof_frictionloss", "geom_friction"):
         np.testing.assert_array_equal(getattr(plain.model, field), getattr(calibrated.model, field))
     assert calibrated.scene.calibration.source == str(path)

@@ -27,7 +27,35 @@ def ball_scene(camera: dict) -> Scene:
 def test_shipped_scenes_compile(name):
     spec = load_scene(REPO_ASSETS / "scenes" / name)
     scene = Scene(spec)
-    assert scene.model.nbody > 5 and {c.name for c in spec.cameras} <= set(scene.cameras)
+    m = scene.model
+    assert m.nbody > 5 and {c.name for c in spec.cameras} <= set(scene.cameras)
+    # the floor and headlight defaults are the values the builder always used: shipped scenes render the same
+    np.testing.assert_array_equal(m.geom_rgba[m.geom("floor").id], np.float32([0.35, 0.37, 0.4, 1.0]))
+    head = m.vis.headlight
+    for got, want in [(head.ambient, 0.35), (head.diffuse, 0.4), (head.specular, 0.5)]:
+        np.testing.assert_array_equal(got, np.full(3, want, np.float32))
+
+
+def test_floor_colour_and_headlight_are_scene_fields():
+    def floor_view(**fields):
+        """A 32 x 24 render of the bare floor beside the table, lit by the headlight alone."""
+        scene = Scene(scene_from_dict({"name": "f", "robot": {"name": "widowx"}, "lights": [], **fields, "cameras": [
+            {"name": "c", "size": [32, 24], "fovy": 30, "pos": [0.0, 1.8, 1.0], "lookat": [0.0, 2.2, 0.0]}]}))
+        d = mujoco.MjData(scene.model)
+        scene.reset(d, np.random.default_rng(0))
+        return scene.model, MeshRenderer(scene.model, {"c": (32, 24)}).rgb(d, "c").reshape(-1, 3).mean(0)
+
+    m, grey = floor_view()
+    m, green = floor_view(floor={"rgba": [0.1, 0.6, 0.2, 1.0]})
+    np.testing.assert_allclose(m.geom_rgba[m.geom("floor").id], [0.1, 0.6, 0.2, 1.0], rtol=1e-6)
+    assert abs(grey[1] - grey[0]) < 10 and green[1] > 2 * green[0] and green[1] > 2 * green[2]
+    m, dim = floor_view(headlight={"ambient": [0.05, 0.05, 0.05], "diffuse": [0.1, 0.1, 0.1], "specular": [0, 0, 0]})
+    np.testing.assert_allclose(m.vis.headlight.ambient, [0.05] * 3, rtol=1e-6)
+    np.testing.assert_allclose(m.vis.headlight.diffuse, [0.1] * 3, rtol=1e-6)
+    np.testing.assert_array_equal(m.vis.headlight.specular, [0, 0, 0])
+    assert dim.mean() < 0.5 * grey.mean()
+    _, dark = floor_view(headlight={"ambient": [0, 0, 0], "diffuse": [0, 0, 0], "specular": [0, 0, 0]})
+    assert dark.max() < 1  # no headlight and no lights: black
 
 
 @pytest.mark.parametrize("camera", [{"fovy": 50}, {"intrinsics": [200.0, 180.0, 100.0, 70.0]},
@@ -176,6 +204,12 @@ def test_objects_rest_on_the_table():
     ({"cameras": [{"name": "robot/wrist", "pos": [1, 0, 1]}]}, r"cameras\[0\]\.name: must be .* not starting"),
     ({"cameras": [{"name": "c", "pos": [1, 0, 1], "lookat": [1, 0, 1]}]}, r"cameras\[0\]\.lookat: equals pos"),
     ({"cameras": [{"name": "c", "pos": [1, 0, 1], "intrinsics": [0, 1, 1, 1]}]}, "fx and fy must be > 0"),
+    ({"floor": {"rgba": [0.2, 0.2, 0.2]}}, r"bad\.toml: floor\.rgba: expected 4 numbers"),
+    ({"floor": {"rgba": [0.2, 0.2, 1.2, 1]}}, r"bad\.toml: floor\.rgba: expected 4 numbers in \[0, 1\]"),
+    ({"floor": {"colour": [0.2, 0.2, 0.2, 1]}}, r"floor\.colour: unknown field \(fields: rgba\)"),
+    ({"headlight": {"diffuse": [0.5, -0.1, 0.5]}}, r"headlight\.diffuse: expected 3 numbers in \[0, 1\]"),
+    ({"headlight": {"ambient": "bright"}}, r"headlight\.ambient: expected 3 numbers"),
+    ({"headlight": {"active": False}}, r"headlight\.active: unknown field \(fields: ambient, diffuse, specular\)"),
 ])
 def test_bad_scenes_name_the_field(change, match):
     with pytest.raises(SceneError, match=match):

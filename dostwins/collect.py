@@ -5,7 +5,7 @@ controller and scene in the dataset's per-episode records. Every attempt (succes
 ``<out>/collect_log.jsonl``, so re-running the same command skips what is done and a failed expert
 episode is counted, not retried and not written. With ``workers > 1`` episodes run in worker processes
 that simulate, render and encode their own videos; the parent only commits them to the dataset. The
-workers exit when the parent dies, even by SIGKILL (:func:`exit_with_parent`).
+workers exit when the parent dies, even by SIGKILL (:func:`dostwins.tied.exit_with_parent`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 import shutil
 import tempfile
-import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -33,9 +32,10 @@ from dexvla.data.meta import CameraSpec, DatasetMeta, VideoSettings, read_meta
 from dexvla.data.video import VideoEncoder
 from dexvla.data.writer import DexdataWriter
 
+from .tied import exit_with_parent
+
 LOG_FILE = "collect_log.jsonl"
 EXPERT_FAILED = "the expert did not succeed within the horizon"
-PARENT_POLL_S = 0.25  # how often a worker checks that the collecting process is still alive
 
 
 @dataclass(frozen=True)
@@ -138,23 +138,6 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
     except Exception as e:  # a crash in one episode is recorded; the run goes on
         return {"index": index, "seed": cfg.seed + index, "success": False, "steps": 0,
                 "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
-
-
-def exit_with_parent(parent: int, poll_s: float = PARENT_POLL_S) -> None:
-    """Pool initializer: end this worker process as soon as ``parent`` (the pid of the process that started
-    it) is no longer its parent, i.e. the parent died, even by SIGKILL, and the worker was re-parented.
-
-    A spawned worker never sees its queues close (it holds both ends of their pipes), so without this it
-    outlives a killed parent, blocked on a queue, for good. The check runs in a daemon thread; it holds
-    nothing, so the pool's own shutdown is unchanged. (``PR_SET_PDEATHSIG`` would fire when the *thread*
-    that started the worker exits, which a pool does not control.)"""
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(poll_s)
-        os._exit(1)  # the scratch files of an episode in progress are removed by the next run
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 # ---------------------------------------------------------------------------------------------- parent side

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing as mp
+import os
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
@@ -34,6 +35,7 @@ import numpy as np
 from dexvla.policies.types import PolicyInfo
 from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
 
+from ..tied import exit_with_parent
 from .results import append_record, read_records, reason_kind, summarize, write_results
 from .submission import ServerProcess, wait_healthy
 from .suites import Episode, get_suite
@@ -246,7 +248,8 @@ def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Epi
     """Runs ``todo`` in ``cfg.workers`` processes, none started once ``stopped()``; returns those not attempted."""
     pending: dict[Future, Episode] = {}
     queue = list(todo)
-    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         while pending or (queue and not stopped()):
             while queue and len(pending) < cfg.workers and not stopped():
                 ep = queue.pop(0)

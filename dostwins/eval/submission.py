@@ -13,7 +13,7 @@ from pathlib import Path
 
 from dexvla.serve.client import PolicyClient
 
-from .child import spawn_tied, stop_group
+from ..tied import spawn_tied, stop_group
 
 log = logging.getLogger("dostwins.eval")
 EXIT_REFUSED = 2  # `dexvla serve`'s exit status for bad arguments or a refused checkpoint

@@ -76,6 +76,30 @@ def test_sigkilled_evaluator_takes_its_policy_server_with_it(tmp_path):
             server.kill()
 
 
+def test_sigkilled_evaluator_takes_its_twin_workers_with_it(tmp_path):
+    """With --workers 2 every process the evaluator started (server, twin workers, resource tracker) ends with it."""
+    slow = json.dumps({**HOLD, "latency_s": 1.0})
+    ev = subprocess.Popen([sys.executable, "-m", "dostwins", "eval", "--scripted", slow, *QUICK, "--episodes", "4",
+                           "--workers", "2", "--out", str(tmp_path / "ev")], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    family: list[psutil.Process] = []
+    try:
+        parent = psutil.Process(ev.pid)
+        wait_for(lambda: listening_server(parent) and len(parent.children()) >= 3, 60,
+                 "no server and two twin workers")
+        family = parent.children(recursive=True)
+        ev.send_signal(signal.SIGKILL)
+        ev.wait(10)
+        wait_for(lambda: all(gone(p) for p in family), 10,
+                 f"{[p.pid for p in family if not gone(p)]} outlived the killed evaluator")
+    finally:
+        ev.kill()
+        ev.wait()
+        for p in family:
+            if not gone(p):
+                p.kill()
+
+
 def test_a_server_started_from_a_short_lived_thread_outlives_the_thread():
     """The parent-death signal fires when the forking *thread* exits: the fork must not happen on the caller's."""
     server = ServerProcess(["--scripted", json.dumps(HOLD)], start_timeout=30)

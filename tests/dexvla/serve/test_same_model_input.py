@@ -3,7 +3,6 @@ both decode the view at its recorded size and resize it in one place (the proces
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from dexvla.data.reader import DexdataReader

@@ -1,4 +1,6 @@
-"""Child processes that do not outlive the evaluator, however it ends (a SIGKILL runs no ``finally``).
+"""Child processes that do not outlive the process that started them, however it ends (a SIGKILL runs no
+``finally``): :func:`spawn_tied` for a command (the evaluator's policy server), :func:`exit_with_parent` for the
+workers of a process pool (collection's and evaluation's twin workers).
 
 :func:`spawn_tied` starts a command
 
@@ -28,6 +30,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from concurrent.futures import Future
 from typing import Any
 
@@ -98,3 +101,23 @@ def _signal_group(proc: subprocess.Popen, sig: signal.Signals) -> None:
         os.killpg(proc.pid, sig)  # the child leads its group (process_group=0)
     except ProcessLookupError:  # no such group: the child alone (a no-op once it has exited)
         proc.send_signal(sig)
+
+
+PARENT_POLL_S = 0.25  # how often a pool worker checks that the process that started it is alive
+
+
+def exit_with_parent(parent: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Pool initializer: end this worker process as soon as ``parent`` (the pid of the process that started
+    it) is no longer its parent, i.e. the parent died, even by SIGKILL, and the worker was re-parented.
+
+    A spawned worker never sees its queues close (it holds both ends of their pipes), so without this it
+    outlives a killed parent, blocked on a queue, for good. The check runs in a daemon thread; it holds
+    nothing, so the pool's own shutdown is unchanged. (``PR_SET_PDEATHSIG`` would fire when the *thread*
+    that started the worker exits, which a pool does not control.)"""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)  # the scratch files of an episode in progress are removed by the next run
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()

@@ -308,12 +308,14 @@ def main(argv: list[str] | None = None) -> int:
     from dexvla.data.errors import DexdataError
 
     from .assets import AssetError
+    from .eval.submission import ServerStartError
     from .scene.spec import SceneError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (DexdataError, AssetError, SceneError, KeyError, ValueError, FileNotFoundError, ConnectionError) as e:
+    except (DexdataError, AssetError, SceneError, ServerStartError, KeyError, ValueError, FileNotFoundError,
+            ConnectionError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"error: {msg}", file=sys.stderr)
         return 2

@@ -77,11 +77,17 @@ def check_checkpoint(folder: str | Path, verify: bool = False) -> tuple[dict[str
 
 
 def resolve_device(device: str) -> torch.device:
+    """``auto`` (CUDA when there is a GPU, else the CPU), ``cpu``, ``cuda`` or ``cuda:N``; a ValueError naming the
+    device otherwise, or when CUDA is asked for without one."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device {device!r} asked for, but CUDA is not available")
-    return torch.device(device)
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"device {device!r}: not a device (auto, cpu, cuda or cuda:N)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for, but CUDA is not available (this torch build or host has no GPU)")
+    return dev
 
 
 class Policy:

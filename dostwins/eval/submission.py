@@ -19,6 +19,11 @@ log = logging.getLogger("dostwins.eval")
 EXIT_REFUSED = 2  # `dexvla serve`'s exit status for bad arguments or a refused checkpoint
 
 
+class ServerStartError(RuntimeError):
+    """The submission's policy server did not start (crashed or silent at start-up, or died too often): the
+    submission cannot be evaluated, which is not a bug of the evaluator."""
+
+
 class ServerProcess:
     """A ``dexvla serve`` child process on a free port; :meth:`ensure` restarts it if it has exited."""
 
@@ -37,10 +42,10 @@ class ServerProcess:
     def start(self) -> str:
         self.restarts += 1
         if self.restarts > self.max_restarts:
-            raise RuntimeError(f"the policy server died {self.restarts} times; giving up")
+            raise ServerStartError(f"the policy server died {self.restarts} times; giving up")
         err = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        # tied to this process: it dies with the evaluator, even a SIGKILLed one (see child.py)
+        # tied to this process: it dies with the evaluator, even a SIGKILLed one (see dostwins.tied)
         self.proc = spawn_tied([sys.executable, "-m", "dexvla", "serve", "--port", "0", *self.args],
                                stdout=subprocess.PIPE, stderr=err, text=True, env=env)
         if self.log_path:
@@ -57,7 +62,9 @@ class ServerProcess:
             refusal = _last_error(tail) if self.proc.poll() == EXIT_REFUSED else ""
             if refusal:  # `dexvla serve` refused its input (a bad checkpoint: say which file), it did not crash
                 raise ValueError(f"the policy server refused to start ({' '.join(self.args)}): {refusal}")
-            raise RuntimeError(f"the policy server did not start ({' '.join(self.args)}): {line.strip() or tail}")
+            said = line.strip() or _last_error(tail) or (tail.strip().splitlines() or ["no output"])[-1]
+            raise ServerStartError(f"the policy server did not start ({' '.join(self.args)}): {said} (its log: "
+                                   f"{self.log_path or 'not kept'})")
         self.url = line.rsplit(" on ", 1)[1].strip()
         log.info("policy server %s at %s", "started" if self.restarts == 0 else "restarted", self.url)
         return self.url

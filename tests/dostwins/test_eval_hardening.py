@@ -188,3 +188,20 @@ def test_a_url_server_that_dies_leaves_episodes_unscored_until_resumed(tmp_path,
 def test_resume_needs_an_evaluation_to_resume(tmp_path, capsys):
     assert dostwins_main(["eval", "http://127.0.0.1:9", "--resume", "--out", str(tmp_path / "none")]) == 2
     assert "no evaluation to resume" in capsys.readouterr().err
+
+
+def test_a_server_that_cannot_start_is_one_line_not_a_bug(tmp_path, capsys):
+    """A submission whose server does not come up is refused with why (exit 2), not reported as an evaluator bug."""
+    from dostwins.eval.submission import ServerStartError
+
+    with pytest.raises(ServerStartError, match=r"did not start .*invalid int value: 'x'.*server\.log"):
+        ServerProcess(["--scripted", json.dumps(HOLD), "--port", "x"], start_timeout=60,
+                      log_path=tmp_path / "server.log").start()
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_checkpoint_served_on_a_missing_gpu_is_one_line(tiny_checkpoint, tmp_path, capsys):
+    code = dostwins_main(["eval", str(tiny_checkpoint), "--device", "cuda", *QUICK, "--episodes", "1", "--out",
+                          str(tmp_path / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and "CUDA is not available" in err and "a bug" not in err, err

@@ -100,14 +100,16 @@ def fuzz_corpus(n: int, seed: int = 0) -> list[bytes]:
 
     def post(path: str, body: bytes, ctype: str, length: int | None = None) -> bytes:
         return (f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: {ctype}\r\n"
-                f"Content-Length: {len(body) if length is None else length}\r\nConnection: close\r\n\r\n").encode() + body
+                f"Content-Length: {len(body) if length is None else length}\r\nConnection: close\r\n\r\n"
+                ).encode() + body
 
     form_type = "multipart/form-data; boundary=b0undary"
     act = lambda obj: post("/v1/act", msgpack.packb(obj, use_bin_type=True), "application/msgpack")  # noqa: E731
     raw = {"format": "raw", "shape": [224, 224, 3], "data": IMAGE.tobytes()}
     makers = [
         lambda: bytes(rng.integers(0, 256, int(rng.integers(1, 4000)), dtype=np.uint8)),
-        lambda: b"GET /" + bytes(rng.integers(33, 127, int(rng.integers(1, 200)), dtype=np.uint8)) + b" HTTP/1.1\r\n\r\n",
+        lambda: b"GET /" + bytes(rng.integers(33, 127, int(rng.integers(1, 200)), dtype=np.uint8))
+        + b" HTTP/1.1\r\n\r\n",
         lambda: b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * int(rng.integers(1, 100_000)) + b"\r\n\r\n",
         lambda: post("/process_frame", form_body(png, good_states), form_type, length=int(rng.integers(0, 10**9))),
         lambda: post("/process_frame", form_body(png, good_states)[:int(rng.integers(1, len(png)))], form_type),
@@ -192,12 +194,14 @@ def slow_senders(url: str, n: int, requests: int, png: bytes) -> dict[str, float
         try:
             client.process_frame([], "pick up the cube", STATE, encoded=[png])
             lat.append((time.perf_counter() - t0) * 1000)
-        except Exception:  # noqa: BLE001 - a timeout is the figure
+        except Exception:  # noqa: BLE001 - a timeout (10 s) is the figure
             failed += 1
             lat.append(10_000.0)
+            if failed == 3 and len(lat) == 3:  # starved from the start: the rest would time out too
+                break
     stop.set()
     return {"ms_median": statistics.median(lat), "ms_p99": float(np.percentile(lat, 99)), "ms_max": max(lat),
-            "failed": failed}
+            "failed": failed, "tried": len(lat)}
 
 
 def one_client(call, n: int) -> list[float]:
@@ -265,6 +269,9 @@ def main() -> None:
     p.add_argument("--slow", type=int, default=32, help="slow senders (default 32: 2x the request threads)")
     p.add_argument("--slow-requests", type=int, default=40, help="round trips timed among the slow senders")
     p.add_argument("--fuzz", type=int, default=1000, help="malformed requests per fuzz round (0: skip)")
+    p.add_argument("--fuzz-checkpoint", type=Path, metavar="DIR",
+                   help="also fuzz `dexvla serve DIR` (a real checkpoint: torch and the model loaded), with its "
+                        "malloc arena cap and without it (MALLOC_ARENA_MAX=64)")
     p.add_argument("--baseline", action="append", default=[], metavar="LABEL=DIR",
                    help="also serve with `dexvla serve` from another checkout DIR (e.g. a `git worktree` of an "
                         "older commit), labelled LABEL")
@@ -358,11 +365,16 @@ def main() -> None:
         png = encode_image(IMAGE)
         for name, where in everyone.items():
             row = rows[f"slow senders: {name}"] = slow_senders(where, a.slow, a.slow_requests, png)
-            print(f"{name:24s} median {row['ms_median']:.2f} ms, p99 {row['ms_p99']:.2f}, worst {row['ms_max']:.0f} ms, "
-                  f"{row['failed']} of {a.slow_requests} failed", flush=True)
+            print(f"{name:24s} median {row['ms_median']:.2f} ms, p99 {row['ms_p99']:.2f}, "
+                  f"worst {row['ms_max']:.0f} ms, {row['failed']} of {row['tried']} failed (10 s timeout)", flush=True)
     if a.fuzz:
         corpus = fuzz_corpus(a.fuzz)
         print(f"-- RSS under malformed traffic: 2 rounds of {len(corpus)} malformed requests")
+        if a.fuzz_checkpoint:
+            ck = [sys.executable, "-m", "dexvla", "serve", "--port", "0", "--device", "cpu", str(a.fuzz_checkpoint)]
+            procs["checkpoint, arenas capped"], everyone["checkpoint, arenas capped"] = start_server(ck, cwd=root)
+            procs["checkpoint, MALLOC_ARENA_MAX=64"], everyone["checkpoint, MALLOC_ARENA_MAX=64"] = start_server(
+                ck, cwd=root, env={"MALLOC_ARENA_MAX": "64"})
         for name, where in everyone.items():
             row = rows[f"fuzz memory: {name}"] = fuzz_memory(where, procs[name].pid, corpus)
             print(f"{name:24s} RSS {row['rss_mb_before']:.0f} -> {row['rss_mb_after_round_1']:.0f} -> "

@@ -7,10 +7,10 @@ runs (its ``/process_frame`` handled by Flask's threaded development server, sam
 The policy is the scripted one (its model time, ~0.01 ms, is subtracted), so what is measured is the service:
 HTTP, multipart or msgpack parsing, PNG decoding of one 224x224 image (random pixels: the largest PNG),
 validation, the inference queue, and the answer. Every server runs in a process of its own: ``dexvla serve
---scripted``, the Flask peer (this file with ``--peer PORT``), and with ``--baseline LABEL=DIR`` ``dexvla serve``
-from another checkout (e.g. ``git worktree add /tmp/old COMMIT``), to compare with an older server in the same
-run. Clients build their requests once
-(client-side PNG encoding is not the service's). Reports the median round trip minus model time for one client,
+--scripted``, the Flask peer (this file with ``--peer PORT``; ``pip install -e ".[bench]"`` brings Flask), and
+with ``--baseline LABEL=DIR`` ``dexvla serve`` from another checkout (e.g. ``git worktree add /tmp/old COMMIT``),
+to compare with an older server in the same run. Clients build their requests once (client-side PNG encoding is
+not the service's). Reports the median round trip minus model time for one client,
 and requests/s with N concurrent clients. Two clients send ``/process_frame``:
 
 - ``PolicyClient`` (dexvla's own, ``http.client``): one HTTP/1.1 connection per client, kept alive while the

@@ -100,26 +100,47 @@ def diffuse_shade(normal: wp.vec3, bq: wp.quat, lights: wp.array(dtype=wp.vec4),
 # opacity, colour (r, g, b), camera depth z, half-height in pixels of its alpha >= 1/255 ellipse and
 # that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). One record, one cache line.
 vec12 = wp.types.vector(length=12, dtype=wp.float32)
-# one view: world-to-camera rotation (9, row-major), camera centre (3), fx fy cx cy (4), world index (1)
-vec17 = wp.types.vector(length=17, dtype=wp.float32)
 P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL = range(12)
+# one view: world-to-camera rotation (9, row-major, from V_ROT), camera centre (3, from V_POS), intrinsics
+# fx fy cx cy, and the index of the world it looks into
+vec17 = wp.types.vector(length=17, dtype=wp.float32)
+V_ROT, V_POS, V_FX, V_FY, V_CX, V_CY, V_WORLD = 0, 9, 12, 13, 14, 15, 16
 
 
 @wp.kernel
 def project(
-    means: wp.array(dtype=wp.vec3), quats: wp.array(dtype=wp.quat), scales: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float), sh: wp.array2d(dtype=wp.vec3), body: wp.array(dtype=int), degree: int,
-    poses: wp.array2d(dtype=wp.transform), cams: wp.array(dtype=vec17), width: int, height: int,
-    tiles_x: int, tiles_y: int,
-    near: float, far: float, eps2d: float,
-    normals: wp.array(dtype=wp.vec3), shaded: int, lights: wp.array(dtype=wp.vec4), ambient: float,
-    out: wp.array2d(dtype=vec12), out_rect: wp.array2d(dtype=wp.vec4i), out_count: wp.array(dtype=int),
+    # Model:
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.quat),
+    scales: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    sh: wp.array2d(dtype=wp.vec3),
+    body: wp.array(dtype=int),
+    degree: int,
+    near: float,
+    far: float,
+    eps2d: float,
+    normals: wp.array(dtype=wp.vec3),
+    shaded: int,
+    # Data in:
+    poses: wp.array2d(dtype=wp.transform),
+    cams: wp.array(dtype=vec17),
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_y: int,
+    lights: wp.array(dtype=wp.vec4),
+    ambient: float,
+    # Data out:
+    out: wp.array2d(dtype=vec12),
+    out_rect: wp.array2d(dtype=wp.vec4i),
+    out_count: wp.array(dtype=int),
 ):
     v, g = wp.tid()
     n = means.shape[0]
     out_count[v * n + g] = 0
     cv = cams[v]
-    w = int(cv[16])
+    w = int(cv[V_WORLD])
     b = body[g]
     bq = wp.quat_identity()
     p_world = means[g]
@@ -129,17 +150,19 @@ def project(
         bq = wp.transform_get_rotation(tf)
         p_world = wp.transform_point(tf, p_world)
         q_world = bq * q_world
-    R = wp.mat33(cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7], cv[8])  # world -> camera
-    cam_world = wp.vec3(cv[9], cv[10], cv[11])  # camera centre in the world
+    R = wp.mat33(cv[V_ROT + 0], cv[V_ROT + 1], cv[V_ROT + 2],  # world -> camera
+                 cv[V_ROT + 3], cv[V_ROT + 4], cv[V_ROT + 5],
+                 cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])
+    cam_world = wp.vec3(cv[V_POS + 0], cv[V_POS + 1], cv[V_POS + 2])  # camera centre in the world
     p = R * (p_world - cam_world)
     z = p[2]
     op = opacities[g]
     if z < near or z > far or op < ALPHA_MIN:
         return
-    fx = cv[12]
-    fy = cv[13]
-    cx = cv[14]
-    cy = cv[15]
+    fx = cv[V_FX]
+    fy = cv[V_FY]
+    cx = cv[V_CX]
+    cy = cv[V_CY]
     mx = fx * p[0] / z + cx
     my = fy * p[1] / z + cy
     lim_xp = (float(width) - cx) / fx + 0.15 * float(width) / fx
@@ -211,16 +234,29 @@ def project(
 
 
 @wp.kernel
-def total_count(counts: wp.array(dtype=int), offsets: wp.array(dtype=int), out: wp.array(dtype=int)):
+def total_count(
+    # Data in:
+    counts: wp.array(dtype=int),
+    offsets: wp.array(dtype=int),
+    # Data out:
+    out: wp.array(dtype=int),
+):
     last = counts.shape[0] - 1
     out[0] = offsets[last] + counts[last]
 
 
 @wp.kernel
 def emit(
-    counts: wp.array(dtype=int), offsets: wp.array(dtype=int), rect: wp.array2d(dtype=wp.vec4i),
-    proj: wp.array2d(dtype=vec12), tiles_x: int, tiles_per_view: int,
-    keys: wp.array(dtype=wp.int64), values: wp.array(dtype=int),
+    # Data in:
+    counts: wp.array(dtype=int),
+    offsets: wp.array(dtype=int),
+    rect: wp.array2d(dtype=wp.vec4i),
+    proj: wp.array2d(dtype=vec12),
+    tiles_x: int,
+    tiles_per_view: int,
+    # Data out:
+    keys: wp.array(dtype=wp.int64),
+    values: wp.array(dtype=int),
 ):
     v, g = wp.tid()
     n = proj.shape[1]
@@ -239,8 +275,14 @@ def emit(
 
 
 @wp.kernel
-def tile_ranges(keys: wp.array(dtype=wp.int64), count: int, starts: wp.array(dtype=int),
-                ends: wp.array(dtype=int)):
+def tile_ranges(
+    # Data in:
+    keys: wp.array(dtype=wp.int64),
+    count: int,
+    # Data out:
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+):
     i = wp.tid()
     tile = int(keys[i] >> wp.int64(DEPTH_BITS))
     if i == 0:
@@ -255,7 +297,13 @@ def tile_ranges(keys: wp.array(dtype=wp.int64), count: int, starts: wp.array(dty
 
 
 @wp.kernel
-def gather(values: wp.array(dtype=int), proj: wp.array2d(dtype=vec12), out: wp.array(dtype=vec12)):
+def gather(
+    # Data in:
+    values: wp.array(dtype=int),
+    proj: wp.array2d(dtype=vec12),
+    # Data out:
+    out: wp.array(dtype=vec12),
+):
     """The projected records in sorted order, so compositing reads them one after another."""
     i = wp.tid()
     gi = values[i]
@@ -321,11 +369,24 @@ def splat_alpha(rec: vec12, px: int, py: int) -> float:
 
 @wp.kernel
 def rasterize_pixels(
-    starts: wp.array(dtype=int), ends: wp.array(dtype=int), recs: wp.array(dtype=vec12),
-    width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
-    hybrid: int, with_depth: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
-    out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
-    out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
+    # Data in:
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+    recs: wp.array(dtype=vec12),
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_per_view: int,
+    background: wp.vec3,
+    hybrid: int,
+    with_depth: int,
+    mesh_depth: wp.array3d(dtype=float),
+    mesh_rgb: wp.array3d(dtype=wp.vec3),
+    # Data out:
+    out_rgb: wp.array3d(dtype=wp.vec3),
+    out_depth: wp.array3d(dtype=float),
+    out_median: wp.array3d(dtype=float),
+    out_alpha: wp.array3d(dtype=float),
 ):
     """One thread per pixel; the threads of a tile are consecutive, so they read the same gaussians."""
     t = wp.tid()
@@ -439,12 +500,28 @@ def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int)
 
 @wp.kernel
 def rasterize_rows(
-    starts: wp.array(dtype=int), ends: wp.array(dtype=int), values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vec12), width: int, height: int, tiles_x: int, tiles_per_view: int, background: wp.vec3,
-    hybrid: int, with_depth: int, mesh_depth: wp.array3d(dtype=float), mesh_rgb: wp.array3d(dtype=wp.vec3),
-    rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int),
-    out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
-    out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float),
+    # Data in:
+    starts: wp.array(dtype=int),
+    ends: wp.array(dtype=int),
+    values: wp.array(dtype=int),
+    proj: wp.array2d(dtype=vec12),
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_per_view: int,
+    background: wp.vec3,
+    hybrid: int,
+    with_depth: int,
+    mesh_depth: wp.array3d(dtype=float),
+    mesh_rgb: wp.array3d(dtype=wp.vec3),
+    # Scratch (per tile row):
+    rows: wp.array2d(dtype=vec16),
+    row_left: wp.array2d(dtype=int),
+    # Data out:
+    out_rgb: wp.array3d(dtype=wp.vec3),
+    out_depth: wp.array3d(dtype=float),
+    out_median: wp.array3d(dtype=float),
+    out_alpha: wp.array3d(dtype=float),
 ):
     """One thread per tile, for the CPU: each gaussian updates whole tile rows, 16 pixels as one vector.
 
@@ -693,9 +770,9 @@ class SplatRasterizer:
         offsets = self._buffer("offsets", (V * n,), int)
         total = self._buffer("total", (1,), int)
         wp.launch(project, dim=(V, n), device=d, inputs=[
-            self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree, poses, cams,
-            width, height, tiles_x, tiles_y, self.near, self.far, self.eps2d,
-            self.normals, int(self.shaded), self.lights, self.ambient,
+            self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree,
+            self.near, self.far, self.eps2d, self.normals, int(self.shaded),
+            poses, cams, width, height, tiles_x, tiles_y, self.lights, self.ambient,
             proj, rect, counts])
         wp.utils.array_scan(counts, offsets, inclusive=False)
         wp.launch(total_count, dim=1, device=d, inputs=[counts, offsets, total])

@@ -76,8 +76,9 @@ def rendered(task: str, robot: str, steps: int) -> dict:
     code = f"""
 import json, time, sys
 sys.path.insert(0, {str(REPO)!r})
+from dexvla.data.imagesize import ImageSize
 from dostwins.env import TwinEnv
-env = TwinEnv({task!r}, robot={robot!r}, controller="joint", image_size=(224, 224))
+env = TwinEnv({task!r}, robot={robot!r}, controller="joint", image_size=ImageSize(height=224, width=224))
 env.reset(0); ex = env.expert()
 acts = []
 for _ in range({steps}):

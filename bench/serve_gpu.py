@@ -28,10 +28,9 @@ from dexvla.data.stats import NormStats  # noqa: E402
 from dexvla.data.transforms import KeyStats  # noqa: E402
 from dexvla.exp.base import DatasetInfo  # noqa: E402
 from dexvla.exp.policies import CogACTExp  # noqa: E402
-from dexvla.fields import to_dict  # noqa: E402
 from dexvla.models.tokenizer import train_tiny_tokenizer  # noqa: E402
 from dexvla.models.vlm import VLMConfig  # noqa: E402
-from dexvla.policies.base import build_policy, policy_for_config  # noqa: E402
+from dexvla.policies.registry import build_policy, policy_for_config  # noqa: E402
 from dexvla.policies.cogact import CogACTConfig  # noqa: E402
 from dexvla.policies.runtime import Policy  # noqa: E402
 from dexvla.policies.types import Observation  # noqa: E402
@@ -59,7 +58,7 @@ def policy(tiny: bool) -> Policy:
     model.to(dev, dtype=torch.bfloat16 if dev.type == "cuda" else torch.float32)
     info = DatasetInfo(cameras={"front": "images_1"}, state_dim=D, action_dim=D, non_delta_dims=[D - 1],
                        periodic_dims=[], periodic_range=0.0, controller="ee_abs")
-    return Policy(model, exp, to_dict(info), tok, stats(exp.action.mode, exp.model.horizon))
+    return Policy(model, exp, info, tok, stats(exp.action.mode, exp.model.horizon), name=exp.spec())
 
 
 def load(url: str, clients: int, seconds: float, obs: Observation) -> dict:

@@ -297,9 +297,10 @@ def main() -> None:
     peer_url = f"http://127.0.0.1:{peer_port}"
     url = next(iter(servers.values()))
     info = PolicyClient(url).info()
+    from dexvla.data.imagesize import ImageSize
     from dostwins.env import TwinEnv
 
-    twin = TwinEnv("pick_cube", controller="ee_abs", views=("front",), image_size=(224, 224))
+    twin = TwinEnv("pick_cube", controller="ee_abs", views=("front",), image_size=ImageSize(height=224, width=224))
     frame = twin.reset(seed=0)["images"]["front"]
     frames = {"random pixels, PNG": (IMAGE, "png"), "twin camera frame, PNG": (frame, "png"),
               "twin camera frame, JPEG q95": (frame, "jpeg")}

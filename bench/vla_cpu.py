@@ -39,16 +39,18 @@ def exp_class(script: str) -> type[BaseExp]:
 def dataset(root: Path, task: str) -> Path:
     out = root / f"{task}_abs"
     if not (out / "meta.json").exists():
+        from dexvla.data.imagesize import ImageSize
         from dostwins.collect import CollectConfig, collect
 
-        collect(CollectConfig(task=task, controller="ee_abs", episodes=30, image_size=(96, 96)), out, workers=2)
+        collect(CollectConfig(task=task, controller="ee_abs", episodes=30, image_size=ImageSize(height=96, width=96)),
+                out, workers=2)
     return out
 
 
 def loader_rate(exp: BaseExp, batches: int) -> float:
     """Samples/s of the data loader alone (the same pipeline, processor and workers as training)."""
     from dexvla.exp.base import DatasetInfo
-    from dexvla.policies.base import build_policy
+    from dexvla.policies.registry import build_policy
     from dexvla.train import dist
     from dexvla.train.loop import ResumableSampler
 

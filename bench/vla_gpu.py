@@ -30,14 +30,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dexvla.models.tokenizer import train_tiny_tokenizer  # noqa: E402
 from dexvla.models.vlm import VLMConfig  # noqa: E402
-from dexvla.policies.base import build_policy, policy_for_config  # noqa: E402
+from dexvla.policies.registry import build_policy, policy_for_config  # noqa: E402
 from dexvla.policies.cogact import CogACTConfig  # noqa: E402
 from dexvla.policies.graphed import GraphedPredict  # noqa: E402
 from dexvla.policies.pi0 import Pi0Config  # noqa: E402
 from dexvla.policies.processor import Processor  # noqa: E402
 from dexvla.train.compile import compile_blocks  # noqa: E402
 from dexvla.train.optim import make_optimizer  # noqa: E402
-from dexvla.exp.config import OptimizerConfig, TrainerConfig  # noqa: E402
+from dexvla.config import OptimizerConfig, TrainerConfig  # noqa: E402
 from dexvla.train.dist import DistInfo  # noqa: E402
 from dexvla.train.loop import train_step  # noqa: E402
 

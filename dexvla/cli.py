@@ -7,13 +7,12 @@ import os
 import sys
 
 from . import __version__
+from .data import cli as data_cli
 from .data.errors import DexdataError
+from .serve import cli as serve_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .data import cli as data_cli
-    from .serve import cli as serve_cli
-
     p = argparse.ArgumentParser(prog="dexvla", description="dexvla: Vision-Language-Action toolbox.")
     p.add_argument("--version", action="version", version=f"dexvla {__version__}")
     sub = p.add_subparsers(dest="cmd", metavar="GROUP", required=True)

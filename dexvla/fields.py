@@ -8,13 +8,18 @@ field-read tracking.
   against the field's type.
 - ``track_reads()``: records every config field the code reads while the context is open, so a test can
   prove that no field is dead (declared but never consulted).
+- ``field_docs(Class)`` / ``describe(cfg)``: each field's one-line doc, from the ``Args:`` block of its class's
+  docstring (or of the nearest base class documenting it); ``format_fields(cfg)`` lists every field with its
+  value and doc (``--print-config``, an Exp script's ``--help``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import inspect
 import json
+import re
 import types
 import typing
 from typing import Any, Iterator, TypeVar, Union, get_args, get_origin, get_type_hints
@@ -209,3 +214,75 @@ def apply_override(cfg: Any, assignment: str) -> None:
         setattr(obj, leaf, coerce(hint, value, f"--set {path}"))
         if hasattr(obj, "__post_init__"):
             obj.__post_init__()
+
+
+_ARG_LINE = re.compile(r"(\w+)(?: \([^)]*\))?: (.*)")
+
+
+def _args_block(doc: str | None) -> dict[str, str]:
+    """name -> text of each entry of a Google-style ``Args:`` block (continuation lines joined)."""
+    lines = inspect.cleandoc(doc or "").splitlines()
+    if "Args:" not in [ln.strip() for ln in lines]:
+        return {}
+    out: dict[str, str] = {}
+    indent, name = None, None
+    for line in lines[[ln.strip() for ln in lines].index("Args:") + 1:]:
+        if not line.strip():
+            if name is not None:
+                break
+            continue
+        depth = len(line) - len(line.lstrip())
+        indent = depth if indent is None else indent
+        if depth < indent:
+            break
+        m = _ARG_LINE.fullmatch(line.strip())
+        if depth == indent and m:
+            name = m.group(1)
+            out[name] = m.group(2).strip()
+        elif name is not None:
+            out[name] += " " + line.strip()
+    return out
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """field name -> its doc, for every field of dataclass ``cls`` that has one: its entry in the ``Args:`` block
+    of the docstring of ``cls`` or of the nearest base class documenting it."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        docs.update(_args_block(klass.__dict__.get("__doc__")))
+    return {f.name: docs[f.name] for f in dataclasses.fields(cls) if docs.get(f.name)}
+
+
+def doc_summary(cls: type) -> str:
+    """The first line of the docstring of ``cls`` or of its nearest base class with one (the signature that
+    ``dataclass`` writes for a class without a docstring does not count)."""
+    for klass in cls.__mro__:
+        doc = klass.__dict__.get("__doc__")
+        if doc and not doc.startswith(klass.__name__ + "("):
+            return inspect.cleandoc(doc).splitlines()[0]
+    return ""
+
+
+def describe(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(dotted path, value as plain JSON, doc) of every leaf field of config ``cfg``, through its config sections
+    (reading them is not tracked)."""
+    out = []
+    with _untracked():
+        docs = field_docs(type(cfg))
+        for f in dataclasses.fields(cfg):
+            value = getattr(cfg, f.name)
+            if dataclasses.is_dataclass(value):
+                out += describe(value, f"{prefix}{f.name}.")
+            else:
+                out.append((f"{prefix}{f.name}", _to_plain(value), docs.get(f.name, "")))
+    return out
+
+
+def format_fields(cfg: Any, column: int = 44) -> str:
+    """One line per leaf field of ``cfg``: ``path = value`` (JSON, as ``--set path=value`` takes it) and ``# doc``
+    from ``column`` on."""
+    lines = []
+    for path, value, doc in describe(cfg):
+        head = f"{path} = {json.dumps(value)}"
+        lines.append(f"{head:<{column}}  # {doc}" if doc else head)
+    return "\n".join(lines)

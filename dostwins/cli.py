@@ -1,4 +1,11 @@
-"""The ``dostwins`` command: robots, tasks, data collection, evaluation, rendering."""
+"""The ``dostwins`` command: robots, tasks, data collection, evaluation, rendering.
+
+One convention per thing, in every command: ``--size W H`` is width then height (``--size 640 480`` is
+640x480, as ``dexvla data generate`` takes it too); a camera is named by its view name (``wrist``, as
+datasets and ``dostwins tasks -v`` name it) or by its name in the model (``robot/wrist``); depth is 0 where
+nothing is seen, in every render mode. Defaults and choices come from the configs (``CollectConfig``,
+``EvalConfig``, the controller registry), not from this file.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +13,18 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import __version__
 from .scene.spec import RENDER_MODES
 
+if TYPE_CHECKING:
+    from dexvla.data.imagesize import ImageSize
+
 EXIT_NOT_RUN = 4  # `dostwins eval`: episodes left unscored by the infrastructure (see the eval parser's epilog)
+SIZE_HELP = "width and height in pixels, as in every command: --size 640 480 is 640x480"
+PROGRESS_HELP = ("Progress goes to stderr: a bar on a terminal; elsewhere (a log file, nohup, SLURM) a plain line "
+                 "every ~10 s (DOSTWINS_PROGRESS_S sets the interval).")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="DOS-Twins: Real2Sim digital twins for evaluating robot policies.")
     p.add_argument("--version", action="version", version=f"dostwins {__version__}")
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND", required=True)
+
+    from .collect import CollectConfig
+    from .robots.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 
     q = sub.add_parser("robots", help="list the robot registry (one name per line; -v for details)")
     q.add_argument("-v", "--verbose", action="store_true")
@@ -31,16 +48,21 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run the task's scripted expert and write the successful episodes to a Dexdata "
                                    "dataset. Episode i uses seed SEED+i; re-running the command skips episodes "
                                    "already attempted (see OUT/collect_log.jsonl); failed episodes are counted, "
-                                   "not written.")
+                                   "not written.",
+                       epilog=PROGRESS_HELP)
     q.add_argument("--task", required=True, help="task id (see `dostwins tasks`)")
+    c = CollectConfig(task="")
     q.add_argument("--robot", help="robot name (default: the task's first robot)")
-    q.add_argument("--controller", default="ee_delta", choices=["ee_delta", "ee_abs", "joint"],
-                   help="action space recorded (default: ee_delta)")
-    q.add_argument("--episodes", type=int, default=10, help="episodes to attempt (default: 10)")
-    q.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default: 0)")
+    q.add_argument("--controller", default=c.controller, choices=list(CONTROLLERS),
+                   help=f"action space recorded (default: {c.controller}: absolute targets; ee_delta records "
+                        f"per-step changes, which meta.json's action_meaning says: train those with "
+                        f"action.mode=absolute)")
+    q.add_argument("--episodes", type=int, default=c.episodes, help=f"episodes to attempt (default: {c.episodes})")
+    q.add_argument("--seed", type=int, default=c.seed, help=f"seed of episode 0 (default: {c.seed})")
     q.add_argument("--out", type=Path, required=True, help="dataset folder (created or resumed)")
     q.add_argument("--workers", type=int, default=1, help="parallel worker processes (default: 1)")
-    q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the scene's)")
+    q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"),
+                   help=f"every view's image {SIZE_HELP} (default: each camera's size in the scene)")
     q.add_argument("--scene", help="a variant of the task's scene: a file under assets/scenes/ or a path")
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
     q.add_argument("--render-mode", choices=RENDER_MODES,
@@ -51,14 +73,17 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Render one camera of a twin scene to a PNG: mesh (MuJoCo's renderer), splat "
                                    "(gaussian splats: the scene's scans, and splats made from the meshes of every "
                                    "other body) or hybrid (scans as splats, the rest as meshes, composited by "
-                                   "depth). The scene is reset with --seed first (layout and randomization).")
+                                   "depth). The scene is reset with --seed first (layout and randomization).",
+                       epilog="Warp's start-up banner (splat and hybrid modes) is shown only with DOSTWINS_VERBOSE=1.")
     q.add_argument("scene", help="scene name under assets/scenes/ (e.g. pick_cube) or a scene .toml path")
-    q.add_argument("--camera", help="camera name (default: the scene's first camera)")
+    q.add_argument("--camera", help="view name as datasets name it (front, wrist) or the camera's name in the model "
+                                    "(robot/wrist) (default: the scene's first camera)")
     q.add_argument("--mode", choices=RENDER_MODES, help="render mode (default: the camera's own)")
     q.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
-    q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the camera's)")
+    q.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help=f"image {SIZE_HELP} (default: the camera's)")
     q.add_argument("--out", type=Path, required=True, help="RGB image to write (.png)")
-    q.add_argument("--depth", type=Path, help="also write depth as a 16-bit PNG in millimetres")
+    q.add_argument("--depth", type=Path, help="also write z depth as a 16-bit PNG in millimetres (0 where nothing "
+                                              "is seen, in every mode; beyond 65.535 m: 65535)")
     q.add_argument("--device", help="Warp device for splats: cpu or cuda:0 (default: Warp's default)")
     q.set_defaults(func=_render)
 
@@ -90,12 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "Every finished episode is appended to OUT/episodes.jsonl, so re-running the "
                                    "command resumes; OUT/results.json and OUT/report.html hold the summary. "
                                    "`dostwins eval compare A B` puts two results (folders or results.json) "
-                                   "side by side.",
+                                   "side by side, with the difference's 95% interval (Newcombe) and the verdict "
+                                   "it supports: 'B is better', 'A is better' or 'not distinguishable'.",
                        epilog=f"Exit status: 0 every episode scored; 2 bad arguments or input (no policy server "
                               f"at the start, OUT holds another evaluation); 3 an evaluator bug; {EXIT_NOT_RUN} "
                               f"episodes not run: the policy server at the URL was unreachable or went away (or "
                               f"the evaluator failed on them); they are reported apart, not counted in the "
-                              f"success rate, and rerunning with --resume runs them; 130 interrupted.")
+                              f"success rate, and rerunning with --resume runs them; 130 interrupted. "
+                              f"{PROGRESS_HELP}")
     q.add_argument("submission", nargs="?", help="checkpoint folder or http://HOST:PORT (or 'compare')")
     q.add_argument("compare_with", nargs="*", metavar="RESULTS", help="with 'compare': the two results to compare")
     q.add_argument("--suite", default=d.suite, help=f"suite name (default: {d.suite}; see --list-suites)")
@@ -106,8 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--scripted", metavar="JSON",
                    help="instead of SUBMISSION, serve a scripted policy (dexvla.serve.scripted.ScriptedSpec fields "
                         "as JSON) in a child process: checks the evaluator and the twin without a model")
-    q.add_argument("--episodes", type=int, help="episodes per suite entry (default: the suite's)")
-    q.add_argument("--seed", type=int, help=f"seed of the first episode (default: {EVAL_SEED})")
+    q.add_argument("--episodes", type=int, default=d.episodes, help="episodes per suite entry (default: the suite's)")
+    q.add_argument("--seed", type=int, default=d.seed, help=f"seed of the first episode (default: {EVAL_SEED})")
     q.add_argument("--workers", type=int, default=d.workers, help=f"parallel twin processes (default: {d.workers})")
     q.add_argument("--out", type=Path, help="results folder (default: eval/<suite>)")
     q.add_argument("--scheme", default=d.scheme, choices=SCHEMES,
@@ -118,10 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--connect-timeout", type=float, default=d.connect_timeout,
                    help=f"seconds to wait for an unreachable server before an episode; a URL's server unreachable "
                         f"that long ends the evaluation, the episodes left not run (default: {d.connect_timeout:g})")
-    q.add_argument("--max-steps", type=int, help="cap every episode at N steps (default: the task's horizon)")
+    q.add_argument("--max-steps", type=int, default=d.max_steps,
+                   help="cap every episode at N steps (default: the task's horizon)")
     q.add_argument("--mean-action", action="store_true", help="checkpoint: score its mean-action baseline instead")
     q.add_argument("--device", default="auto", help="checkpoint: device to serve it on (default: auto)")
-    q.add_argument("--controller", default="", help="override the controller the policy's info names")
+    q.add_argument("--controller", default=d.controller, choices=list(CONTROLLERS),
+                   help="override the controller the policy's info names (default: the info's, else "
+                        f"{DEFAULT_CONTROLLER}; chunks that are not absolute run on its absolute form)")
     q.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""), help="bearer token of the server")
     q.add_argument("--no-video", action="store_true", help="do not record episode videos")
     q.add_argument("--render-mode", choices=RENDER_MODES,
@@ -142,7 +172,17 @@ def _scene_path(name: str) -> Path:
     return path
 
 
-def _splat_import(args) -> int:
+def _size(wh: list[int]) -> ImageSize:
+    """``--size W H`` as an ImageSize (a ValueError naming the flag)."""
+    from dexvla.data.imagesize import ImageSize
+
+    try:
+        return ImageSize.from_wh(wh)
+    except ValueError as e:
+        raise ValueError(f"--size: {e}") from None
+
+
+def _splat_import(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .render.registration import rotation_angle
@@ -161,7 +201,7 @@ def _splat_import(args) -> int:
     return 0
 
 
-def _render(args) -> int:
+def _render(args: argparse.Namespace) -> int:
     import mujoco
     import numpy as np
     from PIL import Image
@@ -172,10 +212,11 @@ def _render(args) -> int:
 
     path = _scene_path(args.scene)
     scene = Scene(load_scene(path))
-    camera = args.camera or (scene.spec.cameras[0].name if scene.spec.cameras else None)
-    if camera is None or camera not in scene.cameras:
-        raise KeyError(f"no camera {camera!r} in {path}; cameras: {', '.join(scene.cameras)}")
-    size = tuple(args.size) if args.size else scene.cameras[camera]
+    if args.camera is None and not scene.spec.cameras:
+        raise KeyError(f"{path}: no cameras; name one with --camera (views: {', '.join(scene.robot.wrist_cameras)})")
+    view = args.camera or scene.spec.cameras[0].name
+    camera = scene.camera_name(view)  # a view name (wrist) or the model's (robot/wrist)
+    size = _size(args.size) if args.size else scene.cameras[camera]
     data = mujoco.MjData(scene.model)
     scene.reset(data, np.random.default_rng(args.seed))
     renderer = TwinRenderer(scene, {camera: size}, args.mode, device=args.device)
@@ -183,19 +224,20 @@ def _render(args) -> int:
         rgb = renderer.rgb(data, camera)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(rgb).save(args.out)
-        print(f"{args.out}: {size[0]}x{size[1]} {renderer.modes[camera]} render of {camera!r}"
+        print(f"{args.out}: {size} {renderer.modes[camera]} render of {view!r}"
+              + (f" ({camera})" if camera != view else "")
               + (f" ({renderer.splat_count} splats)" if renderer.splat_count else ""))
-        if args.depth:
-            mm = np.clip(np.nan_to_num(renderer.depth(data, camera), posinf=0.0) * 1000.0, 0, 65535)
+        if args.depth:  # metres -> mm; nothing seen is 0 in every mode (TwinRenderer.depth), beyond 65.535 m 65535
+            mm = np.clip(np.nan_to_num(renderer.depth(data, camera), nan=0.0, posinf=0.0) * 1000.0, 0, 65535)
             args.depth.parent.mkdir(parents=True, exist_ok=True)
             Image.fromarray(mm.astype(np.uint16)).save(args.depth)
-            print(f"{args.depth}: depth in millimetres (16-bit)")
+            print(f"{args.depth}: depth in millimetres (16-bit; 0 where nothing is seen)")
     finally:
         renderer.close()
     return 0
 
 
-def _robots(args) -> int:
+def _robots(args: argparse.Namespace) -> int:
     from .robots import get_robot, robot_names
 
     for name in robot_names():
@@ -212,7 +254,7 @@ def _robots(args) -> int:
     return 0
 
 
-def _tasks(args) -> int:
+def _tasks(args: argparse.Namespace) -> int:
     from .tasks.base import get_task, task_ids
 
     for tid in task_ids():
@@ -227,16 +269,16 @@ def _tasks(args) -> int:
     return 0
 
 
-def _collect(args) -> int:
+def _collect(args: argparse.Namespace) -> int:
     from .collect import CollectConfig, collect
 
     if args.episodes < 1 or args.workers < 1:
         print("error: --episodes and --workers must be >= 1", file=sys.stderr)
         return 2
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
-                        seed=args.seed, image_size=tuple(args.size) if args.size else None,
+                        seed=args.seed, image_size=_size(args.size) if args.size else None,
                         record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode)
-    rep = collect(cfg, args.out, workers=args.workers, progress=sys.stderr.isatty())
+    rep = collect(cfg, args.out, workers=args.workers, progress=True)  # a bar on a terminal, else log lines
     rate = rep.attempted / rep.seconds * 60 if rep.seconds > 0 else 0.0
     print(f"{args.out}: {rep.succeeded} episodes written, {rep.failed} failed (dropped), {rep.skipped} already done; "
           f"{rep.seconds:.1f} s ({rate:.1f} episodes/min)")
@@ -245,11 +287,12 @@ def _collect(args) -> int:
     return 0
 
 
-def _eval(args) -> int:
+def _eval(args: argparse.Namespace) -> int:
     from .eval import EvalConfig, ServerProcess, compare, evaluate, for_checkpoint, load_results, success_table
     from .eval.results import not_run_line
     from .eval.runner import META_FILE
     from .eval.suites import SUITES
+    from .folders import output_folder
 
     if args.list_suites:
         for name, suite in SUITES.items():
@@ -281,20 +324,20 @@ def _eval(args) -> int:
     if args.resume and not (out / META_FILE).exists():
         print(f"error: {out}: no evaluation to resume (no {META_FILE})", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
-    if args.scripted is not None:
-        server = submission = ServerProcess(["--scripted", args.scripted], log_path=out / "server.log")
-    elif args.submission.startswith(("http://", "https://")):
-        submission = args.submission
-        server = None
-    else:
-        server = submission = for_checkpoint(args.submission, mean_action=args.mean_action, device=args.device,
-                                             log_path=out / "server.log")
-    try:
-        results = evaluate(submission, out, cfg, progress=sys.stderr.isatty())
-    finally:
-        if server is not None:
-            server.stop()
+    with output_folder(out):  # a run that fails before writing anything leaves no empty folder behind
+        if args.scripted is not None:
+            server = submission = ServerProcess(["--scripted", args.scripted], log_path=out / "server.log")
+        elif args.submission.startswith(("http://", "https://")):
+            submission = args.submission
+            server = None
+        else:
+            server = submission = for_checkpoint(args.submission, mean_action=args.mean_action, device=args.device,
+                                                 log_path=out / "server.log")
+        try:
+            results = evaluate(submission, out, cfg, progress=True)  # a bar on a terminal, else log lines
+        finally:
+            if server is not None:
+                server.stop()
     print(success_table(results, f"{args.suite}: {results['meta'].get('policy', '')}"))
     print(f"wrote {out / 'results.json'} and {out / 'report.html'}")
     line = not_run_line(results)

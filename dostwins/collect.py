@@ -6,6 +6,12 @@ controller and scene in the dataset's per-episode records. Every attempt (succes
 episode is counted, not retried and not written. With ``workers > 1`` episodes run in worker processes
 that simulate, render and encode their own videos; the parent only commits them to the dataset. The
 workers exit when the parent dies, even by SIGKILL (:func:`dostwins.tied.exit_with_parent`).
+
+``meta.json`` says what the recorded actions are in ``action_meaning``: ``absolute`` for ``ee_abs`` (the
+default controller) and ``joint``, ``delta`` for ``ee_delta`` (per-step changes: train those with
+``action.mode=absolute``, which ``dexvla data stats`` and the Exp insist on). Its ``collect`` section records
+the run's settings (``image_size`` as ``[width, height]``), so a different run into the folder is refused.
+Off a terminal progress is a plain line every ~10 s (:class:`dostwins.progress.Progress`).
 """
 
 from __future__ import annotations
@@ -24,14 +30,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from dexvla.data.errors import DexdataError
 from dexvla.data.fsio import BadLine, append_line, read_jsonl
+from dexvla.data.imagesize import ImageSize
+from dexvla.data.imagesize import image_size as as_image_size
 from dexvla.data.meta import CameraSpec, DatasetMeta, VideoSettings, read_meta
 from dexvla.data.video import VideoEncoder
 from dexvla.data.writer import DexdataWriter
 
+from .progress import Progress
+from .robots.controllers import DEFAULT_CONTROLLER, controller_class
 from .tied import exit_with_parent
 
 LOG_FILE = "collect_log.jsonl"
@@ -42,14 +51,18 @@ EXPERT_FAILED = "the expert did not succeed within the horizon"
 class CollectConfig:
     task: str
     robot: str | None = None
-    controller: str = "ee_delta"
+    controller: str = DEFAULT_CONTROLLER  # joint | ee_delta | ee_abs (dostwins.robots.controllers.CONTROLLERS)
     episodes: int = 10
     seed: int = 0
-    image_size: tuple[int, int] | None = None  # (width, height); None: the scene's camera sizes
+    image_size: ImageSize | None = None  # every view's size; None: the scene's camera sizes
     views: tuple[str, ...] | None = None
     record_sim: bool = True  # the per-line "sim" key (what exact replay needs)
     scene: str | None = None  # a variant of the task's scene (file under assets/scenes/); None: the task's
     render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
+
+    def __post_init__(self) -> None:
+        as_image_size(self.image_size, "CollectConfig.image_size")
+        controller_class(self.controller)
 
 
 @dataclass
@@ -77,7 +90,7 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
     env = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
                   image_size=cfg.image_size, render=False, scene=cfg.scene)
     c = env.controller
-    cams = [CameraSpec(v, size[1], size[0]) for v, (_cam, size) in env.views.items()]
+    cams = [CameraSpec(v, height=size.height, width=size.width) for v, (_cam, size) in env.views.items()]
     state_names, action_names = c.state_names(), c.action_names()
     return DatasetMeta(
         fps=env.task.control_hz, cameras=cams, robot=env.robot.name, state_names=state_names,
@@ -85,7 +98,7 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
         periodic_dims=[i for i in c.periodic_dims() if i < len(action_names)] if c.meaning != "delta" else [],
         video=VideoSettings(),
         extra={"collect": {"task": cfg.task, "robot": env.robot.name, "controller": cfg.controller,
-                           "views": list(env.views), "image_size": list(cfg.image_size) if cfg.image_size else None,
+                           "views": list(env.views), "image_size": cfg.image_size.to_wh() if cfg.image_size else None,
                            "seed": cfg.seed, "record_sim": cfg.record_sim,
                            **({"scene_file": cfg.scene} if cfg.scene else {}),
                            **({"render_mode": cfg.render_mode} if cfg.render_mode else {})},
@@ -102,7 +115,7 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
         expert = env.expert()
         out = Path(workdir) / f"ep{index}"
         out.mkdir(parents=True, exist_ok=True)
-        encoders = {v: VideoEncoder(out / f"{v}.mp4", size[0], size[1], env.task.control_hz)
+        encoders = {v: VideoEncoder(out / f"{v}.mp4", size.width, size.height, env.task.control_hz)
                     for v, (_cam, size) in env.views.items()}
         lines = []
         info: dict[str, Any] = {"success": False, "progress": {}}
@@ -170,6 +183,8 @@ def _check_same_run(out: Path, meta: DatasetMeta) -> None:
 
 
 def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: bool = True) -> CollectReport:
+    """Run ``cfg`` into the dataset ``out`` (created, or resumed); ``progress``: a bar on a terminal, a line
+    every ~10 s elsewhere (:class:`~dostwins.progress.Progress`), nothing when False."""
     out = Path(out)
     if cfg.episodes < 1:
         raise ValueError("episodes must be >= 1")
@@ -189,15 +204,14 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
         for stale in out.glob(".collect-*"):
             shutil.rmtree(stale, ignore_errors=True)
         with tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
-            _collect_into(writer, meta, cfg, todo, work, workers, progress, out, rep)
+            with Progress(f"collect {cfg.task}", cfg.episodes, initial=rep.skipped, enabled=progress) as bar:
+                _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep)
     rep.seconds = time.perf_counter() - t0
     return rep
 
 
-def _collect_into(writer, meta, cfg, todo, work, workers, progress, out, rep) -> None:
-    results = _results(cfg, todo, work, workers)
-    bar = tqdm(total=len(todo), desc=f"collect {cfg.task}", unit="ep", disable=not progress)
-    for res in results:
+def _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep) -> None:  # noqa: ANN001
+    for res in _results(cfg, todo, work, workers):
         rep.attempted += 1
         if res["success"]:
             _commit(writer, meta, res)
@@ -208,9 +222,7 @@ def _collect_into(writer, meta, cfg, todo, work, workers, progress, out, rep) ->
         log = {k: res[k] for k in ("index", "seed", "success", "steps", "seconds", "progress", "reason")
                if k in res}
         append_line(out / LOG_FILE, json.dumps(log))
-        bar.update(1)
-        bar.set_postfix(ok=rep.succeeded, failed=rep.failed)
-    bar.close()
+        bar.update(1, f"{rep.succeeded} written, {rep.failed} failed")
 
 
 def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int):

@@ -1,8 +1,12 @@
 """The twin environment: a task in its scene with a robot, a controller and cameras (plain Python API).
 
-    env = TwinEnv("pick_cube", robot="panda", controller="ee_delta")
+    env = TwinEnv("pick_cube", robot="panda", controller="ee_abs", image_size=ImageSize(height=96, width=128))
     obs = env.reset(seed=3)          # {"images": {"front": HxWx3, "wrist": ...}, "state": float32[D], "prompt": str}
     obs, reward, terminated, truncated, info = env.step(action)   # info["success"], info["progress"]
+
+The controller defaults to :data:`dostwins.robots.controllers.DEFAULT_CONTROLLER` (``ee_abs``); views are
+named as observations and datasets name them (``front``, ``wrist``), and ``image_size``
+(:class:`dexvla.data.imagesize.ImageSize`) sets every view's size (default: each camera's own in the scene).
 
 Physics runs at the scene's timestep (500 Hz by default); each ``step`` is one control step of
 ``1 / task.control_hz`` seconds. ``dostwins.gym`` wraps this class as a ``gymnasium.Env``.
@@ -16,18 +20,17 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from dexvla.data.imagesize import ImageSize
+from dexvla.data.imagesize import image_size as as_image_size
+
 from .assets import REPO_ASSETS
 from .render.twin import TwinRenderer
-from .robots.controllers import Controller, make_controller
+from .robots.controllers import DEFAULT_CONTROLLER, Controller, make_controller
 from .robots.drive import JointDrive
 from .robots.ik import RobotIK
-from .robots.spec import ROBOT_PREFIX
 from .scene.build import Scene
 from .scene.spec import load_scene
 from .tasks.base import Task, get_task
-
-DEFAULT_CONTROLLER = "ee_delta"
-
 
 _CACHED: dict[tuple, TwinEnv] = {}
 
@@ -55,7 +58,7 @@ def cached_env(task: str, **kwargs: Any) -> TwinEnv:
 
 class TwinEnv:
     def __init__(self, task: str | Task, robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
-                 views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
+                 views: tuple[str, ...] | None = None, image_size: ImageSize | None = None,
                  render: bool = True, calibration: str | Path | None = None, depth: bool = False,
                  scene: str | Path | None = None, render_mode: str | None = None, render_device: str | None = None):
         self.task: Task = get_task(task)() if isinstance(task, str) else task
@@ -72,7 +75,7 @@ class TwinEnv:
         self.controller: Controller = make_controller(controller, self.scene.binding, self.ik)
         self.drive = JointDrive(self.model, self.scene.binding, self.scene.calibration.delay_s)
         self.substeps = max(1, int(round(1.0 / (self.task.control_hz * self.model.opt.timestep))))
-        self.views = self._views(views or self.task.views, image_size)
+        self.views = self._views(views or self.task.views, as_image_size(image_size))
         # cameras render as the scene says (mesh, splat or hybrid per camera) unless render_mode sets one for all
         self.depth = depth and render
         self.renderer = TwinRenderer(self.scene, {cam: size for cam, size in self.views.values()}, render_mode,
@@ -86,18 +89,12 @@ class TwinEnv:
         self.prompt = ""
         self.rng = np.random.default_rng()
 
-    def _views(self, names: tuple[str, ...], size: tuple[int, int] | None) -> dict[str, tuple[str, tuple[int, int]]]:
-        """Observation view name -> (model camera, (width, height))."""
+    def _views(self, names: tuple[str, ...], size: ImageSize | None) -> dict[str, tuple[str, ImageSize]]:
+        """Observation view name -> (model camera, its size)."""
         out = {}
         for v in names:
-            if v in self.robot.wrist_cameras:
-                cam = ROBOT_PREFIX + self.robot.wrist_cameras[v]
-            elif mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, v) >= 0:
-                cam = v
-            else:
-                raise KeyError(f"no view {v!r}: the scene's cameras are {[c.name for c in self.scene.spec.cameras]}, "
-                               f"the robot's wrist views {list(self.robot.wrist_cameras)}")
-            out[v] = (cam, tuple(size) if size else self.scene.cameras[cam])
+            cam = self.scene.camera_name(v)
+            out[v] = (cam, size or self.scene.cameras[cam])
         return out
 
     # ---- episode
@@ -139,7 +136,7 @@ class TwinEnv:
     # ---- observations
     def observation(self) -> dict[str, Any]:
         """``images`` (view -> uint8 HxWx3), ``state``, ``prompt``; with ``depth``, ``depths`` (view -> float32
-        HxW metres along the view axis)."""
+        HxW metres along the view axis, 0 where nothing is seen)."""
         images = {}
         if self.renderer is not None:
             images = {v: self.renderer.rgb(self.data, cam) for v, (cam, _size) in self.views.items()}

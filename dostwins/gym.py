@@ -2,7 +2,8 @@
 
     import gymnasium as gym
     import dostwins.gym  # registers the ids
-    env = gym.make("dostwins/PickCube-v0", robot="panda", controller="ee_delta")
+    env = gym.make("dostwins/PickCube-v0", robot="panda", controller="ee_abs",
+                   image_size=ImageSize(height=96, width=128))   # dexvla.data.imagesize; default the scene's
 
 Observation: ``{"images": {view: uint8 HxWx3}, "state": float32[D], "prompt": str}``; action: the
 controller's command (``Box``); reward 1 on the step that succeeds; ``terminated`` on success,
@@ -18,7 +19,10 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from .env import DEFAULT_CONTROLLER, TwinEnv
+from dexvla.data.imagesize import ImageSize
+
+from .env import TwinEnv
+from .robots.controllers import DEFAULT_CONTROLLER
 from .tasks.base import get_task, task_ids
 
 PROMPT_CHARS = string.ascii_letters + string.digits + " ,.'-!?"
@@ -28,7 +32,7 @@ class TwinGymEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, task: str = "pick_cube", robot: str | None = None, controller: str = DEFAULT_CONTROLLER,
-                 views: tuple[str, ...] | None = None, image_size: tuple[int, int] | None = None,
+                 views: tuple[str, ...] | None = None, image_size: ImageSize | None = None,
                  render_mode: str | None = None):
         self.env = TwinEnv(task, robot=robot, controller=controller, views=views, image_size=image_size)
         self.render_mode = render_mode
@@ -36,7 +40,7 @@ class TwinGymEnv(gymnasium.Env):
         c = self.env.controller
         lo, hi = c.action_bounds()
         self.action_space = spaces.Box(lo, hi, dtype=np.float32)
-        images = spaces.Dict({v: spaces.Box(0, 255, (size[1], size[0], 3), dtype=np.uint8)
+        images = spaces.Dict({v: spaces.Box(0, 255, (size.height, size.width, 3), dtype=np.uint8)
                               for v, (_cam, size) in self.env.views.items()})
         self.observation_space = spaces.Dict({
             "images": images,

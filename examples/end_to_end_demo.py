@@ -11,7 +11,10 @@ Each stage is the command a user would type (printed as it runs), so the demo do
    scratch (parallel decoding of 8-step chunks, robot state as a proprio token);
 3. ``dostwins eval CHECKPOINT --suite demo``: 20 seeded episodes no demonstration used, served through
    the inference service; then the same for ``--mean-action`` (the policy's mean action at every step);
-4. ``dostwins eval compare``: the two side by side. ``OUT/eval/policy/report.html`` has plots and videos.
+4. ``dostwins eval compare``: the two side by side, with the verdict the episodes support (the 95% interval
+   of the difference, :func:`dostwins.eval.results.verdict`); the demo prints and records that same verdict
+   (``OUT/summary.json``: ``verdict``, and ``beats_baseline`` only when the policy is better by it).
+   ``OUT/eval/policy/report.html`` has plots and videos.
 
 Re-running resumes every stage (collected episodes, the trained checkpoint, finished eval episodes).
 """
@@ -24,8 +27,10 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
+NAMES = ("mean_action", "policy")  # the two evaluations' folders under OUT/eval, as `eval compare` names them
 
 
 def stage(title: str, cmd: list[str]) -> float:
@@ -35,6 +40,15 @@ def stage(title: str, cmd: list[str]) -> float:
     took = time.perf_counter() - t0
     print(f"   ({took:.0f} s)", flush=True)
     return took
+
+
+def conclusion(policy: dict[str, Any], baseline: dict[str, Any]) -> dict[str, Any]:
+    """What the demo concludes from the two ``overall`` summaries: the verdict ``dostwins eval compare`` prints
+    for them, and whether it says the policy beats the baseline."""
+    from dostwins.eval.results import verdict
+
+    said = verdict(baseline, policy, NAMES)
+    return {"verdict": said, "beats_baseline": said == f"{NAMES[1]} is better"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,20 +76,21 @@ def main(argv: list[str] | None = None) -> int:
     else:
         times["train"] = stage("train OpenVLA-OFT (tiny) on the CPU", train + (["--resume"] if run.exists() else []))
     evals = {}
-    for name, extra in (("policy", []), ("mean_action", ["--mean-action"])):
+    for name, extra in ((NAMES[1], []), (NAMES[0], ["--mean-action"])):
         dest = out / "eval" / name
         times[f"eval {name}"] = stage(f"evaluate: {name.replace('_', ' ')}", [
             *dostwins, "eval", str(checkpoint), "--suite", "demo", "--episodes", str(args.eval_episodes),
             "--workers", str(args.workers), "--device", "cpu", "--out", str(dest), *extra])
         evals[name] = json.loads((dest / "results.json").read_text())["overall"]
-    stage("compare", [*dostwins, "eval", "compare", str(out / "eval" / "mean_action"), str(out / "eval" / "policy")])
-    pol, base = evals["policy"], evals["mean_action"]
+    stage("compare", [*dostwins, "eval", "compare", *(str(out / "eval" / n) for n in NAMES)])
+    pol, base = evals[NAMES[1]], evals[NAMES[0]]
+    said = conclusion(pol, base)
     print(f"\ntrained policy: {pol['success_rate']:.0%} success ({pol['successes']}/{pol['episodes']}); "
-          f"mean-action baseline: {base['success_rate']:.0%} ({base['successes']}/{base['episodes']})")
+          f"mean-action baseline: {base['success_rate']:.0%} ({base['successes']}/{base['episodes']}); "
+          f"{said['verdict']} (the 95% interval of the difference, as `eval compare` says)")
     print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
     print(f"report: {out / 'eval' / 'policy' / 'report.html'}")
-    summary = {"policy": pol, "mean_action": base, "seconds": times, "beats_baseline":
-               pol["success_rate"] > base["success_rate"]}
+    summary = {"policy": pol, "mean_action": base, "seconds": times, **said}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return 0
 

@@ -1,17 +1,17 @@
 """Dexdata: the dataset format (mp4 per camera per episode + one jsonl line per frame) and its tools.
 
-Modules, in the order data flows: ``meta`` (dataset metadata), ``writer`` (record episodes),
-``index`` (the episode index cache), ``episode`` (parse one jsonl file), ``video`` (encode/decode),
-``reader`` (random access), ``transforms`` (training/inference stages), ``stats`` (normalization
-statistics), ``torch_dataset`` (Dataset + collate), ``validate``, ``info``, ``convert`` (LeRobot v3),
-``synthetic`` (procedural episodes for demos and tests), ``cli`` (``dexvla data ...``).
+Modules, in the order data flows: ``imagesize`` (the in-memory image size), ``meta`` (dataset metadata),
+``writer`` (record episodes), ``index`` (the episode index cache), ``episode`` (parse one jsonl file),
+``video`` (encode/decode), ``reader`` (random access), ``transforms`` (training/inference stages),
+``stats`` (normalization statistics), ``torch_dataset`` (Dataset + collate), ``validate``, ``info``,
+``convert`` (LeRobot v3), ``synthetic`` (procedural episodes for demos and tests), ``cli`` (``dexvla data ...``).
 """
 
 from importlib import import_module
 from typing import Any
 
 _EXPORTS = {"DexdataError": "errors", "CameraSpec": "meta", "DatasetMeta": "meta", "VideoSettings": "meta",
-            "DexdataReader": "reader", "DexdataWriter": "writer"}
+            "DexdataReader": "reader", "DexdataWriter": "writer", "ImageSize": "imagesize"}
 __all__ = sorted(_EXPORTS)
 
 

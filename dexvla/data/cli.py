@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from .errors import DexdataError
+from .imagesize import ImageSize
 from .meta import RGB_CODECS, VideoSettings
 from .transforms import ACTION_MODES, NORM_METHODS
 
@@ -40,7 +41,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--out", type=Path, help="output file (default: DATASET/norm_stats.json)")
     q.add_argument("--action-mode", choices=ACTION_MODES, default="delta",
                    help="actions as absolute values, per-step deltas, or relative to the current state "
-                        "(default: delta)")
+                        "(default: delta); a dataset whose meta.json action_meaning says its actions are already "
+                        "deltas takes absolute only")
     q.add_argument("--horizon", type=int, default=16, help="action chunk length (default: 16)")
     q.add_argument("--method", choices=NORM_METHODS, default="quantile",
                    help="normalization the statistics are meant for (recorded in the file; default: quantile)")
@@ -83,9 +85,17 @@ def _video_args(q: argparse.ArgumentParser) -> None:
 def _gen_args(q: argparse.ArgumentParser, episodes: int = 8, length: int = 60) -> None:
     q.add_argument("--episodes", type=int, default=episodes, help=f"episodes (default: {episodes})")
     q.add_argument("--length", type=int, default=length, help=f"frames per episode (default: {length})")
-    q.add_argument("--size", type=int, nargs=2, default=[224, 224], metavar=("H", "W"), help="image size")
+    q.add_argument("--size", type=int, nargs=2, default=[224, 224], metavar=("W", "H"),
+                   help="image width and height in pixels, as everywhere: --size 640 480 is 640x480 (default: 224 224)")
     q.add_argument("--depth", action="store_true", help="also record a depth view of cam_high")
     q.add_argument("--seed", type=int, default=0)
+
+
+def _size(args: argparse.Namespace) -> ImageSize:
+    try:
+        return ImageSize.from_wh(args.size)
+    except ValueError as e:
+        raise DexdataError("--size", str(e)) from None
 
 
 def _settings(args: argparse.Namespace) -> VideoSettings:
@@ -149,8 +159,10 @@ def _convert(args: argparse.Namespace) -> int:
 def _generate(args: argparse.Namespace) -> int:
     from .synthetic import write_synthetic
 
-    write_synthetic(args.dest, episodes=args.episodes, length=args.length, seed=args.seed, size=tuple(args.size),
-                    depth=args.depth, video=_settings(args), progress=sys.stderr.isatty())
+    size = _size(args)
+    write_synthetic(args.dest, episodes=args.episodes, length=args.length, seed=args.seed,
+                    size=(size.height, size.width), depth=args.depth, video=_settings(args),
+                    progress=sys.stderr.isatty())
     print(f"wrote {args.episodes} episodes of {args.length} frames to {args.dest}")
     return 0
 
@@ -173,10 +185,11 @@ def _demo(args: argparse.Namespace) -> int:
         if not meta_file.exists() or "dexvla.data.synthetic" not in meta_file.read_text(encoding="utf-8"):
             raise DexdataError(root, "exists and is not a demo dataset; choose another --out")
         shutil.rmtree(root)
-    print(f"== 1. generate {args.episodes} episodes x {args.length} frames (2 views {args.size[0]}x{args.size[1]}"
+    size = _size(args)
+    print(f"== 1. generate {args.episodes} episodes x {args.length} frames (2 views {size}"
           + (" + depth" if args.depth else "") + f") into {root}")
     t0 = time.perf_counter()
-    write_synthetic(root, episodes=args.episodes, length=args.length, seed=args.seed, size=tuple(args.size),
+    write_synthetic(root, episodes=args.episodes, length=args.length, seed=args.seed, size=(size.height, size.width),
                     depth=args.depth, progress=tty)
     print(f"   {time.perf_counter() - t0:.1f} s")
     print("== 2. validate")

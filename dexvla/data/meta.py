@@ -1,12 +1,15 @@
 """Dataset-level metadata of a Dexdata dataset: ``<dataset>/meta.json``.
 
 ``meta.json`` is the durable record of what the writer knew (fps, robot, cameras, state/action names,
-non-delta and periodic dims, video settings). Per-episode metadata (scene, task, seed, where the
-actions came from) goes to ``episodes.jsonl``, one record per episode: committing a new episode appends
-its record, so a commit costs O(1) however large the dataset; committing an episode that already has one
-(an overwrite, or a commit redone after a crash between its record and its jsonl) replaces the file
-atomically, and only if the record changed. Readers keep the last record of a name (files of older
-writers may repeat one); ``dexvla data validate`` reports repeats and the next writer removes them.
+non-delta and periodic dims, video settings, and in ``action_meaning`` what the stored actions are:
+``absolute`` targets (the default when absent), per-step ``delta`` changes, or ``relative`` offsets from the
+frame's state; ``dexvla data stats`` refuses to difference actions that are already deltas). Per-episode
+metadata (scene, task, seed, where the actions came from) goes to ``episodes.jsonl``, one record per
+episode: committing a new episode appends its record, so a commit costs O(1) however large the dataset;
+committing an episode that already has one (an overwrite, or a commit redone after a crash between its
+record and its jsonl) replaces the file atomically, and only if the record changed. Readers keep the last
+record of a name (files of older writers may repeat one); ``dexvla data validate`` reports repeats and the
+next writer removes them.
 ``jsonl/index_cache.json`` copies meta.json under ``meta_data`` together with the frame counts, so
 Dexbotic-style readers find it there; the cache can be deleted at any time and is rebuilt from
 ``meta.json`` and the jsonl files.
@@ -25,6 +28,8 @@ from typing import Any
 
 from .errors import DexdataError
 from .fsio import BadLine, append_line, read_jsonl, write_atomic, write_json_atomic
+from .imagesize import ImageSize
+from .transforms import ACTION_MODES
 
 META_FILE = "meta.json"
 EPISODES_FILE = "episodes.jsonl"
@@ -69,6 +74,10 @@ class CameraSpec:
     def depth_key(self) -> str:
         return self.key.replace("images_", "depths_", 1)
 
+    @property
+    def size(self) -> ImageSize:
+        return ImageSize(height=self.height, width=self.width)
+
 
 @dataclass
 class DatasetMeta:
@@ -96,6 +105,12 @@ class DatasetMeta:
         if self.action_dim is None and self.state_dim is not None:
             self.action_dim = self.state_dim
         check_meta(self, META_FILE)
+
+    @property
+    def action_meaning(self) -> str:
+        """What the stored actions are: ``absolute`` (the default), ``delta`` (per-step changes) or ``relative``
+        (offsets from the frame's state); ``meta.json``'s top-level ``action_meaning``, kept in ``extra``."""
+        return str(self.extra.get("action_meaning", "absolute"))
 
     def camera(self, name_or_key: str) -> CameraSpec:
         for cam in self.cameras:
@@ -200,6 +215,9 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
         raise DexdataError(where, "periodic_range must be a number > 0")
     if meta.robot is not None and not isinstance(meta.robot, str):
         raise DexdataError(where, f"robot must be a string, got {meta.robot!r}")
+    meaning = meta.extra.get("action_meaning", "absolute")  # the words of the action modes: what the actions are
+    if meaning not in ACTION_MODES:
+        raise DexdataError(where, f"action_meaning must be one of {', '.join(ACTION_MODES)}, got {meaning!r}")
 
 
 def read_meta(root: Path) -> DatasetMeta | None:

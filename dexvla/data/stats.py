@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from .errors import DexdataError
 from .fsio import write_json_atomic
-from .meta import read_json
+from .meta import META_FILE, read_json
 from .transforms import ACTION_MODES, NORM_METHODS, KeyStats, chunk_episode, to_delta
 
 if TYPE_CHECKING:
@@ -156,6 +156,8 @@ class NormStats:
 
     @classmethod
     def load(cls, path: str | Path) -> NormStats:
+        """A ``norm_stats.json`` (or the one in a folder). One in a dataset's folder that differences actions the
+        dataset's ``meta.json`` says are already deltas (a file from before that was refused) is refused."""
         path = Path(path)
         if path.is_dir():
             path = path / NORM_STATS_FILE
@@ -193,18 +195,40 @@ class NormStats:
             if not isinstance(val, list) or not all(isinstance(d, int) and not isinstance(d, bool) for d in val):
                 raise DexdataError(path, f"{key} must be a list of integers")
             dims[key] = val
+        beside = path.parent / META_FILE  # statistics kept in a dataset's folder describe that dataset
+        if mode != "absolute" and beside.exists():
+            dataset = read_json(beside, "metadata")
+            if isinstance(dataset, dict):  # (a bad meta.json is the reader's to report)
+                check_action_mode(str(dataset.get("action_meaning", "absolute")), mode, path)
         return cls(stats=stats, method=method, action_mode=mode, horizon=horizon, source=data.get("source"), **dims)
+
+
+_ALREADY = {"delta": "per-step deltas", "relative": "offsets from the frame's state"}
+
+
+def check_action_mode(meaning: str, action_mode: str, where: str | Path = META_FILE) -> None:
+    """Refuse to transform actions that are not absolute: ``delta`` / ``relative`` modes difference actions
+    against their neighbours or the state, so actions stored as deltas (``action_meaning``) would be
+    differenced twice; only ``absolute`` keeps them as they are."""
+    if meaning != "absolute" and action_mode != "absolute":
+        already = _ALREADY.get(meaning, meaning)
+        raise DexdataError(where, f"action_meaning is {meaning!r} (the actions are already {already}): "
+                                  f"action mode {action_mode!r} would difference them again; use "
+                                  f"`dexvla data stats --action-mode absolute` (an Exp: --set action.mode=absolute)")
 
 
 def compute_norm_stats(reader: DexdataReader, action_mode: str = "absolute", horizon: int = 1, method: str = "quantile",
                        max_frames: int | None = 5_000_000, seed: int = 0, progress: bool = True) -> NormStats:
     """Statistics of ``state`` and of actions as the model sees them, over the whole dataset or, when
-    it holds more than ``max_frames`` frames, over whole episodes drawn at random with ``seed``."""
+    it holds more than ``max_frames`` frames, over whole episodes drawn at random with ``seed``. A dataset
+    whose ``meta.json`` says its actions are already deltas takes ``action_mode="absolute"`` only
+    (:func:`check_action_mode`)."""
     if action_mode not in ACTION_MODES:
         raise ValueError(f"action mode must be one of {ACTION_MODES}, got {action_mode!r}")
     if max_frames is not None and max_frames < 1:
         raise DexdataError("max_frames", f"must be >= 1, got {max_frames}")
     meta = reader.meta
+    check_action_mode(meta.action_meaning, action_mode, Path(reader.root) / META_FILE)
     order = list(range(reader.num_episodes))
     sampled = max_frames is not None and len(reader) > max_frames
     if sampled:

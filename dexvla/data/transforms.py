@@ -26,11 +26,9 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
+from ..config import ACTION_MODES, NORM_METHODS, PAD_MODES  # what the action section allows; data.stats reads them here
 from .errors import DexdataError
 
-ACTION_MODES = ("absolute", "delta", "relative")
-PAD_MODES = ("last", "zero")
-NORM_METHODS = ("quantile", "minmax", "zscore")
 Sample = dict[str, Any]
 TENSOR_KEYS = ("state", "actions", "action_is_pad", "state_dim_mask", "action_dim_mask")  # array-valued keys
 

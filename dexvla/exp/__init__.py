@@ -1,13 +1,15 @@
-"""The experiment layer: config sections, BaseExp and one Exp per policy (``python my_exp.py --task ...``)."""
+"""The experiment layer: config sections, BaseExp and one Exp per policy (``python my_exp.py --task ...``). The top
+layer of dexvla: it imports training, serving and every policy; nothing below imports it."""
 
+from ..config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, TokenizerConfig, TrainerConfig
 from ..models.vlm import VLMConfig
 from ..policies.cogact import CogACTConfig
 from ..policies.discrete import DiscreteConfig
 from ..policies.memvla import MemVLAConfig
 from ..policies.oft import OFTConfig
 from ..policies.pi0 import Pi0Config
-from .base import EXPS, BaseExp, load_exp, register_exp
-from .config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, TokenizerConfig, TrainerConfig
+from .base import EXPS, BaseExp, register_exp
+from .load import load_exp
 from .policies import CogACTExp, DiscreteExp, MemVLAExp, OFTExp, Pi0Exp
 
 __all__ = ["ActionConfig", "BaseExp", "CogACTConfig", "CogACTExp", "DataConfig", "DiscreteConfig", "DiscreteExp",

@@ -4,14 +4,19 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
+from ..config import ActionConfig, OptimizerConfig
 from ..policies.cogact import CogACTConfig
 from ..policies.discrete import DiscreteConfig
 from ..policies.memvla import MemVLAConfig
 from ..policies.oft import OFTConfig
 from ..policies.pi0 import Pi0Config
+from ..train.dist import DistInfo, GroupedShardedSampler
 from .base import BaseExp, register_exp
-from .config import ActionConfig, OptimizerConfig
+
+if TYPE_CHECKING:  # reading datasets needs PyAV
+    from ..data.reader import DexdataReader
 
 
 @register_exp
@@ -66,10 +71,8 @@ class MemVLAExp(BaseExp):
     optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=2e-5))
     model: MemVLAConfig = field(default_factory=MemVLAConfig)
 
-    def build_sampler(self, reader, info):  # noqa: ANN001, ANN201
+    def build_sampler(self, reader: DexdataReader, info: DistInfo) -> GroupedShardedSampler:
         """Whole groups of ``group_size`` consecutive frames, one episode each, in time order."""
-        from ..train.dist import GroupedShardedSampler
-
         g = self.model.group_size
         if self.trainer.batch_size % g:
             raise ValueError(f"trainer.batch_size ({self.trainer.batch_size}) must be a multiple of "

@@ -17,7 +17,7 @@ import torch
 from transformers import (AutoConfig, AutoModelForCausalLM, CLIPVisionConfig, CLIPVisionModel, PretrainedConfig,
                           PreTrainedModel, Qwen2Config, Qwen3Config, SiglipVisionConfig, SiglipVisionModel)
 
-from ..train.checkpoint import CUSTOM_CODE_KEY, CheckpointError, read_json_file, refuse_custom_code
+from ..checkpoint_files import CUSTOM_CODE_KEY, CheckpointError, read_json_file, refuse_custom_code
 
 LLM_PRESETS: dict[str, dict[str, Any]] = {
     # CPU-sized: trains in minutes on two cores
@@ -57,6 +57,8 @@ IMAGE_MEAN_STD = {"siglip": ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5)),
                   "clip": ((0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711))}
 
 
+# an HF model folder's files (transformers' names; a dexvla checkpoint's are dexvla.checkpoint_files')
+HF_CONFIG = "config.json"
 SAFE_WEIGHTS = "model.safetensors"
 SAFE_WEIGHTS_INDEX = "model.safetensors.index.json"
 # what transformers would otherwise load with torch.load (a pickle) or from other formats
@@ -65,16 +67,16 @@ EXPLICIT_WEIGHTS_KEY = "transformers_weights"  # a config.json entry naming the 
 
 
 def is_folder(name: str) -> bool:
-    return (Path(name) / "config.json").is_file()
+    return (Path(name) / HF_CONFIG).is_file()
 
 
 def _safetensors_only(folder: Path) -> None:
     """Refuse (CheckpointError) an HF folder whose weights ``from_pretrained`` could only get by unpickling: no
     safetensors file, a config naming other weights, or a safetensors index naming other shards."""
-    named = read_json_file(folder, "config.json").get(EXPLICIT_WEIGHTS_KEY)
+    named = read_json_file(folder, HF_CONFIG).get(EXPLICIT_WEIGHTS_KEY)
     if named is not None and not (isinstance(named, str)
                                   and named.endswith((".safetensors", ".safetensors.index.json"))):
-        raise CheckpointError(f"{folder / 'config.json'}: {EXPLICIT_WEIGHTS_KEY} names {named!r}, not safetensors "
+        raise CheckpointError(f"{folder / HF_CONFIG}: {EXPLICIT_WEIGHTS_KEY} names {named!r}, not safetensors "
                               f"weights; pickled weights are never loaded")
     candidates = [named] if named else [SAFE_WEIGHTS, SAFE_WEIGHTS_INDEX]
     present = [n for n in candidates if (folder / n).is_file()]

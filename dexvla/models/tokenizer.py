@@ -19,11 +19,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Sequence
 
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast
 
-from ..train.checkpoint import CheckpointError, MissingCheckpointFile, refuse_custom_code
+from ..checkpoint_files import CheckpointError, MissingCheckpointFile, refuse_custom_code
+from ..config import IMAGE_TOKEN  # the prompt template's placeholder, a special token here
 
-IMAGE_TOKEN = "<image>"
 IMAGE_PAD = "<|image_pad|>"
 ACTION_QUERY = "<|action|>"
 PAD_TOKEN = "<|pad|>"
@@ -44,8 +45,6 @@ def train_tiny_tokenizer(texts: Iterable[str] = (), vocab_size: int = 1024) -> P
     """A byte-level BPE tokenizer trained on the embedded corpus plus ``texts`` (e.g. a dataset's prompts).
 
     Byte-level, so any string encodes; deterministic for the same inputs."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()

@@ -28,7 +28,16 @@ from .vision import VisionTower
 
 @dataclass
 class VLMConfig(Config):
-    """Which towers make the VLM. ``llm`` / ``vision``: a preset name or a local HF folder."""
+    """Which towers make the VLM.
+
+    Args:
+        llm: an LLM preset (qwen2-tiny, qwen3-tiny, qwen2.5-0.5b, qwen2.5-1.5b, qwen3-0.6b; random init) or a local
+            HF folder (its safetensors weights).
+        vision: a vision preset (siglip-tiny, clip-tiny, siglip-base, clip-base, clip-large) or a local HF folder.
+        projector: vision features to LLM width: linear | mlp<N>x_gelu (N layers with GELU between; mlp2x_gelu).
+        image_size: pixels per side of every view the model sees (views of other sizes are resized).
+        attn_implementation: the LLM's attention kernel, as transformers names it (sdpa, eager, ...).
+    """
 
     llm: str = "qwen2-tiny"
     vision: str = "siglip-tiny"

@@ -1,5 +1,5 @@
-"""What every dexvla policy shares: its config base, the model base class, the masked action loss and
-the registry.
+"""What every dexvla policy shares: its config base, the model base class and the registration decorator
+(:mod:`dexvla.policies.registry` looks policies up once every one has registered).
 
 A policy = a config dataclass (``<Name>Config``, the Exp's ``model`` field) + an ``nn.Module`` built on
 :class:`~dexvla.models.vlm.DexboticVLM` + the shared :class:`~dexvla.policies.processor.Processor`.
@@ -7,8 +7,7 @@ Models see normalized, dim-padded actions ``[B, T, D]``: ``forward(batch) -> (lo
 training, ``predict(batch) -> [B, T, D]`` for inference.
 
 Hybrid arms: actions are padded to ``action_dim`` (16: two 7-dim arms + grippers) with a per-sample
-``action_dim_mask``; :func:`masked_action_loss` averages only over real dims of real (not padded) steps,
-so single-arm and dual-arm episodes train one model.
+``action_dim_mask``; the loss (:mod:`dexvla.policies.loss`) averages only over real dims of real steps.
 """
 
 from __future__ import annotations
@@ -24,18 +23,25 @@ from transformers import PreTrainedTokenizerBase
 from ..fields import Config
 from ..models.tokenizer import IMAGE_PAD, add_special_tokens, token_id
 from ..models.vlm import DexboticVLM, VLMConfig, block_mask
-
-Batch = dict[str, Any]
+from .loss import Batch
 
 
 @dataclass
 class PolicyConfig(Config):
-    """Fields every policy has. ``horizon`` is the action chunk length T, ``action_dim`` the padded D."""
+    """Fields every policy has (the Exp's ``model`` section).
+
+    Args:
+        vlm: the vision-language model's towers (dexvla.models.vlm.VLMConfig).
+        horizon: actions per predicted chunk, T (>= 1; the control steps one inference covers).
+        action_dim: width D actions are padded to, with a per-sample dim mask (>= 1; 16 fits two 7-dim arms + grippers).
+        freeze: parameter groups not trained, of: vision, projector, llm, head.
+        gradient_checkpointing: recompute the towers' (and pi0's expert's) activations in backward: less memory, slower steps.
+    """
 
     vlm: VLMConfig = field(default_factory=VLMConfig)
     horizon: int = 16
     action_dim: int = 16
-    freeze: list[str] = field(default_factory=list)  # of: vision, projector, llm, head
+    freeze: list[str] = field(default_factory=list)
     gradient_checkpointing: bool = False
 
     def __post_init__(self) -> None:
@@ -49,32 +55,6 @@ class PolicyConfig(Config):
 
 
 PARAM_GROUPS = ("vision", "projector", "llm", "head")
-
-
-def loss_weights(batch: Batch, shape: tuple[int, int, int], device: torch.device,
-                 dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """[B, T, D] weights of the action loss: 1 on real dims (``action_dim_mask`` [B, D], from the PadDims stage) of
-    real steps (not ``action_is_pad`` [B, T], from the Chunk stage). A batch without either mask is refused: a
-    loss over padding would train silently on it."""
-    for key, stage in (("action_dim_mask", "PadDims"), ("action_is_pad", "Chunk")):
-        if key not in batch:
-            raise KeyError(f"the training batch lacks {key!r} (the {stage} stage of the data pipeline adds it): "
-                           "the loss would count padded targets")
-    b, t, d = shape
-    w = batch["action_dim_mask"].to(device, dtype)[:, None, :].expand(b, t, d)
-    return w * (~batch["action_is_pad"].to(device, torch.bool)).to(dtype)[:, :, None]
-
-
-def masked_action_loss(err: torch.Tensor, batch: Batch) -> torch.Tensor:
-    """Mean of ``err`` [B, T, D] under :func:`loss_weights` (real dims of real steps)."""
-    w = loss_weights(batch, tuple(err.shape), err.device, err.dtype)
-    return (err * w).sum() / w.sum().clamp(min=1.0)
-
-
-def batch_loss_weight(batch: Batch, horizon: int, action_dim: int) -> float:
-    """The total weight :func:`masked_action_loss` divides by for this batch (how many real targets)."""
-    n = batch["input_ids"].shape[0]
-    return float(loss_weights(batch, (n, horizon, action_dim), torch.device("cpu")).sum().clamp(min=1.0))
 
 
 class VLAPolicy(nn.Module):
@@ -180,7 +160,7 @@ class VLAPolicy(nn.Module):
         return self.vlm(embeds, mask, mask_4d=mask_4d), mask
 
 
-POLICIES: dict[str, type[VLAPolicy]] = {}
+POLICIES: dict[str, type[VLAPolicy]] = {}  # name -> class; dexvla.policies.registry imports (registers) all five
 
 
 def register_policy(cls: type[VLAPolicy]) -> type[VLAPolicy]:
@@ -190,29 +170,3 @@ def register_policy(cls: type[VLAPolicy]) -> type[VLAPolicy]:
         raise ValueError(f"policy {cls.name!r} is registered twice")
     POLICIES[cls.name] = cls
     return cls
-
-
-def build_policy(cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None) -> VLAPolicy:
-    """The policy for ``cfg`` (its class found by config type), with freezing applied. ``tokenizer`` must
-    have been through the class's ``prepare_tokenizer``; ``arch`` rebuilds recorded towers (checkpoints)."""
-    policy = policy_for_config(cfg)(cfg, tokenizer, arch=arch)
-    policy.apply_freeze()
-    return policy
-
-
-def policy_for_config(cfg: PolicyConfig) -> type[VLAPolicy]:
-    policy_class("cogact")  # registers all
-    for cls in POLICIES.values():
-        if type(cfg) is cls.config_class:
-            return cls
-    raise KeyError(f"no policy takes a {type(cfg).__name__}")
-
-
-def policy_class(name: str) -> type[VLAPolicy]:
-    from . import cogact, discrete, memvla, oft, pi0  # noqa: F401  (registers them)
-
-    if name not in POLICIES:
-        raise KeyError(f"unknown policy {name!r}; known: {', '.join(sorted(POLICIES))}")
-    return POLICIES[name]
-
-

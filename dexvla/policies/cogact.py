@@ -18,13 +18,26 @@ from transformers import PreTrainedTokenizerBase
 
 from ..models.diffusion import NoiseSchedule
 from ..models.dit import DIT_SIZES, DiT, dit_config
-from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy
+from .loss import Batch, masked_action_loss
 
 
 @dataclass
 class CogACTConfig(PolicyConfig):
+    """CogACT's head: a DiT denoising the chunk, conditioned on the ``<|action|>`` token's hidden state.
+
+    Args:
+        dit_size: the DiT preset: tiny (64 wide, 2 blocks) | S (384, 6) | B (768, 12) | L (1024, 24).
+        diffusion_steps: DDPM training timesteps N (>= 1).
+        noise_schedule: squaredcos_cap_v2 (cosine, Nichol & Dhariwal) | linear (betas 1e-4..0.02).
+        ddim_steps: DDIM sampling steps at inference (>= 1).
+        cfg_scale: classifier-free guidance scale at inference (1: no guidance).
+        cfg_dropout: probability of dropping the condition in training, in [0, 1] (teaches the unconditional branch).
+        repeated_diffusion_steps: noise draws per VLM forward in training (>= 1).
+    """
+
     horizon: int = 16
-    dit_size: str = "B"  # tiny | S | B | L
+    dit_size: str = "B"
     diffusion_steps: int = 100
     noise_schedule: str = "squaredcos_cap_v2"
     ddim_steps: int = 10

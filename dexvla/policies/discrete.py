@@ -18,11 +18,18 @@ from transformers import PreTrainedTokenizerBase
 
 from ..models.tokenizer import action_token_ids, add_special_tokens
 from ..models.vlm import new_cache, positions
-from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy
+from .loss import Batch, masked_action_loss
 
 
 @dataclass
 class DiscreteConfig(PolicyConfig):
+    """Discrete action tokens: each action dim of each step one of ``n_bins`` reserved tokens.
+
+    Args:
+        n_bins: bins (and reserved tokens) per action dim over the normalized range [-1, 1].
+    """
+
     horizon: int = 1
     n_bins: int = 256
 

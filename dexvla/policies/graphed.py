@@ -14,7 +14,8 @@ from typing import Any
 
 import torch
 
-from .base import Batch, VLAPolicy
+from .base import VLAPolicy
+from .loss import Batch
 
 GRAPHABLE = ("cogact", "oft", "pi0")
 

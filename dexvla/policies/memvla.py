@@ -25,19 +25,33 @@ from torch import nn
 from transformers import PreTrainedTokenizerBase
 
 from ..models.memory import CONSOLIDATIONS, FUSIONS, EpisodicMemory, MemoryConfig
-from .base import Batch, register_policy
+from .base import register_policy
 from .cogact import CogACTConfig, CogACTPolicy
+from .loss import Batch
 
 
 @dataclass
 class MemVLAConfig(CogACTConfig):
+    """MemoryVLA: CogACT's head plus a per-episode memory of earlier steps.
+
+    Args:
+        per_tokens: perceptual tokens pooled from each frame's image tokens.
+        mem_length: steps a memory keeps before it consolidates (>= 1).
+        retrieval_layers: cross-attention + MLP blocks of the retrieval.
+        memory_heads: attention heads of the pooling and the retrieval (must divide the LLM's width).
+        use_timestep_pe: add a sinusoidal encoding of each memory entry's age before retrieval.
+        fusion: gate (a learned sigmoid gate between current and retrieved tokens) | add (their sum).
+        consolidate: tome (merge the most similar adjacent entries) | fifo (drop the oldest).
+        group_size: consecutive frames of one episode per training group (>= 1; divides trainer.batch_size).
+    """
+
     per_tokens: int = 4
     mem_length: int = 16
     retrieval_layers: int = 2
     memory_heads: int = 4
     use_timestep_pe: bool = True
-    fusion: str = "gate"  # gate | add
-    consolidate: str = "tome"  # tome | fifo
+    fusion: str = "gate"
+    consolidate: str = "tome"
     group_size: int = 16
 
     def __post_init__(self) -> None:

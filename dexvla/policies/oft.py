@@ -21,13 +21,23 @@ from transformers import PreTrainedTokenizerBase
 
 from ..models.mlp_resnet import MLPResNet
 from ..models.vlm import block_mask
-from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy
+from .loss import Batch, masked_action_loss
 
 
 @dataclass
 class OFTConfig(PolicyConfig):
+    """OpenVLA-OFT's head: one learned slot per chunk step, decoded in parallel, regressed by an MLP-ResNet.
+
+    Args:
+        head_hidden: width of the MLP-ResNet head (0: the LLM's width).
+        head_blocks: residual blocks of the head.
+        use_proprio: feed the normalized state as one token after the prompt.
+        use_film: condition every vision layer on the prompt's mean text embedding (FiLM, zero-initialized).
+    """
+
     horizon: int = 8
-    head_hidden: int = 0  # 0: the LLM's width
+    head_hidden: int = 0
     head_blocks: int = 2
     use_proprio: bool = True
     use_film: bool = False

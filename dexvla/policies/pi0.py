@@ -20,16 +20,28 @@ from transformers import PreTrainedTokenizerBase
 
 from ..models.flow import ActionExpert, PrefixKV, euler_sample, expert_shape, flow_target, sample_time, sincos_embedding
 from ..models.vlm import block_mask, positions
-from .base import Batch, PolicyConfig, VLAPolicy, masked_action_loss, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy
+from .loss import Batch, masked_action_loss
 
 
 @dataclass
 class Pi0Config(PolicyConfig):
+    """pi0's head: a flow-matching action expert attending to every LLM layer's keys and values.
+
+    Args:
+        expert_hidden: the expert's width (0: half the LLM's width).
+        expert_intermediate: the expert's MLP width (0: 4x its width).
+        flow_steps: Euler steps of the flow at inference (>= 1).
+        time_alpha: alpha of the training time distribution t ~ Beta(time_alpha, time_beta) (> 0).
+        time_beta: beta of that distribution (> 0).
+        use_state: feed the normalized state as a token before the actions.
+    """
+
     horizon: int = 50
-    expert_hidden: int = 0  # 0: half the LLM's width
-    expert_intermediate: int = 0  # 0: 4x the expert's width
+    expert_hidden: int = 0
+    expert_intermediate: int = 0
     flow_steps: int = 10
-    time_alpha: float = 1.5  # t ~ Beta(time_alpha, time_beta)
+    time_alpha: float = 1.5
     time_beta: float = 1.0
     use_state: bool = True
 

@@ -17,11 +17,11 @@ import torch
 import torch.nn.functional as F
 from transformers import PreTrainedTokenizerBase
 
+from ..config import DEFAULT_TEMPLATE
 from ..data.transforms import TENSOR_KEYS
 from ..models.tokenizer import ACTION_QUERY, IMAGE_PAD, IMAGE_TOKEN, token_id
 
 log = logging.getLogger(__name__)
-DEFAULT_TEMPLATE = IMAGE_TOKEN + "\nWhat action should the robot take to {prompt}?"
 
 
 def resize_uint8(image: np.ndarray, size: int) -> np.ndarray:

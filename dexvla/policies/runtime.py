@@ -3,11 +3,12 @@
 ``act`` runs the same stages as training, in the same code: the observation's state goes through the
 Exp's transforms (normalize, pad), the processor tokenizes the prompt and stacks the views, the model
 predicts a normalized chunk, and ``pipeline.inverse`` maps it back to the dataset's action space: actions as
-the dataset recorded them, ready for the controller it names; the chunk's meaning is the dataset's.
+the dataset recorded them, ready for the controller it names; the chunk's meaning is the dataset's, and its
+gripper dims are clipped to the range the dataset's grippers span (:func:`gripper_range`).
 
-Before anything of a checkpoint is loaded, :func:`check_checkpoint` refuses a folder that is damaged (its
-manifest), names custom code, or whose exp.json disagrees with its norm stats: a refusal at load time, one
-line (:class:`~dexvla.train.checkpoint.CheckpointError`), instead of a failure of every request.
+Before anything of a checkpoint is loaded, :func:`~dexvla.policies.checkpoint.read_checkpoint` refuses a folder
+that is damaged (its manifest), names custom code, or whose exp.json disagrees with its norm stats: a refusal at
+load time, one line (:class:`~dexvla.checkpoint_files.CheckpointError`), instead of a failure of every request.
 """
 
 from __future__ import annotations
@@ -18,62 +19,28 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..data.errors import DexdataError
-from ..data.stats import NORM_STATS_FILE, NormStats
+from ..checkpoint_files import CheckpointError
+from ..data.stats import NormStats
 from ..data.transforms import PadDims
-from ..fields import from_dict
 from ..models.tokenizer import load_tokenizer
-from ..train import checkpoint as ckpt
-from ..train.checkpoint import CheckpointError
-from .base import VLAPolicy, build_policy, policy_class
+from ..models.weights import load_model_weights, read_tensors
+from .base import VLAPolicy
+from .checkpoint import read_checkpoint
 from .graphed import GRAPHABLE, GraphedPredict
-from .types import ACTION_MEANINGS, ActionChunk, Observation, PolicyInfo
+from .recipe import Recipe, checkpoint_recipe
+from .registry import build_policy
+from .types import ACTION_MEANINGS, ActionChunk, DatasetInfo, Observation, PolicyInfo
 
 __all__ = ["ACTION_MEANINGS", "ActionChunk", "CheckpointError", "Observation", "Policy", "PolicyInfo",
-           "check_checkpoint", "resolve_device"]
+           "gripper_range", "resolve_device"]
 
 
-def _named_folders(exp_json: dict[str, Any], model_json: dict[str, Any]) -> list[Path]:
-    """The local HF folders a checkpoint's config names (LLM, vision tower, tokenizer) that exist here."""
-    vlm = model_json.get("model", {}).get("vlm", {}) if isinstance(model_json.get("model"), dict) else {}
-    tok = exp_json.get("config", {}).get("tokenizer", {}) if isinstance(exp_json.get("config"), dict) else {}
-    names = [vlm.get("llm"), vlm.get("vision")] if isinstance(vlm, dict) else []
-    names.append(tok.get("path") if isinstance(tok, dict) else None)
-    return [Path(n) for n in names if isinstance(n, str) and n and Path(n).is_dir()]
-
-
-def check_checkpoint(folder: str | Path, verify: bool = False) -> tuple[dict[str, Any], dict[str, Any], NormStats]:
-    """What a checkpoint folder must pass before anything in it is loaded, in this order: its files match its
-    manifest (sizes; with ``verify`` the sha256 too: :func:`~dexvla.train.checkpoint.check_manifest`); no JSON of
-    it, nor of a local HF folder its config names, names custom code (``auto_map``); exp.json's dataset dims
-    agree with norm_stats.json (``state_dim`` with the state statistics, ``action_dim`` with the action ones).
-    Returns (exp.json, config.json, norm stats); raises CheckpointError (one line) otherwise."""
-    from ..exp.base import DatasetInfo
-
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ckpt.MissingCheckpointFile(f"{folder}: not a checkpoint folder")
-    ckpt.check_manifest(folder, verify=verify)
-    ckpt.refuse_custom_code(folder)
-    exp_json = ckpt.read_json_file(folder, ckpt.EXP_FILE)
-    model_json = ckpt.read_json_file(folder, ckpt.CONFIG_FILE)
-    for named in _named_folders(exp_json, model_json):
-        ckpt.refuse_custom_code(named)
-    exp_path, stats_path = folder / ckpt.EXP_FILE, folder / NORM_STATS_FILE
-    if not isinstance(exp_json.get("dataset"), dict):
-        raise CheckpointError(f"{exp_path}: lacks the 'dataset' section")
-    ds = from_dict(DatasetInfo, exp_json["dataset"], f"{exp_path}: dataset", base=DatasetInfo({}, 0, 0, [], [], 0.0))
-    try:
-        stats = NormStats.load(stats_path)
-    except DexdataError as e:
-        raise CheckpointError(str(e)) from None
-    if "action" not in stats.stats:
-        raise CheckpointError(f"{stats_path}: no 'action' statistics")
-    for key, field, dim in (("state", "state_dim", ds.state_dim), ("action", "action_dim", ds.action_dim)):
-        if key in stats.stats and stats.stats[key].dim != dim:
-            raise CheckpointError(f"{exp_path}: dataset.{field} is {dim}, but {stats_path} holds {key} statistics of "
-                                  f"{stats.stats[key].dim} dims: the two files do not belong together")
-    return exp_json, model_json, stats
+def gripper_range(stats: NormStats, dims: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of the dataset's gripper dims ``dims``: the smallest and largest value its actions hold there
+    (the action statistics' min and max; grippers stay absolute in every action mode), i.e. the dataset's own
+    convention, 0 (closed) .. 1 (open) in a twin's data. A predicted chunk's grippers are clipped to it."""
+    action = stats.stats["action"]
+    return (np.asarray(action.min, np.float32)[dims], np.asarray(action.max, np.float32)[dims])
 
 
 def resolve_device(device: str) -> torch.device:
@@ -91,51 +58,46 @@ def resolve_device(device: str) -> torch.device:
 
 
 class Policy:
-    """A trained dexvla checkpoint, ready to act. Build with :meth:`from_checkpoint`."""
+    """A trained dexvla checkpoint, ready to act. Build with :meth:`from_checkpoint`; ``recipe`` (the Exp, or a
+    :class:`~dexvla.policies.recipe.SavedRecipe`) builds its inference stages, ``name`` is what trained it."""
 
-    def __init__(self, model: VLAPolicy, exp: Any, dataset: dict[str, Any], tokenizer: Any, stats: NormStats,
-                 seed: int = 0, cuda_graphs: bool = True):
-        from ..exp.base import DatasetInfo
-
+    def __init__(self, model: VLAPolicy, recipe: Recipe, dataset: DatasetInfo, tokenizer: Any, stats: NormStats,
+                 seed: int = 0, cuda_graphs: bool = True, name: str = ""):
         self.model = model.eval()
-        self.exp = exp
-        self.dataset = from_dict(DatasetInfo, dataset, "exp.json dataset", base=DatasetInfo({}, 0, 0, [], [], 0.0))
-        self.cameras = dict(self.dataset.cameras)  # name -> dataset key, in model order
-        self.pipeline = exp.build_pipeline(stats, self.dataset)
+        self.recipe = recipe
+        self.name = name or model.name
+        self.dataset = dataset
+        self.cameras = dict(dataset.cameras)  # name -> dataset key, in model order
+        self.pipeline = recipe.build_pipeline(stats, dataset)
         pads = [st for st in self.pipeline.stages if isinstance(st, PadDims)]
         if len(pads) != 1:
             raise ValueError("the Exp's pipeline must hold one PadDims stage")
         self.pad = pads[0]
-        self.processor = exp.build_processor(tokenizer, model, list(self.cameras.values()))
+        self.processor = recipe.build_processor(tokenizer, model, list(self.cameras.values()))
         self.generator = torch.Generator(device=model.device).manual_seed(seed)
-        self.gripper_dims = list(self.dataset.non_delta_dims)
+        self.gripper_dims = dataset.gripper_dims
+        self.gripper_low, self.gripper_high = gripper_range(stats, self.gripper_dims)
         self.use_graphs = cuda_graphs and model.device.type == "cuda" and model.name in GRAPHABLE
         self.graphs: dict[tuple, GraphedPredict] = {}
 
     @classmethod
     def from_checkpoint(cls, folder: str | Path, device: str = "auto", seed: int = 0, cuda_graphs: bool = True,
                         dtype: torch.dtype | None = None, verify: bool = False) -> Policy:
-        """Load a checkpoint folder (safetensors + JSON only) once :func:`check_checkpoint` passes it (``verify``:
-        every file's sha256 against the manifest too); EMA weights are used when it has them. On a GPU the model
-        runs in ``dtype`` (default bf16) and, where it can, as captured CUDA graphs. A refused checkpoint raises
-        CheckpointError (one line, naming the file)."""
-        from ..exp.base import load_exp
-
-        folder = Path(folder)
-        _, model_json, stats = check_checkpoint(folder, verify=verify)
-        exp, saved = load_exp(folder, import_modules=not verify)  # a checkpoint verified is not trusted
-        tokenizer = load_tokenizer(folder)
-        cls_ = policy_class(model_json.get("policy", ""))
-        cfg = from_dict(cls_.config_class, model_json.get("model", {}), f"{folder / 'config.json'}: model")
-        exp.model = cfg
-        model = build_policy(cfg, tokenizer, arch=model_json.get("architecture"))
-        ckpt.load_model_weights(folder, model)
-        if (folder / ckpt.TRAINER_STATE / ckpt.EMA_FILE).exists():  # deploy the averaged weights
-            ema = ckpt.load_trainer_state(folder, restore_rng=False)["ema"]
-            model.load_state_dict(ema, strict=True)
+        """Load a checkpoint folder (safetensors + JSON only) once :func:`~dexvla.policies.checkpoint.read_checkpoint`
+        passes it (``verify``: every file's sha256 against the manifest too, and nothing the checkpoint names is
+        imported); EMA weights are used when it has them. On a GPU the model runs in ``dtype`` (default bf16) and,
+        where it can, as captured CUDA graphs. A refused checkpoint raises CheckpointError (one line, naming the
+        file)."""
+        ck = read_checkpoint(folder, verify=verify)
+        recipe = checkpoint_recipe(ck, import_modules=not verify)  # a checkpoint verified is not trusted
+        tokenizer = load_tokenizer(ck.folder)
+        model = build_policy(recipe.model, tokenizer, arch=ck.architecture)
+        load_model_weights(ck.folder, model)
+        if ck.ema_path is not None:  # deploy the averaged weights
+            model.load_state_dict(read_tensors(ck.ema_path), strict=True)
         dev = resolve_device(device)
         model.to(dev, dtype=dtype or (torch.bfloat16 if dev.type == "cuda" else torch.float32))
-        return cls(model, exp, saved["dataset"], tokenizer, stats, seed=seed, cuda_graphs=cuda_graphs)
+        return cls(model, recipe, ck.dataset, tokenizer, ck.stats, seed=seed, cuda_graphs=cuda_graphs, name=ck.exp)
 
     @property
     def horizon(self) -> int:
@@ -151,8 +113,7 @@ class Policy:
         return self.model.stateful
 
     def info(self) -> PolicyInfo:
-        name = self.exp.to_json()["exp"] if self.exp is not None else self.model.name
-        return self.dataset.policy_info(self.model.name, name, self.horizon, self.image_size, self.stateful)
+        return self.dataset.policy_info(self.model.name, self.name, self.horizon, self.image_size, self.stateful)
 
     def reset(self) -> None:
         """A new episode (clears MemoryVLA's memory)."""
@@ -207,8 +168,9 @@ class Policy:
         for i, obs in enumerate(observations):
             raw = self.pipeline.inverse({"actions": pred[i], "state": np.asarray(obs.state, np.float32).reshape(-1),
                                          "action_dim_mask": batch["action_dim_mask"][i].numpy()})
-            chunks.append(ActionChunk(np.asarray(raw["actions"], dtype=np.float32), self.dataset.action_meaning,
-                                      self.gripper_dims))
+            actions = np.array(raw["actions"], dtype=np.float32)
+            actions[:, self.gripper_dims] = np.clip(actions[:, self.gripper_dims], self.gripper_low, self.gripper_high)
+            chunks.append(ActionChunk(actions, self.dataset.action_meaning, list(self.gripper_dims)))
         return chunks
 
     def act(self, obs: Observation) -> ActionChunk:

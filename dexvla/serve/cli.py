@@ -9,7 +9,11 @@ import os
 import sys
 from pathlib import Path
 
-from .server import PolicyServer, ServeConfig
+from ..checkpoint_files import CheckpointError
+from ..data.errors import DexdataError
+from .protocol import Limits
+from .scripted import MeanActionPolicy, ScriptedPolicy
+from .server import PolicyServer, Servable, ServeConfig
 
 MALLOC_ARENAS = 2  # glibc malloc arenas of the server process (see limit_malloc_arenas)
 M_ARENA_MAX = -8  # glibc's mallopt parameter number
@@ -61,9 +65,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_serve)
 
 
-def load_servable(args: argparse.Namespace):  # noqa: ANN201
-    from .scripted import MeanActionPolicy, ScriptedPolicy
-
+def load_servable(args: argparse.Namespace) -> Servable:
+    """The policy ``args`` name: scripted, a checkpoint's mean action (neither loads torch) or its model."""
     if args.scripted is not None:
         if args.checkpoint is not None or args.mean_action or args.verify:
             raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action / --verify")
@@ -74,7 +77,7 @@ def load_servable(args: argparse.Namespace):  # noqa: ANN201
         raise FileNotFoundError(f"{args.checkpoint}: not a checkpoint folder")
     if args.mean_action:
         return MeanActionPolicy.from_checkpoint(args.checkpoint, verify=args.verify)
-    from ..policies.runtime import Policy
+    from ..policies.runtime import Policy  # torch and transformers (~2 s, ~200 MB): only to serve a model
 
     return Policy.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
                                   cuda_graphs=not args.no_cuda_graphs, verify=args.verify)
@@ -95,13 +98,8 @@ def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from .protocol import Limits
-
     limit_malloc_arenas()
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
-    from ..data.errors import DexdataError
-    from ..train.checkpoint import CheckpointError
-
     try:
         policy = load_servable(args)
     except (CheckpointError, DexdataError, ValueError, FileNotFoundError, KeyError) as e:  # a refused checkpoint
@@ -123,6 +121,6 @@ def _serve(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"error: cannot bind {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
         return 2
-    print(f"serving {server.info.policy} ({server.info.model}) on {server.url}", flush=True)
+    print(server.serving_line, flush=True)
     server.serve_forever()
     return 0

@@ -23,6 +23,7 @@ gripper dims are always absolute):
 
 from __future__ import annotations
 
+import base64
 import http.client
 import json
 import socket
@@ -34,8 +35,10 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 
+from ..data.transforms import from_delta
 from ..policies.types import ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, MSGPACK, check_actions, encode_image, raw_image
 
@@ -112,8 +115,6 @@ class PolicyClient:
     def _decoded(self, status: int, ctype: str, data: bytes) -> dict[str, Any]:
         try:
             if ctype.startswith("application/msgpack") or ctype.startswith("application/x-msgpack"):
-                import msgpack
-
                 obj = msgpack.unpackb(data, raw=False)
             else:
                 obj = json.loads(data)
@@ -151,12 +152,8 @@ class PolicyClient:
         if obs.step is not None:
             body["step"] = int(obs.step)
         if self.fmt == "msgpack":
-            import msgpack
-
             payload, ctype = msgpack.packb(body, use_bin_type=True), MSGPACK
         else:
-            import base64
-
             for im in images.values():
                 im["data"] = base64.b64encode(im["data"]).decode()
             payload, ctype = json.dumps(body).encode(), JSON
@@ -197,8 +194,6 @@ def multipart(parts: list[tuple[str, str | None, bytes]], boundary: str) -> byte
 
 def absolute(chunk: ActionChunk, state: np.ndarray) -> np.ndarray:
     """A chunk in absolute terms, integrated with the meaning it came with."""
-    from ..data.transforms import from_delta
-
     return np.asarray(from_delta(chunk.actions, np.asarray(state, np.float32).reshape(-1), chunk.meaning,
                                  chunk.gripper_dims), dtype=np.float32)
 

@@ -28,8 +28,10 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
+import msgpack
 import multipart
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 JSON = "application/json"
 MSGPACK = "application/msgpack"
@@ -96,8 +98,6 @@ class Limits:
 # ---------------------------------------------------------------------------------------------- images
 def decode_image(raw: bytes, where: str, limits: Limits) -> np.ndarray:
     """PNG/JPEG bytes -> uint8 HxWx3; the size is checked from the header before any pixel is decoded."""
-    from PIL import Image, UnidentifiedImageError
-
     if not raw:
         raise RequestError(400, f"{where}: empty image")
     limit = limits.pixels
@@ -121,8 +121,6 @@ def decode_image(raw: bytes, where: str, limits: Limits) -> np.ndarray:
 
 def encode_image(image: np.ndarray, fmt: str = "png", quality: int = 95) -> bytes:
     """uint8 HxWx3 -> PNG (lossless, default) or JPEG bytes."""
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buf, format=fmt.upper(),
                                                            **({"quality": quality} if fmt == "jpeg" else {}))
@@ -327,8 +325,6 @@ def decode_body(body: bytes, content_type: str) -> dict[str, Any]:
     kind = content_type.split(";")[0].strip().lower()
     try:
         if kind in MSGPACK_TYPES:
-            import msgpack
-
             obj = msgpack.unpackb(body, raw=False, strict_map_key=True)
         elif kind == JSON or kind == "":
             obj = json.loads(body)
@@ -372,8 +368,6 @@ def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
 
 def encode_body(obj: dict[str, Any], kind: str) -> bytes:
     if kind in MSGPACK_TYPES:
-        import msgpack
-
         return msgpack.packb(obj, use_bin_type=True)
     return json.dumps(obj, allow_nan=False).encode()
 

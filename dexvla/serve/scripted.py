@@ -19,6 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from ..data.transforms import from_delta
+from ..fields import from_dict
+from ..policies.checkpoint import read_checkpoint
 from ..policies.types import ActionChunk, Observation, PolicyInfo
 
 FAULTS = ("", "nan", "shape", "crash", "hang", "error")
@@ -28,8 +31,26 @@ FAULTS = ("", "nan", "shape", "crash", "hang", "error")
 class ScriptedSpec:
     """``actions[k] = base + (k + 1) * rate`` for dims that move, where ``base`` is the state for absolute
     chunks and 0 for delta/relative ones; gripper dims hold ``gripper``. With ``fault`` the policy turns bad
-    after ``fault_after`` good chunks: ``nan`` answers NaN, ``shape`` one dim too many, ``crash`` kills its
-    process, ``hang`` sleeps ``hang_s``, ``error`` raises."""
+    after ``fault_after`` good chunks.
+
+    Args:
+        state_dim: dims of the state and of each action.
+        horizon: actions per chunk.
+        rate: what each step of a chunk adds to a moving dim.
+        meaning: absolute | delta | relative, the chunks' meaning.
+        gripper_dims: the dims that are grippers (they hold ``gripper``).
+        gripper: the value every gripper dim holds.
+        cameras: the camera names the policy takes, in order.
+        image_size: pixels per side of the image the policy says it consumes.
+        camera_size: [height, width] the cameras record ([]: unknown).
+        controller: the controller the actions are for ("": unknown).
+        fault: "" (none) | nan (answers NaN) | shape (one dim too many) | crash (kills its process) | hang (sleeps
+            hang_s) | error (raises).
+        fault_after: good chunks before the fault starts.
+        hang_s: seconds a hang lasts.
+        stateful: count steps per session (a stand-in for MemoryVLA's memory).
+        latency_s: seconds one chunk takes (to model a slow policy).
+    """
 
     state_dim: int = 4
     horizon: int = 4
@@ -39,13 +60,13 @@ class ScriptedSpec:
     gripper: float = 1.0
     cameras: list[str] = field(default_factory=lambda: ["main"])
     image_size: int = 64
-    camera_size: list[int] = field(default_factory=list)  # [height, width] the cameras record ([]: unknown)
-    controller: str = ""  # the controller the actions are for ("" = unknown)
+    camera_size: list[int] = field(default_factory=list)
+    controller: str = ""
     fault: str = ""
     fault_after: int = 0
     hang_s: float = 3600.0
-    stateful: bool = False  # count steps per session (a stand-in for MemoryVLA's memory)
-    latency_s: float = 0.0  # time one chunk takes (to model a slow policy)
+    stateful: bool = False
+    latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fault not in FAULTS:
@@ -60,8 +81,6 @@ class ScriptedPolicy:
 
     @classmethod
     def from_json(cls, text: str) -> ScriptedPolicy:
-        from ..fields import from_dict
-
         try:
             data = json.loads(text)
         except ValueError as e:
@@ -138,17 +157,13 @@ class MeanActionPolicy:
 
     @classmethod
     def from_checkpoint(cls, folder: str | Path, verify: bool = False) -> MeanActionPolicy:
-        """The mean action of a checkpoint that :func:`~dexvla.policies.runtime.check_checkpoint` passes (the same
+        """The mean action of a checkpoint that :func:`~dexvla.policies.checkpoint.read_checkpoint` passes (the same
         checks as a model's load: manifest, with ``verify`` every file's sha256, no custom code, dims that agree
-        with the norm stats); CheckpointError (one line) otherwise. No model is built."""
-        from ..policies.runtime import check_checkpoint
-
-        folder = Path(folder)
-        saved, model, stats = check_checkpoint(folder, verify=verify)
-        info = _checkpoint_info(folder, saved, model)
-        mean = np.asarray(stats.stats["action"].mean, dtype=np.float32).reshape(-1)
-        base = PolicyInfo(**{**info.__dict__, "policy": "mean_action", "model": f"mean action of {folder.name}"})
-        return cls(base, mean, stats.action_mode, list(stats.periodic_dims))
+        with the norm stats); CheckpointError (one line) otherwise. No model is built, nor torch loaded."""
+        ck = read_checkpoint(folder, verify=verify)
+        info = ck.policy_info(policy="mean_action", model=f"mean action of {ck.folder.name}")
+        mean = np.asarray(ck.stats.stats["action"].mean, dtype=np.float32).reshape(-1)
+        return cls(info, mean, ck.stats.action_mode, list(ck.stats.periodic_dims))
 
     def info(self) -> PolicyInfo:
         return self._info
@@ -163,8 +178,6 @@ class MeanActionPolicy:
         pass
 
     def act_batch(self, observations: list[Observation]) -> list[ActionChunk]:
-        from ..data.transforms import from_delta
-
         i = self._info
         chunk = np.repeat(self.mean[None], i.horizon, axis=0)
         out = []
@@ -173,15 +186,3 @@ class MeanActionPolicy:
             a = from_delta(chunk, state, self.mode, i.gripper_dims, self.periodic)
             out.append(ActionChunk(np.asarray(a, dtype=np.float32), i.meaning, list(i.gripper_dims)))
         return out
-
-
-def _checkpoint_info(folder: Path, saved: dict[str, Any], model: dict[str, Any]) -> PolicyInfo:
-    """A checkpoint's :class:`PolicyInfo` from its exp.json (``saved``) and config.json (``model``), no model built."""
-    from ..exp.base import DatasetInfo
-    from ..fields import from_dict
-
-    ds = from_dict(DatasetInfo, saved["dataset"], f"{folder / 'exp.json'}: dataset",
-                   base=DatasetInfo({}, 0, 0, [], [], 0.0))
-    cfg = model.get("model", {})
-    return ds.policy_info(str(model.get("policy", "")), str(saved.get("exp", "")), int(cfg.get("horizon", 1)),
-                          int(cfg.get("vlm", {}).get("image_size", 224)))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hmac
 import logging
 import queue
+import signal
 import threading
 import time
 import weakref
@@ -33,14 +34,15 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 
+from ..config import InferenceConfig
 from ..policies.types import ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, MSGPACK_TYPES, ActRequest, Limits, RequestError, decode_body, encode_body, \
     parse_act, parse_process_frame
 from .transport import Head, HttpServer, Reply, Request, TransportConfig, error_reply
 
 log = logging.getLogger("dexvla.serve")
-DEFAULT_PORT = 8000
 MAX_SESSIONS = 1024
+_INFERENCE = InferenceConfig()  # the defaults ServeConfig shares with an Exp's inference section
 
 
 class Servable(Protocol):
@@ -74,13 +76,13 @@ class ServeConfig:
         limits: what one request may hold (sizes, images, pixels).
     """
 
-    host: str = "127.0.0.1"
-    port: int = DEFAULT_PORT
-    token: str = ""
+    host: str = _INFERENCE.host
+    port: int = _INFERENCE.port
+    token: str = _INFERENCE.token
     threads: int = 16
     max_connections: int = 256
-    max_batch: int = 1
-    batch_wait_ms: float = 2.0
+    max_batch: int = _INFERENCE.max_batch
+    batch_wait_ms: float = _INFERENCE.batch_wait_ms
     idle_timeout_s: float = 60.0
     request_timeout_s: float = 30.0
     limits: Limits = field(default_factory=Limits)
@@ -353,6 +355,12 @@ class PolicyServer:
         host = self.config.host if self.config.host not in ("0.0.0.0", "") else "127.0.0.1"
         return f"http://{host}:{self.port}"
 
+    @property
+    def serving_line(self) -> str:
+        """``serving POLICY (MODEL) on URL``: what the command lines print once, on stdout, before serving (a
+        launcher waits for it; :meth:`serve_forever` itself says nothing)."""
+        return f"serving {self.info.policy} ({self.info.model}) on {self.url}"
+
     def start(self) -> PolicyServer:
         """Serve on a background thread; returns at once."""
         self.thread = threading.Thread(target=self.http.serve, name="dexvla-server", daemon=True)
@@ -361,11 +369,8 @@ class PolicyServer:
 
     def serve_forever(self) -> None:
         """Serve until Ctrl-C / SIGTERM (from the main thread) or :meth:`shutdown` (from another)."""
-        import signal
-
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=self.http.stop).start())
-        log.info("serving %s (%s) on %s", self.info.policy, self.info.model, self.url)
         try:
             self.http.serve()
         except KeyboardInterrupt:

@@ -40,6 +40,8 @@ import torch.distributed as tdist
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
+from ..config import STRATEGIES
+
 __all__ = [
     "DistInfo",
     "setup",
@@ -57,7 +59,6 @@ __all__ = [
     "log",
 ]
 
-STRATEGIES = ("ddp", "fsdp")
 DEVICES = ("auto", "cpu", "cuda")
 
 _F = TypeVar("_F", bound=Callable[..., Any])
@@ -168,7 +169,8 @@ def teardown() -> None:
 
 
 def _fsdp_api() -> tuple[Callable[..., Any], type]:
-    """``fully_shard`` and ``MixedPrecisionPolicy`` from wherever this torch keeps them."""
+    """``fully_shard`` and ``MixedPrecisionPolicy`` from wherever this torch keeps them (imported here, when FSDP is
+    asked for: torch.distributed.fsdp costs ~0.6 s to import, and its home depends on the torch version)."""
     try:
         from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
     except ImportError:  # torch < 2.6 has FSDP2 under its composable API only
@@ -214,7 +216,7 @@ def wrap_model(
         device_ids = [info.device.index] if info.device.type == "cuda" else None
         return DistributedDataParallel(model, device_ids=device_ids, find_unused_parameters=find_unused_parameters)
 
-    from torch.distributed.device_mesh import init_device_mesh
+    from torch.distributed.device_mesh import init_device_mesh  # FSDP only, like _fsdp_api's imports
 
     fully_shard, MixedPrecisionPolicy = _fsdp_api()
     kwargs: dict[str, Any] = {"mesh": init_device_mesh(info.device.type, (info.world_size,))}

@@ -2,9 +2,11 @@
 
 One optimizer step = ``grad_accum`` micro-batches (gradient sync only on the last), then clipping,
 AdamW, the schedule and the EMA. bf16 autocast on GPU, fp32 on the CPU. Every ``log_every`` steps the
-losses of the interval are averaged over processes and written to the progress bar, to
-``metrics.jsonl`` and to TensorBoard when it is installed; every ``save_every`` steps (and at the end) a
-checkpoint is written and the callbacks run on it.
+losses of the interval are averaged over processes and written to ``metrics.jsonl``, to the progress
+(:mod:`dexvla.train.progress`: a bar on a terminal, plain lines in a log) and, with ``trainer.tensorboard``, to
+TensorBoard (a warning when it is not installed); every ``save_every`` steps (and at the end) a checkpoint is
+written and the callbacks run on it. The loop knows the config's trainer section and the policies' loss
+weights only: it loads no policy and no Exp.
 
 Resuming restores weights, optimizer, schedule, EMA, every RNG and the data position (epoch and
 batches into it): on the CPU a resumed run reproduces the uninterrupted run's losses bit for bit. The
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,13 +26,15 @@ from typing import Any, Callable, Iterator, Protocol
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
+from ..config import TrainerConfig
 from ..data.fsio import BadLine, append_line, read_jsonl, write_atomic
-from ..exp.config import TrainerConfig
+from ..policies.loss import batch_loss_weight
 from . import dist
-from ..policies.base import batch_loss_weight
 from .optim import EMA
+from .progress import Progress
+
+log = logging.getLogger("dexvla.train")
 
 
 class Callback(Protocol):
@@ -117,19 +122,22 @@ def cut_metrics(path: Path, step: int) -> int:
 
 
 class MetricsLog:
-    """metrics.jsonl (+ TensorBoard when installed), rank 0 only. Each line is appended and fsynced by
-    :func:`dexvla.data.fsio.append_line`, which first cuts off a line torn by a kill."""
+    """metrics.jsonl (+ TensorBoard when asked for), rank 0 only. Each line is appended and fsynced by
+    :func:`dexvla.data.fsio.append_line`, which first cuts off a line torn by a kill. TensorBoard asked for but not
+    installed is one warning, and the run goes on without it."""
 
     def __init__(self, output_dir: Path, enabled: bool, tensorboard: bool):
         self.path = output_dir / METRICS_FILE
         self.enabled = enabled
         self.writer = None
         if enabled and tensorboard:
-            try:
+            try:  # an optional dependency (the tensorboard package), so imported only when asked for
                 from torch.utils.tensorboard import SummaryWriter
+            except ImportError as e:
+                log.warning("trainer.tensorboard is true, but TensorBoard cannot be loaded (%s: pip install "
+                            "tensorboard): logging to %s only", e, self.path)
+            else:
                 self.writer = SummaryWriter(str(output_dir / "tensorboard"))
-            except ImportError:
-                pass
 
     def write(self, step: int, values: dict[str, float]) -> None:
         if not self.enabled:
@@ -215,15 +223,14 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
 
     ``save(state)`` writes a checkpoint (called on every rank: FSDP gathers collectively; only rank 0
     writes) and returns its folder."""
-    log = MetricsLog(output_dir, info.is_main, cfg.tensorboard)
+    metrics = MetricsLog(output_dir, info.is_main, cfg.tensorboard)
     batch_size = loader.batch_size or 1
     per_epoch = len(loader)
     if per_epoch == 0:
         raise ValueError(f"the dataset gives no full batch of {batch_size} per process: lower trainer.batch_size")
     sampler.start(state.epoch, state.batches_into_epoch * batch_size)
     batches = iter(loader)
-    bar = tqdm(total=cfg.max_steps, initial=state.step, desc="train", unit="step", dynamic_ncols=True,
-               disable=not (cfg.progress and info.is_main))
+    progress = Progress(cfg.max_steps, initial=state.step, enabled=cfg.progress and info.is_main)
     window = Window()
     t_window, samples_window = time.perf_counter(), 0
     model.train()
@@ -245,15 +252,14 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
             if ema is not None:
                 ema.update(policy)
             state.step += 1
-            bar.update(1)
+            progress.step()
             if state.step % cfg.log_every == 0 or state.step == cfg.max_steps:
                 values = dist.all_reduce_mean(window.means(), info)
                 elapsed = time.perf_counter() - t_window
                 values["lr"] = optimizer.param_groups[0]["lr"]
                 values["samples_per_s"] = samples_window / max(elapsed, 1e-9)
-                log.write(state.step, values)
-                bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}",
-                                sps=f"{values['samples_per_s']:.1f}")
+                metrics.write(state.step, values)
+                progress.report(state.step, values)
                 window, t_window, samples_window = Window(), time.perf_counter(), 0
             if state.step % cfg.save_every == 0 or state.step == cfg.max_steps:
                 window.check()
@@ -262,9 +268,9 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
                     for cb in callbacks:
                         result = cb.on_checkpoint(state.step, path)
                         if result:
-                            log.write(state.step, {k: float(v) for k, v in result.items()})
+                            metrics.write(state.step, {k: float(v) for k, v in result.items()})
                 dist.barrier(info)
     finally:
-        bar.close()
-        log.close()
+        progress.close()
+        metrics.close()
     return state

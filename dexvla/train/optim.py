@@ -9,12 +9,15 @@ warmup over ``warmup_steps`` then cosine / linear decay to ``min_lr_ratio`` of t
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
-from ..exp.config import OptimizerConfig
-from ..policies.base import VLAPolicy
+from ..config import OptimizerConfig
+
+if TYPE_CHECKING:  # its type only: the loop imports this module without loading any policy
+    from ..policies.base import VLAPolicy
 
 
 def param_groups(policy: VLAPolicy, cfg: OptimizerConfig) -> list[dict]:

@@ -1,10 +1,11 @@
 """Scoring submissions in twins: suites, the evaluator, results and reports (see DESIGN.md, "Submission and
 evaluation")."""
 
-from .results import compare, load_results, success_table, summarize, wilson
+from .results import compare, load_results, rate_difference, success_table, summarize, verdict, wilson
 from .runner import EvalConfig, evaluate
 from .submission import ServerProcess, for_checkpoint
 from .suites import SUITES, Episode, Suite, SuiteEntry, get_suite, register_suite
 
 __all__ = ["EvalConfig", "Episode", "SUITES", "ServerProcess", "Suite", "SuiteEntry", "compare", "evaluate",
-           "for_checkpoint", "get_suite", "load_results", "register_suite", "success_table", "summarize", "wilson"]
+           "for_checkpoint", "get_suite", "load_results", "rate_difference", "register_suite", "success_table",
+           "summarize", "verdict", "wilson"]

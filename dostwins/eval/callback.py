@@ -21,8 +21,11 @@ log = logging.getLogger("dostwins.eval")
 
 
 class TwinEvalCallback:
-    def __init__(self, suite: str = "demo", episodes: int | None = 5, every: int = 1, device: str = "cpu",
-                 scheme: str = "sync", workers: int = 1, max_steps: int | None = None, video: bool = False):
+    def __init__(self, suite: str = EvalConfig.suite, episodes: int | None = 5, every: int = 1, device: str = "cpu",
+                 scheme: str = EvalConfig.scheme, workers: int = EvalConfig.workers,
+                 max_steps: int | None = EvalConfig.max_steps, video: bool = False):
+        """The evaluation's settings default to :class:`EvalConfig`'s, but for a short suite run (5 episodes per
+        entry), no videos, and serving on the CPU."""
         if every < 1:
             raise ValueError(f"every must be >= 1, got {every}")
         self.config = EvalConfig(suite=suite, episodes=episodes, scheme=scheme, workers=workers, video=video,

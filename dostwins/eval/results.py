@@ -8,9 +8,16 @@ and stays; its ``infra_error`` says the episode could not be scored for a reason
 submission's (the policy server at a URL unreachable or gone, an evaluator error): such an episode is
 not counted and is run again on resume.
 
+An episode that ran out of steps has the failure ``horizon reached: ...`` with the progress it reached
+(records written before that reason existed get it when read).
+
 ``DIR/results.json`` holds per task: the episodes scored, successes, the success rate with its Wilson 95%
 interval, the mean of every progress metric, the per-episode table, and apart from those the episodes
 ``not_run`` (count, reasons, table).
+
+Two success rates are told apart by Newcombe's hybrid score interval for their difference (built from the
+two Wilson intervals; Newcombe 1998, method 10): when it holds 0 the episodes do not distinguish them.
+:func:`compare` (``dostwins eval compare``) and the end-to-end demo give that one verdict.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from dexvla.data.fsio import BadLine, append_line, read_jsonl
 EPISODES_FILE = "episodes.jsonl"
 RESULTS_FILE = "results.json"
 Z95 = 1.959963984540054
+HORIZON = "horizon reached"  # the failure kind of an episode that ran out of steps
+NOT_DISTINGUISHABLE = "not distinguishable"  # the verdict on two success rates the episodes do not tell apart
 
 
 def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -37,6 +46,13 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def horizon_reason(steps: int, progress: dict[str, float], limit: str = "") -> str:
+    """The failure of an episode that ran out of steps: ``horizon reached: not done after 24 steps (max_steps
+    24); progress lifted 0.00, reach 0.41``."""
+    reached = ", ".join(f"{k} {float(v):.2f}" for k, v in (progress or {}).items()) or "none measured"
+    return f"{HORIZON}: not done after {steps} steps" + (f" ({limit})" if limit else "") + f"; progress {reached}"
 
 
 def read_records(out: Path) -> dict[str, dict[str, Any]]:
@@ -59,12 +75,15 @@ def read_records(out: Path) -> dict[str, dict[str, Any]]:
 
 
 def _upgrade(rec: dict[str, Any]) -> dict[str, Any]:
-    """Records written before ``infra_error``: ``infra: true`` with the reason in ``failure``."""
+    """Records written before ``infra_error``: ``infra: true`` with the reason in ``failure``; before the
+    ``horizon reached`` reason: an episode that ran steps and neither succeeded nor failed otherwise."""
     if "infra" in rec:
         infra = rec.pop("infra")
         if infra and not rec.get("infra_error"):
             rec["infra_error"], rec["failure"] = rec.get("failure") or "unreachable", None
     rec.setdefault("infra_error", None)
+    if not rec.get("success") and not rec.get("failure") and not rec["infra_error"] and rec.get("steps"):
+        rec["failure"] = horizon_reason(rec["steps"], rec.get("progress") or {})
     return rec
 
 
@@ -178,22 +197,45 @@ def not_run_line(results: dict[str, Any]) -> str | None:
     return f"{n} episode{'s' if n != 1 else ''} not run: {', '.join(parts)}; rerun with --resume"
 
 
+def rate_difference(k_a: int, n_a: int, k_b: int, n_b: int, z: float = Z95) -> tuple[float, float, float]:
+    """``(d, lo, hi)``: the difference ``d`` of success rates B - A and Newcombe's hybrid score interval for it
+    (95% by default): ``lo = d - sqrt((p_b - l_b)^2 + (u_a - p_a)^2)``, ``hi = d + sqrt((u_b - p_b)^2 + (p_a -
+    l_a)^2)`` with ``[l, u]`` each rate's Wilson interval. ``(0, -1, 1)`` when either has no episodes."""
+    if n_a == 0 or n_b == 0:
+        return 0.0, -1.0, 1.0
+    p_a, p_b = k_a / n_a, k_b / n_b
+    (l_a, u_a), (l_b, u_b) = wilson(k_a, n_a, z), wilson(k_b, n_b, z)
+    d = p_b - p_a
+    return d, d - math.hypot(p_b - l_b, u_a - p_a), d + math.hypot(u_b - p_b, p_a - l_a)
+
+
+def verdict(a: dict[str, Any], b: dict[str, Any], names: tuple[str, str] = ("A", "B")) -> str:
+    """What the episodes of two summaries (a task's or ``overall``) support: ``"B is better"``, ``"A is better"``
+    or ``"not distinguishable"`` (the 95% interval of the difference holds 0), by :func:`rate_difference`."""
+    _d, lo, hi = rate_difference(a["successes"], a["episodes"], b["successes"], b["episodes"])
+    if lo > 0:
+        return f"{names[1]} is better"
+    if hi < 0:
+        return f"{names[0]} is better"
+    return NOT_DISTINGUISHABLE
+
+
 def compare(a: dict[str, Any], b: dict[str, Any], names: tuple[str, str] = ("A", "B")) -> str:
-    """Two results side by side per task: rates, intervals, the difference, and whether the intervals are
-    apart (a difference the episodes support)."""
-    rows = [f"{'task':<20} {names[0]:>22} {names[1]:>22} {'B - A':>8}  intervals"]
-    for task in sorted(set(a["tasks"]) | set(b["tasks"])):
-        ta, tb = a["tasks"].get(task), b["tasks"].get(task)
-
-        def cell(t):
-            if t is None:
-                return "-"
-            return "{:.1%} [{:.0%},{:.0%}] n={}".format(t["success_rate"], *t["ci95"], t["episodes"])
-
-        if ta is None or tb is None:
-            rows.append(f"{task:<20} {cell(ta):>22} {cell(tb):>22} {'-':>8}  -")
+    """Two results side by side per task and overall: rates with their intervals, the difference B - A with its
+    95% interval, and the :func:`verdict` the episodes support."""
+    rows = [f"{'task':<20} {names[0]:>22} {names[1]:>22} {'B - A [95% CI]':>26}  verdict"]
+    tasks = [(t, a["tasks"].get(t), b["tasks"].get(t)) for t in sorted(set(a["tasks"]) | set(b["tasks"]))]
+    for task, ta, tb in tasks + [("overall", a.get("overall"), b.get("overall"))]:
+        if ta is None or tb is None or not ta["episodes"] or not tb["episodes"]:
+            rows.append(f"{task:<20} {_cell(ta):>22} {_cell(tb):>22} {'-':>26}  -")
             continue
-        diff = tb["success_rate"] - ta["success_rate"]
-        apart = ta["ci95"][1] < tb["ci95"][0] or tb["ci95"][1] < ta["ci95"][0]
-        rows.append(f"{task:<20} {cell(ta):>22} {cell(tb):>22} {diff:>+8.1%}  {'apart' if apart else 'overlap'}")
+        d, lo, hi = rate_difference(ta["successes"], ta["episodes"], tb["successes"], tb["episodes"])
+        diff = f"{d:+.1%} [{lo:+.1%},{hi:+.1%}]"
+        rows.append(f"{task:<20} {_cell(ta):>22} {_cell(tb):>22} {diff:>26}  {verdict(ta, tb, names)}")
     return "\n".join(rows)
+
+
+def _cell(t: dict[str, Any] | None) -> str:
+    if t is None:
+        return "-"
+    return "{:.1%} [{:.0%},{:.0%}] n={}".format(t["success_rate"], *t["ci95"], t["episodes"])

@@ -2,10 +2,11 @@
 
 Each episode: wait until the server answers (up to ``connect_timeout``), reset the twin with the episode's
 seed, then step it with the actions a :class:`~dexvla.serve.client.DexClient` makes of the server's chunks
-until the task succeeds or its horizon runs out. Whatever the policy does wrong ends its episode with a
-reason (the record's ``failure``) and never the evaluation: ``timeout`` (no answer within
-``step_timeout``), ``connection lost`` (a server the evaluator runs died mid-episode: it is restarted for
-the next one), ``server error`` (a 5xx/4xx answer), ``malformed actions`` (wrong shape, NaN).
+until the task succeeds or its horizon runs out. Every episode that does not succeed has a reason (the
+record's ``failure``), and none ends the evaluation: ``horizon reached`` (the steps ran out; with the
+progress reached), ``timeout`` (no answer within ``step_timeout``), ``connection lost`` (a server the
+evaluator runs died mid-episode: it is restarted for the next one), ``server error`` (a 5xx/4xx answer),
+``malformed actions`` (wrong shape, NaN).
 
 What is not the policy's doing leaves its episode unscored (the record's ``infra_error``; not counted in
 the success rate, run again on resume): ``unreachable`` (no server at the episode's start within
@@ -13,9 +14,15 @@ the success rate, run again on resume): ``unreachable`` (no server at the episod
 away mid-episode), ``evaluator error``. Once a URL's server is unreachable the evaluation stops: the
 episodes left are recorded ``not attempted`` rather than each waiting ``connect_timeout`` for it.
 
-The twin's controller comes from the server's ``/v1/info``: the controller the actions were recorded for;
-chunks whose meaning is ``delta`` or ``relative`` are integrated into absolute targets by the client, so
-those run on the absolute counterpart (``ee_delta`` -> ``ee_abs``).
+The twin's controller comes from the server's ``/v1/info``: the controller the actions were recorded for
+(:data:`~dostwins.robots.controllers.DEFAULT_CONTROLLER` when it names none); chunks whose meaning is
+``delta`` or ``relative`` are integrated into absolute targets by the client, so those run on the
+controller's ``absolute_form`` (``ee_delta`` -> ``ee_abs``). Its views are the policy's cameras, at the size
+they were recorded (``camera_sizes``).
+
+Resuming an evaluation whose episodes are all recorded starts no server: the results are summarized from
+the records and the policy ``eval.json`` recorded. Off a terminal progress is a plain line every ~10 s
+(:class:`dostwins.progress.Progress`).
 """
 
 from __future__ import annotations
@@ -32,18 +39,19 @@ from typing import Any
 
 import numpy as np
 
+from dexvla.data.imagesize import ImageSize
 from dexvla.policies.types import PolicyInfo
 from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
 
+from ..progress import Progress
+from ..robots.controllers import DEFAULT_CONTROLLER, controller_class
 from ..tied import exit_with_parent
-from .results import append_record, read_records, reason_kind, summarize, write_results
+from .results import append_record, horizon_reason, read_records, reason_kind, summarize, write_results
 from .submission import ServerProcess, wait_healthy
 from .suites import Episode, get_suite
 
 log = logging.getLogger("dostwins.eval")
 META_FILE = "eval.json"
-ABSOLUTE_OF = {"ee_delta": "ee_abs"}
-DEFAULT_CONTROLLER = "ee_abs"
 
 
 @dataclass
@@ -58,7 +66,7 @@ class EvalConfig:
     connect_timeout: float = 30.0  # seconds to wait for an unreachable server before an episode
     video: bool = True
     max_steps: int | None = None  # cap every episode (default: the task's horizon); for quick checks
-    controller: str = ""  # override the controller the server's info names
+    controller: str = ""  # override the controller the server's info names (one of dostwins.robots.controllers)
     token: str = ""
     render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
 
@@ -67,6 +75,8 @@ class EvalConfig:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.controller:
+            controller_class(self.controller)
 
 
 @dataclass
@@ -75,16 +85,24 @@ class TwinSetup:
 
     controller: str
     views: tuple[str, ...]
-    size: tuple[int, int] | None  # (width, height) of every view, as the policy's data was recorded
+    size: ImageSize | None  # every view's, as the policy's data was recorded (None: the scene's camera sizes)
     render_mode: str | None = None  # every camera's render mode (None: the scene's per camera)
+
+    def to_json(self) -> dict[str, Any]:
+        """As ``eval.json`` records it (``size`` as ``[width, height]``, the order it has always had there)."""
+        return {"controller": self.controller, "views": list(self.views),
+                "size": self.size.to_wh() if self.size else None, "render_mode": self.render_mode}
 
 
 def twin_setup(info: PolicyInfo, controller: str = "", render_mode: str | None = None) -> TwinSetup:
+    """The twin a policy's ``/v1/info`` asks for: its controller (``controller`` overrides it; the absolute form
+    of it for chunks that are not absolute), its cameras as views, at their recorded ``[height, width]``."""
     c = controller or info.controller or DEFAULT_CONTROLLER
     if info.meaning != "absolute":
-        c = ABSOLUTE_OF.get(c, c)
+        c = controller_class(c).absolute_form
     sizes = [info.camera_sizes[v] for v in info.cameras if v in info.camera_sizes]
-    return TwinSetup(c, tuple(info.cameras), (int(sizes[0][1]), int(sizes[0][0])) if sizes else None, render_mode)
+    size = ImageSize(height=int(sizes[0][0]), width=int(sizes[0][1])) if sizes else None
+    return TwinSetup(c, tuple(info.cameras), size, render_mode)
 
 
 # ---------------------------------------------------------------------------------------------- one episode
@@ -102,6 +120,7 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
     the evaluator runs that server, so its death is the submission's crash)."""
     rec = _record(ep, url=url)
     t_start = time.perf_counter()
+    limit = ""
     if not wait_healthy(url, cfg.connect_timeout, cfg.token):
         rec.update(infra_error=f"unreachable: no policy server answered at {url} within {cfg.connect_timeout:g} s",
                    wall_s=time.perf_counter() - t_start)
@@ -118,7 +137,9 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
                            replan=cfg.replan)
         obs = env.reset(seed=ep.seed)
         view = setup.views[0]
-        for step in range(min(env.task.horizon, cfg.max_steps or env.task.horizon)):
+        steps = min(env.task.horizon, cfg.max_steps or env.task.horizon)
+        limit = f"max_steps {steps}" if steps < env.task.horizon else f"the task's horizon, {steps}"
+        for step in range(steps):
             if cfg.video:
                 frames.append(obs["images"][view])
             t0 = time.perf_counter()
@@ -150,6 +171,8 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
     finally:
         if client is not None:
             client.close()
+    if limit and not rec["success"] and rec["failure"] is None and rec["infra_error"] is None:
+        rec["failure"] = horizon_reason(rec["steps"], rec["progress"], limit)  # ran out of steps
     n = max(rec["steps"], 1)
     rec.update(policy_ms=1000 * policy_s / n, env_ms=1000 * env_s / n, wall_s=time.perf_counter() - t_start)
     if cfg.video and frames:
@@ -178,57 +201,66 @@ def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -
 # ---------------------------------------------------------------------------------------------- a suite
 def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig | None = None,
              progress: bool = True) -> dict[str, Any]:
-    """Evaluate a server URL or a :class:`ServerProcess` on ``cfg.suite``; resumes what ``out`` holds.
-    Returns the results (also written to ``out/results.json`` and ``out/report.html``)."""
+    """Evaluate a server URL or a :class:`ServerProcess` on ``cfg.suite``; resumes what ``out`` holds (with
+    nothing left to run, without starting or asking the server). Returns the results (also written to
+    ``out/results.json`` and ``out/report.html``). ``progress``: a bar on a terminal, a line every ~10 s
+    elsewhere, nothing when False. ``out`` is created once the server has answered."""
     from .report import write_report
 
     cfg = cfg or EvalConfig()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     suite = get_suite(cfg.suite)
     episodes = suite.episodes(cfg.episodes, cfg.seed)
     server = submission if isinstance(submission, ServerProcess) else None
-    url = server.ensure() if server else str(submission)
-    if not wait_healthy(url, cfg.connect_timeout, cfg.token):
-        raise ConnectionError(f"no policy server answers at {url}")
-    info = PolicyClient(url, cfg.token, cfg.step_timeout).info()
-    setup = twin_setup(info, cfg.controller, cfg.render_mode)
-    meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
-            "twin": asdict(setup), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
-            "submission": server.identity if server else url}
-    _check_same_evaluation(out, meta)
+    url = "" if server else str(submission)
     done = read_records(out)
     todo = [e for e in episodes if e.key not in done or done[e.key]["infra_error"]]
+    info = None if todo else _recorded_policy(out)  # all recorded: the policy as its server announced it
+    if info is None:
+        url = server.ensure() if server else url
+        if not wait_healthy(url, cfg.connect_timeout, cfg.token):
+            raise ConnectionError(f"no policy server answers at {url}")
+        info = PolicyClient(url, cfg.token, cfg.step_timeout).info()
+    setup = twin_setup(info, cfg.controller, cfg.render_mode)
+    meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
+            "twin": setup.to_json(), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
+            "submission": server.identity if server else str(submission)}
+    out.mkdir(parents=True, exist_ok=True)
+    _check_same_evaluation(out, meta)
     log.info("%s: %d episodes, %d to run (%d done)", suite.name, len(episodes), len(todo), len(episodes) - len(todo))
-    bar = _bar(len(episodes), len(episodes) - len(todo), progress)
     gone: list[str] = []  # a URL's server found unreachable (the episode): the rest is not attempted
+    bar = Progress(f"eval {suite.name}", len(episodes), initial=len(episodes) - len(todo),
+                   enabled=progress and bool(todo))
 
     def finished(rec: dict[str, Any]) -> None:
         append_record(out, rec)
         done[rec["key"]] = rec
-        if bar is not None:
-            ok = sum(bool(done[e.key]["success"]) for e in episodes if e.key in done)
-            bar.set_postfix_str(f"success {ok}/{sum(e.key in done for e in episodes)}")
-            bar.update(1)
+        ok = sum(bool(done[e.key]["success"]) for e in episodes if e.key in done)
+        bar.update(1, f"success {ok}/{sum(e.key in done for e in episodes)}")
         if server and reason_kind(rec["failure"]) in ("timeout", "connection lost"):
             server.stop()  # a hung or dead server we own: the next episode gets a fresh one
         if not server and reason_kind(rec["infra_error"]) == "unreachable":
             gone.append(rec["key"])
 
-    try:
+    with bar:
         run = _run_serial if cfg.workers == 1 else _run_pool
         for ep in run(todo, server, url, setup, cfg, out, finished, lambda: bool(gone)):
             finished(_record(ep, url=url, infra_error=f"unreachable: not attempted, the policy server at {url} "
                                                       f"was unreachable at episode {gone[0]}"))
-    finally:
-        if bar is not None:
-            bar.close()
     records = [done[e.key] for e in episodes if e.key in done]
     results = summarize(records, {k: meta[k] for k in ("suite", "scheme", "submission", "twin")} |
                         {"policy": info.policy, "model": info.model})
     write_results(out, results)
     write_report(out, results)
     return results
+
+
+def _recorded_policy(out: Path) -> PolicyInfo | None:
+    """The policy info ``out/eval.json`` recorded when the evaluation started (None if it has none)."""
+    try:
+        return PolicyInfo(**json.loads((out / META_FILE).read_text())["policy"])
+    except (OSError, ValueError, KeyError, TypeError):  # no file, or one from before: ask the server
+        return None
 
 
 def _run_serial(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
@@ -290,11 +322,3 @@ def _check_same_evaluation(out: Path, meta: dict[str, Any]) -> None:
                 raise ValueError(f"{out}: holds an evaluation with another {k} ({path}); use a new --out")
     else:
         path.write_text(json.dumps(meta, indent=2))
-
-
-def _bar(total: int, initial: int, on: bool):  # noqa: ANN202
-    if not on:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc="episodes", unit="ep", dynamic_ncols=True)

@@ -1,8 +1,9 @@
 """Mesh rendering of scene cameras with MuJoCo's OpenGL renderer (EGL or OSMesa off screen).
 
 Policy cameras render without shadows, reflections or multisampling (about 10x cheaper on CPU
-renderers). One ``mujoco.Renderer`` is kept per image size; RGB, depth (metres) and segmentation
-(geom ids, -1 for background) come from the same scene update.
+renderers). One ``mujoco.Renderer`` is kept per image size (``sizes``: model camera name ->
+:class:`~dexvla.data.imagesize.ImageSize`); RGB, depth (metres) and segmentation (geom ids, -1 for
+background) come from the same scene update.
 """
 
 from __future__ import annotations
@@ -10,16 +11,17 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from dexvla.data.imagesize import ImageSize, image_size
 
 HIDDEN_GROUP = 5  # geom group no camera draws (policy cameras show groups 0-2)
 
 
 class MeshRenderer:
-    def __init__(self, model: mujoco.MjModel, sizes: dict[str, tuple[int, int]],
+    def __init__(self, model: mujoco.MjModel, sizes: dict[str, ImageSize],
                  geom_groups: tuple[int, ...] = (0, 1, 2)):
         self.model = model
-        self.sizes = dict(sizes)
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.sizes = {cam: image_size(size, f"camera {cam!r} size") for cam, size in sizes.items()}
+        self._renderers: dict[ImageSize, mujoco.Renderer] = {}
         self.option = mujoco.MjvOption()
         for g in range(6):
             self.option.geomgroup[g] = 1 if g in geom_groups else 0
@@ -28,10 +30,10 @@ class MeshRenderer:
                 raise KeyError(f"no camera {name!r}; cameras are "
                                f"{[model.camera(i).name for i in range(model.ncam)]}")
 
-    def _renderer(self, size: tuple[int, int]) -> mujoco.Renderer:
+    def _renderer(self, size: ImageSize) -> mujoco.Renderer:
         r = self._renderers.get(size)
         if r is None:
-            w, h = size
+            w, h = size.width, size.height
             if w > self.model.vis.global_.offwidth or h > self.model.vis.global_.offheight:
                 self.model.vis.global_.offwidth = max(w, self.model.vis.global_.offwidth)
                 self.model.vis.global_.offheight = max(h, self.model.vis.global_.offheight)

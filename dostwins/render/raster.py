@@ -21,10 +21,16 @@ The pipeline follows the reference 3DGS tile rasterizer (and gsplat's convention
 
 Outputs per view: RGB, expected depth (normalised by alpha), median depth (where the transmittance
 crosses 0.5) and alpha, as float32 arrays of shape (V, H, W[, 3]).
+
+Warp starts quietly (:func:`init_warp`): its banner, and the CUDA-driver warning of a machine without a GPU,
+are shown only with ``DOSTWINS_VERBOSE=1``.
 """
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -645,6 +651,41 @@ def spatial_order(points: np.ndarray, group: np.ndarray, bits: int = 10) -> np.n
     return np.lexsort((code, np.asarray(group)))
 
 
+VERBOSE_ENV = "DOSTWINS_VERBOSE"  # set (to anything but 0): Warp starts with its banner
+NO_DRIVER = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"  # its native library's, on CPUs
+_started = False
+
+
+def init_warp() -> None:
+    """``wp.init()``, quietly unless ``DOSTWINS_VERBOSE`` is set: Warp's log level is raised to warnings (no
+    start-up banner, no module-load lines) and, on a machine without a CUDA driver, the warning its native
+    library prints to the process's stderr while starting is dropped (anything else it writes there is passed
+    on). Later calls do nothing."""
+    global _started
+    if _started:
+        return
+    _started = True
+    if os.environ.get(VERBOSE_ENV, "0") not in ("", "0"):
+        wp.init()
+        return
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        said = caught.read().decode(errors="replace")
+    kept = "".join(line for line in said.splitlines(keepends=True) if not line.startswith(NO_DRIVER))
+    if kept:
+        sys.stderr.write(kept)
+        sys.stderr.flush()
+
+
 def _xyzw(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float32)
     return np.ascontiguousarray(q[..., [1, 2, 3, 0]])
@@ -664,7 +705,7 @@ class SplatRasterizer:
 
         if not isinstance(splats, Splats):
             raise TypeError("splats must be a dostwins.render.splats.Splats")
-        wp.init()
+        init_warp()
         self.device = wp.get_device(device)
         self.per_pixel = self.device.is_cuda if per_pixel is None else bool(per_pixel)
         self.n = len(splats)

@@ -8,6 +8,9 @@ Each camera has a mode (the scene's ``cameras[].mode``, or one given for all):
 - ``hybrid``: the scene's scans as splats, and the bodies without a scan drawn by the mesh renderer;
   the two are composited per pixel by depth, so an unscanned robot still occludes the scanned cell.
 
+Depth is z depth in metres in every mode, and :data:`NO_DEPTH` (0) where nothing is seen (the mesh renderer's
+far plane, and what the splat rasterizer leaves empty, both read as 0: "no data", as depth cameras write it).
+
 Splats are stored in their body's frame and posed every frame from ``data.xpos``/``data.xquat``
 (SH colour turns with the body). Splats made from meshes carry the surface colour and normal and are lit
 in the rasterizer each frame by the scene's lights (so a turning link darkens and brightens as its mesh
@@ -22,6 +25,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from dexvla.data.imagesize import ImageSize, image_size
+
 from ..assets import REPO_ASSETS
 from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
@@ -30,6 +35,7 @@ from .splats import SH_C0, Splats, read_ply
 
 DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
 DEFAULT_MAX_SPLATS = 100_000
+NO_DEPTH = 0.0  # the depth (metres) of a pixel where nothing is seen, in every render mode
 
 
 @dataclass
@@ -139,17 +145,17 @@ def lambert(model: mujoco.MjModel, normals: np.ndarray, data: mujoco.MjData | No
 class TwinRenderer:
     """Renders the cameras of a compiled ``Scene``: ``rgb(data, camera)``, ``depth(data, camera)``.
 
-    ``sizes`` maps model camera names to (width, height); ``modes`` maps them to mesh/splat/hybrid
+    ``sizes`` maps model camera names to their :class:`ImageSize`; ``modes`` maps them to mesh/splat/hybrid
     (default: the scene's camera modes, mesh for robot cameras), or one mode string for all.
     ``device`` is the Warp device of the splat rasterizer ("cpu", "cuda:0"; default Warp's).
     """
 
-    def __init__(self, scene, sizes: dict[str, tuple[int, int]], modes: dict[str, str] | str | None = None,
+    def __init__(self, scene, sizes: dict[str, ImageSize], modes: dict[str, str] | str | None = None,
                  device: str | None = None, spacing: float = DEFAULT_SPACING, max_splats: int = DEFAULT_MAX_SPLATS,
                  depth: bool = False):
         self.scene = scene
         self.model = scene.model
-        self.sizes = dict(sizes)
+        self.sizes = {cam: image_size(size, f"camera {cam!r} size") for cam, size in sizes.items()}
         declared = {c.name: c.mode for c in scene.spec.cameras}
         if isinstance(modes, str) or modes is None:
             self.modes = {c: (modes or declared.get(c, "mesh")) for c in self.sizes}
@@ -231,7 +237,7 @@ class TwinRenderer:
         if self._raster.shaded and self._lights != lights:  # scenes randomize the lights per episode
             self._lights = lights
             self._raster.set_lights(*scene_lights(self.model, data))
-        w, h = self.sizes[camera]
+        w, h = self.sizes[camera].width, self.sizes[camera].height
         views = camera_views(self.model, data, mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera), w, h)
         mesh_depth = mesh_rgb = None
         if self.modes[camera] == "hybrid":
@@ -250,9 +256,9 @@ class TwinRenderer:
         return self._render_splats(data, camera, depth=False)[0]
 
     def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
-        """z depth in metres (splat modes: 0 where nothing is seen)."""
+        """float32 (H, W) z depth in metres; :data:`NO_DEPTH` (0) where nothing is seen, in every mode."""
         if self.modes[camera] == "mesh":
-            return self.mesh.depth(data, camera)
+            return self.mesh.depth(data, camera, empty=NO_DEPTH)
         return self._render_splats(data, camera, depth=True)[1]
 
     def segmentation(self, data: mujoco.MjData, camera: str) -> np.ndarray:

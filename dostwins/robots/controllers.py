@@ -12,6 +12,11 @@ then one gripper value in [0 (closed), 1 (open)]:
 Orientations as Euler angles (states, ``ee_abs`` actions) are relative to the arm's home tool
 orientation, so a tool pointing down at the table reads (0, 0, 0), far from the +-pi wrap.
 
+:data:`DEFAULT_CONTROLLER` (``ee_abs``) is the default of the env, collection and evaluation: absolute
+targets, which the training side (``dexvla data stats``, an Exp's ``action.mode=delta``) differences itself.
+A controller's ``absolute_form`` is the controller that runs its actions once a client has integrated them
+into absolute targets (``ee_delta`` -> ``ee_abs``; the others are their own).
+
 Each also says what state it records (joint positions + gripper for ``joint``; tool pose as xyz + rpy
 + gripper for the end-effector controllers), what its actions mean for Dexdata, and how to turn an
 end-effector target into its own action (``action_for``), which the scripted experts use so that
@@ -22,20 +27,25 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, ClassVar
 
 import mujoco
 import numpy as np
 
 from ..geometry import euler_to_quat, quat_conj, quat_mul, quat_to_euler, quat_to_rotvec, rotvec_to_quat
 from .binding import RobotBinding
-from .ik import RobotIK
+
+if TYPE_CHECKING:  # the IK solver (mink, qpsolvers) loads with the env, not with the registry the CLI reads
+    from .ik import RobotIK
 
 EE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
+DEFAULT_CONTROLLER = "ee_abs"
 
 
 class Controller(ABC):
-    name: str
-    meaning: str  # how a chunk of these actions reads in Dexdata: "absolute" or "delta"
+    name: ClassVar[str]
+    meaning: ClassVar[str]  # how a chunk of these actions reads in Dexdata: "absolute" or "delta"
+    absolute_form: ClassVar[str]  # the controller taking these actions integrated into absolute targets
 
     def __init__(self, binding: RobotBinding, ik: RobotIK):
         self.binding = binding
@@ -147,6 +157,7 @@ class Controller(ABC):
 class JointPositionController(Controller):
     name = "joint"
     meaning = "absolute"
+    absolute_form = "joint"
 
     def arm_action_names(self, arm: int) -> list[str]:
         return [j.split("/")[-1] for j in self.binding.arms[arm].spec.joints]
@@ -185,6 +196,7 @@ class EEDeltaController(Controller):
 
     name = "ee_delta"
     meaning = "delta"
+    absolute_form = "ee_abs"
 
     def __init__(self, binding: RobotBinding, ik: RobotIK, max_step: float = 0.05, max_turn: float = 0.3,
                  max_lag: float = 0.03, max_lag_turn: float = 0.3):
@@ -265,6 +277,7 @@ class EEDeltaController(Controller):
 class EEAbsoluteController(Controller):
     name = "ee_abs"
     meaning = "absolute"
+    absolute_form = "ee_abs"
 
     def arm_action_names(self, arm: int) -> list[str]:
         return list(EE_NAMES)
@@ -304,9 +317,13 @@ def _ee_periodic(ctrl: Controller) -> list[int]:
 CONTROLLERS = {c.name: c for c in (JointPositionController, EEDeltaController, EEAbsoluteController)}
 
 
-def make_controller(name: str, binding: RobotBinding, ik: RobotIK) -> Controller:
+def controller_class(name: str) -> type[Controller]:
+    """The controller class registered as ``name`` (a KeyError naming the controllers if none)."""
     try:
-        cls = CONTROLLERS[name]
+        return CONTROLLERS[name]
     except KeyError:
         raise KeyError(f"no controller {name!r}; controllers are {', '.join(CONTROLLERS)}") from None
-    return cls(binding, ik)
+
+
+def make_controller(name: str, binding: RobotBinding, ik: RobotIK) -> Controller:
+    return controller_class(name)(binding, ik)

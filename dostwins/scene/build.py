@@ -14,6 +14,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from dexvla.data.imagesize import ImageSize
+
 from ..assets import REPO_ASSETS
 from ..geometry import euler_to_quat, quat_mul, quat_to_mat, rotvec_to_quat
 from ..robots.binding import RobotBinding
@@ -23,7 +25,7 @@ from ..robots.spec import ROBOT_PREFIX, RobotSpec, align_for_attach
 from .cameras import apply_camera_calibration, camera_from_calibration, camera_pose
 from .paths import find_file, resolve_paths
 from .robot_cameras import calibrate_robot_cameras
-from .spec import CameraSpec, GeomSpec, ObjectSpec, SceneError, SceneSpec, check_scene
+from .spec import GeomSpec, ObjectSpec, SceneCamera, SceneError, SceneSpec, check_scene
 
 _GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
          "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
@@ -55,7 +57,7 @@ class Scene:
         self.robot: RobotSpec = get_robot(robot or spec.robot.name)
         own_robot = robot in (None, spec.robot.name)
         self._robot_cameras = spec.robot.cameras if own_robot else {}
-        self._robot_camera_sizes: dict[str, tuple[int, int]] = {}
+        self._robot_camera_sizes: dict[str, ImageSize] = {}
         self.base_pos, self.base_quat = self._base_pose()
         try:
             mj = self._mjspec()
@@ -170,7 +172,7 @@ class Scene:
                           friction=g.friction or obj.friction, condim=6 if not obj.fixed else 3,
                           contype=1 if g.collide else 0, conaffinity=1 if g.collide else 0, **kw)
 
-    def _add_camera(self, mj: mujoco.MjSpec, cam: CameraSpec) -> None:
+    def _add_camera(self, mj: mujoco.MjSpec, cam: SceneCamera) -> None:
         parent = mj.worldbody if cam.body is None else mj.body(cam.body)
         if parent is None:
             raise SceneError(f"{self.spec.source}: camera {cam.name!r}: no body {cam.body!r} to mount it on")
@@ -187,13 +189,13 @@ class Scene:
         geoms = np.flatnonzero(m.geom_bodyid == b)
         return ObjectBinding(obj, b, qpos, dof, geoms, self.spec.table.height + _rest_height(obj))
 
-    def _default_camera_size(self) -> tuple[int, int]:
+    def _default_camera_size(self) -> ImageSize:
         """The render size of a camera that gives none (robot cameras): the first scene camera's."""
-        return tuple(self.spec.cameras[0].size) if self.spec.cameras else (224, 224)
+        return self.spec.cameras[0].image_size if self.spec.cameras else ImageSize(height=224, width=224)
 
-    def _camera_list(self) -> dict[str, tuple[int, int]]:
-        """Every camera the scene renders from, with its (width, height)."""
-        out = {c.name: tuple(c.size) for c in self.spec.cameras}
+    def _camera_list(self) -> dict[str, ImageSize]:
+        """Every camera the scene renders from (its name in the compiled model), with its size."""
+        out = {c.name: c.image_size for c in self.spec.cameras}
         out.update(self._robot_camera_sizes)
         default = self._default_camera_size()
         for i in range(self.model.ncam):
@@ -201,6 +203,18 @@ class Scene:
             if name not in out:
                 out[name] = default
         return out
+
+    def camera_name(self, view: str) -> str:
+        """The compiled model's camera of ``view``: a view name (``wrist``, as observations, datasets and
+        ``dostwins tasks -v`` call it: the robot's wrist camera) or a camera's own name in the model (``front``,
+        ``robot/wrist``)."""
+        if view in self.robot.wrist_cameras:
+            return ROBOT_PREFIX + self.robot.wrist_cameras[view]
+        if view in self.cameras:
+            return view
+        raise KeyError(f"no view {view!r} in {self.spec.source}: the scene's cameras are "
+                       f"{[c.name for c in self.spec.cameras]}, the robot's wrist views "
+                       f"{list(self.robot.wrist_cameras)}")
 
     # ---------------------------------------------------------------------------------------------- reset
     def reset(self, data: mujoco.MjData, rng: np.random.Generator, layout: dict[str, tuple] | None = None) -> None:

@@ -5,7 +5,7 @@ point) or full intrinsics ``[fx, fy, cx, cy]`` in pixels (x right, y down, origi
 corner). A calibration file overrides what the scene says::
 
     # calibration/cameras/front.toml
-    size = [640, 480]
+    size = [640, 480]                # width, height (the order of every size in scene and calibration files)
     intrinsics = [615.2, 615.0, 321.4, 238.9]
     pos = [0.92, 0.01, 1.31]         # world frame (or the parent body's, for mounted cameras)
     quat = [0.61, 0.35, 0.36, 0.61]  # (w, x, y, z); or lookat = [...]
@@ -27,7 +27,7 @@ import numpy as np
 
 from ..assets import read_toml
 from ..geometry import look_at_quat
-from .spec import CameraSpec, SceneError, check_camera
+from .spec import SceneCamera, SceneError, check_camera
 
 CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up")
 
@@ -43,7 +43,7 @@ def read_camera_calibration(path: Path, camera: str) -> dict[str, Any]:
     return data
 
 
-def override_camera(cam: CameraSpec, data: dict[str, Any], where: str) -> CameraSpec:
+def override_camera(cam: SceneCamera, data: dict[str, Any], where: str) -> SceneCamera:
     """``cam`` with the calibration fields in ``data`` (no calibration file left): what ``data`` says wins over
     the camera's way of aiming (quat or lookat) and of projecting (intrinsics or fovy)."""
     data = dict(data)
@@ -60,7 +60,7 @@ def override_camera(cam: CameraSpec, data: dict[str, Any], where: str) -> Camera
     return out
 
 
-def camera_from_calibration(cam: CameraSpec, root: Path | None = None) -> CameraSpec:
+def camera_from_calibration(cam: SceneCamera, root: Path | None = None) -> SceneCamera:
     """``cam`` as its calibration file says (a relative path is taken under ``root``, default the working
     directory; scenes resolve theirs first: dostwins.scene.paths)."""
     path = Path(cam.calibration)
@@ -68,7 +68,7 @@ def camera_from_calibration(cam: CameraSpec, root: Path | None = None) -> Camera
     return override_camera(cam, read_camera_calibration(path, cam.name), str(path))
 
 
-def camera_pose(cam: CameraSpec) -> tuple[list[float], list[float]]:
+def camera_pose(cam: SceneCamera) -> tuple[list[float], list[float]]:
     """(pos, quat) of a camera in its parent's frame, from pos and quat or lookat (default: at the origin,
     looking down the parent's -z)."""
     pos = list(cam.pos or [0.0, 0.0, 0.0])
@@ -79,9 +79,9 @@ def camera_pose(cam: CameraSpec) -> tuple[list[float], list[float]]:
     return pos, [1.0, 0.0, 0.0, 0.0]
 
 
-def apply_camera_calibration(c, cam: CameraSpec) -> None:
+def apply_camera_calibration(c, cam: SceneCamera) -> None:
     """Set a MjsCamera's projection from ``cam`` (fovy, or fx/fy/cx/cy with the camera's resolution)."""
-    w, h = cam.size
+    w, h = cam.image_size.width, cam.image_size.height
     c.focal_pixel = [0.0, 0.0]  # MuJoCo's other ways of stating the projection: none on a new camera, but a
     c.principal_pixel = [0.0, 0.0]  # robot model's own camera may use them
     if cam.intrinsics is None:

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import mujoco
 
+from dexvla.data.imagesize import ImageSize
+
 from ..robots.spec import ROBOT_PREFIX, RobotSpec
 from .cameras import (CALIBRATION_FIELDS, apply_camera_calibration, camera_pose, override_camera,
                       read_camera_calibration)
-from .spec import CameraSpec, RobotCameraSpec, SceneError
+from .spec import RobotCameraSpec, SceneCamera, SceneError
 
 
 def robot_camera_names(mj: mujoco.MjSpec) -> list[str]:
@@ -26,11 +28,11 @@ def robot_camera_names(mj: mujoco.MjSpec) -> list[str]:
 
 
 def calibrate_robot_cameras(mj: mujoco.MjSpec, robot: RobotSpec, cameras: dict[str, RobotCameraSpec],
-                            size: tuple[int, int], source: str) -> dict[str, tuple[int, int]]:
+                            size: ImageSize, source: str) -> dict[str, ImageSize]:
     """Apply the scene's robot camera calibrations to the attached robot's cameras in ``mj`` (before it is
     compiled). ``size`` is the render size of a robot camera that gives none. Returns {model camera name:
-    (width, height)} of the calibrated cameras."""
-    sizes: dict[str, tuple[int, int]] = {}
+    size} of the calibrated cameras."""
+    sizes: dict[str, ImageSize] = {}
     calibrated: dict[str, str] = {}
     for key, rc in cameras.items():
         at = f"{source}: robot.cameras.{key}"
@@ -43,7 +45,7 @@ def calibrate_robot_cameras(mj: mujoco.MjSpec, robot: RobotSpec, cameras: dict[s
         if name in calibrated:
             raise SceneError(f"{at}: camera {name!r} is already calibrated as robot.cameras.{calibrated[name]}")
         calibrated[name] = key
-        cam = CameraSpec(name=name, size=list(size), fovy=float(c.fovy), pos=[float(x) for x in c.pos],
+        cam = SceneCamera(name=name, size=size.to_wh(), fovy=float(c.fovy), pos=[float(x) for x in c.pos],
                          body=c.parent.name)
         given = {f: getattr(rc, f) for f in CALIBRATION_FIELDS if getattr(rc, f) is not None}
         cam = override_camera(cam, given, at)
@@ -52,11 +54,11 @@ def calibrate_robot_cameras(mj: mujoco.MjSpec, robot: RobotSpec, cameras: dict[s
             cam = override_camera(cam, from_file, rc.calibration)
             given.update(from_file)
         _apply(c, cam, set(given))
-        sizes[ROBOT_PREFIX + name] = (int(cam.size[0]), int(cam.size[1]))
+        sizes[ROBOT_PREFIX + name] = cam.image_size
     return sizes
 
 
-def _apply(c: mujoco.MjsCamera, cam: CameraSpec, given: set[str]) -> None:
+def _apply(c: mujoco.MjsCamera, cam: SceneCamera, given: set[str]) -> None:
     """Write what was calibrated into the camera; what was not keeps the robot model's value."""
     if "pos" in given:
         c.pos = cam.pos

@@ -53,6 +53,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from dexvla.data.imagesize import ImageSize
+
 from ..assets import read_toml
 
 SHAPES = ("box", "sphere", "cylinder", "capsule", "ellipsoid", "mesh")
@@ -114,9 +116,12 @@ class ObjectSpec:
 
 
 @dataclass
-class CameraSpec:
+class SceneCamera:
+    """A ``[[cameras]]`` table of a scene (or a camera the robot carries, as calibrated). ``size`` is the file's
+    ``[width, height]``; in memory it is read as :attr:`image_size`."""
+
     name: str
-    size: list[int] = field(default_factory=lambda: [224, 224])  # width, height
+    size: list[int] = field(default_factory=lambda: [224, 224])  # width, height (as in the TOML file)
     fovy: float | None = 50.0
     intrinsics: list[float] | None = None  # fx, fy, cx, cy (pixels)
     pos: list[float] | None = None
@@ -126,6 +131,10 @@ class CameraSpec:
     body: str | None = None  # attach to a body (pose then in its frame)
     calibration: str | None = None  # TOML overriding intrinsics / pose (dostwins.scene.cameras)
     mode: str = "mesh"  # mesh (MuJoCo's renderer), splat (gaussian splats) or hybrid (both, by depth)
+
+    @property
+    def image_size(self) -> ImageSize:
+        return ImageSize.from_wh(self.size)
 
 
 RENDER_MODES = ("mesh", "splat", "hybrid")
@@ -210,7 +219,7 @@ class SceneSpec:
     robot: RobotMount = field(default_factory=RobotMount)
     table: TableSpec = field(default_factory=TableSpec)
     objects: list[ObjectSpec] = field(default_factory=list)
-    cameras: list[CameraSpec] = field(default_factory=list)
+    cameras: list[SceneCamera] = field(default_factory=list)
     lights: list[LightSpec] = field(default_factory=lambda: [LightSpec()])
     randomize: SceneRandomize = field(default_factory=SceneRandomize)
     splats: list[SplatSpec] = field(default_factory=list)
@@ -259,7 +268,7 @@ def _build(cls, data: Any, where: str):
 
 _SUBTYPES = {
     ("SceneSpec", "robot"): RobotMount, ("SceneSpec", "table"): TableSpec, ("SceneSpec", "objects"): ObjectSpec,
-    ("SceneSpec", "cameras"): CameraSpec, ("SceneSpec", "lights"): LightSpec,
+    ("SceneSpec", "cameras"): SceneCamera, ("SceneSpec", "lights"): LightSpec,
     ("SceneSpec", "randomize"): SceneRandomize, ("SceneSpec", "splats"): SplatSpec, ("ObjectSpec", "geoms"): GeomSpec,
     ("ObjectSpec", "randomize"): Randomize, ("ObjectSpec", "joint"): JointSpec, ("SceneSpec", "floor"): FloorSpec,
     ("SceneSpec", "headlight"): HeadlightSpec,
@@ -293,7 +302,7 @@ def _list_of(v: Any, where: str) -> list:
     return v
 
 
-def check_camera(c: CameraSpec, at: str) -> None:
+def check_camera(c: SceneCamera, at: str) -> None:
     """The checks a camera passes, from a scene or from a calibration file."""
     if not isinstance(c.name, str) or not c.name or c.name.startswith("robot/"):
         raise SceneError(f"{at}.name: must be a non-empty string not starting with 'robot/' (a camera the robot "
@@ -335,7 +344,7 @@ def check_robot_camera(name: str, rc: RobotCameraSpec, at: str) -> None:
         raise SceneError(f"{at}: name the camera as a view (wrist) or as in the robot model, without 'robot/'")
     if rc.quat is not None and rc.lookat is not None:
         raise SceneError(f"{at}: give quat or lookat, not both")
-    as_camera = CameraSpec(name=name, size=[224, 224] if rc.size is None else rc.size,
+    as_camera = SceneCamera(name=name, size=[224, 224] if rc.size is None else rc.size,
                            fovy=50.0 if rc.fovy is None else rc.fovy, intrinsics=rc.intrinsics, pos=rc.pos,
                            quat=rc.quat, lookat=rc.lookat, up=[0.0, 0.0, 1.0] if rc.up is None else rc.up,
                            body="<robot>", calibration=rc.calibration)

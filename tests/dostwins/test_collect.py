@@ -14,12 +14,13 @@ import psutil
 import pytest
 
 from dexvla.data.errors import DexdataError
+from dexvla.data.imagesize import ImageSize
 from dexvla.data.reader import DexdataReader
 from dexvla.data.validate import validate
 from dostwins.collect import CollectConfig, collect
 from dostwins.tasks.library import PickCube
 
-SMALL = (48, 40)
+SMALL = ImageSize(height=40, width=48)
 
 
 def test_collect_writes_a_valid_dataset_and_resumes(tmp_path):
@@ -33,9 +34,10 @@ def test_collect_writes_a_valid_dataset_and_resumes(tmp_path):
     assert [e.name for e in r.episodes] == ["ep_000000", "ep_000001"]
     m = r.meta
     assert m.state_names == ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
-    assert m.action_names == ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"] and m.non_delta_dims == [6]
-    assert [c.name for c in m.cameras] == ["front", "wrist"] and (m.cameras[0].width, m.cameras[0].height) == SMALL
-    assert m.extra["action_meaning"] == "delta" and m.episodes["ep_000001"]["seed"] == 6
+    # the default controller, ee_abs: absolute tool poses, as the state reads
+    assert m.action_names == m.state_names and m.non_delta_dims == [6] and m.periodic_dims == [3, 4, 5]
+    assert [c.name for c in m.cameras] == ["front", "wrist"] and m.cameras[0].size == SMALL
+    assert m.action_meaning == m.extra["action_meaning"] == "absolute" and m.episodes["ep_000001"]["seed"] == 6
     t = r.table(0)
     assert t.action_stored and "cube" in t.prompts[0]
     line = t.line(3)
@@ -109,9 +111,29 @@ def test_cli(tmp_path):
     res = run("robots")
     assert res.stdout.split() == ["aloha", "panda", "ur5e", "widowx"]
     assert "Franka" in run("robots", "-v").stdout and "needs memory" in run("tasks", "-v").stdout
-    res = run("collect", "--task", "pick_cube", "--episodes", "1", "--out", str(tmp_path / "c"), "--size", "48", "40")
+    out = tmp_path / "c"
+    res = run("collect", "--task", "pick_cube", "--episodes", "2", "--controller", "ee_delta", "--no-sim", "--out",
+              str(out), "--size", "48", "40")
     assert res.returncode == 0, res.stderr
-    assert "1 episodes written, 0 failed" in res.stdout
+    assert "2 episodes written, 0 failed" in res.stdout
+    # off a terminal, plain progress lines (not a bar, not silence): at the start, the first episode, the end
+    lines = res.stderr.splitlines()
+    assert lines[0] == "collect pick_cube: 0/2 episodes done, 2 to run", res.stderr
+    assert lines[1].startswith("collect pick_cube: 1/2 episodes (1 written, 0 failed), ") and "episodes/min" in lines[1]
+    assert lines[2].startswith("collect pick_cube: 2/2 episodes (2 written, 0 failed), ") and "\r" not in res.stderr
+    meta = json.loads((out / "meta.json").read_text())  # --size W H, as everywhere
+    assert [(c["width"], c["height"]) for c in meta["cameras"]] == [(48, 40), (48, 40)]
+    assert meta["collect"]["image_size"] == [48, 40]  # the order this file has always held
+    # the dataset says its actions are deltas, and the stats refuse to difference them again
+    assert meta["action_meaning"] == "delta" and meta["action_names"][:3] == ["dx", "dy", "dz"]
+    dexvla = [sys.executable, "-m", "dexvla", "data", "stats", str(out)]
+    res = subprocess.run(dexvla, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert res.stderr.startswith(f"error: {out / 'meta.json'}: action_meaning is 'delta'")
+    assert "--action-mode absolute" in res.stderr and not (out / "norm_stats.json").exists()
+    res = subprocess.run([*dexvla, "--action-mode", "absolute"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "norm_stats.json").read_text())["action_mode"] == "absolute"
     res = run("collect", "--task", "fly", "--episodes", "1", "--out", str(tmp_path / "x"))
     assert res.returncode == 2 and res.stderr.startswith("error: no task 'fly'") and "Traceback" not in res.stderr
 
@@ -197,3 +219,22 @@ def test_workers_die_with_a_killed_parent(tmp_path):
             except psutil.NoSuchProcess:
                 pass
         proc.wait(timeout=10)
+
+
+def test_the_cli_takes_its_defaults_and_choices_from_the_configs():
+    from dostwins.cli import build_parser
+    from dostwins.eval.runner import EvalConfig
+    from dostwins.robots.controllers import CONTROLLERS
+
+    args = build_parser().parse_args(["collect", "--task", "pick_cube", "--out", "x"])
+    c = CollectConfig(task="pick_cube")
+    assert (args.controller, args.episodes, args.seed) == (c.controller, c.episodes, c.seed)
+    args = build_parser().parse_args(["eval", "http://x:1"])
+    d = EvalConfig()
+    assert (args.suite, args.workers, args.scheme, args.controller, args.max_steps, args.episodes) == (
+        d.suite, d.workers, d.scheme, d.controller, d.max_steps, d.episodes)
+    for cmd in (["collect", "--task", "t", "--out", "x"], ["eval", "http://x:1"]):
+        for name in CONTROLLERS:  # every registered controller, and only those
+            assert build_parser().parse_args([*cmd, "--controller", name]).controller == name
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([*cmd, "--controller", "ee_vel"])

@@ -8,6 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import dostwins.gym  # noqa: F401  (registers the ids)
+from dexvla.data.imagesize import ImageSize
 from dostwins.env import TwinEnv
 from dostwins.gym import gym_id
 
@@ -21,7 +22,7 @@ def test_ids_are_registered():
 @pytest.mark.parametrize("gid, kw", [("dostwins/PickCube-v0", {}), ("dostwins/AlohaHandover-v0", {}),
                                      ("dostwins/StackCube-v0", {"robot": "widowx", "controller": "joint"})])
 def test_gymnasium_env_checker_passes(gid, kw):
-    env = gym.make(gid, image_size=(48, 40), **kw)
+    env = gym.make(gid, image_size=ImageSize(height=40, width=48), **kw)
     check_env(env.unwrapped, skip_render_check=False)
     obs, info = env.reset(seed=4)
     assert env.observation_space.contains(obs) and isinstance(info["prompt"], str)
@@ -32,7 +33,7 @@ def test_gymnasium_env_checker_passes(gid, kw):
 
 
 def test_observation_views_and_sizes():
-    env = TwinEnv("aloha_handover", image_size=(64, 48))
+    env = TwinEnv("aloha_handover", image_size=ImageSize(height=48, width=64))
     obs = env.reset(0)
     assert set(obs["images"]) == {"top", "left_wrist", "right_wrist"}
     assert all(im.shape == (48, 64, 3) and im.dtype == np.uint8 for im in obs["images"].values())
@@ -43,7 +44,7 @@ def test_observation_views_and_sizes():
 
 
 def test_images_change_with_the_scene():
-    env = TwinEnv("pick_cube", image_size=(64, 64))
+    env = TwinEnv("pick_cube", image_size=ImageSize(height=64, width=64))
     a = env.reset(0)["images"]["front"]
     b = env.reset(1)["images"]["front"]
     assert a.std() > 10 and np.abs(a.astype(int) - b).mean() > 0.5  # another layout/colour/light
@@ -77,13 +78,13 @@ def test_sim_state_holds_what_replay_needs():
 def test_a_restored_state_renders_its_recorded_frame_and_state_exactly():
     """The images and state a step returns describe the physics state it leaves (not one substep before), so
     restoring a recorded state reproduces the recorded observation bit for bit."""
-    env = TwinEnv("pick_cube", image_size=(64, 48), views=("front", "wrist"))
+    env = TwinEnv("pick_cube", image_size=ImageSize(height=48, width=64), views=("front", "wrist"))
     env.reset(3)
     expert = env.expert()
     for _ in range(6):
         obs, *_ = env.step(expert.act(env))
     s = env.sim_state()
-    replay = TwinEnv("pick_cube", image_size=(64, 48), views=("front", "wrist"))
+    replay = TwinEnv("pick_cube", image_size=ImageSize(height=48, width=64), views=("front", "wrist"))
     replay.reset(3)
     replay.set_sim_state(s)
     again = replay.observation()
@@ -93,7 +94,7 @@ def test_a_restored_state_renders_its_recorded_frame_and_state_exactly():
 
 
 def test_depth_views():
-    env = TwinEnv("pick_cube", image_size=(64, 48), depth=True)
+    env = TwinEnv("pick_cube", image_size=ImageSize(height=48, width=64), depth=True)
     obs = env.reset(0)
     d = obs["depths"]["front"]
     assert d.shape == (48, 64) and d.dtype == np.float32
@@ -112,3 +113,35 @@ def test_task_state_travels_with_the_sim_state():
     other.reset(2)
     other.set_sim_state(s)
     assert other.task.presses == env.task.presses and other.task.success(other) == env.task.success(env)
+
+
+def test_one_default_controller_everywhere():
+    """The env, the Gymnasium env, collection and evaluation (a policy naming none) all default to the
+    registry's DEFAULT_CONTROLLER, ee_abs: absolute targets, which the training side differences itself."""
+    from dexvla.policies.types import PolicyInfo
+    from dostwins.collect import CollectConfig
+    from dostwins.eval.callback import TwinEvalCallback
+    from dostwins.eval.runner import EvalConfig, twin_setup
+    from dostwins.robots.controllers import DEFAULT_CONTROLLER
+
+    assert DEFAULT_CONTROLLER == "ee_abs"
+    assert TwinEnv("pick_cube", render=False).controller.name == DEFAULT_CONTROLLER
+    env = gym.make("dostwins/PickCube-v0", image_size=ImageSize(height=24, width=32))
+    env.reset(seed=0)
+    assert env.unwrapped.env.controller.name == DEFAULT_CONTROLLER and env.render().shape == (24, 32, 3)
+    env.close()
+    assert CollectConfig(task="pick_cube").controller == DEFAULT_CONTROLLER
+    info = PolicyInfo(policy="p", model="m", action_dim=7, state_dim=7, horizon=4, meaning="absolute",
+                      gripper_dims=[6], cameras=["front"], image_size=[32, 32])
+    assert twin_setup(info).controller == DEFAULT_CONTROLLER
+    # the callback's evaluation settings are EvalConfig's, but for what it sets itself
+    assert TwinEvalCallback().config == EvalConfig(episodes=5, video=False)
+
+
+def test_sizes_are_image_sizes_not_pairs_of_a_guessed_order():
+    env = TwinEnv("pick_cube", image_size=ImageSize(width=64, height=48), views=("front",))
+    assert env.views["front"][1] == ImageSize(height=48, width=64) and env.reset(0)["images"]["front"].shape == (
+        48, 64, 3)
+    with pytest.raises(TypeError, match=r"image_size: expected ImageSize\(height=\.\.\., width=\.\.\.\), got \(64, "
+                                        r"48\)"):
+        TwinEnv("pick_cube", image_size=(64, 48), render=False)

@@ -12,6 +12,7 @@ import time
 
 import pytest
 
+from dexvla.data.imagesize import ImageSize
 from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
 from dexvla.serve.server import PolicyServer, ServeConfig
 from dostwins.cli import main as dostwins_main
@@ -85,7 +86,8 @@ def test_owned_server_is_restarted_after_a_crash_and_a_hang(tmp_path):
     finally:
         crash.stop()
     # every restart serves 4 good chunks: episode 0 (3 chunks) passes, 1 dies at its 2nd chunk, 2 passes, ...
-    assert failures(tmp_path / "crash") == {0: "", 1: "connection lost", 2: "", 3: "connection lost"}
+    ran_out = "horizon reached"  # a policy holding still never lifts the cube
+    assert failures(tmp_path / "crash") == {0: ran_out, 1: "connection lost", 2: ran_out, 3: "connection lost"}
     assert crash.restarts == 1  # after episode 1 (episode 3 is the last)
     hang = ServerProcess(["--scripted", json.dumps({**HOLD, "fault": "hang", "fault_after": 4})])
     t0 = time.monotonic()
@@ -93,7 +95,7 @@ def test_owned_server_is_restarted_after_a_crash_and_a_hang(tmp_path):
         evaluate(hang, tmp_path / "hang", EvalConfig(**FAST, step_timeout=1.0), progress=False)
     finally:
         hang.stop()
-    assert failures(tmp_path / "hang") == {0: "", 1: "timeout", 2: "", 3: "timeout"}
+    assert failures(tmp_path / "hang") == {0: ran_out, 1: "timeout", 2: ran_out, 3: "timeout"}
     assert time.monotonic() - t0 < 60
 
 
@@ -106,7 +108,7 @@ def test_garbage_answers_fail_their_episode(tmp_path, fault, reason):
     finally:
         server.shutdown()
     got = failures(tmp_path)
-    assert got[0] == "" and all(got[i] == reason for i in (1, 2, 3)), got
+    assert got[0] == "horizon reached" and all(got[i] == reason for i in (1, 2, 3)), got
     rec = read_records(tmp_path)["pick_cube/panda/pick_cube_demo/100001"]
     assert "at step 8" in rec["failure"] and rec["infra_error"] is None
 
@@ -114,10 +116,19 @@ def test_garbage_answers_fail_their_episode(tmp_path, fault, reason):
 def test_two_workers_match_one_and_report_compare(tmp_path, capsys):
     server = PolicyServer(ScriptedPolicy(spec(rate=0.004)), ServeConfig(port=0)).start()
     try:
-        one = evaluate(server.url, tmp_path / "one", EvalConfig(**{**FAST, "video": True}), progress=False)
+        one = evaluate(server.url, tmp_path / "one", EvalConfig(**{**FAST, "video": True}), progress=True)
         two = evaluate(server.url, tmp_path / "two", EvalConfig(**FAST, workers=2), progress=False)
     finally:
         server.shutdown()
+    # off a terminal (here: captured), the progress of the first is plain lines, with the success count
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "eval demo: 0/4 episodes done, 4 to run" and "\r" not in "".join(lines)
+    assert lines[1].startswith("eval demo: 1/4 episodes (success 0/1), ") and "episodes/min" in lines[1]
+    assert lines[-1].startswith("eval demo: 4/4 episodes (success 0/4), ")
+    # every episode that ran out of steps says so, with the progress it reached, in records and report
+    rec = read_records(tmp_path / "one")["pick_cube/panda/pick_cube_demo/100000"]
+    assert rec["failure"].startswith("horizon reached: not done after 24 steps (max_steps 24); progress ")
+    assert one["tasks"]["pick_cube"]["failures"] == {"horizon reached": 4}
 
     def table(r):
         return [(e["seed"], e["success"], e["steps"], e["progress"]) for e in r["tasks"]["pick_cube"]["table"]]
@@ -125,13 +136,14 @@ def test_two_workers_match_one_and_report_compare(tmp_path, capsys):
     assert table(one) == table(two)
     html = (tmp_path / "one" / "report.html").read_text()
     assert "<svg" in html and "pick_cube" in html and html.count("<video") == 2
+    assert html.count("<td>horizon reached: not done after 24 steps") == 4 and "<td></td></tr>" not in html
     video = json.loads((tmp_path / "one" / "results.json").read_text())["tasks"]["pick_cube"]["table"][0]["video"]
     from dexvla.data.video import VideoDecoder
 
     assert len(VideoDecoder(tmp_path / "one" / video)) == 24
     assert dostwins_main(["eval", "compare", str(tmp_path / "one"), str(tmp_path / "two")]) == 0
     printed = capsys.readouterr().out
-    assert "pick_cube" in printed and "+0.0%" in printed and "overlap" in printed
+    assert "pick_cube" in printed and "+0.0% [" in printed and "not distinguishable" in printed
 
 
 def test_render_mode_reaches_the_twins_and_is_part_of_the_evaluation(tmp_path):
@@ -168,3 +180,95 @@ def test_eval_cli_errors(tmp_path, capsys):
             evaluate(server.url, out, EvalConfig(**{**FAST, "episodes": 2}), progress=False)
     finally:
         server.shutdown()
+
+
+def test_two_rates_are_told_apart_by_the_interval_of_their_difference(tmp_path, capsys):
+    """Newcombe's hybrid score interval (1998, method 10) for B - A: his worked example, then the demo's 0/20 vs
+    4/20, whose 95% interval holds 0: not distinguishable."""
+    from dostwins.eval.results import rate_difference, summarize, verdict, write_results
+
+    d, lo, hi = rate_difference(48, 80, 56, 70)
+    assert d == pytest.approx(0.2) and (lo, hi) == pytest.approx((0.0524, 0.3339), abs=1e-4)
+    assert rate_difference(0, 20, 4, 20)[1] < 0 < rate_difference(0, 20, 6, 20)[1]
+    assert verdict({"successes": 0, "episodes": 20}, {"successes": 4, "episodes": 20}) == "not distinguishable"
+    assert verdict({"successes": 0, "episodes": 20}, {"successes": 6, "episodes": 20}, ("base", "pol")) == \
+        "pol is better"
+    assert verdict({"successes": 9, "episodes": 10}, {"successes": 1, "episodes": 10}) == "A is better"
+
+    def results(successes: int) -> dict:
+        recs = [{"task": "pick_cube", "robot": "panda", "scene": "", "seed": i, "success": i < successes, "steps": 5,
+                 "progress": {}, "failure": None if i < successes else "horizon reached: x"} for i in range(20)]
+        return summarize(recs)
+
+    for name, k in (("mean_action", 0), ("policy", 4)):
+        (tmp_path / name).mkdir()
+        write_results(tmp_path / name, results(k))
+    assert dostwins_main(["eval", "compare", str(tmp_path / "mean_action"), str(tmp_path / "policy")]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    overall = next(r for r in rows if r.startswith("overall"))
+    assert "+20.0% [-0.1%,+41.6%]" in overall and overall.endswith("not distinguishable")
+    assert not any("apart" in r or "policy is better" in r for r in rows)  # (the demo's: tests/examples)
+
+
+def test_records_from_before_the_horizon_reason_get_it_when_read(tmp_path):
+    old = {"key": "pick_cube/panda//7", "task": "pick_cube", "robot": "panda", "scene": "", "seed": 7,
+           "success": False, "steps": 60, "progress": {"lifted": 0.0}, "failure": None, "video": None}
+    (tmp_path / "episodes.jsonl").write_text(json.dumps(old) + "\n" + json.dumps({**old, "key": "b", "success": True})
+                                             + "\n")
+    recs = read_records(tmp_path)
+    assert recs["pick_cube/panda//7"]["failure"] == "horizon reached: not done after 60 steps; progress lifted 0.00"
+    assert recs["b"]["failure"] is None
+
+
+def test_non_absolute_chunks_run_on_the_controllers_absolute_form():
+    from dexvla.policies.types import PolicyInfo
+    from dostwins.eval.runner import twin_setup
+    from dostwins.robots.controllers import CONTROLLERS
+
+    assert {n: c.absolute_form for n, c in CONTROLLERS.items()} == {"joint": "joint", "ee_delta": "ee_abs",
+                                                                   "ee_abs": "ee_abs"}
+    assert all(CONTROLLERS[c.absolute_form].meaning == "absolute" for c in CONTROLLERS.values())
+    info = PolicyInfo(policy="p", model="m", action_dim=7, state_dim=7, horizon=4, meaning="delta", gripper_dims=[6],
+                      cameras=["front", "wrist"], image_size=[32, 32], controller="ee_delta",
+                      camera_sizes={"front": [30, 40]})
+    setup = twin_setup(info)
+    assert setup.controller == "ee_abs" and setup.size == ImageSize(height=30, width=40)
+    assert setup.to_json()["size"] == [40, 30]  # eval.json keeps [width, height]
+    with pytest.raises(KeyError, match="no controller 'ee_vel'"):
+        twin_setup(info, controller="ee_vel")
+
+
+def test_a_finished_evaluation_resumed_starts_no_server(tmp_path):
+    quick = EvalConfig(episodes=1, max_steps=8, video=False)
+    first = ServerProcess(["--scripted", json.dumps(HOLD)])
+    try:
+        done = evaluate(first, tmp_path, quick, progress=False)
+    finally:
+        first.stop()
+    assert first.restarts == 0  # it was started once
+    again = ServerProcess(["--scripted", json.dumps(HOLD)])
+    t0 = time.monotonic()
+    try:
+        resumed = evaluate(again, tmp_path, quick, progress=False)
+    finally:
+        again.stop()
+    assert again.restarts == -1 and again.proc is None  # never started: nothing was left to run
+    assert resumed["overall"] == done["overall"] and time.monotonic() - t0 < 10
+    with pytest.raises(ValueError, match="another twin"):  # and the folder's evaluation is still checked
+        evaluate(again, tmp_path, EvalConfig(episodes=1, max_steps=8, video=False, controller="joint"),
+                 progress=False)
+    assert again.proc is None
+
+
+def test_a_failed_evaluation_leaves_no_folder_it_made_and_empty(tmp_path, capsys):
+    out = tmp_path / "new" / "eval"
+    argv = ["eval", "http://127.0.0.1:9", "--connect-timeout", "0.3", "--no-video", "--out"]
+    assert dostwins_main([*argv, str(out)]) == 2
+    assert "no policy server answers" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()  # both folders it made are gone
+    before = tmp_path / "before"
+    (before / "kept").mkdir(parents=True)
+    assert dostwins_main([*argv, str(before / "kept")]) == 2
+    assert (before / "kept").is_dir()  # there before: never removed, even empty
+    assert dostwins_main(["eval", str(tmp_path / "not_a_checkpoint"), "--out", str(tmp_path / "o2")]) == 2
+    assert "not a checkpoint folder" in capsys.readouterr().err and not (tmp_path / "o2").exists()

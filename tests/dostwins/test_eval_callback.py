@@ -26,7 +26,9 @@ def test_checkpoints_are_scored_during_training(twin_dataset, tmp_path):
                                                  "trainer.max_steps=2", *TINY)]) == 0
     ckpt = out / "checkpoint-00000002"
     recs = read_records(ckpt / "twin_eval")
-    assert len(recs) == 2 and all(r["steps"] == 6 and r["failure"] is None for r in recs.values())
+    assert len(recs) == 2 and all(r["steps"] == 6 and r["failure"].startswith("horizon reached: not done after 6 "
+                                                                                "steps (max_steps 6)")
+                                  for r in recs.values())
     logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     twin = [m for m in logged if "twin/success" in m]
     assert twin and twin[-1]["twin/pick_cube/success"] == 0.0 and twin[-1]["step"] == 2
@@ -39,7 +41,7 @@ def test_checkpoints_are_scored_during_training(twin_dataset, tmp_path):
     assert dostwins_main(["eval", str(ckpt), *common, "--device", "auto", "--out", str(ev)]) == 0
     assert dostwins_main(["eval", str(ckpt), *common, "--device", "cpu", "--out", str(ev)]) == 0
     assert len((ev / "episodes.jsonl").read_text().splitlines()) == 2  # nothing ran twice
-    assert all(r["failure"] is None for r in read_records(ev).values())
+    assert all(r["failure"].startswith("horizon reached") for r in read_records(ev).values())
     base = tmp_path / "base"
     assert dostwins_main(["eval", str(ckpt), *common, "--mean-action", "--out", str(base)]) == 0
     results = json.loads((base / "results.json").read_text())

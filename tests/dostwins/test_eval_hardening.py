@@ -22,7 +22,7 @@ from dexvla.serve.server import PolicyServer, ServeConfig
 from dostwins.cli import EXIT_NOT_RUN
 from dostwins.cli import main as dostwins_main
 from dostwins.eval import EvalConfig, ServerProcess, evaluate, wilson
-from dostwins.eval.results import EPISODES_FILE, read_records
+from dostwins.eval.results import EPISODES_FILE, read_records, reason_kind
 
 from .test_eval import FAST, HOLD, free_port, serve_process, spec
 
@@ -156,13 +156,14 @@ def test_a_url_server_that_dies_leaves_episodes_unscored_until_resumed(tmp_path,
     assert printed.err.strip().splitlines()[-1] == (f"3 episodes not run: the policy server at {url} was "
                                                     f"unreachable; rerun with --resume")
     recs = sorted(read_records(tmp_path / "ev").values(), key=lambda r: r["seed"])
-    assert [r["failure"] for r in recs] == [None] * 4  # nothing is held against the policy
+    # nothing is held against the policy but its own doing: episode 0 ran out of steps
+    assert [reason_kind(r["failure"]) for r in recs] == ["horizon reached", "", "", ""]
     why = [(r["infra_error"] or "").split(":")[0] for r in recs]
     assert why == ["", "connection lost", "unreachable", "unreachable"]
     assert "at step 8" in recs[1]["infra_error"] and "not attempted" in recs[3]["infra_error"]
     results = json.loads((tmp_path / "ev" / "results.json").read_text())
     task = results["tasks"]["pick_cube"]
-    assert (task["episodes"], task["successes"], task["failures"]) == (1, 0, {})
+    assert (task["episodes"], task["successes"], task["failures"]) == (1, 0, {"horizon reached": 1})
     assert [r["seed"] for r in task["table"]] == [100_000]
     assert task["not_run"]["episodes"] == 3 and task["not_run"]["reasons"] == {"connection lost": 1, "unreachable": 2}
     assert results["overall"]["ci95"] == list(wilson(0, 1))  # of the one episode scored, not of 0/4
@@ -181,7 +182,7 @@ def test_a_url_server_that_dies_leaves_episodes_unscored_until_resumed(tmp_path,
     assert len(lines) == 7 and sorted(json.loads(x)["seed"] for x in lines[4:]) == [100_001, 100_002, 100_003]
     results = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert results["overall"]["episodes"] == 4 and results["overall"]["not_run"]["episodes"] == 0
-    assert all(r["failure"] is None and r["infra_error"] is None and r["steps"] == 24
+    assert all(reason_kind(r["failure"]) == "horizon reached" and r["infra_error"] is None and r["steps"] == 24
                for r in read_records(tmp_path / "ev").values())
 
 

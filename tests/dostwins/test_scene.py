@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from dexvla.data.imagesize import ImageSize
 from dostwins.assets import REPO_ASSETS
 from dostwins.render.mesh import MeshRenderer
 from dostwins.scene.build import Scene
@@ -43,7 +44,8 @@ def test_floor_colour_and_headlight_are_scene_fields():
             {"name": "c", "size": [32, 24], "fovy": 30, "pos": [0.0, 1.8, 1.0], "lookat": [0.0, 2.2, 0.0]}]}))
         d = mujoco.MjData(scene.model)
         scene.reset(d, np.random.default_rng(0))
-        return scene.model, MeshRenderer(scene.model, {"c": (32, 24)}).rgb(d, "c").reshape(-1, 3).mean(0)
+        image = MeshRenderer(scene.model, {"c": ImageSize(width=32, height=24)}).rgb(d, "c")
+        return scene.model, image.reshape(-1, 3).mean(0)
 
     m, grey = floor_view()
     m, green = floor_view(floor={"rgba": [0.1, 0.6, 0.2, 1.0]})
@@ -64,7 +66,7 @@ def test_rendered_point_lands_where_the_pinhole_model_says(camera):
     scene = ball_scene(camera)
     m, d = scene.model, mujoco.MjData(scene.model)
     mujoco.mj_forward(m, d)
-    r = MeshRenderer(m, {"c": (224, 160)})
+    r = MeshRenderer(m, {"c": ImageSize(width=224, height=160)})
     seg = r.segmentation(d, "c")
     ys, xs = np.nonzero(seg == scene.objects["ball"].geoms[0])
     uv = project(m, d, m.camera("c").id, 224, 160, d.xpos[scene.objects["ball"].body])
@@ -90,7 +92,7 @@ def test_camera_calibration_file_overrides_the_scene(tmp_path):
     np.testing.assert_allclose(intrinsics_matrix(m, c, 224, 160)[[0, 1, 0, 1], [0, 1, 2, 2]], [210, 205, 115, 78])
     cal.write_text("size = [320, 240]\nintrinsics = [300.0, 300.0, 160.0, 120.0]\n")
     scene = ball_scene({"fovy": 50, "quat": [1, 0, 0, 0], "calibration": str(cal)})
-    assert scene.cameras["c"] == (320, 240)  # the file's size is what renders
+    assert scene.cameras["c"] == ImageSize(width=320, height=240)  # the file's size is what renders
     cal.write_text("lookat = [0.1, 0.0, 0.75]\n")  # the file's lookat wins over the scene's quat
     scene = ball_scene({"fovy": 50, "quat": [1, 0, 0, 0], "calibration": str(cal)})
     assert not np.allclose(scene.model.cam_quat[scene.model.camera("c").id], [1, 0, 0, 0])
@@ -235,3 +237,14 @@ def test_build_errors_name_the_scene(change, match):
     with pytest.raises(SceneError, match=match):
         scene = Scene(scene_from_dict({"name": "x", "robot": {"name": "widowx"}, **change}, "x.toml"))
         scene.reset(mujoco.MjData(scene.model), np.random.default_rng(0))
+
+
+def test_the_scenes_camera_is_not_a_second_camera_spec():
+    """dexvla.data.meta.CameraSpec is a dataset's camera; a scene's is SceneCamera, its size the file's [width,
+    height], read in memory as an ImageSize."""
+    import dostwins.scene.spec as spec_module
+    from dostwins.scene.spec import SceneCamera
+
+    assert not hasattr(spec_module, "CameraSpec")
+    cam = SceneCamera(name="c", size=[320, 240])
+    assert cam.image_size == ImageSize(height=240, width=320) and str(cam.image_size) == "320x240"

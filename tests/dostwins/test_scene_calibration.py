@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from dexvla.data.imagesize import ImageSize
 from dostwins.assets import REPO_ASSETS
 from dostwins.geometry import quat_to_mat
 from dostwins.render.mesh import MeshRenderer
@@ -56,11 +57,12 @@ def test_a_robot_camera_takes_its_calibration_file(tmp_path, robot, key, camera,
     np.testing.assert_allclose(pos, [0.05, -0.01, 0.04], atol=1e-9)
     np.testing.assert_allclose(R, quat_to_mat(np.array(QUAT)), atol=1e-9)
     # the calibrated size is what the camera renders at, and the view it renders is the calibrated one
-    assert scene.cameras[camera] == (96, 72) and plain.cameras[camera] == (64, 48)
-    image = MeshRenderer(m, {camera: (96, 72)}).rgb(d, camera)
+    assert scene.cameras[camera] == ImageSize(width=96, height=72) and plain.cameras[camera] == ImageSize(width=64,
+                                                                                                         height=48)
+    image = MeshRenderer(m, {camera: ImageSize(width=96, height=72)}).rgb(d, camera)
     pd = mujoco.MjData(plain.model)
     plain.reset(pd, np.random.default_rng(0))
-    before = MeshRenderer(plain.model, {camera: (96, 72)}).rgb(pd, camera)
+    before = MeshRenderer(plain.model, {camera: ImageSize(width=96, height=72)}).rgb(pd, camera)
     assert image.shape == before.shape == (72, 96, 3) and np.abs(image.astype(int) - before).mean() > 5
     d.ctrl[scene.binding.arm_actuators] += 0.3  # it stays on its mount while the arm moves
     mujoco.mj_step(m, d, nstep=100)
@@ -78,7 +80,7 @@ def test_robot_camera_fields_inline_and_their_errors(tmp_path):
     scene = build({"wrist": {"size": [80, 60], "fovy": 40.0, "pos": [0.06, 0.0, 0.03]}})
     m = scene.model
     c = m.camera("robot/wrist").id
-    assert scene.cameras["robot/wrist"] == (80, 60) and m.cam_fovy[c] == 40.0
+    assert scene.cameras["robot/wrist"] == ImageSize(width=80, height=60) and m.cam_fovy[c] == 40.0
     np.testing.assert_allclose(m.cam_pos[c], [0.06, 0.0, 0.03])
     (tmp_path / "w.toml").write_text("fovy = 52.0\n")  # the file wins over the scene's own fields
     scene = build({"wrist": {"fovy": 40.0, "calibration": str(tmp_path / "w.toml")}})
@@ -134,7 +136,7 @@ def test_relative_calibration_paths_are_found_beside_the_scene_file(tmp_path, mo
         assert m.actuator_gainprm[m.actuator("robot/actuator1").id, 0] == 4321.0
         np.testing.assert_allclose(intrinsics_matrix(m, m.camera("front").id, 64, 48)[[0, 1, 0, 1], [0, 1, 2, 2]],
                                    [70.0, 69.0, 31.0, 25.0])
-        assert scene.cameras == {"front": (64, 48), "robot/wrist": (96, 72)}
+        assert scene.cameras == {"front": ImageSize(width=64, height=48), "robot/wrist": ImageSize(width=96, height=72)}
         np.testing.assert_allclose(m.cam_pos[m.camera("robot/wrist").id], [0.05, -0.01, 0.04])
 
 

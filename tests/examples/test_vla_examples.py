@@ -131,8 +131,10 @@ def serve_and_ask(cls: type[BaseExp], common: list[str], dataset: Path) -> np.nd
 def test_print_config_and_bad_overrides(capsys):
     cls = exp_class("cogact")
     assert cls.main(["--print-config", "--set", "optimizer.lr=0.5"]) == 0
-    printed = json.loads(capsys.readouterr().out)
-    assert printed["policy"] == "cogact" and printed["config"]["optimizer"]["lr"] == 0.5
+    printed = capsys.readouterr().out.splitlines()
+    assert "(policy cogact)" in printed[0]
+    assert [line for line in printed if line.startswith("optimizer.lr = 0.5 ") and "# peak learning rate" in line]
+    assert [line for line in printed if line.startswith('data.dataset_path = "data/pick_cube_abs" ')]  # the script's
     for bad, message in [("trainer.nope=1", "unknown field 'nope'"), ("model.dit_size=Q", "unknown DiT size"),
                          ("trainer.max_steps=ten", "expected an integer")]:
         with pytest.raises(SystemExit):

@@ -80,3 +80,14 @@ def test_bad_arguments_are_named(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert main(["data", "demo", "--out", str(tmp_path / "file")]) == 2
     assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_generate_takes_the_size_as_width_then_height(tmp_path, capsys):
+    """--size W H, as in every command (dostwins collect and render too): --size 48 32 is 48 wide, 32 high."""
+    assert main(["data", "generate", str(tmp_path / "g"), "--episodes", "1", "--length", "2", "--size", "48",
+                 "32"]) == 0
+    assert [c["resolution"] for c in dataset_info(tmp_path / "g")["cameras"]] == ["48x32", "48x32"]
+    assert main(["data", "generate", str(tmp_path / "h"), "--size", "48", "0"]) == 2
+    assert capsys.readouterr().err == "error: --size: expected a width and height of at least 1 pixel, got 48 0\n"
+    res = run("data", "generate", "--help")
+    assert "--size W H" in res.stdout and "640x480" in res.stdout

@@ -139,3 +139,49 @@ def test_stats_of_nothing_is_an_error(tmp_path, capsys):
     root = make_dataset(tmp_path / "ds", episodes=1, length=4, size=(16, 16))
     assert main(["data", "stats", str(root), "--max-frames", "0"]) == 2
     assert "max_frames: must be >= 1" in capsys.readouterr().err
+
+
+def _delta_dataset(root, meaning: str = "delta"):
+    """Actions stored as per-step deltas (what `dostwins collect --controller ee_delta` records), and said so."""
+    from dexvla.data.meta import DatasetMeta
+    from dexvla.data.writer import DexdataWriter
+
+    meta = DatasetMeta(fps=10, cameras=[], state_names=["x", "gripper"], action_names=["dx", "gripper"],
+                       non_delta_dims=[1], extra={"action_meaning": meaning})
+    with DexdataWriter(root, meta) as w:
+        with w.episode(prompt="push") as ep:
+            for t in range(8):
+                ep.add_frame(images={}, state=[0.1 * t, 1.0], action=[0.1, 1.0])
+    return root
+
+
+def test_actions_that_are_already_deltas_are_not_differenced_again(tmp_path, capsys):
+    root = _delta_dataset(tmp_path / "ds")
+    r = DexdataReader(root)
+    assert r.meta.action_meaning == "delta"
+    for mode in ("delta", "relative"):
+        with pytest.raises(DexdataError, match=rf"meta\.json: action_meaning is 'delta' .*action mode '{mode}' "
+                                               r"would difference them again; use `dexvla data stats --action-mode "
+                                               r"absolute`"):
+            compute_norm_stats(r, mode, horizon=4, progress=False)
+    ns = compute_norm_stats(r, "absolute", horizon=4, progress=False)
+    np.testing.assert_allclose(ns.stats["action"].q99[0], 0.1, rtol=1e-6)  # the deltas as stored, not differences
+    assert main(["data", "stats", str(root)]) == 2  # the default --action-mode delta
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {root / 'meta.json'}: action_meaning is 'delta'") and err.count("\n") == 1
+    assert not (root / "norm_stats.json").exists()
+    assert main(["data", "stats", str(root), "--action-mode", "absolute", "--horizon", "4"]) == 0
+    assert NormStats.load(root).action_mode == "absolute"
+    # a delta-mode file left in the dataset from before (what an Exp would reuse) is refused when read
+    NormStats(stats=ns.stats, action_mode="delta", horizon=4).save(root / "norm_stats.json")
+    with pytest.raises(DexdataError, match=r"norm_stats\.json: action_meaning is 'delta' .*action mode 'delta'"):
+        NormStats.load(root)
+
+
+def test_an_unknown_action_meaning_is_refused_naming_the_field(tmp_path):
+    root = _delta_dataset(tmp_path / "ds")
+    data = json.loads((root / "meta.json").read_text())
+    (root / "meta.json").write_text(json.dumps({**data, "action_meaning": "deltas"}))
+    with pytest.raises(DexdataError, match=r"meta\.json: action_meaning must be one of absolute, delta, relative, "
+                                           r"got 'deltas'"):
+        DexdataReader(root)

@@ -10,7 +10,8 @@ import torch
 
 from dexvla.models.tokenizer import train_tiny_tokenizer
 from dexvla.models.vlm import VLMConfig
-from dexvla.policies.base import PolicyConfig, VLAPolicy, build_policy, policy_class
+from dexvla.policies.base import PolicyConfig, VLAPolicy
+from dexvla.policies.registry import build_policy, policy_class
 from dexvla.policies.processor import Processor
 
 PROMPTS = ["pick up the red cube", "stack the green cube on the blue cube", "press the buttons in order"]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dexvla.policies.base import masked_action_loss
+from dexvla.policies.loss import masked_action_loss
 
 from .helpers import batch, tiny_policy
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dexvla.policies.base import POLICIES, policy_class
+from dexvla.policies.base import POLICIES
+from dexvla.policies.registry import policy_class
 
 from .helpers import batch, tiny_policy
 

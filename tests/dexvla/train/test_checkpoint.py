@@ -17,6 +17,8 @@ import torch
 from safetensors import safe_open
 from torch import nn
 
+from dexvla import checkpoint_files
+from dexvla.models import weights
 from dexvla.train import checkpoint as ck
 from dexvla.train.checkpoint import (
     CHECKPOINT_PREFIX,
@@ -501,9 +503,10 @@ def test_trainer_state_errors(tmp_path):
 
 
 def test_module_never_uses_pickle():
-    source = Path(ck.__file__).read_text()
-    for word in ("torch.save", "torch.load", "pickle"):
-        assert word not in source, word
+    for module in (ck, checkpoint_files, weights):  # the writer, the folder's contract, the weights' files
+        source = Path(module.__file__).read_text()
+        for word in ("torch.save", "torch.load", "pickle"):
+            assert word not in source, (module.__name__, word)
 
 
 @pytest.mark.gpu

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from dexvla.exp.config import OptimizerConfig, TrainerConfig
+from dexvla.config import OptimizerConfig, TrainerConfig
 from dexvla.train.compile import compile_blocks, wants_compile
 from dexvla.train.dist import DistInfo
 from dexvla.train.loop import Window, train_step

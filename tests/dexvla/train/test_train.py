@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file
 
 from dexvla.exp import CogACTConfig, CogACTExp, DataConfig, MemVLAConfig, MemVLAExp, TrainerConfig, VLMConfig
-from dexvla.exp.base import load_exp
+from dexvla.exp import load_exp
 from dexvla.policies.runtime import Observation, Policy
 from dexvla.train.checkpoint import list_checkpoints
 
@@ -77,7 +77,7 @@ def test_train_writes_checkpoints_and_metrics(twin_dataset, tmp_path):
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert all(np.isfinite(r["loss"]) and r["lr"] > 0 and r["samples_per_s"] > 0 for r in rows)
     loaded, saved = load_exp(final)
-    assert type(loaded) is TinyCogACT and loaded.model == exp.model and saved["dataset"]["cameras"]
+    assert type(loaded) is TinyCogACT and loaded.model == exp.model and saved.dataset.cameras
 
 
 def test_resume_is_bit_exact(twin_dataset, tmp_path):

@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from dexvla.data.imagesize import ImageSize
 from dostwins.assets import REPO_ASSETS
 from dostwins.cli import main
 from dostwins.geometry import axis_angle_quat, quat_to_mat
@@ -80,7 +81,7 @@ def test_the_imported_twin_renders_through_the_camera_interface(scanned, mode):
     robot_entries = [e for e in entries if e["body"] != "world"] if mode == "hybrid" else entries
     twin = _scene_with(tmp, robot_entries, mode)
     plain = Scene(load_scene(SCENE))
-    size = {"front": (96, 96)}
+    size = {"front": ImageSize(height=96, width=96)}
     data = twin.nominal_data()
     img = TwinRenderer(twin, size).rgb(data, "front")
     reference = TwinRenderer(plain, size, "splat", spacing=0.006, max_splats=40_000).rgb(plain.nominal_data(), "front")

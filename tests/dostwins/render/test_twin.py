@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
+import mujoco
 import numpy as np
 import pytest
 from PIL import Image
 
+from dexvla.data.imagesize import ImageSize
 from dostwins.assets import REPO_ASSETS
 from dostwins.cli import main
 from dostwins.env import TwinEnv
+from dostwins.render.twin import NO_DEPTH, TwinRenderer
+from dostwins.scene.build import Scene
 from dostwins.scene.cameras import project
 from dostwins.scene.spec import SceneError, load_scene, scene_from_dict
 
@@ -17,13 +25,14 @@ SCENE = REPO_ASSETS / "scenes" / "pick_cube.toml"
 
 def _cube_pixel(env: TwinEnv) -> tuple[int, int]:
     cam = env.model.camera("front").id
-    w, h = env.views["front"][1]
+    size = env.views["front"][1]
+    w, h = size.width, size.height
     u, v = project(env.model, env.data, cam, w, h, env.data.xpos[env.model.body("cube").id][None])[0]
     return int(v), int(u)
 
 
 def test_splat_mode_through_the_env_follows_colour_randomization():
-    env = TwinEnv("pick_cube", render_mode="splat", image_size=(96, 96))
+    env = TwinEnv("pick_cube", render_mode="splat", image_size=ImageSize(height=96, width=96))
     seen = {}
     for seed in range(6):
         obs = env.reset(seed=seed)
@@ -41,20 +50,19 @@ def test_made_splats_are_lit_each_frame():
     """In splat mode the rasterizer lights the splats made from meshes from their normals, at the bodies'
     current poses: the same image as colours baked at that pose (MadeSplats.lit), and not the image of colours
     baked at the nominal pose once the cube has turned."""
-    import mujoco
-
     from dostwins.render.raster import SplatRasterizer
-    from dostwins.render.twin import TwinRenderer, camera_views, mesh_splats
+    from dostwins.render.twin import camera_views, mesh_splats
 
-    scene = TwinEnv("pick_cube", render_mode="mesh", image_size=(64, 64)).scene
-    size = (64, 64)
+    scene = TwinEnv("pick_cube", render_mode="mesh", image_size=ImageSize(height=64, width=64)).scene
+    size = ImageSize(height=64, width=64)
     twin = TwinRenderer(scene, {"front": size}, "splat")
     made = mesh_splats(scene, list(range(scene.model.nbody)))
     cam = scene.model.camera("front").id
 
     def baked(splats, data):
         f = SplatRasterizer(splats, body=made.body, device="cpu").render(
-            camera_views(scene.model, data, cam, *size), *size, body_pos=data.xpos, body_quat=data.xquat)
+            camera_views(scene.model, data, cam, size.width, size.height), size.width, size.height,
+            body_pos=data.xpos, body_quat=data.xquat)
         return f.rgb_uint8()[0].astype(float)
 
     data = scene.nominal_data()
@@ -71,8 +79,8 @@ def test_made_splats_are_lit_each_frame():
 
 
 def test_hybrid_without_scans_is_the_mesh_render():
-    mesh = TwinEnv("pick_cube", render_mode="mesh", image_size=(64, 64))
-    hybrid = TwinEnv("pick_cube", render_mode="hybrid", image_size=(64, 64))
+    mesh = TwinEnv("pick_cube", render_mode="mesh", image_size=ImageSize(height=64, width=64))
+    hybrid = TwinEnv("pick_cube", render_mode="hybrid", image_size=ImageSize(height=64, width=64))
     a, b = mesh.reset(seed=1)["images"]["front"], hybrid.reset(seed=1)["images"]["front"]
     np.testing.assert_array_equal(a, b)
 
@@ -108,4 +116,60 @@ def test_render_cli_writes_rgb_and_depth(tmp_path, capsys):
     assert 500 < table < 2000
     assert "splat render of 'front'" in capsys.readouterr().out
     assert main(["render", "pick_cube", "--camera", "nope", "--out", str(out)]) == 2
-    assert "no camera 'nope'" in capsys.readouterr().err
+    assert "no view 'nope'" in capsys.readouterr().err
+
+
+def test_render_cli_takes_the_view_names_datasets_use(tmp_path, capsys):
+    """`--camera wrist`, as datasets and `dostwins tasks -v` name the view; the model's name still works."""
+    by_view, by_model = tmp_path / "v.png", tmp_path / "m.png"
+    assert main(["render", "pick_cube", "--camera", "wrist", "--size", "48", "32", "--out", str(by_view)]) == 0
+    assert "48x32 mesh render of 'wrist' (robot/wrist)" in capsys.readouterr().out
+    assert main(["render", "pick_cube", "--camera", "robot/wrist", "--size", "48", "32", "--out", str(by_model)]) == 0
+    a, b = np.asarray(Image.open(by_view)), np.asarray(Image.open(by_model))
+    assert a.shape == (32, 48, 3) and a.std() > 5 and np.array_equal(a, b)
+
+
+SKY = """name = "sky"
+[robot]
+name = "panda"
+[[cameras]]
+name = "up"
+size = [40, 30]
+pos = [0.0, 0.0, 2.0]
+lookat = [0.0, 0.0, 3.0]
+up = [1.0, 0.0, 0.0]
+"""
+
+
+def test_depth_where_nothing_is_seen_is_zero_in_every_mode(tmp_path, capsys):
+    """A camera looking at the empty sky: its depth is 0 ("no data") as a mesh render and as a splat render (the
+    mesh renderer's far plane used to come out as 65535 mm). The splat render runs in a fresh process, which
+    also shows that Warp starts without its banner (DOSTWINS_VERBOSE=1 shows it)."""
+    scene = tmp_path / "sky.toml"
+    scene.write_text(SKY)
+    depth = {}
+    assert main(["render", str(scene), "--mode", "mesh", "--out", str(tmp_path / "m.png"), "--depth",
+                 str(tmp_path / "m_depth.png")]) == 0
+    assert "0 where nothing is seen" in capsys.readouterr().out
+    env = {k: v for k, v in os.environ.items() if k != "DOSTWINS_VERBOSE"}
+
+    def splat_render(**extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "dostwins", "render", str(scene), "--mode", "splat", "--device",
+                               "cpu", "--out", str(tmp_path / "s.png"), "--depth", str(tmp_path / "s_depth.png")],
+                              capture_output=True, text=True, timeout=300, env={**env, **extra})
+
+    res = splat_render()
+    assert res.returncode == 0, res.stderr
+    assert "Warp" not in res.stdout + res.stderr, res.stdout + res.stderr
+    assert res.stderr == "" and res.stdout.splitlines()[0].startswith(f"{tmp_path / 's.png'}: 40x30 splat render")
+    loud = splat_render(DOSTWINS_VERBOSE="1")
+    assert loud.returncode == 0 and "Warp" in loud.stdout + loud.stderr  # what the quiet run left out
+    for mode in ("m", "s"):
+        depth[mode] = np.asarray(Image.open(tmp_path / f"{mode}_depth.png"))
+        assert depth[mode].shape == (30, 40) and depth[mode].dtype == np.uint16
+        assert int(depth[mode].max()) == 0, (mode, int(depth[mode].max()))
+    sky = Scene(load_scene(scene))  # the renderer's own depth, in metres: NO_DEPTH there too
+    data = mujoco.MjData(sky.model)
+    mujoco.mj_forward(sky.model, data)
+    assert np.all(TwinRenderer(sky, {"up": ImageSize(height=30, width=40)}, "mesh").depth(data, "up") == NO_DEPTH)
+    assert NO_DEPTH == 0.0

@@ -1,4 +1,5 @@
-"""Assemble a training run from an Exp: data, tokenizer, policy, optimizer, checkpoints; then the loop.
+"""An Exp's training task: assemble a run from the Exp (data, tokenizer, policy, optimizer, checkpoints) and
+hand it to the training machinery (:mod:`dexvla.train`: the loop, processes, checkpoints), which knows no Exp.
 
 Stages in order: process setup -> dataset + norm stats -> tokenizer -> policy -> data pipeline +
 processor + loader -> optimizer + schedule (+ EMA) -> resume -> :func:`dexvla.train.loop.train_loop`.
@@ -15,17 +16,17 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..data.stats import NORM_STATS_FILE, NormStats
-from ..fields import to_dict
 from ..models.tokenizer import load_tokenizer
 from ..policies.base import VLAPolicy
-from . import checkpoint as ckpt
-from . import dist
-from .compile import compile_blocks, wants_compile
-from .loop import METRICS_FILE, LoopState, ResumableSampler, cut_metrics, train_loop
-from .optim import EMA, make_optimizer, make_scheduler
+from ..policies.types import DatasetInfo
+from ..train import checkpoint as ckpt
+from ..train import dist
+from ..train.compile import compile_blocks, wants_compile
+from ..train.loop import METRICS_FILE, LoopState, ResumableSampler, cut_metrics, train_loop
+from ..train.optim import EMA, make_optimizer, make_scheduler
 
-if TYPE_CHECKING:
-    from ..exp.base import BaseExp, DatasetInfo
+if TYPE_CHECKING:  # the Exp's type only (it imports this module)
+    from .base import BaseExp
 
 log = logging.getLogger("dexvla.train")
 TOKENIZER_DIR = "tokenizer"
@@ -38,8 +39,6 @@ def fsdp_units(policy: VLAPolicy) -> tuple[type, ...]:
 
 def _shared_setup(exp: BaseExp, info: dist.DistInfo) -> tuple[Any, NormStats, Any, DatasetInfo]:
     """(reader, norm stats, tokenizer, dataset info), computed on rank 0 and read by the others."""
-    from ..exp.base import DatasetInfo
-
     out = exp.output_dir
     reader = exp.open_dataset()
     if info.is_main:
@@ -82,7 +81,7 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     state = LoopState()
     if resume_from is not None:
         ckpt.load_model_weights(resume_from, policy)
-        has_opt = (resume_from / ckpt.TRAINER_STATE / "optimizer.json").exists()
+        has_opt = ckpt.has_optimizer_state(resume_from)
         if not has_opt:
             log.warning("%s holds no optimizer state: resuming with fresh optimizer moments (the run will not "
                         "match an uninterrupted one)", resume_from)
@@ -106,12 +105,11 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     sharded = exp.trainer.strategy == "fsdp" and info.distributed
     if sharded:
         dist.log("fsdp: checkpoints hold full weights but not the sharded optimizer state")
-    exp_json = exp.to_json(dinfo)
-    model_json = {"policy": exp_json["policy"], "model": to_dict(exp.model), "architecture": arch}
+    exp_json, model_json = exp.checkpoint_json(dinfo, arch)
 
     def save(st: LoopState) -> Path:
         weights = full_state_dict(model, policy, info)
-        path = out / f"{ckpt.CHECKPOINT_PREFIX}{st.step:08d}"
+        path = out / ckpt.checkpoint_name(st.step)
         if info.is_main:
             path = ckpt.save_checkpoint(
                 out, st.step, model=policy if weights is None else weights, model_config=model_json,
@@ -124,11 +122,11 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
 
     n_params = sum(p.numel() for p in policy.parameters())
     n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    dist.log(f"{exp_json['policy']}: {n_params / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trained), "
+    dist.log(f"{model_json['policy']}: {n_params / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trained), "
              f"{len(reader)} frames, {info.world_size} process(es) on {info.device}")
     state = train_loop(model, policy, loader, sampler, optimizer, scheduler, exp.trainer, info, out, save, state,
                        ema=ema, callbacks=exp.callbacks())
-    final = out / f"{ckpt.CHECKPOINT_PREFIX}{state.step:08d}"
+    final = out / ckpt.checkpoint_name(state.step)
     dist.barrier(info)
     return final
 
@@ -137,6 +135,7 @@ def full_state_dict(model: torch.nn.Module, policy: VLAPolicy, info: dist.DistIn
     """The whole model's weights on rank 0 (gathered from FSDP shards; None means: read the policy)."""
     if not info.distributed or isinstance(model, torch.nn.parallel.DistributedDataParallel) or model is policy:
         return None
+    # FSDP runs only: torch.distributed.checkpoint costs ~0.7 s to import, which no other run needs
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
 
     return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))

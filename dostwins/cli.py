@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 EXIT_NOT_RUN = 4  # `dostwins eval`: episodes left unscored by the infrastructure (see the eval parser's epilog)
 SIZE_HELP = "width and height in pixels, as in every command: --size 640 480 is 640x480"
 PROGRESS_HELP = ("Progress goes to stderr: a bar on a terminal; elsewhere (a log file, nohup, SLURM) a plain line "
-                 "every ~10 s (DOSTWINS_PROGRESS_S sets the interval).")
+                 "every ~10 s (DEXVLA_PROGRESS_S sets the interval).")
 
 
 def build_parser() -> argparse.ArgumentParser:

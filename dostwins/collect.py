@@ -11,7 +11,7 @@ workers exit when the parent dies, even by SIGKILL (:func:`dostwins.tied.exit_wi
 default controller) and ``joint``, ``delta`` for ``ee_delta`` (per-step changes: train those with
 ``action.mode=absolute``, which ``dexvla data stats`` and the Exp insist on). Its ``collect`` section records
 the run's settings (``image_size`` as ``[width, height]``), so a different run into the folder is refused.
-Off a terminal progress is a plain line every ~10 s (:class:`dostwins.progress.Progress`).
+Off a terminal progress is a plain line every ~10 s (:class:`dexvla.progress.Progress`).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from dexvla.data.meta import CameraSpec, DatasetMeta, VideoSettings, read_meta
 from dexvla.data.video import VideoEncoder
 from dexvla.data.writer import DexdataWriter
 
-from .progress import Progress
+from dexvla.progress import Progress
 from .robots.controllers import DEFAULT_CONTROLLER, controller_class
 from .tied import exit_with_parent
 
@@ -184,7 +184,7 @@ def _check_same_run(out: Path, meta: DatasetMeta) -> None:
 
 def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: bool = True) -> CollectReport:
     """Run ``cfg`` into the dataset ``out`` (created, or resumed); ``progress``: a bar on a terminal, a line
-    every ~10 s elsewhere (:class:`~dostwins.progress.Progress`), nothing when False."""
+    every ~10 s elsewhere (:class:`~dexvla.progress.Progress`), nothing when False."""
     out = Path(out)
     if cfg.episodes < 1:
         raise ValueError("episodes must be >= 1")

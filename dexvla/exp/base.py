@@ -49,7 +49,7 @@ from ..policies.runtime import Policy
 from ..policies.types import DatasetInfo, Observation  # noqa: F401  (DatasetInfo: re-exported)
 from ..serve.server import PolicyServer, ServeConfig
 from ..train.dist import ShardedSampler
-from ..train.progress import on_terminal
+from ..progress import on_terminal
 from .run import run_training
 
 if TYPE_CHECKING:  # reading datasets needs PyAV; serving a checkpoint does not

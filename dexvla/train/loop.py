@@ -3,7 +3,7 @@
 One optimizer step = ``grad_accum`` micro-batches (gradient sync only on the last), then clipping,
 AdamW, the schedule and the EMA. bf16 autocast on GPU, fp32 on the CPU. Every ``log_every`` steps the
 losses of the interval are averaged over processes and written to ``metrics.jsonl``, to the progress
-(:mod:`dexvla.train.progress`: a bar on a terminal, plain lines in a log) and, with ``trainer.tensorboard``, to
+(:mod:`dexvla.progress`: a bar on a terminal, plain lines in a log) and, with ``trainer.tensorboard``, to
 TensorBoard (a warning when it is not installed); every ``save_every`` steps (and at the end) a checkpoint is
 written and the callbacks run on it. The loop knows the config's trainer section and the policies' loss
 weights only: it loads no policy and no Exp.
@@ -30,9 +30,9 @@ from torch import nn
 from ..config import TrainerConfig
 from ..data.fsio import BadLine, append_line, read_jsonl, write_atomic
 from ..policies.loss import batch_loss_weight
+from ..progress import Progress
 from . import dist
 from .optim import EMA
-from .progress import Progress
 
 log = logging.getLogger("dexvla.train")
 
@@ -230,7 +230,7 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
         raise ValueError(f"the dataset gives no full batch of {batch_size} per process: lower trainer.batch_size")
     sampler.start(state.epoch, state.batches_into_epoch * batch_size)
     batches = iter(loader)
-    progress = Progress(cfg.max_steps, initial=state.step, enabled=cfg.progress and info.is_main)
+    progress = Progress("train", cfg.max_steps, initial=state.step, unit="steps", enabled=cfg.progress and info.is_main)
     window = Window()
     t_window, samples_window = time.perf_counter(), 0
     model.train()
@@ -252,15 +252,17 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
             if ema is not None:
                 ema.update(policy)
             state.step += 1
-            progress.step()
+            status = None
             if state.step % cfg.log_every == 0 or state.step == cfg.max_steps:
                 values = dist.all_reduce_mean(window.means(), info)
                 elapsed = time.perf_counter() - t_window
                 values["lr"] = optimizer.param_groups[0]["lr"]
                 values["samples_per_s"] = samples_window / max(elapsed, 1e-9)
                 metrics.write(state.step, values)
-                progress.report(state.step, values)
+                status = (f"loss {values['loss']:.4f}, lr {values['lr']:.2e}, "
+                          f"{values['samples_per_s']:.1f} samples/s")
                 window, t_window, samples_window = Window(), time.perf_counter(), 0
+            progress.update(1, status)
             if state.step % cfg.save_every == 0 or state.step == cfg.max_steps:
                 window.check()
                 path = save(state)

@@ -22,7 +22,7 @@ they were recorded (``camera_sizes``).
 
 Resuming an evaluation whose episodes are all recorded starts no server: the results are summarized from
 the records and the policy ``eval.json`` recorded. Off a terminal progress is a plain line every ~10 s
-(:class:`dostwins.progress.Progress`).
+(:class:`dexvla.progress.Progress`).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from dexvla.data.imagesize import ImageSize
 from dexvla.policies.types import PolicyInfo
 from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
 
-from ..progress import Progress
+from dexvla.progress import Progress
 from ..robots.controllers import DEFAULT_CONTROLLER, controller_class
 from ..tied import exit_with_parent
 from .results import append_record, horizon_reason, read_records, reason_kind, summarize, write_results

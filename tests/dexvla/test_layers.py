@@ -20,13 +20,14 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 HELPER = Path(__file__).with_name("_import_each.py")
 
-LEAVES = ("dexvla", "dexvla.fields", "dexvla.config", "dexvla.policies.types")
+LEAVES = ("dexvla", "dexvla.fields", "dexvla.config", "dexvla.progress", "dexvla.policies.types")
 LAYERS = (("dexvla.data", "dexvla.checkpoint_files"), ("dexvla.models",), ("dexvla.policies",), ("dexvla.train",),
           ("dexvla.serve",), ("dexvla.exp",), ("dexvla.cli",))
 POLICY_MODULES = ("dexvla.policies.base", "dexvla.policies.registry", "dexvla.policies.cogact",
                   "dexvla.policies.discrete", "dexvla.policies.memvla", "dexvla.policies.oft", "dexvla.policies.pi0")
 # what dostwins may import of dexvla (and, loaded with it, the leaves and package inits)
-FOR_DOSTWINS = ("dexvla.data", "dexvla.serve.client", "dexvla.serve.protocol", "dexvla.policies.types")
+FOR_DOSTWINS = ("dexvla.data", "dexvla.serve.client", "dexvla.serve.protocol", "dexvla.policies.types",
+                "dexvla.progress")
 # dostwins.eval.callback (TwinEvalCallback, run by training on each checkpoint) loads the checkpoint as a Policy and
 # serves it in the training process for the twin evaluation to query: the policy runtime (with the models it
 # builds) and the server, inside on_checkpoint. Nothing of training or of the Exp layer.

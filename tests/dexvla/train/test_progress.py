@@ -1,16 +1,12 @@
-"""What training says while it runs: a live bar on a terminal; in a log file a plain line every few seconds (and at the
-end) instead of a carriage-return redraw per step; TensorBoard off by default, and one warning when it is asked for
+"""What training says while it runs: in a log file a plain line every few seconds (and at the end) instead of a
+carriage-return redraw per step (the bar on a terminal: tests/dexvla/test_progress.py); TensorBoard off by default, and one warning when it is asked for
 but not installed. The loop is the real one, on a two-parameter model."""
 
 from __future__ import annotations
 
-import fcntl
 import importlib.util
 import json
 import logging
-import os
-import struct
-import termios
 from pathlib import Path
 
 import pytest
@@ -20,7 +16,6 @@ from torch import nn
 from dexvla.config import TrainerConfig
 from dexvla.train.dist import DistInfo, ShardedSampler
 from dexvla.train.loop import LoopState, ResumableSampler, train_loop
-from dexvla.train.progress import Progress
 
 CPU = DistInfo(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"), backend=None)
 
@@ -49,30 +44,19 @@ def train(out: Path, steps: int, **trainer) -> None:
     train_loop(model, model, loader, sampler, optimizer, scheduler, cfg, CPU, out, lambda state: out, LoopState())
 
 
-def test_a_log_file_gets_plain_lines_and_a_terminal_the_live_bar(tmp_path, capfd):
+def test_a_log_file_gets_plain_lines(tmp_path, capfd):
     train(tmp_path / "log", steps=60, progress=True)  # stderr is a file here, as when a run's output goes to a log
     err = capfd.readouterr().err
     assert "\r" not in err
     lines = err.splitlines()
-    assert lines[0].startswith("train: step 1/60 (2%): loss ") and "samples/s" in lines[0]
-    assert lines[-1].startswith("train: step 60/60 (100%)")
-    assert len(lines) == 2  # steps a few ms apart: the first and the last, not one per step
+    assert lines[0] == "train: 0/60 steps done, 60 to run"
+    assert lines[1].startswith("train: 1/60 steps (loss ") and "samples/s), " in lines[1]
+    assert lines[-1].startswith("train: 60/60 steps (loss ")
+    assert len(lines) == 3  # steps a few ms apart: the start, the first and the last, not one per step
     assert len((tmp_path / "log" / "metrics.jsonl").read_text().splitlines()) == 60  # every step still recorded
 
     train(tmp_path / "quiet", steps=5, progress=False)
     assert capfd.readouterr().err == ""
-
-    main, side = os.openpty()
-    fcntl.ioctl(side, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal 100 columns wide
-    with os.fdopen(side, "w") as terminal:
-        progress = Progress(total=3, stream=terminal)
-        for step in (1, 2, 3):
-            progress.step()
-            progress.report(step, {"loss": 0.5, "lr": 1e-3, "samples_per_s": 9.0})
-        progress.close()
-    shown = os.read(main, 65536).decode()
-    os.close(main)
-    assert "\r" in shown and "3/3" in shown and "loss=0.5000" in shown and "train: step" not in shown
 
 
 @pytest.mark.skipif(importlib.util.find_spec("tensorboard") is not None, reason="tensorboard is installed here")

@@ -12,7 +12,7 @@ import struct
 import termios
 import time
 
-from dostwins.progress import Progress
+from dexvla.progress import Progress
 
 
 def test_off_a_terminal_it_writes_plain_lines_with_counts_and_rate():

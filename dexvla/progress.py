@@ -1,10 +1,12 @@
-"""Progress of a long run (``dostwins collect``, ``dostwins eval``): a tqdm bar on a terminal, plain lines elsewhere.
+"""Progress of a long run (training, ``dostwins collect``, ``dostwins eval``): a tqdm bar on a terminal, plain lines
+elsewhere. The one progress display of both packages (a leaf: it imports nothing of the project).
 
 Off a terminal (a log file, ``nohup``, a SLURM job) a bar is an unreadable stream of carriage returns, so
 there a :class:`Progress` writes one plain line when it starts, after the first update, at most every
-``every_s`` seconds after that (10 by default; ``DOSTWINS_PROGRESS_S`` sets another) and at the end::
+``every_s`` seconds after that (10 by default; ``DEXVLA_PROGRESS_S`` sets another) and at the end::
 
     collect pick_cube: 12/50 episodes (12 written, 0 failed), 4.1 episodes/min, about 9 min left
+    train: 1200/2000 steps (loss 0.0412, lr 3.0e-04, 96.1 samples/s), 412.0 steps/min, about 2 min left
 """
 
 from __future__ import annotations
@@ -17,13 +19,13 @@ from typing import IO, Any
 from tqdm import tqdm
 
 EVERY_S = 10.0  # seconds between two lines off a terminal
-EVERY_ENV = "DOSTWINS_PROGRESS_S"
+EVERY_ENV = "DEXVLA_PROGRESS_S"
 
 
 class Progress:
-    """``update(n, status)`` after each finished item; ``close()`` (or a ``with`` block) at the end. Writes to
-    ``stream`` (default: ``sys.stderr`` when made): a bar when it is a terminal, lines when it is not, nothing
-    when not ``enabled``."""
+    """``update(n, status)`` after each finished item (``status`` None keeps the last one); ``close()`` (or a
+    ``with`` block) at the end. Writes to ``stream`` (default: ``sys.stderr`` when made): a bar when it is a
+    terminal, lines when it is not, nothing when not ``enabled``."""
 
     def __init__(self, desc: str, total: int, initial: int = 0, unit: str = "episodes", enabled: bool = True,
                  every_s: float | None = None, stream: IO[str] | None = None):
@@ -38,17 +40,19 @@ class Progress:
         self.bar: Any = None
         if not enabled:
             return
-        if _isatty(self.stream):
+        if on_terminal(self.stream):
             self.bar = tqdm(total=total, initial=initial, desc=desc, unit=unit.rstrip("s") or unit,
                             dynamic_ncols=True, file=self.stream)
         else:
             self._line(f"{self.done}/{self.total} {unit} done, {self.total - self.done} to run")
 
-    def update(self, n: int = 1, status: str = "") -> None:
+    def update(self, n: int = 1, status: str | None = None) -> None:
         self.done += n
-        self._status = status
+        if status is not None:
+            self._status = status
+            if self.bar is not None:
+                self.bar.set_postfix_str(status, refresh=False)
         if self.bar is not None:
-            self.bar.set_postfix_str(status, refresh=False)
             self.bar.update(n)
         elif self.enabled:
             now = time.monotonic()
@@ -95,7 +99,9 @@ def _every_s() -> float:
         raise ValueError(f"{EVERY_ENV}: expected seconds between progress lines, got {value!r}") from None
 
 
-def _isatty(stream: IO[str]) -> bool:
+def on_terminal(stream: IO[str] | None = None) -> bool:
+    """Whether ``stream`` (default: stderr, where progress goes) is a terminal."""
+    stream = sys.stderr if stream is None else stream
     try:
         return bool(stream.isatty())
     except (AttributeError, ValueError):  # no such method, or a closed stream

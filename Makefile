@@ -11,6 +11,7 @@ demo: setup
 	$(PY) examples/end_to_end_demo.py --out $(DEMO_OUT)
 
 test: setup
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -n 2 -q
 
 test-all: setup

@@ -15,9 +15,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec  # noqa: E402
-from dexvla.serve.server import PolicyServer, ServeConfig  # noqa: E402
-from dostwins.eval import EvalConfig, evaluate  # noqa: E402
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
+from dexvla.serve.server import PolicyServer, ServeConfig
+from dostwins.eval import EvalConfig, evaluate
 
 SPEC = ScriptedSpec(state_dim=7, horizon=8, rate=0.0, gripper_dims=[6], cameras=["front", "wrist"],
                     camera_size=[96, 96], controller="ee_abs")

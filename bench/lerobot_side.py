@@ -23,11 +23,11 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("SVT_LOG", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for dexvla.data.synthetic (numpy only)
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+import numpy as np
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from dexvla.data.synthetic import STATE_NAMES, synthetic_episode  # noqa: E402
+from dexvla.data.synthetic import STATE_NAMES, synthetic_episode
 
 CAMS = {"cam_high": "observation.images.cam_high", "cam_wrist": "observation.images.cam_wrist"}
 

@@ -24,18 +24,18 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dexvla.data.stats import NormStats  # noqa: E402
-from dexvla.data.transforms import KeyStats  # noqa: E402
-from dexvla.exp.base import DatasetInfo  # noqa: E402
-from dexvla.exp.policies import CogACTExp  # noqa: E402
-from dexvla.models.tokenizer import train_tiny_tokenizer  # noqa: E402
-from dexvla.models.vlm import VLMConfig  # noqa: E402
-from dexvla.policies.registry import build_policy, policy_for_config  # noqa: E402
-from dexvla.policies.cogact import CogACTConfig  # noqa: E402
-from dexvla.policies.runtime import Policy  # noqa: E402
-from dexvla.policies.types import Observation  # noqa: E402
-from dexvla.serve.client import PolicyClient  # noqa: E402
-from dexvla.serve.server import PolicyServer, ServeConfig  # noqa: E402
+from dexvla.data.stats import NormStats
+from dexvla.data.transforms import KeyStats
+from dexvla.exp.base import DatasetInfo
+from dexvla.exp.policies import CogACTExp
+from dexvla.models.tokenizer import train_tiny_tokenizer
+from dexvla.models.vlm import VLMConfig
+from dexvla.policies.registry import build_policy, policy_for_config
+from dexvla.policies.cogact import CogACTConfig
+from dexvla.policies.runtime import Policy
+from dexvla.policies.types import Observation
+from dexvla.serve.client import PolicyClient
+from dexvla.serve.server import PolicyServer, ServeConfig
 
 D = 7
 PROMPT = "pick up the red cube and put it in the basket"

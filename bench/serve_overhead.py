@@ -39,15 +39,16 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dexvla.policies.types import Observation  # noqa: E402
-from dexvla.serve.client import PolicyClient  # noqa: E402
-from dexvla.serve.protocol import decode_image, encode_image, Limits  # noqa: E402
-from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec  # noqa: E402
+from dexvla.policies.types import Observation
+from dexvla.serve.client import PolicyClient
+from dexvla.serve.protocol import decode_image, encode_image, Limits
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
 
 SPEC = ScriptedSpec(state_dim=7, horizon=16, gripper_dims=[6], cameras=["front"])
 IMAGE = np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
@@ -204,7 +205,7 @@ def slow_senders(url: str, n: int, requests: int, png: bytes) -> dict[str, float
             "failed": failed, "tried": len(lat)}
 
 
-def one_client(call, n: int) -> list[float]:
+def one_client(call: Callable[[], float], n: int) -> list[float]:
     times = []
     for _ in range(n):
         t0 = time.perf_counter()
@@ -213,7 +214,7 @@ def one_client(call, n: int) -> list[float]:
     return times
 
 
-def concurrent(make_call, clients: int, seconds: float) -> float:
+def concurrent(make_call: Callable[[], Callable[[], float]], clients: int, seconds: float) -> float:
     counts = [0] * clients
     stop = time.perf_counter() + seconds
 

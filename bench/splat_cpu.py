@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from splat_scene import build, views  # noqa: E402
+from splat_scene import build, views
 
 
 def main() -> None:

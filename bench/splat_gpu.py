@@ -23,15 +23,23 @@ import math
 import sys
 import time
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from splat_scene import load, views  # noqa: E402
+from splat_scene import load, views
+
+if TYPE_CHECKING:
+    import torch
+
+    from dostwins.render.binding import PosedSplats
+    from dostwins.render.splats import Splats
 
 
-def timed(fn, reps: int, sync) -> float:
+def timed(fn: Callable[[], object], reps: int, sync: Callable[[], object]) -> float:
     fn()
     sync()
     times = []
@@ -43,7 +51,7 @@ def timed(fn, reps: int, sync) -> float:
     return float(np.median(times))
 
 
-def stage_times(fn, reps: int) -> dict[str, float]:
+def stage_times(fn: Callable[[], object], reps: int) -> dict[str, float]:
     """Median ms of each kernel launch, scan and sort of ``fn`` (the GPU synchronised around each)."""
     import warp as wp
 
@@ -52,8 +60,8 @@ def stage_times(fn, reps: int) -> dict[str, float]:
     acc: dict[str, list[float]] = {}
     launch, sort, scan = wp.launch, wp.utils.radix_sort_pairs, wp.utils.array_scan
 
-    def timed(name, f):
-        def g(*args, **kw):
+    def timed(name: str, f: Callable[..., Any]) -> Callable[..., Any]:
+        def g(*args, **kw) -> Any:
             wp.synchronize()
             t = time.perf_counter()
             res = f(*args, **kw)
@@ -72,7 +80,7 @@ def stage_times(fn, reps: int) -> dict[str, float]:
     return {k: round(float(np.median(v)) * 1e3, 4) for k, v in acc.items()}
 
 
-def posed(local, body, xpos, xquat):
+def posed(local: Splats, body: np.ndarray, xpos: np.ndarray, xquat: np.ndarray) -> Splats | PosedSplats:
     from dostwins.render.binding import SplatBinding
 
     names = ("world",) + tuple(f"b{i}" for i in range(1, xpos.shape[-2]))
@@ -82,7 +90,8 @@ def posed(local, body, xpos, xquat):
     return b.posed_batch(xpos, xquat)
 
 
-def gsplat_inputs(torch, means, quats, scales, opac, sh, vm, K, device):
+def gsplat_inputs(torch: ModuleType, means: np.ndarray, quats: np.ndarray, scales: np.ndarray, opac: np.ndarray,
+                  sh: np.ndarray, vm: np.ndarray, K: np.ndarray, device: str) -> tuple[torch.Tensor, ...]:
     t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)  # noqa: E731
     return t(means), t(quats), t(scales), t(opac), t(sh), t(vm), t(K)
 
@@ -102,7 +111,7 @@ def main() -> None:
     import warp as wp
 
     if a.device == "cpu":
-        def rasterization(*args, **kw):  # dry run: no peer off the GPU
+        def rasterization(*args, **kw) -> tuple[torch.Tensor]:  # dry run: no peer off the GPU
             return (torch.zeros(1, args[7], args[8], 3),)
     else:
         from gsplat import rasterization
@@ -127,7 +136,7 @@ def main() -> None:
     Km = np.array([[v.intrinsics[0, 0], 0, v.intrinsics[0, 2]], [0, v.intrinsics[0, 1], v.intrinsics[0, 3]], [0, 0, 1]])
     g = gsplat_inputs(torch, world.means, world.quats, world.scales, world.opacities, world.sh, vm[None], Km[None], dev)
 
-    def run_gsplat():
+    def run_gsplat() -> tuple:
         return rasterization(*g[:5], g[5], g[6], W, H, sh_degree=world.sh_degree, packed=False)
 
     peer = timed(run_gsplat, a.reps, torch.cuda.synchronize if dev != "cpu" else lambda: None)

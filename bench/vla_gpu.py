@@ -22,24 +22,25 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dexvla.models.tokenizer import train_tiny_tokenizer  # noqa: E402
-from dexvla.models.vlm import VLMConfig  # noqa: E402
-from dexvla.policies.registry import build_policy, policy_for_config  # noqa: E402
-from dexvla.policies.cogact import CogACTConfig  # noqa: E402
-from dexvla.policies.graphed import GraphedPredict  # noqa: E402
-from dexvla.policies.pi0 import Pi0Config  # noqa: E402
-from dexvla.policies.processor import Processor  # noqa: E402
-from dexvla.train.compile import compile_blocks  # noqa: E402
-from dexvla.train.optim import make_optimizer  # noqa: E402
-from dexvla.config import OptimizerConfig, TrainerConfig  # noqa: E402
-from dexvla.train.dist import DistInfo  # noqa: E402
-from dexvla.train.loop import train_step  # noqa: E402
+from dexvla.models.tokenizer import train_tiny_tokenizer
+from dexvla.models.vlm import VLMConfig
+from dexvla.policies.registry import build_policy, policy_for_config
+from dexvla.policies.cogact import CogACTConfig
+from dexvla.policies.graphed import GraphedPredict
+from dexvla.policies.pi0 import Pi0Config
+from dexvla.policies.processor import Processor
+from dexvla.train.compile import compile_blocks
+from dexvla.train.optim import make_optimizer
+from dexvla.config import OptimizerConfig, TrainerConfig
+from dexvla.train.dist import DistInfo
+from dexvla.train.loop import train_step
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 VLM = VLMConfig(llm="qwen2.5-0.5b", vision="siglip-base", image_size=224)
@@ -95,7 +96,7 @@ def cuda_time(fn, reps: int) -> list[float]:  # noqa: ANN001
 
 
 @contextlib.contextmanager
-def expanded_kv():
+def expanded_kv() -> Iterator[None]:
     """Grouped-query attention with its keys/values repeated per head (the counter's SDPA formula wants equal
     head counts; the FLOPs are the same)."""
     import transformers.integrations.sdpa_attention as sdpa

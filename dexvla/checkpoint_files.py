@@ -217,7 +217,7 @@ def check_manifest(folder: str | Path, verify: bool = False) -> bool:
     if not path.is_file():
         if verify:
             raise CheckpointError(f"{path}: missing, so the checkpoint cannot be verified (saved before checkpoints "
-                                  f"recorded a manifest; dexvla.train.checkpoint.write_manifest seals one you trust)")
+                                  f"recorded a manifest; dexvla.checkpoint_files.write_manifest seals one you trust)")
         log.warning("%s: no %s (saved before checkpoints recorded one): its files are not checked", folder,
                     MANIFEST_FILE)
         return False

@@ -27,7 +27,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -148,7 +148,7 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
                                     "controller": cfg.controller, "scene": env.scene.spec.name,
                                     "variables": env.task.vars})
         return result
-    except Exception as e:  # a crash in one episode is recorded; the run goes on
+    except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
         return {"index": index, "seed": cfg.seed + index, "success": False, "steps": 0,
                 "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
 
@@ -225,7 +225,7 @@ def _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep) -> None
         bar.update(1, f"{rep.succeeded} written, {rep.failed} failed")
 
 
-def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int):
+def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int) -> Iterator[dict[str, Any]]:
     if workers <= 1 or len(todo) <= 1:
         for i in todo:
             yield run_episode(cfg, i, work)

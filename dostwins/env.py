@@ -31,6 +31,7 @@ from .robots.ik import RobotIK
 from .scene.build import Scene
 from .scene.spec import load_scene
 from .tasks.base import Task, get_task
+from .tasks.expert import Expert
 
 _CACHED: dict[tuple, TwinEnv] = {}
 
@@ -172,7 +173,7 @@ class TwinEnv:
         self.task.set_internal_state(s.get("task"))
         self.steps = int(s.get("step", self.steps))
 
-    def expert(self):
+    def expert(self) -> Expert:
         return self.task.expert(self)
 
     def close(self) -> None:

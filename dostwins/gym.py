@@ -49,24 +49,24 @@ class TwinGymEnv(gymnasium.Env):
         })
         self._last: dict[str, Any] | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
         super().reset(seed=seed)
         # one seed draws the whole episode; without one, gymnasium's own generator picks it
         episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
         self._last = self.env.reset(episode_seed)
         return self._last, {"prompt": self._last["prompt"], "seed": episode_seed}
 
-    def step(self, action):
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
         self._last = obs
         return obs, reward, terminated, truncated, info
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         if self._last is None or not self._last["images"]:
             return None
         return next(iter(self._last["images"].values()))
 
-    def close(self):
+    def close(self) -> None:
         self.env.close()
 
 

@@ -68,7 +68,7 @@ class _Spawner:
             done, cmd, kwargs = self.jobs.get()
             try:
                 done.set_result(subprocess.Popen(cmd, **kwargs))
-            except BaseException as e:  # handed to the caller
+            except BaseException as e:  # noqa: BLE001 - handed to the caller; the spawner thread lives on
                 done.set_exception(e)
 
 

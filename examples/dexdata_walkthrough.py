@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from dexvla.data.transforms import Chunk, DeltaActions, Normalize, PadDims, Pipe
 from dexvla.data.validate import validate
 
 
-def rollout(seed: int):
+def rollout(seed: int) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
     """Stand-in for a robot: yields (top RGB, wrist RGB, 7-D state, prompt) per control step."""
     for frame in synthetic_episode(np.random.default_rng(seed), length=40, size=(96, 96)):
         yield frame["images"]["cam_high"], frame["images"]["cam_wrist"], frame["state"], frame["prompt"]

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dexvla.train.checkpoint import write_manifest
+from dexvla.checkpoint_files import write_manifest
 
 
 def train_tiny_checkpoint(root: Path) -> Path:

@@ -15,7 +15,7 @@ def _cuda() -> bool:
         import torch
 
         return torch.cuda.is_available()
-    except Exception:
+    except Exception:  # noqa: BLE001 - a probe: whatever fails, there is no usable GPU
         return False
 
 

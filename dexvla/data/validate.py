@@ -13,11 +13,12 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import av
 from tqdm import tqdm
 
-from .episode import Problem, parse_episode
+from .episode import EpisodeTable, Problem, parse_episode
 from .errors import DexdataError
 from .fsio import leftovers
 from .index import list_jsonl, read_cache
@@ -112,7 +113,7 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
     return rep
 
 
-def _check_cache(root: Path, rel, rep: Report) -> None:
+def _check_cache(root: Path, rel: Callable[..., str], rep: Report) -> None:
     path = rel(JSONL_DIR, INDEX_CACHE)
     _cache, problem = read_cache(root)
     if problem is None or problem == "missing":
@@ -120,7 +121,7 @@ def _check_cache(root: Path, rel, rep: Report) -> None:
     rep.problems.append(Problem(path, 1, f"index cache is {problem}; readers rebuild it (or delete the file)"))
 
 
-def _check_against_meta(t, meta: DatasetMeta, where: str, rep: Report) -> None:
+def _check_against_meta(t: EpisodeTable, meta: DatasetMeta, where: str, rep: Report) -> None:
     line = 1
     if meta.state_dim is not None and t.state.shape[1] not in (0, meta.state_dim):
         rep.problems.append(Problem(where, line, f"state has {t.state.shape[1]} values, meta.json says state_dim "

@@ -16,6 +16,7 @@ import threading
 from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
+from types import TracebackType
 from typing import BinaryIO
 
 import av
@@ -80,7 +81,7 @@ class VideoEncoder:
             raise
         self._stream = stream
 
-    def _add_rgb_stream(self, rate: Fraction, s: VideoSettings, width: int, height: int):
+    def _add_rgb_stream(self, rate: Fraction, s: VideoSettings, width: int, height: int) -> av.VideoStream:
         odd = width % 2 or height % 2  # 4:2:0 needs even sizes; odd ones get 4:4:4
         if s.codec in ("h264", "h264-lossless"):
             lossless = s.codec == "h264-lossless"
@@ -133,14 +134,15 @@ class VideoEncoder:
         if self._container is not None:
             try:
                 self._container.close()
-            except Exception:  # the container may be half-written; it is deleted anyway
+            except (av.error.FFmpegError, OSError):  # the container may be half-written; it is deleted anyway
                 pass
             self._container = None
 
     def __enter__(self) -> VideoEncoder:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         if exc_type is None:
             self.close()
         else:
@@ -150,7 +152,7 @@ class VideoEncoder:
 FrameTable = tuple[np.ndarray, np.ndarray]  # per frame (presentation order): pts, pts of its keyframe
 
 
-def _scan(container, stream) -> FrameTable:
+def _scan(container: av.container.InputContainer, stream: av.VideoStream) -> FrameTable:
     """Demux (no decoding) to map frame index -> pts and the keyframe each frame decodes from."""
     pts, key = [], []
     for packet in container.demux(stream):

@@ -46,7 +46,7 @@ from ..policies.processor import Processor
 from ..policies.recipe import build_pipeline, build_processor
 from ..policies.registry import build_policy, policy_for_config
 from ..policies.runtime import Policy
-from ..policies.types import DatasetInfo, Observation  # noqa: F401  (DatasetInfo: re-exported)
+from ..policies.types import DatasetInfo, Observation  # (DatasetInfo: re-exported)
 from ..serve.server import PolicyServer, ServeConfig
 from ..train.dist import ShardedSampler
 from ..progress import on_terminal
@@ -192,7 +192,8 @@ class BaseExp(Config):
         return run_training(self, resume=resume)
 
     def load_policy(self) -> tuple[Policy, Path]:
-        """The runtime Policy of ``inference.checkpoint`` (default: the newest checkpoint of this Exp), and its folder."""
+        """The runtime Policy of ``inference.checkpoint`` (default: the newest checkpoint of this Exp), and its
+        folder."""
         folder = Path(self.inference.checkpoint) if self.inference.checkpoint else latest_checkpoint(self.output_dir)
         if folder is None:
             raise FileNotFoundError(f"{self.output_dir}: no checkpoint (train first or set inference.checkpoint)")
@@ -240,7 +241,8 @@ class BaseExp(Config):
         parser = argparse.ArgumentParser(
             prog=Path(sys.argv[0]).name, description=f"{cls.__name__}: {doc_summary(cls)}",
             formatter_class=argparse.RawDescriptionHelpFormatter,
-            epilog=f"config fields (PATH = default  # what it is; --set PATH=VALUE changes one):\n{format_fields(cls())}")
+            epilog="config fields (PATH = default  # what it is; --set PATH=VALUE changes one):\n"
+                   f"{format_fields(cls())}")
         parser.add_argument("--task", choices=TASKS, default="train", help="what to run (default: train)")
         parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                             help="override a config field, e.g. --set trainer.max_steps=500 (repeatable)")

@@ -25,6 +25,7 @@ def load_exp(source: str | Path | Checkpoint, import_modules: bool = True) -> tu
     cls = exp_class(ck, import_modules)
     if cls is None or not issubclass(cls, BaseExp):
         if ck.policy not in EXPS:
-            raise CheckpointError(f"{ck.config_path}: no Exp for policy {ck.policy!r} (known: {', '.join(sorted(EXPS))})")
+            raise CheckpointError(f"{ck.config_path}: no Exp for policy {ck.policy!r} "
+                                  f"(known: {', '.join(sorted(EXPS))})")
         cls = EXPS[ck.policy]
     return rebuild_exp(cls, ck), ck

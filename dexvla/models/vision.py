@@ -61,7 +61,8 @@ class VisionTower(nn.Module):
     def tokens_per_image(self) -> int:
         return (self.image_size // self.model.config.patch_size) ** 2
 
-    def _apply_film(self, module: nn.Module, args: tuple, output):  # noqa: ANN001
+    def _apply_film(self, module: nn.Module, args: tuple,
+                    output: torch.Tensor | tuple) -> torch.Tensor | tuple | None:
         if self._film is None:
             return None
         hidden = output[0] if isinstance(output, tuple) else output

@@ -35,7 +35,8 @@ class PolicyConfig(Config):
         horizon: actions per predicted chunk, T (>= 1; the control steps one inference covers).
         action_dim: width D actions are padded to, with a per-sample dim mask (>= 1; 16 fits two 7-dim arms + grippers).
         freeze: parameter groups not trained, of: vision, projector, llm, head.
-        gradient_checkpointing: recompute the towers' (and pi0's expert's) activations in backward: less memory, slower steps.
+        gradient_checkpointing: recompute the towers' (and pi0's expert's) activations in backward: less memory,
+            slower steps.
     """
 
     vlm: VLMConfig = field(default_factory=VLMConfig)

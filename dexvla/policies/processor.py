@@ -28,7 +28,8 @@ def resize_uint8(image: np.ndarray, size: int) -> np.ndarray:
     """Resize an HxWx3 uint8 image to size x size (bilinear, antialiased); returns it unchanged if it fits."""
     if image.shape[0] == size and image.shape[1] == size:
         return image
-    x = torch.from_numpy(np.require(image, requirements=("C", "W"))).permute(2, 0, 1)[None].float()  # (a copy if read-only)
+    x = torch.from_numpy(np.require(image, requirements=("C", "W")))  # (a copy if read-only)
+    x = x.permute(2, 0, 1)[None].float()
     y = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
     return y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 

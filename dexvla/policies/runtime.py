@@ -53,7 +53,8 @@ def resolve_device(device: str) -> torch.device:
     except RuntimeError:
         raise ValueError(f"device {device!r}: not a device (auto, cpu, cuda or cuda:N)") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} asked for, but CUDA is not available (this torch build or host has no GPU)")
+        raise ValueError(f"device {device!r} asked for, but CUDA is not available "
+                         "(this torch build or host has no GPU)")
     return dev
 
 

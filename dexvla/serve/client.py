@@ -118,7 +118,7 @@ class PolicyClient:
                 obj = msgpack.unpackb(data, raw=False)
             else:
                 obj = json.loads(data)
-        except Exception:
+        except (ValueError, RecursionError):  # malformed, truncated, not UTF-8, or nested too deep
             raise ServerError(status, f"unreadable answer ({len(data)} bytes, {ctype or 'no content type'})") from None
         if status >= 400:
             raise ServerError(status, obj.get("error", str(obj)) if isinstance(obj, dict) else str(obj))
@@ -319,7 +319,7 @@ class DexClient:
         def run() -> None:
             try:
                 fut.set_result(self._request(obs))
-            except BaseException as e:
+            except BaseException as e:  # noqa: BLE001 - the thread hands every outcome to the Future's waiter
                 fut.set_exception(e)
 
         threading.Thread(target=run, daemon=True, name="dexclient-rtc").start()

@@ -332,7 +332,7 @@ def decode_body(body: bytes, content_type: str) -> dict[str, Any]:
             raise RequestError(415, f"Content-Type {content_type!r}: use {JSON} or {MSGPACK}")
     except RequestError:
         raise
-    except Exception as e:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
+    except (ValueError, RecursionError) as e:  # msgpack's errors (ExtraData, FormatError, ...) are ValueErrors
         raise RequestError(400, f"body is not valid {'msgpack' if kind in MSGPACK_TYPES else 'JSON'} ({e})") from None
     if not isinstance(obj, dict):
         raise RequestError(400, "body must be an object")

@@ -270,7 +270,7 @@ def _run_serial(todo, server, url, setup, cfg, out, finished, stopped) -> list[E
             return todo[i:]
         try:
             rec = run_episode(ep, server.ensure() if server else url, setup, cfg, str(out), server is not None)
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded; the run goes on
             rec = _evaluator_error(ep, e)
         finished(rec)
     return []
@@ -292,7 +292,7 @@ def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Epi
                 ep = pending.pop(fut)
                 try:
                     rec = fut.result()
-                except Exception as e:
+                except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded; the run goes on
                     rec = _evaluator_error(ep, e)
                 finished(rec)
     return queue

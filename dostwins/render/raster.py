@@ -32,11 +32,15 @@ import os
 import sys
 import tempfile
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import warp as wp
 
 from .sh import C0, C1, C2, C3
+
+if TYPE_CHECKING:
+    from .splats import Splats
 
 # forward rendering only; -O3 on the CPU too (the kernels are loop-heavy), with 16-float vectors in one
 # AVX-512 register where the CPU has them
@@ -141,7 +145,7 @@ def project(
     out: wp.array2d(dtype=vec12),
     out_rect: wp.array2d(dtype=wp.vec4i),
     out_count: wp.array(dtype=int),
-):
+) -> None:
     v, g = wp.tid()
     n = means.shape[0]
     out_count[v * n + g] = 0
@@ -246,7 +250,7 @@ def total_count(
     offsets: wp.array(dtype=int),
     # Data out:
     out: wp.array(dtype=int),
-):
+) -> None:
     last = counts.shape[0] - 1
     out[0] = offsets[last] + counts[last]
 
@@ -263,7 +267,7 @@ def emit(
     # Data out:
     keys: wp.array(dtype=wp.int64),
     values: wp.array(dtype=int),
-):
+) -> None:
     v, g = wp.tid()
     n = proj.shape[1]
     i = v * n + g
@@ -288,7 +292,7 @@ def tile_ranges(
     # Data out:
     starts: wp.array(dtype=int),
     ends: wp.array(dtype=int),
-):
+) -> None:
     i = wp.tid()
     tile = int(keys[i] >> wp.int64(DEPTH_BITS))
     if i == 0:
@@ -309,7 +313,7 @@ def gather(
     proj: wp.array2d(dtype=vec12),
     # Data out:
     out: wp.array(dtype=vec12),
-):
+) -> None:
     """The projected records in sorted order, so compositing reads them one after another."""
     i = wp.tid()
     gi = values[i]
@@ -325,7 +329,7 @@ def finish_pixel(v: int, py: int, px: int, T: float, rgb: wp.vec3, dsum: float, 
                  background: wp.vec3, hybrid: int, mesh_depth: wp.array3d(dtype=float),
                  mesh_rgb: wp.array3d(dtype=wp.vec3),
                  out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
-                 out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float)):
+                 out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float)) -> None:
     d = dsum
     alpha = 1.0 - T
     med = median
@@ -393,7 +397,7 @@ def rasterize_pixels(
     out_depth: wp.array3d(dtype=float),
     out_median: wp.array3d(dtype=float),
     out_alpha: wp.array3d(dtype=float),
-):
+) -> None:
     """One thread per pixel; the threads of a tile are consecutive, so they read the same gaussians."""
     t = wp.tid()
     local = t % (TILE * TILE)
@@ -528,7 +532,7 @@ def rasterize_rows(
     out_depth: wp.array3d(dtype=float),
     out_median: wp.array3d(dtype=float),
     out_alpha: wp.array3d(dtype=float),
-):
+) -> None:
     """One thread per tile, for the CPU: each gaussian updates whole tile rows, 16 pixels as one vector.
 
     Per tile row, ``rows`` holds the transmittance, colour sums, depth sum, median depth, which pixels
@@ -698,7 +702,7 @@ class SplatRasterizer:
     the per-pixel kernel on CUDA unless ``per_pixel`` says otherwise.
     """
 
-    def __init__(self, splats, body: np.ndarray | None = None, device: str | None = None,
+    def __init__(self, splats: Splats, body: np.ndarray | None = None, device: str | None = None,
                  near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, per_pixel: bool | None = None,
                  normals: np.ndarray | None = None):
         from .splats import Splats
@@ -757,7 +761,7 @@ class SplatRasterizer:
         self.ambient = float(ambient)
         self.lights = wp.array(rows.astype(np.float32), dtype=wp.vec4, device=self.device)
 
-    def _buffer(self, name: str, shape: tuple, dtype) -> wp.array:
+    def _buffer(self, name: str, shape: tuple, dtype: type) -> wp.array:
         a = self._buffers.get(name)
         if a is None or a.shape != shape:
             a = self._buffers[name] = wp.empty(shape, dtype=dtype, device=self.device)

@@ -150,8 +150,9 @@ def _precision(scene: o3d.geometry.PointCloud, sim: o3d.geometry.PointCloud, sim
     return float(_o3dreg.evaluate_registration(_cloud(moved[inside]), sim, thr, np.eye(4)).fitness)
 
 
-def _global_guess(scene: np.ndarray, sim: o3d.geometry.PointCloud, sim_features, g: float, voxel: float, *,
-                  with_scaling: bool, iterations: int, max_points: int) -> tuple[float, np.ndarray, dict] | None:
+def _global_guess(scene: np.ndarray, sim: o3d.geometry.PointCloud, sim_features: o3d.pipelines.registration.Feature,
+                  g: float, voxel: float, *, with_scaling: bool, iterations: int,
+                  max_points: int) -> tuple[float, np.ndarray, dict] | None:
     """(score, 4x4 sim -> scene similarity, diagnostics) from RANSAC on descriptors with the scene
     pre-scaled by ``g``, polished by coarse ICP; the score (fitness x precision on the whole clouds) also
     ranks scale guesses. None when RANSAC finds nothing or ICP leaves the guess's scale (by > 25%: a

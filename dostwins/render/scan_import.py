@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -21,6 +22,9 @@ from .binding import SplatBinding
 from .meshsplat import sample_surfaces
 from .registration import Registration, register, rotation_angle, segment
 from .splats import read_ply, write_ply
+
+if TYPE_CHECKING:
+    from ..scene.build import Scene
 
 
 @dataclass
@@ -35,7 +39,7 @@ def robot_bodies(model: mujoco.MjModel) -> list[int]:
     return [b for b in range(model.nbody) if (model.body(b).name or "").startswith(ROBOT_PREFIX)]
 
 
-def import_scan(scan_path: str | Path, scene, out: str | Path, qpos: np.ndarray | None = None,
+def import_scan(scan_path: str | Path, scene: Scene, out: str | Path, qpos: np.ndarray | None = None,
                 scale: float | None = None, margin: float = 0.01, spacing: float = 0.004) -> ImportResult:
     """Register ``scan_path`` to ``scene``'s robot (at ``qpos``, default home) and write the bound groups."""
     scan = read_ply(scan_path)

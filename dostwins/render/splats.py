@@ -127,14 +127,14 @@ _TAIL = ("opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", 
 
 def read_ply(path: str | Path) -> Splats:
     """Splats from a 3DGS ``.ply`` (binary or ASCII); a malformed file raises SplatError naming it."""
-    from plyfile import PlyData
+    from plyfile import PlyData, PlyParseError
 
     path = Path(path)
     try:
         ply = PlyData.read(str(path))
     except FileNotFoundError:
         raise SplatError(f"{path}: no such file") from None
-    except Exception as e:  # plyfile raises several types for a bad header or truncated data
+    except (PlyParseError, ValueError, OSError, MemoryError) as e:  # bad header or data, a folder, too many rows
         raise SplatError(f"{path}: not a readable .ply ({e})") from None
     if "vertex" not in ply:
         raise SplatError(f"{path}: no 'vertex' element")

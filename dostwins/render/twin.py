@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -32,6 +33,10 @@ from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
 from .mesh import MeshRenderer
 from .splats import SH_C0, Splats, read_ply
+
+if TYPE_CHECKING:
+    from ..scene.build import Scene
+    from .raster import Views
 
 DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
 DEFAULT_MAX_SPLATS = 100_000
@@ -49,7 +54,7 @@ class SceneSplats:
     made_rgba: np.ndarray
 
 
-def scan_splats(scene, nominal: mujoco.MjData | None = None) -> list[tuple[int, Splats]]:
+def scan_splats(scene: Scene, nominal: mujoco.MjData | None = None) -> list[tuple[int, Splats]]:
     """The scene's ``[[splats]]`` as (body id, splats in the body's frame)."""
     from .binding import SplatBinding
 
@@ -85,7 +90,7 @@ class MadeSplats:
     def __len__(self) -> int:
         return len(self.splats)
 
-    def lit(self, scene, data: mujoco.MjData | None = None) -> Splats:
+    def lit(self, scene: Scene, data: mujoco.MjData | None = None) -> Splats:
         """The splats with their colour shaded once by the scene's lights at the body poses of ``data`` (default
         the nominal pose), for renderers without per-frame lighting."""
         data = scene.nominal_data() if data is None else data
@@ -96,7 +101,7 @@ class MadeSplats:
         return out
 
 
-def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
+def mesh_splats(scene: Scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
                 max_splats: int = DEFAULT_MAX_SPLATS) -> MadeSplats:
     """Splats made from the visual geoms of ``bodies``, in body frames, with their geoms and normals."""
     from .meshsplat import sample_surfaces, splats_from_samples
@@ -112,7 +117,7 @@ def mesh_splats(scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
                       samples.geom[order].astype(np.int32), samples.normals[order].astype(np.float32))
 
 
-def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int):
+def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int) -> Views:
     """The rasterizer's one view (OpenCV pose and pinhole intrinsics) of model camera ``camera`` at ``data``."""
     from .raster import Views
 
@@ -150,7 +155,7 @@ class TwinRenderer:
     ``device`` is the Warp device of the splat rasterizer ("cpu", "cuda:0"; default Warp's).
     """
 
-    def __init__(self, scene, sizes: dict[str, ImageSize], modes: dict[str, str] | str | None = None,
+    def __init__(self, scene: Scene, sizes: dict[str, ImageSize], modes: dict[str, str] | str | None = None,
                  device: str | None = None, spacing: float = DEFAULT_SPACING, max_splats: int = DEFAULT_MAX_SPLATS,
                  depth: bool = False):
         self.scene = scene

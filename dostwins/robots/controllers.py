@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Callable, ClassVar
 
 import mujoco
 import numpy as np
@@ -60,7 +60,7 @@ class Controller(ABC):
     def arm_state_names(self, arm: int) -> list[str]:
         return list(EE_NAMES)
 
-    def _names(self, per_arm) -> list[str]:
+    def _names(self, per_arm: Callable[[int], list[str]]) -> list[str]:
         out = []
         for i, a in enumerate(self.binding.arms):
             p = "" if a.spec.name == "arm" else f"{a.spec.name}/"
@@ -179,7 +179,8 @@ class JointPositionController(Controller):
     def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(parts)
 
-    def action_for(self, data, ee_targets, grips) -> np.ndarray:
+    def action_for(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]],
+                   grips: list[float]) -> np.ndarray:
         q = self._ik_targets(data, ee_targets)
         parts, i = [], 0
         for a in self.binding.arms:
@@ -239,7 +240,7 @@ class EEDeltaController(Controller):
     def arm_action_names(self, arm: int) -> list[str]:
         return ["dx", "dy", "dz", "drx", "dry", "drz"]
 
-    def arm_state(self, data, arm) -> np.ndarray:
+    def arm_state(self, data: mujoco.MjData, arm: int) -> np.ndarray:
         return _ee_state(self, data, arm)
 
     def periodic_dims(self) -> list[int]:
@@ -249,7 +250,7 @@ class EEDeltaController(Controller):
         b = np.r_[[self.max_step] * 3, [self.max_turn] * 3]
         return -b, b
 
-    def arm_targets(self, data, parts) -> np.ndarray:
+    def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
         targets = []
         for i, p in enumerate(parts):
             pos, quat = self.commanded(data, i)
@@ -257,7 +258,8 @@ class EEDeltaController(Controller):
         self._targets = targets
         return self._ik_targets(data, targets)
 
-    def action_for(self, data, ee_targets, grips) -> np.ndarray:
+    def action_for(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]],
+                   grips: list[float]) -> np.ndarray:
         parts = []
         for i, (tpos, tquat) in enumerate(ee_targets):
             pos, quat = self.commanded(data, i)
@@ -282,7 +284,7 @@ class EEAbsoluteController(Controller):
     def arm_action_names(self, arm: int) -> list[str]:
         return list(EE_NAMES)
 
-    def arm_state(self, data, arm) -> np.ndarray:
+    def arm_state(self, data: mujoco.MjData, arm: int) -> np.ndarray:
         return _ee_state(self, data, arm)
 
     def periodic_dims(self) -> list[int]:
@@ -291,11 +293,12 @@ class EEAbsoluteController(Controller):
     def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
         return (np.r_[[-2.0] * 3, [-math.pi] * 3], np.r_[[2.0] * 3, [math.pi] * 3])
 
-    def arm_targets(self, data, parts) -> np.ndarray:
+    def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
         return self._ik_targets(data, [(p[:3], quat_mul(self.ref_quats[i], euler_to_quat(p[3:6])))
                                        for i, p in enumerate(parts)])
 
-    def action_for(self, data, ee_targets, grips) -> np.ndarray:
+    def action_for(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]],
+                   grips: list[float]) -> np.ndarray:
         return self._pack([np.r_[np.asarray(p), _rel_euler(self, i, q)] for i, (p, q) in enumerate(ee_targets)],
                           grips)
 

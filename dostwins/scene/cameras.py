@@ -79,7 +79,7 @@ def camera_pose(cam: SceneCamera) -> tuple[list[float], list[float]]:
     return pos, [1.0, 0.0, 0.0, 0.0]
 
 
-def apply_camera_calibration(c, cam: SceneCamera) -> None:
+def apply_camera_calibration(c: mujoco.MjsCamera, cam: SceneCamera) -> None:
     """Set a MjsCamera's projection from ``cam`` (fovy, or fx/fy/cx/cy with the camera's resolution)."""
     w, h = cam.image_size.width, cam.image_size.height
     c.focal_pixel = [0.0, 0.0]  # MuJoCo's other ways of stating the projection: none on a new camera, but a

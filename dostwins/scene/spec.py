@@ -51,7 +51,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from dexvla.data.imagesize import ImageSize
 
@@ -237,7 +237,10 @@ class SceneSpec:
 
 
 # ------------------------------------------------------------------------------------------------ loading
-def _build(cls, data: Any, where: str):
+_T = TypeVar("_T")
+
+
+def _build(cls: type[_T], data: Any, where: str) -> _T:
     """A dataclass from a dict, refusing unknown keys and obviously wrong types (message names the field)."""
     if not isinstance(data, dict):
         raise SceneError(f"{where}: expected a table, got {type(data).__name__}")

@@ -43,7 +43,8 @@ class Expert:
         self._i = 0
 
     # ---- building plans
-    def move(self, targets, grips=None, **kw) -> Expert:
+    def move(self, targets: list[Pose | None] | Callable[[TwinEnv], list[Pose | None]],
+             grips: list[float] | None = None, **kw) -> Expert:
         self.segments.append(Segment(targets, list(grips) if grips is not None else list(self._last_grips()), **kw))
         return self
 

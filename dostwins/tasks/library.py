@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from .base import Task, register_task
 from ..geometry import axis_angle_quat, quat_mul, quat_to_mat
-from .expert import Expert, grasp_yaw, top_down, world_to_base
+from .expert import Expert, Pose, grasp_yaw, top_down, world_to_base
 
 if TYPE_CHECKING:
     from ..env import TwinEnv
@@ -18,7 +18,7 @@ COLORS = {"red": (0.85, 0.15, 0.15, 1.0), "green": (0.15, 0.7, 0.2, 1.0), "blue"
           "yellow": (0.9, 0.75, 0.1, 1.0)}
 
 
-def _paint(env: TwinEnv, name: str, rgba) -> None:
+def _paint(env: TwinEnv, name: str, rgba: tuple[float, float, float, float]) -> None:
     env.model.geom_rgba[env.scene.objects[name].geoms] = rgba
 
 
@@ -27,8 +27,8 @@ def _pick(ex: Expert, env: TwinEnv, name: str, arm: int = 0, above: float = 0.10
     """Above the object, down to it, close, lift: poses computed when each segment starts.
     ``symmetry`` None: round objects, grasped at the home yaw."""
 
-    def at(dz: float):
-        def f(env: TwinEnv):
+    def at(dz: float) -> Callable[[TwinEnv], list[Pose | None]]:
+        def f(env: TwinEnv) -> list[Pose | None]:
             pos, quat = env.scene.object_pose(env.data, name)
             yaw = grasp_yaw(env, arm, quat, symmetry) if symmetry else 0.0
             p = world_to_base(env, pos) + [0, 0, dz + grasp_dz]
@@ -41,25 +41,26 @@ def _pick(ex: Expert, env: TwinEnv, name: str, arm: int = 0, above: float = 0.10
     ex.move(lambda env: _only(env, arm, _lifted_pose(env, arm, lift)), grips=ex.with_grip(arm, 0.0), speed=0.2)
 
 
-def _lifted_pose(env: TwinEnv, arm: int, dz: float):
+def _lifted_pose(env: TwinEnv, arm: int, dz: float) -> Pose:
     p, q = env.scene.binding.ee_pose(env.data, arm)
     return p + [0, 0, dz], q
 
 
-def _only(env: TwinEnv, arm: int, pose):
+def _only(env: TwinEnv, arm: int, pose: Pose) -> list[Pose | None]:
     out = [None] * len(env.scene.binding.arms)
     out[arm] = pose
     return out
 
 
-def _place(ex: Expert, env: TwinEnv, held: str, target_world, arm: int = 0, above: float = 0.10,
-           release_dz: float = 0.0, yaw: float | None = None, speed: float = 0.2) -> None:
+def _place(ex: Expert, env: TwinEnv, held: str, target_world: np.ndarray | Callable[[TwinEnv], np.ndarray],
+           arm: int = 0, above: float = 0.10, release_dz: float = 0.0, yaw: float | None = None,
+           speed: float = 0.2) -> None:
     """Carry the held object so that its centre comes above ``target_world`` (world xyz, or a function of
     the env), lower it there, release. The tool moves by where the object sits in the grasp, not by
     where the tool is, so an off-centre grasp still lands the object on target."""
 
-    def at(dz: float):
-        def f(env: TwinEnv):
+    def at(dz: float) -> Callable[[TwinEnv], list[Pose | None]]:
+        def f(env: TwinEnv) -> list[Pose | None]:
             tw = target_world(env) if callable(target_world) else np.asarray(target_world, dtype=np.float64)
             b = env.scene.binding
             p_tcp, q_tcp = b.ee_pose(env.data, arm)
@@ -88,20 +89,20 @@ class PickCube(Task):
     horizon = 80
     prompts = ("pick up the {color} cube", "lift the {color} cube", "grab the {color} cube and lift it up")
 
-    def reset(self, env, rng):
+    def reset(self, env: TwinEnv, rng: np.random.Generator) -> None:
         super().reset(env, rng)
         color = list(COLORS)[int(rng.integers(len(COLORS)))]
         _paint(env, "cube", COLORS[color])
         self.vars = {"color": color}
 
-    def success(self, env) -> bool:
+    def success(self, env: TwinEnv) -> bool:
         return self.lifted(env, "cube", 0.05)
 
-    def progress(self, env):
+    def progress(self, env: TwinEnv) -> dict[str, float]:
         return {"reached": float(_tcp_dist(env, "cube") < 0.03), "lifted_1cm": float(self.lifted(env, "cube", 0.01)),
                 "lifted": float(self.success(env))}
 
-    def expert(self, env) -> Expert:
+    def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
         _pick(ex, env, "cube", lift=0.15)
         return ex
@@ -117,27 +118,27 @@ class StackCube(Task):
     prompts = ("stack the {top} cube on the {bottom} cube", "put the {top} cube on top of the {bottom} cube",
                "place the {top} cube onto the {bottom} one")
 
-    def reset(self, env, rng):
+    def reset(self, env: TwinEnv, rng: np.random.Generator) -> None:
         super().reset(env, rng)
         top, bottom = (str(c) for c in rng.choice(list(COLORS), size=2, replace=False))
         _paint(env, "cube_a", COLORS[top])
         _paint(env, "cube_b", COLORS[bottom])
         self.vars = {"top": top, "bottom": bottom}
 
-    def _stacked(self, env) -> bool:
+    def _stacked(self, env: TwinEnv) -> bool:
         a, _ = env.scene.object_pose(env.data, "cube_a")
         b, _ = env.scene.object_pose(env.data, "cube_b")
         return bool(np.linalg.norm(a[:2] - b[:2]) < 0.02 and 0.03 < a[2] - b[2] < 0.05)
 
-    def success(self, env) -> bool:
+    def success(self, env: TwinEnv) -> bool:
         # on top and resting there: the robot no longer touches it
         return self._stacked(env) and not env.scene.held(env.data, "cube_a")
 
-    def progress(self, env):
+    def progress(self, env: TwinEnv) -> dict[str, float]:
         return {"lifted": float(self.lifted(env, "cube_a", 0.03) or self._stacked(env)),
                 "stacked": float(self._stacked(env)), "released": float(self.success(env))}
 
-    def expert(self, env) -> Expert:
+    def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
         _pick(ex, env, "cube_a", lift=0.12)
         _place(ex, env, "cube_a", lambda env: env.scene.object_pose(env.data, "cube_b")[0] + [0, 0, 0.042],
@@ -157,19 +158,19 @@ class FruitsInBasket(Task):
     FRUITS = ("apple", "lemon", "pear")
     INNER = 0.075  # half-size of the basket's inside
 
-    def _in_basket(self, env, name: str) -> bool:
+    def _in_basket(self, env: TwinEnv, name: str) -> bool:
         b = env.data.xpos[env.scene.objects["basket"].body]
         p, _ = env.scene.object_pose(env.data, name)
         return bool(np.all(np.abs(p[:2] - b[:2]) < self.INNER) and p[2] < b[2] + 0.07)
 
-    def success(self, env) -> bool:
+    def success(self, env: TwinEnv) -> bool:
         return all(self._in_basket(env, f) and not env.scene.held(env.data, f) for f in self.FRUITS)
 
-    def progress(self, env):
+    def progress(self, env: TwinEnv) -> dict[str, float]:
         inside = [self._in_basket(env, f) for f in self.FRUITS]
         return {"in_basket": float(np.mean(inside)), **{f"{f}_in": float(i) for f, i in zip(self.FRUITS, inside)}}
 
-    def expert(self, env) -> Expert:
+    def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
         spots = {"apple": (-0.035, -0.035), "lemon": (0.035, -0.035), "pear": (0.0, 0.035)}
         # pinch round fruit at its widest: a squeeze above or below the equator pushes it out of the fingers
@@ -195,7 +196,7 @@ class SetPlates(Task):
     MARKS = ("mark_a", "mark_b")
     TOL = 0.025
 
-    def _assignment(self, env) -> list[tuple[str, str]]:
+    def _assignment(self, env: TwinEnv) -> list[tuple[str, str]]:
         """Plates to marks, nearest pairing first (any plate may go on any mark)."""
         pos = {n: env.data.xpos[env.scene.objects[n].body][:2] for n in (*self.PLATES, *self.MARKS)}
         a = float(np.linalg.norm(pos["plate_a"] - pos["mark_a"]) + np.linalg.norm(pos["plate_b"] - pos["mark_b"]))
@@ -203,18 +204,18 @@ class SetPlates(Task):
         return [("plate_a", "mark_a"), ("plate_b", "mark_b")] if a <= b else [("plate_a", "mark_b"),
                                                                               ("plate_b", "mark_a")]
 
-    def _on_mark(self, env, plate: str, mark: str) -> bool:
+    def _on_mark(self, env: TwinEnv, plate: str, mark: str) -> bool:
         p = env.scene.object_pose(env.data, plate)[0]
         m = env.data.xpos[env.scene.objects[mark].body]
         return bool(np.linalg.norm(p[:2] - m[:2]) < self.TOL and p[2] < env.scene.objects[plate].rest_z + 0.01)
 
-    def success(self, env) -> bool:
+    def success(self, env: TwinEnv) -> bool:
         return all(self._on_mark(env, p, m) and not env.scene.held(env.data, p) for p, m in self._assignment(env))
 
-    def progress(self, env):
+    def progress(self, env: TwinEnv) -> dict[str, float]:
         return {"on_marks": float(np.mean([self._on_mark(env, p, m) for p, m in self._assignment(env)]))}
 
-    def expert(self, env) -> Expert:
+    def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
         for plate, mark in self._assignment(env):
             _pick(ex, env, plate, symmetry=None, grasp_dz=0.0, lift=0.10)
@@ -238,7 +239,7 @@ class PushButtons(Task):
     COLORS = ("red", "green", "blue")
     DOWN, UP = -0.008, -0.004  # joint positions that count as pressed / released again
 
-    def reset(self, env, rng):
+    def reset(self, env: TwinEnv, rng: np.random.Generator) -> None:
         super().reset(env, rng)
         colors = [str(c) for c in rng.permutation(self.COLORS)]  # which button wears which colour
         for b, c in zip(self.BUTTONS, colors, strict=True):
@@ -249,19 +250,19 @@ class PushButtons(Task):
         self.presses: list[str] = []
         self._down = {b: False for b in self.BUTTONS}
 
-    def _depth(self, env, b: str) -> float:
+    def _depth(self, env: TwinEnv, b: str) -> float:
         return float(env.data.qpos[env.scene.objects[b].qpos])
 
     sample_hz = 200.0  # a tap shorter than a control period still counts
 
-    def internal_state(self):
+    def internal_state(self) -> dict:
         return {"presses": list(self.presses), "down": dict(self._down)}
 
-    def set_internal_state(self, state):
+    def set_internal_state(self, state: dict | None) -> None:
         if state:
             self.presses, self._down = list(state["presses"]), dict(state["down"])
 
-    def on_sample(self, env) -> None:
+    def on_sample(self, env: TwinEnv) -> None:
         for b in self.BUTTONS:
             d = self._depth(env, b)
             if not self._down[b] and d < self.DOWN:
@@ -278,20 +279,20 @@ class PushButtons(Task):
             n += 1
         return n
 
-    def success(self, env) -> bool:
+    def success(self, env: TwinEnv) -> bool:
         return self.presses == self.order
 
-    def progress(self, env):
+    def progress(self, env: TwinEnv) -> dict[str, float]:
         wrong = len(self.presses) > self._correct()
         return {"correct_presses": self._correct() / 3.0, "wrong_press": float(wrong)}
 
-    def expert(self, env) -> Expert:
+    def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
         button_of = {c: b for b, c in self.color_of.items()}
         ex.grip([0.0], steps=3)  # fingers together: press with the fingertips
 
-        def over(b: str, dz: float):
-            def f(env):
+        def over(b: str, dz: float) -> Callable[[TwinEnv], list[Pose | None]]:
+            def f(env: TwinEnv) -> list[Pose | None]:
                 p = env.data.xpos[env.scene.objects[b].body] + [0, 0, 0.006 + dz]  # top of the button
                 return [(world_to_base(env, p), top_down(env, 0, 0.0))]
             return f
@@ -318,25 +319,25 @@ class AlohaHandover(Task):
     LEFT, RIGHT = 0, 1
     END = 0.048  # how far from the bar's centre each gripper holds it (the fingers must not meet)
 
-    def _holders(self, env) -> set[str]:
+    def _holders(self, env: TwinEnv) -> set[str]:
         return {("left" if "vx300s_left" in n else "right") for n in env.scene.touching(env.data, "bar")
                 if n.startswith("robot/")}
 
-    def success(self, env) -> bool:
+    def success(self, env: TwinEnv) -> bool:
         return self._holders(env) == {"left"} and self.lifted(env, "bar", 0.08)
 
-    def progress(self, env):
+    def progress(self, env: TwinEnv) -> dict[str, float]:
         h = self._holders(env)
         return {"right_lifted": float("right" in h and self.lifted(env, "bar", 0.05)),
                 "both_hold": float(h == {"left", "right"}), "left_only": float(self.success(env))}
 
-    def _bar_end(self, env, sign: float) -> tuple[np.ndarray, float]:
+    def _bar_end(self, env: TwinEnv, sign: float) -> tuple[np.ndarray, float]:
         """World position of a point END along the bar's axis (sign +1: the +x end), and the bar's yaw."""
         p, q = env.scene.object_pose(env.data, "bar")
         axis = quat_to_mat(q)[:, 0]
         return p + sign * self.END * axis, math.atan2(axis[1], axis[0])
 
-    def expert(self, env) -> Expert:
+    def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
         L, R = self.LEFT, self.RIGHT
         home_l, home_r = env.home_ee[L][1], env.home_ee[R][1]
@@ -345,8 +346,8 @@ class AlohaHandover(Task):
         level_l = quat_mul(axis_angle_quat([0, 1, 0], -0.1), home_l)
         meet = np.array([0.0, 0.0, env.scene.spec.table.height + 0.22])
 
-        def right_at(dz: float):
-            def f(env):
+        def right_at(dz: float) -> Callable[[TwinEnv], list[Pose | None]]:
+            def f(env: TwinEnv) -> list[Pose | None]:
                 p, yaw = self._bar_end(env, +1.0)
                 q = quat_mul(axis_angle_quat([0, 0, 1], yaw), down_r)
                 return [None, (world_to_base(env, p + [0, 0, dz]), q)]
@@ -356,7 +357,7 @@ class AlohaHandover(Task):
         ex.move(right_at(0.004), grips=[1.0, 1.0], speed=0.12, hold=1)
         ex.grip([1.0, 0.0], steps=6)
 
-        def carry(env):
+        def carry(env: TwinEnv) -> list[Pose | None]:
             _, q = env.scene.binding.ee_pose(env.data, R)
             p_bar, _ = self._bar_end(env, +1.0)
             tcp = env.scene.binding.ee_pose(env.data, R)[0]
@@ -368,8 +369,8 @@ class AlohaHandover(Task):
                                     env.scene.binding.ee_pose(env.data, R)[1])], grips=[1.0, 0.0], speed=0.2)
         ex.move(carry, grips=[1.0, 0.0], speed=0.2, hold=2)
 
-        def left_at(dx: float):
-            def f(env):
+        def left_at(dx: float) -> Callable[[TwinEnv], list[Pose | None]]:
+            def f(env: TwinEnv) -> list[Pose | None]:
                 p, _ = self._bar_end(env, -1.0)
                 return [(world_to_base(env, p + [dx, 0, 0]), level_l), None]
             return f

@@ -36,7 +36,7 @@ def in_child(work: Callable[[], dict[str, Any]]) -> dict[str, Any]:
         os.close(r)
         try:
             result = work()
-        except BaseException as e:  # reported, not raised: the parent goes on with the next module
+        except BaseException as e:  # noqa: BLE001 - reported, not raised: the parent goes on with the next module
             result = {"error": f"{type(e).__name__}: {e}"}
         with os.fdopen(w, "w") as f:
             json.dump(result, f)
@@ -64,7 +64,7 @@ def main() -> None:
     for module in preload["third_party"]:
         try:
             importlib.import_module(module)
-        except BaseException:  # one that imports only in its package's context: the child imports it so
+        except BaseException:  # noqa: BLE001 - one that imports only in its package's context: the child imports it so
             pass
     assert not [m for m in sys.modules if ours(m)], "a third-party module imported the project"
 

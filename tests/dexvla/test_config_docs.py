@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import pytest
 
-import dexvla.exp  # noqa: F401  (loads every config class: the sections, the policies', the Exps)
+import dexvla.exp  # (loads every config class: the sections, the policies', the Exps)
 from dexvla.exp import CogACTExp
 from dexvla.fields import Config, describe, field_docs, format_fields
 from dexvla.serve.protocol import Limits
@@ -67,7 +67,8 @@ def test_print_config_shows_each_field_with_its_value_and_line(capsys):
     by_path = {line.split(" = ")[0]: line for line in lines[1:]}
     assert by_path.keys() == {path for path, _, _ in describe(CogACTExp())}
     assert "optimizer.lr = 0.5" in by_path["optimizer.lr"] and "# peak learning rate" in by_path["optimizer.lr"]
-    assert by_path["model.dit_size"].startswith('model.dit_size = "tiny"') and "tiny (64 wide" in by_path["model.dit_size"]
+    assert by_path["model.dit_size"].startswith('model.dit_size = "tiny"')
+    assert "tiny (64 wide" in by_path["model.dit_size"]
     assert by_path["model.vlm.image_size"].split("#")[1].strip().startswith("pixels per side")
     assert all("  # " in line for line in lines[1:])  # every field explained
 

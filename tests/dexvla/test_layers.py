@@ -144,7 +144,8 @@ def test_dostwins_takes_only_the_allowed_parts_of_dexvla(loaded):
 
 def test_the_torch_free_modules_load_no_torch():
     """A fresh interpreter importing every one of them: `dexvla serve --scripted` and `--mean-action` need no torch."""
-    code = f"import sys\nfor m in {TORCH_FREE!r}: __import__(m)\nprint(sorted(m for m in ('torch', 'transformers') if m in sys.modules))"
+    code = (f"import sys\nfor m in {TORCH_FREE!r}: __import__(m)\n"
+            "print(sorted(m for m in ('torch', 'transformers') if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"

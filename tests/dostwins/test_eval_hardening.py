@@ -36,7 +36,7 @@ def gone(p: psutil.Process) -> bool:
         return True
 
 
-def wait_for(cond, timeout: float, what: str):  # noqa: ANN001, ANN201
+def wait_for(cond, timeout: float, what: str):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         got = cond()

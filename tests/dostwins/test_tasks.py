@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import numpy as np
 import pytest
 
@@ -83,9 +84,26 @@ def test_other_arms_run_pick_cube(robot):
     assert run_expert(TwinEnv("pick_cube", robot=robot, render=False), seed=2)["success"]
 
 
+EXPERT_TABLE = "expert_table.jsonl"  # the rows of the README's expert-success table, one per (task, robot)
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("robot", ["default", "ur5e", "widowx"])
 @pytest.mark.parametrize("task", TASKS)
-def test_experts_reach_90_percent_over_50_seeds(task):
-    env = TwinEnv(task, render=False)
-    wins = sum(run_expert(env, seed)["success"] for seed in range(50))
-    assert wins >= 45, f"{task}: {wins}/50"
+def test_expert_success(task, robot, tmp_path_factory):
+    """The README's expert table: the default robot over 50 seeds (>= 90% required), the other arms over 20 seeds
+    (recorded: their experts are tuned least), with the default controller. Each row is printed and appended to
+    ``EXPERT_TABLE`` in pytest's base temp folder (``pytest -m slow -k expert_success --basetemp DIR``)."""
+    robots = get_task(task).robots
+    name = robots[0] if robot == "default" else robot
+    if name not in robots:
+        pytest.skip(f"{task} runs on {', '.join(robots)}")
+    env = TwinEnv(task, robot=name, render=False)
+    seeds = 50 if robot == "default" else 20
+    wins = sum(run_expert(env, seed)["success"] for seed in range(seeds))
+    row = {"task": task, "robot": name, "controller": env.controller.name, "successes": wins, "seeds": seeds}
+    print(json.dumps(row))
+    with open(tmp_path_factory.getbasetemp() / EXPERT_TABLE, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    if robot == "default":
+        assert wins >= 45, f"{task}: {wins}/50"

@@ -139,7 +139,8 @@ class _EpisodeRow(dict):
         raise DexdataError(self.path, f"no column {key!r}")
 
 
-def _segment_frames(container, stream, t0: float, t1: float, fps: float) -> tuple[list, bool]:
+def _segment_frames(container: av.container.InputContainer, stream: av.VideoStream, t0: float, t1: float,
+                    fps: float) -> tuple[list, bool]:
     """Packets (decode order) of the frames with t0 <= time < t1; and whether the first is a keyframe."""
     tb = float(stream.time_base)
     half = 0.5 / fps
@@ -259,7 +260,9 @@ def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | Non
     return rep
 
 
-def _convert_episode(src, info, row, meta, cam_feats, extra_feats, tasks, data_cache, writer, tmpdir, rep) -> None:
+def _convert_episode(src: Path, info: dict[str, Any], row: dict[str, Any], meta: DatasetMeta,
+                     cam_feats: dict[str, dict[str, Any]], extra_feats: list[str], tasks: dict[int, str],
+                     data_cache: dict[Path, pa.Table], writer: DexdataWriter, tmpdir: Path, rep: ConvertReport) -> None:
     idx = int(row["episode_index"])
     data_path = src / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
     if data_path not in data_cache:

@@ -212,7 +212,8 @@ BAD_REQUESTS = {  # every refusal is a JSON error; message None: the status alon
     "two Content-Lengths": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1\r\nContent-Length: 2\r\n\r\n",
                             400, "conflicting Content-Length"),
     "Content-Length and chunked": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1\r\n"
-                                   b"Transfer-Encoding: chunked\r\n\r\n", 400, "both Transfer-Encoding and Content-Length"),
+                                   b"Transfer-Encoding: chunked\r\n\r\n", 400,
+                                   "both Transfer-Encoding and Content-Length"),
     "gzip transfer coding": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: gzip\r\n\r\n", 501,
                              "Transfer-Encoding"),
     "huge head in one read": (b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * 70_000 + b"\r\n\r\n", 431,
@@ -279,7 +280,7 @@ def test_more_clients_than_request_threads_wait_for_one():
         def one() -> None:
             try:
                 results.append(PolicyClient(server.url, timeout=10).act(obs)[0].actions)
-            except Exception as e:  # pragma: no cover - reported below
+            except Exception as e:  # noqa: BLE001 - reported below  # pragma: no cover
                 errors.append(e)
 
         threads = [threading.Thread(target=one) for _ in range(4)]

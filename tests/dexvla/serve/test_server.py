@@ -280,7 +280,7 @@ def test_concurrent_clients_with_dynamic_batching():
                     chunk, t = c.act(Observation({"front": image(16, 16)}, state, "p"))
                     results[(i, j)] = (chunk.actions, state, t["batch"])
                 c.close()
-            except Exception as e:  # pragma: no cover - reported below
+            except Exception as e:  # noqa: BLE001 - reported below  # pragma: no cover
                 errors.append(e)
 
         threads = [threading.Thread(target=worker, args=(i,)) for i in range(16)]

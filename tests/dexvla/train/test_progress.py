@@ -1,6 +1,6 @@
 """What training says while it runs: in a log file a plain line every few seconds (and at the end) instead of a
-carriage-return redraw per step (the bar on a terminal: tests/dexvla/test_progress.py); TensorBoard off by default, and one warning when it is asked for
-but not installed. The loop is the real one, on a two-parameter model."""
+carriage-return redraw per step (the bar on a terminal: tests/dexvla/test_progress.py); TensorBoard off by default,
+and one warning when it is asked for but not installed. The loop is the real one, on a two-parameter model."""
 
 from __future__ import annotations
 

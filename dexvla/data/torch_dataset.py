@@ -12,11 +12,11 @@ worker opens its own decoders and parses the episodes it touches, once).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .reader import DexdataReader
 from .transforms import TENSOR_KEYS, Pipeline
@@ -72,12 +72,19 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def make_loader(dataset: Dataset, batch_size: int, num_workers: int = 2, shuffle: bool = True, seed: int = 0,
-                drop_last: bool = True, prefetch_factor: int = 4) -> DataLoader:
-    """A DataLoader with the settings that keep decoding workers busy (persistent workers, prefetch)."""
+                drop_last: bool = True, prefetch_factor: int = 4, sampler: Sampler | None = None,
+                collate_fn: Callable[[list[dict[str, Any]]], dict[str, Any]] = collate,
+                spawn: bool = False) -> DataLoader:
+    """The one DataLoader recipe (training's ``BaseExp.build_loader`` uses it too): persistent workers with
+    prefetching, so decoding keeps up; ``sampler`` (training's sharded, resumable one) replaces ``shuffle``;
+    ``spawn``: fresh worker processes (no inherited CUDA or FFmpeg state)."""
     g = torch.Generator()
     g.manual_seed(seed)
     kw: dict[str, Any] = {}
     if num_workers > 0:
         kw = {"persistent_workers": True, "prefetch_factor": prefetch_factor}
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers, collate_fn=collate,
-                      drop_last=drop_last, generator=g, **kw)
+        if spawn:
+            kw["multiprocessing_context"] = "spawn"
+    order: dict[str, Any] = {"sampler": sampler} if sampler is not None else {"shuffle": shuffle}
+    return DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate_fn,
+                      drop_last=drop_last, generator=g, **order, **kw)

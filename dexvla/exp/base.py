@@ -163,13 +163,12 @@ class BaseExp(Config):
         return ShardedSampler(len(reader), info, seed=self.trainer.seed, shuffle=True, drop_last=True)
 
     def build_loader(self, dataset: DexDataset, sampler: Any, processor: Processor) -> torch.utils.data.DataLoader:
-        kw: dict[str, Any] = {}
-        if self.data.num_workers > 0:
-            kw = {"persistent_workers": True, "prefetch_factor": 4, "multiprocessing_context": "spawn"}
-        g = torch.Generator().manual_seed(self.trainer.seed)
-        return torch.utils.data.DataLoader(dataset, batch_size=self.trainer.batch_size, sampler=sampler,
-                                           num_workers=self.data.num_workers, collate_fn=processor.collate,
-                                           drop_last=True, generator=g, **kw)
+        """The training loader: :func:`~dexvla.data.torch_dataset.make_loader` with the sharded sampler, the
+        processor's collate and spawned workers."""
+        from ..data.torch_dataset import make_loader  # PyAV comes with it: not needed to serve a checkpoint
+
+        return make_loader(dataset, self.trainer.batch_size, num_workers=self.data.num_workers,
+                           seed=self.trainer.seed, sampler=sampler, collate_fn=processor.collate, spawn=True)
 
     def callbacks(self) -> list[Any]:
         """Run on every checkpoint during training (e.g. a twin evaluation); none by default."""

@@ -1,5 +1,5 @@
 """The inference server: the service's routes (:class:`PolicyApp`) in front of one inference queue, served by the
-asyncio + h11 transport (:mod:`dexvla.serve.transport`: requests received whole without holding a thread, under a
+asyncio + httptools transport (:mod:`dexvla.serve.transport`: requests received whole without holding a thread, under a
 deadline, then handled on a bounded pool of request threads).
 
     server = PolicyServer(Policy.from_checkpoint("ckpt"), ServeConfig(port=8000)).start()   # background thread

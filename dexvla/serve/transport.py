@@ -6,11 +6,12 @@ threads runs the application on it, and the loop writes the answer.
 
 Stages of one request, data flowing one way:
 
-1. **receive** (event loop, no thread held): bytes are parsed by ``h11`` (request line, headers, Content-Length
-   or chunked framing, pipelining, ``Expect: 100-continue``). The whole request, head and body, must arrive
-   within ``request_timeout_s`` of its first byte (a deadline, not an idle timeout: a client sending one byte a
-   second is answered 408 and closed), so slow or stalled senders hold a coroutine and a socket, never a request
-   thread, and cannot starve the others. Between requests a keep-alive connection may idle ``idle_timeout_s``.
+1. **receive** (event loop, no thread held): bytes are parsed by :mod:`~dexvla.serve.http_parse` (``httptools``:
+   request line, headers, Content-Length or chunked framing, pipelining); ``Expect: 100-continue`` is answered
+   here. The whole request, head and body, must arrive within ``request_timeout_s`` of its first byte (a
+   deadline, not an idle timeout: a client sending one byte a second is answered 408 and closed), so slow or
+   stalled senders hold a coroutine and a socket, never a request thread, and cannot starve the others. Between
+   requests a keep-alive connection may idle ``idle_timeout_s``.
 2. **admit** (event loop): :meth:`Handler.admit` judges the head alone (authentication first, then route,
    method, declared size) before a byte of the body is read; a refusal is answered at once (no ``100
    Continue``), and the unread rest of a refused body is read and dropped afterwards (at most ``DRAIN_BYTES``
@@ -40,12 +41,11 @@ from dataclasses import dataclass
 from http import HTTPStatus
 from typing import NamedTuple, Protocol
 
-import h11
+from .http_parse import END, MAX_HEAD_BYTES, ParseError, RequestHead, RequestParser
 
 log = logging.getLogger("dexvla.serve")
 
 JSON = "application/json"
-MAX_HEAD_BYTES = 64 * 1024  # request line + headers
 READ_BYTES = 256 * 1024  # one read from a connection: a 224x224 PNG form arrives in one
 DRAIN_BYTES = 256 * 1024 * 1024  # how much of a refused body is read (and dropped) after its answer
 DRAIN_S = 5.0
@@ -75,6 +75,7 @@ class Head:
     version: str  # "1.0" or "1.1"
     headers: tuple[tuple[str, str], ...]  # (lower-case name, value), in the order sent; repeats kept
     peer: str  # the client's address
+    keep_alive: bool = True  # whether the client asks to keep the connection open
 
     def header(self, name: str) -> str:
         """The first value of header ``name`` (lower-case), or ""."""
@@ -141,30 +142,40 @@ class _Gone(Exception):
 
 
 class _Connection:
-    """One client connection: its h11 state machine and whether a request is in progress."""
+    """One client connection: its parser and whether a request is in progress."""
 
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
         self.reader = reader
         self.writer = writer
         peer = writer.get_extra_info("peername")
         self.peer = str(peer[0]) if peer else ""
-        self.h11 = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
+        self.parser = RequestParser(MAX_HEAD_BYTES)
+        self.pending = b""  # bytes read while idle, parsed with the request they begin (under its deadline)
         self.busy = False  # between a request's first byte and its answer written
         self.task: asyncio.Task | None = None
 
     async def read(self) -> None:
-        """Feed the next bytes the client sends to the parser; at the client's EOF, ``_Gone`` between requests,
-        h11's ``RemoteProtocolError`` (answered 400) in the middle of one: a client that half-closes after a
-        request cut short still reads why."""
+        """Feed the next bytes the client sends to the parser; at the client's end of stream ``_Gone`` between
+        requests, a ``ParseError`` (answered 400) in the middle of one: a client that half-closes after a request
+        cut short still reads why."""
         data = await self.reader.read(READ_BYTES)
-        if not data and self.h11.their_state is h11.IDLE and not self.h11.trailing_data[0]:
+        if not data and self.parser.idle:
             raise _Gone
-        self.h11.receive_data(data)
+        self.parser.feed(data)
 
-    async def next_event(self) -> object:
-        while (event := self.h11.next_event()) is h11.NEED_DATA:
+    async def wait_for_request(self) -> None:
+        """The first bytes of the next request (``_Gone`` if the client ends the connection instead)."""
+        self.pending = await self.reader.read(READ_BYTES)
+        if not self.pending:
+            raise _Gone
+
+    async def next_event(self) -> RequestHead | bytes | object:
+        if self.pending:
+            data, self.pending = self.pending, b""
+            self.parser.feed(data)
+        while not self.parser.events:
             await self.read()
-        return event
+        return self.parser.events.popleft()
 
 
 class HttpServer:
@@ -256,7 +267,7 @@ class HttpServer:
         self.connections.add(conn)
         try:
             while not self._stop_requested.is_set() and await self._exchange(conn):
-                conn.h11.start_next_cycle()
+                pass
         except (_Gone, ConnectionError, OSError, asyncio.CancelledError):
             pass
         except Exception:  # a bug of the transport's: log it, close this connection, serve on
@@ -268,10 +279,10 @@ class HttpServer:
     async def _exchange(self, conn: _Connection) -> bool:
         """One request and its answer; whether the connection stays open for another."""
         cfg = self.config
-        if conn.h11.their_state is h11.IDLE and not conn.h11.trailing_data[0]:
+        if conn.parser.idle:
             try:  # idle: wait for the next request's first byte
                 async with asyncio.timeout(cfg.idle_timeout_s):
-                    await conn.read()
+                    await conn.wait_for_request()
             except TimeoutError:
                 return False
         conn.busy = True
@@ -296,71 +307,61 @@ class HttpServer:
             reply = error_reply(408, f"the request did not arrive whole within {cfg.request_timeout_s:g} s")
             await self._send(conn, reply, close=True, deadline=self.loop.time() + 1.0)
             return reply, False
-        except h11.RemoteProtocolError as e:
-            reply = error_reply(e.error_status_hint, f"malformed request: {e}")
+        except ParseError as e:
+            reply = error_reply(e.status, e.message)
             await self._send(conn, reply, close=True, deadline=self.loop.time() + 1.0)
             return reply, False
         try:
             reply = await self.loop.run_in_executor(self.pool, self.handler.handle, request)
         except RuntimeError:  # the pool was shut down: the server is stopping
             reply = error_reply(503, "the server is shutting down")
-        close = len(self.connections) > cfg.max_connections or self._stop_requested.is_set()
-        await self._send(conn, reply, close=close, deadline=self.loop.time() + cfg.request_timeout_s)
-        return reply, conn.h11.our_state is h11.DONE and conn.h11.their_state is h11.DONE
+        keep = request.head.keep_alive and len(self.connections) <= cfg.max_connections \
+            and not self._stop_requested.is_set()
+        await self._send(conn, reply, close=not keep, deadline=self.loop.time() + cfg.request_timeout_s,
+                         http10=request.head.version == "1.0")
+        return reply, keep
 
     async def _receive(self, conn: _Connection) -> Request:
         """The whole next request (raises ``_Refused`` with the answer for one that is refused)."""
         event = await conn.next_event()
-        if isinstance(event, h11.ConnectionClosed):
-            raise _Gone
-        assert isinstance(event, h11.Request), event
+        assert isinstance(event, RequestHead), event
         head = _head(event, conn.peer)
-        refusal = self._check_head(event, head) or self.handler.admit(head)
+        refusal = self._check_head(head) or self.handler.admit(head)
+        expects = head.version == "1.1" and head.header("expect").lower() == "100-continue"
         if refusal is not None:  # a client waiting for 100 Continue sends no body: none to drain
-            raise _Refused(refusal, drain=bool(head.header("content-length") or head.chunked)
-                           and not conn.h11.they_are_waiting_for_100_continue)
-        if conn.h11.they_are_waiting_for_100_continue:
-            conn.writer.write(conn.h11.send(h11.InformationalResponse(status_code=100, headers=[], reason=b"Continue")))
+            raise _Refused(refusal, drain=bool(head.header("content-length") or head.chunked) and not expects)
+        if expects and conn.parser.in_message:
+            conn.writer.write(b"HTTP/1.1 100 Continue\r\n\r\n")
         chunks, size = [], 0
-        while True:
-            try:
-                event = await conn.next_event()
-            except h11.RemoteProtocolError as e:
-                raise _Refused(error_reply(400, f"malformed {'chunked ' if head.chunked else ''}body ({e})")) \
-                    from None
-            if isinstance(event, h11.Data):
-                size += len(event.data)
-                if size > self.config.max_body_bytes:
-                    raise _Refused(error_reply(413, f"request body exceeds the limit of {self.config.max_body_bytes} "
-                                                    "bytes"), drain=True)
-                chunks.append(event.data)
-            elif isinstance(event, h11.EndOfMessage):
-                break
-            elif isinstance(event, h11.ConnectionClosed):
-                raise _Gone
+        while (event := await conn.next_event()) is not END:
+            size += len(event)
+            if size > self.config.max_body_bytes:
+                raise _Refused(error_reply(413, f"request body exceeds the limit of {self.config.max_body_bytes} "
+                                                "bytes"), drain=True)
+            chunks.append(event)
         return Request(head, chunks[0] if len(chunks) == 1 else b"".join(chunks))
 
     @staticmethod
-    def _check_head(event: h11.Request, head: Head) -> Reply | None:
-        """What no route may see: a version other than HTTP/1.x, a head over its limit."""
+    def _check_head(head: Head) -> Reply | None:
+        """What no route may see: a request line without an HTTP version, a version other than HTTP/1.x, an
+        HTTP/1.1 request without its Host header."""
+        if head.version == "0.9":
+            return error_reply(400, "malformed request: no HTTP version in the request line")
         if head.version not in ("1.0", "1.1"):
             return error_reply(505, f"HTTP/{head.version} is not served; use HTTP/1.1")
-        size = len(event.target) + sum(len(k) + len(v) + 4 for k, v in event.headers)
-        if size > MAX_HEAD_BYTES:
-            return error_reply(431, f"request head of {size} bytes exceeds the limit of {MAX_HEAD_BYTES}")
+        if head.version == "1.1" and not head.count("host"):
+            return error_reply(400, "malformed request: an HTTP/1.1 request needs a Host header")
         return None
 
-    async def _send(self, conn: _Connection, reply: Reply, close: bool, deadline: float) -> None:
-        headers = [("Content-Type", reply.content_type), ("Content-Length", str(len(reply.body)))]
-        if close:
-            headers.append(("Connection", "close"))
-        try:
-            out = conn.h11.send(h11.Response(status_code=reply.status, headers=headers,
-                                             reason=REASONS.get(reply.status, b"")))
-            out += conn.h11.send(h11.Data(data=reply.body)) + conn.h11.send(h11.EndOfMessage())
-        except h11.LocalProtocolError:  # the parser is in an error state: answer outside it, then close
-            out = _raw_head(reply, headers) + reply.body
-        conn.writer.write(out)
+    async def _send(self, conn: _Connection, reply: Reply, close: bool, deadline: float,
+                    http10: bool = False) -> None:
+        """The answer in one write; ``close`` says so to the client (an HTTP/1.0 client kept alive is told that)."""
+        connection = b"Connection: close\r\n" if close else b"Connection: keep-alive\r\n" if http10 else b""
+        conn.writer.write(b"HTTP/1.1 %d %s\r\nContent-Type: %s\r\nContent-Length: %d\r\n%s\r\n%s" % (
+            reply.status, REASONS.get(reply.status, b""), reply.content_type.encode("latin-1"), len(reply.body),
+            connection, reply.body))
+        if not conn.writer.transport.get_write_buffer_size():  # all of it went out at once: nothing to wait for
+            return
         try:
             async with asyncio.timeout_at(deadline):
                 await conn.writer.drain()
@@ -372,17 +373,9 @@ class HttpServer:
             raise _Gone from None
 
 
-def _head(event: h11.Request, peer: str) -> Head:
-    target = event.target.decode("latin-1")
-    path = urllib.parse.unquote(target.split("?", 1)[0]) or "/"
-    headers = tuple((k.decode("latin-1"), v.decode("latin-1")) for k, v in event.headers)
-    return Head(event.method.decode("latin-1"), path, event.http_version.decode("latin-1"), headers, peer)
-
-
-def _raw_head(reply: Reply, headers: list[tuple[str, str]]) -> bytes:
-    lines = [f"HTTP/1.1 {reply.status} {REASONS.get(reply.status, b'').decode()}"]
-    lines += [f"{k}: {v}" for k, v in headers]
-    return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
+def _head(event: RequestHead, peer: str) -> Head:
+    path = urllib.parse.unquote(event.target.split("?", 1)[0]) or "/"
+    return Head(event.method, path, event.version, event.headers, peer, event.keep_alive)
 
 
 async def _drain(reader: asyncio.StreamReader) -> None:

@@ -1,7 +1,8 @@
-"""HTTP behaviour of the real server (cheroot under the WSGI app) over sockets: keep-alive, pipelining,
-HTTP/1.0, Expect: 100-continue, chunked bodies, no Nagle stalls, oversized bodies answered (not reset) while the
-client is still sending, malformed requests answered 4xx with the server serving on, a bounded set of request
-threads that idle keep-alive connections do not hold, and a shutdown that answers the request in progress."""
+"""HTTP behaviour of the real server (the asyncio + httptools transport under the routes) over sockets:
+keep-alive, pipelining, HTTP/1.0, Expect: 100-continue, chunked bodies, no Nagle stalls, oversized bodies answered
+(not reset) while the client is still sending, malformed requests answered 4xx with the server serving on, slow
+senders and clients that do not read, a bounded set of request threads that idle keep-alive connections do not
+hold, and a shutdown that answers the request in progress."""
 
 from __future__ import annotations
 
@@ -126,8 +127,7 @@ def test_connection_close_and_http_1_0():
         get = "GET /healthz {}\r\nHost: x\r\n{}\r\n"
         assert closed_after(server.port, get.format("HTTP/1.1", "Connection: close\r\n").encode())
         assert closed_after(server.port, get.format("HTTP/1.0", "").encode())
-        # HTTP/1.0's keep-alive extension is not served (h11's rule): the answer comes, then the close
-        assert closed_after(server.port, get.format("HTTP/1.0", "Connection: Keep-Alive\r\n").encode())
+        assert not closed_after(server.port, get.format("HTTP/1.0", "Connection: Keep-Alive\r\n").encode())
         assert not closed_after(server.port, get.format("HTTP/1.1", "").encode())
         ((status, _, out),) = exchange(server.port, get.format("HTTP/1.0", "").encode())
         assert status == 200 and json.loads(out)["ok"]
@@ -204,16 +204,16 @@ BAD_REQUESTS = {  # every refusal is a JSON error; message None: the status alon
     "no version": (b"GET /healthz\r\n\r\n", 400, "malformed request"),
     "no Host": (b"GET /healthz HTTP/1.1\r\n\r\n", 400, "Host"),
     "HTTP/2.0": (b"GET /healthz HTTP/2.0\r\nHost: x\r\n\r\n", 505, "HTTP/2.0 is not served"),
-    "header without colon": (b"GET /healthz HTTP/1.1\r\nHost x\r\n\r\n", 400, "illegal header line"),
+    "header without colon": (b"GET /healthz HTTP/1.1\r\nHost x\r\n\r\n", 400, "Invalid header token"),
     "Content-Length not a number": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1e3\r\n\r\n", 400,
-                                    "bad Content-Length"),
+                                    "Invalid character in Content-Length"),
     "negative Content-Length": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: -1\r\n\r\n", 400,
-                                "bad Content-Length"),
+                                "Invalid character in Content-Length"),
     "two Content-Lengths": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1\r\nContent-Length: 2\r\n\r\n",
-                            400, "conflicting Content-Length"),
+                            400, "Duplicate Content-Length"),
     "Content-Length and chunked": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 1\r\n"
                                    b"Transfer-Encoding: chunked\r\n\r\n", 400,
-                                   "both Transfer-Encoding and Content-Length"),
+                                   "Transfer-Encoding can't be present with Content-Length"),
     "gzip transfer coding": (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: gzip\r\n\r\n", 501,
                              "Transfer-Encoding"),
     "huge head in one read": (b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"a" * 70_000 + b"\r\n\r\n", 431,

@@ -199,3 +199,20 @@ def test_norm_stats_without_state_statistics_are_refused(twin_dataset, tmp_path)
     del stats.stats["state"]
     with pytest.raises(DexdataError, match=r"norm_stats.json: has no 'state' statistics.*unnormalized"):
         exp.build_pipeline(stats, DatasetInfo.of(reader, [c.key for c in reader.meta.cameras]))
+
+
+def test_resuming_without_optimizer_state_says_so(twin_dataset, tmp_path, caplog):
+    """A checkpoint without optimizer state (what FSDP runs save) resumes with fresh moments, and says so."""
+    from dexvla.checkpoint_files import write_manifest
+
+    broken = make_exp(TinyCogACT, twin_dataset, tmp_path / "run")
+    broken.callbacks = lambda: [StopAt(3)]
+    with pytest.raises(Interrupt):
+        broken.train()
+    folder = tmp_path / "run" / "checkpoint-00000003"
+    for name in ("optimizer.json", "optimizer.safetensors"):
+        (folder / "trainer_state" / name).unlink()
+    write_manifest(folder)  # as saved: the manifest lists what the folder holds
+    with caplog.at_level("WARNING", logger="dexvla.train"):
+        make_exp(TinyCogACT, twin_dataset, tmp_path / "run").train(resume=True)
+    assert "holds no optimizer state: resuming with fresh optimizer moments" in caplog.text

@@ -191,7 +191,8 @@ def _splat_import(args: argparse.Namespace) -> int:
     from .scene.spec import load_scene
 
     scene = Scene(load_scene(_scene_path(args.scene)))
-    r = import_scan(args.scan, scene, args.out, qpos=args.qpos, scale=args.scale, margin=args.margin)
+    r = import_scan(args.scan, scene, args.out, qpos=args.qpos, scale=args.scale, margin=args.margin,
+                    say=lambda line: print(f"splat import: {line}", file=sys.stderr, flush=True))
     g = r.registration
     print(f"registered {args.scan}: scale {g.scale:.5f}, rotation {np.degrees(rotation_angle(g.R)):.2f} deg, "
           f"translation {np.round(g.t, 4).tolist()} m, fitness {g.fitness:.3f}, rmse {g.rmse * 1000:.2f} mm")

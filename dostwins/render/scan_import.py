@@ -9,7 +9,10 @@ entries a scene file needs in ``<out>/splats.toml``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from dataclasses import dataclass
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -40,18 +43,31 @@ def robot_bodies(model: mujoco.MjModel) -> list[int]:
 
 
 def import_scan(scan_path: str | Path, scene: Scene, out: str | Path, qpos: np.ndarray | None = None,
-                scale: float | None = None, margin: float = 0.01, spacing: float = 0.004) -> ImportResult:
-    """Register ``scan_path`` to ``scene``'s robot (at ``qpos``, default home) and write the bound groups."""
+                scale: float | None = None, margin: float = 0.01, spacing: float = 0.004,
+                say: Callable[[str], None] | None = None) -> ImportResult:
+    """Register ``scan_path`` to ``scene``'s robot (at ``qpos``, default home) and write the bound groups.
+    ``say`` gets one line as each stage starts (registration takes tens of seconds on a large scan)."""
+    t0 = time.monotonic()
+
+    def stage(text: str) -> None:
+        if say is not None:
+            say(f"[{time.monotonic() - t0:5.1f} s] {text}")
+
+    stage(f"reading {Path(scan_path).name}")
     scan = read_ply(scan_path)
     data = scene.nominal_data()
     if qpos is not None:
         scene.binding.set_home(data, np.asarray(qpos, np.float64))
         mujoco.mj_forward(scene.model, data)
     robot = robot_bodies(scene.model)
+    stage(f"sampling the robot's surfaces every {spacing * 1000:g} mm")
     pts, _ = sample_surfaces(scene.model, spacing, bodies=robot).in_world(data)
+    stage(f"registering {len(scan)} gaussians to {len(pts)} robot points (global match, then scaled ICP)")
     reg = register(scan.means, pts, scale=scale)
+    stage(f"registered (fitness {reg.fitness:.3f}); labelling the gaussians by body")
     world = reg.apply(scan)
     labels = segment(world, scene.model, data, margin=margin)
+    stage("writing the groups")
     names = tuple(scene.model.body(b).name or f"body{b}" for b in range(scene.model.nbody))
     names = ("world",) + names[1:]
     binding = SplatBinding.from_world(scene.model, data, world, labels)

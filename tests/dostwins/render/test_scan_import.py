@@ -3,6 +3,9 @@ splat and hybrid mode through the normal camera interface, with the scanned robo
 
 from __future__ import annotations
 
+import contextlib
+import io
+
 import math
 import tomllib
 from pathlib import Path
@@ -48,9 +51,19 @@ def scanned(tmp_path_factory) -> tuple[Path, Path, Scene, Splats]:
                             world.quats), world.scales * s, world.opacities, world.sh)
     scan_path = write_ply(scan, tmp / "cell_scan.ply")
     out = tmp / "cell"
-    assert main(["splat", "import", str(scan_path), "--scene", str(SCENE), "--out", str(out),
-                 "--scale", "1.6"]) == 0
+    said = io.StringIO()
+    with contextlib.redirect_stderr(said):
+        assert main(["splat", "import", str(scan_path), "--scene", str(SCENE), "--out", str(out),
+                     "--scale", "1.6"]) == 0
+    (tmp / "import.log").write_text(said.getvalue())
     return out, tmp, scene, world
+
+
+def test_the_import_says_each_stage_as_it_starts(scanned):
+    """Registration of a large scan takes tens of seconds: the command is not silent meanwhile."""
+    lines = (scanned[1] / "import.log").read_text().splitlines()
+    stages = [line.split("] ", 1)[1].split()[0] for line in lines if line.startswith("splat import: [")]
+    assert stages == ["reading", "sampling", "registering", "registered", "writing"], lines
 
 
 def test_import_recovers_the_scan_frame_and_splits_by_body(scanned):

@@ -158,6 +158,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render every camera of the twins as meshes, gaussian splats or both "
                         "(default: each camera's own mode)")
     q.set_defaults(func=_eval)
+
+    from .calib.commands import add_commands as add_calibration_commands
+    from .replay.commands import add_commands as add_replay_commands
+
+    add_calibration_commands(sub)
+    add_replay_commands(sub)
     return p
 
 

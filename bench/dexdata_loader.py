@@ -5,7 +5,9 @@
 
 Both datasets hold the same procedural episodes (2 views, 224x224, 10 fps), written by each library's
 own writer with its defaults (Dexdata: H.264 crf 20, keyframe every 8 frames, no B-frames, fastdecode;
-LeRobot 0.4.4: AV1 crf 30, keyframe every 2 frames). A training sample is 2 images + the state + a
+LeRobot 0.4.4: AV1 crf 30, keyframe every 2 frames), and LeRobot once more with H.264 (``vcodec="h264"`` in
+``LeRobotDataset.create``, its other settings its own), so that the ratio shows what is the format and what is
+the code. A training sample is 2 images + the state + a
 16-step action chunk, drawn uniformly at random with replacement, batch 8, 2 DataLoader workers;
 rounds alternate between the two loaders and the median is reported. The baseline decodes the same
 frames sequentially with plain PyAV, one decoding thread (as Dexdata's decoders use).
@@ -115,7 +117,10 @@ def main() -> None:
     p.add_argument("--lerobot-python", default=None,
                    help="python of a LeRobot 0.4.4 venv (default: set one up with bench/lerobot_env.sh; 'none' skips)")
     p.add_argument("--lerobot-backend", default="torchcodec", help="LeRobot video backend (torchcodec | pyav)")
+    p.add_argument("--lerobot-vcodec", nargs="+", default=["libsvtav1", "h264"],
+                   help="LeRobot datasets to write and read, one per codec (default: its AV1 default and H.264)")
     p.add_argument("--work", type=Path, default=REPO / ".bench" / "loader")
+    p.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = p.parse_args()
     size = tuple(args.size)
     py = args.lerobot_python
@@ -125,7 +130,8 @@ def main() -> None:
     if py == "none":
         py = None
     work = args.work
-    dex, lr = work / "dexdata", work / "lerobot"
+    dex = work / "dexdata"
+    lrs = {c: work / f"lerobot_{c}" for c in args.lerobot_vcodec}
     marker = work / ".dexdata-bench"
     if work.exists():
         if any(work.iterdir()) and not marker.exists():
@@ -139,30 +145,34 @@ def main() -> None:
     print(f"dexdata: wrote {args.episodes} x {args.length} frames in {time.perf_counter() - t0:.1f} s")
     if py:
         env = {**os.environ, "PYTHONPATH": str(REPO)}
-        res = subprocess.run([py, str(REPO / "bench" / "lerobot_side.py"), "write", str(lr), "--episodes",
-                              str(args.episodes), "--length", str(args.length), "--size", *map(str, size), "--seed",
-                              str(args.seed)], capture_output=True, text=True, env=env)
-        if res.returncode:
-            sys.exit(f"LeRobot writer failed:\n{res.stderr[-3000:]}")
-        print(f"lerobot: wrote the same episodes in {json.loads(res.stdout.splitlines()[-1])['write_s']:.1f} s")
-        # the two datasets must hold the same episodes
-        lr_state = np.stack(pq.read_table(lr / "data/chunk-000/file-000.parquet")
-                            .column("observation.state").to_numpy(zero_copy_only=False))
         reader = DexdataReader(dex)
         ours = np.concatenate([reader.table(e).state for e in range(reader.num_episodes)])
-        assert np.array_equal(lr_state.astype(np.float32), ours), "the datasets differ"
-        shutil.rmtree(lr / "images", ignore_errors=True)  # LeRobot's empty scratch folders
+        for codec, lr in lrs.items():
+            res = subprocess.run([py, str(REPO / "bench" / "lerobot_side.py"), "write", str(lr), "--episodes",
+                                  str(args.episodes), "--length", str(args.length), "--size", *map(str, size),
+                                  "--seed", str(args.seed), "--vcodec", codec], capture_output=True, text=True, env=env)
+            if res.returncode:
+                sys.exit(f"LeRobot writer ({codec}) failed:\n{res.stderr[-3000:]}")
+            print(f"lerobot ({codec}): wrote the same episodes in "
+                  f"{json.loads(res.stdout.splitlines()[-1])['write_s']:.1f} s")
+            # the two datasets must hold the same episodes
+            lr_state = np.stack(pq.read_table(lr / "data/chunk-000/file-000.parquet")
+                                .column("observation.state").to_numpy(zero_copy_only=False))
+            assert np.array_equal(lr_state.astype(np.float32), ours), "the datasets differ"
+            shutil.rmtree(lr / "images", ignore_errors=True)  # LeRobot's empty scratch folders
 
-    ours_sps, peer_sps = [], []
+    ours_sps: list[float] = []
+    peer_sps: dict[str, list[float]] = {c: [] for c in lrs}
     for r in range(args.rounds):
         ours_sps.append(dexdata_round(dex, args.samples, args.workers, args.batch, args.horizon, args.seed + r))
-        if py:
-            peer_sps.append(lerobot_round(py, lr, args.samples, args.workers, args.batch, args.horizon,
-                                          args.seed + r, args.lerobot_backend))
-        print(f"round {r + 1}: dexdata {ours_sps[-1]:.0f} samples/s" + (f", lerobot {peer_sps[-1]:.0f}" if py else ""))
+        line = f"round {r + 1}: dexdata {ours_sps[-1]:.0f} samples/s"
+        for codec, lr in lrs.items() if py else ():
+            peer_sps[codec].append(lerobot_round(py, lr, args.samples, args.workers, args.batch, args.horizon,
+                                                 args.seed + r, args.lerobot_backend))
+            line += f", lerobot {codec} {peer_sps[codec][-1]:.0f}"
+        print(line)
     seq = sequential_decode(dex, args.samples)
     dex_bytes = sum(disk_usage(dex).values())
-    q = quality(dex, lr if py else None, args.episodes, args.length, size, args.seed)
 
     ours_med = statistics.median(ours_sps)
     print()
@@ -170,16 +180,22 @@ def main() -> None:
           f"{args.workers} workers, batch {args.batch}, cpu threads {torch.get_num_threads()}")
     print(f"dexdata random access        {ours_med:8.0f} samples/s")
     print(f"plain PyAV sequential decode {seq:8.0f} samples/s   ratio dexdata/sequential = {ours_med / seq:.2f}")
-    if py:
-        peer_med = statistics.median(peer_sps)
+    print(f"bytes on disk: dexdata {dex_bytes / 1e6:.2f} MB")
+    q_dex = quality(dex, None, args.episodes, args.length, size, args.seed)["dexdata"]
+    print(f"PSNR vs source frames (dB): dexdata {q_dex:.1f}")
+    result: dict = {"dexdata": {"samples_per_s": ours_sps, "bytes": dex_bytes, "psnr_db": q_dex},
+                    "sequential_samples_per_s": seq, "lerobot": {}, "args": vars(args) | {"work": str(work)}}
+    for codec, lr in lrs.items() if py else ():
+        peer_med = statistics.median(peer_sps[codec])
         lr_bytes = sum(f.stat().st_size for f in lr.rglob("*") if f.is_file())
-        print(f"lerobot ({args.lerobot_backend}) random access {peer_med:8.0f} samples/s   "
-              f"ratio dexdata/lerobot = {ours_med / peer_med:.2f}")
-        print(f"bytes on disk: dexdata {dex_bytes / 1e6:.2f} MB, lerobot v3 {lr_bytes / 1e6:.2f} MB   "
-              f"ratio dexdata/lerobot = {dex_bytes / lr_bytes:.2f}")
-    else:
-        print(f"bytes on disk: dexdata {dex_bytes / 1e6:.2f} MB")
-    print("PSNR vs source frames (dB): " + ", ".join(f"{k} {v:.1f}" for k, v in q.items()))
+        q = quality(dex, lr, args.episodes, args.length, size, args.seed)["lerobot"]
+        print(f"lerobot {codec} ({args.lerobot_backend}) random access {peer_med:8.0f} samples/s   "
+              f"ratio dexdata/lerobot = {ours_med / peer_med:.2f}; {lr_bytes / 1e6:.2f} MB (dexdata/lerobot = "
+              f"{dex_bytes / lr_bytes:.2f}); PSNR {q:.1f} dB")
+        result["lerobot"][codec] = {"samples_per_s": peer_sps[codec], "bytes": lr_bytes, "psnr_db": q,
+                                    "ratio": ours_med / peer_med}
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 """The LeRobot half of bench/dexdata_loader.py; runs in the LeRobot venv (bench/lerobot_env.sh).
 
-    python bench/lerobot_side.py write ROOT --episodes 20 --length 100 --size 224 224 --seed 0
+    python bench/lerobot_side.py write ROOT --episodes 20 --length 100 --size 224 224 --seed 0 [--vcodec h264]
     python bench/lerobot_side.py read ROOT --samples 1500 --workers 2 --batch 8 --horizon 16 --backend torchcodec
 
 ``write`` records the same procedural episodes as ``dexvla.data.synthetic`` (same seeds) with LeRobot's
-own writer and defaults; ``read`` times LeRobot's loader (shuffled with replacement, action chunk of
-``horizon`` steps via delta_timestamps) after a warm-up and prints one JSON line.
+own writer and defaults (``--vcodec`` picks another of its codecs, e.g. ``h264``); ``read`` times LeRobot's
+loader (shuffled with replacement, action chunk of ``horizon`` steps via delta_timestamps) after a warm-up and
+prints one JSON line.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ def write(args: argparse.Namespace) -> None:
     feats["observation.state"] = {"dtype": "float32", "shape": (7,), "names": STATE_NAMES}
     feats["action"] = {"dtype": "float32", "shape": (7,), "names": STATE_NAMES}
     t0 = time.perf_counter()
-    ds = LeRobotDataset.create(repo_id="local/bench", root=root, fps=10, features=feats, use_videos=True)
+    ds = LeRobotDataset.create(repo_id="local/bench", root=root, fps=10, features=feats, use_videos=True,
+                               vcodec=args.vcodec)
     for e in range(args.episodes):
         frames = list(synthetic_episode(np.random.default_rng([args.seed, e]), args.length, (h, w)))
         for t, fr in enumerate(frames):
@@ -84,6 +86,7 @@ def main() -> None:
     w.add_argument("--length", type=int, default=100)
     w.add_argument("--size", type=int, nargs=2, default=[224, 224])
     w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--vcodec", default="libsvtav1", help="LeRobot's video codec (its default libsvtav1, or h264)")
     r = sub.add_parser("read")
     r.add_argument("root")
     r.add_argument("--samples", type=int, default=1500)

@@ -15,6 +15,9 @@ Splats are stored in their body's frame and posed every frame from ``data.xpos``
 (SH colour turns with the body). Splats made from meshes carry the surface colour and normal and are lit
 in the rasterizer each frame by the scene's lights (so a turning link darkens and brightens as its mesh
 would); their colours follow the geoms' rgba, so a scene's colour randomization shows in splat mode too.
+
+A world camera with a ``background`` photo (green screen, :mod:`dostwins.render.background`) shows the photo
+wherever the mesh segmentation sees no robot or object geom, in every mode.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from dexvla.data.imagesize import ImageSize, image_size
 from ..assets import REPO_ASSETS
 from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
+from .background import Background, scene_backgrounds
 from .mesh import MeshRenderer
 from .splats import SH_C0, Splats, read_ply
 
@@ -170,6 +174,7 @@ class TwinRenderer:
             if mode not in RENDER_MODES:
                 raise ValueError(f"camera {cam!r}: render mode {mode!r} is not one of {', '.join(RENDER_MODES)}")
         self.mesh = MeshRenderer(self.model, self.sizes)
+        self.backgrounds: dict[str, Background] = scene_backgrounds(scene, self.sizes)
         self._device, self._spacing, self._max = device, spacing, max_splats
         self._with_depth = depth  # splat frames also compute depth (else only when depth() asks)
         self._raster = None
@@ -255,10 +260,24 @@ class TwinRenderer:
         return out
 
     # ---- the MeshRenderer interface
-    def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+    def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """uint8 (H, W, 3): the camera in its mode, before the background is put in."""
         if self.modes[camera] == "mesh":
             return self.mesh.rgb(data, camera)
         return self._render_splats(data, camera, depth=False)[0]
+
+    def foreground(self, data: mujoco.MjData, camera: str) -> np.ndarray | None:
+        """bool (H, W): the pixels a camera with a background keeps from the render (None: no background)."""
+        bg = self.backgrounds.get(camera)
+        return None if bg is None else bg.mask(self.mesh.segmentation(data, camera))
+
+    def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """uint8 (H, W, 3): the camera as the twin shows it (with its background photo, if it has one)."""
+        img = self.render(data, camera)
+        bg = self.backgrounds.get(camera)
+        if bg is not None:
+            img = bg.composite(img, self.mesh.segmentation(data, camera))
+        return img
 
     def depth(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """float32 (H, W) z depth in metres; :data:`NO_DEPTH` (0) where nothing is seen, in every mode."""

@@ -30,8 +30,8 @@ def find_file(path: str | Path, folder: Path, where: str) -> Path:
 
 
 def resolve_paths(spec: SceneSpec) -> SceneSpec:
-    """``spec`` with every calibration path it names made absolute (spec.folder, else the working directory,
-    then the repository root)."""
+    """``spec`` with every calibration path (and background photo) it names made absolute (spec.folder, else the
+    working directory, then the repository root)."""
     folder = Path(spec.folder) if spec.folder else Path.cwd()
     w = spec.source
 
@@ -41,6 +41,7 @@ def resolve_paths(spec: SceneSpec) -> SceneSpec:
     robot = replace(spec.robot, calibration=find(spec.robot.calibration, "robot.calibration"),
                     cameras={k: replace(c, calibration=find(c.calibration, f"robot.cameras.{k}.calibration"))
                              for k, c in spec.robot.cameras.items()})
-    cameras = [replace(c, calibration=find(c.calibration, f"cameras[{i}].calibration"))
+    cameras = [replace(c, calibration=find(c.calibration, f"cameras[{i}].calibration"),
+                       background=find(c.background, f"cameras[{i}].background"))
                for i, c in enumerate(spec.cameras)]
-    return replace(spec, robot=robot, cameras=cameras)
+    return replace(spec, robot=robot, cameras=cameras, appearance=find(spec.appearance, "appearance"))

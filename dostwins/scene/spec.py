@@ -40,10 +40,16 @@ kilograms, radians; positions are in the world frame (z up, the table top at ``t
     camera_pos = 0.01              # metres of camera position jitter (std)
     camera_rot = 0.01              # radians of camera orientation jitter (std)
 
-File paths: calibration files (``cameras[].calibration``, ``robot.calibration``, ``robot.cameras.*.calibration``)
-are looked up relative to the scene file's folder, then relative to the repository root (so
-``"calibration/panda/menagerie.toml"`` works from any scene); a scene built in Python has the working directory
-as its folder. Mesh and splat files are relative to ``assets/`` (or absolute).
+File paths: calibration files (``cameras[].calibration``, ``robot.calibration``, ``robot.cameras.*.calibration``,
+``appearance``) and background photos (``cameras[].background``) are looked up relative to the scene file's
+folder, then relative to the repository root (so ``"calibration/panda/menagerie.toml"`` works from any scene); a
+scene built in Python has the working directory as its folder. Mesh and splat files are relative to ``assets/``
+(or absolute).
+
+Green screen: a world camera may name ``background = "cell_front.png"``, a photo of the real cell from that camera
+(its size, as calibrated) without the robot and the objects; the twin then draws the robot and the objects over it
+(``foreground = ["robot", "cube"]`` names what is drawn, default all of them: a fixture the photo shows where the
+scene puts it may be left to the photo). See dostwins.render.background.
 """
 
 from __future__ import annotations
@@ -131,6 +137,8 @@ class SceneCamera:
     body: str | None = None  # attach to a body (pose then in its frame)
     calibration: str | None = None  # TOML overriding intrinsics / pose (dostwins.scene.cameras)
     mode: str = "mesh"  # mesh (MuJoCo's renderer), splat (gaussian splats) or hybrid (both, by depth)
+    background: str | None = None  # photo of the real cell without robot and objects: green screen (render/background)
+    foreground: list[str] | None = None  # drawn over the background: "robot" and object names (default: all of them)
 
     @property
     def image_size(self) -> ImageSize:
@@ -226,6 +234,7 @@ class SceneSpec:
     floor: FloorSpec = field(default_factory=FloorSpec)
     headlight: HeadlightSpec = field(default_factory=HeadlightSpec)
     timestep: float = 0.002
+    appearance: str | None = None  # appearance calibration file: colour per camera, light scales (scene/appearance)
     source: str = "<python>"
     folder: str | None = None  # the scene file's folder (set by load_scene): where relative paths are looked up
 
@@ -338,6 +347,14 @@ def check_camera(c: SceneCamera, at: str) -> None:
     _vec(c.up, 3, f"{at}.up")
     if c.mode not in RENDER_MODES:
         raise SceneError(f"{at}.mode: {c.mode!r} is not one of {', '.join(RENDER_MODES)}")
+    if c.background is not None and not (isinstance(c.background, str) and c.background):
+        raise SceneError(f"{at}.background: must be an image file path")
+    if c.foreground is not None:
+        if c.background is None:
+            raise SceneError(f"{at}.foreground: only a camera with a background has one")
+        if not (isinstance(c.foreground, list) and c.foreground and all(isinstance(x, str) for x in c.foreground)):
+            raise SceneError(f"{at}.foreground: expected a list of names (\"robot\", object names), "
+                             f"got {c.foreground!r}")
 
 
 def check_robot_camera(name: str, rc: RobotCameraSpec, at: str) -> None:
@@ -464,6 +481,9 @@ def check_scene(s: SceneSpec) -> SceneSpec:
     for i, c in enumerate(_list_of(s.cameras, f"{w}: cameras")):
         at = f"{w}: cameras[{i}]"
         check_camera(c, at)
+        for f in c.foreground or []:
+            if f != "robot" and f not in names:
+                raise SceneError(f"{at}.foreground: {f!r} is neither \"robot\" nor an object of the scene")
         if c.name in cams:
             raise SceneError(f"{at}.name: {c.name!r} is used twice")
         cams.add(c.name)
@@ -480,6 +500,8 @@ def check_scene(s: SceneSpec) -> SceneSpec:
             raise SceneError(f"{at}.body: {sp.body!r} is not 'world', an object of the scene or 'robot/<body>'")
         if sp.frame not in ("body", "world"):
             raise SceneError(f"{at}.frame: must be 'body' or 'world', got {sp.frame!r}")
+    if s.appearance is not None and not (isinstance(s.appearance, str) and s.appearance):
+        raise SceneError(f"{w}: appearance: must be a file path (an appearance calibration file)")
     r = s.randomize
     for k in ("light", "camera_pos", "camera_rot", "min_separation"):
         _num(getattr(r, k), f"{w}: randomize.{k}", 0)

@@ -22,6 +22,7 @@ import numpy as np
 
 from .episode import EpisodeTable, MediaColumn, load_episode
 from .errors import DexdataError
+from .imagesize import ImageSize
 from .index import EpisodeRef, list_jsonl, load_index
 from .meta import CameraSpec, DatasetMeta, read_meta
 from .paths import VIDEO_DIR
@@ -112,7 +113,7 @@ class DexdataReader:
         return t
 
     # ---- media ----
-    def _media(self, table: EpisodeTable, key: str, frames: list[int], size: tuple[int, int] | None
+    def _media(self, table: EpisodeTable, key: str, frames: list[int], size: ImageSize | None
                ) -> list[np.ndarray]:
         col: MediaColumn | None = table.media.get(key)
         if col is None:
@@ -138,14 +139,14 @@ class DexdataReader:
                 out[i] = img
         return out  # type: ignore[return-value]
 
-    def images(self, ep: int, t: int, keys: list[str] | None = None, size: tuple[int, int] | None = None
+    def images(self, ep: int, t: int, keys: list[str] | None = None, size: ImageSize | None = None
                ) -> dict[str, np.ndarray]:
-        """RGB views of frame ``t`` as uint8 HxWx3, by jsonl key (``images_1``...); resized to ``size``=(H, W)."""
+        """RGB views of frame ``t`` as uint8 HxWx3, by jsonl key (``images_1``...); resized to ``size`` (ImageSize)."""
         table = self.table(ep)
         keys = keys if keys is not None else [c.key for c in self.meta.cameras]
         return {k: self._media(table, k, [t], size)[0] for k in keys}
 
-    def depths(self, ep: int, t: int, keys: list[str] | None = None, size: tuple[int, int] | None = None
+    def depths(self, ep: int, t: int, keys: list[str] | None = None, size: ImageSize | None = None
                ) -> dict[str, np.ndarray]:
         """Depth views of frame ``t`` as float32 HxW metres (0 = no reading), by ``depths_N`` key."""
         table = self.table(ep)
@@ -155,13 +156,13 @@ class DexdataReader:
         return {c.depth_key: self._media(table, c.depth_key, [t], size)[0].astype(np.float32) / c.depth_scale
                 for c in cams}
 
-    def frames(self, ep: int, key: str, ts: list[int], size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    def frames(self, ep: int, key: str, ts: list[int], size: ImageSize | None = None) -> list[np.ndarray]:
         """One view at several frames (decoded in order: one pass per group of pictures)."""
         return self._media(self.table(ep), key, ts, size)
 
     # ---- samples ----
     def sample(self, ep: int, t: int, horizon: int = 1, image_keys: list[str] | None = None,
-               image_size: tuple[int, int] | None = None, depth: bool = False) -> dict[str, Any]:
+               image_size: ImageSize | None = None, depth: bool = False) -> dict[str, Any]:
         """One training sample before transforms.
 
         ``actions`` holds the stored or derived actions of frames t .. t+horizon-1 that exist (fewer near

@@ -15,6 +15,7 @@ from typing import Iterator
 import numpy as np
 from tqdm import tqdm
 
+from .imagesize import ImageSize
 from .meta import CameraSpec, DatasetMeta, VideoSettings
 from .writer import DexdataWriter
 
@@ -25,9 +26,10 @@ TABLE_Z = 0.0
 CAM_HEIGHT = 1.0  # the overhead camera's height above the table, metres
 
 
-def synthetic_meta(size: tuple[int, int] = (224, 224), depth: bool = False, fps: float = 10.0,
+def synthetic_meta(size: ImageSize = ImageSize(224, 224), depth: bool = False, fps: float = 10.0,
                    video: VideoSettings | None = None) -> DatasetMeta:
-    h, w = size
+    size = ImageSize(*size)  # a plain (height, width) pair too
+    h, w = size.height, size.width
     return DatasetMeta(
         fps=fps, robot="synthetic_gripper",
         cameras=[CameraSpec("cam_high", h, w, depth=depth), CameraSpec("cam_wrist", h, w)],
@@ -109,14 +111,15 @@ class _Painter:
         return np.clip(img, 0, 255).astype(np.uint8), depth
 
 
-def synthetic_episode(rng: np.random.Generator, length: int, size: tuple[int, int] = (224, 224)
+def synthetic_episode(rng: np.random.Generator, length: int, size: ImageSize = ImageSize(224, 224)
                       ) -> Iterator[dict]:
     """Frames of one episode: {"images": {...}, "depths": {"cam_high": ...}, "state": float[7], "prompt"}."""
     wps, cube, goal = _waypoints(rng)
     traj = _trajectory(wps, length, rng)
     cname = list(COLOURS)[int(rng.integers(len(COLOURS)))]
     prompt = PROMPTS[int(rng.integers(len(PROMPTS)))].format(c=cname)
-    painter = _Painter(size[0], size[1], rng)
+    size = ImageSize(*size)
+    painter = _Painter(size.height, size.width, rng)
     held = False
     cube_xy, cube_z = cube.copy(), 0.0
     for s in traj:
@@ -134,7 +137,7 @@ def synthetic_episode(rng: np.random.Generator, length: int, size: tuple[int, in
 
 
 def write_synthetic(root: str | Path, episodes: int = 8, length: int = 60, seed: int = 0,
-                    size: tuple[int, int] = (224, 224), depth: bool = False, store_actions: bool = False,
+                    size: ImageSize = ImageSize(224, 224), depth: bool = False, store_actions: bool = False,
                     video: VideoSettings | None = None, progress: bool = True) -> Path:
     """Write ``episodes`` procedural episodes of ``length`` frames into a new dataset at ``root``.
 

@@ -18,18 +18,19 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from .imagesize import ImageSize
 from .reader import DexdataReader
 from .transforms import TENSOR_KEYS, Pipeline
 
 
 class DexDataset(Dataset):
     def __init__(self, source: str | Path | DexdataReader, pipeline: Pipeline | None = None,
-                 image_keys: Sequence[str] | None = None, image_size: tuple[int, int] | None = None,
+                 image_keys: Sequence[str] | None = None, image_size: ImageSize | None = None,
                  depth: bool = False):
         self.reader = source if isinstance(source, DexdataReader) else DexdataReader(source)
         self.pipeline = pipeline if pipeline is not None else Pipeline([])
         self.image_keys = list(image_keys) if image_keys is not None else [c.key for c in self.reader.meta.cameras]
-        self.image_size = tuple(image_size) if image_size is not None else None
+        self.image_size = ImageSize(*image_size) if image_size is not None else None
         self.depth = depth
 
     def __len__(self) -> int:

@@ -22,6 +22,7 @@ from typing import BinaryIO
 import av
 import numpy as np
 
+from .imagesize import ImageSize
 from .meta import VideoSettings
 
 DEPTH_PIX_FMT = "gray16le"
@@ -31,13 +32,16 @@ def _rate(fps: float) -> Fraction:
     return Fraction(fps).limit_denominator(1001)
 
 
-def frame_array(frame: av.VideoFrame, size: tuple[int, int] | None = None) -> np.ndarray:
-    """A decoded frame as uint8 HxWx3 RGB (uint16 HxW for grey-16), resized to ``size`` = (H, W).
+def frame_array(frame: av.VideoFrame, size: ImageSize | None = None) -> np.ndarray:
+    """A decoded frame as uint8 HxWx3 RGB (uint16 HxW for grey-16), resized to ``size`` (an ImageSize, or a
+    plain (height, width) pair).
 
     Conversions run on one thread: swscale's thread pool, like the decoders', does not survive fork."""
     kw: dict = {"threads": 1}
-    if size is not None and (size[0] != frame.height or size[1] != frame.width):
-        kw.update(height=size[0], width=size[1])
+    if size is not None:
+        size = ImageSize(*size)  # a plain (height, width) pair too
+        if size.height != frame.height or size.width != frame.width:
+            kw.update(height=size.height, width=size.width)
     if frame.format.name in (DEPTH_PIX_FMT, "gray16be"):
         if "height" in kw:
             kw["interpolation"] = "POINT"
@@ -47,7 +51,7 @@ def frame_array(frame: av.VideoFrame, size: tuple[int, int] | None = None) -> np
     return frame.to_ndarray(format="rgb24", **kw)
 
 
-def read_image(source: Path | BinaryIO, size: tuple[int, int] | None = None) -> np.ndarray:
+def read_image(source: Path | BinaryIO, size: ImageSize | None = None) -> np.ndarray:
     """A still image (PNG, JPEG, ... through FFmpeg's decoders; a path or a binary file object) as uint8
     HxWx3; ValueError if it holds none."""
     with av.open(str(source) if isinstance(source, (str, Path)) else source) as c:
@@ -248,14 +252,14 @@ class VideoDecoder:
                 return frame
         raise ValueError(f"{self.path}: frame {index} (pts {target}) could not be decoded")
 
-    def get(self, index: int, size: tuple[int, int] | None = None) -> np.ndarray:
+    def get(self, index: int, size: ImageSize | None = None) -> np.ndarray:
         """Frame ``index`` as uint8 HxWx3 RGB, or uint16 HxW for grey-16 (depth) videos.
 
-        ``size`` = (height, width) resizes while converting (bilinear for RGB, nearest for depth).
+        ``size`` (ImageSize or (height, width)) resizes while converting (bilinear for RGB, nearest for depth).
         """
         return frame_array(self._frame(index), size)
 
-    def get_many(self, indices: list[int], size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    def get_many(self, indices: list[int], size: ImageSize | None = None) -> list[np.ndarray]:
         """Several frames, decoded in ascending order (each GOP decoded once), returned in request order."""
         out: dict[int, np.ndarray] = {}
         for i in sorted(set(indices)):
@@ -335,7 +339,7 @@ class DecoderCache:
                     old.close()
             return dec, self._locks[path]
 
-    def frames(self, path: Path, indices: list[int], size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    def frames(self, path: Path, indices: list[int], size: ImageSize | None = None) -> list[np.ndarray]:
         while True:
             dec, lock = self._get(str(path))
             with lock:

@@ -18,10 +18,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+if TYPE_CHECKING:
+    from transformers import PretrainedConfig
 
 
 def rotate_half(x: torch.Tensor) -> torch.Tensor:
@@ -101,7 +105,7 @@ class ExpertShape:
     rms_eps: float = 1e-6
 
 
-def expert_shape(llm_config, hidden: int = 0, intermediate: int = 0) -> ExpertShape:  # noqa: ANN001
+def expert_shape(llm_config: PretrainedConfig, hidden: int = 0, intermediate: int = 0) -> ExpertShape:
     """The expert for an LLM config: width ``hidden`` (default half the LLM's), MLP ``intermediate``
     (default 4x its width)."""
     head_dim = getattr(llm_config, "head_dim", None) or llm_config.hidden_size // llm_config.num_attention_heads
@@ -210,7 +214,8 @@ def flow_target(actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> 
     return tt * noise + (1 - tt) * actions, noise - actions
 
 
-def euler_sample(velocity, noise: torch.Tensor, steps: int) -> torch.Tensor:  # noqa: ANN001
+def euler_sample(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], noise: torch.Tensor,
+                 steps: int) -> torch.Tensor:
     """Integrate ``velocity(x, t)`` from t = 1 (``noise``) to t = 0 in ``steps`` Euler steps."""
     if steps < 1:
         raise ValueError(f"flow steps must be >= 1, got {steps}")

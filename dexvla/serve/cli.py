@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from ..checkpoint_files import CheckpointError
+from ..config import InferenceConfig
 from ..data.errors import DexdataError
 from .protocol import Limits
 from .scripted import MeanActionPolicy, ScriptedPolicy
@@ -58,8 +59,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-image-pixels", type=int, default=d.limits.max_image_pixels,
                    help="largest image (width x height), checked before decoding (default: the larger of Full HD "
                         "and 16x the policy's largest image)")
-    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise (default: 0)")
+    inf = InferenceConfig()
+    p.add_argument("--device", default=inf.device, help=f"cpu, cuda, cuda:N or auto (default: {inf.device})")
+    p.add_argument("--seed", type=int, default=inf.seed,
+                   help=f"seed of the policy's sampling noise (default: {inf.seed})")
     p.add_argument("--no-cuda-graphs", action="store_true", help="run the model eagerly on a GPU")
     p.add_argument("-v", "--verbose", action="store_true", help="log every request")
     p.set_defaults(func=_serve)

@@ -16,8 +16,10 @@ Splats are stored in their body's frame and posed every frame from ``data.xpos``
 in the rasterizer each frame by the scene's lights (so a turning link darkens and brightens as its mesh
 would); their colours follow the geoms' rgba, so a scene's colour randomization shows in splat mode too.
 
-A world camera with a ``background`` photo (green screen, :mod:`dostwins.render.background`) shows the photo
-wherever the mesh segmentation sees no robot or object geom, in every mode.
+A scene's appearance calibration (:mod:`dostwins.scene.appearance`) maps each camera's rendered colours to the
+real camera's (its light scales are in the compiled model already). A world camera with a ``background`` photo
+(green screen, :mod:`dostwins.render.background`) then shows the photo wherever the mesh segmentation sees no
+robot or object geom, in every mode.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 from dexvla.data.imagesize import ImageSize, image_size
 
 from ..assets import REPO_ASSETS
+from ..scene.appearance import ColourTransform
 from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
 from .background import Background, scene_backgrounds
@@ -175,6 +178,8 @@ class TwinRenderer:
                 raise ValueError(f"camera {cam!r}: render mode {mode!r} is not one of {', '.join(RENDER_MODES)}")
         self.mesh = MeshRenderer(self.model, self.sizes)
         self.backgrounds: dict[str, Background] = scene_backgrounds(scene, self.sizes)
+        cal = scene.appearance.cameras if scene.appearance is not None else {}
+        self.colours: dict[str, ColourTransform] = {c: t for c, t in cal.items() if c in self.sizes}
         self._device, self._spacing, self._max = device, spacing, max_splats
         self._with_depth = depth  # splat frames also compute depth (else only when depth() asks)
         self._raster = None
@@ -261,7 +266,7 @@ class TwinRenderer:
 
     # ---- the MeshRenderer interface
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
-        """uint8 (H, W, 3): the camera in its mode, before the background is put in."""
+        """uint8 (H, W, 3): the camera in its mode, before its colour transform and background."""
         if self.modes[camera] == "mesh":
             return self.mesh.rgb(data, camera)
         return self._render_splats(data, camera, depth=False)[0]
@@ -272,8 +277,12 @@ class TwinRenderer:
         return None if bg is None else bg.mask(self.mesh.segmentation(data, camera))
 
     def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
-        """uint8 (H, W, 3): the camera as the twin shows it (with its background photo, if it has one)."""
+        """uint8 (H, W, 3): the camera as the twin shows it: rendered, its calibrated colour transform applied, and
+        its background photo put in where no robot or object is seen (each if it has one)."""
         img = self.render(data, camera)
+        colour = self.colours.get(camera)
+        if colour is not None:
+            img = colour.apply(img)
         bg = self.backgrounds.get(camera)
         if bg is not None:
             img = bg.composite(img, self.mesh.segmentation(data, camera))

@@ -22,6 +22,7 @@ from ..robots.binding import RobotBinding
 from ..robots.calibration import Calibration
 from ..robots.registry import get_robot
 from ..robots.spec import ROBOT_PREFIX, RobotSpec, align_for_attach
+from .appearance import Appearance, LightScales
 from .cameras import apply_camera_calibration, camera_from_calibration, camera_pose
 from .paths import find_file, resolve_paths
 from .robot_cameras import calibrate_robot_cameras
@@ -83,6 +84,11 @@ class Scene:
         self._nominal = {"cam_pos": self.model.cam_pos.copy(), "cam_quat": self.model.cam_quat.copy(),
                          "light": self.model.light_diffuse.copy(), "rgba": self.model.geom_rgba.copy(),
                          "body_pos": self.model.body_pos.copy(), "body_quat": self.model.body_quat.copy()}
+        head = self.model.vis.headlight
+        self._scene_lights = (self.model.light_diffuse.copy(), head.ambient.copy(), head.diffuse.copy())
+        # the appearance calibration: light scales in the model now (per-episode jitter is relative to them),
+        # colour transforms by model camera name for the renderer
+        self.appearance: Appearance | None = self._load_appearance()
 
     # ---------------------------------------------------------------------------------------------- build
     def _base_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -188,6 +194,27 @@ class Scene:
         dof = int(m.jnt_dofadr[jnt]) if jnt >= 0 else None
         geoms = np.flatnonzero(m.geom_bodyid == b)
         return ObjectBinding(obj, b, qpos, dof, geoms, self.spec.table.height + _rest_height(obj))
+
+    def _load_appearance(self) -> Appearance | None:
+        if not self.spec.appearance:
+            return None
+        a = Appearance.load(self.spec.appearance)
+        self.set_light_scales(a.lights, a.source)
+        cameras = {}
+        for name, transform in a.cameras.items():
+            try:
+                cameras[self.camera_name(name)] = transform
+            except KeyError as e:
+                raise SceneError(f"{a.source}: cameras.{name}: {e.args[0]}") from None
+        a.cameras = cameras
+        return a
+
+    def set_light_scales(self, scales: LightScales, where: str = "light scales") -> None:
+        """Light intensities as the scene file's times ``scales`` (an appearance calibration's); resets then jitter
+        them as the scene's ``randomize.light`` says. ``where`` names the scales in errors (an unknown light)."""
+        diffuse, ambient, head_diffuse = self._scene_lights
+        scales.apply(self.model, where, diffuse=diffuse, headlight=(ambient, head_diffuse))
+        self._nominal["light"] = self.model.light_diffuse.copy()
 
     def _default_camera_size(self) -> ImageSize:
         """The render size of a camera that gives none (robot cameras): the first scene camera's."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+
 import numpy as np
 import pytest
 
@@ -90,7 +91,7 @@ EXPERT_TABLE = "expert_table.jsonl"  # the rows of the README's expert-success t
 @pytest.mark.slow
 @pytest.mark.parametrize("robot", ["default", "ur5e", "widowx"])
 @pytest.mark.parametrize("task", TASKS)
-def test_expert_success(task, robot, tmp_path_factory):
+def test_expert_success(task, robot, tmp_path_factory, request):
     """The README's expert table: the default robot over 50 seeds (>= 90% required), the other arms over 20 seeds
     (recorded: their experts are tuned least), with the default controller. Each row is printed and appended to
     ``EXPERT_TABLE`` in pytest's base temp folder (``pytest -m slow -k expert_success --basetemp DIR``)."""
@@ -103,7 +104,10 @@ def test_expert_success(task, robot, tmp_path_factory):
     wins = sum(run_expert(env, seed)["success"] for seed in range(seeds))
     row = {"task": task, "robot": name, "controller": env.controller.name, "successes": wins, "seeds": seeds}
     print(json.dumps(row))
-    with open(tmp_path_factory.getbasetemp() / EXPERT_TABLE, "a") as f:
+    root = tmp_path_factory.getbasetemp()
+    if hasattr(request.config, "workerinput"):  # an xdist worker's basetemp is DIR/popen-gwN: one file in DIR
+        root = root.parent
+    with open(root / EXPERT_TABLE, "a") as f:
         f.write(json.dumps(row) + "\n")
     if robot == "default":
         assert wins >= 45, f"{task}: {wins}/50"

@@ -36,7 +36,8 @@ from dexvla.data.fsio import write_json_atomic
 
 from . import metrics
 from .run import Replayed, realtime_factor
-from .setup import ReplayOptions, joint_names
+from .options import ReplayOptions
+from .setup import joint_names
 
 REPORT_JSON = "report.json"
 

@@ -34,7 +34,8 @@ from ..geometry import euler_to_quat, quat_mul
 from ..robots.spec import ROBOT_PREFIX
 from . import metrics
 from .episode import RecordedEpisode, load_episode
-from .setup import ReplayOptions, Twin, build_twin
+from .options import ReplayOptions
+from .setup import Twin, build_twin
 
 if TYPE_CHECKING:
     from dexvla.data.reader import DexdataReader

@@ -10,7 +10,8 @@ from ..folders import output_folder
 from .episode import load_episode
 from .report import REPORT_JSON, build_report, write_json
 from .run import Sink, run
-from .setup import ReplayOptions, build_twin
+from .options import ReplayOptions
+from .setup import build_twin
 from .video import VIDEO_FILE, ReplayVideo
 
 if TYPE_CHECKING:

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dostwins.replay.setup import ReplayMismatch, ReplayOptions, Thresholds
+from dostwins.replay.options import ReplayOptions, Thresholds
+from dostwins.replay.setup import ReplayMismatch
 from dostwins.replay.write import replay_episode
 
 from .conftest import as_real_robot, edit_meta, episode

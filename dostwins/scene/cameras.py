@@ -7,8 +7,13 @@ corner). A calibration file overrides what the scene says::
     # calibration/cameras/front.toml
     size = [640, 480]                # width, height (the order of every size in scene and calibration files)
     intrinsics = [615.2, 615.0, 321.4, 238.9]
+    distortion = [-0.12, 0.08, 0.0004, -0.0002, -0.02]   # optional: OpenCV's k1, k2, p1, p2[, k3, ...]
     pos = [0.92, 0.01, 1.31]         # world frame (or the parent body's, for mounted cameras)
     quat = [0.61, 0.35, 0.36, 0.61]  # (w, x, y, z); or lookat = [...]
+
+``dostwins calibrate camera`` writes these files from pictures of a calibration board. The twin renders a pinhole
+camera: ``distortion`` is what recorded frames are undistorted with before they are compared with the twin's
+(dostwins.calib.undistort); nothing in the twin's own rendering reads it.
 
 Scene cameras name theirs in ``[[cameras]] calibration``; cameras the robot carries (the wrist camera) in
 ``[robot.cameras.<name>] calibration`` (dostwins.scene.robot_cameras), with the pose in the frame of the
@@ -29,7 +34,7 @@ from ..assets import read_toml
 from ..geometry import look_at_quat
 from .spec import SceneCamera, SceneError, check_camera
 
-CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "pos", "quat", "lookat", "up")
+CALIBRATION_FIELDS = ("size", "intrinsics", "fovy", "distortion", "pos", "quat", "lookat", "up")
 
 
 def read_camera_calibration(path: Path, camera: str) -> dict[str, Any]:

@@ -130,6 +130,7 @@ class SceneCamera:
     size: list[int] = field(default_factory=lambda: [224, 224])  # width, height (as in the TOML file)
     fovy: float | None = 50.0
     intrinsics: list[float] | None = None  # fx, fy, cx, cy (pixels)
+    distortion: list[float] | None = None  # OpenCV's k1, k2, p1, p2[, k3...]: real frames are undistorted with it
     pos: list[float] | None = None
     lookat: list[float] | None = None
     quat: list[float] | None = None  # (w, x, y, z), instead of lookat
@@ -174,6 +175,7 @@ class RobotCameraSpec:
     size: list[int] | None = None
     fovy: float | None = None
     intrinsics: list[float] | None = None
+    distortion: list[float] | None = None
     pos: list[float] | None = None
     quat: list[float] | None = None
     lookat: list[float] | None = None
@@ -330,6 +332,8 @@ def check_camera(c: SceneCamera, at: str) -> None:
             raise SceneError(f"{at}.intrinsics: fx and fy must be > 0")
     else:
         _num(c.fovy, f"{at}.fovy", 1, 170)
+    if c.distortion is not None:  # OpenCV's coefficient counts; the twin renders pinhole (dostwins.calib.undistort)
+        _vec(c.distortion, (4, 5, 8, 12, 14), f"{at}.distortion")
     if c.body is None and c.pos is None and c.calibration is None:
         raise SceneError(f"{at}: a world camera needs pos (and lookat or quat)")
     if c.body is not None and not isinstance(c.body, str):
@@ -365,7 +369,8 @@ def check_robot_camera(name: str, rc: RobotCameraSpec, at: str) -> None:
     if rc.quat is not None and rc.lookat is not None:
         raise SceneError(f"{at}: give quat or lookat, not both")
     as_camera = SceneCamera(name=name, size=[224, 224] if rc.size is None else rc.size,
-                           fovy=50.0 if rc.fovy is None else rc.fovy, intrinsics=rc.intrinsics, pos=rc.pos,
+                           fovy=50.0 if rc.fovy is None else rc.fovy, intrinsics=rc.intrinsics,
+                           distortion=rc.distortion, pos=rc.pos,
                            quat=rc.quat, lookat=rc.lookat, up=[0.0, 0.0, 1.0] if rc.up is None else rc.up,
                            body="<robot>", calibration=rc.calibration)
     check_camera(as_camera, at)

@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"every view's image {SIZE_HELP} (default: each camera's size in the scene)")
     q.add_argument("--scene", help="a variant of the task's scene: a file under assets/scenes/ or a path")
     q.add_argument("--no-sim", action="store_true", help="do not record the per-frame simulator state")
+    q.add_argument("--rrd", nargs="?", const="", metavar="DIR",
+                   help="also write a rerun recording of every attempted episode: DIR/ep_<i>.rrd (DIR default "
+                        "OUT/rrd) (default: none)")
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera as meshes, gaussian splats or both (default: each camera's own mode)")
     q.set_defaults(func=_collect)
@@ -154,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{DEFAULT_CONTROLLER}; chunks that are not absolute run on its absolute form)")
     q.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""), help="bearer token of the server")
     q.add_argument("--no-video", action="store_true", help="do not record episode videos")
+    q.add_argument("--rrd", nargs="?", const="", metavar="DIR",
+                   help="also write a rerun recording of every episode: DIR/<episode>.rrd (DIR default OUT/rrd) "
+                        "(default: none)")
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera of the twins as meshes, gaussian splats or both "
                         "(default: each camera's own mode)")
@@ -285,7 +291,8 @@ def _collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=_size(args.size) if args.size else None,
                         record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode)
-    rep = collect(cfg, args.out, workers=args.workers, progress=True)  # a bar on a terminal, else log lines
+    rrd = None if args.rrd is None else (Path(args.rrd) if args.rrd else args.out / "rrd")
+    rep = collect(cfg, args.out, workers=args.workers, progress=True, rrd=rrd)  # a bar on a terminal, else log lines
     rate = rep.attempted / rep.seconds * 60 if rep.seconds > 0 else 0.0
     print(f"{args.out}: {rep.succeeded} episodes written, {rep.failed} failed (dropped), {rep.skipped} already done; "
           f"{rep.seconds:.1f} s ({rate:.1f} episodes/min)")
@@ -326,7 +333,8 @@ def _eval(args: argparse.Namespace) -> int:
     cfg = EvalConfig(suite=args.suite, episodes=args.episodes, seed=args.seed, workers=args.workers,
                      scheme=args.scheme, replan=args.replan, step_timeout=args.step_timeout,
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
-                     max_steps=args.max_steps, token=args.token, render_mode=args.render_mode)
+                     max_steps=args.max_steps, token=args.token, render_mode=args.render_mode,
+                     rrd=None if args.rrd is None else args.rrd or str((args.out or Path("eval") / args.suite) / "rrd"))
     out = args.out or Path("eval") / args.suite
     if args.resume and not (out / META_FILE).exists():
         print(f"error: {out}: no evaluation to resume (no {META_FILE})", file=sys.stderr)

@@ -105,8 +105,10 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
                "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 
-def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
-    """Simulate one expert episode; on success its videos are encoded under ``workdir``."""
+def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = None) -> dict[str, Any]:
+    """Simulate one expert episode; on success its videos are encoded under ``workdir``. ``rrd``: a folder for a
+    rerun recording of the attempt, ``ep_<index>.rrd`` (success or not: a failed attempt is worth a look)."""
+    recording = None  # the rerun recording, when asked for
     try:
         env = _env(cfg)
         seed = cfg.seed + index
@@ -119,9 +121,16 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
                     for v, (_cam, size) in env.views.items()}
         lines = []
         info: dict[str, Any] = {"success": False, "progress": {}}
+        if rrd is not None:
+            from .rrd import TwinEpisodeRecording
+
+            name = f"ep_{index:06d}"
+            recording = TwinEpisodeRecording(Path(rrd) / f"{name}.rrd", env, f"collect {cfg.task} {name}")
         try:
             for _ in range(env.task.horizon):
                 action = expert.act(env)
+                if recording is not None:
+                    recording.step(len(lines), obs, action)
                 for v, enc in encoders.items():
                     enc.write(obs["images"][v])
                 line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
@@ -134,9 +143,13 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str) -> dict[str, Any]:
                 lines.append(line)
                 if terminated or truncated:
                     break
+            if recording is not None:
+                recording.step(len(lines), obs)  # the state the last action led to
         finally:
             for enc in encoders.values():
                 enc.close()
+            if recording is not None:
+                recording.close()
         result = {"index": index, "seed": seed, "success": bool(info["success"]), "steps": len(lines),
                   "progress": info["progress"], "seconds": round(time.perf_counter() - t0, 3)}
         if not result["success"]:
@@ -182,9 +195,11 @@ def _check_same_run(out: Path, meta: DatasetMeta) -> None:
                                               f"use another --out")
 
 
-def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: bool = True) -> CollectReport:
+def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: bool = True,
+            rrd: str | Path | None = None) -> CollectReport:
     """Run ``cfg`` into the dataset ``out`` (created, or resumed); ``progress``: a bar on a terminal, a line
-    every ~10 s elsewhere (:class:`~dexvla.progress.Progress`), nothing when False."""
+    every ~10 s elsewhere (:class:`~dexvla.progress.Progress`), nothing when False; ``rrd``: a folder for a rerun
+    recording of every episode attempted, ``ep_<i>.rrd`` (:mod:`dostwins.rrd`)."""
     out = Path(out)
     if cfg.episodes < 1:
         raise ValueError("episodes must be >= 1")
@@ -205,13 +220,14 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
             shutil.rmtree(stale, ignore_errors=True)
         with tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
             with Progress(f"collect {cfg.task}", cfg.episodes, initial=rep.skipped, enabled=progress) as bar:
-                _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep)
+                _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep,
+                              None if rrd is None else str(rrd))
     rep.seconds = time.perf_counter() - t0
     return rep
 
 
-def _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep) -> None:  # noqa: ANN001
-    for res in _results(cfg, todo, work, workers):
+def _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep, rrd=None) -> None:  # noqa: ANN001
+    for res in _results(cfg, todo, work, workers, rrd):
         rep.attempted += 1
         if res["success"]:
             _commit(writer, meta, res)
@@ -225,17 +241,18 @@ def _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep) -> None
         bar.update(1, f"{rep.succeeded} written, {rep.failed} failed")
 
 
-def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int) -> Iterator[dict[str, Any]]:
+def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int,
+             rrd: str | None = None) -> Iterator[dict[str, Any]]:
     if workers <= 1 or len(todo) <= 1:
         for i in todo:
-            yield run_episode(cfg, i, work)
+            yield run_episode(cfg, i, work, rrd)
         return
     # fresh processes (spawn): no inherited GL or FFmpeg state; a worker that dies (a segfault in a
     # native library) fails its episodes instead of hanging the run; workers exit when this process dies
     # (the resource tracker then sees its pipe close and exits too)
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
                              initargs=(os.getpid(),)) as pool:
-        futures = {pool.submit(run_episode, cfg, i, work): i for i in todo}
+        futures = {pool.submit(run_episode, cfg, i, work, rrd): i for i in todo}
         for fut in as_completed(futures):
             try:
                 yield fut.result()

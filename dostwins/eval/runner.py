@@ -69,6 +69,7 @@ class EvalConfig:
     controller: str = ""  # override the controller the server's info names (one of dostwins.robots.controllers)
     token: str = ""
     render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
+    rrd: str | None = None  # a folder for a rerun recording of every episode, <episode>.rrd (dostwins.rrd)
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -130,12 +131,18 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
     action_dim = len(env.controller.action_names())
     session = f"{ep.key}-{time.time_ns()}"
     client = None
+    recording = None  # the rerun recording, when asked for
     frames: list[np.ndarray] = []
     policy_s = env_s = 0.0
     try:
         client = DexClient(PolicyClient(url, cfg.token, cfg.step_timeout, session=session), cfg.scheme,
                            replan=cfg.replan)
         obs = env.reset(seed=ep.seed)
+        if cfg.rrd:
+            from ..rrd import TwinEpisodeRecording
+
+            recording = TwinEpisodeRecording(Path(cfg.rrd) / (ep.key.replace("/", "_") + ".rrd"), env,
+                                             f"eval {ep.key}")
         view = setup.views[0]
         steps = min(env.task.horizon, cfg.max_steps or env.task.horizon)
         limit = f"max_steps {steps}" if steps < env.task.horizon else f"the task's horizon, {steps}"
@@ -157,6 +164,8 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
             if action.shape != (action_dim,):
                 raise _Fail(f"malformed actions: {action.shape[0]} dims, the twin's {setup.controller} controller "
                             f"takes {action_dim} at step {step}")
+            if recording is not None:
+                recording.step(step, obs, action)
             t0 = time.perf_counter()
             obs, _, done, truncated, info = env.step(action)
             env_s += time.perf_counter() - t0
@@ -164,6 +173,8 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
                        progress={k: float(v) for k, v in info["progress"].items()})
             if done or truncated:
                 break
+        if recording is not None:
+            recording.step(rec["steps"], obs)  # the state the last action led to
     except _Fail as e:
         rec[e.field] = str(e)
     except (ServerError, OSError, ValueError) as e:  # before the first step: /v1/info unreadable or gone
@@ -171,6 +182,8 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
     finally:
         if client is not None:
             client.close()
+        if recording is not None:
+            recording.close()
     if limit and not rec["success"] and rec["failure"] is None and rec["infra_error"] is None:
         rec["failure"] = horizon_reason(rec["steps"], rec["progress"], limit)  # ran out of steps
     n = max(rec["steps"], 1)

@@ -36,6 +36,7 @@ from . import metrics
 from .episode import RecordedEpisode, load_episode
 from .options import ReplayOptions
 from .setup import Twin, build_twin
+from .undistort import undistorters
 
 if TYPE_CHECKING:
     from dexvla.data.reader import DexdataReader
@@ -252,7 +253,7 @@ def run(rec: RecordedEpisode, twin: Twin, opts: ReplayOptions, sinks: list[Sink]
     cameras = [c.name for c in rec.meta.cameras] if opts.render else []
     frames = _Frames(cameras, opts.worst_frames, _pix_fmts(rec)) if cameras else None
     streams = {c: rec.frames(c) for c in cameras}
-    undistort = _undistorters(twin, cameras)
+    undistort = undistorters(env, cameras)  # a calibrated lens distortion removed from the recorded frames
     sim_exact, sim_first, sim_diff, targets_exact = 0, None, 0.0, None
     success_at: int | None = None
     timing = {"step_s": 0.0, "render_s": 0.0, "compare_s": 0.0, "sinks_s": 0.0}
@@ -317,14 +318,6 @@ def _recorded_success(rec: RecordedEpisode) -> bool | None:
     if rec.meta.extra.get("generator") == "dostwins collect":
         return True
     return None
-
-
-def _undistorters(twin: Twin, cameras: list[str]) -> dict[str, Any]:
-    """Per camera, what a recorded frame goes through before comparison: undistortion by the camera's calibrated
-    ``distortion`` coefficients (OpenCV's model, the twin's intrinsics), or nothing."""
-    from .undistort import undistorter
-
-    return {c: undistorter(twin.env, c) for c in cameras}
 
 
 def replay(jsonl: str | Path, opts: ReplayOptions | None = None, sinks_for: Any = None,

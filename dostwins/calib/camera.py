@@ -11,6 +11,7 @@ holds every picture's detection and reprojection error and the pictures where no
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -70,13 +71,31 @@ def read_gray(path: Path) -> np.ndarray:
 
 def detect_board(image: np.ndarray, board: BoardSpec, detector: cv2.aruco.CharucoDetector | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(ids (N,), pixels (N, 2)) of the board's inner corners seen in ``image`` (N may be 0). OpenCV 4.x and 5.x
-    shape these differently; both come out flat."""
+    """(ids (N,), pixels (N, 2)) of the board's inner corners seen in ``image`` (N may be 0), in OpenCV's pixel
+    convention (the first pixel's centre at 0, 0). OpenCV 4.x and 5.x shape these differently; both come out
+    flat. OpenCV releases with the half-pixel bias of opencv/opencv#25539 are corrected (:func:`detector_bias`)."""
     detector = detector or cv2.aruco.CharucoDetector(board.cv_board())
     corners, ids, _, _ = detector.detectBoard(image)
     if ids is None or corners is None or len(ids) == 0:
         return np.zeros(0, dtype=np.int32), np.zeros((0, 2), dtype=np.float32)
-    return ids.reshape(-1).astype(np.int32), corners.reshape(-1, 2).astype(np.float32)
+    return ids.reshape(-1).astype(np.int32), (corners.reshape(-1, 2) - detector_bias()).astype(np.float32)
+
+
+@functools.cache
+def detector_bias() -> float:
+    """What this OpenCV's ChArUco detector adds to every corner it finds, in pixels: 0.5 in releases before the fix
+    of opencv/opencv#25539 (its sub-pixel refinement shifted corners by half a pixel), else 0. Measured once on a
+    drawn board whose corners lie exactly on pixel boundaries."""
+    from .board import DEFAULT_BOARD, board_image, parse_board
+
+    spec = parse_board(DEFAULT_BOARD)
+    px, margin = 40, 12
+    image = board_image(spec, px, margin)
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(spec.cv_board()).detectBoard(image)
+    found = corners.reshape(-1, 2)
+    want = margin + spec.corners[ids.reshape(-1), :2] / spec.square * px - 0.5
+    bias = float(np.median(found - want))
+    return 0.5 if abs(bias - 0.5) < 0.1 else 0.0
 
 
 def detect_all(paths: list[Path], board: BoardSpec, progress: bool = True

@@ -50,7 +50,8 @@ def test_the_image_shows_every_corner_where_the_board_frame_puts_it():
     assert image.shape == (5 * 40 + 24, 7 * 40 + 24) and image.dtype == np.uint8
     ids, px = detect_board(image, spec)
     assert sorted(ids) == list(range(24))
-    # corner (x, y) metres of the board frame is pixel margin + x / square * px, counted from the pixel corner
+    # corner (x, y) metres of the board frame is pixel margin + x / square * px, counted from the pixel corner (in
+    # every OpenCV: releases with the half-pixel bias of opencv/opencv#25539 are corrected)
     want = 12 + spec.corners[ids, :2] / spec.square * 40 - 0.5
     np.testing.assert_allclose(px, want, atol=0.1)
 

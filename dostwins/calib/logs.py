@@ -157,18 +157,19 @@ def check_times(t: np.ndarray, where: str, row_word: str = "row", rows: list[int
         raise LogError(f"{where}: {len(t)} rows; a log needs at least 3")
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
-        raise LogError(f"{where}: {label(bad[0])}: column t: {t[bad[0]]} is not a finite time")
+        raise LogError(f"{where}: {label(bad[0])}: column t: {float(t[bad[0]])} is not a finite time")
     dt = np.diff(t)
     back = np.flatnonzero(dt <= 0)
     if back.size:
         i = back[0] + 1
-        raise LogError(f"{where}: {label(i)}: column t: time {t[i]!r} does not increase (previous row: {t[i - 1]!r})")
+        raise LogError(f"{where}: {label(i)}: column t: time {float(t[i])!r} does not increase (previous row: "
+                       f"{float(t[i - 1])!r})")
     med = float(np.median(dt))
     gap = np.flatnonzero(dt > GAP_FACTOR * med)
     if gap.size:
         i = gap[0] + 1
-        raise LogError(f"{where}: {label(i)}: column t: a gap of {dt[i - 1]:.4g} s after t={t[i - 1]!r} (the median "
-                       f"step is {med:.4g} s; steps over {GAP_FACTOR:g}x it are gaps: split the log there)")
+        raise LogError(f"{where}: {label(i)}: column t: a gap of {dt[i - 1]:.4g} s after t={float(t[i - 1])!r} "
+                       f"(the median step is {med:.4g} s; steps over {GAP_FACTOR:g}x it are gaps: split the log there)")
 
 
 def _check_finite(a: np.ndarray, cols: list[str], where: str, row_word: str = "row",
@@ -177,7 +178,7 @@ def _check_finite(a: np.ndarray, cols: list[str], where: str, row_word: str = "r
     if bad.size:
         r, c = bad[0]
         row = rows[r] if rows is not None else r + 1
-        raise LogError(f"{where}: {row_word} {row}: column {cols[c]}: {a[r, c]} (NaN or infinite)")
+        raise LogError(f"{where}: {row_word} {row}: column {cols[c]}: {float(a[r, c])} (NaN or infinite)")
 
 
 # ---------------------------------------------------------------------------------------------- columns

@@ -50,6 +50,8 @@ EPS = 1e-5  # finite-difference step in scaled units
 DELAY_SCAN_S = 0.005  # spacing of the delay scan that picks the starting delay
 SCAN_SEGMENTS = 3  # training segments the delay scan replays
 STALL_REL = 1e-4  # the solver stops when two iterations cut the cost by less than this fraction
+BLOCK_STALL_REL = 1e-2  # the block-Jacobian phase hands over to full steps at this (looser) stall
+FULL_ITERS = 10  # iterations on the full Jacobian after the block phase
 
 
 class _Stalled(Exception):
@@ -236,12 +238,21 @@ class DriveFit:
         return float(0.5 * np.sum(self.residual_of(self.predict([values], segs)[0], segs) ** 2))
 
     # ------------------------------------------------------------------------------------------ solve
-    def solve(self, z0: np.ndarray, max_iters: int, label: str, block: bool = True) -> np.ndarray:
+    def solve(self, z0: np.ndarray, max_iters: int, label: str, full_iters: int = FULL_ITERS) -> np.ndarray:
+        """Levenberg-Marquardt from ``z0``: up to ``max_iters`` iterations on the block Jacobian (cheap: one
+        replay per field) until they stall, then up to ``full_iters`` on the full finite-difference Jacobian
+        (one replay per parameter), which finishes what the block steps leave in coupled directions."""
         lo = np.array([s.lo / s.scale for s in self.free])
         hi = np.array([s.hi / s.scale for s in self.free])
-        z0 = np.clip(z0, lo, hi)
-        on_lo = z0 <= lo  # start just off a lower bound (a parameter nominally 0: friction loss)
-        z0 = np.where(on_lo, lo + 0.005 * (hi - lo), z0)
+        z = np.clip(z0, lo, hi)
+        z = np.where(z <= lo, lo + 0.005 * (hi - lo), z)  # just off a lower bound (friction loss, nominally 0)
+        z = self._lm(z, lo, hi, max_iters, f"{label} (block steps)", self.block_jacobian, BLOCK_STALL_REL)
+        if full_iters:
+            z = self._lm(z, lo, hi, full_iters, f"{label} (full steps)", None, STALL_REL)
+        return z
+
+    def _lm(self, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iters: int, label: str,
+            jacobian: Callable | None, stall: float) -> np.ndarray:
         bar = Progress(f"calibrate controller: {label}", max_iters, unit="iterations", enabled=self.progress,
                        stream=self.stream)
 
@@ -249,17 +260,18 @@ class DriveFit:
             obj = float(trace[-1].objective)
             self.cost_trace.append(obj)
             self.iterations += 1
-            bar.update(1, f"cost {obj:.4g}, {self.evaluations} replays")
+            if bar.done < bar.total:
+                bar.update(1, f"cost {obj:.4g}, {self.evaluations} replays")
             objs = [float(t.objective) for t in trace]
-            if len(objs) >= 3 and objs[-3] - objs[-1] <= STALL_REL * objs[-3]:
+            if len(objs) >= 3 and objs[-3] - objs[-1] <= stall * objs[-3]:
                 raise _Stalled(np.asarray(trace[-1].candidate, dtype=np.float64).reshape(-1))
 
         try:
             z, _trace = mj_minimize.least_squares(z0, self.residual, bounds=[lo, hi], eps=EPS, max_iter=max_iters,
-                                                  jacobian=self.block_jacobian if block else None,
+                                                  jacobian=jacobian, x_scale="jac",
                                                   verbose=mj_minimize.Verbosity.SILENT, iter_callback=on_iter,
                                                   xtol=1e-8, gtol=1e-12)
-        except _Stalled as s:  # two iterations gained (relatively) nothing: the best point so far
+        except _Stalled as s:  # two iterations gained (relatively) little: the best point so far
             z = s.z
         finally:
             bar.close()

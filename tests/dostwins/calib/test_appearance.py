@@ -371,3 +371,34 @@ def test_bad_calibration_inputs_are_one_line_errors(cell, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "cameras[0] 'front': recorded at 128x96" in err and err.count("\n") == 1, err
     assert not (tmp_path / "a.toml").exists()
+
+
+def test_under_a_background_photo_only_the_drawn_pixels_are_fitted(cell, tmp_path):
+    """A camera with a green-screen photo: the 'real' frames are the photo with the robot and objects drawn over
+    it through a known transform; the fit uses only the pixels the twin draws (the photo's are the real camera's
+    already) and the transform is not applied to the photo when PSNR is measured."""
+    from dostwins.calib.appearance import fit_appearance
+    from dostwins.calib.twin_frames import TwinAtStates, open_episodes
+
+    scene, twin = cell
+    yy, xx = np.mgrid[0:REC.height, 0:REC.width]  # a smooth photo (noise would be the codec's worst case)
+    photo = np.stack([60 + xx, 80 + yy, 200 - xx], axis=-1).clip(0, 255).astype(np.uint8)
+    Image.fromarray(photo).save(scene.parent / "front_empty.png")
+    green = scene.parent / "green.toml"
+    green.write_text(scene.read_text().replace("size = [224, 224]", f"size = [{REC.width}, {REC.height}]\n"
+                                               f'background = "front_empty.png"'))
+    look = f'[cameras.front]\nmodel = "affine"\nmatrix = {KNOWN.matrix.tolist()}\nbias = {KNOWN.bias.tolist()}\n'
+    real = _as_lit(twin, tmp_path / "real", green, look)
+    states = TwinAtStates(open_episodes([real]), green)
+    try:
+        samples = states.draw(["front"], 8, 60, 0.25)
+        drawn = sum(int(f["front"].mask.sum()) for f, s in zip(states.render(samples, LightScales()), samples)
+                    if not s.holdout)
+        fit = fit_appearance(states, samples, progress=False)
+    finally:
+        states.close()
+    c = fit.cameras["front"]
+    assert 0 < c.pixels <= drawn < 0.6 * c.frames * REC.height * REC.width  # the photo's pixels are not fitted
+    np.testing.assert_allclose(c.transform.matrix, KNOWN.matrix, atol=0.08)
+    np.testing.assert_allclose(c.transform.bias, KNOWN.bias, atol=0.04)
+    assert c.psnr_after > c.psnr_before + 4 and c.psnr_after > 30, c.summary()

@@ -27,10 +27,11 @@ from ..robots.spec import ROBOT_PREFIX, RobotSpec
 from ..scene.build import Scene
 from ..scene.cameras import intrinsics_matrix
 from ..scene.spec import RobotCameraSpec, SceneCamera, SceneSpec
-from .board import BoardSpec, board_image
+from .board import DEFAULT_BOARD, BoardSpec, board_image, parse_board
 from .transforms import CV_TO_MJ, from_pos_quat, from_rvec, invert, pose, rotation_angle, to_pos_quat
 
 BOARD_BODY = "calib/board"
+BOARD_OF_CELL = parse_board(DEFAULT_BOARD)  # the board rendered_cell shows
 # the board carried by the gripper: 6 cm beyond the tool centre point, its printed face looking along the tool's
 # z axis (away from the hand), its x along the tool's y
 TCP_BOARD = pose(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]), [0.0, 0.0, 0.06])
@@ -360,3 +361,83 @@ def write_states_csv(path: str | Path, robot_joints: tuple[str, ...], pictures: 
     for p, q in zip(pictures.paths, pictures.joints, strict=True):
         lines.append(",".join([Path(p).name, *(f"{v:.17g}" for v in q)]))
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+# ------------------------------------------------------------------------------------------------ a whole cell
+SETUPS = ("fixed", "eye-to-hand", "eye-in-hand")  # board moved before a fixed camera | in the gripper | under the wrist
+
+
+@dataclass
+class RenderedCell:
+    """Board pictures of one camera of a "real" cell, and what calibration should find from them."""
+
+    setup: str
+    pictures: Pictures
+    states: Path | None  # the robot states CSV (eye-to-hand and eye-in-hand)
+    camera: str  # the camera's name for ``--camera`` (the view name of a robot camera)
+    intrinsics: list[float]  # [fx, fy, cx, cy], dostwins' convention
+    pose: np.ndarray  # the camera (MuJoCo's axes) in the frame calibration writes: world, or the mount body's
+    nominal: SceneSpec  # the cell as its scene file says (no objects, nothing randomized)
+    T_world_board: np.ndarray | None = None  # the board lying in the world (eye-in-hand)
+
+    def errors(self, fields: dict, T_frame: np.ndarray | None = None) -> dict[str, float]:
+        """How far a calibration file's fields are from the truth: the largest relative error of fx, fy, cx, cy, and
+        (where the file has a pose; ``T_frame`` maps the file's frame into the truth's, e.g. the robot base into
+        the world) the position error in mm and the orientation error in degrees."""
+        out = {"intrinsics_rel": float(np.max(np.abs(np.asarray(fields["intrinsics"]) / self.intrinsics - 1)))}
+        if "pos" in fields:
+            T = from_pos_quat(fields["pos"], fields["quat"])
+            D = invert(self.pose) @ (T if T_frame is None else T_frame @ T)
+            out["pos_mm"] = float(np.linalg.norm(D[:3, 3]) * 1000)
+            out["rot_deg"] = float(np.degrees(rotation_angle(D[:3, :3])))
+        return out
+
+
+def nominal_cell(scene: SceneSpec, size: ImageSize, robot: str | None = None) -> SceneSpec:
+    """A scene as a calibration cell: its first camera at ``size``, no objects (they would hide the board), nothing
+    randomized."""
+    cams = [replace(scene.cameras[0], size=size.to_wh())] if scene.cameras else []
+    return replace(scene, robot=replace(scene.robot, name=robot or scene.robot.name), objects=[], cameras=cams,
+                   randomize=replace(scene.randomize, camera_pos=0.0, camera_rot=0.0, light=0.0))
+
+
+def rendered_cell(setup: str, scene: SceneSpec, folder: str | Path, n: int, seed: int, size: ImageSize,
+                  robot: str | None = None, view: str = "wrist", px_per_square: int = 96) -> RenderedCell:
+    """``n`` pictures of the board in ``scene``'s cell with its cameras offset from nominal (drawn from ``seed``):
+    ``fixed`` and ``eye-to-hand`` by the scene's first camera, ``eye-in-hand`` by the robot's camera ``view``."""
+    if setup not in SETUPS:
+        raise ValueError(f"setup {setup!r}: expected one of {', '.join(SETUPS)}")
+    folder = Path(folder)
+    rng = np.random.default_rng(seed)
+    nominal = nominal_cell(scene, size, robot)
+    if setup == "eye-in-hand":
+        from ..robots.registry import get_robot
+        from .mounts import robot_camera_body
+
+        rspec = get_robot(nominal.robot.name)
+        rc = offset_robot_camera(rspec, view, size, rng)
+        real = replace(nominal, robot=replace(nominal.robot, cameras={view: rc}))
+        cell = BoardScene(real, BOARD_OF_CELL, px_per_square=px_per_square)
+        x0, y0 = cell.base_pos[0] + 0.36, cell.base_pos[1] - BOARD_OF_CELL.extent[1] / 2
+        T_board = pose(np.diag([1.0, -1.0, -1.0]), [x0, y0 + BOARD_OF_CELL.extent[1], nominal.table.height + 0.001])
+        camera = cell.camera_name(view)
+        pictures = render_pictures(cell, camera, n, rng, folder, T_world_board=T_board)
+        states = folder / "states.csv"
+        write_states_csv(states, rspec.arms[0].joints, pictures)
+        assert rc.intrinsics is not None and robot_camera_body(rspec, view) is not None
+        return RenderedCell(setup, pictures, states, view, list(rc.intrinsics), from_pos_quat(rc.pos, rc.quat),
+                            nominal, T_board)
+    cam_spec = offset_camera(nominal.cameras[0], rng)
+    cell = BoardScene(replace(nominal, cameras=[cam_spec]), BOARD_OF_CELL, carried=setup == "eye-to-hand",
+                      px_per_square=px_per_square)
+    pictures = render_pictures(cell, cam_spec.name, n, rng, folder)
+    states = None
+    if setup == "eye-to-hand":
+        states = folder / "states.csv"
+        write_states_csv(states, cell.robot.arms[0].joints, pictures)
+    d = mujoco.MjData(cell.model)
+    cell.reset(d, np.random.default_rng(0))
+    mujoco.mj_forward(cell.model, d)
+    truth = true_camera(cell, d, cam_spec.name)
+    assert cam_spec.intrinsics is not None
+    return RenderedCell(setup, pictures, states, cam_spec.name, list(cam_spec.intrinsics), truth.T_world_mjcam, nominal)

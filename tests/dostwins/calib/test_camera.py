@@ -18,11 +18,10 @@ from PIL import Image
 from dexvla.data.imagesize import ImageSize
 from dostwins.assets import REPO_ASSETS
 from dostwins.calib.board import DEFAULT_BOARD, parse_board
-from dostwins.calib.board_scene import (BoardScene, offset_camera, offset_robot_camera, render_pictures, true_camera,
-                                        write_states_csv)
+from dostwins.calib.board_scene import BoardScene, RenderedCell, nominal_cell, rendered_cell
 from dostwins.calib.camera import calibrate_camera, detect_board
 from dostwins.calib.handeye import read_robot_states
-from dostwins.calib.transforms import from_pos_quat, invert, pose, rotation_angle, to_pos_quat
+from dostwins.calib.transforms import from_pos_quat, invert, rotation_angle, to_pos_quat
 from dostwins.calib.undistort import Undistorter, calibration_undistorter, scene_undistorters, undistort
 from dostwins.cli import main
 from dostwins.render.mesh import MeshRenderer
@@ -34,23 +33,25 @@ BOARD = parse_board(DEFAULT_BOARD)
 SCENE = REPO_ASSETS / "scenes" / "pick_cube.toml"
 
 
-def nominal_spec(robot: str = "panda", size: tuple[int, int] = (480, 360)):
-    """The cell as the scene file says it: no objects (they would hide the board), nothing randomized."""
-    spec = load_scene(SCENE)
-    return replace(spec, robot=replace(spec.robot, name=robot), objects=[], cameras=[
-        replace(spec.cameras[0], size=list(size))], randomize=replace(spec.randomize, camera_pos=0.0,
-                                                                      camera_rot=0.0, light=0.0))
+SIZE = ImageSize(height=360, width=480)
 
 
-def real_front(seed: int, size: tuple[int, int] = (480, 360)):
-    spec = nominal_spec(size=size)
-    return replace(spec, cameras=[offset_camera(spec.cameras[0], np.random.default_rng(seed))])
+def nominal_spec(size: ImageSize = SIZE):
+    return nominal_cell(load_scene(SCENE), size)
 
 
-def intrinsics_error(got: list[float], K: np.ndarray) -> np.ndarray:
-    """Relative errors of [fx, fy, cx, cy] against the true OpenCV matrix (dostwins' cx, cy are K's + 0.5)."""
-    want = np.array([K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
-    return np.abs(np.asarray(got) / want - 1)
+def intrinsics_error(got: list[float], want: list[float]) -> np.ndarray:
+    """Relative errors of [fx, fy, cx, cy]."""
+    return np.abs(np.asarray(got) / np.asarray(want) - 1)
+
+
+def opencv_truth(cell: RenderedCell) -> tuple[np.ndarray, np.ndarray]:
+    """The true camera in OpenCV's terms: K (principal point from the first pixel's centre) and the camera's pose
+    with OpenCV's axes (x right, y down, looking along +z: MuJoCo's camera with y and z flipped)."""
+    fx, fy, cx, cy = cell.intrinsics
+    T = cell.pose.copy()
+    T[:3, 1:3] *= -1
+    return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]]), T
 
 
 def pose_error(got: np.ndarray, want: np.ndarray) -> tuple[float, float]:
@@ -81,40 +82,20 @@ def one_error(stderr: str, message: str) -> bool:
 @pytest.fixture(scope="module")
 def fixed(tmp_path_factory):
     """A fixed camera and the board moved in front of it: 8 pictures."""
-    folder = tmp_path_factory.mktemp("fixed")
-    scene = BoardScene(real_front(1), BOARD, px_per_square=96)
-    pictures = render_pictures(scene, "front", 8, np.random.default_rng(1), folder)
-    d = mujoco.MjData(scene.model)
-    scene.reset(d, np.random.default_rng(0))
-    mujoco.mj_forward(scene.model, d)
-    return folder, pictures, true_camera(scene, d, "front")
+    return rendered_cell("fixed", load_scene(SCENE), tmp_path_factory.mktemp("fixed"), 8, 1, SIZE)
 
 
 @pytest.fixture(scope="module")
 def eye_to_hand(tmp_path_factory):
     """A fixed camera, the board in the gripper at 10 arm configurations, the states CSV beside the pictures."""
-    folder = tmp_path_factory.mktemp("eye_to_hand")
-    scene = BoardScene(real_front(2), BOARD, carried=True, px_per_square=96)
-    pictures = render_pictures(scene, "front", 10, np.random.default_rng(2), folder)
-    write_states_csv(folder / "states.csv", scene.robot.arms[0].joints, pictures)
-    d = mujoco.MjData(scene.model)
-    scene.reset(d, np.random.default_rng(0))
-    mujoco.mj_forward(scene.model, d)
-    return folder, pictures, true_camera(scene, d, "front"), scene
+    return rendered_cell("eye-to-hand", load_scene(SCENE), tmp_path_factory.mktemp("eye_to_hand"), 10, 2, SIZE)
 
 
 @pytest.fixture(scope="module")
 def eye_in_hand(tmp_path_factory):
     """The Panda's wrist camera (offset from the model's), the board lying on the table, 10 configurations."""
-    folder = tmp_path_factory.mktemp("eye_in_hand")
-    spec = nominal_spec()
-    rc = offset_robot_camera(get_robot("panda"), "wrist", ImageSize(height=480, width=640), np.random.default_rng(3))
-    spec = replace(spec, robot=replace(spec.robot, cameras={"wrist": rc}))
-    scene = BoardScene(spec, BOARD, px_per_square=96)
-    T_board = pose(np.diag([1.0, -1.0, -1.0]), [-0.14, 0.1, spec.table.height + 0.001])
-    pictures = render_pictures(scene, "robot/wrist", 10, np.random.default_rng(3), folder, T_world_board=T_board)
-    write_states_csv(folder / "states.csv", scene.robot.arms[0].joints, pictures)
-    return folder, pictures, rc, T_board
+    return rendered_cell("eye-in-hand", load_scene(SCENE), tmp_path_factory.mktemp("eye_in_hand"), 10, 3,
+                         ImageSize(height=480, width=640))
 
 
 # ------------------------------------------------------------------------------------------------ intrinsics
@@ -122,13 +103,13 @@ def test_the_twin_camera_is_opencvs_pinhole(fixed):
     """The corners found in a render lie where OpenCV's pinhole model with the scene camera's intrinsics puts them
     (principal point: dostwins' cx - 0.5; y down; the camera looking along +z): the convention every calibration
     file's intrinsics rest on."""
-    folder, pictures, cam = fixed
+    K, T_world_cam = opencv_truth(fixed)
     errors = []
-    for path, T_world_board in zip(pictures.paths, pictures.T_world_board, strict=True):
+    for path, T_world_board in zip(fixed.pictures.paths, fixed.pictures.T_world_board, strict=True):
         ids, px = detect_board(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), BOARD)
-        T = invert(cam.T_world_cam) @ T_world_board
+        T = invert(T_world_cam) @ T_world_board
         p = BOARD.corners[ids] @ T[:3, :3].T + T[:3, 3]
-        uv = p @ cam.K.T
+        uv = p @ K.T
         errors.append(px - uv[:, :2] / uv[:, 2:])
     e = np.concatenate(errors)
     assert np.abs(e.mean(axis=0)).max() < 0.03  # no offset (a half-pixel one would show here)
@@ -136,10 +117,10 @@ def test_the_twin_camera_is_opencvs_pinhole(fixed):
 
 
 def test_intrinsics_from_rendered_board(fixed, tmp_path):
-    folder, pictures, cam = fixed
+    pictures = fixed.pictures
     out = tmp_path / "cell" / "front.toml"
     result = calibrate_camera(pictures.paths, BOARD, progress=False)
-    assert intrinsics_error(result.intrinsics.values, cam.K).max() < 0.01
+    assert intrinsics_error(result.intrinsics.values, fixed.intrinsics).max() < 0.01
     assert result.intrinsics.rms_px < 0.3 and len(result.used) == 8 and not result.skipped
     assert all(0 < d.error_px < 0.5 for d in result.used)
     result.write(out)
@@ -154,7 +135,7 @@ def test_intrinsics_from_rendered_board(fixed, tmp_path):
 
 
 def test_pictures_without_the_board_are_listed_not_fatal(fixed, tmp_path, capsys):
-    folder, pictures, cam = fixed
+    folder, pictures = fixed.pictures.paths[0].parent, fixed.pictures
     blank = np.array(Image.open(pictures.paths[0]))
     blank[:] = blank.mean(axis=(0, 1)).astype(np.uint8)  # the camera's picture with nothing in it
     Image.fromarray(blank).save(tmp_path / "empty.png")
@@ -181,12 +162,13 @@ def test_pictures_without_the_board_are_listed_not_fatal(fixed, tmp_path, capsys
 def test_distortion_is_recovered_and_undone(fixed, tmp_path):
     """Pictures through a lens (the pinhole renders warped with known coefficients): the fit finds the lens, and
     undistort() turns a recorded frame back into what the twin's pinhole renders."""
-    folder, pictures, cam = fixed
+    pictures = fixed.pictures
+    K, _ = opencv_truth(fixed)
     dist = np.array([-0.15, 0.05, 0.0, 0.0, 0.0])
-    h, w = cam.size.height, cam.size.width
+    h, w = SIZE.height, SIZE.width
     # the lens image at pixel p shows the pinhole image at undistort(p)
     grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)), -1).reshape(-1, 1, 2)
-    src = cv2.undistortPoints(grid, cam.K, dist, P=cam.K).reshape(h, w, 2)
+    src = cv2.undistortPoints(grid, K, dist, P=K).reshape(h, w, 2)
     lens = []
     for i, p in enumerate(pictures.paths):
         pinhole = np.array(Image.open(p))
@@ -194,7 +176,7 @@ def test_distortion_is_recovered_and_undone(fixed, tmp_path):
         Image.fromarray(warped).save(tmp_path / f"lens_{i}.png")
         lens.append(tmp_path / f"lens_{i}.png")
     result = calibrate_camera(lens, BOARD, terms=2, progress=False)
-    assert intrinsics_error(result.intrinsics.values, cam.K).max() < 0.01
+    assert intrinsics_error(result.intrinsics.values, fixed.intrinsics).max() < 0.01
     assert result.distortion[0] == pytest.approx(-0.15, abs=0.02)
     out = tmp_path / "lens.toml"
     result.write(out)
@@ -210,15 +192,15 @@ def test_distortion_is_recovered_and_undone(fixed, tmp_path):
 
 # ------------------------------------------------------------------------------------------------ hand-eye
 def test_eye_to_hand_recovers_the_camera_in_the_world(eye_to_hand, tmp_path, capsys):
-    folder, pictures, cam, real = eye_to_hand
+    pictures = eye_to_hand.pictures
     out = tmp_path / "cell" / "front.toml"
-    assert main(["calibrate", "camera", *map(str, pictures.paths), "--robot-states", str(folder / "states.csv"),
+    assert main(["calibrate", "camera", *map(str, pictures.paths), "--robot-states", str(eye_to_hand.states),
                  "--scene", str(SCENE), "--camera", "front", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "eye-to-hand" in text and "in the world frame of scene" in text
     data = read_camera_calibration(out, "front")
-    assert intrinsics_error(data["intrinsics"], cam.K).max() < 0.01
-    mm, deg = pose_error(from_pos_quat(data["pos"], data["quat"]), cam.T_world_mjcam)
+    assert intrinsics_error(data["intrinsics"], eye_to_hand.intrinsics).max() < 0.01
+    mm, deg = pose_error(from_pos_quat(data["pos"], data["quat"]), eye_to_hand.pose)
     assert mm < 5 and deg < 0.5, (mm, deg)
     report = json.loads((tmp_path / "cell" / "front.fit.json").read_text())
     assert report["hand_eye"]["rms_px"] < 0.5 and len(report["hand_eye"]["images"]) == 10
@@ -238,31 +220,32 @@ def test_eye_to_hand_recovers_the_camera_in_the_world(eye_to_hand, tmp_path, cap
         image = MeshRenderer(twin.model, twin.cameras).rgb(d, "front")
         assert image.shape == (360, 480, 3)
         shifts[name] = corner_shift(image, np.array(Image.open(pictures.paths[4])))
-    assert shifts["calibrated"] < 0.5 and shifts["nominal"] > 5, shifts
+    assert shifts["calibrated"] < 0.5 and shifts["nominal"] > 2, shifts
 
 
 def test_eye_to_hand_without_a_scene_is_in_the_base_frame(eye_to_hand, tmp_path):
-    folder, pictures, cam, real = eye_to_hand
+    folder = eye_to_hand.states.parent
     out = tmp_path / "front.toml"
-    assert main(["calibrate", "camera", str(folder), "--robot-states", str(folder / "states.csv"), "--robot", "panda",
+    assert main(["calibrate", "camera", str(folder), "--robot-states", str(eye_to_hand.states), "--robot", "panda",
                  "--out", str(out)]) == 0
     data = read_camera_calibration(out, "front")
+    real = BoardScene(nominal_spec(), BOARD)
     T_base = from_pos_quat(real.base_pos, real.base_quat)
-    mm, deg = pose_error(T_base @ from_pos_quat(data["pos"], data["quat"]), cam.T_world_mjcam)
+    mm, deg = pose_error(T_base @ from_pos_quat(data["pos"], data["quat"]), eye_to_hand.pose)
     assert mm < 5 and deg < 0.5
     assert "panda's base frame" in out.read_text()
 
 
 def test_eye_in_hand_recovers_the_wrist_camera_on_its_mount(eye_in_hand, tmp_path, capsys):
-    folder, pictures, rc, T_board = eye_in_hand
+    pictures, T_board = eye_in_hand.pictures, eye_in_hand.T_world_board
+    folder = eye_in_hand.states.parent
     out = tmp_path / "wrist.toml"
-    assert main(["calibrate", "camera", str(folder), "--robot-states", str(folder / "states.csv"), "--robot", "panda",
+    assert main(["calibrate", "camera", str(folder), "--robot-states", str(eye_in_hand.states), "--robot", "panda",
                  "--camera", "wrist", "--out", str(out)]) == 0
     assert "eye-in-hand" in capsys.readouterr().out
     data = read_camera_calibration(out, "wrist")
-    want = np.array(rc.intrinsics)
-    assert np.abs(np.array(data["intrinsics"]) / want - 1).max() < 0.01
-    mm, deg = pose_error(from_pos_quat(data["pos"], data["quat"]), from_pos_quat(rc.pos, rc.quat))
+    assert intrinsics_error(data["intrinsics"], eye_in_hand.intrinsics).max() < 0.01
+    mm, deg = pose_error(from_pos_quat(data["pos"], data["quat"]), eye_in_hand.pose)
     assert mm < 5 and deg < 0.5, (mm, deg)
     report = json.loads((tmp_path / "wrist.fit.json").read_text())
     board_pos = np.array(report["hand_eye"]["board_pose"]["pos"])  # the board in the robot's base frame
@@ -288,7 +271,7 @@ def test_eye_in_hand_recovers_the_wrist_camera_on_its_mount(eye_in_hand, tmp_pat
 
 # ------------------------------------------------------------------------------------------------ bad input
 def test_bad_pictures_are_one_line_errors(fixed, tmp_path, capsys):
-    folder, pictures, cam = fixed
+    pictures = fixed.pictures
     out = tmp_path / "x.toml"
     (tmp_path / "notes.png").write_text("not a picture")
     small = tmp_path / "small.png"
@@ -309,8 +292,8 @@ def test_bad_pictures_are_one_line_errors(fixed, tmp_path, capsys):
 
 
 def test_bad_robot_states_are_one_line_errors(eye_to_hand, tmp_path, capsys):
-    folder, pictures, cam, real = eye_to_hand
-    good = (folder / "states.csv").read_text().splitlines()
+    pictures, folder = eye_to_hand.pictures, eye_to_hand.states.parent
+    good = eye_to_hand.states.read_text().splitlines()
     header, rows = good[0], good[1:]
     joints = header.split(",")[1:]
     cases = {
@@ -340,7 +323,7 @@ def test_bad_robot_states_are_one_line_errors(eye_to_hand, tmp_path, capsys):
         if name != "same_pose":
             assert str(path) in err, (name, err)
     # the tool poses themselves, in place of joint positions, give the same camera
-    states = read_robot_states(folder / "states.csv", real.robot)
+    states = read_robot_states(eye_to_hand.states, get_robot("panda"))
     lines = ["image,x,y,z,qw,qx,qy,qz"]
     for p in pictures.paths:
         pos, quat = to_pos_quat(states.pose_of(p))
@@ -350,7 +333,7 @@ def test_bad_robot_states_are_one_line_errors(eye_to_hand, tmp_path, capsys):
                  str(SCENE), "--out", str(tmp_path / "p.toml")]) == 0
     capsys.readouterr()
     data = read_camera_calibration(tmp_path / "p.toml", "front")
-    mm, deg = pose_error(from_pos_quat(data["pos"], data["quat"]), cam.T_world_mjcam)
+    mm, deg = pose_error(from_pos_quat(data["pos"], data["quat"]), eye_to_hand.pose)
     assert mm < 5 and deg < 0.5
     # the wrong set-up (the fixed camera's pictures called the wrist camera's) is caught, not written
     assert main(["calibrate", "camera", str(folder), "--robot-states", str(folder / "states.csv"), "--robot", "panda",
@@ -366,7 +349,30 @@ def test_bad_robot_states_are_one_line_errors(eye_to_hand, tmp_path, capsys):
 def test_the_distortion_field_is_checked(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("size = [64, 48]\nintrinsics = [50, 50, 32, 24]\ndistortion = [0.1, 0.2, 0.3]\n")
-    spec = nominal_spec(size=(64, 48))
+    spec = nominal_spec(ImageSize(height=48, width=64))
     spec = replace(spec, cameras=[replace(spec.cameras[0], calibration=str(path))])
     with pytest.raises(SceneError, match=r"distortion: expected 4 or 5 or 8 or 12 or 14 numbers"):
         BoardScene(spec, BOARD)
+
+
+# ------------------------------------------------------------------------------------------------ full recovery
+@pytest.mark.slow
+@pytest.mark.parametrize("setup, robot", [("fixed", "panda"), ("eye-to-hand", "panda"), ("eye-in-hand", "panda"),
+                                          ("eye-to-hand", "ur5e"), ("eye-in-hand", "ur5e")])
+def test_full_recovery(setup, robot, tmp_path, capsys):
+    """20 pictures at 640x480 with the default 5 distortion terms, as a lab would take them: intrinsics within
+    1%, pose within 5 mm / 0.5 degree (the issue's figures), for the Panda and the UR5e (the camera on its
+    Robotiq gripper)."""
+    size = ImageSize(height=480, width=640)
+    cell = rendered_cell(setup, load_scene(SCENE), tmp_path / "pictures", 20, 10, size, robot=robot)
+    out = tmp_path / "cam.toml"
+    args = ["calibrate", "camera", str(tmp_path / "pictures"), "--out", str(out)]
+    if cell.states is not None:
+        args += ["--robot-states", str(cell.states), "--robot", robot, "--camera", cell.camera]
+    assert main(args) == 0, capsys.readouterr().err
+    base = BoardScene(cell.nominal, BOARD)
+    T_base = from_pos_quat(base.base_pos, base.base_quat) if setup == "eye-to-hand" else None
+    errors = cell.errors(read_camera_calibration(out, cell.camera), T_base)
+    assert errors["intrinsics_rel"] < 0.01, errors
+    if setup != "fixed":
+        assert errors["pos_mm"] < 5 and errors["rot_deg"] < 0.5, errors

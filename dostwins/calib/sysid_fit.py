@@ -49,9 +49,11 @@ NOT_IDENTIFIED_REL = 1.0  # wider than the value itself (or infinite): the data 
 EPS = 1e-5  # finite-difference step in scaled units
 DELAY_SCAN_S = 0.005  # spacing of the delay scan that picks the starting delay
 SCAN_SEGMENTS = 3  # training segments the delay scan replays
-STALL_REL = 1e-4  # the solver stops when two iterations cut the cost by less than this fraction
 BLOCK_STALL_REL = 1e-2  # the block-Jacobian phase hands over to full steps at this (looser) stall
 FULL_ITERS = 10  # iterations on the full Jacobian after the block phase
+FULL_STALL_REL = 1e-3  # ... until two of them cut the cost by less than this fraction
+MU_FACTOR, MU_MAX = 10 ** 0.5, 1e4  # LM regularizer: a step that cannot cut the cost is given up in ~20 tries
+ROUND_REFIT = 0.05  # a relaxed delay this close (steps) to its whole step needs no refit there
 
 
 class _Stalled(Exception):
@@ -248,7 +250,7 @@ class DriveFit:
         z = np.where(z <= lo, lo + 0.005 * (hi - lo), z)  # just off a lower bound (friction loss, nominally 0)
         z = self._lm(z, lo, hi, max_iters, f"{label} (block steps)", self.block_jacobian, BLOCK_STALL_REL)
         if full_iters:
-            z = self._lm(z, lo, hi, full_iters, f"{label} (full steps)", None, STALL_REL)
+            z = self._lm(z, lo, hi, full_iters, f"{label} (full steps)", None, FULL_STALL_REL)
         return z
 
     def _lm(self, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iters: int, label: str,
@@ -268,7 +270,8 @@ class DriveFit:
 
         try:
             z, _trace = mj_minimize.least_squares(z0, self.residual, bounds=[lo, hi], eps=EPS, max_iter=max_iters,
-                                                  jacobian=jacobian, x_scale="jac",
+                                                  jacobian=jacobian, x_scale="jac", mu_factor=MU_FACTOR,
+                                                  mu_max=MU_MAX,
                                                   verbose=mj_minimize.Verbosity.SILENT, iter_callback=on_iter,
                                                   xtol=1e-8, gtol=1e-12)
         except _Stalled as s:  # two iterations gained (relatively) little: the best point so far
@@ -356,51 +359,52 @@ def identify(replay: TwinReplay, nominal: Calibration, specs: list[Spec], held: 
     if has_delay:
         values["delay"] = scan_delay(fit, values, say)
     # stage 1: everything, the delay relaxed to a continuous one
-    z = fit.solve(fit.z_of(values), max_iters, "fit")
-    values = fit.values_of(z)
-    half: dict[str, float] = {}
-    if has_delay:
+    values = fit.values_of(fit.solve(fit.z_of(values), max_iters, "fit"))
+    if has_delay:  # stage 2: the delay on the drive's grid of whole physics steps, the rest refit there
         d = values["delay"]
         cands = sorted({math.floor(d), math.ceil(d)})
-        costs = [fit.cost({**values, "delay": float(c)}) for c in cands]
+        costs = [fit.cost({**values, "delay": float(c)}) for c in cands] if len(cands) > 1 else [0.0]
         values["delay"] = float(cands[int(np.argmin(costs))])
         say(f"delay {d:.2f} steps relaxed -> {values['delay']:.0f} steps "
             f"({values['delay'] * replay.h * 1000:.0f} ms) on the drive's grid")
-        r, J = fit.jacobian(fit.z_of({**values, "delay": d}))
-        _, hw = calculate_intervals([r], J)
-        half["delay"] = float(hw[[s.name for s in fit.free].index("delay")] * 10.0)
         fit.frozen["delay"] = values["delay"]
-        z = fit.solve(fit.z_of(values), max(5, max_iters // 3), "refit at the whole-step delay")
-        values = fit.values_of(z)
-    status, notes = {}, {}
-    for _round in range(2):
+        if abs(d - values["delay"]) > ROUND_REFIT:
+            values = fit.values_of(fit.solve(fit.z_of(values), max(5, max_iters // 3), "refit at the whole-step delay",
+                                             full_iters=3))
+    status: dict[str, str] = {}
+    notes: dict[str, str] = {}
+    half: dict[str, float] = {}
+    while True:  # intervals from the full Jacobian (the delay's too, at its whole step); unexcited ones out
+        delay_frozen = fit.frozen.pop("delay", None) if "delay" not in status else None
         r, J = fit.jacobian(fit.z_of(values))
         _, hw = calculate_intervals([r], J)
+        for sp, w in zip(fit.free, hw, strict=True):
+            half[sp.name] = float(w * sp.scale)
+        if delay_frozen is not None:
+            fit.frozen["delay"] = delay_frozen
         dropped = []
-        for s, w in zip(fit.free, hw, strict=True):
-            half[s.name] = float(w * s.scale)
-        for s in specs:
-            if s.name in status and status[s.name] == "not identified":
+        for sp in specs:
+            if status.get(sp.name) == "not identified":
                 continue
-            w, v = half[s.name], values[s.name]
-            rel = w / max(abs(v), 1e-3 * s.scale)
+            w, v = half[sp.name], values[sp.name]
+            rel = w / max(abs(v), 1e-3 * sp.scale)
             if not math.isfinite(rel) or rel > NOT_IDENTIFIED_REL:
-                status[s.name] = "not identified"
+                status[sp.name] = "not identified"
                 ci = "infinite" if not math.isfinite(w) else f"+-{w:.3g}"
-                notes[s.name] = f"the data did not excite it (95% interval {ci}); left at nominal {s.nominal:g}"
-                if values[s.name] != s.nominal:
-                    dropped.append(s)
+                notes[sp.name] = f"the data did not excite it (95% interval {ci}); left at nominal {sp.nominal:g}"
+                dropped.append(sp)
             else:
-                status[s.name] = "identified" if rel <= IDENTIFIED_REL else "weak"
+                status[sp.name] = "identified" if rel <= IDENTIFIED_REL else "weak"
         if not dropped:
             break
-        for s in dropped:
-            fit.frozen[s.name] = s.nominal
-            values[s.name] = s.nominal if s.name != "delay" else float(round(s.nominal))
-        say(f"not excited: {', '.join(s.name for s in dropped)} (back to nominal); refitting the rest")
-        if fit.free:
-            z = fit.solve(fit.z_of(values), max(5, max_iters // 3), "refit without them")
-            values = fit.values_of(z)
+        for sp in dropped:
+            values[sp.name] = sp.nominal if sp.name != "delay" else float(round(sp.nominal))
+            fit.frozen[sp.name] = values[sp.name]
+        say(f"not excited: {', '.join(sp.name for sp in dropped)} (back to nominal); refitting the rest")
+        if not fit.free:
+            break
+        values = fit.values_of(fit.solve(fit.z_of(values), max(5, max_iters // 3), "refit without them",
+                                         full_iters=3))
     say(f"done in {time.perf_counter() - t0:.1f} s: cost {fit.cost(values):.4g}, {fit.iterations} iterations, "
         f"{fit.evaluations} replays")
     return FitOutcome(values, specs, half, status, notes, held, fit.iterations, fit.cost_trace, fit.evaluations)

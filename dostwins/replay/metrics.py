@@ -33,7 +33,9 @@ def ssim(a: np.ndarray, b: np.ndarray) -> float:
     win = min(7, side if side % 2 else side - 1)
     if win < 3:
         raise ValueError(f"images of {a.shape[1]}x{a.shape[0]} are too small for SSIM (3 pixels a side at least)")
-    return float(structural_similarity(a, b, channel_axis=2, data_range=255, win_size=win))
+    # float32 in (scikit-image computes in the input's float type): 1.5x faster than its float64, equal to ~1e-7
+    return float(structural_similarity(a.astype(np.float32), b.astype(np.float32), channel_axis=2, data_range=255,
+                                       win_size=win))
 
 
 def rotation_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:

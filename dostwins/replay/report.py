@@ -178,7 +178,7 @@ def _exceed_line(fe: dict[str, Any] | None, th: dict[str, float]) -> str:
 
 def _row(label: str, v: dict[str, Any], tail: str = "") -> str:
     at = f"{v['max_step']}{tail}" if v["max"] else "-"
-    return f"  {label:<18}{v['rmse']:>12.4g}{v['max']:>12.4g}  {at}"
+    return f"  {label:<22}{v['rmse']:>12.4g}{v['max']:>12.4g}  {at}"
 
 
 def summary_text(rep: dict[str, Any]) -> str:
@@ -195,7 +195,7 @@ def summary_text(rep: dict[str, Any]) -> str:
         tgt = "" if s["targets_exact"] is None else ("; joint targets exact" if s["targets_exact"] else
                                                        "; joint targets differ")
         out.append(f"  sim state: {state}, {s['exact']}/{s['compared']} steps equal to the recording{tgt}")
-    out.append(f"  {'motion':<18}{'rmse':>12}{'max':>12}  at step")
+    out.append(f"  {'motion':<22}{'rmse':>12}{'max':>12}  at step")
     if m["joints"] is not None:
         worst = max(m["joints"]["per_joint"], key=lambda j: j["rmse"])
         out.append(_row("joints (rad)", {**m["joints"], "max_step": worst["max_step"]},
@@ -218,9 +218,9 @@ def summary_text(rep: dict[str, Any]) -> str:
         out.append(f"  success: recorded {yn[sc['recorded']]}, replay {yn[sc['replay']]}{at}")
     v = rep["visual"]
     if v is not None:
-        out.append(f"  {'camera':<18}{'PSNR mean':>11}{'min':>8}{'SSIM mean':>11}{'min':>8}{'floor':>9}  worst steps")
+        out.append(f"  {'camera':<22}{'PSNR mean':>11}{'min':>8}{'SSIM mean':>11}{'min':>8}{'floor':>9}  worst steps")
         for cam, c in v["cameras"].items():
-            out.append(f"  {cam:<18}{_f(c['psnr']['mean'], '.2f'):>11}{_f(c['psnr']['min'], '.2f'):>8}"
+            out.append(f"  {cam:<22}{_f(c['psnr']['mean'], '.2f'):>11}{_f(c['psnr']['min'], '.2f'):>8}"
                        f"{_f(c['ssim']['mean'], '.4f'):>11}{_f(c['ssim']['min'], '.4f'):>8}"
                        f"{_f(c['format_floor_psnr'], '.2f'):>9}  {', '.join(map(str, c['worst_frames'])) or '-'}")
     t = rep["timing"]

@@ -130,3 +130,17 @@ def test_mismatches_are_refused_naming_the_field(twin_dataset, tmp_path):
         replay_episode(episode(twin_dataset), tmp_path / "o5", ReplayOptions(scene="stack_cube", render=False))
     for i in range(1, 8):
         assert not (tmp_path / f"o{i}").exists()  # refused before anything was written
+
+
+def test_recorded_frames_are_undistorted_by_the_cameras_calibration(twin_dataset, actions_report, tmp_path):
+    """A scene whose front camera has a lens distortion: the recorded (pinhole) frames are undistorted before the
+    comparison, so they no longer match the twin's there; the wrist camera is compared as recorded."""
+    text = (Path(__file__).parents[3] / "assets/scenes/pick_cube.toml").read_text()
+    lens = tmp_path / "lens.toml"
+    lens.write_text(text.replace("size = [224, 224]", "size = [64, 48]\ndistortion = [0.4, 0.0, 0.0, 0.0]"))
+    rep = replay_episode(episode(twin_dataset), tmp_path / "out", ReplayOptions(scene=str(lens), video=False,
+                                                                                html=False))
+    base = actions_report[0]["visual"]["cameras"]
+    cams = rep["visual"]["cameras"]
+    assert cams["front"]["psnr"]["mean"] < base["front"]["psnr"]["mean"] - 5
+    assert cams["wrist"]["psnr"] == base["wrist"]["psnr"] and rep["sim"]["bit_exact"]

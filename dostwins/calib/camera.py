@@ -227,11 +227,8 @@ class CameraCalibration:
             lines.append("# no robot states: intrinsics only (the scene keeps the camera's pose)")
         lines += [f"# {n}" for n in self.notes]
         lines.append(f"# every picture's error and the ones left out: {fit_name}")
-        for d in self.used:
-            extra = ""
-            if self.hand_eye is not None:
-                i = self.used.index(d)
-                extra = f", hand-eye {self.hand_eye.errors_px[i]:.3f} px"
+        for i, d in enumerate(self.used):
+            extra = "" if self.hand_eye is None else f", hand-eye {self.hand_eye.errors_px[i]:.3f} px"
             lines.append(f"#   {d.path.name}: {len(d.ids)} corners, {d.error_px:.3f} px{extra}")
         for s in self.skipped:
             lines.append(f"#   {s.path.name}: not used: {s.reason}")

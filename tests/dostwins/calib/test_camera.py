@@ -159,6 +159,26 @@ def test_pictures_without_the_board_are_listed_not_fatal(fixed, tmp_path, capsys
     assert "found in 3 of 4 pictures, at least 4 are needed" in err and "empty.png" in err
 
 
+def lens_warp(image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """A pinhole picture as a lens with OpenCV distortion ``dist`` would have taken it."""
+    h, w = image.shape[:2]
+    # the lens image at pixel p shows the pinhole image at undistort(p)
+    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)), -1).reshape(-1, 1, 2)
+    src = cv2.undistortPoints(grid, K, dist, P=K).reshape(h, w, 2)
+    return cv2.remap(image, src[..., 0], src[..., 1], cv2.INTER_LINEAR)
+
+
+def test_a_picture_far_worse_than_the_others_is_left_out(fixed, tmp_path):
+    K, _ = opencv_truth(fixed)
+    odd = tmp_path / "odd.png"
+    Image.fromarray(lens_warp(np.array(Image.open(fixed.pictures.paths[3])), K, np.array([-0.4, 0, 0, 0, 0.]))
+                    ).save(odd)  # as if another camera had taken it
+    result = calibrate_camera([*fixed.pictures.paths, odd], BOARD, progress=False)
+    assert [s.path.name for s in result.skipped] == ["odd.png"]
+    assert result.skipped[0].reason.startswith("reprojection error ") and "a bad detection" in result.skipped[0].reason
+    assert len(result.used) == 8 and intrinsics_error(result.intrinsics.values, fixed.intrinsics).max() < 0.01
+
+
 def test_distortion_is_recovered_and_undone(fixed, tmp_path):
     """Pictures through a lens (the pinhole renders warped with known coefficients): the fit finds the lens, and
     undistort() turns a recorded frame back into what the twin's pinhole renders."""
@@ -166,14 +186,9 @@ def test_distortion_is_recovered_and_undone(fixed, tmp_path):
     K, _ = opencv_truth(fixed)
     dist = np.array([-0.15, 0.05, 0.0, 0.0, 0.0])
     h, w = SIZE.height, SIZE.width
-    # the lens image at pixel p shows the pinhole image at undistort(p)
-    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)), -1).reshape(-1, 1, 2)
-    src = cv2.undistortPoints(grid, K, dist, P=K).reshape(h, w, 2)
     lens = []
     for i, p in enumerate(pictures.paths):
-        pinhole = np.array(Image.open(p))
-        warped = cv2.remap(pinhole, src[..., 0], src[..., 1], cv2.INTER_LINEAR)
-        Image.fromarray(warped).save(tmp_path / f"lens_{i}.png")
+        Image.fromarray(lens_warp(np.array(Image.open(p)), K, dist)).save(tmp_path / f"lens_{i}.png")
         lens.append(tmp_path / f"lens_{i}.png")
     result = calibrate_camera(lens, BOARD, terms=2, progress=False)
     assert intrinsics_error(result.intrinsics.values, fixed.intrinsics).max() < 0.01

@@ -160,9 +160,8 @@ def _camera(args: argparse.Namespace) -> int:
         print(f"  {he.mode}: camera at ({pos[0]:.4f}, {pos[1]:.4f}, {pos[2]:.4f}) m in {result.frame}; hand-eye "
               f"RMS {rms(he.errors_px):.3f} px (worst {result.used[worst].path.name}: {he.errors_px[worst]:.3f} px)")
         if he.mode == "eye-to-hand":
-            board_in_tcp = he.Y[:3, 3] * 1000
-            print(f"  the board's origin in the tool frame: ({board_in_tcp[0]:.1f}, {board_in_tcp[1]:.1f}, "
-                  f"{board_in_tcp[2]:.1f}) mm")
+            x, y, z = (round(float(v) * 1000, 1) + 0.0 for v in he.Y[:3, 3])  # + 0.0: no "-0.0"
+            print(f"  the board's origin in the tool frame: ({x:.1f}, {y:.1f}, {z:.1f}) mm")
         else:
             board_pos = he.Y[:3, 3]
             print(f"  the board's origin in the robot's base frame: ({board_pos[0]:.4f}, {board_pos[1]:.4f}, "

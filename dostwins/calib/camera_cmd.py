@@ -142,7 +142,7 @@ def _camera(args: argparse.Namespace) -> int:
         else:
             raise ValueError("--robot-states needs --robot or --scene (whose robot the states are)")
         states = read_robot_states(args.robot_states, robot)
-        mount = camera_mount(robot, args.camera, T_world_base, scene_name)
+        mount = camera_mount(robot, args.camera, T_world_base, scene_name, states.arm)
     result = calibrate_camera(images, board, args.distortion_terms, states, mount)
     fit = result.write(args.out)
     fx, fy, cx, cy = result.intrinsics.values

@@ -31,20 +31,22 @@ def robot_camera_body(robot: RobotSpec, camera: str) -> str | None:
 
 
 def camera_mount(robot: RobotSpec, camera: str | None, T_world_base: np.ndarray | None = None,
-                 scene_name: str | None = None) -> Mount:
-    """The mount of ``camera`` on ``robot``'s cell (``T_world_base``: the robot base in the scene's world)."""
+                 scene_name: str | None = None, arm: int = 0) -> Mount:
+    """The mount of ``camera`` on ``robot``'s cell (``T_world_base``: the robot base in the scene's world;
+    ``arm``: the arm whose tool pose the robot states give)."""
     body = None if camera is None else robot_camera_body(robot, camera)
     if body is None:
         if T_world_base is None:
             return Mount(EYE_TO_HAND, np.eye(4), f"{robot.name}'s base frame (no scene given: with --scene the pose "
                                                  f"is in the scene's world frame)")
         return Mount(EYE_TO_HAND, T_world_base, f"the world frame of scene {scene_name}")
-    return Mount(EYE_IN_HAND, mount_to_tcp(robot, body), f"the frame of {ROBOT_PREFIX}{body}, the body carrying it")
+    return Mount(EYE_IN_HAND, mount_to_tcp(robot, body, arm), f"the frame of {ROBOT_PREFIX}{body}, the body carrying "
+                                                              f"it")
 
 
 def mount_to_tcp(robot: RobotSpec, body: str, arm: int = 0) -> np.ndarray:
-    """T_body_tcp: the first arm's tool centre point in the frame of ``body``; an error when the two move apart
-    (a joint between them)."""
+    """T_body_tcp: the tool centre point of ``arm`` in the frame of ``body``; an error when the two move apart (a
+    joint between them: the camera is on another arm, or not on the hand)."""
     model = robot.build().compile()
     data = mujoco.MjData(model)
     b = model.body(body).id
@@ -57,7 +59,8 @@ def mount_to_tcp(robot: RobotSpec, body: str, arm: int = 0) -> np.ndarray:
         T_s = pose(data.site_xmat[s].reshape(3, 3), data.site_xpos[s])
         found.append(invert(T_b) @ T_s)
     if np.abs(found[0] - found[1]).max() > 1e-6:
-        raise ValueError(f"the camera's body {body!r} moves relative to {robot.name}'s tool centre point: hand-eye "
-                         f"needs the camera rigidly on the hand")
+        raise ValueError(f"the camera's body {body!r} moves relative to the tool centre point of {robot.name}'s "
+                         f"{robot.arms[arm].name} arm (the arm the robot states give): hand-eye needs the camera "
+                         f"rigidly on that arm's hand")
     return found[0]
 

@@ -391,3 +391,14 @@ def test_full_recovery(setup, robot, tmp_path, capsys):
     assert errors["intrinsics_rel"] < 0.01, errors
     if setup != "fixed":
         assert errors["pos_mm"] < 5 and errors["rot_deg"] < 0.5, errors
+
+
+def test_a_wrist_camera_is_placed_on_the_arm_the_states_give():
+    from dostwins.calib.mounts import camera_mount
+
+    aloha = get_robot("aloha")
+    right = camera_mount(aloha, "right_wrist", arm=1)
+    assert right.mode == "eye-in-hand" and "vx300s_right/gripper_link" in right.frame
+    with pytest.raises(ValueError, match="moves relative to the tool centre point of aloha's left arm"):
+        camera_mount(aloha, "right_wrist", arm=0)
+    assert camera_mount(aloha, "front").mode == "eye-to-hand"  # not a camera the robot carries

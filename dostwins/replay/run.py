@@ -200,22 +200,6 @@ def _through_format(img: np.ndarray, pix_fmt: str) -> np.ndarray:
     return f.reformat(format=pix_fmt, threads=1).reformat(format="rgb24", threads=1).to_ndarray()
 
 
-def _pix_fmts(rec: RecordedEpisode) -> dict[str, str]:
-    """The pixel format of each camera's recorded video ('' for still images)."""
-    from dexvla.data.paths import VIDEO_DIR
-    from dexvla.data.video import probe
-
-    table = rec.reader.table(rec.index)
-    out = {}
-    for cam in rec.meta.cameras:
-        col = table.media.get(cam.key)
-        if col is None or col.kind != "video":
-            out[cam.name] = ""
-            continue
-        out[cam.name] = probe(rec.root / VIDEO_DIR / col.urls[0])["pix_fmt"]
-    return out
-
-
 # ---------------------------------------------------------------------------------------------- the loop
 @dataclass
 class Replayed:
@@ -251,7 +235,7 @@ def run(rec: RecordedEpisode, twin: Twin, opts: ReplayOptions, sinks: list[Sink]
     if recorded.joints is None:
         replayed.joints = None
     cameras = [c.name for c in rec.meta.cameras] if opts.render else []
-    frames = _Frames(cameras, opts.worst_frames, _pix_fmts(rec)) if cameras else None
+    frames = _Frames(cameras, opts.worst_frames, twin.pix_fmts) if cameras else None
     streams = {c: rec.frames(c) for c in cameras}
     undistort = undistorters(env, cameras)  # a calibrated lens distortion removed from the recorded frames
     sim_exact, sim_first, sim_diff, targets_exact = 0, None, 0.0, None

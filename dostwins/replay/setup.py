@@ -70,6 +70,7 @@ class Twin:
     gripper_dims: np.ndarray  # recorded state dims of each arm's gripper
     ee_dims: np.ndarray | None  # recorded state dims of x..yaw per arm (end-effector states); None: not recorded
     calibration: str | None
+    pix_fmts: dict[str, str] = field(default_factory=dict)  # per camera, its recorded video's pixel format
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -292,13 +293,45 @@ def _fit(rec: RecordedEpisode, env: TwinEnv, task_cls: type[Task] | None, scene:
                              f"'sim' key: nothing to compare the twin's motion with")
     elif joint_dims is None:
         notes.append("the states are tool poses and there is no 'sim' key: joints are not compared")
+    pix_fmts = _check_videos(rec)
     seed = rec.record.get("seed")
     if seed is None:
         notes.append("no reset seed recorded: the scene's layout is drawn with seed 0")
     return Twin(env=env, task=task_cls.id if task_cls else None, scene_file=scene, controller=controller,
                 seed=None if seed is None else int(seed), action_order=order, joint_dims=joint_dims,
                 gripper_dims=gripper_dims, ee_dims=None if ee_dims is None else ee_dims.reshape(arms, 6),
-                calibration=calibration, notes=notes)
+                calibration=calibration, pix_fmts=pix_fmts, notes=notes)
+
+
+def _check_videos(rec: RecordedEpisode) -> dict[str, str]:
+    """Each recorded camera's video holds the size meta.json says (and enough frames); returns their pixel formats
+    ('' for still images)."""
+    from dexvla.data.paths import VIDEO_DIR
+    from dexvla.data.video import probe
+
+    table = rec.reader.table(rec.index)
+    out = {}
+    for i, cam in enumerate(rec.meta.cameras):
+        col = table.media.get(cam.key)
+        if col is None:
+            raise ReplayMismatch(f"{rec.jsonl}:1: no {cam.key!r} (meta.json cameras[{i}] {cam.name!r})")
+        if col.kind != "video":
+            out[cam.name] = ""
+            continue
+        for u, url in enumerate(col.urls):
+            path = rec.root / VIDEO_DIR / url
+            try:
+                info = probe(path)
+            except FileNotFoundError:
+                raise ReplayMismatch(f"{path}: missing (camera {cam.name!r} of {rec.jsonl.name})") from None
+            if (info["width"], info["height"]) != (cam.width, cam.height):
+                raise ReplayMismatch(f"{path}: {info['width']}x{info['height']} frames, meta.json cameras[{i}] "
+                                     f"{cam.name!r} says {cam.size}")
+            last = int(col.frame_idx[col.url_index == u].max())
+            if last >= info["frames"]:
+                raise ReplayMismatch(f"{path}: {info['frames']} frames, {rec.jsonl.name} uses frame {last}")
+            out.setdefault(cam.name, info["pix_fmt"])
+    return out
 
 
 def _check_sim(rec: RecordedEpisode, env: TwinEnv) -> None:

@@ -126,9 +126,17 @@ def test_mismatches_are_refused_naming_the_field(twin_dataset, tmp_path):
     edit_meta(d, action_names=["x", "y", "z", "a", "b", "c", "gripper"])
     with pytest.raises(ReplayMismatch, match=r"action_names .* are not the ee_abs controller's"):
         replay_episode(episode(d), tmp_path / "o4", ReplayOptions(render=False))
+    d = copy("video")  # meta.json says 32x32 (and the twin renders that), the videos hold 64x48 frames
+    meta = json.loads((d / "meta.json").read_text())
+    for c in meta["cameras"]:
+        c["height"] = c["width"] = 32
+    edit_meta(d, cameras=meta["cameras"], collect={**meta["collect"], "image_size": [32, 32]})
+    with pytest.raises(ReplayMismatch, match=r"video/front/ep_000000.mp4: 64x48 frames, meta.json cameras\[0\] "
+                                             r"'front' says 32x32"):
+        replay_episode(episode(d), tmp_path / "o8", ReplayOptions(render=False))
     with pytest.raises(ReplayMismatch, match=r"scene .*stack_cube|sim\.state has"):
         replay_episode(episode(twin_dataset), tmp_path / "o5", ReplayOptions(scene="stack_cube", render=False))
-    for i in range(1, 8):
+    for i in range(1, 9):
         assert not (tmp_path / f"o{i}").exists()  # refused before anything was written
 
 

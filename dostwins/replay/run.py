@@ -121,7 +121,7 @@ def put_robot(env: TwinEnv, q: np.ndarray, grips: np.ndarray) -> None:
     mujoco.mj_forward(env.model, d)
 
 
-class _Placer:
+class Placer:
     """Puts the twin at recorded state ``t``: the ``sim`` key, else joints (recorded, or solved from recorded
     tool poses by IK, warm-started at the previous step's solution)."""
 
@@ -149,6 +149,9 @@ class _Placer:
             env.drive.reset()
             env.data.time = 0.0
             env.steps = 0
+
+
+_Placer = Placer  # the name dostwins.calib.twin_frames imports
 
 
 def _measure(env: TwinEnv, motion: Motion, t: int) -> None:
@@ -241,7 +244,7 @@ def run(rec: RecordedEpisode, twin: Twin, opts: ReplayOptions, sinks: list[Sink]
     sim_exact, sim_first, sim_diff, targets_exact = 0, None, 0.0, None
     success_at: int | None = None
     timing = {"step_s": 0.0, "render_s": 0.0, "compare_s": 0.0, "sinks_s": 0.0}
-    placer = _Placer(rec, twin, recorded)
+    placer = Placer(rec, twin, recorded)
     t_start = time.perf_counter()
     env.reset(twin.seed or 0)
     placer.put(0)

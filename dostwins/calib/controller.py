@@ -46,7 +46,7 @@ class ControllerCalibConfig:
     segment_s: float = 5.0  # logs are cut into segments this long, each replayed from its measured state
     max_iters: int = 40  # solver iterations of the main fit
     max_delay_s: float = 0.2  # the longest delay considered
-    joints: tuple[str, ...] | None = None  # joints whose parameters are fitted; None: every arm joint
+    joints: tuple[str, ...] | None = None  # arm joints (and "gripper") whose parameters are fitted; None: all
     threads: int | None = None  # replay threads; None: one per core
 
     def __post_init__(self) -> None:
@@ -58,6 +58,9 @@ class ControllerCalibConfig:
             raise ValueError(f"--max-delay must be in (0, 1) s, got {self.max_delay_s}")
         if self.max_iters < 1:
             raise ValueError(f"--max-iters must be >= 1, got {self.max_iters}")
+        unknown = [f for f in self.fit if f not in FIT_FIELDS]
+        if unknown or not self.fit:
+            raise ValueError(f"--fit: unknown {', '.join(unknown) or 'nothing'} (fields: {', '.join(FIT_FIELDS)})")
 
 
 def fit_json_path(out: str | Path) -> Path:
@@ -118,20 +121,22 @@ def calibrate_controller(logs: list[str | Path], out: str | Path, cfg: Controlle
     robot = scene.robot
     joints_all, _ = joint_columns(robot)
     if cfg.joints is None:
-        joints = joints_all
+        joints, gripper = joints_all, True
     else:
         table = name_table(robot)
-        bad = [j for j in cfg.joints if j not in table or table[j] not in joints_all]
+        arm = [j for j in cfg.joints if j != "gripper"]
+        bad = [j for j in arm if j not in table or table[j] not in joints_all]
         if bad:
-            raise ValueError(f"--joints: no arm joint {bad[0]!r} on {robot.name} (joints: {', '.join(joints_all)})")
-        joints = [table[j] for j in cfg.joints]
+            raise ValueError(f"--joints: no arm joint {bad[0]!r} on {robot.name} (joints: {', '.join(joints_all)}, "
+                             f"and gripper)")
+        joints, gripper = [table[j] for j in arm], "gripper" in cfg.joints
     recs = read_logs(list(logs), robot, scene.binding)
     replay = TwinReplay(scene, recs, cfg.segment_s, cfg.max_delay_s, cfg.threads)
     train, hold = split_segments(len(replay.segments), cfg.holdout, cfg.seed)
     nominal = Calibration.read(scene.model, robot)
     nominal.delay_s = scene.calibration.delay_s
     nominal.source = scene.calibration.source
-    specs, held = drive_parameters(replay, nominal, tuple(cfg.fit), joints, cfg.max_delay_s)
+    specs, held = drive_parameters(replay, nominal, tuple(cfg.fit), joints, cfg.max_delay_s, gripper)
     if not specs:
         raise ValueError(f"--fit {','.join(cfg.fit)}: nothing to fit")
     if progress:

@@ -147,8 +147,9 @@ def add_controller(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--seed", type=int, default=c.seed, help=f"which segments are held out (default: {c.seed})")
     q.add_argument("--segment", type=float, default=c.segment_s,
                    help=f"seconds per replayed segment (default: {c.segment_s:g})")
-    q.add_argument("--joints", type=_csv_list, help="comma-separated joints whose parameters are fitted (default: "
-                                                    "every arm joint)")
+    q.add_argument("--joints", type=_csv_list, help="comma-separated joints whose parameters are fitted, "
+                                                    "'gripper' for the gripper's (default: every arm joint and "
+                                                    "the gripper)")
     q.add_argument("--max-iters", type=int, default=c.max_iters,
                    help=f"solver iterations of the main fit (default: {c.max_iters})")
     q.add_argument("--max-delay", type=float, default=c.max_delay_s,

@@ -47,7 +47,7 @@ GRIPPER_WEIGHT = 0.05  # residual weight of a gripper opening (0..1) against a j
 IDENTIFIED_REL = 0.10  # 95% half-width at most this fraction of the value: identified
 NOT_IDENTIFIED_REL = 1.0  # wider than the value itself (or infinite): the data did not excite it
 EPS = 1e-5  # finite-difference step in scaled units
-DELAY_SCAN_S = 0.005  # spacing of the delay scan that picks the starting delay
+DELAY_SCAN_S = 0.01  # spacing of the delay scan that picks the starting delay
 SCAN_SEGMENTS = 3  # training segments the delay scan replays
 BLOCK_STALL_REL = 1e-2  # the block-Jacobian phase hands over to full steps at this (looser) stall
 FULL_ITERS = 10  # iterations on the full Jacobian after the block phase
@@ -94,8 +94,9 @@ def _fmax(scene_model: mujoco.MjModel, aid: int, kp: float) -> float:
 
 
 def drive_parameters(replay: TwinReplay, nominal: Calibration, fit: tuple[str, ...], joints: list[str],
-                     max_delay_s: float) -> tuple[list[Spec], dict[str, str]]:
-    """The quantities to fit (and the fields held, with why), from the nominal calibration."""
+                     max_delay_s: float, gripper: bool = True) -> tuple[list[Spec], dict[str, str]]:
+    """The quantities to fit (and the fields held, with why), from the nominal calibration: ``fit``'s fields of
+    ``joints``, of the gripper (``gripper`` and the logs have it), and the delay."""
     m, robot = replay.scene.model, replay.scene.robot
     unknown = [f for f in fit if f not in FIT_FIELDS]
     if unknown:
@@ -128,7 +129,7 @@ def drive_parameters(replay: TwinReplay, nominal: Calibration, fit: tuple[str, .
             else:
                 s = 0.01 * fmax
                 specs.append(Spec(f"{j}.frictionloss", j, f, x, 0.0, max(0.2 * fmax, 2 * x), s))
-    if replay.n_grip:
+    if replay.n_grip and gripper:
         g = nominal.gripper
         if "kp" in fit:
             specs.append(Spec("gripper.kp", "gripper", "kp", g["kp"], 0.2 * g["kp"], 5 * g["kp"], g["kp"]))

@@ -28,7 +28,7 @@ from dexvla.progress import Progress
 from ..env import TwinEnv
 from ..replay.episode import RecordedEpisode, episode_files, load_episode
 from ..replay.options import ReplayOptions
-from ..replay.run import _Placer, recorded_motion
+from ..replay.run import Placer, recorded_motion
 from ..replay.setup import Twin, build_twin
 from ..replay.undistort import undistorter
 from ..scene.appearance import LightScales
@@ -89,7 +89,7 @@ class TwinAtStates:
                 t.env.close()
             raise
         self.envs = list({id(t.env): t.env for t in built.values()}.values())
-        self._placers = [_Placer(rec, twin, recorded_motion(rec, twin)) for rec, twin in zip(episodes, self.twins)]
+        self._placers = [Placer(rec, twin, recorded_motion(rec, twin)) for rec, twin in zip(episodes, self.twins)]
 
     @property
     def env(self) -> TwinEnv:

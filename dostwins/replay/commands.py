@@ -44,9 +44,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         f"every recorded state (appearance alone) (default: {d.mode})")
     q.add_argument("--scene", help="the twin's scene: a file under assets/scenes/ or a path (default: the one the "
                                    "episode was collected in; a real robot's recording needs its cell's)")
-    q.add_argument("--calibration", nargs="+", default=[], metavar="FILE",
-                   help="a controller calibration TOML replacing the scene's (camera calibrations are named by the "
-                        "scene: give the calibrated scene with --scene) (default: the scene's)")
+    q.add_argument("--calibration", action="append", default=[], metavar="FILE",
+                   help="a controller calibration TOML replacing the scene's; repeat the option for several files "
+                        "(camera calibrations are named by the scene: give the calibrated scene with --scene) "
+                        "(default: the scene's)")
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera as meshes, gaussian splats or both (default: as recorded, else each "
                         "camera's own mode)")

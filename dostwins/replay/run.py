@@ -151,9 +151,6 @@ class Placer:
             env.steps = 0
 
 
-_Placer = Placer  # the name dostwins.calib.twin_frames imports
-
-
 def _measure(env: TwinEnv, motion: Motion, t: int) -> None:
     b, d = env.scene.binding, env.data
     if motion.joints is not None:

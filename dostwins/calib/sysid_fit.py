@@ -51,8 +51,8 @@ DELAY_SCAN_S = 0.01  # spacing of the delay scan that picks the starting delay
 SCAN_SEGMENTS = 3  # training segments the delay scan replays
 BLOCK_STALL_REL = 1e-2  # the block-Jacobian phase hands over to full steps at this (looser) stall
 FULL_ITERS = 10  # iterations on the full Jacobian after the block phase
-FULL_STALL_REL = 1e-3  # ... until two of them cut the cost by less than this fraction
 MU_FACTOR, MU_MAX = 10 ** 0.5, 1e4  # LM regularizer: a step that cannot cut the cost is given up in ~20 tries
+RESTART_FACTOR = 3.0  # a joint fitting this many times worse than the median joint is restarted from nominal
 ROUND_REFIT = 0.05  # a relaxed delay this close (steps) to its whole step needs no refit there
 
 
@@ -251,7 +251,7 @@ class DriveFit:
         z = np.where(z <= lo, lo + 0.005 * (hi - lo), z)  # just off a lower bound (friction loss, nominally 0)
         z = self._lm(z, lo, hi, max_iters, f"{label} (block steps)", self.block_jacobian, BLOCK_STALL_REL)
         if full_iters:
-            z = self._lm(z, lo, hi, full_iters, f"{label} (full steps)", None, FULL_STALL_REL)
+            z = self._lm(z, lo, hi, full_iters, f"{label} (full steps)", None, 0.0)
         return z
 
     def _lm(self, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iters: int, label: str,
@@ -266,7 +266,10 @@ class DriveFit:
             if bar.done < bar.total:
                 bar.update(1, f"cost {obj:.4g}, {self.evaluations} replays")
             objs = [float(t.objective) for t in trace]
-            if len(objs) >= 3 and objs[-3] - objs[-1] <= stall * objs[-3]:
+            # stalled: two iterations cut the cost by less than ``stall`` of it, or (full steps) by less than a
+            # tenth of what moving one parameter by one standard error would (the noise: cost / residuals)
+            floor = 0.1 * objs[-1] / max(1, self.rows * len(self.replay.columns)) if jacobian is None else 0.0
+            if len(objs) >= 3 and objs[-3] - objs[-1] <= (stall * objs[-3] if jacobian is not None else floor):
                 raise _Stalled(np.asarray(trace[-1].candidate, dtype=np.float64).reshape(-1))
 
         try:
@@ -345,6 +348,23 @@ def scan_delay(fit: DriveFit, values: dict[str, float], log: Callable[[str], Non
     return best
 
 
+def restart_outliers(fit: DriveFit, values: dict[str, float], say: Callable[[str], None]) -> dict[str, float]:
+    """The parameters of joints whose training RMSE is over :data:`RESTART_FACTOR` times the median joint's
+    (a local minimum: the solver settled one joint in a basin an early wrong delay led it to), put back to
+    nominal for a second fit; empty when every joint fits alike."""
+    preds = fit.predict([values], fit.train)[0]
+    err = np.concatenate([p - fit.replay.measured(s) for p, s in zip(preds, fit.train, strict=True)])
+    rmse = np.sqrt((err[:, :fit.replay.n_arm] ** 2).mean(axis=0))
+    names = [j for a in fit.scene.robot.arms for j in a.joints]
+    med = float(np.median(rmse))
+    bad = [names[i] for i in np.flatnonzero(rmse > RESTART_FACTOR * med)]
+    out = {s.name: s.nominal for s in fit.free if s.joint in bad}
+    if out:
+        say(f"{', '.join(bad)}: training RMSE {', '.join(f'{rmse[names.index(b)]:.3g}' for b in bad)} rad vs the "
+            f"median joint's {med:.3g}: restarting their parameters from nominal")
+    return out
+
+
 def identify(replay: TwinReplay, nominal: Calibration, specs: list[Spec], held: dict[str, str], train: list[int],
              max_iters: int = 40, stream: IO[str] | None = None, progress: bool = True) -> FitOutcome:
     """Fit ``specs`` on the ``train`` segments; see the module docstring for the stages."""
@@ -374,6 +394,12 @@ def identify(replay: TwinReplay, nominal: Calibration, specs: list[Spec], held: 
                                              full_iters=3))
     status: dict[str, str] = {}
     notes: dict[str, str] = {}
+    restarted = restart_outliers(fit, values, say)
+    if restarted:
+        values = fit.values_of(fit.solve(fit.z_of({**values, **restarted}), max(5, max_iters // 2),
+                                         "refit after the restart", full_iters=3))
+        for name in restarted:
+            notes[name] = "restarted from nominal: its joint tracked far worse than the others after the first fit"
     half: dict[str, float] = {}
     while True:  # intervals from the full Jacobian (the delay's too, at its whole step); unexcited ones out
         delay_frozen = fit.frozen.pop("delay", None) if "delay" not in status else None

@@ -20,6 +20,9 @@ openings weighted by :data:`GRIPPER_WEIGHT`), divided by sqrt(rows). Parameters 
 solver. After the fit the Jacobian gives 95% intervals (``mujoco.sysid.calculate_intervals``, the residual's
 variance as the noise estimate): a parameter whose interval is infinite or wider than its value
 (:data:`NOT_IDENTIFIED_REL`) was not excited by the data: it is put back to nominal, frozen, and the rest refit.
+The intervals are linearized and assume independent residuals; errors that persist within a segment (a noisy
+initial state, an unmodelled effect) make them optimistic, most for a joint with little link inertia of its own
+(the Panda's joint 7: kp, kv, armature and friction loss nearly scale together).
 """
 
 from __future__ import annotations

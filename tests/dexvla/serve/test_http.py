@@ -383,7 +383,9 @@ def test_a_client_that_never_reads_its_answer_is_dropped():
 
         t = threading.Thread(target=flood, daemon=True)
         t.start()
-        t_end = time.monotonic() + 30
+        # the answers back up only once the server's send buffer (autotuned up to 4 MB) is full: thousands of
+        # requests, a few seconds alone, far longer on a loaded machine
+        t_end = time.monotonic() + 120
         while not server.http.connections and time.monotonic() < t_end:
             time.sleep(0.05)
         flooding = set(server.http.connections)  # the flood's connection, as the server holds it

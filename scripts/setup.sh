@@ -15,7 +15,9 @@ TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 # brings its own TBB, and torch its own OpenMP) and those MuJoCo's EGL offscreen rendering loads on Mesa
 # (llvmpipe on CPUs). A missing one makes `import open3d` fail with "libusb-1.0.so.0: cannot open
 # shared object file"; when a wheel needs another, add its package here (`apt-file search LIB.so`).
-SYSTEM_PACKAGES=(libusb-1.0-0 libudev1 libx11-6 libgl1 libegl1 libidn2-0 libegl-mesa0 libgl1-mesa-dri)
+# chromium: the headless browser the viewer's tests drive (through Playwright's Python package, which is
+# pointed at this binary: no browser download).
+SYSTEM_PACKAGES=(libusb-1.0-0 libudev1 libx11-6 libgl1 libegl1 libidn2-0 libegl-mesa0 libgl1-mesa-dri chromium)
 
 # The packages of SYSTEM_PACKAGES that dpkg does not list as installed (none where there is no dpkg).
 missing_system_packages() {

@@ -1,4 +1,5 @@
-"""Files that come from installed asset packages (robot models), located without importing them."""
+"""Assets: files inside installed asset packages (robot models), located without importing them; the
+project's own ``assets/`` folder (``REPO_ASSETS``); TOML files read with one-line errors."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-REPO_ASSETS = Path(__file__).resolve().parent.parent / "assets"
+REPO_ASSETS = Path(__file__).resolve().parents[2] / "assets"
 
 
 class AssetError(Exception):

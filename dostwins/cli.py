@@ -165,11 +165,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: each camera's own mode)")
     q.set_defaults(func=_eval)
 
+    from .assets.commands import add_commands as add_asset_commands
     from .calib.commands import add_commands as add_calibration_commands
     from .replay.commands import add_commands as add_replay_commands
+    from .twin.commands import add_commands as add_twin_commands
+    from .viewer.commands import add_commands as add_viewer_commands
 
     add_calibration_commands(sub)
     add_replay_commands(sub)
+    add_viewer_commands(sub)
+    add_asset_commands(sub)
+    add_twin_commands(sub)
     return p
 
 

@@ -89,6 +89,12 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
 
     env = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
                   image_size=cfg.image_size, render=False, scene=cfg.scene)
+    return env_dataset_meta(env, cfg)
+
+
+def env_dataset_meta(env: Any, cfg: CollectConfig) -> DatasetMeta:
+    """The Dexdata metadata of episodes recorded from ``env`` (a :class:`~dostwins.env.TwinEnv` built as ``cfg``
+    says; also what the viewer's teleoperation records with)."""
     c = env.controller
     cams = [CameraSpec(v, height=size.height, width=size.width) for v, (_cam, size) in env.views.items()]
     state_names, action_names = c.state_names(), c.action_names()
@@ -103,6 +109,21 @@ def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
                            **({"scene_file": cfg.scene} if cfg.scene else {}),
                            **({"render_mode": cfg.render_mode} if cfg.render_mode else {})},
                "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
+
+
+def record_step(env: Any, obs: dict[str, Any], action: np.ndarray, record_sim: bool = True
+                ) -> tuple[dict[str, Any], tuple[dict[str, Any], float, bool, bool, dict[str, Any]]]:
+    """Step ``env`` (a TwinEnv) by ``action`` from observation ``obs``: (the episode line of this step, what
+    ``env.step`` returned). The line holds ``state``, ``action``, ``prompt`` and with ``record_sim`` the ``sim``
+    key: the state the action was taken in plus the joint targets it became (``target``)."""
+    line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
+            "prompt": obs["prompt"]}
+    sim = env.sim_state() if record_sim else None
+    result = env.step(action)
+    if sim is not None:
+        sim["target"] = np.concatenate(env.last_targets).tolist()
+        line["sim"] = sim
+    return line, result
 
 
 def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = None) -> dict[str, Any]:
@@ -133,13 +154,7 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = 
                     recording.step(len(lines), obs, action)
                 for v, enc in encoders.items():
                     enc.write(obs["images"][v])
-                line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
-                        "prompt": obs["prompt"]}
-                sim = env.sim_state() if cfg.record_sim else None
-                obs, _r, terminated, truncated, info = env.step(action)
-                if sim is not None:  # the state the action was taken in, and the joint targets it became
-                    sim["target"] = np.concatenate(env.last_targets).tolist()
-                    line["sim"] = sim
+                line, (obs, _r, terminated, truncated, info) = record_step(env, obs, action, cfg.record_sim)
                 lines.append(line)
                 if terminated or truncated:
                     break
@@ -263,9 +278,16 @@ def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int,
 
 
 def _commit(writer: DexdataWriter, meta: DatasetMeta, res: dict[str, Any]) -> None:
-    with writer.episode(name=f"ep_{res['index']:06d}", meta=res["episode_meta"]) as ep:
-        for view, path in res["videos"].items():
+    commit_episode(writer, f"ep_{res['index']:06d}", res["episode_meta"], res["videos"], res["lines"])
+
+
+def commit_episode(writer: DexdataWriter, name: str, episode_meta: dict[str, Any], videos: dict[str, str],
+                   lines: list[dict[str, Any]]) -> None:
+    """Commit one recorded episode: its encoded videos (view -> mp4 path, attached without re-encoding) and
+    the lines :func:`record_step` made."""
+    with writer.episode(name=name, meta=episode_meta) as ep:
+        for view, path in videos.items():
             ep.attach_video(view, Path(path))
-        for line in res["lines"]:
+        for line in lines:
             extra = {"sim": line["sim"]} if "sim" in line else {}
             ep.add_frame(images={}, state=line["state"], action=line["action"], prompt=line["prompt"], **extra)

@@ -196,15 +196,22 @@ def _sample_plane(half: tuple[float, float], n: int, rng: np.random.Generator) -
     return p, np.tile([0.0, 0.0, 1.0], (n, 1))
 
 
-def _sample_mesh(model: mujoco.MjModel, mesh: int, n: int, rng: np.random.Generator
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(points, face normals, texture uv or None) of ``n`` area-uniform samples of mesh ``mesh``."""
-    v, f = _mesh_arrays(model, mesh)
+def _mesh_draws(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(faces, barycentric a, b) of ``n`` area-uniform points on the triangles ``f`` of vertices ``v``."""
     areas = _triangle_areas(v, f)
     face = rng.choice(len(f), size=n, p=areas / areas.sum())
     a, b = rng.uniform(size=n), rng.uniform(size=n)
     flip = a + b > 1
     a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    return face, a, b
+
+
+def _sample_mesh(model: mujoco.MjModel, mesh: int, n: int, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(points, face normals, texture uv or None) of ``n`` area-uniform samples of mesh ``mesh``."""
+    v, f = _mesh_arrays(model, mesh)
+    face, a, b = _mesh_draws(v, f, n, rng)
     tri = f[face]
     e1, e2 = v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]
     p = v[tri[:, 0]] + a[:, None] * e1 + b[:, None] * e2
@@ -331,3 +338,201 @@ def splats_from_model(model: mujoco.MjModel, spacing: float = 0.005, geom_groups
     samples = sample_surfaces(model, spacing, geom_groups, bodies=bodies, max_samples=max_splats, seed=seed,
                               plane_extent=plane_extent)
     return splats_from_samples(samples, opacity)
+
+
+# ---------------------------------------------------------------------------------------------- faithful splats
+PIXELS_PER_SPLAT = 1.0  # splat spacing: this many pixels of the finest camera at the geom's nearest distance
+MIN_SPACING = 0.0005  # metres: no splats finer than this (a wrist camera a few centimetres from the fingers)
+BOX_INTERIOR = 0.012  # metres: the largest splats inside a box face (they carry only the smooth lighting)
+TANGENT_SIGMA = 0.8  # splat std along the surface, in cell widths (a box face's grid cells)
+RANDOM_SIGMA = 0.75  # splat std along the surface, in spacings (randomly placed samples of curved geoms)
+NORMAL_SIGMA = 0.05  # splat std along the normal, in cell widths / spacings
+GRADING = 1.5  # growth of a box face's cells from its edges inwards
+EDGE_SIGMA = 0.5  # at most this x the distance to the face's nearest edge: splats do not bleed over edges
+
+
+@dataclass
+class FaithfulSplats:
+    """Splats laid on the visual geoms, in body frames: rotation (wxyz) and per-axis std of each flat gaussian
+    (thin along its local z, the surface normal), the normal it is shaded with (a mesh's interpolated vertex
+    normal, as MuJoCo shades meshes), its colour and geom."""
+
+    body: np.ndarray     # (N,) int
+    geom: np.ndarray     # (N,) int
+    means: np.ndarray    # (N, 3) float64, body frame
+    quats: np.ndarray    # (N, 4) float64 wxyz, body frame
+    scales: np.ndarray   # (N, 3) float64 metres
+    normals: np.ndarray  # (N, 3) float64 unit shading normals, body frame
+    rgba: np.ndarray     # (N, 4) float32
+
+    def __len__(self) -> int:
+        return len(self.means)
+
+
+def geom_spacings(model: mujoco.MjModel, geoms: np.ndarray, seen: Sequence[tuple[np.ndarray, np.ndarray, float]],
+                  spacing: float = 0.005, pixels: float = PIXELS_PER_SPLAT) -> np.ndarray:
+    """Per geom, the splat spacing (metres) that puts ``pixels`` pixels between neighbouring splats where a camera
+    sees it nearest. ``seen`` holds, per camera, what it sees at a reference pose: (geom id per pixel, -1 for
+    none; z depth per pixel in metres; the camera's radians per pixel). A geom no camera sees keeps ``spacing``;
+    none is finer than :data:`MIN_SPACING` or coarser than ``spacing``."""
+    out = np.full(len(geoms), float(spacing))
+    where = {int(g): i for i, g in enumerate(geoms)}
+    for seg, depth, pixel in seen:
+        ids = seg.reshape(-1)
+        z = depth.reshape(-1)
+        ok = (ids >= 0) & np.isfinite(z) & (z > 0)
+        for g in np.unique(ids[ok]):
+            i = where.get(int(g))
+            if i is not None:
+                out[i] = min(out[i], pixels * pixel * float(np.percentile(z[ok & (ids == g)], 2)))
+    return np.maximum(out, MIN_SPACING)
+
+
+def _graded_cells(half: float, interior: float, edge: float, ratio: float = GRADING
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(centres, widths) of 1-D cells covering [-half, half]: ``edge`` wide at both ends, growing by ``ratio``
+    towards the middle up to ``interior``, equal cells in between."""
+    ends: list[float] = []
+    w, used = edge, 0.0
+    while w < interior and used + w <= 0.5 * half:
+        ends.append(w)
+        used += w
+        w *= ratio
+    inner = 2.0 * half - 2.0 * used
+    n = max(1, int(np.ceil(inner / interior - 1e-9)))
+    widths = np.array(ends + [inner / n] * n + ends[::-1])
+    right = -half + np.cumsum(widths)
+    return right - widths / 2.0, widths
+
+
+def _mat_quats(R: np.ndarray) -> np.ndarray:
+    """(N, 4) wxyz unit quaternions of rotation matrices (N, 3, 3)."""
+    out = np.empty((len(R), 4))
+    for i, m in enumerate(R):
+        mujoco.mju_mat2Quat(out[i], np.ascontiguousarray(m, np.float64).reshape(9))
+    return out
+
+
+def _box_face_splats(half: np.ndarray, interior: float, edge: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Graded grids on the 6 faces of a box in its geom frame: (centres, rotation matrices (N, 3, 3) whose z is
+    the outward normal, scales, normals)."""
+    P, Rs, S, N = [], [], [], []
+    for axis in range(3):
+        u, v = (axis + 1) % 3, (axis + 2) % 3  # (u, v, axis) is right-handed
+        cu, wu = _graded_cells(half[u], interior, edge)
+        cv, wv = _graded_cells(half[v], interior, edge)
+        gu, gv = np.meshgrid(cu, cv, indexing="ij")
+        # std per axis: TANGENT_SIGMA cell widths, but at most EDGE_SIGMA x the distance to the face's edge
+        su = np.minimum(TANGENT_SIGMA * wu, EDGE_SIGMA * (half[u] - np.abs(cu)))
+        sv = np.minimum(TANGENT_SIGMA * wv, EDGE_SIGMA * (half[v] - np.abs(cv)))
+        su, sv = np.meshgrid(su, sv, indexing="ij")
+        n = gu.size
+        for sign in (1.0, -1.0):
+            p = np.zeros((n, 3))
+            p[:, u], p[:, v], p[:, axis] = gu.ravel(), gv.ravel(), sign * half[axis]
+            R = np.zeros((3, 3))
+            R[u, 0], R[v, 1], R[axis, 2] = 1.0, sign, sign  # x along u, z outward, y = z x x
+            s = np.c_[su.ravel(), sv.ravel(), NORMAL_SIGMA * np.minimum(su, sv).ravel()]
+            normal = np.zeros((n, 3))
+            normal[:, axis] = sign
+            P.append(p)
+            Rs.append(np.repeat(R[None], n, axis=0))
+            S.append(s)
+            N.append(normal)
+    return np.concatenate(P), np.concatenate(Rs), np.concatenate(S), np.concatenate(N)
+
+
+def _mesh_vertex_normals(model: mujoco.MjModel, mesh: int, face: np.ndarray, a: np.ndarray, b: np.ndarray
+                         ) -> np.ndarray:
+    """Interpolated vertex normals (the ones MuJoCo shades with) at barycentric (a, b) of faces ``face``."""
+    na = model.mesh_normaladr[mesh]
+    fn = np.asarray(model.mesh_facenormal[model.mesh_faceadr[mesh] + face])
+    nrm = np.asarray(model.mesh_normal, np.float64)[na + fn]  # (n, 3 corners, 3)
+    out = (1 - a - b)[:, None] * nrm[:, 0] + a[:, None] * nrm[:, 1] + b[:, None] * nrm[:, 2]
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
+def _random_geom_splats(model: mujoco.MjModel, g: int, spacing: float, rng: np.random.Generator
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Area-uniform samples of a curved geom or mesh in its body frame: (points, orientation normals, shading
+    normals, scales, rgba)."""
+    n = max(1, int(np.floor(geom_area(model, g) / spacing ** 2 + rng.uniform())))
+    if int(model.geom_type[g]) == _T.mjGEOM_MESH:
+        mesh = int(model.geom_dataid[g])
+        state = rng.bit_generator.state
+        p, normal, rgba = sample_geom(model, g, n, rng)
+        rng.bit_generator.state = state  # the same draws again: the faces and barycentrics of those points
+        face, a, b = _mesh_draws(*_mesh_arrays(model, mesh), n, rng)
+        R = quat_matrices(np.asarray(model.geom_quat[g]))
+        shading = _mesh_vertex_normals(model, mesh, face, a, b) @ R.T
+        shading = np.where(np.sum(shading * normal, axis=1, keepdims=True) > 0, shading, normal)
+    else:
+        p, normal, rgba = sample_geom(model, g, n, rng)
+        shading = normal
+    s = np.tile([RANDOM_SIGMA * spacing, RANDOM_SIGMA * spacing, NORMAL_SIGMA * spacing], (len(p), 1))
+    return p, normal, shading, s, rgba
+
+
+def faithful_splats(model: mujoco.MjModel, spacings: np.ndarray, geoms: np.ndarray, seed: int = 0
+                    ) -> FaithfulSplats:
+    """Splats of ``geoms`` (each with its spacing from :func:`geom_spacings`) in body frames. A box gets a grid
+    per face, graded from cells of its spacing at the edges and corners (so they stay sharp) to
+    :data:`BOX_INTERIOR` inside, each gaussian as wide as its cell (x :data:`TANGENT_SIGMA`) along the face's
+    axes; other geoms get area-uniform samples at their spacing; a mesh's splats are shaded with its
+    interpolated vertex normals. Planes are not splatted (:func:`splat_geoms`)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for g, spacing in zip(np.asarray(geoms, int), spacings, strict=True):
+        R = quat_matrices(np.asarray(model.geom_quat[g]))
+        pos = np.asarray(model.geom_pos[g], np.float64)
+        if int(model.geom_type[g]) == _T.mjGEOM_BOX:
+            p, rot, s, normal = _box_face_splats(np.asarray(model.geom_size[g], np.float64),
+                                                 max(float(spacing), BOX_INTERIOR), float(spacing))
+            quat = _mat_quats(R[None] @ rot)
+            p, normal = pos + p @ R.T, normal @ R.T
+            shading = normal
+            rgba = np.tile(geom_rgba(model, g), (len(p), 1))
+        else:
+            p, normal, shading, s, rgba = _random_geom_splats(model, int(g), float(spacing), rng)
+            quat = normal_quats(normal)
+        parts.append((np.full(len(p), g), p, quat, s, shading, rgba))
+    if not parts:
+        e3 = np.zeros((0, 3))
+        return FaithfulSplats(np.zeros(0, int), np.zeros(0, int), e3, np.zeros((0, 4)), e3, e3,
+                              np.zeros((0, 4), np.float32))
+    geom = np.concatenate([q[0] for q in parts])
+    return FaithfulSplats(np.asarray(model.geom_bodyid[geom], int), geom, *(np.concatenate([q[i] for q in parts])
+                                                                            for i in range(1, 5)),
+                          np.concatenate([q[5] for q in parts]).astype(np.float32))
+
+
+def splat_geoms(model: mujoco.MjModel, bodies: Sequence[int] | None = None,
+                geom_groups: Sequence[int] = (0, 1, 2)) -> np.ndarray:
+    """The visual geoms splats are made for: :func:`visual_geoms` without planes (an infinite ground is drawn
+    behind the splats by the mesh renderer instead, see ``twin.py``)."""
+    g = visual_geoms(model, geom_groups, bodies)
+    return g[model.geom_type[g] != _T.mjGEOM_PLANE]
+
+
+def budget_spacings(model: mujoco.MjModel, geoms: np.ndarray, spacings: np.ndarray, max_splats: int) -> np.ndarray:
+    """``spacings`` scaled up together so that the expected splat count of :func:`faithful_splats` stays under
+    ``max_splats`` (boxes are counted by their graded grids)."""
+    def count(sp: np.ndarray) -> float:
+        total = 0.0
+        for g, s in zip(geoms, sp, strict=True):
+            if int(model.geom_type[g]) == _T.mjGEOM_BOX:
+                half = np.asarray(model.geom_size[g], np.float64)
+                k = [len(_graded_cells(h, max(float(s), BOX_INTERIOR), float(s))[0]) for h in half]
+                total += 2 * (k[0] * k[1] + k[1] * k[2] + k[0] * k[2])
+            else:
+                total += max(1.0, geom_area(model, int(g)) / s ** 2)
+        return total
+
+    sp = np.asarray(spacings, np.float64).copy()
+    for _ in range(20):
+        c = count(sp)
+        if c <= max_splats:
+            break
+        sp *= np.sqrt(c / max_splats) * 1.02
+    return sp

@@ -37,6 +37,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import warp as wp
 
+from .lighting import (KIND_DIRECTIONAL, KIND_HEADLIGHT, KIND_POSITIONAL, L_AMB, L_ATT, L_COSCUT, L_DIFF, L_DIR,
+                       L_EXP, L_KIND, L_POS, L_SPEC, LIGHT_FIELDS, M_EMIT, M_SHINE, M_SPEC)
 from .sh import C0, C1, C2, C3
 
 if TYPE_CHECKING:
@@ -52,6 +54,7 @@ C2_0, C2_1, C2_2, C2_3, C2_4 = C2
 C3_0, C3_1, C3_2, C3_3, C3_4, C3_5, C3_6 = C3
 
 TILE = 16
+vec21 = wp.types.vector(length=LIGHT_FIELDS, dtype=wp.float32)  # one light (lighting.py's L_* fields)
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
@@ -94,16 +97,45 @@ def sh_color(sh: wp.array2d(dtype=wp.vec3), g: int, degree: int, d: wp.vec3) -> 
 
 
 @wp.func
-def diffuse_shade(normal: wp.vec3, bq: wp.quat, lights: wp.array(dtype=wp.vec4), ambient: float) -> float:
-    """Diffuse lighting of a surface splat with body-frame unit ``normal`` on a body turned by ``bq``: ambient
-    plus each directional light's diffuse term (``lights``: direction of travel xyz, intensity w), clamped to
-    [0.2, 1.5]. Splats without a normal (scans: their colours were captured under the real lights) are not lit."""
-    n = wp.quat_rotate(bq, normal)
-    shade = ambient
+def surface_shade(col: wp.vec3, normal: wp.vec3, p: wp.vec3, eye: wp.vec3, forward: wp.vec3, material: wp.vec3,
+                  lights: wp.array(dtype=vec21), ambient: float) -> wp.vec3:
+    """MuJoCo's (OpenGL's fixed-function) lighting of a surface point ``p`` with unit world ``normal`` and colour
+    ``col`` seen from ``eye`` (looking along ``forward``, the headlight's direction): emission and global ambient,
+    then per light ambient + diffuse + Blinn-Phong specular, attenuated and cut to its spot cone, clamped to
+    [0, 1]; ``lighting.shade`` is the same in NumPy. Splats without a normal (scans) are not lit."""
+    view = wp.normalize(eye - p)
+    out = col * (material[M_EMIT] + ambient)
     for i in range(lights.shape[0]):
-        light = lights[i]
-        shade += light[3] * wp.max(0.0, -(n[0] * light[0] + n[1] * light[1] + n[2] * light[2]))
-    return wp.clamp(shade, 0.2, 1.5)
+        r = lights[i]
+        kind = r[L_KIND]
+        att = float(1.0)
+        L = wp.vec3(0.0, 0.0, 0.0)
+        if kind == KIND_POSITIONAL:
+            to = wp.vec3(r[L_POS], r[L_POS + 1], r[L_POS + 2]) - p
+            dist = wp.length(to)
+            L = to / wp.max(dist, 1e-12)
+            att = 1.0 / (r[L_ATT] + r[L_ATT + 1] * dist + r[L_ATT + 2] * dist * dist)
+            if r[L_COSCUT] > -1.0:
+                c = -(L[0] * r[L_DIR] + L[1] * r[L_DIR + 1] + L[2] * r[L_DIR + 2])
+                if c >= r[L_COSCUT]:
+                    att = att * wp.pow(wp.max(c, 0.0), r[L_EXP])
+                else:
+                    att = 0.0
+        elif kind == KIND_HEADLIGHT:
+            L = -forward
+        else:
+            L = -wp.vec3(r[L_DIR], r[L_DIR + 1], r[L_DIR + 2])
+        if att > 0.0:
+            ndl = wp.dot(normal, L)
+            lit = wp.vec3(r[L_AMB], r[L_AMB + 1], r[L_AMB + 2])
+            spec = float(0.0)
+            if ndl > 0.0:
+                lit = lit + ndl * wp.vec3(r[L_DIFF], r[L_DIFF + 1], r[L_DIFF + 2])
+                ndh = wp.max(wp.dot(normal, wp.normalize(L + view)), 0.0)
+                if material[M_SPEC] > 0.0:
+                    spec = material[M_SPEC] * wp.pow(ndh, material[M_SHINE])
+            out = out + att * (wp.cw_mul(col, lit) + spec * wp.vec3(r[L_SPEC], r[L_SPEC + 1], r[L_SPEC + 2]))
+    return wp.vec3(wp.clamp(out[0], 0.0, 1.0), wp.clamp(out[1], 0.0, 1.0), wp.clamp(out[2], 0.0, 1.0))
 
 
 # One projected gaussian: centre (x, y) in pixels, conic (A, B, C) of the blurred 2D covariance,
@@ -131,7 +163,9 @@ def project(
     far: float,
     eps2d: float,
     normals: wp.array(dtype=wp.vec3),
+    materials: wp.array(dtype=wp.vec3),
     shaded: int,
+    cull: int,
     # Data in:
     poses: wp.array2d(dtype=wp.transform),
     cams: wp.array(dtype=vec17),
@@ -139,7 +173,7 @@ def project(
     height: int,
     tiles_x: int,
     tiles_y: int,
-    lights: wp.array(dtype=wp.vec4),
+    lights: wp.array(dtype=vec21),
     ambient: float,
     # Data out:
     out: wp.array2d(dtype=vec12),
@@ -169,6 +203,10 @@ def project(
     op = opacities[g]
     if z < near or z > far or op < ALPHA_MIN:
         return
+    if cull != 0:  # a surface splat seen from behind is culled, as the mesh renderer culls back faces
+        if wp.length_sq(normals[g]) > 0.0:
+            if wp.dot(wp.quat_rotate(q_world, wp.vec3(0.0, 0.0, 1.0)), cam_world - p_world) < 0.0:
+                return
     fx = cv[V_FX]
     fy = cv[V_FY]
     cx = cv[V_CX]
@@ -220,8 +258,10 @@ def project(
     col = sh_color(sh, g, degree, dirn)
     if shaded != 0:
         normal = normals[g]
-        if wp.length_sq(normal) > 0.0:  # lit surface colours saturate per splat, as a mesh renderer's fragments
-            col = wp.min(col * diffuse_shade(normal, bq, lights, ambient), wp.vec3(1.0, 1.0, 1.0))
+        if wp.length_sq(normal) > 0.0:  # lit surface colours saturate per splat, as a mesh renderer's vertices
+            forward = wp.vec3(cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])  # the camera's z axis in the world
+            col = surface_shade(col, wp.quat_rotate(bq, normal), p_world, cam_world, forward, materials[g],
+                                lights, ambient)
     rec = vec12()
     rec[P_X] = mx
     rec[P_Y] = my
@@ -704,7 +744,7 @@ class SplatRasterizer:
 
     def __init__(self, splats: Splats, body: np.ndarray | None = None, device: str | None = None,
                  near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, per_pixel: bool | None = None,
-                 normals: np.ndarray | None = None):
+                 normals: np.ndarray | None = None, materials: np.ndarray | None = None, cull_back: bool = False):
         from .splats import Splats
 
         if not isinstance(splats, Splats):
@@ -731,12 +771,20 @@ class SplatRasterizer:
         self.sh = wp.array(splats.sh, dtype=wp.vec3, device=d)
         self.body = wp.array(body, dtype=int, device=d)
         self.shaded = normals is not None
+        self.cull = bool(cull_back) and self.shaded  # splats with a normal, seen from behind, are not drawn
         if self.shaded:
             normals = np.asarray(normals, np.float32)
             if normals.shape != (self.n, 3):
                 raise ValueError(f"normals must be ({self.n}, 3), got {normals.shape}")
             normals = normals[self.order]
         self.normals = wp.array(normals if self.shaded else np.zeros((1, 3), np.float32), dtype=wp.vec3, device=d)
+        if materials is None:  # no specular, no emission
+            materials = np.zeros((self.n, 3), np.float32)
+        materials = np.asarray(materials, np.float32)
+        if materials.shape != (self.n, 3):
+            raise ValueError(f"materials must be ({self.n}, 3), got {materials.shape}")
+        materials = np.ascontiguousarray(materials[self.order]) if self.n else np.zeros((1, 3), np.float32)
+        self.materials = wp.array(materials, dtype=wp.vec3, device=d)
         self.set_lights(1.0)
         self._buffers: dict[str, wp.array] = {}
         self._key_capacity = -1
@@ -750,16 +798,29 @@ class SplatRasterizer:
 
     def set_lights(self, ambient: float, directions: np.ndarray | None = None,
                    intensities: np.ndarray | None = None) -> None:
-        """The lights that shade splats given ``normals``: an ambient term and directional lights (unit
-        world directions the light travels (L, 3), diffuse intensities (L,))."""
+        """Simple lights for splats given ``normals``: an ambient term and directional white lights (unit world
+        directions the light travels (L, 3), diffuse intensities (L,)), no specular."""
         d = np.zeros((0, 3), np.float32) if directions is None else np.asarray(directions, np.float32).reshape(-1, 3)
         k = np.zeros(0, np.float32) if intensities is None else np.asarray(intensities, np.float32).reshape(-1)
         if len(k) != len(d):
             raise ValueError(f"{len(d)} light directions but {len(k)} intensities")
-        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-        rows = np.concatenate([d, k[:, None]], axis=1) if len(d) else np.zeros((1, 4), np.float32)
+        rows = np.zeros((len(d), LIGHT_FIELDS), np.float32)
+        rows[:, L_KIND] = KIND_DIRECTIONAL
+        rows[:, L_DIR:L_DIR + 3] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        rows[:, L_DIFF:L_DIFF + 3] = k[:, None]
+        rows[:, L_ATT] = 1.0
+        rows[:, L_COSCUT] = -1.0
+        self.set_light_rows(rows, ambient)
+
+    def set_light_rows(self, rows: np.ndarray, ambient: float = 0.0) -> None:
+        """The lights that shade splats given ``normals``: ``lighting.light_rows`` rows (L, LIGHT_FIELDS) (the
+        headlight, directional and spot lights, with colours, attenuation and cones) and a global ambient."""
+        rows = np.asarray(rows, np.float32).reshape(-1, LIGHT_FIELDS) if np.size(rows) else np.zeros((0, LIGHT_FIELDS))
+        if not len(rows):  # Warp arrays are not empty: one light that adds nothing
+            rows = np.zeros((1, LIGHT_FIELDS), np.float32)
+            rows[0, L_KIND], rows[0, L_ATT], rows[0, L_COSCUT] = KIND_DIRECTIONAL, 1.0, -1.0
         self.ambient = float(ambient)
-        self.lights = wp.array(rows.astype(np.float32), dtype=wp.vec4, device=self.device)
+        self.lights = wp.array(np.ascontiguousarray(rows, np.float32), dtype=vec21, device=self.device)
 
     def _buffer(self, name: str, shape: tuple, dtype: type) -> wp.array:
         a = self._buffers.get(name)
@@ -816,7 +877,7 @@ class SplatRasterizer:
         total = self._buffer("total", (1,), int)
         wp.launch(project, dim=(V, n), device=d, inputs=[
             self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree,
-            self.near, self.far, self.eps2d, self.normals, int(self.shaded),
+            self.near, self.far, self.eps2d, self.normals, self.materials, int(self.shaded), int(self.cull),
             poses, cams, width, height, tiles_x, tiles_y, self.lights, self.ambient,
             proj, rect, counts])
         wp.utils.array_scan(counts, offsets, inclusive=False)

@@ -12,9 +12,13 @@ Depth is z depth in metres in every mode, and :data:`NO_DEPTH` (0) where nothing
 far plane, and what the splat rasterizer leaves empty, both read as 0: "no data", as depth cameras write it).
 
 Splats are stored in their body's frame and posed every frame from ``data.xpos``/``data.xquat``
-(SH colour turns with the body). Splats made from meshes carry the surface colour and normal and are lit
-in the rasterizer each frame by the scene's lights (so a turning link darkens and brightens as its mesh
-would); their colours follow the geoms' rgba, so a scene's colour randomization shows in splat mode too.
+(SH colour turns with the body). Splats made from meshes (``meshsplat.faithful_splats``: graded grids on box
+faces that keep edges sharp, samples elsewhere, each geom as fine as the cameras rendering in splat mode see it)
+carry the surface colour, normal and material and are lit in the rasterizer each frame and view with MuJoCo's
+lighting model (:mod:`dostwins.render.lighting`: headlight and scene lights, ambient, diffuse, specular, spot
+cones), their back faces culled; their colours follow the geoms' rgba, so a scene's colour randomization shows
+in splat mode too. In splat mode they are composited by depth onto the backdrop MuJoCo draws for the scene's
+planes alone (the infinite floor and the empty background), which splats cannot cover.
 
 A scene's appearance calibration (:mod:`dostwins.scene.appearance`) maps each camera's rendered colours to the
 real camera's (its light scales are in the compiled model already). A world camera with a ``background`` photo
@@ -38,6 +42,7 @@ from ..scene.appearance import ColourTransform
 from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
 from .background import Background, scene_backgrounds
+from .lighting import light_rows
 from .mesh import MeshRenderer
 from .splats import SH_C0, Splats, read_ply
 
@@ -46,7 +51,8 @@ if TYPE_CHECKING:
     from .raster import Views
 
 DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
-DEFAULT_MAX_SPLATS = 100_000
+DEFAULT_MAX_SPLATS = 150_000
+SPLAT_OPACITY = 0.99  # opacity of the splats made from meshes (x the geom's alpha)
 NO_DEPTH = 0.0  # the depth (metres) of a pixel where nothing is seen, in every render mode
 
 
@@ -88,40 +94,71 @@ def scan_splats(scene: Scene, nominal: mujoco.MjData | None = None) -> list[tupl
 @dataclass
 class MadeSplats:
     """Splats made from meshes, in body frames: their colours are the surfaces' own (unlit), ``normals`` the
-    body-frame surface normals the rasterizer shades them with, frame by frame."""
+    body-frame surface normals the rasterizer shades them with, frame by frame, ``materials`` their geoms'
+    (specular, shininess exponent, emission)."""
     splats: Splats
     body: np.ndarray
     geom: np.ndarray
     normals: np.ndarray
+    materials: np.ndarray
 
     def __len__(self) -> int:
         return len(self.splats)
 
-    def lit(self, scene: Scene, data: mujoco.MjData | None = None) -> Splats:
+    def lit(self, scene: Scene, data: mujoco.MjData | None = None, camera: str | None = None) -> Splats:
         """The splats with their colour shaded once by the scene's lights at the body poses of ``data`` (default
-        the nominal pose), for renderers without per-frame lighting."""
+        the nominal pose) as ``camera`` sees them (the headlight and highlights follow the camera; default the
+        model's first camera), for renderers without per-frame lighting."""
+        from .lighting import light_rows, shade
+
+        model = scene.model
         data = scene.nominal_data() if data is None else data
-        world = np.einsum("nij,nj->ni", np.asarray(data.xmat).reshape(-1, 3, 3)[self.body], self.normals)
+        R = np.asarray(data.xmat).reshape(-1, 3, 3)[self.body]
+        world = np.einsum("nij,nj->ni", R, self.normals)
+        points = np.asarray(data.xpos)[self.body] + np.einsum("nij,nj->ni", R, self.splats.means)
+        cam = 0 if camera is None else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if model.ncam and cam >= 0:
+            eye, forward = data.cam_xpos[cam], -np.asarray(data.cam_xmat[cam]).reshape(3, 3)[:, 2]
+        else:  # no camera: seen from straight above
+            eye, forward = np.array([0.0, 0.0, 10.0]), np.array([0.0, 0.0, -1.0])
         out = self.splats.subset(np.arange(len(self.splats)))
-        shade = lambert(scene.model, world, data)[:, None]
-        out.sh[:, 0] = (np.clip(self.splats.rgb * shade, 0.0, 1.0) - 0.5) / SH_C0
+        rows, ambient = light_rows(model, data)
+        out.sh[:, 0] = (shade(self.splats.rgb, points, world, self.materials, rows, ambient, eye, forward)
+                        - 0.5) / SH_C0
         return out
 
 
 def mesh_splats(scene: Scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
-                max_splats: int = DEFAULT_MAX_SPLATS) -> MadeSplats:
-    """Splats made from the visual geoms of ``bodies``, in body frames, with their geoms and normals."""
-    from .meshsplat import sample_surfaces, splats_from_samples
+                max_splats: int = DEFAULT_MAX_SPLATS, cameras: dict[str, ImageSize] | None = None,
+                opacity: float = SPLAT_OPACITY) -> MadeSplats:
+    """Splats made from the visual geoms of ``bodies`` (planes left to the backdrop), in body frames, with their
+    geoms, shading normals and materials: each geom at the spacing that ``cameras`` (model camera name -> size;
+    default every camera of the scene at its size) see about one pixel apart at the nominal pose, at most
+    ``spacing``, all coarser together if that exceeds ``max_splats`` (``meshsplat.faithful_splats``)."""
+    from .lighting import geom_materials
+    from .meshsplat import budget_spacings, faithful_splats, geom_spacings, splat_geoms
 
     model = scene.model
-    samples = sample_surfaces(model, spacing, bodies=bodies, max_samples=max_splats)
-    if not len(samples):
+    cameras = dict(scene.cameras) if cameras is None else cameras
+    geoms = splat_geoms(model, bodies)
+    data = scene.nominal_data()
+    seen = []  # what each camera sees at the nominal pose, and how near
+    look = MeshRenderer(model, cameras)
+    try:
+        for c, sz in cameras.items():
+            pixel = 2.0 * np.tan(np.radians(model.cam_fovy[model.camera(c).id]) / 2.0) / image_size(sz, c).height
+            seen.append((look.segmentation(data, c), look.depth(data, c, empty=np.inf), pixel))
+    finally:
+        look.close()
+    spacings = budget_spacings(model, geoms, geom_spacings(model, geoms, seen, spacing), max_splats)
+    f = faithful_splats(model, spacings, geoms)
+    if not len(f):
         empty = Splats(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 1, 3)))
-        return MadeSplats(empty, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32))
-    parts = splats_from_samples(samples)
-    order = np.concatenate([np.flatnonzero(samples.body == b) for b, _ in parts])
-    return MadeSplats(Splats.concat([s for _, s in parts]), samples.body[order].astype(np.int32),
-                      samples.geom[order].astype(np.int32), samples.normals[order].astype(np.float32))
+        return MadeSplats(empty, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32),
+                          np.zeros((0, 3), np.float32))
+    splats = Splats.from_rgb(f.means, f.quats, f.scales, opacity * f.rgba[:, 3], f.rgba[:, :3])
+    return MadeSplats(splats, f.body.astype(np.int32), f.geom.astype(np.int32), f.normals.astype(np.float32),
+                      geom_materials(model, f.geom))
 
 
 def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int) -> Views:
@@ -131,27 +168,6 @@ def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width:
     K = intrinsics_matrix(model, camera, width, height)
     return Views(opencv_rotation(data, camera)[None], data.cam_xpos[camera][None].copy(),
                  np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]]), np.zeros(1, np.int32))
-
-
-def scene_lights(model: mujoco.MjModel, data: mujoco.MjData | None = None) -> tuple[float, np.ndarray, np.ndarray]:
-    """The lighting splats made from meshes get, as (ambient, directions (L, 3), diffuse intensities (L,)):
-    the headlight's ambient plus half its diffuse and every light's ambient as one term; each light as a
-    directional one along its unit world direction (``data.light_xdir``; the model's ``light_dir`` without data)."""
-    ambient = float(np.mean(model.vis.headlight.ambient)) + 0.5 * float(np.mean(model.vis.headlight.diffuse))
-    ambient += float(np.sum(np.mean(model.light_ambient, axis=1))) if model.nlight else 0.0
-    dirs = np.asarray(data.light_xdir if data is not None else model.light_dir, np.float64).reshape(-1, 3)
-    dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-9)
-    return ambient, dirs, np.mean(model.light_diffuse, axis=1) if model.nlight else np.zeros(0)
-
-
-def lambert(model: mujoco.MjModel, normals: np.ndarray, data: mujoco.MjData | None = None) -> np.ndarray:
-    """The diffuse shading factor of :func:`scene_lights` per world normal, clamped to [0.2, 1.5] (what the
-    rasterizer computes per splat each frame)."""
-    ambient, dirs, diffuse = scene_lights(model, data)
-    shade = np.full(len(normals), ambient)
-    for d, k in zip(dirs, diffuse):
-        shade += k * np.maximum(0.0, normals @ -d)
-    return np.clip(shade, 0.2, 1.5)
 
 
 class TwinRenderer:
@@ -183,6 +199,7 @@ class TwinRenderer:
         self._device, self._spacing, self._max = device, spacing, max_splats
         self._with_depth = depth  # splat frames also compute depth (else only when depth() asks)
         self._raster = None
+        self._backdrop, self._backdrop_hide = False, np.zeros(0, np.int32)
         self._splats: SceneSplats | None = None
         self._hidden = np.zeros(0, np.int32)
         self._last: tuple | None = None
@@ -200,12 +217,19 @@ class TwinRenderer:
         geom = [np.full(len(s), -1, np.int32) for _, s in scans]
         rgba = [np.ones((len(s), 4), np.float32) for _, s in scans]
         normals = [np.zeros((len(s), 3), np.float32) for _, s in scans]  # scans carry their real lighting
+        materials = [np.zeros((len(s), 3), np.float32) for _, s in scans]
         if "splat" in self.modes.values():
             others = [b for b in range(self.model.nbody) if b not in scanned]
-            made = mesh_splats(self.scene, others, self._spacing, self._max)
+            splat_cams = {c: sz for c, sz in self.sizes.items() if self.modes[c] == "splat"}
+            made = mesh_splats(self.scene, others, self._spacing, self._max, cameras=splat_cams)
             if len(made):  # the geoms' rgba now: colour changes are applied relative to it
                 parts, body, geom = parts + [made.splats], body + [made.body], geom + [made.geom]
                 rgba, normals = rgba + [self.model.geom_rgba[made.geom].astype(np.float32)], normals + [made.normals]
+                materials = materials + [made.materials]
+            # the infinite ground (planes) is drawn behind the splats by the mesh renderer
+            planes = self.model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
+            self._backdrop_hide = np.flatnonzero(~planes).astype(np.int32)
+            self._backdrop = bool(planes.any())
         if not sum(len(p) for p in parts):  # hybrid without scans: the meshes are the whole picture
             self.modes = {c: "mesh" if m == "hybrid" else m for c, m in self.modes.items()}
             return
@@ -218,13 +242,16 @@ class TwinRenderer:
         self._rgba_now: np.ndarray | None = None
         self._lights: bytes | None = None
         self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device,
-                                       normals=np.concatenate(normals) if self._generated.any() else None)
+                                       normals=np.concatenate(normals) if self._generated.any() else None,
+                                       materials=np.concatenate(materials), cull_back=True)
 
     def _light_key(self, data: mujoco.MjData) -> bytes:
-        """Everything :func:`scene_lights` reads, as one key."""
+        """Everything :func:`lighting.light_rows` reads, as one key."""
         m, head = self.model, self.model.vis.headlight
         return b"".join(np.asarray(x, np.float64).tobytes() for x in (
-            data.light_xdir, m.light_diffuse, m.light_ambient, head.ambient, head.diffuse))
+            data.light_xdir, data.light_xpos, m.light_diffuse, m.light_ambient, m.light_specular, m.light_active,
+            m.light_attenuation, m.light_cutoff, m.light_exponent, head.ambient, head.diffuse, head.specular,
+            head.active))
 
     def _update_colors(self) -> None:
         """Splats made from meshes take the geoms' current rgba (scenes randomize colours per episode)."""
@@ -251,18 +278,27 @@ class TwinRenderer:
         self._update_colors()
         if self._raster.shaded and self._lights != lights:  # scenes randomize the lights per episode
             self._lights = lights
-            self._raster.set_lights(*scene_lights(self.model, data))
+            self._raster.set_light_rows(*light_rows(self.model, data))
         w, h = self.sizes[camera].width, self.sizes[camera].height
         views = camera_views(self.model, data, mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera), w, h)
         mesh_depth = mesh_rgb = None
         if self.modes[camera] == "hybrid":
             mesh_rgb = self.mesh.rgb(data, camera, hide=self._hidden).astype(np.float32)[None] / 255.0
             mesh_depth = self.mesh.depth(data, camera, hide=self._hidden, empty=np.inf)[None]
+        elif self._backdrop:
+            mesh_rgb, mesh_depth = (x[None] for x in self.backdrop(data, camera))
         f = self._raster.render(views, w, h, body_pos=data.xpos, body_quat=data.xquat,
                                 mesh_depth=mesh_depth, mesh_rgb=mesh_rgb, depth=depth)
         out = (f.rgb_uint8()[0], None if f.depth is None else f.depth[0])
         self._last = (key, out)
         return out
+
+    def backdrop(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """What the splats of a splat-mode camera are composited onto: the mesh render of the scene's planes
+        alone (the infinite ground, its lighting and the empty background MuJoCo clears to), as (float32 RGB
+        (H, W, 3) in [0, 1], z depth (H, W) in metres, inf where no plane is seen)."""
+        rgb = self.mesh.rgb(data, camera, hide=self._backdrop_hide).astype(np.float32) / 255.0
+        return rgb, self.mesh.depth(data, camera, hide=self._backdrop_hide, empty=np.inf)
 
     # ---- the MeshRenderer interface
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:

@@ -48,21 +48,23 @@ def test_splat_mode_through_the_env_follows_colour_randomization():
 
 def test_made_splats_are_lit_each_frame():
     """In splat mode the rasterizer lights the splats made from meshes from their normals, at the bodies'
-    current poses: the same image as colours baked at that pose (MadeSplats.lit), and not the image of colours
-    baked at the nominal pose once the cube has turned."""
+    current poses: the same image as colours baked at that pose (MadeSplats.lit, drawn over the same backdrop
+    with the same back faces culled), and not the image of colours baked at the nominal pose once the cube has
+    turned."""
     from dostwins.render.raster import SplatRasterizer
     from dostwins.render.twin import camera_views, mesh_splats
 
     scene = TwinEnv("pick_cube", render_mode="mesh", image_size=ImageSize(height=64, width=64)).scene
     size = ImageSize(height=64, width=64)
     twin = TwinRenderer(scene, {"front": size}, "splat")
-    made = mesh_splats(scene, list(range(scene.model.nbody)))
+    made = mesh_splats(scene, list(range(scene.model.nbody)), cameras={"front": size})
     cam = scene.model.camera("front").id
 
-    def baked(splats, data):
-        f = SplatRasterizer(splats, body=made.body, device="cpu").render(
+    def baked(splats, data):  # default lights: ambient 1, so the baked colours as they are
+        rgb, depth = twin.backdrop(data, "front")
+        f = SplatRasterizer(splats, body=made.body, device="cpu", normals=made.normals, cull_back=True).render(
             camera_views(scene.model, data, cam, size.width, size.height), size.width, size.height,
-            body_pos=data.xpos, body_quat=data.xquat)
+            body_pos=data.xpos, body_quat=data.xquat, mesh_depth=depth[None], mesh_rgb=rgb[None])
         return f.rgb_uint8()[0].astype(float)
 
     data = scene.nominal_data()

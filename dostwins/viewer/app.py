@@ -109,4 +109,6 @@ def open_viewer(target: str | Path | Target, opts: ViewerOptions | None = None) 
     opts = opts or ViewerOptions()
     if opts.policy and t.kind != "scene":
         raise ValueError(f"--policy: live mode runs on a scene, not on {t.kind} {t.path}")
+    if opts.policy and not opts.policy.startswith(("http://", "https://")) and not Path(opts.policy).is_dir():
+        raise ValueError(f"--policy {opts.policy}: neither an http(s):// URL nor a checkpoint folder")
     return Viewer(t, opts)

@@ -99,10 +99,11 @@ class Timeline:
         """Show step ``t`` (clipped to the episode; worker thread)."""
         import time
 
-        self.t = int(np.clip(t, 0, self.steps - 1))
-        self._show(self.t)
+        t = int(np.clip(t, 0, self.steps - 1))
+        self._show(t)
+        self.t = t  # once shown (what a reader of ``t`` may look at is drawn)
         self._last = time.monotonic()
-        self.slider.value = self.t
+        self.slider.value = t
 
     def toggle(self) -> None:
         self.pause() if self.playing else self.start()

@@ -10,6 +10,7 @@ from pathlib import Path
 from ..scene.appearance import COLOUR_MODELS
 from ..scene.spec import RENDER_MODES
 from .appearance import AppearanceFit, AppearanceOptions
+from .outputs import check_output
 
 
 def add_appearance(sub: argparse._SubParsersAction) -> None:
@@ -70,6 +71,7 @@ def _appearance(args: argparse.Namespace) -> int:
     scene = _scene_path(args.scene)
     if args.out.suffix != ".toml":
         raise ValueError(f"--out {args.out}: an appearance file is a .toml")
+    check_output(args.out, "--out")
     episodes = open_episodes(args.episodes)
     twin = TwinAtStates(episodes, scene, args.render_mode)
     try:

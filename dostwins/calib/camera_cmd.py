@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from .board import DEFAULT_BOARD
+from .outputs import check_output
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_DPI = 300
@@ -41,6 +42,7 @@ def _board(args: argparse.Namespace) -> int:
     printed = printed_board(spec, dpi=dpi, size=tuple(args.size) if args.size else None, margin=args.margin)
     if not args.out.suffix.lower() == ".png":
         raise ValueError(f"--out {args.out}: the board is written as a .png")
+    check_output(args.out, "--out")
     write_board_png(printed, spec, args.out)
     h, w = printed.image.shape
     pw, ph = printed.paper_mm
@@ -122,6 +124,9 @@ def _camera(args: argparse.Namespace) -> int:
     from .transforms import from_pos_quat
 
     board = parse_board(args.board)
+    if args.out.suffix != ".toml":
+        raise ValueError(f"--out {args.out}: a camera calibration file is a .toml (e.g. calibration/<cell>/front.toml)")
+    check_output(args.out, "--out")
     images = image_files(args.images)
     states = mount = None
     if args.robot_states is not None or args.robot is not None or args.scene is not None:

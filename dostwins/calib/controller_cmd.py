@@ -8,6 +8,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .outputs import check_output
+
 LOG_FORMATS = ("Logs: CSV/NPZ with columns t, q_cmd.<joint>, q_meas.<joint> for every arm joint (optional "
                "q_cmd.gripper/q_meas.gripper as 0 closed..1 open, qd_meas.<joint> velocities), a Dexdata episode "
                "(jsonl/<episode>.jsonl, state = measured joints + gripper, action = commanded joints + gripper, "
@@ -80,6 +82,9 @@ def _excite(args: argparse.Namespace) -> int:
 
     if args.out.suffix != ".csv":
         raise ValueError(f"--out {args.out}: the trajectory is a .csv (its JSON goes beside it)")
+    check_output(args.out, "--out")
+    if args.record is not None:
+        check_output(args.record, "--record")
     if args.record is None and (args.calibration or args.perturb is not None or args.noise):
         raise ValueError("--calibration, --perturb and --noise go with --record")
     if args.calibration and args.perturb is not None:
@@ -128,7 +133,7 @@ def add_controller(sub: argparse._SubParsersAction) -> None:
                                    "joint kp, kv, damping, armature, friction loss; the gripper's kp, kv; one "
                                    "delay) fitted so the replayed joints match the measured ones (mujoco.sysid, "
                                    "bounded least squares). Writes the calibration file OUT and OUT's stem + "
-                                   ".fit.json (values, 95%% intervals, what the data did not excite, RMSE before "
+                                   ".fit.json (values, 95% intervals, what the data did not excite, RMSE before "
                                    "and after on training and held-out segments, time taken).",
                        epilog=f"{LOG_FORMATS} kv and damping act alike (-c*qdot): with both in --fit, kv carries "
                               f"their sum and damping stays nominal. Progress goes to stderr; Ctrl-C stops "
@@ -164,8 +169,11 @@ def add_controller(sub: argparse._SubParsersAction) -> None:
 
 
 def _controller(args: argparse.Namespace) -> int:
-    from .controller import ControllerCalibConfig, calibrate_controller, fit_json_path
+    from .controller import ControllerCalibConfig, calibrate_controller, fit_json_path, rmse_factor
 
+    check_output(args.out, "--out")
+    if args.report is not None:
+        check_output(args.report, "--report", folder=True)
     cfg = ControllerCalibConfig(robot=args.robot, scene=args.scene, fit=tuple(args.fit), holdout=args.holdout,
                                 seed=args.seed, segment_s=args.segment, max_iters=args.max_iters,
                                 max_delay_s=args.max_delay, joints=args.joints, threads=args.threads)
@@ -180,7 +188,13 @@ def _controller(args: argparse.Namespace) -> int:
     for part in ("train", "holdout"):
         if a[part]["after"] is not None and a[part]["factor"] is not None:
             print(f"{part} joint RMSE: {a[part]['before']:.4g} -> {a[part]['after']:.4g} rad "
-                  f"({a[part]['factor']:.1f}x)")
+                  f"({rmse_factor(a[part]['factor'])})")
+    h = a["holdout"]
+    if doc["holdout_rmse_factor"] is not None and h["after"] > h["before"]:
+        print(f"warning: the calibrated twin tracks the held-out segments worse than the nominal one ({h['before']:.4g}"
+              f" -> {h['after']:.4g} rad): the training logs do not move the joints as the held-out ones do, or the "
+              f"twin differs from the cell in what calibration does not fit (contacts, objects); see the report "
+              f"before a scene names {args.out}", file=sys.stderr)
     print(f"wrote {args.out}, {fit_json_path(args.out)}" + (f", {doc['report']}" if "report" in doc else ""),
           file=sys.stdout)
     return 0

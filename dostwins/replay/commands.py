@@ -7,6 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..calib.outputs import check_output
 from ..scene.spec import RENDER_MODES
 from .options import MODES, ReplayOptions, Thresholds
 
@@ -86,6 +87,9 @@ def _replay(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     src: Path = args.episode
+    check_output(args.out, "--out", folder=True)
+    if args.rrd:
+        check_output(args.rrd, "--rrd")
     if src.is_dir():
         from .dataset import replay_dataset, summary_table
 

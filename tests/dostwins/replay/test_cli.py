@@ -79,6 +79,13 @@ def test_bad_input_is_one_line_and_exit_2(twin_dataset, tmp_path, capsys):
         (["replay", str(episode(twin_dataset)), "--out", str(tmp_path / "o"), "--joint-threshold", "0"],
          r"threshold joint_rad must be > 0"),
         (["replay", str(twin_dataset), "--out", str(tmp_path / "o"), "--rrd", "x.rrd"], r"--rrd: a dataset's"),
+        # outputs that cannot be written: refused before the replay, not an OSError reported as a bug
+        (["replay", str(episode(twin_dataset)), "--out", str(twin_dataset / "meta.json")],
+         r"--out .*meta\.json: a file is there; give a folder"),
+        (["replay", str(twin_dataset), "--out", str(twin_dataset / "meta.json" / "o")],
+         r"--out .*meta\.json is a file, not a folder"),
+        (["replay", str(episode(twin_dataset)), "--out", str(tmp_path / "o"), "--rrd", str(tmp_path)],
+         r"--rrd .*: a folder is there; give a file name"),
     ]
     for argv, msg in cases:
         assert main(argv) == 2, argv

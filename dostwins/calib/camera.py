@@ -299,6 +299,9 @@ def calibrate_camera(images: list[Path], board: BoardSpec, terms: int = DEFAULT_
             states.pose_of(p)  # every picture has its row before anything is computed
     size, found, skipped = detect_all(images, board, progress)
     if len(found) < MIN_IMAGES:
+        if not skipped:
+            raise ValueError(f"the board ({board.text}) is found in all {len(images)} pictures given, at least "
+                             f"{MIN_IMAGES} are needed: take more (15-30)")
         names = ", ".join(s.path.name for s in skipped[:5]) + (", ..." if len(skipped) > 5 else "")
         raise ValueError(f"the board ({board.text}) is found in {len(found)} of {len(images)} pictures, at least "
                          f"{MIN_IMAGES} are needed (not found: {names}); is it the board that was printed?")

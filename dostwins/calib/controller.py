@@ -191,8 +191,15 @@ def calibrate_controller(logs: list[str | Path], out: str | Path, cfg: Controlle
         f = doc["holdout_rmse_factor"]
         print(f"calibrate controller: wrote {out} and {fit_json_path(out).name}"
               + (f"; held-out joint RMSE {arm_rmse['holdout']['before']:.3g} -> {arm_rmse['holdout']['after']:.3g} "
-                 f"rad ({f:.1f}x)" if hold else "") + f"; {seconds:.0f} s", file=stream, flush=True)
+                 f"rad ({rmse_factor(f)})" if hold else "") + f"; {seconds:.0f} s", file=stream, flush=True)
     return doc
+
+
+def rmse_factor(factor: float | None) -> str:
+    """An RMSE factor (before over after) as the terminal says it: ``384.0x``, or ``3.2x worse`` below 1."""
+    if factor is None:
+        return "exact"
+    return f"{factor:.1f}x" if factor >= 1 else f"{1 / factor:.3g}x worse" if factor > 0 else "worse"
 
 
 def _finite(o: Any) -> Any:

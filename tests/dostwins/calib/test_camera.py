@@ -296,7 +296,8 @@ def test_bad_pictures_are_one_line_errors(fixed, tmp_path, capsys):
              ([str(tmp_path / "missing.png")], "missing.png: no such image"),
              ([str(tmp_path / "none")], "none: no such image"),
              ([*map(str, pictures.paths), "--board", "charuco:7x5,square=0.04,marker=0.03,dict=5X5_50"],
-              "found in 0 of 8 pictures")]
+              "found in 0 of 8 pictures"),
+             ([*map(str, pictures.paths[:2])], "found in all 2 pictures given, at least 4 are needed: take more")]
     (tmp_path / "none").mkdir()
     cases[3] = ([str(tmp_path / "none")], "none: no pictures in the folder")
     for args, message in cases:

@@ -190,6 +190,31 @@ def test_cli_and_a_clean_interrupt(short_logs, tmp_path, capsys, monkeypatch):
     assert "interrupted" in capsys.readouterr().err and not out2.exists() and not fit_json_path(out2).exists()
 
 
+def test_help_says_the_interval_plainly(capsys):
+    with pytest.raises(SystemExit):
+        main(["calibrate", "controller", "--help"])
+    text = capsys.readouterr().out
+    assert "95% intervals" in " ".join(text.split()) and "%%" not in text
+
+
+def test_a_fit_worse_on_the_held_out_log_is_said(nominal, short_logs, tmp_path, capsys):
+    """Training segments from the perturbed cell, the held-out one from a nominal cell: the calibrated twin tracks
+    the held-out segment worse than the nominal twin, and the terminal says so rather than "0.0x"."""
+    _truth, path = short_logs
+    traj = design(ExciteConfig(seconds=1.6, rate=500.0, seed=4, joints=("joint2", "joint4")), nominal)
+    other = write_csv(record_log(traj, nominal, noise_std=1e-5, seed=3), tmp_path / "nominal_cell.csv")
+    assert split_segments(5, 0.2, 0)[1] == [4]  # the held-out segment is the nominal cell's log
+    out = tmp_path / "panda.toml"
+    assert main(["calibrate", "controller", str(path), str(other), "--robot", "panda", "--fit", "kp,delay",
+                 "--joints", "joint2,joint4", "--segment", "1.5", "--holdout", "0.2", "--max-iters", "6",
+                 "--out", str(out), "-q"]) == 0
+    captured = capsys.readouterr()
+    doc = json.loads(fit_json_path(out).read_text())
+    assert doc["segments"]["holdout"] == [4] and doc["holdout_rmse_factor"] < 1
+    assert "x worse)" in captured.out and "(0.0x)" not in captured.out
+    assert "warning: the calibrated twin tracks the held-out segments worse than the nominal one" in captured.err
+
+
 @pytest.mark.slow
 def test_full_recovery_panda_60s_at_500hz(nominal, tmp_path):
     """The issue's figure: a perturbed Panda cell, 60 s of 500 Hz excitation logs; every excited parameter within

@@ -275,7 +275,7 @@ def write_trajectory(traj: Trajectory, path: str | Path, robot: RobotSpec) -> tu
     order = [traj.names.index(n) if n in traj.names else -1 for n in layout]
     rows = np.concatenate([traj.q_cmd, np.ones((len(traj.t), 1))], axis=1)[:, order]  # no gripper column: open
     doc = {"format": "dostwins-excitation", "version": 1, "robot": robot.name, "controller": "joint",
-           "fps": traj.rate, "action_names": controller_names(robot), "action_meaning": "absolute",
+           "fps": float(f"{traj.rate:.9g}"), "action_names": controller_names(robot), "action_meaning": "absolute",
            **{k: v for k, v in traj.info.items() if k not in ("robot",)},
            "actions": [[float(f"{v:.9g}") for v in row] for row in rows]}
     write_atomic(js, json.dumps(doc, separators=(",", ":")) + "\n")

@@ -85,7 +85,7 @@ def test_files_csv_and_dexdata_json(tmp_path):
     joints, grippers = joint_columns(aloha.robot)
     assert header == ["t"] + [f"q_cmd.{j}" for j in joints + grippers]
     doc = json.loads(js.read_text())
-    assert doc["format"] == "dostwins-excitation" and doc["controller"] == "joint" and doc["fps"] == pytest.approx(50)
+    assert doc["format"] == "dostwins-excitation" and doc["controller"] == "joint" and doc["fps"] == 50  # exact
     assert doc["action_names"] == controller_names(aloha.robot)  # left/waist, ..., left/gripper, right/waist, ...
     actions = np.asarray(doc["actions"])
     np.testing.assert_allclose(actions[:, :6], traj.q_cmd[:, :6], atol=1e-8)

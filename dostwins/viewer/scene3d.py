@@ -33,15 +33,18 @@ def body_label(model: mujoco.MjModel, b: int) -> str:
 
 
 class SceneView:
-    """``env``'s scene on ``server`` (every client sees the same scene)."""
+    """``env``'s scene on ``server`` (every client sees the same scene). ``shadows`` off by default: shadow maps
+    make a software-rendered browser (headless tests, machines without a GPU) several times slower."""
 
-    def __init__(self, server: viser.ViserServer, env: TwinEnv, splats: bool = True, root: str = "/twin"):
+    def __init__(self, server: viser.ViserServer, env: TwinEnv, splats: bool = True, root: str = "/twin",
+                 shadows: bool = False):
         self.server, self.env, self.root = server, env, root
         model = env.model
         self.bodies: dict[int, viser.SceneNodeHandle] = {}
         with server.atomic():
             for b, mesh in body_meshes(model).items():
-                self.bodies[b] = server.scene.add_mesh_trimesh(f"{root}/body/{body_label(model, b)}", mesh)
+                self.bodies[b] = server.scene.add_mesh_trimesh(f"{root}/body/{body_label(model, b)}", mesh,
+                                                               cast_shadow=shadows, receive_shadow=shadows)
             self.splats: dict[int, viser.SceneNodeHandle] = {}
             if splats:
                 self._add_splats()

@@ -53,13 +53,15 @@ def wait_for(cond, timeout: float = 30.0, what: str = "condition"):  # noqa: ANN
     raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
 
 
-def connect(viewer, browser, tmp_path: Path, name: str):  # noqa: ANN001, ANN201
-    """A page on the viewer; waits until its client is connected and the GUI is drawn; saves a screenshot."""
-    page = browser.new_page(viewport={"width": 800, "height": 600})
+def connect(viewer, browser, tmp_path: Path | None = None, name: str = ""):  # noqa: ANN001, ANN201
+    """A page on the viewer; waits until its client is connected and the GUI is drawn; with ``tmp_path``
+    saves a screenshot there."""
+    page = browser.new_page(viewport={"width": 640, "height": 480})
     page.goto(viewer.url)
     client = wait_for(lambda: next(iter(viewer.server.get_clients().values()), None), 30, "the browser to connect")
     page.get_by_text("dostwins view").first.wait_for(timeout=30_000)
-    page.screenshot(path=str(tmp_path / f"{name}.png"))
+    if tmp_path is not None:
+        page.screenshot(path=str(tmp_path / f"{name}.png"))
     return page, client
 
 

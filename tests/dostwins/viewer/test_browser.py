@@ -72,7 +72,7 @@ def test_live_mode_plays_a_policy(browser, tmp_path):
     try:
         panel = v.panel
         assert panel.env.views["front"][1] == SIZE  # the twin the policy's /v1/info asks for
-        page, _client = connect(v, browser, tmp_path, "live")
+        page, _client = connect(v, browser)
         tool0 = v.env.data.site_xpos[v.env.scene.binding.arms[0].site].copy()
         page.get_by_role("button", name="Play").click()
         wait_for(lambda: panel.steps >= 6, 60, "live steps to advance")
@@ -103,7 +103,7 @@ def test_teleop_moves_the_arm_and_records_dexdata(browser, tmp_path):
     v = open_viewer("pick_cube", ViewerOptions(port=0, size=SIZE, record=out))
     try:
         panel = v.panel
-        page, _client = connect(v, browser, tmp_path, "teleop")
+        page, _client = connect(v, browser)
         page.get_by_role("button", name="Record").click()
         wait_for(lambda: panel.recording is not None, 10, "recording to start")
         pos, quat = v.worker.call(panel.tool_world)

@@ -17,6 +17,7 @@ import numpy as np
 from dexvla.data.imagesize import ImageSize
 
 from ..assets import REPO_ASSETS
+from ..assets.objects import add_to_body, load_object
 from ..geometry import euler_to_quat, quat_mul, quat_to_mat, rotvec_to_quat
 from ..robots.binding import RobotBinding
 from ..robots.calibration import Calibration
@@ -155,6 +156,10 @@ class Scene:
                            else mujoco.mjtJoint.mjJNT_HINGE, axis=j.axis, stiffness=j.stiffness,
                            damping=j.damping, springref=j.springref,
                            **({"range": j.range, "limited": mujoco.mjtLimited.mjLIMITED_TRUE} if j.range else {}))
+        if obj.asset is not None:  # an imported object: its fragment's geoms and inertial (dostwins.assets.objects)
+            add_to_body(mj, body, obj.name, load_object(obj.asset), mass=obj.mass, movable=not obj.fixed,
+                        friction=obj.friction, solref=obj.solref)
+            return
         volumes = [_volume(g) for g in obj.geoms]
         total = sum(volumes)
         for k, (g, vol) in enumerate(zip(obj.geoms, volumes, strict=True)):
@@ -367,6 +372,8 @@ def _rest_height(o: ObjectSpec) -> float:
     """Height of the body origin above the table when the object rests on it: minus the lowest point of
     its geoms, with the object's and the geoms' orientations applied."""
     R_body = quat_to_mat(euler_to_quat(o.euler[:2] + [0.0]))  # yaw does not change heights
+    if o.asset is not None:
+        return load_object(o.asset).rest_height(R_body)
     lo = math.inf
     for g in o.geoms:
         R = R_body @ quat_to_mat(euler_to_quat(g.euler))

@@ -19,6 +19,8 @@ kilograms, radians; positions are in the world frame (z up, the table top at ``t
     mass = 0.05
     rgba = [0.8, 0.1, 0.1, 1]
     pos = [0.0, 0.0]               # x, y on the table (z: resting on the table) unless z is given
+    # or, instead of shape/size/mesh/geoms: asset = "bunny", an imported object (assets/objects/bunny/, made by
+    # `dostwins asset import`): its visual mesh, convex hulls and inertia (mass, if given, rescales it)
     [objects.randomize]
     xy = [[-0.1, -0.1], [0.1, 0.1]]   # offset range added to pos
     yaw = [-3.14, 3.14]
@@ -109,6 +111,7 @@ class ObjectSpec:
     size: list[float] | None = None
     mesh: str | None = None
     geoms: list[GeomSpec] = field(default_factory=list)
+    asset: str | None = None  # an imported object by name: assets/objects/<asset>/ (dostwins.assets.objects)
     mass: float | None = None  # total mass (spread over the geoms by volume); None = density 1000
     rgba: list[float] = field(default_factory=lambda: [0.6, 0.6, 0.6, 1.0])
     friction: list[float] = field(default_factory=lambda: [1.0, 0.005, 0.001])  # slide, torsion, roll
@@ -410,13 +413,15 @@ def check_scene(s: SceneSpec) -> SceneSpec:
             raise SceneError(f"{at}.name: must be a non-empty string without '/'")
         if o.name in names:
             raise SceneError(f"{at}.name: {o.name!r} is used twice")
-        if o.shape is not None:
+        if o.asset is not None:
+            _check_asset(o, at)
+        elif o.shape is not None:
             if o.geoms:
                 raise SceneError(f"{at}: give either shape/size or geoms, not both")
             o.geoms = [GeomSpec(shape=o.shape, size=o.size or [], mesh=o.mesh, rgba=o.rgba, friction=o.friction)]
             o.shape = o.size = o.mesh = None
-        if not o.geoms:
-            raise SceneError(f"{at}: needs shape/size or geoms")
+        if not o.geoms and o.asset is None:
+            raise SceneError(f"{at}: needs shape/size, geoms or asset")
         geom_names = set()
         for j, g in enumerate(_list_of(o.geoms, f"{at}.geoms")):
             gat = f"{at}.geoms[{j}]"
@@ -514,6 +519,18 @@ def check_scene(s: SceneSpec) -> SceneSpec:
         for k, c in enumerate(_list_of(r.table_rgba, f"{w}: randomize.table_rgba")):
             _vec(c, 4, f"{w}: randomize.table_rgba[{k}]")
     return s
+
+
+def _check_asset(o: ObjectSpec, at: str) -> None:
+    """An ``asset = "<name>"`` object: the imported object's folder exists and nothing else gives its shape."""
+    from ..assets.objects import ObjectAssetError, load_object
+
+    if o.shape is not None or o.geoms or o.mesh is not None or o.size is not None:
+        raise SceneError(f"{at}: an asset object takes its shape from the asset; give no shape, size, mesh or geoms")
+    try:
+        load_object(o.asset)
+    except ObjectAssetError as e:
+        raise SceneError(f"{at}.asset: {e}") from None
 
 
 def scene_from_dict(data: dict[str, Any], source: str = "<python>", folder: str | Path | None = None) -> SceneSpec:

@@ -75,6 +75,10 @@ class JointLog:
     n_arm: int  # columns [0, n_arm) are arm joints, the rest grippers
     qd_meas: np.ndarray | None = None  # float64[T, n_arm] measured arm joint velocities, if recorded
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # other signals, [T, k] each
+    # the whole physics state where the twin recorded it (``sim.qpos``/``sim.qvel``): objects included, so a
+    # replayed segment starts with them where they were (a grasp, a push), not at the scene's layout
+    sim_qpos: np.ndarray | None = None  # float64[T, nq]
+    sim_qvel: np.ndarray | None = None  # float64[T, nv]
 
     def __len__(self) -> int:
         return len(self.t)
@@ -97,7 +101,9 @@ class JointLog:
         return JointLog(self.t[start:stop], self.q_cmd[start:stop], self.q_meas[start:stop], list(self.names),
                         f"{self.source}[{start}:{stop}]", self.n_arm,
                         None if self.qd_meas is None else self.qd_meas[start:stop],
-                        {k: v[start:stop] for k, v in self.extras.items()})
+                        {k: v[start:stop] for k, v in self.extras.items()},
+                        None if self.sim_qpos is None else self.sim_qpos[start:stop],
+                        None if self.sim_qvel is None else self.sim_qvel[start:stop])
 
 
 # ---------------------------------------------------------------------------------------------- names
@@ -411,7 +417,12 @@ def _read_episode(path: Path, meta: Any, robot: RobotSpec, binding: RobotBinding
         _check_finite(extras[key], [f"{key}[{c}]" for c in range(extras[key].shape[1])], where, "line", nums)
     if qd is None and VEL in extras and extras[VEL].shape[1] == len(joints):
         qd = extras.pop(VEL)
-    return JointLog(t, q_cmd, q_meas, names, where, len(joints), qd, extras)
+    sim_qpos = sim_qvel = None
+    if has_sim and binding is not None:
+        m = binding.model
+        sim_qpos = np.stack([_sim_vec(v, "qpos", m.nq, where, i) for i, v in lines])
+        sim_qvel = np.stack([_sim_vec(v, "qvel", m.nv, where, i) for i, v in lines])
+    return JointLog(t, q_cmd, q_meas, names, where, len(joints), qd, extras, sim_qpos, sim_qvel)
 
 
 def _names(names: list[str] | None) -> str:

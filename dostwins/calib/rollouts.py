@@ -90,6 +90,9 @@ class TwinReplay:
         mujoco.mj_resetData(m, d)
         d.qpos[:] = base.qpos
         d.qvel[:] = 0.0
+        if log.sim_qpos is not None and log.sim_qpos.shape[1] == m.nq and log.sim_qvel.shape[1] == m.nv:
+            d.qpos[:] = log.sim_qpos[r0]  # objects where the recording had them (the robot is set below)
+            d.qvel[:] = log.sim_qvel[r0]
         d.qpos[self.qpos_arm] = log.q_meas[r0, :self.n_arm]
         qd = log.qd_meas[r0] if log.qd_meas is not None else _velocity(log.q_meas[:, :self.n_arm], log.t, r0)
         dofs = np.concatenate([a.dof for a in b.arms])

@@ -240,3 +240,17 @@ def test_twin_episodes_are_read_from_their_sim_key(twin_episode):
         read_log(twin_episode, PANDA, cell_scene("panda").binding)
     with pytest.raises(LogError, match="reading its sim key needs the scene"):
         read_log(twin_episode, PANDA)
+
+
+def test_a_twin_recording_with_objects_replays_exactly_from_its_sim_state(twin_episode, tmp_path):
+    """Segments of a twin-recorded episode start from its whole recorded physics state (the cube where it was,
+    in the gripper or not), so the nominal twin reproduces its own recording; started with the objects at the
+    scene's layout the grasp differs and the joints are off by ~1e-3 rad before any fit."""
+    from dostwins.calib.controller import ControllerCalibConfig, calibrate_controller
+
+    (log,) = read_log(twin_episode, PANDA, cell_scene("panda", "pick_cube").binding)
+    assert log.sim_qpos is not None and log.sim_qpos.shape[0] == len(log)
+    cfg = ControllerCalibConfig(robot="panda", scene="pick_cube", fit=("kp",), joints=("joint2",), max_iters=1,
+                                segment_s=2.0, holdout=0.0)
+    doc = calibrate_controller([twin_episode], tmp_path / "panda.toml", cfg, progress=False)
+    assert max(doc["rmse"]["train"]["before"].values()) < 1e-9, doc["rmse"]["train"]["before"]

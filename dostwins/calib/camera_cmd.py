@@ -120,7 +120,7 @@ def _camera(args: argparse.Namespace) -> int:
     from .board import parse_board
     from .camera import calibrate_camera, rms
     from .handeye import read_robot_states
-    from .mounts import camera_mount
+    from .mounts import camera_mount, robot_camera_body
     from .transforms import from_pos_quat
 
     board = parse_board(args.board)
@@ -142,6 +142,11 @@ def _camera(args: argparse.Namespace) -> int:
             if args.robot is not None and args.robot != scene.robot.name:
                 raise ValueError(f"--robot {args.robot}: the scene {args.scene}'s robot is {scene.robot.name}")
             robot, T_world_base, scene_name = scene.robot, from_pos_quat(scene.base_pos, scene.base_quat), args.scene
+            fixed = [c.name for c in scene.spec.cameras]
+            if args.camera is not None and args.camera not in fixed and robot_camera_body(robot, args.camera) is None:
+                carried = ", ".join(robot.wrist_cameras) or "none"
+                raise ValueError(f"--camera {args.camera}: not a camera of scene {args.scene} (its cameras: "
+                                 f"{', '.join(fixed) or 'none'}; the robot's: {carried})")
         elif args.robot is not None:
             robot = get_robot(args.robot)
         else:

@@ -360,6 +360,10 @@ def test_bad_robot_states_are_one_line_errors(eye_to_hand, tmp_path, capsys):
     assert main(["calibrate", "camera", str(folder), "--robot-states", str(folder / "states.csv"), "--out",
                  str(tmp_path / "w.toml")]) == 2
     assert "needs --robot or --scene" in capsys.readouterr().err
+    # a camera the scene does not have (a typo) is refused, not calibrated as some fixed camera
+    assert main(["calibrate", "camera", str(folder), "--robot-states", str(folder / "states.csv"), "--scene",
+                 str(SCENE), "--camera", "frnot", "--out", str(tmp_path / "w.toml")]) == 2
+    assert "--camera frnot: not a camera of scene" in capsys.readouterr().err
 
 
 def test_the_distortion_field_is_checked(tmp_path):

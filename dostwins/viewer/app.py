@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
-EYE = np.array([1.25, -0.95, 0.75])  # a client's first view: from here (relative to the robot base) ...
+EYE = np.array([1.45, -1.15, 0.85])  # a client's first view: from here (relative to the robot base) ...
 LOOK = np.array([0.35, 0.0, 0.15])  # ... at this point
 
 

@@ -4,6 +4,7 @@ recorded frames beside the twin's, plots with a cursor at the step, and for a li
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING
 
 from .plots import CursorPlot
@@ -18,6 +19,8 @@ if TYPE_CHECKING:
     from .targets import Target
     from .worker import Worker
 
+IMAGE_PERIOD_S = 0.1  # while playing, camera images are rendered at most this often (poses every step)
+
 
 class PlaybackPanel:
     def __init__(self, server: viser.ViserServer, worker: Worker, target: Target, opts: ViewerOptions):
@@ -27,6 +30,7 @@ class PlaybackPanel:
         self.scene: SceneView | None = None
         self.plots: list[CursorPlot] = []
         self.rows: list[EpisodeRow] = []
+        self._imaged = 0.0  # when camera images were last rendered
         self.title = gui.add_markdown(f"**{target.kind}** `{target.path}`")
         if target.kind in ("dataset", "eval", "replay") and not (target.path / "report.json").is_file():
             self.rows = episode_rows(target.kind, target.path)
@@ -76,11 +80,18 @@ class PlaybackPanel:
         self.timeline.reset(src.steps, src.fps)
 
     def show(self, t: int) -> None:
+        """Step ``t``: the twin posed there; its camera images rendered too, except while playing faster than
+        :data:`IMAGE_PERIOD_S` apart (CPU renders of two views take longer than a frame: poses keep the rate)."""
         src = self.source
         src.put(t)
-        twin = twin_images(src.env)
-        self.scene.update(twin)
-        self.images.show(twin, src.recorded(t))
+        now = time.monotonic()
+        if self.timeline.playing and now - self._imaged < IMAGE_PERIOD_S and t != src.steps - 1:
+            self.scene.update(None)
+        else:
+            self._imaged = now
+            twin = twin_images(src.env)
+            self.scene.update(twin)
+            self.images.show(twin, src.recorded(t))
         for p in self.plots:
             p.set_cursor(t)
 

@@ -34,8 +34,9 @@ def _fit_height(img: np.ndarray, h: int) -> np.ndarray:
 class ImagePanel:
     """One GUI image per label: the recorded frame (when given) beside the twin's."""
 
-    def __init__(self, gui: viser.GuiApi):
+    def __init__(self, gui: viser.GuiApi, title: str = "cameras"):
         self.gui = gui
+        self.folder = gui.add_folder(title)  # made now: the images stay where the panel put them
         self.handles: dict[str, viser.GuiImageHandle] = {}
 
     def show(self, twin: dict[str, np.ndarray], recorded: dict[str, np.ndarray] | None = None) -> None:
@@ -52,7 +53,8 @@ class ImagePanel:
         for label, img in items.items():
             h = self.handles.get(label)
             if h is None:
-                self.handles[label] = self.gui.add_image(img, label=label, format="jpeg", jpeg_quality=85)
+                with self.folder:
+                    self.handles[label] = self.gui.add_image(img, label=label, format="jpeg", jpeg_quality=85)
             else:
                 h.image = img
 

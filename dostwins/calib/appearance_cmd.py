@@ -7,6 +7,8 @@ import argparse
 import math
 from pathlib import Path
 
+from ..assets import REPO_ASSETS
+
 from ..scene.appearance import COLOUR_MODELS
 from ..scene.spec import RENDER_MODES
 from .appearance import AppearanceFit, AppearanceOptions
@@ -108,12 +110,19 @@ def report(fit: AppearanceFit, out: Path, scene: Path) -> str:
         each = ", ".join(f"{k} x{s:.3f}" for k, s in lt.diffuse.items())
         lines.append(f"  lights: headlight ambient x{lt.headlight_ambient:.3f}, diffuse x{lt.headlight_diffuse:.3f}"
                      + (f"; {each}" if each else ""))
-    lines.append(f"name it in {scene}: appearance = \"{_relative(out, scene.parent)}\"")
+    where = scene
+    if scene.absolute().is_relative_to(REPO_ASSETS.absolute()):  # a shipped scene: the lab's own copy, not it
+        where = f"your cell's scene file (a copy of {scene.name}, not the shipped {scene})"
+    lines.append(f"name it in {where}: appearance = \"{_relative(out, scene.parent)}\"")
     return "\n".join(lines)
 
 
 def _relative(path: Path, folder: Path) -> str:
-    try:
-        return str(path.absolute().relative_to(folder.absolute()))
-    except ValueError:
-        return str(path.absolute())
+    """``path`` as a scene names it: relative to the scene's folder, else to the repository root (the two places
+    scene paths are looked up), else absolute."""
+    for base in (folder, REPO_ASSETS.parent):
+        try:
+            return str(path.absolute().relative_to(base.absolute()))
+        except ValueError:
+            continue
+    return str(path.absolute())

@@ -402,3 +402,15 @@ def test_under_a_background_photo_only_the_drawn_pixels_are_fitted(cell, tmp_pat
     np.testing.assert_allclose(c.transform.matrix, KNOWN.matrix, atol=0.08)
     np.testing.assert_allclose(c.transform.bias, KNOWN.bias, atol=0.04)
     assert c.psnr_after > c.psnr_before + 4 and c.psnr_after > 30, c.summary()
+
+
+def test_the_hint_names_paths_as_a_scene_resolves_them(tmp_path):
+    """The 'name it in' line gives the file relative to the scene's folder, else to the repository root (where scene
+    paths are looked up), and never tells a lab to edit a scene the project ships."""
+    from dostwins.assets import REPO_ASSETS
+    from dostwins.calib.appearance_cmd import _relative
+
+    assert _relative(tmp_path / "cell" / "a.toml", tmp_path) == "cell/a.toml"
+    repo = REPO_ASSETS.parent
+    assert _relative(repo / "calibration" / "c" / "a.toml", tmp_path) == "calibration/c/a.toml"
+    assert _relative(Path("/nowhere/a.toml"), tmp_path) == "/nowhere/a.toml"

@@ -16,6 +16,11 @@ def register_robot(spec: RobotSpec) -> RobotSpec:
 
 def _load() -> None:
     from . import library  # noqa: F401  (registers the shipped robots)
+    from .imported import imported_robots  # robots `dostwins robot import` wrote under assets/robots/
+
+    for spec in imported_robots():
+        if spec.name not in _ROBOTS:
+            _ROBOTS[spec.name] = spec
 
 
 def get_robot(name: str) -> RobotSpec:

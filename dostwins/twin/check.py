@@ -20,7 +20,8 @@ import numpy as np
 from ..robots.spec import ROBOT_PREFIX
 from ..scene.build import Scene
 from ..scene.cameras import read_camera_calibration
-from ..scene.spec import SceneError, load_scene
+from ..scene.paths import resolve_paths
+from ..scene.spec import SceneError, SceneSpec, load_scene
 from .motion import REACH_HEIGHT, Reach, Sweep, home_contacts, sweep_joints, table_reach
 
 MIN_ROBOT_PIXELS = 0.005  # a fixed camera that shows the robot on less than this share of its pixels: a warning
@@ -88,12 +89,13 @@ def check_twin(path: Path, out: Path, say: Callable[[str], None] = print) -> Che
         rep.errors.append(f"does not build: {msg}")
         say(f"twin check {path}: does not build: {msg}")
         return rep
+    named = resolve_paths(spec)  # the files the scene names (scene.spec has its cameras' files applied, not named)
     s = scene.spec
     rep.name, rep.robot = s.name, scene.robot.name
     say(f"twin check {s.name} ({path}): builds: {scene.robot.name}, {len(s.objects)} objects, "
         f"{len(scene.cameras)} cameras, {len(s.splats)} splat groups, {scene.model.ngeom} geoms")
-    _parts(rep, scene)
-    _render(rep, scene, out, say)
+    _parts(rep, scene, named)
+    _render(rep, scene, named, out, say)
     rep.home = home_contacts(scene)
     for line in rep.home:
         rep.errors.append(f"{line}: move it (objects: their pos in the scene; the robot: [robot] pos)")
@@ -113,7 +115,7 @@ def check_twin(path: Path, out: Path, say: Callable[[str], None] = print) -> Che
             rep.warnings.append(Finding(f"object {k} is out of the robot's reach at its position",
                                          f"move it nearer the robot (pos in {path}, or twin new --objects "
                                          f"{k}=ASSET@X,Y --force)"))
-    _missing(rep, scene, path)
+    _missing(rep, scene, named, path)
     if rep.warnings:
         say(f"warnings ({len(rep.warnings)}):")
         for w in rep.warnings:
@@ -123,8 +125,7 @@ def check_twin(path: Path, out: Path, say: Callable[[str], None] = print) -> Che
     return rep
 
 
-def _parts(rep: CheckReport, scene: Scene) -> None:
-    s = scene.spec
+def _parts(rep: CheckReport, scene: Scene, s: SceneSpec) -> None:
     rep.parts.append(("robot", f"{scene.robot.name} ({scene.robot.source})"))
     rep.parts.append(("controller calibration", s.robot.calibration or "none (the model's nominal drive)"))
     for o in s.objects:
@@ -141,7 +142,7 @@ def _parts(rep: CheckReport, scene: Scene) -> None:
     rep.parts.append(("appearance", s.appearance or "none"))
 
 
-def _render(rep: CheckReport, scene: Scene, out: Path, say: Callable[[str], None]) -> None:
+def _render(rep: CheckReport, scene: Scene, named: SceneSpec, out: Path, say: Callable[[str], None]) -> None:
     from PIL import Image
 
     from ..render.twin import TwinRenderer
@@ -158,7 +159,7 @@ def _render(rep: CheckReport, scene: Scene, out: Path, say: Callable[[str], None
             img = renderer.rgb(data, cam)
             seg = renderer.segmentation(data, cam)
             share = float(np.mean((seg >= 0) & robot_geoms[np.clip(seg, 0, None)]))
-            calib = next((c.calibration for c in scene.spec.cameras if c.name == cam), None) if not \
+            calib = next((c.calibration for c in named.cameras if c.name == cam), None) if not \
                 cam.startswith(ROBOT_PREFIX) else _robot_camera_calibration(scene, cam, views[cam])[0]
             png = folder / (cam.replace("/", "_") + ".png")
             Image.fromarray(img).save(png)
@@ -180,8 +181,8 @@ def _render(rep: CheckReport, scene: Scene, out: Path, say: Callable[[str], None
                                      "add one: dostwins twin new ... --cameras front.toml --force"))
 
 
-def _missing(rep: CheckReport, scene: Scene, path: Path) -> None:
-    s, robot, name = scene.spec, scene.robot.name, scene.spec.name
+def _missing(rep: CheckReport, scene: Scene, s: SceneSpec, path: Path) -> None:
+    robot, name = scene.robot.name, s.name
     cal_dir = f"calibration/{name}"
     add = lambda what, fix: rep.warnings.append(Finding(what, fix))  # noqa: E731
     if not s.robot.calibration:

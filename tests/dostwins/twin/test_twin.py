@@ -225,3 +225,18 @@ def test_force_is_needed_to_replace_a_twin(tmp_path):
     rc, _, err = run("twin", "new", "c", "--robot", "panda", "--objects", "bunny", "--out", str(tmp_path), "--force")
     assert rc == 0, err
     assert tomllib.loads((tmp_path / "c.toml").read_text())["objects"][0]["asset"] == "bunny"
+
+
+def test_a_cameras_toml_names_the_calibration_files(tmp_path, parts):
+    listing = tmp_path / "cameras.toml"
+    listing.write_text(f'[side]\ncalibration = "{parts["front"]}"\nmode = "hybrid"\n'
+                       f'[wrist]\ncalibration = "{parts["wrist"]}"\n')
+    rc, _, err = run("twin", "new", "c", "--robot", "panda", "--cameras", str(listing), "--out", str(tmp_path))
+    assert rc == 0, err
+    spec = load_scene(tmp_path / "c.toml")
+    assert [(c.name, c.mode, Path(c.calibration)) for c in spec.cameras] == [("side", "hybrid", parts["front"])]
+    assert Path(spec.robot.cameras["wrist"].calibration) == parts["wrist"]
+    listing.write_text('[side]\nmode = "splat"\n')
+    rc, _, err = run("twin", "new", "c", "--robot", "panda", "--cameras", str(listing), "--out", str(tmp_path),
+                     "--force")
+    assert rc == 2 and "[side]: needs calibration" in err, err

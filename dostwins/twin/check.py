@@ -92,8 +92,9 @@ def check_twin(path: Path, out: Path, say: Callable[[str], None] = print) -> Che
     named = resolve_paths(spec)  # the files the scene names (scene.spec has its cameras' files applied, not named)
     s = scene.spec
     rep.name, rep.robot = s.name, scene.robot.name
-    say(f"twin check {s.name} ({path}): builds: {scene.robot.name}, {len(s.objects)} objects, "
-        f"{len(scene.cameras)} cameras, {len(s.splats)} splat groups, {scene.model.ngeom} geoms")
+    n = lambda k, what: f"{k} {what}" + ("s" if k != 1 else "")  # noqa: E731
+    say(f"twin check {s.name} ({path}): builds: {scene.robot.name}, {n(len(s.objects), 'object')}, "
+        f"{n(len(scene.cameras), 'camera')}, {n(len(s.splats), 'splat group')}, {scene.model.ngeom} geoms")
     _parts(rep, scene, named)
     _render(rep, scene, named, out, say)
     rep.home = home_contacts(scene)

@@ -10,13 +10,20 @@
 
 from __future__ import annotations
 
+from typing import Callable
 
 import mujoco
 
 from ..assets import package_file
+from ..assets.robot_meshes import use_visual_meshes
 from ..geometry import look_at_quat
 from .registry import register_robot
 from .spec import ArmSpec, CameraMount, GripperSpec, RobotSpec, align_for_attach
+
+
+def _decimated(robot: str, build: Callable[[], mujoco.MjSpec]) -> Callable[[], mujoco.MjSpec]:
+    """``build`` with the robot's visual geoms on its decimated meshes (assets/robot_meshes/; collision unchanged)."""
+    return lambda: use_visual_meshes(build(), robot)
 
 
 def _strip(spec: mujoco.MjSpec) -> mujoco.MjSpec:
@@ -59,7 +66,7 @@ register_robot(RobotSpec(
                             finger_closed=(0.0, 0.0)),
         home=(0.0, 0.0, 0.0, -2.2, 0.0, 2.2, 0.785398),
     ),),
-    build=_build_panda,
+    build=_decimated("panda", _build_panda),
     cameras=(CameraMount("wrist", "hand", (0.07, 0.0, 0.03), tuple(look_at_quat((0.07, 0, 0.03), (0.0, 0, 0.14),
                                                                              (1, 0, 0))), fovy=75.0),),
     wrist_cameras={"wrist": "wrist"},
@@ -101,7 +108,7 @@ register_robot(RobotSpec(
                             finger_bodies=("2f85/left_pad", "2f85/right_pad")),
         home=(-1.5708, -1.9, 1.9, -1.5708, -1.5708, 0.0),
     ),),
-    build=_build_ur5e,
+    build=_decimated("ur5e", _build_ur5e),
     cameras=(CameraMount("wrist", "2f85/hand", (0.0, -0.075, 0.03),
                          tuple(look_at_quat((0.0, -0.075, 0.03), (0.0, 0.0, 0.17), (0, 1, 0))), fovy=75.0),),
     wrist_cameras={"wrist": "wrist"},
@@ -154,7 +161,7 @@ register_robot(RobotSpec(
     description="ALOHA: two Trossen ViperX 300s arms (6 DoF each) with parallel grippers, facing each other",
     source="gym-aloha: gym_aloha/assets/bimanual_viperx_transfer_cube.xml (ACT's model)",
     arms=(_vx300s("left"), _vx300s("right")),
-    build=_build_aloha,
+    build=_decimated("aloha", _build_aloha),
     wrist_cameras={"left_wrist": "left_wrist", "right_wrist": "right_wrist"},  # the model's own
     base_offset=(0.0, -0.5, 0.0),  # the arms stand at x = -0.469 / +0.469, y = 0.5 in the model
     notes="the arms' bases stand at x = -/+0.469 m; base_offset moves the model so they face the workspace",
@@ -183,7 +190,7 @@ register_robot(RobotSpec(
                             finger_closed=(0.0, 0.0)),
         home=(0.0, 1.686, 1.592, -1.477, 0.0, 0.0),
     ),),
-    build=_build_widowx,
+    build=_decimated("widowx", _build_widowx),
     wrist_cameras={"wrist": "cam"},  # the model's own D405 on the gripper
     base_offset=(-0.32, 0.0, 0.0),
 ))

@@ -104,6 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--qpos", type=float, nargs="+", help="the robot's arm joint positions in the scan (default: home)")
     q.add_argument("--scale", type=float, help="a guess of sim metres per scan unit (default: searched)")
     q.add_argument("--margin", type=float, default=0.01, help="max distance (m) from a body's surface (default: 0.01)")
+    from .render.scan_import import MIN_COVERAGE
+
+    q.add_argument("--min-coverage", type=float, default=MIN_COVERAGE,
+                   help=f"share of the robot's surface the registered scan must match, else the scan does not "
+                        f"register and nothing is written (default: {MIN_COVERAGE})")
     q.set_defaults(func=_splat_import)
 
     from dexvla.serve.client import SCHEMES
@@ -210,7 +215,8 @@ def _splat_import(args: argparse.Namespace) -> int:
 
     scene = Scene(load_scene(_scene_path(args.scene)))
     r = import_scan(args.scan, scene, args.out, qpos=args.qpos, scale=args.scale, margin=args.margin,
-                    say=lambda line: print(f"splat import: {line}", file=sys.stderr, flush=True))
+                    say=lambda line: print(f"splat import: {line}", file=sys.stderr, flush=True),
+                    min_coverage=args.min_coverage)
     g = r.registration
     print(f"registered {args.scan}: scale {g.scale:.5f}, rotation {np.degrees(rotation_angle(g.R)):.2f} deg, "
           f"translation {np.round(g.t, 4).tolist()} m, fitness {g.fitness:.3f}, rmse {g.rmse * 1000:.2f} mm")

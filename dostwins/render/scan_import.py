@@ -23,11 +23,11 @@ from ..assets import REPO_ASSETS
 from ..robots.spec import ROBOT_PREFIX
 from .binding import SplatBinding
 from .meshsplat import sample_surfaces
-from .registration import Registration, register, rotation_angle, segment
 from .splats import read_ply, write_ply
 
 if TYPE_CHECKING:
     from ..scene.build import Scene
+    from .registration import Registration
 
 
 @dataclass
@@ -42,11 +42,22 @@ def robot_bodies(model: mujoco.MjModel) -> list[int]:
     return [b for b in range(model.nbody) if (model.body(b).name or "").startswith(ROBOT_PREFIX)]
 
 
+MIN_COVERAGE = 0.3  # a scan registers when at least this share of the robot's surface finds it (coarse fitness)
+
+
+class ScanRegistrationError(ValueError):
+    """A scan that does not register to the scene's robot (bad input, a one-line error)."""
+
+
 def import_scan(scan_path: str | Path, scene: Scene, out: str | Path, qpos: np.ndarray | None = None,
                 scale: float | None = None, margin: float = 0.01, spacing: float = 0.004,
-                say: Callable[[str], None] | None = None) -> ImportResult:
+                say: Callable[[str], None] | None = None, min_coverage: float = MIN_COVERAGE) -> ImportResult:
     """Register ``scan_path`` to ``scene``'s robot (at ``qpos``, default home) and write the bound groups.
-    ``say`` gets one line as each stage starts (registration takes tens of seconds on a large scan)."""
+    ``say`` gets one line as each stage starts (registration takes tens of seconds on a large scan). A scan that
+    does not register (no consistent match, or less than ``min_coverage`` of the robot's surface matched) is a
+    :class:`ScanRegistrationError` and nothing is written."""
+    from .registration import register, rotation_angle, segment  # Open3D: only when a scan is imported
+
     t0 = time.monotonic()
 
     def stage(text: str) -> None:
@@ -63,7 +74,16 @@ def import_scan(scan_path: str | Path, scene: Scene, out: str | Path, qpos: np.n
     stage(f"sampling the robot's surfaces every {spacing * 1000:g} mm")
     pts, _ = sample_surfaces(scene.model, spacing, bodies=robot).in_world(data)
     stage(f"registering {len(scan)} gaussians to {len(pts)} robot points (global match, then scaled ICP)")
-    reg = register(scan.means, pts, scale=scale)
+    try:
+        reg = register(scan.means, pts, scale=scale)
+    except RuntimeError as e:  # Open3D's global match found no consistent hypothesis
+        raise ScanRegistrationError(f"{scan_path}: does not register to {scene.robot.name} ({e}); is the robot in "
+                                    f"the scan, at --qpos (default home)? a --scale guess helps") from None
+    coverage = float(reg.info.get("coarse_fitness", reg.fitness))
+    if coverage < min_coverage:
+        raise ScanRegistrationError(f"{scan_path}: does not register to {scene.robot.name}: {coverage:.0%} of the "
+                                    f"robot's surface matched (needs {min_coverage:.0%}); is the robot in the scan, "
+                                    f"at --qpos (default home)?")
     stage(f"registered (fitness {reg.fitness:.3f}); labelling the gaussians by body")
     world = reg.apply(scan)
     labels = segment(world, scene.model, data, margin=margin)

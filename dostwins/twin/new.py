@@ -31,12 +31,12 @@ from ..assets.objects import toml_value
 from ..robots.calibration import Calibration
 from ..robots.registry import get_robot
 from ..scene.appearance import Appearance
+from ..render.scan_import import MIN_COVERAGE
 from ..scene.build import Scene
 from ..scene.spec import TableSpec, scene_from_dict
 from .parts import CameraPart, PlacedObject, default_layout, parse_cameras, parse_object, scene_path_text
 
 DEFAULT_FOLDER = REPO_ASSETS / "scenes"
-MIN_COVERAGE = 0.3  # a scan registers when at least this share of the robot's surface finds it (coarse fitness)
 NOMINAL_FRONT = {"size": [224, 224], "fovy": 55.0, "pos": [0.9, 0.0, 1.35], "lookat": [0.0, 0.0, 0.75]}
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -191,22 +191,17 @@ def _import_scan(scan: Path, scene: Scene, splats_to: Path, qpos: list[float] | 
     register; then moved to ``splats_to``. Returns the [[splats]] entries (path, body), the scene's comment lines
     and the lines to print."""
     from ..render.registration import rotation_angle
-    from ..render.scan_import import import_scan
+    from ..render.scan_import import ScanRegistrationError, import_scan
 
     splats_to.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{splats_to.name}.", dir=splats_to.parent))
     try:
         try:
-            r = import_scan(scan, scene, tmp, qpos=qpos, scale=scale, margin=margin, say=say)
-        except RuntimeError as e:  # Open3D's registration found no consistent hypothesis
-            raise ValueError(f"--scan {scan}: does not register to {scene.robot.name} ({e}); is the robot in the "
-                             f"scan, at --qpos (default home)? a --scale guess helps") from None
+            r = import_scan(scan, scene, tmp, qpos=qpos, scale=scale, margin=margin, say=say,
+                            min_coverage=min_coverage)
+        except ScanRegistrationError as e:
+            raise ValueError(f"--scan {e}") from None
         g = r.registration
-        coverage = float(g.info.get("coarse_fitness", g.fitness))
-        if coverage < min_coverage:
-            raise ValueError(f"--scan {scan}: does not register to {scene.robot.name}: {coverage:.0%} of the robot's "
-                             f"surface matched (needs {min_coverage:.0%}); is the robot in the scan, at --qpos "
-                             f"(default home)?")
         (tmp / "splats.toml").unlink(missing_ok=True)  # its paths name the temporary folder; the scene has them
         if splats_to.exists():
             shutil.rmtree(splats_to)
@@ -222,6 +217,7 @@ def _import_scan(scan: Path, scene: Scene, splats_to: Path, qpos: list[float] | 
         except ValueError:
             rel = str(p)
         entries.append((rel, body))
+    coverage = float(g.info.get("coarse_fitness", g.fitness))
     rot = float(np.degrees(rotation_angle(g.R)))
     reg = (f"scale {g.scale:.5f}, rotation {rot:.2f} deg, translation {np.round(g.t, 4).tolist()} m, robot surface "
            f"matched {coverage:.0%}, fitness {g.fitness:.3f}, rmse {g.rmse * 1000:.2f} mm")

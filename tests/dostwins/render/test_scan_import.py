@@ -107,3 +107,16 @@ def test_the_imported_twin_renders_through_the_camera_interface(scanned, mode):
     mujoco.mj_forward(twin.model, moved)
     again = TwinRenderer(twin, size).rgb(moved, "front")
     assert psnr(again, img) < 30
+
+
+def test_a_scan_that_does_not_register_is_a_one_line_error(scanned, tmp_path, capsys):
+    """Random points are no scan of the cell: `splat import` says so (exit 2), it is not reported as a bug."""
+    _, _, _, world = scanned
+    rng = np.random.default_rng(1)
+    noise = Splats(rng.uniform(-1, 1, world.means.shape).astype(np.float32), world.quats, world.scales,
+                   world.opacities, world.sh)
+    path = write_ply(noise, tmp_path / "noise.ply")
+    assert main(["splat", "import", str(path), "--scene", str(SCENE), "--out", str(tmp_path / "o"),
+                 "--scale", "1.6"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("splat import: [")]
+    assert len(err) == 1 and "does not register to panda" in err[0], err

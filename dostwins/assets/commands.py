@@ -6,11 +6,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .hulls import HullSettings
+from .options import HullSettings
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    from .object_import import ImportOptions
+    from .options import ImportOptions
 
     d = ImportOptions(name="")
     q = sub.add_parser("asset", help="import scanned objects (dostwins asset import MESH --name NAME)")

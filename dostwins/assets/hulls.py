@@ -18,21 +18,9 @@ import numpy as np
 import trimesh
 
 from .mesh_import import MeshError
+from .options import HullSettings
 
 CACHE_ENV = "DOSTWINS_CACHE"  # where caches live (default ~/.cache/dostwins)
-
-
-@dataclass(frozen=True)
-class HullSettings:
-    threshold: float = 0.1  # concavity each piece may keep (CoACD's; 0.02 fine .. 0.2 coarse)
-    max_hulls: int = -1  # -1: as many as the threshold needs ("auto"); 1: the convex hull, no CoACD
-    resolution: int = 500  # CoACD's sampling resolution of the concavity measure
-    mcts_nodes: int = 10
-    mcts_iterations: int = 30
-    mcts_max_depth: int = 2
-    max_hull_vertices: int = 64  # per piece (MuJoCo keeps convex meshes small)
-    solid_faces: int = 2000  # the solid is decimated to this many faces first (CoACD's time grows with faces)
-    seed: int = 0
 
 
 def cache_root() -> Path:

@@ -17,14 +17,12 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .options import MeshError
+
 SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 MAX_FILE_MB = 512.0  # refused above this (a scan that size wants decimating in a mesh tool first)
 MAX_FACES = 5_000_000
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
-
-
-class MeshError(ValueError):
-    """A mesh file that cannot be imported; the message names the file and what is wrong."""
 
 
 @dataclass

@@ -17,45 +17,15 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .hulls import HullError, HullSettings, convex_pieces, hull_error
+from .hulls import HullError, convex_pieces, hull_error
 from .mesh_import import (MeshError, RepairReport, decimate_visual, load_mesh, mean_colour, placement, repair,
                           stable_tilt, texture_image)
+from .options import ImportOptions
 from .objects import (FORMAT, FRAGMENT, HULL_DIR, META, PREVIEW, TEXTURE, VERSION, VISUAL, fragment_xml,
                       objects_root, toml_text)
 
 DEFAULT_DENSITY = 1000.0  # kg/m^3, as scenes assume for objects without a mass
 MAX_EXTENT_M = 2.0  # an object larger than this after scaling is most likely in millimetres: refused
-
-
-@dataclass
-class ImportOptions:
-    name: str
-    scale: float = 1.0  # file units -> metres
-    up: str = "z"  # the file's up axis
-    density: float | None = None  # kg/m^3 (default 1000 unless mass is given)
-    mass: float | None = None  # kg: the density follows from the volume
-    faces: int = 20000  # visual face budget
-    hulls: str = "auto"  # "auto" or a count
-    threshold: float = HullSettings.threshold
-    allow_open: bool = False  # import a mesh that is not closed (mass and inertia from its convex pieces)
-    out: Path | None = None  # the objects folder (default assets/objects)
-    force: bool = False  # replace an existing object folder
-    preview: bool = True
-    settle: bool = True  # tilt onto the nearest stable rest (mesh_import.stable_tilt)
-
-    def hull_settings(self) -> HullSettings:
-        if self.hulls == "auto":
-            n = -1
-        else:
-            try:
-                n = int(self.hulls)
-            except ValueError:
-                raise MeshError(f"--hulls: 'auto' or a count >= 1, got {self.hulls!r}") from None
-            if n < 1:
-                raise MeshError(f"--hulls: 'auto' or a count >= 1, got {self.hulls!r}")
-        if not (0 < self.threshold < 1):
-            raise MeshError(f"--threshold: in (0, 1), got {self.threshold}")
-        return HullSettings(threshold=self.threshold, max_hulls=n)
 
 
 @dataclass

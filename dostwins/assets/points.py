@@ -48,7 +48,8 @@ def mesh_from_points(path: str | Path, depth: int = POISSON_DEPTH, trim: float =
         normals = np.asarray(cloud.normals)
         if np.mean(np.einsum("ij,ij->i", normals, pts - centre)) < 0:  # keep them pointing out
             cloud.normals = o3d.utility.Vector3dVector(-normals)
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=depth)
+    # one thread: the multi-threaded solve differs run to run (extents by ~1 mm); one scan, one mesh
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=depth, n_threads=1)
     density = np.asarray(density)
     if len(density) == 0:
         raise MeshError(f"{path}: Poisson reconstruction gave no surface")

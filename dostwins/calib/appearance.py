@@ -27,15 +27,17 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dexvla.progress import Progress
 
-from ..env import TwinEnv
 from ..scene.appearance import COLOUR_MODELS, Appearance, ColourTransform, LightScales
-from .twin_frames import Sample, TwinAtStates, TwinFrame
+
+if TYPE_CHECKING:  # the twin and its frames: only where a fit runs (the command's parser reads the options alone)
+    from ..env import TwinEnv
+    from .twin_frames import Sample, TwinAtStates, TwinFrame
 
 LIGHT_BOUNDS = (0.2, 5.0)  # the light scales the search may reach
 PRIOR = 1e-4  # weight of sum(log(scale / start) ** 2) in the search's cost (colours in [0, 1])

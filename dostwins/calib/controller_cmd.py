@@ -121,8 +121,7 @@ def _excite(args: argparse.Namespace) -> int:
 
 
 def add_controller(sub: argparse._SubParsersAction) -> None:
-    from .controller import ControllerCalibConfig
-    from .sysid_fit import FIT_FIELDS
+    from .controller_options import FIT_FIELDS, ControllerCalibConfig
 
     c = ControllerCalibConfig(robot="")
     q = sub.add_parser("controller", help="identify the twin's drive (gains, damping, armature, friction, delay) "
@@ -169,7 +168,8 @@ def add_controller(sub: argparse._SubParsersAction) -> None:
 
 
 def _controller(args: argparse.Namespace) -> int:
-    from .controller import ControllerCalibConfig, calibrate_controller, fit_json_path, rmse_factor
+    from .controller import calibrate_controller, fit_json_path, rmse_factor
+    from .controller_options import ControllerCalibConfig
 
     check_output(args.out, "--out")
     if args.report is not None:

@@ -43,9 +43,9 @@ from dexvla.progress import Progress
 
 from ..robots.calibration import Calibration
 from ..robots.spec import ROBOT_PREFIX
+from .controller_options import FIT_FIELDS
 from .rollouts import TwinReplay
 
-FIT_FIELDS = ("kp", "kv", "damping", "armature", "frictionloss", "delay")
 GRIPPER_WEIGHT = 0.05  # residual weight of a gripper opening (0..1) against a joint's radians
 IDENTIFIED_REL = 0.10  # 95% half-width at most this fraction of the value: identified
 NOT_IDENTIFIED_REL = 1.0  # wider than the value itself (or infinite): the data did not excite it

@@ -17,7 +17,6 @@ import mujoco
 import numpy as np
 
 from ..calib.excite import _contacts, _joint_limits, _pose, _robot_geoms
-from ..robots.ik import RobotIK
 from ..scene.build import Scene
 
 SWEEP_STEPS = 24  # poses from home to each limit
@@ -134,6 +133,8 @@ def table_reach(scene: Scene, grid: tuple[int, int] = REACH_GRID) -> Reach:
     above = np.array([[o.pos[0], o.pos[1], z] for o in objs.values()]).reshape(-1, 3)
     targets = np.concatenate([points, above])
     b = scene.binding
+    from ..robots.ik import RobotIK  # mink: only when the reach is mapped
+
     ik = RobotIK(scene.robot)
     homes = ik.forward(b.home)
     best = np.full(len(targets), np.inf)

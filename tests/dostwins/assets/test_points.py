@@ -35,7 +35,8 @@ def test_point_cloud_to_object(tmp_path: Path, capsys: pytest.CaptureFixture[str
     meta = tomllib.loads((tmp_path / "o" / "scan" / "meta.toml").read_text())
     assert meta["source"].endswith("(point cloud, Poisson depth 8)")
     assert meta["volume"] == pytest.approx(bunny.volume, rel=0.2)  # the surface closes around the scan
-    assert sorted(meta["extent"]) == pytest.approx(sorted(bunny.extents), abs=0.006)
+    # axis-aligned extents: the import tilts the object onto its stable rest, which changes them by a few mm
+    assert sorted(meta["extent"]) == pytest.approx(sorted(bunny.extents), abs=0.008)
     assert meta["hull_error"]["mesh_to_hulls_max_mm"] < 5
     assert meta["rgba"][:3] == pytest.approx([0.8, 0.5, 0.2], abs=0.02)  # point colours kept as vertex colours
 

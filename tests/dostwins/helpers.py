@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from dostwins.scene.build import Scene
 from dostwins.scene.spec import scene_from_dict
@@ -15,3 +18,18 @@ def bare_scene(robot: str, robot_calibration: str | Path | None = None, **extra)
             "cameras": [{"name": "front", "size": [64, 48], "fovy": 55, "pos": [0.8, 0.0, 1.3],
                          "lookat": [0.0, 0.0, 0.75]}], **extra}
     return Scene(scene_from_dict(data))
+
+
+T = TypeVar("T")
+
+
+def wait_for(cond: Callable[[], T], timeout: float = 30.0, what: str = "condition") -> T:
+    """``cond()``'s first truthy value, polled every 50 ms; an AssertionError naming ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = cond()
+        if got:
+            return got
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+

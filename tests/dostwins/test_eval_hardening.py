@@ -24,6 +24,7 @@ from dostwins.cli import main as dostwins_main
 from dostwins.eval import EvalConfig, ServerProcess, evaluate, wilson
 from dostwins.eval.results import EPISODES_FILE, read_records, reason_kind
 
+from .helpers import wait_for
 from .test_eval import FAST, HOLD, free_port, serve_process, spec
 
 QUICK = ["--suite", "demo", "--max-steps", "24", "--no-video"]  # 3 chunks of 8 per episode, as FAST
@@ -34,16 +35,6 @@ def gone(p: psutil.Process) -> bool:
         return p.status() == psutil.STATUS_ZOMBIE  # dead, not yet reaped by its new parent
     except psutil.NoSuchProcess:
         return True
-
-
-def wait_for(cond, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise AssertionError(f"{what} within {timeout:g} s")
 
 
 def listening_server(evaluator: psutil.Process) -> psutil.Process | None:

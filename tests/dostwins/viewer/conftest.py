@@ -5,13 +5,14 @@ fails these tests loudly rather than skipping them: a skip would hide a broken s
 from __future__ import annotations
 
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dexvla.data.imagesize import ImageSize
+
+from ..helpers import wait_for
 
 SIZE = ImageSize(height=48, width=64)
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
@@ -41,16 +42,6 @@ def episode_dataset(tmp_path_factory) -> Path:
     rep = collect(CollectConfig(task="pick_cube", episodes=1, seed=1, image_size=SIZE), out, progress=False)
     assert rep.succeeded == 1, rep.failures
     return out
-
-
-def wait_for(cond, timeout: float = 30.0, what: str = "condition"):  # noqa: ANN001, ANN201
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
 
 
 def connect(viewer, browser, tmp_path: Path | None = None, name: str = ""):  # noqa: ANN001, ANN201

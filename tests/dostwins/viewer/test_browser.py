@@ -12,7 +12,8 @@ from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
 from dexvla.serve.server import PolicyServer, ServeConfig
 from dostwins.viewer.app import ViewerOptions, open_viewer
 
-from .conftest import SIZE, connect, project, wait_for
+from ..helpers import wait_for
+from .conftest import SIZE, connect, project
 
 H, W = 150, 200  # browser renders the tests ask for
 

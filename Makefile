@@ -12,7 +12,7 @@ demo: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -n 2 -q
+	$(PY) -m pytest -n 2 --dist loadgroup -q
 
 test-all: setup
-	$(PY) -m pytest -n 2 -q -m "slow or not slow"
+	$(PY) -m pytest -n 2 --dist loadgroup -q -m "slow or not slow"

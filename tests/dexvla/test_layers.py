@@ -19,6 +19,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 HELPER = Path(__file__).with_name("_import_each.py")
+# one xdist worker runs them all (make test: --dist loadgroup), so the module-scoped import of every module (~45 s)
+# happens once, not once per worker
+pytestmark = pytest.mark.xdist_group("layers")
 
 LEAVES = ("dexvla", "dexvla.fields", "dexvla.config", "dexvla.progress", "dexvla.policies.types")
 LAYERS = (("dexvla.data", "dexvla.checkpoint_files"), ("dexvla.models",), ("dexvla.policies",), ("dexvla.train",),

@@ -97,6 +97,12 @@ def import_urdf(urdf: str | Path, name: str, gripper: Path | None = None, out: P
     g = read_gripper(gripper)
     if not name or "/" in name or name.startswith("."):
         raise RobotImportError(f"--name: {name!r} must be a plain folder name")
+    from ..robots.registry import shipped_robot_names
+
+    shipped = shipped_robot_names()
+    if name in shipped:  # the registry keeps the shipped robot: an import under its name would never load
+        raise RobotImportError(f"--name: {name!r} is a robot the project ships ({', '.join(shipped)}): pick another "
+                               f"name")
     folder = (robots_root() if out is None else Path(out)) / name
     if folder.exists() and not force:
         raise RobotImportError(f"{folder}: exists already (use --force to replace it)")

@@ -5,12 +5,14 @@ from __future__ import annotations
 from .spec import RobotSpec
 
 _ROBOTS: dict[str, RobotSpec] = {}
+_SHIPPED: list[str] = []  # registered by dostwins.robots.library (imported robots are added by _load)
 
 
 def register_robot(spec: RobotSpec) -> RobotSpec:
     if spec.name in _ROBOTS:
         raise ValueError(f"robot {spec.name!r} is registered twice")
     _ROBOTS[spec.name] = spec
+    _SHIPPED.append(spec.name)
     return spec
 
 
@@ -34,3 +36,11 @@ def get_robot(name: str) -> RobotSpec:
 def robot_names() -> list[str]:
     _load()
     return sorted(_ROBOTS)
+
+
+def shipped_robot_names() -> list[str]:
+    """The robots the project ships (a name `dostwins robot import` may not take: the registry keeps these)."""
+    from . import library  # noqa: F401  (registers them)
+
+    return sorted(_SHIPPED)
+

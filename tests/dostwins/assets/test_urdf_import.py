@@ -100,3 +100,12 @@ def test_bad_urdf_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert main(["robot", "import", str(URDF), "--name", "x"]) == 2  # no panda.gripper.toml beside it
     assert "no gripper file" in capsys.readouterr().err
     assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
+
+
+def test_a_shipped_robots_name_is_refused(tmp_path: Path) -> None:
+    """The registry keeps the shipped robot under its name: an import called 'panda' would never be loaded."""
+    g = tmp_path / "g.toml"
+    g.write_text(GRIPPER)
+    with pytest.raises(RobotImportError, match="'panda' is a robot the project ships"):
+        import_urdf(URDF, "panda", gripper=g, out=tmp_path)
+    assert not (tmp_path / "panda").exists()

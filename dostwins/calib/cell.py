@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..assets import REPO_ASSETS
 from ..robots.calibration import Calibration
 from ..robots.registry import get_robot
 from ..scene.build import Scene
@@ -21,12 +20,9 @@ def scene_spec(robot: str, scene: str | Path | None = None) -> SceneSpec:
     get_robot(robot)  # a KeyError naming the robots if unknown
     if scene is None:
         return scene_from_dict({"name": f"cell_{robot}", "robot": {"name": robot}}, f"<bare table cell of {robot}>")
-    path = Path(scene)
-    if not path.suffix:
-        path = REPO_ASSETS / "scenes" / f"{scene}.toml"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such scene (names are files under {REPO_ASSETS / 'scenes'})")
-    return load_scene(path)
+    from ..cli import _scene_path
+
+    return load_scene(_scene_path(scene))
 
 
 def cell_scene(robot: str, scene: str | Path | None = None, calibration: str | Path | Calibration | None = None

@@ -235,17 +235,16 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
             shutil.rmtree(stale, ignore_errors=True)
         with tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
             with Progress(f"collect {cfg.task}", cfg.episodes, initial=rep.skipped, enabled=progress) as bar:
-                _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep,
-                              None if rrd is None else str(rrd))
+                _collect_into(writer, cfg, todo, work, workers, bar, out, rep, None if rrd is None else str(rrd))
     rep.seconds = time.perf_counter() - t0
     return rep
 
 
-def _collect_into(writer, meta, cfg, todo, work, workers, bar, out, rep, rrd=None) -> None:  # noqa: ANN001
+def _collect_into(writer, cfg, todo, work, workers, bar, out, rep, rrd=None) -> None:  # noqa: ANN001
     for res in _results(cfg, todo, work, workers, rrd):
         rep.attempted += 1
         if res["success"]:
-            _commit(writer, meta, res)
+            commit_episode(writer, f"ep_{res['index']:06d}", res["episode_meta"], res["videos"], res["lines"])
             rep.succeeded += 1
         else:
             rep.failed += 1
@@ -275,10 +274,6 @@ def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int,
                 i = futures[fut]
                 yield {"index": i, "seed": cfg.seed + i, "success": False, "steps": 0,
                        "reason": "the worker process died (it is retried on the next run)"}
-
-
-def _commit(writer: DexdataWriter, meta: DatasetMeta, res: dict[str, Any]) -> None:
-    commit_episode(writer, f"ep_{res['index']:06d}", res["episode_meta"], res["videos"], res["lines"])
 
 
 def commit_episode(writer: DexdataWriter, name: str, episode_meta: dict[str, Any], videos: dict[str, str],

@@ -13,7 +13,7 @@ and gripper openings (the robot at rest there; objects where the seed put them).
 
 Each step the twin's cameras render and are compared with the recorded frames (PSNR, SSIM; recorded frames are
 undistorted first where the camera's calibration has ``distortion``), and the step goes to the optional sinks
-(``replay.mp4``, a rerun recording). :func:`replay` returns the report (:mod:`dostwins.replay.report` writes it).
+(``replay.mp4``, a rerun recording). :func:`run` returns what was measured (:mod:`dostwins.replay.report` writes it).
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import heapq
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import mujoco
@@ -33,14 +32,12 @@ from dexvla.progress import Progress
 from ..geometry import euler_to_quat, quat_mul
 from ..robots.spec import ROBOT_PREFIX
 from . import metrics
-from .episode import RecordedEpisode, load_episode
+from .episode import RecordedEpisode
 from .options import ReplayOptions
-from .setup import Twin, build_twin
+from .setup import Twin
 from .undistort import undistorters
 
 if TYPE_CHECKING:
-    from dexvla.data.reader import DexdataReader
-
     from ..env import TwinEnv
 
 
@@ -302,22 +299,6 @@ def _recorded_success(rec: RecordedEpisode) -> bool | None:
     if rec.meta.extra.get("generator") == "dostwins collect":
         return True
     return None
-
-
-def replay(jsonl: str | Path, opts: ReplayOptions | None = None, sinks_for: Any = None,
-           reader: DexdataReader | None = None, progress: bool = False) -> Replayed:
-    """Load the episode at ``jsonl``, build its twin, replay it. ``sinks_for(rec, twin)`` returns the sinks."""
-    opts = opts or ReplayOptions()
-    rec = load_episode(jsonl, reader)
-    twin = build_twin(rec, opts)
-    sinks: list[Sink] = []
-    try:
-        sinks = list(sinks_for(rec, twin)) if sinks_for is not None else []
-        return run(rec, twin, opts, sinks, progress)
-    finally:
-        for s in sinks:
-            s.close()
-        twin.env.close()
 
 
 def realtime_factor(steps: int, fps: float, seconds: float) -> float:

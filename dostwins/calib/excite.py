@@ -86,7 +86,8 @@ class Trajectory:
 
 
 # ---------------------------------------------------------------------------------------------- design
-def _joint_limits(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+def joint_limits(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Each arm joint's (low, high) command range: its joint range within its actuator's control range."""
     m, b = scene.model, scene.binding
     lo, hi = [], []
     for a in b.arms:
@@ -172,7 +173,7 @@ def design(cfg: ExciteConfig, scene: Scene, scale: float = 1.0) -> Trajectory:
     ramp = min(cfg.ramp_s, cfg.seconds / 6)
     rng = np.random.default_rng(cfg.seed)
     home = b.home.copy()
-    lo, hi = _joint_limits(scene)
+    lo, hi = joint_limits(scene)
     room = np.minimum(hi - cfg.limit_margin - home, home - cfg.limit_margin - lo)
     amp = np.clip(np.minimum(cfg.amplitude, room), 0.0, None) * scale
     x = _multisines(cfg, t, len(idx), ramp, rng)
@@ -186,13 +187,15 @@ def design(cfg: ExciteConfig, scene: Scene, scale: float = 1.0) -> Trajectory:
 
 
 # ---------------------------------------------------------------------------------------------- checks
-def _robot_geoms(m: mujoco.MjModel) -> np.ndarray:
+def robot_geoms(m: mujoco.MjModel) -> np.ndarray:
+    """Per geom: a colliding geom of the robot."""
     body_robot = np.array([m.body(i).name.startswith(ROBOT_PREFIX) for i in range(m.nbody)])
     collide = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
     return body_robot[m.geom_bodyid] & collide
 
 
-def _pose(scene: Scene, d: mujoco.MjData, row: np.ndarray, n_arm: int) -> None:
+def set_pose(scene: Scene, d: mujoco.MjData, row: np.ndarray, n_arm: int) -> None:
+    """Put ``row`` (the arm joints, then at ``n_arm + k`` arm k's gripper, 0 closed .. 1 open) in ``d.qpos``."""
     b = scene.binding
     i = 0
     for k, a in enumerate(b.arms):
@@ -201,7 +204,8 @@ def _pose(scene: Scene, d: mujoco.MjData, row: np.ndarray, n_arm: int) -> None:
         i += a.n
 
 
-def _contacts(m: mujoco.MjModel, d: mujoco.MjData, robot: np.ndarray) -> set[tuple[int, int]]:
+def robot_contacts(m: mujoco.MjModel, d: mujoco.MjData, robot: np.ndarray) -> set[tuple[int, int]]:
+    """The (lower, higher) geom pairs in contact at ``d.qpos`` with a robot geom (``robot``: robot_geoms) in them."""
     mujoco.mj_kinematics(m, d)
     mujoco.mj_collision(m, d)
     out = set()
@@ -212,11 +216,22 @@ def _contacts(m: mujoco.MjModel, d: mujoco.MjData, robot: np.ndarray) -> set[tup
     return out
 
 
+def contacts_at_home(scene: Scene, m: mujoco.MjModel, d: mujoco.MjData, robot: np.ndarray) -> set[tuple[int, int]]:
+    """The robot's contacts at home with the grippers open or closed (fingers near each other, links that touch by
+    design): what a path may keep touching. Leaves ``d`` at home, grippers open."""
+    b = scene.binding
+    allowed: set[tuple[int, int]] = set()
+    for g in (0.0, 1.0):
+        set_pose(scene, d, np.r_[b.home, np.full(len(b.arms), g)], len(b.home))
+        allowed |= robot_contacts(m, d, robot)
+    return allowed
+
+
 def check_trajectory(traj: Trajectory, scene: Scene, clearance: float, tcp_height: float,
                      every_s: float = 0.01) -> str | None:
     """Why the commanded path is unsafe in this cell (the first problem), or None."""
     m = copy.copy(scene.model)  # the clearance goes into a copy's geom margins
-    robot = _robot_geoms(m)
+    robot = robot_geoms(m)
     # a contact's margin is the larger of its geoms': robot-world pairs get ``clearance``, robot-robot pairs
     # (links of one arm, a hand near its wrist) a third of it
     m.geom_margin[robot] = clearance / 3
@@ -225,15 +240,12 @@ def check_trajectory(traj: Trajectory, scene: Scene, clearance: float, tcp_heigh
     mujoco.mj_resetData(m, d)
     scene_d = scene.nominal_data()
     d.qpos[:] = scene_d.qpos
-    allowed: set[tuple[int, int]] = set()
-    for g in (0.0, 1.0):  # what touches at home, grippers open or closed (fingers near each other), is fine
-        _pose(scene, d, np.r_[scene.binding.home, np.full(len(scene.binding.arms), g)], traj.n_arm)
-        allowed |= _contacts(m, d, robot)
+    allowed = contacts_at_home(scene, m, d, robot)
     floor = scene.spec.table.height + tcp_height
     step = max(1, int(round(every_s * traj.rate)))
     for r in range(0, len(traj.t), step):
-        _pose(scene, d, traj.q_cmd[r], traj.n_arm)
-        for pair in _contacts(m, d, robot) - allowed:
+        set_pose(scene, d, traj.q_cmd[r], traj.n_arm)
+        for pair in robot_contacts(m, d, robot) - allowed:
             names = [m.geom(g).name or m.body(m.geom_bodyid[g]).name for g in pair]
             return f"at t={traj.t[r]:.2f} s {names[0]} comes within {clearance} m of {names[1]}"
         for k, a in enumerate(scene.binding.arms):

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from ..calib.excite import _contacts, _joint_limits, _pose, _robot_geoms
+from ..calib.excite import contacts_at_home, joint_limits, robot_contacts, robot_geoms, set_pose
 from ..scene.build import Scene
 
 SWEEP_STEPS = 24  # poses from home to each limit
@@ -64,7 +64,7 @@ def home_contacts(scene: Scene) -> list[str]:
     m = scene.model
     d = scene.nominal_data()
     mujoco.mj_collision(m, d)
-    robot = _robot_geoms(m)
+    robot = robot_geoms(m)
     moving = m.body_weldid[m.geom_bodyid] != 0
     out = []
     for c in d.contact[: d.ncon]:
@@ -83,17 +83,14 @@ def sweep_joints(scene: Scene, steps: int = SWEEP_STEPS) -> list[Sweep]:
     """Each arm joint from home to each of its limits (the others at home, grippers open): the free interval and
     the first new contact on each side."""
     m = copy.copy(scene.model)
-    robot = _robot_geoms(m)
+    robot = robot_geoms(m)
     d = mujoco.MjData(m)
     d.qpos[:] = scene.nominal_data().qpos
     b = scene.binding
     n_arm = len(b.home)
     grippers = len(b.arms)
-    allowed: set[tuple[int, int]] = set()
-    for g in (0.0, 1.0):
-        _pose(scene, d, np.r_[b.home, np.full(grippers, g)], n_arm)
-        allowed |= _contacts(m, d, robot)
-    lo, hi = _joint_limits(scene)
+    allowed = contacts_at_home(scene, m, d, robot)
+    lo, hi = joint_limits(scene)
     names = [j for a in b.arms for j in a.spec.joints]
     out = []
     for j, name in enumerate(names):
@@ -108,8 +105,8 @@ def sweep_joints(scene: Scene, steps: int = SWEEP_STEPS) -> list[Sweep]:
             for q in np.linspace(home, limit, steps + 1)[1:]:
                 row = np.r_[b.home, np.ones(grippers)]
                 row[j] = q
-                _pose(scene, d, row, n_arm)
-                new = _contacts(m, d, robot) - allowed
+                set_pose(scene, d, row, n_arm)
+                new = robot_contacts(m, d, robot) - allowed
                 if new:
                     g1, g2 = sorted(new)[0]
                     a, o = (g1, g2) if robot[g1] else (g2, g1)

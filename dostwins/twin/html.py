@@ -4,15 +4,10 @@ render, the joint sweeps and a map of the table top the tool reaches."""
 
 from __future__ import annotations
 
-import html
 from pathlib import Path
 
-from ..replay.html import STYLE, _png
+from ..replay.html import STYLE, _e, _png
 from .check import CheckReport
-
-
-def _e(x: object) -> str:
-    return html.escape(str(x))
 
 
 def _reach_map(rep: CheckReport) -> list[str]:

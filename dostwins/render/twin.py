@@ -42,7 +42,7 @@ from ..scene.appearance import ColourTransform
 from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
 from .background import Background, scene_backgrounds
-from .lighting import light_rows
+from .lighting import geom_materials, light_rows, shade
 from .mesh import MeshRenderer
 from .splats import SH_C0, Splats, read_ply
 
@@ -109,8 +109,6 @@ class MadeSplats:
         """The splats with their colour shaded once by the scene's lights at the body poses of ``data`` (default
         the nominal pose) as ``camera`` sees them (the headlight and highlights follow the camera; default the
         model's first camera), for renderers without per-frame lighting."""
-        from .lighting import light_rows, shade
-
         model = scene.model
         data = scene.nominal_data() if data is None else data
         R = np.asarray(data.xmat).reshape(-1, 3, 3)[self.body]
@@ -135,7 +133,6 @@ def mesh_splats(scene: Scene, bodies: list[int], spacing: float = DEFAULT_SPACIN
     geoms, shading normals and materials: each geom at the spacing that ``cameras`` (model camera name -> size;
     default every camera of the scene at its size) see about one pixel apart at the nominal pose, at most
     ``spacing``, all coarser together if that exceeds ``max_splats`` (``meshsplat.faithful_splats``)."""
-    from .lighting import geom_materials
     from .meshsplat import budget_spacings, faithful_splats, geom_spacings, splat_geoms
 
     model = scene.model

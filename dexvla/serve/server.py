@@ -208,7 +208,10 @@ class PolicyApp:
         self.policy = policy
         self.config = config or ServeConfig()
         self.info = policy.info()
-        self.info_json = asdict(self.info)
+        # what does not change while serving is encoded once, not per request
+        self._bearer = f"Bearer {self.config.token}".encode()
+        self._healthz_reply = _json({"ok": True, "policy": self.info.policy})
+        self._info_reply = _json(asdict(self.info))
         self.limits = self.config.limits.for_images([self.info.image_size, *self.info.camera_sizes.values()])
         self.routes: dict[str, tuple[str, Callable[[Request], Reply]]] = {
             "/healthz": ("GET", self._healthz), "/v1/info": ("GET", self._info),
@@ -233,8 +236,7 @@ class PolicyApp:
             given = head.count("authorization")
             if given > 1:
                 raise RequestError(401, "two Authorization headers; send one 'Authorization: Bearer TOKEN'")
-            want = f"Bearer {self.config.token}".encode()
-            if not hmac.compare_digest(head.header("authorization").encode("latin-1"), want):
+            if not hmac.compare_digest(head.header("authorization").encode("latin-1"), self._bearer):
                 raise RequestError(401, "missing or wrong bearer token (header 'Authorization: Bearer TOKEN')")
         limit = self.limits.max_request_bytes
         length = head.header("content-length")
@@ -266,10 +268,10 @@ class PolicyApp:
         return reply
 
     def _healthz(self, request: Request) -> Reply:
-        return _json({"ok": True, "policy": self.info.policy})
+        return self._healthz_reply
 
     def _info(self, request: Request) -> Reply:
-        return _json(self.info_json)
+        return self._info_reply
 
     def _session(self, request: Request, given: str = "") -> str:
         return given or request.head.header("x-session-id") or request.head.peer

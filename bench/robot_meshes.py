@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -51,9 +52,11 @@ def run(robot: str, task: str, steps: int, mode: str) -> tuple[float, list[np.nd
 
 
 def psnr(a: list[np.ndarray], b: list[np.ndarray]) -> float | None:
-    """PSNR in dB; None for identical frames (a robot with nothing decimated)."""
-    mse = np.mean([(x.astype(np.float64) - y.astype(np.float64)) ** 2 for x, y in zip(a, b, strict=True)])
-    return None if mse == 0 else round(float(10 * np.log10(255.0 ** 2 / mse)), 2)
+    """PSNR in dB over all frames; None for identical frames (a robot with nothing decimated)."""
+    from dostwins.calib.appearance import psnr as frames_psnr
+
+    db = frames_psnr(a, b)
+    return None if math.isinf(db) else round(db, 2)
 
 
 def main() -> None:

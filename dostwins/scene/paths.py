@@ -9,6 +9,7 @@ the field and every path tried. Absolute paths are used as they are.
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -45,3 +46,16 @@ def resolve_paths(spec: SceneSpec) -> SceneSpec:
                        background=find(c.background, f"cameras[{i}].background"))
                for i, c in enumerate(spec.cameras)]
     return replace(spec, robot=robot, cameras=cameras, appearance=find(spec.appearance, "appearance"))
+
+
+def scene_path_text(path: Path, scene_folder: Path) -> str:
+    """How the scene file names ``path`` so that the scene's rule (its folder, then the repository root:
+    :func:`find_file`) finds it: relative to the scene's folder when under it, else to the repository root
+    when under it, else absolute."""
+    p = path.absolute()
+    for root in (scene_folder.absolute(), REPO):
+        try:
+            return p.relative_to(root).as_posix()
+        except ValueError:
+            continue
+    return os.fspath(p)

@@ -33,8 +33,9 @@ from ..robots.registry import get_robot
 from ..scene.appearance import Appearance
 from ..render.scan_import import MIN_COVERAGE
 from ..scene.build import Scene
+from ..scene.paths import scene_path_text
 from ..scene.spec import TableSpec, scene_from_dict
-from .parts import CameraPart, PlacedObject, default_layout, parse_cameras, parse_object, scene_path_text
+from .parts import CameraPart, PlacedObject, default_layout, parse_cameras, parse_object
 
 DEFAULT_FOLDER = REPO_ASSETS / "scenes"
 NOMINAL_FRONT = {"size": [224, 224], "fovy": 55.0, "pos": [0.9, 0.0, 1.35], "lookat": [0.0, 0.0, 0.75]}

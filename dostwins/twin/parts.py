@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +28,6 @@ from ..assets import read_toml
 from ..assets.objects import ObjectAsset, load_object
 from ..robots.spec import ROBOT_PREFIX, RobotSpec
 from ..scene.cameras import CALIBRATION_FIELDS, read_camera_calibration
-from ..scene.paths import REPO
 from ..scene.spec import RENDER_MODES, SceneError
 
 LAYOUT_SPACING = 0.12  # metres between objects of the default layout (a row across the table, in front of the robot)
@@ -180,15 +178,3 @@ def parse_cameras(args: list[str], robot: RobotSpec) -> list[CameraPart]:
         seen.add(c.name)
     return out
 
-
-def scene_path_text(path: Path, scene_folder: Path) -> str:
-    """How the scene file names ``path`` so that the scene's rule (its folder, then the repository root:
-    dostwins.scene.paths) finds it: relative to the scene's folder when under it, else to the repository root
-    when under it, else absolute."""
-    p = path.absolute()
-    for root in (scene_folder.absolute(), REPO):
-        try:
-            return p.relative_to(root).as_posix()
-        except ValueError:
-            continue
-    return os.fspath(p)

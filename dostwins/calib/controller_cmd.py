@@ -84,6 +84,8 @@ def _excite(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {args.out}: the trajectory is a .csv (its JSON goes beside it)")
     check_output(args.out, "--out")
     if args.record is not None:
+        if args.record.suffix not in (".csv", ".npz"):
+            raise ValueError(f"--record {args.record}: a log is a .csv or .npz")
         check_output(args.record, "--record")
     if args.record is None and (args.calibration or args.perturb is not None or args.noise):
         raise ValueError("--calibration, --perturb and --noise go with --record")
@@ -113,8 +115,6 @@ def _excite(args: argparse.Namespace) -> int:
             cell = cell_scene(args.robot, args.scene, args.calibration)
         log = record_log(traj, cell, noise_std=args.noise, seed=args.seed)
         writer = write_npz if args.record.suffix == ".npz" else write_csv
-        if args.record.suffix not in (".csv", ".npz"):
-            raise ValueError(f"--record {args.record}: a log is a .csv or .npz")
         writer(log, args.record)
         print(f"{args.record}: the twin's log ({len(log)} rows, t, q_cmd.*, q_meas.*, qd_meas.*)")
     return 0

@@ -103,16 +103,17 @@ def _robot_dofs(model: mujoco.MjModel) -> np.ndarray:
                        for k in range({0: 6, 1: 3}.get(int(model.jnt_type[j]), 1))], dtype=np.int64)
 
 
-def put_robot(env: TwinEnv, q: np.ndarray, grips: np.ndarray) -> None:
+def put_robot(env: TwinEnv, q: np.ndarray, grips: np.ndarray, dofs: np.ndarray | None = None) -> None:
     """The robot at rest at arm joints ``q`` with gripper openings ``grips`` (0 closed .. 1 open), its actuators
-    holding that pose; the rest of the scene as it is."""
+    holding that pose; the rest of the scene as it is. ``dofs``: the robot's DoFs (:func:`_robot_dofs` of the
+    model, found when not given)."""
     b, d = env.scene.binding, env.data
     k = 0
     for a, g in zip(b.arms, np.clip(grips, 0.0, 1.0), strict=True):
         d.qpos[a.qpos] = q[k: k + a.n]
         d.qpos[a.finger_qpos] = a.finger_closed + g * (a.finger_open - a.finger_closed)
         k += a.n
-    d.qvel[_robot_dofs(env.model)] = 0.0
+    d.qvel[_robot_dofs(env.model) if dofs is None else dofs] = 0.0
     d.ctrl[b.arm_actuators] = q
     d.ctrl[b.grip_actuators] = b.gripper_ctrl(np.asarray(grips, dtype=np.float64))
     mujoco.mj_forward(env.model, d)
@@ -125,6 +126,7 @@ class Placer:
     def __init__(self, rec: RecordedEpisode, twin: Twin, motion: Motion):
         self.rec, self.twin, self.motion = rec, twin, motion
         self._q: np.ndarray | None = None
+        self._dofs = _robot_dofs(twin.env.model)  # once: a walk over every joint's name
 
     def joints(self, t: int) -> np.ndarray:
         if self.motion.joints is not None:
@@ -141,7 +143,7 @@ class Placer:
         if sim is not None:
             env.set_sim_state(sim)
             return
-        put_robot(env, self.joints(t), self.motion.gripper[t])
+        put_robot(env, self.joints(t), self.motion.gripper[t], self._dofs)
         if t == 0:
             env.drive.reset()
             env.data.time = 0.0

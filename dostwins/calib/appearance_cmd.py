@@ -10,6 +10,7 @@ from pathlib import Path
 from ..assets import REPO_ASSETS
 
 from ..scene.appearance import COLOUR_MODELS
+from ..scene.paths import scene_path_text
 from ..scene.spec import RENDER_MODES
 from .appearance import AppearanceFit, AppearanceOptions
 from .outputs import check_output
@@ -113,16 +114,5 @@ def report(fit: AppearanceFit, out: Path, scene: Path) -> str:
     where = scene
     if scene.absolute().is_relative_to(REPO_ASSETS.absolute()):  # a shipped scene: the lab's own copy, not it
         where = f"your cell's scene file (a copy of {scene.name}, not the shipped {scene})"
-    lines.append(f"name it in {where}: appearance = \"{_relative(out, scene.parent)}\"")
+    lines.append(f"name it in {where}: appearance = \"{scene_path_text(out, scene.parent)}\"")
     return "\n".join(lines)
-
-
-def _relative(path: Path, folder: Path) -> str:
-    """``path`` as a scene names it: relative to the scene's folder, else to the repository root (the two places
-    scene paths are looked up), else absolute."""
-    for base in (folder, REPO_ASSETS.parent):
-        try:
-            return str(path.absolute().relative_to(base.absolute()))
-        except ValueError:
-            continue
-    return str(path.absolute())

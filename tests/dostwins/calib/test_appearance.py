@@ -408,9 +408,9 @@ def test_the_hint_names_paths_as_a_scene_resolves_them(tmp_path):
     """The 'name it in' line gives the file relative to the scene's folder, else to the repository root (where scene
     paths are looked up), and never tells a lab to edit a scene the project ships."""
     from dostwins.assets import REPO_ASSETS
-    from dostwins.calib.appearance_cmd import _relative
+    from dostwins.scene.paths import scene_path_text
 
-    assert _relative(tmp_path / "cell" / "a.toml", tmp_path) == "cell/a.toml"
+    assert scene_path_text(tmp_path / "cell" / "a.toml", tmp_path) == "cell/a.toml"
     repo = REPO_ASSETS.parent
-    assert _relative(repo / "calibration" / "c" / "a.toml", tmp_path) == "calibration/c/a.toml"
-    assert _relative(Path("/nowhere/a.toml"), tmp_path) == "/nowhere/a.toml"
+    assert scene_path_text(repo / "calibration" / "c" / "a.toml", tmp_path) == "calibration/c/a.toml"
+    assert scene_path_text(Path("/nowhere/a.toml"), tmp_path) == "/nowhere/a.toml"

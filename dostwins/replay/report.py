@@ -37,7 +37,7 @@ from dexvla.data.fsio import write_json_atomic
 from . import metrics
 from .run import Replayed, realtime_factor
 from .options import ReplayOptions
-from .setup import joint_names
+from .setup import arm_joint_names
 
 REPORT_JSON = "report.json"
 
@@ -75,7 +75,7 @@ def build_report(r: Replayed, opts: ReplayOptions, outputs: dict[str, str | None
     env = twin.env
     arms = twin.arms
     err = errors(r)
-    names = [n[0] for k, n in enumerate(joint_names(env)) if not n[0].endswith("gripper")]
+    names = arm_joint_names(env)
     exceed: dict[str, tuple[np.ndarray, float]] = {}
     motion: dict[str, Any] = {"joints": None}
     if "joints" in err:

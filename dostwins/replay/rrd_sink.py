@@ -12,7 +12,7 @@ from ..rrd import Recording
 from .episode import RecordedEpisode
 from .report import errors
 from .run import Replayed
-from .setup import Twin, joint_names
+from .setup import Twin, arm_joint_names
 
 
 class ReplayRrd:
@@ -31,7 +31,7 @@ class ReplayRrd:
     def finish(self, r: Replayed) -> None:
         """Everything but the frames, once the replay has run."""
         out, env, meta = self.rec, self.twin.env, r.rec.meta
-        names = [n[0] for n in joint_names(env) if not n[0].endswith("gripper")]
+        names = arm_joint_names(env)
         if r.recorded.joints is not None and r.replayed.joints is not None:
             for k, n in enumerate(names):
                 out.series(f"joints/{n}/recorded", r.recorded.joints[:, k])

@@ -166,6 +166,12 @@ def joint_names(env: TwinEnv) -> list[list[str]]:
     return out
 
 
+def arm_joint_names(env: TwinEnv) -> list[str]:
+    """The arm joints' names as the report and the rerun recording label them (the ``joint`` controller's own,
+    without the grippers)."""
+    return [n[0] for n in joint_names(env) if not n[0].endswith("gripper")]
+
+
 def _views(rec: RecordedEpisode, scene: Path, robot: str) -> tuple[str, ...]:
     spec = load_scene(scene)
     r = get_robot(robot)

@@ -145,8 +145,7 @@ def _visual(rep: dict[str, Any], r: Replayed | None) -> list[str]:
     if r is not None and r.frames is not None:
         out.append(f"<h3>Worst frames: recorded | twin | |difference| x{DIFF_GAIN}</h3>")
         for cam in cams:
-            worst = sorted(r.frames.worst[cam], key=lambda w: (-w[0], w[1]))
-            for neg_psnr, t, rec_img, twin_img in worst:
+            for neg_psnr, t, rec_img, twin_img in r.frames.ranked(cam):
                 strip = np.concatenate([rec_img, twin_img, difference(rec_img, twin_img)], axis=1)
                 scale = max(1, min(4, 480 // max(strip.shape[1] // 3, 1) // 2))
                 out.append(f"<figure><img src='{_png(strip, scale)}' alt='{_e(cam)} step {t}'><figcaption>{_e(cam)} "

@@ -106,10 +106,9 @@ def build_report(r: Replayed, opts: ReplayOptions, outputs: dict[str, str | None
     if r.frames is not None:
         cams = {}
         for cam in r.frames.psnr:
-            worst = sorted(r.frames.worst[cam], key=lambda w: (-w[0], w[1]))
             cams[cam] = {"psnr": _frame_stats(r.frames.psnr[cam]), "ssim": _frame_stats(r.frames.ssim[cam]),
                          "format_floor_psnr": _frame_stats(r.frames.floor[cam])["mean"],
-                         "worst_frames": [w[1] for w in worst]}
+                         "worst_frames": [w[1] for w in r.frames.ranked(cam)]}
         visual = {"cameras": cams,
                   "psnr_mean": float(np.mean([c["psnr"]["mean"] for c in cams.values()])) if cams else None,
                   "ssim_mean": float(np.mean([c["ssim"]["mean"] for c in cams.values()])) if cams else None}

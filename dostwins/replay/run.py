@@ -187,6 +187,11 @@ class _Frames:
             elif -p > heap[0][0]:
                 heapq.heapreplace(heap, item)
 
+    def ranked(self, cam: str) -> list[tuple[float, int, np.ndarray, np.ndarray]]:
+        """The kept worst frames of ``cam``, worst first (lowest PSNR; ties by step): (-psnr, step, recorded,
+        twin)."""
+        return sorted(self.worst[cam], key=lambda w: (-w[0], w[1]))
+
 
 def _through_format(img: np.ndarray, pix_fmt: str) -> np.ndarray:
     """``img`` converted to the recorded video's pixel format and back (4:2:0 chroma for yuv420p): the loss a

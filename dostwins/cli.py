@@ -208,7 +208,7 @@ def _size(wh: list[int]) -> ImageSize:
 def _splat_import(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .render.registration import rotation_angle
+    from .geometry import rotation_angle
     from .render.scan_import import import_scan
     from .scene.build import Scene
     from .scene.spec import load_scene

@@ -88,6 +88,11 @@ def look_at_quat(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0, 0, 1)
     return mat_to_quat(np.stack([right, cam_up, -fwd], axis=1))
 
 
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (radians) of rotation matrix ``R``."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def quat_distance(a: np.ndarray, b: np.ndarray) -> float:
     """The angle (radians) of the rotation between two orientations."""
     d = abs(float(np.dot(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))))

@@ -28,7 +28,8 @@ from ..scene.build import Scene
 from ..scene.cameras import intrinsics_matrix
 from ..scene.spec import RobotCameraSpec, SceneCamera, SceneSpec
 from .board import DEFAULT_BOARD, BoardSpec, board_image, parse_board
-from .transforms import CV_TO_MJ, from_pos_quat, from_rvec, invert, pose, rotation_angle, to_pos_quat
+from ..geometry import rotation_angle
+from .transforms import CV_TO_MJ, from_pos_quat, from_rvec, invert, pose, to_pos_quat
 
 BOARD_BODY = "calib/board"
 BOARD_OF_CELL = parse_board(DEFAULT_BOARD)  # the board rendered_cell shows

@@ -37,7 +37,8 @@ import cv2
 import numpy as np
 
 from ..robots.spec import RobotSpec
-from .transforms import from_pos_quat, from_rvec, invert, pose, rotation_angle, to_rvec
+from ..geometry import rotation_angle
+from .transforms import from_pos_quat, from_rvec, invert, pose, to_rvec
 
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 EYE_TO_HAND, EYE_IN_HAND = "eye-to-hand", "eye-in-hand"

@@ -48,8 +48,3 @@ def camera_frame_mujoco(T_parent_cvcam: np.ndarray) -> np.ndarray:
     T = T_parent_cvcam.copy()
     T[:3, :3] = T[:3, :3] @ CV_TO_MJ
     return T
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """The angle (radians) of a rotation matrix."""
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))

@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from ..assets import REPO_ASSETS
+from ..geometry import rotation_angle
 from ..robots.spec import ROBOT_PREFIX
 from .binding import SplatBinding
 from .meshsplat import sample_surfaces
@@ -56,7 +57,7 @@ def import_scan(scan_path: str | Path, scene: Scene, out: str | Path, qpos: np.n
     ``say`` gets one line as each stage starts (registration takes tens of seconds on a large scan). A scan that
     does not register (no consistent match, or less than ``min_coverage`` of the robot's surface matched) is a
     :class:`ScanRegistrationError` and nothing is written."""
-    from .registration import register, rotation_angle, segment  # Open3D: only when a scan is imported
+    from .registration import register, segment  # Open3D: only when a scan is imported
 
     t0 = time.monotonic()
 

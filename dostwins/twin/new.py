@@ -191,7 +191,7 @@ def _import_scan(scan: Path, scene: Scene, splats_to: Path, qpos: list[float] | 
     """The splat import (dostwins.render.scan_import) into a temporary folder, refused when the scan does not
     register; then moved to ``splats_to``. Returns the [[splats]] entries (path, body), the scene's comment lines
     and the lines to print."""
-    from ..render.registration import rotation_angle
+    from ..geometry import rotation_angle
     from ..render.scan_import import ScanRegistrationError, import_scan
 
     splats_to.parent.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,8 @@ from dostwins.calib.board import DEFAULT_BOARD, parse_board
 from dostwins.calib.board_scene import BoardScene, RenderedCell, nominal_cell, rendered_cell
 from dostwins.calib.camera import calibrate_camera, detect_board
 from dostwins.calib.handeye import read_robot_states
-from dostwins.calib.transforms import from_pos_quat, invert, rotation_angle, to_pos_quat
+from dostwins.calib.transforms import from_pos_quat, invert, to_pos_quat
+from dostwins.geometry import rotation_angle
 from dostwins.calib.undistort import Undistorter, calibration_undistorter, scene_undistorters, undistort
 from dostwins.cli import main
 from dostwins.render.mesh import MeshRenderer

@@ -13,7 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from dostwins.render.binding import SplatBinding
 from dostwins.render.meshsplat import sample_surfaces, splats_from_model
-from dostwins.render.registration import Registration, majority_vote, register, rotation_angle, segment
+from dostwins.geometry import rotation_angle
+from dostwins.render.registration import Registration, majority_vote, register, segment
 from dostwins.render.sh import sh_colors
 from dostwins.render.splats import Splats
 from tests.dostwins.helpers import bare_scene

@@ -13,7 +13,8 @@ from dostwins.assets import package_file
 from dostwins.assets.urdf_import import RobotImportError, import_urdf
 from dostwins.cli import main
 from dostwins.robots.imported import imported_robot
-from dostwins.robots.registry import get_robot, register_robot
+from dostwins.robots import registry
+from dostwins.robots.registry import get_robot
 from dostwins.scene.build import Scene
 from dostwins.scene.spec import load_scene
 
@@ -58,9 +59,10 @@ def test_model_matches_the_urdf(imported: Path) -> None:
         assert np.allclose(d.xmat[model.body(link).id].reshape(3, 3), t[:3, :3], atol=1e-5)
 
 
-def test_imported_robot_in_a_scene(imported: Path) -> None:
+def test_imported_robot_in_a_scene(imported: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     spec = imported_robot(imported)
-    register_robot(spec)
+    get_robot("panda")  # the shipped robots first; then this one, for this test only (the registry is per process)
+    monkeypatch.setitem(registry._ROBOTS, spec.name, spec)
     assert get_robot("urdf_panda") is spec
     scene = Scene(load_scene(Path(__file__).parents[3] / "assets" / "scenes" / "pick_cube.toml"), robot="urdf_panda")
     m, d = scene.model, mujoco.MjData(scene.model)

@@ -116,17 +116,29 @@ class TwinEnv:
         return self.observation()
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
-        arm, grip = self.controller.targets(self.data, action)
-        self.last_targets = (arm, grip)  # the joint and gripper targets this action became
-        chunk = self._sample_every or self.substeps
-        done = 0
-        while done < self.substeps:  # tasks that watch fast events (button taps) sample between chunks
-            n = min(chunk, self.substeps - done)
-            self.drive.run(self.data, arm, grip, n, issue=done == 0)
-            done += n
+        arm, grip = self.begin_step(action)
+        self.drive.issue(arm, grip)
+        for n in self.physics_chunks():  # tasks that watch fast events (button taps) sample between chunks
+            self.drive.advance(self.data, n)
+            update_poses(self.model, self.data)
             if self._sample_every:
                 self.task.on_sample(self)
-        update_poses(self.model, self.data)
+        return self.end_step()
+
+    # the phases of a step, which a batched backend (dostwins.sim) runs around its own physics
+    def begin_step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The action as (arm joint targets, gripper controls), kept as ``last_targets``."""
+        arm, grip = self.controller.targets(self.data, action)
+        self.last_targets = (arm, grip)  # the joint and gripper targets this action became
+        return arm, grip
+
+    def physics_chunks(self) -> list[int]:
+        """The physics steps of one control step, split where the task samples fast events (``sample_hz``)."""
+        chunk = self._sample_every or self.substeps
+        return [min(chunk, self.substeps - i) for i in range(0, self.substeps, chunk)]
+
+    def end_step(self) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        """After the physics of a step (poses updated): the task's bookkeeping, success, the observation."""
         self.steps += 1
         self.task.on_step(self)
         success = bool(self.task.success(self))
@@ -135,15 +147,17 @@ class TwinEnv:
         return self.observation(), float(success), success, truncated, info
 
     # ---- observations
-    def observation(self) -> dict[str, Any]:
+    def observation(self, renderer: TwinRenderer | None = None) -> dict[str, Any]:
         """``images`` (view -> uint8 HxWx3), ``state``, ``prompt``; with ``depth``, ``depths`` (view -> float32
-        HxW metres along the view axis, 0 where nothing is seen)."""
+        HxW metres along the view axis, 0 where nothing is seen). ``renderer``: another twin's of the same scene
+        and views, holding this one's layout (a batch's shared renderer); default this twin's own."""
+        r = renderer or self.renderer
         images = {}
-        if self.renderer is not None:
-            images = {v: self.renderer.rgb(self.data, cam) for v, (cam, _size) in self.views.items()}
+        if r is not None:
+            images = {v: r.rgb(self.data, cam) for v, (cam, _size) in self.views.items()}
         obs = {"images": images, "state": self.controller.state(self.data), "prompt": self.prompt}
-        if self.depth:
-            obs["depths"] = {v: self.renderer.depth(self.data, cam) for v, (cam, _size) in self.views.items()}
+        if self.depth and r is not None:
+            obs["depths"] = {v: r.depth(self.data, cam) for v, (cam, _size) in self.views.items()}
         return obs
 
     def sim_state(self) -> dict[str, Any]:

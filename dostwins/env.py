@@ -15,7 +15,7 @@ Physics runs at the scene's timestep (500 Hz by default); each ``step`` is one c
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -24,7 +24,6 @@ from dexvla.data.imagesize import ImageSize
 from dexvla.data.imagesize import image_size as as_image_size
 
 from .assets import REPO_ASSETS
-from .render.twin import TwinRenderer
 from .robots.controllers import DEFAULT_CONTROLLER, Controller, make_controller
 from .robots.drive import JointDrive
 from .robots.ik import RobotIK
@@ -32,6 +31,9 @@ from .scene.build import Scene
 from .scene.spec import load_scene
 from .tasks.base import Task, get_task
 from .tasks.expert import Expert
+
+if TYPE_CHECKING:  # the renderers (GL, video codecs) load only with a twin that renders
+    from .render.twin import TwinRenderer
 
 _CACHED: dict[tuple, TwinEnv] = {}
 
@@ -79,6 +81,8 @@ class TwinEnv:
         self.views = self._views(views or self.task.views, as_image_size(image_size))
         # cameras render as the scene says (mesh, splat or hybrid per camera) unless render_mode sets one for all
         self.depth = depth and render
+        if render:
+            from .render.twin import TwinRenderer
         self.renderer = TwinRenderer(self.scene, {cam: size for cam, size in self.views.values()}, render_mode,
                                      device=render_device, depth=self.depth) if render else None
         self.home_ee = self.ik.forward(self.scene.binding.home)

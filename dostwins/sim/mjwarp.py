@@ -34,6 +34,9 @@ def default_device() -> str:
     """``cuda`` when Warp sees a GPU, else ``cpu``."""
     import warp as wp
 
+    from ..render.raster import init_warp
+
+    init_warp()
     return "cuda" if wp.is_cuda_available() else "cpu"
 
 
@@ -48,7 +51,10 @@ class WarpPhysics(Physics):
         import mujoco_warp as mjw
         import warp as wp
 
+        from ..render.raster import init_warp
         from .kernels import apply_due_targets, issue_targets
+
+        init_warp()
 
         self._wp, self._mjw = wp, mjw
         self._k_issue, self._k_apply = issue_targets, apply_due_targets

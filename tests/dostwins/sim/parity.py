@@ -1,0 +1,86 @@
+"""One expert episode run twice: in a lone TwinEnv on MuJoCo C and as world 0 of a TwinBatch, compared per phase."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dostwins.env import TwinEnv
+from dostwins.sim import TwinBatch
+
+# tolerances by phase: "free" until the robot first touches an object, "contact" after (float32 physics through
+# contacts drifts more than in free motion)
+ARM_TOL = {"free": 2e-3, "contact": 2e-2}  # rad, arm joints
+OBJECT_TOL = {"free": 1e-4, "contact": 1e-2}  # m, object positions
+
+
+@dataclass
+class Trace:
+    arm: np.ndarray  # (steps, joints)
+    objects: np.ndarray  # (steps, objects, 3)
+    touched: np.ndarray  # (steps,) the robot touches an object
+    success: bool
+
+
+def _record(env: TwinEnv, rows: list) -> None:
+    b = env.scene.binding
+    touch = any(env.scene.held(env.data, n) for n in env.scene.objects)
+    rows.append((b.joint_positions(env.data).copy(),
+                 np.array([env.scene.object_pose(env.data, n)[0] for n in env.scene.objects]).reshape(-1, 3), touch))
+
+
+def _trace(rows: list, success: bool) -> Trace:
+    return Trace(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), np.array([r[2] for r in rows]),
+                 success)
+
+
+def cpu_episode(task: str, seed: int, steps: int | None = None, **kw) -> Trace:
+    env = TwinEnv(task, render=False, **kw)
+    env.reset(seed=seed)
+    ex, rows, info = env.expert(), [], {"success": False}
+    for _ in range(steps or env.task.horizon):
+        _obs, _r, term, _trunc, info = env.step(ex.act(env))
+        _record(env, rows)
+        if term:
+            break
+    return _trace(rows, info["success"])
+
+
+def batch_episodes(batch: TwinBatch, seeds: list[int], steps: int | None = None) -> list[Trace]:
+    batch.reset(dict(enumerate(seeds)))
+    experts = [w.expert() for w in batch.worlds[: len(seeds)]]
+    rows: list[list] = [[] for _ in seeds]
+    success = [False] * len(seeds)
+    live = set(range(len(seeds)))
+    for _ in range(steps or batch.worlds[0].task.horizon):
+        if not live:
+            break
+        out = batch.step({i: experts[i].act(batch.worlds[i]) for i in sorted(live)})
+        for i, (_obs, _r, term, trunc, info) in out.items():
+            _record(batch.worlds[i], rows[i])
+            success[i] = info["success"]
+            if term or trunc:
+                live.discard(i)
+    return [_trace(r, s) for r, s in zip(rows, success, strict=True)]
+
+
+def phase_errors(ref: Trace, got: Trace) -> dict[str, tuple[float, float]]:
+    """phase -> (largest arm joint error, largest object position error) over the steps both ran."""
+    n = min(len(ref.arm), len(got.arm))
+    first = int(np.argmax(ref.touched[:n])) if ref.touched[:n].any() else n
+    out = {}
+    for phase, sl in (("free", slice(0, first)), ("contact", slice(first, n))):
+        if sl.stop > sl.start:
+            arm = float(np.abs(ref.arm[sl] - got.arm[sl]).max())
+            obj = float(np.abs(ref.objects[sl] - got.objects[sl]).max()) if ref.objects.size else 0.0
+            out[phase] = (arm, obj)
+    return out
+
+
+def assert_parity(ref: Trace, got: Trace, label: str) -> None:
+    errs = phase_errors(ref, got)
+    for phase, (arm, obj) in errs.items():
+        assert arm <= ARM_TOL[phase], f"{label}: arm joints {arm:.2e} rad off in {phase} motion (tol {ARM_TOL[phase]})"
+        assert obj <= OBJECT_TOL[phase], f"{label}: objects {obj:.2e} m off in {phase} motion (tol {OBJECT_TOL[phase]})"
+    assert got.success == ref.success, f"{label}: success {got.success} on the batch, {ref.success} on MuJoCo C"

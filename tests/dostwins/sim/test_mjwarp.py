@@ -1,0 +1,102 @@
+"""The mjwarp backend on Warp's CPU device: world 0 of a batch against MuJoCo C, the delay schedule against the
+host drive's, per-world resets and layouts. Few worlds, short horizons (MJWarp on a CPU steps ~100x slower than
+MuJoCo C); tests/dostwins/sim/test_mjwarp_gpu.py runs every task's full episode on a GPU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dostwins.sim import TwinBatch
+
+from .parity import assert_parity, batch_episodes, cpu_episode, phase_errors
+
+pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
+
+
+def _batch(task: str, worlds: int = 2, **kw) -> TwinBatch:
+    return TwinBatch(task, worlds, backend="mjwarp", device="cpu", render=False, **kw)
+
+
+def test_pick_cube_expert_episode_matches_mujoco_c():
+    """A whole expert episode (reach, grasp, lift) of world 0 and world 1 against lone twins on MuJoCo C."""
+    got = batch_episodes(_batch("pick_cube", controller="joint"), [5, 6])
+    for seed, g in zip((5, 6), got, strict=True):
+        ref = cpu_episode("pick_cube", seed, controller="joint")
+        assert ref.success and ref.touched.any() and len(ref.arm) > 20
+        assert_parity(ref, g, f"pick_cube seed {seed}")
+
+
+def test_delayed_drive_and_the_host_schedule_agree(tmp_path: Path):
+    """With a calibrated delay longer than a control period (64 physics steps of 50), each target reaches the
+    actuators on the device when it falls due: after control step k the controls are step k-1's targets (k-1
+    fell due 14 steps before the period ended, k not yet), and the arm tracks MuJoCo C's delayed drive."""
+    src = (Path(__file__).parents[3] / "calibration/panda/menagerie.toml").read_text()
+    cal = tmp_path / "slow_drive.toml"
+    cal.write_text(src.replace("delay_s = 0.0", "delay_s = 0.127"))
+    batch = _batch("pick_cube", 1, controller="joint", calibration=cal)
+    w = batch.worlds[0]
+    assert w.drive.delay_steps == 64 and w.substeps == 50
+    batch.reset({0: 2})
+    acts = w.drive.actuators
+    held = w.data.ctrl[acts].copy()  # the reset's hold targets
+    ex, issued = w.expert(), []
+    for k in range(5):
+        batch.step({0: ex.act(w)})
+        issued.append(np.concatenate(w.last_targets))
+        device = batch.physics.d.ctrl.numpy()[0][acts]
+        expect = held if k == 0 else issued[k - 1]
+        np.testing.assert_allclose(device, expect.astype(np.float32), atol=1e-6, err_msg=f"control step {k}")
+        step, pending = w.drive.schedule()  # the host's book of the same schedule
+        assert [at - step for at, _c in pending] == [14]
+    ref = cpu_episode("pick_cube", 2, steps=6, controller="joint", calibration=cal)
+    got = batch_episodes(_batch("pick_cube", 1, controller="joint", calibration=cal), [2], steps=6)[0]
+    assert phase_errors(ref, got)["free"][0] < 2e-3
+
+
+def test_reset_of_one_world_leaves_the_others_untouched():
+    """Resetting world 1 mid-episode (a reset mask) does not move world 0: its trajectory equals the one of a
+    batch where nothing was reset; and world 1 restarts from its seed's layout with nothing carried over."""
+    runs = []
+    for reset_mid in (False, True):
+        batch = _batch("stack_cube", controller="joint")
+        batch.reset({0: 1, 1: 2})
+        experts = [w.expert() for w in batch.worlds]
+        traj = []
+        for k in range(8):
+            if reset_mid and k == 4:
+                batch.reset({1: 9})
+                experts[1] = batch.worlds[1].expert()
+            batch.step({i: experts[i].act(batch.worlds[i]) for i in (0, 1)})
+            traj.append(batch.worlds[0].data.qpos.copy())
+        runs.append((np.array(traj), batch))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    fresh = _batch("stack_cube", 1, controller="joint")
+    fresh.reset({0: 9})
+    ex = fresh.worlds[0].expert()
+    moved = runs[1][1].worlds[1]
+    for _ in range(4):
+        fresh.step({0: ex.act(fresh.worlds[0])})
+    np.testing.assert_allclose(moved.data.qpos, fresh.worlds[0].data.qpos, atol=1e-4)
+
+
+def test_layouts_are_per_world_on_the_device():
+    batch = _batch("set_plates", controller="joint")
+    batch.reset({0: 1, 1: 2})
+    rgba = batch.physics.m.geom_rgba.numpy()
+    pos = batch.physics.m.body_pos.numpy()
+    for i in (0, 1):
+        np.testing.assert_array_equal(rgba[i], batch.worlds[i].model.geom_rgba.astype(np.float32))
+        np.testing.assert_array_equal(pos[i], batch.worlds[i].model.body_pos.astype(np.float32))
+    assert not np.array_equal(pos[0], pos[1])
+
+
+@pytest.mark.parametrize("task", ["push_buttons", "aloha_handover"])
+def test_other_scenes_track_mujoco_c(task):
+    """A sampling task (push_buttons: on_sample between physics chunks) and the two-arm ALOHA, first steps."""
+    got = batch_episodes(_batch(task, 1, controller="joint"), [4], steps=6)[0]
+    ref = cpu_episode(task, 4, steps=6, controller="joint")
+    errs = phase_errors(ref, got)
+    assert errs["free"][0] < 2e-3, errs

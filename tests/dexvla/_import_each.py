@@ -10,12 +10,15 @@ import pulls in. Used by tests/dexvla/test_layers.py.
 
 from __future__ import annotations
 
+import ast
 import importlib
+import importlib.util
 import json
 import os
 import sys
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 PROJECTS = ("dexvla", "dostwins")
@@ -48,6 +51,43 @@ def in_child(work: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     return json.loads(text or '{"error": "the process died"}')
 
 
+def warm_up(names: list[str]) -> None:
+    """Import here what the modules' own top-level import statements name of third-party packages (torch,
+    transformers, mujoco...), so that the first child, forked after it, finds them loaded: only a speed-up (they are
+    among the third-party modules that child reports, which this process imports after it anyway), which spares
+    importing them twice, once in each process (~6 s)."""
+    roots = {}  # found without importing them (find_spec of a submodule would import its package)
+    for name in names:
+        top, *rest = name.split(".")
+        if top not in roots:
+            spec = importlib.util.find_spec(top)
+            roots[top] = Path(spec.origin).parent if spec and spec.origin else None
+        if roots[top] is None:
+            continue
+        path = roots[top].joinpath(*rest)
+        path = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+        if not path.is_file():
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in tree.body:
+            if isinstance(node, ast.Import):
+                wanted = [(a.name, []) for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                wanted = [(node.module, [a.name for a in node.names])]
+            else:
+                continue
+            for module, attrs in wanted:
+                if ours(module) or module == "__future__":
+                    continue
+                try:
+                    loaded = importlib.import_module(module)
+                    for attr in attrs:
+                        getattr(loaded, attr, None)  # transformers' lazy names load their modules
+                except BaseException:  # noqa: BLE001 - a hint only: the first child imports it, or reports its error
+                    pass
+    assert not [m for m in sys.modules if ours(m)], "a third-party module imported the project"
+
+
 def main() -> None:
     names = json.loads(sys.argv[1])
     extra = json.loads(sys.argv[2]) if len(sys.argv) > 2 else {}
@@ -57,6 +97,7 @@ def main() -> None:
             importlib.import_module(name)
         return {"third_party": [m for m in list(sys.modules) if not ours(m)]}
 
+    warm_up(names)
     preload = in_child(everything)
     if "error" in preload:
         print(json.dumps({n: preload for n in names}))

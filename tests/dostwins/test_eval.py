@@ -89,13 +89,16 @@ def test_owned_server_is_restarted_after_a_crash_and_a_hang(tmp_path):
     ran_out = "horizon reached"  # a policy holding still never lifts the cube
     assert failures(tmp_path / "crash") == {0: ran_out, 1: "connection lost", 2: ran_out, 3: "connection lost"}
     assert crash.restarts == 1  # after episode 1 (episode 3 is the last)
+    # a hung server ignores SIGTERM (its request thread sleeps on): each one costs stop_group's 10 s before the
+    # SIGKILL, so three episodes, one hang: episode 1 times out, episode 2 runs on the server restarted after it
     hang = ServerProcess(["--scripted", json.dumps({**HOLD, "fault": "hang", "fault_after": 4})])
     t0 = time.monotonic()
     try:
-        evaluate(hang, tmp_path / "hang", EvalConfig(**FAST, step_timeout=1.0), progress=False)
+        evaluate(hang, tmp_path / "hang", EvalConfig(**{**FAST, "episodes": 3}, step_timeout=1.0), progress=False)
     finally:
         hang.stop()
-    assert failures(tmp_path / "hang") == {0: ran_out, 1: "timeout", 2: ran_out, 3: "timeout"}
+    assert failures(tmp_path / "hang") == {0: ran_out, 1: "timeout", 2: ran_out}
+    assert hang.restarts == 1
     assert time.monotonic() - t0 < 60
 
 

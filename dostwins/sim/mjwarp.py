@@ -3,7 +3,8 @@
 The scene compiles as it is (``mjwarp.put_model``); the layout fields (:data:`dostwins.sim.layout.LAYOUT_FIELDS`)
 get a leading world dimension, so each world keeps its own fixtures, colours, lights and cameras. The drive's
 delay schedule runs in Warp kernels (:mod:`dostwins.sim.kernels`) before each physics step; on a CUDA device one
-control period (the kernels and every ``mjwarp.step``) is captured once as a CUDA graph and replayed.
+control period (the kernels and every ``mjwarp.step``) is captured once as a graph (a CUDA graph on a GPU) and
+replayed.
 
 Worlds reset on the host (the episode's layout and the settle, in MuJoCo C) and are loaded with a reset mask, so
 the other worlds go on untouched and the loaded ones start with no stale contacts or constraint rows. MJWarp
@@ -45,8 +46,9 @@ class WarpPhysics(Physics):
 
     def __init__(self, worlds: Sequence[TwinEnv], device: str | None = None, nconmax: int = NCONMAX,
                  njmax: int = NJMAX, graph: bool | None = None, host_book: bool = True):
-        """``graph``: capture control periods as CUDA graphs (default: on a CUDA device). ``host_book``: keep each
-        host world's drive schedule in step (what ``sim_state`` records); off only for pure-physics timing."""
+        """``graph``: capture each control period's launches once and replay them (default; Warp captures on its
+        CPU device too). ``host_book``: keep each host world's drive schedule in step (what ``sim_state``
+        records); off only for pure-physics timing, where the worlds may all be one host twin."""
         super().__init__(worlds)
         import mujoco_warp as mjw
         import warp as wp
@@ -59,7 +61,7 @@ class WarpPhysics(Physics):
         self._wp, self._mjw = wp, mjw
         self._k_issue, self._k_apply = issue_targets, apply_due_targets
         self.device = wp.get_device(device or default_device())
-        self.graph = self.device.is_cuda if graph is None else graph
+        self.graph = True if graph is None else graph
         self.host_book = host_book
         first = self.worlds[0]
         n = self.nworld

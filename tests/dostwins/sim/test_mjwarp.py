@@ -20,13 +20,19 @@ def _batch(task: str, worlds: int = 2, **kw) -> TwinBatch:
     return TwinBatch(task, worlds, backend="mjwarp", device="cpu", render=False, **kw)
 
 
-def test_pick_cube_expert_episode_matches_mujoco_c():
-    """A whole expert episode (reach, grasp, lift) of world 0 and world 1 against lone twins on MuJoCo C."""
-    got = batch_episodes(_batch("pick_cube", controller="joint"), [5, 6])
-    for seed, g in zip((5, 6), got, strict=True):
-        ref = cpu_episode("pick_cube", seed, controller="joint")
+TASKS = ["pick_cube", "stack_cube", "fruits_in_basket", "set_plates", "push_buttons", "aloha_handover"]
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_episode_matches_mujoco_c(task):
+    """Every task's whole expert episode (reach, grasp, carry, place) as world 0 of a batch against a lone twin
+    on MuJoCo C, within the phase tolerances of tests/dostwins/sim/parity.py; pick_cube with a second world."""
+    seeds = [5, 6] if task == "pick_cube" else [5]
+    got = batch_episodes(_batch(task, len(seeds), controller="joint"), seeds)
+    for seed, g in zip(seeds, got, strict=True):
+        ref = cpu_episode(task, seed, controller="joint")
         assert ref.success and ref.touched.any() and len(ref.arm) > 20
-        assert_parity(ref, g, f"pick_cube seed {seed}")
+        assert_parity(ref, g, task, f"{task} seed {seed}")
 
 
 def test_delayed_drive_and_the_host_schedule_agree(tmp_path: Path):
@@ -91,12 +97,3 @@ def test_layouts_are_per_world_on_the_device():
         np.testing.assert_array_equal(rgba[i], batch.worlds[i].model.geom_rgba.astype(np.float32))
         np.testing.assert_array_equal(pos[i], batch.worlds[i].model.body_pos.astype(np.float32))
     assert not np.array_equal(pos[0], pos[1])
-
-
-@pytest.mark.parametrize("task", ["push_buttons", "aloha_handover"])
-def test_other_scenes_track_mujoco_c(task):
-    """A sampling task (push_buttons: on_sample between physics chunks) and the two-arm ALOHA, first steps."""
-    got = batch_episodes(_batch(task, 1, controller="joint"), [4], steps=6)[0]
-    ref = cpu_episode(task, 4, steps=6, controller="joint")
-    errs = phase_errors(ref, got)
-    assert errs["free"][0] < 2e-3, errs

@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "OUT/rrd) (default: none)")
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera as meshes, gaussian splats or both (default: each camera's own mode)")
+    _add_backend_args(q, "episodes")
     q.set_defaults(func=_collect)
 
     q = sub.add_parser("render", help="render one frame of a twin scene's camera (mesh, splat or hybrid)",
@@ -168,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera of the twins as meshes, gaussian splats or both "
                         "(default: each camera's own mode)")
+    _add_backend_args(q, "episodes (the policy gets every world's observation of a step at once)")
     q.set_defaults(func=_eval)
 
     from .assets.commands import add_commands as add_asset_commands
@@ -294,6 +296,19 @@ def _tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_backend_args(q: argparse.ArgumentParser, what: str) -> None:
+    from .sim.options import BACKENDS, DEFAULT_BACKEND
+
+    q.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+                   help=f"physics: mujoco (MuJoCo C on the CPU) or mjwarp (MuJoCo Warp: --worlds twins stepped "
+                        f"together on a GPU, or on Warp's CPU device) (default: {DEFAULT_BACKEND})")
+    q.add_argument("--worlds", type=int, default=1,
+                   help=f"{what} stepped together in one batch of twins (default: 1; with mjwarp on a GPU, "
+                        f"hundreds to thousands)")
+    q.add_argument("--sim-device", help="Warp device of the mjwarp backend: cuda, cuda:1 or cpu (default: cuda "
+                                        "when Warp sees a GPU, else cpu)")
+
+
 def _collect(args: argparse.Namespace) -> int:
     from .collect import CollectConfig, collect
 
@@ -302,7 +317,8 @@ def _collect(args: argparse.Namespace) -> int:
         return 2
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=_size(args.size) if args.size else None,
-                        record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode)
+                        record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode,
+                        backend=args.backend, worlds=args.worlds, device=args.sim_device)
     rrd = None if args.rrd is None else (Path(args.rrd) if args.rrd else args.out / "rrd")
     rep = collect(cfg, args.out, workers=args.workers, progress=True, rrd=rrd)  # a bar on a terminal, else log lines
     rate = rep.attempted / rep.seconds * 60 if rep.seconds > 0 else 0.0
@@ -346,6 +362,7 @@ def _eval(args: argparse.Namespace) -> int:
                      scheme=args.scheme, replan=args.replan, step_timeout=args.step_timeout,
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
                      max_steps=args.max_steps, token=args.token, render_mode=args.render_mode,
+                     backend=args.backend, worlds=args.worlds, sim_device=args.sim_device,
                      rrd=None if args.rrd is None else args.rrd or str((args.out or Path("eval") / args.suite) / "rrd"))
     out = args.out or Path("eval") / args.suite
     if args.resume and not (out / META_FILE).exists():

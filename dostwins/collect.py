@@ -59,10 +59,16 @@ class CollectConfig:
     record_sim: bool = True  # the per-line "sim" key (what exact replay needs)
     scene: str | None = None  # a variant of the task's scene (file under assets/scenes/); None: the task's
     render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
+    backend: str = "mujoco"  # physics: mujoco (MuJoCo C, one twin per worker) | mjwarp (dostwins.sim, batched)
+    worlds: int = 1  # twins stepped together in one batch (with backend mjwarp; mujoco runs a batch too)
+    device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
 
     def __post_init__(self) -> None:
+        from .sim.options import check_backend
+
         as_image_size(self.image_size, "CollectConfig.image_size")
         controller_class(self.controller)
+        check_backend(self.backend, self.worlds, "CollectConfig")
 
 
 @dataclass
@@ -107,78 +113,148 @@ def env_dataset_meta(env: Any, cfg: CollectConfig) -> DatasetMeta:
                            "views": list(env.views), "image_size": cfg.image_size.to_wh() if cfg.image_size else None,
                            "seed": cfg.seed, "record_sim": cfg.record_sim,
                            **({"scene_file": cfg.scene} if cfg.scene else {}),
-                           **({"render_mode": cfg.render_mode} if cfg.render_mode else {})},
+                           **({"render_mode": cfg.render_mode} if cfg.render_mode else {}),
+                           **({"backend": cfg.backend} if cfg.backend != "mujoco" else {})},
                "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
+
+
+def step_line(env: Any, obs: dict[str, Any], action: np.ndarray, record_sim: bool = True
+              ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Before stepping ``env`` (a TwinEnv) by ``action`` from observation ``obs``: the episode line of this step
+    (``state``, ``action``, ``prompt``) and, with ``record_sim``, the state the action is taken in."""
+    line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
+            "prompt": obs["prompt"]}
+    return line, env.sim_state() if record_sim else None
+
+
+def finish_line(env: Any, line: dict[str, Any], sim: dict[str, Any] | None) -> dict[str, Any]:
+    """After the step: the line's ``sim`` key, the state before plus the joint targets the action became
+    (``target``)."""
+    if sim is not None:
+        sim["target"] = np.concatenate(env.last_targets).tolist()
+        line["sim"] = sim
+    return line
 
 
 def record_step(env: Any, obs: dict[str, Any], action: np.ndarray, record_sim: bool = True
                 ) -> tuple[dict[str, Any], tuple[dict[str, Any], float, bool, bool, dict[str, Any]]]:
-    """Step ``env`` (a TwinEnv) by ``action`` from observation ``obs``: (the episode line of this step, what
-    ``env.step`` returned). The line holds ``state``, ``action``, ``prompt`` and with ``record_sim`` the ``sim``
-    key: the state the action was taken in plus the joint targets it became (``target``)."""
-    line = {"state": obs["state"].tolist(), "action": np.asarray(action, dtype=np.float32).tolist(),
-            "prompt": obs["prompt"]}
-    sim = env.sim_state() if record_sim else None
+    """Step ``env`` by ``action`` from ``obs``: (the episode line of this step, what ``env.step`` returned)."""
+    line, sim = step_line(env, obs, action, record_sim)
     result = env.step(action)
-    if sim is not None:
-        sim["target"] = np.concatenate(env.last_targets).tolist()
-        line["sim"] = sim
-    return line, result
+    return finish_line(env, line, sim), result
+
+
+class _Attempt:
+    """One expert episode being recorded from a twin (a lone env, or a world of a batch): its videos, lines and
+    rerun recording; :func:`run_episode` and the batched path step it the same way."""
+
+    def __init__(self, cfg: CollectConfig, index: int, env: Any, obs: dict[str, Any], workdir: str,
+                 rrd: str | None = None):
+        self.cfg, self.index, self.env, self.obs = cfg, index, env, obs
+        self.seed = cfg.seed + index
+        self.t0 = time.perf_counter()
+        self.expert = env.expert()
+        self.out = Path(workdir) / f"ep{index}"
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.encoders = {v: VideoEncoder(self.out / f"{v}.mp4", size.width, size.height, env.task.control_hz)
+                         for v, (_cam, size) in env.views.items()}
+        self.lines: list[dict[str, Any]] = []
+        self.info: dict[str, Any] = {"success": False, "progress": {}}
+        self.recording = None
+        if rrd is not None:
+            from .rrd import TwinEpisodeRecording
+
+            name = f"ep_{index:06d}"
+            self.recording = TwinEpisodeRecording(Path(rrd) / f"{name}.rrd", env, f"collect {cfg.task} {name}")
+        self._pending: tuple[dict[str, Any], dict[str, Any] | None] | None = None
+
+    def act(self) -> np.ndarray:
+        """The expert's next action, the current frame written and the state it is taken in kept."""
+        action = self.expert.act(self.env)
+        if self.recording is not None:
+            self.recording.step(len(self.lines), self.obs, action)
+        for v, enc in self.encoders.items():
+            enc.write(self.obs["images"][v])
+        self._pending = step_line(self.env, self.obs, action, self.cfg.record_sim)
+        return action
+
+    def stepped(self, result: tuple[dict[str, Any], float, bool, bool, dict[str, Any]]) -> bool:
+        """Take what the step returned; True when the episode is over."""
+        self.lines.append(finish_line(self.env, *self._pending))
+        self.obs, _r, terminated, truncated, self.info = result
+        return bool(terminated or truncated or len(self.lines) >= self.env.task.horizon)
+
+    def close(self) -> None:
+        for enc in self.encoders.values():
+            enc.close()
+        if self.recording is not None:
+            self.recording.step(len(self.lines), self.obs)  # the state the last action led to
+            self.recording.close()
+            self.recording = None
+
+    def result(self) -> dict[str, Any]:
+        self.close()
+        env = self.env
+        result = {"index": self.index, "seed": self.seed, "success": bool(self.info["success"]),
+                  "steps": len(self.lines), "progress": self.info["progress"],
+                  "seconds": round(time.perf_counter() - self.t0, 3)}
+        if not result["success"]:
+            shutil.rmtree(self.out, ignore_errors=True)
+            result["reason"] = EXPERT_FAILED
+            return result
+        result.update(videos={v: str(self.out / f"{v}.mp4") for v in self.encoders}, lines=self.lines,
+                      episode_meta={"seed": self.seed, "task": self.cfg.task, "robot": env.robot.name,
+                                    "controller": self.cfg.controller, "scene": env.scene.spec.name,
+                                    "variables": env.task.vars})
+        return result
+
+
+def _crashed(cfg: CollectConfig, index: int, e: Exception) -> dict[str, Any]:
+    return {"index": index, "seed": cfg.seed + index, "success": False, "steps": 0,
+            "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
 
 
 def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = None) -> dict[str, Any]:
     """Simulate one expert episode; on success its videos are encoded under ``workdir``. ``rrd``: a folder for a
     rerun recording of the attempt, ``ep_<index>.rrd`` (success or not: a failed attempt is worth a look)."""
-    recording = None  # the rerun recording, when asked for
+    attempt = None
     try:
         env = _env(cfg)
-        seed = cfg.seed + index
-        t0 = time.perf_counter()
-        obs = env.reset(seed)
-        expert = env.expert()
-        out = Path(workdir) / f"ep{index}"
-        out.mkdir(parents=True, exist_ok=True)
-        encoders = {v: VideoEncoder(out / f"{v}.mp4", size.width, size.height, env.task.control_hz)
-                    for v, (_cam, size) in env.views.items()}
-        lines = []
-        info: dict[str, Any] = {"success": False, "progress": {}}
-        if rrd is not None:
-            from .rrd import TwinEpisodeRecording
-
-            name = f"ep_{index:06d}"
-            recording = TwinEpisodeRecording(Path(rrd) / f"{name}.rrd", env, f"collect {cfg.task} {name}")
-        try:
-            for _ in range(env.task.horizon):
-                action = expert.act(env)
-                if recording is not None:
-                    recording.step(len(lines), obs, action)
-                for v, enc in encoders.items():
-                    enc.write(obs["images"][v])
-                line, (obs, _r, terminated, truncated, info) = record_step(env, obs, action, cfg.record_sim)
-                lines.append(line)
-                if terminated or truncated:
-                    break
-            if recording is not None:
-                recording.step(len(lines), obs)  # the state the last action led to
-        finally:
-            for enc in encoders.values():
-                enc.close()
-            if recording is not None:
-                recording.close()
-        result = {"index": index, "seed": seed, "success": bool(info["success"]), "steps": len(lines),
-                  "progress": info["progress"], "seconds": round(time.perf_counter() - t0, 3)}
-        if not result["success"]:
-            shutil.rmtree(out, ignore_errors=True)
-            result["reason"] = EXPERT_FAILED
-            return result
-        result.update(videos={v: str(out / f"{v}.mp4") for v in encoders}, lines=lines,
-                      episode_meta={"seed": seed, "task": cfg.task, "robot": env.robot.name,
-                                    "controller": cfg.controller, "scene": env.scene.spec.name,
-                                    "variables": env.task.vars})
-        return result
+        attempt = _Attempt(cfg, index, env, env.reset(cfg.seed + index), workdir, rrd)
+        while not attempt.stepped(env.step(attempt.act())):
+            pass
+        return attempt.result()
     except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
-        return {"index": index, "seed": cfg.seed + index, "success": False, "steps": 0,
-                "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
+        if attempt is not None:
+            attempt.close()
+        return _crashed(cfg, index, e)
+
+
+def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | None = None
+                ) -> Iterator[dict[str, Any]]:
+    """The episodes ``todo`` on ``cfg.worlds`` worlds of one :class:`dostwins.sim.TwinBatch` on ``cfg.backend``
+    (stepped together; a world that finishes takes the next episode), each result as :func:`run_episode`'s."""
+    from .sim import TwinBatch
+
+    batch = TwinBatch(cfg.task, min(cfg.worlds, len(todo)), backend=cfg.backend, device=cfg.device,
+                      robot=cfg.robot, controller=cfg.controller, views=cfg.views, image_size=cfg.image_size,
+                      scene=cfg.scene, render_mode=cfg.render_mode)
+    queue, running = list(todo), {}
+    try:
+        while queue or running:
+            free = [w for w in range(batch.nworld) if w not in running][: len(queue)]
+            if free:
+                starts = {w: queue.pop(0) for w in free}
+                for w, obs in batch.reset({w: cfg.seed + i for w, i in starts.items()}).items():
+                    running[w] = _Attempt(cfg, starts[w], batch.worlds[w], obs, workdir, rrd)
+            out = batch.step({w: a.act() for w, a in running.items()})
+            for w, result in out.items():
+                if running[w].stepped(result):
+                    yield running.pop(w).result()
+    finally:
+        for a in running.values():
+            a.close()
+        batch.close()
 
 
 # ---------------------------------------------------------------------------------------------- parent side
@@ -257,6 +333,9 @@ def _collect_into(writer, cfg, todo, work, workers, bar, out, rep, rrd=None) -> 
 
 def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int,
              rrd: str | None = None) -> Iterator[dict[str, Any]]:
+    if (cfg.backend != "mujoco" or cfg.worlds > 1) and todo:
+        yield from run_batched(cfg, todo, work, rrd)
+        return
     if workers <= 1 or len(todo) <= 1:
         for i in todo:
             yield run_episode(cfg, i, work, rrd)

@@ -32,7 +32,7 @@ import logging
 import multiprocessing as mp
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -70,8 +70,14 @@ class EvalConfig:
     token: str = ""
     render_mode: str | None = None  # mesh | splat | hybrid for every camera; None: each camera's own (the scene's)
     rrd: str | None = None  # a folder for a rerun recording of every episode, <episode>.rrd (dostwins.rrd)
+    backend: str = "mujoco"  # physics: mujoco (MuJoCo C) | mjwarp (dostwins.sim: `worlds` twins in one batch)
+    worlds: int = 1  # episodes stepped together per batch (> 1, or backend mjwarp: the batched path)
+    sim_device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
 
     def __post_init__(self) -> None:
+        from ..sim.options import check_backend
+
+        check_backend(self.backend, self.worlds, "EvalConfig")
         if self.scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
         if self.workers < 1:
@@ -114,89 +120,139 @@ def _env(ep: Episode, setup: TwinSetup):  # noqa: ANN202
                       image_size=setup.size, scene=ep.scene or None, render_mode=setup.render_mode)
 
 
-def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str,
-                owned: bool = False) -> dict[str, Any]:
-    """One episode, always returning its record: the policy's failures become its ``failure``, a server
-    that cannot be reached its ``infra_error`` (so does one that goes away mid-episode unless ``owned``:
-    the evaluator runs that server, so its death is the submission's crash)."""
-    rec = _record(ep, url=url)
-    t_start = time.perf_counter()
-    limit = ""
-    if not wait_healthy(url, cfg.connect_timeout, cfg.token):
-        rec.update(infra_error=f"unreachable: no policy server answered at {url} within {cfg.connect_timeout:g} s",
-                   wall_s=time.perf_counter() - t_start)
-        return rec
-    lost = "failure" if owned else "infra_error"
-    env = _env(ep, setup)
-    action_dim = len(env.controller.action_names())
-    session = f"{ep.key}-{time.time_ns()}"
-    client = None
-    recording = None  # the rerun recording, when asked for
-    frames: list[np.ndarray] = []
-    policy_s = env_s = 0.0
-    try:
-        client = DexClient(PolicyClient(url, cfg.token, cfg.step_timeout, session=session), cfg.scheme,
-                           replan=cfg.replan)
-        obs = env.reset(seed=ep.seed)
-        if cfg.rrd:
+class EpisodeRun:
+    """One episode against a policy server in a twin (a lone env, or a world of a batch), always ending in its
+    record: the policy's failures become its ``failure``, a server that cannot be reached its ``infra_error``
+    (so does one that goes away mid-episode unless ``owned``: the evaluator runs that server, so its death is the
+    submission's crash). :func:`run_episode` and the batched path drive it the same way: :meth:`reachable`,
+    :meth:`start`, then :meth:`act` and :meth:`stepped` until either says the episode is over, :meth:`finish`."""
+
+    def __init__(self, ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str, owned: bool = False):
+        self.ep, self.url, self.setup, self.cfg, self.out = ep, url, setup, cfg, out
+        self.rec = _record(ep, url=url)
+        self.t_start = time.perf_counter()
+        self.lost = "failure" if owned else "infra_error"
+        self.limit = ""
+        self.client: DexClient | None = None
+        self.recording = None  # the rerun recording, when asked for
+        self.frames: list[np.ndarray] = []
+        self.policy_s = self.env_s = 0.0
+        self.step = 0
+        self.steps = 0
+        self.env = None
+        self.obs: dict[str, Any] = {}
+
+    def reachable(self) -> bool:
+        if wait_healthy(self.url, self.cfg.connect_timeout, self.cfg.token):
+            return True
+        self.rec["infra_error"] = (f"unreachable: no policy server answered at {self.url} within "
+                                   f"{self.cfg.connect_timeout:g} s")
+        return False
+
+    def connect(self) -> bool:
+        """The client of this episode's session; False (the record says why) when the server's info is unreadable."""
+        cfg = self.cfg
+        try:
+            self.client = DexClient(PolicyClient(self.url, cfg.token, cfg.step_timeout,
+                                                 session=f"{self.ep.key}-{time.time_ns()}"), cfg.scheme,
+                                    replan=cfg.replan)
+            return True
+        except (ServerError, OSError, ValueError) as e:
+            self.rec[self.lost] = f"connection lost: {type(e).__name__}: {e} before the first step"
+            return False
+
+    def start(self, env: Any, obs: dict[str, Any]) -> None:  # noqa: ANN401 - a TwinEnv
+        """The twin, reset with the episode's seed, and its first observation."""
+        self.env, self.obs = env, obs
+        self.action_dim = len(env.controller.action_names())
+        if self.cfg.rrd:
             from ..rrd import TwinEpisodeRecording
 
-            recording = TwinEpisodeRecording(Path(cfg.rrd) / (ep.key.replace("/", "_") + ".rrd"), env,
-                                             f"eval {ep.key}")
-        view = setup.views[0]
-        steps = min(env.task.horizon, cfg.max_steps or env.task.horizon)
-        limit = f"max_steps {steps}" if steps < env.task.horizon else f"the task's horizon, {steps}"
-        for step in range(steps):
-            if cfg.video:
-                frames.append(obs["images"][view])
-            t0 = time.perf_counter()
-            try:
-                action = client.act(obs)
-            except TimeoutError:
-                raise _Fail(f"timeout: no chunk within {cfg.step_timeout:g} s at step {step}") from None
-            except ServerError as e:
-                raise _Fail(f"server error: {e} at step {step}") from None
-            except ValueError as e:
-                raise _Fail(f"malformed actions: {e} at step {step}") from None
-            except OSError as e:
-                raise _Fail(f"connection lost: {type(e).__name__}: {e} at step {step}", lost) from None
-            policy_s += time.perf_counter() - t0
-            if action.shape != (action_dim,):
-                raise _Fail(f"malformed actions: {action.shape[0]} dims, the twin's {setup.controller} controller "
-                            f"takes {action_dim} at step {step}")
-            if recording is not None:
-                recording.step(step, obs, action)
-            t0 = time.perf_counter()
-            obs, _, done, truncated, info = env.step(action)
-            env_s += time.perf_counter() - t0
-            rec.update(steps=step + 1, success=bool(info["success"]),
-                       progress={k: float(v) for k, v in info["progress"].items()})
-            if done or truncated:
-                break
-        if recording is not None:
-            recording.step(rec["steps"], obs)  # the state the last action led to
-    except _Fail as e:
-        rec[e.field] = str(e)
-    except (ServerError, OSError, ValueError) as e:  # before the first step: /v1/info unreadable or gone
-        rec[lost] = f"connection lost: {type(e).__name__}: {e} before the first step"
-    finally:
-        if client is not None:
-            client.close()
-        if recording is not None:
-            recording.close()
-    if limit and not rec["success"] and rec["failure"] is None and rec["infra_error"] is None:
-        rec["failure"] = horizon_reason(rec["steps"], rec["progress"], limit)  # ran out of steps
-    n = max(rec["steps"], 1)
-    rec.update(policy_ms=1000 * policy_s / n, env_ms=1000 * env_s / n, wall_s=time.perf_counter() - t_start)
-    if cfg.video and frames:
-        rec["video"] = _write_video(Path(out), ep, frames, env.task.control_hz)
-    return rec
+            self.recording = TwinEpisodeRecording(Path(self.cfg.rrd) / (self.ep.key.replace("/", "_") + ".rrd"), env,
+                                                  f"eval {self.ep.key}")
+        self.steps = min(env.task.horizon, self.cfg.max_steps or env.task.horizon)
+        self.limit = f"max_steps {self.steps}" if self.steps < env.task.horizon else f"the task's horizon, {self.steps}"
+
+    def act(self) -> np.ndarray | None:
+        """The policy's action for the current observation; None when the episode is over (the record says why)."""
+        step, cfg = self.step, self.cfg
+        if step >= self.steps:
+            return None
+        if cfg.video:
+            self.frames.append(self.obs["images"][self.setup.views[0]])
+        t0 = time.perf_counter()
+        try:
+            action = self.client.act(self.obs)
+        except TimeoutError:
+            return self._fail(f"timeout: no chunk within {cfg.step_timeout:g} s at step {step}")
+        except ServerError as e:
+            return self._fail(f"server error: {e} at step {step}")
+        except ValueError as e:
+            return self._fail(f"malformed actions: {e} at step {step}")
+        except OSError as e:
+            return self._fail(f"connection lost: {type(e).__name__}: {e} at step {step}", self.lost)
+        self.policy_s += time.perf_counter() - t0
+        if action.shape != (self.action_dim,):
+            return self._fail(f"malformed actions: {action.shape[0]} dims, the twin's {self.setup.controller} "
+                              f"controller takes {self.action_dim} at step {step}")
+        if self.recording is not None:
+            self.recording.step(step, self.obs, action)
+        return action
+
+    def _fail(self, reason: str, field: str = "failure") -> None:
+        self.rec[field] = reason
+        self.steps = self.step  # over
+
+    def stepped(self, result: tuple[dict[str, Any], float, bool, bool, dict[str, Any]], env_s: float) -> bool:
+        """Take what the twin's step returned (``env_s`` seconds); True when the episode is over."""
+        self.obs, _r, done, truncated, info = result
+        self.env_s += env_s
+        self.step += 1
+        self.rec.update(steps=self.step, success=bool(info["success"]),
+                        progress={k: float(v) for k, v in info["progress"].items()})
+        if done or truncated:
+            self.steps = self.step
+        return self.step >= self.steps
+
+    def finish(self) -> dict[str, Any]:
+        rec = self.rec
+        if self.client is not None:
+            self.client.close()
+        if self.recording is not None:
+            if rec["steps"]:
+                self.recording.step(rec["steps"], self.obs)  # the state the last action led to
+            self.recording.close()
+        if self.limit and not rec["success"] and rec["failure"] is None and rec["infra_error"] is None:
+            rec["failure"] = horizon_reason(rec["steps"], rec["progress"], self.limit)  # ran out of steps
+        n = max(rec["steps"], 1)
+        rec.update(policy_ms=1000 * self.policy_s / n, env_ms=1000 * self.env_s / n,
+                   wall_s=time.perf_counter() - self.t_start)
+        if self.cfg.video and self.frames:
+            rec["video"] = _write_video(Path(self.out), self.ep, self.frames, self.env.task.control_hz)
+        return rec
 
 
-class _Fail(Exception):
-    def __init__(self, reason: str, field: str = "failure"):
-        super().__init__(reason)
-        self.field = field  # the record's "failure" (the policy's) or "infra_error"
+def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str,
+                owned: bool = False) -> dict[str, Any]:
+    """One episode in this process's twin, always returning its record (see :class:`EpisodeRun`)."""
+    run = EpisodeRun(ep, url, setup, cfg, out, owned)
+    if not run.reachable():
+        run.rec["wall_s"] = time.perf_counter() - run.t_start
+        return run.rec
+    env = _env(ep, setup)
+    try:
+        if run.connect():
+            run.start(env, env.reset(seed=ep.seed))
+            while (action := run.act()) is not None:
+                t0 = time.perf_counter()
+                result = env.step(action)
+                if run.stepped(result, time.perf_counter() - t0):
+                    break
+    except BaseException:
+        if run.client is not None:
+            run.client.close()
+        raise
+    return run.finish()
 
 
 def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -> str:
@@ -237,7 +293,8 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
     setup = twin_setup(info, cfg.controller, cfg.render_mode)
     meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
             "twin": setup.to_json(), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
-            "submission": server.identity if server else str(submission)}
+            "submission": server.identity if server else str(submission),
+            "backend": {"name": cfg.backend, "worlds": cfg.worlds}}
     out.mkdir(parents=True, exist_ok=True)
     _check_same_evaluation(out, meta)
     log.info("%s: %d episodes, %d to run (%d done)", suite.name, len(episodes), len(todo), len(episodes) - len(todo))
@@ -256,7 +313,8 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
             gone.append(rec["key"])
 
     with bar:
-        run = _run_serial if cfg.workers == 1 else _run_pool
+        batched = cfg.backend != "mujoco" or cfg.worlds > 1
+        run = _run_batched if batched else _run_serial if cfg.workers == 1 else _run_pool
         for ep in run(todo, server, url, setup, cfg, out, finished, lambda: bool(gone)):
             finished(_record(ep, url=url, infra_error=f"unreachable: not attempted, the policy server at {url} "
                                                       f"was unreachable at episode {gone[0]}"))
@@ -309,6 +367,63 @@ def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Epi
                     rec = _evaluator_error(ep, e)
                 finished(rec)
     return queue
+
+
+def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
+    """Runs ``todo`` as the worlds of :class:`dostwins.sim.TwinBatch` es (one per task, robot and scene, up to
+    ``cfg.worlds`` episodes at a time on ``cfg.backend``), asking the policy for every world's action of a step at
+    once (a server's dynamic batching answers them together); returns the episodes not attempted."""
+    from ..sim import TwinBatch
+
+    groups: dict[tuple, list[Episode]] = {}
+    for ep in todo:
+        groups.setdefault((ep.task, ep.robot, ep.scene), []).append(ep)
+    left = list(todo)
+    for (task, robot, scene), eps in groups.items():
+        batch = TwinBatch(task, min(cfg.worlds, len(eps)), backend=cfg.backend, device=cfg.sim_device, robot=robot,
+                          controller=setup.controller, views=setup.views, image_size=setup.size,
+                          scene=scene or None, render_mode=setup.render_mode)
+        queue, running = list(eps), {}
+        try:
+            with ThreadPoolExecutor(min(32, batch.nworld)) as pool:
+                while queue or running:
+                    free = [w for w in range(batch.nworld) if w not in running]
+                    starting = {}
+                    while free and queue and not stopped():
+                        ep = queue.pop(0)
+                        left.remove(ep)
+                        run = EpisodeRun(ep, server.ensure() if server else url, setup, cfg, str(out),
+                                         server is not None)
+                        if run.reachable() and run.connect():
+                            starting[free.pop(0)] = run
+                        else:
+                            finished(run.finish())
+                    for w, obs in batch.reset({w: r.ep.seed for w, r in starting.items()}).items():
+                        starting[w].start(batch.worlds[w], obs)
+                        running[w] = starting[w]
+                    if not running:
+                        if stopped():
+                            return left
+                        continue
+                    worlds = list(running)
+                    actions = dict(zip(worlds, pool.map(lambda w: running[w].act(), worlds), strict=True))
+                    for w in [w for w, a in actions.items() if a is None]:
+                        finished(running.pop(w).finish())
+                        del actions[w]
+                    t0 = time.perf_counter()
+                    results = batch.step(actions)
+                    dt = (time.perf_counter() - t0) / max(1, len(results))
+                    for w, result in results.items():
+                        if running[w].stepped(result, dt):
+                            finished(running.pop(w).finish())
+        except BaseException:
+            for r in running.values():
+                if r.client is not None:
+                    r.client.close()
+            raise
+        finally:
+            batch.close()
+    return left
 
 
 def _evaluator_error(ep: Episode, e: Exception) -> dict[str, Any]:

@@ -5,11 +5,27 @@ Warp (``mjwarp``: many worlds on a GPU, or Warp's CPU device).
     batch = TwinBatch("pick_cube", worlds=256, backend="mjwarp", controller="joint")
 
 :mod:`.physics` holds the interface, :mod:`.mjwarp` the Warp backend and :mod:`.kernels` its drive kernels,
-:mod:`.batch` the batch of twins, :mod:`.vector` the Gymnasium vector env over it, :mod:`.support` which tasks
-compile for MJWarp.
+:mod:`.batch` the batch of twins, :mod:`.vector` the Gymnasium vector env over it, :mod:`.options` the backend
+names (light: the CLI reads them), :mod:`.support` which tasks compile for MJWarp. The simulator loads on first
+use of a name that needs it.
 """
 
-from .batch import BACKENDS, DEFAULT_BACKEND, TwinBatch, make_physics
-from .physics import MujocoPhysics, Physics
+from __future__ import annotations
 
-__all__ = ["BACKENDS", "DEFAULT_BACKEND", "MujocoPhysics", "Physics", "TwinBatch", "make_physics"]
+from typing import Any
+
+from .options import BACKENDS, DEFAULT_BACKEND, check_backend
+
+_LAZY = {"TwinBatch": "batch", "make_physics": "batch", "Physics": "physics", "MujocoPhysics": "physics",
+         "TwinVectorEnv": "vector"}
+
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "MujocoPhysics", "Physics", "TwinBatch", "TwinVectorEnv",
+           "check_backend", "make_physics"]
+
+
+def __getattr__(name: str) -> Any:  # noqa: ANN401 - the public names, loaded on first use
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

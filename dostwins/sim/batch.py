@@ -22,10 +22,8 @@ import numpy as np
 
 from ..env import TwinEnv
 from .layout import copy_layout
+from .options import DEFAULT_BACKEND, check_backend
 from .physics import MujocoPhysics, Physics
-
-BACKENDS = ("mujoco", "mjwarp")
-DEFAULT_BACKEND = "mujoco"
 
 StepResult = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
 
@@ -40,7 +38,8 @@ def make_physics(backend: str, worlds: list[TwinEnv], device: str | None = None)
         from .mjwarp import WarpPhysics
 
         return WarpPhysics(worlds, device=device)
-    raise ValueError(f"no backend {backend!r}; backends are {', '.join(BACKENDS)}")
+    check_backend(backend, 1, "make_physics")
+    raise AssertionError(backend)
 
 
 class TwinBatch:
@@ -48,10 +47,7 @@ class TwinBatch:
                  render: bool = True, **env_kwargs: Any):
         """``worlds`` twins of ``task`` built with ``env_kwargs`` (those of :class:`TwinEnv`: robot, controller,
         views, image_size, calibration, depth, scene, render_mode, render_device)."""
-        if worlds < 1:
-            raise ValueError(f"worlds must be >= 1, got {worlds}")
-        if backend not in BACKENDS:
-            raise ValueError(f"no backend {backend!r}; backends are {', '.join(BACKENDS)}")
+        check_backend(backend, worlds, "TwinBatch")
         proto = TwinEnv(task, render=False, **env_kwargs)
         self.worlds: list[TwinEnv] = [proto] + [copy.deepcopy(proto) for _ in range(worlds - 1)]
         # one renderer for all worlds: each world's layout is copied into its model before drawing

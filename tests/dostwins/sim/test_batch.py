@@ -50,5 +50,5 @@ def test_shared_renderer_draws_each_world_in_its_own_layout():
 def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="backend 'bullet'"):
         TwinBatch("pick_cube", 1, backend="bullet", render=False)
-    with pytest.raises(ValueError, match="worlds must be >= 1"):
+    with pytest.raises(ValueError, match="TwinBatch.worlds must be >= 1"):
         TwinBatch("pick_cube", 0, render=False)

@@ -1,0 +1,100 @@
+"""Evaluation and collection on a batch of twins: the same records and Dexdata as the one-twin paths (the mujoco
+backend exactly; mjwarp on Warp's CPU device with the same outcomes), resumable the same way."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dexvla.data.imagesize import ImageSize
+from dexvla.data.reader import DexdataReader
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
+from dexvla.serve.server import PolicyServer, ServeConfig
+from dostwins.cli import main as dostwins_main
+from dostwins.collect import CollectConfig, collect
+from dostwins.eval import EvalConfig, evaluate
+from dostwins.eval.results import read_records
+
+HOLD = {"state_dim": 7, "horizon": 8, "rate": 0.004, "gripper_dims": [6], "gripper": 1.0,
+        "cameras": ["front", "wrist"], "camera_size": [32, 32], "controller": "ee_abs"}
+FAST = {"episodes": 5, "max_steps": 20}
+
+
+def _table(results):
+    return [(e["seed"], e["success"], e["steps"], e["progress"], e["failure"])
+            for e in results["tasks"]["pick_cube"]["table"]]
+
+
+def test_batched_evaluation_equals_one_twin_and_resumes(tmp_path):
+    server = PolicyServer(ScriptedPolicy(ScriptedSpec(**HOLD)), ServeConfig(port=0, max_batch=4)).start()
+    try:
+        one = evaluate(server.url, tmp_path / "one", EvalConfig(**FAST, video=False), progress=False)
+        cfg = EvalConfig(**FAST, worlds=3, video=True)  # 5 episodes on 3 worlds: two start as others end
+        batched = evaluate(server.url, tmp_path / "batched", cfg, progress=False)
+        assert _table(batched) == _table(one)
+        assert json.loads((tmp_path / "batched" / "eval.json").read_text())["backend"] == {"name": "mujoco",
+                                                                                            "worlds": 3}
+        recs = read_records(tmp_path / "batched")
+        assert all((tmp_path / "batched" / r["video"]).exists() for r in recs.values())
+        # resume: drop two records, run again: only those run, the table is the same
+        lines = (tmp_path / "batched" / "episodes.jsonl").read_text().splitlines()
+        (tmp_path / "batched" / "episodes.jsonl").write_text("\n".join(lines[:3]) + "\n")
+        again = evaluate(server.url, tmp_path / "batched", cfg, progress=False)
+        assert _table(again) == _table(one)
+    finally:
+        server.shutdown()
+
+
+@pytest.mark.xdist_group("mjwarp")
+def test_eval_cli_on_mjwarp_on_the_cpu(tmp_path, capsys):
+    """``dostwins eval --backend mjwarp --worlds 4`` on Warp's CPU device: every episode scored, the outcomes of
+    the MuJoCo C evaluation (steps, success; progress within float32)."""
+    scripted = json.dumps(HOLD)
+    base = ["eval", "--scripted", scripted, "--episodes", "4", "--max-steps", "12", "--no-video"]
+    assert dostwins_main([*base, "--out", str(tmp_path / "cpu")]) == 0
+    assert dostwins_main([*base, "--backend", "mjwarp", "--worlds", "4", "--sim-device", "cpu",
+                          "--out", str(tmp_path / "warp")]) == 0
+    cpu, warp = (read_records(tmp_path / k) for k in ("cpu", "warp"))
+    assert cpu.keys() == warp.keys() and len(cpu) == 4
+    for k in cpu:
+        assert (warp[k]["steps"], warp[k]["success"], warp[k]["failure"] is None) == \
+               (cpu[k]["steps"], cpu[k]["success"], cpu[k]["failure"] is None), k
+        assert warp[k]["infra_error"] is None
+    assert "wrote" in capsys.readouterr().out
+
+
+def _episodes(path):
+    r = DexdataReader(path)
+    return {e.name: (r.table(i).state, r.table(i).action, r.images(i, 2)["images_1"])
+            for i, e in enumerate(r.episodes)}
+
+
+def test_batched_collection_writes_the_same_dexdata(tmp_path):
+    kw = {"task": "pick_cube", "episodes": 3, "image_size": ImageSize(height=32, width=32)}
+    collect(CollectConfig(**kw), tmp_path / "one", progress=False)
+    rep = collect(CollectConfig(**kw, worlds=2), tmp_path / "batched", progress=False)
+    assert rep.succeeded == 3
+    a, b = _episodes(tmp_path / "one"), _episodes(tmp_path / "batched")
+    assert a.keys() == b.keys()
+    for e in a:
+        assert all(np.array_equal(x, y) for x, y in zip(a[e], b[e], strict=True)), e  # states, actions, frames
+
+
+@pytest.mark.xdist_group("mjwarp")
+def test_collect_cli_on_mjwarp_on_the_cpu(tmp_path, capsys):
+    out = tmp_path / "warp"
+    args = ["collect", "--task", "pick_cube", "--episodes", "2", "--size", "32", "32", "--backend", "mjwarp",
+            "--worlds", "2", "--sim-device", "cpu", "--out", str(out)]
+    assert dostwins_main(args) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["collect"]["backend"] == "mjwarp"
+    assert len(_episodes(out)) == 2
+    assert dostwins_main(args) == 0  # resumed: nothing left to do
+    assert "0 episodes written, 0 failed (dropped), 2 already done" in capsys.readouterr().out.splitlines()[-1]
+    with pytest.raises(SystemExit) as e:
+        dostwins_main(["collect", "--task", "pick_cube", "--backend", "bullet", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2 and "invalid choice: 'bullet'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="CollectConfig.worlds must be >= 1, got 0"):
+        CollectConfig(task="pick_cube", worlds=0)

@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("-v", "--verbose", action="store_true")
     q.set_defaults(func=_robots)
 
-    q = sub.add_parser("tasks", help="list the task registry (one id per line; -v for details)")
+    q = sub.add_parser("tasks", help="list the task registry (one id per line; -v for details, and whether each "
+                                     "runs on the mjwarp backend)")
     q.add_argument("-v", "--verbose", action="store_true")
     q.set_defaults(func=_tasks)
 
@@ -293,6 +294,9 @@ def _tasks(args: argparse.Namespace) -> int:
         print(f"  scene {t.scene}, robots {', '.join(t.robots)}, views {', '.join(t.views)}, "
               f"{t.horizon} steps at {t.control_hz:g} Hz" + (", needs memory" if t.needs_memory else ""))
         print(f"  prompts: {' | '.join(t.prompts)}")
+        from .sim.support import mjwarp_support
+
+        print(f"  mjwarp backend: {mjwarp_support(tid)}")
     return 0
 
 

@@ -28,6 +28,20 @@ from .tasks.base import get_task, task_ids
 PROMPT_CHARS = string.ascii_letters + string.digits + " ,.'-!?"
 
 
+def twin_spaces(env: TwinEnv) -> tuple[spaces.Box, spaces.Dict]:
+    """(action space, observation space) of one twin: its controller's bounded actions; images per view, the
+    state and the prompt."""
+    c = env.controller
+    lo, hi = c.action_bounds()
+    images = spaces.Dict({v: spaces.Box(0, 255, (size.height, size.width, 3), dtype=np.uint8)
+                          for v, (_cam, size) in env.views.items()})
+    return spaces.Box(lo, hi, dtype=np.float32), spaces.Dict({
+        "images": images,
+        "state": spaces.Box(-10.0, 10.0, (len(c.state_names()),), dtype=np.float32),  # m, rad, gripper 0..1
+        "prompt": spaces.Text(max_length=256, charset=PROMPT_CHARS),
+    })
+
+
 class TwinGymEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -37,16 +51,7 @@ class TwinGymEnv(gymnasium.Env):
         self.env = TwinEnv(task, robot=robot, controller=controller, views=views, image_size=image_size)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": self.env.task.control_hz}
-        c = self.env.controller
-        lo, hi = c.action_bounds()
-        self.action_space = spaces.Box(lo, hi, dtype=np.float32)
-        images = spaces.Dict({v: spaces.Box(0, 255, (size.height, size.width, 3), dtype=np.uint8)
-                              for v, (_cam, size) in self.env.views.items()})
-        self.observation_space = spaces.Dict({
-            "images": images,
-            "state": spaces.Box(-10.0, 10.0, (len(c.state_names()),), dtype=np.float32),  # m, rad, gripper 0..1
-            "prompt": spaces.Text(max_length=256, charset=PROMPT_CHARS),
-        })
+        self.action_space, self.observation_space = twin_spaces(self.env)
         self._last: dict[str, Any] | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -97,3 +98,15 @@ def test_layouts_are_per_world_on_the_device():
         np.testing.assert_array_equal(rgba[i], batch.worlds[i].model.geom_rgba.astype(np.float32))
         np.testing.assert_array_equal(pos[i], batch.worlds[i].model.body_pos.astype(np.float32))
     assert not np.array_equal(pos[0], pos[1])
+
+
+def test_support_says_what_mjwarp_lacks(capsys):
+    from dostwins.cli import main as dostwins_main
+    from dostwins.sim.support import mjwarp_refusal, mjwarp_support
+
+    pgs = mujoco.MjModel.from_xml_string('<mujoco><option solver="PGS"/><worldbody><body><freejoint/>'
+                                         '<geom size="0.1"/></body></worldbody></mujoco>')
+    assert "PGS" in (mjwarp_refusal(pgs) or "")
+    assert mjwarp_support("pick_cube") == "yes"
+    assert dostwins_main(["tasks", "-v"]) == 0
+    assert capsys.readouterr().out.count("mjwarp backend: yes") == 6

@@ -10,6 +10,23 @@ os.environ.setdefault("SVT_LOG", "1")  # quiet the AV1 encoder's banner
 os.environ.setdefault("MUJOCO_GL", "egl")  # before any test module imports mujoco (dostwins sets it too)
 
 
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")  # torch, open3d; numpy's BLAS
+
+
+def pytest_configure(config):
+    """Under xdist (``-n N``), the cores shared out among the workers: each worker process (and what it starts)
+    gets cpu_count // N threads for torch, OpenMP and BLAS instead of one per core each, which oversubscribed the
+    cores N times over (their idle threads spin-wait: ~20% of the suite's CPU time on 2 cores). Set here, in the
+    controller, before it starts the workers (they inherit it; jaxtyping's plugin imports numpy in each worker
+    before any conftest runs). A value set in the environment wins."""
+    n = getattr(config.option, "numprocesses", None)
+    if not isinstance(n, int) or n < 2 or os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    threads = str(max(1, (os.cpu_count() or 1) // n))
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, threads)
+
+
 def _cuda() -> bool:
     try:
         import torch

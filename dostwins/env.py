@@ -141,14 +141,15 @@ class TwinEnv:
         chunk = self._sample_every or self.substeps
         return [min(chunk, self.substeps - i) for i in range(0, self.substeps, chunk)]
 
-    def end_step(self) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
-        """After the physics of a step (poses updated): the task's bookkeeping, success, the observation."""
+    def end_step(self, observe: bool = True) -> tuple[dict[str, Any] | None, float, bool, bool, dict[str, Any]]:
+        """After the physics of a step (poses updated): the task's bookkeeping, success, the observation (None
+        unless ``observe``: a batch draws its worlds' observations itself)."""
         self.steps += 1
         self.task.on_step(self)
         success = bool(self.task.success(self))
         info = {"success": success, "progress": self.task.progress(self), "steps": self.steps}
         truncated = self.steps >= self.task.horizon and not success
-        return self.observation(), float(success), success, truncated, info
+        return self.observation() if observe else None, float(success), success, truncated, info
 
     # ---- observations
     def observation(self, renderer: TwinRenderer | None = None) -> dict[str, Any]:

@@ -92,7 +92,7 @@ class TwinBatch:
                     self.worlds[i].task.on_sample(self.worlds[i])
         out = {}
         for i in ids:
-            _obs, reward, terminated, truncated, info = self.worlds[i].end_step()
+            _none, reward, terminated, truncated, info = self.worlds[i].end_step(observe=False)
             out[i] = (self.observation(i), reward, terminated, truncated, info)
         return out
 

@@ -25,7 +25,7 @@ from ..data.transforms import PadDims
 from ..models.tokenizer import load_tokenizer
 from ..models.weights import load_model_weights, read_tensors
 from .base import VLAPolicy
-from .checkpoint import read_checkpoint
+from .checkpoint import Checkpoint, read_checkpoint
 from .graphed import GRAPHABLE, GraphedPredict
 from .recipe import Recipe, checkpoint_recipe
 from .registry import build_policy
@@ -82,14 +82,15 @@ class Policy:
         self.graphs: dict[tuple, GraphedPredict] = {}
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path, device: str = "auto", seed: int = 0, cuda_graphs: bool = True,
-                        dtype: torch.dtype | None = None, verify: bool = False) -> Policy:
+    def from_checkpoint(cls, folder: str | Path | Checkpoint, device: str = "auto", seed: int = 0,
+                        cuda_graphs: bool = True, dtype: torch.dtype | None = None, verify: bool = False) -> Policy:
         """Load a checkpoint folder (safetensors + JSON only) once :func:`~dexvla.policies.checkpoint.read_checkpoint`
         passes it (``verify``: every file's sha256 against the manifest too, and nothing the checkpoint names is
         imported); EMA weights are used when it has them. On a GPU the model runs in ``dtype`` (default bf16) and,
         where it can, as captured CUDA graphs. A refused checkpoint raises CheckpointError (one line, naming the
-        file)."""
-        ck = read_checkpoint(folder, verify=verify)
+        file). ``folder`` may be the Checkpoint that read_checkpoint(folder, verify) already returned: it is not
+        read again."""
+        ck = folder if isinstance(folder, Checkpoint) else read_checkpoint(folder, verify=verify)
         recipe = checkpoint_recipe(ck, import_modules=not verify)  # a checkpoint verified is not trusted
         tokenizer = load_tokenizer(ck.folder)
         model = build_policy(recipe.model, tokenizer, arch=ck.architecture)

@@ -12,6 +12,7 @@ from pathlib import Path
 from ..checkpoint_files import CheckpointError
 from ..config import InferenceConfig
 from ..data.errors import DexdataError
+from ..policies.checkpoint import read_checkpoint
 from .protocol import Limits
 from .scripted import MeanActionPolicy, ScriptedPolicy
 from .server import PolicyServer, Servable, ServeConfig
@@ -80,9 +81,10 @@ def load_servable(args: argparse.Namespace) -> Servable:
         raise FileNotFoundError(f"{args.checkpoint}: not a checkpoint folder")
     if args.mean_action:
         return MeanActionPolicy.from_checkpoint(args.checkpoint, verify=args.verify)
+    ck = read_checkpoint(args.checkpoint, verify=args.verify)  # a refusal before torch is imported (not after)
     from ..policies.runtime import Policy  # torch and transformers (~2 s, ~200 MB): only to serve a model
 
-    return Policy.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
+    return Policy.from_checkpoint(ck, device=args.device, seed=args.seed,
                                   cuda_graphs=not args.no_cuda_graphs, verify=args.verify)
 
 

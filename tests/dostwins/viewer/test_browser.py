@@ -15,10 +15,6 @@ from dostwins.viewer.app import ViewerOptions, open_viewer
 from ..helpers import wait_for
 from .conftest import SIZE, connect, project
 
-# one xdist worker runs the viewer's tests (make test: --dist loadgroup): the episode they view is collected once
-# and Chromium launched once, not once on each worker; and as a group they are scheduled first, not at the end
-pytestmark = pytest.mark.xdist_group("viewer")
-
 H, W = 150, 200  # browser renders the tests ask for
 
 

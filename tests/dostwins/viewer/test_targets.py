@@ -11,10 +11,6 @@ from dostwins.cli import main
 from dostwins.viewer.sources import EpisodeRow, sort_rows
 from dostwins.viewer.targets import detect
 
-# one xdist worker runs the viewer's tests (make test: --dist loadgroup): the episode they view is collected once
-# and Chromium launched once, not once on each worker; and as a group they are scheduled first, not at the end
-pytestmark = pytest.mark.xdist_group("viewer")
-
 
 def test_kinds(tmp_path, episode_dataset):
     assert detect("pick_cube").kind == "scene" and detect("pick_cube").path.name == "pick_cube.toml"

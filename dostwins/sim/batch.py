@@ -46,10 +46,19 @@ class TwinBatch:
     def __init__(self, task: str, worlds: int, backend: str = DEFAULT_BACKEND, device: str | None = None,
                  render: bool = True, **env_kwargs: Any):
         """``worlds`` twins of ``task`` built with ``env_kwargs`` (those of :class:`TwinEnv`: robot, controller,
-        views, image_size, calibration, depth, scene, render_mode, render_device)."""
+        views, image_size, calibration, depth, scene, render_mode, render_device). ``calibration`` may be a list
+        of one controller calibration file per world: each world then has its own drive (gains, damping,
+        armature, friction, delay)."""
         check_backend(backend, worlds, "TwinBatch")
-        proto = TwinEnv(task, render=False, **env_kwargs)
-        self.worlds: list[TwinEnv] = [proto] + [copy.deepcopy(proto) for _ in range(worlds - 1)]
+        cal = env_kwargs.get("calibration")
+        if isinstance(cal, (list, tuple)):  # one calibration file per world (a drive per world)
+            if len(cal) != worlds:
+                raise ValueError(f"TwinBatch.calibration: {len(cal)} files for {worlds} worlds")
+            self.worlds = [TwinEnv(task, render=False, **{**env_kwargs, "calibration": c}) for c in cal]
+            env_kwargs = {**env_kwargs, "calibration": cal[0]}
+        else:
+            proto = TwinEnv(task, render=False, **env_kwargs)
+            self.worlds: list[TwinEnv] = [proto] + [copy.deepcopy(proto) for _ in range(worlds - 1)]
         # one renderer for all worlds: each world's layout is copied into its model before drawing
         self.viewer = TwinEnv(task, render=True, **env_kwargs) if render else None
         if self.viewer is not None:
@@ -57,7 +66,7 @@ class TwinBatch:
                 w.depth = self.viewer.depth
         self.backend = backend
         self.physics = make_physics(backend, self.worlds, device)
-        self.task_id = proto.task.id
+        self.task_id = self.worlds[0].task.id
 
     @property
     def nworld(self) -> int:

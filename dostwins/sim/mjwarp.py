@@ -1,7 +1,9 @@
 """The ``mjwarp`` backend: every world of a batch in one MuJoCo Warp model and data on a Warp device.
 
 The scene compiles as it is (``mjwarp.put_model``); the layout fields (:data:`dostwins.sim.layout.LAYOUT_FIELDS`)
-get a leading world dimension, so each world keeps its own fixtures, colours, lights and cameras. The drive's
+get a leading world dimension, so each world keeps its own fixtures, colours, lights and cameras, and so does every
+field in which the worlds' models differ (worlds built with their own calibration files: gains, damping, armature,
+friction; each world's delay too). The drive's
 delay schedule runs in Warp kernels (:mod:`dostwins.sim.kernels`) before each physics step; on a CUDA device one
 control period (the kernels and every ``mjwarp.step``) is captured once as a graph (a CUDA graph on a GPU) and
 replayed.
@@ -29,6 +31,24 @@ if TYPE_CHECKING:
 STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat")
 NCONMAX = 128  # contacts per world (the shipped experts peak at 50 in MuJoCo C)
 NJMAX = 768  # constraint rows per world (peak 265)
+
+
+def differing_fields(worlds: Sequence[TwinEnv]) -> list[str]:
+    """The model fields MJWarp can hold per world in which some world's host model differs from the first's
+    (drive gains, damping, armature, friction of worlds built with their own calibration files)."""
+    import dataclasses
+
+    import mujoco_warp as mjw
+
+    names = [f.name for f in dataclasses.fields(mjw.Model) if getattr(f.type, "shape", ())[:1] == ("*",)]
+    first = worlds[0].model
+    out = []
+    for name in names:
+        ref = getattr(first, name, None)
+        if isinstance(ref, np.ndarray) and any(w.model is not first and not np.array_equal(getattr(w.model, name), ref)
+                                               for w in worlds[1:]):
+            out.append(name)
+    return out
 
 
 def default_device() -> str:
@@ -65,8 +85,10 @@ class WarpPhysics(Physics):
         self.host_book = host_book
         first = self.worlds[0]
         n = self.nworld
+        # per world: the layout fields, and every other field in which a world's model differs (its calibration)
+        self.batched = (*LAYOUT_FIELDS, *(f for f in differing_fields(self.worlds) if f not in LAYOUT_FIELDS))
         with wp.ScopedDevice(self.device):
-            self.m = mjw.put_model(first.model, batch_sizes={f: n for f in LAYOUT_FIELDS})
+            self.m = mjw.put_model(first.model, batch_sizes={f: n for f in self.batched})
             self.d = mjw.put_data(first.model, first.data, nworld=n, nconmax=nconmax, njmax=njmax)
             acts = first.drive.actuators.astype(np.int32)
             delays = np.array([w.drive.delay_steps for w in self.worlds], dtype=np.int32)
@@ -96,7 +118,7 @@ class WarpPhysics(Physics):
             for f in STATE_FIELDS:
                 self._scatter(getattr(self.d, f), ids, lambda i, f=f: getattr(self.worlds[i].data, f))
             self._scatter(self.d.time, ids, lambda i: self.worlds[i].data.time)
-            for f in LAYOUT_FIELDS:
+            for f in self.batched:
                 self._scatter(getattr(self.m, f), ids, lambda i, f=f: getattr(self.worlds[i].model, f))
             tick, due, ring, head = (a.numpy() for a in (self.tick, self.ring_due, self.ring, self.ring_head))
             for i in ids:

@@ -110,3 +110,22 @@ def test_support_says_what_mjwarp_lacks(capsys):
     assert mjwarp_support("pick_cube") == "yes"
     assert dostwins_main(["tasks", "-v"]) == 0
     assert capsys.readouterr().out.count("mjwarp backend: yes") == 6
+
+
+def test_a_drive_per_world_from_calibration_files(tmp_path: Path):
+    """Worlds built with their own calibration files keep their own gains and delays on the device: each world
+    tracks a lone twin with its file, and the stiffer and the softer drive end in different places."""
+    src = (Path(__file__).parents[3] / "calibration/panda/menagerie.toml").read_text()
+    soft = tmp_path / "soft.toml"
+    soft.write_text(src.replace("kp = 4500.0", "kp = 900.0").replace("kv = 450.0", "kv = 90.0")
+                    .replace("delay_s = 0.0", "delay_s = 0.03"))
+    cals = [Path(__file__).parents[3] / "calibration/panda/menagerie.toml", soft]
+    batch = _batch("pick_cube", 2, controller="joint", calibration=cals)
+    assert "actuator_gainprm" in batch.physics.batched and "actuator_biasprm" in batch.physics.batched
+    got = batch_episodes(batch, [3, 3], steps=8)
+    for cal, g in zip(cals, got, strict=True):
+        ref = cpu_episode("pick_cube", 3, steps=8, controller="joint", calibration=cal)
+        assert phase_errors(ref, g)["free"][0] < 1e-4, cal
+    assert np.abs(got[0].arm - got[1].arm).max() > 1e-3
+    with pytest.raises(ValueError, match="TwinBatch.calibration: 2 files for 3 worlds"):
+        _batch("pick_cube", 3, calibration=cals)

@@ -24,7 +24,9 @@ def _batch(task: str, worlds: int = 2, **kw) -> TwinBatch:
 TASKS = ["pick_cube", "stack_cube", "fruits_in_basket", "set_plates", "push_buttons", "aloha_handover"]
 
 
-@pytest.mark.parametrize("task", TASKS)
+# fruits_in_basket's 240-step episode and its mesh kernels cost ~25 s on a cold CPU: slow here, always on the GPU
+@pytest.mark.parametrize("task", [pytest.param(t, marks=pytest.mark.slow) if t == "fruits_in_basket" else t
+                                  for t in TASKS])
 def test_expert_episode_matches_mujoco_c(task):
     """Every task's whole expert episode (reach, grasp, carry, place) as world 0 of a batch against a lone twin
     on MuJoCo C, within the phase tolerances of tests/dostwins/sim/parity.py; pick_cube with a second world."""

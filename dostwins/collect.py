@@ -296,6 +296,9 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
         raise ValueError("episodes must be >= 1")
     if cfg.seed < 0:
         raise ValueError(f"seed must be >= 0, got {cfg.seed}")
+    if workers > 1 and (cfg.backend != "mujoco" or cfg.worlds > 1):
+        raise ValueError(f"workers is {workers} with worlds {cfg.worlds} on {cfg.backend}: a batch of twins runs in "
+                         f"one process; use workers or worlds, not both")
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
     meta = dataset_meta(cfg)

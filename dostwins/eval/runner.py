@@ -78,6 +78,9 @@ class EvalConfig:
         from ..sim.options import check_backend
 
         check_backend(self.backend, self.worlds, "EvalConfig")
+        if self.workers > 1 and (self.backend != "mujoco" or self.worlds > 1):
+            raise ValueError(f"EvalConfig.workers is {self.workers} with worlds {self.worlds} on {self.backend}: a "
+                             f"batch of twins runs in one process; use workers or worlds, not both")
         if self.scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
         if self.workers < 1:

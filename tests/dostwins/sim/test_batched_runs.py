@@ -98,3 +98,9 @@ def test_collect_cli_on_mjwarp_on_the_cpu(tmp_path, capsys):
     assert e.value.code == 2 and "invalid choice: 'bullet'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="CollectConfig.worlds must be >= 1, got 0"):
         CollectConfig(task="pick_cube", worlds=0)
+    assert dostwins_main(["collect", "--task", "pick_cube", "--worlds", "2", "--workers", "2",
+                          "--out", str(tmp_path / "y")]) == 2
+    assert "use workers or worlds, not both" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()
+    with pytest.raises(ValueError, match="EvalConfig.workers is 2 with worlds 1 on mjwarp"):
+        EvalConfig(workers=2, backend="mjwarp")

@@ -38,41 +38,33 @@ class JointDrive:
         """Hand new targets to the drive now; they reach the actuators ``delay_steps`` physics steps later."""
         self._pending.append((self._step + self.delay_steps, np.concatenate([arm_targets, grip_ctrl])))
 
-    def _apply_due(self, data: mujoco.MjData) -> None:
-        while self._pending and self._pending[0][0] <= self._step:
-            data.ctrl[self.actuators] = self._pending.popleft()[1]
-
-    def _until_next(self, left: int) -> int:
-        return left if not self._pending else min(left, self._pending[0][0] - self._step)
-
-    def run(self, data: mujoco.MjData, arm_targets: np.ndarray, grip_ctrl: np.ndarray, substeps: int,
-            issue: bool = True) -> None:
-        """Issue new targets now (unless ``issue`` is False: a later part of the same control period) and
-        advance physics by ``substeps`` steps."""
-        if issue:
-            self.issue(arm_targets, grip_ctrl)
+    def run(self, data: mujoco.MjData, arm_targets: np.ndarray, grip_ctrl: np.ndarray, substeps: int) -> None:
+        """Issue new targets now and advance physics by ``substeps`` steps."""
+        self.issue(arm_targets, grip_ctrl)
         self.advance(data, substeps)
 
     def advance(self, data: mujoco.MjData, substeps: int) -> None:
         """Advance physics by ``substeps`` steps, each target reaching the actuators when it falls due."""
+        self._follow(data, substeps, physics=True)
+
+    def elapse(self, data: mujoco.MjData, substeps: int) -> None:
+        """The bookkeeping of :meth:`advance` without the physics: for a world another backend steps
+        (``dostwins.sim``), whose device applies the same schedule. Leaves ``data.ctrl`` as :meth:`advance` would."""
+        self._follow(data, substeps, physics=False)
+
+    def _follow(self, data: mujoco.MjData, substeps: int, physics: bool) -> None:
+        """Walk the schedule ``substeps`` steps: targets due go to the actuators, physics (if ``physics``) runs in
+        ``mj_step(nstep=...)`` calls up to the next target that falls due."""
         left = substeps
         while left > 0:
-            self._apply_due(data)
-            n = self._until_next(left)
-            mujoco.mj_step(self.model, data, nstep=n)
+            while self._pending and self._pending[0][0] <= self._step:
+                data.ctrl[self.actuators] = self._pending.popleft()[1]
+            n = left if not self._pending else min(left, self._pending[0][0] - self._step)
+            if physics:
+                mujoco.mj_step(self.model, data, nstep=n)
             self._step += n
             left -= n
 
     def schedule(self) -> tuple[int, list[tuple[int, np.ndarray]]]:
         """(physics steps since reset, [(the step a pending target falls due, its controls), ...])."""
         return self._step, list(self._pending)
-
-    def elapse(self, data: mujoco.MjData, substeps: int) -> None:
-        """The bookkeeping of :meth:`run` without the physics: for a world another backend steps (``dostwins.sim``),
-        whose device applies the same schedule. Leaves ``data.ctrl`` as :meth:`run` would."""
-        left = substeps
-        while left > 0:
-            self._apply_due(data)
-            n = self._until_next(left)
-            self._step += n
-            left -= n

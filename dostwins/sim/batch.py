@@ -30,16 +30,14 @@ StepResult = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
 
 def make_physics(backend: str, worlds: list[TwinEnv], device: str | None = None) -> Physics:
     """The physics of ``worlds`` on ``backend`` (one of :data:`BACKENDS`)."""
+    check_backend(backend, len(worlds), "make_physics")
     if backend == "mujoco":
         if device not in (None, "cpu"):
             raise ValueError(f"the mujoco backend runs on the CPU, not on {device!r}")
         return MujocoPhysics(worlds)
-    if backend == "mjwarp":
-        from .mjwarp import WarpPhysics
+    from .mjwarp import WarpPhysics
 
-        return WarpPhysics(worlds, device=device)
-    check_backend(backend, 1, "make_physics")
-    raise AssertionError(backend)
+    return WarpPhysics(worlds, device=device)
 
 
 class TwinBatch:
@@ -66,7 +64,6 @@ class TwinBatch:
                 w.depth = self.viewer.depth
         self.backend = backend
         self.physics = make_physics(backend, self.worlds, device)
-        self.task_id = self.worlds[0].task.id
 
     @property
     def nworld(self) -> int:

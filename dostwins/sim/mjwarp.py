@@ -65,7 +65,7 @@ class WarpPhysics(Physics):
     name = "mjwarp"
 
     def __init__(self, worlds: Sequence[TwinEnv], device: str | None = None, nconmax: int = NCONMAX,
-                 njmax: int = NJMAX, graph: bool | None = None, host_book: bool = True):
+                 njmax: int = NJMAX, graph: bool = True, host_book: bool = True):
         """``graph``: capture each control period's launches once and replay them (default; Warp captures on its
         CPU device too). ``host_book``: keep each host world's drive schedule in step (what ``sim_state``
         records); off only for pure-physics timing, where the worlds may all be one host twin."""
@@ -81,7 +81,7 @@ class WarpPhysics(Physics):
         self._wp, self._mjw = wp, mjw
         self._k_issue, self._k_apply = issue_targets, apply_due_targets
         self.device = wp.get_device(device or default_device())
-        self.graph = True if graph is None else graph
+        self.graph = graph
         self.host_book = host_book
         first = self.worlds[0]
         n = self.nworld
@@ -142,7 +142,6 @@ class WarpPhysics(Physics):
     def issue(self, targets: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
         if not targets:
             return
-        wp = self._wp
         host = np.zeros(self.targets.shape, dtype=np.float32)
         mask = np.zeros(self.nworld, dtype=np.int32)
         for i, (arm, grip) in targets.items():
@@ -152,15 +151,16 @@ class WarpPhysics(Physics):
                 self.worlds[i].drive.issue(arm, grip)
         self.targets.assign(host)
         self.issuing.assign(mask)
-        wp.launch(self._k_issue, dim=self.nworld, inputs=[self.targets, self.issuing, self.tick, self.delay],
-                  outputs=[self.ring, self.ring_due, self.ring_head], device=self.device)
+        self._launch_issue(self.targets)
 
     def issue_device(self, targets: object) -> None:
         """Every world issues the targets of a device array ``(nworld, actuators)`` (no host copy)."""
-        wp = self._wp
         self.issuing.fill_(1)
-        wp.launch(self._k_issue, dim=self.nworld, inputs=[targets, self.issuing, self.tick, self.delay],
-                  outputs=[self.ring, self.ring_due, self.ring_head], device=self.device)
+        self._launch_issue(targets)
+
+    def _launch_issue(self, targets: object) -> None:  # a warp array (nworld, actuators)
+        self._wp.launch(self._k_issue, dim=self.nworld, inputs=[targets, self.issuing, self.tick, self.delay],
+                        outputs=[self.ring, self.ring_due, self.ring_head], device=self.device)
 
     def _period(self, substeps: int) -> None:
         for _ in range(substeps):

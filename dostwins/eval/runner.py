@@ -146,10 +146,11 @@ class EpisodeRun:
         self.obs: dict[str, Any] = {}
 
     def reachable(self) -> bool:
+        """Whether the server answers within ``connect_timeout``; if not, the record is final (``infra_error``)."""
         if wait_healthy(self.url, self.cfg.connect_timeout, self.cfg.token):
             return True
-        self.rec["infra_error"] = (f"unreachable: no policy server answered at {self.url} within "
-                                   f"{self.cfg.connect_timeout:g} s")
+        self.rec.update(infra_error=f"unreachable: no policy server answered at {self.url} within "
+                                    f"{self.cfg.connect_timeout:g} s", wall_s=time.perf_counter() - self.t_start)
         return False
 
     def connect(self) -> bool:
@@ -240,7 +241,6 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
     """One episode in this process's twin, always returning its record (see :class:`EpisodeRun`)."""
     run = EpisodeRun(ep, url, setup, cfg, out, owned)
     if not run.reachable():
-        run.rec["wall_s"] = time.perf_counter() - run.t_start
         return run.rec
     env = _env(ep, setup)
     try:
@@ -397,7 +397,9 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
                         left.remove(ep)
                         run = EpisodeRun(ep, server.ensure() if server else url, setup, cfg, str(out),
                                          server is not None)
-                        if run.reachable() and run.connect():
+                        if not run.reachable():
+                            finished(run.rec)
+                        elif run.connect():
                             starting[free.pop(0)] = run
                         else:
                             finished(run.finish())

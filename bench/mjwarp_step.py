@@ -75,7 +75,7 @@ def bench_physics(task: str, n: int, periods: int, nconmax: int, njmax: int) -> 
     # ours: the twin's physics with its drive schedule
     phys = WarpPhysics([env] * n, device=DEVICE, nconmax=nconmax, njmax=njmax, host_book=False)
     _jitter(phys.d, env, n, rng)
-    hold = np.concatenate([env.data.ctrl[env.drive.actuators]]).astype(np.float32)
+    hold = env.data.ctrl[env.drive.actuators].astype(np.float32)
     targets = wp.array(np.tile(hold, (n, 1)), dtype=float, device=dev)
 
     def ours() -> None:

@@ -211,7 +211,7 @@ class _Attempt:
 
 def _crashed(cfg: CollectConfig, index: int, e: Exception) -> dict[str, Any]:
     return {"index": index, "seed": cfg.seed + index, "success": False, "steps": 0,
-            "reason": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=5)}
+            "reason": f"{type(e).__name__}: {e}", "traceback": "".join(traceback.format_exception(e, limit=5))}
 
 
 def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = None) -> dict[str, Any]:
@@ -230,10 +230,28 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = 
         return _crashed(cfg, index, e)
 
 
+def reset_worlds(batch: Any, seeds: dict[int, int]) -> tuple[dict[int, dict[str, Any]], dict[int, Exception]]:
+    """Reset worlds of a :class:`dostwins.sim.TwinBatch` (world -> seed): the first observation of each world that
+    reset, the exception of each whose reset raised (its task's layout, say). All in one ``batch.reset``; when that
+    raises, each world alone (a reset with a seed is repeatable), so one world's failure stops none of the others."""
+    try:
+        return batch.reset(seeds), {}
+    except Exception:  # noqa: BLE001 - which world's: each alone
+        obs, errors = {}, {}
+        for w, seed in seeds.items():
+            try:
+                obs[w] = batch.reset({w: seed})[w]
+            except Exception as e:  # noqa: BLE001 - that world's episode fails, the others start
+                errors[w] = e
+        return obs, errors
+
+
 def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | None = None
                 ) -> Iterator[dict[str, Any]]:
     """The episodes ``todo`` on ``cfg.worlds`` worlds of one :class:`dostwins.sim.TwinBatch` on ``cfg.backend``
-    (stepped together; a world that finishes takes the next episode), each result as :func:`run_episode`'s."""
+    (stepped together; a world that finishes takes the next episode), each result as :func:`run_episode`'s: an
+    exception in one world's episode (its reset, the expert, its recording) is that attempt's crash and its world
+    takes the next episode; one in the batch's step ends the run."""
     from .sim import TwinBatch
 
     batch = TwinBatch(cfg.task, min(cfg.worlds, len(todo)), backend=cfg.backend, device=cfg.device,
@@ -245,16 +263,51 @@ def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | No
             free = [w for w in range(batch.nworld) if w not in running][: len(queue)]
             if free:
                 starts = {w: queue.pop(0) for w in free}
-                for w, obs in batch.reset({w: cfg.seed + i for w, i in starts.items()}).items():
-                    running[w] = _Attempt(cfg, starts[w], batch.worlds[w], obs, workdir, rrd)
-            out = batch.step({w: a.act() for w, a in running.items()})
+                obs, errors = reset_worlds(batch, {w: cfg.seed + i for w, i in starts.items()})
+                for w, o in obs.items():
+                    try:
+                        running[w] = _Attempt(cfg, starts[w], batch.worlds[w], o, workdir, rrd)
+                    except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
+                        errors[w] = e
+                for w, e in errors.items():
+                    yield _crashed(cfg, starts[w], e)
+            actions, crashed = {}, []
+            for w, attempt in running.items():
+                try:
+                    actions[w] = attempt.act()
+                except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
+                    crashed.append(_given_up(attempt, e))
+            for w in running.keys() - actions.keys():
+                del running[w]
+            yield from crashed
+            try:
+                out = batch.step(actions)
+            except Exception as e:  # TwinBatch.step: every world's physics (and, inside it, each world's controller
+                # and task checks): the run cannot go on
+                why = str(e).partition("\n")[0]
+                raise RuntimeError(f"{cfg.task}: the step of a batch of {batch.nworld} worlds on {cfg.backend} failed "
+                                   f"({len(actions)} episodes running, not logged: a re-run retries them): "
+                                   f"{type(e).__name__}: {why}") from e
             for w, result in out.items():
-                if running[w].stepped(result):
-                    yield running.pop(w).result()
+                attempt = running[w]
+                try:
+                    if not attempt.stepped(result):
+                        continue
+                    res = attempt.result()
+                except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
+                    res = _given_up(attempt, e)
+                del running[w]
+                yield res
     finally:
         for a in running.values():
             a.close()
         batch.close()
+
+
+def _given_up(attempt: _Attempt, e: Exception) -> dict[str, Any]:
+    """An attempt that raised, recorded as :func:`run_episode` records it."""
+    attempt.close()
+    return _crashed(attempt.cfg, attempt.index, e)
 
 
 # ---------------------------------------------------------------------------------------------- parent side

@@ -218,10 +218,15 @@ class EpisodeRun:
             self.steps = self.step
         return self.step >= self.steps
 
-    def finish(self) -> dict[str, Any]:
-        rec = self.rec
+    def close(self) -> None:
+        """Let go of the server session (at the end, or when the episode is given up)."""
         if self.client is not None:
             self.client.close()
+            self.client = None
+
+    def finish(self) -> dict[str, Any]:
+        rec = self.rec
+        self.close()
         if self.recording is not None:
             if rec["steps"]:
                 self.recording.step(rec["steps"], self.obs)  # the state the last action led to
@@ -252,8 +257,7 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
                 if run.stepped(result, time.perf_counter() - t0):
                     break
     except BaseException:
-        if run.client is not None:
-            run.client.close()
+        run.close()
         raise
     return run.finish()
 
@@ -375,56 +379,100 @@ def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Epi
 def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
     """Runs ``todo`` as the worlds of :class:`dostwins.sim.TwinBatch` es (one per task, robot and scene, up to
     ``cfg.worlds`` episodes at a time on ``cfg.backend``), asking the policy for every world's action of a step at
-    once (a server's dynamic batching answers them together); returns the episodes not attempted."""
+    once (a server's dynamic batching answers them together); returns the episodes not attempted. An exception in
+    one world's episode (its reset, the policy's answer, its record) is that episode's ``evaluator error``, as on
+    the one-twin path, and its world takes the next episode; one in the batch's step ends the evaluation."""
+    from ..collect import reset_worlds
     from ..sim import TwinBatch
 
     groups: dict[tuple, list[Episode]] = {}
     for ep in todo:
         groups.setdefault((ep.task, ep.robot, ep.scene), []).append(ep)
     left = list(todo)
+
+    def failed(run: EpisodeRun, e: Exception) -> None:  # an evaluator bug in one episode, recorded as _run_serial does
+        run.close()
+        finished(_evaluator_error(run.ep, e))
+
+    def over(run: EpisodeRun) -> None:  # the episode ended: its record
+        try:
+            rec = run.finish()
+        except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded; the run goes on
+            failed(run, e)
+        else:
+            finished(rec)
+
     for (task, robot, scene), eps in groups.items():
         batch = TwinBatch(task, min(cfg.worlds, len(eps)), backend=cfg.backend, device=cfg.sim_device, robot=robot,
                           controller=setup.controller, views=setup.views, image_size=setup.size,
                           scene=scene or None, render_mode=setup.render_mode)
-        queue, running = list(eps), {}
+        queue, running, starting = list(eps), {}, {}
         try:
             with ThreadPoolExecutor(min(32, batch.nworld)) as pool:
                 while queue or running:
                     free = [w for w in range(batch.nworld) if w not in running]
-                    starting = {}
                     while free and queue and not stopped():
                         ep = queue.pop(0)
                         left.remove(ep)
-                        run = EpisodeRun(ep, server.ensure() if server else url, setup, cfg, str(out),
-                                         server is not None)
-                        if not run.reachable():
-                            finished(run.rec)
-                        elif run.connect():
+                        try:
+                            run = EpisodeRun(ep, server.ensure() if server else url, setup, cfg, str(out),
+                                             server is not None)
+                            if not run.reachable():
+                                rec = run.rec
+                            else:
+                                rec = None if run.connect() else run.finish()
+                        except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded
+                            rec = _evaluator_error(ep, e)
+                        if rec is None:
                             starting[free.pop(0)] = run
                         else:
-                            finished(run.finish())
-                    for w, obs in batch.reset({w: r.ep.seed for w, r in starting.items()}).items():
-                        starting[w].start(batch.worlds[w], obs)
-                        running[w] = starting[w]
+                            finished(rec)
+                    obs, errors = reset_worlds(batch, {w: r.ep.seed for w, r in starting.items()})
+                    for w, e in errors.items():
+                        failed(starting.pop(w), e)
+                    for w, o in obs.items():
+                        run = running[w] = starting.pop(w)
+                        try:
+                            run.start(batch.worlds[w], o)
+                        except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded
+                            failed(running.pop(w), e)
                     if not running:
                         if stopped():
                             return left
                         continue
-                    worlds = list(running)
-                    actions = dict(zip(worlds, pool.map(lambda w: running[w].act(), worlds), strict=True))
-                    for w in [w for w, a in actions.items() if a is None]:
-                        finished(running.pop(w).finish())
-                        del actions[w]
+                    asked = {w: pool.submit(r.act) for w, r in running.items()}
+                    actions = {}
+                    for w, fut in asked.items():
+                        try:
+                            action = fut.result()
+                        except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded
+                            failed(running.pop(w), e)
+                            continue
+                        if action is None:
+                            over(running.pop(w))
+                        else:
+                            actions[w] = action
                     t0 = time.perf_counter()
-                    results = batch.step(actions)
+                    try:
+                        results = batch.step(actions)
+                    except Exception as e:  # TwinBatch.step: every world's physics (and, inside it, each world's
+                        # controller and task checks): the evaluation cannot go on
+                        why = str(e).partition("\n")[0]
+                        raise RuntimeError(f"{task}: the step of a batch of {batch.nworld} worlds on {cfg.backend} "
+                                           f"failed ({len(actions)} episodes running, not recorded: a resume runs "
+                                           f"them again): {type(e).__name__}: {why}") from e
                     dt = (time.perf_counter() - t0) / max(1, len(results))
                     for w, result in results.items():
-                        if running[w].stepped(result, dt):
-                            finished(running.pop(w).finish())
+                        try:
+                            done = running[w].stepped(result, dt)
+                        except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded
+                            failed(running.pop(w), e)
+                            continue
+                        if done:
+                            over(running.pop(w))
         except BaseException:
-            for r in running.values():
-                if r.client is not None:
-                    r.client.close()
+            for r in [*running.values(), *starting.values()]:
+                r.close()
             raise
         finally:
             batch.close()

@@ -104,3 +104,107 @@ def test_collect_cli_on_mjwarp_on_the_cpu(tmp_path, capsys):
     assert not (tmp_path / "y").exists()
     with pytest.raises(ValueError, match="EvalConfig.workers is 2 with worlds 1 on mjwarp"):
         EvalConfig(workers=2, backend="mjwarp")
+
+
+def _seed(rng):
+    return rng.bit_generator.seed_seq.entropy  # the seed a twin's episode generator was made from
+
+
+def test_an_evaluation_episode_that_raises_fails_alone_as_on_one_twin(tmp_path, monkeypatch):
+    """One world's episode code raises (the policy's answer at episode 1's 6th step; the task's layout at episode
+    2's reset, one of three worlds reset together): each of those episodes gets the one-twin path's record (an
+    evaluator error), the other worlds go on and the freed ones take episodes 3 and 4, all with the outcomes of the
+    run without the fault; a resume runs the two again."""
+    from dexvla.serve.client import DexClient
+    from dostwins.tasks.library import PickCube
+
+    server = PolicyServer(ScriptedPolicy(ScriptedSpec(**HOLD)), ServeConfig(port=0, max_batch=4)).start()
+    try:
+        evaluate(server.url, tmp_path / "clean", EvalConfig(**FAST, video=False), progress=False)
+        clean = read_records(tmp_path / "clean")
+        keys = list(clean)
+        act, reset = DexClient.act, PickCube.reset
+
+        def broken_act(self, observation, prompt=None):
+            if self.client.session.startswith(f"{keys[1]}-") and self.t == 5:
+                raise RuntimeError("the chunk could not be read")
+            return act(self, observation, prompt)
+
+        def broken_reset(self, env, rng):
+            if _seed(rng) == clean[keys[2]]["seed"]:
+                raise ValueError("no room for the cube")
+            return reset(self, env, rng)
+
+        monkeypatch.setattr(DexClient, "act", broken_act)
+        monkeypatch.setattr(PickCube, "reset", broken_reset)
+        evaluate(server.url, tmp_path / "one", EvalConfig(**FAST, video=False), progress=False)
+        cfg = EvalConfig(**FAST, worlds=3, video=False)
+        evaluate(server.url, tmp_path / "batched", cfg, progress=False)
+        one, batched = read_records(tmp_path / "one"), read_records(tmp_path / "batched")
+        assert one.keys() == batched.keys() == clean.keys()
+        assert batched[keys[1]]["infra_error"] == "evaluator error: RuntimeError: the chunk could not be read"
+        assert batched[keys[2]]["infra_error"] == "evaluator error: ValueError: no room for the cube"
+        for k in (keys[1], keys[2]):
+            assert batched[k] == one[k], k  # the whole record: the one-twin path's
+        fields = ("seed", "success", "steps", "progress", "failure", "infra_error")
+        for k in (keys[0], keys[3], keys[4]):
+            assert [batched[k][f] for f in fields] == [clean[k][f] for f in fields], k
+        monkeypatch.undo()  # fixed: a resume runs the two again, and the table is the clean run's
+        evaluate(server.url, tmp_path / "batched", cfg, progress=False)
+        again = read_records(tmp_path / "batched")
+        assert {k: [r[f] for f in fields] for k, r in again.items()} == \
+               {k: [r[f] for f in fields] for k, r in clean.items()}
+    finally:
+        server.shutdown()
+
+
+def test_a_collection_episode_whose_expert_raises_fails_alone_as_on_one_twin(tmp_path, monkeypatch):
+    """Episode 1's expert raises at its 6th action: it is logged as the one-twin path logs it, and the batch's
+    other worlds record episodes 0 and 2 as the run without the fault does."""
+    from dostwins.tasks.expert import Expert
+
+    kw = {"task": "pick_cube", "episodes": 3, "image_size": ImageSize(height=32, width=32)}
+    collect(CollectConfig(**kw), tmp_path / "clean", progress=False)
+    act = Expert.act
+
+    def broken_act(self, env):
+        if _seed(env.rng) == 1 and env.steps == 5:
+            raise RuntimeError("no IK solution")
+        return act(self, env)
+
+    monkeypatch.setattr(Expert, "act", broken_act)
+    collect(CollectConfig(**kw), tmp_path / "one", progress=False)
+    rep = collect(CollectConfig(**kw, worlds=2), tmp_path / "batched", progress=False)
+    assert (rep.succeeded, rep.failed) == (2, 1)
+    assert rep.failures == [{"index": 1, "seed": 1, "reason": "RuntimeError: no IK solution"}]
+    log = {k: [json.loads(x) for x in (tmp_path / k / "collect_log.jsonl").read_text().splitlines()]
+           for k in ("one", "batched")}
+    assert [x for x in log["batched"] if x["index"] == 1] == [x for x in log["one"] if x["index"] == 1]
+    clean, batched = _episodes(tmp_path / "clean"), _episodes(tmp_path / "batched")
+    assert batched.keys() == {"ep_000000", "ep_000002"}
+    for e in batched:
+        assert all(np.array_equal(x, y) for x, y in zip(clean[e], batched[e], strict=True)), e
+
+
+def test_a_failing_batch_step_ends_the_run_in_one_line(tmp_path, monkeypatch):
+    """The physics of all worlds raising is no one episode's failure: the run stops, saying so on one line."""
+    from dostwins.sim.physics import MujocoPhysics
+
+    def broken(self, substeps, ids=None):
+        raise FloatingPointError("nan in qacc\nat world 1")
+
+    monkeypatch.setattr(MujocoPhysics, "advance", broken)
+    why = r"FloatingPointError: nan in qacc$"
+    with pytest.raises(RuntimeError, match=r"^pick_cube: the step of a batch of 2 worlds on mujoco failed \(2 "
+                                           r"episodes running, not logged: a re-run retries them\): " + why):
+        collect(CollectConfig(task="pick_cube", episodes=2, worlds=2, image_size=ImageSize(height=32, width=32)),
+                tmp_path / "c", progress=False)
+    server = PolicyServer(ScriptedPolicy(ScriptedSpec(**HOLD)), ServeConfig(port=0, max_batch=4)).start()
+    try:
+        with pytest.raises(RuntimeError, match=r"^pick_cube: the step of a batch of 2 worlds on mujoco failed \(2 "
+                                               r"episodes running, not recorded: a resume runs them again\): " + why):
+            evaluate(server.url, tmp_path / "e", EvalConfig(episodes=2, max_steps=4, worlds=2, video=False),
+                     progress=False)
+    finally:
+        server.shutdown()
+    assert not read_records(tmp_path / "e")

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from .fields import Config
 
 ACTION_MODES = ("absolute", "delta", "relative")  # how actions become model targets (data.transforms.DeltaActions)
+AUTO_MODE = "auto"  # action.mode: the mode the dataset's action_meaning calls for (data.meaning.resolve_action_mode)
+ACTION_MEANINGS = ("absolute", "delta", "relative", "command")  # what stored and served actions are (data.meaning)
 NORM_METHODS = ("quantile", "minmax", "zscore")  # data.transforms.Normalize
 PAD_MODES = ("last", "zero")  # what fills a chunk past an episode's end (data.transforms.Chunk)
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -138,21 +140,23 @@ class ActionConfig(Config):
     """How actions become model targets.
 
     Args:
-        mode: absolute | delta (per-step increments) | relative (to the current state); grippers stay absolute.
+        mode: auto | absolute | delta (per-step increments) | relative (to the current state); grippers stay absolute.
+            auto: delta for datasets whose meta.json action_meaning is absolute (state-space targets), the actions
+            as they are (absolute) for delta, relative and command actions; a mode that contradicts it is refused.
         norm_method: quantile (q01..q99 to -1..1) | minmax | zscore.
         clip: clip normalized values to [-clip, clip] (None: no clipping).
         pad: last (repeat the last action) | zero, for chunk steps past an episode's end.
         pad_index: the slots of the padded action vector the dataset's dims go to ([]: the first ones).
     """
 
-    mode: str = "delta"
+    mode: str = AUTO_MODE
     norm_method: str = "quantile"
     clip: float | None = 1.0
     pad: str = "last"
     pad_index: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        _check("action.mode", self.mode, ACTION_MODES)
+        _check("action.mode", self.mode, (AUTO_MODE, *ACTION_MODES))
         _check("action.norm_method", self.norm_method, NORM_METHODS)
         _check("action.pad", self.pad, PAD_MODES)
 

@@ -56,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--robot", help="robot name (default: the task's first robot)")
     q.add_argument("--controller", default=c.controller, choices=list(CONTROLLERS),
                    help=f"action space recorded (default: {c.controller}: absolute targets; ee_delta records "
-                        f"per-step changes, which meta.json's action_meaning says: train those with "
-                        f"action.mode=absolute)")
+                        f"per-step changes, which meta.json's action_meaning says and the default action.mode=auto "
+                        f"of an Exp learns as stored)")
     q.add_argument("--episodes", type=int, default=c.episodes, help=f"episodes to attempt (default: {c.episodes})")
     q.add_argument("--seed", type=int, default=c.seed, help=f"seed of episode 0 (default: {c.seed})")
     q.add_argument("--out", type=Path, required=True, help="dataset folder (created or resumed)")

@@ -8,9 +8,10 @@ that simulate, render and encode their own videos; the parent only commits them 
 workers exit when the parent dies, even by SIGKILL (:func:`dostwins.tied.exit_with_parent`).
 
 ``meta.json`` says what the recorded actions are in ``action_meaning``: ``absolute`` for ``ee_abs`` (the
-default controller) and ``joint``, ``delta`` for ``ee_delta`` (per-step changes: train those with
-``action.mode=absolute``, which ``dexvla data stats`` and the Exp insist on). Its ``collect`` section records
-the run's settings (``image_size`` as ``[width, height]``), so a different run into the folder is refused.
+default controller) and ``joint``, ``delta`` for ``ee_delta`` (per-step changes, learned as stored by
+``action.mode=auto``; ``dexvla data stats`` and the Exp refuse to difference them again). Its ``collect``
+section records the run's settings (``image_size`` as ``[width, height]``), so a different run into the folder is
+refused.
 Off a terminal progress is a plain line every ~10 s (:class:`dexvla.progress.Progress`).
 """
 
@@ -108,14 +109,14 @@ def env_dataset_meta(env: Any, cfg: CollectConfig) -> DatasetMeta:
         fps=env.task.control_hz, cameras=cams, robot=env.robot.name, state_names=state_names,
         action_names=action_names, non_delta_dims=c.gripper_dims(),
         periodic_dims=[i for i in c.periodic_dims() if i < len(action_names)] if c.meaning != "delta" else [],
-        video=VideoSettings(),
+        video=VideoSettings(), action_meaning=c.meaning,
         extra={"collect": {"task": cfg.task, "robot": env.robot.name, "controller": cfg.controller,
                            "views": list(env.views), "image_size": cfg.image_size.to_wh() if cfg.image_size else None,
                            "seed": cfg.seed, "record_sim": cfg.record_sim,
                            **({"scene_file": cfg.scene} if cfg.scene else {}),
                            **({"render_mode": cfg.render_mode} if cfg.render_mode else {}),
                            **({"backend": cfg.backend} if cfg.backend != "mujoco" else {})},
-               "action_meaning": c.meaning, "generator": "dostwins collect", "scene": env.scene.spec.name})
+               "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 
 def step_line(env: Any, obs: dict[str, Any], action: np.ndarray, record_sim: bool = True

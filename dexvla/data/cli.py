@@ -11,12 +11,14 @@ from pathlib import Path
 
 from .errors import DexdataError
 from .imagesize import ImageSize
+from .meaning import ACTION_MEANINGS, DEFAULT_MEANING
 from .meta import RGB_CODECS, VideoSettings
+from ..config import AUTO_MODE
 from .transforms import ACTION_MODES, NORM_METHODS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("data", help="Dexdata datasets: info, validate, stats, convert, generate, demo",
+    p = sub.add_parser("data", help="Dexdata datasets: info, init, validate, stats, convert, generate, demo",
                        description="Work with Dexdata datasets (mp4 per camera per episode + one jsonl line "
                                    "per frame).")
     dsub = p.add_subparsers(dest="data_cmd", metavar="COMMAND", required=True)
@@ -25,6 +27,36 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("dataset", type=Path)
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_info)
+
+    q = dsub.add_parser("init", help="write meta.json for a dataset written by another tool (checked against it)",
+                        description="Write DIR/meta.json (its schema: `dexvla data schema`). Where DIR holds "
+                                    "episodes already, every value given is checked against the first one, and "
+                                    "camera sizes and dims not given are read from it.")
+    q.add_argument("dataset", type=Path)
+    q.add_argument("--fps", type=float, required=True, help="frames (control steps) per second")
+    q.add_argument("--camera", action="append", default=[], metavar="NAME[:WxH]",
+                   help="a camera, in the order of its images_N key (repeat; e.g. --camera front:640x480 --camera "
+                        "wrist): width x height as `dexvla data info` prints it; the size may be left out where "
+                        "its videos exist")
+    q.add_argument("--state-names", type=_names, help="comma-separated name of each state value")
+    q.add_argument("--action-names", type=_names, help="comma-separated name of each action value")
+    q.add_argument("--state-dim", type=int, help="values in the state (default: the names', else the data's)")
+    q.add_argument("--action-dim", type=int, help="values in an action (default: the names', else the data's)")
+    q.add_argument("--action-meaning", choices=ACTION_MEANINGS, default=DEFAULT_MEANING,
+                   help="what the stored actions are: absolute targets in the state's space (poses, joint "
+                        "positions; the default), per-step delta changes of the state, offsets relative to the "
+                        "frame's state, or commands in their own space (velocities, torques)")
+    q.add_argument("--robot", help="the robot that recorded it")
+    q.add_argument("--non-delta-dims", type=_dims, default=[], metavar="I,J",
+                   help="action dims kept absolute when actions are differenced (grippers)")
+    q.add_argument("--periodic-dims", type=_dims, default=[], metavar="I,J",
+                   help="angle dims whose differences wrap")
+    q.add_argument("--force", action="store_true", help="replace an existing meta.json")
+    q.set_defaults(func=_init)
+
+    q = dsub.add_parser("schema", help="print the JSON Schema of meta.json (or its path with --path)")
+    q.add_argument("--path", action="store_true", help="print where the schema file is instead")
+    q.set_defaults(func=_schema)
 
     q = dsub.add_parser("validate", help="check every line and every referenced file; changes nothing",
                         description="Check every jsonl line and every referenced video/image. Prints one "
@@ -39,11 +71,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                     "(chunked to --horizon steps, after the --action-mode transform).")
     q.add_argument("dataset", type=Path)
     q.add_argument("--out", type=Path, help="output file (default: DATASET/norm_stats.json)")
-    q.add_argument("--action-mode", choices=ACTION_MODES, default="delta",
-                   help="actions as absolute values, per-step deltas, or relative to the current state "
-                        "(default: delta); a dataset whose meta.json action_meaning says its actions are already "
-                        "deltas takes absolute only")
-    q.add_argument("--horizon", type=int, default=16, help="action chunk length (default: 16)")
+    q.add_argument("--action-mode", choices=(AUTO_MODE, *ACTION_MODES), default=AUTO_MODE,
+                   help="model targets: the actions as they are (absolute), per-step deltas, or relative to the "
+                        "current state; auto (the default) is what meta.json's action_meaning calls for: delta for "
+                        "absolute targets, absolute for delta, relative and command actions (an Exp's "
+                        "action.mode=auto does the same)")
+    q.add_argument("--horizon", type=int, default=16,
+                   help="action chunk length: the model.horizon of the Exp that trains on it (default: 16; the "
+                        "OFT examples train 8)")
     q.add_argument("--method", choices=NORM_METHODS, default="quantile",
                    help="normalization the statistics are meant for (recorded in the file; default: quantile)")
     q.add_argument("--max-frames", type=int, default=5_000_000,
@@ -89,6 +124,40 @@ def _gen_args(q: argparse.ArgumentParser, episodes: int = 8, length: int = 60) -
                    help="image width and height in pixels, as everywhere: --size 640 480 is 640x480 (default: 224 224)")
     q.add_argument("--depth", action="store_true", help="also record a depth view of cam_high")
     q.add_argument("--seed", type=int, default=0)
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected comma-separated names, got {text!r}")
+    return names
+
+
+def _dims(text: str) -> list[int]:
+    try:
+        return [int(d) for d in text.split(",") if d.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated dims (integers), got {text!r}") from None
+
+
+def _init(args: argparse.Namespace) -> int:
+    from .init_meta import init_meta, parse_camera
+
+    meta = init_meta(args.dataset, args.fps, [parse_camera(c) for c in args.camera], state_names=args.state_names,
+                     action_names=args.action_names, state_dim=args.state_dim, action_dim=args.action_dim,
+                     action_meaning=args.action_meaning, robot=args.robot, non_delta_dims=args.non_delta_dims,
+                     periodic_dims=args.periodic_dims, force=args.force)
+    cams = ", ".join(f"{c.key} {c.name} {c.size}" for c in meta.cameras) or "no cameras"
+    print(f"wrote {args.dataset / 'meta.json'}: {meta.fps:g} fps, {cams}, state {meta.state_dim} dims, action "
+          f"{meta.action_dim} dims ({meta.action_meaning}); check it with `dexvla data validate {args.dataset}`")
+    return 0
+
+
+def _schema(args: argparse.Namespace) -> int:
+    from .meta import SCHEMA_FILE
+
+    print(SCHEMA_FILE if args.path else SCHEMA_FILE.read_text(encoding="utf-8"), end="\n" if args.path else "")
+    return 0
 
 
 def _size(args: argparse.Namespace) -> ImageSize:
@@ -137,8 +206,8 @@ def _stats(args: argparse.Namespace) -> int:
     out = args.out or (args.dataset / NORM_STATS_FILE)
     ns.save(out)
     src = ns.source or {}
-    print(f"wrote {out} ({src.get('frames')} frames of {src.get('episodes')} episodes"
-          + (", sampled" if src.get("sampled") else "") + ")")
+    print(f"wrote {out}: {ns.action_mode} actions over {ns.horizon} steps ({src.get('frames')} frames of "
+          f"{src.get('episodes')} episodes" + (", sampled" if src.get("sampled") else "") + ")")
     return 0
 
 

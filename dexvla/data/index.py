@@ -6,8 +6,9 @@ Layout (Dexbotic-compatible at the top level)::
                    "file_stats": {"<episode>.jsonl": [size, mtime_ns], ...}, "meta_stat": [size, mtime_ns]},
      "data": {"<episode>.jsonl": n_frames, ...}}
 
-Paths are relative to ``jsonl/``. The cache is stale when the set of jsonl files, any file's size or
-mtime, or meta.json's size or mtime differs from what it recorded; a stale, corrupt or missing cache is
+Paths are relative to ``jsonl/``. The cache is stale when the set of jsonl files or any file's size or
+mtime differs from what it recorded, or meta.json's content does (a meta.json rewritten with the same content
+leaves it fresh); a stale, corrupt or missing cache is
 rebuilt by counting lines (no JSON parsing), and written back unless the caller asked not to write.
 """
 
@@ -87,11 +88,28 @@ def cache_problem(root: Path, cache: Any) -> str | None:
             return f"stale: {rel} changed since the cache was written"
         if not isinstance(cache["data"][rel], int) or cache["data"][rel] < 0:
             return f"corrupt: bad frame count for {rel}"
-    if md.get("meta_stat") != _stat(Path(root) / META_FILE):
+    if md.get("meta_stat") != _stat(Path(root) / META_FILE) and not _same_meta(root, md):
         return f"stale: {META_FILE} changed since the cache was written"
     if md.get("total_samples") != sum(cache["data"].values()):
         return "corrupt: total_samples does not match the per-file counts"
     return None
+
+
+_CACHE_KEYS = ("total_samples", "total_jsonl_files", "file_stats", "meta_stat")
+
+
+def _same_meta(root: Path, md: dict[str, Any]) -> bool:
+    """Whether the cache's copy of meta.json holds what meta.json holds now (its stats differ: rewritten)."""
+    path = Path(root) / META_FILE
+    if not path.exists():
+        return False
+    try:
+        now = read_json(path, "metadata")
+    except DexdataError:
+        return False
+    if not isinstance(now, dict):
+        return False
+    return {k: v for k, v in md.items() if k not in _CACHE_KEYS} == {k: v for k, v in now.items() if k != "episodes"}
 
 
 def build_cache(root: Path, meta_json: dict[str, Any] | None) -> dict[str, Any]:

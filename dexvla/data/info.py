@@ -49,6 +49,7 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
         "action_names": m.action_names,
         "non_delta_dims": m.non_delta_dims,
         "periodic_dims": m.periodic_dims,
+        "action_meaning": m.action_meaning,
         "action_source": sources,
         "video": {"codec": m.video.codec, "crf": m.video.crf, "gop": m.video.gop},
         "bytes": disk_usage(reader.root),
@@ -71,7 +72,8 @@ def format_info(info: dict[str, Any]) -> str:
         f"episodes    {info['episodes']}  (frames per episode: min {fpe['min']}, mean {fpe['mean']:.1f}, "
         f"max {fpe['max']})",
         f"frames      {info['frames']}",
-        f"fps         {info['fps']:g}" + ("" if info["fps_known"] else "  (assumed: no meta.json)"),
+        f"fps         {info['fps']:g}"
+        + ("" if info["fps_known"] else "  (assumed: no meta.json; `dexvla data init` writes one)"),
         f"duration    {dur / 60:.1f} min ({dur:.1f} s)",
         f"robot       {info['robot'] or '-'}",
         f"state       {info['state_dim']} dims" + (f": {', '.join(info['state_names'])}" if info["state_names"]
@@ -79,6 +81,7 @@ def format_info(info: dict[str, Any]) -> str:
         f"action      {info['action_dim']} dims" + (f": {', '.join(info['action_names'])}" if info["action_names"]
                                                      else ""),
         f"non-delta   {info['non_delta_dims'] or '-'}   periodic {info['periodic_dims'] or '-'}",
+        f"meaning     {info['action_meaning']} actions",
         "actions     " + ", ".join(f"{k}: {v} episodes" for k, v in sorted(info["action_source"].items())),
         f"video       {info['video']['codec']} crf {info['video']['crf']} gop {info['video']['gop']}",
         "cameras",

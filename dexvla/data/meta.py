@@ -2,20 +2,20 @@
 
 ``meta.json`` is the durable record of what the writer knew (fps, robot, cameras, state/action names,
 non-delta and periodic dims, video settings, and in ``action_meaning`` what the stored actions are:
-``absolute`` targets (the default when absent), per-step ``delta`` changes, or ``relative`` offsets from the
-frame's state; ``dexvla data stats`` refuses to difference actions that are already deltas). Per-episode
-metadata (scene, task, seed, where the actions came from) goes to ``episodes.jsonl``, one record per
-episode: committing a new episode appends its record, so a commit costs O(1) however large the dataset;
-committing an episode that already has one (an overwrite, or a commit redone after a crash between its
-record and its jsonl) replaces the file atomically, and only if the record changed. Readers keep the last
-record of a name (files of older writers may repeat one); ``dexvla data validate`` reports repeats and the
-next writer removes them.
+:mod:`dexvla.data.meaning`). Its schema is published as ``dexvla/data/meta.schema.json`` (``dexvla data
+schema`` prints it; the README lists every field); every error in a meta.json names the field at fault and
+the form it takes. Per-episode metadata (scene, task, seed, where the actions came from) goes to
+``episodes.jsonl``, one record per episode: committing a new episode appends its record, so a commit costs
+O(1) however large the dataset; committing an episode that already has one (an overwrite, or a commit redone
+after a crash between its record and its jsonl) replaces the file atomically, and only if the record changed.
+Readers keep the last record of a name (files of older writers may repeat one); ``dexvla data validate``
+reports repeats and the next writer removes them.
 ``jsonl/index_cache.json`` copies meta.json under ``meta_data`` together with the frame counts, so
 Dexbotic-style readers find it there; the cache can be deleted at any time and is rebuilt from
 ``meta.json`` and the jsonl files.
 
 Datasets written by other tools may lack ``meta.json``; :func:`infer_meta` then derives what can be
-derived from the first line of the first episode (camera keys, dims).
+derived from the first line of the first episode (camera keys, dims), and ``dexvla data init`` writes one.
 """
 
 from __future__ import annotations
@@ -29,12 +29,24 @@ from typing import Any
 from .errors import DexdataError
 from .fsio import BadLine, append_line, read_jsonl, write_atomic, write_json_atomic
 from .imagesize import ImageSize
-from .transforms import ACTION_MODES
+from .meaning import ACTION_MEANINGS, DEFAULT_MEANING
 
 META_FILE = "meta.json"
+SCHEMA_FILE = Path(__file__).with_name("meta.schema.json")  # the JSON Schema of meta.json (``dexvla data schema``)
 EPISODES_FILE = "episodes.jsonl"
 FORMAT_VERSION = 1
 RGB_CODECS = ("h264", "h264-lossless", "hevc", "av1")
+
+
+# The form of each field, as errors name it (meta.schema.json says the same; tests/dexvla/data/test_meta_schema.py
+# holds the two together).
+CAMERA_FIELDS = {"name": "a string, the view's name", "height": "an integer, pixels", "width": "an integer, pixels",
+                 "key": "'images_N', its jsonl key (default: the next free one)", "depth": "true or false",
+                 "depth_scale": "a number > 0, stored uint16 per metre"}
+CAMERA_REQUIRED = ("name", "height", "width")
+VIDEO_FIELDS = {"codec": f"one of {', '.join(RGB_CODECS)}", "crf": "an integer 0..63", "gop": "an integer >= 1",
+                "preset": "an x264 preset name", "bframes": "an integer >= 0", "fast_decode": "true or false"}
+CAMERA_EXAMPLE = '{"name": "front", "height": 224, "width": 224}'
 
 
 @dataclass(frozen=True)
@@ -91,12 +103,16 @@ class DatasetMeta:
     non_delta_dims: list[int] = field(default_factory=list)  # dims kept absolute by delta transforms (grippers)
     periodic_dims: list[int] = field(default_factory=list)  # angle dims whose differences wrap
     periodic_range: float = 2 * math.pi
+    action_meaning: str = DEFAULT_MEANING  # what the stored actions are: dexvla.data.meaning.ACTION_MEANINGS
     video: VideoSettings = field(default_factory=VideoSettings)
     episodes: dict[str, dict[str, Any]] = field(default_factory=dict)  # from episodes.jsonl: scene, task, seed...
     extra: dict[str, Any] = field(default_factory=dict)  # anything else; preserved
     inferred: bool = False  # True when no meta.json exists and this was derived from the data
 
     def __post_init__(self) -> None:
+        if "action_meaning" in self.extra:  # given among the extras (meta.json's own key): it is a field
+            self.extra = dict(self.extra)
+            self.action_meaning = self.extra.pop("action_meaning")
         self.cameras = assign_camera_keys(self.cameras)
         if self.state_names is not None and self.state_dim is None:
             self.state_dim = len(self.state_names)
@@ -105,12 +121,6 @@ class DatasetMeta:
         if self.action_dim is None and self.state_dim is not None:
             self.action_dim = self.state_dim
         check_meta(self, META_FILE)
-
-    @property
-    def action_meaning(self) -> str:
-        """What the stored actions are: ``absolute`` (the default), ``delta`` (per-step changes) or ``relative``
-        (offsets from the frame's state); ``meta.json``'s top-level ``action_meaning``, kept in ``extra``."""
-        return str(self.extra.get("action_meaning", "absolute"))
 
     def camera(self, name_or_key: str) -> CameraSpec:
         for cam in self.cameras:
@@ -139,23 +149,49 @@ class DatasetMeta:
         known = {f for f in cls.__dataclass_fields__ if f not in ("extra", "inferred", "episodes")}
         kwargs = {k: data.pop(k) for k in list(data) if k in known}
         if "fps" not in kwargs:
-            raise DexdataError(where, "missing 'fps'")
+            raise DexdataError(where, "missing 'fps' (a number > 0: frames per second)")
+        cams = kwargs.get("cameras", [])
+        if not isinstance(cams, list):
+            raise DexdataError(where, f"cameras must be a list of objects such as {CAMERA_EXAMPLE}")
+        kwargs["cameras"] = [CameraSpec(**_fields(c, f"cameras[{i}]", "a camera", CAMERA_FIELDS, CAMERA_REQUIRED,
+                                                  where, CAMERA_EXAMPLE)) for i, c in enumerate(cams)]
+        if "video" in kwargs:
+            kwargs["video"] = VideoSettings(**_fields(kwargs["video"], "video", "the video settings", VIDEO_FIELDS, (),
+                                                      where, '{"codec": "h264", "crf": 20, "gop": 8}'))
         try:
-            cams = kwargs.get("cameras", [])
-            if not isinstance(cams, list):
-                raise TypeError("'cameras' must be a list")
-            if not all(isinstance(c, dict) for c in cams):
-                raise TypeError("each camera must be an object")
-            kwargs["cameras"] = [CameraSpec(**c) for c in cams]
-            if "video" in kwargs:
-                if not isinstance(kwargs["video"], dict):
-                    raise TypeError("'video' must be an object")
-                kwargs["video"] = VideoSettings(**kwargs["video"])
             return cls(**kwargs, extra=data)
-        except DexdataError as e:  # from check_meta: name the file it came from
+        except DexdataError as e:  # from check_meta or the video settings: name the file it came from
             raise DexdataError(where, e.message) from None
-        except (TypeError, ValueError, OverflowError) as e:
-            raise DexdataError(where, f"bad field: {e}") from None
+
+
+def _fields(obj: Any, label: str, what: str, forms: dict[str, str], required: tuple[str, ...], where: str,
+            example: str) -> dict[str, Any]:
+    """``obj`` as keyword arguments of one of meta.json's objects: an object with known fields only and every
+    required one; DexdataError naming the field and its form otherwise."""
+    if not isinstance(obj, dict):
+        raise DexdataError(where, f"{label} must be an object such as {example}, got {json.dumps(obj)[:60]}")
+    unknown = [k for k in obj if k not in forms]
+    if unknown:
+        raise DexdataError(where, f"{label}: unknown field {unknown[0]!r}; the fields of {what} are {', '.join(forms)} "
+                                  f"(e.g. {example})")
+    missing = [k for k in required if k not in obj]
+    if missing:
+        raise DexdataError(where, f"{label}: missing {missing[0]!r} ({forms[missing[0]]}), e.g. {example}")
+    for k, v in obj.items():
+        if not _has_form(k, v):
+            raise DexdataError(where, f"{label}.{k} must be {forms[k]}, got {json.dumps(v)[:60]}")
+    return obj
+
+
+def _has_form(field_name: str, value: Any) -> bool:
+    """The JSON type check of a camera or video field (the ranges are checked by the dataclasses)."""
+    if field_name in ("height", "width", "crf", "gop", "bframes"):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if field_name in ("depth", "fast_decode"):
+        return isinstance(value, bool)
+    if field_name == "depth_scale":
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, str)
 
 
 def assign_camera_keys(cameras: list[CameraSpec]) -> list[CameraSpec]:
@@ -205,6 +241,8 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
         if names_ is not None and dim is not None and len(names_) != dim:
             raise DexdataError(where, f"{label}_names has {len(names_)} names but {label}_dim is {dim}")
     for label, dims in (("non_delta_dims", meta.non_delta_dims), ("periodic_dims", meta.periodic_dims)):
+        if not isinstance(dims, list):
+            raise DexdataError(where, f"{label} must be a list of action dims (integers), got {json.dumps(dims)[:60]}")
         for d in dims:
             if not isinstance(d, int) or d < 0 or (meta.action_dim is not None and d >= meta.action_dim):
                 raise DexdataError(where, f"{label} holds {d!r}, outside the action's {meta.action_dim} dims")
@@ -215,9 +253,9 @@ def check_meta(meta: DatasetMeta, where: str) -> None:
         raise DexdataError(where, "periodic_range must be a number > 0")
     if meta.robot is not None and not isinstance(meta.robot, str):
         raise DexdataError(where, f"robot must be a string, got {meta.robot!r}")
-    meaning = meta.extra.get("action_meaning", "absolute")  # the words of the action modes: what the actions are
-    if meaning not in ACTION_MODES:
-        raise DexdataError(where, f"action_meaning must be one of {', '.join(ACTION_MODES)}, got {meaning!r}")
+    if meta.action_meaning not in ACTION_MEANINGS:
+        raise DexdataError(where, f"action_meaning must be one of {', '.join(ACTION_MEANINGS)} (what the stored "
+                                  f"actions are), got {meta.action_meaning!r}")
 
 
 def read_meta(root: Path) -> DatasetMeta | None:
@@ -301,7 +339,7 @@ def write_meta(root: Path, meta: DatasetMeta) -> None:
 def merge_meta(old: DatasetMeta, new: DatasetMeta, where: str = META_FILE) -> DatasetMeta:
     """The metadata of a dataset that ``new`` appends to: what the two share must agree; what only one of
     them sets is kept; the dataset's own video settings stay (episodes record theirs where they differ)."""
-    for attr in ("fps", "cameras", "non_delta_dims", "periodic_dims", "periodic_range"):
+    for attr in ("fps", "cameras", "non_delta_dims", "periodic_dims", "periodic_range", "action_meaning"):
         if getattr(old, attr) != getattr(new, attr):
             raise DexdataError(where, f"the dataset's {attr} is {getattr(old, attr)!r}, the writer's "
                                       f"{getattr(new, attr)!r}")
@@ -312,5 +350,6 @@ def merge_meta(old: DatasetMeta, new: DatasetMeta, where: str = META_FILE) -> Da
             raise DexdataError(where, f"the dataset's {attr} is {a!r}, the writer's {b!r}")
         merged[attr] = a if a is not None else b
     return DatasetMeta(fps=old.fps, cameras=old.cameras, non_delta_dims=old.non_delta_dims,
-                       periodic_dims=old.periodic_dims, periodic_range=old.periodic_range, video=old.video,
+                       periodic_dims=old.periodic_dims, periodic_range=old.periodic_range,
+                       action_meaning=old.action_meaning, video=old.video,
                        episodes=old.episodes, extra={**old.extra, **new.extra}, **merged)

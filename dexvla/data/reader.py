@@ -67,7 +67,8 @@ class DexdataReader:
         if meta is None:
             meta = infer_meta(self.root)
             log.warning("%s: no meta.json: cameras and dims inferred from the first episode; fps, state/action "
-                        "names and non-delta dims unknown (fps %g assumed)", self.root, meta.fps)
+                        "names and non-delta dims unknown (fps %g assumed; `dexvla data init` writes a meta.json)",
+                        self.root, meta.fps)
         self.meta: DatasetMeta = meta
         self._starts = np.cumsum([0] + [e.frames for e in self.episodes], dtype=np.int64)
         self._by_name = {e.name: i for i, e in enumerate(self.episodes)}

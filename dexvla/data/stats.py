@@ -2,12 +2,13 @@
 
 ``norm_stats.json``::
 
-    {"norm_stats": {"state": {"min", "max", "mean", "std", "q01", "q99"}, "action": {...}},
+    {"norm_stats": {"state": {"min", "max", "mean", "std", "q01", "q99"}, "action": {...}, "stored_action": {...}},
      "method": "quantile", "action_mode": "delta", "horizon": 16, "non_delta_dims": [6],
      "periodic_dims": [], "source": {"dataset": ..., "frames": N, "episodes": E, "sampled": false}}
 
 Action statistics describe actions as the model sees them: after chunking to ``horizon`` steps and
-the delta/relative transform, over every non-padded chunk position. Means and stds are exact in
+the delta/relative transform, over every non-padded chunk position; ``stored_action`` describes the actions as
+the dataset stores them, one per frame (the mean-action baseline answers its mean). Means and stds are exact in
 float64 (per-batch moments merged with Chan et al.'s formula). Quantiles are exact (``np.quantile``)
 while the values seen fit a buffer of ``exact_limit`` rows; past it they come from a per-dim histogram
 of 4096 bins, seeded with the buffer's range and doubled as new data arrives (bins merge pairwise, so no
@@ -25,6 +26,7 @@ from tqdm import tqdm
 
 from .errors import DexdataError
 from .fsio import write_json_atomic
+from .meaning import check_action_mode, resolve_action_mode
 from .meta import META_FILE, read_json
 from .transforms import ACTION_MODES, NORM_METHODS, KeyStats, chunk_episode, to_delta
 
@@ -203,32 +205,16 @@ class NormStats:
         return cls(stats=stats, method=method, action_mode=mode, horizon=horizon, source=data.get("source"), **dims)
 
 
-_ALREADY = {"delta": "per-step deltas", "relative": "offsets from the frame's state"}
-
-
-def check_action_mode(meaning: str, action_mode: str, where: str | Path = META_FILE) -> None:
-    """Refuse to transform actions that are not absolute: ``delta`` / ``relative`` modes difference actions
-    against their neighbours or the state, so actions stored as deltas (``action_meaning``) would be
-    differenced twice; only ``absolute`` keeps them as they are."""
-    if meaning != "absolute" and action_mode != "absolute":
-        already = _ALREADY.get(meaning, meaning)
-        raise DexdataError(where, f"action_meaning is {meaning!r} (the actions are already {already}): "
-                                  f"action mode {action_mode!r} would difference them again; use "
-                                  f"`dexvla data stats --action-mode absolute` (an Exp: --set action.mode=absolute)")
-
-
 def compute_norm_stats(reader: DexdataReader, action_mode: str = "absolute", horizon: int = 1, method: str = "quantile",
                        max_frames: int | None = 5_000_000, seed: int = 0, progress: bool = True) -> NormStats:
-    """Statistics of ``state`` and of actions as the model sees them, over the whole dataset or, when
-    it holds more than ``max_frames`` frames, over whole episodes drawn at random with ``seed``. A dataset
-    whose ``meta.json`` says its actions are already deltas takes ``action_mode="absolute"`` only
-    (:func:`check_action_mode`)."""
-    if action_mode not in ACTION_MODES:
-        raise ValueError(f"action mode must be one of {ACTION_MODES}, got {action_mode!r}")
+    """Statistics of ``state``, of actions as the model sees them and of the stored actions, over the whole
+    dataset or, when it holds more than ``max_frames`` frames, over whole episodes drawn at random with ``seed``.
+    ``action_mode`` ``auto`` takes the mode the dataset's ``action_meaning`` calls for; one that contradicts it
+    is refused (:func:`~dexvla.data.meaning.resolve_action_mode`)."""
     if max_frames is not None and max_frames < 1:
         raise DexdataError("max_frames", f"must be >= 1, got {max_frames}")
     meta = reader.meta
-    check_action_mode(meta.action_meaning, action_mode, Path(reader.root) / META_FILE)
+    action_mode = resolve_action_mode(action_mode, meta.action_meaning, Path(reader.root) / META_FILE)
     order = list(range(reader.num_episodes))
     sampled = max_frames is not None and len(reader) > max_frames
     if sampled:
@@ -241,7 +227,7 @@ def compute_norm_stats(reader: DexdataReader, action_mode: str = "absolute", hor
             chosen.append(ep)
             total += reader.episodes[ep].frames
         order = sorted(chosen)
-    state_rs, action_rs = RunningStats(), RunningStats()
+    state_rs, action_rs, stored_rs = RunningStats(), RunningStats(), RunningStats()
     frames = 0
     for ep in tqdm(order, desc="norm stats", unit="ep", disable=not progress, leave=False):
         table = reader.table(ep)
@@ -249,12 +235,13 @@ def compute_norm_stats(reader: DexdataReader, action_mode: str = "absolute", hor
         rel = to_delta(chunks, table.state, action_mode, meta.non_delta_dims, meta.periodic_dims,
                        meta.periodic_range)
         action_rs.update(rel[~is_pad])
+        stored_rs.update(table.action)
         if table.state.shape[1]:
             state_rs.update(table.state)
         frames += len(table)
     if action_rs.count == 0:
         raise DexdataError(reader.root, "no frames to compute statistics from")
-    stats = {"action": action_rs.result()}
+    stats = {"action": action_rs.result(), "stored_action": stored_rs.result()}
     if state_rs.count:
         stats["state"] = state_rs.result()
     return NormStats(

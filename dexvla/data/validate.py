@@ -1,7 +1,7 @@
 """``dexvla data validate``: check every line and every referenced file of a dataset; change nothing.
 
 Each problem is one ``path:line: message`` (line 0 = the file as a whole). Checked: meta.json;
-episodes.jsonl (valid records, one per episode); the index cache (corrupt or stale); every jsonl line
+episodes.jsonl (valid records, one per episode); the index cache (corrupt; stale is a warning); every jsonl line
 (JSON syntax, required keys and types, finite numbers, dims and media keys consistent across the episode
 and with meta.json, urls inside the dataset); every referenced video (exists, opens, decodes at the
 highest referenced frame -- every frame with ``deep``, resolution and pixel format as meta.json says,
@@ -74,7 +74,9 @@ def validate(root: str | Path, deep: bool = False, progress: bool = True) -> Rep
         if bad not in rep.problems:
             rep.problems.append(bad)
     if meta is None and not (root / META_FILE).exists():
-        rep.warnings.append(Problem(rel(META_FILE), 0, "missing: fps, names and non-delta dims are unknown"))
+        rep.warnings.append(Problem(rel(META_FILE), 0, "missing: fps (30 assumed), names, non-delta dims and what the "
+                                                       "actions are (absolute assumed) are unknown; `dexvla data "
+                                                       "init` writes one"))
     try:
         files = list_jsonl(root)
     except DexdataError as e:
@@ -118,7 +120,10 @@ def _check_cache(root: Path, rel: Callable[..., str], rep: Report) -> None:
     _cache, problem = read_cache(root)
     if problem is None or problem == "missing":
         return
-    rep.problems.append(Problem(path, 1, f"index cache is {problem}; readers rebuild it (or delete the file)"))
+    if problem.startswith("stale"):  # a generated file behind the data: readers rebuild it, nothing is wrong
+        rep.warnings.append(Problem(path, 0, f"index cache is {problem}; readers rebuild it"))
+    else:
+        rep.problems.append(Problem(path, 1, f"index cache is {problem}; readers rebuild it (or delete the file)"))
 
 
 def _check_against_meta(t: EpisodeTable, meta: DatasetMeta, where: str, rep: Report) -> None:

@@ -34,8 +34,11 @@ from typing import TYPE_CHECKING, Any, ClassVar, Sequence
 import numpy as np
 import torch
 
-from ..checkpoint_files import EXP_FILE, latest_checkpoint  # noqa: F401  (EXP_FILE: re-exported)
+from ..checkpoint_files import EXP_FILE, CheckpointError, latest_checkpoint  # noqa: F401  (EXP_FILE: re-exported)
 from ..config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, TokenizerConfig, TrainerConfig
+from ..data.errors import DexdataError
+from ..data.meaning import DESCRIPTIONS, resolve_action_mode
+from ..data.meta import META_FILE
 from ..data.stats import NORM_STATS_FILE, NormStats, compute_norm_stats
 from ..data.transforms import Pipeline
 from ..fields import Config, apply_override, doc_summary, format_fields, to_dict
@@ -96,27 +99,45 @@ class BaseExp(Config):
         return Path(self.trainer.output_dir or f"runs/{type(self).__name__}")
 
     def open_dataset(self) -> DexdataReader:
+        """The Exp's dataset. ``action.mode="auto"`` becomes here the mode the dataset's ``action_meaning`` calls
+        for (saved so in the checkpoints' exp.json); a mode that contradicts it is refused."""
         if not self.data.dataset_path:
             raise ValueError("data.dataset_path is empty: point it at a Dexdata folder "
                              "(--set data.dataset_path=DIR; `dostwins collect` or `dexvla data generate` make one)")
         from ..data.reader import DexdataReader  # PyAV: only where a dataset is read (serving reads none)
 
-        return DexdataReader(self.data.dataset_path)
+        reader = DexdataReader(self.data.dataset_path)
+        meaning = reader.meta.action_meaning
+        mode = resolve_action_mode(self.action.mode, meaning, reader.root / META_FILE)
+        if mode != self.action.mode:
+            log.info("action.mode auto -> %s: %s declares its actions %s (%s)", mode, reader.root / META_FILE,
+                     meaning, DESCRIPTIONS[meaning])
+            self.action.mode = mode
+        return reader
 
     def image_keys(self, reader: DexdataReader) -> list[str]:
-        """The jsonl keys of the cameras the model reads, in order."""
+        """The jsonl keys of the cameras the model reads, in order (``data.image_keys`` holds camera names or
+        ``images_N`` keys)."""
         names = self.data.image_keys or [c.key for c in reader.meta.cameras]
         return [reader.meta.camera(n).key for n in names]
 
     def norm_stats(self, reader: DexdataReader | None = None) -> NormStats:
-        """The statistics for this Exp's action mode and horizon: the dataset's own norm_stats.json when
-        it describes the same thing, else those in output_dir (computed there when missing)."""
+        """The statistics for this Exp's action mode and horizon: the dataset's own norm_stats.json when it
+        describes the same thing, else those in output_dir, else computed there; which one and why is logged."""
         reader = reader or self.open_dataset()
+        want = f"{self.action.mode} actions over {self.model.horizon} steps"
+        skipped = []
         for path in (reader.root / NORM_STATS_FILE, self.output_dir / NORM_STATS_FILE):
             if path.exists():
                 stats = NormStats.load(path)
                 if stats.action_mode == self.action.mode and stats.horizon == self.model.horizon:
+                    log.info("norm stats: %s (%s, as this Exp trains)", path, want)
                     return stats
+                skipped.append(f"{path} describes {stats.action_mode} actions over {stats.horizon} steps")
+        why = "; ".join(skipped) if skipped else f"{reader.root / NORM_STATS_FILE} does not exist"
+        log.info("norm stats: computing %s into %s (%s; `dexvla data stats %s --action-mode %s --horizon %d` "
+                 "writes them beside the dataset)", want, self.output_dir / NORM_STATS_FILE, why, reader.root,
+                 self.action.mode, self.model.horizon)
         return self.run_norm_stats(reader)
 
     def run_norm_stats(self, reader: DexdataReader | None = None) -> NormStats:
@@ -260,16 +281,20 @@ class BaseExp(Config):
             print(f"# {cls.spec()} (policy {policy_for_config(exp.model).name}); --set PATH=VALUE changes a field")
             print(format_fields(exp))
             return 0
-        if args.task == "train":
-            exp.train(resume=args.resume)
-        elif args.task == "inference":
-            exp.run_inference()
-        elif args.task == "check":
-            exp.run_check()
-        else:
-            path = exp.output_dir / NORM_STATS_FILE
-            exp.run_norm_stats()
-            print(f"wrote {path}")
+        try:
+            if args.task == "train":
+                exp.train(resume=args.resume)
+            elif args.task == "inference":
+                exp.run_inference()
+            elif args.task == "check":
+                exp.run_check()
+            else:
+                path = exp.output_dir / NORM_STATS_FILE
+                exp.run_norm_stats()
+                print(f"wrote {path}")
+        except (DexdataError, CheckpointError) as e:  # bad data or checkpoint: one line naming the file, no trace
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         return 0
 
 

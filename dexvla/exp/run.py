@@ -124,8 +124,11 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     dist.log(f"{model_json['policy']}: {n_params / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trained), "
              f"{len(reader)} frames, {info.world_size} process(es) on {info.device}")
-    state = train_loop(model, policy, loader, sampler, optimizer, scheduler, exp.trainer, info, out, save, state,
-                       ema=ema, callbacks=exp.callbacks())
+    try:
+        state = train_loop(model, policy, loader, sampler, optimizer, scheduler, exp.trainer, info, out, save, state,
+                           ema=ema, callbacks=exp.callbacks())
+    finally:
+        reader.close()  # (the loop stops the loader's workers)
     final = out / ckpt.checkpoint_name(state.step)
     dist.barrier(info)
     return final

@@ -142,7 +142,8 @@ def _check_dims(dataset: DatasetInfo, stats: NormStats, exp_path: Path, stats_pa
     action ones), which must include the actions'."""
     if "action" not in stats.stats:
         raise CheckpointError(f"{stats_path}: no 'action' statistics")
-    for key, name, dim in (("state", "state_dim", dataset.state_dim), ("action", "action_dim", dataset.action_dim)):
+    for key, name, dim in (("state", "state_dim", dataset.state_dim), ("action", "action_dim", dataset.action_dim),
+                           ("stored_action", "action_dim", dataset.action_dim)):
         if key in stats.stats and stats.stats[key].dim != dim:
             raise CheckpointError(f"{exp_path}: dataset.{name} is {dim}, but {stats_path} holds {key} statistics of "
                                   f"{stats.stats[key].dim} dims: the two files do not belong together")

@@ -22,6 +22,7 @@ from transformers import PreTrainedTokenizerBase
 from ..checkpoint_files import CheckpointError
 from ..config import ActionConfig, TokenizerConfig
 from ..data.errors import DexdataError
+from ..data.meaning import resolve_action_mode
 from ..data.stats import NORM_STATS_FILE, NormStats
 from ..data.transforms import Chunk, DeltaActions, Normalize, PadDims, Pipeline
 from ..fields import Config, from_dict
@@ -46,17 +47,21 @@ class Recipe(Protocol):
 
 
 def build_pipeline(action: ActionConfig, model: PolicyConfig, stats: NormStats, info: DatasetInfo) -> Pipeline:
-    """Chunk -> DeltaActions -> Normalize -> PadDims (the stages shared by training and inference)."""
-    if stats.action_mode != action.mode or stats.horizon != model.horizon:
+    """Chunk -> DeltaActions -> Normalize -> PadDims (the stages shared by training and inference); an ``auto``
+    action mode is the one the dataset's action meaning calls for."""
+    mode = resolve_action_mode(action.mode, info.action_meaning, "exp.json dataset.action_meaning")
+    if stats.action_mode != mode or stats.horizon != model.horizon:
         raise DexdataError(NORM_STATS_FILE, f"describes {stats.action_mode} actions over {stats.horizon} steps, "
-                                            f"the Exp trains {action.mode} over {model.horizon}")
+                                            f"the Exp trains {mode} over {model.horizon}: `dexvla data stats "
+                                            f"DATASET --action-mode {mode} --horizon {model.horizon}` writes "
+                                            f"matching ones")
     if info.state_dim and "state" not in stats.stats:
         raise DexdataError(NORM_STATS_FILE, f"has no 'state' statistics, and the dataset's state has "
                                             f"{info.state_dim} dims (the model would see it unnormalized): rerun "
                                             "`dexvla data stats` (or --task norm_stats)")
     return Pipeline([
         Chunk(model.horizon, pad=action.pad),
-        DeltaActions(action.mode, info.non_delta_dims, info.periodic_dims, info.periodic_range),
+        DeltaActions(mode, info.non_delta_dims, info.periodic_dims, info.periodic_range),
         Normalize(stats.stats, action.norm_method, clip=action.clip,
                   keys=("state", "actions") if info.state_dim else ("actions",)),
         PadDims(model.action_dim, action.pad_index or None),

@@ -12,7 +12,7 @@ import numpy as np
 if TYPE_CHECKING:  # only its type: DatasetInfo.of is handed a reader (PyAV), this module never opens one
     from ..data.reader import DexdataReader
 
-ACTION_MEANINGS = ("absolute", "delta", "relative")
+from ..config import ACTION_MEANINGS  # what stored (and served) actions can be: one list, a leaf's
 
 
 @dataclass
@@ -77,7 +77,7 @@ class DatasetInfo:
     non_delta_dims: list[int]
     periodic_dims: list[int]
     periodic_range: float
-    action_meaning: str = "absolute"  # how the dataset's actions read: absolute, delta (per step), relative
+    action_meaning: str = "absolute"  # what the dataset's actions are: dexvla.data.meaning.ACTION_MEANINGS
     controller: str = ""  # the controller that consumes them (twin datasets record it), e.g. "ee_abs"
     robot: str = ""
     camera_sizes: dict[str, list[int]] = field(default_factory=dict)  # camera name -> [height, width] recorded
@@ -95,7 +95,7 @@ class DatasetInfo:
         return cls(cameras={names[k]: k for k in image_keys}, state_dim=int(table.state.shape[1]),
                    action_dim=int(table.action.shape[1]), non_delta_dims=list(meta.non_delta_dims),
                    periodic_dims=list(meta.periodic_dims), periodic_range=float(meta.periodic_range),
-                   action_meaning=str(meta.extra.get("action_meaning", "absolute")),
+                   action_meaning=meta.action_meaning,
                    controller=str(meta.extra.get("collect", {}).get("controller", "")), robot=meta.robot or "",
                    camera_sizes={c.name: [c.height, c.width] for c in meta.cameras if c.key in image_keys})
 

@@ -193,7 +193,10 @@ def multipart(parts: list[tuple[str, str | None, bytes]], boundary: str) -> byte
 
 
 def absolute(chunk: ActionChunk, state: np.ndarray) -> np.ndarray:
-    """A chunk in absolute terms, integrated with the meaning it came with."""
+    """A chunk in absolute terms, integrated with the meaning it came with; ``command`` actions (a space of their
+    own) are executed as they are, like absolute targets."""
+    if chunk.meaning in ("absolute", "command"):
+        return np.asarray(chunk.actions, dtype=np.float32)
     return np.asarray(from_delta(chunk.actions, np.asarray(state, np.float32).reshape(-1), chunk.meaning,
                                  chunk.gripper_dims), dtype=np.float32)
 

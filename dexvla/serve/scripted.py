@@ -143,9 +143,10 @@ class ScriptedPolicy:
 
 
 class MeanActionPolicy:
-    """A checkpoint's mean action (from its norm stats) at every step of its horizon: what a policy that
-    learned nothing would answer. The stats are in the Exp's action mode, so with delta or relative actions
-    the mean is applied to the current state (a mean step), with absolute ones it is the mean pose."""
+    """A checkpoint's mean action at every step of its horizon: what a policy that learned nothing would answer.
+    The mean of the actions as the dataset stores them (norm stats' ``stored_action``, one per frame, in the
+    dataset's own action meaning); norm stats from before they were recorded hold only the model-target
+    statistics, whose mean is applied to the current state in a delta or relative mode (a mean step)."""
 
     stateful = False
 
@@ -162,6 +163,9 @@ class MeanActionPolicy:
         with the norm stats); CheckpointError (one line) otherwise. No model is built, nor torch loaded."""
         ck = read_checkpoint(folder, verify=verify)
         info = ck.policy_info(policy="mean_action", model=f"mean action of {ck.folder.name}")
+        stored = ck.stats.stats.get("stored_action")
+        if stored is not None:
+            return cls(info, np.asarray(stored.mean, dtype=np.float32).reshape(-1), "absolute")
         mean = np.asarray(ck.stats.stats["action"].mean, dtype=np.float32).reshape(-1)
         return cls(info, mean, ck.stats.action_mode, list(ck.stats.periodic_dims))
 

@@ -275,4 +275,16 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
     finally:
         progress.close()
         metrics.close()
+        stop_workers(loader)
     return state
+
+
+def stop_workers(loader: torch.utils.data.DataLoader) -> None:
+    """Stop a loader's worker processes now. Persistent workers otherwise live until the loader is garbage
+    collected, and a process that exits first leaves their queues' semaphores to the resource tracker (the
+    "leaked semaphore objects" warning at exit)."""
+    it = getattr(loader, "_iterator", None)
+    shutdown = getattr(it, "_shutdown_workers", None)  # torch's multiprocess iterator (no public close)
+    if callable(shutdown):
+        shutdown()
+    loader._iterator = None

@@ -106,9 +106,10 @@ class TwinSetup:
 
 def twin_setup(info: PolicyInfo, controller: str = "", render_mode: str | None = None) -> TwinSetup:
     """The twin a policy's ``/v1/info`` asks for: its controller (``controller`` overrides it; the absolute form
-    of it for chunks that are not absolute), its cameras as views, at their recorded ``[height, width]``."""
+    of it for delta and relative chunks, which the client integrates; command chunks go to the controller as
+    they are), its cameras as views, at their recorded ``[height, width]``."""
     c = controller or info.controller or DEFAULT_CONTROLLER
-    if info.meaning != "absolute":
+    if info.meaning in ("delta", "relative"):
         c = controller_class(c).absolute_form
     sizes = [info.camera_sizes[v] for v in info.cameras if v in info.camera_sizes]
     size = ImageSize(height=int(sizes[0][0]), width=int(sizes[0][1])) if sizes else None

@@ -37,7 +37,7 @@ def test_collect_writes_a_valid_dataset_and_resumes(tmp_path):
     # the default controller, ee_abs: absolute tool poses, as the state reads
     assert m.action_names == m.state_names and m.non_delta_dims == [6] and m.periodic_dims == [3, 4, 5]
     assert [c.name for c in m.cameras] == ["front", "wrist"] and m.cameras[0].size == SMALL
-    assert m.action_meaning == m.extra["action_meaning"] == "absolute" and m.episodes["ep_000001"]["seed"] == 6
+    assert m.action_meaning == "absolute" and "action_meaning" not in m.extra and m.episodes["ep_000001"]["seed"] == 6
     t = r.table(0)
     assert t.action_stored and "cube" in t.prompts[0]
     line = t.line(3)
@@ -79,7 +79,7 @@ def test_joint_controller_datasets_train_with_delta_transforms(tmp_path):
     collect(CollectConfig(task="pick_cube", robot="widowx", controller="joint", episodes=1, image_size=SMALL),
             out, progress=False)
     r = DexdataReader(out)
-    assert r.meta.action_names[:2] == ["joint_0", "joint_1"] and r.meta.extra["action_meaning"] == "absolute"
+    assert r.meta.action_names[:2] == ["joint_0", "joint_1"] and r.meta.action_meaning == "absolute"
     ns = compute_norm_stats(r, "delta", horizon=4, progress=False)
     assert np.all(np.isfinite(ns.stats["action"].q99))
 
@@ -127,11 +127,11 @@ def test_cli(tmp_path):
     # the dataset says its actions are deltas, and the stats refuse to difference them again
     assert meta["action_meaning"] == "delta" and meta["action_names"][:3] == ["dx", "dy", "dz"]
     dexvla = [sys.executable, "-m", "dexvla", "data", "stats", str(out)]
-    res = subprocess.run(dexvla, capture_output=True, text=True, timeout=300)
+    res = subprocess.run([*dexvla, "--action-mode", "delta"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert res.stderr.startswith(f"error: {out / 'meta.json'}: action_meaning is 'delta'")
-    assert "--action-mode absolute" in res.stderr and not (out / "norm_stats.json").exists()
-    res = subprocess.run([*dexvla, "--action-mode", "absolute"], capture_output=True, text=True, timeout=300)
+    assert "use action mode auto or absolute" in res.stderr and not (out / "norm_stats.json").exists()
+    res = subprocess.run(dexvla, capture_output=True, text=True, timeout=300)  # auto: the deltas as stored
     assert res.returncode == 0, res.stderr
     assert json.loads((out / "norm_stats.json").read_text())["action_mode"] == "absolute"
     res = run("collect", "--task", "fly", "--episodes", "1", "--out", str(tmp_path / "x"))

@@ -155,27 +155,42 @@ def _delta_dataset(root, meaning: str = "delta"):
     return root
 
 
-def test_actions_that_are_already_deltas_are_not_differenced_again(tmp_path, capsys):
-    root = _delta_dataset(tmp_path / "ds")
+@pytest.mark.parametrize("meaning,described", [("delta", "per-step changes of the state"),
+                                                 ("relative", "offsets from the frame's state"),
+                                                 ("command", "commands in their own space, not states")])
+def test_actions_that_are_not_absolute_targets_are_never_differenced(tmp_path, capsys, meaning, described):
+    root = _delta_dataset(tmp_path / "ds", meaning)
     r = DexdataReader(root)
-    assert r.meta.action_meaning == "delta"
+    assert r.meta.action_meaning == meaning
     for mode in ("delta", "relative"):
-        with pytest.raises(DexdataError, match=rf"meta\.json: action_meaning is 'delta' .*action mode '{mode}' "
-                                               r"would difference them again; use `dexvla data stats --action-mode "
-                                               r"absolute`"):
+        with pytest.raises(DexdataError, match=rf"meta\.json: action_meaning is '{meaning}' \(the actions are "
+                                               rf"{described}\): action mode '{mode}' would difference them against "
+                                               r"the state.*; use action mode auto or absolute"):
             compute_norm_stats(r, mode, horizon=4, progress=False)
-    ns = compute_norm_stats(r, "absolute", horizon=4, progress=False)
-    np.testing.assert_allclose(ns.stats["action"].q99[0], 0.1, rtol=1e-6)  # the deltas as stored, not differences
-    assert main(["data", "stats", str(root)]) == 2  # the default --action-mode delta
+    ns = compute_norm_stats(r, "auto", horizon=4, progress=False)  # auto: the actions as they are
+    assert ns.action_mode == "absolute"
+    np.testing.assert_allclose(ns.stats["action"].q99[0], 0.1, rtol=1e-6)  # as stored, not differences
+    assert main(["data", "stats", str(root), "--action-mode", "delta"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"error: {root / 'meta.json'}: action_meaning is 'delta'") and err.count("\n") == 1
+    assert err.startswith(f"error: {root / 'meta.json'}: action_meaning is '{meaning}'") and err.count("\n") == 1
     assert not (root / "norm_stats.json").exists()
-    assert main(["data", "stats", str(root), "--action-mode", "absolute", "--horizon", "4"]) == 0
+    assert main(["data", "stats", str(root), "--horizon", "4"]) == 0  # the default --action-mode auto
+    assert "absolute actions over 4 steps" in capsys.readouterr().out
     assert NormStats.load(root).action_mode == "absolute"
     # a delta-mode file left in the dataset from before (what an Exp would reuse) is refused when read
     NormStats(stats=ns.stats, action_mode="delta", horizon=4).save(root / "norm_stats.json")
-    with pytest.raises(DexdataError, match=r"norm_stats\.json: action_meaning is 'delta' .*action mode 'delta'"):
+    with pytest.raises(DexdataError, match=rf"norm_stats\.json: action_meaning is '{meaning}' .*action mode 'delta'"):
         NormStats.load(root)
+
+
+def test_auto_differences_absolute_targets_and_the_stored_actions_are_described_too(tmp_path):
+    root = _delta_dataset(tmp_path / "ds", "absolute")
+    r = DexdataReader(root)
+    ns = compute_norm_stats(r, "auto", horizon=4, progress=False)
+    assert ns.action_mode == "delta"
+    stored = ns.stats["stored_action"]  # one per frame, as stored: every action is [0.1, 1.0]
+    np.testing.assert_allclose(stored.mean, [0.1, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(stored.std, [0.0, 0.0], atol=1e-6)
 
 
 def test_an_unknown_action_meaning_is_refused_naming_the_field(tmp_path):
@@ -183,5 +198,5 @@ def test_an_unknown_action_meaning_is_refused_naming_the_field(tmp_path):
     data = json.loads((root / "meta.json").read_text())
     (root / "meta.json").write_text(json.dumps({**data, "action_meaning": "deltas"}))
     with pytest.raises(DexdataError, match=r"meta\.json: action_meaning must be one of absolute, delta, relative, "
-                                           r"got 'deltas'"):
+                                           r"command \(what the stored actions are\), got 'deltas'"):
         DexdataReader(root)

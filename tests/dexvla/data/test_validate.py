@@ -461,10 +461,55 @@ def meta_future_version(root):
     edit_meta(root, lambda m: m.update(version=2))
 
 
-@fault("bad field: ", META, 1)
+@fault("cameras[0]: unknown field 'focal_length'; the fields of a camera are name, height, width, key, depth, "
+       "depth_scale", META, 1)
 def meta_unknown_camera_field(root):
-    """A camera entry with a field CameraSpec does not have."""
+    """A camera entry with a field a camera does not have."""
     edit_meta(root, lambda m: m["cameras"][0].update(focal_length=3.0))
+
+
+@fault("cameras[1]: unknown field 'size'", META, 1)
+def meta_camera_size_guessed(root):
+    """A camera's resolution guessed as one 'size' field (a user's first guess)."""
+    edit_meta(root, lambda m: m["cameras"][1].update(size=[64, 48]))
+
+
+@fault("cameras[0] must be an object such as {\"name\": \"front\", \"height\": 224, \"width\": 224}, got \"cam_high\"",
+       META, 1)
+def meta_cameras_as_names(root):
+    """Cameras given as plain names."""
+    edit_meta(root, lambda m: m.update(cameras=[c["name"] for c in m["cameras"]]))
+
+
+@fault("cameras[0]: missing 'width' (an integer, pixels)", META, 1)
+def meta_camera_without_width(root):
+    """A camera without its width."""
+    edit_meta(root, lambda m: m["cameras"][0].pop("width") and None)
+
+
+@fault("cameras[1].height must be an integer, pixels, got \"32\"", META, 1)
+def meta_camera_height_string(root):
+    """A camera height written as a string."""
+    edit_meta(root, lambda m: m["cameras"][1].update(height="32"))
+
+
+@fault("video: unknown field 'bitrate'; the fields of the video settings are codec, crf", META, 1)
+def meta_video_unknown_field(root):
+    """A video setting the writer does not have."""
+    edit_meta(root, lambda m: m["video"].update(bitrate=2_000_000))
+
+
+@fault("action_meaning must be one of absolute, delta, relative, command (what the stored actions are), got 'velocity'",
+       META, 1)
+def meta_unknown_action_meaning(root):
+    """Actions declared with a word that is not a meaning."""
+    edit_meta(root, lambda m: m.update(action_meaning="velocity"))
+
+
+@fault("non_delta_dims must be a list of action dims (integers), got 6", META, 1)
+def meta_non_delta_dims_not_a_list(root):
+    """non_delta_dims given as one number."""
+    edit_meta(root, lambda m: m.update(non_delta_dims=6))
 
 
 # --- episodes.jsonl
@@ -492,7 +537,6 @@ def cache_wrong_shape(root):
     (root / CACHE).write_text("[1, 2, 3]")
 
 
-@fault("stale: written by a tool that records no file stats", CACHE, 1)
 def cache_without_stats(root):
     """A Dexbotic-style cache without file stats."""
     cache = json.loads((root / CACHE).read_text())
@@ -500,23 +544,21 @@ def cache_without_stats(root):
     (root / CACHE).write_text(json.dumps(cache))
 
 
-@fault("stale: ep_000001.jsonl changed since the cache was written", CACHE, 1)
 def cache_stale_after_append(root):
     """A valid line appended to an episode after the cache was written."""
     with open(root / EP1, "ab") as f:
         f.write((root / EP1).read_bytes().splitlines(keepends=True)[-1])
 
 
-@fault("stale: lists 2 episode files, jsonl/ holds 3", CACHE, 1)
 def cache_stale_new_episode(root):
     """A (valid) episode file added after the cache was written."""
     shutil.copy(root / EP2, root / "jsonl/ep_000003.jsonl")
 
 
-@fault("stale: meta.json changed since the cache was written", CACHE, 1)
 def cache_stale_meta(root):
-    """meta.json touched after the cache was written."""
-    bump_mtime(root / META)
+    """meta.json rewritten with other content after the cache was written."""
+    meta = json.loads((root / META).read_text())
+    (root / META).write_text(json.dumps({**meta, "robot": "another"}))
 
 
 @fault("corrupt: bad frame count for ep_000001.jsonl", CACHE, 1)
@@ -623,6 +665,25 @@ def test_truncated_video_is_unreadable(ds):
     assert tree_snapshot(ds) == before
 
 
+STALE = [(cache_without_stats, "stale: written by a tool that records no file stats"),
+         (cache_stale_after_append, "stale: ep_000001.jsonl changed since the cache was written"),
+         (cache_stale_new_episode, "stale: lists 2 episode files, jsonl/ holds 3"),
+         (cache_stale_meta, "stale: meta.json changed since the cache was written")]
+
+
+@pytest.mark.parametrize("breaker,expected", STALE, ids=[b.__name__ for b, _e in STALE])
+def test_a_stale_cache_is_a_warning_not_a_problem(ds, breaker, expected, capsys):
+    """The index cache is generated and rebuilt by readers: a stale one is a note (exit 0), not a fault."""
+    breaker(ds)
+    before = tree_snapshot(ds)
+    rep = validate(ds, progress=False)
+    assert rep.problems == []
+    assert [str(w) for w in rep.warnings] == [f"{where(ds, CACHE)}:0: index cache is {expected}; readers rebuild it"]
+    assert main(["data", "validate", str(ds)]) == 0
+    assert capsys.readouterr().out == f"{where(ds, CACHE)}:0: warning: index cache is {expected}; readers rebuild it\n"
+    assert tree_snapshot(ds) == before
+
+
 @pytest.mark.parametrize("how", ["same_line_count", "mtime_only"])
 def test_stale_cache_variants(ds, how):
     """Edits that keep the line count, or touch nothing but the mtime, still make the cache stale."""
@@ -635,10 +696,22 @@ def test_stale_cache_variants(ds, how):
         bump_mtime(path)
     before = tree_snapshot(ds)
     rep = validate(ds, progress=False)
-    assert [str(p) for p in rep.problems] == [
-        f"{where(ds, CACHE)}:1: index cache is stale: ep_000002.jsonl changed since the cache was written; "
-        "readers rebuild it (or delete the file)"]
+    assert rep.problems == [] and [str(p) for p in rep.warnings] == [
+        f"{where(ds, CACHE)}:0: index cache is stale: ep_000002.jsonl changed since the cache was written; "
+        "readers rebuild it"]
     assert tree_snapshot(ds) == before
+
+
+@pytest.mark.parametrize("how", ["identical_rewrite", "mtime_only"])
+def test_meta_json_rewritten_with_the_same_content_keeps_the_cache_fresh(ds, how, capsys):
+    """The cache copies meta.json: a rewrite with the same content (or a touch) is no change at all."""
+    if how == "identical_rewrite":
+        text = (ds / META).read_text()
+        (ds / META).write_text(json.dumps(json.loads(text), indent=4))
+    bump_mtime(ds / META)
+    rep = validate(ds, progress=False)
+    assert rep.problems == [] and rep.warnings == []
+    assert main(["data", "validate", str(ds)]) == 0 and capsys.readouterr().out == ""
 
 
 # ----------------------------------------------------------------------------------------- clean and quiet

@@ -216,3 +216,17 @@ def test_resuming_without_optimizer_state_says_so(twin_dataset, tmp_path, caplog
     with caplog.at_level("WARNING", logger="dexvla.train"):
         make_exp(TinyCogACT, twin_dataset, tmp_path / "run").train(resume=True)
     assert "holds no optimizer state: resuming with fresh optimizer moments" in caplog.text
+
+
+def test_the_loaders_worker_processes_are_stopped_when_training_ends_or_fails(twin_dataset, tmp_path):
+    """Persistent workers would otherwise outlive the run while anything (here the exception's traceback) holds the
+    loader, and a process exiting first leaks their semaphores ("leaked semaphore objects" at exit)."""
+    import multiprocessing
+
+    exp = make_exp(TinyCogACT, twin_dataset, tmp_path / "run", max_steps=3, save_every=2)
+    exp.data.num_workers = 1
+    exp.callbacks = lambda: [StopAt(2)]
+    with pytest.raises(Interrupt) as failed:
+        exp.train()
+    assert failed.value.args == (2,)
+    assert multiprocessing.active_children() == []

@@ -125,6 +125,6 @@ def test_teleop_moves_the_arm_and_records_dexdata(browser, tmp_path):
     from dostwins.replay.episode import load_episode
 
     rec = load_episode(out / "jsonl" / "ep_000000.jsonl")
-    assert rec.has_sim and rec.record["controller"] == "joint" and rec.meta.extra["action_meaning"] == "absolute"
+    assert rec.has_sim and rec.record["controller"] == "joint" and rec.meta.action_meaning == "absolute"
     assert rec.action[-1, -1] == 0.0 and rec.action[0, -1] == 1.0  # the gripper closed while recording
     assert np.linalg.norm(np.subtract(rec.sim[-1]["ee"][0][:3], rec.sim[0]["ee"][0][:3])) > 0.05  # the tool moved

@@ -231,28 +231,13 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = 
         return _crashed(cfg, index, e)
 
 
-def reset_worlds(batch: Any, seeds: dict[int, int]) -> tuple[dict[int, dict[str, Any]], dict[int, Exception]]:
-    """Reset worlds of a :class:`dostwins.sim.TwinBatch` (world -> seed): the first observation of each world that
-    reset, the exception of each whose reset raised (its task's layout, say). All in one ``batch.reset``; when that
-    raises, each world alone (a reset with a seed is repeatable), so one world's failure stops none of the others."""
-    try:
-        return batch.reset(seeds), {}
-    except Exception:  # noqa: BLE001 - which world's: each alone
-        obs, errors = {}, {}
-        for w, seed in seeds.items():
-            try:
-                obs[w] = batch.reset({w: seed})[w]
-            except Exception as e:  # noqa: BLE001 - that world's episode fails, the others start
-                errors[w] = e
-        return obs, errors
-
-
 def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | None = None
                 ) -> Iterator[dict[str, Any]]:
     """The episodes ``todo`` on ``cfg.worlds`` worlds of one :class:`dostwins.sim.TwinBatch` on ``cfg.backend``
     (stepped together; a world that finishes takes the next episode), each result as :func:`run_episode`'s: an
     exception in one world's episode (its reset, the expert, its recording) is that attempt's crash and its world
-    takes the next episode; one in the batch's step ends the run."""
+    takes the next episode (:meth:`TwinBatch.step` with ``isolate``: also its controller's, task's or renderer's);
+    one in the batch's shared physics ends the run."""
     from .sim import TwinBatch
 
     batch = TwinBatch(cfg.task, min(cfg.worlds, len(todo)), backend=cfg.backend, device=cfg.device,
@@ -264,7 +249,8 @@ def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | No
             free = [w for w in range(batch.nworld) if w not in running][: len(queue)]
             if free:
                 starts = {w: queue.pop(0) for w in free}
-                obs, errors = reset_worlds(batch, {w: cfg.seed + i for w, i in starts.items()})
+                obs = batch.reset({w: cfg.seed + i for w, i in starts.items()}, isolate=True)
+                errors = dict(batch.failed)
                 for w, o in obs.items():
                     try:
                         running[w] = _Attempt(cfg, starts[w], batch.worlds[w], o, workdir, rrd)
@@ -282,13 +268,15 @@ def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | No
                 del running[w]
             yield from crashed
             try:
-                out = batch.step(actions)
-            except Exception as e:  # TwinBatch.step: every world's physics (and, inside it, each world's controller
-                # and task checks): the run cannot go on
+                out = batch.step(actions, isolate=True)
+            except Exception as e:  # TwinBatch.step's shared physics (a world's own fault is in batch.failed): the
+                # run cannot go on
                 why = str(e).partition("\n")[0]
                 raise RuntimeError(f"{cfg.task}: the step of a batch of {batch.nworld} worlds on {cfg.backend} failed "
                                    f"({len(actions)} episodes running, not logged: a re-run retries them): "
                                    f"{type(e).__name__}: {why}") from e
+            for w, e in batch.failed.items():  # the world's controller, task checks or rendering raised
+                yield _given_up(running.pop(w), e)
             for w, result in out.items():
                 attempt = running[w]
                 try:

@@ -381,9 +381,9 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
     """Runs ``todo`` as the worlds of :class:`dostwins.sim.TwinBatch` es (one per task, robot and scene, up to
     ``cfg.worlds`` episodes at a time on ``cfg.backend``), asking the policy for every world's action of a step at
     once (a server's dynamic batching answers them together); returns the episodes not attempted. An exception in
-    one world's episode (its reset, the policy's answer, its record) is that episode's ``evaluator error``, as on
-    the one-twin path, and its world takes the next episode; one in the batch's step ends the evaluation."""
-    from ..collect import reset_worlds
+    one world's episode (its reset, the policy's answer, its controller, task checks and rendering inside the
+    batch's step, its record) is that episode's ``evaluator error``, as on the one-twin path, and its world takes
+    the next episode; one in the batch's shared physics ends the evaluation."""
     from ..sim import TwinBatch
 
     groups: dict[tuple, list[Episode]] = {}
@@ -428,8 +428,8 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
                             starting[free.pop(0)] = run
                         else:
                             finished(rec)
-                    obs, errors = reset_worlds(batch, {w: r.ep.seed for w, r in starting.items()})
-                    for w, e in errors.items():
+                    obs = batch.reset({w: r.ep.seed for w, r in starting.items()}, isolate=True)
+                    for w, e in batch.failed.items():
                         failed(starting.pop(w), e)
                     for w, o in obs.items():
                         run = running[w] = starting.pop(w)
@@ -455,14 +455,16 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
                             actions[w] = action
                     t0 = time.perf_counter()
                     try:
-                        results = batch.step(actions)
-                    except Exception as e:  # TwinBatch.step: every world's physics (and, inside it, each world's
-                        # controller and task checks): the evaluation cannot go on
+                        results = batch.step(actions, isolate=True)
+                    except Exception as e:  # TwinBatch.step's shared physics (a world's own fault is in
+                        # batch.failed): the evaluation cannot go on
                         why = str(e).partition("\n")[0]
                         raise RuntimeError(f"{task}: the step of a batch of {batch.nworld} worlds on {cfg.backend} "
                                            f"failed ({len(actions)} episodes running, not recorded: a resume runs "
                                            f"them again): {type(e).__name__}: {why}") from e
                     dt = (time.perf_counter() - t0) / max(1, len(results))
+                    for w, e in batch.failed.items():  # the world's controller, task checks or rendering raised
+                        failed(running.pop(w), e)
                     for w, result in results.items():
                         try:
                             done = running[w].stepped(result, dt)

@@ -64,6 +64,7 @@ class TwinBatch:
                 w.depth = self.viewer.depth
         self.backend = backend
         self.physics = make_physics(backend, self.worlds, device)
+        self.failed: dict[int, Exception] = {}  # world -> its exception in the last reset or step (isolate=True)
 
     @property
     def nworld(self) -> int:
@@ -76,31 +77,61 @@ class TwinBatch:
         copy_layout(w.model, self.viewer.model)
         return w.observation(self.viewer.renderer)
 
-    def reset(self, seeds: Mapping[int, int | None]) -> dict[int, dict[str, Any]]:
-        """Reset worlds (world -> episode seed); their first observations."""
+    def reset(self, seeds: Mapping[int, int | None], isolate: bool = False) -> dict[int, dict[str, Any]]:
+        """Reset worlds (world -> episode seed); their first observations. An exception of one world's reset or
+        observation (its task's layout, say) is raised, or with ``isolate`` kept in :attr:`failed` (world ->
+        exception) and that world left out, the others reset as without it."""
+        self.failed = {}
+        ok = []
         for i, seed in seeds.items():
-            self.worlds[i].reset(seed=seed)
-        self.physics.load(list(seeds))
-        return {i: self.observation(i) for i in seeds}
+            if self._guard(i, self.worlds[i].reset, seed=seed):
+                ok.append(i)
+        if ok:
+            self.physics.load(ok)
+        obs = {i: o for i in ok if (o := self._guard(i, self.observation, i)) is not None}
+        self._raise_unless(isolate)
+        return obs
 
-    def step(self, actions: Mapping[int, np.ndarray]) -> dict[int, StepResult]:
-        """One control step of the worlds given actions (world -> action)."""
-        ids = list(actions)
-        if not ids:
-            return {}
-        self.physics.issue({i: self.worlds[i].begin_step(a) for i, a in actions.items()})
-        first = self.worlds[ids[0]]
-        for n in first.physics_chunks():
-            self.physics.advance(n, ids)
-            self.physics.sync(ids)
-            if first.task.sample_hz:
-                for i in ids:
-                    self.worlds[i].task.on_sample(self.worlds[i])
+    def step(self, actions: Mapping[int, np.ndarray], isolate: bool = False) -> dict[int, StepResult]:
+        """One control step of the worlds given actions (world -> action). An exception of one world's own code
+        (its controller's targets, its task's sampling, step bookkeeping and checks, its observation) is raised,
+        or with ``isolate`` kept in :attr:`failed` (world -> exception) and that world left out of the rest of
+        the step and of the results; the shared physics' own exceptions are always raised."""
+        self.failed = {}
+        targets = {i: t for i, a in actions.items() if (t := self._guard(i, self.worlds[i].begin_step, a)) is not None}
+        ids = list(targets)
+        if ids:
+            self.physics.issue(targets)
+            first = self.worlds[ids[0]]
+            for n in first.physics_chunks():
+                self.physics.advance(n, ids)
+                self.physics.sync(ids)
+                if first.task.sample_hz:
+                    ids = [i for i in ids if self._guard(i, self.worlds[i].task.on_sample, self.worlds[i])]
         out = {}
         for i in ids:
-            _none, reward, terminated, truncated, info = self.worlds[i].end_step(observe=False)
-            out[i] = (self.observation(i), reward, terminated, truncated, info)
+            end = self._guard(i, self.worlds[i].end_step, observe=False)
+            obs = self._guard(i, self.observation, i) if end is not None else None
+            if obs is not None:
+                _none, reward, terminated, truncated, info = end
+                out[i] = (obs, reward, terminated, truncated, info)
+        self._raise_unless(isolate)
         return out
+
+    def _guard(self, i: int, fn: Any, *args: Any, **kwargs: Any) -> Any:  # noqa: ANN401
+        """``fn(*args, **kwargs)`` for world ``i``; True for a None result, None when it raised (kept in failed)."""
+        try:
+            out = fn(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001 - one world's fault: the caller decides (isolate or raise)
+            self.failed[i] = e
+            return None
+        return True if out is None else out
+
+    def _raise_unless(self, isolate: bool) -> None:
+        if self.failed and not isolate:
+            i, e = next(iter(self.failed.items()))
+            e.add_note(f"(in world {i} of a batch of {self.nworld} {self.worlds[i].task.id} twins)")
+            raise e
 
     def close(self) -> None:
         self.physics.close()

@@ -112,7 +112,8 @@ def _seed(rng):
 
 def test_an_evaluation_episode_that_raises_fails_alone_as_on_one_twin(tmp_path, monkeypatch):
     """One world's episode code raises (the policy's answer at episode 1's 6th step; the task's layout at episode
-    2's reset, one of three worlds reset together): each of those episodes gets the one-twin path's record (an
+    2's reset, one of three worlds reset together; the task's success check inside the batch's step, episode 3's
+    4th): each of those episodes gets the one-twin path's record (an
     evaluator error), the other worlds go on and the freed ones take episodes 3 and 4, all with the outcomes of the
     run without the fault; a resume runs the two again."""
     from dexvla.serve.client import DexClient
@@ -135,8 +136,16 @@ def test_an_evaluation_episode_that_raises_fails_alone_as_on_one_twin(tmp_path, 
                 raise ValueError("no room for the cube")
             return reset(self, env, rng)
 
+        success = PickCube.success
+
+        def broken_success(self, env):  # inside the batch's step: isolated to its world
+            if _seed(env.rng) == clean[keys[3]]["seed"] and env.steps == 4:
+                raise KeyError("cube")
+            return success(self, env)
+
         monkeypatch.setattr(DexClient, "act", broken_act)
         monkeypatch.setattr(PickCube, "reset", broken_reset)
+        monkeypatch.setattr(PickCube, "success", broken_success)
         evaluate(server.url, tmp_path / "one", EvalConfig(**FAST, video=False), progress=False)
         cfg = EvalConfig(**FAST, worlds=3, video=False)
         evaluate(server.url, tmp_path / "batched", cfg, progress=False)
@@ -144,10 +153,11 @@ def test_an_evaluation_episode_that_raises_fails_alone_as_on_one_twin(tmp_path, 
         assert one.keys() == batched.keys() == clean.keys()
         assert batched[keys[1]]["infra_error"] == "evaluator error: RuntimeError: the chunk could not be read"
         assert batched[keys[2]]["infra_error"] == "evaluator error: ValueError: no room for the cube"
-        for k in (keys[1], keys[2]):
+        assert batched[keys[3]]["infra_error"] == "evaluator error: KeyError: 'cube'"
+        for k in (keys[1], keys[2], keys[3]):
             assert batched[k] == one[k], k  # the whole record: the one-twin path's
         fields = ("seed", "success", "steps", "progress", "failure", "infra_error")
-        for k in (keys[0], keys[3], keys[4]):
+        for k in (keys[0], keys[4]):
             assert [batched[k][f] for f in fields] == [clean[k][f] for f in fields], k
         monkeypatch.undo()  # fixed: a resume runs the two again, and the table is the clean run's
         evaluate(server.url, tmp_path / "batched", cfg, progress=False)
@@ -159,8 +169,9 @@ def test_an_evaluation_episode_that_raises_fails_alone_as_on_one_twin(tmp_path, 
 
 
 def test_a_collection_episode_whose_expert_raises_fails_alone_as_on_one_twin(tmp_path, monkeypatch):
-    """Episode 1's expert raises at its 6th action: it is logged as the one-twin path logs it, and the batch's
-    other worlds record episodes 0 and 2 as the run without the fault does."""
+    """Episode 1's expert raises at its 6th action and episode 2's success check inside the batch's step at its 3rd:
+    each is logged as the one-twin path logs it, and the batch's other world records episode 0 as the run without
+    the fault does."""
     from dostwins.tasks.expert import Expert
 
     kw = {"task": "pick_cube", "episodes": 3, "image_size": ImageSize(height=32, width=32)}
@@ -172,16 +183,29 @@ def test_a_collection_episode_whose_expert_raises_fails_alone_as_on_one_twin(tmp
             raise RuntimeError("no IK solution")
         return act(self, env)
 
+    from dostwins.tasks.library import PickCube
+
+    success = PickCube.success
+
+    def broken_success(self, env):  # inside the batch's step: isolated to its world
+        if _seed(env.rng) == 2 and env.steps == 3:
+            raise ZeroDivisionError("no cube height")
+        return success(self, env)
+
     monkeypatch.setattr(Expert, "act", broken_act)
+    monkeypatch.setattr(PickCube, "success", broken_success)
     collect(CollectConfig(**kw), tmp_path / "one", progress=False)
     rep = collect(CollectConfig(**kw, worlds=2), tmp_path / "batched", progress=False)
-    assert (rep.succeeded, rep.failed) == (2, 1)
-    assert rep.failures == [{"index": 1, "seed": 1, "reason": "RuntimeError: no IK solution"}]
+    assert (rep.succeeded, rep.failed) == (1, 2)
+    assert sorted(rep.failures, key=lambda f: f["index"]) == [
+        {"index": 1, "seed": 1, "reason": "RuntimeError: no IK solution"},
+        {"index": 2, "seed": 2, "reason": "ZeroDivisionError: no cube height"}]
     log = {k: [json.loads(x) for x in (tmp_path / k / "collect_log.jsonl").read_text().splitlines()]
            for k in ("one", "batched")}
-    assert [x for x in log["batched"] if x["index"] == 1] == [x for x in log["one"] if x["index"] == 1]
+    for index in (1, 2):
+        assert [x for x in log["batched"] if x["index"] == index] == [x for x in log["one"] if x["index"] == index]
     clean, batched = _episodes(tmp_path / "clean"), _episodes(tmp_path / "batched")
-    assert batched.keys() == {"ep_000000", "ep_000002"}
+    assert batched.keys() == {"ep_000000"}
     for e in batched:
         assert all(np.array_equal(x, y) for x, y in zip(clean[e], batched[e], strict=True)), e
 

@@ -19,6 +19,7 @@ from torch import nn
 from transformers import PreTrainedTokenizerBase
 
 from ..models.flow import ActionExpert, PrefixKV, euler_sample, expert_shape, flow_target, sample_time, sincos_embedding
+from ..models.rtc import guided_euler_sample
 from ..models.vlm import block_mask, positions
 from .base import PolicyConfig, VLAPolicy, register_policy
 from .loss import Batch, masked_action_loss
@@ -141,5 +142,11 @@ class Pi0Policy(VLAPolicy):
         b = pmask.shape[0]
         if noise is None:
             noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
-        return euler_sample(lambda x, t: self._velocity(x.to(self._dtype()), t, state, kv, mask, rope),
-                            noise, self.cfg.flow_steps)
+
+        def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self._velocity(x.to(self._dtype()), t, state, kv, mask, rope)
+
+        if "rtc_target" in batch:  # real-time chunking: inpaint from the previous chunk's executing prefix
+            return guided_euler_sample(velocity, noise, self.cfg.flow_steps, batch["rtc_target"],
+                                       batch["rtc_weights"])
+        return euler_sample(velocity, noise, self.cfg.flow_steps)

@@ -1,9 +1,4 @@
-"""LeRobot dataset (v3.0 layout) -> Dexdata.
-
-v3.0 layout: ``meta/info.json`` (features, fps, path templates), ``meta/tasks.parquet`` (task strings),
-``meta/episodes/chunk-*/file-*.parquet`` (one row per episode: length, data file, and per video key
-the file and the [from_timestamp, to_timestamp) segment inside it), ``data/chunk-*/file-*.parquet``
-(frames), ``videos/<key>/chunk-*/file-*.mp4`` (many episodes per file).
+"""LeRobot dataset (v3.0 layout, its names in ``lerobot_layout.py``) -> Dexdata.
 
 Each episode's video segment is copied packet by packet into its own mp4 (no re-encoding) when it
 starts on a keyframe and the copy has exactly the episode's frames; otherwise it is decoded and
@@ -30,11 +25,8 @@ from ..errors import DexdataError
 from ..meta import CameraSpec, DatasetMeta, VideoSettings, read_json
 from ..video import frame_array, read_image
 from ..writer import DexdataWriter
-
-INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
-IMAGE_PREFIX = "observation.images."
+from .lerobot_layout import (ACTION_KEY, CODEBASE_VERSION, DATA_CHUNK, DATA_FILE, EPISODES_DIR, INDEX_FEATURES,
+                             INFO_FILE, STATE_KEY, TASK_COLUMN, TASKS_FILE, camera_name, feature_names, video_column)
 
 
 @dataclass
@@ -46,26 +38,17 @@ class ConvertReport:
     skipped_features: list[str] = field(default_factory=list)
 
 
-def _names(feature: dict[str, Any]) -> list[str] | None:
-    names = feature.get("names")
-    if isinstance(names, dict):  # {"motors": [...]} in some datasets
-        names = [n for v in names.values() for n in (v if isinstance(v, list) else [v])]
-    if isinstance(names, list) and all(isinstance(n, str) for n in names):
-        return names
-    return None
-
-
 def _read_info(src: Path) -> dict[str, Any]:
-    path = src / "meta" / "info.json"
+    path = src / INFO_FILE
     if not path.exists():
         raise DexdataError(path, "missing: not a LeRobot dataset")
     info = read_json(path, "LeRobot info")
     if not isinstance(info, dict):
         raise DexdataError(path, "must hold a JSON object")
     version = info.get("codebase_version")
-    if version != "v3.0":
-        raise DexdataError(path, f"codebase_version is {version!r}; only the v3.0 layout is supported (convert "
-                                 f"older datasets with LeRobot's v2.1 -> v3.0 script first)")
+    if version != CODEBASE_VERSION:
+        raise DexdataError(path, f"codebase_version is {version!r}; only the {CODEBASE_VERSION} layout is supported "
+                                 f"(convert older datasets with LeRobot's v2.1 -> v3.0 script first)")
     for key in ("fps", "features", "data_path"):
         if key not in info:
             raise DexdataError(path, f"missing {key!r}")
@@ -103,23 +86,23 @@ def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
 
 
 def _read_tasks(src: Path) -> dict[int, str]:
-    path = src / "meta" / "tasks.parquet"
+    path = src / TASKS_FILE
     if not path.exists():
         raise DexdataError(path, "missing")
     t = _read_parquet(path)
     if "task_index" not in t.column_names:
         raise DexdataError(path, "no 'task_index' column")
     idx = t.column("task_index").to_pylist()
-    names = next((c for c in ("task", "__index_level_0__") if c in t.column_names), None)
+    names = next((c for c in ("task", TASK_COLUMN) if c in t.column_names), None)
     if names is None:
         raise DexdataError(path, "no task column ('task' or the pandas index)")
     return dict(zip(idx, t.column(names).to_pylist()))
 
 
 def _read_episodes(src: Path) -> list[dict[str, Any]]:
-    files = sorted((src / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    files = sorted((src / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
     if not files:
-        raise DexdataError(src / "meta" / "episodes", "no episode metadata files")
+        raise DexdataError(src / EPISODES_DIR, "no episode metadata files")
     rows: list[dict[str, Any]] = []
     for f in files:
         names = _read_parquet(f).column_names
@@ -229,20 +212,20 @@ def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | Non
         names = v.get("names") or ["height", "width", "channels"]
         dims = dict(zip(names, shape)) if len(names) == len(shape) else {}
         h, w = dims.get("height", shape[0] if shape else 0), dims.get("width", shape[1] if len(shape) > 1 else 0)
-        cams.append(CameraSpec(k.removeprefix(IMAGE_PREFIX), int(h), int(w)))
+        cams.append(CameraSpec(camera_name(k), int(h), int(w)))
     if STATE_KEY not in feats:
-        raise DexdataError(src / "meta" / "info.json", f"no {STATE_KEY!r} feature")
+        raise DexdataError(src / INFO_FILE, f"no {STATE_KEY!r} feature")
     extra_feats = [k for k, v in feats.items() if k not in cam_feats and k not in rep.skipped_features
                    and k not in (STATE_KEY, ACTION_KEY, *INDEX_FEATURES)]
-    state_names = _names(feats[STATE_KEY])
-    action_names = _names(feats[ACTION_KEY]) if ACTION_KEY in feats else None
+    state_names = feature_names(feats[STATE_KEY])
+    action_names = feature_names(feats[ACTION_KEY]) if ACTION_KEY in feats else None
     meta = DatasetMeta(
         fps=fps, cameras=cams, robot=info.get("robot_type"),
         state_dim=int(np.prod(feats[STATE_KEY].get("shape", [len(state_names or [])]))),
         action_dim=int(np.prod(feats[ACTION_KEY]["shape"])) if ACTION_KEY in feats else None,
         state_names=state_names, action_names=action_names, video=video or VideoSettings(),
         extra={"source": {"format": "lerobot", "codebase_version": info["codebase_version"], "path": str(src),
-                          "video_codecs": {k.removeprefix(IMAGE_PREFIX): v.get("info", {}).get("video.codec")
+                          "video_codecs": {camera_name(k): v.get("info", {}).get("video.codec")
                                            for k, v in cam_feats.items() if v.get("dtype") == "video"}}})
     tasks = _read_tasks(src)
     ep_rows = _read_episodes(src)
@@ -250,7 +233,7 @@ def convert_lerobot(src: str | Path, dst: str | Path, video: VideoSettings | Non
         have = {r["episode_index"] for r in ep_rows}
         missing = sorted(set(episodes) - have)
         if missing:
-            raise DexdataError(src / "meta" / "episodes", f"no episode {', '.join(map(str, missing))} "
+            raise DexdataError(src / EPISODES_DIR, f"no episode {', '.join(map(str, missing))} "
                                                           f"(the dataset has {len(have)}: {min(have)}..{max(have)})")
         ep_rows = [r for r in ep_rows if r["episode_index"] in set(episodes)]
     data_cache: dict[Path, pa.Table] = {}
@@ -264,7 +247,7 @@ def _convert_episode(src: Path, info: dict[str, Any], row: dict[str, Any], meta:
                      cam_feats: dict[str, dict[str, Any]], extra_feats: list[str], tasks: dict[int, str],
                      data_cache: dict[Path, pa.Table], writer: DexdataWriter, tmpdir: Path, rep: ConvertReport) -> None:
     idx = int(row["episode_index"])
-    data_path = src / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+    data_path = src / info["data_path"].format(chunk_index=row[DATA_CHUNK], file_index=row[DATA_FILE])
     if data_path not in data_cache:
         data_cache.clear()  # episodes are sorted, so each data file is read once
         if not data_path.exists():
@@ -286,23 +269,23 @@ def _convert_episode(src: Path, info: dict[str, Any], row: dict[str, Any], meta:
     if task_idx is not None:
         unknown = sorted({int(i) for i in task_idx} - set(tasks))
         if unknown:
-            raise DexdataError(src / "meta" / "tasks.parquet", f"has no task {unknown[0]} (used by episode {idx})")
+            raise DexdataError(src / TASKS_FILE, f"has no task {unknown[0]} (used by episode {idx})")
     streams: dict[str, tuple[Path, Iterator[np.ndarray]]] = {}  # camera -> (source file, frames)
     how: dict[str, str] = {}  # per camera: "copied" (packets kept, source codec) or "re-encoded"
     with writer.episode(name=f"ep_{idx:06d}", meta={"lerobot_episode_index": idx, "videos": how}) as ep:
         for cam in meta.cameras:
-            key = IMAGE_PREFIX + cam.name if IMAGE_PREFIX + cam.name in cam_feats else cam.name
+            key = next(k for k in cam_feats if camera_name(k) == cam.name)
             if cam_feats[key]["dtype"] == "image":
                 cells = sub.column(key).to_pylist()
                 streams[cam.name] = (data_path, (_decode_image_cell(c, src) for c in cells))
                 how[cam.name] = "re-encoded"
                 rep.videos_reencoded += 1
                 continue
-            vpath = src / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                                    file_index=row[f"videos/{key}/file_index"])
+            vpath = src / info["video_path"].format(video_key=key, chunk_index=row[video_column(key, "chunk_index")],
+                                                    file_index=row[video_column(key, "file_index")])
             if not vpath.exists():
                 raise DexdataError(vpath, f"missing (episode {idx}, {key})")
-            t0, t1 = float(row[f"videos/{key}/from_timestamp"]), float(row[f"videos/{key}/to_timestamp"])
+            t0, t1 = float(row[video_column(key, "from_timestamp")]), float(row[video_column(key, "to_timestamp")])
             out = tmpdir / f"{cam.name}-{idx}.mp4"
             try:
                 copied = _copy_segment(vpath, t0, t1, meta.fps, n, out)

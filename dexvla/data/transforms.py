@@ -20,11 +20,12 @@ Math lives in plain functions over arrays with leading batch dims (``to_delta``,
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence
 
 import numpy as np
+from dexvla_client import actions as _actions
+from dexvla_client.actions import DEFAULT_PERIOD
 
 from ..config import ACTION_MODES, NORM_METHODS, PAD_MODES  # what the action section allows; data.stats reads them here
 from .errors import DexdataError
@@ -94,68 +95,27 @@ class Chunk:
 
 
 # ---------------------------------------------------------------- delta / relative actions
-def _wrap(x: np.ndarray, period: float) -> np.ndarray:
-    return (x + period / 2) % period - period / 2
-
-
-def _delta_dims(d: int, non_delta: Sequence[int]) -> np.ndarray:
-    mask = np.ones(d, dtype=bool)
-    mask[list(non_delta)] = False
-    return mask
-
-
-def _chunk_and_state(chunk: np.ndarray, state: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray, int]:
-    if mode not in ACTION_MODES:
-        raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
-    chunk = np.asarray(chunk, dtype=np.float32)
-    state = np.asarray(state, dtype=np.float32)
-    d = chunk.shape[-1]
-    if state.shape[-1] < d:
-        raise DexdataError("actions", f"{mode} actions need a state with >= {d} dims, got {state.shape[-1]}")
-    return chunk, state, d
-
-
+# The maths is the light client's (dexvla_client.actions: a client integrates served chunks with the same
+# from_delta); here a chunk with more dims than its state is a DexdataError, the data layer's one error type.
 def to_delta(actions: np.ndarray, state: np.ndarray, mode: str, non_delta: Sequence[int] = (),
-             periodic: Sequence[int] = (), period: float = 2 * math.pi) -> np.ndarray:
-    """Express absolute chunks ``actions[..., T, D]`` against ``state[..., D]``.
-
-    - ``relative``: ``a[k] - s`` (every step against the current state);
-    - ``delta``: ``a[0] - s`` then ``a[k] - a[k-1]`` (per-step increments; with derived actions
-      ``a[t] = s[t+1]`` this is ``s[t+k+1] - s[t+k]``, the Dexbotic delta);
-    - ``absolute``: unchanged.
-
-    ``non_delta`` dims (grippers) stay absolute; differences on ``periodic`` dims wrap into
-    [-period/2, period/2)."""
-    if mode == "absolute":
-        return actions
-    actions, state, d = _chunk_and_state(actions, state, mode)
-    ref = np.broadcast_to(state[..., None, :d], actions.shape)
-    if mode == "delta":
-        ref = np.concatenate([ref[..., :1, :], actions[..., :-1, :]], axis=-2)
-    out = actions - ref
-    if len(periodic):
-        p = list(periodic)
-        out[..., p] = _wrap(out[..., p], period)
-    keep = ~_delta_dims(d, non_delta)
-    out[..., keep] = actions[..., keep]
-    return out
+             periodic: Sequence[int] = (), period: float = DEFAULT_PERIOD) -> np.ndarray:
+    """:func:`dexvla_client.actions.to_delta`: absolute chunks ``actions[..., T, D]`` expressed against
+    ``state[..., D]`` (``relative``: ``a[k] - s``; ``delta``: ``a[0] - s`` then ``a[k] - a[k-1]``; ``absolute``:
+    unchanged), ``non_delta`` dims (grippers) absolute, ``periodic`` differences wrapped."""
+    try:
+        return _actions.to_delta(actions, state, mode, non_delta, periodic, period)
+    except _actions.StateDimsError as e:
+        raise DexdataError("actions", str(e)) from None
 
 
 def from_delta(chunk: np.ndarray, state: np.ndarray, mode: str, non_delta: Sequence[int] = (),
-               periodic: Sequence[int] = (), period: float = 2 * math.pi) -> np.ndarray:
-    """The inverse of :func:`to_delta`; periodic dims come back wrapped into [-period/2, period/2)."""
-    if mode == "absolute":
-        return chunk
-    chunk, state, d = _chunk_and_state(chunk, state, mode)
-    moving = _delta_dims(d, non_delta)
-    steps = np.where(moving, chunk, 0.0)
-    if mode == "delta":
-        steps = np.cumsum(steps, axis=-2, dtype=np.float64).astype(np.float32)
-    out = np.where(moving, state[..., None, :d] + steps, chunk).astype(np.float32)
-    if len(periodic):
-        p = list(periodic)
-        out[..., p] = _wrap(out[..., p], period)
-    return out
+               periodic: Sequence[int] = (), period: float = DEFAULT_PERIOD) -> np.ndarray:
+    """:func:`dexvla_client.actions.from_delta`, the inverse of :func:`to_delta`; periodic dims come back wrapped
+    into [-period/2, period/2)."""
+    try:
+        return _actions.from_delta(chunk, state, mode, non_delta, periodic, period)
+    except _actions.StateDimsError as e:
+        raise DexdataError("actions", str(e)) from None
 
 
 @dataclass
@@ -165,7 +125,7 @@ class DeltaActions:
     mode: str = "delta"
     non_delta_dims: Sequence[int] = ()
     periodic_dims: Sequence[int] = ()
-    period: float = 2 * math.pi
+    period: float = DEFAULT_PERIOD
 
     def __post_init__(self) -> None:
         if self.mode not in ACTION_MODES:

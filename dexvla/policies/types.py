@@ -1,69 +1,22 @@
 """The policy contract's data types (no torch): what a policy is given, what it answers, how it describes
 itself, and what it knows of the data it was trained on. Shared by the in-process
-:class:`~dexvla.policies.runtime.Policy`, checkpoints (``exp.json``'s ``dataset``), the server and its clients."""
+:class:`~dexvla.policies.runtime.Policy`, checkpoints (``exp.json``'s ``dataset``), the server and its clients.
+
+``Observation``, ``ActionChunk``, ``PolicyInfo`` and ``ACTION_MEANINGS`` are defined once, in the light client
+package (``dexvla_client.types``, packages/dexvla-client), which a benchmark's own environment installs without
+dexvla; they are re-exported here. ``DatasetInfo`` (what inference knows of the training data) is dexvla's own."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-import numpy as np
+from dexvla_client.types import ACTION_MEANINGS, ActionChunk, Observation, PolicyInfo
 
 if TYPE_CHECKING:  # only its type: DatasetInfo.of is handed a reader (PyAV), this module never opens one
     from ..data.reader import DexdataReader
 
-from ..config import ACTION_MEANINGS  # what stored (and served) actions can be: one list, a leaf's
-
-
-@dataclass
-class Observation:
-    """One step's input: camera images (by camera name or dataset key, uint8 HxWx3), the robot state,
-    the instruction; ``step`` is the episode step it belongs to (MemoryVLA stamps its memory with it)."""
-
-    images: dict[str, np.ndarray]
-    state: np.ndarray
-    prompt: str
-    step: int | None = None
-
-
-@dataclass
-class ActionChunk:
-    """``actions`` float32 [T, D] with their meaning and which dims are grippers: absolute, in the dataset's
-    convention (0 closed .. 1 open for a twin's data; a checkpoint's policy clips them to the range its dataset's
-    grippers span)."""
-
-    actions: np.ndarray
-    meaning: str = "absolute"
-    gripper_dims: list[int] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        if self.meaning not in ACTION_MEANINGS:
-            raise ValueError(f"action meaning must be one of {ACTION_MEANINGS}, got {self.meaning!r}")
-
-
-@dataclass
-class PolicyInfo:
-    """What a client needs to drive a policy (``GET /v1/info``): the chunk's shape and meaning, which dims
-    are grippers, the cameras in the order ``/process_frame`` images map to, the image size the model
-    consumes (other sizes are resized), and the controller and robot the actions were recorded for."""
-
-    policy: str
-    model: str
-    action_dim: int
-    state_dim: int
-    horizon: int
-    meaning: str
-    gripper_dims: list[int]
-    cameras: list[str]
-    image_size: list[int]
-    controller: str = ""
-    robot: str = ""
-    stateful: bool = False
-    camera_sizes: dict[str, list[int]] = field(default_factory=dict)  # as recorded: camera -> [height, width]
-
-    def __post_init__(self) -> None:
-        if self.meaning not in ACTION_MEANINGS:
-            raise ValueError(f"action meaning must be one of {ACTION_MEANINGS}, got {self.meaning!r}")
+__all__ = ["ACTION_MEANINGS", "ActionChunk", "DatasetInfo", "Observation", "PolicyInfo"]
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The wire format of the inference service, shared by the server and :class:`~dexvla.serve.client.DexClient`.
+"""The wire format of the inference service, shared by the server and :class:`~dexvla_client.DexClient`.
 
 Two request styles reach the same policy:
 
@@ -17,6 +17,10 @@ Two request styles reach the same policy:
   "horizon": T, "timings": {...}}``.
 
 Everything here raises :class:`RequestError` (an HTTP status and a one-line message) on bad input.
+
+The client's side of the format is the light client's (``dexvla_client.wire``, packages/dexvla-client): the
+content types ``JSON``, ``MSGPACK``, ``MSGPACK_TYPES`` and ``raw_image`` are defined there and re-exported here; the
+form body a client sends and the check of the chunks it gets back are there alone.
 """
 
 from __future__ import annotations
@@ -31,11 +35,9 @@ from typing import Any
 import msgpack
 import multipart
 import numpy as np
+from dexvla_client.wire import JSON, MSGPACK, MSGPACK_TYPES, raw_image  # noqa: F401 - raw_image: the format's, re-exported
 from PIL import Image, UnidentifiedImageError
 
-JSON = "application/json"
-MSGPACK = "application/msgpack"
-MSGPACK_TYPES = (MSGPACK, "application/x-msgpack")
 IMAGE_FORMATS = ("png", "jpeg")
 
 
@@ -154,12 +156,6 @@ def _typed_image(entry: Any, where: str, limits: Limits, b64: bool) -> np.ndarra
     if len(data) != shape[0] * shape[1] * 3:
         raise RequestError(400, f"{where}.data: {len(data)} bytes, shape {shape} needs {shape[0] * shape[1] * 3}")
     return np.frombuffer(bytes(data), dtype=np.uint8).reshape(shape)
-
-
-def raw_image(image: np.ndarray) -> dict[str, Any]:
-    """The msgpack form of an image that needs no decoding: ``{"format": "raw", "shape", "data"}``."""
-    a = np.ascontiguousarray(image, dtype=np.uint8)
-    return {"format": "raw", "shape": list(a.shape), "data": a.tobytes()}
 
 
 # ---------------------------------------------------------------------------------------------- fields
@@ -370,21 +366,3 @@ def encode_body(obj: dict[str, Any], kind: str) -> bytes:
     if kind in MSGPACK_TYPES:
         return msgpack.packb(obj, use_bin_type=True)
     return json.dumps(obj, allow_nan=False).encode()
-
-
-def check_actions(actions: Any, horizon: int | None = None, action_dim: int | None = None) -> np.ndarray:
-    """A chunk from any server -> float32 [T, D]; raises ``ValueError`` naming what is wrong (wrong shape,
-    non-numbers, NaN/inf) so callers can fail an episode with the reason."""
-    try:
-        arr = np.asarray(actions, dtype=np.float32)
-    except (TypeError, ValueError):
-        raise ValueError("actions are not a rectangular list of numbers") from None
-    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise ValueError(f"actions must be [T, D], got shape {list(arr.shape)}")
-    if action_dim is not None and arr.shape[1] != action_dim:
-        raise ValueError(f"actions have {arr.shape[1]} dims, the server's info says {action_dim}")
-    if horizon is not None and arr.shape[0] > horizon:
-        raise ValueError(f"chunk of {arr.shape[0]} actions exceeds the announced horizon {horizon}")
-    if not np.isfinite(arr).all():
-        raise ValueError("actions hold NaN or infinite values")
-    return arr

@@ -9,8 +9,9 @@ import os
 import sys
 from pathlib import Path
 
-from ..checkpoint_files import CheckpointError
+from ..checkpoint_files import EXP_FILE, CheckpointError, read_json_file
 from ..config import InferenceConfig
+from ..fields import coerce
 from ..data.errors import DexdataError
 from ..policies.checkpoint import read_checkpoint
 from .protocol import Limits
@@ -23,10 +24,16 @@ M_ARENA_MAX = -8  # glibc's mallopt parameter number
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     d = ServeConfig()
-    p = sub.add_parser("serve", help="serve a checkpoint over HTTP (/process_frame, /v1/act, /v1/info, /healthz)",
+    p = sub.add_parser("serve", help="serve a checkpoint over HTTP (/process_frame, /v1/act, /v1/info, /healthz) "
+                                     "and, with --protocol openpi, openpi's websocket protocol",
                        description="Serve a policy over HTTP: Dexbotic's POST /process_frame, typed POST /v1/act "
                                    "(JSON or msgpack), GET /v1/info and GET /healthz. Binds 127.0.0.1 unless told "
-                                   "otherwise. Prints 'serving ... on URL' once it accepts requests.")
+                                   "otherwise. Prints 'serving ... on URL' once it accepts requests. With "
+                                   "--protocol openpi the same process also speaks openpi's websocket protocol "
+                                   "(metadata on connect, msgpack-numpy observations in, {'actions': [T, D]} out, "
+                                   "GET /healthz) on its own port, --port, in front of the same model and batching; "
+                                   "the HTTP routes then move to --http-port, and a second line 'serving ... over "
+                                   "openpi on ws://HOST:PORT' follows the first.")
     p.add_argument("checkpoint", nargs="?", type=Path,
                    help="checkpoint folder (from training); refused, before anything in it is loaded, when a file "
                         "is missing or of another size than its manifest.json records, when its JSON names custom "
@@ -38,10 +45,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "folder); refuses a checkpoint saved without a manifest")
     p.add_argument("--scripted", metavar="JSON", help="serve a scripted policy (dexvla.serve.scripted.ScriptedSpec "
                                                       "fields as JSON) instead of a checkpoint; for testing clients")
+    p.add_argument("--openpi-upstream", metavar="JSON",
+                   help="serve an openpi policy server (dexvla.serve.openpi.UpstreamSpec fields as JSON: its ws:// "
+                        "url, which openpi key carries which camera, the state, the prompt, and what its actions "
+                        "are) over the HTTP routes instead of a checkpoint; what `dostwins eval openpi://...` runs")
     p.add_argument("--host", default=d.host, help=f"address to bind (default: {d.host})")
-    p.add_argument("--port", type=int, default=d.port, help=f"port (default: {d.port}; 0: any free one)")
+    p.add_argument("--port", type=int, default=d.port,
+                   help=f"port (default: {d.port}; 0: any free one); with --protocol openpi, the websocket's")
+    p.add_argument("--protocol", choices=("http", "openpi"), default="http",
+                   help="http: the HTTP routes alone; openpi: also openpi's websocket protocol on --port, the HTTP "
+                        "routes on --http-port, in this one process (default: http)")
+    p.add_argument("--http-port", type=int,
+                   help="with --protocol openpi: the HTTP routes' port (default: --port + 1; 0 when --port is 0)")
+    p.add_argument("--openpi-map", action="append", default=[], metavar="KEY=TARGET",
+                   help="with --protocol openpi: openpi observation KEY carries TARGET, a camera of the policy, "
+                        "'state' or 'prompt' (repeatable); replaces the entry of the checkpoint's "
+                        "inference.openpi_map (or the default) with that key or target. Defaults: "
+                        "observation/image -> the first camera, observation/wrist_image -> the second, "
+                        "observation/<camera> -> any further one, observation/state -> state, prompt -> prompt")
     p.add_argument("--token", default=os.environ.get("DEXVLA_TOKEN", ""),
-                   help="require 'Authorization: Bearer TOKEN' (default: $DEXVLA_TOKEN; none if unset)")
+                   help="require 'Authorization: Bearer TOKEN' (the openpi websocket's handshake: 'Api-Key TOKEN' or "
+                        "'Bearer TOKEN'; default: $DEXVLA_TOKEN; none if unset)")
     p.add_argument("--threads", type=int, default=d.threads,
                    help=f"requests served at once; idle keep-alive connections hold none (default: {d.threads})")
     p.add_argument("--max-connections", type=int, default=d.max_connections,
@@ -71,6 +95,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def load_servable(args: argparse.Namespace) -> Servable:
     """The policy ``args`` name: scripted, a checkpoint's mean action (neither loads torch) or its model."""
+    upstream = getattr(args, "openpi_upstream", None)
+    if upstream is not None:
+        if args.checkpoint is not None or args.mean_action or args.verify or args.scripted is not None:
+            raise ValueError("--openpi-upstream serves no checkpoint: drop CHECKPOINT / --mean-action / --verify / "
+                             "--scripted")
+        from .openpi import OpenpiUpstream, UpstreamSpec
+
+        return OpenpiUpstream(UpstreamSpec.from_json(upstream))
     if args.scripted is not None:
         if args.checkpoint is not None or args.mean_action or args.verify:
             raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action / --verify")
@@ -102,17 +134,52 @@ def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
     return bool(libc.mallopt(M_ARENA_MAX, n))
 
 
+def declared_openpi_map(checkpoint: Path | None) -> dict[str, str]:
+    """A checkpoint's ``inference.openpi_map`` as its exp.json saved it ({} for none, or for a checkpoint saved
+    before the field existed); ValueError naming the file when it is not a map of strings."""
+    if checkpoint is None:
+        return {}
+    inference = read_json_file(checkpoint, EXP_FILE).get("config", {}).get("inference", {})
+    declared = inference.get("openpi_map", {}) if isinstance(inference, dict) else {}
+    where = f"{checkpoint / EXP_FILE}: config.inference.openpi_map"
+    return InferenceConfig(openpi_map=coerce(dict[str, str], declared, where)).openpi_map
+
+
+def _openpi_keys(args: argparse.Namespace, policy: Servable) -> dict[str, str] | None:
+    """The openpi keys the policy is served under (None without --protocol openpi)."""
+    if args.protocol != "openpi":
+        if args.openpi_map or args.http_port is not None:
+            raise ValueError("--openpi-map and --http-port go with --protocol openpi")
+        return None
+    from .openpi import parse_key_map, resolve_keys
+
+    override = parse_key_map(args.openpi_map)
+    declared = declared_openpi_map(args.checkpoint if args.scripted is None else None)
+    return resolve_keys(policy.info(), declared, override)
+
+
 def _serve(args: argparse.Namespace) -> int:
     limit_malloc_arenas()
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    if not args.verbose:  # the websockets library's line per connection and handshake
+        logging.getLogger("dexvla.serve.openpi.websockets").setLevel(logging.WARNING)
     try:
+        if args.protocol == "openpi" and args.openpi_map:
+            from .openpi import parse_key_map
+
+            parse_key_map(args.openpi_map)  # the form of the flags, before anything is loaded
         policy = load_servable(args)
-    except (CheckpointError, DexdataError, ValueError, FileNotFoundError, KeyError) as e:  # a refused checkpoint
+        keys = _openpi_keys(args, policy)
+    except (CheckpointError, DexdataError, ValueError, FileNotFoundError, KeyError,
+            ConnectionError) as e:  # a refused checkpoint, mapping or upstream
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"error: {msg}", file=sys.stderr)
         return 2
+    http_port = args.port
+    if keys is not None:
+        http_port = args.http_port if args.http_port is not None else args.port + 1 if args.port else 0
     try:
-        cfg = ServeConfig(host=args.host, port=args.port, token=args.token, threads=args.threads,
+        cfg = ServeConfig(host=args.host, port=http_port, token=args.token, threads=args.threads,
                           max_connections=args.max_connections, max_batch=args.max_batch,
                           batch_wait_ms=args.batch_wait_ms, idle_timeout_s=args.idle_timeout_s,
                           request_timeout_s=args.request_timeout_s,
@@ -124,8 +191,26 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         server = PolicyServer(policy, cfg)
     except OSError as e:
-        print(f"error: cannot bind {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+        print(f"error: cannot bind {args.host}:{http_port}: {e.strerror or e}", file=sys.stderr)
         return 2
+    openpi = None
+    if keys is not None:
+        from .openpi import OpenpiServer
+
+        try:
+            openpi = OpenpiServer(server.app, keys, host=args.host, port=args.port, token=args.token,
+                                  threads=args.threads).start()
+        except OSError as e:
+            server.close()
+            print(f"error: cannot bind {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+            return 2
+        openpi.show_in_info()
     print(server.serving_line, flush=True)
-    server.serve_forever()
+    if openpi is not None:
+        print(openpi.serving_line, flush=True)
+    try:
+        server.serve_forever()
+    finally:
+        if openpi is not None:
+            openpi.stop()
     return 0

@@ -1,4 +1,4 @@
-"""``dexvla data ...``: inspect, check, summarise, convert and generate Dexdata datasets."""
+"""``dexvla data ...``: inspect, check, summarise, convert, export and generate Dexdata datasets."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from .transforms import ACTION_MODES, NORM_METHODS
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("data", help="Dexdata datasets: info, init, validate, stats, convert, generate, demo",
+    p = sub.add_parser("data", help="Dexdata datasets: info, init, validate, stats, convert, export, generate, demo",
                        description="Work with Dexdata datasets (mp4 per camera per episode + one jsonl line "
                                    "per frame).")
     dsub = p.add_subparsers(dest="data_cmd", metavar="COMMAND", required=True)
@@ -96,6 +96,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     _video_args(q)
     q.set_defaults(func=_convert)
 
+    q = dsub.add_parser(
+        "export", help="write a Dexdata dataset as a LeRobot (v3.0) dataset",
+        description="Write the Dexdata dataset DATASET as a LeRobot dataset (v3.0 layout) in DEST, a new or empty "
+                    "folder, for LeRobot's own LeRobotDataset: data/chunk-000/file-000.parquet (state, action, "
+                    "extra keys, timestamps, indices), one mp4 per camera with the episodes back to back "
+                    "(videos/observation.images.<camera>/...), meta/info.json, stats.json, tasks.parquet and "
+                    "episodes/ (each episode's video segment). Every camera's episode video is copied packet by "
+                    "packet where it can be (one video holding the episode's frames in order); the others are "
+                    "re-encoded, and the report printed at the end names each and why. Depth views, extra keys "
+                    "LeRobot cannot hold and per-episode records are left out (also listed). `dexvla data "
+                    "convert DEST DIR` reads it back.")
+    q.add_argument("dataset", type=Path, help="the Dexdata dataset")
+    q.add_argument("dest", type=Path, help="where the LeRobot dataset goes (a new or empty folder)")
+    _video_args(q, inherit=True)
+    q.set_defaults(func=_export)
+
     q = dsub.add_parser("generate", help="write procedural pick-and-place episodes (for trying things out)")
     q.add_argument("dest", type=Path)
     _gen_args(q)
@@ -110,11 +126,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=_demo)
 
 
-def _video_args(q: argparse.ArgumentParser) -> None:
+def _video_args(q: argparse.ArgumentParser, inherit: bool = False) -> None:
+    """--codec, --crf, --gop; with ``inherit`` they apply to re-encoded videos and default to the dataset's own."""
     d = VideoSettings()
-    q.add_argument("--codec", choices=RGB_CODECS, default=d.codec, help=f"video codec (default: {d.codec})")
-    q.add_argument("--crf", type=int, default=d.crf, help=f"quality, lower is better (default: {d.crf})")
-    q.add_argument("--gop", type=int, default=d.gop, help=f"keyframe interval in frames (default: {d.gop})")
+    what = " of re-encoded videos" if inherit else ""
+    own = "the dataset's own"
+    q.add_argument("--codec", choices=RGB_CODECS, default=None if inherit else d.codec,
+                   help=f"video codec{what} (default: {own if inherit else d.codec})")
+    q.add_argument("--crf", type=int, default=None if inherit else d.crf,
+                   help=f"quality{what}, lower is better (default: {own if inherit else d.crf})")
+    q.add_argument("--gop", type=int, default=None if inherit else d.gop,
+                   help=f"keyframe interval{what} in frames (default: {own if inherit else d.gop})")
 
 
 def _gen_args(q: argparse.ArgumentParser, episodes: int = 8, length: int = 60) -> None:
@@ -222,6 +244,32 @@ def _convert(args: argparse.Namespace) -> int:
     print(f"converted {rep.episodes} episodes ({rep.frames} frames) to {args.dest}: {rep.videos_copied} videos "
           f"copied as they were, {rep.videos_reencoded} re-encoded"
           + (f"; skipped {', '.join(rep.skipped_features)}" if rep.skipped_features else ""))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from .convert.lerobot_export import export_lerobot
+    from .meta import read_meta
+
+    video = None
+    given = {k: getattr(args, k) for k in ("codec", "crf", "gop") if getattr(args, k) is not None}
+    if given:
+        meta = read_meta(args.dataset) if args.dataset.is_dir() else None
+        video = replace(meta.video if meta is not None else VideoSettings(), **given)
+    rep = export_lerobot(args.dataset, args.dest, video=video, progress=sys.stderr.isatty())
+    print(f"exported {rep.episodes} episodes ({rep.frames} frames) to {args.dest}: {rep.videos_copied} videos copied "
+          f"as they were, {rep.videos_reencoded} re-encoded")
+    shown = 10
+    for line in rep.reencoded[:shown]:
+        print(f"  re-encoded {line}")
+    if len(rep.reencoded) > shown:
+        print(f"  ... and {len(rep.reencoded) - shown} more re-encoded")
+    if rep.derived_actions:
+        print(f"  actions: {rep.derived_actions} episodes store none; their next-state actions were written")
+    if rep.skipped:
+        print(f"  left out: {'; '.join(rep.skipped)}")
     return 0
 
 

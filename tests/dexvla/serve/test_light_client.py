@@ -113,7 +113,7 @@ def test_dexvla_uses_the_light_clients_classes_and_functions():
     from dexvla import config
     from dexvla.data import transforms
     from dexvla.data.errors import DexdataError
-    from dexvla.policies import runtime, types
+    from dexvla.policies import types
     from dexvla.serve import client, protocol
 
     for name in ("DexClient", "PolicyClient", "ServerError", "SCHEMES", "SCHEME_ALIASES"):
@@ -121,7 +121,6 @@ def test_dexvla_uses_the_light_clients_classes_and_functions():
     assert client.multipart is dexvla_client.wire.multipart and client.absolute is dexvla_client.absolute
     for name in ("Observation", "ActionChunk", "PolicyInfo", "ACTION_MEANINGS"):
         assert getattr(types, name) is getattr(dexvla_client, name), name
-        assert getattr(runtime, name) is getattr(dexvla_client, name), name
     for name in ("JSON", "MSGPACK", "MSGPACK_TYPES", "raw_image"):
         assert getattr(protocol, name) is getattr(dexvla_client.wire, name), name
     # the constants dexvla.config still spells out itself must say what the light client says

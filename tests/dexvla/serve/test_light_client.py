@@ -242,6 +242,7 @@ def assert_same_answers(light: dict[str, Any], own: dict[str, Any], venv_python:
                                       np.asarray(run["actions"], np.float32), scheme)
 
 
+@pytest.mark.slow  # 10-25 s on this box (the venv and pip), and pip may need the index
 def test_a_fresh_venv_drives_a_scripted_server_like_dexvlas_client(light_venv, tmp_path):
     """Delta chunks (integrated by the client), a gripper dim, every scheme; the server a real PolicyServer."""
     spec = ScriptedSpec(state_dim=4, horizon=6, rate=0.02, meaning="delta", gripper_dims=[3], gripper=0.6,

@@ -170,9 +170,12 @@ def test_decoding_builds_numeric_arrays_only():
     for dtype in ("<f4", "|u1", "|b1", "<i8", ">f8"):
         a = np.arange(6).astype(dtype).reshape(2, 3)
         np.testing.assert_array_equal(unpackb(msgpack_numpy.packb({"a": a}))["a"], a)
-    for dtype in ("|O", "|V8", "<U2", "<c8", "f4,f4", "(2,)f4", "<M8[s]", "x", 5):
-        with pytest.raises(OpenpiError, match="dtype"):
-            unpackb(msgpack.packb(ndarray(dtype, [1], b"\0" * 16)))
+    for dtype in ("|O", "|V8", "<U2", "<c8", "f4,f4", "(2,)f4", "<M8[s]"):  # the data fits: the dtype is refused
+        with pytest.raises(OpenpiError, match="only bool, integer and float arrays"):
+            unpackb(msgpack.packb(ndarray(dtype, [1], b"\0" * np.dtype(dtype).itemsize)))
+    for dtype in ("x", 5, "<f4" * 4):
+        with pytest.raises(OpenpiError, match="not a numpy dtype|a numpy dtype string"):
+            unpackb(msgpack.packb(ndarray(dtype, [1], b"\0" * 4)))
     with pytest.raises(OpenpiError, match="not msgpack"):
         unpackb(pickle.dumps({"a": 1}))  # a pickle is not msgpack; nothing unpickles it
     with pytest.raises(OpenpiError, match="shape"):

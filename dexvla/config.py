@@ -1,5 +1,6 @@
 """The experiment's config sections (``trainer``, ``optimizer``, ``data``, ``action``, ``tokenizer``,
-``inference``) and the values their fields allow. A leaf: it imports nothing of dexvla but :mod:`dexvla.fields`,
+``inference``) and the values their fields allow. A leaf: it imports nothing of dexvla but :mod:`dexvla.fields` (and
+the light client's action words),
 so the training loop, the data transforms and the server take their settings and defaults from here without
 loading the experiment layer (the policy's own section is its ``<Name>Config`` in dexvla.policies).
 
@@ -14,11 +15,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+# how actions become model targets (data.transforms.DeltaActions): the light client's words, defined there once (it
+# integrates served chunks with them)
+from dexvla_client.actions import ACTION_MODES
+
 from .fields import Config
 
-ACTION_MODES = ("absolute", "delta", "relative")  # how actions become model targets (data.transforms.DeltaActions)
 AUTO_MODE = "auto"  # action.mode: the mode the dataset's action_meaning calls for (data.meaning.resolve_action_mode)
-ACTION_MEANINGS = ("absolute", "delta", "relative", "command")  # what stored and served actions are (data.meaning)
 NORM_METHODS = ("quantile", "minmax", "zscore")  # data.transforms.Normalize
 PAD_MODES = ("last", "zero")  # what fills a chunk past an episode's end (data.transforms.Chunk)
 PRECISIONS = ("auto", "fp32", "bf16")

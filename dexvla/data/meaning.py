@@ -19,7 +19,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..config import ACTION_MEANINGS, ACTION_MODES, AUTO_MODE
+from dexvla_client.types import ACTION_MEANINGS  # defined once, by the light client (served chunks carry them)
+
+from ..config import ACTION_MODES, AUTO_MODE
 from .errors import DexdataError
 
 __all__ = ["ACTION_MEANINGS", "DEFAULT_MEANING", "DESCRIPTIONS", "auto_mode", "check_action_mode",

@@ -123,9 +123,11 @@ def test_dexvla_uses_the_light_clients_classes_and_functions():
         assert getattr(types, name) is getattr(dexvla_client, name), name
     for name in ("JSON", "MSGPACK", "MSGPACK_TYPES", "raw_image"):
         assert getattr(protocol, name) is getattr(dexvla_client.wire, name), name
-    # the constants dexvla.config still spells out itself must say what the light client says
-    assert config.ACTION_MEANINGS == dexvla_client.ACTION_MEANINGS
-    assert config.ACTION_MODES == dexvla_client.ACTION_MODES
+    # the action words of the config and the data layer are the light client's
+    from dexvla.data import meaning
+
+    assert config.ACTION_MODES is dexvla_client.ACTION_MODES
+    assert meaning.ACTION_MEANINGS is dexvla_client.ACTION_MEANINGS
     # the data layer's to_delta / from_delta are the light client's maths, with the data layer's error
     rng = np.random.default_rng(0)
     a, s = rng.normal(size=(2, 5, 4)).astype(np.float32), rng.normal(size=(2, 4)).astype(np.float32)

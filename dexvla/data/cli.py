@@ -86,13 +86,32 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--seed", type=int, default=0)
     q.set_defaults(func=_stats)
 
-    q = dsub.add_parser("convert", help="convert a LeRobot (v3.0) dataset to Dexdata",
-                        description="Convert a LeRobot dataset (v3.0 layout) to Dexdata. Video segments are "
-                                    "copied without re-encoding where they start on a keyframe.")
+    q = dsub.add_parser(
+        "convert", help="convert a LeRobot (v3.0) or an RLDS (Open-X TFRecord) dataset to Dexdata",
+        description="Convert a dataset to Dexdata. --from lerobot (the default): a LeRobot dataset (v3.0 layout); "
+                    "video segments are copied without re-encoding where they start on a keyframe. --from rlds: "
+                    "an RLDS dataset as TensorFlow Datasets writes it (Open-X: features.json, dataset_info.json and "
+                    "<name>-<split>.tfrecord-NNNNN-of-NNNNN shards; SOURCE is the version folder or the folder "
+                    "above it), read without TensorFlow, both CRCs of every record checked; its JPEG/PNG images "
+                    "are encoded into videos. RLDS keys are paths under steps/ (then steps/observation/, then the "
+                    "episode level), e.g. observation/image, action.")
     q.add_argument("source", type=Path)
     q.add_argument("dest", type=Path)
-    q.add_argument("--from", dest="fmt", choices=["lerobot"], default="lerobot", help="source format")
-    q.add_argument("--episodes", help="comma-separated episode indices (default: all)")
+    q.add_argument("--from", dest="fmt", choices=["lerobot", "rlds"], default="lerobot", help="source format")
+    q.add_argument("--episodes", help="comma-separated episode indices (default: all; rlds: in shard order)")
+    r = q.add_argument_group("RLDS (--from rlds)")
+    r.add_argument("--camera", action="append", metavar="SRC[=NAME]",
+                   help="an image feature to record as camera NAME (repeat; default: every 8-bit image among the "
+                        "steps, named by its last key), e.g. --camera image=front --camera wrist_image=wrist")
+    r.add_argument("--state", type=_names, metavar="KEY[,KEY...]",
+                   help="the state's features, concatenated in order (default: observation/state)")
+    r.add_argument("--action", type=_names, metavar="KEY[,KEY...]",
+                   help="the action's features, concatenated in order (default: action)")
+    r.add_argument("--prompt-key", metavar="KEY",
+                   help="the text feature used as the prompt (default: language_instruction, else "
+                        "observation/natural_language_instruction; none found: empty prompts)")
+    r.add_argument("--fps", type=float, help="frames per second (RLDS records none; default: 10)")
+    r.add_argument("--split", help="the split to convert (default: train)")
     _video_args(q)
     q.set_defaults(func=_convert)
 
@@ -233,17 +252,52 @@ def _stats(args: argparse.Namespace) -> int:
     return 0
 
 
-def _convert(args: argparse.Namespace) -> int:
-    from .convert.lerobot import convert_lerobot
+RLDS_OPTIONS = ("camera", "state", "action", "prompt_key", "fps", "split")
 
+
+def _convert(args: argparse.Namespace) -> int:
     try:
         eps = [int(x) for x in args.episodes.split(",")] if args.episodes else None
     except ValueError:
         raise DexdataError("--episodes", f"expected comma-separated episode indices, got {args.episodes!r}") from None
+    if args.fmt == "rlds":
+        return _convert_rlds(args, eps)
+    given = [k for k in RLDS_OPTIONS if getattr(args, k) is not None]
+    if given:
+        opt = "--" + given[0].replace("_", "-")
+        raise DexdataError(opt, "applies to --from rlds only")
+    from .convert.lerobot import convert_lerobot
+
     rep = convert_lerobot(args.source, args.dest, video=_settings(args), episodes=eps, progress=sys.stderr.isatty())
     print(f"converted {rep.episodes} episodes ({rep.frames} frames) to {args.dest}: {rep.videos_copied} videos "
           f"copied as they were, {rep.videos_reencoded} re-encoded"
           + (f"; skipped {', '.join(rep.skipped_features)}" if rep.skipped_features else ""))
+    return 0
+
+
+def _camera_arg(text: str) -> tuple[str, str | None]:
+    src, _, name = text.partition("=")
+    if not src.strip() or (_ and not name.strip()):
+        raise DexdataError("--camera", f"expected SRC or SRC=NAME, got {text!r}")
+    return src.strip(), name.strip() or None
+
+
+def _convert_rlds(args: argparse.Namespace, eps: list[int] | None) -> int:
+    from .convert.rlds import DEFAULT_FPS, convert_rlds
+
+    fps = args.fps if args.fps is not None else DEFAULT_FPS
+    cams = [_camera_arg(c) for c in args.camera] if args.camera else None
+    rep = convert_rlds(args.source, args.dest, fps=fps, cameras=cams, state=args.state, action=args.action,
+                       prompt_key=args.prompt_key, split=args.split or "train", episodes=eps, video=_settings(args),
+                       progress=sys.stderr.isatty())
+    print(f"converted {rep.episodes} episodes ({rep.frames} frames) of {rep.name} ({rep.split}) to {args.dest} at "
+          f"{fps:g} fps" + (" (RLDS records no frame rate: --fps sets it)" if args.fps is None else ""))
+    print(f"  cameras: {', '.join(f'{k} <- {v}' for k, v in rep.cameras.items()) or 'none'}")
+    print(f"  state <- {' + '.join(rep.state)}; action <- {' + '.join(rep.action)}; prompt <- {rep.prompt or 'none'}")
+    if rep.extras:
+        print(f"  extra keys: {', '.join(rep.extras)}")
+    if rep.skipped:
+        print(f"  skipped: {'; '.join(rep.skipped)}")
     return 0
 
 

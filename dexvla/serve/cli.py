@@ -213,4 +213,7 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         if openpi is not None:
             openpi.stop()
+        close = getattr(policy, "close", None)  # an upstream's connection
+        if callable(close):
+            close()
     return 0

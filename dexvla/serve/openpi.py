@@ -43,8 +43,8 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 
-from ..config import ACTION_MEANINGS, InferenceConfig
-from ..policies.types import ActionChunk, Observation, PolicyInfo
+from ..config import InferenceConfig
+from ..policies.types import ACTION_MEANINGS, ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, Limits, RequestError, encode_body
 from .transport import Reply
 
@@ -389,7 +389,8 @@ class UpstreamSpec:
         gripper_dims: the action dims that are grippers (absolute).
         controller: the controller the actions are for ("": the client's default).
         robot: the robot they are for ("": not said).
-        horizon: actions per chunk the server announces (0: not said).
+        horizon: actions per chunk (0: learned at start from the server's answer to a blank observation: black
+            images, a zero state, an empty prompt).
         policy: the policy's name in ``/v1/info``.
         model: the model's name in ``/v1/info``.
         api_key: sent as ``Authorization: Api-Key KEY`` ("": none).
@@ -461,7 +462,8 @@ class OpenpiUpstream:
     """A :class:`~dexvla.serve.server.Servable` whose chunks come from an openpi policy server: each observation
     goes out under the spec's keys, each answer's ``actions`` [T, >= action_dim] come back cut to ``action_dim``.
     Connects at construction (reading the metadata; ``ConnectionError`` when nothing answers) and again after the
-    server closed the connection (it does after an error)."""
+    server closed the connection (it does after an error). Without a ``horizon`` it asks once, at construction, for
+    the chunk of a blank observation to learn it (a refusal is a ``ValueError``)."""
 
     stateful = False
 
@@ -470,6 +472,18 @@ class OpenpiUpstream:
         self.conn: Any = None
         self.metadata: dict[str, Any] = {}
         self._connect()
+        self.horizon = spec.horizon or self._probe()
+
+    def _probe(self) -> int:
+        s = self.spec
+        images = {c: np.zeros((*s.camera_sizes.get(c, [224, 224]), 3), np.uint8) for c in s.cameras}
+        try:
+            chunk = self.act(Observation(images=images, state=np.zeros(s.state_dim, np.float32), prompt=""))
+        except (RuntimeError, ValueError, OpenpiError, TimeoutError) as e:
+            self.close()
+            raise ValueError(f"the openpi server at {s.url} announces no horizon, and its answer to a blank "
+                             f"observation (to learn it) failed: {e}") from None
+        return int(chunk.actions.shape[0])
 
     def _connect(self) -> None:
         from websockets.exceptions import WebSocketException
@@ -501,7 +515,7 @@ class OpenpiUpstream:
         s = self.spec
         first = s.camera_sizes.get(s.cameras[0]) if s.cameras else None
         return PolicyInfo(policy=s.policy, model=s.model or s.url, action_dim=s.action_dim, state_dim=s.state_dim,
-                          horizon=s.horizon, meaning=s.meaning, gripper_dims=list(s.gripper_dims),
+                          horizon=self.horizon, meaning=s.meaning, gripper_dims=list(s.gripper_dims),
                           cameras=list(s.cameras), image_size=list(first or [224, 224]), controller=s.controller,
                           robot=s.robot, stateful=False, camera_sizes={k: list(v) for k, v in s.camera_sizes.items()})
 

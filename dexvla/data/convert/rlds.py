@@ -129,8 +129,11 @@ def _walk(node: Any, path: str, depth: int, out: dict[str, Leaf], where: Path) -
                          img.get("encodingFormat", "png"), nested)
     elif "tensor" in node:
         t = node["tensor"] or {}
-        out[path] = Leaf(path, "tensor", t.get("dtype", "float32"), _dims(t, where, path), t.get("encoding", "none"),
-                         nested)
+        dtype = t.get("dtype", "float32")
+        if dtype == "string":  # a string tensor is serialized as text is (one bytes per value)
+            out[path] = Leaf(path, "text", "string", _dims(t, where, path), "", nested)
+        else:
+            out[path] = Leaf(path, "tensor", dtype, _dims(t, where, path), t.get("encoding", "none"), nested)
     elif "text" in node:
         out[path] = Leaf(path, "text", "string", (), "", nested)
     elif "classLabel" in node:
@@ -245,7 +248,7 @@ def _mapping(leaves: dict[str, Leaf], where: Path, cameras: list[tuple[str, str 
     prompt: Leaf | None = None
     if prompt_key is not None:
         prompt = _find(leaves, prompt_key)
-        if prompt is None or prompt.kind != "text":
+        if prompt is None or prompt.kind != "text" or prompt.size != 1:
             texts = [lf.path for lf in leaves.values() if lf.kind == "text" and not lf.nested]
             raise DexdataError(where, f"no text feature {prompt_key!r} (--prompt-key); the text features are "
                                       f"{', '.join(texts) or 'none'}")
@@ -259,7 +262,7 @@ def _mapping(leaves: dict[str, Leaf], where: Path, cameras: list[tuple[str, str 
     for leaf in leaves.values():
         if leaf.path in used or leaf.key in MARKERS:
             continue
-        scalar = leaf.kind == "text" or (leaf.kind == "tensor" and leaf.size == 1)
+        scalar = leaf.size == 1 and leaf.kind in ("text", "tensor")
         if leaf.in_steps and scalar:
             extras[leaf.key.replace("/", ".")] = leaf
         elif not leaf.path.startswith(STEPS) and not leaf.nested and scalar:

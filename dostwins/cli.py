@@ -72,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera as meshes, gaussian splats or both (default: each camera's own mode)")
     _add_backend_args(q, "episodes")
+    _add_ray_args(q)
     q.set_defaults(func=_collect)
 
     q = sub.add_parser("render", help="render one frame of a twin scene's camera (mesh, splat or hybrid)",
@@ -171,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render every camera of the twins as meshes, gaussian splats or both "
                         "(default: each camera's own mode)")
     _add_backend_args(q, "episodes (the policy gets every world's observation of a step at once)")
+    _add_ray_args(q)
     q.set_defaults(func=_eval)
 
     from .assets.commands import add_commands as add_asset_commands
@@ -313,21 +315,52 @@ def _add_backend_args(q: argparse.ArgumentParser, what: str) -> None:
                                         "when Warp sees a GPU, else cpu)")
 
 
+def _add_ray_args(q: argparse.ArgumentParser) -> None:
+    q.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="run every episode as a Ray task with a twin of its own across the nodes of the Ray cluster "
+                        "at ADDRESS (its head's HOST:PORT, or auto), or without ADDRESS on a local Ray instance "
+                        "started for the run; a worker or node lost mid-episode runs that episode again elsewhere "
+                        "(not with --workers or --worlds; put it after the positional arguments)")
+    q.add_argument("--ray-cpus", type=int, metavar="N",
+                   help="with --ray and no ADDRESS: the local Ray instance's CPUs, i.e. episodes at a time "
+                        "(default: this machine's cores)")
+
+
+def _ray_refusal(args: argparse.Namespace) -> str | None:
+    """The one-line error of --ray / --ray-cpus with what they cannot go with (None: they are fine)."""
+    if args.ray is None:
+        return "--ray-cpus goes with --ray" if args.ray_cpus is not None else None
+    said = [f"--{k} {getattr(args, k)}" for k in ("workers", "worlds") if getattr(args, k) > 1]
+    if said:
+        return f"--ray runs every episode as a Ray task with a twin of its own: drop {' and '.join(said)}"
+    if args.backend != "mujoco":
+        return f"--ray runs one twin per task on MuJoCo C: drop --backend {args.backend}"
+    if args.ray_cpus is not None and (args.ray or args.ray_cpus < 1):
+        return ("--ray-cpus N (>= 1) sets the CPUs of the local Ray instance --ray starts without ADDRESS"
+                + (f"; the cluster at {args.ray} has its own" if args.ray else ""))
+    return None
+
+
 def _collect(args: argparse.Namespace) -> int:
     from .collect import CollectConfig, collect
 
     if args.episodes < 1 or args.workers < 1:
         print("error: --episodes and --workers must be >= 1", file=sys.stderr)
         return 2
+    if refusal := _ray_refusal(args):
+        print(f"error: {refusal}", file=sys.stderr)
+        return 2
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=_size(args.size) if args.size else None,
                         record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode,
                         backend=args.backend, worlds=args.worlds, device=args.sim_device)
     rrd = None if args.rrd is None else (Path(args.rrd) if args.rrd else args.out / "rrd")
-    rep = collect(cfg, args.out, workers=args.workers, progress=True, rrd=rrd)  # a bar on a terminal, else log lines
+    rep = collect(cfg, args.out, workers=args.workers, progress=True, rrd=rrd,  # a bar on a terminal, else log lines
+                  ray=args.ray, ray_cpus=args.ray_cpus)
     rate = rep.attempted / rep.seconds * 60 if rep.seconds > 0 else 0.0
+    retried = f", {rep.infra_retries} re-run after a lost Ray worker" if rep.infra_retries else ""
     print(f"{args.out}: {rep.succeeded} episodes written, {rep.failed} failed (dropped), {rep.skipped} already done; "
-          f"{rep.seconds:.1f} s ({rate:.1f} episodes/min)")
+          f"{rep.seconds:.1f} s ({rate:.1f} episodes/min){retried}")
     for f in rep.failures:
         print(f"  failed: episode {f['index']} (seed {f['seed']}): {f.get('reason', '')}")
     return 0
@@ -362,11 +395,15 @@ def _eval(args: argparse.Namespace) -> int:
     if args.compare_with:
         print(f"error: unexpected arguments {' '.join(args.compare_with)}", file=sys.stderr)
         return 2
+    if refusal := _ray_refusal(args):
+        print(f"error: {refusal}", file=sys.stderr)
+        return 2
     cfg = EvalConfig(suite=args.suite, episodes=args.episodes, seed=args.seed, workers=args.workers,
                      scheme=args.scheme, replan=args.replan, step_timeout=args.step_timeout,
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
                      max_steps=args.max_steps, token=args.token, render_mode=args.render_mode,
                      backend=args.backend, worlds=args.worlds, sim_device=args.sim_device,
+                     ray=args.ray, ray_cpus=args.ray_cpus,
                      rrd=None if args.rrd is None else args.rrd or str((args.out or Path("eval") / args.suite) / "rrd"))
     out = args.out or Path("eval") / args.suite
     if args.resume and not (out / META_FILE).exists():

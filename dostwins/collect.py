@@ -5,7 +5,10 @@ controller and scene in the dataset's per-episode records. Every attempt (succes
 ``<out>/collect_log.jsonl``, so re-running the same command skips what is done and a failed expert
 episode is counted, not retried and not written. With ``workers > 1`` episodes run in worker processes
 that simulate, render and encode their own videos; the parent only commits them to the dataset. The
-workers exit when the parent dies, even by SIGKILL (:func:`dostwins.tied.exit_with_parent`).
+workers exit when the parent dies, even by SIGKILL (:func:`dostwins.tied.exit_with_parent`). With ``ray``
+episodes run as Ray tasks across a cluster's nodes (:mod:`dostwins.ray_fanout`): the same :func:`run_episode`
+in each Ray worker, the videos sent back to the parent, which commits them as it commits a worker process's; an
+episode whose worker or node was lost is run again (its ``infra_retries`` in the log).
 
 ``meta.json`` says what the recorded actions are in ``action_meaning``: ``absolute`` for ``ee_abs`` (the
 default controller) and ``joint``, ``delta`` for ``ee_delta`` (per-step changes, learned as stored by
@@ -78,6 +81,7 @@ class CollectReport:
     succeeded: int = 0
     failed: int = 0
     skipped: int = 0  # done by an earlier run
+    infra_retries: int = 0  # on Ray: attempts of episodes that a lost worker or node ended (those episodes re-ran)
     seconds: float = 0.0
     failures: list[dict[str, Any]] = field(default_factory=list)
 
@@ -329,10 +333,12 @@ def _check_same_run(out: Path, meta: DatasetMeta) -> None:
 
 
 def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: bool = True,
-            rrd: str | Path | None = None) -> CollectReport:
+            rrd: str | Path | None = None, ray: str | None = None, ray_cpus: int | None = None) -> CollectReport:
     """Run ``cfg`` into the dataset ``out`` (created, or resumed); ``progress``: a bar on a terminal, a line
     every ~10 s elsewhere (:class:`~dexvla.progress.Progress`), nothing when False; ``rrd``: a folder for a rerun
-    recording of every episode attempted, ``ep_<i>.rrd`` (:mod:`dostwins.rrd`)."""
+    recording of every episode attempted, ``ep_<i>.rrd`` (:mod:`dostwins.rrd`); ``ray``: the episodes as Ray tasks
+    on the cluster at that address, or with "" on a local Ray instance of ``ray_cpus`` CPUs (default: this
+    machine's) (:mod:`dostwins.ray_fanout`)."""
     out = Path(out)
     if cfg.episodes < 1:
         raise ValueError("episodes must be >= 1")
@@ -341,6 +347,12 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
     if workers > 1 and (cfg.backend != "mujoco" or cfg.worlds > 1):
         raise ValueError(f"workers is {workers} with worlds {cfg.worlds} on {cfg.backend}: a batch of twins runs in "
                          f"one process; use workers or worlds, not both")
+    if ray is not None and (workers > 1 or cfg.worlds > 1 or cfg.backend != "mujoco"):
+        raise ValueError(f"ray with workers {workers}, worlds {cfg.worlds} on {cfg.backend}: on Ray every episode is "
+                         f"a task with a twin of its own; use ray, workers or worlds")
+    if ray_cpus is not None and (ray != "" or ray_cpus < 1):
+        raise ValueError(f"ray_cpus ({ray_cpus}) is the CPUs (>= 1) of a local Ray instance (ray \"\"), not of "
+                         f"{'a cluster' if ray else 'no Ray'}")
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
     meta = dataset_meta(cfg)
@@ -356,30 +368,38 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
             shutil.rmtree(stale, ignore_errors=True)
         with tempfile.TemporaryDirectory(prefix=".collect-", dir=out) as work:
             with Progress(f"collect {cfg.task}", cfg.episodes, initial=rep.skipped, enabled=progress) as bar:
-                _collect_into(writer, cfg, todo, work, workers, bar, out, rep, None if rrd is None else str(rrd))
+                _collect_into(writer, cfg, todo, work, workers, bar, out, rep, None if rrd is None else str(rrd),
+                              ray, ray_cpus)
     rep.seconds = time.perf_counter() - t0
     return rep
 
 
-def _collect_into(writer, cfg, todo, work, workers, bar, out, rep, rrd=None) -> None:  # noqa: ANN001
-    for res in _results(cfg, todo, work, workers, rrd):
+def _collect_into(writer, cfg, todo, work, workers, bar, out, rep, rrd=None, ray=None,  # noqa: ANN001
+                  ray_cpus=None) -> None:  # noqa: ANN001
+    for res in _results(cfg, todo, work, workers, rrd, ray, ray_cpus):
         rep.attempted += 1
+        rep.infra_retries += res.get("infra_retries", 0)
         if res["success"]:
             commit_episode(writer, f"ep_{res['index']:06d}", res["episode_meta"], res["videos"], res["lines"])
             rep.succeeded += 1
         else:
             rep.failed += 1
             rep.failures.append({k: res[k] for k in ("index", "seed", "reason") if k in res})
-        log = {k: res[k] for k in ("index", "seed", "success", "steps", "seconds", "progress", "reason")
-               if k in res}
+        log = {k: res[k] for k in ("index", "seed", "success", "steps", "seconds", "progress", "reason",
+                                   "infra_retries") if k in res}
         append_line(out / LOG_FILE, json.dumps(log))
         bar.update(1, f"{rep.succeeded} written, {rep.failed} failed")
 
 
-def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int,
-             rrd: str | None = None) -> Iterator[dict[str, Any]]:
+def _results(cfg: CollectConfig, todo: list[int], work: str, workers: int, rrd: str | None = None,
+             ray: str | None = None, ray_cpus: int | None = None) -> Iterator[dict[str, Any]]:
     if (cfg.backend != "mujoco" or cfg.worlds > 1) and todo:
         yield from run_batched(cfg, todo, work, rrd)
+        return
+    if ray is not None and todo:
+        from .ray_fanout import run_collect
+
+        yield from run_collect(cfg, todo, work, rrd, ray, ray_cpus)
         return
     if workers <= 1 or len(todo) <= 1:
         for i in todo:

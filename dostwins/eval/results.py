@@ -13,7 +13,8 @@ An episode that ran out of steps has the failure ``horizon reached: ...`` with t
 
 ``DIR/results.json`` holds per task: the episodes scored, successes, the success rate with its Wilson 95%
 interval, the mean of every progress metric, the per-episode table, and apart from those the episodes
-``not_run`` (count, reasons, table).
+``not_run`` (count, reasons, table), and ``infra_retries``: the attempts of its episodes that a lost worker or
+node ended before they ran again (Ray's task retries; 0 on the other paths; records from before count 0).
 
 Two success rates are told apart by Newcombe's hybrid score interval for their difference (built from the
 two Wilson intervals; Newcombe 1998, method 10): when it holds 0 the episodes do not distinguish them.
@@ -103,7 +104,7 @@ def summarize(records: list[dict[str, Any]], meta: dict[str, Any] | None = None)
     for r in records:
         tasks.setdefault(r["task"], []).append(r)
     out: dict[str, Any] = {"meta": meta or {}, "tasks": {}}
-    total = wins = 0
+    total = wins = retries = 0
     not_run_all: list[dict[str, Any]] = []
     for task, recs in sorted(tasks.items()):
         recs = sorted(recs, key=lambda r: (r["robot"], r["scene"], r["seed"]))
@@ -120,13 +121,16 @@ def summarize(records: list[dict[str, Any]], meta: dict[str, Any] | None = None)
                               "not_run": {"episodes": len(not_run),
                                           "reasons": _kinds(r["infra_error"] for r in not_run),
                                           "table": [{f: r.get(f) for f in ("seed", "robot", "scene", "infra_error")}
-                                                    for r in not_run]}}
+                                                    for r in not_run]},
+                              "infra_retries": sum(int(r.get("infra_retries", 0)) for r in recs + not_run)}
         total, wins = total + n, wins + k
+        retries += out["tasks"][task]["infra_retries"]
         not_run_all += not_run
     lo, hi = wilson(wins, total)
     out["overall"] = {"episodes": total, "successes": wins, "success_rate": wins / total if total else 0.0,
                       "ci95": [lo, hi], "not_run": {"episodes": len(not_run_all),
-                                                    "reasons": _kinds(r["infra_error"] for r in not_run_all)}}
+                                                    "reasons": _kinds(r["infra_error"] for r in not_run_all)},
+                      "infra_retries": retries}
     return out
 
 

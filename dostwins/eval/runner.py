@@ -73,11 +73,19 @@ class EvalConfig:
     backend: str = "mujoco"  # physics: mujoco (MuJoCo C) | mjwarp (dostwins.sim: `worlds` twins in one batch)
     worlds: int = 1  # episodes stepped together per batch (> 1, or backend mjwarp: the batched path)
     sim_device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
+    ray: str | None = None  # episodes as Ray tasks (dostwins.ray_fanout): "" a local Ray instance, else its address
+    ray_cpus: int | None = None  # the local Ray instance's CPUs, i.e. episodes at a time (default: this machine's)
 
     def __post_init__(self) -> None:
         from ..sim.options import check_backend
 
         check_backend(self.backend, self.worlds, "EvalConfig")
+        if self.ray is not None and (self.workers > 1 or self.worlds > 1 or self.backend != "mujoco"):
+            raise ValueError(f"EvalConfig.ray with workers {self.workers}, worlds {self.worlds} on {self.backend}: "
+                             f"on Ray every episode is a task with a twin of its own; use ray, workers or worlds")
+        if self.ray_cpus is not None and (self.ray != "" or self.ray_cpus < 1):
+            raise ValueError(f"EvalConfig.ray_cpus ({self.ray_cpus}) is the CPUs (>= 1) of a local Ray instance "
+                             f"(ray \"\"), not of {'a cluster' if self.ray else 'no Ray'}")
         if self.workers > 1 and (self.backend != "mujoco" or self.worlds > 1):
             raise ValueError(f"EvalConfig.workers is {self.workers} with worlds {self.worlds} on {self.backend}: a "
                              f"batch of twins runs in one process; use workers or worlds, not both")
@@ -322,7 +330,8 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
 
     with bar:
         batched = cfg.backend != "mujoco" or cfg.worlds > 1
-        run = _run_batched if batched else _run_serial if cfg.workers == 1 else _run_pool
+        run = (_run_batched if batched else _run_ray if cfg.ray is not None else _run_serial if cfg.workers == 1
+               else _run_pool)
         for ep in run(todo, server, url, setup, cfg, out, finished, lambda: bool(gone)):
             finished(_record(ep, url=url, infra_error=f"unreachable: not attempted, the policy server at {url} "
                                                       f"was unreachable at episode {gone[0]}"))
@@ -375,6 +384,15 @@ def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Epi
                     rec = _evaluator_error(ep, e)
                 finished(rec)
     return queue
+
+
+def _run_ray(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
+    """Runs ``todo`` as Ray tasks on ``cfg.ray`` (:func:`dostwins.ray_fanout.run_eval`: each with :func:`run_episode`
+    in a worker's twin, a lost worker's or node's episode run again and counted in its ``infra_retries``), none
+    started once ``stopped()``; returns the episodes not attempted."""
+    from ..ray_fanout import run_eval
+
+    return run_eval(todo, server, url, setup, cfg, Path(out), finished, stopped)
 
 
 def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
@@ -490,9 +508,10 @@ def _evaluator_error(ep: Episode, e: Exception) -> dict[str, Any]:
 
 
 def _record(ep: Episode, **fields: Any) -> dict[str, Any]:
-    """An episode's record before (or without) running it: not a success, no steps."""
+    """An episode's record before (or without) running it: not a success, no steps, run once (``infra_retries``:
+    the attempts of it that a lost worker or node ended, on Ray)."""
     return {"key": ep.key, **asdict(ep), "success": False, "steps": 0, "progress": {}, "failure": None,
-            "infra_error": None, "video": None, **fields}
+            "infra_error": None, "video": None, "infra_retries": 0, **fields}
 
 
 def _check_same_evaluation(out: Path, meta: dict[str, Any]) -> None:

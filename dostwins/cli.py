@@ -121,8 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = EvalConfig()
     q = sub.add_parser("eval", help="score a checkpoint or a policy server on a suite (or: eval compare A B)",
-                       description="Evaluate SUBMISSION (a checkpoint folder, served in a child process, or the "
-                                   "http:// URL of a running policy server) on a suite of seeded twin episodes. "
+                       description="Evaluate SUBMISSION (a checkpoint folder, served in a child process, the "
+                                   "http:// URL of a running policy server, or openpi://HOST:PORT, an openpi policy "
+                                   "server) on a suite of seeded twin episodes. "
                                    "Every finished episode is appended to OUT/episodes.jsonl, so re-running the "
                                    "command resumes; OUT/results.json and OUT/report.html hold the summary. "
                                    "`dostwins eval compare A B` puts two results (folders or results.json) "
@@ -134,7 +135,12 @@ def build_parser() -> argparse.ArgumentParser:
                               f"the evaluator failed on them); they are reported apart, not counted in the "
                               f"success rate, and rerunning with --resume runs them; 130 interrupted. "
                               f"{PROGRESS_HELP}")
-    q.add_argument("submission", nargs="?", help="checkpoint folder or http://HOST:PORT (or 'compare')")
+    q.add_argument("submission", nargs="?",
+                   help="checkpoint folder, http://HOST:PORT or openpi://HOST:PORT (or 'compare')")
+    q.add_argument("--policy", metavar="URL",
+                   help="the submission, instead of SUBMISSION: http://HOST:PORT (a dexvla server) or "
+                        "openpi://HOST:PORT (an openpi policy server, put behind a `dexvla serve --openpi-upstream` "
+                        "child; see the --openpi-* flags)")
     q.add_argument("compare_with", nargs="*", metavar="RESULTS", help="with 'compare': the two results to compare")
     q.add_argument("--suite", default=d.suite, help=f"suite name (default: {d.suite}; see --list-suites)")
     q.add_argument("--list-suites", action="store_true", help="list the suites and exit")
@@ -173,6 +179,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: each camera's own mode)")
     _add_backend_args(q, "episodes (the policy gets every world's observation of a step at once)")
     _add_ray_args(q)
+    o = q.add_argument_group("openpi://", "how the twin talks to an openpi policy server, over what its metadata and "
+                                          "the suite declare (defaults: observation/image -> the twin's first view, "
+                                          "observation/wrist_image -> its second, observation/state -> state, "
+                                          "prompt -> prompt; the twin controller's action dims, absolute actions, "
+                                          "224x224 images)")
+    o.add_argument("--openpi-map", action="append", default=[], metavar="KEY=VIEW",
+                   help="openpi observation KEY carries VIEW (a view of the twin), 'state' or 'prompt' (repeatable); "
+                        "replaces the entry with that key or target")
+    o.add_argument("--openpi-action-dim", type=int, metavar="N",
+                   help="take the first N dims of each returned action")
+    o.add_argument("--openpi-meaning", choices=("absolute", "delta", "relative", "command"),
+                   help="what the returned actions are")
+    o.add_argument("--openpi-gripper-dims", metavar="I,J", help="the action dims that are grippers ('' for none)")
+    o.add_argument("--openpi-size", nargs=2, type=int, metavar=("W", "H"), help="render every view at W x H")
     q.set_defaults(func=_eval)
 
     from .assets.commands import add_commands as add_asset_commands
@@ -379,8 +399,21 @@ def _eval(args: argparse.Namespace) -> int:
             print(f"{name}: {suite.description} ({n} episodes: "
                   f"{', '.join(f'{e.task} x{e.episodes}' for e in suite.entries)})")
         return 0
+    if args.policy is not None:
+        if args.submission is not None and args.submission != "compare":
+            print("error: --policy is the submission: drop SUBMISSION", file=sys.stderr)
+            return 2
+        args.submission = args.submission or args.policy
     if args.submission is None and args.scripted is None:
-        print("error: give a SUBMISSION (checkpoint folder or http:// URL), or --list-suites", file=sys.stderr)
+        print("error: give a SUBMISSION (checkpoint folder, http:// or openpi:// URL), or --list-suites",
+              file=sys.stderr)
+        return 2
+    openpi = args.submission is not None and args.submission.startswith("openpi://")
+    said = [f"--{k.replace('_', '-')}" for k in ("openpi_map", "openpi_action_dim", "openpi_meaning",
+                                                 "openpi_gripper_dims", "openpi_size")
+            if getattr(args, k) not in (None, [])]
+    if said and not openpi:
+        print(f"error: {', '.join(said)} go with an openpi:// submission", file=sys.stderr)
         return 2
     if args.submission is not None and args.scripted is not None:
         print("error: --scripted serves its own policy: drop SUBMISSION", file=sys.stderr)
@@ -415,6 +448,14 @@ def _eval(args: argparse.Namespace) -> int:
         elif args.submission.startswith(("http://", "https://")):
             submission = args.submission
             server = None
+        elif openpi:
+            from .eval.openpi_policy import OpenpiSubmission, declaration_from_args
+
+            declared = declaration_from_args(args.openpi_map, args.openpi_action_dim, args.openpi_meaning,
+                                             args.openpi_gripper_dims, args.openpi_size)
+            server = submission = OpenpiSubmission(args.submission, args.suite, declared, controller=args.controller,
+                                                   render_mode=args.render_mode, api_key=args.token,
+                                                   log_path=out / "server.log")
         else:
             server = submission = for_checkpoint(args.submission, mean_action=args.mean_action, device=args.device,
                                                  log_path=out / "server.log")

@@ -12,18 +12,19 @@ from typing import Any
 from dexvla.checkpoint_files import write_manifest
 
 
-def train_tiny_checkpoint(root: Path) -> Path:
-    """Train one step and return the checkpoint folder (``root/run/checkpoint-00000001``)."""
+def train_tiny_checkpoint(root: Path, policy: str = "oft", steps: int = 1) -> Path:
+    """Train ``steps`` steps of a tiny ``policy`` (oft or pi0) and return the checkpoint folder
+    (``root/run/checkpoint-<steps>``)."""
     import torch
 
     from dexvla.data.synthetic import write_synthetic
-    from dexvla.exp import OFTExp
+    from dexvla.exp import OFTExp, Pi0Exp
 
     dataset = write_synthetic(root / "dataset", episodes=2, length=8, size=(32, 32), progress=False)
-    exp = OFTExp()
+    exp = {"oft": OFTExp, "pi0": Pi0Exp}[policy]()
     exp.data.dataset_path, exp.data.num_workers = str(dataset), 0
     t = exp.trainer
-    t.output_dir, t.max_steps, t.save_every, t.batch_size, t.device = str(root / "run"), 1, 1, 2, "cpu"
+    t.output_dir, t.max_steps, t.save_every, t.batch_size, t.device = str(root / "run"), steps, steps, 2, "cpu"
     t.progress, t.tensorboard, t.log_every = False, False, 1
     exp.model.vlm.image_size, exp.model.horizon = 32, 4
     threads = torch.get_num_threads()

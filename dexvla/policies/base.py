@@ -103,6 +103,7 @@ class VLAPolicy(nn.Module):
         return out
 
     stateful: ClassVar[bool] = False  # carries state from step to step of an episode
+    inpaints: ClassVar[bool] = False  # predict follows a batch's rtc_target / rtc_weights (real-time chunking)
 
     def reset(self) -> None:
         """A new episode starts (stateless policies do nothing)."""

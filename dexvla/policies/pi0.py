@@ -58,6 +58,7 @@ class Pi0Config(PolicyConfig):
 class Pi0Policy(VLAPolicy):
     name = "pi0"
     config_class = Pi0Config
+    inpaints = True  # its sampler takes real-time chunking's guidance (dexvla.models.rtc)
 
     def __init__(self, cfg: Pi0Config, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
         super().__init__(cfg, tokenizer, arch)

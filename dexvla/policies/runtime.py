@@ -22,6 +22,7 @@ import torch
 from ..checkpoint_files import CheckpointError
 from ..data.stats import NormStats
 from ..data.transforms import PadDims
+from ..models.rtc import soft_mask
 from ..models.tokenizer import load_tokenizer
 from ..models.weights import load_model_weights, read_tensors
 from .base import VLAPolicy
@@ -115,7 +116,8 @@ class Policy:
         return self.model.stateful
 
     def info(self) -> PolicyInfo:
-        return self.dataset.policy_info(self.model.name, self.name, self.horizon, self.image_size, self.stateful)
+        return self.dataset.policy_info(self.model.name, self.name, self.horizon, self.image_size, self.stateful,
+                                        rtc=self.model.inpaints)
 
     def reset(self) -> None:
         """A new episode (clears MemoryVLA's memory)."""
@@ -140,22 +142,39 @@ class Policy:
         return out
 
     def batch(self, observations: list[Observation]) -> dict[str, Any]:
-        """The model batch for a list of observations (the training stages, minus the action targets)."""
+        """The model batch for a list of observations (the training stages, minus the action targets). Where an
+        observation carries a real-time chunking prefix (and the model inpaints), the prefix goes through the same
+        stages as training targets and becomes the batch's ``rtc_target`` / ``rtc_weights``."""
+        guided = self.model.inpaints and any(o.prefix is not None for o in observations)
         samples = []
         for obs in observations:
             state = np.asarray(obs.state, dtype=np.float32).reshape(-1)
             if state.shape[0] != self.dataset.state_dim:
                 raise ValueError(f"state has {state.shape[0]} dims, the policy was trained on {self.dataset.state_dim}")
-            sample = self.pipeline({"state": state, "images": self._images(obs.images), "prompt": obs.prompt})
+            raw = {"state": state, "images": self._images(obs.images), "prompt": obs.prompt}
+            if guided:  # observations without a prefix get weight 0
+                raw["actions"] = obs.prefix if obs.prefix is not None else np.zeros((1, self.dataset.action_dim))
+            sample = self.pipeline(raw)
             sample["action_dim_mask"] = self.pad.mask(self.dataset.action_dim)
             sample = self.processor(sample)
             if obs.step is not None:
                 sample["frame"] = np.int64(obs.step)
             samples.append(sample)
-        return self.processor.collate(samples, pad_to=self.processor.max_length if self.use_graphs else None)
+        batch = self.processor.collate(samples, pad_to=self.processor.max_length if self.use_graphs else None)
+        if guided:
+            weights = torch.zeros(batch["actions"].shape)
+            for i, obs in enumerate(observations):
+                if obs.prefix is not None:
+                    k = min(len(obs.prefix), self.horizon)
+                    mask = soft_mask(self.horizon, min(obs.delay, k), k)
+                    weights[i] = mask[:, None] * batch["action_dim_mask"][i].float()
+            batch["rtc_target"] = batch.pop("actions").to(self.model.device)
+            batch["rtc_weights"] = weights.to(self.model.device)
+            batch.pop("action_is_pad", None)
+        return batch
 
     def _predict(self, batch: dict[str, Any]) -> torch.Tensor:
-        if not self.use_graphs:
+        if not self.use_graphs or "rtc_target" in batch:  # guidance needs gradients: not a captured graph
             return self.model.predict(batch, generator=self.generator)
         key = tuple(batch["input_ids"].shape)
         if key not in self.graphs:

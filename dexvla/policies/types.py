@@ -57,9 +57,10 @@ class DatasetInfo:
         """The action dims that are grippers: the non-delta dims (kept absolute by every action mode)."""
         return list(self.non_delta_dims)
 
-    def policy_info(self, policy: str, model: str, horizon: int, image_size: int, stateful: bool = False) -> PolicyInfo:
+    def policy_info(self, policy: str, model: str, horizon: int, image_size: int, stateful: bool = False,
+                    rtc: bool = False) -> PolicyInfo:
         """What a server announces of a policy trained on this data (``GET /v1/info``)."""
         return PolicyInfo(policy=policy, model=model, action_dim=self.action_dim, state_dim=self.state_dim,
                           horizon=horizon, meaning=self.action_meaning, gripper_dims=self.gripper_dims,
                           cameras=list(self.cameras), image_size=[image_size, image_size], controller=self.controller,
-                          robot=self.robot, stateful=stateful, camera_sizes=dict(self.camera_sizes))
+                          robot=self.robot, stateful=stateful, camera_sizes=dict(self.camera_sizes), rtc=rtc)

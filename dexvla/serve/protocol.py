@@ -9,7 +9,8 @@ Two request styles reach the same policy:
   ``application/msgpack``)::
 
       {"prompt": str, "state": [float], "images": {camera: image}, "session": str (optional),
-       "reset": bool (optional; true on an episode's first frame), "step": int (optional)}
+       "reset": bool (optional; true on an episode's first frame), "step": int (optional),
+       "prefix": [[float]] (optional: real-time chunking's frozen prefix, K x action_dim), "delay": int}
 
   where an ``image`` is ``{"format": "png"|"jpeg", "data": bytes}`` or ``{"format": "raw", "shape":
   [H, W, 3], "data": bytes}`` (uint8, row-major); in JSON ``data`` is base64. The answer (in the request's
@@ -212,6 +213,8 @@ class ActRequest:
     reset: bool = False
     session: str = ""
     step: int | None = None
+    prefix: np.ndarray | None = None  # real-time chunking: float32 [K, D] in the served meaning
+    delay: int = 0
 
 
 FORM_FIELDS = ("text", "states", "episode_first_frame")  # besides the 'image' files; other fields are ignored
@@ -337,7 +340,7 @@ def decode_body(body: bytes, content_type: str) -> dict[str, Any]:
 
 def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
     """A ``/v1/act`` observation object (``b64``: images' data is base64, as in JSON)."""
-    known = {"prompt", "state", "images", "session", "reset", "step"}
+    known = {"prompt", "state", "images", "session", "reset", "step", "prefix", "delay"}
     unknown = sorted(set(obj) - known)
     if unknown:
         raise RequestError(400, f"unknown field(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}")
@@ -358,8 +361,28 @@ def parse_act(obj: dict[str, Any], limits: Limits, b64: bool) -> ActRequest:
     if step is not None and (not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= MAX_STEP):
         raise RequestError(400, f"field 'step': an integer in 0..2**63-1 expected, got {str(step)[:40]}")
     state = parse_state(obj["state"], "field 'state'", limits) if obj.get("state") is not None else None
+    prefix, delay = parse_prefix(obj.get("prefix"), obj.get("delay", 0), limits)
     return ActRequest(prompt=prompt, images=arrays, state=state,
-                      reset=parse_flag(obj.get("reset", False), "field 'reset'"), session=session, step=step)
+                      reset=parse_flag(obj.get("reset", False), "field 'reset'"), session=session, step=step,
+                      prefix=prefix, delay=delay)
+
+
+def parse_prefix(value: Any, delay: Any, limits: Limits) -> tuple[np.ndarray | None, int]:
+    """Real-time chunking's ``prefix`` (a list of equal-length lists of finite numbers) and ``delay``
+    (0..len(prefix)); the policy checks the prefix against its horizon and action dims."""
+    if value is None:
+        if delay not in (0, None):
+            raise RequestError(400, "field 'delay' goes with a 'prefix'")
+        return None, 0
+    if not isinstance(value, list) or not value or len(value) > limits.max_state_dims:
+        raise RequestError(400, "field 'prefix': a non-empty list of action rows expected")
+    rows = [parse_state(r, f"field 'prefix'[{i}]", limits) for i, r in enumerate(value)]
+    if len({len(r) for r in rows}) != 1:
+        raise RequestError(400, "field 'prefix': its rows have different lengths")
+    if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= len(rows):
+        raise RequestError(400, f"field 'delay': an integer in 0..{len(rows)} (the prefix's rows) expected, got "
+                                f"{str(delay)[:40]}")
+    return np.stack(rows), delay
 
 
 def encode_body(obj: dict[str, Any], kind: str) -> bytes:

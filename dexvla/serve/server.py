@@ -311,7 +311,16 @@ class PolicyApp:
             state = np.zeros(0, np.float32)
         elif state.shape[0] != self.info.state_dim:
             raise RequestError(400, f"state has {state.shape[0]} values, the policy takes {self.info.state_dim}")
-        obs = Observation(images=dict(req.images), state=state, prompt=req.prompt, step=req.step)
+        if req.prefix is not None:
+            if not self.info.rtc:
+                raise RequestError(400, f"field 'prefix': the policy ({self.info.policy}) does not do real-time "
+                                        f"chunking; drop it (clients: the async_blend scheme)")
+            k, d = req.prefix.shape
+            if k > self.info.horizon or d != self.info.action_dim:
+                raise RequestError(400, f"field 'prefix' is {k} x {d}: at most {self.info.horizon} rows (the "
+                                        f"horizon) of {self.info.action_dim} actions expected")
+        obs = Observation(images=dict(req.images), state=state, prompt=req.prompt, step=req.step, prefix=req.prefix,
+                          delay=req.delay)
         return self.queue.submit(obs, req.reset, session)
 
 

@@ -130,6 +130,9 @@ class PolicyClient:
                                 "images": images, "reset": bool(reset), "session": self.session}
         if obs.step is not None:
             body["step"] = int(obs.step)
+        if obs.prefix is not None:
+            body["prefix"] = np.asarray(obs.prefix, np.float32).tolist()
+            body["delay"] = int(obs.delay)
         if self.fmt == "msgpack":
             payload, ctype = msgpack.packb(body, use_bin_type=True), MSGPACK
         else:

@@ -1,4 +1,4 @@
-"""One action per control step from a policy server's chunks: :class:`DexClient`, by one of four execution schemes.
+"""One action per control step from a policy server's chunks: :class:`DexClient`, by one of five execution schemes.
 
     client = DexClient("http://127.0.0.1:8000", scheme="temporal")
     client.reset()
@@ -20,7 +20,10 @@ absolute):
   ones blend from the old chunk into the new with exponentially decaying weights over the overlap (the soft mask
   of real-time chunking, applied to the returned chunk). ``act`` never waits unless the answer is later than
   ``delay`` steps. This is not real-time chunking: that inpaints the next chunk inside the policy's sampler.
-  ``rtc``, the name it had before, is accepted for it (``SCHEME_ALIASES``).
+- ``rtc`` (real-time chunking; policies whose info says ``rtc``, the flow policies): asynchronous like
+  ``async_blend``, but the request carries the executing chunk's remaining actions as the observation's ``prefix``
+  and ``delay``; the server's sampler inpaints the new chunk from them (its first ``delay`` actions frozen to the
+  old ones, the overlap guided towards them), and the client takes the new chunk as it comes, unblended.
 """
 
 from __future__ import annotations
@@ -33,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from .actions import absolute
+from .actions import absolute, to_delta
 from .client import PolicyClient
 from .types import Observation
 
-SCHEMES = ("sync", "temporal", "adaptive", "async_blend")
-SCHEME_ALIASES = {"rtc": "async_blend"}  # older names -> the scheme they stand for
+SCHEMES = ("sync", "temporal", "adaptive", "async_blend", "rtc")
+SCHEME_ALIASES: dict[str, str] = {}  # older names -> the scheme they stand for ("rtc" is real-time chunking now)
 
 
 @dataclass
@@ -52,13 +55,13 @@ class DexClient:
 
     Args:
         server: the server's ``http://HOST:PORT`` or a :class:`PolicyClient` of it.
-        scheme: sync | temporal | adaptive | async_blend (``rtc``: async_blend's older name).
+        scheme: sync | temporal | adaptive | async_blend | rtc (real-time chunking, for policies that do it).
         replan: sync: actions executed per chunk (default: the whole chunk).
         decay: temporal: the weight of the i-th oldest live prediction is ``exp(-decay * i)``.
         alpha: adaptive: a prediction's weight is ``exp(alpha * cos(newest, it))``.
-        execute: async_blend: actions of a chunk executed before the next request leaves (default:
+        execute: async_blend, rtc: actions of a chunk executed before the next request leaves (default:
             ``(T - delay) // 2``, at least 1).
-        delay: async_blend: steps between a request leaving and its chunk taking over.
+        delay: async_blend, rtc: steps between a request leaving and its chunk taking over.
         token: the server's bearer token (with a URL).
         timeout: seconds one request may take (with a URL).
     """
@@ -79,9 +82,12 @@ class DexClient:
         self.execute = execute if execute is not None else max(1, (T - delay) // 2)
         if not 0 < self.replan <= T:
             raise ValueError(f"replan must be in 1..{T} (the chunk length), got {self.replan}")
-        if scheme == "async_blend" and not (delay >= 0 and self.execute >= 1 and self.execute + delay <= T):
-            raise ValueError(f"async_blend needs execute >= 1 and execute + delay <= {T} (the chunk length); "
+        if scheme in ("async_blend", "rtc") and not (delay >= 0 and self.execute >= 1 and self.execute + delay <= T):
+            raise ValueError(f"{scheme} needs execute >= 1 and execute + delay <= {T} (the chunk length); "
                              f"got execute={self.execute}, delay={delay}")
+        if scheme == "rtc" and not self.info.rtc:
+            raise ValueError(f"the policy ({self.info.policy}) does not do real-time chunking (its /v1/info says rtc "
+                             f"false; the flow policies do): use the async_blend scheme")
         self.timings: list[dict[str, float]] = []
         self.reset()
 
@@ -137,19 +143,37 @@ class DexClient:
         return ((w[:, None] * preds).sum(0) / w.sum()).astype(np.float32)
 
     def _async_blend(self, obs: Observation) -> np.ndarray:
+        return self._asynchronous(obs, inpainted=False)
+
+    def _rtc(self, obs: Observation) -> np.ndarray:
+        return self._asynchronous(obs, inpainted=True)
+
+    def _asynchronous(self, obs: Observation, inpainted: bool) -> np.ndarray:
+        """async_blend (the returned chunk blended here) or rtc (the request carries the prefix the server's
+        sampler inpaints from; the chunk is taken as it comes)."""
         if not self.plans:
             self.plans.append(_Plan(self.t, self._request(obs)))
         if self.pending is not None and self.t - self.pending_start == self.delay:
             new = self.pending.result()  # waits only if the server is slower than `delay` steps
             self.pending = None
-            self.plans[0] = _Plan(self.pending_start, self._blend(self.plans[0], new, self.pending_start))
+            old = self.plans[0]
+            self.plans[0] = _Plan(self.pending_start, new if inpainted else self._blend(old, new, self.pending_start))
         p = self.plans[0]
         i = self.t - p.start
         if self.pending is None and i >= self.execute:
-            self.pending, self.pending_start = self._in_background(obs), self.t
+            ask = self._with_prefix(obs, p.actions[i:]) if inpainted else obs
+            self.pending, self.pending_start = self._in_background(ask), self.t
             if self.delay == 0:
                 return self._take_now()
         return p.actions[i]
+
+    def _with_prefix(self, obs: Observation, ahead: np.ndarray) -> Observation:
+        """``obs`` carrying the executing chunk's actions from this step on (absolute here) in the served meaning."""
+        meaning = self.info.meaning
+        served = ahead if meaning in ("absolute", "command") else to_delta(
+            ahead, np.asarray(obs.state, np.float32).reshape(-1), meaning, self.info.gripper_dims)
+        return Observation(obs.images, obs.state, obs.prompt, obs.step, prefix=np.asarray(served, np.float32),
+                           delay=min(self.delay, len(ahead)))
 
     def _take_now(self) -> np.ndarray:
         new = self.pending.result()

@@ -21,12 +21,17 @@ def check_meaning(meaning: str) -> None:
 @dataclass
 class Observation:
     """One step's input: camera images (by camera name or dataset key, uint8 HxWx3), the robot state,
-    the instruction; ``step`` is the episode step it belongs to (MemoryVLA stamps its memory with it)."""
+    the instruction; ``step`` is the episode step it belongs to (MemoryVLA stamps its memory with it).
+    Real-time chunking (a policy whose info says ``rtc``): ``prefix`` float32 [K, D], the previous chunk's actions
+    for this step on (in the served meaning, K <= horizon) that the new chunk continues, and ``delay``, how many of
+    them the robot executes while the new chunk is computed (frozen: 0 <= delay <= K)."""
 
     images: dict[str, np.ndarray]
     state: np.ndarray
     prompt: str
     step: int | None = None
+    prefix: np.ndarray | None = None
+    delay: int = 0
 
 
 @dataclass
@@ -62,6 +67,7 @@ class PolicyInfo:
     robot: str = ""
     stateful: bool = False
     camera_sizes: dict[str, list[int]] = field(default_factory=dict)  # as recorded: camera -> [height, width]
+    rtc: bool = False  # real-time chunking: the policy inpaints a chunk from an observation's prefix (flow policies)
 
     def __post_init__(self) -> None:
         check_meaning(self.meaning)

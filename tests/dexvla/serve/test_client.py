@@ -79,10 +79,10 @@ def test_adaptive_ensembling():
 
 
 @pytest.mark.parametrize("delay,execute", [(2, 3), (0, 4), (3, 3)])
-def test_rtc_async(delay, execute):
+def test_async_blend(delay, execute):
     slow = ScriptedSpec(**{**SPEC.__dict__, "latency_s": 0.02})  # answers arrive after act() moved on
     with running(slow) as server:
-        got = rollout(DexClient(server.url, "rtc", delay=delay, execute=execute), 20)
+        got = rollout(DexClient(server.url, "async_blend", delay=delay, execute=execute), 20)
     states = states_of(got)
     ref, plan, start, pending = [], chunk(S0), 0, None
     for t in range(20):
@@ -135,7 +135,7 @@ def test_client_errors_and_reconnect_after_a_restart():
         with pytest.raises(ValueError, match="replan must be in 1..8"):
             DexClient(client, "sync", replan=9)
         with pytest.raises(ValueError, match="execute \\+ delay"):
-            DexClient(client, "rtc", execute=6, delay=4)
+            DexClient(client, "async_blend", execute=6, delay=4)
     with pytest.raises(OSError):
         client.act(obs)
     again = PolicyServer(ScriptedPolicy(SPEC), ServeConfig(port=port)).start()

@@ -22,7 +22,7 @@ import pytest
 
 from dexvla.serve.scripted import ScriptedSpec
 
-from .conftest import image, running
+from .conftest import running
 
 REPO = Path(__file__).resolve().parents[3]
 PACKAGE = REPO / "packages" / "dexvla-client"
@@ -75,7 +75,7 @@ if __name__ == "__main__":
 '''
 
 SCHEME_RUNS = [("sync", {"replan": 3}), ("temporal", {"decay": 0.5}), ("adaptive", {"alpha": 5.0}),
-               ("async_blend", {"execute": 2, "delay": 1}), ("rtc", {"execute": 2, "delay": 1})]
+               ("async_blend", {"execute": 2, "delay": 1})]
 
 
 def clean_env() -> dict[str, str]:
@@ -172,24 +172,17 @@ def test_png_files_decode_to_the_image_on_the_server():
         encode_png(np.zeros((2, 2, 3), np.float32))
 
 
-def test_the_client_side_blend_has_its_own_name_and_rtc_is_an_alias():
-    from dexvla_client import SCHEMES, DexClient, Observation
+def test_the_client_side_blend_has_its_own_name_and_rtc_needs_a_policy_that_inpaints():
+    from dexvla_client import SCHEMES, DexClient
 
-    assert SCHEMES == ("sync", "temporal", "adaptive", "async_blend") and "rtc" not in SCHEMES
+    assert SCHEMES == ("sync", "temporal", "adaptive", "async_blend", "rtc")
     spec = ScriptedSpec(state_dim=3, horizon=8, rate=0.01, gripper_dims=[2], cameras=["front"], latency_s=0.01)
     with running(spec) as server:
-        runs = []
-        for scheme in ("async_blend", "rtc"):
-            dex = DexClient(server.url, scheme, execute=3, delay=2)
-            assert dex.scheme == "async_blend"
-            state, got = np.zeros(3, np.float32), []
-            for _ in range(12):
-                got.append(dex.act(Observation({"front": image(8, 8)}, state, "go")))
-                state = got[-1] + np.float32(0.003)
-            runs.append(np.stack(got))
+        assert DexClient(server.url, "async_blend", execute=3, delay=2).scheme == "async_blend"
+        with pytest.raises(ValueError, match=r"does not do real-time chunking .* use the async_blend scheme"):
+            DexClient(server.url, "rtc", execute=3, delay=2)
         with pytest.raises(ValueError, match="async_blend needs execute"):
             DexClient(server.url, "async_blend", execute=7, delay=2)
-    np.testing.assert_array_equal(runs[0], runs[1])
 
 
 # ---------------------------------------------------------------------------------------------- a fresh venv

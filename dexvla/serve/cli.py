@@ -193,6 +193,9 @@ def _serve(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"error: cannot bind {args.host}:{http_port}: {e.strerror or e}", file=sys.stderr)
         return 2
+    show_health = getattr(policy, "show_health", None)  # an openpi upstream: /healthz says whether it answers
+    if callable(show_health):
+        show_health(server.app)
     openpi = None
     if keys is not None:
         from .openpi import OpenpiServer

@@ -46,7 +46,7 @@ import numpy as np
 from ..config import InferenceConfig
 from ..policies.types import ACTION_MEANINGS, ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, Limits, RequestError, encode_body
-from .transport import Reply
+from .transport import Reply, error_reply
 
 if TYPE_CHECKING:
     from .server import PolicyApp
@@ -470,6 +470,7 @@ class OpenpiUpstream:
     def __init__(self, spec: UpstreamSpec):
         self.spec = spec
         self.conn: Any = None
+        self.lock = threading.Lock()  # one frame out and its answer back at a time (the health route reconnects)
         self.metadata: dict[str, Any] = {}
         self._connect()
         self.horizon = spec.horizon or self._probe()
@@ -511,6 +512,23 @@ class OpenpiUpstream:
             self.conn.close()
             self.conn = None
 
+    def healthy(self) -> bool:
+        """Whether the openpi server is connected, or can be connected to again."""
+        with self.lock:
+            if self.conn is None:
+                try:
+                    self._connect()
+                except ConnectionError:
+                    return False
+            return True
+
+    def show_health(self, app: PolicyApp) -> None:
+        """Make the app's ``GET /healthz`` answer 503 while the openpi server cannot be reached (so that whoever
+        runs this process, the evaluator, sees the policy as gone rather than answering errors)."""
+        ok = Reply(200, encode_body({"ok": True, "policy": self.spec.policy, "upstream": self.spec.url}, JSON), JSON)
+        gone = error_reply(503, f"the openpi server at {self.spec.url} does not answer")
+        app.routes["/healthz"] = ("GET", lambda request: ok if self.healthy() else gone)
+
     def info(self) -> PolicyInfo:
         s = self.spec
         first = s.camera_sizes.get(s.cameras[0]) if s.cameras else None
@@ -544,16 +562,24 @@ class OpenpiUpstream:
         return out
 
     def act(self, obs: Observation) -> ActionChunk:
+        frame = packb(self.message(obs))
+        with self.lock:
+            answer = self._exchange(frame)
+        if isinstance(answer, str):  # openpi's servers send their error as text, then close
+            with self.lock:
+                self.close()
+            raise RuntimeError(f"the openpi server answered an error: {answer.strip()[-500:]}")
+        return self.chunk(unpackb(answer))
+
+    def _exchange(self, frame: bytes) -> bytes | str:
         from websockets.exceptions import ConnectionClosed
 
-        frame = packb(self.message(obs))
         for attempt in (0, 1):
             if self.conn is None:
                 self._connect()
             try:
                 self.conn.send(frame)
-                answer = self.conn.recv(timeout=self.spec.timeout_s)
-                break
+                return self.conn.recv(timeout=self.spec.timeout_s)
             except ConnectionClosed:  # closed after an earlier error, or restarted: one fresh connection
                 self.close()
                 if attempt:
@@ -562,10 +588,7 @@ class OpenpiUpstream:
                 self.close()
                 raise TimeoutError(f"the openpi server at {self.spec.url} gave no answer within "
                                    f"{self.spec.timeout_s:g} s") from None
-        if isinstance(answer, str):  # openpi's servers send their error as text, then close
-            self.close()
-            raise RuntimeError(f"the openpi server answered an error: {answer.strip()[-500:]}")
-        return self.chunk(unpackb(answer))
+        raise AssertionError("unreachable")
 
     def chunk(self, answer: Any) -> ActionChunk:  # noqa: ANN401 - a decoded answer
         """An openpi answer -> the chunk of the spec's actions."""

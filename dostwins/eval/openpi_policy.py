@@ -19,8 +19,10 @@ layers, each over the one before:
 What no layer says: the twin controller's action dims and gripper dims, absolute actions, 224x224 images (openpi's
 usual input), the evaluation's default controller (``DEFAULT_CONTROLLER``). A key entry replaces the entries of the
 layer below with the same key or the same target (``dexvla.config.InferenceConfig.openpi_keys``, the rule the
-serving side uses). The server is the submission's: if it goes away mid-episode, that episode fails (``server
-error``); if it cannot be reached when the child (re)starts, the evaluation stops with a one-line error.
+serving side uses). The server is the submission's: an episode it leaves midway fails (``server error``). The child's
+``/healthz`` says whether the server answers, so the next episode finds the child unhealthy and restarts it; a
+server that cannot be reached then leaves that episode unscored (``infra_error``, run again on resume), and one
+unreachable at the very start is a one-line error (exit 2).
 """
 
 from __future__ import annotations

@@ -102,9 +102,10 @@ def test_the_evaluators_client_and_the_real_openpi_client_get_one_chunk(served, 
 
 
 @contextlib.contextmanager
-def bare_openpi_server(dims: int = 32, horizon: int = 5) -> Iterator[tuple[str, list[dict]]]:
+def bare_openpi_server(dims: int = 32, horizon: int = 5, die_at: int = 0) -> Iterator[tuple[str, list[dict]]]:
     """An openpi server that is not dexvla's: empty metadata, chunks of ``dims`` padded dims that hold the state
-    (the arm still, the gripper open). Yields its ws:// URL and the observations it got."""
+    (the arm still, the gripper open); with ``die_at``, it goes away (stops listening, drops the connection) when
+    that observation comes. Yields its ws:// URL and the observations it got."""
     seen: list[dict] = []
 
     def handler(conn) -> None:
@@ -113,6 +114,9 @@ def bare_openpi_server(dims: int = 32, horizon: int = 5) -> Iterator[tuple[str, 
             for frame in conn:
                 obs = msgpack_numpy.unpackb(frame)
                 seen.append(obs)
+                if len(seen) == die_at:
+                    server.shutdown()
+                    return
                 actions = np.zeros((horizon, dims), np.float32)
                 actions[:, :7] = obs["observation/state"][:7]
                 actions[:, 6] = 1.0
@@ -147,6 +151,22 @@ def test_any_openpi_server_gets_the_defaults_and_the_command_lines_keys(tmp_path
     assert "cube" in first["prompt"] and seen[0]["prompt"] == "" and not seen[0]["observation/wrist_image"].any()
     recs = read_records(out)
     assert all(r["steps"] == 8 and r["failure"].startswith("horizon reached") for r in recs.values()), recs
+
+
+def test_an_openpi_server_gone_mid_evaluation_leaves_the_rest_not_run(tmp_path):
+    """The episode it left fails (``server error``: the server is the submission's); the next ones find the
+    upstream child unhealthy, cannot restart it (no metadata) and are left unscored, to run on resume."""
+    from dostwins.cli import EXIT_NOT_RUN
+
+    out = tmp_path / "ev"
+    with bare_openpi_server(die_at=3) as (ws, seen):  # the blank observation, episode 0's first chunk, then gone
+        code = dostwins_main(["eval", openpi(ws), *QUICK, "--episodes", "3", "--out", str(out)])
+    assert code == EXIT_NOT_RUN and len(seen) == 3
+    recs = sorted(read_records(out).values(), key=lambda r: r["seed"])
+    assert recs[0]["failure"].startswith("server error: HTTP 500") and "openpi" in recs[0]["failure"]
+    assert recs[0]["steps"] == 5 and recs[0]["infra_error"] is None
+    for r in recs[1:]:
+        assert r["failure"] is None and "no openpi policy server answers at ws://" in r["infra_error"], r
 
 
 def suite(name: str, *robots: str) -> str:

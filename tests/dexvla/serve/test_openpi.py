@@ -12,6 +12,7 @@ import subprocess
 import sys
 import urllib.error
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 from typing import Iterator
 
 import msgpack
@@ -118,6 +119,22 @@ def test_action_chunk_broker_drives_a_twin_episode(tiny_policy):
             assert not truncated
         assert server.queue.batches == 2 * steps // horizon  # the broker asked once per chunk (and so did the check)
     env.close()
+
+
+def test_each_connection_is_a_session_and_connections_share_the_batching():
+    stateful = ScriptedSpec(**{**vars(SPEC), "stateful": True, "rate": 1.0})
+    with serving(ScriptedPolicy(stateful)) as (_server, ws):
+        a, b = WebsocketClientPolicy(ws.url), WebsocketClientPolicy(ws.url)
+        obs = {**observation(), "observation/state": np.zeros(7, np.float32)}
+        step = lambda client: int(client.infer(obs)["actions"][0, 0]) - 1  # noqa: E731 - the session's step count
+        assert [step(a), step(a), step(b), step(a), step(b)] == [0, 1, 0, 2, 1]
+        assert step(WebsocketClientPolicy(ws.url)) == 0  # a new connection starts a new episode
+    slow = ScriptedSpec(**{**vars(SPEC), "latency_s": 0.05})
+    with serving(ScriptedPolicy(slow), max_batch=4, batch_wait_ms=200) as (server, ws):
+        clients = [WebsocketClientPolicy(ws.url) for _ in range(4)]
+        with ThreadPoolExecutor(4) as pool:
+            answers = list(pool.map(lambda c: c.infer(observation()), clients))
+        assert max(a["policy_timing"]["batch"] for a in answers) > 1 and server.queue.batches < 4
 
 
 def refused(url: str, frame: bytes | str) -> tuple[str, int]:

@@ -398,6 +398,8 @@ def _eval(args: argparse.Namespace) -> int:
             n = sum(e.episodes for e in suite.entries)
             print(f"{name}: {suite.description} ({n} episodes: "
                   f"{', '.join(f'{e.task} x{e.episodes}' for e in suite.entries)})")
+        print("metaworld:mt10, metaworld:<task>[,<task>...]: MetaWorld's MT10 tasks, or any of its 50, in its own "
+              "environment and process (20 episodes each)")
         return 0
     if args.policy is not None:
         if args.submission is not None and args.submission != "compare":

@@ -29,7 +29,7 @@ import shutil
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -44,6 +44,7 @@ from dexvla.data.video import VideoEncoder
 from dexvla.data.writer import DexdataWriter
 
 from dexvla.progress import Progress
+from .external import is_external
 from .robots.controllers import DEFAULT_CONTROLLER, controller_class
 from .tied import exit_with_parent
 
@@ -88,6 +89,10 @@ class CollectReport:
 
 # ---------------------------------------------------------------------------------------------- worker side
 def _env(cfg: CollectConfig):  # noqa: ANN202
+    if is_external(cfg.task):  # another project's benchmark, in its own process (dostwins.external)
+        from .external.sideenv import cached_side_env
+
+        return cached_side_env(cfg.task, cfg.views, cfg.image_size)
     from .env import cached_env
 
     return cached_env(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
@@ -96,6 +101,10 @@ def _env(cfg: CollectConfig):  # noqa: ANN202
 
 def dataset_meta(cfg: CollectConfig) -> DatasetMeta:
     """The Dexdata metadata of a collection run (builds an env without rendering to read the layout)."""
+    if is_external(cfg.task):
+        env = _env(cfg)
+        env.reset(seed=cfg.seed)  # the benchmark's rate and layout, from its first episode
+        return env_dataset_meta(env, cfg)
     from .env import TwinEnv
 
     env = TwinEnv(cfg.task, robot=cfg.robot, controller=cfg.controller, views=cfg.views,
@@ -355,6 +364,11 @@ def collect(cfg: CollectConfig, out: str | Path, workers: int = 1, progress: boo
                          f"{'a cluster' if ray else 'no Ray'}")
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
+    if is_external(cfg.task):
+        if rrd is not None or cfg.worlds > 1 or cfg.backend != "mujoco":
+            raise ValueError(f"{cfg.task}: another project's benchmark runs in its own process, without rerun "
+                             f"recordings or batches of twins (drop --rrd / --worlds / --backend)")
+        cfg = replace(cfg, record_sim=False)  # its simulator's state is not a twin's
     meta = dataset_meta(cfg)
     out.mkdir(parents=True, exist_ok=True)
     _check_same_run(out, meta)

@@ -44,6 +44,7 @@ from dexvla.policies.types import PolicyInfo
 from dexvla.serve.client import SCHEMES, DexClient, PolicyClient, ServerError
 
 from dexvla.progress import Progress
+from ..external import is_external
 from ..robots.controllers import DEFAULT_CONTROLLER, controller_class
 from ..tied import exit_with_parent
 from .results import append_record, horizon_reason, read_records, reason_kind, summarize, write_results
@@ -126,6 +127,10 @@ def twin_setup(info: PolicyInfo, controller: str = "", render_mode: str | None =
 
 # ---------------------------------------------------------------------------------------------- one episode
 def _env(ep: Episode, setup: TwinSetup):  # noqa: ANN202
+    if is_external(ep.task):  # another project's benchmark, in its own process (dostwins.external)
+        from ..external.sideenv import cached_side_env
+
+        return cached_side_env(ep.task, setup.views, setup.size)
     from ..env import cached_env
 
     return cached_env(ep.task, robot=ep.robot, controller=setup.controller, views=setup.views,
@@ -296,6 +301,9 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
     out = Path(out)
     suite = get_suite(cfg.suite)
     episodes = suite.episodes(cfg.episodes, cfg.seed)
+    if any(is_external(e.task) for e in episodes) and (cfg.rrd or cfg.worlds > 1 or cfg.backend != "mujoco"):
+        raise ValueError(f"suite {suite.name}: another project's benchmark runs in its own process, without rerun "
+                         f"recordings or batches of twins (drop --rrd / --worlds / --backend)")
     server = submission if isinstance(submission, ServerProcess) else None
     url = "" if server else str(submission)
     done = read_records(out)

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..external import PREFIX, is_external
+
 EVAL_SEED = 100_000
 
 
@@ -47,8 +49,7 @@ class Suite:
 
         out = []
         for e in self.entries:
-            task = get_task(e.task)
-            robot = e.robot or task.robots[0]
+            robot = e.robot or get_task(e.task).robots[0]
             count = e.episodes if n is None else n
             first = EVAL_SEED if seed is None else seed
             out += [Episode(e.task, robot, e.scene, first + i) for i in range(count)]
@@ -66,9 +67,25 @@ def register_suite(suite: Suite) -> Suite:
 
 
 def get_suite(name: str) -> Suite:
+    """A registered suite, or one of another project's benchmark: ``metaworld:mt10`` (MetaWorld's ten MT10 tasks),
+    ``metaworld:<task>[,<task>...]`` (any of its 50, e.g. ``metaworld:reach-v3,pick-place-v3``), 20 episodes each."""
+    if is_external(name):
+        return _metaworld_suite(name)
     if name not in SUITES:
-        raise KeyError(f"no suite {name!r}; suites: {', '.join(sorted(SUITES))}")
+        raise KeyError(f"no suite {name!r}; suites: {', '.join(sorted(SUITES))}, metaworld:mt10, "
+                       f"metaworld:<task>[,<task>...]")
     return SUITES[name]
+
+
+def _metaworld_suite(name: str) -> Suite:
+    from ..external.sideenv import MT10
+
+    body = name[len(PREFIX):]
+    tasks = MT10 if body == "mt10" else tuple(t.strip() for t in body.split(",") if t.strip())
+    if not tasks:
+        raise KeyError(f"suite {name!r} names no MetaWorld task (e.g. metaworld:reach-v3 or metaworld:mt10)")
+    return Suite(name, f"MetaWorld {', '.join(tasks)} (in MetaWorld's own environment and process)",
+                 tuple(SuiteEntry(PREFIX + t, "sawyer") for t in tasks))
 
 
 register_suite(Suite("demo", "pick up the cube with the Panda, narrow layout (the README's end-to-end demo)",

@@ -47,6 +47,8 @@ def module_names(package: str) -> list[str]:
         parts = list(path.relative_to(REPO).with_suffix("").parts)
         if parts[-1] == "__main__":  # runs the command line when imported
             continue
+        if parts[-1].endswith("_worker") and "external" in parts:  # run by another project's Python, not ours
+            continue
         names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
     return names
 

@@ -1,0 +1,131 @@
+"""Evaluation on Ray (issue #17): episodes/hour of ``dostwins eval`` with 1 and 2 local Ray workers (``--ray
+--ray-cpus N``) against today's ``--workers 2`` process pool, in one run, and Ray's overhead per episode.
+
+    python bench/ray_eval.py [--episodes 16] [--out bench/results_ray_eval.json]
+
+Each configuration is the command itself (``python -m dostwins.cli eval URL --suite demo ...``, a process of its
+own, Ray's local instance started and stopped by it) against one scripted policy server in this process that
+answers at once, so the figures are the evaluator's: 80-step pick-cube episodes, two 96x96 views, videos on (as
+``bench/eval_throughput.py``). This process watches ``episodes.jsonl`` grow (every 20 ms) and reports per run:
+
+- the command's wall time and its episodes/hour over it (start-up included: Ray's instance, worker processes);
+- the seconds to the first record, and the steady episodes/hour after the start-up: the records after the first
+  k (k episodes at a time) over the time from the k-th record to the last (k workers' records come in waves);
+- Ray's overhead per episode, two ways: the steady seconds per episode with one Ray worker less those of
+  ``--workers 1`` (one process, no fan-out; on a shared machine this moves with the load), and per run the gap
+  between records not spent in an episode (the steady seconds per episode less the episodes' own mean ``wall_s``:
+  dispatch, the result's way back, the record; 1 worker runs only); and Ray's start-up overhead: the first record's
+  delay less ``--workers 1``'s.
+
+On one machine Ray's workers and the pool's processes share the same cores, so the ratio against ``--workers 2``
+is expected near 1: Ray buys nodes, not speed on one box.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
+from dexvla.serve.server import PolicyServer, ServeConfig
+
+SPEC = ScriptedSpec(state_dim=7, horizon=8, rate=0.0, gripper_dims=[6], cameras=["front", "wrist"],
+                    camera_size=[96, 96], controller="ee_abs")
+RUNS = {"workers 2": ["--workers", "2"], "ray 2": ["--ray", "--ray-cpus", "2"],
+        "ray 1": ["--ray", "--ray-cpus", "1"], "workers 1": ["--workers", "1"]}
+
+
+def run(url: str, flags: list[str], episodes: int) -> dict:
+    """One ``dostwins eval`` run: its wall time and the time (from its start) of every record."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "eval"
+        cmd = [sys.executable, "-m", "dostwins.cli", "eval", url, "--suite", "demo", "--episodes", str(episodes),
+               "--out", str(out), *flags]
+        times: list[float] = []
+        done = threading.Event()
+
+        def watch() -> None:
+            path, seen = out / "episodes.jsonl", 0
+            while not done.is_set():
+                n = path.read_bytes().count(b"\n") if path.exists() else 0
+                times.extend([time.perf_counter() - t0] * (n - seen))
+                seen = max(seen, n)
+                time.sleep(0.02)
+
+        t0 = time.perf_counter()
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        done.set()
+        watcher.join()
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
+        recs = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    n, k = len(recs), int(flags[-1])  # k episodes run at a time: the first k records end the start-up
+    steady = (n - k) / (times[-1] - times[k - 1]) * 3600 if n > k and times[-1] > times[k - 1] else None
+    return {"flags": flags, "episodes": n, "wall_s": wall, "episodes_per_hour": n / wall * 3600,
+            "first_record_s": times[0] if times else None, "record_times_s": times,
+            "steady_episodes_per_hour": steady,
+            "mean_episode_wall_s": sum(r["wall_s"] for r in recs) / n,
+            "infra_retries": sum(r.get("infra_retries", 0) for r in recs),
+            "not_run": sum(bool(r["infra_error"]) for r in recs)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--out", type=Path, default=Path(__file__).with_name("results_ray_eval.json"))
+    a = p.parse_args()
+    import ray
+
+    server = PolicyServer(ScriptedPolicy(SPEC), ServeConfig(port=0)).start()
+    load_before = os.getloadavg()
+    results = {}
+    try:
+        for name, flags in RUNS.items():
+            r = results[name] = run(server.url, flags, a.episodes)
+            print(f"{name:>10}: {r['episodes']} episodes in {r['wall_s']:.1f} s = {r['episodes_per_hour']:.0f} "
+                  f"episodes/hour (first record at {r['first_record_s']:.1f} s; steady "
+                  f"{r['steady_episodes_per_hour'] or float('nan'):.0f} episodes/hour)", flush=True)
+    finally:
+        server.shutdown()
+    w1, w2, r1, r2 = (results[k] for k in ("workers 1", "workers 2", "ray 1", "ray 2"))
+    derived = {
+        "ray2_vs_workers2_wall": r2["episodes_per_hour"] / w2["episodes_per_hour"],
+        "ray2_vs_workers2_steady": r2["steady_episodes_per_hour"] / w2["steady_episodes_per_hour"],
+        "ray2_vs_ray1_steady": r2["steady_episodes_per_hour"] / r1["steady_episodes_per_hour"],
+        "overhead_per_episode_s": 3600 / r1["steady_episodes_per_hour"] - 3600 / w1["steady_episodes_per_hour"],
+        "startup_overhead_s": r1["first_record_s"] - w1["first_record_s"],
+        "gap_per_episode_s": {k: 3600 / results[k]["steady_episodes_per_hour"] - results[k]["mean_episode_wall_s"]
+                              for k in ("ray 1", "workers 1")},
+    }
+    print(f"ray 2 vs workers 2: {derived['ray2_vs_workers2_wall']:.2f}x over the command, "
+          f"{derived['ray2_vs_workers2_steady']:.2f}x steady; ray 2 vs ray 1 steady "
+          f"{derived['ray2_vs_ray1_steady']:.2f}x")
+    print(f"Ray's overhead: {derived['overhead_per_episode_s'] * 1000:+.0f} ms per episode (1 Ray worker vs 1 "
+          f"process, steady), {derived['startup_overhead_s']:+.1f} s at start-up (to the first record); time "
+          f"between records not in an episode: " + ", ".join(f"{k} {v * 1000:+.0f} ms" for k, v in
+                                                           derived["gap_per_episode_s"].items()))
+    doc = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.platform(),
+           "cpus": os.cpu_count(), "load_before": load_before, "load_after": os.getloadavg(),
+           "ray": ray.__version__, "python": platform.python_version(), "episodes": a.episodes,
+           "policy": "scripted, answering at once (in the bench process)", "suite": "demo (80-step pick_cube, 96x96 "
+           "front and wrist views, videos on)", "runs": results, "derived": derived}
+    a.out.write_text(json.dumps(doc, indent=2))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

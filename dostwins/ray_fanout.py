@@ -41,6 +41,7 @@ from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator
+from urllib.parse import urlparse
 
 if TYPE_CHECKING:
     from .collect import CollectConfig
@@ -51,6 +52,7 @@ if TYPE_CHECKING:
 TASK_RETRIES = 3  # Ray re-runs a task whose worker or node was lost up to this many times
 ATTEMPTS_PREFIX = "dostwins-attempts-"  # the name of a run's Attempts actor starts so (in the driver's namespace)
 WORKER_LOST = "worker lost"  # the infra_error kind of an evaluation episode whose every attempt was lost
+log = logging.getLogger("dostwins.eval")
 
 
 @contextmanager
@@ -268,6 +270,10 @@ def run_eval(todo: list[Episode], server: ServerProcess | None, url: str, setup:
     from .eval.runner import _evaluator_error, _record
 
     with ray_session(cfg.ray, cfg.ray_cpus):
+        hosts = {n["NodeManagerAddress"] for n in ray.nodes() if n["Alive"]}
+        if server is None and urlparse(url).hostname in ("127.0.0.1", "localhost", "::1") and len(hosts) > 1:
+            log.warning("the policy server at %s is on this machine's loopback address: the workers on the cluster's "
+                        "other machines cannot reach it (serve it on an address they can)", url)
         attempts = _attempts_actor()
         if server is not None:
             server.stop()  # the driver's own asked for the policy's info; the actors serve the episodes

@@ -13,11 +13,11 @@ somewhere (tests/examples/test_vla_examples.py proves it), and each default live
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 # how actions become model targets (data.transforms.DeltaActions): the light client's words, defined there once (it
 # integrates served chunks with them)
 from dexvla_client.actions import ACTION_MODES
+from dexvla_client.openpi_keys import check_map, resolve_keys
 
 from .fields import Config
 
@@ -215,52 +215,11 @@ class InferenceConfig(Config):
     batch_wait_ms: float = 2.0
     openpi_map: dict[str, str] = field(default_factory=dict)
 
-    OPENPI_IMAGE_KEYS: ClassVar[tuple[str, ...]] = ("observation/image", "observation/wrist_image")
-    OPENPI_STATE_KEY: ClassVar[str] = "observation/state"
-    OPENPI_PROMPT_KEY: ClassVar[str] = "prompt"
-    OPENPI_TARGETS: ClassVar[tuple[str, ...]] = ("state", "prompt")  # the targets that are not cameras
-
     def __post_init__(self) -> None:
-        for key, target in self.openpi_map.items():
-            if not isinstance(key, str) or not key or not isinstance(target, str) or not target:
-                raise ValueError(f"inference.openpi_map: openpi key -> camera, 'state' or 'prompt' (non-empty "
-                                 f"strings) expected, got {key!r}: {target!r}")
-
-    @classmethod
-    def openpi_defaults(cls, cameras: list[str], state_dim: int) -> dict[str, str]:
-        """The default openpi keys of a policy's cameras (in camera order), its state (if it takes one) and prompt."""
-        out = {(cls.OPENPI_IMAGE_KEYS[i] if i < len(cls.OPENPI_IMAGE_KEYS) else f"observation/{cam}"): cam
-               for i, cam in enumerate(cameras)}
-        if state_dim:
-            out[cls.OPENPI_STATE_KEY] = "state"
-        out[cls.OPENPI_PROMPT_KEY] = "prompt"
-        return out
+        check_map(self.openpi_map, "inference.openpi_map")
 
     def openpi_keys(self, cameras: list[str], state_dim: int, base: dict[str, str] | None = None,
                     complete: bool = True) -> dict[str, str]:
-        """``openpi_map`` over ``base`` (default: :meth:`openpi_defaults`): openpi key -> camera | "state" |
-        "prompt". A declared entry replaces the base entries with its key or its target (so renaming a camera's key
-        is one entry). Refused (ValueError naming the entry): a target that is none of ``cameras`` nor state /
-        prompt, a camera or the prompt under two keys, state for a policy without one; with ``complete``, a camera
-        without a key."""
-        base = self.openpi_defaults(cameras, state_dim) if base is None else base
-        declared = self.openpi_map
-        out = {k: v for k, v in base.items() if k not in declared and v not in declared.values()}
-        out.update(declared)
-        seen: dict[str, str] = {}
-        for key, target in out.items():
-            if target not in cameras and target not in self.OPENPI_TARGETS:
-                raise ValueError(f"openpi key {key!r} -> {target!r}: not a camera of the policy "
-                                 f"({', '.join(cameras) or 'none'}), 'state' or 'prompt'")
-            if target == "state" and not state_dim:
-                raise ValueError(f"openpi key {key!r} -> state: the policy takes no state")
-            if target != "state" and target in seen:
-                raise ValueError(f"openpi keys {seen[target]!r} and {key!r} both carry {target!r}")
-            seen[target] = key
-        missing = [c for c in cameras if c not in seen]
-        if complete and missing:
-            raise ValueError(f"camera(s) {', '.join(missing)} have no openpi key; map one, e.g. "
-                             f"--openpi-map observation/{missing[0]}={missing[0]}")
-        if complete and state_dim and "state" not in seen:
-            raise ValueError("the policy's state has no openpi key; map one, e.g. --openpi-map observation/state=state")
-        return out
+        """``openpi_map`` over ``base`` (default: the protocol's default keys): openpi key -> camera | "state" |
+        "prompt" (:func:`dexvla_client.openpi_keys.resolve_keys`, the one rule)."""
+        return resolve_keys(self.openpi_map, cameras, state_dim, base=base, complete=complete)

@@ -43,7 +43,9 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 
-from ..config import InferenceConfig
+from dexvla_client import openpi_keys
+from dexvla_client.openpi_keys import TARGETS
+
 from ..policies.types import ACTION_MEANINGS, ActionChunk, Observation, PolicyInfo
 from .protocol import JSON, Limits, RequestError, encode_body
 from .transport import Reply, error_reply
@@ -203,8 +205,8 @@ def resolve_keys(info: PolicyInfo, declared: dict[str, str] | None = None,
     ``inference.openpi_map`` (``declared``), then the command line's ``--openpi-map`` (``override``); each step's
     entries replace those with the same key or target. ValueError on a mapping that does not fit the policy."""
     cameras = list(info.cameras)
-    base = InferenceConfig(openpi_map=dict(declared or {})).openpi_keys(cameras, info.state_dim)
-    return InferenceConfig(openpi_map=dict(override or {})).openpi_keys(cameras, info.state_dim, base=base)
+    base = openpi_keys.resolve_keys(dict(declared or {}), cameras, info.state_dim)
+    return openpi_keys.resolve_keys(dict(override or {}), cameras, info.state_dim, base=base)
 
 
 def parse_key_map(items: list[str], flag: str = "--openpi-map") -> dict[str, str]:
@@ -425,7 +427,7 @@ class UpstreamSpec:
         if len(list(self.values("state"))) > 1:
             raise ValueError("UpstreamSpec: the state goes to one openpi key")
         for key, target in self.keys.items():
-            if target not in self.cameras and target not in InferenceConfig.OPENPI_TARGETS:
+            if target not in self.cameras and target not in TARGETS:
                 raise ValueError(f"UpstreamSpec.keys[{key!r}] = {target!r}: not one of the cameras "
                                  f"({', '.join(self.cameras)}), 'state' or 'prompt'")
         missing = [c for c in self.cameras if c not in self.keys.values()]

@@ -18,7 +18,7 @@ layers, each over the one before:
 
 What no layer says: the twin controller's action dims and gripper dims, absolute actions, 224x224 images (openpi's
 usual input), the evaluation's default controller (``DEFAULT_CONTROLLER``). A key entry replaces the entries of the
-layer below with the same key or the same target (``dexvla.config.InferenceConfig.openpi_keys``, the rule the
+layer below with the same key or the same target (``dexvla_client.openpi_keys.resolve_keys``, the rule the
 serving side uses). The server is the submission's: an episode it leaves midway fails (``server error``). The child's
 ``/healthz`` says whether the server answers, so the next episode finds the child unhealthy and restarts it; a
 server that cannot be reached then leaves that episode unscored (``infra_error``, run again on resume), and one
@@ -35,8 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+from dexvla_client.openpi_keys import TARGETS, check_map, default_keys, resolve_keys
 
-from dexvla.config import InferenceConfig
 from dexvla.data.imagesize import ImageSize
 from dexvla.policies.types import ACTION_MEANINGS, PolicyInfo
 
@@ -46,7 +46,7 @@ from .suites import get_suite
 log = logging.getLogger("dostwins.eval")
 SCHEME = "openpi://"
 DEFAULT_SIZE = ImageSize(height=224, width=224)  # what openpi's examples resize their images to
-NOT_CAMERAS = InferenceConfig.OPENPI_TARGETS  # "state", "prompt"
+NOT_CAMERAS = TARGETS  # "state", "prompt"
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class OpenpiDeclaration:
     size: ImageSize | None = None
 
     def __post_init__(self) -> None:
-        InferenceConfig(openpi_map=dict(self.keys))  # the form of the entries
+        check_map(self.keys, "openpi keys")  # the form of the entries
         if self.meaning is not None and self.meaning not in ACTION_MEANINGS:
             raise ValueError(f"openpi action meaning must be one of {list(ACTION_MEANINGS)}, got {self.meaning!r}")
         if self.action_dim is not None and self.action_dim < 1:
@@ -174,12 +174,11 @@ def upstream_spec(url: str, meta: dict[str, Any], suite: str, layers: list[Openp
 
     first = get_suite(suite).episodes(1)[0]
     views = list(get_task(first.task).views)
-    keys = InferenceConfig.openpi_defaults(views, state_dim=1)
+    keys = default_keys(views, state_dim=1)
     keys = _metadata_keys(meta, views) or keys
     for layer in layers:
         named = [t for t in layer.keys.values() if t not in NOT_CAMERAS]
-        keys = InferenceConfig(openpi_map=dict(layer.keys)).openpi_keys(views + [t for t in named if t not in views],
-                                                                        1, base=keys, complete=False)
+        keys = resolve_keys(layer.keys, views + [t for t in named if t not in views], 1, base=keys, complete=False)
     said = {name: next((getattr(d, name) for d in reversed(layers) if getattr(d, name) is not None), None)
             for name in ("action_dim", "meaning", "gripper_dims", "controller", "size")}
     meaning = said["meaning"] or (meta.get("meaning") if meta.get("meaning") in ACTION_MEANINGS else "absolute")

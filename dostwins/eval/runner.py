@@ -180,8 +180,15 @@ class EpisodeRun:
             return False
 
     def start(self, env: Any, obs: dict[str, Any]) -> None:  # noqa: ANN401 - a TwinEnv
-        """The twin, reset with the episode's seed, and its first observation."""
+        """The twin, reset with the episode's seed, and its first observation. Another project's benchmark
+        (:class:`~dostwins.external.sideenv.SideEnv`) calls the policy server from its own process, through the
+        light client: its client replaces this process's."""
         self.env, self.obs = env, obs
+        if hasattr(env, "policy_client"):
+            cfg = self.cfg
+            self.client.close()
+            self.client = env.policy_client(self.url, cfg.token, cfg.step_timeout, cfg.scheme, cfg.replan,
+                                            f"{self.ep.key}-{time.time_ns()}")
         self.action_dim = len(env.controller.action_names())
         if self.cfg.rrd:
             from ..rrd import TwinEpisodeRecording

@@ -1,11 +1,14 @@
 """The MetaWorld side of :class:`dostwins.external.sideenv.SideEnv`: run by the side environment's Python (MetaWorld,
-its MuJoCo, gymnasium, numpy and msgpack; nothing of this project), it answers requests framed on stdin with
-replies framed on stdout. A frame is a 4-byte big-endian length and a msgpack map. Requests (``op``):
+its MuJoCo, gymnasium, numpy, msgpack and this project's light client, ``dexvla_client``), it answers requests framed
+on stdin with replies framed on stdout. A frame is a 4-byte big-endian length and a msgpack map. Requests (``op``):
 
 - ``open`` {task, views, width, height, seed}: a fresh environment of the task (``Meta-World/MT1``, its task list
   drawn with ``seed``), reset with ``seed``; replies the first observation and the task's facts;
 - ``step`` {action}: one environment step; replies the observation, ``reward``, ``success``, ``truncated``;
 - ``expert``: the task's scripted policy's action for the current observation;
+- ``policy`` {url, token, timeout, scheme, replan, session, prompt}: a light-client ``DexClient`` of that policy
+  server, for this process to call itself; ``act``: its action for the current observation (the images go from this
+  process to the server); ``policy_close``. A failed call is replied with its ``kind`` (timeout, server, value, os);
 - ``close``: ends the process.
 
 An observation is ``images`` (view -> raw RGB bytes, height x width x 3, top row first; drawn without shadows
@@ -39,6 +42,9 @@ class Worker:
         self.obs: np.ndarray | None = None
         self.policy = None
         self.views: list[str] = []
+        self.images: dict = {}  # the current observation's views, as rendered
+        self.client = None  # the light client of a policy server (``policy``)
+        self.prompt = ""
 
     def open(self, task: str, views: list[str], width: int, height: int, seed: int) -> dict:
         if task not in ENV_POLICY_MAP:
@@ -64,7 +70,8 @@ class Worker:
             self.renderer.update_scene(base.data, camera=v)
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # 2.5x faster on a CPU
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            images[v] = np.ascontiguousarray(self.renderer.render()).tobytes()
+            self.images[v] = np.ascontiguousarray(self.renderer.render())
+            images[v] = self.images[v].tobytes()
         return {"images": images, "state": [float(x) for x in self.obs[:STATE_DIMS]]}
 
     def step(self, action: list[float]) -> dict:
@@ -77,6 +84,37 @@ class Worker:
 
     def expert(self) -> dict:
         return {"action": [float(x) for x in self.policy.get_action(self.obs)]}
+
+    def connect(self, url: str, token: str, timeout: float, scheme: str, replan: int | None, session: str,
+                prompt: str) -> dict:
+        from dexvla_client import DexClient, PolicyClient  # the light client: only for a policy server
+
+        self.close_client()
+        self.client = DexClient(PolicyClient(url, token, timeout, session=session), scheme, replan=replan)
+        self.prompt = prompt
+        return {"ok": True}
+
+    def act(self) -> dict:
+        from dexvla_client import Observation, ServerError
+
+        state = np.asarray(self.obs[:STATE_DIMS], dtype=np.float32)
+        try:
+            action = self.client.act(Observation(dict(self.images), state, self.prompt))
+        except TimeoutError as e:
+            return {"error": str(e), "kind": "timeout"}
+        except ServerError as e:
+            return {"error": e.message, "status": e.status, "kind": "server"}
+        except ValueError as e:
+            return {"error": str(e), "kind": "value"}
+        except OSError as e:
+            return {"error": f"{type(e).__name__}: {e}", "kind": "os"}
+        return {"action": [float(x) for x in np.asarray(action).reshape(-1)]}
+
+    def close_client(self) -> dict:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        return {"ok": True}
 
     def close_env(self) -> None:
         if self.renderer is not None:
@@ -116,11 +154,19 @@ def main() -> None:
                 out = worker.step(req["action"])
             elif op == "expert":
                 out = worker.expert()
+            elif op == "policy":
+                out = worker.connect(req["url"], req.get("token", ""), float(req["timeout"]), req["scheme"],
+                                     req.get("replan"), req.get("session", ""), req.get("prompt", ""))
+            elif op == "act":
+                out = worker.act()
+            elif op == "policy_close":
+                out = worker.close_client()
             else:
                 raise ValueError(f"unknown request {op!r}")
         except Exception as e:  # noqa: BLE001 - one bad request is answered, the worker goes on
             out = {"error": f"{type(e).__name__}: {e}"}
         write_frame(stdout, out)
+    worker.close_client()
     worker.close_env()
 
 

@@ -14,8 +14,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-# benchmark -> what its environment holds (pinned: an evaluation's numbers depend on the simulator's version)
+# benchmark -> what its environment holds (pinned: an evaluation's numbers depend on the simulator's version), and
+# the light client of this checkout (installed editable: the benchmark's process calls the policy server with it)
 REQUIREMENTS = {"metaworld": ("metaworld==3.1.1", "packaging", "msgpack>=1.0")}
+LIGHT_CLIENT = Path(__file__).resolve().parents[2] / "packages" / "dexvla-client"
 
 
 def side_root() -> Path:
@@ -27,7 +29,10 @@ def side_python(benchmark: str, progress: bool = True) -> Path:
     RuntimeError with pip's last lines when it cannot be made. Concurrent callers wait for one another."""
     if benchmark not in REQUIREMENTS:
         raise KeyError(f"no side environment {benchmark!r}; known: {', '.join(sorted(REQUIREMENTS))}")
-    reqs = REQUIREMENTS[benchmark]
+    if not (LIGHT_CLIENT / "pyproject.toml").exists():
+        raise RuntimeError(f"{benchmark} environment: the light client is not at {LIGHT_CLIENT} (a checkout of this "
+                           f"repository holds it in packages/dexvla-client)")
+    reqs = (*REQUIREMENTS[benchmark], "-e", str(LIGHT_CLIENT))
     tag = hashlib.sha256("\n".join(reqs).encode()).hexdigest()[:10]
     folder = side_root() / f"{benchmark}-py{sys.version_info.major}{sys.version_info.minor}-{tag}"
     python = folder / "bin" / "python"

@@ -12,6 +12,8 @@ What the evaluator (:class:`dostwins.eval.runner.EpisodeRun`) and the collector 
 A task is ``metaworld:<MetaWorld task name>`` (``reach-v3``, ``pick-place-v3``, ... any of its 50); every reset
 makes a fresh MetaWorld environment seeded with the episode's seed, so an episode is the same whenever it runs.
 The actions are MetaWorld's: the hand's displacement and the gripper's effort in [-1, 1] (commands, not states).
+Evaluated, the benchmark's process calls the policy server itself with the light client (:meth:`SideEnv.policy_client`:
+its views go from there to the server), as a benchmark of another project calls a dexvla server.
 """
 
 from __future__ import annotations
@@ -106,6 +108,12 @@ class SideEnv:
 
     # ---- the frames
     def _ask(self, **req: Any) -> dict[str, Any]:
+        out = self._ask_raw(**req)
+        if "error" in out:
+            raise SideEnvError(f"{self.task.id}: {out['error']}")
+        return out
+
+    def _ask_raw(self, **req: Any) -> dict[str, Any]:
         data = msgpack.packb(req, use_bin_type=True)
         try:
             self.proc.stdin.write(struct.pack(">I", len(data)) + data)
@@ -118,8 +126,6 @@ class SideEnv:
         except (OSError, EOFError, ValueError) as e:
             raise SideEnvError(f"{self.task.id}: the MetaWorld process ended (exit {self.proc.poll()}) during "
                                f"{req.get('op')}: {type(e).__name__}") from None
-        if "error" in out:
-            raise SideEnvError(f"{self.task.id}: {out['error']}")
         return out
 
     def _obs(self, out: dict[str, Any]) -> dict[str, Any]:
@@ -149,6 +155,14 @@ class SideEnv:
     def expert(self) -> _Expert:
         return _Expert()
 
+    def policy_client(self, url: str, token: str, timeout: float, scheme: str, replan: int | None, session: str
+                      ) -> SidePolicy:
+        """The policy server at ``url`` called from the benchmark's own process by the light client (its images go
+        from there to the server): what the evaluator asks for each step instead of calling it itself."""
+        self._ask(op="policy", url=url, token=token, timeout=float(timeout), scheme=scheme, replan=replan,
+                  session=session, prompt=self.prompt)
+        return SidePolicy(self)
+
     def close(self) -> None:
         if self.proc.poll() is None:
             try:
@@ -158,6 +172,35 @@ class SideEnv:
                 self.proc.wait(timeout=10)
             except (OSError, subprocess.TimeoutExpired):
                 self.proc.kill()
+
+
+class SidePolicy:
+    """A light-client ``DexClient`` living in the side process, called as the evaluator calls its own: ``act(obs)``
+    (the side process's current observation), ``close()``; its failures raised as the light client raises them."""
+
+    def __init__(self, env: SideEnv):
+        self.env = env
+
+    def act(self, _obs: Any = None) -> np.ndarray:  # noqa: ANN401 - the observation is the side process's
+        from dexvla.serve.client import ServerError
+
+        out = self.env._ask_raw(op="act")
+        kind = out.get("kind")
+        if kind == "timeout":
+            raise TimeoutError(out["error"])
+        if kind == "server":
+            raise ServerError(int(out.get("status", 500)), out["error"])
+        if kind == "value":
+            raise ValueError(out["error"])
+        if kind == "os":
+            raise ConnectionError(out["error"])
+        if "error" in out:
+            raise SideEnvError(f"{self.env.task.id}: {out['error']}")
+        return np.asarray(out["action"], dtype=np.float32)
+
+    def close(self) -> None:
+        if self.env.proc.poll() is None:
+            self.env._ask(op="policy_close")
 
 
 _CACHED: dict[tuple, SideEnv] = {}

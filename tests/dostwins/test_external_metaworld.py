@@ -54,6 +54,34 @@ def test_a_side_episode_is_seeded_and_its_errors_are_one_line(python):
         get_suite("metaworld:")
 
 
+def test_the_benchmarks_process_calls_the_policy_server_with_the_light_client(python):
+    """The side process holds a light-client DexClient of the server: its action for its own observation is the one
+    this process's client gets for the same observation; the light client's failures arrive as its exceptions."""
+    from dexvla.serve.client import DexClient
+    from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
+    from dexvla.serve.server import PolicyServer, ServeConfig
+
+    spec = ScriptedSpec(state_dim=4, horizon=4, gripper_dims=[3], cameras=["corner"], rate=0.01)
+    server = PolicyServer(ScriptedPolicy(spec), ServeConfig(port=0)).start()
+    env = SideEnv("metaworld:reach-v3", benchmark_python=python)
+    try:
+        obs = env.reset(seed=3)
+        remote = env.policy_client(server.url, "", 10.0, "sync", None, "side-session")
+        local = DexClient(server.url, "sync")
+        for _ in range(3):
+            a = remote.act()
+            np.testing.assert_allclose(a, local.act(obs), rtol=0, atol=1e-6)
+            obs = env.step(a)[0]
+        remote.close()
+        bad = env.policy_client(server.url, "", 10.0, "sync", None, "side-bad")
+        server.shutdown()
+        with pytest.raises(OSError):
+            bad.act()
+    finally:
+        server.shutdown()
+        env.close()
+
+
 def test_demonstrations_train_a_policy_that_is_scored_on_a_metaworld_suite(python, tmp_path):
     data = tmp_path / "reach"
     res = dostwins("collect", "--task", "metaworld:reach-v3", "--episodes", "2", "--size", "32", "32",

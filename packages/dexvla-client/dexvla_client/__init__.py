@@ -2,7 +2,7 @@
 library alone, for environments that cannot hold dexvla itself (a benchmark's own Python and simulator).
 
     from dexvla_client import DexClient
-    client = DexClient("http://127.0.0.1:8000", scheme="temporal")   # sync | temporal | adaptive | async_blend
+    client = DexClient("http://127.0.0.1:8000", scheme="temporal")   # sync | temporal | adaptive | async_blend | rtc
     client.reset()
     action = client.act({"images": {"front": rgb}, "state": state, "prompt": "pick up the cube"})
 

@@ -6,6 +6,9 @@ import hashlib
 import os
 from pathlib import Path
 
+import av
+import numpy as np
+
 from dexvla.data.meta import VideoSettings
 from dexvla.data.synthetic import write_synthetic
 
@@ -33,3 +36,15 @@ def tree_snapshot(root: Path) -> dict[str, tuple]:
             else:
                 out[rel] = ("dir",)
     return out
+
+
+def decode_all(path: Path) -> list[np.ndarray]:
+    """Every frame of a video as uint8 HxWx3, straight from PyAV."""
+    with av.open(str(path)) as c:
+        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+
+
+def packet_bytes(path: Path) -> list[bytes]:
+    """The bytes of every video packet, in file order."""
+    with av.open(str(path)) as c:
+        return [bytes(p) for p in c.demux(video=0) if p.size]

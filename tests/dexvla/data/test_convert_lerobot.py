@@ -29,6 +29,7 @@ from dexvla.data.reader import DexdataReader
 from dexvla.data.validate import validate
 from dexvla.data.video import VideoEncoder, probe
 
+from .helpers import decode_all, packet_bytes
 from .lerobot_v3 import IMAGE_PREFIX, LeRobotV3Dataset, synthetic_frames, write_lerobot_v3
 
 SIZE = (32, 48)
@@ -51,15 +52,6 @@ def with_extras(episodes: list[list[dict]]) -> list[list[dict]]:
     return episodes
 
 
-def decode_all(path: Path) -> list[np.ndarray]:
-    """Every frame of a video as uint8 HxWx3, straight from PyAV."""
-    with av.open(str(path)) as c:
-        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-
-
-def packet_bytes(path: Path) -> list[bytes]:
-    with av.open(str(path)) as c:
-        return [bytes(p) for p in c.demux(video=0) if p.size]
 
 
 def source_segment(ds: LeRobotV3Dataset, cam: str, e: int, cache: dict) -> list[np.ndarray]:

@@ -28,6 +28,7 @@ from dexvla.data.reader import DexdataReader
 from dexvla.data.synthetic import synthetic_episode
 from dexvla.data.writer import DexdataWriter
 
+from .helpers import decode_all, packet_bytes
 from .lerobot_v3 import DATA_PATH, EPISODES_PATH, IMAGE_PREFIX, VIDEO_PATH, encode_png, write_lerobot_v3
 
 SIZE = (32, 48)  # height, width
@@ -69,14 +70,6 @@ def write_dexdata(root: Path, lengths: list[int], *, extras: bool = True, stored
     return root
 
 
-def decode_all(path: Path) -> list[np.ndarray]:
-    with av.open(str(path)) as c:
-        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-
-
-def packet_bytes(path: Path) -> list[bytes]:
-    with av.open(str(path)) as c:
-        return [bytes(p) for p in c.demux(video=0) if p.size]
 
 
 def all_frames(reader: DexdataReader, e: int, cam: str) -> list[np.ndarray]:

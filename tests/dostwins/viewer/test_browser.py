@@ -4,6 +4,8 @@ records a valid Dexdata episode."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -128,3 +130,45 @@ def test_teleop_moves_the_arm_and_records_dexdata(browser, tmp_path):
     assert rec.has_sim and rec.record["controller"] == "joint" and rec.meta.action_meaning == "absolute"
     assert rec.action[-1, -1] == 0.0 and rec.action[0, -1] == 1.0  # the gripper closed while recording
     assert np.linalg.norm(np.subtract(rec.sim[-1]["ee"][0][:3], rec.sim[0]["ee"][0][:3])) > 0.05  # the tool moved
+
+
+def test_dragging_the_gizmo_in_the_browser_moves_the_arm(browser):
+    """A mouse drag on one of the gizmo's arrows, in the page: the browser moves the gizmo, the server gets its new
+    pose, the twin's IK takes the arm there."""
+    from dostwins.geometry import quat_to_mat
+
+    v = open_viewer("pick_cube", ViewerOptions(port=0, size=SIZE))
+    try:
+        panel = v.panel
+        page, client = connect(v, browser)
+        pos, quat = v.worker.call(panel.tool_world)
+        client.camera.position = pos + np.array([0.5, 0.35, 0.3])  # the tool seen from the front, above, aside
+        client.camera.look_at = pos
+        time.sleep(2.0)  # the page applies the camera on its next frames (SwiftShader draws a few per second)
+        h, w = 480, 640  # the page's viewport
+        R = quat_to_mat(np.asarray(quat))
+        start = np.asarray(panel.gizmo.position, np.float64)
+        moved = np.zeros(3)
+        for axis in range(3):  # the arrow along the tool's x, y or z: whichever the camera sees end on is missed
+            p0, p1 = project(client, np.stack([start + R[:, axis] * 0.18 * 0.75, start + R[:, axis] * 0.18]), h, w)
+            step = (p1 - p0) / max(np.linalg.norm(p1 - p0), 1e-9) * 6.0
+            page.mouse.move(*p0)
+            time.sleep(0.5)  # hovering first: the page picks the arrow under the pointer on a frame
+            page.mouse.down()
+            for i in range(1, 11):
+                page.mouse.move(*(p0 + i * step))
+                time.sleep(0.05)  # a drag at a hand's pace: the page handles each move on a frame
+            page.mouse.up()
+            try:
+                wait_for(lambda: np.linalg.norm(np.asarray(panel.gizmo.position) - start) > 0.02, 10, "the gizmo")
+            except AssertionError:
+                continue
+            moved = np.asarray(panel.gizmo.position, np.float64) - start
+            break
+        assert np.linalg.norm(moved) > 0.02, "no drag on any of the gizmo's arrows moved it"
+        goal = start + moved
+        wait_for(lambda: np.linalg.norm(v.worker.call(panel.tool_world)[0] - goal) < 0.01, 30, "the arm to follow")
+        page.close()
+        assert not v.worker.errors
+    finally:
+        v.close()

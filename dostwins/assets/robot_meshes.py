@@ -24,7 +24,9 @@ ROOT = REPO_ASSETS / "robot_meshes"
 ENV = "DOSTWINS_ROBOT_MESHES"  # "full": the source models' visual meshes
 FACE_BUDGETS = {"panda": 24000, "ur5e": 24000, "widowx": 12000, "aloha": 4000}  # visual faces per robot
 KEEP_FACES = 1000  # meshes this small are not decimated
-KEEP_WHOLE = {"ur5e": ("2f85/",)}  # mesh name prefixes kept whole: the 2F-85 fills the wrist camera's view
+# mesh name prefixes decimated to a share of their own faces, outside the robot's budget: the 2F-85 fills the wrist
+# camera's view, so it keeps more of its detail than the arm's links
+SHARES = {"ur5e": {"2f85/": 0.35}}
 
 
 def _safe(name: str) -> str:
@@ -89,14 +91,18 @@ def write_visual_meshes(robot: str, faces: int | None = None, root: Path | None 
     model = spec.compile()
     visual_names = sorted({g.meshname for g in spec.geoms if _is_visual(g) and g.meshname})
     ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, name) for name in visual_names}
-    keep = KEEP_WHOLE.get(robot, ())
-    ids = {name: i for name, i in ids.items() if not name.startswith(keep)} if keep else ids
+    shares = SHARES.get(robot, {})
+
+    def share(name: str) -> float | None:
+        return next((s for prefix, s in shares.items() if name.startswith(prefix)), None)
+
     counts = {name: int(model.mesh_facenum[i]) for name, i in ids.items()}
     total = sum(counts.values())
     # small meshes (fingers, pads: thin parts close to the wrist camera) are kept whole; the large ones share the
-    # rest of the budget in proportion to their size
-    small_total = sum(n for n in counts.values() if n <= KEEP_FACES)
-    large_total = total - small_total
+    # rest of the budget in proportion to their size (meshes with a share of their own aside)
+    budgeted = {name: n for name, n in counts.items() if share(name) is None}
+    small_total = sum(n for n in budgeted.values() if n <= KEEP_FACES)
+    large_total = sum(budgeted.values()) - small_total
     ratio = min(1.0, max(0.0, faces - small_total) / max(large_total, 1))
     folder = (ROOT if root is None else root) / robot
     folder.mkdir(parents=True, exist_ok=True)
@@ -113,7 +119,8 @@ def write_visual_meshes(robot: str, faces: int | None = None, root: Path | None 
         mujoco.mju_quat2Mat(rot, model.mesh_quat[i])
         v = v @ rot.reshape(3, 3).T + model.mesh_pos[i]
         mesh = trimesh.Trimesh(v, f, process=False)
-        budget = nf if nf <= KEEP_FACES else max(KEEP_FACES, int(round(nf * ratio)))
+        own = share(name)
+        budget = nf if nf <= KEEP_FACES else max(KEEP_FACES, int(round(nf * (ratio if own is None else own))))
         small = decimate_visual(mesh, budget) if nf > budget else mesh
         lines = [f"# {robot} visual mesh {name}: {nf} -> {len(small.faces)} faces (dostwins.assets.robot_meshes)"]
         lines += [f"v {a:.6g} {b:.6g} {c:.6g}" for a, b, c in np.asarray(small.vertices)]

@@ -4,6 +4,7 @@ records a valid Dexdata episode."""
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -18,6 +19,9 @@ from ..helpers import wait_for
 from .conftest import SIZE, connect, project
 
 H, W = 150, 200  # browser renders the tests ask for
+# one xdist worker runs them all (make test: --dist loadgroup), one after another in one Chromium: two software-
+# rendered browsers at once on a 2-core machine starve each other's frames (clicks and drags then time out)
+pytestmark = pytest.mark.xdist_group("browser")
 
 
 @pytest.fixture
@@ -79,7 +83,8 @@ def test_live_mode_plays_a_policy(browser, tmp_path):
         tool0 = v.env.data.site_xpos[v.env.scene.binding.arms[0].site].copy()
         page.get_by_role("button", name="Play").click()
         wait_for(lambda: panel.steps >= 6, 60, "live steps to advance")
-        page.get_by_role("button", name="Pause").click()
+        # the same button, relabelled Pause by the server; under load the page may still show Play: one toggle
+        page.get_by_role("button", name=re.compile(r"^(Pause|Play)$")).click()
         wait_for(lambda: not v.worker.ticking, 10, "pause")
         n = panel.steps
         assert panel.latency_ms is not None and panel.latency_ms > 0
@@ -135,6 +140,8 @@ def test_teleop_moves_the_arm_and_records_dexdata(browser, tmp_path):
 def test_dragging_the_gizmo_in_the_browser_moves_the_arm(browser):
     """A mouse drag on one of the gizmo's arrows, in the page: the browser moves the gizmo, the server gets its new
     pose, the twin's IK takes the arm there."""
+    import threading
+
     from dostwins.geometry import quat_to_mat
 
     v = open_viewer("pick_cube", ViewerOptions(port=0, size=SIZE))
@@ -142,22 +149,32 @@ def test_dragging_the_gizmo_in_the_browser_moves_the_arm(browser):
         panel = v.panel
         page, client = connect(v, browser)
         pos, quat = v.worker.call(panel.tool_world)
-        client.camera.position = pos + np.array([0.5, 0.35, 0.3])  # the tool seen from the front, above, aside
+        want = pos + np.array([0.5, 0.35, 0.3])  # the tool seen from the front, above, aside
+        applied = threading.Event()
+
+        @client.camera.on_update
+        def _reported(cam) -> None:  # noqa: ANN001 - the page reports the camera it draws with
+            if np.allclose(cam.position, want, atol=1e-3):
+                applied.set()
+
+        client.camera.position = want
         client.camera.look_at = pos
-        time.sleep(2.0)  # the page applies the camera on its next frames (SwiftShader draws a few per second)
+        assert applied.wait(30), "the page never drew from the camera it was given"
+        time.sleep(1.0)  # and a frame or two more (SwiftShader draws a few per second)
         h, w = 480, 640  # the page's viewport
         R = quat_to_mat(np.asarray(quat))
         start = np.asarray(panel.gizmo.position, np.float64)
         moved = np.zeros(3)
-        for axis in range(3):  # the arrow along the tool's x, y or z: whichever the camera sees end on is missed
-            p0, p1 = project(client, np.stack([start + R[:, axis] * 0.18 * 0.75, start + R[:, axis] * 0.18]), h, w)
+        grabs = [(axis, frac) for frac in (0.75, 0.55, 0.9) for axis in range(3)]
+        for axis, frac in grabs:  # an arrow the camera sees end on, or a miss under load: the next grab
+            p0, p1 = project(client, np.stack([start + R[:, axis] * 0.18 * frac, start + R[:, axis] * 0.18]), h, w)
             step = (p1 - p0) / max(np.linalg.norm(p1 - p0), 1e-9) * 6.0
             page.mouse.move(*p0)
-            time.sleep(0.5)  # hovering first: the page picks the arrow under the pointer on a frame
+            time.sleep(0.8)  # hovering first: the page picks the arrow under the pointer on a frame
             page.mouse.down()
             for i in range(1, 11):
                 page.mouse.move(*(p0 + i * step))
-                time.sleep(0.05)  # a drag at a hand's pace: the page handles each move on a frame
+                time.sleep(0.08)  # a drag at a hand's pace: the page handles each move on a frame
             page.mouse.up()
             try:
                 wait_for(lambda: np.linalg.norm(np.asarray(panel.gizmo.position) - start) > 0.02, 10, "the gizmo")

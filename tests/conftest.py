@@ -59,3 +59,15 @@ def tiny_checkpoint(tmp_path_factory):
     from .checkpoints import train_tiny_checkpoint
 
     return train_tiny_checkpoint(tmp_path_factory.mktemp("tiny_checkpoint"))
+
+
+@pytest.fixture
+def one_torch_thread():
+    """torch on one thread for a test (the two xdist workers share two cores), its count restored after; modules that
+    train or run models take it with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -14,7 +14,6 @@ import av
 import jsonschema
 import numpy as np
 import pytest
-import torch
 
 from dexvla.cli import main
 from dexvla.data.meta import SCHEMA_FILE
@@ -88,12 +87,7 @@ def own_data_exp() -> type[BaseExp]:
     return module.OwnDataExp
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def sets(*items: str) -> list[str]:

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 import pytest
-import torch
 
 from dexvla.data.reader import DexdataReader
 from dexvla.exp.base import BaseExp
@@ -47,12 +46,7 @@ def args(*sets: str) -> list[str]:
     return [a for s in sets for a in ("--set", s)]
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("policy", sorted(SCRIPTS))

@@ -14,12 +14,7 @@ from .helpers import batch, tiny_policy
 NAMES = ["discrete", "cogact", "oft", "pi0", "memvla"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_registry_knows_every_policy():

@@ -321,6 +321,9 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
         if not wait_healthy(url, cfg.connect_timeout, cfg.token):
             raise ConnectionError(f"no policy server answers at {url}")
         info = PolicyClient(url, cfg.token, cfg.step_timeout).info()
+    if cfg.scheme == "rtc" and not info.rtc:
+        raise ValueError(f"scheme rtc: the policy ({info.policy}) does not do real-time chunking (its /v1/info says "
+                         f"rtc false; the flow policies do): use --scheme async_blend")
     setup = twin_setup(info, cfg.controller, cfg.render_mode)
     meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
             "twin": setup.to_json(), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,

@@ -275,3 +275,13 @@ def test_a_failed_evaluation_leaves_no_folder_it_made_and_empty(tmp_path, capsys
     assert (before / "kept").is_dir()  # there before: never removed, even empty
     assert dostwins_main(["eval", str(tmp_path / "not_a_checkpoint"), "--out", str(tmp_path / "o2")]) == 2
     assert "not a checkpoint folder" in capsys.readouterr().err and not (tmp_path / "o2").exists()
+
+
+def test_real_time_chunking_with_a_policy_that_does_not_inpaint_is_refused_up_front(tmp_path):
+    server = PolicyServer(ScriptedPolicy(spec()), ServeConfig(port=0)).start()
+    try:
+        with pytest.raises(ValueError, match=r"scheme rtc: the policy \(scripted\) does not do real-time chunking"):
+            evaluate(server.url, tmp_path / "e", EvalConfig(**FAST, scheme="rtc"), progress=False)
+    finally:
+        server.shutdown()
+    assert not (tmp_path / "e").exists()

@@ -79,7 +79,10 @@ def test_batched_collection_writes_the_same_dexdata(tmp_path):
     a, b = _episodes(tmp_path / "one"), _episodes(tmp_path / "batched")
     assert a.keys() == b.keys()
     for e in a:
-        assert all(np.array_equal(x, y) for x, y in zip(a[e], b[e], strict=True)), e  # states, actions, frames
+        for what, x, y in zip(("state", "action", "frames"), a[e], b[e], strict=True):
+            gap = np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))
+            assert np.array_equal(x, y), (f"{e} {what}: {int((gap > 0).sum())} values differ, the largest by "
+                                          f"{gap.max():g}, first at {np.argwhere(gap > 0)[:3].tolist()}")
 
 
 @pytest.mark.xdist_group("mjwarp")

@@ -4,6 +4,8 @@ backend exactly; mjwarp on Warp's CPU device with the same outcomes), resumable 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -72,10 +74,13 @@ def _episodes(path):
 
 
 def test_batched_collection_writes_the_same_dexdata(tmp_path):
-    kw = {"task": "pick_cube", "episodes": 3, "image_size": ImageSize(height=32, width=32)}
-    collect(CollectConfig(**kw), tmp_path / "one", progress=False)
-    rep = collect(CollectConfig(**kw, worlds=2), tmp_path / "batched", progress=False)
-    assert rep.succeeded == 3
+    """Each run in a process of its own, as a user runs them (a test worker's earlier tests leave it twins, renderers
+    and thread pools that a collection's process never has)."""
+    base = [sys.executable, "-m", "dostwins", "collect", "--task", "pick_cube", "--episodes", "3", "--size", "32", "32"]
+    for name, extra in (("one", []), ("batched", ["--worlds", "2"])):
+        res = subprocess.run([*base, *extra, "--out", str(tmp_path / name)], capture_output=True, text=True,
+                             timeout=300)
+        assert res.returncode == 0 and "3 episodes written, 0 failed" in res.stdout, res.stderr[-2000:]
     a, b = _episodes(tmp_path / "one"), _episodes(tmp_path / "batched")
     assert a.keys() == b.keys()
     for e in a:

@@ -5,7 +5,7 @@ same chunks and actions as dexvla's own client."""
 
 from __future__ import annotations
 
-import ast
+import re
 import json
 import os
 import shutil
@@ -149,11 +149,13 @@ def test_no_module_of_dexvla_defines_a_client_or_a_contract_type_again():
     functions = {"raw_image", "check_actions", "multipart", "absolute", "_blend", "_observation", "_wrap",
                  "_delta_dims", "_chunk_and_state"}
     found = []
-    for path in sorted((REPO / "dexvla").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ClassDef) and node.name in names or \
-                    isinstance(node, ast.FunctionDef) and node.name in functions:
-                found.append(f"{path.relative_to(REPO)}:{node.lineno} {node.name}")
+    defined = re.compile(r"^\s*(class|def)\s+(\w+)", re.M)  # by the text: CPython 3.11.7's ast.parse can raise
+    for path in sorted((REPO / "dexvla").rglob("*.py")):    # SystemError deep in a long test run
+        text = path.read_text()
+        for m in defined.finditer(text):
+            kind, name = m.groups()
+            if kind == "class" and name in names or kind == "def" and name in functions:
+                found.append(f"{path.relative_to(REPO)}:{text.count(chr(10), 0, m.start()) + 1} {name}")
     assert found == []
 
 

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from ..source import parse_file
 
 REPO = Path(__file__).resolve().parents[2]
 HELPER = Path(__file__).with_name("_import_each.py")
@@ -70,7 +71,7 @@ def bare_packages() -> set[str]:
     """Packages whose __init__ imports no module of the projects: loading one loads nothing else."""
     out = set()
     for init in list((REPO / "dexvla").rglob("__init__.py")) + list((REPO / "dostwins").rglob("__init__.py")):
-        imports = [n for n in ast.walk(ast.parse(init.read_text())) if isinstance(n, (ast.Import, ast.ImportFrom))]
+        imports = [n for n in ast.walk(parse_file(init)) if isinstance(n, (ast.Import, ast.ImportFrom))]
         if not any(isinstance(n, ast.ImportFrom) and (n.level or (n.module or "").startswith(("dexvla", "dostwins")))
                    or isinstance(n, ast.Import) and any(a.name.startswith(("dexvla", "dostwins")) for a in n.names)
                    for n in imports):
@@ -138,7 +139,7 @@ def test_dostwins_takes_only_the_allowed_parts_of_dexvla(loaded):
     for path in sorted((REPO / "dostwins").rglob("*.py")):
         module = ".".join(path.relative_to(REPO).with_suffix("").parts)
         allowed = FOR_DOSTWINS + (FOR_THE_CALLBACK if module == "dostwins.eval.callback" else ())
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(parse_file(path)):
             targets = [a.name for a in node.names] if isinstance(node, ast.Import) else \
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
             problems += [f"{path.relative_to(REPO)}:{node.lineno} imports {t}" for t in targets

@@ -18,6 +18,7 @@ from dexvla.policies.runtime import Policy
 from dexvla.serve.scripted import MeanActionPolicy
 
 from ...checkpoints import copy_checkpoint, edit_json
+from ...source import parse_file
 
 REPO = Path(__file__).resolve().parents[3]
 FILE_NAMES = ("exp.json", "config.json", "norm_stats.json", "model.safetensors", "manifest.json", "trainer_state",
@@ -96,7 +97,7 @@ def test_a_checkpoints_file_names_are_spelled_in_one_module():
     of the same name): the others take the constants."""
     spelled = {}
     for path in sorted((REPO / "dexvla").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in ast.walk(parse_file(path)):
             if isinstance(node, ast.Constant) and node.value in FILE_NAMES:
                 spelled.setdefault(path.relative_to(REPO).as_posix(), []).append(f"{node.lineno}: {node.value}")
     assert {p: lines for p, lines in spelled.items() if p not in SPELLED} == {}

@@ -19,6 +19,7 @@ from dexvla.serve.scripted import MeanActionPolicy
 from dexvla.train.checkpoint import CheckpointError
 
 from ...checkpoints import copy_checkpoint, edit_json, flip_last_byte
+from ...source import parse_file
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -141,7 +142,7 @@ def test_a_model_folder_holding_only_pickled_weights_is_refused(tiny_checkpoint,
 
 def _calls(attr: str):
     for path in sorted((REPO / "dexvla").rglob("*.py")) + sorted((REPO / "dostwins").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in ast.walk(parse_file(path)):
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == attr:
                 yield f"{path.relative_to(REPO)}:{node.lineno}", node
 

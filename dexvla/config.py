@@ -12,7 +12,11 @@ somewhere (tests/examples/test_vla_examples.py proves it), and each default live
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import PurePath
+from typing import Any
 
 # how actions become model targets (data.transforms.DeltaActions): the light client's words, defined there once (it
 # integrates served chunks with them)
@@ -124,19 +128,114 @@ class OptimizerConfig(Config):
             raise ValueError(f"optimizer.betas must hold two numbers, got {self.betas}")
 
 
-@dataclass
-class DataConfig(Config):
-    """The Dexdata dataset to train on.
+DATASET_FIELDS = ("path", "weight", "name", "pad_index", "state_index", "image_keys")  # a data.datasets entry's keys
+DATASET_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")  # a dataset's name: its stats file is named after it
+
+
+@dataclass(frozen=True)
+class DatasetEntry:
+    """One dataset of a run: an entry of ``data.datasets`` (or ``data.dataset_path``, the one-dataset form), checked
+    and with its defaults filled in (:meth:`DataConfig.entries`).
 
     Args:
-        dataset_path: the Dexdata folder (`dostwins collect` or `dexvla data generate` make one).
+        path: the Dexdata folder.
+        weight: its share of the samples drawn (> 0; shares are weight / sum of weights).
+        name: what checkpoints, their norm stats files and serving (`dexvla serve --dataset`) call it (default: the
+            folder's name, made unique with -2, -3, ...).
+        pad_index: the slots of the model's padded action vector its action dims go to ([]: action.pad_index, else
+            its arm layout from meta.json: one arm in the first half, two arms one per half).
+        state_index: the same for its state dims ([]: pad_index when the state has as many dims as the actions, else
+            the state's arm layout).
+        image_keys: its cameras (names or jsonl keys) in model order ([]: data.image_keys, else every camera).
+    """
+
+    path: str
+    weight: float = 1.0
+    name: str = ""
+    pad_index: tuple[int, ...] = ()
+    state_index: tuple[int, ...] = ()
+    image_keys: tuple[str, ...] = ()
+
+    @classmethod
+    def parse(cls, raw: Any, where: str) -> DatasetEntry:
+        """An entry from its JSON object; ValueError naming ``where.<key>`` and the value at fault."""
+        if not isinstance(raw, dict):
+            raise ValueError(f"{where} must be an object {{\"path\", \"weight\", ...}}, got {raw!r}")
+        unknown = sorted(set(raw) - set(DATASET_FIELDS))
+        if unknown:
+            raise ValueError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(DATASET_FIELDS)})")
+        path = raw.get("path")
+        if not isinstance(path, str) or not path:
+            raise ValueError(f"{where}.path must be a Dexdata folder, got {path!r}")
+        weight = raw.get("weight", 1.0)
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight):
+            raise ValueError(f"{where}.weight must be a number, got {weight!r}")
+        if weight <= 0:
+            raise ValueError(f"{where}.weight must be > 0, got {weight!r}")
+        name = raw.get("name", "")
+        if not isinstance(name, str) or (name and not DATASET_NAME.fullmatch(name)):
+            raise ValueError(f"{where}.name must be letters, digits, _ . - (not starting with . or -), got {name!r}")
+        lists = {}
+        for key, kind in (("pad_index", int), ("state_index", int), ("image_keys", str)):
+            val = raw.get(key, [])
+            if not isinstance(val, list) or not all(isinstance(v, kind) and not isinstance(v, bool) for v in val):
+                raise ValueError(f"{where}.{key} must be a list of {'integers' if kind is int else 'strings'}, "
+                                 f"got {val!r}")
+            if kind is int and (any(v < 0 for v in val) or len(set(val)) != len(val)):
+                raise ValueError(f"{where}.{key} must hold distinct slots >= 0, got {val!r}")
+            lists[key] = tuple(val)
+        return cls(path=path, weight=float(weight), name=name, **lists)
+
+
+@dataclass
+class DataConfig(Config):
+    """The Dexdata dataset(s) to train on: one (``dataset_path``) or several in one run, drawn by weight
+    (``datasets``).
+
+    Args:
+        dataset_path: the Dexdata folder (`dostwins collect` or `dexvla data generate` make one): the one-dataset form
+            of datasets (set one of the two).
+        datasets: several Dexdata folders trained on in one run, each {"path", "weight" (> 0, default 1: its share of
+            the samples), "name", "pad_index", "state_index", "image_keys"} (dexvla.config.DatasetEntry); each keeps
+            its own norm stats and arm layout. The first is what a checkpoint serves by default ([]: dataset_path).
         image_keys: camera names or jsonl keys the model reads, in model order ([]: every camera of the dataset).
         num_workers: DataLoader worker processes decoding samples (0: in the training process).
     """
 
     dataset_path: str = ""
+    datasets: list[dict[str, Any]] = field(default_factory=list)
     image_keys: list[str] = field(default_factory=list)
     num_workers: int = 2
+
+    def __post_init__(self) -> None:
+        if self.dataset_path and self.datasets:
+            raise ValueError("data.dataset_path and data.datasets are both set: give one (--set data.dataset_path= "
+                             "clears the one-dataset form)")
+        if self.num_workers < 0:
+            raise ValueError(f"data.num_workers must be >= 0, got {self.num_workers}")
+        self.entries()
+
+    def entries(self) -> list[DatasetEntry]:
+        """The run's datasets in order, checked, each with its name ([] when neither field is set)."""
+        raw = self.datasets if self.datasets else [{"path": self.dataset_path}] if self.dataset_path else []
+        entries = [DatasetEntry.parse(r, f"data.datasets[{i}]" if self.datasets else "data.dataset_path") for i, r in
+                   enumerate(raw)]
+        named = [e.name for e in entries if e.name]
+        dup = next((n for i, n in enumerate(named) if n in named[:i]), None)
+        if dup is not None:
+            raise ValueError(f"data.datasets: two datasets are named {dup!r} (names must be unique)")
+        taken = set(named)
+        out = []
+        for e in entries:
+            name = e.name
+            if not name:
+                base = re.sub(r"[^A-Za-z0-9_.-]", "_", PurePath(e.path).name).lstrip(".-") or "dataset"
+                name, k = base, 2
+                while name in taken:
+                    name, k = f"{base}-{k}", k + 1
+                taken.add(name)
+            out.append(replace(e, name=name))
+        return out
 
 
 @dataclass

@@ -7,7 +7,8 @@ read by :func:`dexvla.policies.checkpoint.read_checkpoint`)::
     model.safetensors        the model's weights (MODEL_FILE)
     config.json              the model config: policy, model section, tower architecture (CONFIG_FILE)
     exp.json                 the Exp that trained it, its other sections and the dataset info (EXP_FILE)
-    norm_stats.json          normalization stats (NORM_STATS_FILE)
+    norm_stats.json          normalization stats (NORM_STATS_FILE; of the first dataset when it trained on several)
+    norm_stats.<name>.json   the stats of each further dataset (data.stats.stats_file)
     tokenizer files          whatever ``tokenizer.save_pretrained`` writes
     trainer_state/           resumable saves only (TRAINER_STATE): state.json, optimizer, scheduler, RNG,
                              ema.safetensors (EMA_FILE)
@@ -33,7 +34,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from .data.fsio import is_leftover, write_atomic
-from .data.stats import NORM_STATS_FILE  # a checkpoint's copy has the name of the dataset's file
+from .data.stats import DATASET_STATS_GLOB, NORM_STATS_FILE  # a checkpoint's copies have the dataset files' names
 
 CHECKPOINT_PREFIX = "checkpoint-"
 STEP_DIGITS = 8
@@ -173,7 +174,7 @@ def write_manifest(folder: str | Path) -> Path:
     files; a file of any other name the folder holds is listed like the rest. Not covered: the manifest
     itself, ``.complete`` and files added to the folder later (e.g. a twin evaluation's ``twin_eval/``):
     they are neither listed nor checked, except that the checkpoint's own files (weights, config.json,
-    exp.json, norm_stats.json) must be listed where they exist."""
+    exp.json, norm_stats.json and norm_stats.<name>.json) must be listed where they exist."""
     folder = Path(folder)
     files = {}
     for rel in _saved_files(folder):
@@ -222,7 +223,7 @@ def check_manifest(folder: str | Path, verify: bool = False) -> bool:
                     MANIFEST_FILE)
         return False
     entries = _read_manifest(folder)
-    for name in OWN_FILES:
+    for name in OWN_FILES + tuple(p.name for p in folder.glob(DATASET_STATS_GLOB)):
         if name not in entries and (folder / name).exists():
             raise CheckpointError(f"{folder / name}: not in {MANIFEST_FILE} (added after the checkpoint was saved?)")
     for rel, (size, _) in entries.items():

@@ -31,6 +31,7 @@ from .video import DecoderCache, probe, read_image
 log = logging.getLogger("dexvla.data")
 
 
+PROMPT_EPISODES = 200  # episodes read for a dataset's prompts (DexdataReader.prompts)
 ASSUMED_FPS = 30.0  # the frame rate of a dataset without meta.json (durations only: training does not use it)
 
 
@@ -112,6 +113,14 @@ class DexdataReader:
                                               f"jsonl/index_cache.json or reopen the dataset")
             self._tables[ep] = t  # a dict store is atomic; two threads parsing at once store equal tables
         return t
+
+    def prompts(self, max_episodes: int = PROMPT_EPISODES) -> list[str]:
+        """The distinct prompts of the first ``max_episodes`` episodes, sorted (what the tiny tokenizer is trained on
+        and a checkpoint of several datasets tells them apart by)."""
+        found: set[str] = set()
+        for ep in range(min(self.num_episodes, max_episodes)):
+            found.update(self.table(ep).prompts)
+        return sorted(found)
 
     # ---- media ----
     def _media(self, table: EpisodeTable, key: str, frames: list[int], size: ImageSize | None

@@ -34,6 +34,13 @@ if TYPE_CHECKING:
     from .reader import DexdataReader
 
 NORM_STATS_FILE = "norm_stats.json"
+DATASET_STATS_GLOB = "norm_stats.*.json"  # the stats of a run's further datasets (stats_file)
+
+
+def stats_file(index: int, name: str) -> str:
+    """The stats file of dataset ``index`` of a run (in its output folder and its checkpoints): the first one's is
+    ``norm_stats.json`` (what a reader of one dataset loads), the others' ``norm_stats.<name>.json``."""
+    return NORM_STATS_FILE if index == 0 else f"norm_stats.{name}.json"
 
 
 class RunningStats:

@@ -253,22 +253,27 @@ class PadDims:
     """Zero-pad ``state`` and ``actions`` to ``dim`` dims and record which dims are real.
 
     ``index`` places source dim i at target dim ``index[i]`` (default: the first dims), e.g. a
-    7-dim single arm into slots 0-6 and a 14-dim dual arm into 0-6 and 8-14 of a 16-dim layout. Losses
-    weight dims by ``action_dim_mask``; the inverse gathers the source dims back."""
+    7-dim single arm into slots 0-6 and a 14-dim dual arm into 0-6 and 8-14 of a 16-dim layout
+    (:mod:`dexvla.data.layout` reads a dataset's from its meta.json); ``state_index`` does the same for the state
+    (default: ``index``). Losses weight dims by ``action_dim_mask``; the inverse gathers the source dims back."""
 
     dim: int = 16
     index: Sequence[int] | None = None
+    state_index: Sequence[int] | None = None
 
-    def _index(self, d: int) -> np.ndarray:
-        idx = np.arange(d) if self.index is None else np.asarray(self.index, dtype=np.int64)
+    def _index(self, d: int, state: bool = False) -> np.ndarray:
+        """Where a ``d``-dim action (``state``: state) vector's dims go."""
+        what = "state_index" if state and self.state_index is not None else "index"
+        index = getattr(self, what)
+        idx = np.arange(d) if index is None else np.asarray(index, dtype=np.int64)
         if len(idx) != d:
-            raise DexdataError("PadDims", f"index places {len(idx)} dims, the data has {d}")
+            raise DexdataError("PadDims", f"{what} places {len(idx)} dims, the data has {d}")
         if d > self.dim or (len(idx) and (idx.max() >= self.dim or idx.min() < 0)) or len(set(idx.tolist())) != d:
             raise DexdataError("PadDims", f"cannot place {d} dims at {idx.tolist()} in {self.dim}")
         return idx
 
-    def _pad(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        idx = self._index(x.shape[-1])
+    def _pad(self, x: np.ndarray, state: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        idx = self._index(x.shape[-1], state)
         out = np.zeros(x.shape[:-1] + (self.dim,), dtype=np.float32)
         out[..., idx] = x
         mask = np.zeros(self.dim, dtype=bool)
@@ -283,7 +288,7 @@ class PadDims:
 
     def __call__(self, sample: Sample) -> Sample:
         out = dict(sample)
-        out["state"], out["state_dim_mask"] = self._pad(np.asarray(sample["state"], dtype=np.float32))
+        out["state"], out["state_dim_mask"] = self._pad(np.asarray(sample["state"], dtype=np.float32), state=True)
         if "actions" in sample:
             out["actions"], out["action_dim_mask"] = self._pad(np.asarray(sample["actions"], dtype=np.float32))
         return out

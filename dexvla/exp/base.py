@@ -27,7 +27,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Sequence
 
@@ -35,11 +35,13 @@ import numpy as np
 import torch
 
 from ..checkpoint_files import EXP_FILE, CheckpointError, latest_checkpoint  # noqa: F401  (EXP_FILE: re-exported)
-from ..config import ActionConfig, DataConfig, InferenceConfig, OptimizerConfig, TokenizerConfig, TrainerConfig
+from ..config import (ActionConfig, DataConfig, DatasetEntry, InferenceConfig, OptimizerConfig, TokenizerConfig,
+                      TrainerConfig)
 from ..data.errors import DexdataError
 from ..data.meaning import DESCRIPTIONS, resolve_action_mode
 from ..data.meta import META_FILE
-from ..data.stats import NORM_STATS_FILE, NormStats, compute_norm_stats
+from ..data.mixture import DatasetMix, WeightedSampler
+from ..data.stats import NORM_STATS_FILE, NormStats, compute_norm_stats, stats_file
 from ..data.transforms import Pipeline
 from ..fields import Config, apply_override, doc_summary, format_fields, to_dict
 from ..models.tokenizer import load_tokenizer, train_tiny_tokenizer
@@ -98,68 +100,161 @@ class BaseExp(Config):
     def output_dir(self) -> Path:
         return Path(self.trainer.output_dir or f"runs/{type(self).__name__}")
 
-    def open_dataset(self) -> DexdataReader:
-        """The Exp's dataset. ``action.mode="auto"`` becomes here the mode the dataset's ``action_meaning`` calls
-        for (saved so in the checkpoints' exp.json); a mode that contradicts it is refused."""
-        if not self.data.dataset_path:
+    def _entries(self) -> list[DatasetEntry]:
+        entries = self.data.entries()
+        if not entries:
             raise ValueError("data.dataset_path is empty: point it at a Dexdata folder "
-                             "(--set data.dataset_path=DIR; `dostwins collect` or `dexvla data generate` make one)")
+                             "(--set data.dataset_path=DIR; `dostwins collect` or `dexvla data generate` make one), "
+                             "or list several in data.datasets")
+        return entries
+
+    def open_dataset(self, index: int = 0) -> DexdataReader:
+        """The Exp's dataset (``index``: the one of ``data.datasets``; the first by default). For one dataset
+        ``action.mode="auto"`` becomes here the mode its ``action_meaning`` calls for (saved so in the checkpoints'
+        exp.json); a mode that contradicts it is refused."""
+        entries = self._entries()
         from ..data.reader import DexdataReader  # PyAV: only where a dataset is read (serving reads none)
 
-        reader = DexdataReader(self.data.dataset_path)
-        meaning = reader.meta.action_meaning
-        mode = resolve_action_mode(self.action.mode, meaning, reader.root / META_FILE)
-        if mode != self.action.mode:
-            log.info("action.mode auto -> %s: %s declares its actions %s (%s)", mode, reader.root / META_FILE,
-                     meaning, DESCRIPTIONS[meaning])
-            self.action.mode = mode
+        reader = DexdataReader(entries[index].path)
+        if len(entries) == 1:
+            self._settle_mode([reader])
+        else:
+            self.action_mode(reader)  # refused here when it contradicts the dataset
         return reader
 
-    def image_keys(self, reader: DexdataReader) -> list[str]:
-        """The jsonl keys of the cameras the model reads, in order (``data.image_keys`` holds camera names or
-        ``images_N`` keys)."""
-        names = self.data.image_keys or [c.key for c in reader.meta.cameras]
+    def open_datasets(self) -> list[DexdataReader]:
+        """Every dataset of the run, in ``data.datasets`` order. ``action.mode="auto"`` becomes the mode their
+        ``action_meaning`` calls for when it is the same for all; else it stays ``auto`` and each dataset's
+        pipeline and stats take its own (:meth:`action_mode`)."""
+        from ..data.reader import DexdataReader  # PyAV: only where a dataset is read (serving reads none)
+
+        readers = [DexdataReader(e.path) for e in self._entries()]
+        self._settle_mode(readers)
+        return readers
+
+    def action_mode(self, reader: DexdataReader) -> str:
+        """The action mode of ``reader``'s samples: ``action.mode``, ``auto`` resolved by its action meaning."""
+        return resolve_action_mode(self.action.mode, reader.meta.action_meaning, reader.root / META_FILE)
+
+    def _settle_mode(self, readers: list[DexdataReader]) -> None:
+        modes = [self.action_mode(r) for r in readers]
+        if len(set(modes)) == 1 and modes[0] != self.action.mode:
+            for r in readers:
+                meaning = r.meta.action_meaning
+                log.info("action.mode auto -> %s: %s declares its actions %s (%s)", modes[0], r.root / META_FILE,
+                         meaning, DESCRIPTIONS[meaning])
+            self.action.mode = modes[0]
+        elif len(set(modes)) > 1:
+            log.info("action.mode auto, per dataset: %s", ", ".join(f"{r.root} {m}" for r, m in zip(readers, modes)))
+
+    def image_keys(self, reader: DexdataReader, index: int = 0) -> list[str]:
+        """The jsonl keys of the cameras the model reads from dataset ``index`` (``reader``), in order: its
+        ``data.datasets`` entry's ``image_keys``, else ``data.image_keys`` (camera names or ``images_N`` keys), else
+        every camera."""
+        entries = self.data.entries()
+        own = list(entries[index].image_keys) if index < len(entries) else []
+        names = own or self.data.image_keys or [c.key for c in reader.meta.cameras]
         return [reader.meta.camera(n).key for n in names]
 
-    def norm_stats(self, reader: DexdataReader | None = None) -> NormStats:
-        """The statistics for this Exp's action mode and horizon: the dataset's own norm_stats.json when it
-        describes the same thing, else those in output_dir, else computed there; which one and why is logged."""
-        reader = reader or self.open_dataset()
-        want = f"{self.action.mode} actions over {self.model.horizon} steps"
+    def arm_layout(self, reader: DexdataReader, index: int = 0) -> tuple[list[int], list[int]]:
+        """(action slots, state slots) of dataset ``index`` in the model's ``model.action_dim``-wide vectors: its
+        entry's ``pad_index`` / ``state_index``, else ``action.pad_index``, else its arm layout from meta.json
+        (:mod:`dexvla.data.layout`: one arm from slot 0, two arms one per half)."""
+        from ..data.layout import dataset_slots
+
+        entries = self.data.entries()
+        entry = entries[index] if index < len(entries) else None
+        meta, table = reader.meta, reader.table(0)
+        a_dim, s_dim = int(table.action.shape[1]), int(table.state.shape[1])
+        width = self.model.action_dim
+        where = f"data.datasets[{index}]" if self.data.datasets else "action"
+        explicit = list(entry.pad_index if entry and entry.pad_index else self.action.pad_index)
+        try:
+            action = explicit or dataset_slots(a_dim, width, meta.action_names or (), meta.non_delta_dims)
+            if entry and entry.state_index:
+                state = list(entry.state_index)
+            elif explicit and s_dim == a_dim:
+                state = explicit
+            else:
+                state = dataset_slots(s_dim, width, meta.state_names or (),
+                                      meta.non_delta_dims if s_dim == a_dim else ())
+        except DexdataError as e:
+            raise DexdataError(reader.root / META_FILE, f"{e.args[-1]}: set {where}.pad_index") from None
+        return action, state
+
+    def dataset_info(self, reader: DexdataReader, index: int = 0, several: bool = False) -> DatasetInfo:
+        """What a checkpoint records of dataset ``index``: :meth:`DatasetInfo.of` its cameras, with its name and arm
+        layout (:meth:`arm_layout`), and with ``several`` (a run of several datasets) its prompts."""
+        from ..data.layout import describe_slots
+
+        entries = self._entries()
+        action, state = self.arm_layout(reader, index)
+        info = replace(DatasetInfo.of(reader, self.image_keys(reader, index)), name=entries[index].name,
+                       action_index=action, state_index=state, prompts=reader.prompts() if several else [])
+        log.info("dataset %s (%s, robot %s): actions in slots %s, state in slots %s of %d", info.name, reader.root,
+                 info.robot or "unknown", describe_slots(action), describe_slots(state), self.model.action_dim)
+        return info
+
+    def stats_files(self) -> list[str]:
+        """The norm stats file of each dataset, in output_dir and in checkpoints (:func:`stats_file`)."""
+        return [stats_file(i, e.name) for i, e in enumerate(self._entries())]
+
+    def norm_stats(self, reader: DexdataReader | None = None, index: int = 0) -> NormStats:
+        """The statistics of dataset ``index`` (``reader``) for this Exp's action mode and horizon: the dataset's own
+        norm_stats.json when it describes the same thing, else those in output_dir (its :meth:`stats_files` entry),
+        else computed there; which one and why is logged."""
+        reader = reader or self.open_dataset(index)
+        mode = self.action_mode(reader)
+        mine = self.output_dir / self.stats_files()[index]
+        want = f"{mode} actions over {self.model.horizon} steps"
         skipped = []
-        for path in (reader.root / NORM_STATS_FILE, self.output_dir / NORM_STATS_FILE):
+        for path in (reader.root / NORM_STATS_FILE, mine):
             if path.exists():
                 stats = NormStats.load(path)
-                if stats.action_mode == self.action.mode and stats.horizon == self.model.horizon:
+                source = (stats.source or {}).get("dataset")
+                if path == mine and source and Path(source).resolve() != reader.root.resolve():
+                    skipped.append(f"{path} describes {source}")
+                elif stats.action_mode == mode and stats.horizon == self.model.horizon:
                     log.info("norm stats: %s (%s, as this Exp trains)", path, want)
                     return stats
-                skipped.append(f"{path} describes {stats.action_mode} actions over {stats.horizon} steps")
+                else:
+                    skipped.append(f"{path} describes {stats.action_mode} actions over {stats.horizon} steps")
         why = "; ".join(skipped) if skipped else f"{reader.root / NORM_STATS_FILE} does not exist"
         log.info("norm stats: computing %s into %s (%s; `dexvla data stats %s --action-mode %s --horizon %d` "
-                 "writes them beside the dataset)", want, self.output_dir / NORM_STATS_FILE, why, reader.root,
-                 self.action.mode, self.model.horizon)
-        return self.run_norm_stats(reader)
+                 "writes them beside the dataset)", want, mine, why, reader.root, mode, self.model.horizon)
+        return self.run_norm_stats(reader, index)
 
-    def run_norm_stats(self, reader: DexdataReader | None = None) -> NormStats:
-        """``--task norm_stats``: compute and write ``output_dir/norm_stats.json``."""
-        reader = reader or self.open_dataset()
-        stats = compute_norm_stats(reader, action_mode=self.action.mode, horizon=self.model.horizon,
+    def run_norm_stats(self, reader: DexdataReader | None = None, index: int = 0) -> NormStats:
+        """Compute and write the stats of dataset ``index`` (``reader``) into output_dir (``norm_stats.json`` for
+        the first)."""
+        reader = reader or self.open_dataset(index)
+        stats = compute_norm_stats(reader, action_mode=self.action_mode(reader), horizon=self.model.horizon,
                                    method=self.action.norm_method, progress=self.trainer.progress and on_terminal())
         self.output_dir.mkdir(parents=True, exist_ok=True)
-        stats.save(self.output_dir / NORM_STATS_FILE)
+        stats.save(self.output_dir / self.stats_files()[index])
         return stats
 
+    def write_norm_stats(self) -> list[Path]:
+        """``--task norm_stats``: compute and write every dataset's stats into output_dir; their paths."""
+        paths = []
+        for i, reader in enumerate(self.open_datasets()):
+            try:
+                self.run_norm_stats(reader, i)
+            finally:
+                reader.close()
+            paths.append(self.output_dir / self.stats_files()[i])
+        return paths
+
     # ------------------------------------------------------------ building blocks
-    def build_tokenizer(self, reader: DexdataReader | None = None) -> Any:
-        """The tokenizer with this policy's special tokens."""
+    def build_tokenizer(self, reader: DexdataReader | Sequence[DexdataReader] | None = None) -> Any:
+        """The tokenizer with this policy's special tokens (the tiny BPE: trained on the prompts of ``reader``, or
+        of every reader given)."""
         if self.tokenizer.path:
             tok = load_tokenizer(self.tokenizer.path)
         else:
-            prompts: set[str] = set()
-            if reader is not None:
-                for ep in range(min(reader.num_episodes, 200)):
-                    prompts.update(reader.table(ep).prompts)
-            tok = train_tiny_tokenizer(sorted(prompts), vocab_size=self.tokenizer.vocab_size)
+            readers = [] if reader is None else list(reader) if isinstance(reader, Sequence) else [reader]
+            prompts = sorted({p for r in readers for p in r.prompts()})
+            tok = train_tiny_tokenizer(prompts, vocab_size=self.tokenizer.vocab_size)
         return policy_for_config(self.model).prepare_tokenizer(tok, self.model)
 
     def build_pipeline(self, stats: NormStats, info: DatasetInfo) -> Pipeline:
@@ -180,7 +275,12 @@ class BaseExp(Config):
 
         return DexDataset(reader, Pipeline(list(pipeline.stages) + [processor]), image_keys=list(info.cameras.values()))
 
-    def build_sampler(self, reader: DexdataReader, info: Any) -> Any:
+    def build_sampler(self, reader: DexdataReader | DatasetMix, info: Any) -> Any:
+        """The training order: a shuffled pass over the frames of one dataset, sharded over the processes; over a
+        :class:`~dexvla.data.mixture.DatasetMix` of several, draws by their weights (``WeightedSampler``)."""
+        if isinstance(reader, DatasetMix):
+            rank, world = (info.rank, info.world_size) if info is not None else (0, 1)
+            return WeightedSampler(reader.sizes, reader.weights, seed=self.trainer.seed, rank=rank, world_size=world)
         return ShardedSampler(len(reader), info, seed=self.trainer.seed, shuffle=True, drop_last=True)
 
     def build_loader(self, dataset: DexDataset, sampler: Any, processor: Processor) -> torch.utils.data.DataLoader:
@@ -201,10 +301,12 @@ class BaseExp(Config):
         """``module:qualname``: what a checkpoint records of the Exp that trained it."""
         return f"{cls.__module__}:{cls.__qualname__}"
 
-    def checkpoint_json(self, dataset: DatasetInfo, architecture: dict | None) -> tuple[dict, dict]:
-        """(exp.json, config.json) of a checkpoint of this Exp: the model config in config.json only."""
+    def checkpoint_json(self, dataset: DatasetInfo, architecture: dict | None,
+                        datasets: list[DatasetInfo] | None = None) -> tuple[dict, dict]:
+        """(exp.json, config.json) of a checkpoint of this Exp: the model config in config.json only; ``datasets``:
+        every dataset of a run of several (the first is ``dataset``)."""
         return checkpoint_json(self.spec(), exp_overrides(type(self)), to_dict(self),
-                               policy_for_config(self.model).name, architecture, dataset)
+                               policy_for_config(self.model).name, architecture, dataset, datasets)
 
     # ------------------------------------------------------------ tasks
     def train(self, resume: bool = False) -> Path:
@@ -289,9 +391,8 @@ class BaseExp(Config):
             elif args.task == "check":
                 exp.run_check()
             else:
-                path = exp.output_dir / NORM_STATS_FILE
-                exp.run_norm_stats()
-                print(f"wrote {path}")
+                for path in exp.write_norm_stats():
+                    print(f"wrote {path}")
         except (DexdataError, CheckpointError) as e:  # bad data or checkpoint: one line naming the file, no trace
             print(f"error: {e}", file=sys.stderr)
             return 2

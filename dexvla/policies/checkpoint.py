@@ -7,7 +7,9 @@ The two JSON files split the config, each part written once:
 - ``config.json`` owns the model: ``{"policy": name, "model": the policy config's fields, "architecture": the
   towers' recorded architecture}`` (what rebuilds the network the weights beside it fit);
 - ``exp.json`` owns the rest: ``{"exp": "module:qualname", "exp_overrides": [methods], "config": the Exp's other
-  sections, "dataset": DatasetInfo}``.
+  sections, "dataset": DatasetInfo}``, and ``"datasets": [DatasetInfo, ...]`` when it trained on several datasets
+  (every one in training order, the first equal to ``dataset``; each dataset's stats in :func:`stats_file`'s file:
+  ``norm_stats.json`` for the first, ``norm_stats.<name>.json`` for the others).
 
 Checkpoints saved before this split hold the model section in ``exp.json`` too (``config.model``, and
 ``policy``); they read the same, ``config.json``'s copy wins.
@@ -15,14 +17,15 @@ Checkpoints saved before this split hold the model section in ``exp.json`` too (
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from ..checkpoint_files import (CONFIG_FILE, EMA_FILE, EXP_FILE, NORM_STATS_FILE, TRAINER_STATE, CheckpointError,
                                 MissingCheckpointFile, check_manifest, read_json_file, refuse_custom_code)
 from ..data.errors import DexdataError
-from ..data.stats import NormStats
+from ..data.stats import NormStats, stats_file
+from ..config import DATASET_NAME
 from ..fields import from_dict, to_dict
 from .types import DatasetInfo, PolicyInfo
 
@@ -41,8 +44,10 @@ class Checkpoint:
         policy: the registered policy name (config.json).
         model: the policy config's fields (config.json).
         architecture: the towers' recorded architecture (None: built from model.vlm's names).
-        dataset: what the policy knows of its training data.
-        stats: the normalization statistics (norm_stats.json).
+        dataset: what the policy knows of its training data (the dataset it serves: the first one, or the one
+            :meth:`serving` picked).
+        stats: the normalization statistics of that dataset (norm_stats.json, or its norm_stats.<name>.json).
+        datasets: every dataset it trained on, in order, each with its statistics ([]: ``dataset`` alone).
     """
 
     folder: Path
@@ -54,6 +59,28 @@ class Checkpoint:
     architecture: dict[str, Any] | None
     dataset: DatasetInfo
     stats: NormStats
+    datasets: list[tuple[DatasetInfo, NormStats]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.datasets:
+            self.datasets = [(self.dataset, self.stats)]
+
+    def serving(self, dataset: str = "") -> Checkpoint:
+        """The checkpoint as it serves ``dataset``: the one of that name, or of that robot when one dataset has it
+        ("": the first dataset). ``dataset`` and ``stats`` become that dataset's; CheckpointError naming the
+        datasets otherwise."""
+        if not dataset:
+            return replace(self, dataset=self.datasets[0][0], stats=self.datasets[0][1])
+        named = [d for d in self.datasets if d[0].name == dataset]
+        if not named:
+            named = [d for d in self.datasets if d[0].robot == dataset]
+            if len(named) > 1:
+                raise CheckpointError(f"{self.exp_path}: {len(named)} datasets are of robot {dataset!r} "
+                                      f"({', '.join(d[0].name for d in named)}): name one of them")
+        if not named:
+            known = ", ".join(f"{d.name or '(unnamed)'} ({d.robot or 'no robot'})" for d, _ in self.datasets)
+            raise CheckpointError(f"{self.exp_path}: no dataset or robot {dataset!r} (it trained on {known})")
+        return replace(self, dataset=named[0][0], stats=named[0][1])
 
     @property
     def exp_path(self) -> Path:
@@ -81,12 +108,18 @@ class Checkpoint:
 
 
 def checkpoint_json(exp: str, exp_overrides: list[str], config: dict[str, Any], policy: str,
-                    architecture: dict[str, Any] | None, dataset: DatasetInfo) -> tuple[dict[str, Any], dict[str, Any]]:
+                    architecture: dict[str, Any] | None, dataset: DatasetInfo,
+                    datasets: list[DatasetInfo] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """(exp.json, config.json) of a checkpoint of an Exp (``config``: all its sections as plain JSON): the model
-    section goes to config.json, the others to exp.json."""
+    section goes to config.json, the others to exp.json; ``datasets`` (a run of several, the first ``dataset``)
+    goes to exp.json too."""
     sections = {k: v for k, v in config.items() if k != MODEL_SECTION}
-    return ({"exp": exp, "exp_overrides": list(exp_overrides), "config": sections, "dataset": to_dict(dataset)},
-            {"policy": policy, MODEL_SECTION: config[MODEL_SECTION], "architecture": architecture})
+    exp_json = {"exp": exp, "exp_overrides": list(exp_overrides), "config": sections, "dataset": to_dict(dataset)}
+    if datasets and len(datasets) > 1:
+        if to_dict(datasets[0]) != exp_json["dataset"]:
+            raise ValueError("checkpoint_json: datasets[0] must be the dataset")
+        exp_json["datasets"] = [to_dict(d) for d in datasets]
+    return exp_json, {"policy": policy, MODEL_SECTION: config[MODEL_SECTION], "architecture": architecture}
 
 
 def read_checkpoint(folder: str | Path, verify: bool = False) -> Checkpoint:
@@ -117,14 +150,39 @@ def read_checkpoint(folder: str | Path, verify: bool = False) -> Checkpoint:
     try:
         dataset = from_dict(DatasetInfo, _field(exp_json, "dataset", dict, exp_path), f"{exp_path}: dataset",
                             base=DatasetInfo.empty())
-        stats = NormStats.load(folder / NORM_STATS_FILE)
+        infos = _datasets(exp_json, dataset, exp_path)
+        datasets = []
+        for i, info in enumerate(infos):
+            path = folder / (NORM_STATS_FILE if len(infos) == 1 else stats_file(i, info.name))
+            stats = NormStats.load(path)
+            _check_dims(info, stats, exp_path, path, "dataset" if len(infos) == 1 else f"datasets[{i}]")
+            datasets.append((info, stats))
     except (DexdataError, ValueError) as e:
         raise CheckpointError(str(e)) from None
-    _check_dims(dataset, stats, exp_path, folder / NORM_STATS_FILE)
     return Checkpoint(folder=folder, exp=str(exp_json.get("exp") or ""), exp_overrides=overrides,
                       sections={k: v for k, v in config.items() if k != MODEL_SECTION}, policy=policy,
                       model=_field(model_json, MODEL_SECTION, dict, config_path), architecture=architecture,
-                      dataset=dataset, stats=stats)
+                      dataset=dataset, stats=datasets[0][1], datasets=datasets)
+
+
+def _datasets(exp_json: dict[str, Any], dataset: DatasetInfo, exp_path: Path) -> list[DatasetInfo]:
+    """exp.json's ``datasets`` (a run of several: each with a distinct name, the first equal to ``dataset``), else
+    ``[dataset]``."""
+    raw = exp_json.get("datasets")
+    if raw is None:
+        return [dataset]
+    if not isinstance(raw, list) or len(raw) < 2:
+        raise CheckpointError(f"{exp_path}: datasets must be a list of two or more datasets, got {raw!r:.80}")
+    infos = [from_dict(DatasetInfo, d, f"{exp_path}: datasets[{i}]", base=DatasetInfo.empty())
+             for i, d in enumerate(raw)]
+    names = [d.name for d in infos]
+    for i, name in enumerate(names):
+        if not name or not DATASET_NAME.fullmatch(name) or name in names[:i]:
+            raise CheckpointError(f"{exp_path}: datasets[{i}].name must be a distinct dataset name, got {name!r}")
+    if to_dict(infos[0]) != to_dict(dataset):
+        raise CheckpointError(f"{exp_path}: datasets[0] differs from dataset (the first dataset is the one "
+                              f"served by default: the two must be equal)")
+    return infos
 
 
 def _field(doc: dict[str, Any], key: str, kind: type, path: Path) -> Any:
@@ -137,7 +195,8 @@ def _field(doc: dict[str, Any], key: str, kind: type, path: Path) -> Any:
     return doc[key]
 
 
-def _check_dims(dataset: DatasetInfo, stats: NormStats, exp_path: Path, stats_path: Path) -> None:
+def _check_dims(dataset: DatasetInfo, stats: NormStats, exp_path: Path, stats_path: Path,
+                where: str = "dataset") -> None:
     """The dataset's dims agree with the statistics (``state_dim`` with the state ones, ``action_dim`` with the
     action ones), which must include the actions'."""
     if "action" not in stats.stats:
@@ -145,7 +204,7 @@ def _check_dims(dataset: DatasetInfo, stats: NormStats, exp_path: Path, stats_pa
     for key, name, dim in (("state", "state_dim", dataset.state_dim), ("action", "action_dim", dataset.action_dim),
                            ("stored_action", "action_dim", dataset.action_dim)):
         if key in stats.stats and stats.stats[key].dim != dim:
-            raise CheckpointError(f"{exp_path}: dataset.{name} is {dim}, but {stats_path} holds {key} statistics of "
+            raise CheckpointError(f"{exp_path}: {where}.{name} is {dim}, but {stats_path} holds {key} statistics of "
                                   f"{stats.stats[key].dim} dims: the two files do not belong together")
 
 

@@ -48,7 +48,9 @@ class Recipe(Protocol):
 
 def build_pipeline(action: ActionConfig, model: PolicyConfig, stats: NormStats, info: DatasetInfo) -> Pipeline:
     """Chunk -> DeltaActions -> Normalize -> PadDims (the stages shared by training and inference); an ``auto``
-    action mode is the one the dataset's action meaning calls for."""
+    action mode is the one the dataset's action meaning calls for. The dims go to the slots ``info`` records
+    (``action_index``, ``state_index``), else ``action.pad_index``'s, else the first ones (checkpoints saved before
+    the slots were recorded)."""
     mode = resolve_action_mode(action.mode, info.action_meaning, "exp.json dataset.action_meaning")
     if stats.action_mode != mode or stats.horizon != model.horizon:
         raise DexdataError(NORM_STATS_FILE, f"describes {stats.action_mode} actions over {stats.horizon} steps, "
@@ -64,7 +66,7 @@ def build_pipeline(action: ActionConfig, model: PolicyConfig, stats: NormStats, 
         DeltaActions(mode, info.non_delta_dims, info.periodic_dims, info.periodic_range),
         Normalize(stats.stats, action.norm_method, clip=action.clip,
                   keys=("state", "actions") if info.state_dim else ("actions",)),
-        PadDims(model.action_dim, action.pad_index or None),
+        PadDims(model.action_dim, info.action_index or action.pad_index or None, state_index=info.state_index or None),
     ])
 
 

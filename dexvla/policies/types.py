@@ -21,8 +21,9 @@ __all__ = ["ACTION_MEANINGS", "ActionChunk", "DatasetInfo", "Observation", "Poli
 
 @dataclass
 class DatasetInfo:
-    """What inference needs to know of the training data (a checkpoint's ``exp.json`` ``dataset``): camera names ->
-    jsonl keys in model order, dims, and which action dims are grippers (kept absolute) or angles (wrapped)."""
+    """What inference needs to know of the training data (a checkpoint's ``exp.json`` ``dataset``, and each entry of
+    ``datasets`` when it trained on several): camera names -> jsonl keys in model order, dims, which action dims are
+    grippers (kept absolute) or angles (wrapped), and where its dims sit in the model's padded vectors."""
 
     cameras: dict[str, str]
     state_dim: int
@@ -34,6 +35,10 @@ class DatasetInfo:
     controller: str = ""  # the controller that consumes them (twin datasets record it), e.g. "ee_abs"
     robot: str = ""
     camera_sizes: dict[str, list[int]] = field(default_factory=dict)  # camera name -> [height, width] recorded
+    name: str = ""  # the run's name of the dataset (data.datasets' name; what serving picks it by)
+    action_index: list[int] = field(default_factory=list)  # model slots of its action dims ([]: the first ones)
+    state_index: list[int] = field(default_factory=list)  # model slots of its state dims ([]: action_index)
+    prompts: list[str] = field(default_factory=list)  # its prompts (several datasets: a request's picks its stats)
 
     @classmethod
     def empty(cls) -> DatasetInfo:

@@ -48,3 +48,25 @@ def packet_bytes(path: Path) -> list[bytes]:
     """The bytes of every video packet, in file order."""
     with av.open(str(path)) as c:
         return [bytes(p) for p in c.demux(video=0) if p.size]
+
+
+def make_dual_arm_dataset(root: Path, episodes: int = 2, length: int = 20, size: tuple[int, int] = (32, 32),
+                          seed: int = 0) -> Path:
+    """A small procedural two-arm dataset (14 dims: left/x .. left/gripper, right/x .. right/gripper, as a twin's
+    ALOHA data names them), each arm one synthetic episode, written by the real writer."""
+    from dexvla.data.meta import CameraSpec, DatasetMeta
+    from dexvla.data.synthetic import STATE_NAMES, synthetic_episode
+    from dexvla.data.writer import DexdataWriter
+
+    names = [f"{arm}/{n}" for arm in ("left", "right") for n in STATE_NAMES]
+    meta = DatasetMeta(fps=10.0, robot="two_grippers", cameras=[CameraSpec("top", *size), CameraSpec("wrist", *size)],
+                       state_names=names, action_names=list(names), non_delta_dims=[6, 13])
+    with DexdataWriter(root, meta) as w:
+        for e in range(episodes):
+            left = synthetic_episode(np.random.default_rng([seed, e, 0]), length, size)
+            right = synthetic_episode(np.random.default_rng([seed, e, 1]), length, size)
+            with w.episode(meta={"seed": [seed, e]}) as ep:
+                for a, b in zip(left, right):
+                    ep.add_frame(images={"top": a["images"]["cam_high"], "wrist": b["images"]["cam_wrist"]},
+                                 state=np.r_[a["state"], b["state"]], prompt="hand the cube over")
+    return root

@@ -40,6 +40,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "code (auto_map), or when exp.json's dims disagree with norm_stats.json")
     p.add_argument("--mean-action", action="store_true",
                    help="serve the checkpoint's mean action instead of its model (the baseline to beat)")
+    p.add_argument("--dataset", default="", metavar="NAME",
+                   help="a checkpoint trained on several datasets: the one to serve, by its name or robot (default: "
+                        "the first); its dims, cameras and stats are what /v1/info announces and requests use")
     p.add_argument("--verify", action="store_true",
                    help="also check every file's sha256 against the checkpoint's manifest.json (reads the whole "
                         "folder); refuses a checkpoint saved without a manifest")
@@ -97,27 +100,30 @@ def load_servable(args: argparse.Namespace) -> Servable:
     """The policy ``args`` name: scripted, a checkpoint's mean action (neither loads torch) or its model."""
     upstream = getattr(args, "openpi_upstream", None)
     if upstream is not None:
-        if args.checkpoint is not None or args.mean_action or args.verify or args.scripted is not None:
+        if args.checkpoint is not None or args.mean_action or args.verify or args.scripted is not None or \
+                args.dataset:
             raise ValueError("--openpi-upstream serves no checkpoint: drop CHECKPOINT / --mean-action / --verify / "
-                             "--scripted")
+                             "--scripted / --dataset")
         from .openpi import OpenpiUpstream, UpstreamSpec
 
         return OpenpiUpstream(UpstreamSpec.from_json(upstream))
     if args.scripted is not None:
-        if args.checkpoint is not None or args.mean_action or args.verify:
-            raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action / --verify")
+        if args.checkpoint is not None or args.mean_action or args.verify or args.dataset:
+            raise ValueError("--scripted serves no checkpoint: drop CHECKPOINT / --mean-action / --verify / --dataset")
         return ScriptedPolicy.from_json(args.scripted)
     if args.checkpoint is None:
         raise ValueError("give a CHECKPOINT folder (or --scripted JSON)")
     if not args.checkpoint.is_dir():
         raise FileNotFoundError(f"{args.checkpoint}: not a checkpoint folder")
+    dataset = args.dataset
     if args.mean_action:
-        return MeanActionPolicy.from_checkpoint(args.checkpoint, verify=args.verify)
-    ck = read_checkpoint(args.checkpoint, verify=args.verify)  # a refusal before torch is imported (not after)
+        return MeanActionPolicy.from_checkpoint(args.checkpoint, verify=args.verify, dataset=dataset)
+    # refusals (of the folder, of --dataset) before torch is imported (not after)
+    ck = read_checkpoint(args.checkpoint, verify=args.verify).serving(dataset)
     from ..policies.runtime import Policy  # torch and transformers (~2 s, ~200 MB): only to serve a model
 
     return Policy.from_checkpoint(ck, device=args.device, seed=args.seed,
-                                  cuda_graphs=not args.no_cuda_graphs, verify=args.verify)
+                                  cuda_graphs=not args.no_cuda_graphs, verify=args.verify, dataset=dataset)
 
 
 def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:

@@ -157,11 +157,13 @@ class MeanActionPolicy:
         self.periodic = list(periodic or [])
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path, verify: bool = False) -> MeanActionPolicy:
+    def from_checkpoint(cls, folder: str | Path, verify: bool = False, dataset: str = "") -> MeanActionPolicy:
         """The mean action of a checkpoint that :func:`~dexvla.policies.checkpoint.read_checkpoint` passes (the same
         checks as a model's load: manifest, with ``verify`` every file's sha256, no custom code, dims that agree
-        with the norm stats); CheckpointError (one line) otherwise. No model is built, nor torch loaded."""
-        ck = read_checkpoint(folder, verify=verify)
+        with the norm stats); CheckpointError (one line) otherwise. No model is built, nor torch loaded.
+        ``dataset``: of a checkpoint trained on several, the one whose mean it answers (name or robot; "": the
+        first)."""
+        ck = read_checkpoint(folder, verify=verify).serving(dataset)
         info = ck.policy_info(policy="mean_action", model=f"mean action of {ck.folder.name}")
         stored = ck.stats.stats.get("stored_action")
         if stored is not None:

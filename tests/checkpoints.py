@@ -12,16 +12,19 @@ from typing import Any
 from dexvla.checkpoint_files import write_manifest
 
 
-def train_tiny_checkpoint(root: Path, policy: str = "oft", steps: int = 1) -> Path:
-    """Train ``steps`` steps of a tiny ``policy`` (oft or pi0) and return the checkpoint folder
-    (``root/run/checkpoint-<steps>``)."""
+def train_tiny_checkpoint(root: Path, policy: str = "oft", steps: int = 1, overrides: tuple[str, ...] = ()) -> Path:
+    """Train ``steps`` steps of a tiny ``policy`` (oft, pi0, pi05 or discrete; ``overrides``: ``--set`` assignments)
+    and return the checkpoint folder (``root/run/checkpoint-<steps>``)."""
     import torch
 
     from dexvla.data.synthetic import write_synthetic
-    from dexvla.exp import OFTExp, Pi0Exp
+    from dexvla.exp import DiscreteExp, OFTExp, Pi0Exp, Pi05Exp
+    from dexvla.fields import apply_override
 
     dataset = write_synthetic(root / "dataset", episodes=2, length=8, size=(32, 32), progress=False)
-    exp = {"oft": OFTExp, "pi0": Pi0Exp}[policy]()
+    exp = {"oft": OFTExp, "pi0": Pi0Exp, "pi05": Pi05Exp, "discrete": DiscreteExp}[policy]()
+    for assignment in overrides:
+        apply_override(exp, assignment)
     exp.data.dataset_path, exp.data.num_workers = str(dataset), 0
     t = exp.trainer
     t.output_dir, t.max_steps, t.save_every, t.batch_size, t.device = str(root / "run"), steps, steps, 2, "cpu"

@@ -12,6 +12,7 @@ from ..policies.discrete import DiscreteConfig
 from ..policies.memvla import MemVLAConfig
 from ..policies.oft import OFTConfig
 from ..policies.pi0 import Pi0Config
+from ..policies.pi05 import Pi05Config
 from ..train.dist import DistInfo, GroupedShardedSampler
 from .base import BaseExp, register_exp
 
@@ -60,6 +61,21 @@ class Pi0Exp(BaseExp):
     action: ActionConfig = field(default_factory=lambda: ActionConfig(mode="absolute", norm_method="zscore",
                                                                       clip=None))
     model: Pi0Config = field(default_factory=Pi0Config)
+
+
+@register_exp
+@dataclass
+class Pi05Exp(BaseExp):
+    """pi0.5: pi0's flow expert with the flow time through adaptive RMSNorm, the state as prompt tokens, the VLM
+    trained on FAST action tokens behind a gradient stop (knowledge insulation); quantile-normalized absolute
+    actions."""
+
+    name = "pi05"
+    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(
+        lr=2.5e-5, betas=[0.9, 0.95], weight_decay=1e-10, warmup_steps=1000))
+    action: ActionConfig = field(default_factory=lambda: ActionConfig(mode="absolute", norm_method="quantile",
+                                                                      clip=None))
+    model: Pi05Config = field(default_factory=Pi05Config)
 
 
 @register_exp

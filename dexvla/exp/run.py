@@ -3,8 +3,8 @@ hand it to the training machinery (:mod:`dexvla.train`: the loop, processes, che
 
 Stages in order: process setup -> dataset + norm stats -> tokenizer -> policy -> data pipeline +
 processor + loader -> optimizer + schedule (+ EMA) -> resume -> :func:`dexvla.train.loop.train_loop`.
-Rank 0 computes what every rank needs (norm stats, the tiny tokenizer) and writes it to the output
-folder first; the other ranks read it from there.
+Rank 0 computes what every rank needs (norm stats, the tiny tokenizer, a FAST policy's action vocabulary) and
+writes it to the output folder first; the other ranks read it from there.
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..data.stats import NORM_STATS_FILE, NormStats
+from ..models.fast import FAST_FILE, FastTokenizer, fit_on_dataset
 from ..models.tokenizer import load_tokenizer
 from ..policies.base import VLAPolicy
+from ..policies.registry import policy_for_config
 from ..policies.types import DatasetInfo
 from ..train import checkpoint as ckpt
 from ..train import dist
@@ -49,10 +51,23 @@ def _shared_setup(exp: BaseExp, info: dist.DistInfo) -> tuple[Any, NormStats, An
         tok_dir = out / TOKENIZER_DIR
         if not (tok_dir / "tokenizer_config.json").exists():
             exp.build_tokenizer(reader).save_pretrained(str(tok_dir))
+        fit_fast_tokens(exp, reader, stats, tok_dir)
     dist.barrier(info)
     stats = NormStats.load(out / NORM_STATS_FILE)
     tokenizer = load_tokenizer(out / TOKENIZER_DIR)
     return reader, stats, tokenizer, DatasetInfo.of(reader, exp.image_keys(reader))
+
+
+def fit_fast_tokens(exp: BaseExp, reader: Any, stats: NormStats, folder: Path) -> None:
+    """For a policy that reads FAST action tokens: fit their vocabulary on the dataset's chunks as the policy sees
+    them (the Exp's pipeline) into ``folder/fast_tokenizer.json``, unless one fitted with the same settings is there."""
+    cfg = policy_for_config(exp.model).fast_settings(exp.model)
+    if cfg is None:
+        return
+    if (folder / FAST_FILE).exists() and FastTokenizer.load(folder).fitted_as(cfg, exp.model.horizon):
+        return
+    pipeline = exp.build_pipeline(stats, DatasetInfo.of(reader, exp.image_keys(reader)))
+    fit_on_dataset(reader, pipeline, cfg, seed=exp.trainer.seed).save(folder)
 
 
 def run_training(exp: BaseExp, resume: bool = False) -> Path:

@@ -9,6 +9,11 @@ has the LLM's depth, KV-head count and head size, and its own (smaller) width an
 prefix runs once and its recorded keys/values serve all denoising steps (a KV cache); in training the
 same tensors carry gradients back into the VLM.
 
+Time conditioning. pi0 concatenates the flow time's embedding to each action token (its policy's business); pi0.5's
+expert takes it as ``cond`` [B, C] through adaptive RMSNorm (``cond_dim`` > 0): each layer's two norms scale and
+shift their output and gate the residual branch they feed by projections of ``cond``, and so does the final norm
+(no gate). The projections start at zero, so every layer starts as the identity (scale 1, shift 0, gate 0).
+
 Flow matching (t = 1 noise, t = 0 data): ``x_t = t * eps + (1 - t) * a``, target velocity
 ``u = eps - a``, ``t ~ Beta(1.5, 1) * 0.999 + 0.001``; sampling integrates ``dx = v dt`` from t = 1
 to 0 with ``steps`` Euler steps.
@@ -18,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 import torch.nn.functional as F
@@ -127,25 +132,64 @@ class RMSNorm(nn.Module):
         return (y * self.weight.float()).to(x.dtype)
 
 
+class AdaRMSNorm(nn.Module):
+    """RMSNorm whose scale and shift (and, ``gated``, the gate of the residual branch it feeds) are projections of a
+    conditioning vector; the projection starts at zero: scale 1, shift 0, gate 0."""
+
+    def __init__(self, dim: int, cond_dim: int, eps: float = 1e-6, gated: bool = True):
+        super().__init__()
+        self.eps = eps
+        self.parts = 3 if gated else 2
+        self.modulation = nn.Linear(cond_dim, self.parts * dim)
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(normalized x [B, S, dim], gate [B, 1, dim] or None) for x [B, S, dim] and cond [B, cond_dim]."""
+        y = x.float()
+        y = y * torch.rsqrt(y.pow(2).mean(-1, keepdim=True) + self.eps)
+        mods = self.modulation(cond)[:, None].float().chunk(self.parts, dim=-1)
+        y = y * (1 + mods[0]) + mods[1]
+        return y.to(x.dtype), (mods[2].to(x.dtype) if self.parts == 3 else None)
+
+
+def _norm(s: ExpertShape, cond_dim: int, gated: bool = True) -> nn.Module:
+    return AdaRMSNorm(s.hidden, cond_dim, s.rms_eps, gated) if cond_dim else RMSNorm(s.hidden, s.rms_eps)
+
+
+def _apply_norm(norm: nn.Module, x: torch.Tensor, cond: torch.Tensor | None) -> tuple[torch.Tensor, Any]:
+    """(normalized x, the residual gate or None) of a plain or adaptive norm."""
+    if isinstance(norm, AdaRMSNorm):
+        if cond is None:
+            raise ValueError("this expert is time-conditioned: pass its cond [B, cond_dim]")
+        return norm(x, cond)
+    return norm(x), None
+
+
+def _residual(x: torch.Tensor, branch: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
+    return x + branch if gate is None else x + gate * branch
+
+
 class ExpertLayer(nn.Module):
-    def __init__(self, s: ExpertShape):
+    def __init__(self, s: ExpertShape, cond_dim: int = 0):
         super().__init__()
         self.s = s
-        self.norm1 = RMSNorm(s.hidden, s.rms_eps)
+        self.norm1 = _norm(s, cond_dim)
         self.q = nn.Linear(s.hidden, s.heads * s.head_dim, bias=False)
         self.k = nn.Linear(s.hidden, s.kv_heads * s.head_dim, bias=False)
         self.v = nn.Linear(s.hidden, s.kv_heads * s.head_dim, bias=False)
         self.o = nn.Linear(s.heads * s.head_dim, s.hidden, bias=False)
-        self.norm2 = RMSNorm(s.hidden, s.rms_eps)
+        self.norm2 = _norm(s, cond_dim)
         self.gate = nn.Linear(s.hidden, s.intermediate, bias=False)
         self.up = nn.Linear(s.hidden, s.intermediate, bias=False)
         self.down = nn.Linear(s.intermediate, s.hidden, bias=False)
 
     def forward(self, x: torch.Tensor, prefix_kv: tuple[torch.Tensor, torch.Tensor],
-                rope: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
+                rope: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
+                cond: torch.Tensor | None = None) -> torch.Tensor:
         s = self.s
         b, n, _ = x.shape
-        h = self.norm1(x)
+        h, gate = _apply_norm(self.norm1, x, cond)
         q = self.q(h).view(b, n, s.heads, s.head_dim).transpose(1, 2)
         k = self.k(h).view(b, n, s.kv_heads, s.head_dim).transpose(1, 2)
         v = self.v(h).view(b, n, s.kv_heads, s.head_dim).transpose(1, 2)
@@ -157,33 +201,36 @@ class ExpertLayer(nn.Module):
             k = k.repeat_interleave(s.heads // s.kv_heads, dim=1)
             v = v.repeat_interleave(s.heads // s.kv_heads, dim=1)
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        x = x + self.o(att.transpose(1, 2).reshape(b, n, s.heads * s.head_dim))
-        h = self.norm2(x)
-        return x + self.down(F.silu(self.gate(h)) * self.up(h))
+        x = _residual(x, self.o(att.transpose(1, 2).reshape(b, n, s.heads * s.head_dim)), gate)
+        h, gate = _apply_norm(self.norm2, x, cond)
+        return _residual(x, self.down(F.silu(self.gate(h)) * self.up(h)), gate)
 
 
 class ActionExpert(nn.Module):
-    """The expert transformer over suffix embeddings [B, S, hidden] (see the module docstring)."""
+    """The expert transformer over suffix embeddings [B, S, hidden] (see the module docstring); ``cond_dim`` > 0
+    conditions every norm on a vector (adaptive RMSNorm)."""
 
-    def __init__(self, s: ExpertShape, gradient_checkpointing: bool = False):
+    def __init__(self, s: ExpertShape, gradient_checkpointing: bool = False, cond_dim: int = 0):
         super().__init__()
         self.shape = s
-        self.layers = nn.ModuleList(ExpertLayer(s) for _ in range(s.layers))
-        self.norm = RMSNorm(s.hidden, s.rms_eps)
+        self.layers = nn.ModuleList(ExpertLayer(s, cond_dim) for _ in range(s.layers))
+        self.norm = _norm(s, cond_dim, gated=False)
         self.gradient_checkpointing = gradient_checkpointing
 
     def forward(self, x: torch.Tensor, prefix_kv: list[tuple[torch.Tensor, torch.Tensor]],
-                rope: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
+                rope: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor,
+                cond: torch.Tensor | None = None) -> torch.Tensor:
         """``prefix_kv``: per layer (k, v) [B, kv_heads, P, hd]; ``rope``: cos/sin [B, S, hd] at the
-        suffix's positions; ``mask``: [B, 1, S, P + S] boolean (True = may attend)."""
+        suffix's positions; ``mask``: [B, 1, S, P + S] boolean (True = may attend); ``cond`` [B, cond_dim]: what a
+        conditioned expert's norms read."""
         if len(prefix_kv) != len(self.layers):
             raise ValueError(f"the expert has {len(self.layers)} layers, the prefix {len(prefix_kv)}")
         for layer, kv in zip(self.layers, prefix_kv):
             if self.gradient_checkpointing and self.training:
-                x = torch.utils.checkpoint.checkpoint(layer, x, kv, rope, mask, use_reentrant=False)
+                x = torch.utils.checkpoint.checkpoint(layer, x, kv, rope, mask, cond, use_reentrant=False)
             else:
-                x = layer(x, kv, rope, mask)
-        return self.norm(x)
+                x = layer(x, kv, rope, mask, cond)
+        return _apply_norm(self.norm, x, cond)[0]
 
 
 def sincos_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:

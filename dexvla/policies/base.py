@@ -21,6 +21,7 @@ from torch import nn
 from transformers import PreTrainedTokenizerBase
 
 from ..fields import Config
+from ..models.fast import FastConfig
 from ..models.tokenizer import IMAGE_PAD, add_special_tokens, token_id
 from ..models.vlm import DexboticVLM, VLMConfig, block_mask
 from .loss import Batch
@@ -76,6 +77,12 @@ class VLAPolicy(nn.Module):
     def prepare_tokenizer(cls, tokenizer: PreTrainedTokenizerBase, cfg: PolicyConfig) -> PreTrainedTokenizerBase:
         """Add the special tokens this policy needs (before building the model)."""
         return add_special_tokens(tokenizer)
+
+    @classmethod
+    def fast_settings(cls, cfg: PolicyConfig) -> FastConfig | None:
+        """The FAST settings when this policy reads FAST action tokens (training fits their vocabulary on the data's
+        chunks once per run and saves it with the tokenizer: :mod:`dexvla.models.fast`), else None."""
+        return None
 
     # ---- what subclasses implement
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
@@ -162,7 +169,7 @@ class VLAPolicy(nn.Module):
         return self.vlm(embeds, mask, mask_4d=mask_4d), mask
 
 
-POLICIES: dict[str, type[VLAPolicy]] = {}  # name -> class; dexvla.policies.registry imports (registers) all five
+POLICIES: dict[str, type[VLAPolicy]] = {}  # name -> class; dexvla.policies.registry imports (registers) all six
 
 
 def register_policy(cls: type[VLAPolicy]) -> type[VLAPolicy]:

@@ -1,37 +1,68 @@
-"""Discrete-token policy (OpenVLA / RT-2 style): every action dim becomes one of ``n_bins`` reserved
-tokens, the LLM predicts them one after another after the prompt.
+"""Discrete-token policy (OpenVLA / RT-2 style): the chunk becomes reserved action tokens that the LLM predicts
+one after another after the prompt, in one of two ways (``action_tokenizer``):
 
-Normalized actions (quantile statistics put q01..q99 at -1..1) are clipped to [-1, 1] and cut into
-``n_bins`` equal bins; a token decodes to its bin's centre, so a round trip is exact to half a bin
-(1 / n_bins). The chunk is ``horizon * action_dim`` tokens, step-major; padded dims and steps carry no
-loss. Logits are taken over the action tokens only, and decoding is greedy with a KV cache.
+- ``bins``: every action dim of every step is one of ``n_bins`` tokens. Normalized actions (quantile statistics
+  put q01..q99 at -1..1) are clipped to [-1, 1] and cut into ``n_bins`` equal bins; a token decodes to its bin's
+  centre, so a round trip is exact to half a bin (1 / n_bins). The chunk is ``horizon * action_dim`` tokens,
+  step-major; padded dims and steps carry no loss.
+- ``fast``: the chunk's FAST tokens (:mod:`dexvla.models.fast`: DCT, rounding, a BPE vocabulary fitted on the
+  training data) and an end token: a variable-length sequence of at most ``fast.max_tokens``, with the
+  next-token loss on every token of it. Only real dims are encoded and padded steps hold the last real step, so
+  padding never changes a target. Decoding stops at the end token (or the length limit) and FAST-decodes what
+  came, which always gives a chunk.
+
+Logits are taken over the action tokens only, and decoding is greedy with a KV cache.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 
 from transformers import PreTrainedTokenizerBase
 
+from ..models import fast as fast_tokens
+from ..models.fast import FastConfig
 from ..models.tokenizer import action_token_ids, add_special_tokens
 from ..models.vlm import new_cache, positions
+from .action_tokens import decode_fast, fast_loss, fast_targets, token_logits
 from .base import PolicyConfig, VLAPolicy, register_policy
 from .loss import Batch, masked_action_loss
+
+ACTION_TOKENIZERS = ("bins", "fast")
 
 
 @dataclass
 class DiscreteConfig(PolicyConfig):
-    """Discrete action tokens: each action dim of each step one of ``n_bins`` reserved tokens.
+    """Discrete action tokens: each action dim of each step one of ``n_bins`` reserved tokens, or FAST tokens.
 
     Args:
-        n_bins: bins (and reserved tokens) per action dim over the normalized range [-1, 1].
+        n_bins: bins (and reserved tokens) per action dim over the normalized range [-1, 1] (action_tokenizer bins).
+        action_tokenizer: how a chunk becomes tokens: bins (horizon x action_dim tokens of n_bins each) | fast (a
+            FAST sequence of at most fast.max_tokens and an end token; the vocabulary is fitted on the data once per
+            training run and saved with the checkpoint as fast_tokenizer.json).
+        fast: the FAST tokens' settings (dexvla.models.fast.FastConfig; used with action_tokenizer fast).
     """
 
     horizon: int = 1
     n_bins: int = 256
+    action_tokenizer: str = "bins"
+    fast: FastConfig = field(default_factory=FastConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.action_tokenizer not in ACTION_TOKENIZERS:
+            raise ValueError(f"model.action_tokenizer must be one of {', '.join(ACTION_TOKENIZERS)}, "
+                             f"got {self.action_tokenizer!r}")
+        if self.n_bins < 2:
+            raise ValueError(f"model.n_bins must be >= 2, got {self.n_bins}")
+
+    @property
+    def action_tokens(self) -> int:
+        """How many reserved action tokens the LLM needs: the bins, or the FAST vocabulary and its end token."""
+        return self.fast.vocab_size + 1 if self.action_tokenizer == "fast" else self.n_bins
 
 
 def encode_bins(actions: torch.Tensor, n_bins: int) -> torch.Tensor:
@@ -54,11 +85,19 @@ class DiscretePolicy(VLAPolicy):
     def __init__(self, cfg: DiscreteConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
         super().__init__(cfg, tokenizer, arch)
         self.n_bins = cfg.n_bins
-        self.token_start = action_token_ids(tokenizer, cfg.n_bins)[0]
+        self.n_tokens = cfg.action_tokens
+        self.token_start = action_token_ids(tokenizer, self.n_tokens)[0]
+        self.fast = None
+        if cfg.action_tokenizer == "fast":
+            self.fast = fast_tokens.required(tokenizer, cfg.fast, cfg.horizon, "model.action_tokenizer='fast'")
 
     @classmethod
     def prepare_tokenizer(cls, tokenizer: PreTrainedTokenizerBase, cfg: DiscreteConfig) -> PreTrainedTokenizerBase:
-        return add_special_tokens(tokenizer, n_bins=cfg.n_bins)
+        return add_special_tokens(tokenizer, n_bins=cfg.action_tokens)
+
+    @classmethod
+    def fast_settings(cls, cfg: DiscreteConfig) -> FastConfig | None:
+        return cfg.fast if cfg.action_tokenizer == "fast" else None
 
     @property
     def num_tokens(self) -> int:
@@ -68,11 +107,8 @@ class DiscretePolicy(VLAPolicy):
         return []
 
     def _bin_logits(self, hidden: torch.Tensor) -> torch.Tensor:
-        """Logits over the action tokens only: hidden [..., H] -> [..., n_bins]."""
-        head = self.vlm.llm.get_output_embeddings()
-        w = head.weight[self.token_start:self.token_start + self.n_bins]
-        b = head.bias[self.token_start:self.token_start + self.n_bins] if head.bias is not None else None
-        return F.linear(hidden, w, b)
+        """Logits over the action tokens only: hidden [..., H] -> [..., n_tokens]."""
+        return token_logits(self.vlm, hidden, self.token_start, self.n_tokens)
 
     @property
     def zero_bin(self) -> int:
@@ -80,6 +116,8 @@ class DiscretePolicy(VLAPolicy):
         return int(encode_bins(torch.zeros(()), self.n_bins))
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        if self.fast is not None:
+            return self._fast_forward(batch)
         embeds, mask = self.prefix(batch)
         actions = batch["actions"].to(self.device)
         b, t, d = actions.shape
@@ -98,9 +136,23 @@ class DiscretePolicy(VLAPolicy):
             acc = masked_action_loss((logits.argmax(-1) == bins).float().reshape(b, t, d), batch)
         return loss, {"token_acc": acc.detach()}
 
+    def _fast_forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """Next-token loss on the FAST sequence (and its end token) after the prompt."""
+        embeds, mask = self.prefix(batch)
+        targets = fast_targets(self.fast, batch, self.cfg.fast.max_tokens).to(self.device)
+        inputs = self.vlm.embed_tokens(targets[:, :-1].clamp(min=0) + self.token_start)
+        # after a row's end its inputs are filler: causal attention keeps them out of every real target's context
+        seq = torch.cat([embeds, inputs], dim=1)
+        full_mask = torch.cat([mask, torch.ones(targets[:, :-1].shape, dtype=torch.bool, device=self.device)], dim=1)
+        hidden = self.vlm(seq, full_mask)[:, mask.shape[1] - 1:]
+        loss, acc = fast_loss(self._bin_logits(hidden), targets)
+        return loss, {"token_acc": acc}
+
     @torch.no_grad()
     def predict(self, batch: Batch, generator: torch.Generator | None = None,
                 noise: torch.Tensor | None = None) -> torch.Tensor:
+        if self.fast is not None:
+            return self._fast_predict(batch)
         embeds, mask = self.prefix(batch)
         cache = new_cache(self.vlm.llm.config)
         hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
@@ -119,3 +171,24 @@ class DiscretePolicy(VLAPolicy):
             hidden = self.vlm.decode_step(self.vlm.embed_tokens(tok + self.token_start)[:, None], mask, pos, cache)
         bins = torch.stack(out, dim=1).reshape(-1, self.cfg.horizon, self.cfg.action_dim)
         return decode_bins(bins, self.n_bins)
+
+    def _fast_predict(self, batch: Batch) -> torch.Tensor:
+        """Greedy FAST tokens with the KV cache until every row gave its end token (or fast.max_tokens), decoded."""
+        embeds, mask = self.prefix(batch)
+        cache = new_cache(self.vlm.llm.config)
+        hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
+        pos = positions(mask)[:, -1:]
+        end = self.fast.end_id
+        done = torch.zeros(mask.shape[0], dtype=torch.bool, device=self.device)
+        out = []
+        for k in range(self.cfg.fast.max_tokens):
+            tok = torch.where(done, end, self._bin_logits(hidden[:, -1]).argmax(-1))
+            out.append(tok)
+            done = done | (tok == end)
+            if k == self.cfg.fast.max_tokens - 1 or bool(done.all()):
+                break
+            mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
+            pos = pos + 1
+            hidden = self.vlm.decode_step(self.vlm.embed_tokens(tok + self.token_start)[:, None], mask, pos, cache)
+        dims = batch.get("action_dim_mask")
+        return decode_fast(self.fast, torch.stack(out, dim=1), dims, self.cfg.action_dim).to(self.device)

@@ -20,13 +20,18 @@ def loss_weights(batch: Batch, shape: tuple[int, int, int], device: torch.device
     """[B, T, D] weights of the action loss: 1 on real dims (``action_dim_mask`` [B, D], from the PadDims stage) of
     real steps (not ``action_is_pad`` [B, T], from the Chunk stage). A batch without either mask is refused: a
     loss over padding would train silently on it."""
+    require_masks(batch)
+    b, t, d = shape
+    w = batch["action_dim_mask"].to(device, dtype)[:, None, :].expand(b, t, d)
+    return w * (~batch["action_is_pad"].to(device, torch.bool)).to(dtype)[:, :, None]
+
+
+def require_masks(batch: Batch) -> None:
+    """KeyError unless ``batch`` has both padding masks (a loss over padding would train silently on it)."""
     for key, stage in (("action_dim_mask", "PadDims"), ("action_is_pad", "Chunk")):
         if key not in batch:
             raise KeyError(f"the training batch lacks {key!r} (the {stage} stage of the data pipeline adds it): "
                            "the loss would count padded targets")
-    b, t, d = shape
-    w = batch["action_dim_mask"].to(device, dtype)[:, None, :].expand(b, t, d)
-    return w * (~batch["action_is_pad"].to(device, torch.bool)).to(dtype)[:, :, None]
 
 
 def masked_action_loss(err: torch.Tensor, batch: Batch) -> torch.Tensor:

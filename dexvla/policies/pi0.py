@@ -7,6 +7,9 @@ the suffix attending to the prefix's per-layer keys and values. Action tokens em
 together with the flow time (concatenated with a sine-cosine time embedding, then a 2-layer MLP); the
 expert's outputs at the action tokens are the predicted velocity. Inference: the prefix once, then
 ``flow_steps`` Euler steps of the expert alone.
+
+:class:`FlowExpertPolicy` holds what pi0 and pi0.5 (:mod:`dexvla.policies.pi05`) share: the prefix's keys and
+values, the suffix layout, the flow loss and the sampler.
 """
 
 from __future__ import annotations
@@ -54,21 +57,15 @@ class Pi0Config(PolicyConfig):
             raise ValueError("model.time_alpha and model.time_beta must be > 0")
 
 
-@register_policy
-class Pi0Policy(VLAPolicy):
-    name = "pi0"
-    config_class = Pi0Config
-    inpaints = True  # its sampler takes real-time chunking's guidance (dexvla.models.rtc)
+class FlowExpertPolicy(VLAPolicy):
+    """What pi0 and pi0.5 share: the VLM's per-layer keys and values of the bidirectional prefix, the suffix's block
+    layout, the flow-matching loss and the Euler sampler (guided by real-time chunking's prefix when the batch has
+    one). A subclass builds ``expert`` (an :class:`~dexvla.models.flow.ActionExpert`) and ``action_in``, and
+    implements ``_velocity`` and ``_state``."""
 
-    def __init__(self, cfg: Pi0Config, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
-        super().__init__(cfg, tokenizer, arch)
-        s = expert_shape(self.vlm.llm.config, cfg.expert_hidden, cfg.expert_intermediate)
-        self.expert = ActionExpert(s, gradient_checkpointing=cfg.gradient_checkpointing)
-        w, d = s.hidden, cfg.action_dim
-        self.state_in = nn.Linear(d, w)
-        self.action_in = nn.Linear(d, w)
-        self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
-        self.action_out = nn.Linear(w, d)
+    inpaints = True  # its sampler takes real-time chunking's guidance (dexvla.models.rtc)
+    expert: ActionExpert
+    action_in: nn.Linear
 
     def unused_parameters(self) -> list[nn.Parameter]:
         """Of the LLM's last layer the expert reads only keys and values: its queries, output projection
@@ -87,10 +84,14 @@ class Pi0Policy(VLAPolicy):
             self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))
         return kv.layers(self.expert.shape.head_dim), mask
 
+    def _suffix_state_tokens(self) -> int:
+        """How many state tokens open the suffix (a block of their own, before the actions)."""
+        return 0
+
     def _suffix_layout(self, prefix_mask: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         """The suffix queries' [B, 1, S, P + S] mask and their rotary tables."""
         b, p = prefix_mask.shape
-        n_state = int(self.cfg.use_state)
+        n_state = self._suffix_state_tokens()
         s = n_state + self.cfg.horizon
         valid = torch.cat([prefix_mask, torch.ones((b, s), dtype=torch.bool, device=self.device)], dim=1)
         idx = torch.arange(p + s, device=self.device)  # block starts built on the device: graph-safe
@@ -104,6 +105,62 @@ class Pi0Policy(VLAPolicy):
 
     def _dtype(self) -> torch.dtype:
         return self.action_in.weight.dtype
+
+    def _velocity(self, x: torch.Tensor, t: torch.Tensor, state: torch.Tensor, kv: list, mask: torch.Tensor,
+                  rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """The predicted velocity [B, T, D] (float32) of noisy actions ``x`` at flow times ``t`` [B]."""
+        raise NotImplementedError
+
+    def _state(self, batch: Batch) -> torch.Tensor:
+        """What ``_velocity`` reads of the batch's state."""
+        raise NotImplementedError
+
+    def _flow_loss(self, batch: Batch, kv: list, prefix_mask: torch.Tensor) -> torch.Tensor:
+        """The masked MSE of the predicted velocity at a random time of the flow from the batch's actions."""
+        actions = batch["actions"].to(self.device).float()
+        mask, rope = self._suffix_layout(prefix_mask)
+        noise = torch.randn_like(actions)
+        t = sample_time(actions.shape[0], self.device, alpha=self.cfg.time_alpha, beta=self.cfg.time_beta)
+        x_t, u = flow_target(actions, noise, t)
+        v = self._velocity(x_t.to(self._dtype()), t, self._state(batch), kv, mask, rope)
+        return masked_action_loss(F.mse_loss(v, u, reduction="none"), batch)
+
+    @torch.no_grad()
+    def predict(self, batch: Batch, generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        kv, pmask = self._prefix(batch)
+        mask, rope = self._suffix_layout(pmask)
+        state = self._state(batch)
+        b = pmask.shape[0]
+        if noise is None:
+            noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
+
+        def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self._velocity(x.to(self._dtype()), t, state, kv, mask, rope)
+
+        if "rtc_target" in batch:  # real-time chunking: inpaint from the previous chunk's executing prefix
+            return guided_euler_sample(velocity, noise, self.cfg.flow_steps, batch["rtc_target"],
+                                       batch["rtc_weights"])
+        return euler_sample(velocity, noise, self.cfg.flow_steps)
+
+
+@register_policy
+class Pi0Policy(FlowExpertPolicy):
+    name = "pi0"
+    config_class = Pi0Config
+
+    def __init__(self, cfg: Pi0Config, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
+        super().__init__(cfg, tokenizer, arch)
+        s = expert_shape(self.vlm.llm.config, cfg.expert_hidden, cfg.expert_intermediate)
+        self.expert = ActionExpert(s, gradient_checkpointing=cfg.gradient_checkpointing)
+        w, d = s.hidden, cfg.action_dim
+        self.state_in = nn.Linear(d, w)
+        self.action_in = nn.Linear(d, w)
+        self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
+        self.action_out = nn.Linear(w, d)
+
+    def _suffix_state_tokens(self) -> int:
+        return int(self.cfg.use_state)
 
     def _velocity(self, x: torch.Tensor, t: torch.Tensor, state: torch.Tensor, kv: list, mask: torch.Tensor,
                   rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
@@ -124,30 +181,5 @@ class Pi0Policy(VLAPolicy):
         return batch["state"].to(self.device, self._dtype())
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        actions = batch["actions"].to(self.device).float()
         kv, pmask = self._prefix(batch)
-        mask, rope = self._suffix_layout(pmask)
-        noise = torch.randn_like(actions)
-        t = sample_time(actions.shape[0], self.device, alpha=self.cfg.time_alpha, beta=self.cfg.time_beta)
-        x_t, u = flow_target(actions, noise, t)
-        v = self._velocity(x_t.to(self._dtype()), t, self._state(batch), kv, mask, rope)
-        loss = masked_action_loss(F.mse_loss(v, u, reduction="none"), batch)
-        return loss, {}
-
-    @torch.no_grad()
-    def predict(self, batch: Batch, generator: torch.Generator | None = None,
-                noise: torch.Tensor | None = None) -> torch.Tensor:
-        kv, pmask = self._prefix(batch)
-        mask, rope = self._suffix_layout(pmask)
-        state = self._state(batch)
-        b = pmask.shape[0]
-        if noise is None:
-            noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
-
-        def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self._velocity(x.to(self._dtype()), t, state, kv, mask, rope)
-
-        if "rtc_target" in batch:  # real-time chunking: inpaint from the previous chunk's executing prefix
-            return guided_euler_sample(velocity, noise, self.cfg.flow_steps, batch["rtc_target"],
-                                       batch["rtc_weights"])
-        return euler_sample(velocity, noise, self.cfg.flow_steps)
+        return self._flow_loss(batch, kv, pmask), {}

@@ -1,11 +1,11 @@
-"""Every policy, by name and by config type: importing this module imports the five policy modules, each of
+"""Every policy, by name and by config type: importing this module imports the six policy modules, each of
 which registers its class (:func:`dexvla.policies.base.register_policy`), so a lookup here always sees them all."""
 
 from __future__ import annotations
 
 from transformers import PreTrainedTokenizerBase
 
-from . import cogact, discrete, memvla, oft, pi0  # noqa: F401  (each registers its policy)
+from . import cogact, discrete, memvla, oft, pi0, pi05  # noqa: F401  (each registers its policy)
 from .base import POLICIES, PolicyConfig, VLAPolicy
 
 

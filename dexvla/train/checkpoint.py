@@ -40,6 +40,7 @@ from ..checkpoint_files import (CHECKPOINT_PREFIX, COMPLETE_MARKER, CONFIG_FILE,
                                 checkpoint_name, checkpoint_step, dotted, is_complete, latest_checkpoint,
                                 list_checkpoints, one_line, read_json_file, refuse_custom_code, write_manifest)
 from ..data.fsio import fsync_file, is_leftover, tmp_name
+from ..models.fast import save_attached
 from ..models.weights import load_model_weights, read_tensors, write_tensors  # noqa: F401  (re-exported)
 
 # the stems of trainer_state/<stem>.json (+ <stem>.safetensors for their tensors)
@@ -374,7 +375,8 @@ def save_checkpoint(
 
     ``model`` is an ``nn.Module``, unwrapped (no DDP ``module.`` prefix), or its state dict;
     ``model_config`` and ``exp_config`` are JSON-able dicts; ``tokenizer`` is anything with
-    ``save_pretrained`` (a ``transformers`` tokenizer); ``norm_stats`` a path to a ``norm_stats.json``
+    ``save_pretrained`` (a ``transformers`` tokenizer; the FAST action tokenizer it carries, :mod:`dexvla.models.fast`,
+    is written beside it as ``fast_tokenizer.json``); ``norm_stats`` a path to a ``norm_stats.json``
     to copy or the dict to write. With ``trainer_state`` (the default) ``trainer_state/`` holds what
     resuming needs: ``optimizer``, ``scheduler`` (an ``LRScheduler``; parts of its state JSON cannot
     hold are dropped), the RNG states (python, numpy's global one and ``generators``, torch CPU and
@@ -402,6 +404,7 @@ def save_checkpoint(
     try:
         if tokenizer is not None:  # first, so that none of its files can stand in for ours
             tokenizer.save_pretrained(str(tmp))
+            save_attached(tokenizer, tmp)  # the FAST action tokenizer it carries (fast_tokenizer.json), if any
         write_tensors(tmp / MODEL_FILE, _state_dict_of(model))
         _write_config(tmp / CONFIG_FILE, model_config, "model_config")
         _write_config(tmp / EXP_FILE, exp_config, "exp_config")

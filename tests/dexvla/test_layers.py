@@ -28,7 +28,8 @@ LEAVES = ("dexvla", "dexvla.fields", "dexvla.config", "dexvla.progress", "dexvla
 LAYERS = (("dexvla.data", "dexvla.checkpoint_files"), ("dexvla.models",), ("dexvla.policies",), ("dexvla.train",),
           ("dexvla.serve",), ("dexvla.exp",), ("dexvla.cli",))
 POLICY_MODULES = ("dexvla.policies.base", "dexvla.policies.registry", "dexvla.policies.cogact",
-                  "dexvla.policies.discrete", "dexvla.policies.memvla", "dexvla.policies.oft", "dexvla.policies.pi0")
+                  "dexvla.policies.discrete", "dexvla.policies.memvla", "dexvla.policies.oft", "dexvla.policies.pi0",
+                  "dexvla.policies.pi05")
 # what dostwins may import of dexvla (and, loaded with it, the leaves and package inits)
 FOR_DOSTWINS = ("dexvla.data", "dexvla.serve.client", "dexvla.serve.protocol", "dexvla.policies.types",
                 "dexvla.progress")

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dexvla.models.fast import FastTokenizer, attach, real_chunk
 from dexvla.models.tokenizer import train_tiny_tokenizer
 from dexvla.models.vlm import VLMConfig
 from dexvla.policies.base import PolicyConfig, VLAPolicy
@@ -29,6 +30,9 @@ def tiny_policy(name: str, seed: int = 0, **overrides: Any) -> tuple[VLAPolicy, 
     kw = {"vlm": VLMConfig(image_size=IMAGE), "horizon": 4, **TINY_HEADS.get(name, {}), **overrides}
     cfg: PolicyConfig = cls.config_class(**kw)
     tok = cls.prepare_tokenizer(_fresh_tokenizer(), cfg)
+    fast = cls.fast_settings(cfg)
+    if fast is not None:  # fitted on chunks like the ones batch() gives, as training fits it on the dataset's
+        attach(tok, FastTokenizer.fit(fast_chunks(cfg.horizon), fast))
     torch.manual_seed(seed)
     policy = build_policy(cfg, tok)
     proc = Processor(tok, ["main", "wrist"], policy.vlm.tokens_per_image, IMAGE)
@@ -55,9 +59,16 @@ def samples(n: int, seed: int = 0, dims: int = 7, horizon: int = 4, action_dim: 
             "actions": np.where(real, rng.uniform(-1, 1, (horizon, action_dim)), 0).astype(np.float32),
             "action_is_pad": np.arange(horizon) >= horizon - (i % 2),
             "action_dim_mask": real,
+            "state_dim_mask": real,
             "episode": i // 2, "frame": i % 2,
         })
     return out
+
+
+def fast_chunks(horizon: int, n: int = 64) -> list[np.ndarray]:
+    """What FAST encodes of the chunks of samples(n): their real dims, padded steps holding the last real one."""
+    return [real_chunk(s["actions"], s["action_dim_mask"], s["action_is_pad"])
+            for seed in range(n // 4) for s in samples(4, seed, horizon=horizon)]
 
 
 def batch(proc: Processor, n: int = 4, seed: int = 0, **kw: Any) -> dict[str, Any]:

@@ -85,11 +85,15 @@ def loss(policy, b) -> torch.Tensor:
         return policy(b)[0]
 
 
-@pytest.mark.parametrize("name", ["cogact", "discrete", "memvla", "oft", "pi0"])
-def test_padding_carries_no_loss(name):
+FAST = {"action_tokenizer": "fast"}  # the discrete policy with FAST action tokens
+
+
+@pytest.mark.parametrize("name, overrides", [("cogact", {}), ("discrete", {}), ("discrete", FAST), ("memvla", {}),
+                                             ("oft", {}), ("pi0", {}), ("pi05", {})])
+def test_padding_carries_no_loss(name, overrides):
     """The loss counts real dims of real steps only: with the batch's masks cleared (padded dims and steps made
     real) it changes, for every policy."""
-    policy, proc = tiny_policy(name)
+    policy, proc = tiny_policy(name, **overrides)
     policy = randomized(policy).eval()
     b = batch(proc, n=4)
     assert not b["action_dim_mask"].all() and b["action_is_pad"].any()  # the batch has both kinds of padding
@@ -98,12 +102,12 @@ def test_padding_carries_no_loss(name):
     assert base != loss(policy, {**b, "action_is_pad": torch.zeros_like(b["action_is_pad"])})
 
 
-@pytest.mark.parametrize("name", ["discrete", "oft"])
-def test_padded_targets_may_hold_anything(name):
-    """Where targets are not model inputs (regression, tokens of real dims), padded targets do not touch the loss.
-    (The flow and diffusion policies read noised targets as inputs: their padded dims are zeros by the data
-    pipeline, as in training.)"""
-    policy, proc = tiny_policy(name)
+@pytest.mark.parametrize("name, overrides", [("discrete", {}), ("discrete", FAST), ("oft", {})])
+def test_padded_targets_may_hold_anything(name, overrides):
+    """Where targets are not model inputs (regression, tokens of real dims; FAST tokens of the real dims with the
+    padded steps holding the last real one), padded targets do not touch the loss. (The flow and diffusion policies
+    read noised targets as inputs: their padded dims are zeros by the data pipeline, as in training.)"""
+    policy, proc = tiny_policy(name, **overrides)
     policy = randomized(policy).eval()
     b = batch(proc, n=4)
     junk = b["actions"].clone()

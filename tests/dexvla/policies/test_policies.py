@@ -11,7 +11,9 @@ from dexvla.policies.registry import policy_class
 
 from .helpers import batch, tiny_policy
 
-NAMES = ["discrete", "cogact", "oft", "pi0", "memvla"]
+NAMES = ["discrete", "cogact", "oft", "pi0", "memvla", "pi05"]
+# every policy, and the discrete policy with FAST action tokens: (name, config overrides)
+CASES = {**{n: (n, {}) for n in NAMES}, "discrete_fast": ("discrete", {"action_tokenizer": "fast"})}
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -24,9 +26,10 @@ def test_registry_knows_every_policy():
         policy_class("nope")
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_gradients_reach_every_trainable_parameter(name):
-    policy, proc = tiny_policy(name, **({"use_film": True} if name == "oft" else {}))
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_gradients_reach_every_trainable_parameter(case):
+    name, overrides = CASES[case]
+    policy, proc = tiny_policy(name, **overrides, **({"use_film": True} if name == "oft" else {}))
     loss, _ = policy(batch(proc))
     assert torch.isfinite(loss)
     loss.backward()
@@ -34,9 +37,10 @@ def test_gradients_reach_every_trainable_parameter(name):
     assert not missing, missing
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_predict_shape_and_determinism(name):
-    policy, proc = tiny_policy(name)
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_predict_shape_and_determinism(case):
+    name, overrides = CASES[case]
+    policy, proc = tiny_policy(name, **overrides)
     policy.eval()
     b = batch(proc, n=2)
     outs = []
@@ -48,10 +52,11 @@ def test_predict_shape_and_determinism(name):
     torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_loss_falls_on_one_batch(name):
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_loss_falls_on_one_batch(case):
+    name, overrides = CASES[case]
     torch.manual_seed(0)
-    policy, proc = tiny_policy(name)
+    policy, proc = tiny_policy(name, **overrides)
     b = batch(proc)
     opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
     losses = []

@@ -1,6 +1,7 @@
-"""The five policy Exp scripts: a tiny run of each (norm_stats, train, check, inference = a real server that
-answers a Dexbotic request) through the command-line interface, proving every config field of every Exp is
-read; and (slow) each policy's loss falls 10x within a few minutes on data collected in a twin."""
+"""The six policy Exp scripts (the discrete one also with FAST action tokens): a tiny run of each (norm_stats, train,
+check, inference = a real server that answers a Dexbotic request) through the command-line interface, proving every
+config field of every Exp is read; and (slow) each policy's loss falls 10x within a few minutes on data collected in
+a twin."""
 
 from __future__ import annotations
 
@@ -25,10 +26,13 @@ from ..twins import collect_twin
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 SCRIPTS = {"discrete": "discrete_pick_cube_exp.py", "cogact": "cogact_pick_cube_exp.py", "oft": "oft_pick_cube_exp.py",
-           "pi0": "pi0_pick_cube_exp.py", "memvla": "memvla_push_buttons_exp.py"}
+           "pi0": "pi0_pick_cube_exp.py", "memvla": "memvla_push_buttons_exp.py", "pi05": "pi05_pick_cube_exp.py",
+           "discrete_fast": "discrete_pick_cube_exp.py"}
+EXTRA = {"discrete_fast": ["model.action_tokenizer=fast"]}  # a variant's settings, in the tiny runs and the slow ones
 TINY = ["trainer.batch_size=4", "trainer.save_every=2", "trainer.log_every=1", "trainer.progress=false",
         "data.num_workers=0", "model.vlm.image_size=32", "inference.num_samples=2", "optimizer.warmup_steps=1"]
-TINY_MODEL = {"memvla": ["model.group_size=2"], "pi0": ["model.horizon=4"]}
+TINY_MODEL = {"memvla": ["model.group_size=2"], "pi0": ["model.horizon=4"], "pi05": ["model.horizon=4"],
+              "discrete_fast": ["model.fast.max_tokens=32"]}
 
 
 def exp_class(policy: str) -> type[BaseExp]:
@@ -53,7 +57,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def test_example_runs_and_reads_every_field(policy, twin_dataset, tmp_path, capsys):
     cls = exp_class(policy)
     common = [f"data.dataset_path={twin_dataset}", f"trainer.output_dir={tmp_path / 'run'}", "trainer.max_steps=2",
-              *TINY, *TINY_MODEL.get(policy, [])]
+              *TINY, *TINY_MODEL.get(policy, []), *EXTRA.get(policy, [])]
     with track_reads() as reads:
         assert cls.main(["--task", "norm_stats", *args(*common)]) == 0
         assert cls.main(["--task", "train", *args(*common)]) == 0
@@ -64,7 +68,7 @@ def test_example_runs_and_reads_every_field(policy, twin_dataset, tmp_path, caps
     assert result["samples"] == 2
     assert result["first_action_mae"] == pytest.approx(first_action_mae(result["checkpoint"], twin_dataset, 2),
                                                        rel=1e-5, abs=1e-6)
-    horizon = 4 if policy == "pi0" else cls().model.horizon
+    horizon = 4 if policy in ("pi0", "pi05") else cls().model.horizon
     action_dim = DexdataReader(twin_dataset).table(0).action.shape[1]
     assert response.shape == (horizon, action_dim) and np.isfinite(response).all()
     assert (tmp_path / "run" / "checkpoint-00000002" / "model.safetensors").exists()
@@ -151,7 +155,8 @@ def test_loss_falls_tenfold(policy, collected, tmp_path):
     task = "push_buttons" if policy == "memvla" else "pick_cube"
     out = tmp_path / "run"
     assert cls.main(["--task", "train", *args(f"data.dataset_path={collected[task]}", f"trainer.output_dir={out}",
-                                              "trainer.progress=false", "trainer.log_every=1")]) == 0
+                                              "trainer.progress=false", "trainer.log_every=1",
+                                              *EXTRA.get(policy, []))]) == 0
     losses = [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     first, last = sum(losses[:10]) / 10, sum(losses[-100:]) / 100  # the first 10 steps, the last 100
     assert last <= first / 10, f"{policy}: loss {first:.4f} -> {last:.4f}"

@@ -3,9 +3,10 @@
     python bench/mjwarp_parity.py --seeds 200 --out results_mjwarp_parity.json
 
 For each task: the scripted expert on seeds 0..N-1, once in lone twins on MuJoCo C (a process pool over the CPU
-cores) and once as the N worlds of one ``TwinBatch(backend="mjwarp")`` on the GPU (each world's expert on the
-host, as collection runs it). Reports both success rates, their difference in percentage points (goal: within 2),
-how many seeds agree, and the phase errors of seed 0's episode (tests/dostwins/sim/parity.py).
+cores) and once as the N worlds of one ``TwinBatch(backend="mjwarp")`` on the GPU (the worlds' experts one batched
+computation on the host, ``ExpertBatch``, as collection runs them). Reports both success rates, their difference in
+percentage points (goal: within 2), how many seeds agree, and the phase errors of seed 0's episode
+(tests/dostwins/sim/parity.py).
 """
 
 from __future__ import annotations

@@ -163,11 +163,13 @@ class _Attempt:
     rerun recording; :func:`run_episode` and the batched path step it the same way."""
 
     def __init__(self, cfg: CollectConfig, index: int, env: Any, obs: dict[str, Any], workdir: str,
-                 rrd: str | None = None):
+                 rrd: str | None = None, expert: bool = True):
+        """``expert``: this attempt runs its own expert (:meth:`act`); a batch's attempts are given the actions of
+        the batch's experts (:meth:`record`)."""
         self.cfg, self.index, self.env, self.obs = cfg, index, env, obs
         self.seed = cfg.seed + index
         self.t0 = time.perf_counter()
-        self.expert = env.expert()
+        self.expert = env.expert() if expert else None
         self.out = Path(workdir) / f"ep{index}"
         self.out.mkdir(parents=True, exist_ok=True)
         self.encoders = {v: VideoEncoder(self.out / f"{v}.mp4", size.width, size.height, env.task.control_hz)
@@ -184,7 +186,11 @@ class _Attempt:
 
     def act(self) -> np.ndarray:
         """The expert's next action, the current frame written and the state it is taken in kept."""
-        action = self.expert.act(self.env)
+        return self.record(self.expert.act(self.env))
+
+    def record(self, action: np.ndarray) -> np.ndarray:
+        """``action`` (the expert's for the current observation) taken: the current frame written and the state it
+        is taken in kept."""
         if self.recording is not None:
             self.recording.step(len(self.lines), self.obs, action)
         for v, enc in self.encoders.items():
@@ -247,15 +253,18 @@ def run_episode(cfg: CollectConfig, index: int, workdir: str, rrd: str | None = 
 def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | None = None
                 ) -> Iterator[dict[str, Any]]:
     """The episodes ``todo`` on ``cfg.worlds`` worlds of one :class:`dostwins.sim.TwinBatch` on ``cfg.backend``
-    (stepped together; a world that finishes takes the next episode), each result as :func:`run_episode`'s: an
-    exception in one world's episode (its reset, the expert, its recording) is that attempt's crash and its world
-    takes the next episode (:meth:`TwinBatch.step` with ``isolate``: also its controller's, task's or renderer's);
-    one in the batch's shared physics ends the run."""
+    (stepped together; a world that finishes takes the next episode; the worlds' experts one
+    :class:`~dostwins.tasks.batched_expert.ExpertBatch`), each result as :func:`run_episode`'s: an exception in one
+    world's episode (its reset, its expert's plan, its recording) is that attempt's crash and its world takes the next
+    episode (:meth:`TwinBatch.step` with ``isolate``: also its controller's, task's or renderer's); one in the batch's
+    shared physics or the batched experts' arithmetic ends the run."""
     from .sim import TwinBatch
+    from .tasks.batched_expert import ExpertBatch
 
     batch = TwinBatch(cfg.task, min(cfg.worlds, len(todo)), backend=cfg.backend, device=cfg.device,
                       robot=cfg.robot, controller=cfg.controller, views=cfg.views, image_size=cfg.image_size,
                       scene=cfg.scene, render_mode=cfg.render_mode)
+    experts = ExpertBatch(batch.worlds)
     queue, running = list(todo), {}
     try:
         while queue or running:
@@ -266,17 +275,19 @@ def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | No
                 errors = dict(batch.failed)
                 for w, o in obs.items():
                     try:
-                        running[w] = _Attempt(cfg, starts[w], batch.worlds[w], o, workdir, rrd)
+                        experts.begin(w)
+                        running[w] = _Attempt(cfg, starts[w], batch.worlds[w], o, workdir, rrd, expert=False)
                     except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
                         errors[w] = e
                 for w, e in errors.items():
                     yield _crashed(cfg, starts[w], e)
-            actions, crashed = {}, []
-            for w, attempt in running.items():
+            given, failed = experts.act(list(running))  # every world's expert at once; a world's plan may raise
+            actions, crashed = {}, [_given_up(running[w], e) for w, e in failed.items()]
+            for w in [w for w in running if w in given]:
                 try:
-                    actions[w] = attempt.act()
+                    actions[w] = running[w].record(given[w])
                 except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded; the run goes on
-                    crashed.append(_given_up(attempt, e))
+                    crashed.append(_given_up(running[w], e))
             for w in running.keys() - actions.keys():
                 del running[w]
             yield from crashed

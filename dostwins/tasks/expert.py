@@ -33,6 +33,19 @@ class Segment:
     hold: int = 0  # extra steps at the target (e.g. to let a grasp settle)
 
 
+@dataclass
+class SegmentPlan:
+    """A segment as planned when it starts: per arm the tool's start and goal poses (base frame), the steps of
+    the eased path between them (``steps``; step k of 1..steps is at ``smoothstep(k / steps)``), then ``hold``
+    steps at the goal, with the gripper commands ``grips``."""
+
+    starts: list[Pose]
+    goals: list[Pose]
+    steps: int
+    hold: int
+    grips: list[float]
+
+
 class Expert:
     def __init__(self, env: TwinEnv):
         self.env = env
@@ -67,7 +80,13 @@ class Expert:
         return not self.segments and self._path is None
 
     # ---- running
-    def _plan(self, seg: Segment) -> None:
+    def next_plan(self) -> SegmentPlan | None:
+        """The next segment planned from where the tools are now (its targets computed from the env's state),
+        taken off the queue; None when the queue is empty. :meth:`act` and a batch's experts
+        (:mod:`dostwins.tasks.batched_expert`) both step through the segments this way."""
+        if not self.segments:
+            return None
+        seg = self.segments.popleft()
         env = self.env
         targets = seg.targets(env) if callable(seg.targets) else seg.targets
         starts = [env.scene.binding.ee_pose(env.data, i) for i in range(len(targets))]
@@ -78,20 +97,23 @@ class Expert:
             n = max(n, math.ceil(np.linalg.norm(gp - sp) / (seg.speed * dt)),
                     math.ceil(quat_distance(sq, gq) / (seg.turn_speed * dt)))
         n += n // 3  # room for easing in and out (smoothstep: no velocity jump at either end)
+        return SegmentPlan(starts, goals, n, seg.hold, seg.grips)
+
+    def _plan(self, plan: SegmentPlan) -> None:
         path = []
-        for k in range(1, n + 1):
-            u = k / n
-            u = u * u * (3.0 - 2.0 * u)
-            path.append([(sp + (gp - sp) * u, _slerp(sq, gq, u)) for (sp, sq), (gp, gq) in zip(starts, goals,
+        for k in range(1, plan.steps + 1):
+            u = smoothstep(k / plan.steps)
+            path.append([(sp + (gp - sp) * u, _slerp(sq, gq, u)) for (sp, sq), (gp, gq) in zip(plan.starts, plan.goals,
                                                                                                  strict=True)])
-        path += [path[-1]] * seg.hold
-        self._path, self._i, self._grips = path, 0, seg.grips
+        path += [path[-1]] * plan.hold
+        self._path, self._i, self._grips = path, 0, plan.grips
 
     def act(self, env: TwinEnv) -> np.ndarray:
         if self._path is None or self._i >= len(self._path):
             self._path = None
-            if self.segments:
-                self._plan(self.segments.popleft())
+            plan = self.next_plan()
+            if plan is not None:
+                self._plan(plan)
         if self._path is None:  # plan finished: hold the last target (or where the tool is, if none)
             targets = self._hold or [env.scene.binding.ee_pose(env.data, i) for i in range(len(self._grips))]
         else:
@@ -101,6 +123,11 @@ class Expert:
                 self._path = None
         self._hold = targets
         return env.controller.action_for(env.data, targets, self._grips)
+
+
+def smoothstep(u: float | np.ndarray) -> float | np.ndarray:
+    """The eased fraction of a path at ``u`` in [0, 1] (zero slope at both ends)."""
+    return u * u * (3.0 - 2.0 * u)
 
 
 def _slerp(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:

@@ -9,6 +9,7 @@ import numpy as np
 from dostwins.env import TwinEnv
 from dostwins.scene.build import ROBOT_PREFIX
 from dostwins.sim import TwinBatch
+from dostwins.tasks.batched_expert import ExpertBatch
 
 # tolerances by phase: "free" until the robot first touches anything, "contact" after; float32 physics through
 # contacts drifts more than in free motion, and grasps amplify it. Measured on Warp's CPU device, 2026-12-17
@@ -63,15 +64,23 @@ def cpu_episode(task: str, seed: int, steps: int | None = None, **kw) -> Trace:
 
 
 def batch_episodes(batch: TwinBatch, seeds: list[int], steps: int | None = None) -> list[Trace]:
+    """World i's episode with seed ``seeds[i]``, every world's expert one :class:`ExpertBatch` (as collection runs
+    them)."""
     batch.reset(dict(enumerate(seeds)))
-    experts = [w.expert() for w in batch.worlds[: len(seeds)]]
+    experts = ExpertBatch(batch.worlds)
+    for i in range(len(seeds)):
+        experts.begin(i)
     rows: list[list] = [[] for _ in seeds]
     success = [False] * len(seeds)
     live = set(range(len(seeds)))
     for _ in range(steps or batch.worlds[0].task.horizon):
         if not live:
             break
-        out = batch.step({i: experts[i].act(batch.worlds[i]) for i in sorted(live)})
+        actions, failed = experts.act(sorted(live))
+        if failed:
+            i, e = next(iter(failed.items()))
+            raise RuntimeError(f"world {i}'s expert (seed {seeds[i]}) raised") from e
+        out = batch.step(actions)
         for i, (_obs, _r, term, trunc, info) in out.items():
             _record(batch.worlds[i], rows[i])
             success[i] = info["success"]

@@ -177,19 +177,20 @@ def test_an_evaluation_episode_that_raises_fails_alone_as_on_one_twin(tmp_path, 
 
 
 def test_a_collection_episode_whose_expert_raises_fails_alone_as_on_one_twin(tmp_path, monkeypatch):
-    """Episode 1's expert raises at its 6th action and episode 2's success check inside the batch's step at its 3rd:
-    each is logged as the one-twin path logs it, and the batch's other world records episode 0 as the run without
-    the fault does."""
+    """Episode 1's expert raises planning its first segment after step 5 (its task's code, which the lone expert and
+    the batch's experts run per world) and episode 2's success check inside the batch's step at its 3rd: each is
+    logged as the one-twin path logs it, and the batch's other world records episode 0 as the run without the fault
+    does."""
     from dostwins.tasks.expert import Expert
 
     kw = {"task": "pick_cube", "episodes": 3, "image_size": ImageSize(height=32, width=32)}
     collect(CollectConfig(**kw), tmp_path / "clean", progress=False)
-    act = Expert.act
+    next_plan = Expert.next_plan
 
-    def broken_act(self, env):
-        if _seed(env.rng) == 1 and env.steps == 5:
+    def broken_plan(self):
+        if _seed(self.env.rng) == 1 and self.env.steps >= 5:
             raise RuntimeError("no IK solution")
-        return act(self, env)
+        return next_plan(self)
 
     from dostwins.tasks.library import PickCube
 
@@ -200,7 +201,7 @@ def test_a_collection_episode_whose_expert_raises_fails_alone_as_on_one_twin(tmp
             raise ZeroDivisionError("no cube height")
         return success(self, env)
 
-    monkeypatch.setattr(Expert, "act", broken_act)
+    monkeypatch.setattr(Expert, "next_plan", broken_plan)
     monkeypatch.setattr(PickCube, "success", broken_success)
     collect(CollectConfig(**kw), tmp_path / "one", progress=False)
     rep = collect(CollectConfig(**kw, worlds=2), tmp_path / "batched", progress=False)

@@ -204,12 +204,12 @@ class Policy:
                     return st
         return self.stages[0]
 
-    def batch(self, observations: list[Observation], stages: list[DatasetStages] | None = None) -> dict[str, Any]:
+    def batch(self, observations: list[Observation]) -> dict[str, Any]:
         """The model batch for a list of observations (the training stages, minus the action targets), each through
-        its :meth:`stages_for` (or ``stages``). Where an observation carries a real-time chunking prefix (and the
-        model inpaints), the prefix goes through the same stages as training targets and becomes the batch's
-        ``rtc_target`` / ``rtc_weights``."""
-        stages = stages if stages is not None else [self.stages_for(o) for o in observations]
+        its :meth:`stages_for`. Where an observation carries a real-time chunking prefix (and the model inpaints),
+        the prefix goes through the same stages as training targets and becomes the batch's ``rtc_target`` /
+        ``rtc_weights``."""
+        stages = [self.stages_for(o) for o in observations]
         guided = self.model.inpaints and any(o.prefix is not None for o in observations)
         samples = []
         for obs, st in zip(observations, stages):
@@ -248,8 +248,8 @@ class Policy:
 
     @torch.no_grad()
     def act_batch(self, observations: list[Observation]) -> list[ActionChunk]:
-        stages = [self.stages_for(o) for o in observations]
-        batch = self.batch(observations, stages)
+        batch = self.batch(observations)
+        stages = [self.stages_for(o) for o in observations]  # (the ones the batch went through)
         pred = self._predict(batch).float().cpu().numpy()
         chunks = []
         for i, (obs, st) in enumerate(zip(observations, stages)):

@@ -4,7 +4,8 @@ hand it to the training machinery (:mod:`dexvla.train`: the loop, processes, che
 Stages in order: process setup -> dataset + norm stats -> tokenizer -> policy -> data pipeline +
 processor + loader -> optimizer + schedule (+ EMA) -> resume -> :func:`dexvla.train.loop.train_loop`.
 Rank 0 computes what every rank needs (norm stats, the tiny tokenizer, a FAST policy's action vocabulary) and
-writes it to the output folder first; the other ranks read it from there.
+writes it to the output folder first; the other ranks read it from there. Several datasets (``data.datasets``) each
+keep their stats and pipeline (:mod:`dexvla.exp.training_data`); checkpoints copy every dataset's stats file.
 """
 
 from __future__ import annotations
@@ -15,17 +16,18 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..data.stats import NORM_STATS_FILE, NormStats
-from ..models.fast import FAST_FILE, FastTokenizer, fit_on_dataset
+from ..data.stats import NORM_STATS_FILE
+from ..models.fast import FAST_FILE, FastTokenizer, dataset_chunks, fit_on_dataset
 from ..models.tokenizer import load_tokenizer
 from ..policies.base import VLAPolicy
 from ..policies.registry import policy_for_config
-from ..policies.types import DatasetInfo
 from ..train import checkpoint as ckpt
 from ..train import dist
 from ..train.compile import compile_blocks, wants_compile
 from ..train.loop import METRICS_FILE, LoopState, ResumableSampler, cut_metrics, train_loop
 from ..train.optim import EMA, make_optimizer, make_scheduler
+
+from .training_data import TrainingData, build_training_set
 
 if TYPE_CHECKING:  # the Exp's type only (it imports this module)
     from .base import BaseExp
@@ -39,35 +41,42 @@ def fsdp_units(policy: VLAPolicy) -> tuple[type, ...]:
     return tuple({type(block) for block in policy.blocks()})
 
 
-def _shared_setup(exp: BaseExp, info: dist.DistInfo) -> tuple[Any, NormStats, Any, DatasetInfo]:
-    """(reader, norm stats, tokenizer, dataset info), computed on rank 0 and read by the others."""
+def _shared_setup(exp: BaseExp, info: dist.DistInfo) -> tuple[TrainingData, Any]:
+    """(the datasets with their stats and infos, tokenizer), computed on rank 0 and read by the others."""
     out = exp.output_dir
-    reader = exp.open_dataset()
+    data = TrainingData.open(exp)
     if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        stats = exp.norm_stats(reader)
-        if not (out / NORM_STATS_FILE).exists():
-            stats.save(out / NORM_STATS_FILE)
+        data.write_stats(exp, out)
+        data.load(exp, out)
         tok_dir = out / TOKENIZER_DIR
         if not (tok_dir / "tokenizer_config.json").exists():
-            exp.build_tokenizer(reader).save_pretrained(str(tok_dir))
-        fit_fast_tokens(exp, reader, stats, tok_dir)
+            exp.build_tokenizer(data.readers).save_pretrained(str(tok_dir))
+        fit_fast_tokens(exp, data, tok_dir)
     dist.barrier(info)
-    stats = NormStats.load(out / NORM_STATS_FILE)
+    if not info.is_main:
+        data.load(exp, out)
     tokenizer = load_tokenizer(out / TOKENIZER_DIR)
-    return reader, stats, tokenizer, DatasetInfo.of(reader, exp.image_keys(reader))
+    return data, tokenizer
 
 
-def fit_fast_tokens(exp: BaseExp, reader: Any, stats: NormStats, folder: Path) -> None:
-    """For a policy that reads FAST action tokens: fit their vocabulary on the dataset's chunks as the policy sees
-    them (the Exp's pipeline) into ``folder/fast_tokenizer.json``, unless one fitted with the same settings is there."""
+def fit_fast_tokens(exp: BaseExp, data: TrainingData, folder: Path) -> None:
+    """For a policy that reads FAST action tokens: fit their vocabulary on the datasets' chunks as the policy sees
+    them (each dataset's pipeline; several datasets share ``fast.fit_chunks`` by weight) into
+    ``folder/fast_tokenizer.json``, unless one fitted with the same settings is there."""
     cfg = policy_for_config(exp.model).fast_settings(exp.model)
     if cfg is None:
         return
     if (folder / FAST_FILE).exists() and FastTokenizer.load(folder).fitted_as(cfg, exp.model.horizon):
         return
-    pipeline = exp.build_pipeline(stats, DatasetInfo.of(reader, exp.image_keys(reader)))
-    fit_on_dataset(reader, pipeline, cfg, seed=exp.trainer.seed).save(folder)
+    pipelines = [exp.build_pipeline(s, d) for s, d in zip(data.stats, data.infos)]
+    if not data.several:
+        fit_on_dataset(data.readers[0], pipelines[0], cfg, seed=exp.trainer.seed).save(folder)
+        return
+    total = sum(data.weights)
+    chunks = [c for r, p, w in zip(data.readers, pipelines, data.weights)
+              for c in dataset_chunks(r, p, max(1, round(cfg.fit_chunks * w / total)), exp.trainer.seed)]
+    FastTokenizer.fit(chunks, cfg).save(folder)
+    log.info("FAST tokens: fitted on %d chunks of %s", len(chunks), ", ".join(data.names))
 
 
 def run_training(exp: BaseExp, resume: bool = False) -> Path:
@@ -79,15 +88,13 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     if resume and resume_from is None:
         raise FileNotFoundError(f"--resume: no checkpoint under {out} (train without --resume to start fresh, or set "
                                 "trainer.output_dir to the run to continue)")
-    reader, stats, tokenizer, dinfo = _shared_setup(exp, info)
+    data, tokenizer = _shared_setup(exp, info)
 
     torch.manual_seed(exp.trainer.seed)  # the same initial weights on every rank
     policy = exp.build_policy(tokenizer).to(info.device)
     arch = policy.vlm.architecture()
-    pipeline = exp.build_pipeline(stats, dinfo)
-    processor = exp.build_processor(tokenizer, policy, list(dinfo.cameras.values()))
-    dataset = exp.build_dataset(reader, pipeline, processor, dinfo)
-    sampler = ResumableSampler(exp.build_sampler(reader, info))
+    dataset, base_sampler, processor = build_training_set(exp, data, tokenizer, policy, info)
+    sampler = ResumableSampler(base_sampler)
     loader = exp.build_loader(dataset, sampler, processor)
 
     optimizer = make_optimizer(policy, exp.optimizer)
@@ -120,7 +127,7 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     sharded = exp.trainer.strategy == "fsdp" and info.distributed
     if sharded:
         dist.log("fsdp: checkpoints hold full weights but not the sharded optimizer state")
-    exp_json, model_json = exp.checkpoint_json(dinfo, arch)
+    exp_json, model_json = exp.checkpoint_json(data.infos[0], arch, data.infos)
 
     def save(st: LoopState) -> Path:
         weights = full_state_dict(model, policy, info)
@@ -129,7 +136,8 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
             path = ckpt.save_checkpoint(
                 out, st.step, model=policy if weights is None else weights, model_config=model_json,
                 exp_config=exp_json,
-                tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, optimizer=None if sharded else optimizer,
+                tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, dataset_stats=data.checkpoint_stats(out),
+                optimizer=None if sharded else optimizer,
                 scheduler=scheduler,
                 ema_state=ema.state_dict(policy) if ema is not None else None, state=st.to_json(),
                 save_total_limit=exp.trainer.save_total_limit or None)
@@ -137,13 +145,14 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
 
     n_params = sum(p.numel() for p in policy.parameters())
     n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    what = f"{data.frames} frames" + (f" of {len(data.readers)} datasets" if data.several else "")
     dist.log(f"{model_json['policy']}: {n_params / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trained), "
-             f"{len(reader)} frames, {info.world_size} process(es) on {info.device}")
+             f"{what}, {info.world_size} process(es) on {info.device}")
     try:
         state = train_loop(model, policy, loader, sampler, optimizer, scheduler, exp.trainer, info, out, save, state,
                            ema=ema, callbacks=exp.callbacks())
     finally:
-        reader.close()  # (the loop stops the loader's workers)
+        data.close()  # (the loop stops the loader's workers)
     final = out / ckpt.checkpoint_name(state.step)
     dist.barrier(info)
     return final

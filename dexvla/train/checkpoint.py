@@ -24,6 +24,7 @@ the JSON names their key.
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import random
@@ -40,6 +41,7 @@ from ..checkpoint_files import (CHECKPOINT_PREFIX, COMPLETE_MARKER, CONFIG_FILE,
                                 checkpoint_name, checkpoint_step, dotted, is_complete, latest_checkpoint,
                                 list_checkpoints, one_line, read_json_file, refuse_custom_code, write_manifest)
 from ..data.fsio import fsync_file, is_leftover, tmp_name
+from ..data.stats import DATASET_STATS_GLOB
 from ..models.fast import save_attached
 from ..models.weights import load_model_weights, read_tensors, write_tensors  # noqa: F401  (re-exported)
 
@@ -363,6 +365,7 @@ def save_checkpoint(
     exp_config: dict,
     tokenizer: Any = None,
     norm_stats: str | Path | dict | None = None,
+    dataset_stats: Mapping[str, str | Path | dict] | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     scheduler: Any = None,
     ema_state: dict[str, torch.Tensor] | None = None,
@@ -377,7 +380,9 @@ def save_checkpoint(
     ``model_config`` and ``exp_config`` are JSON-able dicts; ``tokenizer`` is anything with
     ``save_pretrained`` (a ``transformers`` tokenizer; the FAST action tokenizer it carries, :mod:`dexvla.models.fast`,
     is written beside it as ``fast_tokenizer.json``); ``norm_stats`` a path to a ``norm_stats.json``
-    to copy or the dict to write. With ``trainer_state`` (the default) ``trainer_state/`` holds what
+    to copy or the dict to write; ``dataset_stats`` those of a run's further datasets: file name
+    (``norm_stats.<name>.json``, :func:`~dexvla.data.stats.stats_file`) -> path or dict. With
+    ``trainer_state`` (the default) ``trainer_state/`` holds what
     resuming needs: ``optimizer``, ``scheduler`` (an ``LRScheduler``; parts of its state JSON cannot
     hold are dropped), the RNG states (python, numpy's global one and ``generators``, torch CPU and
     every CUDA device), ``ema_state`` and ``state.json`` (``step``, ``epoch``, ``samples_seen`` and
@@ -410,6 +415,10 @@ def save_checkpoint(
         _write_config(tmp / EXP_FILE, exp_config, "exp_config")
         if norm_stats is not None:
             _write_norm_stats(tmp / NORM_STATS_FILE, norm_stats)
+        for name, stats in (dataset_stats or {}).items():
+            if not fnmatch.fnmatchcase(name, DATASET_STATS_GLOB) or "/" in name:
+                raise ValueError(f"dataset_stats: {name!r} is not a dataset's stats file name ({DATASET_STATS_GLOB})")
+            _write_norm_stats(tmp / name, stats)
         if trainer_state:
             _write_trainer_state(tmp / TRAINER_STATE, step, optimizer=optimizer, scheduler=scheduler,
                                  ema_state=ema_state, state=state, generators=generators)

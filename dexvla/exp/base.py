@@ -39,6 +39,7 @@ from ..config import (ActionConfig, DataConfig, DatasetEntry, InferenceConfig, O
                       TrainerConfig)
 from ..data.errors import DexdataError
 from ..data.meaning import DESCRIPTIONS, resolve_action_mode
+from ..data.layout import dataset_slots, describe_slots
 from ..data.meta import META_FILE
 from ..data.mixture import DatasetMix, WeightedSampler
 from ..data.stats import NORM_STATS_FILE, NormStats, compute_norm_stats, stats_file
@@ -160,8 +161,6 @@ class BaseExp(Config):
         """(action slots, state slots) of dataset ``index`` in the model's ``model.action_dim``-wide vectors: its
         entry's ``pad_index`` / ``state_index``, else ``action.pad_index``, else its arm layout from meta.json
         (:mod:`dexvla.data.layout`: one arm from slot 0, two arms one per half)."""
-        from ..data.layout import dataset_slots
-
         entries = self.data.entries()
         entry = entries[index] if index < len(entries) else None
         meta, table = reader.meta, reader.table(0)
@@ -185,8 +184,6 @@ class BaseExp(Config):
     def dataset_info(self, reader: DexdataReader, index: int = 0, several: bool = False) -> DatasetInfo:
         """What a checkpoint records of dataset ``index``: :meth:`DatasetInfo.of` its cameras, with its name and arm
         layout (:meth:`arm_layout`), and with ``several`` (a run of several datasets) its prompts."""
-        from ..data.layout import describe_slots
-
         entries = self._entries()
         action, state = self.arm_layout(reader, index)
         info = replace(DatasetInfo.of(reader, self.image_keys(reader, index)), name=entries[index].name,

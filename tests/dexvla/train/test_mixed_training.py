@@ -301,3 +301,22 @@ def test_fast_action_tokens_are_fitted_on_every_dataset(twin_data, tmp_path):
         policy = Policy.from_checkpoint(final, device="cpu", dataset=name)
         chunk = policy.act(observation(twin_data[name], policy.cameras))
         assert chunk.actions.shape == (HORIZON, dims)
+
+
+def test_a_mixed_run_resumes_bit_exact(twin_data, tmp_path):
+    """The weighted draws are a function of the seed and the epoch: a run interrupted after its checkpoint and
+    resumed trains on the same samples, every step's loss bit for bit."""
+    from .test_train import Interrupt, StopAt, losses
+
+    def run(out: Path, resume: bool = False, stop: int | None = None):
+        exp = mixed_exp(TinyCogACT, twin_data, out)
+        exp.trainer.max_steps, exp.trainer.save_every = 4, 2
+        if stop is not None:
+            exp.callbacks = lambda: [StopAt(stop)]
+        return exp.train(resume=resume)
+
+    run(tmp_path / "a")
+    with pytest.raises(Interrupt):
+        run(tmp_path / "b", stop=2)
+    run(tmp_path / "b", resume=True)
+    assert losses(tmp_path / "a") == losses(tmp_path / "b") and len(losses(tmp_path / "a")) == 4

@@ -320,3 +320,35 @@ def test_a_mixed_run_resumes_bit_exact(twin_data, tmp_path):
         run(tmp_path / "b", stop=2)
     run(tmp_path / "b", resume=True)
     assert losses(tmp_path / "a") == losses(tmp_path / "b") and len(losses(tmp_path / "a")) == 4
+
+
+@pytest.mark.slow
+def test_two_process_ddp_on_a_mix_matches_one_process(twin_data, tmp_path):
+    """``torchrun --nproc_per_node=2`` (gloo) on two datasets given by --set: the ranks take turns through the one
+    weighted sequence, so their union is the one process's batch of twice the size: the same losses."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    example = Path(__file__).resolve().parents[3] / "examples" / "oft_pick_cube_exp.py"
+    datasets = json.dumps([{"path": str(twin_data["pick_cube"])}, {"path": str(twin_data["aloha_handover"]),
+                                                                   "weight": 2, "image_keys": ["top", "right_wrist"]}])
+
+    def train(out: Path, batch: int, *launch: str) -> list[float]:
+        sets = ["data.dataset_path=", f"data.datasets={datasets}", f"trainer.output_dir={out}", "trainer.max_steps=2",
+                f"trainer.batch_size={batch}", "trainer.save_every=2", "trainer.log_every=1", "trainer.progress=false",
+                "data.num_workers=0", "model.vlm.image_size=32", "trainer.device=cpu"]
+        cmd = [sys.executable, *launch, str(example), "--task", "train", *[a for s in sets for a in ("--set", s)]]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert (out / "checkpoint-00000002" / "norm_stats.aloha_handover.json").is_file()
+        return [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    single = train(tmp_path / "one", 4)
+    ddp = train(tmp_path / "ddp", 2, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}")
+    assert ddp == pytest.approx(single, rel=1e-4)

@@ -155,6 +155,12 @@ class BaseExp(Config):
         entries = self.data.entries()
         own = list(entries[index].image_keys) if index < len(entries) else []
         names = own or self.data.image_keys or [c.key for c in reader.meta.cameras]
+        field_name = f"data.datasets[{index}].image_keys" if own else "data.image_keys"
+        known = [c.key for c in reader.meta.cameras] + [c.name for c in reader.meta.cameras]
+        missing = [n for n in names if n not in known]
+        if missing:
+            raise DexdataError(reader.root / META_FILE, f"no camera {missing[0]!r} ({field_name} names it); its "
+                                                        f"cameras are {[c.name for c in reader.meta.cameras]}")
         return [reader.meta.camera(n).key for n in names]
 
     def arm_layout(self, reader: DexdataReader, index: int = 0) -> tuple[list[int], list[int]]:

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from ..data.errors import DexdataError
 from ..data.mixture import DatasetMix, WeightedSampler
 from ..data.stats import NormStats
 from ..policies.base import VLAPolicy
@@ -71,17 +72,17 @@ class TrainingData:
 
     def load(self, exp: BaseExp, out: Path) -> None:
         """Every rank: the stats rank 0 wrote, and each dataset's info (its arm layout; its prompts when there are
-        several). Datasets that would give the model different numbers of views are refused."""
+        several). Datasets that would give the model different numbers of views are refused (DexdataError)."""
         self.stats = [NormStats.load(out / name) for name in self.files]
         self.infos = [exp.dataset_info(r, i, several=self.several) for i, r in enumerate(self.readers)]
         first = self.infos[0]
         for i, info in enumerate(self.infos[1:], start=1):
             if len(info.cameras) != len(first.cameras):
                 cams = ", ".join(c.name for c in self.readers[i].meta.cameras)
-                raise ValueError(f"data.datasets[{i}] ({self.readers[i].root}) gives the model {len(info.cameras)} "
-                                 f"views ({', '.join(info.cameras)}), data.datasets[0] {len(first.cameras)} "
-                                 f"({', '.join(first.cameras)}): set data.datasets[{i}].image_keys to "
-                                 f"{len(first.cameras)} of its cameras ({cams})")
+                raise DexdataError(f"data.datasets[{i}] ({self.readers[i].root})",
+                                   f"gives the model {len(info.cameras)} views ({', '.join(info.cameras)}), "
+                                   f"data.datasets[0] {len(first.cameras)} ({', '.join(first.cameras)}): set "
+                                   f"data.datasets[{i}].image_keys to {len(first.cameras)} of its cameras ({cams})")
 
     def checkpoint_stats(self, out: Path) -> dict[str, Path]:
         """The further datasets' stats files a checkpoint copies (the first's is its norm_stats.json)."""

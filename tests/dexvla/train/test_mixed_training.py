@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from dexvla.checkpoint_files import CheckpointError, write_manifest
+from dexvla.data.errors import DexdataError
 from dexvla.data.reader import DexdataReader
 from dexvla.data.stats import NormStats, compute_norm_stats
 from dexvla.exp import CogACTConfig, CogACTExp, DataConfig, OFTConfig, OFTExp, Pi0Config, Pi0Exp, TrainerConfig
@@ -244,11 +245,15 @@ def test_padded_slots_get_no_gradient(twin_data, tmp_path, cls):
 def test_datasets_giving_different_numbers_of_views_are_refused(twin_data, tmp_path):
     exp = mixed_exp(TinyCogACT, twin_data, tmp_path / "run")
     del exp.data.datasets[2]["image_keys"]
-    with pytest.raises(ValueError, match=r"data\.datasets\[2\] \(.*aloha_handover\) gives the model 3 views \(top, "
+    with pytest.raises(DexdataError, match=r"data\.datasets\[2\] \(.*aloha_handover\): gives the model 3 views \(top, "
                                          r"left_wrist, right_wrist\), data\.datasets\[0\] 2 \(front, wrist\): set "
                                          r"data\.datasets\[2\]\.image_keys to 2 of its cameras"):
         data = TrainingData.open(exp)
         data.write_stats(exp, tmp_path / "run")
+        data.load(exp, tmp_path / "run")
+    exp.data.image_keys = ["front", "wrist"]  # names every dataset must have: ALOHA's are others
+    with pytest.raises(DexdataError, match=r"aloha_handover/meta\.json: no camera 'front' \(data\.image_keys names "
+                                           r"it\); its cameras are \['top', 'left_wrist', 'right_wrist'\]"):
         data.load(exp, tmp_path / "run")
 
 

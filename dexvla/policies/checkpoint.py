@@ -66,17 +66,14 @@ class Checkpoint:
             self.datasets = [(self.dataset, self.stats)]
 
     def serving(self, dataset: str = "") -> Checkpoint:
-        """The checkpoint as it serves ``dataset``: the one of that name, or of that robot when one dataset has it
-        ("": the first dataset). ``dataset`` and ``stats`` become that dataset's; CheckpointError naming the
-        datasets otherwise."""
+        """The checkpoint as it serves ``dataset``: the one of that name, else the first of that robot ("": the
+        first dataset; a server of one robot's dataset also takes its other datasets' stats for their prompts:
+        :class:`~dexvla.policies.runtime.Policy`). ``dataset`` and ``stats`` become that dataset's; CheckpointError
+        naming the datasets when none is."""
         if not dataset:
             return replace(self, dataset=self.datasets[0][0], stats=self.datasets[0][1])
-        named = [d for d in self.datasets if d[0].name == dataset]
-        if not named:
-            named = [d for d in self.datasets if d[0].robot == dataset]
-            if len(named) > 1:
-                raise CheckpointError(f"{self.exp_path}: {len(named)} datasets are of robot {dataset!r} "
-                                      f"({', '.join(d[0].name for d in named)}): name one of them")
+        named = [d for d in self.datasets if d[0].name == dataset] or \
+            [d for d in self.datasets if d[0].robot == dataset]
         if not named:
             known = ", ".join(f"{d.name or '(unnamed)'} ({d.robot or 'no robot'})" for d, _ in self.datasets)
             raise CheckpointError(f"{self.exp_path}: no dataset or robot {dataset!r} (it trained on {known})")

@@ -133,8 +133,8 @@ def test_each_robot_is_served_with_its_own_dims_and_stats(twin_data, mixed_check
     with pytest.raises(CheckpointError, match=r"no dataset or robot 'ur5e' \(it trained on pick_cube \(panda\), "
                                               r"stack_cube \(panda\), aloha_handover \(aloha\)\)"):
         Policy.from_checkpoint(final, device="cpu", dataset="ur5e")
-    with pytest.raises(CheckpointError, match=r"2 datasets are of robot 'panda' \(pick_cube, stack_cube\)"):
-        Policy.from_checkpoint(final, device="cpu", dataset="panda")
+    by_robot = Policy.from_checkpoint(final, device="cpu", dataset="panda")  # the first of the robot's datasets
+    assert [st.info.name for st in by_robot.stages] == ["pick_cube", "stack_cube"]
 
     # the ALOHA dataset's stats file is what its chunks are denormalized with, and only its chunks
     edited = tmp_path / "edited"

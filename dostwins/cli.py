@@ -165,7 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--max-steps", type=int, default=d.max_steps,
                    help="cap every episode at N steps (default: the task's horizon)")
     q.add_argument("--mean-action", action="store_true", help="checkpoint: score its mean-action baseline instead")
-    q.add_argument("--device", default="auto", help="checkpoint: device to serve it on (default: auto)")
+    q.add_argument("--device", default="auto",
+                   help="checkpoint: device to serve it on, or to run it on with --in-process (default: auto)")
+    q.add_argument("--in-process", action="store_true",
+                   help="checkpoint (or --scripted): load the policy in this process (verified as the served one "
+                        "is) and ask it once per step for the chunks of every world that needs one, as one batch, "
+                        "instead of serving it in a child process; the episodes run as batches of twins (--worlds)")
     q.add_argument("--controller", default=d.controller, choices=list(CONTROLLERS),
                    help="override the controller the policy's info names (default: the info's, else "
                         f"{DEFAULT_CONTROLLER}; chunks that are not absolute run on its absolute form)")
@@ -390,6 +395,7 @@ def _eval(args: argparse.Namespace) -> int:
     from .eval import EvalConfig, ServerProcess, compare, evaluate, for_checkpoint, load_results, success_table
     from .eval.results import not_run_line
     from .eval.runner import META_FILE
+    from .eval.submission import checkpoint_args, checkpoint_identity, in_process
     from .eval.suites import SUITES
     from .folders import output_folder
 
@@ -430,6 +436,10 @@ def _eval(args: argparse.Namespace) -> int:
     if args.compare_with:
         print(f"error: unexpected arguments {' '.join(args.compare_with)}", file=sys.stderr)
         return 2
+    if args.in_process and (args.scripted is None and (openpi or args.submission.startswith(("http://", "https://")))):
+        print("error: --in-process loads a checkpoint folder (or --scripted) in this process, not a policy server's "
+              "URL", file=sys.stderr)
+        return 2
     if refusal := _ray_refusal(args):
         print(f"error: {refusal}", file=sys.stderr)
         return 2
@@ -445,7 +455,9 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"error: {out}: no evaluation to resume (no {META_FILE})", file=sys.stderr)
         return 2
     with output_folder(out):  # a run that fails before writing anything leaves no empty folder behind
-        if args.scripted is not None:
+        if args.scripted is not None and args.in_process:
+            server = submission = in_process(["--scripted", args.scripted])
+        elif args.scripted is not None:
             server = submission = ServerProcess(["--scripted", args.scripted], log_path=out / "server.log")
         elif args.submission.startswith(("http://", "https://")):
             submission = args.submission
@@ -458,6 +470,9 @@ def _eval(args: argparse.Namespace) -> int:
             server = submission = OpenpiSubmission(args.submission, args.suite, declared, controller=args.controller,
                                                    render_mode=args.render_mode, api_key=args.token,
                                                    log_path=out / "server.log")
+        elif args.in_process:
+            server = submission = in_process(checkpoint_args(args.submission, args.mean_action, args.device),
+                                             checkpoint_identity(args.submission, args.mean_action))
         else:
             server = submission = for_checkpoint(args.submission, mean_action=args.mean_action, device=args.device,
                                                  log_path=out / "server.log")

@@ -20,6 +20,10 @@ The twin's controller comes from the server's ``/v1/info``: the controller the a
 controller's ``absolute_form`` (``ee_delta`` -> ``ee_abs``). Its views are the policy's cameras, at the size
 they were recorded (``camera_sizes``).
 
+An :class:`~dostwins.eval.in_process.InProcessPolicy` (``--in-process``) is the same checkpoint loaded in this process:
+its episodes run as the worlds of batches of twins, and each step asks it once for the chunks of every world that
+needs one (:func:`_ask_in_process`), with the same records (``url`` ``in-process``), videos and resume.
+
 Resuming an evaluation whose episodes are all recorded starts no server: the results are summarized from
 the records and the policy ``eval.json`` recorded. Off a terminal progress is a plain line every ~10 s
 (:class:`dexvla.progress.Progress`).
@@ -48,11 +52,13 @@ from ..external import is_external
 from ..robots.controllers import DEFAULT_CONTROLLER, controller_class
 from ..tied import exit_with_parent
 from .results import append_record, horizon_reason, read_records, reason_kind, summarize, write_results
+from .in_process import InProcessPolicy, NeedChunk
 from .submission import ServerProcess, wait_healthy
 from .suites import Episode, get_suite
 
 log = logging.getLogger("dostwins.eval")
 META_FILE = "eval.json"
+IN_PROCESS = "in-process"  # the records' url of an in-process policy's episodes
 
 
 @dataclass
@@ -142,10 +148,14 @@ class EpisodeRun:
     record: the policy's failures become its ``failure``, a server that cannot be reached its ``infra_error``
     (so does one that goes away mid-episode unless ``owned``: the evaluator runs that server, so its death is the
     submission's crash). :func:`run_episode` and the batched path drive it the same way: :meth:`reachable`,
-    :meth:`start`, then :meth:`act` and :meth:`stepped` until either says the episode is over, :meth:`finish`."""
+    :meth:`start`, then :meth:`act` (:meth:`observe` then :meth:`ask`) and :meth:`stepped` until either says the
+    episode is over, :meth:`finish`. With ``policy`` (an :class:`InProcessPolicy`) the client is that policy's in
+    this process instead of a server's."""
 
-    def __init__(self, ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str, owned: bool = False):
+    def __init__(self, ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: str, owned: bool = False,
+                 policy: InProcessPolicy | None = None):
         self.ep, self.url, self.setup, self.cfg, self.out = ep, url, setup, cfg, out
+        self.policy = policy
         self.rec = _record(ep, url=url)
         self.t_start = time.perf_counter()
         self.lost = "failure" if owned else "infra_error"
@@ -161,7 +171,7 @@ class EpisodeRun:
 
     def reachable(self) -> bool:
         """Whether the server answers within ``connect_timeout``; if not, the record is final (``infra_error``)."""
-        if wait_healthy(self.url, self.cfg.connect_timeout, self.cfg.token):
+        if self.policy is not None or wait_healthy(self.url, self.cfg.connect_timeout, self.cfg.token):
             return True
         self.rec.update(infra_error=f"unreachable: no policy server answered at {self.url} within "
                                     f"{self.cfg.connect_timeout:g} s", wall_s=time.perf_counter() - self.t_start)
@@ -170,6 +180,9 @@ class EpisodeRun:
     def connect(self) -> bool:
         """The client of this episode's session; False (the record says why) when the server's info is unreadable."""
         cfg = self.cfg
+        if self.policy is not None:
+            self.client = self.policy.client(f"{self.ep.key}-{time.time_ns()}", cfg.scheme, cfg.replan)
+            return True
         try:
             self.client = DexClient(PolicyClient(self.url, cfg.token, cfg.step_timeout,
                                                  session=f"{self.ep.key}-{time.time_ns()}"), cfg.scheme,
@@ -200,11 +213,21 @@ class EpisodeRun:
 
     def act(self) -> np.ndarray | None:
         """The policy's action for the current observation; None when the episode is over (the record says why)."""
-        step, cfg = self.step, self.cfg
-        if step >= self.steps:
-            return None
-        if cfg.video:
+        return self.ask() if self.observe() else None
+
+    def observe(self) -> bool:
+        """Whether the episode goes on; if so, the current observation's frame is recorded (once per step)."""
+        if self.step >= self.steps:
+            return False
+        if self.cfg.video:
             self.frames.append(self.obs["images"][self.setup.views[0]])
+        return True
+
+    def ask(self) -> np.ndarray | None:
+        """The client's action for the current observation (:meth:`observe` first); None when the policy failed
+        (the record says why). An in-process policy's client may raise :class:`NeedChunk` (nothing changed: ask
+        again once the policy has answered the batch)."""
+        step, cfg = self.step, self.cfg
         t0 = time.perf_counter()
         try:
             action = self.client.act(self.obs)
@@ -296,27 +319,35 @@ def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -
 
 
 # ---------------------------------------------------------------------------------------------- a suite
-def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig | None = None,
+def evaluate(submission: str | ServerProcess | InProcessPolicy, out: str | Path, cfg: EvalConfig | None = None,
              progress: bool = True) -> dict[str, Any]:
-    """Evaluate a server URL or a :class:`ServerProcess` on ``cfg.suite``; resumes what ``out`` holds (with
-    nothing left to run, without starting or asking the server). Returns the results (also written to
-    ``out/results.json`` and ``out/report.html``). ``progress``: a bar on a terminal, a line every ~10 s
-    elsewhere, nothing when False. ``out`` is created once the server has answered."""
+    """Evaluate a server URL, a :class:`ServerProcess` or an :class:`InProcessPolicy` (its episodes run as the
+    worlds of batches of twins, every world's request of a step answered by one batch) on ``cfg.suite``; resumes
+    what ``out`` holds (with nothing left to run, without starting, loading or asking the policy). Returns the
+    results (also written to ``out/results.json`` and ``out/report.html``). ``progress``: a bar on a terminal, a
+    line every ~10 s elsewhere, nothing when False. ``out`` is created once the policy has answered."""
     from .report import write_report
 
     cfg = cfg or EvalConfig()
     out = Path(out)
     suite = get_suite(cfg.suite)
     episodes = suite.episodes(cfg.episodes, cfg.seed)
-    if any(is_external(e.task) for e in episodes) and (cfg.rrd or cfg.worlds > 1 or cfg.backend != "mujoco"):
+    local = submission if isinstance(submission, InProcessPolicy) else None
+    if local is not None and (cfg.workers > 1 or cfg.ray is not None):
+        raise ValueError(f"an in-process policy runs in the evaluator's process, not in {cfg.workers} worker "
+                         f"processes or on Ray: use --worlds for episodes at a time")
+    if any(is_external(e.task) for e in episodes) and (cfg.rrd or cfg.worlds > 1 or cfg.backend != "mujoco" or local):
         raise ValueError(f"suite {suite.name}: another project's benchmark runs in its own process, without rerun "
-                         f"recordings or batches of twins (drop --rrd / --worlds / --backend)")
+                         f"recordings, batches of twins or an in-process policy (drop --rrd / --worlds / --backend "
+                         f"/ --in-process)")
     server = submission if isinstance(submission, ServerProcess) else None
-    url = "" if server else str(submission)
+    url = IN_PROCESS if local else "" if server else str(submission)  # a server's: once it has started
     done = read_records(out)
     todo = [e for e in episodes if e.key not in done or done[e.key]["infra_error"]]
     info = None if todo else _recorded_policy(out)  # all recorded: the policy as its server announced it
-    if info is None:
+    if info is None and local is not None:
+        info = local.info()
+    elif info is None:
         url = server.ensure() if server else url
         if not wait_healthy(url, cfg.connect_timeout, cfg.token):
             raise ConnectionError(f"no policy server answers at {url}")
@@ -327,8 +358,8 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
     setup = twin_setup(info, cfg.controller, cfg.render_mode)
     meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
             "twin": setup.to_json(), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
-            "submission": server.identity if server else str(submission),
-            "backend": {"name": cfg.backend, "worlds": cfg.worlds}}
+            "submission": server.identity if server else local.identity if local else str(submission),
+            "backend": {"name": cfg.backend, "worlds": cfg.worlds, **({"in_process": True} if local else {})}}
     out.mkdir(parents=True, exist_ok=True)
     _check_same_evaluation(out, meta)
     log.info("%s: %d episodes, %d to run (%d done)", suite.name, len(episodes), len(todo), len(episodes) - len(todo))
@@ -347,10 +378,10 @@ def evaluate(submission: str | ServerProcess, out: str | Path, cfg: EvalConfig |
             gone.append(rec["key"])
 
     with bar:
-        batched = cfg.backend != "mujoco" or cfg.worlds > 1
+        batched = cfg.backend != "mujoco" or cfg.worlds > 1 or local is not None
         run = (_run_batched if batched else _run_ray if cfg.ray is not None else _run_serial if cfg.workers == 1
                else _run_pool)
-        for ep in run(todo, server, url, setup, cfg, out, finished, lambda: bool(gone)):
+        for ep in run(todo, server or local, url, setup, cfg, out, finished, lambda: bool(gone)):
             finished(_record(ep, url=url, infra_error=f"unreachable: not attempted, the policy server at {url} "
                                                       f"was unreachable at episode {gone[0]}"))
     records = [done[e.key] for e in episodes if e.key in done]
@@ -416,12 +447,15 @@ def _run_ray(todo, server, url, setup, cfg, out, finished, stopped) -> list[Epis
 def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
     """Runs ``todo`` as the worlds of :class:`dostwins.sim.TwinBatch` es (one per task, robot and scene, up to
     ``cfg.worlds`` episodes at a time on ``cfg.backend``), asking the policy for every world's action of a step at
-    once (a server's dynamic batching answers them together); returns the episodes not attempted. An exception in
-    one world's episode (its reset, the policy's answer, its controller, task checks and rendering inside the
-    batch's step, its record) is that episode's ``evaluator error``, as on the one-twin path, and its world takes
-    the next episode; one in the batch's shared physics ends the evaluation."""
+    once (a server's dynamic batching answers them together; an :class:`InProcessPolicy` as ``server`` answers
+    them as one batch); returns the episodes not attempted. An exception in one world's episode (its reset, the
+    policy's answer, its controller, task checks and rendering inside the batch's step, its record) is that episode's
+    ``evaluator error``, as on the one-twin path, and its world takes the next episode; one in the batch's shared
+    physics ends the evaluation."""
     from ..sim import TwinBatch
 
+    local = server if isinstance(server, InProcessPolicy) else None
+    server = None if local else server
     groups: dict[tuple, list[Episode]] = {}
     for ep in todo:
         groups.setdefault((ep.task, ep.robot, ep.scene), []).append(ep)
@@ -453,7 +487,7 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
                         left.remove(ep)
                         try:
                             run = EpisodeRun(ep, server.ensure() if server else url, setup, cfg, str(out),
-                                             server is not None)
+                                             server is not None or local is not None, local)
                             if not run.reachable():
                                 rec = run.rec
                             else:
@@ -477,7 +511,10 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
                         if stopped():
                             return left
                         continue
-                    asked = {w: pool.submit(r.act) for w, r in running.items()}
+                    if local is None:
+                        asked = {w: pool.submit(r.act) for w, r in running.items()}
+                    else:  # in process: every world that needs a chunk, then one batch, then those worlds again
+                        asked = _ask_in_process(running, local)
                     actions = {}
                     for w, fut in asked.items():
                         try:
@@ -516,6 +553,34 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
         finally:
             batch.close()
     return left
+
+
+def _ask_in_process(running: dict[int, EpisodeRun], policy: InProcessPolicy) -> dict[int, Future]:
+    """Every running world's action of this step, as futures (done), from one batch of the in-process ``policy``:
+    each world's client asked, those that need a chunk (:class:`NeedChunk`) asked again once the batch of their
+    requests (and of the background ones made meanwhile) is answered; their episodes' policy time takes the batch's."""
+    out: dict[int, Future] = {}
+    waiting = []
+    for w, run in running.items():
+        fut = out[w] = Future()
+        try:
+            if not run.observe():
+                fut.set_result(None)
+                continue
+            fut.set_result(run.ask())
+        except NeedChunk:
+            waiting.append(w)
+        except Exception as e:  # noqa: BLE001 - the caller records it as that episode's evaluator error
+            fut.set_exception(e)
+    seconds = policy.answer()
+    for w in waiting:
+        run = running[w]
+        run.policy_s += seconds
+        try:
+            out[w].set_result(run.ask())
+        except Exception as e:  # noqa: BLE001 - the caller records it as that episode's evaluator error
+            out[w].set_exception(e)
+    return out
 
 
 def _evaluator_error(ep: Episode, e: Exception) -> dict[str, Any]:

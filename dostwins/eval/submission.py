@@ -1,5 +1,6 @@
-"""What is evaluated: the URL of a running policy server, or a checkpoint folder the evaluator serves in a
-process of its own (``python -m dexvla serve``), restarting it when it dies."""
+"""What is evaluated: the URL of a running policy server, a checkpoint folder the evaluator serves in a process of its
+own (``python -m dexvla serve``), restarting it when it dies, or the same checkpoint loaded in the evaluator's process
+(:class:`~dostwins.eval.in_process.InProcessPolicy`, ``--in-process``)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from pathlib import Path
 from dexvla.serve.client import PolicyClient
 
 from ..tied import spawn_tied, stop_group
+from .in_process import InProcessPolicy
 
 log = logging.getLogger("dostwins.eval")
 EXIT_REFUSED = 2  # `dexvla serve`'s exit status for bad arguments or a refused checkpoint
@@ -109,18 +111,35 @@ def _last_error(text: str) -> str:
     return lines[-1][len("error: "):].strip() if lines else ""
 
 
-def for_checkpoint(folder: str | Path, mean_action: bool = False, device: str = "auto",
-                   log_path: Path | None = None) -> ServerProcess:
-    """The server of a submitted checkpoint folder. It is served with ``--verify``: every file's sha256 must
-    match the checkpoint's manifest.json (a checkpoint saved without one is refused), checked again at every
-    restart; a refused checkpoint is a ValueError naming the file (the server's one-line error)."""
+def checkpoint_args(folder: str | Path, mean_action: bool = False, device: str = "auto") -> list[str]:
+    """What ``dexvla serve`` is given for a submitted checkpoint folder (``--verify``: every file's sha256 must match
+    the checkpoint's manifest.json, and a checkpoint saved without one is refused), served or loaded in process."""
     folder = Path(folder)
     if not (folder / "exp.json").exists():
         raise FileNotFoundError(f"{folder}: not a checkpoint folder (no exp.json)")
-    args = [str(folder), "--device", device, "--verify"] + (["--mean-action"] if mean_action else [])
-    proc = ServerProcess(args, log_path=log_path)
-    proc.identity = str(folder.resolve()) + (" --mean-action" if mean_action else "")  # the device is not part of it
+    return [str(folder), "--device", device, "--verify"] + (["--mean-action"] if mean_action else [])
+
+
+def checkpoint_identity(folder: str | Path, mean_action: bool = False) -> str:
+    """What an evaluation folder records as a checkpoint submission (the device, and whether it runs in process,
+    are not part of it)."""
+    return str(Path(folder).resolve()) + (" --mean-action" if mean_action else "")
+
+
+def for_checkpoint(folder: str | Path, mean_action: bool = False, device: str = "auto",
+                   log_path: Path | None = None) -> ServerProcess:
+    """The server of a submitted checkpoint folder (:func:`checkpoint_args`), checked again at every restart; a
+    refused checkpoint is a ValueError naming the file (the server's one-line error)."""
+    proc = ServerProcess(checkpoint_args(folder, mean_action, device), log_path=log_path)
+    proc.identity = checkpoint_identity(folder, mean_action)
     return proc
+
+
+def in_process(args: list[str], identity: str | None = None) -> InProcessPolicy:
+    """The policy of the ``dexvla serve`` arguments ``args`` (:func:`checkpoint_args`, or ``["--scripted", JSON]``)
+    loaded in this process by the same code, checked the same way; ``identity``: the served one's (default the
+    arguments, as :class:`ServerProcess` records them)."""
+    return InProcessPolicy(args, identity if identity is not None else " ".join(args))
 
 
 def wait_healthy(url: str, timeout: float, token: str = "") -> bool:

@@ -37,6 +37,11 @@ FOR_DOSTWINS = ("dexvla.data", "dexvla.serve.client", "dexvla.serve.protocol", "
 # serves it in the training process for the twin evaluation to query: the policy runtime (with the models it
 # builds) and the server, inside on_checkpoint. Nothing of training or of the Exp layer.
 FOR_THE_CALLBACK = ("dexvla.policies.runtime", "dexvla.serve.server")
+# dostwins.eval.in_process (`dostwins eval --in-process`) loads a submission as `dexvla serve` loads it (serve.cli's
+# load_servable) and answers the twins' requests with it in the evaluator's process (a stateful policy through the
+# server's InferenceQueue), inside its functions. The same rule as the callback's.
+IN_PROCESS = {"dostwins.eval.callback": FOR_THE_CALLBACK, "dostwins.eval.in_process": ("dexvla.serve.cli",
+                                                                                       "dexvla.serve.server")}
 NOT_FOR_THE_CALLBACK = ("dexvla.train", "dexvla.exp", "dexvla.cli")
 # third-party packages a module below serving must not load for nothing
 TORCH_FREE = ("dexvla.config", "dexvla.fields", "dexvla.policies.types", "dexvla.checkpoint_files",
@@ -84,7 +89,7 @@ def bare_packages() -> set[str]:
 def loaded() -> dict[str, list[str]]:
     """module -> the project modules importing it loads (each in a process of its own)."""
     names = module_names("dexvla") + module_names("dostwins")
-    extra = {"dostwins.eval.callback": list(FOR_THE_CALLBACK)}  # what its on_checkpoint imports when it runs
+    extra = {m: list(v) for m, v in IN_PROCESS.items()}  # what their functions import when they run
     r = subprocess.run([sys.executable, str(HELPER), json.dumps(names), json.dumps(extra)], capture_output=True,
                        text=True, timeout=600, cwd=REPO)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -131,7 +136,7 @@ def test_dostwins_takes_only_the_allowed_parts_of_dexvla(loaded):
         for m in mods:
             if not within(m, "dexvla") or m in LEAVES or m in bare:
                 continue
-            if module == "dostwins.eval.callback":
+            if module in IN_PROCESS:
                 ok = not any(within(m, p) for p in NOT_FOR_THE_CALLBACK)
             else:
                 ok = any(within(m, p) for p in FOR_DOSTWINS)
@@ -139,14 +144,15 @@ def test_dostwins_takes_only_the_allowed_parts_of_dexvla(loaded):
                 problems.append(f"{module} loads {m}")
     for path in sorted((REPO / "dostwins").rglob("*.py")):
         module = ".".join(path.relative_to(REPO).with_suffix("").parts)
-        allowed = FOR_DOSTWINS + (FOR_THE_CALLBACK if module == "dostwins.eval.callback" else ())
+        allowed = FOR_DOSTWINS + IN_PROCESS.get(module, ())
         for node in ast.walk(parse_file(path)):
             targets = [a.name for a in node.names] if isinstance(node, ast.Import) else \
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
             problems += [f"{path.relative_to(REPO)}:{node.lineno} imports {t}" for t in targets
                          if within(t, "dexvla") and not any(within(t, p) for p in allowed)]
     assert not problems, "\n".join(problems)
-    assert set(FOR_THE_CALLBACK) <= set(loaded["dostwins.eval.callback"])
+    for module, imports in IN_PROCESS.items():
+        assert set(imports) <= set(loaded[module])
 
 
 def test_the_torch_free_modules_load_no_torch():

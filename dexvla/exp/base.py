@@ -172,8 +172,9 @@ class BaseExp(Config):
         meta, table = reader.meta, reader.table(0)
         a_dim, s_dim = int(table.action.shape[1]), int(table.state.shape[1])
         width = self.model.action_dim
+        own = entry is not None and bool(entry.pad_index)
         where = f"data.datasets[{index}]" if self.data.datasets else "action"
-        explicit = list(entry.pad_index if entry and entry.pad_index else self.action.pad_index)
+        explicit = list(entry.pad_index if own else self.action.pad_index)
         try:
             action = explicit or dataset_slots(a_dim, width, meta.action_names or (), meta.non_delta_dims)
             if entry and entry.state_index:
@@ -184,7 +185,12 @@ class BaseExp(Config):
                 state = dataset_slots(s_dim, width, meta.state_names or (),
                                       meta.non_delta_dims if s_dim == a_dim else ())
         except DexdataError as e:
-            raise DexdataError(reader.root / META_FILE, f"{e.args[-1]}: set {where}.pad_index") from None
+            raise DexdataError(reader.root / META_FILE, f"{e.message}: set {where}.pad_index") from None
+        for slots, dim, name in ((action, a_dim, f"{where if own else 'action'}.pad_index"),
+                                 (state, s_dim, f"data.datasets[{index}].state_index")):
+            if len(slots) != dim or max(slots, default=-1) >= width:
+                raise DexdataError(reader.root / META_FILE, f"{name} {slots} does not place its {dim} dims in the "
+                                                            f"model's {width} slots (model.action_dim)")
         return action, state
 
     def dataset_info(self, reader: DexdataReader, index: int = 0, several: bool = False) -> DatasetInfo:

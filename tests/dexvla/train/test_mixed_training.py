@@ -357,3 +357,17 @@ def test_two_process_ddp_on_a_mix_matches_one_process(twin_data, tmp_path):
     single = train(tmp_path / "one", 4)
     ddp = train(tmp_path / "ddp", 2, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}")
     assert ddp == pytest.approx(single, rel=1e-4)
+
+
+def test_a_dataset_s_slots_can_be_set_and_bad_ones_are_refused(twin_data, tmp_path):
+    exp = mixed_exp(TinyCogACT, twin_data, tmp_path / "run")
+    exp.data.datasets[1]["pad_index"] = list(range(8, 15))  # stack_cube's arm in the right half, its state too
+    data = TrainingData.open(exp)
+    data.write_stats(exp, tmp_path / "run")
+    data.load(exp, tmp_path / "run")
+    assert [(i.action_index, i.state_index) for i in data.infos] == [
+        (PANDA, PANDA), (list(range(8, 15)), list(range(8, 15))), (ALOHA, ALOHA)]
+    exp.data.datasets[2]["pad_index"] = PANDA
+    with pytest.raises(DexdataError, match=r"aloha_handover/meta\.json: data\.datasets\[2\]\.pad_index \[0, 1, 2, 3, "
+                                           r"4, 5, 6\] does not place its 14 dims in the model's 16 slots"):
+        data.load(exp, tmp_path / "run")

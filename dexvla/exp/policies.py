@@ -65,14 +65,12 @@ class Pi0Exp(BaseExp):
 
 @register_exp
 @dataclass
-class Pi05Exp(BaseExp):
+class Pi05Exp(Pi0Exp):
     """pi0.5: pi0's flow expert with the flow time through adaptive RMSNorm, the state as prompt tokens, the VLM
-    trained on FAST action tokens behind a gradient stop (knowledge insulation); quantile-normalized absolute
-    actions."""
+    trained on FAST action tokens behind a gradient stop (knowledge insulation); pi0's optimizer, quantile-normalized
+    absolute actions."""
 
     name = "pi05"
-    optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(
-        lr=2.5e-5, betas=[0.9, 0.95], weight_decay=1e-10, warmup_steps=1000))
     action: ActionConfig = field(default_factory=lambda: ActionConfig(mode="absolute", norm_method="quantile",
                                                                       clip=None))
     model: Pi05Config = field(default_factory=Pi05Config)

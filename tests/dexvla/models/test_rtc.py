@@ -53,9 +53,11 @@ def test_guidance_pulls_the_masked_actions_to_the_target_and_leaves_the_rest_alo
     torch.testing.assert_close(guided_euler_sample(gaussian_velocity, noise, 10, target, torch.zeros(1)), free)
 
 
-def test_a_tiny_pi0_inpaints_its_frozen_prefix():
+@pytest.mark.parametrize("name", ["pi0", "pi05"])
+def test_a_tiny_flow_policy_inpaints_its_frozen_prefix(name):
     torch.manual_seed(0)
-    policy, proc = tiny_policy("pi0")
+    policy, proc = tiny_policy(name)
+    assert policy.inpaints
     policy.eval()
     b = batch(proc, n=2)
     noise = torch.randn(2, 4, 16, generator=torch.Generator().manual_seed(1))

@@ -10,8 +10,9 @@ segments, whose targets are computed from that world's state when a segment star
 arrays over the worlds: where each world is in its segment (step, length, start and goal poses, gripper commands,
 the pose it holds), the eased path poses (lerp and slerp), the tools' measured poses, and the action the controller
 takes for the targets (``ee_abs``: the pose with Euler angles relative to home; ``ee_delta``: the clipped step from
-the commanded pose). The actions equal a lone expert's (:meth:`Expert.act`) to float rounding. Controllers without a
-batched form (``joint``, whose actions are differential IK solutions, one QP per world) are asked per world
+the commanded pose; ``joint``: the differential IK's solutions, every world's solved together by
+:class:`~dostwins.robots.batched_ik.BatchedIK`). The actions equal a lone expert's (:meth:`Expert.act`) to float
+rounding. A controller without a batched form (or a robot whose IK ``BatchedIK`` does not take) is asked per world
 (``action_for``), the rest still batched.
 """
 
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..robots.batched_ik import BatchedIK, supports
 from .expert import Expert, SegmentPlan, smoothstep
 
 if TYPE_CHECKING:
@@ -60,6 +62,9 @@ class ExpertBatch:
         self.held = np.zeros(W, bool)  # hold_p/hold_q are set (a target was given before)
         self.grips = np.ones((W, A))
         self._actions: Callable[[ExpertBatch, list[int]], np.ndarray] | None = _BATCHED.get(first.controller.name)
+        self._ik: BatchedIK | None = None  # the joint controller's: every world's IK
+        if first.controller.name == "joint" and not supports(first.controller.ik):
+            self._actions = None  # a robot whose IK BatchedIK does not take: each world's own
 
     def begin(self, world: int) -> None:
         """World ``world`` starts an episode (it was reset): its task's plan, from the start."""
@@ -180,7 +185,23 @@ def _ee_delta(batch: ExpertBatch, ids: list[int]) -> np.ndarray:
     return _pack(np.concatenate([d, r], axis=-1), batch.grips[ids])
 
 
-_BATCHED = {"ee_abs": _ee_abs, "ee_delta": _ee_delta}  # controllers with a batched action_for
+def _joint(batch: ExpertBatch, ids: list[int]) -> np.ndarray:
+    """``JointPositionController.action_for``: the arm joint positions each world's IK solves for its targets (all
+    worlds' :meth:`RobotIK.solve` at once, :class:`~dostwins.robots.batched_ik.BatchedIK`), arm by arm with the
+    gripper commands."""
+    if batch._ik is None:
+        batch._ik = BatchedIK([e.controller.ik for e in batch.envs])
+    arms = batch.envs[ids[0]].scene.binding.arms
+    q_arms = np.stack([batch.envs[w].scene.binding.joint_positions(batch.envs[w].data) for w in ids])
+    q = batch._ik.solve(q_arms, batch.hold_p[ids], batch.hold_q[ids], worlds=ids)
+    parts, i = [], 0
+    for a, arm in enumerate(arms):
+        parts += [q[:, i: i + arm.n], batch.grips[ids, a: a + 1]]
+        i += arm.n
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+_BATCHED = {"ee_abs": _ee_abs, "ee_delta": _ee_delta, "joint": _joint}  # controllers with a batched action_for
 
 
 def _norm(v: np.ndarray) -> np.ndarray:

@@ -61,7 +61,7 @@ def lockstep(task: str, controller: str, seeds: list[int], late: dict[int, int] 
 @pytest.mark.parametrize("task,controller", [
     ("pick_cube", "ee_abs"), ("stack_cube", "ee_abs"), ("push_buttons", "ee_delta"), ("aloha_handover", "ee_abs"),
     ("aloha_handover", "ee_delta"), ("set_plates", "ee_abs"), ("fruits_in_basket", "ee_abs"), ("pick_cube", "joint"),
-    ("stack_cube", "joint")])
+    ("stack_cube", "joint"), ("aloha_handover", "joint"), ("push_buttons", "joint")])
 def test_batched_experts_act_as_lone_ones_over_whole_episodes(task, controller):
     """Two worlds of different seeds, the second starting 7 steps late: different segments at every step."""
     assert lockstep(task, controller, [3, 8], late={1: 7}) > 7

@@ -238,9 +238,10 @@ def _q_block(c: np.ndarray) -> np.ndarray:
 def _jlog(T: np.ndarray) -> np.ndarray:
     """(..., 6, 6): mink's ``T.jlog()``, the right Jacobian inverse at ``log T`` (= the left one at ``-log T``)."""
     x = -_log(T)
-    Jinv = _so3_ljacinv(x[..., 3:])
-    out = np.zeros(x.shape[:-1] + (6, 6))
-    out[..., :3, :3] = out[..., 3:, 3:] = Jinv
-    out[..., :3, 3:] = -Jinv @ _q_block(x) @ Jinv
+    with np.errstate(divide="ignore", invalid="ignore"):  # turns too small for the formulas: replaced below
+        Jinv = _so3_ljacinv(x[..., 3:])
+        out = np.zeros(x.shape[:-1] + (6, 6))
+        out[..., :3, :3] = out[..., 3:, 3:] = Jinv
+        out[..., :3, 3:] = -Jinv @ _q_block(x) @ Jinv
     small = (x[..., 3:] ** 2).sum(-1) < EPS
     return np.where(small[..., None, None], np.eye(6), out)

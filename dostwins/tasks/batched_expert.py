@@ -50,6 +50,7 @@ class ExpertBatch:
         self.ref_conj = self.ref_quats * CONJ
         self.experts: list[Expert | None] = [None] * W
         self.active = np.zeros(W, bool)  # on a segment's path (else holding)
+        self.planned = np.zeros(W, bool)  # every segment of the plan taken (holding the last target from now on)
         self.k = np.zeros(W, np.int64)  # the path step taken next
         self.steps = np.ones(W, np.int64)  # the eased steps of the segment
         self.length = np.zeros(W, np.int64)  # steps + hold
@@ -69,7 +70,7 @@ class ExpertBatch:
     def begin(self, world: int) -> None:
         """World ``world`` starts an episode (it was reset): its task's plan, from the start."""
         self.experts[world] = self.envs[world].expert()
-        self.active[world] = self.held[world] = False
+        self.active[world] = self.held[world] = self.planned[world] = False
         self.k[world] = self.length[world] = 0
         self.grips[world] = 1.0
 
@@ -79,7 +80,7 @@ class ExpertBatch:
         failed: dict[int, Exception] = {}
         acting = np.zeros(len(self.envs), bool)
         acting[list(worlds)] = True
-        for w in np.flatnonzero(acting & (~self.active | (self.k >= self.length))):  # a segment ended: the next
+        for w in np.flatnonzero(acting & ~self.planned & (~self.active | (self.k >= self.length))):  # the next segment
             self.active[w] = False
             try:
                 plan = self.experts[w].next_plan()
@@ -89,6 +90,8 @@ class ExpertBatch:
                 continue
             if plan is not None:
                 self._start(int(w), plan)
+            else:
+                self.planned[w] = True
         on = acting & self.active
         if on.any():  # on a path: the eased pose of this step (computed for every world, kept for those)
             u = smoothstep(np.minimum(self.k + 1, self.steps) / self.steps)[:, None]

@@ -11,14 +11,17 @@ along the camera's forward axis), a surface point with unit normal n seen from t
 with L the unit vector towards the light (``-dir`` for a directional light), H = normalize(L + V), V the unit
 vector towards the eye, att = 1 / (a0 + a1 d + a2 d^2) and spot = max(-L.dir, 0)^exponent inside the cutoff cone
 (0 outside) for a spot light (1 and 1 for a directional one); the sum plus ``emission * rgb`` (plus 0.3 * rgb when
-the scene has no light at all) is clamped to [0, 1] per channel. MuJoCo evaluates this at the vertices of its
-meshes (Gouraud shading); the rasterizer evaluates it at each splat, which is finer. Importing this module does
-not load MuJoCo (the rasterizer reads its constants).
+the scene has no light at all) is clamped to [0, 1] per channel. MuJoCo evaluates this at the vertices of the
+triangles it draws and interpolates the colours across each triangle (Gouraud shading); :class:`Gouraud` holds
+such vertices and, per splat, the triangle it lies on, so that the rasterizer shades splats the same way (splats
+without one are lit at their own centre). Importing this module does not load MuJoCo (the rasterizer reads its
+constants).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -122,3 +125,56 @@ def shade(rgb: np.ndarray, points: np.ndarray, normals: np.ndarray, materials: n
         out += att * (rgb * (r[L_AMB:L_AMB + 3] + np.maximum(ndl, 0.0) * r[L_DIFF:L_DIFF + 3])
                       + spec * r[L_SPEC:L_SPEC + 3])
     return np.clip(out, 0.0, 1.0)
+
+
+@dataclass
+class Gouraud:
+    """Gouraud shading of splats lying on triangles: the lighting vertices (each in its body's frame, with the
+    normal MuJoCo shades it with, the colour material (its geom's rgb) and material) and, per splat, the three
+    vertices of its triangle, the barycentric coordinates of vertices 1 and 2 at the splat's centre and their
+    gradients in the body frame (per metre). A splat's colour is its own (a texture; white without one) times the
+    interpolation of the vertices' lit colours at the pixel's point on the triangle. ``corners`` -1: not on a
+    triangle (lit at its centre, as splats without Gouraud). ``cuts``: the triangle's edges the splat is cut
+    along (bit e: edge e, from corner e to corner e + 1; the surface's creases and boundaries), so it ends where
+    the triangle does."""
+
+    body: np.ndarray       # (K,) int
+    points: np.ndarray     # (K, 3) float
+    normals: np.ndarray    # (K, 3) float, unit
+    rgb: np.ndarray        # (K, 3) float in [0, 1]
+    materials: np.ndarray  # (K, 3) float: specular, exponent, emission
+    corners: np.ndarray    # (N, 3) int
+    bary: np.ndarray       # (N, 2) float
+    grads: np.ndarray      # (N, 2, 3) float
+    cuts: np.ndarray       # (N,) int, bits 0..2
+
+    def __post_init__(self) -> None:
+        k, n = len(self.points), len(self.corners)
+        for name, shape in (("body", (k,)), ("normals", (k, 3)), ("rgb", (k, 3)), ("materials", (k, 3)),
+                            ("corners", (n, 3)), ("bary", (n, 2)), ("grads", (n, 2, 3)), ("cuts", (n,))):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"Gouraud.{name} must be {shape}, got {np.shape(getattr(self, name))}")
+        if n and (np.max(self.corners) >= k or np.any((self.corners < 0) & (self.corners[:, :1] >= 0))):
+            raise ValueError(f"Gouraud.corners must index the {k} vertices (a row of -1: no triangle)")
+
+    def subset(self, index: np.ndarray) -> "Gouraud":
+        """The same vertices for the splats ``index``."""
+        return Gouraud(self.body, self.points, self.normals, self.rgb, self.materials, self.corners[index],
+                       self.bary[index], self.grads[index], self.cuts[index])
+
+    def lit_vertices(self, xpos: np.ndarray, xmat: np.ndarray, rows: np.ndarray, ambient: float, eye: np.ndarray,
+                     forward: np.ndarray) -> np.ndarray:
+        """(K, 3) the vertices' lit colours at the body poses ``xpos`` (nbody, 3) / ``xmat`` (nbody, 9), seen from
+        ``eye`` looking along ``forward`` (:func:`shade`)."""
+        R = np.asarray(xmat, np.float64).reshape(-1, 3, 3)[self.body]
+        p = np.asarray(xpos, np.float64)[self.body] + np.einsum("kij,kj->ki", R, self.points)
+        n = np.einsum("kij,kj->ki", R, self.normals)
+        return shade(self.rgb, p, n, self.materials, rows, ambient, eye, forward)
+
+    def at_centres(self, lit: np.ndarray) -> np.ndarray:
+        """(N, 3) the interpolated colours ``lit`` (K, 3) at the splats' centres (NaN where no triangle)."""
+        c = np.maximum(self.corners, 0)
+        b1, b2 = self.bary[:, :1], self.bary[:, 1:]
+        out = (1.0 - b1 - b2) * lit[c[:, 0]] + b1 * lit[c[:, 1]] + b2 * lit[c[:, 2]]
+        out[self.corners[:, 0] < 0] = np.nan
+        return out

@@ -1,27 +1,35 @@
-"""Mesh -> splat: Gaussian splats for assets that have no scan, sampled from a compiled MuJoCo model.
+"""Mesh -> splat: splats for assets that have no scan, from a compiled MuJoCo model. Two kinds:
 
-Every visible geom (mesh, box, sphere, capsule, cylinder, ellipsoid, plane clipped to a finite size) is
-sampled area-uniformly at about one sample per ``spacing**2`` of surface. Each sample becomes a flat
-gaussian lying in the surface: standard deviation ~``spacing`` along the two tangent axes (neighbours
-overlap, so the surface renders closed) and ~``spacing / 10`` along the normal, which is the gaussian's
-local z axis. Colours are the geom's effective rgba (MuJoCo's rule: the geom rgba, unless it is the
-default grey and the geom has a material, then the material's rgba), modulated by the material's 2D RGB
-texture where the mesh has texture coordinates. SH degree 0.
+- Surface samples (:func:`sample_surfaces`, :func:`splats_from_model`): every visible geom (mesh, box, sphere,
+  capsule, cylinder, ellipsoid, plane clipped to a finite size) sampled area-uniformly at about one sample per
+  ``spacing**2`` of surface, each a flat gaussian lying in the surface: standard deviation ~``spacing`` along the
+  two tangent axes (neighbours overlap, so the surface renders closed) and ~``spacing / 10`` along the normal,
+  which is the gaussian's local z axis. Registration and scan-like splat sets use them. Deterministic given
+  ``seed``.
+- Faithful surfels (:func:`faithful_splats`, what splat mode renders): opaque elliptical disks covering the
+  triangles MuJoCo draws (:mod:`dostwins.render.tessellation`, :mod:`dostwins.render.surfels`), cut along its
+  creases, each shaded from its triangle's lighting vertices as MuJoCo shades it (``lighting.Gouraud``), as fine
+  as the cameras that render in splat mode see each geom (:func:`geom_spacings`, :class:`Eyes`).
 
-Frames and units: samples are returned in the local frame of the body that owns the geom (for body 0,
-the world), in metres; ``SurfaceSamples.in_world`` moves them to the body poses of an ``MjData``.
-Everything is deterministic given ``seed``.
+Colours are the geom's effective rgba (MuJoCo's rule: the geom rgba, unless it is the default grey and the geom
+has a material, then the material's rgba), modulated by the material's 2D RGB texture where the mesh has texture
+coordinates. SH degree 0. Frames and units: everything is returned in the local frame of the body that owns the
+geom (for body 0, the world), in metres; ``SurfaceSamples.in_world`` moves samples to the body poses of an
+``MjData``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from .splats import Splats, quat_matrices
+from .lighting import Gouraud, geom_materials
+from .splats import Splats, matrix_quats, quat_matrices
+from .surfels import SURFEL_EDGE, GeomSurfels, barycentric_gradients, triangle_surfels
+from .tessellation import geom_triangles
 
 _T = mujoco.mjtGeom
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
@@ -343,19 +351,16 @@ def splats_from_model(model: mujoco.MjModel, spacing: float = 0.005, geom_groups
 # ---------------------------------------------------------------------------------------------- faithful splats
 PIXELS_PER_SPLAT = 1.0  # splat spacing: this many pixels of the finest camera at the geom's nearest distance
 MIN_SPACING = 0.0005  # metres: no splats finer than this (a wrist camera a few centimetres from the fingers)
-BOX_INTERIOR = 0.012  # metres: the largest splats inside a box face (they carry only the smooth lighting)
-TANGENT_SIGMA = 0.8  # splat std along the surface, in cell widths (a box face's grid cells)
-RANDOM_SIGMA = 0.75  # splat std along the surface, in spacings (randomly placed samples of curved geoms)
-NORMAL_SIGMA = 0.05  # splat std along the normal, in cell widths / spacings
-GRADING = 1.5  # growth of a box face's cells from its edges inwards
-EDGE_SIGMA = 0.5  # at most this x the distance to the face's nearest edge: splats do not bleed over edges
+BUDGET_ROUNDS = 6  # at most this many coarser rebuilds to fit a splat budget
 
 
 @dataclass
 class FaithfulSplats:
-    """Splats laid on the visual geoms, in body frames: rotation (wxyz) and per-axis std of each flat gaussian
-    (thin along its local z, the surface normal), the normal it is shaded with (a mesh's interpolated vertex
-    normal, as MuJoCo shades meshes), its colour and geom."""
+    """Surfels laid on the triangles MuJoCo draws for the visual geoms (:mod:`dostwins.render.surfels`), in body
+    frames: rotation (wxyz; local z is the surface normal) and semi-axes of each disk, the normal interpolated from
+    its triangle's vertex normals at its centre, its colour (the geom's rgba times its texture), its texture alone
+    (white without one) and the Gouraud shading of its triangle (``gouraud``: lighting vertices in body frames,
+    each splat's triangle corners, barycentric coordinates and gradients)."""
 
     body: np.ndarray     # (N,) int
     geom: np.ndarray     # (N,) int
@@ -364,6 +369,9 @@ class FaithfulSplats:
     scales: np.ndarray   # (N, 3) float64 metres
     normals: np.ndarray  # (N, 3) float64 unit shading normals, body frame
     rgba: np.ndarray     # (N, 4) float32
+    texture: np.ndarray  # (N, 3) float32
+    gouraud: Gouraud
+    vertex_geom: np.ndarray  # (K,) int: the geom of each of gouraud's vertices
 
     def __len__(self) -> int:
         return len(self.means)
@@ -388,123 +396,109 @@ def geom_spacings(model: mujoco.MjModel, geoms: np.ndarray, seen: Sequence[tuple
     return np.maximum(out, MIN_SPACING)
 
 
-def _graded_cells(half: float, interior: float, edge: float, ratio: float = GRADING
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(centres, widths) of 1-D cells covering [-half, half]: ``edge`` wide at both ends, growing by ``ratio``
-    towards the middle up to ``interior``, equal cells in between."""
-    ends: list[float] = []
-    w, used = edge, 0.0
-    while w < interior and used + w <= 0.5 * half:
-        ends.append(w)
-        used += w
-        w *= ratio
-    inner = 2.0 * half - 2.0 * used
-    n = max(1, int(np.ceil(inner / interior - 1e-9)))
-    widths = np.array(ends + [inner / n] * n + ends[::-1])
-    right = -half + np.cumsum(widths)
-    return right - widths / 2.0, widths
+@dataclass
+class Eyes:
+    """The splat cameras at the nominal pose ``data``: their centres (C, 3) in the world and radians per pixel (C,).
+    A part of a geom farther from every camera than the geom's nearest seen point gets larger splats."""
+
+    centres: np.ndarray
+    pixels: np.ndarray
+    data: mujoco.MjData
+
+    def spacing(self, model: mujoco.MjModel, g: int, floor: float, cap: float) -> Callable[[np.ndarray], np.ndarray]:
+        """The spacing at points in geom ``g``'s frame: :data:`PIXELS_PER_SPLAT` pixels of the camera that sees
+        them finest at their distance, at least ``floor`` (the geom's spacing) and at most ``cap``."""
+        pos = np.asarray(self.data.geom_xpos[g], np.float64)
+        R = np.asarray(self.data.geom_xmat[g], np.float64).reshape(3, 3)
+
+        def at(points: np.ndarray) -> np.ndarray:
+            world = pos + points @ R.T
+            dist = np.linalg.norm(world[:, None] - self.centres[None], axis=2)
+            return np.clip(PIXELS_PER_SPLAT * (dist * self.pixels).min(axis=1), floor, max(cap, floor))
+
+        return at
 
 
-def _mat_quats(R: np.ndarray) -> np.ndarray:
-    """(N, 4) wxyz unit quaternions of rotation matrices (N, 3, 3)."""
-    out = np.empty((len(R), 4))
-    for i, m in enumerate(R):
-        mujoco.mju_mat2Quat(out[i], np.ascontiguousarray(m, np.float64).reshape(9))
-    return out
+TEXTURED_EDGE = 1.0  # the longest edge of a textured geom's pieces, in spacings (each surfel takes one texel)
 
 
-def _box_face_splats(half: np.ndarray, interior: float, edge: float
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Graded grids on the 6 faces of a box in its geom frame: (centres, rotation matrices (N, 3, 3) whose z is
-    the outward normal, scales, normals)."""
-    P, Rs, S, N = [], [], [], []
-    for axis in range(3):
-        u, v = (axis + 1) % 3, (axis + 2) % 3  # (u, v, axis) is right-handed
-        cu, wu = _graded_cells(half[u], interior, edge)
-        cv, wv = _graded_cells(half[v], interior, edge)
-        gu, gv = np.meshgrid(cu, cv, indexing="ij")
-        # std per axis: TANGENT_SIGMA cell widths, but at most EDGE_SIGMA x the distance to the face's edge
-        su = np.minimum(TANGENT_SIGMA * wu, EDGE_SIGMA * (half[u] - np.abs(cu)))
-        sv = np.minimum(TANGENT_SIGMA * wv, EDGE_SIGMA * (half[v] - np.abs(cv)))
-        su, sv = np.meshgrid(su, sv, indexing="ij")
-        n = gu.size
-        for sign in (1.0, -1.0):
-            p = np.zeros((n, 3))
-            p[:, u], p[:, v], p[:, axis] = gu.ravel(), gv.ravel(), sign * half[axis]
-            R = np.zeros((3, 3))
-            R[u, 0], R[v, 1], R[axis, 2] = 1.0, sign, sign  # x along u, z outward, y = z x x
-            s = np.c_[su.ravel(), sv.ravel(), NORMAL_SIGMA * np.minimum(su, sv).ravel()]
-            normal = np.zeros((n, 3))
-            normal[:, axis] = sign
-            P.append(p)
-            Rs.append(np.repeat(R[None], n, axis=0))
-            S.append(s)
-            N.append(normal)
-    return np.concatenate(P), np.concatenate(Rs), np.concatenate(S), np.concatenate(N)
+def geom_surfels(model: mujoco.MjModel, g: int, spacing: float, eyes: Eyes | None = None,
+                 cap: float | None = None, edge: float | None = None) -> GeomSurfels:
+    """The surfels of geom ``g`` at ``spacing`` in its frame (with ``eyes``: ``spacing`` where the geom is seen
+    nearest, coarser farther from the cameras, up to ``cap``): pieces of the triangles MuJoCo draws it with, at most
+    ``edge`` spacings long, :data:`TEXTURED_EDGE` at most for a textured mesh (:mod:`dostwins.render.surfels`)."""
+    where = spacing if eyes is None else eyes.spacing(model, g, spacing, spacing if cap is None else cap)
+    tri = geom_triangles(model, g)
+    if tri.uv is not None and _texture_rgb(model, g, np.zeros((1, 2))) is not None:
+        edge = min(SURFEL_EDGE if edge is None else edge, TEXTURED_EDGE)
+    return triangle_surfels(tri, where, edge=edge)
 
 
-def _mesh_vertex_normals(model: mujoco.MjModel, mesh: int, face: np.ndarray, a: np.ndarray, b: np.ndarray
-                         ) -> np.ndarray:
-    """Interpolated vertex normals (the ones MuJoCo shades with) at barycentric (a, b) of faces ``face``."""
-    na = model.mesh_normaladr[mesh]
-    fn = np.asarray(model.mesh_facenormal[model.mesh_faceadr[mesh] + face])
-    nrm = np.asarray(model.mesh_normal, np.float64)[na + fn]  # (n, 3 corners, 3)
-    out = (1 - a - b)[:, None] * nrm[:, 0] + a[:, None] * nrm[:, 1] + b[:, None] * nrm[:, 2]
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+def _geom_part(model: mujoco.MjModel, g: int, spacing: float, first_vertex: int, eyes: Eyes | None,
+               cap: float | None, edge: float | None) -> dict:
+    """One geom's surfels and lighting vertices in its body's frame (vertex indices from ``first_vertex``)."""
+    s = geom_surfels(model, g, spacing, eyes, cap, edge)
+    tri = s.drawn
+    R = quat_matrices(np.asarray(model.geom_quat[g]))
+    pos = np.asarray(model.geom_pos[g], np.float64)
+    corners = tri.faces[s.triangle]
+    normal = np.einsum("nk,nkd->nd", s.bary, tri.normals[corners])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    texture = None
+    if tri.uv is not None:
+        texture = _texture_rgb(model, g, np.einsum("nk,nkd->nd", s.bary, tri.uv[corners]))
+    texture = np.ones((len(s), 3), np.float32) if texture is None else texture.astype(np.float32)
+    rgba = geom_rgba(model, g)
+    colour = np.c_[texture * rgba[:3], np.full(len(s), rgba[3])].astype(np.float32)
+    grads = barycentric_gradients(tri.points, tri.faces)[s.triangle] @ R.T
+    k = len(tri.points)
+    return {"geom": np.full(len(s), g), "means": pos + s.means @ R.T, "quats": matrix_quats(R[None] @ s.axes),
+            "scales": s.scales, "normals": normal @ R.T, "rgba": colour, "texture": texture,
+            "corners": corners + first_vertex, "bary": s.bary[:, 1:], "grads": grads, "cuts": s.cuts,
+            "vbody": np.full(k, int(model.geom_bodyid[g])), "vgeom": np.full(k, g), "vpoints": pos + tri.points @ R.T,
+            "vnormals": tri.normals @ R.T, "vrgb": np.tile(rgba[:3], (k, 1)),
+            "vmaterials": np.tile(geom_materials(model, [g]), (k, 1))}
 
 
-def _random_geom_splats(model: mujoco.MjModel, g: int, spacing: float, rng: np.random.Generator
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Area-uniform samples of a curved geom or mesh in its body frame: (points, orientation normals, shading
-    normals, scales, rgba)."""
-    n = max(1, int(np.floor(geom_area(model, g) / spacing ** 2 + rng.uniform())))
-    if int(model.geom_type[g]) == _T.mjGEOM_MESH:
-        mesh = int(model.geom_dataid[g])
-        state = rng.bit_generator.state
-        p, normal, rgba = sample_geom(model, g, n, rng)
-        rng.bit_generator.state = state  # the same draws again: the faces and barycentrics of those points
-        face, a, b = _mesh_draws(*_mesh_arrays(model, mesh), n, rng)
-        R = quat_matrices(np.asarray(model.geom_quat[g]))
-        shading = _mesh_vertex_normals(model, mesh, face, a, b) @ R.T
-        shading = np.where(np.sum(shading * normal, axis=1, keepdims=True) > 0, shading, normal)
-    else:
-        p, normal, rgba = sample_geom(model, g, n, rng)
-        shading = normal
-    s = np.tile([RANDOM_SIGMA * spacing, RANDOM_SIGMA * spacing, NORMAL_SIGMA * spacing], (len(p), 1))
-    return p, normal, shading, s, rgba
-
-
-def faithful_splats(model: mujoco.MjModel, spacings: np.ndarray, geoms: np.ndarray, seed: int = 0
-                    ) -> FaithfulSplats:
-    """Splats of ``geoms`` (each with its spacing from :func:`geom_spacings`) in body frames. A box gets a grid
-    per face, graded from cells of its spacing at the edges and corners (so they stay sharp) to
-    :data:`BOX_INTERIOR` inside, each gaussian as wide as its cell (x :data:`TANGENT_SIGMA`) along the face's
-    axes; other geoms get area-uniform samples at their spacing; a mesh's splats are shaded with its
-    interpolated vertex normals. Planes are not splatted (:func:`splat_geoms`)."""
-    rng = np.random.default_rng(seed)
-    parts = []
-    for g, spacing in zip(np.asarray(geoms, int), spacings, strict=True):
-        R = quat_matrices(np.asarray(model.geom_quat[g]))
-        pos = np.asarray(model.geom_pos[g], np.float64)
-        if int(model.geom_type[g]) == _T.mjGEOM_BOX:
-            p, rot, s, normal = _box_face_splats(np.asarray(model.geom_size[g], np.float64),
-                                                 max(float(spacing), BOX_INTERIOR), float(spacing))
-            quat = _mat_quats(R[None] @ rot)
-            p, normal = pos + p @ R.T, normal @ R.T
-            shading = normal
-            rgba = np.tile(geom_rgba(model, g), (len(p), 1))
+def faithful_splats(model: mujoco.MjModel, spacings: np.ndarray, geoms: np.ndarray,
+                    max_splats: int | None = None, eyes: Eyes | None = None, cap: float | None = None,
+                    edge: float | None = None) -> FaithfulSplats:
+    """Surfels of ``geoms`` (each at its spacing from :func:`geom_spacings`; with ``eyes``, coarser where the
+    cameras are farther, up to ``cap``; pieces at most ``edge`` spacings long, default ``surfels.SURFEL_EDGE``) in
+    body frames, with the Gouraud shading of the triangles MuJoCo draws them with (see
+    :mod:`dostwins.render.surfels`). With ``max_splats``, all spacings grow together until the count fits; every
+    drawn triangle keeps at least one surfel, so a budget below the triangle count gives one per triangle. Planes
+    are not splatted (:func:`splat_geoms`)."""
+    geoms = np.asarray(geoms, int)
+    sp = np.asarray(spacings, np.float64).copy()
+    grow = 1.0
+    for _ in range(BUDGET_ROUNDS):
+        parts, first = [], 0
+        for g, s in zip(geoms, sp * grow, strict=True):
+            parts.append(_geom_part(model, int(g), float(s), first, eyes, None if cap is None else cap * grow,
+                                    edge))
+            first += len(parts[-1]["vpoints"])
+        count = sum(len(p["geom"]) for p in parts)
+        if max_splats is None or count <= max_splats:
+            break
+        # about one surfel per triangle at least, the rest shrinking with the square of the spacing
+        least = sum(len(np.unique(p["corners"], axis=0)) for p in parts)
+        if least >= max_splats or count <= least:
+            if grow >= 1e6:
+                break
+            grow = 1e6  # one surfel per triangle: as few as there can be
         else:
-            p, normal, shading, s, rgba = _random_geom_splats(model, int(g), float(spacing), rng)
-            quat = normal_quats(normal)
-        parts.append((np.full(len(p), g), p, quat, s, shading, rgba))
-    if not parts:
-        e3 = np.zeros((0, 3))
-        return FaithfulSplats(np.zeros(0, int), np.zeros(0, int), e3, np.zeros((0, 4)), e3, e3,
-                              np.zeros((0, 4), np.float32))
-    geom = np.concatenate([q[0] for q in parts])
-    return FaithfulSplats(np.asarray(model.geom_bodyid[geom], int), geom, *(np.concatenate([q[i] for q in parts])
-                                                                            for i in range(1, 5)),
-                          np.concatenate([q[5] for q in parts]).astype(np.float32))
+            grow *= np.sqrt((count - least) / (max_splats - least)) * 1.05
+    cat = lambda key, shape: (np.concatenate([p[key] for p in parts]) if parts  # noqa: E731
+                              else np.zeros((0,) + shape))
+    gouraud = Gouraud(cat("vbody", ()).astype(int), cat("vpoints", (3,)), cat("vnormals", (3,)),
+                      cat("vrgb", (3,)), cat("vmaterials", (3,)), cat("corners", (3,)).astype(int),
+                      cat("bary", (2,)), cat("grads", (2, 3)), cat("cuts", ()).astype(int))
+    geom = cat("geom", ()).astype(int)
+    return FaithfulSplats(np.asarray(model.geom_bodyid[geom], int), geom, cat("means", (3,)),
+                          cat("quats", (4,)), cat("scales", (3,)), cat("normals", (3,)),
+                          cat("rgba", (4,)).astype(np.float32), cat("texture", (3,)).astype(np.float32), gouraud,
+                          cat("vgeom", ()).astype(int))
 
 
 def splat_geoms(model: mujoco.MjModel, bodies: Sequence[int] | None = None,
@@ -513,26 +507,3 @@ def splat_geoms(model: mujoco.MjModel, bodies: Sequence[int] | None = None,
     behind the splats by the mesh renderer instead, see ``twin.py``)."""
     g = visual_geoms(model, geom_groups, bodies)
     return g[model.geom_type[g] != _T.mjGEOM_PLANE]
-
-
-def budget_spacings(model: mujoco.MjModel, geoms: np.ndarray, spacings: np.ndarray, max_splats: int) -> np.ndarray:
-    """``spacings`` scaled up together so that the expected splat count of :func:`faithful_splats` stays under
-    ``max_splats`` (boxes are counted by their graded grids)."""
-    def count(sp: np.ndarray) -> float:
-        total = 0.0
-        for g, s in zip(geoms, sp, strict=True):
-            if int(model.geom_type[g]) == _T.mjGEOM_BOX:
-                half = np.asarray(model.geom_size[g], np.float64)
-                k = [len(_graded_cells(h, max(float(s), BOX_INTERIOR), float(s))[0]) for h in half]
-                total += 2 * (k[0] * k[1] + k[1] * k[2] + k[0] * k[2])
-            else:
-                total += max(1.0, geom_area(model, int(g)) / s ** 2)
-        return total
-
-    sp = np.asarray(spacings, np.float64).copy()
-    for _ in range(20):
-        c = count(sp)
-        if c <= max_splats:
-            break
-        sp *= np.sqrt(c / max_splats) * 1.02
-    return sp

@@ -1,4 +1,4 @@
-"""EWA splatting of 3D gaussians as Warp kernels, on the CPU device and on CUDA.
+"""EWA splatting of 3D gaussians, and z-buffered surfels, as Warp kernels, on the CPU device and on CUDA.
 
 The pipeline follows the reference 3DGS tile rasterizer (and gsplat's conventions, so images agree):
 
@@ -18,6 +18,19 @@ The pipeline follows the reference 3DGS tile rasterizer (and gsplat's convention
    transmittance. On CUDA one thread shades one pixel; on the CPU one thread walks a whole tile and
    composites each gaussian into the tile rows its ellipse covers, a row of 16 pixels as one vector
    (the same arithmetic per pixel, in SIMD lanes, with lane masks in place of branches).
+6. ``finish``: per pixel, the composited gaussians over what remains behind them (below), or the
+   background.
+
+Surfels (``surfels``: the splats made from meshes) are opaque flat disks with a hard edge, drawn as OpenGL
+draws triangles: a pixel centre inside a surfel's projected ellipse (d^T conic d <= 1, no blur) and on the kept
+side of its clip lines (the edges of its triangle it is cut along) takes it where its plane is nearer than the
+pixel's nearest opaque surface so far (the mesh depth in hybrid mode, then earlier surfels): a z-buffer by the
+plane's exact depth at the pixel, not the centre's. Surfels sort by their footprint's nearest depth, so a pixel
+is done once the next key lies behind its surface; gaussians in front of the surface composite over it as
+before. With ``gouraud`` (``lighting.Gouraud``) a surfel's colour is its triangle's Gouraud shading: after
+compositing, the lighting vertices of the triangles the pixels show are lit (MuJoCo's model, per view) and
+``finish`` interpolates them where the pixel's ray meets the surfel's plane (perspective correct), times the
+surfel's own colour (its texture).
 
 Outputs per view: RGB, expected depth (normalised by alpha), median depth (where the transmittance
 crosses 0.5) and alpha, as float32 arrays of shape (V, H, W[, 3]).
@@ -38,7 +51,7 @@ import numpy as np
 import warp as wp
 
 from .lighting import (KIND_DIRECTIONAL, KIND_HEADLIGHT, KIND_POSITIONAL, L_AMB, L_ATT, L_COSCUT, L_DIFF, L_DIR,
-                       L_EXP, L_KIND, L_POS, L_SPEC, LIGHT_FIELDS, M_EMIT, M_SHINE, M_SPEC)
+                       L_EXP, L_KIND, L_POS, L_SPEC, LIGHT_FIELDS, M_EMIT, M_SHINE, M_SPEC, Gouraud)
 from .sh import C0, C1, C2, C3
 
 if TYPE_CHECKING:
@@ -53,7 +66,7 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3, "cpu_c
 C2_0, C2_1, C2_2, C2_3, C2_4 = C2
 C3_0, C3_1, C3_2, C3_3, C3_4, C3_5, C3_6 = C3
 
-TILE = 16
+TILE = 16  # a tile row is one vec16
 vec21 = wp.types.vector(length=LIGHT_FIELDS, dtype=wp.float32)  # one light (lighting.py's L_* fields)
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
@@ -140,13 +153,93 @@ def surface_shade(col: wp.vec3, normal: wp.vec3, p: wp.vec3, eye: wp.vec3, forwa
 
 # One projected gaussian: centre (x, y) in pixels, conic (A, B, C) of the blurred 2D covariance,
 # opacity, colour (r, g, b), camera depth z, half-height in pixels of its alpha >= 1/255 ellipse and
-# that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). One record, one cache line.
-vec12 = wp.types.vector(length=12, dtype=wp.float32)
-P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL = range(12)
+# that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). A surfel's record has
+# SURFEL_LEVEL or SURFEL_BLEND as its level, its footprint's nearest depth as z (its sort key), the inverse
+# depth of its plane: 1/z at its centre (W0), its change per pixel (WX, WY) and its least value over the
+# footprint (WLO), and up to CUTS clip lines (from P_CUT, 3 values each: a pixel centre p is on the kept side
+# of line (nx, ny, c) when n . (p - centre) <= c; (0, 0, 1) keeps every pixel).
+CUTS = 3
+vecrec = wp.types.vector(length=16 + 3 * CUTS, dtype=wp.float32)
+P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL, P_W0, P_WX, P_WY, P_WLO, P_CUT = range(17)
+vec16 = wp.types.vector(length=16, dtype=wp.float32)  # a tile row: TILE pixels
+# Surfels: opaque elliptical disks with a hard edge (the footprint d^T conic d <= 1, no blur), drawn like a
+# mesh's triangles: the nearest by its plane's depth at the pixel centre wins (a z-buffer); gaussians in
+# front of it are composited over it. One with an opacity below SURFEL_OPAQUE is blended instead.
+SURFEL_LEVEL = -1.0
+SURFEL_BLEND = -2.0
+SURFEL_OPAQUE = 0.99
+SURFEL_EPS = 1e-4  # pixels^2 added to a surfel's 2D covariance: a disk seen edge on keeps a conic
+CUT_SLACK = 1e-3  # pixels a clip line keeps beyond its edge: the surfels on either side of an edge overlap
+MAX_SPLATS = 1 << 24  # splat indices are kept in float32 lanes: exact below 2^24
 # one view: world-to-camera rotation (9, row-major, from V_ROT), camera centre (3, from V_POS), intrinsics
 # fx fy cx cy, and the index of the world it looks into
 vec17 = wp.types.vector(length=17, dtype=wp.float32)
 V_ROT, V_POS, V_FX, V_FY, V_CX, V_CY, V_WORLD = 0, 9, 12, 13, 14, 15, 16
+
+
+@wp.kernel
+def light_vertices(
+    # Model:
+    vbody: wp.array(dtype=int),
+    vpoints: wp.array(dtype=wp.vec3),
+    vnormals: wp.array(dtype=wp.vec3),
+    vrgb: wp.array(dtype=wp.vec3),
+    vmaterials: wp.array(dtype=wp.vec3),
+    # Data in:
+    poses: wp.array2d(dtype=wp.transform),
+    cams: wp.array(dtype=vec17),
+    lights: wp.array(dtype=vec21),
+    ambient: float,
+    needed: wp.array2d(dtype=int),
+    # Data out:
+    out: wp.array2d(dtype=wp.vec3),
+) -> None:
+    """Every (view, lighting vertex) pair a pixel needs: the vertex posed with its body and lit as MuJoCo lights
+    the vertices of the triangles it draws (Gouraud shading interpolates these colours across each triangle)."""
+    v, k = wp.tid()
+    if needed[v, k] == 0:
+        return
+    cv = cams[v]
+    w = int(cv[V_WORLD])
+    b = vbody[k]
+    p = vpoints[k]
+    nrm = vnormals[k]
+    if b != 0:
+        tf = poses[w, b]
+        p = wp.transform_point(tf, p)
+        nrm = wp.quat_rotate(wp.transform_get_rotation(tf), nrm)
+    cam_world = wp.vec3(cv[V_POS + 0], cv[V_POS + 1], cv[V_POS + 2])
+    forward = wp.vec3(cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])  # the camera's z axis in the world
+    out[v, k] = surface_shade(vrgb[k], nrm, p, cam_world, forward, vmaterials[k], lights, ambient)
+
+
+@wp.func
+def cut_line(a: wp.vec3, b: wp.vec3, body: int, pose: wp.transform, R: wp.mat33, cam_world: wp.vec3, fx: float,
+             fy: float, cx: float, cy: float, near: float, mx: float, my: float) -> wp.vec3:
+    """The clip line of a surfel at the image of the body-frame segment a-b (its triangle's edge): (nx, ny, c)
+    with n a unit normal, keeping the pixel centres p with n . (p - (mx, my)) <= c, the side of the surfel's centre
+    (mx, my). c = 1e38 (no line) where an end is behind the near plane or the edge is seen end on."""
+    none = wp.vec3(0.0, 0.0, 1e38)
+    aw = a
+    bw = b
+    if body != 0:
+        aw = wp.transform_point(pose, a)
+        bw = wp.transform_point(pose, b)
+    pa = R * (aw - cam_world)
+    pb = R * (bw - cam_world)
+    if pa[2] < near or pb[2] < near:
+        return none
+    ua = wp.vec2(fx * pa[0] / pa[2] + cx, fy * pa[1] / pa[2] + cy)
+    ub = wp.vec2(fx * pb[0] / pb[2] + cx, fy * pb[1] / pb[2] + cy)
+    d = ub - ua
+    ln = wp.length(d)
+    if ln < 1e-6:
+        return none
+    n = wp.vec2(-d[1], d[0]) / ln
+    f = wp.dot(n, wp.vec2(mx, my) - ua)  # the centre's signed distance from the line
+    if f > 0.0:
+        n = -n
+    return wp.vec3(n[0], n[1], wp.abs(f) + CUT_SLACK)
 
 
 @wp.kernel
@@ -166,6 +259,11 @@ def project(
     materials: wp.array(dtype=wp.vec3),
     shaded: int,
     cull: int,
+    surfel: wp.array(dtype=int),
+    corners: wp.array(dtype=wp.vec3i),
+    cuts: wp.array(dtype=int),
+    vpoints: wp.array(dtype=wp.vec3),
+    gouraud: int,
     # Data in:
     poses: wp.array2d(dtype=wp.transform),
     cams: wp.array(dtype=vec17),
@@ -176,7 +274,7 @@ def project(
     lights: wp.array(dtype=vec21),
     ambient: float,
     # Data out:
-    out: wp.array2d(dtype=vec12),
+    out: wp.array2d(dtype=vecrec),
     out_rect: wp.array2d(dtype=wp.vec4i),
     out_count: wp.array(dtype=int),
 ) -> None:
@@ -203,8 +301,13 @@ def project(
     op = opacities[g]
     if z < near or z > far or op < ALPHA_MIN:
         return
+    is_surfel = surfel[g]
     if cull != 0:  # a surface splat seen from behind is culled, as the mesh renderer culls back faces
-        if wp.length_sq(normals[g]) > 0.0:
+        facing = is_surfel
+        if facing == 0 and shaded != 0:
+            if wp.length_sq(normals[g]) > 0.0:
+                facing = 1
+        if facing != 0:
             if wp.dot(wp.quat_rotate(q_world, wp.vec3(0.0, 0.0, 1.0)), cam_world - p_world) < 0.0:
                 return
     fx = cv[V_FX]
@@ -232,14 +335,19 @@ def project(
     ty = z * wp.clamp(p[1] / z, -lim_yn, lim_yp)
     j0 = wp.vec3(fx / z, 0.0, -fx * tx / (z * z))  # rows of the projection's Jacobian
     j1 = wp.vec3(0.0, fy / z, -fy * ty / (z * z))
-    a = wp.dot(j0, cov_c * j0) + eps2d
+    blur = eps2d
+    if is_surfel != 0:
+        blur = SURFEL_EPS
+    a = wp.dot(j0, cov_c * j0) + blur
     bb = wp.dot(j0, cov_c * j1)
-    c = wp.dot(j1, cov_c * j1) + eps2d
+    c = wp.dot(j1, cov_c * j1) + blur
     det = a * c - bb * bb
     if det <= 0.0:
         return
     level = wp.log(op / ALPHA_MIN)
     extend = wp.min(3.33, wp.sqrt(2.0 * level))
+    if is_surfel != 0:  # the disk's edge: d^T conic d = 1
+        extend = 1.0
     rx = wp.ceil(extend * wp.sqrt(a))
     ry = wp.ceil(extend * wp.sqrt(c))
     if mx + rx <= 0.0 or mx - rx >= float(width) or my + ry <= 0.0 or my - ry >= float(height):
@@ -256,13 +364,17 @@ def project(
     if b != 0:
         dirn = wp.quat_rotate_inv(bq, dirn)
     col = sh_color(sh, g, degree, dirn)
-    if shaded != 0:
+    gouraud_lit = 0
+    if gouraud != 0 and is_surfel != 0:
+        if corners[g][0] >= 0:  # lit per pixel from its triangle's vertices (finish): its own colour is a texture
+            gouraud_lit = 1
+    if shaded != 0 and gouraud_lit == 0:
         normal = normals[g]
         if wp.length_sq(normal) > 0.0:  # lit surface colours saturate per splat, as a mesh renderer's vertices
             forward = wp.vec3(cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])  # the camera's z axis in the world
             col = surface_shade(col, wp.quat_rotate(bq, normal), p_world, cam_world, forward, materials[g],
                                 lights, ambient)
-    rec = vec12()
+    rec = vecrec()
     rec[P_X] = mx
     rec[P_Y] = my
     rec[P_A] = c / det
@@ -275,6 +387,37 @@ def project(
     rec[P_Z] = z
     rec[P_RY] = wp.sqrt(2.0 * level * c)
     rec[P_LEVEL] = level
+    if is_surfel != 0:
+        # depth over the disk: z +- its half range; the plane's inverse depth is affine in pixels
+        half = wp.sqrt(wp.max(cov_c[2, 2], 0.0))
+        znear = wp.max(z - half, near)
+        rec[P_Z] = znear
+        rec[P_RY] = wp.sqrt(c)
+        rec[P_LEVEL] = SURFEL_LEVEL
+        if op < SURFEL_OPAQUE:
+            rec[P_LEVEL] = SURFEL_BLEND
+        nc = R * wp.quat_rotate(q_world, wp.vec3(0.0, 0.0, 1.0))
+        denom = wp.dot(nc, p)
+        rec[P_W0] = 1.0 / z
+        if wp.abs(denom) > 1e-12 * z:
+            rec[P_WX] = nc[0] / (fx * denom)
+            rec[P_WY] = nc[1] / (fy * denom)
+        rec[P_WLO] = 1.0 / (z + half)
+        for k in range(CUTS):
+            rec[P_CUT + 3 * k + 2] = 1.0
+        if gouraud_lit != 0:
+            cr = corners[g]
+            cut = cuts[g]
+            nl = int(0)
+            for e in range(3):
+                if (cut & (1 << e)) != 0:
+                    line = cut_line(vpoints[cr[e]], vpoints[cr[(e + 1) % 3]], b, poses[w, b], R, cam_world, fx, fy,
+                                    cx, cy, near, mx, my)
+                    if line[2] < 1e30:
+                        rec[P_CUT + 3 * nl + 0] = line[0]
+                        rec[P_CUT + 3 * nl + 1] = line[1]
+                        rec[P_CUT + 3 * nl + 2] = line[2]
+                        nl += 1
     out[v, g] = rec
     out_rect[v, g] = wp.vec4i(x0, y0, x1, y1)
     out_count[v * n + g] = count
@@ -301,7 +444,7 @@ def emit(
     counts: wp.array(dtype=int),
     offsets: wp.array(dtype=int),
     rect: wp.array2d(dtype=wp.vec4i),
-    proj: wp.array2d(dtype=vec12),
+    proj: wp.array2d(dtype=vecrec),
     tiles_x: int,
     tiles_per_view: int,
     # Data out:
@@ -350,9 +493,9 @@ def tile_ranges(
 def gather(
     # Data in:
     values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vec12),
+    proj: wp.array2d(dtype=vecrec),
     # Data out:
-    out: wp.array(dtype=vec12),
+    out: wp.array(dtype=vecrec),
 ) -> None:
     """The projected records in sorted order, so compositing reads them one after another."""
     i = wp.tid()
@@ -365,24 +508,143 @@ def gather(
 
 
 @wp.func
-def finish_pixel(v: int, py: int, px: int, T: float, rgb: wp.vec3, dsum: float, median: float,
-                 background: wp.vec3, hybrid: int, mesh_depth: wp.array3d(dtype=float),
-                 mesh_rgb: wp.array3d(dtype=wp.vec3),
-                 out_rgb: wp.array3d(dtype=wp.vec3), out_depth: wp.array3d(dtype=float),
-                 out_median: wp.array3d(dtype=float), out_alpha: wp.array3d(dtype=float)) -> None:
-    d = dsum
+def mesh_inverse_depth(mesh_depth: wp.array3d(dtype=float), v: int, py: int, px: int) -> float:
+    """1 / the mesh depth of a pixel; 0 where the mesh renderer saw nothing."""
+    md = mesh_depth[v, py, px]
+    if md < 1e30:
+        return 1.0 / md
+    return 0.0
+
+
+# What compositing leaves per pixel for the finish: the gaussians' colour and depth sums, the transmittance left,
+# the median depth and the nearest opaque surface's inverse depth (0: none) and surfel (-1: the mesh or none).
+vec8 = wp.types.vector(length=8, dtype=wp.float32)
+F_R, F_G, F_B, F_T, F_D, F_M, F_W, F_SURF = range(8)
+
+
+@wp.func
+def store_pixel(v: int, py: int, px: int, T: float, rgb: wp.vec3, dsum: float, median: float, surface_w: float,
+                surface: int, state: wp.array3d(dtype=vec8)) -> None:
+    st = vec8()
+    st[F_R] = rgb[0]
+    st[F_G] = rgb[1]
+    st[F_B] = rgb[2]
+    st[F_T] = T
+    st[F_D] = dsum
+    st[F_M] = median
+    st[F_W] = surface_w
+    st[F_SURF] = float(surface)
+    state[v, py, px] = st
+
+
+@wp.kernel
+def mark_vertices(
+    # Model:
+    corners: wp.array(dtype=wp.vec3i),
+    # Data in:
+    state: wp.array3d(dtype=vec8),
+    # Data out:
+    needed: wp.array2d(dtype=int),
+) -> None:
+    """The lighting vertices of the triangles of the surfels that pixels show."""
+    v, py, px = wp.tid()
+    st = state[v, py, px]
+    if st[F_W] > 0.0 and st[F_SURF] >= 0.0:
+        cr = corners[int(st[F_SURF] + 0.5)]
+        if cr[0] >= 0:
+            needed[v, cr[0]] = 1
+            needed[v, cr[1]] = 1
+            needed[v, cr[2]] = 1
+
+
+@wp.func
+def gouraud_color(g: int, px: int, py: int, cv: vec17, pose: wp.transform, body: int, means: wp.array(dtype=wp.vec3),
+                  quats: wp.array(dtype=wp.quat), cr: wp.vec3i, bary: wp.array(dtype=wp.vec2),
+                  bgrad1: wp.array(dtype=wp.vec3), bgrad2: wp.array(dtype=wp.vec3), lit: wp.array2d(dtype=wp.vec3),
+                  v: int) -> wp.vec3:
+    """The Gouraud colour of surfel ``g``'s triangle where the pixel's ray meets the surfel's plane (perspective
+    correct, as OpenGL interpolates), within the range of its vertices' colours."""
+    R = wp.mat33(cv[V_ROT + 0], cv[V_ROT + 1], cv[V_ROT + 2],
+                 cv[V_ROT + 3], cv[V_ROT + 4], cv[V_ROT + 5],
+                 cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])
+    eye = wp.vec3(cv[V_POS + 0], cv[V_POS + 1], cv[V_POS + 2])
+    ray = wp.transpose(R) * wp.vec3((float(px) + 0.5 - cv[V_CX]) / cv[V_FX], (float(py) + 0.5 - cv[V_CY]) / cv[V_FY],
+                                    1.0)
+    if body != 0:  # the ray in the body's frame
+        eye = wp.transform_point(wp.transform_inverse(pose), eye)
+        ray = wp.quat_rotate_inv(wp.transform_get_rotation(pose), ray)
+    m = means[g]
+    nrm = wp.quat_rotate(quats[g], wp.vec3(0.0, 0.0, 1.0))
+    den = wp.dot(nrm, ray)
+    x = m
+    if wp.abs(den) > 1e-12:
+        x = eye + ray * (wp.dot(nrm, m - eye) / den)
+    b = bary[g]
+    b1 = b[0] + wp.dot(bgrad1[g], x - m)
+    b2 = b[1] + wp.dot(bgrad2[g], x - m)
+    c0 = lit[v, cr[0]]
+    c1 = lit[v, cr[1]]
+    c2 = lit[v, cr[2]]
+    c = c0 + b1 * (c1 - c0) + b2 * (c2 - c0)
+    return wp.min(wp.max(c, wp.min(c0, wp.min(c1, c2))), wp.max(c0, wp.max(c1, c2)))
+
+
+@wp.kernel
+def finish(
+    # Model:
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.quat),
+    body: wp.array(dtype=int),
+    corners: wp.array(dtype=wp.vec3i),
+    bary: wp.array(dtype=wp.vec2),
+    bgrad1: wp.array(dtype=wp.vec3),
+    bgrad2: wp.array(dtype=wp.vec3),
+    gouraud: int,
+    # Data in:
+    state: wp.array3d(dtype=vec8),
+    proj: wp.array2d(dtype=vecrec),
+    lit: wp.array2d(dtype=wp.vec3),
+    poses: wp.array2d(dtype=wp.transform),
+    cams: wp.array(dtype=vec17),
+    background: wp.vec3,
+    mesh_rgb: wp.array3d(dtype=wp.vec3),
+    # Data out:
+    out_rgb: wp.array3d(dtype=wp.vec3),
+    out_depth: wp.array3d(dtype=float),
+    out_median: wp.array3d(dtype=float),
+    out_alpha: wp.array3d(dtype=float),
+) -> None:
+    """Write a pixel: the gaussians composited over the nearest opaque surface (a surfel, with its triangle's
+    Gouraud colour times its own where it has one; else the mesh) or, where there is none, the background."""
+    v, py, px = wp.tid()
+    st = state[v, py, px]
+    T = st[F_T]
+    surface_w = st[F_W]
+    d = st[F_D]
     alpha = 1.0 - T
-    med = median
+    med = st[F_M]
     behind = background
-    if hybrid != 0:
-        md = mesh_depth[v, py, px]
-        if md < 1e30:
+    if surface_w > 0.0:
+        g = int(wp.floor(st[F_SURF] + 0.5))
+        if g >= 0:
+            rec = proj[v, g]
+            behind = wp.vec3(rec[P_R], rec[P_G], rec[P_BL])
+            if gouraud != 0:
+                cr = corners[g]
+                if cr[0] >= 0:
+                    cv = cams[v]
+                    b = body[g]
+                    shade = gouraud_color(g, px, py, cv, poses[int(cv[V_WORLD]), b], b, means, quats, cr, bary,
+                                          bgrad1, bgrad2, lit, v)
+                    behind = wp.cw_mul(shade, behind)
+        else:
             behind = mesh_rgb[v, py, px]
-            d = d + T * md
-            if med == 0.0:
-                med = md
-            alpha = 1.0
-    out_rgb[v, py, px] = rgb + T * behind
+        sd = 1.0 / surface_w
+        d = d + T * sd
+        if med == 0.0:
+            med = sd
+        alpha = 1.0
+    out_rgb[v, py, px] = wp.vec3(st[F_R], st[F_G], st[F_B]) + T * behind
     if alpha > 1e-6:
         out_depth[v, py, px] = d / alpha
     else:
@@ -404,11 +666,21 @@ def exp_neg(x: float) -> float:
 
 
 @wp.func
-def splat_alpha(rec: vec12, px: int, py: int) -> float:
-    """The alpha of a projected gaussian at a pixel centre; 0 where gsplat's rules skip it."""
+def splat_sigma(rec: vecrec, px: int, py: int) -> float:
+    """Half the squared Mahalanobis distance of a pixel centre from a projected splat's centre."""
     dx = rec[P_X] - (float(px) + 0.5)
     dy = rec[P_Y] - (float(py) + 0.5)
-    sigma = 0.5 * (rec[P_A] * dx * dx + rec[P_C] * dy * dy) + rec[P_B] * dx * dy
+    return 0.5 * (rec[P_A] * dx * dx + rec[P_C] * dy * dy) + rec[P_B] * dx * dy
+
+
+@wp.func
+def splat_alpha(rec: vecrec, px: int, py: int) -> float:
+    """The alpha of a projected gaussian (or blended surfel) at a pixel centre; 0 where gsplat's rules skip it."""
+    sigma = splat_sigma(rec, px, py)
+    if rec[P_LEVEL] < 0.0:  # a surfel: its opacity inside the disk
+        if in_surfel(rec, px, py) != 0:
+            return wp.min(ALPHA_MAX, rec[P_OP])
+        return 0.0
     if sigma < 0.0 or sigma > rec[P_LEVEL]:
         return 0.0
     a = wp.min(ALPHA_MAX, rec[P_OP] * exp_neg(sigma))
@@ -417,26 +689,43 @@ def splat_alpha(rec: vec12, px: int, py: int) -> float:
     return a
 
 
+@wp.func
+def in_surfel(rec: vecrec, px: int, py: int) -> int:
+    """1 where a pixel centre lies on a surfel's disk and on the kept side of its clip lines."""
+    if splat_sigma(rec, px, py) > 0.5:
+        return 0
+    dx = float(px) + 0.5 - rec[P_X]
+    dy = float(py) + 0.5 - rec[P_Y]
+    for k in range(CUTS):
+        if rec[P_CUT + 3 * k] * dx + rec[P_CUT + 3 * k + 1] * dy > rec[P_CUT + 3 * k + 2]:
+            return 0
+    return 1
+
+
+@wp.func
+def plane_w(rec: vecrec, px: int, py: int) -> float:
+    """A surfel's plane's inverse depth at a pixel centre, within the disk's depth range."""
+    w = rec[P_W0] + rec[P_WX] * (float(px) + 0.5 - rec[P_X]) + rec[P_WY] * (float(py) + 0.5 - rec[P_Y])
+    return wp.clamp(w, rec[P_WLO], 1.0 / rec[P_Z])
+
+
 @wp.kernel
 def rasterize_pixels(
     # Data in:
     starts: wp.array(dtype=int),
     ends: wp.array(dtype=int),
-    recs: wp.array(dtype=vec12),
+    recs: wp.array(dtype=vecrec),
+    values: wp.array(dtype=int),
+    proj: wp.array2d(dtype=vecrec),
     width: int,
     height: int,
     tiles_x: int,
     tiles_per_view: int,
-    background: wp.vec3,
     hybrid: int,
     with_depth: int,
     mesh_depth: wp.array3d(dtype=float),
-    mesh_rgb: wp.array3d(dtype=wp.vec3),
     # Data out:
-    out_rgb: wp.array3d(dtype=wp.vec3),
-    out_depth: wp.array3d(dtype=float),
-    out_median: wp.array3d(dtype=float),
-    out_alpha: wp.array3d(dtype=float),
+    state: wp.array3d(dtype=vec8),
 ) -> None:
     """One thread per pixel; the threads of a tile are consecutive, so they read the same gaussians."""
     t = wp.tid()
@@ -448,9 +737,11 @@ def rasterize_pixels(
     py = (tile // tiles_x) * TILE + local // TILE
     if px >= width or py >= height:
         return
-    limit = float(1e38)
+    n = proj.shape[1]
+    surface_w = float(0.0)  # inverse depth of the nearest opaque surface so far (mesh or surfel), 0: none
+    surface = int(-1)
     if hybrid != 0:
-        limit = mesh_depth[v, py, px]
+        surface_w = mesh_inverse_depth(mesh_depth, v, py, px)
     T = float(1.0)
     color = wp.vec3(0.0, 0.0, 0.0)
     dsum = float(0.0)
@@ -458,8 +749,15 @@ def rasterize_pixels(
     for i in range(starts[tile_global], ends[tile_global]):
         rec = recs[i]
         z = rec[P_Z]
-        if z > limit:
+        if z * surface_w > 1.0:  # the surface is nearer than this splat and every later one
             break
+        if rec[P_LEVEL] == SURFEL_LEVEL:
+            if in_surfel(rec, px, py) != 0:
+                w = plane_w(rec, px, py)
+                if w > surface_w:
+                    surface_w = w
+                    surface = values[i] - v * n
+            continue
         a = splat_alpha(rec, px, py)
         if a == 0.0:
             continue
@@ -473,14 +771,14 @@ def rasterize_pixels(
             if median == 0.0 and nT < 0.5:
                 median = z
         T = nT
-    finish_pixel(v, py, px, T, color, dsum, median, background, hybrid, mesh_depth, mesh_rgb,
-                 out_rgb, out_depth, out_median, out_alpha)
+    store_pixel(v, py, px, T, color, dsum, median, surface_w, surface, state)
 
 
-vec16 = wp.types.vector(length=TILE, dtype=wp.float32)
-# rows of a tile in rasterize_rows' state: one vec16 per (channel, tile row)
-ROW_T, ROW_R, ROW_G, ROW_B, ROW_D, ROW_M, ROW_LIVE, ROW_MESH = 0, 1, 2, 3, 4, 5, 6, 7
-ROW_CHANNELS = 8
+# rows of a tile in rasterize_rows' state: one vec16 per (channel, tile row): transmittance, colour sums, depth
+# sum, median depth, which pixels are still compositing (1/0), the nearest opaque surface's inverse depth (0:
+# none) and its surfel (-1: the mesh)
+ROW_T, ROW_R, ROW_G, ROW_B, ROW_D, ROW_M, ROW_LIVE, ROW_W, ROW_SURF = 0, 1, 2, 3, 4, 5, 6, 7, 8
+ROW_CHANNELS = 9
 
 
 @wp.func(inline=True)
@@ -504,15 +802,27 @@ def is_negative(x: vec16) -> vec16:
 
 
 @wp.func(inline=True)
+def row_sigma(dx: vec16, half_a_dx: vec16, b: float, c: float, dy: float) -> vec16:
+    """Half the squared Mahalanobis distance of one tile row's pixel centres from a splat's centre."""
+    return wp.cw_mul(half_a_dx + vec16(b * dy), dx) + vec16(0.5 * c * dy * dy)
+
+
+@wp.func(inline=True)
 def row_alpha(dx: vec16, half_a_dx: vec16, b: float, c: float, dy: float, op: float) -> vec16:
     """A gaussian's alpha along one tile row (before the 1/255 cut): min(0.999, o exp(-sigma))."""
-    sigma = wp.cw_mul(half_a_dx + vec16(b * dy), dx) + vec16(0.5 * c * dy * dy)
+    sigma = row_sigma(dx, half_a_dx, b, c, dy)
     return wp.min(vec16(ALPHA_MAX), op * exp_neg16(wp.min(sigma, vec16(8.0))))
 
 
 @wp.func(inline=True)
+def surface_done(rows: wp.array2d(dtype=vec16), t: int, ly: int, live: vec16, z: float) -> vec16:
+    """``live`` without the pixels whose opaque surface is nearer than depth ``z`` (so than every later splat)."""
+    return live - wp.cw_mul(live, is_negative(vec16(1.0) - rows[t, ROW_W * TILE + ly] * z))
+
+
+@wp.func(inline=True)
 def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int), t: int, ly: int, a: vec16,
-                  rec: vec12, hybrid: int, with_depth: int) -> int:
+                  rec: vecrec, surfaces: int, with_depth: int) -> int:
     """Composite one gaussian (alpha ``a`` per lane) into row ``ly`` of tile ``t``; returns how many of the
     row's pixels finished."""
     left = row_left[t, ly]
@@ -521,10 +831,10 @@ def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int)
     ones = vec16(1.0)
     z = rec[P_Z]
     live = rows[t, ROW_LIVE * TILE + ly]
-    if hybrid != 0:  # pixels whose mesh surface is nearer than this gaussian are done
-        live = live - wp.cw_mul(live, is_negative(rows[t, ROW_MESH * TILE + ly] - vec16(z)))
+    if surfaces != 0:  # pixels whose opaque surface is nearer than this gaussian are done
+        live = surface_done(rows, t, ly, live, z)
     a = wp.cw_mul(a, wp.cw_mul(live, ones - is_negative(a - vec16(ALPHA_MIN))))
-    if wp.dot(a, ones) == 0.0 and hybrid == 0:  # no pixel of the row takes this gaussian
+    if wp.dot(a, ones) == 0.0 and surfaces == 0:  # no pixel of the row takes this gaussian
         return 0
     T = rows[t, ROW_T * TILE + ly]
     # a pixel whose transmittance would fall below T_MIN stops before this gaussian (and is done)
@@ -548,36 +858,53 @@ def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int)
     return left - now
 
 
+@wp.func(inline=True)
+def surfel_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int), t: int, ly: int, inside: vec16,
+               w: vec16, g: float, z: float) -> int:
+    """Draw one opaque surfel into row ``ly`` of tile ``t``: it becomes the surface of the live pixels inside its
+    disk where its plane (inverse depth ``w`` per lane) is nearer than theirs; returns how many pixels finished
+    (their surface is nearer than the surfel's nearest depth ``z``)."""
+    left = row_left[t, ly]
+    if left == 0:
+        return 0
+    live = surface_done(rows, t, ly, rows[t, ROW_LIVE * TILE + ly], z)
+    W = rows[t, ROW_W * TILE + ly]
+    take = wp.cw_mul(wp.cw_mul(live, inside), is_negative(W - w))
+    rows[t, ROW_W * TILE + ly] = W + wp.cw_mul(take, w - W)
+    S = rows[t, ROW_SURF * TILE + ly]
+    rows[t, ROW_SURF * TILE + ly] = S + wp.cw_mul(take, vec16(g) - S)
+    rows[t, ROW_LIVE * TILE + ly] = live
+    now = int(wp.dot(live, vec16(1.0)) + 0.5)
+    row_left[t, ly] = now
+    return left - now
+
+
 @wp.kernel
 def rasterize_rows(
     # Data in:
     starts: wp.array(dtype=int),
     ends: wp.array(dtype=int),
     values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vec12),
+    proj: wp.array2d(dtype=vecrec),
     width: int,
     height: int,
     tiles_x: int,
     tiles_per_view: int,
-    background: wp.vec3,
     hybrid: int,
     with_depth: int,
     mesh_depth: wp.array3d(dtype=float),
-    mesh_rgb: wp.array3d(dtype=wp.vec3),
+    surfaces: int,
     # Scratch (per tile row):
     rows: wp.array2d(dtype=vec16),
     row_left: wp.array2d(dtype=int),
     # Data out:
-    out_rgb: wp.array3d(dtype=wp.vec3),
-    out_depth: wp.array3d(dtype=float),
-    out_median: wp.array3d(dtype=float),
-    out_alpha: wp.array3d(dtype=float),
+    state: wp.array3d(dtype=vec8),
 ) -> None:
-    """One thread per tile, for the CPU: each gaussian updates whole tile rows, 16 pixels as one vector.
+    """One thread per tile, for the CPU: each splat updates whole tile rows, 16 pixels as one vector.
 
-    Per tile row, ``rows`` holds the transmittance, colour sums, depth sum, median depth, which pixels
-    are still compositing (1/0) and the mesh depth; ``row_left`` counts the row's live pixels, so rows
-    that are done are skipped and the tile stops when none is left. The arithmetic is gsplat's, per lane.
+    Per tile row, ``rows`` holds the ROW_* channels; ``row_left`` counts the row's live pixels, so rows that are
+    done are skipped and the tile stops when none is left. The arithmetic is gsplat's (and the per-pixel
+    kernel's), per lane. ``surfaces``: opaque surfaces (a mesh or surfels) may end pixels.
     """
     tile_global = wp.tid()
     v = tile_global // tiles_per_view
@@ -596,20 +923,22 @@ def rasterize_rows(
         for c in range(ROW_CHANNELS):
             rows[tile_global, c * TILE + ly] = vec16(0.0)
         rows[tile_global, ROW_T * TILE + ly] = ones
+        rows[tile_global, ROW_SURF * TILE + ly] = vec16(-1.0)
         row_left[tile_global, ly] = 0
         if ly < ny:
             rows[tile_global, ROW_LIVE * TILE + ly] = live0
             row_left[tile_global, ly] = nx
             if hybrid != 0:
-                md = vec16(3e38)
+                mw = vec16(0.0)
                 for k in range(nx):
-                    md[k] = mesh_depth[v, y0 + ly, x0 + k]
-                rows[tile_global, ROW_MESH * TILE + ly] = md
+                    mw[k] = mesh_inverse_depth(mesh_depth, v, y0 + ly, x0 + k)
+                rows[tile_global, ROW_W * TILE + ly] = mw
     remaining = nx * ny
     for i in range(starts[tile_global], ends[tile_global]):
         if remaining == 0:
             break
-        rec = proj[v, values[i] - v * n]  # the gaussians' memory order is spatial: no gather needed
+        gi = values[i] - v * n
+        rec = proj[v, gi]  # the gaussians' memory order is spatial: no gather needed
         mx = rec[P_X] - 0.5 - float(x0)  # centre relative to the first pixel centre of the tile
         my = rec[P_Y] - 0.5 - float(y0)
         op = rec[P_OP]
@@ -617,6 +946,28 @@ def rasterize_rows(
         ly1 = wp.min(ny, int(wp.floor(my + rec[P_RY] + EDGE)) + 1)
         dx = vec16(mx) - cols
         half_a_dx = (0.5 * rec[P_A]) * dx
+        if rec[P_LEVEL] < 0.0:  # a surfel: inside its disk or not
+            opaque = rec[P_LEVEL] == SURFEL_LEVEL
+            w0 = vec16(rec[P_W0]) - rec[P_WX] * dx
+            wlo = vec16(rec[P_WLO])
+            whi = vec16(1.0 / rec[P_Z])
+            for ly in range(ly0, ly1):
+                if row_left[tile_global, ly] > 0:
+                    dy = my - float(ly)
+                    inside = is_negative(row_sigma(dx, half_a_dx, rec[P_B], rec[P_C], dy) - vec16(0.5))
+                    for k in range(CUTS):
+                        if rec[P_CUT + 3 * k] != 0.0 or rec[P_CUT + 3 * k + 1] != 0.0:
+                            # n . (p - centre) with p - centre = (-dx, -dy) per lane
+                            side = vec16(-rec[P_CUT + 3 * k + 1] * dy - rec[P_CUT + 3 * k + 2])
+                            side = side - rec[P_CUT + 3 * k] * dx
+                            inside = wp.cw_mul(inside, is_negative(side))
+                    if opaque:
+                        w = wp.min(wp.max(w0 - vec16(rec[P_WY] * dy), wlo), whi)
+                        remaining -= surfel_row(rows, row_left, tile_global, ly, inside, w, float(gi), rec[P_Z])
+                    else:
+                        a = wp.min(ALPHA_MAX, op) * inside
+                        remaining -= composite_row(rows, row_left, tile_global, ly, a, rec, surfaces, with_depth)
+            continue
         # two rows per step: their exponentials are independent, so the CPU overlaps them
         ly = ly0
         while ly < ly1:
@@ -624,11 +975,11 @@ def rasterize_rows(
             if ly + 1 < ly1 and row_left[tile_global, ly] + row_left[tile_global, ly + 1] > 0:
                 a0 = row_alpha(dx, half_a_dx, rec[P_B], rec[P_C], dy, op)
                 a1 = row_alpha(dx, half_a_dx, rec[P_B], rec[P_C], dy - 1.0, op)
-                remaining -= composite_row(rows, row_left, tile_global, ly, a0, rec, hybrid, with_depth)
-                remaining -= composite_row(rows, row_left, tile_global, ly + 1, a1, rec, hybrid, with_depth)
+                remaining -= composite_row(rows, row_left, tile_global, ly, a0, rec, surfaces, with_depth)
+                remaining -= composite_row(rows, row_left, tile_global, ly + 1, a1, rec, surfaces, with_depth)
             elif row_left[tile_global, ly] > 0:
                 a0 = row_alpha(dx, half_a_dx, rec[P_B], rec[P_C], dy, op)
-                remaining -= composite_row(rows, row_left, tile_global, ly, a0, rec, hybrid, with_depth)
+                remaining -= composite_row(rows, row_left, tile_global, ly, a0, rec, surfaces, with_depth)
             ly += 2
     for ly in range(ny):
         T = rows[tile_global, ROW_T * TILE + ly]
@@ -637,9 +988,11 @@ def rasterize_rows(
         b = rows[tile_global, ROW_B * TILE + ly]
         d = rows[tile_global, ROW_D * TILE + ly]
         m = rows[tile_global, ROW_M * TILE + ly]
+        sw = rows[tile_global, ROW_W * TILE + ly]
+        sf = rows[tile_global, ROW_SURF * TILE + ly]
         for lx in range(nx):
-            finish_pixel(v, y0 + ly, x0 + lx, T[lx], wp.vec3(r[lx], g[lx], b[lx]), d[lx], m[lx], background,
-                         hybrid, mesh_depth, mesh_rgb, out_rgb, out_depth, out_median, out_alpha)
+            store_pixel(v, y0 + ly, x0 + lx, T[lx], wp.vec3(r[lx], g[lx], b[lx]), d[lx], m[lx], sw[lx],
+                        int(wp.floor(sf[lx] + 0.5)), state)
 
 
 # ---- host side ----------------------------------------------------------------------------------
@@ -739,12 +1092,16 @@ class SplatRasterizer:
     """Renders one splat set (body-local gaussians, each bound to a body index) from many views.
 
     ``device`` is a Warp device name ("cpu", "cuda:0"); the per-row CPU kernel is used on the CPU and
-    the per-pixel kernel on CUDA unless ``per_pixel`` says otherwise.
+    the per-pixel kernel on CUDA unless ``per_pixel`` says otherwise. ``normals`` / ``materials``: splats lit
+    at their centres by :meth:`set_light_rows`' lights (``cull_back``: not drawn from behind). ``surfels`` (N,)
+    bool: these splats are surfels (the module's docstring), always culled from behind with ``cull_back``;
+    ``gouraud``: Gouraud shading and clip lines from the triangles they lie on (lit by the same lights).
     """
 
     def __init__(self, splats: Splats, body: np.ndarray | None = None, device: str | None = None,
                  near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, per_pixel: bool | None = None,
-                 normals: np.ndarray | None = None, materials: np.ndarray | None = None, cull_back: bool = False):
+                 normals: np.ndarray | None = None, materials: np.ndarray | None = None, cull_back: bool = False,
+                 surfels: np.ndarray | None = None, gouraud: Gouraud | None = None):
         from .splats import Splats
 
         if not isinstance(splats, Splats):
@@ -753,6 +1110,8 @@ class SplatRasterizer:
         self.device = wp.get_device(device)
         self.per_pixel = self.device.is_cuda if per_pixel is None else bool(per_pixel)
         self.n = len(splats)
+        if self.n >= MAX_SPLATS:
+            raise ValueError(f"{self.n} splats: at most {MAX_SPLATS - 1} are rendered at once")
         self.degree = splats.sh_degree
         body = np.zeros(self.n, np.int32) if body is None else np.asarray(body, np.int32)
         if body.shape != (self.n,):
@@ -770,8 +1129,15 @@ class SplatRasterizer:
         self.opacities = wp.array(splats.opacities, dtype=float, device=d)
         self.sh = wp.array(splats.sh, dtype=wp.vec3, device=d)
         self.body = wp.array(body, dtype=int, device=d)
+        surfel = np.zeros(self.n, np.int32) if surfels is None else np.asarray(surfels, bool).astype(np.int32)
+        if surfel.shape != (self.n,):
+            raise ValueError(f"surfels must have one entry per gaussian ({self.n}), got {surfel.shape}")
+        self.has_surfels = bool(surfel.any())
+        self.surfel = wp.array(surfel[self.order] if self.n else np.zeros(1, np.int32), dtype=int, device=d)
         self.shaded = normals is not None
-        self.cull = bool(cull_back) and self.shaded  # splats with a normal, seen from behind, are not drawn
+        # splats with a normal, and surfels, seen from behind are not drawn
+        self.cull = bool(cull_back) and (self.shaded or self.has_surfels)
+        self._set_gouraud(gouraud)
         if self.shaded:
             normals = np.asarray(normals, np.float32)
             if normals.shape != (self.n, 3):
@@ -788,6 +1154,49 @@ class SplatRasterizer:
         self.set_lights(1.0)
         self._buffers: dict[str, wp.array] = {}
         self._key_capacity = -1
+
+    def _set_gouraud(self, gouraud: Gouraud | None) -> None:
+        d = self.device
+        self.gouraud = gouraud is not None and self.n > 0
+        if not self.gouraud:
+            k, n = 1, max(self.n, 1)
+            corners, bary, grads = np.full((n, 3), -1, np.int32), np.zeros((n, 2)), np.zeros((n, 2, 3))
+            cuts = np.zeros(n, np.int32)
+            vbody, vpts, vnrm, vmat = np.zeros(1, np.int32), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3))
+            vrgb = np.zeros((1, 3))
+        else:
+            if len(gouraud.corners) != self.n:
+                raise ValueError(f"gouraud must have one row of corners per gaussian ({self.n}), got "
+                                 f"{len(gouraud.corners)}")
+            if len(gouraud.body) and int(gouraud.body.max()) >= self.nbody_min and self.n:
+                self.nbody_min = int(gouraud.body.max()) + 1
+            k = max(len(gouraud.points), 1)
+            o = self.order
+            corners, bary, grads, cuts = gouraud.corners[o], gouraud.bary[o], gouraud.grads[o], gouraud.cuts[o]
+            vbody, vpts, vnrm, vmat = gouraud.body, gouraud.points, gouraud.normals, gouraud.materials
+            vrgb = gouraud.rgb
+            if not len(vpts):
+                vbody, vpts, vnrm, vmat, vrgb = np.zeros(1, np.int32), *(np.zeros((1, 3)) for _ in range(4))
+        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
+        self.corners = wp.array(np.ascontiguousarray(corners, np.int32), dtype=wp.vec3i, device=d)
+        self.bary = wp.array(f32(bary), dtype=wp.vec2, device=d)
+        self.bgrad1 = wp.array(f32(grads[:, 0]), dtype=wp.vec3, device=d)
+        self.bgrad2 = wp.array(f32(grads[:, 1]), dtype=wp.vec3, device=d)
+        self.cuts = wp.array(np.ascontiguousarray(cuts, np.int32), dtype=int, device=d)
+        self.vbody = wp.array(np.ascontiguousarray(vbody, np.int32), dtype=int, device=d)
+        self.vpoints = wp.array(f32(vpts), dtype=wp.vec3, device=d)
+        self.vnormals = wp.array(f32(vnrm), dtype=wp.vec3, device=d)
+        self.vmaterials = wp.array(f32(vmat), dtype=wp.vec3, device=d)
+        self.vrgb = wp.array(f32(vrgb), dtype=wp.vec3, device=d)
+        self.nvert = k
+
+    def set_vertex_colors(self, rgb: np.ndarray) -> None:
+        """Replace the Gouraud vertices' colour material (K, 3) in [0, 1] (a scene's colour randomization)."""
+        rgb = np.asarray(rgb, np.float32)
+        if not self.gouraud or rgb.shape != (self.vrgb.shape[0], 3):
+            raise ValueError(f"vertex colours must be ({self.vrgb.shape[0] if self.gouraud else 0}, 3), "
+                             f"got {rgb.shape}")
+        self.vrgb.assign(np.ascontiguousarray(rgb))
 
     def set_colors(self, sh: np.ndarray) -> None:
         """Replace the SH coefficients (N, K, 3), in the order the splats were given."""
@@ -870,7 +1279,7 @@ class SplatRasterizer:
                                         np.asarray(views.pos, np.float32).reshape(V, 3),
                                         np.asarray(views.intrinsics, np.float32).reshape(V, 4),
                                         views.world.reshape(V, 1).astype(np.float32)], axis=1), dtype=vec17, device=d)
-        proj = self._buffer("proj", (V, n), vec12)
+        proj = self._buffer("proj", (V, n), vecrec)
         rect = self._buffer("rect", (V, n), wp.vec4i)
         counts = self._buffer("counts", (V * n,), int)
         offsets = self._buffer("offsets", (V * n,), int)
@@ -878,6 +1287,7 @@ class SplatRasterizer:
         wp.launch(project, dim=(V, n), device=d, inputs=[
             self.means, self.quats, self.scales, self.opacities, self.sh, self.body, self.degree,
             self.near, self.far, self.eps2d, self.normals, self.materials, int(self.shaded), int(self.cull),
+            self.surfel, self.corners, self.cuts, self.vpoints, int(self.gouraud),
             poses, cams, width, height, tiles_x, tiles_y, self.lights, self.ambient,
             proj, rect, counts])
         wp.utils.array_scan(counts, offsets, inclusive=False)
@@ -892,7 +1302,7 @@ class SplatRasterizer:
         ends = self._buffer("ends", (V * tpv,), int)
         starts.zero_()
         ends.zero_()
-        recs = self._buffer("recs0", (1,), vec12)
+        recs = self._buffer("recs0", (1,), vecrec)
         if count:
             wp.launch(emit, dim=(V, n), device=d, inputs=[counts, offsets, rect, proj, tiles_x, tpv, keys, values])
             end_bit = DEPTH_BITS + max(1, int(V * tpv - 1).bit_length())
@@ -901,7 +1311,7 @@ class SplatRasterizer:
             if self.per_pixel:  # records in sorted order: one sequential read per step of a pixel's loop
                 recs = self._buffers.get("recs")
                 if recs is None or recs.shape[0] < count:
-                    recs = self._buffers["recs"] = wp.empty(self._key_capacity, dtype=vec12, device=d)
+                    recs = self._buffers["recs"] = wp.empty(self._key_capacity, dtype=vecrec, device=d)
                 wp.launch(gather, dim=count, device=d, inputs=[values, proj, recs])
         hybrid = mesh_depth is not None
         if hybrid:
@@ -919,15 +1329,28 @@ class SplatRasterizer:
         o_med = wp.empty((V, height, width), dtype=float, device=d)
         o_alpha = wp.empty((V, height, width), dtype=float, device=d)
         bg = wp.vec3(*(float(c) for c in background))
-        common = [width, height, tiles_x, tpv, bg, int(hybrid), int(depth), md, mc, o_rgb, o_depth, o_med, o_alpha]
+        state = self._buffer("state", (V, height, width), vec8)
+        common = [width, height, tiles_x, tpv, int(hybrid), int(depth), md]
         if self.per_pixel:
             wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
-                      inputs=[starts, ends, recs] + common)
+                      inputs=[starts, ends, recs, values, proj] + common + [state])
         else:
             rows = self._buffer("rows", (V * tpv, ROW_CHANNELS * TILE), vec16)
             row_left = self._buffer("row_left", (V * tpv, TILE), int)
             wp.launch(rasterize_rows, dim=V * tpv, device=d,
-                      inputs=[starts, ends, values, proj] + common[:9] + [rows, row_left] + common[9:])
+                      inputs=[starts, ends, values, proj] + common
+                      + [int(hybrid or self.has_surfels), rows, row_left, state])
+        lit = self._buffer("lit", (V, self.nvert), wp.vec3)
+        if self.gouraud:  # light the vertices of the triangles the pixels show
+            needed = self._buffer("needed", (V, self.nvert), int)
+            needed.zero_()
+            wp.launch(mark_vertices, dim=(V, height, width), device=d, inputs=[self.corners, state, needed])
+            wp.launch(light_vertices, dim=(V, self.nvert), device=d, inputs=[
+                self.vbody, self.vpoints, self.vnormals, self.vrgb, self.vmaterials, poses, cams, self.lights,
+                self.ambient, needed, lit])
+        wp.launch(finish, dim=(V, height, width), device=d, inputs=[
+            self.means, self.quats, self.body, self.corners, self.bary, self.bgrad1, self.bgrad2, int(self.gouraud),
+            state, proj, lit, poses, cams, bg, mc, o_rgb, o_depth, o_med, o_alpha])
         if not to_host:
             return Frames(o_rgb, o_depth, o_med, o_alpha, count)
         if not depth:

@@ -119,6 +119,25 @@ def quat_matrices(q: np.ndarray) -> np.ndarray:
     ], axis=-1).reshape(q.shape[:-1] + (3, 3))
 
 
+def matrix_quats(R: np.ndarray) -> np.ndarray:
+    """(N, 4) unit (w, x, y, z) quaternions of rotation matrices (N, 3, 3) (the inverse of :func:`quat_matrices`)."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    q = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=1)
+    k = np.argmax(q, axis=1)  # the largest of 4 w^2, 4 x^2, 4 y^2, 4 z^2: divide by it
+    out = np.empty((len(R), 4))
+    s = 0.5 / np.sqrt(np.maximum(q[np.arange(len(R)), k], 1e-300))
+    d21, d02, d10 = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
+    s21, s02, s10 = R[:, 2, 1] + R[:, 1, 2], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 0] + R[:, 0, 1]
+    rows = [np.stack([q[:, 0], d21, d02, d10], 1), np.stack([d21, q[:, 1], s10, s02], 1),
+            np.stack([d02, s10, q[:, 2], s21], 1), np.stack([d10, s02, s21, q[:, 3]], 1)]
+    for i in range(4):
+        sel = k == i
+        out[sel] = rows[i][sel] * s[sel, None]
+    out *= np.where(out[:, :1] < 0, -1.0, 1.0)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
 # ---- .ply ----------------------------------------------------------------------------------------
 
 _BASE = ("x", "y", "z")

@@ -12,13 +12,15 @@ Depth is z depth in metres in every mode, and :data:`NO_DEPTH` (0) where nothing
 far plane, and what the splat rasterizer leaves empty, both read as 0: "no data", as depth cameras write it).
 
 Splats are stored in their body's frame and posed every frame from ``data.xpos``/``data.xquat``
-(SH colour turns with the body). Splats made from meshes (``meshsplat.faithful_splats``: graded grids on box
-faces that keep edges sharp, samples elsewhere, each geom as fine as the cameras rendering in splat mode see it)
-carry the surface colour, normal and material and are lit in the rasterizer each frame and view with MuJoCo's
-lighting model (:mod:`dostwins.render.lighting`: headlight and scene lights, ambient, diffuse, specular, spot
-cones), their back faces culled; their colours follow the geoms' rgba, so a scene's colour randomization shows
-in splat mode too. In splat mode they are composited by depth onto the backdrop MuJoCo draws for the scene's
-planes alone (the infinite floor and the empty background), which splats cannot cover.
+(SH colour turns with the body). Splats made from meshes (``meshsplat.faithful_splats``) are opaque surfels
+covering the triangles MuJoCo draws, cut along their creases, each geom as fine as the cameras rendering in
+splat mode see it, and z-buffered by the rasterizer as OpenGL draws triangles; each frame and view the lighting
+vertices of their triangles are lit with MuJoCo's lighting model (:mod:`dostwins.render.lighting`: headlight and
+scene lights, ambient, diffuse, specular, spot cones) and interpolated across them (Gouraud), back faces culled;
+the vertex colours follow the geoms' rgba, so a scene's colour randomization shows in splat mode too. In splat
+mode they are composited by depth onto the backdrop MuJoCo draws for the scene's planes alone (the infinite
+floor and the empty background), which splats cannot cover. The splat render of a scene is then its mesh render
+(bench/splat_fidelity.py: 50 dB PSNR).
 
 A scene's appearance calibration (:mod:`dostwins.scene.appearance`) maps each camera's rendered colours to the
 real camera's (its light scales are in the compiled model already). A world camera with a ``background`` photo
@@ -42,7 +44,7 @@ from ..scene.appearance import ColourTransform
 from ..scene.cameras import intrinsics_matrix, opencv_rotation
 from ..scene.spec import RENDER_MODES, SceneError
 from .background import Background, scene_backgrounds
-from .lighting import geom_materials, light_rows, shade
+from .lighting import Gouraud, geom_materials, light_rows
 from .mesh import MeshRenderer
 from .splats import SH_C0, Splats, read_ply
 
@@ -52,19 +54,18 @@ if TYPE_CHECKING:
 
 DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
 DEFAULT_MAX_SPLATS = 150_000
-SPLAT_OPACITY = 0.99  # opacity of the splats made from meshes (x the geom's alpha)
+SPLAT_OPACITY = 1.0  # opacity of the splats made from meshes (x the geom's alpha; opaque surfels below)
 NO_DEPTH = 0.0  # the depth (metres) of a pixel where nothing is seen, in every render mode
+DISK_STD = 0.5  # a uniform disk's standard deviation along an axis, in units of its semi-axis
 
 
 @dataclass
 class SceneSplats:
-    """All splats of a scene in body frames, one body id per gaussian, and for the splats made from
-    meshes their geom (-1 for scanned splats), their colour when made and the geom's rgba then."""
+    """All splats of a scene in body frames as the rasterizer holds them (scans first), one body id per gaussian,
+    and for the splats made from meshes their geom (-1 for scanned splats)."""
     splats: Splats
     body: np.ndarray
     geom: np.ndarray
-    made_rgb: np.ndarray
-    made_rgba: np.ndarray
 
 
 def scan_splats(scene: Scene, nominal: mujoco.MjData | None = None) -> list[tuple[int, Splats]]:
@@ -93,47 +94,54 @@ def scan_splats(scene: Scene, nominal: mujoco.MjData | None = None) -> list[tupl
 
 @dataclass
 class MadeSplats:
-    """Splats made from meshes, in body frames: their colours are the surfaces' own (unlit), ``normals`` the
-    body-frame surface normals the rasterizer shades them with, frame by frame, ``materials`` their geoms'
-    (specular, shininess exponent, emission)."""
+    """Splats made from meshes, in body frames: surfels (``meshsplat.faithful_splats``) whose colours are the
+    surfaces' own (unlit), ``normals`` the body-frame surface normals at their centres, ``materials`` their geoms'
+    (specular, shininess exponent, emission), ``texture`` their texture colour (white without one) and ``gouraud``
+    the Gouraud shading of the triangles they lie on, which the rasterizer lights frame by frame; ``vertex_geom``
+    the geom of each of its vertices."""
     splats: Splats
     body: np.ndarray
     geom: np.ndarray
     normals: np.ndarray
     materials: np.ndarray
+    texture: np.ndarray
+    gouraud: Gouraud
+    vertex_geom: np.ndarray
 
     def __len__(self) -> int:
         return len(self.splats)
 
     def lit(self, scene: Scene, data: mujoco.MjData | None = None, camera: str | None = None) -> Splats:
-        """The splats with their colour shaded once by the scene's lights at the body poses of ``data`` (default
-        the nominal pose) as ``camera`` sees them (the headlight and highlights follow the camera; default the
-        model's first camera), for renderers without per-frame lighting."""
+        """The splats as gaussians for renderers without per-frame lighting: each disk as the gaussian of its
+        spread (standard deviations :data:`DISK_STD` x its semi-axes), its colour the Gouraud colour of its triangle
+        at its centre, shaded once by the scene's lights at the body poses of ``data`` (default the nominal pose)
+        as ``camera`` sees them (the headlight and highlights follow the camera; default the model's first
+        camera)."""
         model = scene.model
         data = scene.nominal_data() if data is None else data
-        R = np.asarray(data.xmat).reshape(-1, 3, 3)[self.body]
-        world = np.einsum("nij,nj->ni", R, self.normals)
-        points = np.asarray(data.xpos)[self.body] + np.einsum("nij,nj->ni", R, self.splats.means)
         cam = 0 if camera is None else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if model.ncam and cam >= 0:
             eye, forward = data.cam_xpos[cam], -np.asarray(data.cam_xmat[cam]).reshape(3, 3)[:, 2]
         else:  # no camera: seen from straight above
             eye, forward = np.array([0.0, 0.0, 10.0]), np.array([0.0, 0.0, -1.0])
         out = self.splats.subset(np.arange(len(self.splats)))
+        out.scales = (out.scales * DISK_STD).astype(np.float32)
         rows, ambient = light_rows(model, data)
-        out.sh[:, 0] = (shade(self.splats.rgb, points, world, self.materials, rows, ambient, eye, forward)
-                        - 0.5) / SH_C0
+        lit = self.gouraud.lit_vertices(data.xpos, data.xmat, rows, ambient, eye, forward)
+        out.sh[:, 0] = (self.gouraud.at_centres(lit) * self.texture - 0.5) / SH_C0
         return out
 
 
 def mesh_splats(scene: Scene, bodies: list[int], spacing: float = DEFAULT_SPACING,
                 max_splats: int = DEFAULT_MAX_SPLATS, cameras: dict[str, ImageSize] | None = None,
-                opacity: float = SPLAT_OPACITY) -> MadeSplats:
+                opacity: float = SPLAT_OPACITY, edge: float | None = None) -> MadeSplats:
     """Splats made from the visual geoms of ``bodies`` (planes left to the backdrop), in body frames, with their
-    geoms, shading normals and materials: each geom at the spacing that ``cameras`` (model camera name -> size;
-    default every camera of the scene at its size) see about one pixel apart at the nominal pose, at most
-    ``spacing``, all coarser together if that exceeds ``max_splats`` (``meshsplat.faithful_splats``)."""
-    from .meshsplat import budget_spacings, faithful_splats, geom_spacings, splat_geoms
+    geoms, shading normals and materials: surfels on the triangles MuJoCo draws, each geom at the spacing that
+    ``cameras`` (model camera name -> size; default every camera of the scene at its size) see about one pixel
+    apart where it is nearest at the nominal pose (coarser where they are farther), at most ``spacing``, the pieces
+    at most ``edge`` spacings long (default ``surfels.SURFEL_EDGE``; small ones for scan-like gaussians from
+    :meth:`MadeSplats.lit`), all coarser together if that exceeds ``max_splats`` (``meshsplat.faithful_splats``)."""
+    from .meshsplat import Eyes, faithful_splats, geom_spacings, splat_geoms
 
     model = scene.model
     cameras = dict(scene.cameras) if cameras is None else cameras
@@ -147,15 +155,13 @@ def mesh_splats(scene: Scene, bodies: list[int], spacing: float = DEFAULT_SPACIN
             seen.append((look.segmentation(data, c), look.depth(data, c, empty=np.inf), pixel))
     finally:
         look.close()
-    spacings = budget_spacings(model, geoms, geom_spacings(model, geoms, seen, spacing), max_splats)
-    f = faithful_splats(model, spacings, geoms)
-    if not len(f):
-        empty = Splats(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 1, 3)))
-        return MadeSplats(empty, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32),
-                          np.zeros((0, 3), np.float32))
+    ids = [model.camera(c).id for c in cameras]
+    eyes = Eyes(np.asarray(data.cam_xpos[ids], np.float64).reshape(-1, 3), np.array([p for _, _, p in seen]), data)
+    f = faithful_splats(model, geom_spacings(model, geoms, seen, spacing), geoms, max_splats=max_splats, eyes=eyes,
+                        cap=spacing, edge=edge)
     splats = Splats.from_rgb(f.means, f.quats, f.scales, opacity * f.rgba[:, 3], f.rgba[:, :3])
     return MadeSplats(splats, f.body.astype(np.int32), f.geom.astype(np.int32), f.normals.astype(np.float32),
-                      geom_materials(model, f.geom))
+                      geom_materials(model, f.geom), f.texture, f.gouraud, f.vertex_geom.astype(np.int32))
 
 
 def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int) -> Views:
@@ -212,17 +218,18 @@ class TwinRenderer:
         parts = [s for _, s in scans]
         body = [np.full(len(s), b, np.int32) for b, s in scans]
         geom = [np.full(len(s), -1, np.int32) for _, s in scans]
-        rgba = [np.ones((len(s), 4), np.float32) for _, s in scans]
-        normals = [np.zeros((len(s), 3), np.float32) for _, s in scans]  # scans carry their real lighting
-        materials = [np.zeros((len(s), 3), np.float32) for _, s in scans]
+        n_scan = sum(len(s) for s in parts)
+        made = None
         if "splat" in self.modes.values():
             others = [b for b in range(self.model.nbody) if b not in scanned]
             splat_cams = {c: sz for c, sz in self.sizes.items() if self.modes[c] == "splat"}
             made = mesh_splats(self.scene, others, self._spacing, self._max, cameras=splat_cams)
-            if len(made):  # the geoms' rgba now: colour changes are applied relative to it
-                parts, body, geom = parts + [made.splats], body + [made.body], geom + [made.geom]
-                rgba, normals = rgba + [self.model.geom_rgba[made.geom].astype(np.float32)], normals + [made.normals]
-                materials = materials + [made.materials]
+            if len(made):  # the rasterizer reads their texture as their colour, lit by the Gouraud vertices
+                s = made.splats
+                parts.append(Splats.from_rgb(s.means, s.quats, s.scales, s.opacities, made.texture))
+                body, geom = body + [made.body], geom + [made.geom]
+            else:
+                made = None
             # the infinite ground (planes) is drawn behind the splats by the mesh renderer
             planes = self.model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
             self._backdrop_hide = np.flatnonzero(~planes).astype(np.int32)
@@ -231,16 +238,23 @@ class TwinRenderer:
             self.modes = {c: "mesh" if m == "hybrid" else m for c, m in self.modes.items()}
             return
         splats = Splats.concat(parts)
-        self._splats = SceneSplats(splats, np.concatenate(body), np.concatenate(geom), splats.rgb.copy(),
-                                   np.concatenate(rgba))
+        self._splats = SceneSplats(splats, np.concatenate(body), np.concatenate(geom))
         # in hybrid mode the mesh renderer leaves out the bodies that have scans
         self._hidden = np.flatnonzero(np.isin(self.model.geom_bodyid, scanned)).astype(np.int32)
-        self._generated = self._splats.geom >= 0
+        self._made = made
         self._rgba_now: np.ndarray | None = None
         self._lights: bytes | None = None
-        self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device,
-                                       normals=np.concatenate(normals) if self._generated.any() else None,
-                                       materials=np.concatenate(materials), cull_back=True)
+        gouraud = surfels = None
+        if made is not None:  # scans first: no triangle, no surfel
+            g = made.gouraud
+            gouraud = Gouraud(g.body, g.points, g.normals, g.rgb, g.materials,
+                              np.concatenate([np.full((n_scan, 3), -1), g.corners]),
+                              np.concatenate([np.zeros((n_scan, 2)), g.bary]),
+                              np.concatenate([np.zeros((n_scan, 2, 3)), g.grads]),
+                              np.concatenate([np.zeros(n_scan, int), g.cuts]))
+            surfels = np.r_[np.zeros(n_scan, bool), np.ones(len(made), bool)]
+        self._raster = SplatRasterizer(splats, body=self._splats.body, device=self._device, cull_back=True,
+                                       surfels=surfels, gouraud=gouraud)
 
     def _light_key(self, data: mujoco.MjData) -> bytes:
         """Everything :func:`lighting.light_rows` reads, as one key."""
@@ -251,19 +265,20 @@ class TwinRenderer:
             head.active))
 
     def _update_colors(self) -> None:
-        """Splats made from meshes take the geoms' current rgba (scenes randomize colours per episode)."""
-        s = self._splats
-        gen = self._generated
-        if not gen.any():
+        """Splats made from meshes take the geoms' current rgba (scenes randomize colours per episode): their
+        lighting vertices' colours, relative to the rgba they were made with."""
+        made = self._made
+        if made is None:
             return
-        now = self.model.geom_rgba[s.geom[gen]].astype(np.float32)
+        now = self.model.geom_rgba[made.vertex_geom].astype(np.float32)
         if self._rgba_now is not None and np.array_equal(now, self._rgba_now):
             return
+        if self._rgba_now is None:
+            self._rgba_made = now
         self._rgba_now = now
-        made = s.made_rgba[gen, :3]
-        ratio = np.where(made > 1e-6, now[:, :3] / np.maximum(made, 1e-6), 1.0)
-        s.splats.sh[gen, 0] = (np.clip(s.made_rgb[gen] * ratio, 0.0, 1.0) - 0.5) / SH_C0
-        self._raster.set_colors(s.splats.sh)
+        before = self._rgba_made[:, :3]
+        ratio = np.where(before > 1e-6, now[:, :3] / np.maximum(before, 1e-6), 1.0)
+        self._raster.set_vertex_colors(np.clip(made.gouraud.rgb * ratio, 0.0, 1.0))
 
     def _render_splats(self, data: mujoco.MjData, camera: str, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         depth = depth or self._with_depth
@@ -273,7 +288,8 @@ class TwinRenderer:
         if self._last is not None and self._last[0] == key:
             return self._last[1]
         self._update_colors()
-        if self._raster.shaded and self._lights != lights:  # scenes randomize the lights per episode
+        lit = self._raster.shaded or self._raster.gouraud
+        if lit and self._lights != lights:  # scenes randomize the lights per episode
             self._lights = lights
             self._raster.set_light_rows(*light_rows(self.model, data))
         w, h = self.sizes[camera].width, self.sizes[camera].height

@@ -225,3 +225,38 @@ def test_panda_mesh_samples_lie_on_the_meshes_mujoco_collides_rays_with():
     eps = 0.002
     dist = np.array([_ray_distance(m, d, int(s.geom[i]), pts[i] + eps * nrm[i], -nrm[i]) for i in idx])
     assert np.mean(np.abs(dist - eps) < 1e-4) > 0.97  # a concave part in front of a sample is rare
+
+
+def test_faithful_surfels_lie_on_the_drawn_triangles_with_their_colours_and_fit_a_budget(model_data):
+    """Surfels of every visible geom but planes: centred on the triangle they shade from, in their body's frame;
+    the lighting vertices carry the geom's rgba, a textured mesh's surfels its texture (fine pieces, one texel
+    each); a budget coarsens the spacing until the count fits, and never below one surfel per triangle."""
+    from dostwins.render.meshsplat import TEXTURED_EDGE, faithful_splats, splat_geoms
+    from dostwins.render.tessellation import geom_triangles
+
+    m, _ = model_data
+    geoms = splat_geoms(m)
+    assert _gid(m, "floor") not in geoms and _gid(m, "hidden") not in geoms and _gid(m, "clear") not in geoms
+    f = faithful_splats(m, np.full(len(geoms), 0.004), geoms)
+    g = f.gouraud
+    corners = g.points[g.corners]  # (N, 3 corners, 3) in the body frame
+    b = np.c_[1.0 - g.bary.sum(axis=1), g.bary]
+    assert b.min() >= -1e-9
+    np.testing.assert_allclose(np.einsum("nk,nkd->nd", b, corners), f.means, atol=1e-9)
+    assert np.array_equal(g.body[g.corners[:, 0]], f.body) and np.array_equal(f.vertex_geom[g.corners[:, 0]], f.geom)
+    z = quat_matrices(f.quats)[:, :, 2]
+    n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    np.testing.assert_allclose(z, n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-6)  # in the face's plane
+    for name, rgb in (("box", [1, 0, 0]), ("sphere", [0, 1, 0]), ("mesh", [0.1, 0.8, 0.2])):
+        assert np.allclose(g.rgb[f.vertex_geom == _gid(m, name)], rgb), name
+    t = f.geom == _gid(m, "tmesh")
+    x = f.means[t, 0] - m.geom_pos[_gid(m, "tmesh")][0]
+    assert np.allclose(f.texture[t][x < -1e-4], [1, 0, 0]) and np.allclose(f.texture[t][x > 1e-4], [0, 0, 1])
+    assert np.allclose(f.texture[~t], 1.0)
+    fine = 0.7 * TEXTURED_EDGE * 0.004  # a piece's ellipse reaches at most 0.6 of its longest edge from its centre
+    assert f.scales[t, 0].max() <= fine < 0.5 * f.scales[~t, 0].max()
+    faces = sum(len(geom_triangles(m, int(k)).faces) for k in geoms)
+    assert len(f) > 3 * faces
+    budget = faithful_splats(m, np.full(len(geoms), 0.004), geoms, max_splats=len(f) // 3)
+    assert faces <= len(budget) <= len(f) // 3
+    assert len(faithful_splats(m, np.full(len(geoms), 0.004), geoms, max_splats=10)) == faces

@@ -20,7 +20,9 @@ from dostwins.cli import main
 from dostwins.geometry import axis_angle_quat, quat_to_mat
 from dostwins.render.binding import SplatBinding, quat_mul
 from dostwins.render.splats import Splats, read_ply, write_ply
-from dostwins.render.twin import TwinRenderer, mesh_splats
+from dostwins.render.meshsplat import sample_surfaces, splats_from_samples
+from dostwins.render.raster import SplatRasterizer
+from dostwins.render.twin import TwinRenderer, camera_views
 from dostwins.scene.build import Scene
 from dostwins.scene.spec import load_scene
 
@@ -34,15 +36,16 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def scanned(tmp_path_factory) -> tuple[Path, Path, Scene, Splats]:
-    """A 'scan' of the pick_cube cell: the sim's own splats at the nominal pose, in a scan frame (scaled,
-    rotated, moved) with 1 mm noise; and its import."""
+    """A 'scan' of the pick_cube cell: area-uniform flat gaussians on the sim's visual surfaces (not the floor)
+    at the nominal pose, in a scan frame (scaled, rotated, moved) with 1 mm
+    noise; and its import."""
     tmp = tmp_path_factory.mktemp("scan")
     scene = Scene(load_scene(SCENE))
-    made = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.006, max_splats=40_000)
-    local, body = made.lit(scene), made.body
+    samples = sample_surfaces(scene.model, 0.006, max_samples=40_000)
+    samples = samples.subset(scene.model.geom_type[samples.geom] != mujoco.mjtGeom.mjGEOM_PLANE)
+    groups = splats_from_samples(samples)
     data = scene.nominal_data()
-    names = tuple(scene.model.body(b).name for b in range(scene.model.nbody))
-    world = SplatBinding(local, body, names).posed(data.xpos, data.xquat)
+    world = SplatBinding.from_groups(scene.model, groups).posed(data.xpos, data.xquat)
     rng = np.random.default_rng(0)
     s, R = 0.6, quat_to_mat(axis_angle_quat(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), 2.0))
     t = np.array([0.4, -1.2, 0.7])
@@ -89,18 +92,21 @@ def _scene_with(tmp: Path, entries: list[dict], mode: str) -> Scene:
 
 @pytest.mark.parametrize("mode", ["splat", "hybrid"])
 def test_the_imported_twin_renders_through_the_camera_interface(scanned, mode):
-    out, tmp, _, _ = scanned
+    out, tmp, _, world = scanned
     entries = tomllib.loads((out / "splats.toml").read_text())["splats"]
     robot_entries = [e for e in entries if e["body"] != "world"] if mode == "hybrid" else entries
     twin = _scene_with(tmp, robot_entries, mode)
-    plain = Scene(load_scene(SCENE))
     size = {"front": ImageSize(height=96, width=96)}
     data = twin.nominal_data()
-    img = TwinRenderer(twin, size).rgb(data, "front")
-    reference = TwinRenderer(plain, size, "splat", spacing=0.006, max_splats=40_000).rgb(plain.nominal_data(), "front")
+    renderer = TwinRenderer(twin, size)
+    img = renderer.rgb(data, "front")
     assert img.shape == (96, 96, 3) and img.std() > 10
-    if mode == "splat":  # everything from the scan: the image of the sim's own splats, re-imported
-        assert psnr(img, reference) > 24
+    if mode == "splat":  # everything from the scan: the image of the scan in the sim's frame, re-imported
+        rgb, depth = renderer.backdrop(data, "front")
+        cam = twin.model.camera("front").id
+        f = SplatRasterizer(world, device="cpu").render(camera_views(twin.model, data, cam, 96, 96), 96, 96,
+                                                        mesh_depth=depth[None], mesh_rgb=rgb[None])
+        assert psnr(img, f.rgb_uint8()[0]) > 35  # 44.9 dB when made
     # the robot's scan follows the sim: move the arm, the picture changes where the arm is
     moved = mujoco.MjData(twin.model)
     twin.binding.set_home(moved, twin.binding.home + np.array([0.6, 0.3, 0, -0.4, 0, 0.3, 0][:len(twin.binding.home)]))

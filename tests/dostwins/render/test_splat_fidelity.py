@@ -62,15 +62,16 @@ def test_the_lighting_model_is_mujocos():
 
 
 def test_a_splat_render_is_close_to_the_mesh_render():
-    """pick_cube's front camera at 112x112, splat vs mesh: above 21 dB (24.9 dB at 224x224 in the bench; 14.4 dB
-    before the splats were made faithful), with fewer than 150k splats."""
+    """pick_cube's front and wrist cameras at 112x112, splat vs mesh: above 45 and 35 dB (66.5 and 43.4 dB when
+    written; 50.8 and 54.3 dB at 224x224 in the bench; 14.4 / 12.6 dB before the splats were made faithful, 24.9 /
+    24.9 dB with soft gaussians), with fewer than 150k splats."""
     scene, data = _scene_and_state()
-    size = {"front": ImageSize(height=112, width=112)}
+    size = {"front": ImageSize(height=112, width=112), "robot/wrist": ImageSize(height=112, width=112)}
     mesh = TwinRenderer(scene, size, "mesh")
     splat = TwinRenderer(scene, size, "splat", device="cpu")
-    ref, img = mesh.render(data, "front"), splat.render(data, "front")
-    value = psnr([img], [ref])
-    assert value > 21.0, value
+    front = psnr([splat.render(data, "front")], [mesh.render(data, "front")])
+    wrist = psnr([splat.render(data, "robot/wrist")], [mesh.render(data, "robot/wrist")])
+    assert front > 45.0 and wrist > 35.0, (front, wrist)
     assert 10_000 < splat.splat_count < 150_000
     mesh.close()
     splat.close()

@@ -47,37 +47,44 @@ def test_splat_mode_through_the_env_follows_colour_randomization():
 
 
 def test_made_splats_are_lit_each_frame():
-    """In splat mode the rasterizer lights the splats made from meshes from their normals, at the bodies'
-    current poses: the same image as colours baked at that pose (MadeSplats.lit, drawn over the same backdrop
-    with the same back faces culled), and not the image of colours baked at the nominal pose once the cube has
-    turned."""
-    from dostwins.render.raster import SplatRasterizer
-    from dostwins.render.twin import camera_views, mesh_splats
+    """In splat mode the rasterizer lights the splats made from meshes each frame, at the bodies' current poses and
+    with the scene's current lights, as MuJoCo lights the meshes: the splat render stays the mesh render when the
+    cube turns and when the lights dim, and the colours baked once at the nominal pose (MadeSplats.lit, what
+    renderers without lighting get) are the Gouraud colours there but would be wrong on the turned cube."""
+    from dostwins.calib.appearance import psnr
+    from dostwins.render.lighting import light_rows
+    from dostwins.render.twin import mesh_splats
 
     scene = TwinEnv("pick_cube", render_mode="mesh", image_size=ImageSize(height=64, width=64)).scene
     size = ImageSize(height=64, width=64)
     twin = TwinRenderer(scene, {"front": size}, "splat")
-    made = mesh_splats(scene, list(range(scene.model.nbody)), cameras={"front": size})
-    cam = scene.model.camera("front").id
-
-    def baked(splats, data):  # default lights: ambient 1, so the baked colours as they are
-        rgb, depth = twin.backdrop(data, "front")
-        f = SplatRasterizer(splats, body=made.body, device="cpu", normals=made.normals, cull_back=True).render(
-            camera_views(scene.model, data, cam, size.width, size.height), size.width, size.height,
-            body_pos=data.xpos, body_quat=data.xquat, mesh_depth=depth[None], mesh_rgb=rgb[None])
-        return f.rgb_uint8()[0].astype(float)
-
+    mesh = TwinRenderer(scene, {"front": size}, "mesh")
     data = scene.nominal_data()
-    np.testing.assert_allclose(twin.rgb(data, "front"), baked(made.lit(scene), data), atol=1.0)
+    assert psnr([twin.rgb(data, "front")], [mesh.rgb(data, "front")]) > 40.0
+    before = twin.rgb(data, "front").astype(float)
     adr = scene.model.jnt_qposadr[scene.model.body("cube").jntadr[0]]
     data.qpos[adr + 3:adr + 7] = [np.cos(np.pi / 8), np.sin(np.pi / 8), 0.0, 0.0]  # 45 degrees about x
     mujoco.mj_forward(scene.model, data)
-    now = twin.rgb(data, "front").astype(float)
-    np.testing.assert_allclose(now, baked(made.lit(scene, data), data), atol=1.0)
-    assert np.abs(now - baked(made.lit(scene), data)).max() > 10  # the nominal shading would be wrong here
+    now = twin.rgb(data, "front")
+    assert psnr([now], [mesh.rgb(data, "front")]) > 40.0
+    assert np.abs(now.astype(float) - before).max() > 10  # the cube turned
     scene.model.light_diffuse[:] *= 0.3  # what a scene's light randomization does between episodes
-    np.testing.assert_allclose(twin.rgb(data, "front"), baked(made.lit(scene, data), data), atol=1.0)
-    assert np.abs(twin.rgb(data, "front").astype(float) - now).max() > 10
+    dim = twin.rgb(data, "front")
+    assert psnr([dim], [mesh.rgb(data, "front")]) > 40.0
+    assert np.abs(dim.astype(float) - now).max() > 10
+    scene.model.light_diffuse[:] /= 0.3
+    # baked colours: the interpolated vertex colours at the splats' centres, for the pose they are baked at
+    made = mesh_splats(scene, list(range(scene.model.nbody)), cameras={"front": size})
+    cube = made.geom == scene.model.body("cube").geomadr[0]
+    rows, ambient = light_rows(scene.model, data)
+    cam = scene.model.camera("front").id
+    eye, forward = data.cam_xpos[cam], -data.cam_xmat[cam].reshape(3, 3)[:, 2]
+    lit = made.gouraud.lit_vertices(data.xpos, data.xmat, rows, ambient, eye, forward)
+    want = made.gouraud.at_centres(lit)[cube]
+    assert np.abs(made.lit(scene, data, "front").rgb[cube] - want).max() < 1e-5
+    assert np.abs(made.lit(scene, None, "front").rgb[cube] - want).max() > 0.05
+    twin.close()
+    mesh.close()
 
 
 def test_hybrid_without_scans_is_the_mesh_render():

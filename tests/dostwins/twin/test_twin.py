@@ -10,6 +10,7 @@ import re
 import tomllib
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 from PIL import Image
@@ -18,7 +19,7 @@ from dostwins.cli import main
 from dostwins.geometry import axis_angle_quat, look_at_quat, quat_to_mat
 from dostwins.render.binding import SplatBinding, quat_mul
 from dostwins.render.splats import Splats, write_ply
-from dostwins.render.twin import mesh_splats
+from dostwins.render.meshsplat import sample_surfaces, splats_from_samples
 from dostwins.robots.calibration import Calibration
 from dostwins.scene.appearance import Appearance
 from dostwins.scene.build import Scene
@@ -35,12 +36,13 @@ def run(*argv: str) -> tuple[int, str, str]:
 
 
 def scan_of(scene: Scene, path: Path, noise: bool = False) -> Path:
-    """A 'scan' of the cell: the sim's own splats at the nominal pose (robot home), in a scan frame (scaled 0.6,
-    rotated, moved) with 1 mm noise; or, with ``noise``, as many gaussians scattered at random."""
-    made = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.012, max_splats=10_000)
+    """A 'scan' of the cell: area-uniform gaussians on the sim's visual surfaces but the floor at the nominal pose
+    (robot home), in a scan frame (scaled 0.6, rotated, moved) with 1 mm noise; or, with ``noise``, as many
+    gaussians scattered at random."""
+    samples = sample_surfaces(scene.model, 0.012, max_samples=10_000)
+    samples = samples.subset(scene.model.geom_type[samples.geom] != mujoco.mjtGeom.mjGEOM_PLANE)
     data = scene.nominal_data()
-    names = tuple(scene.model.body(b).name for b in range(scene.model.nbody))
-    world = SplatBinding(made.lit(scene), made.body, names).posed(data.xpos, data.xquat)
+    world = SplatBinding.from_groups(scene.model, splats_from_samples(samples)).posed(data.xpos, data.xquat)
     rng = np.random.default_rng(0)
     s, R, t = 0.6, quat_to_mat(axis_angle_quat(AXIS, 2.0)), np.array([0.4, -1.2, 0.7])
     means = world.means @ R.T * s + t + rng.normal(0, 0.001 * s, world.means.shape)

@@ -1,4 +1,4 @@
-"""The experiment's config sections (``trainer``, ``optimizer``, ``data``, ``action``, ``tokenizer``,
+"""The experiment's config sections (``trainer``, ``optimizer``, ``data``, ``action``, ``augment``, ``tokenizer``,
 ``inference``) and the values their fields allow. A leaf: it imports nothing of dexvla but :mod:`dexvla.fields` (and
 the light client's action words),
 so the training loop, the data transforms and the server take their settings and defaults from here without
@@ -262,6 +262,52 @@ class ActionConfig(Config):
         _check("action.mode", self.mode, (AUTO_MODE, *ACTION_MODES))
         _check("action.norm_method", self.norm_method, NORM_METHODS)
         _check("action.pad", self.pad, PAD_MODES)
+
+
+@dataclass
+class AugmentConfig(Config):
+    """Image augmentation of the training views (dexvla.data.augment.AugmentViews), drawn anew for every sample in
+    the DataLoader workers from trainer.seed; never applied at inference. The defaults leave the views as they are.
+
+    Args:
+        crop_scale: random-resized crop: the crop's area as a fraction of the view, drawn in [min, max] with
+            0 < min <= max <= 1, then resized back to the model's image size ([1, 1]: no crop).
+        crop_ratio: the crop's aspect ratio (width / height) drawn log-uniformly in [min, max], 0 < min <= 1 <= max.
+        brightness: multiply the view by a factor drawn in [1 - brightness, 1 + brightness], in [0, 1) (0: none).
+        contrast: blend with the view's mean grey by a factor drawn in [1 - contrast, 1 + contrast], in [0, 1).
+        saturation: blend with the view's greyscale by a factor drawn in [1 - saturation, 1 + saturation], in [0, 1).
+        hue: rotate the hue by a fraction of a turn drawn in [-hue, hue], in [0, 0.5].
+    """
+
+    crop_scale: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    crop_ratio: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    brightness: float = 0.0
+    contrast: float = 0.0
+    saturation: float = 0.0
+    hue: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("crop_scale", "crop_ratio"):
+            val = getattr(self, name)
+            if len(val) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in val):
+                raise ValueError(f"augment.{name} must hold two numbers [min, max], got {val!r}")
+        lo, hi = self.crop_scale
+        if not 0.0 < lo <= hi <= 1.0:
+            raise ValueError(f"augment.crop_scale must satisfy 0 < min <= max <= 1, got {self.crop_scale}")
+        lo, hi = self.crop_ratio
+        if not 0.0 < lo <= 1.0 <= hi:
+            raise ValueError(f"augment.crop_ratio must satisfy 0 < min <= 1 <= max, got {self.crop_ratio}")
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"augment.{name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0.0 <= self.hue <= 0.5:
+            raise ValueError(f"augment.hue must be in [0, 0.5], got {self.hue}")
+
+    @property
+    def active(self) -> bool:
+        """Whether any augmentation changes a view."""
+        return self.crop_scale[0] < 1.0 or any(getattr(self, n) > 0 for n in ("brightness", "contrast", "saturation",
+                                                                              "hue"))
 
 
 @dataclass

@@ -35,8 +35,9 @@ import numpy as np
 import torch
 
 from ..checkpoint_files import EXP_FILE, CheckpointError, latest_checkpoint  # noqa: F401  (EXP_FILE: re-exported)
-from ..config import (ActionConfig, DataConfig, DatasetEntry, InferenceConfig, OptimizerConfig, TokenizerConfig,
-                      TrainerConfig)
+from ..config import (ActionConfig, AugmentConfig, DataConfig, DatasetEntry, InferenceConfig, OptimizerConfig,
+                      TokenizerConfig, TrainerConfig)
+from ..data.augment import AugmentViews
 from ..data.errors import DexdataError
 from ..data.meaning import DESCRIPTIONS, resolve_action_mode
 from ..data.layout import dataset_slots, describe_slots
@@ -82,6 +83,7 @@ class BaseExp(Config):
         optimizer: AdamW and its schedule (dexvla.config.OptimizerConfig).
         data: the dataset (dexvla.config.DataConfig).
         action: how actions become model targets (dexvla.config.ActionConfig).
+        augment: image augmentation of the training views, never at inference (dexvla.config.AugmentConfig).
         tokenizer: the prompt's tokenizer and template (dexvla.config.TokenizerConfig).
         inference: serving and checking a checkpoint (dexvla.config.InferenceConfig).
         model: the policy's own config (its <Name>Config in dexvla.policies).
@@ -92,6 +94,7 @@ class BaseExp(Config):
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     data: DataConfig = field(default_factory=DataConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
     inference: InferenceConfig = field(default_factory=InferenceConfig)
     model: PolicyConfig = field(default_factory=PolicyConfig)
@@ -279,10 +282,15 @@ class BaseExp(Config):
     def build_dataset(self, reader: DexdataReader, pipeline: Pipeline, processor: Processor,
                       info: DatasetInfo) -> DexDataset:
         """The training samples: the model's views decoded at their recorded size, then the data transforms and
-        the processor, which resizes the views to the model's input exactly as it does for a served observation."""
+        the processor, which resizes the views to the model's input exactly as it does for a served observation,
+        then (training only) the ``augment`` section's :class:`~dexvla.data.augment.AugmentViews` when it changes
+        anything."""
         from ..data.torch_dataset import DexDataset  # PyAV (through the reader): only where a dataset is read
 
-        return DexDataset(reader, Pipeline(list(pipeline.stages) + [processor]), image_keys=list(info.cameras.values()))
+        stages = [*pipeline.stages, processor]
+        if self.augment.active:
+            stages.append(AugmentViews(self.augment, seed=self.trainer.seed))
+        return DexDataset(reader, Pipeline(stages), image_keys=list(info.cameras.values()))
 
     def build_sampler(self, reader: DexdataReader | DatasetMix, info: Any) -> Any:
         """The training order: a shuffled pass over the frames of one dataset, sharded over the processes; over a

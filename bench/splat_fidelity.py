@@ -5,9 +5,10 @@ and state, at 224x224, with the splat count and the CPU render time of one splat
                                              [--images DIR]
 
 Cases: pick_cube front and wrist, fruits_in_basket front, each reset with seed 0 (as `dostwins render SCENE --mode
-mesh|splat` renders them). The render time is the median of 5 splat frames after a first (warm-up) frame, on the
-Warp CPU device; the build time (sampling the meshes and uploading the splats) is reported apart. Results are
-merged into the JSON under ``--label`` (run once at the starting commit with ``--label before``, then ``after``).
+mesh|splat` renders them). The render time is the median (and the least) of ``--repeats`` splat frames after a
+first (warm-up) frame, on the Warp CPU device; the build time (making the splats and uploading them) is reported
+apart. Results are merged into the JSON under ``--label`` (run once at the starting commit with ``--label before``,
+then ``after``; a copy of this script in another checkout's bench/ times that checkout's code the same way).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ CASES = (("pick_cube", "front"), ("pick_cube", "wrist"), ("fruits_in_basket", "f
 SIZE = (224, 224)
 
 
-def measure(scene_name: str, view: str, images: Path | None, repeats: int = 5) -> dict:
+def measure(scene_name: str, view: str, images: Path | None, repeats: int) -> dict:
     import mujoco
     import numpy as np
 
@@ -67,7 +68,8 @@ def measure(scene_name: str, view: str, images: Path | None, repeats: int = 5) -
         images.mkdir(parents=True, exist_ok=True)
         Image.fromarray(np.concatenate([ref, img], axis=1)).save(images / f"{scene_name}_{view}.png")
     return {"scene": scene_name, "view": view, "size": list(SIZE), "psnr_db": round(psnr([img], [ref]), 2),
-            "splats": count, "render_s": round(statistics.median(times), 4), "build_s": round(build_s, 2)}
+            "splats": count, "render_s": round(statistics.median(times), 4), "render_min_s": round(min(times), 4),
+            "repeats": repeats, "build_s": round(build_s, 2)}
 
 
 def main() -> int:
@@ -76,12 +78,16 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results_splat_fidelity.json",
                    help="JSON to merge the results into (default: bench/results_splat_fidelity.json)")
     p.add_argument("--images", type=Path, help="also write mesh | splat image pairs here (default: none)")
+    p.add_argument("--repeats", type=int, default=15, help="splat frames timed per case (default: 15)")
     args = p.parse_args()
+    if args.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {args.repeats}")
     rows = []
     for scene_name, view in CASES:
-        row = measure(scene_name, view, args.images)
+        row = measure(scene_name, view, args.images, args.repeats)
         print(f"{scene_name:18s} {view:6s} PSNR {row['psnr_db']:6.2f} dB  {row['splats']:7d} splats  "
-              f"{row['render_s'] * 1000:7.1f} ms/frame  build {row['build_s']:.1f} s", flush=True)
+              f"{row['render_s'] * 1000:7.1f} ms/frame (least {row['render_min_s'] * 1000:.1f})  "
+              f"build {row['build_s']:.1f} s", flush=True)
         rows.append(row)
     out = json.loads(args.out.read_text()) if args.out.exists() else {}
     out["machine"] = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "device": "warp cpu",

@@ -29,7 +29,8 @@ def build(n_splats: int, worlds: int, size: tuple[int, int], seed: int = 0) -> d
     from dostwins.scene.spec import load_scene
 
     scene = Scene(load_scene(Path(__file__).resolve().parent.parent / SCENE))
-    made = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.003, max_splats=n_splats)
+    # pieces of at most 1.5 spacings: gaussians about a spacing wide, as a scan's are (not the renderer's surfels)
+    made = mesh_splats(scene, list(range(scene.model.nbody)), spacing=0.003, max_splats=n_splats, edge=1.5)
     splats, body = made.lit(scene), made.body
     rng = np.random.default_rng(seed)
     data = mujoco.MjData(scene.model)

@@ -9,17 +9,18 @@ each end; a cylinder is that open cylinder between two disks of ``numstacks / 2`
 smooth surface's (an ellipsoid's: the sphere's through the inverse scale). OpenGL splits each quad (v0, v1, v2, v3)
 into the triangles (v0, v1, v3) and (v1, v2, v3), in the vertex order MuJoCo emits. Faces are counter-clockwise
 seen from outside; everything is in the geom's frame (metres). Planes are not tessellated here (the splat renderer
-leaves them to the mesh renderer).
+leaves them to the mesh renderer). The geometry needs no MuJoCo; only reading a model does.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
 
-_T = mujoco.mjtGeom
+if TYPE_CHECKING:  # the triangles themselves need no MuJoCo (the rasterizer's GPU tests build them without it)
+    import mujoco
 
 
 @dataclass
@@ -188,6 +189,9 @@ def mesh_triangles(model: mujoco.MjModel, mesh: int) -> Triangles:
 
 def geom_triangles(model: mujoco.MjModel, g: int) -> Triangles:
     """The triangles MuJoCo draws for geom ``g`` (mesh, box, sphere, ellipsoid, capsule, cylinder) in its frame."""
+    import mujoco
+
+    _T = mujoco.mjtGeom
     t, size = int(model.geom_type[g]), np.asarray(model.geom_size[g], np.float64)
     q = model.vis.quality
     slices, stacks = int(q.numslices), int(q.numstacks)

@@ -39,3 +39,36 @@ def test_cuda_matches_the_cpu_and_gsplat():
     mse = float(np.mean((np.clip(cuda.rgb[0], 0, 1) - img[0].clamp(0, 1).cpu().numpy()) ** 2))
     assert 10 * math.log10(1 / max(mse, 1e-12)) >= 40.0
     np.testing.assert_allclose(cuda.alpha[0], alpha[0, ..., 0].cpu().numpy(), atol=1e-3)
+
+
+def test_cuda_draws_surfels_and_gouraud_triangles_as_the_cpu_does():
+    """Surfels z-buffered by their planes, clip lines and Gouraud colours: the per-pixel CUDA kernel gives the CPU's
+    image (one triangle cut along its edges with coloured corners, a disk behind it, a gaussian in front)."""
+    from dostwins.geometry import axis_angle_quat
+    from dostwins.render.lighting import LIGHT_FIELDS, Gouraud
+    from dostwins.render.splats import matrix_quats
+    from dostwins.render.surfels import barycentric_gradients, cut_edges, triangle_surfels
+    from dostwins.render.tessellation import Triangles
+
+    points = np.array([[-0.5, -0.3, 2.0], [0.1, 0.4, 2.6], [0.5, -0.35, 2.3]])
+    tri = Triangles(points, np.tile([0.0, 0.0, -1.0], (3, 1)), np.array([[0, 1, 2]]), None)
+    one = triangle_surfels(tri, 10.0)
+    face = axis_angle_quat(np.array([1.0, 0.0, 0.0]), math.pi)
+    s = Splats.from_rgb(np.r_[one.means, [[0.1, 0.0, 2.4], [0.0, 0.0, 1.8]]],
+                        np.r_[matrix_quats(one.axes), [face, face]],
+                        np.r_[one.scales, [[0.5, 0.4, 1e-4], [0.05, 0.05, 0.05]]], [1.0, 1.0, 0.5],
+                        [[1.0, 1.0, 1.0], [0.2, 0.3, 0.9], [0.0, 1.0, 0.0]])
+    g = Gouraud(np.zeros(3, int), points, tri.normals, np.eye(3), np.zeros((3, 3)),
+                np.r_[tri.faces[one.triangle], [[-1, -1, -1]] * 2], np.r_[one.bary[:, 1:], np.zeros((2, 2))],
+                np.r_[barycentric_gradients(points, tri.faces)[one.triangle], np.zeros((2, 2, 3))],
+                np.r_[cut_edges(tri) @ np.array([1, 2, 4]), [0, 0]])
+    views = Views.from_viewmats(np.eye(4), K)
+    frames = []
+    for device in ("cpu", "cuda:0"):
+        r = SplatRasterizer(s, device=device, surfels=np.array([True, True, False]), gouraud=g, cull_back=True)
+        r.set_light_rows(np.zeros((0, LIGHT_FIELDS)), 1.0)
+        frames.append(r.render(views, W, H, background=(0.1, 0.1, 0.1)))
+    cpu, cuda = frames
+    assert cpu.alpha.mean() > 0.15, cpu.alpha.mean()
+    np.testing.assert_allclose(cuda.rgb, cpu.rgb, atol=1e-4)
+    np.testing.assert_allclose(cuda.depth, cpu.depth, atol=1e-4)

@@ -6,9 +6,10 @@ J_body``, weighted by the task's costs, with its Levenberg-Marquardt term), a po
 damping, and the joint limits (``ConfigurationLimit``) as inequalities. Here the worlds' kinematics and Jacobians come
 from MuJoCo per world (each world's own robot model and data, the IK's), the tasks' errors, Jacobians and the QP's
 matrices are batched, and the QP is solved in closed form (its unconstrained minimum, ``H dq = -c``): where that
-minimum keeps every joint within its limit it is the QP's solution; a world where a limit binds is solved by mink's
-own QP (daqp) for that iteration. Each world stops iterating when its tools are within tolerance, as the lone solve
-does, so the joint positions equal :meth:`RobotIK.solve`'s to float rounding.
+minimum keeps every joint within its limit it is the QP's solution; where a limit binds, the QP with its bounds is
+solved for that world and iteration by active sets (mink's own QP solver, daqp, if they do not settle). Each world
+stops iterating when its tools are within tolerance, as the lone solve does, so the joint positions equal
+:meth:`RobotIK.solve`'s to float rounding (to daqp's tolerance where a limit binds).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ class BatchedIK:
         moving = np.isin(m.dof_bodyid, sorted(chain))
         self.apart = np.isin(self.limited, np.flatnonzero(~moving))  # of the limited dofs
         self.arm_q = np.concatenate(ik._qpos)  # the arm joints' positions in the IK model's configuration
-        self.qp_solved = 0  # iterations a binding limit sent to mink's QP solver (for benchmarks)
+        self.qp_solved = 0  # row iterations where a limit bound (the QP with its bounds solved; for benchmarks)
 
     def solve(self, q_arms: np.ndarray, pos: np.ndarray, quat: np.ndarray, worlds: Sequence[int] | None = None,
               iterations: int = 20, dt: float = 0.05, tol_pos: float = 5e-4, tol_rot: float = 5e-3) -> np.ndarray:
@@ -134,8 +135,9 @@ class BatchedIK:
         d = dq[:, self.limited]
         binds = ((d > hi) | (d < lo))[:, ~self.apart].any(-1)
         vel = dq / dt
-        for i in np.flatnonzero(binds):  # a limit binds: mink's QP for this row and iteration
-            vel[i] = self._qp(int(rows[i]), target[rows[i]], dt)
+        for i in np.flatnonzero(binds):  # a limit binds: the QP with its bounds, for this row and iteration
+            box = _bounded_minimum(H[i], c[i], self.limited, lo[i], hi[i])
+            vel[i] = box / dt if box is not None else self._qp(int(rows[i]), target[rows[i]], dt)
             self.qp_solved += 1
         return vel
 
@@ -146,6 +148,32 @@ class BatchedIK:
             task.set_target(mink.SE3(wxyz_xyz=np.array(t)))
         return mink.solve_ik(ik.configuration, [*ik.tasks, ik.posture], dt, solver="daqp", damping=ik.damping,
                              limits=ik.limits)
+
+
+def _bounded_minimum(H: np.ndarray, c: np.ndarray, limited: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                     ) -> np.ndarray | None:
+    """The minimum of ``dq H dq / 2 + c dq`` with ``lo <= dq[limited] <= hi`` (H positive definite: one minimum, the
+    one mink's QP solver finds), by active sets: the bounds the free minimum crosses are held, those whose
+    multiplier has the wrong sign let go, until neither happens. None if that does not settle."""
+    n = len(c)
+    low, high = np.full(n, -np.inf), np.full(n, np.inf)
+    low[limited], high[limited] = lo, hi
+    held = np.zeros(n, np.int8)  # -1 at the lower bound, +1 at the upper, 0 free
+    for _ in range(4 * n):
+        free = held == 0
+        dq = np.where(held < 0, low, np.where(held > 0, high, 0.0))
+        if free.any():
+            dq[free] = np.linalg.solve(H[np.ix_(free, free)], -(c[free] + H[np.ix_(free, ~free)] @ dq[~free]))
+        over, under = free & (dq > high), free & (dq < low)
+        if over.any() or under.any():
+            held[over], held[under] = 1, -1
+            continue
+        g = H @ dq + c  # at a held bound the objective must want to go further out
+        wrong = ((held > 0) & (g > 0)) | ((held < 0) & (g < 0))
+        if not wrong.any():
+            return dq
+        held[wrong] = 0
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- SE(3), batched

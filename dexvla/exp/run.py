@@ -26,6 +26,7 @@ from ..train import dist
 from ..train.compile import compile_blocks, wants_compile
 from ..train.loop import METRICS_FILE, LoopState, ResumableSampler, cut_metrics, train_loop
 from ..train.optim import EMA, make_optimizer, make_scheduler
+from ..train.sharded import gather_model_state, gather_optimizer_state, is_sharded, load_optimizer_state
 
 from .training_data import TrainingData, build_training_set
 
@@ -97,17 +98,27 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     sampler = ResumableSampler(base_sampler)
     loader = exp.build_loader(dataset, sampler, processor)
 
+    state = LoopState()
+    if resume_from is not None:  # the whole weights, before sharding (fully_shard keeps each rank's part)
+        ckpt.load_model_weights(resume_from, policy)
+    if wants_compile(exp.trainer.compile, info.device, sharded=exp.trainer.strategy == "fsdp" and info.distributed):
+        dist.log(f"compiling {compile_blocks(policy)} blocks (trainer.compile={exp.trainer.compile}; the first "
+                 "steps are slow)")
+    model = dist.wrap_model(policy, info, strategy=exp.trainer.strategy, fsdp_modules=fsdp_units(policy),
+                            mixed_precision=torch.bfloat16 if info.device.type == "cuda" else None)
+    # after wrapping: FSDP2 replaces the parameters with their shards, which the optimizer and the EMA must hold
+    sharded = is_sharded(policy)
     optimizer = make_optimizer(policy, exp.optimizer)
     scheduler = make_scheduler(optimizer, exp.optimizer, exp.trainer.max_steps)
     ema = EMA(policy, exp.trainer.ema_decay) if exp.trainer.ema_decay > 0 else None
-    state = LoopState()
     if resume_from is not None:
-        ckpt.load_model_weights(resume_from, policy)
         has_opt = ckpt.has_optimizer_state(resume_from)
         if not has_opt:
             log.warning("%s holds no optimizer state: resuming with fresh optimizer moments (the run will not "
                         "match an uninterrupted one)", resume_from)
-        restored = ckpt.load_trainer_state(resume_from, optimizer=optimizer if has_opt else None, scheduler=scheduler)
+        restored = ckpt.load_trainer_state(
+            resume_from, optimizer=optimizer if has_opt else None, scheduler=scheduler,
+            load_optimizer=lambda saved: load_optimizer_state(policy, optimizer, saved))
         state = LoopState(**{k: restored[k] for k in LoopState().to_json()})
         if ema is not None and "ema" in restored:
             ema.load(restored["ema"])
@@ -116,30 +127,20 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
         dropped = cut_metrics(out / METRICS_FILE, state.step)
         if dropped:
             dist.log(f"{METRICS_FILE}: dropped {dropped} line(s) logged after step {state.step}")
-    if wants_compile(exp.trainer.compile, info.device, sharded=exp.trainer.strategy == "fsdp" and info.distributed):
-        dist.log(f"compiling {compile_blocks(policy)} blocks (trainer.compile={exp.trainer.compile}; the first "
-                 "steps are slow)")
-    model = dist.wrap_model(policy, info, strategy=exp.trainer.strategy, fsdp_modules=fsdp_units(policy),
-                            mixed_precision=torch.bfloat16 if info.device.type == "cuda" else None)
-
-    # FSDP shards the optimizer state across ranks; checkpoints then keep weights, schedule, RNG and data
-    # position, and a resumed run restarts the AdamW moments.
-    sharded = exp.trainer.strategy == "fsdp" and info.distributed
-    if sharded:
-        dist.log("fsdp: checkpoints hold full weights but not the sharded optimizer state")
     exp_json, model_json = exp.checkpoint_json(data.infos[0], arch, data.infos)
 
     def save(st: LoopState) -> Path:
-        weights = full_state_dict(model, policy, info)
+        # an FSDP run gathers the whole weights, optimizer state and averages first: every rank takes part
+        weights = gather_model_state(policy) if sharded else policy.state_dict()
+        optimizer_state = gather_optimizer_state(policy, optimizer) if sharded else None
+        ema_state = ema.state_dict(weights) if ema is not None else None
         path = out / ckpt.checkpoint_name(st.step)
         if info.is_main:
             path = ckpt.save_checkpoint(
-                out, st.step, model=policy if weights is None else weights, model_config=model_json,
-                exp_config=exp_json,
+                out, st.step, model=weights, model_config=model_json, exp_config=exp_json,
                 tokenizer=tokenizer, norm_stats=out / NORM_STATS_FILE, dataset_stats=data.checkpoint_stats(out),
-                optimizer=None if sharded else optimizer,
-                scheduler=scheduler,
-                ema_state=ema.state_dict(policy) if ema is not None else None, state=st.to_json(),
+                optimizer=optimizer, optimizer_state=optimizer_state, scheduler=scheduler,
+                ema_state=ema_state, state=st.to_json(),
                 save_total_limit=exp.trainer.save_total_limit or None)
         return path
 
@@ -156,13 +157,3 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
     final = out / ckpt.checkpoint_name(state.step)
     dist.barrier(info)
     return final
-
-
-def full_state_dict(model: torch.nn.Module, policy: VLAPolicy, info: dist.DistInfo) -> dict[str, torch.Tensor] | None:
-    """The whole model's weights on rank 0 (gathered from FSDP shards; None means: read the policy)."""
-    if not info.distributed or isinstance(model, torch.nn.parallel.DistributedDataParallel) or model is policy:
-        return None
-    # FSDP runs only: torch.distributed.checkpoint costs ~0.7 s to import, which no other run needs
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
-
-    return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))

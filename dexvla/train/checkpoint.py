@@ -30,7 +30,7 @@ import os
 import random
 import shutil
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -282,11 +282,13 @@ def _write_norm_stats(path: Path, norm_stats: str | Path | Mapping) -> None:
 
 
 def _write_trainer_state(folder: Path, step: int, *, optimizer: torch.optim.Optimizer | None,
+                         optimizer_state: Mapping[str, Any] | None,
                          scheduler: Any, ema_state: Mapping[str, torch.Tensor] | None,
                          state: Mapping[str, Any] | None, generators: Sequence[np.random.Generator] | None) -> None:
     folder.mkdir()
     if optimizer is not None:
-        _write_encoded(folder, OPTIMIZER, optimizer.state_dict(), kind=type(optimizer).__name__)
+        value = optimizer.state_dict() if optimizer_state is None else optimizer_state
+        _write_encoded(folder, OPTIMIZER, value, kind=type(optimizer).__name__)
     if scheduler is not None:
         _write_encoded(folder, SCHEDULER, scheduler.state_dict(), kind=type(scheduler).__name__,
                        lenient=True, tensor_file=False)
@@ -367,6 +369,7 @@ def save_checkpoint(
     norm_stats: str | Path | dict | None = None,
     dataset_stats: Mapping[str, str | Path | dict] | None = None,
     optimizer: torch.optim.Optimizer | None = None,
+    optimizer_state: Mapping[str, Any] | None = None,
     scheduler: Any = None,
     ema_state: dict[str, torch.Tensor] | None = None,
     state: dict | None = None,
@@ -376,18 +379,18 @@ def save_checkpoint(
 ) -> Path:
     """Write ``<output_dir>/checkpoint-<step:08d>`` atomically and return its path.
 
-    ``model`` is an ``nn.Module``, unwrapped (no DDP ``module.`` prefix), or its state dict;
-    ``model_config`` and ``exp_config`` are JSON-able dicts; ``tokenizer`` is anything with
-    ``save_pretrained`` (a ``transformers`` tokenizer; the FAST action tokenizer it carries, :mod:`dexvla.models.fast`,
-    is written beside it as ``fast_tokenizer.json``); ``norm_stats`` a path to a ``norm_stats.json``
-    to copy or the dict to write; ``dataset_stats`` those of a run's further datasets: file name
-    (``norm_stats.<name>.json``, :func:`~dexvla.data.stats.stats_file`) -> path or dict. With
-    ``trainer_state`` (the default) ``trainer_state/`` holds what
-    resuming needs: ``optimizer``, ``scheduler`` (an ``LRScheduler``; parts of its state JSON cannot
-    hold are dropped), the RNG states (python, numpy's global one and ``generators``, torch CPU and
-    every CUDA device), ``ema_state`` and ``state.json`` (``step``, ``epoch``, ``samples_seen`` and
-    any other JSON-able keys of ``state``). Without it (a weights-only save) those arguments are
-    ignored. ``manifest.json`` (:func:`write_manifest`) is written last but the ``.complete`` marker: every
+    ``model`` is an ``nn.Module``, unwrapped (no DDP ``module.`` prefix), or its state dict; ``model_config`` and
+    ``exp_config`` are JSON-able dicts; ``tokenizer`` is anything with ``save_pretrained`` (a ``transformers``
+    tokenizer; the FAST action tokenizer it carries, :mod:`dexvla.models.fast`, is written beside it as
+    ``fast_tokenizer.json``); ``norm_stats`` a path to a ``norm_stats.json`` to copy or the dict to write;
+    ``dataset_stats`` those of a run's further datasets: file name (``norm_stats.<name>.json``,
+    :func:`~dexvla.data.stats.stats_file`) -> path or dict. With ``trainer_state`` (the default) ``trainer_state/``
+    holds what resuming needs: ``optimizer`` (its ``state_dict()``, or ``optimizer_state`` when given: an FSDP run's
+    whole state gathered by parameter name, :func:`dexvla.train.sharded.gather_optimizer_state`), ``scheduler`` (an
+    ``LRScheduler``; parts of its state JSON cannot hold are dropped), the RNG states (python, numpy's global one
+    and ``generators``, torch CPU and every CUDA device), ``ema_state`` and ``state.json`` (``step``, ``epoch``,
+    ``samples_seen`` and any other JSON-able keys of ``state``). Without it (a weights-only save) those arguments
+    are ignored. ``manifest.json`` (:func:`write_manifest`) is written last but the ``.complete`` marker: every
     file's size and sha256, which loaders check with :func:`check_manifest`.
 
     An existing checkpoint of the same step is replaced once the new one is complete. ``save_total_limit``
@@ -420,7 +423,8 @@ def save_checkpoint(
                 raise ValueError(f"dataset_stats: {name!r} is not a dataset's stats file name ({DATASET_STATS_GLOB})")
             _write_norm_stats(tmp / name, stats)
         if trainer_state:
-            _write_trainer_state(tmp / TRAINER_STATE, step, optimizer=optimizer, scheduler=scheduler,
+            _write_trainer_state(tmp / TRAINER_STATE, step, optimizer=optimizer, optimizer_state=optimizer_state,
+                                 scheduler=scheduler,
                                  ema_state=ema_state, state=state, generators=generators)
         write_manifest(tmp)  # last but the marker: it lists everything above
         _sync_tree(tmp)
@@ -453,10 +457,13 @@ def load_trainer_state(
     generators: list[np.random.Generator] | None = None,
     *,
     restore_rng: bool = True,
+    load_optimizer: Callable[[Any], None] | None = None,
 ) -> dict:
     """Restore what :func:`save_checkpoint` wrote under ``folder/trainer_state`` and return ``state.json``.
 
-    ``optimizer`` and ``scheduler`` (when given) get their saved state dicts; with ``restore_rng`` the
+    ``optimizer`` and ``scheduler`` (when given) get their saved state dicts (the optimizer's through
+    ``load_optimizer(state)`` when given: :func:`dexvla.train.sharded.load_optimizer_state` takes an FSDP run's
+    named form and shards it); with ``restore_rng`` the
     python, numpy (global and each of ``generators``, which must match the saved count), torch CPU and
     CUDA RNG states are restored. Everything is read and checked before anything is restored. The result
     is state.json's dict (``step``, ``epoch``, ``samples_seen``, extra keys) plus ``ema`` (name -> tensor,
@@ -485,7 +492,7 @@ def load_trainer_state(
 
     if optimizer is not None:
         try:
-            optimizer.load_state_dict(opt_state)
+            (load_optimizer or optimizer.load_state_dict)(opt_state)
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise CheckpointError(f"{ts / (OPTIMIZER + '.json')}: does not fit the optimizer: {one_line(e)}") from None
     if scheduler is not None:

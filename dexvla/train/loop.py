@@ -33,6 +33,7 @@ from ..policies.loss import batch_loss_weight
 from ..progress import Progress
 from . import dist
 from .optim import EMA
+from .sharded import full_tensor
 
 log = logging.getLogger("dexvla.train")
 
@@ -172,7 +173,7 @@ def train_step(model: nn.Module, policy: nn.Module, micro_batches: list[dict], o
             values.setdefault(k, []).append(torch.as_tensor(v).detach())
     if cfg.max_grad_norm > 0:
         norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-        values["grad_norm"] = [norm.detach()]
+        values["grad_norm"] = [full_tensor(norm).detach()]  # FSDP2: a DTensor (replicated), read whole
     optimizer.step()
     return values
 

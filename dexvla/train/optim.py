@@ -9,12 +9,14 @@ warmup over ``warmup_steps`` then cosine / linear decay to ``min_lr_ratio`` of t
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from ..config import OptimizerConfig
+from .sharded import full_tensor
 
 if TYPE_CHECKING:  # its type only: the loop imports this module without loading any policy
     from ..policies.base import VLAPolicy
@@ -62,7 +64,8 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimizerConfig,
 
 
 class EMA:
-    """Exponential moving average of the trainable parameters, kept in float32 beside the model."""
+    """Exponential moving average of the trainable parameters, kept in float32 beside the model (of an FSDP2
+    run: beside each rank's shards, so that the average costs no more memory per rank than the weights)."""
 
     def __init__(self, model: nn.Module, decay: float):
         self.decay = decay
@@ -74,16 +77,28 @@ class EMA:
             if n in self.shadow:
                 self.shadow[n].lerp_(p.detach().float(), 1.0 - self.decay)
 
-    def state_dict(self, model: nn.Module) -> dict[str, torch.Tensor]:
-        """The model's full state dict with the averaged parameters in place of the live ones."""
-        state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    def state_dict(self, model_state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``model_state`` (the model's whole state dict: ``model.state_dict()``, or an FSDP run's gathered one)
+        with the averaged parameters in place of the live ones. Sharded averages are gathered, so every rank calls
+        it; the ranks of an FSDP run but the first get their empty gathered state back empty."""
+        state = {k: v.detach().clone() for k, v in model_state.items()}
         for n, v in self.shadow.items():
-            state[n] = v.to(state[n].dtype)
+            whole = full_tensor(v)  # a sharded average: a collective, whether this rank keeps it or not
+            if model_state:
+                state[n] = whole.to(device=state[n].device, dtype=state[n].dtype)
         return state
 
+    @torch.no_grad()
     def load(self, tensors: dict[str, torch.Tensor]) -> None:
+        """The averages from whole tensors (a checkpoint's); a sharded average keeps its rank's shard."""
         missing = sorted(set(self.shadow) - set(tensors))
         if missing:
             raise ValueError(f"EMA state lacks {missing[:3]}{'...' if len(missing) > 3 else ''}")
-        for n in self.shadow:
-            self.shadow[n].copy_(tensors[n])
+        for n, shadow in self.shadow.items():
+            if hasattr(shadow, "full_tensor"):  # a DTensor: this rank's part of the whole
+                from torch.distributed.tensor import distribute_tensor
+
+                shadow.copy_(distribute_tensor(tensors[n].to(shadow.device, shadow.dtype), shadow.device_mesh,
+                                               shadow.placements))
+            else:
+                shadow.copy_(tensors[n])

@@ -154,13 +154,16 @@ def surface_shade(col: wp.vec3, normal: wp.vec3, p: wp.vec3, eye: wp.vec3, forwa
 # One projected gaussian: centre (x, y) in pixels, conic (A, B, C) of the blurred 2D covariance,
 # opacity, colour (r, g, b), camera depth z, half-height in pixels of its alpha >= 1/255 ellipse and
 # that ellipse's level ln(opacity * 255) (alpha >= 1/255 <=> sigma <= level). A surfel's record has
-# SURFEL_LEVEL or SURFEL_BLEND as its level, its footprint's nearest depth as z (its sort key), the inverse
-# depth of its plane: 1/z at its centre (W0), its change per pixel (WX, WY) and its least value over the
-# footprint (WLO), and up to CUTS clip lines (from P_CUT, 3 values each: a pixel centre p is on the kept side
-# of line (nx, ny, c) when n . (p - centre) <= c; (0, 0, 1) keeps every pixel).
+# SURFEL_LEVEL or SURFEL_BLEND as its level and its footprint's nearest depth as z (its sort key). One record,
+# 48 bytes: compositing reads one per (tile, splat) pair.
+vec12 = wp.types.vector(length=12, dtype=wp.float32)
+P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL = range(12)
+# A surfel's plane and clip lines, beside its record: the plane's inverse depth 1/z at the centre (W0), its change
+# per pixel (WX, WY) and its least value over the footprint (WLO); up to CUTS clip lines (from Q_CUT, 3 values
+# each: a pixel centre p is on the kept side of line (nx, ny, c) when n . (p - centre) <= c; (0, 0, 1) keeps all).
 CUTS = 3
-vecrec = wp.types.vector(length=16 + 3 * CUTS, dtype=wp.float32)
-P_X, P_Y, P_A, P_B, P_C, P_OP, P_R, P_G, P_BL, P_Z, P_RY, P_LEVEL, P_W0, P_WX, P_WY, P_WLO, P_CUT = range(17)
+vecsurf = wp.types.vector(length=4 + 3 * CUTS, dtype=wp.float32)
+Q_W0, Q_WX, Q_WY, Q_WLO, Q_CUT = range(5)
 vec16 = wp.types.vector(length=16, dtype=wp.float32)  # a tile row: TILE pixels
 # Surfels: opaque elliptical disks with a hard edge (the footprint d^T conic d <= 1, no blur), drawn like a
 # mesh's triangles: the nearest by its plane's depth at the pixel centre wins (a z-buffer); gaussians in
@@ -274,7 +277,8 @@ def project(
     lights: wp.array(dtype=vec21),
     ambient: float,
     # Data out:
-    out: wp.array2d(dtype=vecrec),
+    out: wp.array2d(dtype=vec12),
+    out_surf: wp.array2d(dtype=vecsurf),
     out_rect: wp.array2d(dtype=wp.vec4i),
     out_count: wp.array(dtype=int),
 ) -> None:
@@ -374,7 +378,7 @@ def project(
             forward = wp.vec3(cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])  # the camera's z axis in the world
             col = surface_shade(col, wp.quat_rotate(bq, normal), p_world, cam_world, forward, materials[g],
                                 lights, ambient)
-    rec = vecrec()
+    rec = vec12()
     rec[P_X] = mx
     rec[P_Y] = my
     rec[P_A] = c / det
@@ -398,13 +402,14 @@ def project(
             rec[P_LEVEL] = SURFEL_BLEND
         nc = R * wp.quat_rotate(q_world, wp.vec3(0.0, 0.0, 1.0))
         denom = wp.dot(nc, p)
-        rec[P_W0] = 1.0 / z
+        sx = vecsurf()
+        sx[Q_W0] = 1.0 / z
         if wp.abs(denom) > 1e-12 * z:
-            rec[P_WX] = nc[0] / (fx * denom)
-            rec[P_WY] = nc[1] / (fy * denom)
-        rec[P_WLO] = 1.0 / (z + half)
+            sx[Q_WX] = nc[0] / (fx * denom)
+            sx[Q_WY] = nc[1] / (fy * denom)
+        sx[Q_WLO] = 1.0 / (z + half)
         for k in range(CUTS):
-            rec[P_CUT + 3 * k + 2] = 1.0
+            sx[Q_CUT + 3 * k + 2] = 1.0
         if gouraud_lit != 0:
             cr = corners[g]
             cut = cuts[g]
@@ -414,10 +419,11 @@ def project(
                     line = cut_line(vpoints[cr[e]], vpoints[cr[(e + 1) % 3]], b, poses[w, b], R, cam_world, fx, fy,
                                     cx, cy, near, mx, my)
                     if line[2] < 1e30:
-                        rec[P_CUT + 3 * nl + 0] = line[0]
-                        rec[P_CUT + 3 * nl + 1] = line[1]
-                        rec[P_CUT + 3 * nl + 2] = line[2]
+                        sx[Q_CUT + 3 * nl + 0] = line[0]
+                        sx[Q_CUT + 3 * nl + 1] = line[1]
+                        sx[Q_CUT + 3 * nl + 2] = line[2]
                         nl += 1
+        out_surf[v, g] = sx
     out[v, g] = rec
     out_rect[v, g] = wp.vec4i(x0, y0, x1, y1)
     out_count[v * n + g] = count
@@ -444,7 +450,7 @@ def emit(
     counts: wp.array(dtype=int),
     offsets: wp.array(dtype=int),
     rect: wp.array2d(dtype=wp.vec4i),
-    proj: wp.array2d(dtype=vecrec),
+    proj: wp.array2d(dtype=vec12),
     tiles_x: int,
     tiles_per_view: int,
     # Data out:
@@ -493,9 +499,9 @@ def tile_ranges(
 def gather(
     # Data in:
     values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vecrec),
+    proj: wp.array2d(dtype=vec12),
     # Data out:
-    out: wp.array(dtype=vecrec),
+    out: wp.array(dtype=vec12),
 ) -> None:
     """The projected records in sorted order, so compositing reads them one after another."""
     i = wp.tid()
@@ -602,7 +608,7 @@ def finish(
     gouraud: int,
     # Data in:
     state: wp.array3d(dtype=vec8),
-    proj: wp.array2d(dtype=vecrec),
+    proj: wp.array2d(dtype=vec12),
     lit: wp.array2d(dtype=wp.vec3),
     poses: wp.array2d(dtype=wp.transform),
     cams: wp.array(dtype=vec17),
@@ -666,7 +672,7 @@ def exp_neg(x: float) -> float:
 
 
 @wp.func
-def splat_sigma(rec: vecrec, px: int, py: int) -> float:
+def splat_sigma(rec: vec12, px: int, py: int) -> float:
     """Half the squared Mahalanobis distance of a pixel centre from a projected splat's centre."""
     dx = rec[P_X] - (float(px) + 0.5)
     dy = rec[P_Y] - (float(py) + 0.5)
@@ -674,13 +680,9 @@ def splat_sigma(rec: vecrec, px: int, py: int) -> float:
 
 
 @wp.func
-def splat_alpha(rec: vecrec, px: int, py: int) -> float:
-    """The alpha of a projected gaussian (or blended surfel) at a pixel centre; 0 where gsplat's rules skip it."""
+def splat_alpha(rec: vec12, px: int, py: int) -> float:
+    """The alpha of a projected gaussian at a pixel centre; 0 where gsplat's rules skip it."""
     sigma = splat_sigma(rec, px, py)
-    if rec[P_LEVEL] < 0.0:  # a surfel: its opacity inside the disk
-        if in_surfel(rec, px, py) != 0:
-            return wp.min(ALPHA_MAX, rec[P_OP])
-        return 0.0
     if sigma < 0.0 or sigma > rec[P_LEVEL]:
         return 0.0
     a = wp.min(ALPHA_MAX, rec[P_OP] * exp_neg(sigma))
@@ -690,23 +692,23 @@ def splat_alpha(rec: vecrec, px: int, py: int) -> float:
 
 
 @wp.func
-def in_surfel(rec: vecrec, px: int, py: int) -> int:
+def in_surfel(rec: vec12, sx: vecsurf, px: int, py: int) -> int:
     """1 where a pixel centre lies on a surfel's disk and on the kept side of its clip lines."""
     if splat_sigma(rec, px, py) > 0.5:
         return 0
     dx = float(px) + 0.5 - rec[P_X]
     dy = float(py) + 0.5 - rec[P_Y]
     for k in range(CUTS):
-        if rec[P_CUT + 3 * k] * dx + rec[P_CUT + 3 * k + 1] * dy > rec[P_CUT + 3 * k + 2]:
+        if sx[Q_CUT + 3 * k] * dx + sx[Q_CUT + 3 * k + 1] * dy > sx[Q_CUT + 3 * k + 2]:
             return 0
     return 1
 
 
 @wp.func
-def plane_w(rec: vecrec, px: int, py: int) -> float:
+def plane_w(rec: vec12, sx: vecsurf, px: int, py: int) -> float:
     """A surfel's plane's inverse depth at a pixel centre, within the disk's depth range."""
-    w = rec[P_W0] + rec[P_WX] * (float(px) + 0.5 - rec[P_X]) + rec[P_WY] * (float(py) + 0.5 - rec[P_Y])
-    return wp.clamp(w, rec[P_WLO], 1.0 / rec[P_Z])
+    w = sx[Q_W0] + sx[Q_WX] * (float(px) + 0.5 - rec[P_X]) + sx[Q_WY] * (float(py) + 0.5 - rec[P_Y])
+    return wp.clamp(w, sx[Q_WLO], 1.0 / rec[P_Z])
 
 
 @wp.kernel
@@ -714,9 +716,10 @@ def rasterize_pixels(
     # Data in:
     starts: wp.array(dtype=int),
     ends: wp.array(dtype=int),
-    recs: wp.array(dtype=vecrec),
+    recs: wp.array(dtype=vec12),
     values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vecrec),
+    proj: wp.array2d(dtype=vec12),
+    surf: wp.array2d(dtype=vecsurf),
     width: int,
     height: int,
     tiles_x: int,
@@ -751,14 +754,20 @@ def rasterize_pixels(
         z = rec[P_Z]
         if z * surface_w > 1.0:  # the surface is nearer than this splat and every later one
             break
-        if rec[P_LEVEL] == SURFEL_LEVEL:
-            if in_surfel(rec, px, py) != 0:
-                w = plane_w(rec, px, py)
-                if w > surface_w:
-                    surface_w = w
-                    surface = values[i] - v * n
-            continue
-        a = splat_alpha(rec, px, py)
+        a = float(0.0)
+        if rec[P_LEVEL] < 0.0:  # a surfel
+            g = values[i] - v * n
+            sx = surf[v, g]
+            if in_surfel(rec, sx, px, py) != 0:
+                if rec[P_LEVEL] == SURFEL_LEVEL:
+                    w = plane_w(rec, sx, px, py)
+                    if w > surface_w:
+                        surface_w = w
+                        surface = g
+                    continue
+                a = wp.min(ALPHA_MAX, rec[P_OP])
+        else:
+            a = splat_alpha(rec, px, py)
         if a == 0.0:
             continue
         nT = T * (1.0 - a)
@@ -822,7 +831,7 @@ def surface_done(rows: wp.array2d(dtype=vec16), t: int, ly: int, live: vec16, z:
 
 @wp.func(inline=True)
 def composite_row(rows: wp.array2d(dtype=vec16), row_left: wp.array2d(dtype=int), t: int, ly: int, a: vec16,
-                  rec: vecrec, surfaces: int, with_depth: int) -> int:
+                  rec: vec12, surfaces: int, with_depth: int) -> int:
     """Composite one gaussian (alpha ``a`` per lane) into row ``ly`` of tile ``t``; returns how many of the
     row's pixels finished."""
     left = row_left[t, ly]
@@ -885,7 +894,8 @@ def rasterize_rows(
     starts: wp.array(dtype=int),
     ends: wp.array(dtype=int),
     values: wp.array(dtype=int),
-    proj: wp.array2d(dtype=vecrec),
+    proj: wp.array2d(dtype=vec12),
+    surf: wp.array2d(dtype=vecsurf),
     width: int,
     height: int,
     tiles_x: int,
@@ -948,21 +958,22 @@ def rasterize_rows(
         half_a_dx = (0.5 * rec[P_A]) * dx
         if rec[P_LEVEL] < 0.0:  # a surfel: inside its disk or not
             opaque = rec[P_LEVEL] == SURFEL_LEVEL
-            w0 = vec16(rec[P_W0]) - rec[P_WX] * dx
-            wlo = vec16(rec[P_WLO])
+            sx = surf[v, gi]
+            w0 = vec16(sx[Q_W0]) - sx[Q_WX] * dx
+            wlo = vec16(sx[Q_WLO])
             whi = vec16(1.0 / rec[P_Z])
             for ly in range(ly0, ly1):
                 if row_left[tile_global, ly] > 0:
                     dy = my - float(ly)
                     inside = is_negative(row_sigma(dx, half_a_dx, rec[P_B], rec[P_C], dy) - vec16(0.5))
                     for k in range(CUTS):
-                        if rec[P_CUT + 3 * k] != 0.0 or rec[P_CUT + 3 * k + 1] != 0.0:
+                        if sx[Q_CUT + 3 * k] != 0.0 or sx[Q_CUT + 3 * k + 1] != 0.0:
                             # n . (p - centre) with p - centre = (-dx, -dy) per lane
-                            side = vec16(-rec[P_CUT + 3 * k + 1] * dy - rec[P_CUT + 3 * k + 2])
-                            side = side - rec[P_CUT + 3 * k] * dx
+                            side = vec16(-sx[Q_CUT + 3 * k + 1] * dy - sx[Q_CUT + 3 * k + 2])
+                            side = side - sx[Q_CUT + 3 * k] * dx
                             inside = wp.cw_mul(inside, is_negative(side))
                     if opaque:
-                        w = wp.min(wp.max(w0 - vec16(rec[P_WY] * dy), wlo), whi)
+                        w = wp.min(wp.max(w0 - vec16(sx[Q_WY] * dy), wlo), whi)
                         remaining -= surfel_row(rows, row_left, tile_global, ly, inside, w, float(gi), rec[P_Z])
                     else:
                         a = wp.min(ALPHA_MAX, op) * inside
@@ -1279,7 +1290,8 @@ class SplatRasterizer:
                                         np.asarray(views.pos, np.float32).reshape(V, 3),
                                         np.asarray(views.intrinsics, np.float32).reshape(V, 4),
                                         views.world.reshape(V, 1).astype(np.float32)], axis=1), dtype=vec17, device=d)
-        proj = self._buffer("proj", (V, n), vecrec)
+        proj = self._buffer("proj", (V, n), vec12)
+        surf = self._buffer("surf", (V, n if self.has_surfels else 1), vecsurf)
         rect = self._buffer("rect", (V, n), wp.vec4i)
         counts = self._buffer("counts", (V * n,), int)
         offsets = self._buffer("offsets", (V * n,), int)
@@ -1289,7 +1301,7 @@ class SplatRasterizer:
             self.near, self.far, self.eps2d, self.normals, self.materials, int(self.shaded), int(self.cull),
             self.surfel, self.corners, self.cuts, self.vpoints, int(self.gouraud),
             poses, cams, width, height, tiles_x, tiles_y, self.lights, self.ambient,
-            proj, rect, counts])
+            proj, surf, rect, counts])
         wp.utils.array_scan(counts, offsets, inclusive=False)
         wp.launch(total_count, dim=1, device=d, inputs=[counts, offsets, total])
         count = int(total.numpy()[0])
@@ -1302,7 +1314,7 @@ class SplatRasterizer:
         ends = self._buffer("ends", (V * tpv,), int)
         starts.zero_()
         ends.zero_()
-        recs = self._buffer("recs0", (1,), vecrec)
+        recs = self._buffer("recs0", (1,), vec12)
         if count:
             wp.launch(emit, dim=(V, n), device=d, inputs=[counts, offsets, rect, proj, tiles_x, tpv, keys, values])
             end_bit = DEPTH_BITS + max(1, int(V * tpv - 1).bit_length())
@@ -1311,7 +1323,7 @@ class SplatRasterizer:
             if self.per_pixel:  # records in sorted order: one sequential read per step of a pixel's loop
                 recs = self._buffers.get("recs")
                 if recs is None or recs.shape[0] < count:
-                    recs = self._buffers["recs"] = wp.empty(self._key_capacity, dtype=vecrec, device=d)
+                    recs = self._buffers["recs"] = wp.empty(self._key_capacity, dtype=vec12, device=d)
                 wp.launch(gather, dim=count, device=d, inputs=[values, proj, recs])
         hybrid = mesh_depth is not None
         if hybrid:
@@ -1333,12 +1345,12 @@ class SplatRasterizer:
         common = [width, height, tiles_x, tpv, int(hybrid), int(depth), md]
         if self.per_pixel:
             wp.launch(rasterize_pixels, dim=V * tpv * TILE * TILE, device=d,
-                      inputs=[starts, ends, recs, values, proj] + common + [state])
+                      inputs=[starts, ends, recs, values, proj, surf] + common + [state])
         else:
             rows = self._buffer("rows", (V * tpv, ROW_CHANNELS * TILE), vec16)
             row_left = self._buffer("row_left", (V * tpv, TILE), int)
             wp.launch(rasterize_rows, dim=V * tpv, device=d,
-                      inputs=[starts, ends, values, proj] + common
+                      inputs=[starts, ends, values, proj, surf] + common
                       + [int(hybrid or self.has_surfels), rows, row_left, state])
         lit = self._buffer("lit", (V, self.nvert), wp.vec3)
         if self.gouraud:  # light the vertices of the triangles the pixels show

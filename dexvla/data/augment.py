@@ -42,40 +42,39 @@ def crop_box(size: int, scale: tuple[float, float], ratio: tuple[float, float],
     return top, left, h, w
 
 
-def _grey(x: torch.Tensor) -> torch.Tensor:
-    """Luma of float RGB [3, H, W] -> [1, H, W]."""
-    return (x * x.new_tensor(_GREY)[:, None, None]).sum(0, keepdim=True)
+_GREY_T = torch.tensor(_GREY, dtype=torch.float64)
+_TO_YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], dtype=torch.float64)
+_FROM_YIQ = torch.linalg.inv(_TO_YIQ)
 
 
-def _rotate_hue(x: torch.Tensor, turn: float) -> torch.Tensor:
-    """Rotate the hue of float RGB [3, H, W] by ``turn`` of a circle about the grey axis (in YIQ space)."""
-    c, s = math.cos(2 * math.pi * turn), math.sin(2 * math.pi * turn)
-    to_yiq = x.new_tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
-    rot = x.new_tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-    m = torch.linalg.inv(to_yiq) @ rot @ to_yiq
-    return torch.einsum("ij,jhw->ihw", m, x)
+def colour_map(gain: float, saturation: float, hue_turn: float) -> torch.Tensor:
+    """The 3x3 linear map of RGB: ``gain`` times a saturation blend with the grey (``saturation`` 1: unchanged) and a
+    hue rotation by ``hue_turn`` of a circle about the grey axis (in YIQ space); both keep grey pixels grey."""
+    sat = saturation * torch.eye(3, dtype=torch.float64) + (1 - saturation) * _GREY_T[None, :].expand(3, 3)
+    c, s = math.cos(2 * math.pi * hue_turn), math.sin(2 * math.pi * hue_turn)
+    rot = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=torch.float64)
+    return gain * (_FROM_YIQ @ rot @ _TO_YIQ @ sat)
 
 
 def augment_view(view: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torch.Tensor:
-    """One uint8 [S, S, 3] view, cropped and resized back to S x S, then jittered (brightness, contrast, saturation,
-    hue, in that order); uint8 [S, S, 3] out."""
+    """One uint8 [S, S, 3] view, cropped and resized back to S x S, then jittered: brightness (scale), contrast (blend
+    with the mean grey), saturation (blend with the pixel's grey), hue (rotation), composed as one affine colour map;
+    uint8 [S, S, 3] out."""
     size = view.shape[0]
-    x = view.permute(2, 0, 1).float() / 255.0
+    x = view.permute(2, 0, 1).float()  # [3, S, S]
     if cfg.crop_scale[0] < 1.0 or cfg.crop_scale[1] < 1.0:
         top, left, h, w = crop_box(size, tuple(cfg.crop_scale), tuple(cfg.crop_ratio), g)
         x = F.interpolate(x[None, :, top:top + h, left:left + w], size=(size, size), mode="bilinear",
                           align_corners=False, antialias=h > size or w > size)[0]
-    if cfg.brightness > 0:
-        x = x * _uniform(g, 1 - cfg.brightness, 1 + cfg.brightness)
-    if cfg.contrast > 0:
-        m = _grey(x).mean()
-        x = m + (x - m) * _uniform(g, 1 - cfg.contrast, 1 + cfg.contrast)
-    if cfg.saturation > 0:
-        y = _grey(x)
-        x = y + (x - y) * _uniform(g, 1 - cfg.saturation, 1 + cfg.saturation)
-    if cfg.hue > 0:
-        x = _rotate_hue(x, _uniform(g, -cfg.hue, cfg.hue))
-    return (x.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).permute(1, 2, 0).contiguous()
+    if cfg.brightness > 0 or cfg.contrast > 0 or cfg.saturation > 0 or cfg.hue > 0:
+        b = _uniform(g, 1 - cfg.brightness, 1 + cfg.brightness) if cfg.brightness > 0 else 1.0
+        c = _uniform(g, 1 - cfg.contrast, 1 + cfg.contrast) if cfg.contrast > 0 else 1.0
+        s = _uniform(g, 1 - cfg.saturation, 1 + cfg.saturation) if cfg.saturation > 0 else 1.0
+        h = _uniform(g, -cfg.hue, cfg.hue) if cfg.hue > 0 else 0.0
+        flat = x.reshape(3, -1)
+        grey_mean = b * float(_GREY_T.float() @ flat.mean(1))  # the brightened view's mean grey
+        x = (colour_map(b * c, s, h).float() @ flat + (1 - c) * grey_mean).reshape(3, size, size)
+    return x.clamp_(0.0, 255.0).round_().to(torch.uint8).permute(1, 2, 0).contiguous()
 
 
 @dataclass

@@ -107,3 +107,14 @@ def test_the_stage_is_deterministic_per_seed_and_draws_each_view_anew():
 def test_the_stage_needs_the_processors_pixels():
     with pytest.raises(KeyError, match="pixels"):
         AugmentViews(AugmentConfig(hue=0.1))({"images": {}})
+
+
+def test_saturation_and_hue_keep_grey_pixels_grey_and_turn_colours():
+    grey = torch.full((16, 16, 3), 120, dtype=torch.uint8)
+    red = torch.zeros((16, 16, 3), dtype=torch.uint8)
+    red[..., 0] = 200
+    cfg = AugmentConfig(saturation=0.5, hue=0.2)
+    for seed in range(4):
+        assert (augment_view(grey, cfg, _gen(seed)).int() - 120).abs().max() <= 1
+    turned = [augment_view(red, AugmentConfig(hue=0.2), _gen(seed)) for seed in range(4)]
+    assert any(int(t[..., 1:].max()) > 20 for t in turned)  # some of the red went to green or blue

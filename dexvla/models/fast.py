@@ -8,7 +8,9 @@ Encoding a chunk [T, d] (T steps, d real action dims, normalized):
 2. q = round(c * scale), clipped to the integer range [low, high] the fitting data took;
 3. q flattened frequency-major (every dim's frequency 0, then every dim's frequency 1, ...): low frequencies first;
 4. each integer one character (U+4E00 + q - low), the string cut into ids of a BPE vocabulary of at most
-   ``vocab_size`` tokens, fitted with ``tokenizers`` once per training run (:func:`fit_on_dataset`).
+   ``vocab_size`` tokens, fitted with ``tokenizers`` once per training run (:func:`fit_on_dataset`); a merge needs
+   ``min_frequency`` occurrences in the fitting chunks, so a small dataset gets a smaller vocabulary of tokens that
+   recur rather than tokens that each memorize one chunk.
 
 Decoding inverts each step and never fails: ids outside the vocabulary are skipped; a sequence giving fewer than
 T * d integers is zero-padded (the missing high frequencies are 0), a longer one is cut.
@@ -68,12 +70,15 @@ class FastConfig(Config):
         max_tokens: the longest token sequence, end token included, trained on and decoded (>= 2; longer targets are
             cut, with a warning).
         fit_chunks: training chunks the vocabulary is fitted on, drawn at random with trainer.seed (>= 1).
+        min_frequency: occurrences in those chunks a BPE merge needs (>= 1); the vocabulary stops short of vocab_size
+            when no pair is that frequent.
     """
 
     vocab_size: int = 1024
     scale: float = 10.0
     max_tokens: int = 256
     fit_chunks: int = 10000
+    min_frequency: int = 10
 
     def __post_init__(self) -> None:
         if self.vocab_size < 2 or self.vocab_size > MAX_VALUES:
@@ -84,6 +89,8 @@ class FastConfig(Config):
             raise ValueError(f"model.fast.max_tokens must be >= 2, got {self.max_tokens}")
         if self.fit_chunks < 1:
             raise ValueError(f"model.fast.fit_chunks must be >= 1, got {self.fit_chunks}")
+        if self.min_frequency < 1:
+            raise ValueError(f"model.fast.min_frequency must be >= 1, got {self.min_frequency}")
 
 
 def dct_integers(chunk: np.ndarray, scale: float) -> np.ndarray:
@@ -115,9 +122,10 @@ class FastTokenizer:
 
     ``end_id`` (= the configured vocab_size) is the id after the vocabulary that policies use as their end token."""
 
-    def __init__(self, bpe: Tokenizer, scale: float, vocab_size: int, horizon: int, low: int, high: int):
+    def __init__(self, bpe: Tokenizer, scale: float, vocab_size: int, min_frequency: int, horizon: int, low: int,
+                 high: int):
         self.bpe, self.scale, self.vocab_size, self.horizon = bpe, float(scale), int(vocab_size), int(horizon)
-        self.low, self.high = int(low), int(high)
+        self.min_frequency, self.low, self.high = int(min_frequency), int(low), int(high)
 
     @property
     def end_id(self) -> int:
@@ -125,7 +133,11 @@ class FastTokenizer:
 
     def fitted_as(self, cfg: FastConfig, horizon: int) -> bool:
         """Whether this tokenizer was fitted with these settings."""
-        return (self.vocab_size, self.scale, self.horizon) == (cfg.vocab_size, float(cfg.scale), horizon)
+        return self.settings() == (cfg.vocab_size, float(cfg.scale), cfg.min_frequency, horizon)
+
+    def settings(self) -> tuple[int, float, int, int]:
+        """(vocab_size, scale, min_frequency, horizon): what it was fitted with."""
+        return self.vocab_size, self.scale, self.min_frequency, self.horizon
 
     # ---------------------------------------------------------------- fitting
     @classmethod
@@ -146,9 +158,9 @@ class FastTokenizer:
                              "model.fast.vocab_size or lower model.fast.scale")
         bpe = Tokenizer(models.BPE())
         trainer = trainers.BpeTrainer(vocab_size=cfg.vocab_size, special_tokens=[], show_progress=False,
-                                      min_frequency=2,  # a merge seen once would only memorize one chunk
+                                      min_frequency=cfg.min_frequency,
                                       initial_alphabet=[chr(CHAR_BASE + i) for i in range(values)])
-        fast = cls(bpe, cfg.scale, cfg.vocab_size, horizons[0], low, high)
+        fast = cls(bpe, cfg.scale, cfg.vocab_size, cfg.min_frequency, horizons[0], low, high)
         bpe.train_from_iterator([fast._text(q) for q in ints], trainer=trainer)
         return fast
 
@@ -187,7 +199,8 @@ class FastTokenizer:
     # ---------------------------------------------------------------- files
     def to_json(self) -> dict[str, Any]:
         return {"format": FORMAT, "version": VERSION, "scale": self.scale, "vocab_size": self.vocab_size,
-                "horizon": self.horizon, "low": self.low, "high": self.high, "bpe": json.loads(self.bpe.to_str())}
+                "min_frequency": self.min_frequency, "horizon": self.horizon, "low": self.low, "high": self.high,
+                "bpe": json.loads(self.bpe.to_str())}
 
     @classmethod
     def from_json(cls, data: Any, where: str) -> FastTokenizer:
@@ -196,7 +209,8 @@ class FastTokenizer:
             raise CheckpointError(f"{where}: not a FAST tokenizer (format must be {FORMAT!r})")
         if data.get("version") != VERSION:
             raise CheckpointError(f"{where}: version {data.get('version')!r}, this dexvla reads {VERSION}")
-        kinds = {"scale": (int, float), "vocab_size": int, "horizon": int, "low": int, "high": int, "bpe": dict}
+        kinds = {"scale": (int, float), "vocab_size": int, "min_frequency": int, "horizon": int, "low": int,
+                 "high": int, "bpe": dict}
         for key, kind in kinds.items():
             if not isinstance(data.get(key), kind) or isinstance(data.get(key), bool):
                 raise CheckpointError(f"{where}: field {key!r} missing or not a {getattr(kind, '__name__', 'number')}")
@@ -209,7 +223,8 @@ class FastTokenizer:
         if bpe.get_vocab_size() > data["vocab_size"]:
             raise CheckpointError(f"{where}: the BPE model holds {bpe.get_vocab_size()} tokens, more than "
                                   f"vocab_size {data['vocab_size']}")
-        return cls(bpe, data["scale"], data["vocab_size"], data["horizon"], data["low"], data["high"])
+        return cls(bpe, data["scale"], data["vocab_size"], data["min_frequency"], data["horizon"], data["low"],
+                   data["high"])
 
     def save(self, folder: str | Path) -> Path:
         path = Path(folder) / FAST_FILE
@@ -256,9 +271,9 @@ def required(tokenizer: Any, cfg: FastConfig, horizon: int, who: str) -> FastTok
         raise CheckpointError(f"{where}: missing; {who} needs the FAST tokenizer fitted on the training data's "
                               "chunks (training writes it into output_dir/tokenizer/ and every checkpoint)")
     if not fast.fitted_as(cfg, horizon):
-        raise CheckpointError(f"{where}: fitted for vocab_size {fast.vocab_size}, scale {fast.scale}, horizon "
-                              f"{fast.horizon}; model.fast and model.horizon say {cfg.vocab_size}, {cfg.scale}, "
-                              f"{horizon}")
+        wanted = (cfg.vocab_size, cfg.scale, cfg.min_frequency, horizon)
+        raise CheckpointError(f"{where}: fitted with (vocab_size, scale, min_frequency, horizon) {fast.settings()}; "
+                              f"model.fast and model.horizon say {wanted}")
     return fast
 
 

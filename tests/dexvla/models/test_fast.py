@@ -48,9 +48,10 @@ def test_round_trip_error_is_bounded_by_the_rounding(twin_chunks, scale):
     fast = FastTokenizer.fit(twin_chunks, FastConfig(scale=scale))
     err = round_trip_errors(fast, twin_chunks)  # [N, T, d]
     max_bound, mean_bound = math.sqrt(HORIZON) / (2 * scale), 1 / (2 * scale)
-    print(f"\nFAST round trip, scale {scale}: {len(twin_chunks)} twin chunks of {twin_chunks[0].shape}, "
-          f"{fast.bpe.get_vocab_size()} tokens, max error {err.max():.5f} (bound {max_bound:.5f}), mean "
-          f"{err.mean():.5f} (per-dim bound {mean_bound:.5f})")
+    tokens = np.mean([len(ids) for ids in fast.encode_batch(twin_chunks)])
+    print(f"\nFAST round trip, scale {scale}: {len(twin_chunks)} twin chunks of {twin_chunks[0].shape}, a vocabulary "
+          f"of {fast.bpe.get_vocab_size()}, {tokens:.1f} tokens a chunk; max error {err.max():.5f} (bound "
+          f"{max_bound:.5f}), mean {err.mean():.5f} (per-dim bound {mean_bound:.5f})")
     assert err.max() <= max_bound + 1e-5
     assert err.mean(axis=1).max() <= mean_bound + 1e-5  # each chunk's each dim
     assert err.max() > 0.05 * max_bound  # the rounding is there: the bound is not met by a lossless coder
@@ -118,7 +119,7 @@ def test_the_prompt_tokenizer_carries_it_through_its_folder(twin_chunks, tmp_pat
     FastTokenizer.fit(twin_chunks, cfg).save(tmp_path)
     fast = required(load_tokenizer(tmp_path), cfg, HORIZON, "a test")
     assert fast.encode(twin_chunks[0]) == FastTokenizer.load(tmp_path).encode(twin_chunks[0])
-    with pytest.raises(CheckpointError, match="fitted for vocab_size 300, scale 10.0, horizon 16; .* 300, 10.0, 8"):
+    with pytest.raises(CheckpointError, match=r"fitted with .* \(300, 10.0, 10, 16\); .* \(300, 10.0, 10, 8\)"):
         required(load_tokenizer(tmp_path), cfg, 8, "a test")
     assert attached(attach(tok, None)) is None
 
@@ -149,7 +150,8 @@ def test_a_vocabulary_too_small_for_the_data_is_refused(twin_chunks):
         FastTokenizer.fit(twin_chunks, FastConfig()).encode(np.zeros((4, 2)))
 
 
-@pytest.mark.parametrize("field, value", [("vocab_size", 1), ("scale", 0.0), ("max_tokens", 1), ("fit_chunks", 0)])
+@pytest.mark.parametrize("field, value", [("vocab_size", 1), ("scale", 0.0), ("max_tokens", 1), ("fit_chunks", 0),
+                                          ("min_frequency", 0)])
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"model.fast.{field} must be"):
         FastConfig(**{field: value})

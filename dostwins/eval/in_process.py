@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -58,6 +58,7 @@ class InProcessPolicy:
         self.policy: Any = None  # a dexvla Servable
         self._info: PolicyInfo | None = None
         self._queue: Any = None  # the server's InferenceQueue, for a stateful policy
+        self._worker: ThreadPoolExecutor | None = None  # the one thread that runs the policy (as a server's does)
         self.pending: list[_Request] = []
         self.batches = 0
 
@@ -70,10 +71,6 @@ class InProcessPolicy:
         add_parser(parser.add_subparsers())
         self.policy = load_servable(parser.parse_args(["serve", *self.args]))
         self._info = self.policy.info()
-        if getattr(self.policy, "stateful", False):
-            from dexvla.serve.server import InferenceQueue
-
-            self._queue = InferenceQueue(self.policy, max_batch=1)
 
     def info(self) -> PolicyInfo:
         self.load()
@@ -115,19 +112,31 @@ class InProcessPolicy:
         return time.perf_counter() - t0
 
     def _chunks(self, todo: list[_Request]) -> list[ActionChunk]:
-        if self._queue is not None:  # per session, one at a time, as the server runs a stateful policy
+        """The policy's chunks for ``todo``, computed on a thread of its own, as a server's worker runs it (measured
+        on a 2-core CPU: a batch of the tiny checkpoint took 0.2-1.5 s on the evaluator's main thread, 50-115 ms
+        there)."""
+        if getattr(self.policy, "stateful", False):  # per session, one at a time, as the server runs it
+            if self._queue is None:
+                from dexvla.serve.server import InferenceQueue
+
+                self._queue = InferenceQueue(self.policy, max_batch=1)
             return [self._queue.submit(r.obs, r.reset, r.client.session)[0] for r in todo]
-        chunks = self.policy.act_batch([r.obs for r in todo])
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="dexvla-in-process")
+        chunks = self._worker.submit(self.policy.act_batch, [r.obs for r in todo]).result()
         if len(chunks) != len(todo):
             raise RuntimeError(f"the policy answered {len(chunks)} chunks for {len(todo)} observations")
         return chunks
 
     def stop(self) -> None:
-        """Done with it (as a :class:`~dostwins.eval.submission.ServerProcess` is stopped): a stateful policy's queue
-        thread ends; the policy stays loaded."""
+        """Done with it (as a :class:`~dostwins.eval.submission.ServerProcess` is stopped): the thread that runs it
+        ends (a later batch starts another); the policy stays loaded."""
         if self._queue is not None:
             self._queue.close()
             self._queue = None
+        if self._worker is not None:
+            self._worker.shutdown()
+            self._worker = None
 
 
 class _WorldClient(PolicyClient):

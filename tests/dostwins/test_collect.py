@@ -96,8 +96,8 @@ def test_collect_in_splat_mode(tmp_path):
     assert r.meta.extra["collect"]["render_mode"] == "splat"
     splat = r.images(0, 0)["images_1"].astype(float)
     mesh = DexdataReader(tmp_path / "mesh").images(0, 0)["images_1"].astype(float)
-    assert np.abs(splat - mesh).mean() > 5  # another renderer ...
-    assert np.corrcoef(splat.ravel(), mesh.ravel())[0, 1] > 0.6  # ... of the same scene
+    # another renderer (not bit-identical), which draws the scene as the mesh renderer does (render/surfels.py)
+    assert 0 < np.abs(splat - mesh).mean() < 3
     with pytest.raises(DexdataError, match="was collected with"):
         collect(CollectConfig(task="pick_cube", episodes=2, image_size=SMALL), out, progress=False)
 

@@ -124,3 +124,17 @@ def test_a_cut_surfel_is_its_triangle_with_the_triangles_gouraud_colours(per_pix
     # seen from behind it is culled
     flipped, _ = _one_triangle(points[[0, 2, 1]], colours[[0, 2, 1]], cut=True)
     assert flipped.render(VIEWS, W, H).alpha.max() == 0.0
+
+
+@pytest.mark.parametrize("per_pixel", [False, True])
+def test_a_translucent_surfel_blends_over_what_is_behind_it(per_pixel):
+    """A surfel with opacity 0.5 (a geom with alpha 0.5) in front of an opaque one: half of each inside its hard
+    edge, the opaque one alone outside it."""
+    face = axis_angle_quat(np.array([1.0, 0.0, 0.0]), math.pi)
+    s = Splats.from_rgb([[0.0, 0.0, 2.0], [0.0, 0.0, 1.6]], np.stack([face] * 2),
+                        [[0.4, 0.3, 1e-4], [0.05, 0.05, 1e-4]], [1.0, 0.5], [RED, GREEN])
+    f = SplatRasterizer(s, device="cpu", per_pixel=per_pixel, surfels=np.ones(2, bool)).render(VIEWS, W, H)
+    cy, cx = int(K[1, 2]), int(K[0, 2])
+    np.testing.assert_allclose(f.rgb[0, cy, cx], [0.5, 0.5, 0.0], atol=1e-5)
+    np.testing.assert_allclose(f.rgb[0, cy, cx + 12], RED, atol=1e-5)  # 12 px out: past the small disk's 8 px
+    assert f.alpha[0, cy, cx] == 1.0

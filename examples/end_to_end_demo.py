@@ -58,6 +58,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=2000, help="training steps (default: 2000)")
     p.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes (default: 20)")
     p.add_argument("--workers", type=int, default=2, help="processes for collection and evaluation (default: 2)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="a training override passed on to the Exp (repeatable), e.g. --set augment.brightness=0")
+    p.add_argument("--scheme", default="sync", help="how the policy's chunks become actions (dostwins eval --scheme; "
+                                                   "default: sync)")
+    p.add_argument("--replan", type=int, default=None, help="sync: actions executed per chunk (default: the whole "
+                                                            "chunk)")
     args = p.parse_args(argv)
     out = args.out.resolve()
     py, dostwins = sys.executable, [sys.executable, "-m", "dostwins"]
@@ -70,13 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = run / f"checkpoint-{args.steps:08d}"
     train = [py, str(HERE / "oft_pick_cube_exp.py"), "--task", "train", "--set", f"data.dataset_path={data}",
              "--set", f"trainer.output_dir={run}", "--set", f"trainer.max_steps={args.steps}",
-             "--set", f"trainer.save_every={args.steps}"]
+             "--set", f"trainer.save_every={args.steps}", *(a for kv in args.sets for a in ("--set", kv))]
     if checkpoint.exists():
         print(f"\n== train: {checkpoint} exists, skipping")
     else:
         times["train"] = stage("train OpenVLA-OFT (tiny) on the CPU", train + (["--resume"] if run.exists() else []))
     evals = {}
-    for name, extra in ((NAMES[1], []), (NAMES[0], ["--mean-action"])):
+    scheme = ["--scheme", args.scheme, *(["--replan", str(args.replan)] if args.replan else [])]
+    for name, extra in ((NAMES[1], scheme), (NAMES[0], ["--mean-action"])):
         dest = out / "eval" / name
         times[f"eval {name}"] = stage(f"evaluate: {name.replace('_', ' ')}", [
             *dostwins, "eval", str(checkpoint), "--suite", "demo", "--episodes", str(args.eval_episodes),

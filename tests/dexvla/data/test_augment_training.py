@@ -13,6 +13,7 @@ from dexvla.exp import OFTExp
 from dexvla.exp.base import DatasetInfo
 from dexvla.policies.checkpoint import read_checkpoint
 from dexvla.policies.runtime import Observation, Policy
+from dexvla.train.dist import DistInfo
 
 JITTER = {"crop_scale": [0.85, 1.0], "crop_ratio": [0.9, 1.1], "brightness": 0.2, "contrast": 0.2,
           "saturation": 0.2, "hue": 0.02}
@@ -85,7 +86,8 @@ def test_the_served_pipeline_and_model_input_are_a_clean_runs(trained, tmp_path)
 def _first_batches(exp, policy, dataset, workers: int, n: int = 2) -> list[torch.Tensor]:
     exp.data.num_workers = workers
     ds = _training_set(exp, policy, dataset)
-    loader = exp.build_loader(ds, exp.build_sampler(ds.reader, None), policy.processor)
+    one = DistInfo(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"), backend=None)
+    loader = exp.build_loader(ds, exp.build_sampler(ds.reader, one), policy.processor)
     it = iter(loader)
     return [next(it)["pixels"] for _ in range(n)]
 

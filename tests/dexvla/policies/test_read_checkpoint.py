@@ -44,7 +44,7 @@ def test_the_model_config_lives_in_config_json_only(tiny_checkpoint):
     ck = read_checkpoint(tiny_checkpoint)
     assert isinstance(ck, Checkpoint) and ck.policy == "oft" and ck.model == model_json["model"]
     assert ck.model["horizon"] == 4 and ck.architecture == model_json["architecture"]
-    assert set(ck.sections) == {"trainer", "optimizer", "data", "action", "tokenizer", "inference"}
+    assert set(ck.sections) == {"trainer", "optimizer", "data", "action", "augment", "tokenizer", "inference"}
     assert ck.dataset.state_dim == 7 and ck.dataset.gripper_dims == [6] and ck.stats.horizon == 4
     assert ck.exp_config()["model"] is ck.model and ck.ema_path is None
 

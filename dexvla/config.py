@@ -304,10 +304,14 @@ class AugmentConfig(Config):
             raise ValueError(f"augment.hue must be in [0, 0.5], got {self.hue}")
 
     @property
+    def crops(self) -> bool:
+        """Whether views are cropped (a scale or an aspect ratio other than [1, 1])."""
+        return list(self.crop_scale) != [1.0, 1.0] or list(self.crop_ratio) != [1.0, 1.0]
+
+    @property
     def active(self) -> bool:
         """Whether any augmentation changes a view."""
-        return self.crop_scale[0] < 1.0 or any(getattr(self, n) > 0 for n in ("brightness", "contrast", "saturation",
-                                                                              "hue"))
+        return self.crops or any(getattr(self, n) > 0 for n in ("brightness", "contrast", "saturation", "hue"))
 
 
 @dataclass

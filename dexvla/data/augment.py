@@ -62,7 +62,7 @@ def augment_view(view: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> 
     uint8 [S, S, 3] out."""
     size = view.shape[0]
     x = view.permute(2, 0, 1).float()  # [3, S, S]
-    if cfg.crop_scale[0] < 1.0 or cfg.crop_scale[1] < 1.0:
+    if cfg.crops:
         top, left, h, w = crop_box(size, tuple(cfg.crop_scale), tuple(cfg.crop_ratio), g)
         x = F.interpolate(x[None, :, top:top + h, left:left + w], size=(size, size), mode="bilinear",
                           align_corners=False, antialias=h > size or w > size)[0]

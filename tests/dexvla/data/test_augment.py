@@ -29,6 +29,7 @@ def _gen(seed: int = 0) -> torch.Generator:
 def test_the_defaults_change_nothing_and_bad_values_name_the_field():
     assert not AugmentConfig().active
     assert AugmentConfig(crop_scale=[0.9, 1.0]).active and AugmentConfig(hue=0.01).active
+    assert AugmentConfig(crop_ratio=[0.9, 1.1]).crops and not AugmentConfig(brightness=0.1).crops
     for kw, field in (({"crop_scale": [0.0, 1.0]}, "augment.crop_scale"), ({"crop_scale": [0.9, 1.2]}, "crop_scale"),
                       ({"crop_scale": [0.9]}, "augment.crop_scale"), ({"crop_ratio": [1.1, 1.2]}, "crop_ratio"),
                       ({"brightness": 1.0}, "augment.brightness"), ({"contrast": -0.1}, "augment.contrast"),

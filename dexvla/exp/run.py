@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..data.stats import NORM_STATS_FILE
-from ..models.fast import FAST_FILE, FastTokenizer, dataset_chunks, fit_on_dataset
+from ..models.fast import FAST_FILE, FastTokenizer, fit_on_datasets
 from ..models.tokenizer import load_tokenizer
 from ..policies.base import VLAPolicy
 from ..policies.registry import policy_for_config
@@ -70,14 +70,7 @@ def fit_fast_tokens(exp: BaseExp, data: TrainingData, folder: Path) -> None:
     if (folder / FAST_FILE).exists() and FastTokenizer.load(folder).fitted_as(cfg, exp.model.horizon):
         return
     pipelines = [exp.build_pipeline(s, d) for s, d in zip(data.stats, data.infos)]
-    if not data.several:
-        fit_on_dataset(data.readers[0], pipelines[0], cfg, seed=exp.trainer.seed).save(folder)
-        return
-    total = sum(data.weights)
-    chunks = [c for r, p, w in zip(data.readers, pipelines, data.weights)
-              for c in dataset_chunks(r, p, max(1, round(cfg.fit_chunks * w / total)), exp.trainer.seed)]
-    FastTokenizer.fit(chunks, cfg).save(folder)
-    log.info("FAST tokens: fitted on %d chunks of %s", len(chunks), ", ".join(data.names))
+    fit_on_datasets(list(zip(data.readers, pipelines, data.weights)), cfg, seed=exp.trainer.seed).save(folder)
 
 
 def run_training(exp: BaseExp, resume: bool = False) -> Path:

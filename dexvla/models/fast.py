@@ -8,7 +8,7 @@ Encoding a chunk [T, d] (T steps, d real action dims, normalized):
 2. q = round(c * scale), clipped to the integer range [low, high] the fitting data took;
 3. q flattened frequency-major (every dim's frequency 0, then every dim's frequency 1, ...): low frequencies first;
 4. each integer one character (U+4E00 + q - low), the string cut into ids of a BPE vocabulary of at most
-   ``vocab_size`` tokens, fitted with ``tokenizers`` once per training run (:func:`fit_on_dataset`); a merge needs
+   ``vocab_size`` tokens, fitted with ``tokenizers`` once per training run (:func:`fit_on_datasets`); a merge needs
    ``min_frequency`` occurrences in the fitting chunks, so a small dataset gets a smaller vocabulary of tokens that
    recur rather than tokens that each memorize one chunk.
 
@@ -294,14 +294,19 @@ def dataset_chunks(reader: DexdataReader, pipeline: Pipeline, limit: int, seed: 
     return chunks
 
 
-def fit_on_dataset(reader: DexdataReader, pipeline: Pipeline, cfg: FastConfig, seed: int = 0) -> FastTokenizer:
-    """The FAST tokenizer of a training run, fitted on ``cfg.fit_chunks`` of the dataset's chunks."""
-    chunks = dataset_chunks(reader, pipeline, cfg.fit_chunks, seed)
+def fit_on_datasets(sources: Sequence[tuple[DexdataReader, Pipeline, float]], cfg: FastConfig,
+                    seed: int = 0) -> FastTokenizer:
+    """The FAST tokenizer of a training run: fitted on ``cfg.fit_chunks`` chunks of the datasets, ``(reader,
+    pipeline, weight)`` each, shared among them by weight (at least one each); the vocabulary and the sequence
+    lengths are logged, with a warning when chunks take more than ``cfg.max_tokens`` tokens."""
+    total = sum(w for _, _, w in sources)
+    chunks = [c for reader, pipeline, w in sources
+              for c in dataset_chunks(reader, pipeline, max(1, round(cfg.fit_chunks * w / total)), seed)]
     fast = FastTokenizer.fit(chunks, cfg)
     lengths = [len(ids) for ids in fast.encode_batch(chunks)]
     log.info("FAST tokens: %d chunks of %s fitted a vocabulary of %d tokens (integers %d..%d); %.1f tokens a chunk "
-             "(at most %d)", len(chunks), reader.root, fast.bpe.get_vocab_size(), fast.low, fast.high,
-             float(np.mean(lengths)), max(lengths))
+             "(at most %d)", len(chunks), ", ".join(str(r.root) for r, _, _ in sources), fast.bpe.get_vocab_size(),
+             fast.low, fast.high, float(np.mean(lengths)), max(lengths))
     if max(lengths) + 1 > cfg.max_tokens:
         log.warning("FAST tokens: %d of %d chunks take more than model.fast.max_tokens=%d tokens with the end token; "
                     "they are cut", sum(n + 1 > cfg.max_tokens for n in lengths), len(lengths), cfg.max_tokens)

@@ -7,9 +7,11 @@
 The whole 8-step chunk comes out of one forward pass (parallel decoding) with the robot state as a
 proprio token; add ``--set model.use_film=true`` to steer the vision tower with the instruction (FiLM).
 
-The recipe (measured on the end-to-end demo's data, bench/results_demo_recipe.json): the training views get a mild
-random-resized crop and colour jitter (``augment``), and the checkpoint deploys an EMA of the weights
-(``trainer.ema_decay``).
+The training views get a mild random-resized crop and colour jitter (``augment``) and the checkpoint deploys an EMA
+of the weights (``trainer.ema_decay``). On the end-to-end demo's data (bench/results_demo_recipe.json) this reached
+5/20 after 1000 steps and 3/20 after 2000, the recipe without them 3-4/20 after 2000: no difference 20 episodes
+can show yet; ``--set augment.crop_scale=[1,1] --set augment.crop_ratio=[1,1] --set augment.brightness=0
+--set augment.contrast=0 --set augment.saturation=0 --set augment.hue=0 --set trainer.ema_decay=0`` trains without.
 """
 
 from dataclasses import dataclass, field

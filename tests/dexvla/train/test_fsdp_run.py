@@ -17,7 +17,7 @@ import torch
 
 from dexvla.models.weights import read_tensors
 
-from .test_torchrun import EXAMPLE, _free_port
+from .test_torchrun import EXAMPLE, NO_AUGMENT, _free_port
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 STEPS = 4
@@ -26,7 +26,8 @@ STEPS = 4
 def _sets(dataset: Path, out: Path, batch: int, *extra: str) -> list[str]:
     pairs = [f"data.dataset_path={dataset}", f"trainer.output_dir={out}", f"trainer.max_steps={STEPS}",
              f"trainer.batch_size={batch}", "trainer.save_every=2", "trainer.log_every=1", "trainer.progress=false",
-             "data.num_workers=0", "model.vlm.image_size=32", "trainer.device=cpu", "trainer.ema_decay=0.5", *extra]
+             "data.num_workers=0", "model.vlm.image_size=32", "trainer.device=cpu", "trainer.ema_decay=0.5",
+             *NO_AUGMENT, *extra]
     return [a for p in pairs for a in ("--set", p)]
 
 

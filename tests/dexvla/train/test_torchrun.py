@@ -24,10 +24,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+# the example's training-view augmentation off: each process draws its own crops and jitter, so the ranks' batches
+# together would not be the one process's batch (what these tests compare)
+NO_AUGMENT = ["augment.crop_scale=[1,1]", "augment.crop_ratio=[1,1]", "augment.brightness=0", "augment.contrast=0",
+              "augment.saturation=0", "augment.hue=0"]
+
+
 def _sets(dataset: Path, out: Path, batch: int) -> list[str]:
     pairs = [f"data.dataset_path={dataset}", f"trainer.output_dir={out}", "trainer.max_steps=2",
              f"trainer.batch_size={batch}", "trainer.save_every=2", "trainer.log_every=1", "trainer.progress=false",
-             "data.num_workers=0", "model.vlm.image_size=32", "trainer.device=cpu"]
+             "data.num_workers=0", "model.vlm.image_size=32", "trainer.device=cpu", *NO_AUGMENT]
     return [a for p in pairs for a in ("--set", p)]
 
 

@@ -10,7 +10,6 @@ import importlib.util
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -48,13 +47,10 @@ def test_the_demo_says_what_eval_compare_says(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_runs_end_to_end_and_reports_its_verdict(tmp_path):
-    t0 = time.monotonic()
     subprocess.run([sys.executable, str(DEMO), "--out", str(tmp_path / "demo")], check=True, timeout=1800)
-    took = time.monotonic() - t0
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
     assert summary["policy"]["successes"] > summary["mean_action"]["successes"], summary
     assert summary["verdict"] in ("policy is better", "not distinguishable"), summary
     assert summary["beats_baseline"] == (summary["verdict"] == "policy is better")
     assert summary["policy"]["episodes"] == summary["mean_action"]["episodes"] == 20
     assert (tmp_path / "demo" / "eval" / "policy" / "report.html").exists()
-    assert took < 1800

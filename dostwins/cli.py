@@ -21,6 +21,8 @@ from .scene.spec import RENDER_MODES
 if TYPE_CHECKING:
     from dexvla.data.imagesize import ImageSize
 
+    from .eval.runner import EvalConfig
+
 EXIT_NOT_RUN = 4  # `dostwins eval`: episodes left unscored by the infrastructure (see the eval parser's epilog)
 SIZE_HELP = "width and height in pixels, as in every command: --size 640 480 is 640x480"
 PROGRESS_HELP = ("Progress goes to stderr: a bar on a terminal; elsewhere (a log file, nohup, SLURM) a plain line "
@@ -128,20 +130,28 @@ def build_parser() -> argparse.ArgumentParser:
                                    "command resumes; OUT/results.json and OUT/report.html hold the summary. "
                                    "`dostwins eval compare A B` puts two results (folders or results.json) "
                                    "side by side, with the difference's 95% interval (Newcombe) and the verdict "
-                                   "it supports: 'B is better', 'A is better' or 'not distinguishable'.",
+                                   "it supports: 'B is better', 'A is better' or 'not distinguishable'. "
+                                   "Several checkpoint folders (`dostwins eval CKPT_A CKPT_B ...`) are evaluated one "
+                                   "after another, each into OUT/<its folder name> with results of its own and all "
+                                   "the servers (--gpus N: all N GPUs) to itself, so that every GPU serves one model "
+                                   "at a time; a checkpoint that is refused is reported and the next one runs; "
+                                   "rerunning the command resumes each.",
                        epilog=f"Exit status: 0 every episode scored; 2 bad arguments or input (no policy server "
                               f"at the start, OUT holds another evaluation); 3 an evaluator bug; {EXIT_NOT_RUN} "
                               f"episodes not run: the policy server at the URL was unreachable or went away (or "
                               f"the evaluator failed on them); they are reported apart, not counted in the "
-                              f"success rate, and rerunning with --resume runs them; 130 interrupted. "
-                              f"{PROGRESS_HELP}")
+                              f"success rate, and rerunning with --resume runs them; 130 interrupted. Several "
+                              f"checkpoints: 2 if any was refused, else {EXIT_NOT_RUN} if any left episodes not "
+                              f"run. {PROGRESS_HELP}")
     q.add_argument("submission", nargs="?",
                    help="checkpoint folder, http://HOST:PORT or openpi://HOST:PORT (or 'compare')")
     q.add_argument("--policy", metavar="URL",
                    help="the submission, instead of SUBMISSION: http://HOST:PORT (a dexvla server) or "
                         "openpi://HOST:PORT (an openpi policy server, put behind a `dexvla serve --openpi-upstream` "
                         "child; see the --openpi-* flags)")
-    q.add_argument("compare_with", nargs="*", metavar="RESULTS", help="with 'compare': the two results to compare")
+    q.add_argument("compare_with", nargs="*", metavar="MORE",
+                   help="with 'compare': the two RESULTS (folders or results.json) to compare; else more checkpoint "
+                        "folders to evaluate, each into OUT/<its folder name> (see above)")
     q.add_argument("--suite", default=d.suite, help=f"suite name (default: {d.suite}; see --list-suites)")
     q.add_argument("--list-suites", action="store_true", help="list the suites and exit")
     q.add_argument("--resume", action="store_true",
@@ -152,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "as JSON) in a child process: checks the evaluator and the twin without a model")
     q.add_argument("--episodes", type=int, default=d.episodes, help="episodes per suite entry (default: the suite's)")
     q.add_argument("--seed", type=int, default=d.seed, help=f"seed of the first episode (default: {EVAL_SEED})")
-    q.add_argument("--workers", type=int, default=d.workers, help=f"parallel twin processes (default: {d.workers})")
+    q.add_argument("--workers", type=int,
+                   help=f"parallel twin processes (default: {d.workers}; with --gpus / --servers N: 2 per server, at "
+                        f"most this machine's cores, at least N)")
     q.add_argument("--out", type=Path, help="results folder (default: eval/<suite>)")
     q.add_argument("--scheme", default=d.scheme, choices=SCHEMES,
                    help=f"how chunks become actions (default: {d.scheme})")
@@ -184,6 +196,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: each camera's own mode)")
     _add_backend_args(q, "episodes (the policy gets every world's observation of a step at once)")
     _add_ray_args(q)
+    g = q.add_argument_group("several policy servers", "a checkpoint (or --scripted) served by N `dexvla serve` "
+                                                       "children at once, each on a port of its own; every twin "
+                                                       "worker's next episode goes to the server with the fewest "
+                                                       "episodes in flight; one that dies or hangs is restarted, as "
+                                                       "a lone server is; records, results and resume are the same "
+                                                       "(each record notes its server and gpu). Not with a URL "
+                                                       "submission, --in-process, --ray (it puts a server on every "
+                                                       "GPU itself), --worlds > 1 or --backend mjwarp")
+    g.add_argument("--gpus", type=int, metavar="N",
+                   help="N servers, server i seeing the i-th GPU of this machine alone (CUDA_VISIBLE_DEVICES: the "
+                        "entries of this process's own, in order, else 0..N-1), so --device stays auto or cuda; an "
+                        "error if the machine has fewer than N GPUs")
+    g.add_argument("--servers", type=int, metavar="N",
+                   help="N servers not pinned to a GPU (--device as given: e.g. cpu); --gpus N is this with the "
+                        "pinning")
     o = q.add_argument_group("openpi://", "how the twin talks to an openpi policy server, over what its metadata and "
                                           "the suite declare (defaults: observation/image -> the twin's first view, "
                                           "observation/wrist_image -> its second, observation/state -> state, "
@@ -392,12 +419,10 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .eval import EvalConfig, ServerProcess, compare, evaluate, for_checkpoint, load_results, success_table
-    from .eval.results import not_run_line
-    from .eval.runner import META_FILE
-    from .eval.submission import checkpoint_args, checkpoint_identity, in_process
+    from .eval import EvalConfig, compare, load_results
+    from .eval.runner import META_FILE, pool_workers
+    from .eval.submission import gpu_ids
     from .eval.suites import SUITES
-    from .folders import output_folder
 
     if args.list_suites:
         for name, suite in SUITES.items():
@@ -433,48 +458,144 @@ def _eval(args: argparse.Namespace) -> int:
         a, b = (load_results(Path(p)) for p in args.compare_with)
         print(compare(a, b, tuple(Path(p).name for p in args.compare_with)))
         return 0
-    if args.compare_with:
-        print(f"error: unexpected arguments {' '.join(args.compare_with)}", file=sys.stderr)
+    url = args.submission is not None and (openpi or args.submission.startswith(("http://", "https://")))
+    checkpoints = [args.submission, *args.compare_with]
+    if args.compare_with and (policy := next((c for c in checkpoints if c.startswith(("http://", "https://",
+                                                                                       "openpi://"))), None)):
+        print(f"error: several submissions are checkpoint folders, evaluated one after another: {policy} is a "
+              f"policy server (evaluate it on its own)", file=sys.stderr)
         return 2
-    if args.in_process and (args.scripted is None and (openpi or args.submission.startswith(("http://", "https://")))):
+    if args.in_process and args.scripted is None and url:
         print("error: --in-process loads a checkpoint folder (or --scripted) in this process, not a policy server's "
               "URL", file=sys.stderr)
+        return 2
+    if refusal := _servers_refusal(args, url):
+        print(f"error: {refusal}", file=sys.stderr)
+        return 2
+    n = args.gpus or args.servers or 1
+    pooled = args.gpus is not None or n > 1
+    if args.workers is None:
+        args.workers = pool_workers(n) if pooled else EvalConfig.workers
+    elif pooled and args.workers < n:
+        print(f"error: --workers {args.workers} keeps {args.workers} of the {n} policy servers busy: give at least "
+              f"{n} (default: {pool_workers(n)})", file=sys.stderr)
         return 2
     if refusal := _ray_refusal(args):
         print(f"error: {refusal}", file=sys.stderr)
         return 2
+    gpus = None
+    if args.gpus is not None:
+        try:
+            gpus = gpu_ids(args.gpus)
+        except ValueError as e:
+            print(f"error: --gpus {args.gpus}: {e}", file=sys.stderr)
+            return 2
+    out = args.out or Path("eval") / args.suite
+    if len(checkpoints) == 1:
+        targets = [(args.submission, out)]
+    else:
+        names = [Path(c).resolve().name for c in checkpoints]
+        if len(set(names)) < len(names):
+            twice = next(c for c, name in zip(checkpoints, names, strict=True) if names.count(name) > 1)
+            print(f"error: {twice}: another checkpoint of the command has its folder name, {Path(twice).name!r}, "
+                  f"which names its results folder under {out}: give the checkpoints distinct folder names",
+                  file=sys.stderr)
+            return 2
+        for c in checkpoints:
+            if not (Path(c) / "exp.json").exists():
+                print(f"error: {c}: not a checkpoint folder (no exp.json)", file=sys.stderr)
+                return 2
+        targets = [(c, out / name) for c, name in zip(checkpoints, names, strict=True)]
+    for _c, folder in targets:
+        if args.resume and not (folder / META_FILE).exists():
+            print(f"error: {folder}: no evaluation to resume (no {META_FILE})", file=sys.stderr)
+            return 2
+    rrd = None if args.rrd is None else Path(args.rrd) if args.rrd else None
     cfg = EvalConfig(suite=args.suite, episodes=args.episodes, seed=args.seed, workers=args.workers,
                      scheme=args.scheme, replan=args.replan, step_timeout=args.step_timeout,
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
                      max_steps=args.max_steps, token=args.token, render_mode=args.render_mode,
                      backend=args.backend, worlds=args.worlds, sim_device=args.sim_device,
-                     ray=args.ray, ray_cpus=args.ray_cpus,
-                     rrd=None if args.rrd is None else args.rrd or str((args.out or Path("eval") / args.suite) / "rrd"))
-    out = args.out or Path("eval") / args.suite
-    if args.resume and not (out / META_FILE).exists():
-        print(f"error: {out}: no evaluation to resume (no {META_FILE})", file=sys.stderr)
-        return 2
+                     ray=args.ray, ray_cpus=args.ray_cpus)
+    if len(targets) == 1:
+        cfg.rrd = None if args.rrd is None else str(rrd or out / "rrd")
+        return _eval_one(args, args.submission, out, cfg, n if pooled else 0, gpus)
+    from dataclasses import replace
+
+    from .eval.submission import ServerStartError
+
+    codes = []
+    for c, folder in targets:
+        print(f"{c}: evaluating into {folder}", file=sys.stderr)
+        run = replace(cfg, rrd=None if args.rrd is None else str(rrd / folder.name if rrd else folder / "rrd"))
+        try:
+            codes.append(_eval_one(args, c, folder, run, n if pooled else 0, gpus))
+        except (ServerStartError, ValueError, FileNotFoundError, ConnectionError) as e:
+            print(f"error: {c}: {e}", file=sys.stderr)  # bad input, as main() says it; the next checkpoint runs
+            codes.append(2)
+    return 2 if 2 in codes else max(codes)
+
+
+def _servers_refusal(args: argparse.Namespace, url: bool) -> str | None:
+    """The one-line error of --gpus / --servers with what they cannot go with (None: they are fine)."""
+    said = [f"--{k} {getattr(args, k)}" for k in ("gpus", "servers") if getattr(args, k) is not None]
+    if not said:
+        return None
+    if len(said) == 2:
+        return f"--gpus N starts N servers, each on its GPU: drop --servers {args.servers}"
+    flag = said[0]
+    if (args.gpus or args.servers) < 1:
+        return f"{flag}: the number of policy servers is at least 1"
+    if url:
+        return f"{flag} starts policy servers of a checkpoint folder (or --scripted), not of a running server's URL"
+    if args.in_process:
+        return f"--in-process runs the policy in this process, not in policy servers: drop {flag}"
+    if args.ray is not None:
+        return f"--ray puts a policy server on every GPU of the cluster itself: drop {flag}"
+    if args.worlds > 1 or args.backend != "mujoco":
+        return (f"{flag} spreads the episodes of twin worker processes (--workers) over the servers; --worlds "
+                f"{args.worlds} on --backend {args.backend} is a batch of twins in one process: drop one")
+    if args.gpus is not None and args.device not in ("auto", "cuda", "cuda:0"):
+        return f"--gpus pins each server to one GPU, which it sees as cuda: --device {args.device} (use auto or cuda)"
+    return None
+
+
+def _eval_one(args: argparse.Namespace, submission_arg: str | None, out: Path, cfg: EvalConfig, servers: int,
+              gpus: list[str] | None) -> int:
+    """``dostwins eval`` of one submission (``args.scripted`` when ``submission_arg`` is None) into ``out``, on
+    ``servers`` policy servers (0: the one, unpooled; ``gpus``: pinned); its exit status."""
+    from .eval import ServerProcess, evaluate, for_checkpoint, success_table
+    from .eval.results import not_run_line
+    from .eval.submission import checkpoint_args, checkpoint_identity, in_process, serve_pool
+    from .folders import output_folder
+
+    openpi = submission_arg is not None and submission_arg.startswith("openpi://")
     with output_folder(out):  # a run that fails before writing anything leaves no empty folder behind
         if args.scripted is not None and args.in_process:
             server = submission = in_process(["--scripted", args.scripted])
+        elif args.scripted is not None and servers:
+            server = submission = serve_pool(["--scripted", args.scripted], servers, gpus, log_dir=out)
         elif args.scripted is not None:
             server = submission = ServerProcess(["--scripted", args.scripted], log_path=out / "server.log")
-        elif args.submission.startswith(("http://", "https://")):
-            submission = args.submission
+        elif submission_arg.startswith(("http://", "https://")):
+            submission = submission_arg
             server = None
         elif openpi:
             from .eval.openpi_policy import OpenpiSubmission, declaration_from_args
 
             declared = declaration_from_args(args.openpi_map, args.openpi_action_dim, args.openpi_meaning,
                                              args.openpi_gripper_dims, args.openpi_size)
-            server = submission = OpenpiSubmission(args.submission, args.suite, declared, controller=args.controller,
+            server = submission = OpenpiSubmission(submission_arg, args.suite, declared, controller=args.controller,
                                                    render_mode=args.render_mode, api_key=args.token,
                                                    log_path=out / "server.log")
         elif args.in_process:
-            server = submission = in_process(checkpoint_args(args.submission, args.mean_action, args.device),
-                                             checkpoint_identity(args.submission, args.mean_action))
+            server = submission = in_process(checkpoint_args(submission_arg, args.mean_action, args.device),
+                                             checkpoint_identity(submission_arg, args.mean_action))
+        elif servers:
+            server = submission = serve_pool(checkpoint_args(submission_arg, args.mean_action, args.device), servers,
+                                             gpus, checkpoint_identity(submission_arg, args.mean_action), log_dir=out)
         else:
-            server = submission = for_checkpoint(args.submission, mean_action=args.mean_action, device=args.device,
+            server = submission = for_checkpoint(submission_arg, mean_action=args.mean_action, device=args.device,
                                                  log_path=out / "server.log")
         try:
             results = evaluate(submission, out, cfg, progress=True)  # a bar on a terminal, else log lines

@@ -24,6 +24,11 @@ An :class:`~dostwins.eval.in_process.InProcessPolicy` (``--in-process``) is the 
 its episodes run as the worlds of batches of twins, and each step asks it once for the chunks of every world that
 needs one (:func:`_ask_in_process`), with the same records (``url`` ``in-process``), videos and resume.
 
+A :class:`~dostwins.eval.submission.ServerPool` (``--servers N``, ``--gpus N``) is the submission served by several
+``dexvla serve`` children: the twin workers' episodes go to the server with the fewest in flight, a server that hung or
+died is restarted for its next episode, and each record notes its ``server`` (index) and ``gpu`` (its
+``CUDA_VISIBLE_DEVICES``, None off a GPU); records, videos, results and resume are the one server's.
+
 Resuming an evaluation whose episodes are all recorded starts no server: the results are summarized from
 the records and the policy ``eval.json`` recorded. Off a terminal progress is a plain line every ~10 s
 (:class:`dexvla.progress.Progress`).
@@ -53,12 +58,13 @@ from ..robots.controllers import DEFAULT_CONTROLLER, controller_class
 from ..tied import exit_with_parent
 from .results import append_record, horizon_reason, read_records, reason_kind, summarize, write_results
 from .in_process import InProcessPolicy, NeedChunk
-from .submission import ServerProcess, wait_healthy
+from .submission import ServerPool, ServerProcess, wait_healthy
 from .suites import Episode, get_suite
 
 log = logging.getLogger("dostwins.eval")
 META_FILE = "eval.json"
 IN_PROCESS = "in-process"  # the records' url of an in-process policy's episodes
+BROKEN = ("timeout", "connection lost")  # failure kinds after which an owned server is restarted
 
 
 @dataclass
@@ -319,10 +325,11 @@ def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -
 
 
 # ---------------------------------------------------------------------------------------------- a suite
-def evaluate(submission: str | ServerProcess | InProcessPolicy, out: str | Path, cfg: EvalConfig | None = None,
-             progress: bool = True) -> dict[str, Any]:
-    """Evaluate a server URL, a :class:`ServerProcess` or an :class:`InProcessPolicy` (its episodes run as the
-    worlds of batches of twins, every world's request of a step answered by one batch) on ``cfg.suite``; resumes
+def evaluate(submission: str | ServerProcess | ServerPool | InProcessPolicy, out: str | Path,
+             cfg: EvalConfig | None = None, progress: bool = True) -> dict[str, Any]:
+    """Evaluate a server URL, a :class:`ServerProcess`, a :class:`ServerPool` (its servers shared by ``cfg.workers``
+    twin processes, at least one per server) or an :class:`InProcessPolicy` (its episodes run as the worlds of
+    batches of twins, every world's request of a step answered by one batch) on ``cfg.suite``; resumes
     what ``out`` holds (with nothing left to run, without starting, loading or asking the policy). Returns the
     results (also written to ``out/results.json`` and ``out/report.html``). ``progress``: a bar on a terminal, a
     line every ~10 s elsewhere, nothing when False. ``out`` is created once the policy has answered."""
@@ -340,7 +347,9 @@ def evaluate(submission: str | ServerProcess | InProcessPolicy, out: str | Path,
         raise ValueError(f"suite {suite.name}: another project's benchmark runs in its own process, without rerun "
                          f"recordings, batches of twins or an in-process policy (drop --rrd / --worlds / --backend "
                          f"/ --in-process)")
-    server = submission if isinstance(submission, ServerProcess) else None
+    if isinstance(submission, ServerPool):
+        _check_pool(submission, cfg)
+    server = submission if isinstance(submission, (ServerProcess, ServerPool)) else None
     url = IN_PROCESS if local else "" if server else str(submission)  # a server's: once it has started
     done = read_records(out)
     todo = [e for e in episodes if e.key not in done or done[e.key]["infra_error"]]
@@ -372,15 +381,15 @@ def evaluate(submission: str | ServerProcess | InProcessPolicy, out: str | Path,
         done[rec["key"]] = rec
         ok = sum(bool(done[e.key]["success"]) for e in episodes if e.key in done)
         bar.update(1, f"success {ok}/{sum(e.key in done for e in episodes)}")
-        if server and reason_kind(rec["failure"]) in ("timeout", "connection lost"):
-            server.stop()  # a hung or dead server we own: the next episode gets a fresh one
+        if isinstance(server, ServerProcess) and reason_kind(rec["failure"]) in BROKEN:
+            server.stop()  # a hung or dead server we own: the next episode gets a fresh one (a pool's: _run_pool)
         if not server and reason_kind(rec["infra_error"]) == "unreachable":
             gone.append(rec["key"])
 
     with bar:
         batched = cfg.backend != "mujoco" or cfg.worlds > 1 or local is not None
-        run = (_run_batched if batched else _run_ray if cfg.ray is not None else _run_serial if cfg.workers == 1
-               else _run_pool)
+        pooled = cfg.workers > 1 or isinstance(server, ServerPool)
+        run = _run_batched if batched else _run_ray if cfg.ray is not None else _run_pool if pooled else _run_serial
         for ep in run(todo, server or local, url, setup, cfg, out, finished, lambda: bool(gone)):
             finished(_record(ep, url=url, infra_error=f"unreachable: not attempted, the policy server at {url} "
                                                       f"was unreachable at episode {gone[0]}"))
@@ -390,6 +399,26 @@ def evaluate(submission: str | ServerProcess | InProcessPolicy, out: str | Path,
     write_results(out, results)
     write_report(out, results)
     return results
+
+
+def _check_pool(pool: ServerPool, cfg: EvalConfig) -> None:
+    """A ValueError unless ``cfg`` runs a :class:`ServerPool`'s episodes in twin worker processes, one at least per
+    server."""
+    if cfg.ray is not None:
+        raise ValueError(f"a pool of {len(pool)} policy servers on Ray: Ray puts a server on every GPU of the cluster "
+                         f"itself (ServedPolicy actors); use ray or a pool")
+    if cfg.worlds > 1 or cfg.backend != "mujoco":
+        raise ValueError(f"a pool of {len(pool)} policy servers with worlds {cfg.worlds} on {cfg.backend}: its "
+                         f"episodes run in twin worker processes (workers), not as a batch of twins in one process")
+    if cfg.workers < len(pool):
+        raise ValueError(f"workers {cfg.workers} keep {cfg.workers} of {len(pool)} policy servers busy: give at least "
+                         f"{len(pool)} (default: pool_workers)")
+
+
+def pool_workers(servers: int) -> int:
+    """Twin worker processes for ``servers`` policy servers: two per server (one steps its twin while the other's
+    chunk is computed), at most this machine's cores, at least one per server."""
+    return max(servers, min(2 * servers, os.cpu_count() or 1))
 
 
 def _recorded_policy(out: Path) -> PolicyInfo | None:
@@ -414,23 +443,29 @@ def _run_serial(todo, server, url, setup, cfg, out, finished, stopped) -> list[E
 
 
 def _run_pool(todo, server, url, setup, cfg, out, finished, stopped) -> list[Episode]:  # noqa: ANN001
-    """Runs ``todo`` in ``cfg.workers`` processes, none started once ``stopped()``; returns those not attempted."""
-    pending: dict[Future, Episode] = {}
+    """Runs ``todo`` in ``cfg.workers`` processes, none started once ``stopped()``; returns those not attempted. A
+    :class:`ServerPool`'s episodes each go to the server :meth:`ServerPool.pick` gives (noted in its record, and
+    that server restarted for its next episode when it hung or died in it)."""
+    servers = server if isinstance(server, ServerPool) else None
+    pending: dict[Future, tuple[Episode, int | None, str]] = {}
     queue = list(todo)
     with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
                              initargs=(os.getpid(),)) as pool:
         while pending or (queue and not stopped()):
             while queue and len(pending) < cfg.workers and not stopped():
                 ep = queue.pop(0)
-                pending[pool.submit(run_episode, ep, server.ensure() if server else url, setup, cfg, str(out),
-                                    server is not None)] = ep
+                i, at = servers.pick() if servers else (None, server.ensure() if server else url)
+                pending[pool.submit(run_episode, ep, at, setup, cfg, str(out), server is not None)] = ep, i, at
             ready, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in ready:
-                ep = pending.pop(fut)
+                ep, i, at = pending.pop(fut)
                 try:
                     rec = fut.result()
                 except Exception as e:  # noqa: BLE001 - an evaluator bug is logged and recorded; the run goes on
                     rec = _evaluator_error(ep, e)
+                if servers is not None:
+                    rec.update(server=i, gpu=servers.gpus[i])
+                    servers.release(i, at, reason_kind(rec["failure"]) in BROKEN)
                 finished(rec)
     return queue
 

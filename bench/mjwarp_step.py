@@ -9,7 +9,10 @@ world's object moved by a few centimetres so worlds differ):
    of ``mujoco_warp.step`` captured as a CUDA graph and replayed, as MJWarp's docs tell users to run it;
 2. ours: :class:`dostwins.sim.mjwarp.WarpPhysics` stepping the same worlds: per control period the targets issued
    from a device array, then the delay-schedule kernel and ``step`` per physics step, captured as one graph;
-3. ``--batch-worlds``: the whole :class:`dostwins.sim.TwinBatch` step (host sync of every world, the task's
+3. env: the whole control step on the device (:class:`dostwins.sim.device_step.DeviceStep`): the joint controller
+   on a device array of actions, the drive, the physics steps, kinematics and collision at the final state, the
+   task's success/progress kernel, the state and the episode clock, one graph (the issue's "env step vs raw");
+4. ``--batch-worlds``: the whole :class:`dostwins.sim.TwinBatch` step (host sync of every world, the task's
    success and progress, the joint controller) at smaller counts, and a lone ``TwinEnv`` on MuJoCo C for scale.
 
 world-steps/s = worlds x physics steps / second (GPU synchronised after each timed period).
@@ -85,9 +88,16 @@ def bench_physics(task: str, n: int, periods: int, nconmax: int, njmax: int) -> 
     ours()
     ours_s = _timed(ours, periods, sync)
     ncon = int(phys.d.nacon.numpy()[0]) if hasattr(phys.d, "nacon") else None
+    # the whole env step on the device, holding the home pose (the step's launches do not depend on the actions)
+    from dostwins.sim.device_step import DeviceStep
+
+    env_step = DeviceStep(phys)
+    actions = wp.array(np.tile(env.controller.state(env.data), (n, 1)), dtype=float, device=dev)
+    env_s = _timed(lambda: env_step.step(actions), periods, sync)
     steps = n * S * periods
     return {"worlds": n, "physics_steps_per_period": S, "periods": periods, "raw_world_steps_per_s": steps / raw_s,
-            "ours_world_steps_per_s": steps / ours_s, "ours_vs_raw": raw_s / ours_s, "contacts_last": ncon}
+            "ours_world_steps_per_s": steps / ours_s, "ours_vs_raw": raw_s / ours_s,
+            "env_world_steps_per_s": steps / env_s, "env_vs_raw": raw_s / env_s, "contacts_last": ncon}
 
 
 def bench_batch(task: str, n: int, periods: int) -> dict[str, Any]:
@@ -143,7 +153,8 @@ def main() -> None:
         r = bench_physics(args.task, n, args.periods, args.nconmax or NCONMAX, args.njmax or NJMAX)
         res["physics"].append(r)
         print(f"{n} worlds: raw mjwarp {r['raw_world_steps_per_s'] / 1e6:.2f}M world-steps/s, ours "
-              f"{r['ours_world_steps_per_s'] / 1e6:.2f}M ({r['ours_vs_raw']:.3f}x raw)", flush=True)
+              f"{r['ours_world_steps_per_s'] / 1e6:.2f}M ({r['ours_vs_raw']:.3f}x raw), whole env step "
+              f"{r['env_world_steps_per_s'] / 1e6:.2f}M ({r['env_vs_raw']:.3f}x raw)", flush=True)
     for n in args.batch_worlds:
         r = bench_batch(args.task, n, max(3, args.periods // 4))
         res["batch"].append(r)

@@ -162,7 +162,9 @@ class WarpPhysics(Physics):
         self._wp.launch(self._k_issue, dim=self.nworld, inputs=[targets, self.issuing, self.tick, self.delay],
                         outputs=[self.ring, self.ring_due, self.ring_head], device=self.device)
 
-    def _period(self, substeps: int) -> None:
+    def launch_period(self, substeps: int) -> None:
+        """The launches of ``substeps`` physics steps of every world (the drive's schedule, then ``mjwarp.step``),
+        inside the caller's device scope: capturable in a graph."""
         for _ in range(substeps):
             self._wp.launch(self._k_apply, dim=self.nworld, inputs=[self.actuators, self.ring, self.ring_due],
                             outputs=[self.tick, self.d.ctrl], device=self.device)
@@ -173,12 +175,12 @@ class WarpPhysics(Physics):
         wp = self._wp
         with wp.ScopedDevice(self.device):
             if not self.graph or substeps not in self._stepped:  # the first period compiles the kernels
-                self._period(substeps)
+                self.launch_period(substeps)
                 self._stepped.add(substeps)
             else:
                 if substeps not in self._graphs:
                     with wp.ScopedCapture(self.device) as cap:
-                        self._period(substeps)
+                        self.launch_period(substeps)
                     self._graphs[substeps] = cap.graph
                 wp.capture_launch(self._graphs[substeps])
         if self.host_book:

@@ -23,8 +23,14 @@ def mjwarp_refusal(model: mujoco.MjModel) -> str | None:
 
 
 def mjwarp_support(task: str, robot: str | None = None) -> str:
-    """``"yes"``, or ``"no: <why>"`` for a task's scene (with ``robot``, default the task's first)."""
+    """``"yes"`` with where the task is judged (its device check, :mod:`dostwins.sim.device_step`, or the host),
+    or ``"no: <why>"`` for a task's scene (with ``robot``, default the task's first)."""
     from ..env import TwinEnv
 
-    why = mjwarp_refusal(TwinEnv(task, robot=robot, render=False).model)
-    return "yes" if why is None else f"no: {why}"
+    env = TwinEnv(task, robot=robot, render=False)
+    why = mjwarp_refusal(env.model)
+    if why is not None:
+        return f"no: {why}"
+    if env.task.sample_hz or env.task.device_check(env) is None:
+        return "yes (success and progress judged on the host)"
+    return "yes (success and progress judged on the device too: DeviceStep)"

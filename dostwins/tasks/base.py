@@ -18,6 +18,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from ..env import TwinEnv
+    from .device_checks import DeviceCheck
     from .expert import Expert
 
 _TASKS: dict[str, type[Task]] = {}
@@ -53,6 +54,11 @@ class Task:
     def progress(self, env: TwinEnv) -> dict[str, float]:
         """Partial-progress metrics in [0, 1] (each 1 when that stage is done)."""
         return {}
+
+    def device_check(self, env: TwinEnv) -> DeviceCheck | None:
+        """This task's success and progress as a Warp kernel (:mod:`dostwins.tasks.device_checks`) for ``env``'s
+        scene, or None when only the host judges it."""
+        return None
 
     def on_step(self, env: TwinEnv) -> None:
         """Called after every control step (tasks that track events, such as button presses)."""

@@ -7,12 +7,14 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from ..robots.spec import ROBOT_PREFIX
 from .base import Task, register_task
 from ..geometry import axis_angle_quat, quat_mul, quat_to_mat
 from .expert import Expert, Pose, grasp_yaw, top_down, world_to_base
 
 if TYPE_CHECKING:
     from ..env import TwinEnv
+    from .device_checks import DeviceCheck
 
 COLORS = {"red": (0.85, 0.15, 0.15, 1.0), "green": (0.15, 0.7, 0.2, 1.0), "blue": (0.15, 0.3, 0.85, 1.0),
           "yellow": (0.9, 0.75, 0.1, 1.0)}
@@ -95,12 +97,22 @@ class PickCube(Task):
         _paint(env, "cube", COLORS[color])
         self.vars = {"color": color}
 
+    LIFT, LIFT_1CM, REACH = 0.05, 0.01, 0.03  # m: success lift, first progress lift, tool-to-cube reach
+
     def success(self, env: TwinEnv) -> bool:
-        return self.lifted(env, "cube", 0.05)
+        return self.lifted(env, "cube", self.LIFT)
 
     def progress(self, env: TwinEnv) -> dict[str, float]:
-        return {"reached": float(_tcp_dist(env, "cube") < 0.03), "lifted_1cm": float(self.lifted(env, "cube", 0.01)),
-                "lifted": float(self.success(env))}
+        return {"reached": float(_tcp_dist(env, "cube") < self.REACH),
+                "lifted_1cm": float(self.lifted(env, "cube", self.LIFT_1CM)), "lifted": float(self.success(env))}
+
+    def device_check(self, env: TwinEnv) -> DeviceCheck:
+        from .device_checks import DeviceCheck, pick_cube_check
+
+        cube = env.scene.objects["cube"]
+        return DeviceCheck(pick_cube_check, (cube.body,), (env.scene.binding.arms[0].site,),
+                           (cube.rest_z + self.LIFT, cube.rest_z + self.LIFT_1CM, self.REACH),
+                           ("reached", "lifted_1cm", "lifted"))
 
     def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
@@ -125,18 +137,28 @@ class StackCube(Task):
         _paint(env, "cube_b", COLORS[bottom])
         self.vars = {"top": top, "bottom": bottom}
 
+    STACK_XY, STACK_DZ, LIFT = 0.02, (0.03, 0.05), 0.03  # m: on top within, height above the bottom cube, lift
+
     def _stacked(self, env: TwinEnv) -> bool:
         a, _ = env.scene.object_pose(env.data, "cube_a")
         b, _ = env.scene.object_pose(env.data, "cube_b")
-        return bool(np.linalg.norm(a[:2] - b[:2]) < 0.02 and 0.03 < a[2] - b[2] < 0.05)
+        lo, hi = self.STACK_DZ
+        return bool(np.linalg.norm(a[:2] - b[:2]) < self.STACK_XY and lo < a[2] - b[2] < hi)
 
     def success(self, env: TwinEnv) -> bool:
         # on top and resting there: the robot no longer touches it
         return self._stacked(env) and not env.scene.held(env.data, "cube_a")
 
     def progress(self, env: TwinEnv) -> dict[str, float]:
-        return {"lifted": float(self.lifted(env, "cube_a", 0.03) or self._stacked(env)),
+        return {"lifted": float(self.lifted(env, "cube_a", self.LIFT) or self._stacked(env)),
                 "stacked": float(self._stacked(env)), "released": float(self.success(env))}
+
+    def device_check(self, env: TwinEnv) -> DeviceCheck:
+        from .device_checks import DeviceCheck, stack_cube_check
+
+        a, b = env.scene.objects["cube_a"], env.scene.objects["cube_b"]
+        return DeviceCheck(stack_cube_check, (a.body, b.body), (),
+                           (self.STACK_XY, *self.STACK_DZ, a.rest_z + self.LIFT), ("lifted", "stacked", "released"))
 
     def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
@@ -157,11 +179,12 @@ class FruitsInBasket(Task):
                "place all the fruit into the basket")
     FRUITS = ("apple", "lemon", "pear")
     INNER = 0.075  # half-size of the basket's inside
+    RIM = 0.07  # a fruit inside is below this height above the basket's origin
 
     def _in_basket(self, env: TwinEnv, name: str) -> bool:
         b = env.data.xpos[env.scene.objects["basket"].body]
         p, _ = env.scene.object_pose(env.data, name)
-        return bool(np.all(np.abs(p[:2] - b[:2]) < self.INNER) and p[2] < b[2] + 0.07)
+        return bool(np.all(np.abs(p[:2] - b[:2]) < self.INNER) and p[2] < b[2] + self.RIM)
 
     def success(self, env: TwinEnv) -> bool:
         return all(self._in_basket(env, f) and not env.scene.held(env.data, f) for f in self.FRUITS)
@@ -169,6 +192,13 @@ class FruitsInBasket(Task):
     def progress(self, env: TwinEnv) -> dict[str, float]:
         inside = [self._in_basket(env, f) for f in self.FRUITS]
         return {"in_basket": float(np.mean(inside)), **{f"{f}_in": float(i) for f, i in zip(self.FRUITS, inside)}}
+
+    def device_check(self, env: TwinEnv) -> DeviceCheck:
+        from .device_checks import DeviceCheck, fruits_in_basket_check
+
+        bodies = tuple(env.scene.objects[n].body for n in ("basket", *self.FRUITS))
+        return DeviceCheck(fruits_in_basket_check, bodies, (), (self.INNER, self.RIM),
+                           ("in_basket", *(f"{f}_in" for f in self.FRUITS)))
 
     def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
@@ -194,7 +224,8 @@ class SetPlates(Task):
                "place the two plates on the marked spots")
     PLATES = ("plate_a", "plate_b")
     MARKS = ("mark_a", "mark_b")
-    TOL = 0.025
+    TOL = 0.025  # m: a plate's centre within this of its mark
+    SETTLED = 0.01  # m: and no higher than this above its rest height
 
     def _assignment(self, env: TwinEnv) -> list[tuple[str, str]]:
         """Plates to marks, nearest pairing first (any plate may go on any mark)."""
@@ -207,13 +238,21 @@ class SetPlates(Task):
     def _on_mark(self, env: TwinEnv, plate: str, mark: str) -> bool:
         p = env.scene.object_pose(env.data, plate)[0]
         m = env.data.xpos[env.scene.objects[mark].body]
-        return bool(np.linalg.norm(p[:2] - m[:2]) < self.TOL and p[2] < env.scene.objects[plate].rest_z + 0.01)
+        return bool(np.linalg.norm(p[:2] - m[:2]) < self.TOL and p[2] < env.scene.objects[plate].rest_z + self.SETTLED)
 
     def success(self, env: TwinEnv) -> bool:
         return all(self._on_mark(env, p, m) and not env.scene.held(env.data, p) for p, m in self._assignment(env))
 
     def progress(self, env: TwinEnv) -> dict[str, float]:
         return {"on_marks": float(np.mean([self._on_mark(env, p, m) for p, m in self._assignment(env)]))}
+
+    def device_check(self, env: TwinEnv) -> DeviceCheck:
+        from .device_checks import DeviceCheck, set_plates_check
+
+        obs = env.scene.objects
+        bodies = tuple(obs[n].body for n in (*self.PLATES, *self.MARKS))
+        return DeviceCheck(set_plates_check, bodies, (),
+                           (self.TOL, *(obs[p].rest_z + self.SETTLED for p in self.PLATES)), ("on_marks",))
 
     def expert(self, env: TwinEnv) -> Expert:
         ex = Expert(env)
@@ -318,18 +357,30 @@ class AlohaHandover(Task):
                "transfer the orange bar to the left hand")
     LEFT, RIGHT = 0, 1
     END = 0.048  # how far from the bar's centre each gripper holds it (the fingers must not meet)
+    LIFT, RIGHT_LIFT = 0.08, 0.05  # m: the bar's lift for success, and for the right arm's progress
+    LEFT_BODIES = "vx300s_left"  # in the names of the left arm's bodies (every other robot body is the right's)
 
     def _holders(self, env: TwinEnv) -> set[str]:
-        return {("left" if "vx300s_left" in n else "right") for n in env.scene.touching(env.data, "bar")
-                if n.startswith("robot/")}
+        return {("left" if self.LEFT_BODIES in n else "right") for n in env.scene.touching(env.data, "bar")
+                if n.startswith(ROBOT_PREFIX)}
 
     def success(self, env: TwinEnv) -> bool:
-        return self._holders(env) == {"left"} and self.lifted(env, "bar", 0.08)
+        return self._holders(env) == {"left"} and self.lifted(env, "bar", self.LIFT)
 
     def progress(self, env: TwinEnv) -> dict[str, float]:
         h = self._holders(env)
-        return {"right_lifted": float("right" in h and self.lifted(env, "bar", 0.05)),
+        return {"right_lifted": float("right" in h and self.lifted(env, "bar", self.RIGHT_LIFT)),
                 "both_hold": float(h == {"left", "right"}), "left_only": float(self.success(env))}
+
+    def device_check(self, env: TwinEnv) -> DeviceCheck:
+        from .device_checks import DeviceCheck, aloha_handover_check
+
+        bar = env.scene.objects["bar"]
+        left = self.LEFT_BODIES
+        return DeviceCheck(aloha_handover_check, (bar.body,), (),
+                           (bar.rest_z + self.LIFT, bar.rest_z + self.RIGHT_LIFT),
+                           ("right_lifted", "both_hold", "left_only"),
+                           groups=(lambda n: left in n, lambda n: left not in n))
 
     def _bar_end(self, env: TwinEnv, sign: float) -> tuple[np.ndarray, float]:
         """World position of a point END along the bar's axis (sign +1: the +x end), and the bar's yaw."""

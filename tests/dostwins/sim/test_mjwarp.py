@@ -109,9 +109,11 @@ def test_support_says_what_mjwarp_lacks(capsys):
     pgs = mujoco.MjModel.from_xml_string('<mujoco><option solver="PGS"/><worldbody><body><freejoint/>'
                                          '<geom size="0.1"/></body></worldbody></mujoco>')
     assert "PGS" in (mjwarp_refusal(pgs) or "")
-    assert mjwarp_support("pick_cube") == "yes"
+    assert mjwarp_support("pick_cube") == "yes (success and progress judged on the device too: DeviceStep)"
+    assert mjwarp_support("push_buttons") == "yes (success and progress judged on the host)"
     assert dostwins_main(["tasks", "-v"]) == 0
-    assert capsys.readouterr().out.count("mjwarp backend: yes") == 6
+    out = capsys.readouterr().out
+    assert out.count("mjwarp backend: yes") == 6 and out.count("judged on the device too") == 5
 
 
 def test_a_drive_per_world_from_calibration_files(tmp_path: Path):

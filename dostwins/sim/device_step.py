@@ -1,0 +1,307 @@
+"""Whole control steps of a ``mjwarp`` batch on its device: actions in, state, success and progress out, nothing
+on the host.
+
+    phys = TwinBatch("pick_cube", 4096, backend="mjwarp", controller="joint", render=False).physics
+    step = DeviceStep(phys)
+    step.reset({i: i for i in range(4096)})          # host resets, loaded into the device (TwinBatch.reset)
+    out = step.step(actions)                         # (nworld, action_dim) on the device: a warp array or torch
+    out.state, out.success, out.progress, out.steps, out.done   # warp arrays (nworld, ...), still on the device
+
+One step is the joint controller (clip to the action bounds, gripper commands to their actuators' controls), the
+drive's delay schedule and every physics step of the control period (:mod:`dostwins.sim.kernels`), kinematics and
+collision at the final state (what the host's ``update_poses`` and ``mj_collision`` give the task), the task's
+check kernel (:mod:`dostwins.tasks.device_checks`), the controller's state and the episode clock: all of it one
+graph (a CUDA graph on a GPU), captured on the second step and replayed. A world's action with NaN or inf is not
+applied (that world holds its last targets) and the world is flagged in ``invalid``, where the host path raises.
+
+What stays on the host: resets (an episode's layout is drawn and settled in MuJoCo C, then loaded with a reset
+mask), images (the renderers read host state: :meth:`dostwins.sim.mjwarp.WarpPhysics.sync` first), and tasks with
+no device check or with events tracked within a control step (push_buttons). Only the joint controller runs here:
+the end-effector controllers' IK is host code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import warp as wp
+
+from ..tasks.device_checks import DeviceCheck, contact_touch
+
+if TYPE_CHECKING:
+    from ..env import TwinEnv
+    from .mjwarp import WarpPhysics
+
+
+@wp.kernel
+def joint_action_targets(
+    # Controller:
+    lo: wp.array[float],
+    hi: wp.array[float],
+    arm_slot: wp.array[int],
+    grip_dim: wp.array[int],
+    grip_closed: wp.array[float],
+    grip_open: wp.array[float],
+    # Data in:
+    action_in: wp.array2d[float],
+    # Data out:
+    targets_out: wp.array2d[float],
+    invalid_out: wp.array[int],
+) -> None:
+    # arm_slot: per action dim, its arm joint's target slot (-1: a gripper command); grip_dim: per gripper actuator
+    # (target slots after the arm joints), the action dim of its arm's command
+    w = wp.tid()
+    for i in range(action_in.shape[1]):
+        if not wp.isfinite(action_in[w, i]):
+            invalid_out[w] = 1
+            return
+    narm = targets_out.shape[1] - grip_dim.shape[0]
+    for i in range(action_in.shape[1]):
+        s = arm_slot[i]
+        if s >= 0:
+            targets_out[w, s] = wp.clamp(action_in[w, i], lo[i], hi[i])
+    for k in range(grip_dim.shape[0]):
+        i = grip_dim[k]
+        g = wp.clamp(wp.clamp(action_in[w, i], lo[i], hi[i]), 0.0, 1.0)
+        targets_out[w, narm + k] = grip_closed[k] + g * (grip_open[k] - grip_closed[k])
+
+
+@wp.kernel
+def joint_state(
+    # Controller:
+    state_qpos: wp.array[int],
+    finger_start: wp.array[int],
+    finger_qpos: wp.array[int],
+    finger_closed: wp.array[float],
+    finger_open: wp.array[float],
+    # Data in:
+    qpos_in: wp.array2d[float],
+    # Data out:
+    state_out: wp.array2d[float],
+) -> None:
+    # state_qpos: per state dim, the arm joint's qpos address, or -1 - k for arm k's gripper opening (the mean of
+    # its fingers' fractions between closed and open, clipped to [0, 1]); arm k's fingers are
+    # finger_start[k]..finger_start[k + 1]
+    w, i = wp.tid()
+    a = state_qpos[i]
+    if a >= 0:
+        state_out[w, i] = qpos_in[w, a]
+        return
+    k = -1 - a
+    total = float(0.0)
+    for f in range(finger_start[k], finger_start[k + 1]):
+        total += (qpos_in[w, finger_qpos[f]] - finger_closed[f]) / (finger_open[f] - finger_closed[f])
+    state_out[w, i] = wp.clamp(total / float(finger_start[k + 1] - finger_start[k]), 0.0, 1.0)
+
+
+@wp.kernel
+def episode_clock(
+    # Task:
+    horizon: int,
+    # Data in:
+    success_in: wp.array[int],
+    invalid_in: wp.array[int],
+    # Data out:
+    steps_out: wp.array[int],
+    done_out: wp.array[int],
+) -> None:
+    w = wp.tid()
+    steps_out[w] = steps_out[w] + 1
+    done_out[w] = int(success_in[w] != 0 or invalid_in[w] != 0 or steps_out[w] >= horizon)
+
+
+def device_check_of(env: TwinEnv) -> DeviceCheck:
+    """``env``'s task's device check; a ValueError naming the task when it has none."""
+    task = env.task
+    check = task.device_check(env)
+    if check is None or task.sample_hz:
+        raise ValueError(f"task {task.id!r} has no device check (it is judged on the host: "
+                         f"{'events tracked within a control step' if task.sample_hz else 'no kernel written'})")
+    return check
+
+
+class DeviceJudge:
+    """A task's success and progress for every world of a :class:`WarpPhysics`, computed on its device from the
+    device state: kinematics and collision at the current state, then the contact groups and the check kernel."""
+
+    def __init__(self, physics: WarpPhysics, check: DeviceCheck | None = None):
+        env = physics.worlds[0]
+        self.check = check or device_check_of(env)
+        self.physics = physics
+        n, dev = physics.nworld, physics.device
+        names = [env.model.body(i).name for i in range(env.model.nbody)]
+        with wp.ScopedDevice(dev):
+            self.body_group = wp.array(np.array(self.check.body_groups(names), dtype=np.int32).reshape(
+                env.model.nbody, len(self.check.groups)), dtype=int)
+            self.touch = wp.zeros((n, env.model.nbody, len(self.check.groups)), dtype=int)
+            self.bodies = wp.array(np.array(self.check.bodies or (0,), dtype=np.int32), dtype=int)
+            self.sites = wp.array(np.array(self.check.sites or (0,), dtype=np.int32), dtype=int)
+            self.values = wp.array(np.array(self.check.values or (0.0,), dtype=np.float32), dtype=float)
+            self.success = wp.zeros(n, dtype=int)
+            self.progress = wp.zeros((n, max(1, len(self.check.progress))), dtype=float)
+
+    def launch(self) -> None:
+        """Judge every world at its current device state (launches only: capturable in a graph)."""
+        p = self.physics
+        m, d, mjw = p.m, p.d, p._mjw
+        mjw.kinematics(m, d)
+        mjw.collision(m, d)
+        self.touch.zero_()
+        wp.launch(contact_touch, dim=d.naconmax,
+                  inputs=[m.geom_bodyid, self.body_group, d.nacon, d.contact.geom, d.contact.worldid],
+                  outputs=[self.touch], device=p.device)
+        wp.launch(self.check.kernel, dim=p.nworld,
+                  inputs=[self.bodies, self.sites, self.values, d.xpos, d.site_xpos, self.touch],
+                  outputs=[self.success, self.progress], device=p.device)
+
+    def judge(self) -> tuple[np.ndarray, np.ndarray]:
+        """(success (nworld,) bool, progress (nworld, nprogress)) on the host, judged now."""
+        with wp.ScopedDevice(self.physics.device):
+            self.launch()
+        return self.success.numpy().astype(bool), self.progress.numpy()[:, :len(self.check.progress)]
+
+
+@dataclass
+class DeviceStepResult:
+    """A step's outputs: warp arrays on the device, overwritten by the next step (copy what you keep)."""
+
+    state: Any  # (nworld, state_dim) float32: the controller's state (as ``Controller.state``)
+    success: Any  # (nworld,) int32: the task's success now
+    progress: Any  # (nworld, nprogress) float32: its progress columns (``DeviceStep.progress_names``)
+    steps: Any  # (nworld,) int32: control steps since the world's reset
+    done: Any  # (nworld,) int32: success, an invalid action, or the task's horizon reached
+    invalid: Any  # (nworld,) int32: an action held NaN or inf since the reset (the world held its targets)
+
+
+class DeviceStep:
+    def __init__(self, physics: WarpPhysics, horizon: int | None = None, graph: bool | None = None):
+        """Control steps of every world of ``physics`` (a :class:`WarpPhysics` whose worlds run the joint controller
+        and a task with a device check). ``horizon``: control steps after which a world is done (default the
+        task's; an evaluation's cap on episode length). ``graph``: capture the step as one graph and replay it
+        (default: as the physics does; Warp captures on its CPU device too)."""
+        env = physics.worlds[0]
+        ctl = env.controller
+        if ctl.name != "joint":
+            raise ValueError(f"DeviceStep runs the joint controller; these worlds run {ctl.name!r} (its IK is host "
+                             "code: step them with TwinBatch.step)")
+        self.physics = physics
+        self.judge = DeviceJudge(physics)
+        self.progress_names = self.judge.check.progress
+        self.horizon = int(env.task.horizon if horizon is None else horizon)
+        if self.horizon < 1:
+            raise ValueError(f"DeviceStep.horizon must be >= 1, got {self.horizon}")
+        self.substeps = int(env.substeps)
+        self.graph = physics.graph if graph is None else graph
+        self._graph: Any = None
+        self._ran = False
+        b = env.scene.binding
+        lo, hi = ctl.action_bounds()
+        arm_slot, grip_dim, closed, opened = [], [], [], []
+        state_qpos, f_start, f_qpos, f_closed, f_open = [], [0], [], [], []
+        dim = slot = 0
+        for k, a in enumerate(b.arms):
+            arm_slot += list(range(slot, slot + a.n)) + [-1]
+            slot += a.n
+            grip = dim + a.n
+            gc, go = np.broadcast_arrays(np.atleast_1d(a.grip_closed), np.atleast_1d(a.grip_open))
+            grip_dim += [grip] * len(gc)
+            closed += gc.tolist()
+            opened += go.tolist()
+            state_qpos += [int(q) for q in np.atleast_1d(a.qpos)] + [-1 - k]
+            fq = np.atleast_1d(a.finger_qpos)
+            fc, fo = (np.broadcast_to(np.asarray(v, dtype=np.float64), fq.shape) for v in (a.finger_closed,
+                                                                                            a.finger_open))
+            f_qpos += fq.tolist()
+            f_closed += fc.tolist()
+            f_open += fo.tolist()
+            f_start.append(len(f_qpos))
+            dim += a.n + 1
+        if dim != ctl.action_dim or len(arm_slot) != dim:
+            raise ValueError(f"DeviceStep: the controller's {ctl.action_dim} action dims do not match the arms' {dim}")
+        n = physics.nworld
+        with wp.ScopedDevice(physics.device):
+            f32 = lambda v: wp.array(np.asarray(v, dtype=np.float32), dtype=float)  # noqa: E731
+            i32 = lambda v: wp.array(np.asarray(v, dtype=np.int32), dtype=int)  # noqa: E731
+            self.lo, self.hi = f32(lo), f32(hi)
+            self.arm_slot, self.grip_dim = i32(arm_slot), i32(grip_dim)
+            self.grip_closed, self.grip_open = f32(closed), f32(opened)
+            self.state_qpos, self.finger_start, self.finger_qpos = i32(state_qpos), i32(f_start), i32(f_qpos)
+            self.finger_closed, self.finger_open = f32(f_closed), f32(f_open)
+            self.actions = wp.zeros((n, dim), dtype=float)
+            self.targets = wp.array(np.tile(env.data.ctrl[env.drive.actuators].astype(np.float32), (n, 1)),
+                                    dtype=float)
+            self.state = wp.zeros((n, len(state_qpos)), dtype=float)
+            self.steps = wp.zeros(n, dtype=int)
+            self.done = wp.zeros(n, dtype=int)
+            self.invalid = wp.zeros(n, dtype=int)
+        self.result = DeviceStepResult(self.state, self.judge.success, self.judge.progress, self.steps, self.done,
+                                       self.invalid)
+
+    @property
+    def nworld(self) -> int:
+        return self.physics.nworld
+
+    def reset(self, seeds: Mapping[int, int | None]) -> DeviceStepResult:
+        """Reset worlds (world -> episode seed) on the host and load them into the device; their clocks restart.
+        The targets the reset worlds hold are their home controls."""
+        p = self.physics
+        ids = list(seeds)
+        for i, seed in seeds.items():
+            p.worlds[i].reset(seed=seed)
+        p.load(ids)
+        host = {a: v.numpy() for a, v in (("steps", self.steps), ("done", self.done), ("invalid", self.invalid),
+                                          ("targets", self.targets))}
+        for i in ids:
+            w = p.worlds[i]
+            host["steps"][i] = host["done"][i] = host["invalid"][i] = 0
+            host["targets"][i] = w.data.ctrl[w.drive.actuators]
+        for a, v in host.items():
+            getattr(self, a).assign(v)
+        with wp.ScopedDevice(p.device):
+            self.judge.launch()
+            self._launch_state()
+        return self.result
+
+    def step(self, actions: Any) -> DeviceStepResult:  # noqa: ANN401 - a warp array, torch tensor or numpy array
+        """One control step of every world with ``actions`` (nworld, action_dim); the results stay on the device."""
+        p = self.physics
+        src = actions
+        if not isinstance(src, wp.array):
+            src = wp.from_torch(src) if type(src).__module__.startswith("torch") else wp.array(
+                np.asarray(src, dtype=np.float32), dtype=float, device=p.device)
+        if tuple(src.shape) != tuple(self.actions.shape):
+            raise ValueError(f"DeviceStep.step: actions of shape {tuple(src.shape)}, expected "
+                             f"{tuple(self.actions.shape)} (worlds, action dims)")
+        with wp.ScopedDevice(p.device):
+            wp.copy(self.actions, src)
+            if not self.graph or not self._ran:
+                self._launch_step()  # the first step compiles the kernels
+                self._ran = True
+            else:
+                if self._graph is None:
+                    with wp.ScopedCapture(p.device) as cap:
+                        self._launch_step()
+                    self._graph = cap.graph
+                wp.capture_launch(self._graph)
+        return self.result
+
+    def _launch_step(self) -> None:
+        p = self.physics
+        wp.launch(joint_action_targets, dim=p.nworld,
+                  inputs=[self.lo, self.hi, self.arm_slot, self.grip_dim, self.grip_closed, self.grip_open,
+                          self.actions], outputs=[self.targets, self.invalid], device=p.device)
+        p.issue_device(self.targets)
+        p.launch_period(self.substeps)
+        self.judge.launch()
+        self._launch_state()
+        wp.launch(episode_clock, dim=p.nworld, inputs=[self.horizon, self.judge.success, self.invalid],
+                  outputs=[self.steps, self.done], device=p.device)
+
+    def _launch_state(self) -> None:
+        p = self.physics
+        wp.launch(joint_state, dim=(p.nworld, self.state.shape[1]),
+                  inputs=[self.state_qpos, self.finger_start, self.finger_qpos, self.finger_closed, self.finger_open,
+                          p.d.qpos], outputs=[self.state], device=p.device)

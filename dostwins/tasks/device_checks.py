@@ -1,0 +1,235 @@
+"""Task success and progress as Warp kernels: every world of a MuJoCo Warp batch judged on its device.
+
+A task that can be judged on the device returns a :class:`DeviceCheck` from ``Task.device_check(env)``: the
+bodies, sites and thresholds its kernel reads (taken from the task's class constants, the ones its host
+``success``/``progress`` use, so the two cannot drift apart), the names of its progress columns (the host
+``progress`` keys, in order) and the contact groups it asks about. Every check kernel has one signature:
+
+    # Check:    body (int), site (int), value (float): this task's bodies, sites and thresholds
+    # Data in:  xpos_in (nworld, nbody) vec3, site_xpos_in (nworld, nsite) vec3,
+    #           touch_in (nworld, nbody, ngroup) int: 1 where the body touches a robot body of that group
+    # Data out: success_out (nworld) int, progress_out (nworld, nprogress) float
+
+Contacts reach a check through ``touch``, which :func:`contact_touch` fills from MJWarp's contact list: group ``k``
+is the robot bodies whose names ``DeviceCheck.groups[k]`` accepts (by default one group, every robot body: the
+host's ``Scene.held``). Poses are read as they are after the control step's last physics step with kinematics and
+collision brought up to the final state (as the host's ``update_poses`` and ``mj_collision`` do), in float32, so a
+world exactly on a threshold may be judged the other way than on the host.
+
+push_buttons has no device check: its presses are events tracked at 200 Hz within a control step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import warp as wp
+
+from ..robots.spec import ROBOT_PREFIX
+
+
+def _any_robot_body(name: str) -> bool:
+    return True
+
+
+@dataclass(frozen=True)
+class DeviceCheck:
+    kernel: Any  # a warp kernel of the signature in the module docstring
+    bodies: tuple[int, ...]
+    sites: tuple[int, ...]
+    values: tuple[float, ...]
+    progress: tuple[str, ...]  # the progress columns: the host ``progress`` keys, in order
+    groups: tuple[Callable[[str], bool], ...] = field(default=(_any_robot_body,))  # over robot body names
+
+    def body_groups(self, body_names: list[str]) -> list[list[int]]:
+        """(nbody, ngroup): 1 where a body is a robot body of that group."""
+        return [[int(n.startswith(ROBOT_PREFIX) and g(n)) for g in self.groups] for n in body_names]
+
+
+@wp.kernel
+def contact_touch(
+    # Model:
+    geom_bodyid: wp.array[int],
+    body_group: wp.array2d[int],
+    # Data in:
+    nacon_in: wp.array[int],
+    contact_geom_in: wp.array[wp.vec2i],
+    contact_worldid_in: wp.array[int],
+    # Data out:
+    touch_out: wp.array3d[int],
+) -> None:
+    c = wp.tid()
+    if c >= nacon_in[0]:
+        return
+    w = contact_worldid_in[c]
+    g = contact_geom_in[c]
+    b0 = geom_bodyid[g[0]]
+    b1 = geom_bodyid[g[1]]
+    for k in range(body_group.shape[1]):
+        if body_group[b1, k] != 0:
+            touch_out[w, b0, k] = 1
+        if body_group[b0, k] != 0:
+            touch_out[w, b1, k] = 1
+
+
+@wp.func
+def _flag(x: bool) -> float:
+    if x:
+        return 1.0
+    return 0.0
+
+
+@wp.func
+def _xy_dist(a: wp.vec3, b: wp.vec3) -> float:
+    return wp.sqrt((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]))
+
+
+@wp.kernel
+def pick_cube_check(
+    # Check:
+    body: wp.array[int],
+    site: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    touch_in: wp.array3d[int],
+    # Data out:
+    success_out: wp.array[int],
+    progress_out: wp.array2d[float],
+) -> None:
+    # body: cube; site: the tool; value: lifted z, lifted-1cm z, reach distance
+    w = wp.tid()
+    cube = xpos_in[w, body[0]]
+    lifted = cube[2] > value[0]
+    progress_out[w, 0] = _flag(wp.length(site_xpos_in[w, site[0]] - cube) < value[2])
+    progress_out[w, 1] = _flag(cube[2] > value[1])
+    progress_out[w, 2] = _flag(lifted)
+    success_out[w] = int(lifted)
+
+
+@wp.kernel
+def stack_cube_check(
+    # Check:
+    body: wp.array[int],
+    site: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    touch_in: wp.array3d[int],
+    # Data out:
+    success_out: wp.array[int],
+    progress_out: wp.array2d[float],
+) -> None:
+    # body: cube_a (top), cube_b; value: stack xy tolerance, stack dz low, high, cube_a's lifted z
+    w = wp.tid()
+    a = xpos_in[w, body[0]]
+    b = xpos_in[w, body[1]]
+    dz = a[2] - b[2]
+    stacked = _xy_dist(a, b) < value[0] and dz > value[1] and dz < value[2]
+    released = stacked and touch_in[w, body[0], 0] == 0
+    progress_out[w, 0] = _flag(a[2] > value[3] or stacked)
+    progress_out[w, 1] = _flag(stacked)
+    progress_out[w, 2] = _flag(released)
+    success_out[w] = int(released)
+
+
+@wp.kernel
+def fruits_in_basket_check(
+    # Check:
+    body: wp.array[int],
+    site: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    touch_in: wp.array3d[int],
+    # Data out:
+    success_out: wp.array[int],
+    progress_out: wp.array2d[float],
+) -> None:
+    # body: basket, then the fruits; value: the inside's half-size, the rim's height above the basket's origin
+    w = wp.tid()
+    basket = xpos_in[w, body[0]]
+    nfruit = body.shape[0] - 1
+    inside_n = float(0.0)
+    ok = bool(True)
+    for k in range(nfruit):
+        p = xpos_in[w, body[k + 1]]
+        inside = wp.abs(p[0] - basket[0]) < value[0] and wp.abs(p[1] - basket[1]) < value[0]
+        inside = inside and p[2] < basket[2] + value[1]
+        progress_out[w, k + 1] = _flag(inside)
+        if inside:
+            inside_n += 1.0
+        if not inside or touch_in[w, body[k + 1], 0] != 0:
+            ok = False
+    progress_out[w, 0] = inside_n / float(nfruit)
+    success_out[w] = int(ok)
+
+
+@wp.func
+def _on_mark(p: wp.vec3, m: wp.vec3, tol: float, settled_z: float) -> bool:
+    return _xy_dist(p, m) < tol and p[2] < settled_z
+
+
+@wp.kernel
+def set_plates_check(
+    # Check:
+    body: wp.array[int],
+    site: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    touch_in: wp.array3d[int],
+    # Data out:
+    success_out: wp.array[int],
+    progress_out: wp.array2d[float],
+) -> None:
+    # body: plate_a, plate_b, mark_a, mark_b; value: xy tolerance, plate_a's and plate_b's settled z
+    w = wp.tid()
+    pa = xpos_in[w, body[0]]
+    pb = xpos_in[w, body[1]]
+    ma = xpos_in[w, body[2]]
+    mb = xpos_in[w, body[3]]
+    straight = _xy_dist(pa, ma) + _xy_dist(pb, mb)
+    crossed = _xy_dist(pa, mb) + _xy_dist(pb, ma)
+    m_of_a = ma
+    m_of_b = mb
+    if straight > crossed:  # the nearest pairing, as the host's assignment
+        m_of_a = mb
+        m_of_b = ma
+    on_a = _on_mark(pa, m_of_a, value[0], value[1])
+    on_b = _on_mark(pb, m_of_b, value[0], value[2])
+    progress_out[w, 0] = 0.5 * (_flag(on_a) + _flag(on_b))
+    done = on_a and on_b and touch_in[w, body[0], 0] == 0 and touch_in[w, body[1], 0] == 0
+    success_out[w] = int(done)
+
+
+@wp.kernel
+def aloha_handover_check(
+    # Check:
+    body: wp.array[int],
+    site: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    touch_in: wp.array3d[int],
+    # Data out:
+    success_out: wp.array[int],
+    progress_out: wp.array2d[float],
+) -> None:
+    # body: bar; groups: 0 the left arm's bodies, 1 the others; value: success lifted z, right-lift z
+    w = wp.tid()
+    z = xpos_in[w, body[0]][2]
+    left = touch_in[w, body[0], 0] != 0
+    right = touch_in[w, body[0], 1] != 0
+    left_only = left and not right and z > value[0]
+    progress_out[w, 0] = _flag(right and z > value[1])
+    progress_out[w, 1] = _flag(left and right)
+    progress_out[w, 2] = _flag(left_only)
+    success_out[w] = int(left_only)

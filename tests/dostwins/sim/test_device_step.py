@@ -1,0 +1,118 @@
+"""Control steps and task checks on the mjwarp device (Warp's CPU device here): the device's success and progress
+against the host task's at every step of expert episodes, and DeviceStep's whole step against TwinBatch.step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dostwins.sim import TwinBatch
+from dostwins.sim.device_step import DeviceJudge, DeviceStep
+from dostwins.tasks.batched_expert import ExpertBatch
+
+pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
+
+
+def _batch(task: str, worlds: int = 2, **kw) -> TwinBatch:
+    return TwinBatch(task, worlds, backend="mjwarp", device="cpu", render=False, controller="joint", **kw)
+
+
+def _experts(batch: TwinBatch, seeds: list[int]) -> ExpertBatch:
+    batch.reset(dict(enumerate(seeds)))
+    ex = ExpertBatch(batch.worlds)
+    for i in range(len(seeds)):
+        ex.begin(i)
+    return ex
+
+
+# set_plates' 150-step episodes and fruits_in_basket's mesh kernels take tens of seconds on a CPU: slow here
+@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "aloha_handover",
+                                  pytest.param("set_plates", marks=pytest.mark.slow),
+                                  pytest.param("fruits_in_basket", marks=pytest.mark.slow)])
+def test_device_checks_agree_with_the_host_task(task):
+    """Through whole expert episodes (free motion, grasp, carry, release), the device's success and every progress
+    column equal the host task's at every control step, on the same state."""
+    seeds = [5, 6]
+    batch = _batch(task, len(seeds))
+    ex = _experts(batch, seeds)
+    judge = DeviceJudge(batch.physics)
+    assert judge.check.progress == tuple(batch.worlds[0].task.progress(batch.worlds[0]))
+    live, seen, done = set(range(len(seeds))), set(), [False] * len(seeds)
+    for _ in range(batch.worlds[0].task.horizon):
+        if not live:
+            break
+        actions, failed = ex.act(sorted(live))
+        assert not failed
+        out = batch.step(actions)
+        success, progress = judge.judge()
+        for i, (_obs, _r, term, trunc, info) in out.items():
+            host = np.array(list(info["progress"].values()))
+            assert success[i] == info["success"], f"{task} world {i} step {info['steps']}: success"
+            np.testing.assert_array_equal(progress[i], host, err_msg=f"{task} world {i} step {info['steps']}")
+            seen.update((k, v) for k, v in zip(judge.check.progress, host))
+            done[i] = info["success"]
+            if term or trunc:
+                live.discard(i)
+    assert all(done), f"{task}: the experts should succeed"
+    # the episodes passed through both values of every progress flag (the check saw them change)
+    for name in judge.check.progress:
+        assert {v for k, v in seen if k == name} >= {0.0, 1.0}, f"{task}: progress {name!r} never changed"
+
+
+def test_device_step_matches_the_batch_step():
+    """The same expert actions through DeviceStep (all on the device) and TwinBatch.step (host controller, task and
+    bookkeeping): the same states to float32 rounding, success at the same step, the episode clock and done."""
+    seeds = [5, 6]
+    ref = _batch("pick_cube", len(seeds))
+    ex = _experts(ref, seeds)
+    ds = DeviceStep(_batch("pick_cube", len(seeds)).physics)
+    r = ds.reset(dict(enumerate(seeds)))
+    np.testing.assert_array_equal(r.state.numpy(), [w.controller.state(w.data) for w in ref.worlds])
+    assert ds.progress_names == ("reached", "lifted_1cm", "lifted")
+    for k in range(1, ref.worlds[0].task.horizon + 1):
+        actions, _ = ex.act([0, 1])
+        out = ref.step(actions)
+        r = ds.step(np.stack([actions[0], actions[1]]))
+        np.testing.assert_allclose(r.state.numpy(), [out[i][0]["state"] for i in (0, 1)], atol=1e-5)
+        np.testing.assert_array_equal(r.success.numpy(), [out[i][4]["success"] for i in (0, 1)])
+        np.testing.assert_array_equal(r.progress.numpy(), [list(out[i][4]["progress"].values()) for i in (0, 1)])
+        np.testing.assert_array_equal(r.steps.numpy(), [k, k])
+        np.testing.assert_array_equal(r.done.numpy(), r.success.numpy())
+        if r.success.numpy().all():
+            break
+    assert r.success.numpy().all() and 15 < k < ref.worlds[0].task.horizon
+
+
+def test_invalid_actions_resets_and_the_horizon():
+    """A NaN action is not applied: that world holds its targets and is flagged invalid and done, the other world
+    steps on; a reset restarts one world's clock alone; a world reaching the horizon is done."""
+    ds = DeviceStep(_batch("pick_cube", 2).physics, horizon=5)
+    r = ds.reset({0: 1, 1: 2})
+    hold = r.state.numpy().copy()
+    moved = hold.copy()
+    moved[:, 0] += 0.3
+    bad = moved.copy()
+    bad[1, 2] = np.nan
+    r = ds.step(bad)
+    assert r.invalid.numpy().tolist() == [0, 1] and r.done.numpy().tolist() == [0, 1]
+    q = r.state.numpy()
+    assert q[0, 0] - hold[0, 0] > 0.01  # world 0 follows its new target
+    assert abs(q[1, 0] - hold[1, 0]) < 2e-3  # world 1 held its home targets
+    for _ in range(3):
+        r = ds.step(moved)
+    assert r.steps.numpy().tolist() == [4, 4]
+    r = ds.reset({1: 3})
+    assert r.steps.numpy().tolist() == [4, 0] and r.invalid.numpy().tolist() == [0, 0]
+    r = ds.step(moved)  # world 0's fifth step: the horizon
+    assert r.done.numpy().tolist() == [1, 0] and r.success.numpy().tolist() == [0, 0]
+
+
+def test_what_device_steps_refuse():
+    with pytest.raises(ValueError, match="joint controller; these worlds run 'ee_abs'"):
+        DeviceStep(TwinBatch("pick_cube", 1, backend="mjwarp", device="cpu", render=False,
+                             controller="ee_abs").physics)
+    with pytest.raises(ValueError, match="task 'push_buttons' has no device check .*events tracked"):
+        DeviceStep(_batch("push_buttons", 1).physics)
+    ds = DeviceStep(_batch("pick_cube", 2).physics)
+    with pytest.raises(ValueError, match=r"actions of shape \(2, 7\), expected \(2, 8\)"):
+        ds.step(np.zeros((2, 7), np.float32))

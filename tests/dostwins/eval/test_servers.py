@@ -84,6 +84,21 @@ def test_a_server_of_the_pool_that_dies_is_restarted_for_its_next_episode(tmp_pa
         assert len({r["url"] for r in recs if r["server"] == server}) == 2  # before and after its restart
 
 
+def test_a_hung_server_of_the_pool_is_restarted_for_its_next_episode(tmp_path):
+    """A pool of one (``--gpus 1``) whose server hangs after 4 chunks: episode 1 times out, and the server, which still
+    answers its health check, is stopped (stop_group's 10 s: it ignores SIGTERM) so that episode 2 runs on a fresh
+    one, as the one-server path does."""
+    hang = serve_pool(["--scripted", json.dumps({**HOLD, "fault": "hang", "fault_after": 4})], 1, gpus=["0"])
+    try:
+        evaluate(hang, tmp_path, EvalConfig(**{**FAST, "episodes": 3}, step_timeout=1.0), progress=False)
+    finally:
+        hang.stop()
+    recs = sorted(read_records(tmp_path).values(), key=lambda r: r["seed"])
+    assert [(r["failure"] or "").split(":")[0] for r in recs] == ["horizon reached", "timeout", "horizon reached"]
+    assert hang.restarts == 1 and recs[0]["url"] == recs[1]["url"] != recs[2]["url"]
+    assert {(r["server"], r["gpu"]) for r in recs} == {(0, "0")}
+
+
 def test_a_pool_is_refused_where_its_servers_would_not_all_be_busy_or_used(tmp_path):
     pool = serve_pool(SCRIPTED, 2)  # never started: refused before
     for cfg, said in ((EvalConfig(**FAST), "workers 1 keep 1 of 2 policy servers busy"),

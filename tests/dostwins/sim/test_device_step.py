@@ -13,8 +13,8 @@ from dostwins.tasks.batched_expert import ExpertBatch
 pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
 
 
-def _batch(task: str, worlds: int = 2, **kw) -> TwinBatch:
-    return TwinBatch(task, worlds, backend="mjwarp", device="cpu", render=False, controller="joint", **kw)
+def _batch(task: str, worlds: int = 2, device: str = "cpu", **kw) -> TwinBatch:
+    return TwinBatch(task, worlds, backend="mjwarp", device=device, render=False, controller="joint", **kw)
 
 
 def _experts(batch: TwinBatch, seeds: list[int]) -> ExpertBatch:
@@ -32,8 +32,12 @@ def _experts(batch: TwinBatch, seeds: list[int]) -> ExpertBatch:
 def test_device_checks_agree_with_the_host_task(task):
     """Through whole expert episodes (free motion, grasp, carry, release), the device's success and every progress
     column equal the host task's at every control step, on the same state."""
+    assert_checks_agree(task)
+
+
+def assert_checks_agree(task: str, device: str = "cpu") -> None:
     seeds = [5, 6]
-    batch = _batch(task, len(seeds))
+    batch = _batch(task, len(seeds), device)
     ex = _experts(batch, seeds)
     judge = DeviceJudge(batch.physics)
     assert judge.check.progress == tuple(batch.worlds[0].task.progress(batch.worlds[0]))
@@ -62,10 +66,14 @@ def test_device_checks_agree_with_the_host_task(task):
 def test_device_step_matches_the_batch_step():
     """The same expert actions through DeviceStep (all on the device) and TwinBatch.step (host controller, task and
     bookkeeping): the same states to float32 rounding, success at the same step, the episode clock and done."""
+    assert_step_matches()
+
+
+def assert_step_matches(device: str = "cpu") -> None:
     seeds = [5, 6]
-    ref = _batch("pick_cube", len(seeds))
+    ref = _batch("pick_cube", len(seeds), device)
     ex = _experts(ref, seeds)
-    ds = DeviceStep(_batch("pick_cube", len(seeds)).physics)
+    ds = DeviceStep(_batch("pick_cube", len(seeds), device).physics)
     r = ds.reset(dict(enumerate(seeds)))
     np.testing.assert_array_equal(r.state.numpy(), [w.controller.state(w.data) for w in ref.worlds])
     assert ds.progress_names == ("reached", "lifted_1cm", "lifted")
@@ -81,6 +89,7 @@ def test_device_step_matches_the_batch_step():
         if r.success.numpy().all():
             break
     assert r.success.numpy().all() and 15 < k < ref.worlds[0].task.horizon
+    assert ds._graph is not None, "the step was never replayed from a graph"
 
 
 def test_invalid_actions_resets_and_the_horizon():

@@ -1,4 +1,5 @@
-"""The mjwarp backend on a CUDA GPU: every task's expert episode as world 0 against MuJoCo C, with CUDA graphs."""
+"""The mjwarp backend on a CUDA GPU: every task's expert episode as world 0 against MuJoCo C, with CUDA graphs;
+the device checks and DeviceStep (tests/dostwins/sim/test_device_step.py) on the GPU."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import pytest
 from dostwins.sim import TwinBatch
 
 from .parity import assert_parity, batch_episodes, cpu_episode
+from .test_device_step import assert_checks_agree, assert_step_matches
 from .test_mjwarp import TASKS
 
 pytestmark = pytest.mark.gpu
@@ -22,3 +24,12 @@ def test_expert_episode_on_the_gpu_matches_mujoco_c(task, controller):
     assert batch.physics._graphs, "no control period was replayed from a CUDA graph"
     for seed, g in zip(seeds, got, strict=True):
         assert_parity(cpu_episode(task, seed, controller=controller), g, task, f"{task} {controller} seed {seed}")
+
+
+@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "fruits_in_basket", "set_plates", "aloha_handover"])
+def test_device_checks_on_the_gpu_agree_with_the_host_task(task):
+    assert_checks_agree(task, device="cuda")
+
+
+def test_device_step_on_the_gpu_matches_the_batch_step():
+    assert_step_matches(device="cuda")

@@ -250,13 +250,18 @@ class EEDeltaController(Controller):
         b = np.r_[[self.max_step] * 3, [self.max_turn] * 3]
         return -b, b
 
-    def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
+    def ee_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The tool poses the arm parts of an action command [(xyz, wxyz), base frame], kept as the commanded
+        poses."""
         targets = []
         for i, p in enumerate(parts):
             pos, quat = self.commanded(data, i)
             targets.append((pos + p[:3], quat_mul(self._to_base(i, p[3:6]), quat)))
         self._targets = targets
-        return self._ik_targets(data, targets)
+        return targets
+
+    def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
+        return self._ik_targets(data, self.ee_targets(data, parts))
 
     def action_for(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]],
                    grips: list[float]) -> np.ndarray:
@@ -293,9 +298,12 @@ class EEAbsoluteController(Controller):
     def arm_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
         return (np.r_[[-2.0] * 3, [-math.pi] * 3], np.r_[[2.0] * 3, [math.pi] * 3])
 
+    def ee_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The tool poses the arm parts of an action command [(xyz, wxyz), base frame]."""
+        return [(p[:3], quat_mul(self.ref_quats[i], euler_to_quat(p[3:6]))) for i, p in enumerate(parts)]
+
     def arm_targets(self, data: mujoco.MjData, parts: list[np.ndarray]) -> np.ndarray:
-        return self._ik_targets(data, [(p[:3], quat_mul(self.ref_quats[i], euler_to_quat(p[3:6])))
-                                       for i, p in enumerate(parts)])
+        return self._ik_targets(data, self.ee_targets(data, parts))
 
     def action_for(self, data: mujoco.MjData, ee_targets: list[tuple[np.ndarray, np.ndarray]],
                    grips: list[float]) -> np.ndarray:

@@ -7,9 +7,11 @@
 
 Each world is a :class:`dostwins.env.TwinEnv` (``batch.worlds[i]``): its controller, task, expert and host
 ``MjData`` work as in a lone twin, and a lone twin's episode with a seed is the batch's world's episode with that
-seed (the ``mujoco`` backend bit for bit; ``mjwarp`` to float32). Worlds reset on the host and are loaded into the
-backend; worlds not in a step's actions are left out of its bookkeeping (with ``mjwarp`` their physics still
-runs). One renderer, shared, draws every world's cameras from that world's state and layout.
+seed (the ``mujoco`` backend bit for bit; ``mjwarp`` to float32). With ``mjwarp``, the end-effector controllers'
+IK of all worlds is one computation (:class:`dostwins.robots.batched_ik.BatchedIK`, each world's own solve to float
+rounding). Worlds reset on the host and are loaded into the backend; worlds not in a step's actions are left out
+of its bookkeeping (with ``mjwarp`` their physics still runs). One renderer, shared, draws every world's cameras
+from that world's state and layout.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..env import TwinEnv
+from ..robots.batched_ik import BatchedIK, supports
 from .layout import copy_layout
 from .options import DEFAULT_BACKEND, check_backend
 from .physics import MujocoPhysics, Physics
@@ -64,6 +67,12 @@ class TwinBatch:
                 w.depth = self.viewer.depth
         self.backend = backend
         self.physics = make_physics(backend, self.worlds, device)
+        ctl = self.worlds[0].controller
+        # mjwarp: the worlds' IK in one computation (the host's share of a step); mujoco keeps each world's own solve,
+        # so that a world's episode is the lone twin's bit for bit
+        self.ik: BatchedIK | None = None
+        if backend == "mjwarp" and worlds > 1 and hasattr(ctl, "ee_targets") and supports(ctl.ik):
+            self.ik = BatchedIK([w.controller.ik for w in self.worlds])
         self.failed: dict[int, Exception] = {}  # world -> its exception in the last reset or step (isolate=True)
 
     @property
@@ -98,7 +107,7 @@ class TwinBatch:
         or with ``isolate`` kept in :attr:`failed` (world -> exception) and that world left out of the rest of
         the step and of the results; the shared physics' own exceptions are always raised."""
         self.failed = {}
-        targets = {i: t for i, a in actions.items() if (t := self._guard(i, self.worlds[i].begin_step, a)) is not None}
+        targets = self._begin(actions)
         ids = list(targets)
         if ids:
             self.physics.issue(targets)
@@ -117,6 +126,31 @@ class TwinBatch:
                 out[i] = (obs, reward, terminated, truncated, info)
         self._raise_unless(isolate)
         return out
+
+    def _begin(self, actions: Mapping[int, np.ndarray]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Each world's (arm joint targets, gripper controls) for its action, kept as its ``last_targets``: each
+        world's controller alone, or with :attr:`ik` the tool poses per world and one IK solve for all."""
+        if self.ik is None or len(actions) < 2:
+            return {i: t for i, a in actions.items() if (t := self._guard(i, self.worlds[i].begin_step, a)) is not None}
+        cmd = {i: c for i, a in actions.items() if (c := self._guard(i, self._ee_command, i, a)) is not None}
+        if not cmd:
+            return {}
+        ids = list(cmd)
+        q = self.ik.solve(*(np.stack([cmd[i][k] for i in ids]) for k in range(3)), worlds=ids)
+        out = {}
+        for row, i in enumerate(ids):
+            out[i] = self.worlds[i].last_targets = (q[row], cmd[i][3])
+        return out
+
+    def _ee_command(self, i: int, action: np.ndarray) -> tuple[np.ndarray, ...]:
+        """World ``i``'s (arm joint positions, tool target positions (A, 3), quaternions (A, 4), gripper controls)
+        for an end-effector action: its controller's steps before the IK."""
+        w = self.worlds[i]
+        c = w.controller
+        parts, grips = c.split(action)
+        poses = c.ee_targets(w.data, parts)
+        return (c.binding.joint_positions(w.data), np.array([p for p, _ in poses]), np.array([q for _, q in poses]),
+                c.binding.gripper_ctrl(grips))
 
     def _guard(self, i: int, fn: Any, *args: Any, **kwargs: Any) -> Any:  # noqa: ANN401
         """``fn(*args, **kwargs)`` for world ``i``; True for a None result, None when it raised (kept in failed)."""

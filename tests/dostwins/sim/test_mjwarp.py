@@ -133,3 +133,33 @@ def test_a_drive_per_world_from_calibration_files(tmp_path: Path):
     assert np.abs(got[0].arm - got[1].arm).max() > 1e-3
     with pytest.raises(ValueError, match="TwinBatch.calibration: 2 files for 3 worlds"):
         _batch("pick_cube", 3, calibration=cals)
+
+
+@pytest.mark.parametrize("controller", ["ee_abs", "ee_delta"])
+def test_end_effector_ik_of_all_worlds_in_one_solve(controller):
+    """With mjwarp the worlds' IK is one BatchedIK solve: every world's joint targets equal its own controller's
+    solve (the per-world path) to float rounding through an expert's reach and grasp; a world whose action is bad
+    fails alone (isolate) and the others' targets are still solved."""
+    from dostwins.tasks.batched_expert import ExpertBatch
+
+    one = _batch("pick_cube", 2, controller=controller)
+    each = _batch("pick_cube", 2, controller=controller)
+    assert one.ik is not None and TwinBatch("pick_cube", 2, render=False, controller=controller).ik is None
+    each.ik = None  # every world's own controller solves its IK
+    one.reset({0: 5, 1: 6})
+    each.reset({0: 5, 1: 6})
+    experts = ExpertBatch(one.worlds)
+    experts.begin(0)
+    experts.begin(1)
+    for _ in range(30):
+        actions, _ = experts.act([0, 1])
+        one.step(actions)
+        each.step(actions)
+        for i in (0, 1):
+            np.testing.assert_allclose(one.worlds[i].last_targets[0], each.worlds[i].last_targets[0], atol=1e-9)
+            np.testing.assert_array_equal(one.worlds[i].last_targets[1], each.worlds[i].last_targets[1])
+    assert np.abs(one.worlds[0].last_targets[0] - one.worlds[1].last_targets[0]).max() > 1e-3  # worlds differ
+    before = one.worlds[1].last_targets
+    bad = {0: actions[0], 1: np.full_like(actions[1], np.nan)}
+    out = one.step(bad, isolate=True)
+    assert list(out) == [0] and "NaN" in str(one.failed[1]) and one.worlds[1].last_targets is before

@@ -473,7 +473,7 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"error: {refusal}", file=sys.stderr)
         return 2
     n = args.gpus or args.servers or 1
-    pooled = args.gpus is not None or n > 1
+    pooled = args.gpus is not None or args.servers is not None
     if args.workers is None:
         args.workers = pool_workers(n) if pooled else EvalConfig.workers
     elif pooled and args.workers < n:

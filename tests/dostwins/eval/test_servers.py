@@ -84,6 +84,22 @@ def test_a_server_of_the_pool_that_dies_is_restarted_for_its_next_episode(tmp_pa
         assert len({r["url"] for r in recs if r["server"] == server}) == 2  # before and after its restart
 
 
+def test_a_server_released_broken_is_stopped_and_its_next_episode_restarts_it():
+    """What the evaluation does with a server that hung or died in an episode (below, end to end): stopped at once (a
+    hung one still answers its health check, so ensure alone would keep it), started again for the next episode
+    given it; a stale record (of the URL before the restart) stops nothing."""
+    with serve_pool(SCRIPTED, 1) as pool:
+        i, url = pool.pick()
+        assert (i, url, pool.load) == (0, pool.servers[0].url, [1])
+        pool.release(0, url, broken=True)
+        assert not pool.servers[0].alive() and pool.load == [0]
+        again = pool.pick()[1]
+        assert again != url and pool.restarts == 1
+        pool.release(0, url, broken=True)  # another episode of the old server, recorded after the restart
+        assert pool.servers[0].alive() and pool.servers[0].url == again
+
+
+@pytest.mark.slow
 def test_a_hung_server_of_the_pool_is_restarted_for_its_next_episode(tmp_path):
     """A pool of one (``--gpus 1``) whose server hangs after 4 chunks: episode 1 times out, and the server, which still
     answers its health check, is stopped (stop_group's 10 s: it ignores SIGTERM) so that episode 2 runs on a fresh

@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gpus", type=int, metavar="N",
                    help="N servers, server i seeing the i-th GPU of this machine alone (CUDA_VISIBLE_DEVICES: the "
                         "entries of this process's own, in order, else 0..N-1), so --device stays auto or cuda; an "
-                        "error if the machine has fewer than N GPUs")
+                        "error if the machine has fewer than N GPUs. Several checkpoints: each in turn on all N")
     g.add_argument("--servers", type=int, metavar="N",
                    help="N servers not pinned to a GPU (--device as given: e.g. cpu); --gpus N is this with the "
                         "pinning")

@@ -30,14 +30,14 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
-import threading
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from record_watch import run_watched  # noqa: E402
 
 # the scripted policy of --scripted: holds still (no model, no GPU), 80-step pick-cube episodes with two 96x96 views
 SCRIPTED = {"state_dim": 7, "horizon": 8, "rate": 0.0, "gripper_dims": [6], "gripper": 1.0,
@@ -51,29 +51,7 @@ def run(submission: list[str], pin: str, servers: int, workers: int, flags: list
         out = Path(tmp) / "eval"
         cmd = [sys.executable, "-m", "dostwins.cli", "eval", *submission, pin, str(servers), "--workers", str(workers),
                "--out", str(out), *flags]
-        times: dict[str, list[float]] = {}
-        done = threading.Event()
-
-        def watch() -> None:
-            seen: dict[Path, int] = {}
-            while not done.is_set():
-                for path in out.glob("**/episodes.jsonl"):
-                    n = path.read_bytes().count(b"\n")
-                    times.setdefault(path.parent.name, []).extend([time.perf_counter() - t0] * (n - seen.get(path, 0)))
-                    seen[path] = max(seen.get(path, 0), n)
-                time.sleep(0.02)
-
-        t0 = time.perf_counter()
-        watcher = threading.Thread(target=watch, daemon=True)
-        watcher.start()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        done.set()
-        watcher.join()
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
-        recs = {path.parent.name: [json.loads(line) for line in path.read_text().splitlines()]
-                for path in out.glob("**/episodes.jsonl")}
+        wall, times, recs = run_watched(cmd, out)
     n = sum(len(r) for r in recs.values())
     per = {}
     for name, rs in recs.items():

@@ -28,17 +28,16 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
-import threading
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
 from dexvla.serve.server import PolicyServer, ServeConfig
+from record_watch import run_watched
 
 SPEC = ScriptedSpec(state_dim=7, horizon=8, rate=0.0, gripper_dims=[6], cameras=["front", "wrist"],
                     camera_size=[96, 96], controller="ee_abs")
@@ -52,27 +51,8 @@ def run(url: str, flags: list[str], episodes: int) -> dict:
         out = Path(tmp) / "eval"
         cmd = [sys.executable, "-m", "dostwins.cli", "eval", url, "--suite", "demo", "--episodes", str(episodes),
                "--out", str(out), *flags]
-        times: list[float] = []
-        done = threading.Event()
-
-        def watch() -> None:
-            path, seen = out / "episodes.jsonl", 0
-            while not done.is_set():
-                n = path.read_bytes().count(b"\n") if path.exists() else 0
-                times.extend([time.perf_counter() - t0] * (n - seen))
-                seen = max(seen, n)
-                time.sleep(0.02)
-
-        t0 = time.perf_counter()
-        watcher = threading.Thread(target=watch, daemon=True)
-        watcher.start()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        done.set()
-        watcher.join()
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
-        recs = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        wall, by_folder, records = run_watched(cmd, out)
+        times, recs = by_folder.get(out.name, []), records.get(out.name, [])
     n, k = len(recs), int(flags[-1])  # k episodes run at a time: the first k records end the start-up
     steady = (n - k) / (times[-1] - times[k - 1]) * 3600 if n > k and times[-1] > times[k - 1] else None
     return {"flags": flags, "episodes": n, "wall_s": wall, "episodes_per_hour": n / wall * 3600,

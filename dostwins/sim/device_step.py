@@ -15,9 +15,10 @@ graph (a CUDA graph on a GPU), captured on the second step and replayed. A world
 applied (that world holds its last targets) and the world is flagged in ``invalid``, where the host path raises.
 
 What stays on the host: resets (an episode's layout is drawn and settled in MuJoCo C, then loaded with a reset
-mask), images (the renderers read host state: :meth:`dostwins.sim.mjwarp.WarpPhysics.sync` first), and tasks with
-no device check or with events tracked within a control step (push_buttons). Only the joint controller runs here:
-the end-effector controllers' IK is host code.
+mask), images (the renderers read host state: :meth:`dostwins.sim.mjwarp.WarpPhysics.sync` first) and tasks with no
+device check. A task that samples events within a control step (push_buttons) runs its sample kernel after each
+sampled chunk, as the host calls ``on_sample``. Only the joint controller runs here: the end-effector controllers'
+IK is host code.
 """
 
 from __future__ import annotations
@@ -117,15 +118,18 @@ def device_check_of(env: TwinEnv) -> DeviceCheck:
     """``env``'s task's device check; a ValueError naming the task when it has none."""
     task = env.task
     check = task.device_check(env)
-    if check is None or task.sample_hz:
-        raise ValueError(f"task {task.id!r} has no device check (it is judged on the host: "
-                         f"{'events tracked within a control step' if task.sample_hz else 'no kernel written'})")
+    if check is None:
+        raise ValueError(f"task {task.id!r} has no device check (it is judged on the host)")
+    if task.sample_hz and check.sample_kernel is None:
+        raise ValueError(f"task {task.id!r} tracks events within a control step and its check has no sample kernel")
     return check
 
 
 class DeviceJudge:
     """A task's success and progress for every world of a :class:`WarpPhysics`, computed on its device from the
-    device state: kinematics and collision at the current state, then the contact groups and the check kernel."""
+    device state: kinematics and collision at the current state, then the contact groups and the check kernel.
+    A task that tracks events keeps them in :attr:`memory` (world, slot), written by its sample kernel
+    (:meth:`launch_sample`) and, at a reset, from the host task (:meth:`remember`)."""
 
     def __init__(self, physics: WarpPhysics, check: DeviceCheck | None = None):
         env = physics.worlds[0]
@@ -133,15 +137,34 @@ class DeviceJudge:
         self.physics = physics
         n, dev = physics.nworld, physics.device
         names = [env.model.body(i).name for i in range(env.model.nbody)]
+        c = self.check
         with wp.ScopedDevice(dev):
-            self.body_group = wp.array(np.array(self.check.body_groups(names), dtype=np.int32).reshape(
-                env.model.nbody, len(self.check.groups)), dtype=int)
-            self.touch = wp.zeros((n, env.model.nbody, len(self.check.groups)), dtype=int)
-            self.bodies = wp.array(np.array(self.check.bodies or (0,), dtype=np.int32), dtype=int)
-            self.sites = wp.array(np.array(self.check.sites or (0,), dtype=np.int32), dtype=int)
-            self.values = wp.array(np.array(self.check.values or (0.0,), dtype=np.float32), dtype=float)
+            self.body_group = wp.array(np.array(c.body_groups(names), dtype=np.int32).reshape(
+                env.model.nbody, len(c.groups)), dtype=int)
+            self.touch = wp.zeros((n, env.model.nbody, len(c.groups)), dtype=int)
+            self.bodies, self.sites = (wp.array(np.array(v or (0,), dtype=np.int32), dtype=int)
+                                       for v in (c.bodies, c.sites))
+            self.qadr = wp.array(np.array(c.qadr, dtype=np.int32), dtype=int)  # its length: the kernels' count
+            self.values = wp.array(np.array(c.values or (0.0,), dtype=np.float32), dtype=float)
+            self.memory = wp.zeros((n, max(1, c.memory_size)), dtype=int)
             self.success = wp.zeros(n, dtype=int)
-            self.progress = wp.zeros((n, max(1, len(self.check.progress))), dtype=float)
+            self.progress = wp.zeros((n, max(1, len(c.progress))), dtype=float)
+
+    def remember(self, ids: Any) -> None:  # noqa: ANN401 - world ids
+        """Worlds ``ids``' memory rows from their host tasks' state (after a reset or a restored state)."""
+        if self.check.memory is None:
+            return
+        host = self.memory.numpy()
+        for i in ids:
+            host[i] = self.check.memory(self.physics.worlds[i])
+        self.memory.assign(host)
+
+    def launch_sample(self) -> None:
+        """The task's sample kernel at the current state (after a sampled chunk of physics steps)."""
+        p = self.physics
+        if self.check.sample_kernel is not None:
+            wp.launch(self.check.sample_kernel, dim=p.nworld, inputs=[self.qadr, self.values, p.d.qpos],
+                      outputs=[self.memory], device=p.device)
 
     def launch(self) -> None:
         """Judge every world at its current device state (launches only: capturable in a graph)."""
@@ -154,7 +177,8 @@ class DeviceJudge:
                   inputs=[m.geom_bodyid, self.body_group, d.nacon, d.contact.geom, d.contact.worldid],
                   outputs=[self.touch], device=p.device)
         wp.launch(self.check.kernel, dim=p.nworld,
-                  inputs=[self.bodies, self.sites, self.values, d.xpos, d.site_xpos, self.touch],
+                  inputs=[self.bodies, self.sites, self.qadr, self.values, d.qpos, d.xpos, d.site_xpos, self.touch,
+                          self.memory],
                   outputs=[self.success, self.progress], device=p.device)
 
     def judge(self) -> tuple[np.ndarray, np.ndarray]:
@@ -190,10 +214,10 @@ class DeviceStep:
         self.physics = physics
         self.judge = DeviceJudge(physics)
         self.progress_names = self.judge.check.progress
+        self.chunks = env.physics_chunks()  # the control period, split where the task samples events
         self.horizon = int(env.task.horizon if horizon is None else horizon)
         if self.horizon < 1:
             raise ValueError(f"DeviceStep.horizon must be >= 1, got {self.horizon}")
-        self.substeps = int(env.substeps)
         self.graph = physics.graph if graph is None else graph
         self._graph: Any = None
         self._ran = False
@@ -252,6 +276,7 @@ class DeviceStep:
         for i, seed in seeds.items():
             p.worlds[i].reset(seed=seed)
         p.load(ids)
+        self.judge.remember(ids)
         host = {a: v.numpy() for a, v in (("steps", self.steps), ("done", self.done), ("invalid", self.invalid),
                                           ("targets", self.targets))}
         for i in ids:
@@ -294,7 +319,10 @@ class DeviceStep:
                   inputs=[self.lo, self.hi, self.arm_slot, self.grip_dim, self.grip_closed, self.grip_open,
                           self.actions], outputs=[self.targets, self.invalid], device=p.device)
         p.issue_device(self.targets)
-        p.launch_period(self.substeps)
+        for n in self.chunks:
+            p.launch_period(n)
+            if self.judge.check.sample_kernel is not None:
+                self.judge.launch_sample()
         self.judge.launch()
         self._launch_state()
         wp.launch(episode_clock, dim=p.nworld, inputs=[self.horizon, self.judge.success, self.invalid],

@@ -31,6 +31,6 @@ def mjwarp_support(task: str, robot: str | None = None) -> str:
     why = mjwarp_refusal(env.model)
     if why is not None:
         return f"no: {why}"
-    if env.task.sample_hz or env.task.device_check(env) is None:
+    if env.task.device_check(env) is None:
         return "yes (success and progress judged on the host)"
     return "yes (success and progress judged on the device too: DeviceStep)"

@@ -5,9 +5,10 @@ bodies, sites and thresholds its kernel reads (taken from the task's class const
 ``success``/``progress`` use, so the two cannot drift apart), the names of its progress columns (the host
 ``progress`` keys, in order) and the contact groups it asks about. Every check kernel has one signature:
 
-    # Check:    body (int), site (int), value (float): this task's bodies, sites and thresholds
-    # Data in:  xpos_in (nworld, nbody) vec3, site_xpos_in (nworld, nsite) vec3,
-    #           touch_in (nworld, nbody, ngroup) int: 1 where the body touches a robot body of that group
+    # Check:    body, site, qadr (int), value (float): this task's bodies, sites, qpos addresses and thresholds
+    # Data in:  qpos_in (nworld, nq), xpos_in (nworld, nbody) vec3, site_xpos_in (nworld, nsite) vec3,
+    #           touch_in (nworld, nbody, ngroup) int: 1 where the body touches a robot body of that group,
+    #           memory_in (nworld, nmemory) int: what the task tracks through an episode (its sample kernel's)
     # Data out: success_out (nworld) int, progress_out (nworld, nprogress) float
 
 Contacts reach a check through ``touch``, which :func:`contact_touch` fills from MJWarp's contact list: group ``k``
@@ -16,7 +17,9 @@ host's ``Scene.held``). Poses are read as they are after the control step's last
 collision brought up to the final state (as the host's ``update_poses`` and ``mj_collision`` do), in float32, so a
 world exactly on a threshold may be judged the other way than on the host.
 
-push_buttons has no device check: its presses are events tracked at 200 Hz within a control step.
+A task that tracks events within a control step (push_buttons' presses, sampled at 200 Hz) also has a sample
+kernel, launched after each sampled chunk of physics steps: ``(qadr, value, qpos_in) -> memory_out``, the world's
+memory (its presses so far), which ``DeviceCheck.memory(env)`` writes from the host task's state at a reset.
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ class DeviceCheck:
     values: tuple[float, ...]
     progress: tuple[str, ...]  # the progress columns: the host ``progress`` keys, in order
     groups: tuple[Callable[[str], bool], ...] = field(default=(_any_robot_body,))  # over robot body names
+    qadr: tuple[int, ...] = ()  # qpos addresses the kernels read
+    sample_kernel: Any = None  # a warp kernel run after each sampled chunk of physics (events), or None
+    memory: Callable[[Any], list[int]] | None = None  # a TwinEnv -> its world's memory row (the task's state)
+    memory_size: int = 0
 
     def body_groups(self, body_names: list[str]) -> list[list[int]]:
         """(nbody, ngroup): 1 where a body is a robot body of that group."""
@@ -91,11 +98,14 @@ def pick_cube_check(
     # Check:
     body: wp.array[int],
     site: wp.array[int],
+    qadr: wp.array[int],
     value: wp.array[float],
     # Data in:
+    qpos_in: wp.array2d[float],
     xpos_in: wp.array2d[wp.vec3],
     site_xpos_in: wp.array2d[wp.vec3],
     touch_in: wp.array3d[int],
+    memory_in: wp.array2d[int],
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
@@ -115,11 +125,14 @@ def stack_cube_check(
     # Check:
     body: wp.array[int],
     site: wp.array[int],
+    qadr: wp.array[int],
     value: wp.array[float],
     # Data in:
+    qpos_in: wp.array2d[float],
     xpos_in: wp.array2d[wp.vec3],
     site_xpos_in: wp.array2d[wp.vec3],
     touch_in: wp.array3d[int],
+    memory_in: wp.array2d[int],
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
@@ -142,11 +155,14 @@ def fruits_in_basket_check(
     # Check:
     body: wp.array[int],
     site: wp.array[int],
+    qadr: wp.array[int],
     value: wp.array[float],
     # Data in:
+    qpos_in: wp.array2d[float],
     xpos_in: wp.array2d[wp.vec3],
     site_xpos_in: wp.array2d[wp.vec3],
     touch_in: wp.array3d[int],
+    memory_in: wp.array2d[int],
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
@@ -180,11 +196,14 @@ def set_plates_check(
     # Check:
     body: wp.array[int],
     site: wp.array[int],
+    qadr: wp.array[int],
     value: wp.array[float],
     # Data in:
+    qpos_in: wp.array2d[float],
     xpos_in: wp.array2d[wp.vec3],
     site_xpos_in: wp.array2d[wp.vec3],
     touch_in: wp.array3d[int],
+    memory_in: wp.array2d[int],
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
@@ -214,11 +233,14 @@ def aloha_handover_check(
     # Check:
     body: wp.array[int],
     site: wp.array[int],
+    qadr: wp.array[int],
     value: wp.array[float],
     # Data in:
+    qpos_in: wp.array2d[float],
     xpos_in: wp.array2d[wp.vec3],
     site_xpos_in: wp.array2d[wp.vec3],
     touch_in: wp.array3d[int],
+    memory_in: wp.array2d[int],
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
@@ -233,3 +255,64 @@ def aloha_handover_check(
     progress_out[w, 1] = _flag(left and right)
     progress_out[w, 2] = _flag(left_only)
     success_out[w] = int(left_only)
+
+
+PRESS_SLOTS = 8  # presses kept per world (more are counted; success needs exactly the three asked for)
+
+
+@wp.kernel
+def push_buttons_sample(
+    # Check:
+    qadr: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    qpos_in: wp.array2d[float],
+    # Data out:
+    memory_out: wp.array2d[int],
+) -> None:
+    # qadr: the buttons' joints; value: the pressed and released depths; memory: colour of each button (nb),
+    # the order asked (3), down flags (nb), the number of presses, then the presses' colours
+    w = wp.tid()
+    nb = qadr.shape[0]
+    down_at = nb + 3
+    count_at = 2 * nb + 3
+    for b in range(nb):
+        d = qpos_in[w, qadr[b]]
+        if memory_out[w, down_at + b] == 0 and d < value[0]:
+            memory_out[w, down_at + b] = 1
+            k = memory_out[w, count_at]
+            if k < memory_out.shape[1] - count_at - 1:
+                memory_out[w, count_at + 1 + k] = memory_out[w, b]
+            memory_out[w, count_at] = k + 1
+        elif memory_out[w, down_at + b] != 0 and d > value[1]:
+            memory_out[w, down_at + b] = 0
+
+
+@wp.kernel
+def push_buttons_check(
+    # Check:
+    body: wp.array[int],
+    site: wp.array[int],
+    qadr: wp.array[int],
+    value: wp.array[float],
+    # Data in:
+    qpos_in: wp.array2d[float],
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    touch_in: wp.array3d[int],
+    memory_in: wp.array2d[int],
+    # Data out:
+    success_out: wp.array[int],
+    progress_out: wp.array2d[float],
+) -> None:
+    w = wp.tid()
+    nb = qadr.shape[0]
+    count_at = 2 * nb + 3
+    n = memory_in[w, count_at]
+    correct = int(0)
+    for k in range(wp.min(n, 3)):
+        if correct == k and memory_in[w, count_at + 1 + k] == memory_in[w, nb + k]:
+            correct = k + 1
+    progress_out[w, 0] = float(correct) / 3.0
+    progress_out[w, 1] = _flag(n > correct)
+    success_out[w] = int(n == 3 and correct == 3)

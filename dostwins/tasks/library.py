@@ -321,6 +321,27 @@ class PushButtons(Task):
     def success(self, env: TwinEnv) -> bool:
         return self.presses == self.order
 
+    def device_check(self, env: TwinEnv) -> DeviceCheck:
+        from .device_checks import PRESS_SLOTS, DeviceCheck, push_buttons_check, push_buttons_sample
+
+        qadr = tuple(int(env.scene.objects[b].qpos) for b in self.BUTTONS)
+        return DeviceCheck(push_buttons_check, (), (), (self.DOWN, self.UP), ("correct_presses", "wrong_press"),
+                           qadr=qadr, sample_kernel=push_buttons_sample, memory=self._memory,
+                           memory_size=2 * len(self.BUTTONS) + 4 + PRESS_SLOTS)
+
+    @staticmethod
+    def _memory(env: TwinEnv) -> list[int]:
+        """``env``'s episode state as the device keeps it (dostwins.tasks.device_checks.push_buttons_sample): its
+        own task's, as a batch's worlds each have their task."""
+        from .device_checks import PRESS_SLOTS
+
+        t = env.task
+        c = t.COLORS.index
+        presses = [c(p) for p in t.presses][:PRESS_SLOTS]
+        return ([c(t.color_of[b]) for b in t.BUTTONS] + [c(o) for o in t.order]
+                + [int(t._down[b]) for b in t.BUTTONS] + [len(t.presses)]
+                + presses + [-1] * (PRESS_SLOTS - len(presses)))
+
     def progress(self, env: TwinEnv) -> dict[str, float]:
         wrong = len(self.presses) > self._correct()
         return {"correct_presses": self._correct() / 3.0, "wrong_press": float(wrong)}

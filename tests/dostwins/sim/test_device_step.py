@@ -26,12 +26,13 @@ def _experts(batch: TwinBatch, seeds: list[int]) -> ExpertBatch:
 
 
 # set_plates' 150-step episodes and fruits_in_basket's mesh kernels take tens of seconds on a CPU: slow here
-@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "aloha_handover",
+@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "aloha_handover", "push_buttons",
                                   pytest.param("set_plates", marks=pytest.mark.slow),
                                   pytest.param("fruits_in_basket", marks=pytest.mark.slow)])
 def test_device_checks_agree_with_the_host_task(task):
     """Through whole expert episodes (free motion, grasp, carry, release), the device's success and every progress
-    column equal the host task's at every control step, on the same state."""
+    column equal the host task's at every control step, on the same state (push_buttons: its presses as the host
+    counted them; its sample kernel is tested through DeviceStep)."""
     assert_checks_agree(task)
 
 
@@ -48,9 +49,10 @@ def assert_checks_agree(task: str, device: str = "cpu") -> None:
         actions, failed = ex.act(sorted(live))
         assert not failed
         out = batch.step(actions)
+        judge.remember(out)  # a task's events as the host tracked them (push_buttons' presses)
         success, progress = judge.judge()
         for i, (_obs, _r, term, trunc, info) in out.items():
-            host = np.array(list(info["progress"].values()))
+            host = np.array(list(info["progress"].values()), dtype=np.float32)  # the device's float32
             assert success[i] == info["success"], f"{task} world {i} step {info['steps']}: success"
             np.testing.assert_array_equal(progress[i], host, err_msg=f"{task} world {i} step {info['steps']}")
             seen.update((k, v) for k, v in zip(judge.check.progress, host))
@@ -58,32 +60,56 @@ def assert_checks_agree(task: str, device: str = "cpu") -> None:
             if term or trunc:
                 live.discard(i)
     assert all(done), f"{task}: the experts should succeed"
-    # the episodes passed through both values of every progress flag (the check saw them change)
+    # the episodes passed through both values of every progress flag (the check saw them change), but the one an
+    # expert never raises (test_push_buttons_wrong_presses_on_the_device checks it)
     for name in judge.check.progress:
-        assert {v for k, v in seen if k == name} >= {0.0, 1.0}, f"{task}: progress {name!r} never changed"
+        if (task, name) != ("push_buttons", "wrong_press"):
+            assert {v for k, v in seen if k == name} >= {0.0, 1.0}, f"{task}: progress {name!r} never changed"
 
 
-def test_device_step_matches_the_batch_step():
+def test_push_buttons_wrong_presses_on_the_device():
+    """Press histories no expert makes (a wrong first press, a right one then a wrong one, the three right then one
+    more, none): the device's success and progress equal the host task's for each."""
+    batch = _batch("push_buttons", 1)
+    batch.reset({0: 3})
+    env, judge = batch.worlds[0], DeviceJudge(batch.physics)
+    task = env.task
+    order = task.order
+    others = [c for c in task.COLORS if c != order[0]]
+    for presses in ([others[0]], [order[0], others[0] if others[0] != order[1] else others[1]], [*order, order[0]],
+                    [], list(order)):
+        task.presses = list(presses)
+        judge.remember([0])
+        success, progress = judge.judge()
+        host = np.float32(list(task.progress(env).values()))
+        assert success[0] == task.success(env) and np.array_equal(progress[0], host), presses
+    assert success[0]  # the last history is the order asked
+
+
+@pytest.mark.parametrize("task", ["pick_cube", "push_buttons"])
+def test_device_step_matches_the_batch_step(task):
     """The same expert actions through DeviceStep (all on the device) and TwinBatch.step (host controller, task and
-    bookkeeping): the same states to float32 rounding, success at the same step, the episode clock and done."""
-    assert_step_matches()
+    bookkeeping): the same states to float32 rounding, success and progress at every step, the episode clock and
+    done; push_buttons' presses counted by its sample kernel within the control steps."""
+    assert_step_matches(task)
 
 
-def assert_step_matches(device: str = "cpu") -> None:
+def assert_step_matches(task: str = "pick_cube", device: str = "cpu") -> None:
     seeds = [5, 6]
-    ref = _batch("pick_cube", len(seeds), device)
+    ref = _batch(task, len(seeds), device)
     ex = _experts(ref, seeds)
-    ds = DeviceStep(_batch("pick_cube", len(seeds), device).physics)
+    ds = DeviceStep(_batch(task, len(seeds), device).physics)
     r = ds.reset(dict(enumerate(seeds)))
     np.testing.assert_array_equal(r.state.numpy(), [w.controller.state(w.data) for w in ref.worlds])
-    assert ds.progress_names == ("reached", "lifted_1cm", "lifted")
+    assert ds.progress_names == tuple(ref.worlds[0].task.progress(ref.worlds[0]))
     for k in range(1, ref.worlds[0].task.horizon + 1):
         actions, _ = ex.act([0, 1])
         out = ref.step(actions)
         r = ds.step(np.stack([actions[0], actions[1]]))
         np.testing.assert_allclose(r.state.numpy(), [out[i][0]["state"] for i in (0, 1)], atol=1e-5)
         np.testing.assert_array_equal(r.success.numpy(), [out[i][4]["success"] for i in (0, 1)])
-        np.testing.assert_array_equal(r.progress.numpy(), [list(out[i][4]["progress"].values()) for i in (0, 1)])
+        np.testing.assert_array_equal(r.progress.numpy(), np.float32([list(out[i][4]["progress"].values())
+                                                                      for i in (0, 1)]))
         np.testing.assert_array_equal(r.steps.numpy(), [k, k])
         np.testing.assert_array_equal(r.done.numpy(), r.success.numpy())
         if r.success.numpy().all():
@@ -120,8 +146,6 @@ def test_what_device_steps_refuse():
     with pytest.raises(ValueError, match="joint controller; these worlds run 'ee_abs'"):
         DeviceStep(TwinBatch("pick_cube", 1, backend="mjwarp", device="cpu", render=False,
                              controller="ee_abs").physics)
-    with pytest.raises(ValueError, match="task 'push_buttons' has no device check .*events tracked"):
-        DeviceStep(_batch("push_buttons", 1).physics)
     ds = DeviceStep(_batch("pick_cube", 2).physics)
     with pytest.raises(ValueError, match=r"actions of shape \(2, 7\), expected \(2, 8\)"):
         ds.step(np.zeros((2, 7), np.float32))

@@ -110,10 +110,9 @@ def test_support_says_what_mjwarp_lacks(capsys):
                                          '<geom size="0.1"/></body></worldbody></mujoco>')
     assert "PGS" in (mjwarp_refusal(pgs) or "")
     assert mjwarp_support("pick_cube") == "yes (success and progress judged on the device too: DeviceStep)"
-    assert mjwarp_support("push_buttons") == "yes (success and progress judged on the host)"
     assert dostwins_main(["tasks", "-v"]) == 0
     out = capsys.readouterr().out
-    assert out.count("mjwarp backend: yes") == 6 and out.count("judged on the device too") == 5
+    assert out.count("mjwarp backend: yes") == 6 and out.count("judged on the device too") == 6
 
 
 def test_a_drive_per_world_from_calibration_files(tmp_path: Path):

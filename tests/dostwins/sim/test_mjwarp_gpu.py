@@ -26,10 +26,11 @@ def test_expert_episode_on_the_gpu_matches_mujoco_c(task, controller):
         assert_parity(cpu_episode(task, seed, controller=controller), g, task, f"{task} {controller} seed {seed}")
 
 
-@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "fruits_in_basket", "set_plates", "aloha_handover"])
+@pytest.mark.parametrize("task", TASKS)
 def test_device_checks_on_the_gpu_agree_with_the_host_task(task):
     assert_checks_agree(task, device="cuda")
 
 
-def test_device_step_on_the_gpu_matches_the_batch_step():
-    assert_step_matches(device="cuda")
+@pytest.mark.parametrize("task", ["pick_cube", "push_buttons"])
+def test_device_step_on_the_gpu_matches_the_batch_step(task):
+    assert_step_matches(task, device="cuda")

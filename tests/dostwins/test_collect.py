@@ -231,8 +231,9 @@ def test_the_cli_takes_its_defaults_and_choices_from_the_configs():
     assert (args.controller, args.episodes, args.seed) == (c.controller, c.episodes, c.seed)
     args = build_parser().parse_args(["eval", "http://x:1"])
     d = EvalConfig()
-    assert (args.suite, args.workers, args.scheme, args.controller, args.max_steps, args.episodes) == (
-        d.suite, d.workers, d.scheme, d.controller, d.max_steps, d.episodes)
+    assert (args.suite, args.scheme, args.controller, args.max_steps, args.episodes) == (
+        d.suite, d.scheme, d.controller, d.max_steps, d.episodes)
+    assert args.workers is None  # resolved when run: EvalConfig.workers, or 2 per server with --gpus / --servers
     for cmd in (["collect", "--task", "t", "--out", "x"], ["eval", "http://x:1"]):
         for name in CONTROLLERS:  # every registered controller, and only those
             assert build_parser().parse_args([*cmd, "--controller", name]).controller == name

@@ -152,12 +152,16 @@ def main() -> None:
     for n in args.worlds:
         r = bench_physics(args.task, n, args.periods, args.nconmax or NCONMAX, args.njmax or NJMAX)
         res["physics"].append(r)
+        if args.out:  # after every figure: a run cut short keeps what it measured
+            args.out.write_text(json.dumps(res, indent=2))
         print(f"{n} worlds: raw mjwarp {r['raw_world_steps_per_s'] / 1e6:.2f}M world-steps/s, ours "
               f"{r['ours_world_steps_per_s'] / 1e6:.2f}M ({r['ours_vs_raw']:.3f}x raw), whole env step "
               f"{r['env_world_steps_per_s'] / 1e6:.2f}M ({r['env_vs_raw']:.3f}x raw)", flush=True)
     for n in args.batch_worlds:
         r = bench_batch(args.task, n, max(3, args.periods // 4))
         res["batch"].append(r)
+        if args.out:
+            args.out.write_text(json.dumps(res, indent=2))
         print(f"TwinBatch {n} worlds: {r['batch_control_steps_per_s']:.0f} control steps/s "
               f"({r['batch_world_steps_per_s'] / 1e6:.2f}M world-steps/s), one CPU twin "
               f"{r['cpu_twin_control_steps_per_s']:.0f}/s: {r['batch_vs_one_cpu_twin']:.1f}x", flush=True)

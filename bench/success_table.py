@@ -63,7 +63,8 @@ MULTI = "multi"  # the trained_on of a policy's checkpoint on all the tasks
 # the views of a dataset with more cameras than the mixture's first, in model order (README, Several datasets)
 MIXTURE_VIEWS = {"aloha_handover": ["top", "right_wrist"]}
 STAGES = ("collect", "train", "evaluate", "table", "pack")
-CARRY_MB = 60  # what the collected data may weigh to travel to the device machine with the checkout
+MAX_PARTS = 4  # checkpoint archives of a pack: with results.tgz, the table's .json and .md and a log, 8 files
+CARRY_MB = 15  # what the collected data may weigh to travel to the device machine with the checkout and the wheels
 TRAIN_RECORD, PLAN_RECORD, EVAL_RECORD, RATE_RECORD = "bench_train.json", "bench_plan.json", "bench_eval.json", \
     "rate.json"
 
@@ -118,7 +119,8 @@ class Settings:
     device: str = "auto"
     multi: bool = True
     train_sets: list[str] = field(default_factory=list)
-    pack_mb: float = 60.0
+    pack_mb: float = 55.0
+    part_mb: float = 15.0
     dry_run: bool = False
 
     @property
@@ -295,7 +297,8 @@ def collect(s: Settings) -> dict[str, Any]:
                 r = record[t]
                 print(f"  {t:<18} {r['demos']:>4} demos {r['frames']:>7} frames {r['bytes'] / 1e6:7.1f} MB")
         verdict = "fits" if total / 1e6 <= CARRY_MB else "does NOT fit"
-        print(f"  data: {total / 1e6:.1f} MB in {s.out / 'data'} ({verdict} the ~{CARRY_MB} MB a device call carries)")
+        print(f"  data: {total / 1e6:.1f} MB in {s.out / 'data'} ({verdict} the ~{CARRY_MB} MB a device call has left "
+              "for it: 64 MiB in all, less the checkout and .whl/site.tar.xz, bench/success_table.sh)")
     return record
 
 
@@ -342,13 +345,19 @@ def train_command(s: Settings, cell: Cell, out: Path, steps: int, save_every: in
 
 
 def measure_rate(metrics: Path, samples_per_step: int, skip_until: int) -> float:
-    """Optimizer steps per second of a run's ``metrics.jsonl``: its logged windows after step ``skip_until`` (the
-    first ones hold torch.compile and the loaders' start), as samples/s over the samples a step takes."""
+    """Optimizer steps per second of a run's ``metrics.jsonl`` over its logged windows after step ``skip_until`` (the
+    first ones hold torch.compile and the loaders' start): their steps over their seconds, each window's seconds
+    being its samples over its ``samples_per_s``."""
     rows = [json.loads(x) for x in metrics.read_text().splitlines() if x.strip()]
-    rates = [r["samples_per_s"] for r in rows if "samples_per_s" in r and r["step"] > skip_until]
-    if not rates:
+    rows = [r for r in rows if "samples_per_s" in r]  # (a callback's lines have none)
+    steps = seconds = 0.0
+    for prev, r in zip([{"step": 0}] + rows, rows):
+        if prev["step"] >= skip_until and r["samples_per_s"] > 0:
+            n = r["step"] - prev["step"]
+            steps, seconds = steps + n, seconds + n * samples_per_step / r["samples_per_s"]
+    if not steps:
         raise ValueError(f"{metrics}: no logged window after step {skip_until} to measure steps/s from")
-    return sum(rates) / len(rates) / samples_per_step
+    return steps / seconds
 
 
 def steps_for_budget(rate: dict[str, float], budget_s: float, min_steps: int) -> int:
@@ -377,7 +386,7 @@ def probe(s: Settings, cell: Cell) -> dict[str, Any]:
     if rc != 0:
         raise RuntimeError(f"probe run failed (exit {rc}): {log_tail(folder.parent / f'probe-{layout(cell)}.log')}")
     ckpt = latest_checkpoint(folder)
-    trainer = read_json_file(ckpt, EXP_FILE)["trainer"]
+    trainer = read_json_file(ckpt, EXP_FILE)["config"]["trainer"]
     per_step = int(trainer["batch_size"]) * int(trainer["grad_accum"])
     steps_per_s = measure_rate(folder / "metrics.jsonl", per_step, skip_until=s.probe_steps // 3)
     overhead = max(0.0, took - s.probe_steps / steps_per_s)
@@ -694,46 +703,57 @@ def table(s: Settings, argv: list[str]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- pack
-def pack(s: Settings) -> None:
-    """``OUT/pack/results.tgz``: the table, every record, results.json, metrics and log; ``OUT/pack/checkpoints.tgz``:
-    the final checkpoints without ``trainer_state/`` (re-sealed: their manifest rewritten), as many as fit
-    ``--pack-mb`` (the multi-task ones first, then row by row)."""
+def pack(s: Settings) -> list[Path]:
+    """What a device call can bring back (at most 8 files of 16 MiB): ``OUT/pack/results.tgz`` (the table, every
+    record, results.json, metrics and log: everything but the data and the checkpoints) and
+    ``OUT/pack/checkpoints_<i>.tgz`` (at most MAX_PARTS), each at most ``--part-mb``, together at most ``--pack-mb``:
+    the final checkpoints without ``trainer_state/`` (their manifest rewritten, so ``--verify`` passes), the
+    multi-task ones first, then row by row, as many as fit. Returns the archives."""
     from dexvla.checkpoint_files import TRAINER_STATE, write_manifest
 
     dest = s.out / "pack"
-    dest.mkdir(parents=True, exist_ok=True)
-    small = [p for p in s.out.rglob("*") if p.is_file() and dest not in p.parents and "data" != p.relative_to(
-        s.out).parts[0] and not any(q.startswith("checkpoint-") for q in p.relative_to(s.out).parts)]
-    with tarfile.open(dest / "results.tgz", "w:gz") as tar:
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.mkdir(parents=True)
+    small = [p for p in sorted(s.out.rglob("*")) if p.is_file() and dest not in p.parents
+             and p.relative_to(s.out).parts[0] != "data"
+             and not any(q.startswith("checkpoint-") for q in p.relative_to(s.out).parts)]
+    archives = [dest / "results.tgz"]
+    with tarfile.open(archives[0], "w:gz") as tar:
         for p in small:
             tar.add(p, arcname=str(p.relative_to(s.out)))
-    print(f"wrote {dest / 'results.tgz'} ({(dest / 'results.tgz').stat().st_size / 1e6:.1f} MB, {len(small)} files)")
-    order = sorted(cells(s), key=lambda c: c.trained_on != MULTI)
+    print(f"wrote {archives[0]} ({archives[0].stat().st_size / 1e6:.1f} MB, {len(small)} files)")
     staging = dest / "staging"
-    shutil.rmtree(staging, ignore_errors=True)
-    taken, skipped, size = [], [], 0
-    for cell in order:
+    parts: list[list[str]] = [[]]
+    part_bytes, total, skipped = 0, 0, []
+    for cell in sorted(cells(s), key=lambda c: c.trained_on != MULTI):
         trained = read_json(cell.ckpt_dir(s) / TRAIN_RECORD)
         if trained is None:
             continue
-        src = s.out / trained["checkpoint"]
-        copy = staging / trained["checkpoint"]
-        shutil.copytree(src, copy, ignore=shutil.ignore_patterns(TRAINER_STATE))
-        write_manifest(copy)
-        nbytes = folder_bytes(copy)
-        if (size + nbytes) / 1e6 > s.pack_mb:
-            skipped.append(trained["checkpoint"])
-            shutil.rmtree(copy)
+        rel = trained["checkpoint"]
+        shutil.copytree(s.out / rel, staging / rel, ignore=shutil.ignore_patterns(TRAINER_STATE))
+        write_manifest(staging / rel)
+        nbytes = folder_bytes(staging / rel)
+        if (total + nbytes) / 1e6 > s.pack_mb or nbytes / 1e6 > s.part_mb:
+            skipped.append(rel)
             continue
-        taken.append(trained["checkpoint"])
-        size += nbytes
-    with tarfile.open(dest / "checkpoints.tgz", "w:gz") as tar:
-        for rel in taken:
-            tar.add(staging / rel, arcname=rel)
+        if (part_bytes + nbytes) / 1e6 > s.part_mb:
+            if len(parts) == MAX_PARTS:
+                skipped.append(rel)
+                continue
+            parts.append([])
+            part_bytes = 0
+        parts[-1].append(rel)
+        part_bytes, total = part_bytes + nbytes, total + nbytes
+    for i, members in enumerate(p for p in parts if p):
+        archives.append(dest / f"checkpoints_{i + 1}.tgz")
+        with tarfile.open(archives[-1], "w:gz") as tar:
+            for rel in members:
+                tar.add(staging / rel, arcname=rel)
+        print(f"wrote {archives[-1]} ({archives[-1].stat().st_size / 1e6:.1f} MB): {', '.join(members)}")
     shutil.rmtree(staging, ignore_errors=True)
-    print(f"wrote {dest / 'checkpoints.tgz'} ({(dest / 'checkpoints.tgz').stat().st_size / 1e6:.1f} MB: "
-          f"{len(taken)} checkpoints, {size / 1e6:.1f} MB unpacked)" + (f"; left out (over --pack-mb): "
-                                                                       f"{', '.join(skipped)}" if skipped else ""))
+    if skipped:
+        print(f"left out of the pack (over --pack-mb / --part-mb): {', '.join(skipped)}")
+    return archives
 
 
 # ---------------------------------------------------------------------------------------------- plan
@@ -744,11 +764,11 @@ def plan(s: Settings) -> None:
     layouts = {(c.policy, layout(c)) for c in cs}
     for c in cs:
         print(f"  {c.policy:<14} trained on {c.trained_on:<17} evaluated on {', '.join(c.eval_tasks(s))}")
-    train_s = len(cs) * (s.budget_s if not s.steps else 0)
-    print(f"{len(cs)} checkpoints, {len(layouts)} probes of {s.probe_steps} steps, {evals} evaluations of "
-          f"{s.episodes} episodes ({evals * s.episodes} episodes)")
+    probes = f"{len(layouts)} probes of {s.probe_steps} steps" if not s.steps else f"{s.steps} steps each"
+    print(f"{len(cs)} checkpoints ({probes}), {evals} evaluations of {s.episodes} episodes "
+          f"({evals * s.episodes} episodes)")
     if not s.steps:
-        print(f"training: {len(cs)} x {s.minutes:g} min = {train_s / 3600:.1f} h of GPU time, plus the probes")
+        print(f"training: {len(cs)} x {s.minutes:g} min = {len(cs) * s.minutes / 60:.1f} h, plus the probes")
 
 
 # ---------------------------------------------------------------------------------------------- command line
@@ -769,7 +789,7 @@ def parse(argv: list[str]) -> tuple[list[str], Settings]:
                                                         "the examples' model.vlm.image_size)")
     p.add_argument("--minutes", type=float, default=15.0, help="wall-clock budget of each training run (default: 15)")
     p.add_argument("--steps", type=int, default=None, help="train every checkpoint this many steps instead of a "
-                                                           "budget (no probe)")
+                                                           "budget (no probe; 0: the budget, also with --tiny)")
     p.add_argument("--probe-steps", type=int, default=60, help="steps of the probe run that measures steps/s "
                                                                "(default: 60)")
     p.add_argument("--min-steps", type=int, default=10, help="fewest steps a budget gives (default: 10)")
@@ -782,7 +802,9 @@ def parse(argv: list[str]) -> tuple[list[str], Settings]:
     p.add_argument("--no-multi", action="store_true", help="no multi-task checkpoints")
     p.add_argument("--set", dest="train_sets", action="append", default=None, metavar="PATH=VALUE",
                    help="a training override for every run (repeatable), e.g. --set data.num_workers=8")
-    p.add_argument("--pack-mb", type=float, default=60.0, help="pack: the checkpoints' size at most (default: 60)")
+    p.add_argument("--pack-mb", type=float, default=55.0, help="pack: the checkpoints' size at most, MB (default: 55)")
+    p.add_argument("--part-mb", type=float, default=15.0, help="pack: one archive's size at most, MB (default: 15; a "
+                                                               "device call brings back files of 16 MiB at most)")
     p.add_argument("--tiny", action="store_true", help="a CPU check of the whole pipeline in minutes: "
                                                        f"{TINY['tasks']}, {TINY['policies']}, {TINY['demos']} demos, "
                                                        f"{TINY['steps']} steps, {TINY['episodes']} episodes")
@@ -797,11 +819,13 @@ def parse(argv: list[str]) -> tuple[list[str], Settings]:
     stages = [st for x in a.stages for st in (("collect", "train", "evaluate", "table") if x == "all" else (x,))]
     s = Settings(out=(a.out or Path("out/success_table_tiny" if a.tiny else "out/success_table")).resolve(),
                  tasks=list(pick("tasks", TASKS)), policies=list(pick("policies", list(ROWS))),
-                 demos=pick("demos", 50), seed=a.seed, size=a.size, minutes=a.minutes, steps=pick("steps", None),
-                 probe_steps=a.probe_steps, min_steps=a.min_steps, episodes=pick("episodes", 50),
+                 demos=pick("demos", 50), seed=a.seed, size=a.size, minutes=a.minutes,
+                 steps=pick("steps", None) or None, probe_steps=a.probe_steps, min_steps=a.min_steps,
+                 episodes=pick("episodes", 50),
                  eval_max_steps=pick("eval_max_steps", None), workers=a.workers or default_workers(),
                  device=pick("device", "auto"), multi=not a.no_multi,
                  train_sets=list(tiny.get("train_sets", [])) + list(a.train_sets or []), pack_mb=a.pack_mb,
+                 part_mb=a.part_mb,
                  dry_run=a.dry_run)
     if len(set(s.tasks)) != len(s.tasks) or len(set(s.policies)) != len(s.policies):
         p.error("--tasks and --policies: each at most once")
@@ -809,8 +833,8 @@ def parse(argv: list[str]) -> tuple[list[str], Settings]:
                     ("--workers", s.workers), ("--min-steps", s.min_steps)):
         if v < 1:
             p.error(f"{flag} must be >= 1, got {v}")
-    if s.steps is not None and s.steps < 1:
-        p.error(f"--steps must be >= 1, got {s.steps}")
+    if a.steps is not None and a.steps < 0:
+        p.error(f"--steps must be >= 0, got {a.steps}")
     if not s.steps and s.minutes <= 0:
         p.error(f"--minutes must be > 0, got {s.minutes}")
     return stages, s

@@ -495,18 +495,22 @@ def eval_main(argv: list[str]) -> int:
                      *(["--max-steps", str(a.max_steps)] if a.max_steps else [])])
     from dostwins.eval import EvalConfig, ServerProcess, evaluate, success_table
     from dostwins.eval.results import not_run_line
-    from dostwins.eval.submission import checkpoint_args, checkpoint_identity
+    from dostwins.eval.submission import ServerStartError, checkpoint_args, checkpoint_identity
     from dostwins.folders import output_folder
 
-    server = ServerProcess(checkpoint_args(a.checkpoint, device=a.device) + ["--dataset", a.dataset],
-                           log_path=a.out.parent / f"server_{a.task}.log")
-    server.identity = f"{checkpoint_identity(a.checkpoint)} --dataset {a.dataset}"
     cfg = EvalConfig(suite=suite, episodes=a.episodes, workers=a.workers, video=False, max_steps=a.max_steps)
-    with output_folder(a.out):
-        try:
-            results = evaluate(server, a.out, cfg)
-        finally:
-            server.stop()
+    try:
+        server = ServerProcess(checkpoint_args(a.checkpoint, device=a.device) + ["--dataset", a.dataset],
+                               log_path=a.out.parent / f"server_{a.task}.log")
+        server.identity = f"{checkpoint_identity(a.checkpoint)} --dataset {a.dataset}"
+        with output_folder(a.out):
+            try:
+                results = evaluate(server, a.out, cfg)
+            finally:
+                server.stop()
+    except (ServerStartError, ValueError, FileNotFoundError, ConnectionError) as e:  # as `dostwins eval` says them
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(success_table(results, f"{suite}: {results['meta'].get('policy', '')} (dataset {a.dataset})"))
     line = not_run_line(results)
     if line:

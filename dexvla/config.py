@@ -59,7 +59,8 @@ class TrainerConfig(Config):
         precision: auto (bf16 autocast on a GPU, fp32 on the CPU) | fp32 | bf16.
         strategy: ddp | fsdp (shards each LLM/vision/expert layer; for models that do not fit one GPU).
         compile: auto (blocks on CUDA unless FSDP shards them; none on the CPU) | blocks (each layer) | none.
-        ema_decay: EMA of the weights per step, in [0, 1) (0: none; else the checkpoint's weights are the EMA's).
+        ema_decay: EMA of the weights per step, in [0, 1) (0: none; else the checkpoint's weights are the EMA's), warmed
+            up as min(ema_decay, (1 + step) / (10 + step)) so early checkpoints are not mostly the initial weights.
         tensorboard: also log to output_dir/tensorboard (needs the tensorboard package; a warning if it is missing).
         progress: show progress: a bar on a terminal, a plain line every few seconds in a log file.
     """

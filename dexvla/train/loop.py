@@ -251,7 +251,7 @@ def train_loop(model: nn.Module, policy: nn.Module, loader: torch.utils.data.Dat
             window.add(state.step, train_step(model, policy, micro_batches, optimizer, cfg, info))
             scheduler.step()
             if ema is not None:
-                ema.update(policy)
+                ema.update(policy, state.step)
             state.step += 1
             status = None
             if state.step % cfg.log_every == 0 or state.step == cfg.max_steps:

@@ -63,19 +63,30 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimizerConfig,
     return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg, max_steps))
 
 
+def ema_decay_at(decay: float, step: int) -> float:
+    """The EMA's decay at optimizer step ``step`` (0 for the first update): ``min(decay, (1 + step) / (10 + step))``,
+    so the average forgets its random initial weights early (a weight of 0.1 for the new weights at the first step,
+    0.5 at the tenth) instead of keeping them through the first 1 / (1 - decay) steps: at 0.999 without the warm-up,
+    37% of a 1000-step average would still be the initial weights."""
+    return min(decay, (1.0 + step) / (10.0 + step))
+
+
 class EMA:
     """Exponential moving average of the trainable parameters, kept in float32 beside the model (of an FSDP2
-    run: beside each rank's shards, so that the average costs no more memory per rank than the weights)."""
+    run: beside each rank's shards, so that the average costs no more memory per rank than the weights), with a
+    warm-up of its decay (:func:`ema_decay_at`)."""
 
     def __init__(self, model: nn.Module, decay: float):
         self.decay = decay
         self.shadow = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
 
     @torch.no_grad()
-    def update(self, model: nn.Module) -> None:
+    def update(self, model: nn.Module, step: int) -> None:
+        """Fold the weights after optimizer step ``step`` (0 for the first; a resumed run goes on counting) in."""
+        decay = ema_decay_at(self.decay, step)
         for n, p in model.named_parameters():
             if n in self.shadow:
-                self.shadow[n].lerp_(p.detach().float(), 1.0 - self.decay)
+                self.shadow[n].lerp_(p.detach().float(), 1.0 - decay)
 
     def state_dict(self, model_state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``model_state`` (the model's whole state dict: ``model.state_dict()``, or an FSDP run's gathered one)

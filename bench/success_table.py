@@ -94,7 +94,7 @@ ROWS = {r.name: r for r in (
 # --tiny: the whole pipeline on a CPU in minutes (what the slow test runs)
 TINY = {"tasks": ["pick_cube", "aloha_handover"], "policies": ["oft", "discrete_fast"], "demos": 3, "steps": 3,
         "episodes": 2, "eval_max_steps": 16, "device": "cpu",
-        "train_sets": ["trainer.batch_size=4", "data.num_workers=0", "trainer.log_every=1",
+        "train_sets": ["trainer.batch_size=8", "data.num_workers=0", "trainer.log_every=1",
                        "optimizer.warmup_steps=1"]}
 
 

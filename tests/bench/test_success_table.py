@@ -141,7 +141,7 @@ def test_a_budget_becomes_steps_measured_by_a_probe(tiny, tmp_path):
     _run("train", "--tiny", "--steps", "0", "--minutes", "0.2", "--probe-steps", "3", "--min-steps", "2",
          "--policies", "oft", "--tasks", "pick_cube", "--no-multi", "--out", str(tmp_path))
     rate = json.loads((tmp_path / "ckpt" / "oft" / "probe-panda" / "rate.json").read_text())
-    assert rate["steps_per_s"] > 0 and rate["probe_steps"] == 3 and rate["samples_per_step"] == 4
+    assert rate["steps_per_s"] > 0 and rate["probe_steps"] == 3 and rate["samples_per_step"] == 8
     assert not list((tmp_path / "ckpt" / "oft" / "probe-panda").glob("checkpoint-*"))  # a probe keeps no weights
     trained = json.loads((tmp_path / "ckpt" / "oft" / "pick_cube" / "bench_train.json").read_text())
     assert trained["steps"] == st.steps_for_budget(rate, 12.0, 2) and trained["budget_s"] == 12.0

@@ -96,6 +96,8 @@ if [ -d .gl ]; then
 fi
 export PYTHONPATH="/tmp/site:$PWD:$PWD/packages/dexvla-client${PYTHONPATH:+:$PYTHONPATH}"
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1 DEXVLA_PROGRESS_S=30
+NV_EGL=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json  # the device README's fix when EGL finds no driver
+[ -z "${__EGL_VENDOR_LIBRARY_FILENAMES:-}" ] && [ -f "$NV_EGL" ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$NV_EGL
 PY=${PY:-python3}
 
 # preflight: every import of the path, and one EGL context, before any GPU time goes to training

@@ -25,6 +25,11 @@ from dexvla_client.openpi_keys import check_map, resolve_keys
 
 from .fields import Config
 
+class ConfigError(ValueError):
+    """Settings of a run that cannot work together, found once the run starts (its data read): the message names the
+    fields; an Exp script prints it as one line (``error: ...``) and exits 2."""
+
+
 AUTO_MODE = "auto"  # action.mode: the mode the dataset's action_meaning calls for (data.meaning.resolve_action_mode)
 NORM_METHODS = ("quantile", "minmax", "zscore")  # data.transforms.Normalize
 PAD_MODES = ("last", "zero")  # what fills a chunk past an episode's end (data.transforms.Chunk)

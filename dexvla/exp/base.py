@@ -35,8 +35,8 @@ import numpy as np
 import torch
 
 from ..checkpoint_files import EXP_FILE, CheckpointError, latest_checkpoint  # noqa: F401  (EXP_FILE: re-exported)
-from ..config import (ActionConfig, AugmentConfig, DataConfig, DatasetEntry, InferenceConfig, OptimizerConfig,
-                      TokenizerConfig, TrainerConfig)
+from ..config import (ActionConfig, AugmentConfig, ConfigError, DataConfig, DatasetEntry, InferenceConfig,
+                      OptimizerConfig, TokenizerConfig, TrainerConfig)
 from ..data.augment import AugmentViews
 from ..data.errors import DexdataError
 from ..data.meaning import DESCRIPTIONS, resolve_action_mode
@@ -410,7 +410,7 @@ class BaseExp(Config):
             else:
                 for path in exp.write_norm_stats():
                     print(f"wrote {path}")
-        except (DexdataError, CheckpointError) as e:  # bad data or checkpoint: one line naming the file, no trace
+        except (DexdataError, CheckpointError, ConfigError) as e:  # bad data, checkpoint or settings: one line
             print(f"error: {e}", file=sys.stderr)
             return 2
         return 0

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from ..config import ActionConfig, OptimizerConfig
+from ..config import ActionConfig, ConfigError, OptimizerConfig
 from ..policies.cogact import CogACTConfig
 from ..policies.discrete import DiscreteConfig
 from ..policies.memvla import MemVLAConfig
@@ -89,8 +89,8 @@ class MemVLAExp(BaseExp):
         """Whole groups of ``group_size`` consecutive frames, one episode each, in time order."""
         g = self.model.group_size
         if self.trainer.batch_size % g:
-            raise ValueError(f"trainer.batch_size ({self.trainer.batch_size}) must be a multiple of "
-                             f"model.group_size ({g})")
+            raise ConfigError(f"trainer.batch_size ({self.trainer.batch_size}) must be a multiple of "
+                              f"model.group_size ({g})")
         groups = []
         start = 0
         for ref in reader.episodes:
@@ -102,5 +102,5 @@ class MemVLAExp(BaseExp):
                 groups += [list(range(start + f, start + f + g)) for f in firsts]
             start += n
         if not groups:
-            raise ValueError(f"no episode has {g} frames (model.group_size)")
+            raise ConfigError(f"no episode has {g} frames (model.group_size)")
         return GroupedShardedSampler(groups, info, seed=self.trainer.seed, shuffle=True, drop_last=True)

@@ -225,3 +225,15 @@ def test_the_loaders_worker_processes_are_stopped_when_training_ends_or_fails(tw
         exp.train()
     assert failed.value.args == (2,)
     assert multiprocessing.active_children() == []
+
+
+def test_settings_that_cannot_work_together_are_one_line_from_the_exp_script(twin_dataset, tmp_path, capsys):
+    """A MemoryVLA batch that splits its frame groups: the Exp script says so in one line naming both fields and
+    exits 2 (no traceback), before training anything."""
+    out = tmp_path / "mem"
+    rc = MemVLAExp.main(["--set", f"data.dataset_path={twin_dataset}", "--set", f"trainer.output_dir={out}",
+                         "--set", "trainer.batch_size=4", "--set", "model.group_size=8", "--set",
+                         "data.num_workers=0", "--set", "model.vlm.image_size=32", "--set", "model.dit_size=tiny"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1] == "error: trainer.batch_size (4) must be a multiple of model.group_size (8)"
+    assert "Traceback" not in "\n".join(err) and not (out / "metrics.jsonl").exists()

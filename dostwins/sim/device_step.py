@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import warp as wp
 
-from ..tasks.device_checks import DeviceCheck, contact_touch
+from ..tasks.device_checks import CheckInputs, DeviceCheck, contact_touch
 
 if TYPE_CHECKING:
     from ..env import TwinEnv
@@ -176,10 +176,11 @@ class DeviceJudge:
         wp.launch(contact_touch, dim=d.naconmax,
                   inputs=[m.geom_bodyid, self.body_group, d.nacon, d.contact.geom, d.contact.worldid],
                   outputs=[self.touch], device=p.device)
-        wp.launch(self.check.kernel, dim=p.nworld,
-                  inputs=[self.bodies, self.sites, self.qadr, self.values, d.qpos, d.xpos, d.site_xpos, self.touch,
-                          self.memory],
-                  outputs=[self.success, self.progress], device=p.device)
+        c = CheckInputs()
+        c.body, c.site, c.qadr, c.value = self.bodies, self.sites, self.qadr, self.values
+        c.qpos, c.xpos, c.site_xpos, c.touch, c.memory = d.qpos, d.xpos, d.site_xpos, self.touch, self.memory
+        wp.launch(self.check.kernel, dim=p.nworld, inputs=[c], outputs=[self.success, self.progress],
+                  device=p.device)
 
     def judge(self) -> tuple[np.ndarray, np.ndarray]:
         """(success (nworld,) bool, progress (nworld, nprogress)) on the host, judged now."""

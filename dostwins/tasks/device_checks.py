@@ -3,13 +3,10 @@
 A task that can be judged on the device returns a :class:`DeviceCheck` from ``Task.device_check(env)``: the
 bodies, sites and thresholds its kernel reads (taken from the task's class constants, the ones its host
 ``success``/``progress`` use, so the two cannot drift apart), the names of its progress columns (the host
-``progress`` keys, in order) and the contact groups it asks about. Every check kernel has one signature:
-
-    # Check:    body, site, qadr (int), value (float): this task's bodies, sites, qpos addresses and thresholds
-    # Data in:  qpos_in (nworld, nq), xpos_in (nworld, nbody) vec3, site_xpos_in (nworld, nsite) vec3,
-    #           touch_in (nworld, nbody, ngroup) int: 1 where the body touches a robot body of that group,
-    #           memory_in (nworld, nmemory) int: what the task tracks through an episode (its sample kernel's)
-    # Data out: success_out (nworld) int, progress_out (nworld, nprogress) float
+``progress`` keys, in order) and the contact groups it asks about. Every check kernel has one signature: a
+:class:`CheckInputs` (the task's bodies, sites, qpos addresses and thresholds; the device's qpos, body and site
+positions, contact groups and the task's memory) in, ``success_out`` (nworld) int and ``progress_out`` (nworld,
+nprogress) float out.
 
 Contacts reach a check through ``touch``, which :func:`contact_touch` fills from MJWarp's contact list: group ``k``
 is the robot bodies whose names ``DeviceCheck.groups[k]`` accepts (by default one group, every robot body: the
@@ -55,6 +52,21 @@ class DeviceCheck:
         return [[int(n.startswith(ROBOT_PREFIX) and g(n)) for g in self.groups] for n in body_names]
 
 
+@wp.struct
+class CheckInputs:
+    """What a check kernel reads: the task's ids and thresholds (its ``DeviceCheck``) and the device state."""
+
+    body: wp.array(dtype=int)  # the task's bodies
+    site: wp.array(dtype=int)  # its sites
+    qadr: wp.array(dtype=int)  # its qpos addresses
+    value: wp.array(dtype=float)  # its thresholds
+    qpos: wp.array2d(dtype=float)  # (nworld, nq)
+    xpos: wp.array2d(dtype=wp.vec3)  # (nworld, nbody)
+    site_xpos: wp.array2d(dtype=wp.vec3)  # (nworld, nsite)
+    touch: wp.array3d(dtype=int)  # (nworld, nbody, ngroup): 1 where the body touches a robot body of the group
+    memory: wp.array2d(dtype=int)  # (nworld, nmemory): what the task tracks through an episode
+
+
 @wp.kernel
 def contact_touch(
     # Model:
@@ -95,56 +107,38 @@ def _xy_dist(a: wp.vec3, b: wp.vec3) -> float:
 
 @wp.kernel
 def pick_cube_check(
-    # Check:
-    body: wp.array[int],
-    site: wp.array[int],
-    qadr: wp.array[int],
-    value: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    xpos_in: wp.array2d[wp.vec3],
-    site_xpos_in: wp.array2d[wp.vec3],
-    touch_in: wp.array3d[int],
-    memory_in: wp.array2d[int],
+    # Check and data in:
+    c: CheckInputs,
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
 ) -> None:
     # body: cube; site: the tool; value: lifted z, lifted-1cm z, reach distance
     w = wp.tid()
-    cube = xpos_in[w, body[0]]
-    lifted = cube[2] > value[0]
-    progress_out[w, 0] = _flag(wp.length(site_xpos_in[w, site[0]] - cube) < value[2])
-    progress_out[w, 1] = _flag(cube[2] > value[1])
+    cube = c.xpos[w, c.body[0]]
+    lifted = cube[2] > c.value[0]
+    progress_out[w, 0] = _flag(wp.length(c.site_xpos[w, c.site[0]] - cube) < c.value[2])
+    progress_out[w, 1] = _flag(cube[2] > c.value[1])
     progress_out[w, 2] = _flag(lifted)
     success_out[w] = int(lifted)
 
 
 @wp.kernel
 def stack_cube_check(
-    # Check:
-    body: wp.array[int],
-    site: wp.array[int],
-    qadr: wp.array[int],
-    value: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    xpos_in: wp.array2d[wp.vec3],
-    site_xpos_in: wp.array2d[wp.vec3],
-    touch_in: wp.array3d[int],
-    memory_in: wp.array2d[int],
+    # Check and data in:
+    c: CheckInputs,
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
 ) -> None:
     # body: cube_a (top), cube_b; value: stack xy tolerance, stack dz low, high, cube_a's lifted z
     w = wp.tid()
-    a = xpos_in[w, body[0]]
-    b = xpos_in[w, body[1]]
+    a = c.xpos[w, c.body[0]]
+    b = c.xpos[w, c.body[1]]
     dz = a[2] - b[2]
-    stacked = _xy_dist(a, b) < value[0] and dz > value[1] and dz < value[2]
-    released = stacked and touch_in[w, body[0], 0] == 0
-    progress_out[w, 0] = _flag(a[2] > value[3] or stacked)
+    stacked = _xy_dist(a, b) < c.value[0] and dz > c.value[1] and dz < c.value[2]
+    released = stacked and c.touch[w, c.body[0], 0] == 0
+    progress_out[w, 0] = _flag(a[2] > c.value[3] or stacked)
     progress_out[w, 1] = _flag(stacked)
     progress_out[w, 2] = _flag(released)
     success_out[w] = int(released)
@@ -152,35 +146,26 @@ def stack_cube_check(
 
 @wp.kernel
 def fruits_in_basket_check(
-    # Check:
-    body: wp.array[int],
-    site: wp.array[int],
-    qadr: wp.array[int],
-    value: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    xpos_in: wp.array2d[wp.vec3],
-    site_xpos_in: wp.array2d[wp.vec3],
-    touch_in: wp.array3d[int],
-    memory_in: wp.array2d[int],
+    # Check and data in:
+    c: CheckInputs,
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
 ) -> None:
     # body: basket, then the fruits; value: the inside's half-size, the rim's height above the basket's origin
     w = wp.tid()
-    basket = xpos_in[w, body[0]]
-    nfruit = body.shape[0] - 1
+    basket = c.xpos[w, c.body[0]]
+    nfruit = c.body.shape[0] - 1
     inside_n = float(0.0)
     ok = bool(True)
     for k in range(nfruit):
-        p = xpos_in[w, body[k + 1]]
-        inside = wp.abs(p[0] - basket[0]) < value[0] and wp.abs(p[1] - basket[1]) < value[0]
-        inside = inside and p[2] < basket[2] + value[1]
+        p = c.xpos[w, c.body[k + 1]]
+        inside = wp.abs(p[0] - basket[0]) < c.value[0] and wp.abs(p[1] - basket[1]) < c.value[0]
+        inside = inside and p[2] < basket[2] + c.value[1]
         progress_out[w, k + 1] = _flag(inside)
         if inside:
             inside_n += 1.0
-        if not inside or touch_in[w, body[k + 1], 0] != 0:
+        if not inside or c.touch[w, c.body[k + 1], 0] != 0:
             ok = False
     progress_out[w, 0] = inside_n / float(nfruit)
     success_out[w] = int(ok)
@@ -193,27 +178,18 @@ def _on_mark(p: wp.vec3, m: wp.vec3, tol: float, settled_z: float) -> bool:
 
 @wp.kernel
 def set_plates_check(
-    # Check:
-    body: wp.array[int],
-    site: wp.array[int],
-    qadr: wp.array[int],
-    value: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    xpos_in: wp.array2d[wp.vec3],
-    site_xpos_in: wp.array2d[wp.vec3],
-    touch_in: wp.array3d[int],
-    memory_in: wp.array2d[int],
+    # Check and data in:
+    c: CheckInputs,
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
 ) -> None:
     # body: plate_a, plate_b, mark_a, mark_b; value: xy tolerance, plate_a's and plate_b's settled z
     w = wp.tid()
-    pa = xpos_in[w, body[0]]
-    pb = xpos_in[w, body[1]]
-    ma = xpos_in[w, body[2]]
-    mb = xpos_in[w, body[3]]
+    pa = c.xpos[w, c.body[0]]
+    pb = c.xpos[w, c.body[1]]
+    ma = c.xpos[w, c.body[2]]
+    mb = c.xpos[w, c.body[3]]
     straight = _xy_dist(pa, ma) + _xy_dist(pb, mb)
     crossed = _xy_dist(pa, mb) + _xy_dist(pb, ma)
     m_of_a = ma
@@ -221,37 +197,28 @@ def set_plates_check(
     if straight > crossed:  # the nearest pairing, as the host's assignment
         m_of_a = mb
         m_of_b = ma
-    on_a = _on_mark(pa, m_of_a, value[0], value[1])
-    on_b = _on_mark(pb, m_of_b, value[0], value[2])
+    on_a = _on_mark(pa, m_of_a, c.value[0], c.value[1])
+    on_b = _on_mark(pb, m_of_b, c.value[0], c.value[2])
     progress_out[w, 0] = 0.5 * (_flag(on_a) + _flag(on_b))
-    done = on_a and on_b and touch_in[w, body[0], 0] == 0 and touch_in[w, body[1], 0] == 0
+    done = on_a and on_b and c.touch[w, c.body[0], 0] == 0 and c.touch[w, c.body[1], 0] == 0
     success_out[w] = int(done)
 
 
 @wp.kernel
 def aloha_handover_check(
-    # Check:
-    body: wp.array[int],
-    site: wp.array[int],
-    qadr: wp.array[int],
-    value: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    xpos_in: wp.array2d[wp.vec3],
-    site_xpos_in: wp.array2d[wp.vec3],
-    touch_in: wp.array3d[int],
-    memory_in: wp.array2d[int],
+    # Check and data in:
+    c: CheckInputs,
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
 ) -> None:
     # body: bar; groups: 0 the left arm's bodies, 1 the others; value: success lifted z, right-lift z
     w = wp.tid()
-    z = xpos_in[w, body[0]][2]
-    left = touch_in[w, body[0], 0] != 0
-    right = touch_in[w, body[0], 1] != 0
-    left_only = left and not right and z > value[0]
-    progress_out[w, 0] = _flag(right and z > value[1])
+    z = c.xpos[w, c.body[0]][2]
+    left = c.touch[w, c.body[0], 0] != 0
+    right = c.touch[w, c.body[0], 1] != 0
+    left_only = left and not right and z > c.value[0]
+    progress_out[w, 0] = _flag(right and z > c.value[1])
     progress_out[w, 1] = _flag(left and right)
     progress_out[w, 2] = _flag(left_only)
     success_out[w] = int(left_only)
@@ -290,28 +257,19 @@ def push_buttons_sample(
 
 @wp.kernel
 def push_buttons_check(
-    # Check:
-    body: wp.array[int],
-    site: wp.array[int],
-    qadr: wp.array[int],
-    value: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    xpos_in: wp.array2d[wp.vec3],
-    site_xpos_in: wp.array2d[wp.vec3],
-    touch_in: wp.array3d[int],
-    memory_in: wp.array2d[int],
+    # Check and data in:
+    c: CheckInputs,
     # Data out:
     success_out: wp.array[int],
     progress_out: wp.array2d[float],
 ) -> None:
     w = wp.tid()
-    nb = qadr.shape[0]
+    nb = c.qadr.shape[0]
     count_at = 2 * nb + 3
-    n = memory_in[w, count_at]
+    n = c.memory[w, count_at]
     correct = int(0)
     for k in range(wp.min(n, 3)):
-        if correct == k and memory_in[w, count_at + 1 + k] == memory_in[w, nb + k]:
+        if correct == k and c.memory[w, count_at + 1 + k] == c.memory[w, nb + k]:
             correct = k + 1
     progress_out[w, 0] = float(correct) / 3.0
     progress_out[w, 1] = _flag(n > correct)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -165,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--workers", type=int,
                    help=f"parallel twin processes (default: {d.workers}; with --gpus / --servers N: 2 per server, at "
                         f"most this machine's cores, at least N)")
-    q.add_argument("--out", type=Path, help="results folder (default: eval/<suite>)")
+    q.add_argument("--out", type=Path, help="results folder (default: eval/<suite>, the name's other characters as _)")
     q.add_argument("--scheme", default=d.scheme, choices=SCHEMES,
                    help=f"how chunks become actions (default: {d.scheme})")
     q.add_argument("--replan", type=int, help="sync: actions executed per chunk (default: the whole chunk)")
@@ -429,6 +430,8 @@ def _eval(args: argparse.Namespace) -> int:
             n = sum(e.episodes for e in suite.entries)
             print(f"{name}: {suite.description} ({n} episodes: "
                   f"{', '.join(f'{e.task} x{e.episodes}' for e in suite.entries)})")
+        print("task:<task>[/<robot>][,...]: those tasks alone, with the robot named or the task's first (20 episodes "
+              "each; `dostwins tasks` lists them)")
         print("metaworld:mt10, metaworld:<task>[,<task>...]: MetaWorld's MT10 tasks, or any of its 50, in its own "
               "environment and process (20 episodes each)")
         return 0
@@ -490,7 +493,7 @@ def _eval(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"error: --gpus {args.gpus}: {e}", file=sys.stderr)
             return 2
-    out = args.out or Path("eval") / args.suite
+    out = args.out or Path("eval") / re.sub(r"[^\w.-]+", "_", args.suite)  # task:pick_cube/ur5e -> task_pick_cube_ur5e
     if len(checkpoints) == 1:
         targets = [(args.submission, out)]
     else:

@@ -66,15 +66,40 @@ def register_suite(suite: Suite) -> Suite:
     return suite
 
 
+TASK_PREFIX = "task:"  # a suite of named tasks: task:<task>[/<robot>][,...]
+
+
 def get_suite(name: str) -> Suite:
-    """A registered suite, or one of another project's benchmark: ``metaworld:mt10`` (MetaWorld's ten MT10 tasks),
-    ``metaworld:<task>[,<task>...]`` (any of its 50, e.g. ``metaworld:reach-v3,pick-place-v3``), 20 episodes each."""
+    """A registered suite; ``task:<task>[/<robot>][,<task>[/<robot>]...]`` (those tasks alone, each with the robot
+    named or its first, on its own scene, 20 episodes each: e.g. ``task:stack_cube`` or ``task:pick_cube/ur5e``); or
+    one of another project's benchmark: ``metaworld:mt10`` (MetaWorld's ten MT10 tasks), ``metaworld:<task>[,...]``
+    (any of its 50, e.g. ``metaworld:reach-v3,pick-place-v3``), 20 episodes each."""
     if is_external(name):
         return _metaworld_suite(name)
+    if name.startswith(TASK_PREFIX):
+        return _task_suite(name)
     if name not in SUITES:
-        raise KeyError(f"no suite {name!r}; suites: {', '.join(sorted(SUITES))}, metaworld:mt10, "
-                       f"metaworld:<task>[,<task>...]")
+        raise KeyError(f"no suite {name!r}; suites: {', '.join(sorted(SUITES))}, task:<task>[/<robot>][,...], "
+                       f"metaworld:mt10, metaworld:<task>[,<task>...]")
     return SUITES[name]
+
+
+def _task_suite(name: str) -> Suite:
+    from ..tasks.base import get_task
+
+    entries = []
+    for part in (p.strip() for p in name[len(TASK_PREFIX):].split(",")):
+        if not part:
+            continue
+        task, _, robot = part.partition("/")
+        robots = get_task(task).robots  # a KeyError naming the tasks
+        if robot and robot not in robots:
+            raise KeyError(f"suite {name!r}: task {task!r} runs on {', '.join(robots)}, not {robot!r}")
+        entries.append(SuiteEntry(task, robot))
+    if not entries:
+        raise KeyError(f"suite {name!r} names no task (e.g. task:pick_cube or task:pick_cube/ur5e,stack_cube)")
+    return Suite(name, f"the tasks {', '.join(e.task + (f' ({e.robot})' if e.robot else '') for e in entries)}",
+                 tuple(entries))
 
 
 def _metaworld_suite(name: str) -> Suite:

@@ -61,6 +61,28 @@ def test_suites_are_fixed_up_front():
         get_suite("nope")
 
 
+def test_a_suite_of_named_tasks():
+    eps = get_suite("task:stack_cube,pick_cube/ur5e").episodes()
+    assert [(e.task, e.robot, e.scene) for e in eps[::20]] == [("stack_cube", "panda", ""), ("pick_cube", "ur5e", "")]
+    assert len(eps) == 40 and eps[0].seed == eps[20].seed == 100_000
+    assert len(get_suite("task:push_buttons").episodes(5)) == 5
+    with pytest.raises(KeyError, match="no task 'nope'"):
+        get_suite("task:nope")
+    with pytest.raises(KeyError, match="runs on aloha, not 'panda'"):
+        get_suite("task:aloha_handover/panda")
+    with pytest.raises(KeyError, match="names no task"):
+        get_suite("task:")
+
+
+def test_a_task_suite_from_the_command_line_lands_in_its_own_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc = dostwins_main(["eval", "--scripted", json.dumps(HOLD), "--suite", "task:stack_cube", "--episodes", "1",
+                        "--max-steps", "2", "--no-video"])
+    assert rc == 0
+    (rec,) = read_records(tmp_path / "eval" / "task_stack_cube").values()
+    assert rec["task"] == "stack_cube" and rec["robot"] == "panda" and rec["seed"] == 100_000
+
+
 def test_url_server_gone_with_two_workers_is_not_the_policys_failure(tmp_path):
     """A URL's server that dies at its first chunk, episodes on two workers: whichever way each episode meets the
     dead server (mid-episode, at its start, or not attempted), none is scored and all run again on resume. (One

@@ -180,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--mean-action", action="store_true", help="checkpoint: score its mean-action baseline instead")
     q.add_argument("--device", default="auto",
                    help="checkpoint: device to serve it on, or to run it on with --in-process (default: auto)")
+    q.add_argument("--dataset", default="", metavar="NAME",
+                   help="checkpoint: of one trained on several datasets, the one to serve, by its name or robot "
+                        "(default: the first; dexvla serve --dataset)")
     q.add_argument("--in-process", action="store_true",
                    help="checkpoint (or --scripted): load the policy in this process (verified as the served one "
                         "is) and ask it once per step for the chunks of every world that needs one, as one batch, "
@@ -472,6 +475,10 @@ def _eval(args: argparse.Namespace) -> int:
         print("error: --in-process loads a checkpoint folder (or --scripted) in this process, not a policy server's "
               "URL", file=sys.stderr)
         return 2
+    if args.dataset and (url or args.scripted is not None):
+        print("error: --dataset picks a dataset of a checkpoint folder; a policy server's URL or --scripted serves "
+              "what it serves", file=sys.stderr)
+        return 2
     if refusal := _servers_refusal(args, url):
         print(f"error: {refusal}", file=sys.stderr)
         return 2
@@ -592,14 +599,16 @@ def _eval_one(args: argparse.Namespace, submission_arg: str | None, out: Path, c
                                                    render_mode=args.render_mode, api_key=args.token,
                                                    log_path=out / "server.log")
         elif args.in_process:
-            server = submission = in_process(checkpoint_args(submission_arg, args.mean_action, args.device),
-                                             checkpoint_identity(submission_arg, args.mean_action))
+            server = submission = in_process(
+                checkpoint_args(submission_arg, args.mean_action, args.device, args.dataset),
+                checkpoint_identity(submission_arg, args.mean_action, args.dataset))
         elif servers:
-            server = submission = serve_pool(checkpoint_args(submission_arg, args.mean_action, args.device), servers,
-                                             gpus, checkpoint_identity(submission_arg, args.mean_action), log_dir=out)
+            server = submission = serve_pool(
+                checkpoint_args(submission_arg, args.mean_action, args.device, args.dataset), servers, gpus,
+                checkpoint_identity(submission_arg, args.mean_action, args.dataset), log_dir=out)
         else:
             server = submission = for_checkpoint(submission_arg, mean_action=args.mean_action, device=args.device,
-                                                 log_path=out / "server.log")
+                                                 log_path=out / "server.log", dataset=args.dataset)
         try:
             results = evaluate(submission, out, cfg, progress=True)  # a bar on a terminal, else log lines
         finally:

@@ -216,27 +216,31 @@ def _last_error(text: str) -> str:
     return lines[-1][len("error: "):].strip() if lines else ""
 
 
-def checkpoint_args(folder: str | Path, mean_action: bool = False, device: str = "auto") -> list[str]:
+def checkpoint_args(folder: str | Path, mean_action: bool = False, device: str = "auto",
+                    dataset: str = "") -> list[str]:
     """What ``dexvla serve`` is given for a submitted checkpoint folder (``--verify``: every file's sha256 must match
-    the checkpoint's manifest.json, and a checkpoint saved without one is refused), served or loaded in process."""
+    the checkpoint's manifest.json, and a checkpoint saved without one is refused), served or loaded in process;
+    ``dataset``: which of a checkpoint trained on several datasets is served (its name or robot; default the first)."""
     folder = Path(folder)
     if not (folder / "exp.json").exists():
         raise FileNotFoundError(f"{folder}: not a checkpoint folder (no exp.json)")
-    return [str(folder), "--device", device, "--verify"] + (["--mean-action"] if mean_action else [])
+    return ([str(folder), "--device", device, "--verify"] + (["--mean-action"] if mean_action else [])
+            + (["--dataset", dataset] if dataset else []))
 
 
-def checkpoint_identity(folder: str | Path, mean_action: bool = False) -> str:
+def checkpoint_identity(folder: str | Path, mean_action: bool = False, dataset: str = "") -> str:
     """What an evaluation folder records as a checkpoint submission (the device, and whether it runs in process,
-    are not part of it)."""
-    return str(Path(folder).resolve()) + (" --mean-action" if mean_action else "")
+    are not part of it; the dataset served is)."""
+    return str(Path(folder).resolve()) + (" --mean-action" if mean_action else "") + (
+        f" --dataset {dataset}" if dataset else "")
 
 
 def for_checkpoint(folder: str | Path, mean_action: bool = False, device: str = "auto",
-                   log_path: Path | None = None) -> ServerProcess:
+                   log_path: Path | None = None, dataset: str = "") -> ServerProcess:
     """The server of a submitted checkpoint folder (:func:`checkpoint_args`), checked again at every restart; a
     refused checkpoint is a ValueError naming the file (the server's one-line error)."""
-    proc = ServerProcess(checkpoint_args(folder, mean_action, device), log_path=log_path)
-    proc.identity = checkpoint_identity(folder, mean_action)
+    proc = ServerProcess(checkpoint_args(folder, mean_action, device, dataset), log_path=log_path)
+    proc.identity = checkpoint_identity(folder, mean_action, dataset)
     return proc
 
 

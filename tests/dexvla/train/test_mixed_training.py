@@ -371,3 +371,25 @@ def test_a_dataset_s_slots_can_be_set_and_bad_ones_are_refused(twin_data, tmp_pa
     with pytest.raises(DexdataError, match=r"aloha_handover/meta\.json: data\.datasets\[2\]\.pad_index \[0, 1, 2, 3, "
                                            r"4, 5, 6\] does not place its 14 dims in the model's 16 slots"):
         data.load(exp, tmp_path / "run")
+
+
+def test_dostwins_evaluates_each_robot_of_a_mixed_checkpoint(mixed_checkpoint, tmp_path, capsys):
+    """`dostwins eval CKPT --dataset aloha` scores the checkpoint's ALOHA dataset on the handover (its 14 dims, two
+    wrist-and-top views), recorded as a submission of its own; a dataset it never trained on is one line."""
+    from dostwins.cli import main as dostwins_main
+    from dostwins.eval.results import read_records
+
+    final, _ = mixed_checkpoint
+    out = tmp_path / "aloha"
+    rc = dostwins_main(["eval", str(final), "--dataset", "aloha", "--in-process", "--device", "cpu", "--suite",
+                        "task:aloha_handover", "--episodes", "1", "--max-steps", "4", "--no-video", "--out", str(out)])
+    assert rc == 0
+    (rec,) = read_records(out).values()
+    assert (rec["task"], rec["robot"], rec["steps"]) == ("aloha_handover", "aloha", 4)
+    assert json.loads((out / "eval.json").read_text())["submission"].endswith("--dataset aloha")
+    capsys.readouterr()
+    rc = dostwins_main(["eval", str(final), "--dataset", "ur5e", "--in-process", "--device", "cpu", "--suite",
+                        "task:pick_cube", "--episodes", "1", "--max-steps", "2", "--no-video", "--out",
+                        str(tmp_path / "ur5e")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "no dataset or robot 'ur5e'" in err[-1] and "Traceback" not in "\n".join(err)

@@ -22,10 +22,10 @@ killed run is resumed by running it again):
   and the start-up cost, and the run gets ``(budget - start-up) x steps/s`` steps (``--steps`` fixes them
   instead). ``memvla`` trains on the tasks that need memory only (push_buttons; its example's task), and has no
   multi-task row.
-- ``evaluate``: ``dostwins eval CKPT --episodes E --workers (cores - 1) --no-video`` on a one-task suite of the
-  task's default robot and scene (seeds from 100000) into ``OUT/eval/<policy>/<task>``; the multi-task checkpoint
-  on every task into ``OUT/eval/<policy>/multi/<task>`` (a task of another robot than the mixture's first dataset,
-  ALOHA's, is served with ``dexvla serve --dataset <task>``).
+- ``evaluate``: ``dostwins eval CKPT --suite task:<task>/<robot> --episodes E --workers (cores - 1) --no-video``
+  (the task alone with its default robot and scene, seeds from 100000) into ``OUT/eval/<policy>/<task>``; the
+  multi-task checkpoint on every task into ``OUT/eval/<policy>/multi/<task>`` (a task of another robot than the
+  mixture's first dataset, ALOHA's, with ``--dataset <task>``).
 - ``table``: ``OUT/success_table.md`` (rows the policies, columns the tasks and the multi-task checkpoint's
   average; cells ``k/n [lo%, hi%]``), ``OUT/success_table.json`` (every cell's successes, episodes, interval,
   train steps and seconds, eval seconds, device) and ``OUT/success_table.png`` (when matplotlib is installed).
@@ -456,71 +456,12 @@ def train(s: Settings) -> list[Cell]:
 
 # ---------------------------------------------------------------------------------------------- evaluate
 def suite_name(task: str) -> str:
-    return f"task/{task}"
-
-
-def register_task_suite(task: str, episodes: int) -> str:
-    """A suite of ``task`` alone with its default robot and scene (no such suite is registered in dostwins: the
-    shipped ones hold several tasks or robots); its name."""
-    from dostwins.eval.suites import SUITES, Suite, SuiteEntry, register_suite
-
-    name = suite_name(task)
-    if name not in SUITES:
-        robot = default_robot(task)
-        register_suite(Suite(name, f"{task} with its default robot ({robot}) and scene (bench/success_table.py)",
-                             (SuiteEntry(task, robot, episodes=episodes),)))
-    return name
-
-
-def eval_main(argv: list[str]) -> int:
-    """``run-eval``: ``dostwins eval`` on the one-task suite of ``--task``; with ``--dataset`` the checkpoint is served
-    with ``dexvla serve --dataset`` (the dataset of a multi-dataset checkpoint to serve: dostwins eval has no such
-    flag and serves the first)."""
-    p = argparse.ArgumentParser(prog="success_table.py run-eval")
-    p.add_argument("--task", required=True)
-    p.add_argument("--dataset", default="")
-    p.add_argument("checkpoint")
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--device", default="auto")
-    p.add_argument("--max-steps", type=int, default=None)
-    a = p.parse_args(argv)
-    suite = register_task_suite(a.task, a.episodes)
-    if not a.dataset:
-        from dostwins.cli import main
-
-        return main(["eval", a.checkpoint, "--suite", suite, "--episodes", str(a.episodes), "--workers",
-                     str(a.workers), "--device", a.device, "--no-video", "--out", str(a.out),
-                     *(["--max-steps", str(a.max_steps)] if a.max_steps else [])])
-    from dostwins.eval import EvalConfig, ServerProcess, evaluate, success_table
-    from dostwins.eval.results import not_run_line
-    from dostwins.eval.submission import ServerStartError, checkpoint_args, checkpoint_identity
-    from dostwins.folders import output_folder
-
-    cfg = EvalConfig(suite=suite, episodes=a.episodes, workers=a.workers, video=False, max_steps=a.max_steps)
-    try:
-        server = ServerProcess(checkpoint_args(a.checkpoint, device=a.device) + ["--dataset", a.dataset],
-                               log_path=a.out.parent / f"server_{a.task}.log")
-        server.identity = f"{checkpoint_identity(a.checkpoint)} --dataset {a.dataset}"
-        with output_folder(a.out):
-            try:
-                results = evaluate(server, a.out, cfg)
-            finally:
-                server.stop()
-    except (ServerStartError, ValueError, FileNotFoundError, ConnectionError) as e:  # as `dostwins eval` says them
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(success_table(results, f"{suite}: {results['meta'].get('policy', '')} (dataset {a.dataset})"))
-    line = not_run_line(results)
-    if line:
-        print(line, file=sys.stderr)
-        return 4
-    return 0
+    """The one-task suite of ``task`` with its default robot and scene (dostwins eval --suite task:<task>/<robot>)."""
+    return f"task:{task}/{default_robot(task)}"
 
 
 def served_dataset(s: Settings, cell: Cell, task: str) -> str:
-    """The dataset to serve the cell's checkpoint with for ``task``: "" (the first: dostwins eval's own server) but
+    """The dataset to serve the cell's checkpoint with for ``task`` (``dostwins eval --dataset``): "" (the first) but
     for a multi-task checkpoint on a task of another robot than its first dataset's; its name (the folder's)."""
     if cell.trained_on != MULTI or default_robot(task) == default_robot(s.tasks[0]):
         return ""
@@ -547,8 +488,8 @@ def evaluate_cell(s: Settings, cell: Cell) -> list[str]:
         dataset = served_dataset(s, cell, task)
         print(f"\n== evaluate {cell.policy} ({cell.trained_on}) on {task}"
               + (f", serving its dataset {dataset}" if dataset else ""))
-        cmd = [sys.executable, str(Path(__file__).resolve()), "run-eval", "--task", task, str(ckpt), "--out", str(dest),
-               "--episodes", str(s.episodes), "--workers", str(s.workers), "--device", s.device,
+        cmd = [sys.executable, "-m", "dostwins.cli", "eval", str(ckpt), "--suite", suite_name(task), "--out", str(dest),
+               "--episodes", str(s.episodes), "--workers", str(s.workers), "--device", s.device, "--no-video",
                *(["--dataset", dataset] if dataset else []),
                *(["--max-steps", str(s.eval_max_steps)] if s.eval_max_steps else [])]
         log = s.out / "logs" / f"eval_{cell.policy}_{cell.trained_on}_{task}.log"
@@ -846,8 +787,6 @@ def parse(argv: list[str]) -> tuple[list[str], Settings]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["run-eval"]:
-        return eval_main(argv[1:])
     stages, s = parse(argv)
     s.out.mkdir(parents=True, exist_ok=True)
     bad: list[str] = []

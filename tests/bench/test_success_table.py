@@ -97,7 +97,7 @@ def test_tiny_pipeline_writes_the_table_and_json(tiny):
         results = json.loads((out / "eval" / key[0] / key[1] / (key[2] if key[1] == st.MULTI else "") /
                               "results.json").read_text())
         assert results["overall"]["episodes"] == st.TINY["episodes"]
-        assert results["meta"]["suite"] == f"task/{key[2]}"
+        assert results["meta"]["suite"] == st.suite_name(key[2])
     for p in policies:  # the ALOHA task of the mixture was served as its own dataset: its two views, its 14 dims
         ev = json.loads((out / "eval" / p / st.MULTI / "aloha_handover" / "eval.json").read_text())
         assert ev["policy"]["cameras"] == ["top", "right_wrist"] and ev["policy"]["action_dim"] == 14

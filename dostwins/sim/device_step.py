@@ -149,6 +149,12 @@ class DeviceJudge:
             self.memory = wp.zeros((n, max(1, c.memory_size)), dtype=int)
             self.success = wp.zeros(n, dtype=int)
             self.progress = wp.zeros((n, max(1, len(c.progress))), dtype=float)
+        d = physics.d  # the check's inputs, fixed arrays: built once
+        self.inputs = CheckInputs()
+        self.inputs.body, self.inputs.site, self.inputs.qadr, self.inputs.value = (self.bodies, self.sites, self.qadr,
+                                                                                   self.values)
+        self.inputs.qpos, self.inputs.xpos, self.inputs.site_xpos = d.qpos, d.xpos, d.site_xpos
+        self.inputs.touch, self.inputs.memory = self.touch, self.memory
 
     def remember(self, ids: Any) -> None:  # noqa: ANN401 - world ids
         """Worlds ``ids``' memory rows from their host tasks' state (after a reset or a restored state)."""
@@ -176,10 +182,7 @@ class DeviceJudge:
         wp.launch(contact_touch, dim=d.naconmax,
                   inputs=[m.geom_bodyid, self.body_group, d.nacon, d.contact.geom, d.contact.worldid],
                   outputs=[self.touch], device=p.device)
-        c = CheckInputs()
-        c.body, c.site, c.qadr, c.value = self.bodies, self.sites, self.qadr, self.values
-        c.qpos, c.xpos, c.site_xpos, c.touch, c.memory = d.qpos, d.xpos, d.site_xpos, self.touch, self.memory
-        wp.launch(self.check.kernel, dim=p.nworld, inputs=[c], outputs=[self.success, self.progress],
+        wp.launch(self.check.kernel, dim=p.nworld, inputs=[self.inputs], outputs=[self.success, self.progress],
                   device=p.device)
 
     def judge(self) -> tuple[np.ndarray, np.ndarray]:
@@ -322,8 +325,7 @@ class DeviceStep:
         p.issue_device(self.targets)
         for n in self.chunks:
             p.launch_period(n)
-            if self.judge.check.sample_kernel is not None:
-                self.judge.launch_sample()
+            self.judge.launch_sample()  # launches nothing for a task with no sample kernel
         self.judge.launch()
         self._launch_state()
         wp.launch(episode_clock, dim=p.nworld, inputs=[self.horizon, self.judge.success, self.invalid],

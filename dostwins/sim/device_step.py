@@ -31,6 +31,7 @@ import numpy as np
 import warp as wp
 
 from ..tasks.device_checks import CheckInputs, DeviceCheck, contact_touch
+from .replay import GraphReplay
 
 if TYPE_CHECKING:
     from ..env import TwinEnv
@@ -222,9 +223,7 @@ class DeviceStep:
         self.horizon = int(env.task.horizon if horizon is None else horizon)
         if self.horizon < 1:
             raise ValueError(f"DeviceStep.horizon must be >= 1, got {self.horizon}")
-        self.graph = physics.graph if graph is None else graph
-        self._graph: Any = None
-        self._ran = False
+        self.replay = GraphReplay(physics.device, physics.graph if graph is None else graph)  # one key: the step
         b = env.scene.binding
         lo, hi = ctl.action_bounds()
         arm_slot, grip_dim, closed, opened = [], [], [], []
@@ -272,6 +271,11 @@ class DeviceStep:
     def nworld(self) -> int:
         return self.physics.nworld
 
+    @property
+    def graph(self) -> bool:
+        """Whether the step is captured as one graph and replayed."""
+        return self.replay.enabled
+
     def reset(self, seeds: Mapping[int, int | None]) -> DeviceStepResult:
         """Reset worlds (world -> episode seed) on the host and load them into the device; their clocks restart.
         The targets the reset worlds hold are their home controls."""
@@ -306,15 +310,7 @@ class DeviceStep:
                              f"{tuple(self.actions.shape)} (worlds, action dims)")
         with wp.ScopedDevice(p.device):
             wp.copy(self.actions, src)
-            if not self.graph or not self._ran:
-                self._launch_step()  # the first step compiles the kernels
-                self._ran = True
-            else:
-                if self._graph is None:
-                    with wp.ScopedCapture(p.device) as cap:
-                        self._launch_step()
-                    self._graph = cap.graph
-                wp.capture_launch(self._graph)
+        self.replay.run("step", self._launch_step)
         return self.result
 
     def _launch_step(self) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 
 from .layout import LAYOUT_FIELDS
 from .physics import Physics
+from .replay import GraphReplay
 
 if TYPE_CHECKING:
     from ..env import TwinEnv
@@ -81,7 +82,7 @@ class WarpPhysics(Physics):
         self._wp, self._mjw = wp, mjw
         self._k_issue, self._k_apply = issue_targets, apply_due_targets
         self.device = wp.get_device(device or default_device())
-        self.graph = graph
+        self.replay = GraphReplay(self.device, graph)  # one graph per control period's number of physics steps
         self.host_book = host_book
         first = self.worlds[0]
         n = self.nworld
@@ -101,9 +102,12 @@ class WarpPhysics(Physics):
             self.ring_head = wp.zeros(n, dtype=int)
             self.targets = wp.zeros((n, len(acts)), dtype=float)
             self.issuing = wp.zeros(n, dtype=int)
-        self._graphs: dict[int, object] = {}
-        self._stepped: set[int] = set()
         self.load(range(n))
+
+    @property
+    def graph(self) -> bool:
+        """Whether control periods are captured as graphs and replayed."""
+        return self.replay.enabled
 
     # ---- worlds in
     def load(self, ids: Sequence[int]) -> None:
@@ -172,17 +176,7 @@ class WarpPhysics(Physics):
 
     def advance(self, substeps: int, ids: Sequence[int] | None = None) -> None:
         """Advances every world (one launch or graph for all)."""
-        wp = self._wp
-        with wp.ScopedDevice(self.device):
-            if not self.graph or substeps not in self._stepped:  # the first period compiles the kernels
-                self.launch_period(substeps)
-                self._stepped.add(substeps)
-            else:
-                if substeps not in self._graphs:
-                    with wp.ScopedCapture(self.device) as cap:
-                        self.launch_period(substeps)
-                    self._graphs[substeps] = cap.graph
-                wp.capture_launch(self._graphs[substeps])
+        self.replay.run(substeps, lambda: self.launch_period(substeps))
         if self.host_book:
             for env in self.worlds:
                 env.drive.elapse(env.data, substeps)

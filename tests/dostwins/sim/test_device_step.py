@@ -115,7 +115,7 @@ def assert_step_matches(task: str = "pick_cube", device: str = "cpu") -> None:
         if r.success.numpy().all():
             break
     assert r.success.numpy().all() and 15 < k < ref.worlds[0].task.horizon
-    assert ds._graph is not None, "the step was never replayed from a graph"
+    assert ds.replay.graphs, "the step was never replayed from a graph"
 
 
 def test_invalid_actions_resets_and_the_horizon():

@@ -21,7 +21,7 @@ def test_expert_episode_on_the_gpu_matches_mujoco_c(task, controller):
     batch = TwinBatch(task, len(seeds), backend="mjwarp", device="cuda", render=False, controller=controller)
     assert batch.physics.device.is_cuda and batch.physics.graph
     got = batch_episodes(batch, seeds)
-    assert batch.physics._graphs, "no control period was replayed from a CUDA graph"
+    assert batch.physics.replay.graphs, "no control period was replayed from a CUDA graph"
     for seed, g in zip(seeds, got, strict=True):
         assert_parity(cpu_episode(task, seed, controller=controller), g, task, f"{task} {controller} seed {seed}")
 

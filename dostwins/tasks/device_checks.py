@@ -227,6 +227,13 @@ def aloha_handover_check(
 PRESS_SLOTS = 8  # presses kept per world (more are counted; success needs exactly the three asked for)
 
 
+def push_buttons_memory_size(nbuttons: int) -> int:
+    """The length of a push_buttons world's memory row (the layout :func:`push_buttons_sample` and
+    :func:`push_buttons_check` read): each button's colour (``nbuttons``), the order asked (3), the buttons' down
+    flags (``nbuttons``), the number of presses (1), the presses' colours (:data:`PRESS_SLOTS`)."""
+    return 2 * nbuttons + 4 + PRESS_SLOTS
+
+
 @wp.kernel
 def push_buttons_sample(
     # Check:

@@ -322,12 +322,12 @@ class PushButtons(Task):
         return self.presses == self.order
 
     def device_check(self, env: TwinEnv) -> DeviceCheck:
-        from .device_checks import PRESS_SLOTS, DeviceCheck, push_buttons_check, push_buttons_sample
+        from .device_checks import DeviceCheck, push_buttons_check, push_buttons_memory_size, push_buttons_sample
 
         qadr = tuple(int(env.scene.objects[b].qpos) for b in self.BUTTONS)
         return DeviceCheck(push_buttons_check, (), (), (self.DOWN, self.UP), ("correct_presses", "wrong_press"),
                            qadr=qadr, sample_kernel=push_buttons_sample, memory=self._memory,
-                           memory_size=2 * len(self.BUTTONS) + 4 + PRESS_SLOTS)
+                           memory_size=push_buttons_memory_size(len(self.BUTTONS)))
 
     @staticmethod
     def _memory(env: TwinEnv) -> list[int]:

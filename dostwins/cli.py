@@ -424,7 +424,7 @@ def _collect(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from .eval import EvalConfig, compare, load_results
-    from .eval.runner import META_FILE, pool_workers
+    from .eval.runner import META_FILE, pool_refusal, pool_workers
     from .eval.submission import gpu_ids
     from .eval.suites import SUITES
 
@@ -486,9 +486,9 @@ def _eval(args: argparse.Namespace) -> int:
     pooled = args.gpus is not None or args.servers is not None
     if args.workers is None:
         args.workers = pool_workers(n) if pooled else EvalConfig.workers
-    elif pooled and args.workers < n:
-        print(f"error: --workers {args.workers} keeps {args.workers} of the {n} policy servers busy: give at least "
-              f"{n} (default: {pool_workers(n)})", file=sys.stderr)
+    if pooled and (refusal := pool_refusal(n, workers=args.workers, worlds=args.worlds, backend=args.backend,
+                                           ray=args.ray is not None, names=_pool_flags(args))):
+        print(f"error: {refusal}", file=sys.stderr)
         return 2
     if refusal := _ray_refusal(args):
         print(f"error: {refusal}", file=sys.stderr)
@@ -560,14 +560,15 @@ def _servers_refusal(args: argparse.Namespace, url: bool) -> str | None:
         return f"{flag} starts policy servers of a checkpoint folder (or --scripted), not of a running server's URL"
     if args.in_process:
         return f"--in-process runs the policy in this process, not in policy servers: drop {flag}"
-    if args.ray is not None:
-        return f"--ray puts a policy server on every GPU of the cluster itself: drop {flag}"
-    if args.worlds > 1 or args.backend != "mujoco":
-        return (f"{flag} spreads the episodes of twin worker processes (--workers) over the servers; --worlds "
-                f"{args.worlds} on --backend {args.backend} is a batch of twins in one process: drop one")
     if args.gpus is not None and args.device not in ("auto", "cuda", "cuda:0"):
         return f"--gpus pins each server to one GPU, which it sees as cuda: --device {args.device} (use auto or cuda)"
-    return None
+    return None  # what the pool's episodes run in (--workers, --worlds, --backend, --ray): runner.pool_refusal
+
+
+def _pool_flags(args: argparse.Namespace) -> dict[str, str]:
+    """runner.pool_refusal's names as eval's flags (the pool: the --gpus or --servers given)."""
+    pool = f"--gpus {args.gpus}" if args.gpus is not None else f"--servers {args.servers}"
+    return {"pool": pool, "workers": "--workers", "worlds": "--worlds", "backend": "--backend", "ray": "--ray"}
 
 
 def _eval_one(args: argparse.Namespace, submission_arg: str | None, out: Path, cfg: EvalConfig, servers: int,

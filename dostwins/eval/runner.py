@@ -404,15 +404,33 @@ def evaluate(submission: str | ServerProcess | ServerPool | InProcessPolicy, out
 def _check_pool(pool: ServerPool, cfg: EvalConfig) -> None:
     """A ValueError unless ``cfg`` runs a :class:`ServerPool`'s episodes in twin worker processes, one at least per
     server."""
-    if cfg.ray is not None:
-        raise ValueError(f"a pool of {len(pool)} policy servers on Ray: Ray puts a server on every GPU of the cluster "
-                         f"itself (ServedPolicy actors); use ray or a pool")
-    if cfg.worlds > 1 or cfg.backend != "mujoco":
-        raise ValueError(f"a pool of {len(pool)} policy servers with worlds {cfg.worlds} on {cfg.backend}: its "
-                         f"episodes run in twin worker processes (workers), not as a batch of twins in one process")
-    if cfg.workers < len(pool):
-        raise ValueError(f"workers {cfg.workers} keep {cfg.workers} of {len(pool)} policy servers busy: give at least "
-                         f"{len(pool)} (default: pool_workers)")
+    if refusal := pool_refusal(len(pool), workers=cfg.workers, worlds=cfg.worlds, backend=cfg.backend,
+                               ray=cfg.ray is not None):
+        raise ValueError(refusal)
+
+
+POOL_NAMES = {"pool": "the pool of {n} policy servers", "workers": "workers", "worlds": "worlds", "backend": "backend",
+              "ray": "ray"}  # pool_refusal's names: EvalConfig's fields
+
+
+def pool_refusal(servers: int, *, workers: int, worlds: int, backend: str, ray: bool,
+                 names: dict[str, str] | None = None) -> str | None:
+    """Why a pool of ``servers`` policy servers cannot run an evaluation with these settings (None: it can): its
+    episodes run in ``workers`` twin worker processes, one at least per server, not as a batch of twins in one
+    process (``worlds`` > 1 or ``backend`` not mujoco) nor on Ray. One line naming the settings as ``names`` does
+    (the keys of :data:`POOL_NAMES`, ``pool`` a format of ``n``; default EvalConfig's fields; the CLI gives its
+    flags)."""
+    k = {**POOL_NAMES, **(names or {})}
+    pool = k["pool"].format(n=servers)
+    if ray:
+        return f"{k['ray']} puts a policy server on every GPU of the cluster itself: drop {pool}"
+    if worlds > 1 or backend != "mujoco":
+        return (f"{pool} spreads the episodes of twin worker processes ({k['workers']}) over the servers; "
+                f"{k['worlds']} {worlds} on {k['backend']} {backend} is a batch of twins in one process: drop one")
+    if workers < servers:
+        return (f"{k['workers']} {workers} keeps {workers} of the {servers} policy servers busy: give at least "
+                f"{servers} (default: {pool_workers(servers)})")
+    return None
 
 
 def pool_workers(servers: int) -> int:

@@ -117,9 +117,11 @@ def test_a_hung_server_of_the_pool_is_restarted_for_its_next_episode(tmp_path):
 
 def test_a_pool_is_refused_where_its_servers_would_not_all_be_busy_or_used(tmp_path):
     pool = serve_pool(SCRIPTED, 2)  # never started: refused before
-    for cfg, said in ((EvalConfig(**FAST), "workers 1 keep 1 of 2 policy servers busy"),
-                      (EvalConfig(**FAST, worlds=2), "its episodes run in twin worker processes"),
-                      (EvalConfig(**FAST, ray=""), "Ray puts a server on every GPU of the cluster itself")):
+    for cfg, said in ((EvalConfig(**FAST), "^workers 1 keeps 1 of the 2 policy servers busy: give at least 2"),
+                      (EvalConfig(**FAST, worlds=2), "twin worker processes \\(workers\\) over the servers; worlds 2 "
+                                                     "on backend mujoco is a batch of twins in one process"),
+                      (EvalConfig(**FAST, ray=""), "^ray puts a policy server on every GPU of the cluster itself: drop "
+                                                   "the pool of 2 policy servers$")):
         with pytest.raises(ValueError, match=said):
             evaluate(pool, tmp_path / "e", cfg, progress=False)
     assert all(s.proc is None for s in pool.servers) and not (tmp_path / "e").exists()
@@ -137,8 +139,9 @@ def test_the_flags_that_cannot_go_with_several_servers_are_one_line(tmp_path, ca
                                                          "servers: drop --servers 2"),
              ([*base, "--gpus", "2", "--ray"], "--ray puts a policy server on every GPU of the cluster itself: drop "
                                                "--gpus 2"),
-             ([*base, "--servers", "2", "--worlds", "4"], "--worlds 4 on --backend mujoco is a batch of twins in one "
-                                                          "process: drop one"),
+             ([*base, "--servers", "2", "--worlds", "4"], "--servers 2 spreads the episodes of twin worker processes "
+                                                          "(--workers) over the servers; --worlds 4 on --backend "
+                                                          "mujoco is a batch of twins in one process: drop one"),
              ([*base, "--gpus", "1", "--backend", "mjwarp"], "--backend mjwarp is a batch of twins"),
              ([*base, "--servers", "2", "--workers", "1"], "--workers 1 keeps 1 of the 2 policy servers busy: give at "
                                                            "least 2 (default: 2)"),

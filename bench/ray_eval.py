@@ -45,6 +45,14 @@ RUNS = {"workers 2": ["--workers", "2"], "ray 2": ["--ray", "--ray-cpus", "2"],
         "ray 1": ["--ray", "--ray-cpus", "1"], "workers 1": ["--workers", "1"]}
 
 
+def steady_rate(times: list[float], k: int) -> float | None:
+    """Episodes/hour after the start-up: the records after the first ``k`` (``k`` episodes at a time) over the time
+    from the k-th record to the last; None with no more than ``k`` records (no record after the start-up's)."""
+    if len(times) <= k or times[-1] <= times[k - 1]:
+        return None
+    return (len(times) - k) / (times[-1] - times[k - 1]) * 3600
+
+
 def run(url: str, flags: list[str], episodes: int) -> dict:
     """One ``dostwins eval`` run: its wall time and the time (from its start) of every record."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,13 +62,52 @@ def run(url: str, flags: list[str], episodes: int) -> dict:
         wall, by_folder, records = run_watched(cmd, out)
         times, recs = by_folder.get(out.name, []), records.get(out.name, [])
     n, k = len(recs), int(flags[-1])  # k episodes run at a time: the first k records end the start-up
-    steady = (n - k) / (times[-1] - times[k - 1]) * 3600 if n > k and times[-1] > times[k - 1] else None
-    return {"flags": flags, "episodes": n, "wall_s": wall, "episodes_per_hour": n / wall * 3600,
-            "first_record_s": times[0] if times else None, "record_times_s": times,
-            "steady_episodes_per_hour": steady,
-            "mean_episode_wall_s": sum(r["wall_s"] for r in recs) / n,
-            "infra_retries": sum(r.get("infra_retries", 0) for r in recs),
-            "not_run": sum(bool(r["infra_error"]) for r in recs)}
+    r = {"flags": flags, "episodes": n, "wall_s": wall, "episodes_per_hour": n / wall * 3600,
+         "first_record_s": times[0] if times else None, "record_times_s": times,
+         "steady_episodes_per_hour": steady_rate(times, k),
+         "mean_episode_wall_s": sum(rec["wall_s"] for rec in recs) / n if n else None,
+         "infra_retries": sum(rec.get("infra_retries", 0) for rec in recs),
+         "not_run": sum(bool(rec["infra_error"]) for rec in recs)}
+    if r["steady_episodes_per_hour"] is None:
+        r["note"] = f"no steady rate: {n} records, none after the first {k} (the start-up); give --episodes > {k}"
+    return r
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else a / b
+
+
+def _less(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else a - b
+
+
+def _per_episode_s(rate: float | None) -> float | None:
+    return None if rate is None else 3600 / rate
+
+
+def derive(results: dict[str, dict]) -> dict:
+    """The comparisons of the runs (``RUNS``' names); a figure that needs a steady rate a run lacks is None, and
+    ``notes`` says which."""
+    w1, w2, r1, r2 = (results[k] for k in ("workers 1", "workers 2", "ray 1", "ray 2"))
+    steady = {k: v["steady_episodes_per_hour"] for k, v in results.items()}
+    derived = {
+        "ray2_vs_workers2_wall": _ratio(r2["episodes_per_hour"], w2["episodes_per_hour"]),
+        "ray2_vs_workers2_steady": _ratio(steady["ray 2"], steady["workers 2"]),
+        "ray2_vs_ray1_steady": _ratio(steady["ray 2"], steady["ray 1"]),
+        "overhead_per_episode_s": _less(_per_episode_s(steady["ray 1"]), _per_episode_s(steady["workers 1"])),
+        "startup_overhead_s": _less(r1["first_record_s"], w1["first_record_s"]),
+        "gap_per_episode_s": {k: _less(_per_episode_s(steady[k]), results[k]["mean_episode_wall_s"])
+                              for k in ("ray 1", "workers 1")},
+    }
+    lacking = [k for k, v in steady.items() if v is None]
+    if lacking:
+        derived["notes"] = (f"no steady rate for {', '.join(lacking)} (no more episodes than workers): the steady "
+                            "figures that need it are null")
+    return derived
+
+
+def _fmt(v: float | None, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    return "n/a" if v is None else format(v * scale, spec) + unit
 
 
 def main() -> None:
@@ -77,27 +124,21 @@ def main() -> None:
         for name, flags in RUNS.items():
             r = results[name] = run(server.url, flags, a.episodes)
             print(f"{name:>10}: {r['episodes']} episodes in {r['wall_s']:.1f} s = {r['episodes_per_hour']:.0f} "
-                  f"episodes/hour (first record at {r['first_record_s']:.1f} s; steady "
-                  f"{r['steady_episodes_per_hour'] or float('nan'):.0f} episodes/hour)", flush=True)
+                  f"episodes/hour (first record at {_fmt(r['first_record_s'], '.1f')} s; steady "
+                  f"{_fmt(r['steady_episodes_per_hour'], '.0f')} episodes/hour)"
+                  + (f" [{r['note']}]" if "note" in r else ""), flush=True)
     finally:
         server.shutdown()
-    w1, w2, r1, r2 = (results[k] for k in ("workers 1", "workers 2", "ray 1", "ray 2"))
-    derived = {
-        "ray2_vs_workers2_wall": r2["episodes_per_hour"] / w2["episodes_per_hour"],
-        "ray2_vs_workers2_steady": r2["steady_episodes_per_hour"] / w2["steady_episodes_per_hour"],
-        "ray2_vs_ray1_steady": r2["steady_episodes_per_hour"] / r1["steady_episodes_per_hour"],
-        "overhead_per_episode_s": 3600 / r1["steady_episodes_per_hour"] - 3600 / w1["steady_episodes_per_hour"],
-        "startup_overhead_s": r1["first_record_s"] - w1["first_record_s"],
-        "gap_per_episode_s": {k: 3600 / results[k]["steady_episodes_per_hour"] - results[k]["mean_episode_wall_s"]
-                              for k in ("ray 1", "workers 1")},
-    }
-    print(f"ray 2 vs workers 2: {derived['ray2_vs_workers2_wall']:.2f}x over the command, "
-          f"{derived['ray2_vs_workers2_steady']:.2f}x steady; ray 2 vs ray 1 steady "
-          f"{derived['ray2_vs_ray1_steady']:.2f}x")
-    print(f"Ray's overhead: {derived['overhead_per_episode_s'] * 1000:+.0f} ms per episode (1 Ray worker vs 1 "
-          f"process, steady), {derived['startup_overhead_s']:+.1f} s at start-up (to the first record); time "
-          f"between records not in an episode: " + ", ".join(f"{k} {v * 1000:+.0f} ms" for k, v in
-                                                           derived["gap_per_episode_s"].items()))
+    derived = derive(results)
+    print(f"ray 2 vs workers 2: {_fmt(derived['ray2_vs_workers2_wall'], '.2f', unit='x')} over the command, "
+          f"{_fmt(derived['ray2_vs_workers2_steady'], '.2f', unit='x')} steady; ray 2 vs ray 1 steady "
+          f"{_fmt(derived['ray2_vs_ray1_steady'], '.2f', unit='x')}")
+    print(f"Ray's overhead: {_fmt(derived['overhead_per_episode_s'], '+.0f', 1000)} ms per episode (1 Ray worker vs "
+          f"1 process, steady), {_fmt(derived['startup_overhead_s'], '+.1f')} s at start-up (to the first record); "
+          f"time between records not in an episode: " + ", ".join(f"{k} {_fmt(v, '+.0f', 1000)} ms" for k, v in
+                                                                 derived["gap_per_episode_s"].items()))
+    if "notes" in derived:
+        print(f"note: {derived['notes']}")
     doc = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.platform(),
            "cpus": os.cpu_count(), "load_before": load_before, "load_after": os.getloadavg(),
            "ray": ray.__version__, "python": platform.python_version(), "episodes": a.episodes,

@@ -126,12 +126,15 @@ class DexboticVLM(nn.Module):
     def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
         return self.llm.get_input_embeddings()(input_ids)
 
-    def embed(self, input_ids: torch.Tensor, images: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+    def embed(self, input_ids: torch.Tensor, images: torch.Tensor, film: torch.Tensor | None = None,
+              features: torch.Tensor | None = None) -> torch.Tensor:
         """Token embeddings [B, L, H] with image features in the IMAGE_PAD slots.
 
-        ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids (:meth:`check_slots`)."""
+        ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids (:meth:`check_slots`).
+        ``features``: the vision tower's output for ``images`` (with ``film``) when the caller computed it."""
         embeds = self.embed_tokens(input_ids)
-        feats = self.projector(self.vision(images, film=film)).to(embeds.dtype)
+        tower = features if features is not None else self.vision(images, film=film)
+        feats = self.projector(tower).to(embeds.dtype)
         return embeds.masked_scatter((input_ids == self.image_pad_id)[..., None], feats)
 
     def check_slots(self, input_ids: torch.Tensor, views: int) -> None:

@@ -153,14 +153,16 @@ class VLAPolicy(nn.Module):
         for p in self.unused_parameters():
             p.requires_grad_(False)
 
-    def prefix(self, batch: Batch, film: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images."""
+    def prefix(self, batch: Batch, film: torch.Tensor | None = None,
+               features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images; ``features``: the vision
+        tower's output for the batch's images when the caller has it already (not computed again)."""
         ids = batch["input_ids"]
         if ids.device.type == "cpu":  # checked on the host, where it costs no wait for the device
             self.vlm.check_slots(ids, batch["pixels"].shape[1])
         ids = ids.to(self.device)
         mask = batch["attention_mask"].to(self.device)
-        return self.vlm.embed(ids, batch["pixels"].to(self.device), film=film), mask
+        return self.vlm.embed(ids, batch["pixels"].to(self.device), film=film, features=features), mask
 
     def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``."""

@@ -12,8 +12,9 @@ from dexvla.policies.registry import policy_class
 from .helpers import batch, tiny_policy
 
 NAMES = ["discrete", "cogact", "oft", "pi0", "memvla", "pi05"]
-# every policy, and the discrete policy with FAST action tokens: (name, config overrides)
-CASES = {**{n: (n, {}) for n in NAMES}, "discrete_fast": ("discrete", {"action_tokenizer": "fast"})}
+# every policy, the discrete policy with FAST action tokens, OFT with a spatial readout: (name, config overrides)
+CASES = {**{n: (n, {}) for n in NAMES}, "discrete_fast": ("discrete", {"action_tokenizer": "fast"}),
+         "oft_readout": ("oft", {"readout_views": 2})}
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

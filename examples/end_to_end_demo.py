@@ -8,7 +8,7 @@ Each stage is the command a user would type (printed as it runs), so the demo do
 1. ``dostwins collect``: the scripted expert picks up the cube (narrow-layout variant of ``pick_cube``),
    recorded as a Dexdata dataset with absolute end-effector actions and 96x96 views;
 2. ``python examples/oft_pick_cube_exp.py --task train``: OpenVLA-OFT with a tiny Qwen2 + SigLIP from
-   scratch (parallel decoding of 8-step chunks, robot state as a proprio token);
+   scratch (parallel decoding of 8-step chunks relative to the state, a spatial readout of the wrist view);
 3. ``dostwins eval CHECKPOINT --suite demo``: 20 seeded episodes no demonstration used, served through
    the inference service; then the same for ``--mean-action`` (the policy's mean action at every step);
 4. ``dostwins eval compare``: the two side by side, with the verdict the episodes support (the 95% interval
@@ -30,6 +30,9 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
+# the policy reads the wrist view alone: the cube's offset from the gripper is what it shows best (18/20 against
+# 14/20 with both views, bench/RESULTS.md "The end-to-end demo"); --set overrides come after and win
+WRIST_ONLY = ['data.image_keys=["wrist"]', "model.readout_views=1"]
 NAMES = ("mean_action", "policy")  # the two evaluations' folders under OUT/eval, as `eval compare` names them
 
 
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = run / f"checkpoint-{args.steps:08d}"
     train = [py, str(HERE / "oft_pick_cube_exp.py"), "--task", "train", "--set", f"data.dataset_path={data}",
              "--set", f"trainer.output_dir={run}", "--set", f"trainer.max_steps={args.steps}",
-             "--set", f"trainer.save_every={args.steps}", *(a for kv in args.sets for a in ("--set", kv))]
+             "--set", f"trainer.save_every={args.steps}", *(a for kv in WRIST_ONLY + args.sets for a in ("--set", kv))]
     if checkpoint.exists():
         print(f"\n== train: {checkpoint} exists, skipping")
     else:

@@ -4,19 +4,24 @@
         --out data/pick_cube_abs
     python examples/oft_pick_cube_exp.py --task train
 
-The whole 8-step chunk comes out of one forward pass (parallel decoding) with the robot state as a
-proprio token; add ``--set model.use_film=true`` to steer the vision tower with the instruction (FiLM).
+The whole 8-step chunk comes out of one forward pass (parallel decoding); add ``--set model.use_film=true`` to
+steer the vision tower with the instruction (FiLM).
 
-The training views get a mild random-resized crop and colour jitter (``augment``) and the checkpoint deploys an EMA
-of the weights (``trainer.ema_decay``). On the end-to-end demo's data (bench/results_demo_recipe.json) this reached
-5/20 after 1000 steps and 3/20 after 2000, the recipe without them 3-4/20 after 2000: no difference 20 episodes
-can show yet; ``--set augment.crop_scale=[1,1] --set augment.crop_ratio=[1,1] --set augment.brightness=0
---set augment.contrast=0 --set augment.saturation=0 --set augment.hue=0 --set trainer.ema_decay=0`` trains without.
+The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md, "The end-to-end demo"):
+- a spatial readout of both views (``model.readout_views=2``, dexvla.models.readout): without it the tiny model
+  never learned where the cube is (its chunks did not change when another episode's images were swapped in, at
+  1-4/20 success); with it 14/20 after 1000 steps on 60 demos, and 18/20 with the wrist view alone
+  (``--set 'data.image_keys=["wrist"]' --set model.readout_views=1``, what the end-to-end demo trains: 19/20 in `make demo`);
+- chunks relative to the current state (``action.mode=relative``): the cube's offset is what the first chunk
+  carries, where per-step deltas spread it thin;
+- no proprio token (``model.use_proprio=false``): the views show where the arm is;
+- colour jitter but no crop (a crop moves the cube in the view), and an EMA of the weights
+  (``trainer.ema_decay``).
 """
 
 from dataclasses import dataclass, field
 
-from dexvla.config import AugmentConfig
+from dexvla.config import ActionConfig, AugmentConfig
 from dexvla.exp import DataConfig, OFTConfig, OFTExp, OptimizerConfig, TrainerConfig, VLMConfig
 
 
@@ -27,9 +32,11 @@ class PickCubeOFTExp(OFTExp):
         ema_decay=0.999))
     optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=1e-3, warmup_steps=100))
     data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
+    action: ActionConfig = field(default_factory=lambda: ActionConfig(mode="relative"))
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(
-        crop_scale=[0.9, 1.0], crop_ratio=[0.95, 1.05], brightness=0.2, contrast=0.2, saturation=0.2, hue=0.02))
-    model: OFTConfig = field(default_factory=lambda: OFTConfig(vlm=VLMConfig(image_size=96), horizon=8))
+        brightness=0.2, contrast=0.2, saturation=0.2, hue=0.02))
+    model: OFTConfig = field(default_factory=lambda: OFTConfig(vlm=VLMConfig(image_size=96), horizon=8,
+                                                               use_proprio=False, readout_views=2))
 
 
 if __name__ == "__main__":

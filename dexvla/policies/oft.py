@@ -82,8 +82,6 @@ class OFTPolicy(VLAPolicy):
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         groups = super().param_groups()
         groups["head"].append(self.slots)
-        if self.cfg.readout_views:
-            groups["head"].extend(self.readout.parameters())
         return groups
 
     def _film(self, batch: Batch) -> torch.Tensor | None:

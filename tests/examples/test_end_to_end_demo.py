@@ -1,7 +1,6 @@
 """The README's main command, end to end (slow: about 10 minutes on 2 cores): collect, train, serve, evaluate
-within 30 minutes; the trained policy must succeed more often than the mean-action baseline, and the demo reports
-whether 20 episodes can tell the two apart (at the demo's size they often cannot: making the difference one the
-episodes support is issue 18's). And (fast) the demo's verdict
+within 30 minutes; the trained policy must succeed in at least half the episodes and more often than the mean-action
+baseline, and the demo reports whether 20 episodes can tell the two apart. And (fast) the demo's verdict
 is the one `dostwins eval compare` prints for the same two evaluations."""
 
 from __future__ import annotations
@@ -50,6 +49,7 @@ def test_demo_runs_end_to_end_and_reports_its_verdict(tmp_path):
     subprocess.run([sys.executable, str(DEMO), "--out", str(tmp_path / "demo")], check=True, timeout=1800)
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
     assert summary["policy"]["successes"] > summary["mean_action"]["successes"], summary
+    assert summary["policy"]["successes"] >= 10, summary  # issue 18's CPU goal: >= 50% (measured: 19/20)
     assert summary["verdict"] in ("policy is better", "not distinguishable"), summary
     assert summary["beats_baseline"] == (summary["verdict"] == "policy is better")
     assert summary["policy"]["episodes"] == summary["mean_action"]["episodes"] == 20

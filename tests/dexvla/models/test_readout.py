@@ -92,3 +92,11 @@ def _localization_error(readout_views: int, steps: int = 120) -> tuple[float, fl
 def test_the_readout_carries_where_a_thing_is_to_the_head():
     err, blind = _localization_error(readout_views=1)
     assert err < 0.5 * blind, (err, blind)
+
+
+def test_the_readout_trains_with_the_head_once():
+    policy, _ = tiny_policy("oft", readout_views=2)
+    groups = policy.param_groups()
+    readout = {id(p) for p in policy.readout.parameters()}
+    head = [id(p) for p in groups["head"]]
+    assert readout <= set(head) and len(head) == len(set(head))

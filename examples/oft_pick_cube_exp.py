@@ -11,7 +11,8 @@ The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md
 - a spatial readout of both views (``model.readout_views=2``, dexvla.models.readout): without it the tiny model
   never learned where the cube is (its chunks did not change when another episode's images were swapped in, at
   1-4/20 success); with it 14/20 after 1000 steps on 60 demos, and 18/20 with the wrist view alone
-  (``--set 'data.image_keys=["wrist"]' --set model.readout_views=1``, what the end-to-end demo trains: 19/20 in `make demo`);
+  (``--set 'data.image_keys=["wrist"]' --set model.readout_views=1``, what the end-to-end demo trains: 19/20
+  in `make demo`);
 - chunks relative to the current state (``action.mode=relative``): the cube's offset is what the first chunk
   carries, where per-step deltas spread it thin;
 - no proprio token (``model.use_proprio=false``): the views show where the arm is;

@@ -126,15 +126,19 @@ class DexboticVLM(nn.Module):
     def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
         return self.llm.get_input_embeddings()(input_ids)
 
-    def embed(self, input_ids: torch.Tensor, images: torch.Tensor, film: torch.Tensor | None = None,
+    def embed(self, input_ids: torch.Tensor, images: torch.Tensor | None, film: torch.Tensor | None = None,
               features: torch.Tensor | None = None) -> torch.Tensor:
         """Token embeddings [B, L, H] with image features in the IMAGE_PAD slots.
 
         ``images`` uint8 [B, V, H, W, 3]; each row must hold exactly V * N IMAGE_PAD ids (:meth:`check_slots`).
-        ``features``: the vision tower's output for ``images`` (with ``film``) when the caller computed it."""
+        ``features``: the vision tower's output [B, V * N, C] when the caller computed it (``images`` then unused,
+        may be None)."""
         embeds = self.embed_tokens(input_ids)
-        tower = features if features is not None else self.vision(images, film=film)
-        feats = self.projector(tower).to(embeds.dtype)
+        if features is None:
+            if images is None:
+                raise ValueError("embed needs the images or the vision tower's features of them")
+            features = self.vision(images, film=film)
+        feats = self.projector(features).to(embeds.dtype)
         return embeds.masked_scatter((input_ids == self.image_pad_id)[..., None], feats)
 
     def check_slots(self, input_ids: torch.Tensor, views: int) -> None:

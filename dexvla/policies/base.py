@@ -162,7 +162,8 @@ class VLAPolicy(nn.Module):
             self.vlm.check_slots(ids, batch["pixels"].shape[1])
         ids = ids.to(self.device)
         mask = batch["attention_mask"].to(self.device)
-        return self.vlm.embed(ids, batch["pixels"].to(self.device), film=film, features=features), mask
+        images = None if features is not None else batch["pixels"].to(self.device)  # features: not read again
+        return self.vlm.embed(ids, images, film=film, features=features), mask
 
     def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``."""

@@ -32,7 +32,7 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 # the policy reads the wrist view alone: the cube's offset from the gripper is what it shows best (18/20 against
 # 14/20 with both views, bench/RESULTS.md "The end-to-end demo"); --set overrides come after and win
-WRIST_ONLY = ['data.image_keys=["wrist"]', "model.readout_views=1"]
+WRIST_ONLY = ['data.image_keys=["wrist"]']  # the Exp's readout reads as many views as the data gives (-1)
 NAMES = ("mean_action", "policy")  # the two evaluations' folders under OUT/eval, as `eval compare` names them
 
 

@@ -8,11 +8,11 @@ The whole 8-step chunk comes out of one forward pass (parallel decoding); add ``
 steer the vision tower with the instruction (FiLM).
 
 The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md, "The end-to-end demo"):
-- a spatial readout of both views (``model.readout_views=2``, dexvla.models.readout): without it the tiny model
-  never learned where the cube is (its chunks did not change when another episode's images were swapped in, at
-  1-4/20 success); with it 14/20 after 1000 steps on 60 demos, and 18/20 with the wrist view alone
-  (``--set 'data.image_keys=["wrist"]' --set model.readout_views=1``, what the end-to-end demo trains: 19/20
-  in `make demo`);
+- a spatial readout of every view the data gives (``model.readout_views=-1``, dexvla.models.readout): without
+  it the tiny model never learned where the cube is (its chunks did not change when another episode's images
+  were swapped in, at 1-4/20 success); with it 14/20 after 1000 steps on 60 demos with both views, and 18/20
+  with the wrist view alone (``--set 'data.image_keys=["wrist"]'``, what the end-to-end demo trains: 19/20 in
+  `make demo`);
 - chunks relative to the current state (``action.mode=relative``): the cube's offset is what the first chunk
   carries, where per-step deltas spread it thin;
 - no proprio token (``model.use_proprio=false``): the views show where the arm is;
@@ -37,7 +37,7 @@ class PickCubeOFTExp(OFTExp):
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(
         brightness=0.2, contrast=0.2, saturation=0.2, hue=0.02))
     model: OFTConfig = field(default_factory=lambda: OFTConfig(vlm=VLMConfig(image_size=96), horizon=8,
-                                                               use_proprio=False, readout_views=2))
+                                                               use_proprio=False, readout_views=-1))
 
 
 if __name__ == "__main__":

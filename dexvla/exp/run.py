@@ -19,7 +19,7 @@ import torch
 from ..data.stats import NORM_STATS_FILE
 from ..models.fast import FAST_FILE, FastTokenizer, fit_on_datasets
 from ..models.tokenizer import load_tokenizer
-from ..policies.base import VLAPolicy
+from ..policies.base import VLAPolicy, resolve_readout_views
 from ..policies.registry import policy_for_config
 from ..train import checkpoint as ckpt
 from ..train import dist
@@ -84,6 +84,7 @@ def run_training(exp: BaseExp, resume: bool = False) -> Path:
                                 "trainer.output_dir to the run to continue)")
     data, tokenizer = _shared_setup(exp, info)
 
+    resolve_readout_views(exp.model, len(data.infos[0].cameras))
     torch.manual_seed(exp.trainer.seed)  # the same initial weights on every rank
     policy = exp.build_policy(tokenizer).to(info.device)
     arch = policy.vlm.architecture()

@@ -20,8 +20,10 @@ from torch import nn
 
 from transformers import PreTrainedTokenizerBase
 
+from ..config import ConfigError
 from ..fields import Config
 from ..models.fast import FastConfig
+from ..models.readout import SpatialReadout
 from ..models.tokenizer import IMAGE_PAD, add_special_tokens, token_id
 from ..models.vlm import DexboticVLM, VLMConfig, block_mask
 from .loss import Batch
@@ -38,6 +40,11 @@ class PolicyConfig(Config):
         freeze: parameter groups not trained, of: vision, projector, llm, head.
         gradient_checkpointing: recompute the towers' (and pi0's expert's) activations in backward: less memory,
             slower steps.
+        readout_views: views a spatial readout reads (dexvla.models.readout), its result added to what the action
+            head is conditioned on: the number of views the policy is trained on, or -1 for that number as the
+            training data gives it (resolved when training starts, recorded so in the checkpoint); 0: none (the
+            policy as published). What a small model trained from scratch needs to act on where things are.
+        readout_dim: features the readout keeps of each image token (>= 1).
     """
 
     vlm: VLMConfig = field(default_factory=VLMConfig)
@@ -45,8 +52,15 @@ class PolicyConfig(Config):
     action_dim: int = 16
     freeze: list[str] = field(default_factory=list)
     gradient_checkpointing: bool = False
+    readout_views: int = 0
+    readout_dim: int = 16
 
     def __post_init__(self) -> None:
+        if self.readout_views < AUTO_VIEWS:
+            raise ValueError(f"model.readout_views must be >= 0 (0: no readout) or -1 (the training data's views), got "
+                             f"{self.readout_views}")
+        if self.readout_dim < 1:
+            raise ValueError(f"model.readout_dim must be >= 1, got {self.readout_dim}")
         if self.horizon < 1:
             raise ValueError(f"model.horizon must be >= 1, got {self.horizon}")
         if self.action_dim < 1:
@@ -57,6 +71,17 @@ class PolicyConfig(Config):
 
 
 PARAM_GROUPS = ("vision", "projector", "llm", "head")
+AUTO_VIEWS = -1  # model.readout_views: as many views as the training data gives the model
+
+
+def resolve_readout_views(cfg: PolicyConfig, views: int) -> None:
+    """Before the policy is built for training on data that gives it ``views`` views: ``readout_views`` -1 becomes
+    that number; another number than it is refused, naming the field (a readout is built for its views)."""
+    if cfg.readout_views == AUTO_VIEWS:
+        cfg.readout_views = views
+    elif cfg.readout_views and cfg.readout_views != views:
+        raise ConfigError(f"model.readout_views is {cfg.readout_views}, the training data gives the model {views} "
+                         f"views (set it to {views}, or -1 for the data's views)")
 
 
 class VLAPolicy(nn.Module):
@@ -72,6 +97,16 @@ class VLAPolicy(nn.Module):
         self.vlm = DexboticVLM(cfg.vlm, len(tokenizer), token_id(tokenizer, IMAGE_PAD), arch=arch)
         if cfg.gradient_checkpointing:
             self.vlm.enable_gradient_checkpointing()
+        if cfg.readout_views == AUTO_VIEWS:
+            raise ValueError("model.readout_views is -1 (the training data's views): resolve it before the policy is "
+                             "built (dexvla.policies.base.resolve_readout_views; training does)")
+        if cfg.readout_views:
+            self.readout = SpatialReadout(cfg.readout_views * self.vlm.tokens_per_image, self.vlm.vision.hidden_size,
+                                          cfg.readout_dim, self.readout_width())
+
+    def readout_width(self) -> int:
+        """Width of the spatial readout's result: that of what the head adds it to (the LLM's, unless overridden)."""
+        return self.vlm.hidden_size
 
     @classmethod
     def prepare_tokenizer(cls, tokenizer: PreTrainedTokenizerBase, cfg: PolicyConfig) -> PreTrainedTokenizerBase:
@@ -153,6 +188,19 @@ class VLAPolicy(nn.Module):
         for p in self.unused_parameters():
             p.requires_grad_(False)
 
+    def read_images(self, batch: Batch, film: torch.Tensor | None = None, detach: bool = False
+                    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(the vision tower's features [B, T, C], their spatial readout [B, W]) of the batch's images when the policy
+        has a readout (``model.readout_views``), else (None, None); the features go on to :meth:`prefix`, so the
+        tower runs once. ``detach``: the readout's gradient stops at the features (it does not train the tower)."""
+        if not self.cfg.readout_views:
+            return None, None
+        views = batch["pixels"].shape[1]
+        if views != self.cfg.readout_views:
+            raise ValueError(f"model.readout_views is {self.cfg.readout_views}, the batch holds {views} views")
+        features = self.vlm.vision(batch["pixels"].to(self.device), film=film)
+        return features, self.readout(features.detach() if detach else features)
+
     def prefix(self, batch: Batch, film: torch.Tensor | None = None,
                features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images; ``features``: the vision
@@ -165,11 +213,20 @@ class VLAPolicy(nn.Module):
         images = None if features is not None else batch["pixels"].to(self.device)  # features: not read again
         return self.vlm.embed(ids, images, film=film, features=features), mask
 
-    def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``."""
-        embeds, mask = self.prefix(batch)
+    def encode(self, batch: Batch, features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``; ``features``
+        as :meth:`prefix` takes them."""
+        embeds, mask = self.prefix(batch, features=features)
         mask_4d = block_mask(mask, torch.ones_like(mask[0], dtype=torch.long)) if self.static_masks else None
         return self.vlm(embeds, mask, mask_4d=mask_4d), mask
+
+
+def with_readout(x: torch.Tensor, spatial: torch.Tensor | None) -> torch.Tensor:
+    """``x`` [B, ..., W] plus the spatial readout [B, W] (from :meth:`VLAPolicy.read_images`) at every position of
+    each row; ``x`` itself when there is none."""
+    if spatial is None:
+        return x
+    return x + spatial.view(spatial.shape[0], *([1] * (x.dim() - 2)), -1).to(x.dtype)
 
 
 POLICIES: dict[str, type[VLAPolicy]] = {}  # name -> class; dexvla.policies.registry imports (registers) all six

@@ -5,7 +5,8 @@ The prompt ends with the ``<|action|>`` query; its last hidden state is the cogn
 step; training is DDPM (``diffusion_steps``, squared-cosine schedule, epsilon MSE) with each VLM forward
 reused for ``repeated_diffusion_steps`` noise draws, inference is DDIM (``ddim_steps``) with
 classifier-free guidance (``cfg_scale``; the condition is dropped with probability ``cfg_dropout`` in
-training so the head learns the unconditional branch too).
+training so the head learns the unconditional branch too). With ``readout_views`` (dexvla.policies.base) a
+spatial readout of the image tokens is added to ``c``.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from transformers import PreTrainedTokenizerBase
 
 from ..models.diffusion import NoiseSchedule
 from ..models.dit import DIT_SIZES, DiT, dit_config
-from .base import PolicyConfig, VLAPolicy, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy, with_readout
 from .loss import Batch, masked_action_loss
 
 
@@ -98,8 +99,10 @@ class CogACTPolicy(VLAPolicy):
                                          noise=noise)
 
     def cognition(self, batch: Batch) -> torch.Tensor:
-        hidden, _ = self.encode(batch)
-        return hidden[:, -1]
+        """The ``<|action|>`` token's last hidden state [B, H], plus the spatial readout when the policy has one."""
+        features, spatial = self.read_images(batch)
+        hidden, _ = self.encode(batch, features=features)
+        return with_readout(hidden[:, -1], spatial)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         return self.diffusion_loss(self.cognition(batch), batch), {}

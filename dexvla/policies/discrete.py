@@ -11,7 +11,9 @@ one after another after the prompt, in one of two ways (``action_tokenizer``):
   padding never changes a target. Decoding stops at the end token (or the length limit) and FAST-decodes what
   came, which always gives a chunk.
 
-Logits are taken over the action tokens only, and decoding is greedy with a KV cache.
+Logits are taken over the action tokens only, and decoding is greedy with a KV cache. With ``readout_views``
+(dexvla.policies.base) a spatial readout of the image tokens is added to the hidden state each action token's
+logits are read from.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from ..models.fast import FastConfig
 from ..models.tokenizer import action_token_ids, add_special_tokens
 from ..models.vlm import new_cache, positions
 from .action_tokens import decode_fast, fast_loss, fast_targets, token_logits
-from .base import PolicyConfig, VLAPolicy, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy, with_readout
 from .loss import Batch, masked_action_loss
 
 ACTION_TOKENIZERS = ("bins", "fast")
@@ -104,11 +106,13 @@ class DiscretePolicy(VLAPolicy):
         return self.cfg.horizon * self.cfg.action_dim
 
     def head_modules(self) -> list:
-        return []
+        """The LLM's own head decodes: only the spatial readout, when there is one, is not the VLM."""
+        return [self.readout] if self.cfg.readout_views else []
 
-    def _bin_logits(self, hidden: torch.Tensor) -> torch.Tensor:
-        """Logits over the action tokens only: hidden [..., H] -> [..., n_tokens]."""
-        return token_logits(self.vlm, hidden, self.token_start, self.n_tokens)
+    def _bin_logits(self, hidden: torch.Tensor, spatial: torch.Tensor | None) -> torch.Tensor:
+        """Logits over the action tokens only: hidden [B, ..., H] -> [B, ..., n_tokens], the spatial readout [B, H]
+        (None: none) added to every position first."""
+        return token_logits(self.vlm, with_readout(hidden, spatial), self.token_start, self.n_tokens)
 
     @property
     def zero_bin(self) -> int:
@@ -118,7 +122,8 @@ class DiscretePolicy(VLAPolicy):
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         if self.fast is not None:
             return self._fast_forward(batch)
-        embeds, mask = self.prefix(batch)
+        features, spatial = self.read_images(batch)
+        embeds, mask = self.prefix(batch, features=features)
         actions = batch["actions"].to(self.device)
         b, t, d = actions.shape
         bins = encode_bins(actions, self.n_bins)
@@ -129,7 +134,7 @@ class DiscretePolicy(VLAPolicy):
         seq = torch.cat([embeds, act_embeds[:, :-1]], dim=1)
         full_mask = torch.cat([mask, torch.ones_like(bins[:, :-1], dtype=torch.bool)], dim=1)
         hidden = self.vlm(seq, full_mask)[:, mask.shape[1] - 1:]
-        logits = self._bin_logits(hidden).float()
+        logits = self._bin_logits(hidden, spatial).float()
         ce = F.cross_entropy(logits.reshape(-1, self.n_bins), bins.reshape(-1), reduction="none")
         loss = masked_action_loss(ce.reshape(b, t, d), batch)
         with torch.no_grad():
@@ -138,14 +143,15 @@ class DiscretePolicy(VLAPolicy):
 
     def _fast_forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         """Next-token loss on the FAST sequence (and its end token) after the prompt."""
-        embeds, mask = self.prefix(batch)
+        features, spatial = self.read_images(batch)
+        embeds, mask = self.prefix(batch, features=features)
         targets = fast_targets(self.fast, batch, self.cfg.fast.max_tokens).to(self.device)
         inputs = self.vlm.embed_tokens(targets[:, :-1].clamp(min=0) + self.token_start)
         # after a row's end its inputs are filler: causal attention keeps them out of every real target's context
         seq = torch.cat([embeds, inputs], dim=1)
         full_mask = torch.cat([mask, torch.ones(targets[:, :-1].shape, dtype=torch.bool, device=self.device)], dim=1)
         hidden = self.vlm(seq, full_mask)[:, mask.shape[1] - 1:]
-        loss, acc = fast_loss(self._bin_logits(hidden), targets)
+        loss, acc = fast_loss(self._bin_logits(hidden, spatial), targets)
         return loss, {"token_acc": acc}
 
     @torch.no_grad()
@@ -153,14 +159,15 @@ class DiscretePolicy(VLAPolicy):
                 noise: torch.Tensor | None = None) -> torch.Tensor:
         if self.fast is not None:
             return self._fast_predict(batch)
-        embeds, mask = self.prefix(batch)
+        features, spatial = self.read_images(batch)
+        embeds, mask = self.prefix(batch, features=features)
         cache = new_cache(self.vlm.llm.config)
         hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
         pos = positions(mask)[:, -1:]
         out = []
         dims = batch["action_dim_mask"].to(self.device) if "action_dim_mask" in batch else None
         for k in range(self.num_tokens):
-            tok = self._bin_logits(hidden[:, -1]).argmax(-1)
+            tok = self._bin_logits(hidden[:, -1], spatial).argmax(-1)
             if dims is not None:
                 tok = torch.where(dims[:, k % self.cfg.action_dim], tok, self.zero_bin)
             out.append(tok)
@@ -174,7 +181,8 @@ class DiscretePolicy(VLAPolicy):
 
     def _fast_predict(self, batch: Batch) -> torch.Tensor:
         """Greedy FAST tokens with the KV cache until every row gave its end token (or fast.max_tokens), decoded."""
-        embeds, mask = self.prefix(batch)
+        features, spatial = self.read_images(batch)
+        embeds, mask = self.prefix(batch, features=features)
         cache = new_cache(self.vlm.llm.config)
         hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
         pos = positions(mask)[:, -1:]
@@ -182,7 +190,7 @@ class DiscretePolicy(VLAPolicy):
         done = torch.zeros(mask.shape[0], dtype=torch.bool, device=self.device)
         out = []
         for k in range(self.cfg.fast.max_tokens):
-            tok = torch.where(done, end, self._bin_logits(hidden[:, -1]).argmax(-1))
+            tok = torch.where(done, end, self._bin_logits(hidden[:, -1], spatial).argmax(-1))
             out.append(tok)
             done = done | (tok == end)
             if k == self.cfg.fast.max_tokens - 1 or bool(done.all()):

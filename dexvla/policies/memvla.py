@@ -25,7 +25,7 @@ from torch import nn
 from transformers import PreTrainedTokenizerBase
 
 from ..models.memory import CONSOLIDATIONS, FUSIONS, EpisodicMemory, MemoryConfig
-from .base import register_policy
+from .base import register_policy, with_readout
 from .cogact import CogACTConfig, CogACTPolicy
 from .loss import Batch
 
@@ -97,12 +97,14 @@ class MemVLAPolicy(CogACTPolicy):
         return self.vlm.hidden_size  # the DiT cross-attends to the fused perceptual tokens
 
     def tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """(cognitive [B, H], perceptual [B, K, H]) of every frame of the batch."""
-        embeds, mask = self.prefix(batch)
+        """(cognitive [B, H] (with the spatial readout when the policy has one), perceptual [B, K, H]) of every frame
+        of the batch."""
+        features, spatial = self.read_images(batch)
+        embeds, mask = self.prefix(batch, features=features)
         hidden = self.vlm(embeds, mask)
         slots = batch["input_ids"].to(self.device) == self.vlm.image_pad_id
         image = embeds[slots].view(embeds.shape[0], -1, embeds.shape[-1])
-        return hidden[:, -1], self.pool(image)
+        return with_readout(hidden[:, -1], spatial), self.pool(image)
 
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:

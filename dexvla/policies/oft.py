@@ -5,9 +5,10 @@ learned action slot per chunk step; those tokens form one bidirectional block th
 prompt, so every step is decoded in parallel. An MLP-ResNet maps each slot's last hidden state to
 that step's action. With ``use_film`` the mean embedding of the prompt's text tokens scales and shifts
 every vision-encoder layer (FiLM, zero-initialized so training starts from the plain tower). With
-``readout_views`` a spatial readout of every image token (dexvla.models.readout) is added to each slot's
-hidden state before the head, so the head can read where things are without the LLM's attention first
-learning where to look (what a small model trained from scratch needs; see the Exp in examples/).
+``readout_views`` (dexvla.policies.base) a spatial readout of every image token (dexvla.models.readout) is
+added to each slot's hidden state before the head, so the head can read where things are without the LLM's
+attention first learning where to look (what a small model trained from scratch needs; see the Exp in
+examples/).
 
 (OFT proper uses one slot per action dim; one slot per step keeps the sequence 16x shorter with
 16 padded dims, and the head still sees each step's full hidden state.)
@@ -23,9 +24,8 @@ from torch import nn
 from transformers import PreTrainedTokenizerBase
 
 from ..models.mlp_resnet import MLPResNet
-from ..models.readout import SpatialReadout
 from ..models.vlm import block_mask
-from .base import PolicyConfig, VLAPolicy, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy, with_readout
 from .loss import Batch, masked_action_loss
 
 
@@ -38,9 +38,6 @@ class OFTConfig(PolicyConfig):
         head_blocks: residual blocks of the head.
         use_proprio: feed the normalized state as one token after the prompt.
         use_film: condition every vision layer on the prompt's mean text embedding (FiLM, zero-initialized).
-        readout_views: views a spatial readout reads (dexvla.models.readout; the number of cameras the policy is
-            trained on), its result added to every action slot; 0: none (OFT as published).
-        readout_dim: features the readout keeps of each image token.
     """
 
     horizon: int = 8
@@ -48,15 +45,6 @@ class OFTConfig(PolicyConfig):
     head_blocks: int = 2
     use_proprio: bool = True
     use_film: bool = False
-    readout_views: int = 0
-    readout_dim: int = 16
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.readout_views < 0:
-            raise ValueError(f"model.readout_views must be >= 0 (0: no readout), got {self.readout_views}")
-        if self.readout_dim < 1:
-            raise ValueError(f"model.readout_dim must be >= 1, got {self.readout_dim}")
 
 
 @register_policy
@@ -75,9 +63,6 @@ class OFTPolicy(VLAPolicy):
             self.film = nn.Linear(h, 2 * self.vlm.vision.hidden_size)
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
-        if cfg.readout_views:
-            self.readout = SpatialReadout(cfg.readout_views * self.vlm.tokens_per_image, self.vlm.vision.hidden_size,
-                                          cfg.readout_dim, h)
 
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         groups = super().param_groups()
@@ -95,12 +80,7 @@ class OFTPolicy(VLAPolicy):
 
     def _actions(self, batch: Batch) -> torch.Tensor:
         film = self._film(batch)
-        features = None
-        if self.cfg.readout_views:
-            views = batch["pixels"].shape[1]
-            if views != self.cfg.readout_views:
-                raise ValueError(f"model.readout_views is {self.cfg.readout_views}, the batch holds {views} views")
-            features = self.vlm.vision(batch["pixels"].to(self.device), film=film)
+        features, spatial = self.read_images(batch, film)
         embeds, mask = self.prefix(batch, film=film, features=features)
         b, p = mask.shape
         extra = [self.slots[None].expand(b, -1, -1).to(embeds.dtype)]
@@ -115,9 +95,7 @@ class OFTPolicy(VLAPolicy):
         new_block[p + 1:] = 0  # the extra tokens: one bidirectional block after the causal prompt
         hidden = self.vlm(torch.cat([embeds, extra_t], dim=1), valid, mask_4d=block_mask(valid, new_block))
         slots = hidden[:, -self.cfg.horizon:]
-        if features is not None:
-            slots = slots + self.readout(features)[:, None].to(slots.dtype)
-        return self.head(slots).float()
+        return self.head(with_readout(slots, spatial)).float()
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         pred = self._actions(batch)

@@ -6,7 +6,8 @@ everything before it). The VLM runs over the prefix; the expert (:mod:`dexvla.mo
 the suffix attending to the prefix's per-layer keys and values. Action tokens embed the noisy chunk
 together with the flow time (concatenated with a sine-cosine time embedding, then a 2-layer MLP); the
 expert's outputs at the action tokens are the predicted velocity. Inference: the prefix once, then
-``flow_steps`` Euler steps of the expert alone.
+``flow_steps`` Euler steps of the expert alone. With ``readout_views`` (dexvla.policies.base) a spatial
+readout of the image tokens, at the expert's width, is added to every action token.
 
 :class:`FlowExpertPolicy` holds what pi0 and pi0.5 (:mod:`dexvla.policies.pi05`) share: the prefix's keys and
 values, the suffix layout, the flow loss and the sampler.
@@ -24,7 +25,7 @@ from transformers import PreTrainedTokenizerBase
 from ..models.flow import ActionExpert, PrefixKV, euler_sample, expert_shape, flow_target, sample_time, sincos_embedding
 from ..models.rtc import guided_euler_sample
 from ..models.vlm import block_mask, positions
-from .base import PolicyConfig, VLAPolicy, register_policy
+from .base import PolicyConfig, VLAPolicy, register_policy, with_readout
 from .loss import Batch, masked_action_loss
 
 
@@ -76,13 +77,19 @@ class FlowExpertPolicy(VLAPolicy):
         dead = [p for p in last.parameters() if id(p) not in used] + list(self.vlm.decoder.norm.parameters())
         return super().unused_parameters() + dead
 
-    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
-        """Run the VLM over the bidirectional prefix; returns per-layer (k, v) and the prefix mask."""
-        embeds, mask = self.prefix(batch)
+    def readout_width(self) -> int:
+        """The readout is added to the expert's action tokens: the expert's width."""
+        return expert_shape(self.vlm.llm.config, self.cfg.expert_hidden, self.cfg.expert_intermediate).hidden
+
+    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor | None]:
+        """Run the VLM over the bidirectional prefix; returns per-layer (k, v), the prefix mask and the spatial
+        readout (None without one)."""
+        features, spatial = self.read_images(batch)
+        embeds, mask = self.prefix(batch, features=features)
         new_block = (torch.arange(mask.shape[1], device=self.device) == 0).long()  # no host copy: graph-safe
         with PrefixKV(self.vlm.decoder) as kv:
             self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))
-        return kv.layers(self.expert.shape.head_dim), mask
+        return kv.layers(self.expert.shape.head_dim), mask, spatial
 
     def _suffix_state_tokens(self) -> int:
         """How many state tokens open the suffix (a block of their own, before the actions)."""
@@ -107,28 +114,30 @@ class FlowExpertPolicy(VLAPolicy):
         return self.action_in.weight.dtype
 
     def _velocity(self, x: torch.Tensor, t: torch.Tensor, state: torch.Tensor, kv: list, mask: torch.Tensor,
-                  rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        """The predicted velocity [B, T, D] (float32) of noisy actions ``x`` at flow times ``t`` [B]."""
+                  rope: tuple[torch.Tensor, torch.Tensor], spatial: torch.Tensor | None) -> torch.Tensor:
+        """The predicted velocity [B, T, D] (float32) of noisy actions ``x`` at flow times ``t`` [B]; ``spatial``:
+        the readout [B, W] added to every action token (None: no readout)."""
         raise NotImplementedError
 
     def _state(self, batch: Batch) -> torch.Tensor:
         """What ``_velocity`` reads of the batch's state."""
         raise NotImplementedError
 
-    def _flow_loss(self, batch: Batch, kv: list, prefix_mask: torch.Tensor) -> torch.Tensor:
+    def _flow_loss(self, batch: Batch, kv: list, prefix_mask: torch.Tensor,
+                   spatial: torch.Tensor | None) -> torch.Tensor:
         """The masked MSE of the predicted velocity at a random time of the flow from the batch's actions."""
         actions = batch["actions"].to(self.device).float()
         mask, rope = self._suffix_layout(prefix_mask)
         noise = torch.randn_like(actions)
         t = sample_time(actions.shape[0], self.device, alpha=self.cfg.time_alpha, beta=self.cfg.time_beta)
         x_t, u = flow_target(actions, noise, t)
-        v = self._velocity(x_t.to(self._dtype()), t, self._state(batch), kv, mask, rope)
+        v = self._velocity(x_t.to(self._dtype()), t, self._state(batch), kv, mask, rope, spatial)
         return masked_action_loss(F.mse_loss(v, u, reduction="none"), batch)
 
     @torch.no_grad()
     def predict(self, batch: Batch, generator: torch.Generator | None = None,
                 noise: torch.Tensor | None = None) -> torch.Tensor:
-        kv, pmask = self._prefix(batch)
+        kv, pmask, spatial = self._prefix(batch)
         mask, rope = self._suffix_layout(pmask)
         state = self._state(batch)
         b = pmask.shape[0]
@@ -136,7 +145,7 @@ class FlowExpertPolicy(VLAPolicy):
             noise = torch.randn((b, self.cfg.horizon, self.cfg.action_dim), device=self.device, generator=generator)
 
         def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self._velocity(x.to(self._dtype()), t, state, kv, mask, rope)
+            return self._velocity(x.to(self._dtype()), t, state, kv, mask, rope, spatial)
 
         if "rtc_target" in batch:  # real-time chunking: inpaint from the previous chunk's executing prefix
             return guided_euler_sample(velocity, noise, self.cfg.flow_steps, batch["rtc_target"],
@@ -163,11 +172,11 @@ class Pi0Policy(FlowExpertPolicy):
         return int(self.cfg.use_state)
 
     def _velocity(self, x: torch.Tensor, t: torch.Tensor, state: torch.Tensor, kv: list, mask: torch.Tensor,
-                  rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+                  rope: tuple[torch.Tensor, torch.Tensor], spatial: torch.Tensor | None) -> torch.Tensor:
         w = self.expert.shape.hidden
         a = self.action_in(x)
         temb = sincos_embedding(t, w).to(a.dtype)[:, None].expand(-1, a.shape[1], -1)
-        tokens = self.time_mlp(torch.cat([a, temb], dim=-1))
+        tokens = with_readout(self.time_mlp(torch.cat([a, temb], dim=-1)), spatial)
         if self.cfg.use_state:
             tokens = torch.cat([self.state_in(state)[:, None], tokens], dim=1)
         out = self.expert(tokens, kv, rope, mask)
@@ -181,5 +190,5 @@ class Pi0Policy(FlowExpertPolicy):
         return batch["state"].to(self.device, self._dtype())
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        kv, pmask = self._prefix(batch)
-        return self._flow_loss(batch, kv, pmask), {}
+        kv, pmask, spatial = self._prefix(batch)
+        return self._flow_loss(batch, kv, pmask, spatial), {}

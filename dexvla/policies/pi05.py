@@ -31,7 +31,7 @@ from ..models.flow import ActionExpert, PrefixKV, expert_shape, sincos_embedding
 from ..models.tokenizer import action_token_ids, add_special_tokens, state_token_ids
 from ..models.vlm import block_mask
 from .action_tokens import IGNORE, fast_loss, fast_targets, token_logits
-from .base import VLAPolicy, register_policy
+from .base import VLAPolicy, register_policy, with_readout
 from .discrete import encode_bins
 from .loss import Batch
 from .pi0 import FlowExpertPolicy, Pi0Config
@@ -98,18 +98,21 @@ class Pi05Policy(FlowExpertPolicy):
         return VLAPolicy.unused_parameters(self) if self.fast is not None else super().unused_parameters()
 
     # ---- the VLM's side
-    def _prompt(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """The prefix's embeddings [B, P, H] and valid mask: images and prompt, the state tokens before the query."""
-        embeds, mask = self.prefix(batch)
+    def _prompt(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The prefix's embeddings [B, P, H] and valid mask (images and prompt, the state tokens before the query), and
+        the spatial readout (None without one; under knowledge insulation read from the tower's features detached, so
+        the flow loss does not train the tower through it either)."""
+        features, spatial = self.read_images(batch, detach=self.fast is not None)
+        embeds, mask = self.prefix(batch, features=features)
         if not self.cfg.use_state:
-            return embeds, mask
+            return embeds, mask, spatial
         if "state" not in batch:
             raise KeyError("pi05 with use_state needs the batch's 'state'")
         state = batch["state"].to(self.device).float()
         tokens = self.vlm.embed_tokens(encode_bins(state, self.cfg.state_bins) + self.state_start)
         real = batch["state_dim_mask"].to(self.device) if "state_dim_mask" in batch else torch.ones_like(state).bool()
         embeds = torch.cat([embeds[:, :-1], tokens.to(embeds.dtype), embeds[:, -1:]], dim=1)
-        return embeds, torch.cat([mask[:, :-1], real.bool(), mask[:, -1:]], dim=1)
+        return embeds, torch.cat([mask[:, :-1], real.bool(), mask[:, -1:]], dim=1), spatial
 
     def _vlm(self, embeds: torch.Tensor, mask: torch.Tensor, tail: torch.Tensor | None = None,
              tail_valid: torch.Tensor | None = None) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
@@ -124,14 +127,14 @@ class Pi05Policy(FlowExpertPolicy):
             hidden = self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))
         return [(k[:, :, :p], v[:, :, :p]) for k, v in rec.layers(self.expert.shape.head_dim)], hidden
 
-    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
-        embeds, mask = self._prompt(batch)
-        return self._vlm(embeds, mask)[0], mask
+    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor | None]:
+        embeds, mask, spatial = self._prompt(batch)
+        return self._vlm(embeds, mask)[0], mask, spatial
 
     # ---- the expert's side
     def _velocity(self, x: torch.Tensor, t: torch.Tensor, state: torch.Tensor, kv: list, mask: torch.Tensor,
-                  rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        tokens = self.action_in(x)
+                  rope: tuple[torch.Tensor, torch.Tensor], spatial: torch.Tensor | None) -> torch.Tensor:
+        tokens = with_readout(self.action_in(x), spatial)
         cond = self.time_mlp(sincos_embedding(t, self.expert.shape.hidden).to(tokens.dtype))
         return self.action_out(self.expert(tokens, kv, rope, mask, cond=cond)).float()
 
@@ -141,10 +144,10 @@ class Pi05Policy(FlowExpertPolicy):
     # ---- training
     def losses(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(flow loss, FAST loss, FAST token accuracy); the FAST ones are None without knowledge insulation."""
-        embeds, pmask = self._prompt(batch)
+        embeds, pmask, spatial = self._prompt(batch)
         if self.fast is None:
             kv, _ = self._vlm(embeds, pmask)
-            return self._flow_loss(batch, kv, pmask), None, None
+            return self._flow_loss(batch, kv, pmask, spatial), None, None
         targets = fast_targets(self.fast, batch, self.cfg.fast.max_tokens).to(self.device)
         inputs = targets[:, :-1]
         tail = self.vlm.embed_tokens(inputs.clamp(min=0) + self.fast_start).to(embeds.dtype)
@@ -152,7 +155,7 @@ class Pi05Policy(FlowExpertPolicy):
         logits = token_logits(self.vlm, hidden[:, pmask.shape[1] - 1:], self.fast_start, self.cfg.fast.vocab_size + 1)
         ce, acc = fast_loss(logits, targets)
         insulated = [(k.detach(), v.detach()) for k, v in kv]  # the expert's gradient stops here
-        return self._flow_loss(batch, insulated, pmask), ce, acc
+        return self._flow_loss(batch, insulated, pmask, spatial), ce, acc
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         flow, ce, acc = self.losses(batch)

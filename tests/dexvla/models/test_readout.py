@@ -1,5 +1,6 @@
-"""The spatial readout (dexvla.models.readout) in OFT: its settings are checked, it is part of the prediction, and it
-carries where something is in a view to the head, which a tiny OFT without it learns far more slowly."""
+"""The spatial readout (dexvla.models.readout, ``model.readout_views`` of every policy): its settings are checked, it
+is part of every policy's prediction, and it carries where something is in a view to the head, which a tiny OFT
+without it learns far more slowly."""
 
 from __future__ import annotations
 
@@ -9,7 +10,11 @@ import torch
 
 from dexvla.models.readout import SpatialReadout
 from dexvla.models.vlm import VLMConfig
+from dexvla.config import ConfigError
+from dexvla.policies.base import resolve_readout_views
+from dexvla.policies.cogact import CogACTConfig
 from dexvla.policies.oft import OFTConfig
+from dexvla.policies.pi05 import Pi05Config
 from dexvla.policies.processor import Processor
 
 from ..policies.helpers import IMAGE, batch, tiny_policy
@@ -17,11 +22,29 @@ from ..policies.helpers import IMAGE, batch, tiny_policy
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.mark.parametrize("field, value, message", [("readout_views", -1, "model.readout_views must be >= 0"),
+POLICIES = ["discrete", "cogact", "oft", "pi0", "memvla", "pi05"]
+
+
+@pytest.mark.parametrize("config", [OFTConfig, CogACTConfig, Pi05Config])
+@pytest.mark.parametrize("field, value, message", [("readout_views", -2, "model.readout_views must be >= 0"),
                                                    ("readout_dim", 0, "model.readout_dim must be >= 1")])
-def test_bad_settings_are_refused_naming_the_field(field, value, message):
+def test_bad_settings_are_refused_naming_the_field(config, field, value, message):
     with pytest.raises(ValueError, match=message):
-        OFTConfig(**{field: value})
+        config(**{field: value})
+
+
+def test_the_datas_views_are_resolved_before_the_policy_is_built():
+    cfg = OFTConfig(readout_views=-1)
+    with pytest.raises(ValueError, match="resolve it before the policy is built"):
+        tiny_policy("oft", readout_views=-1)
+    resolve_readout_views(cfg, 3)
+    assert cfg.readout_views == 3
+    resolve_readout_views(cfg, 3)  # an explicit number that fits the data stays
+    with pytest.raises(ConfigError, match="model.readout_views is 3, the training data gives the model 2 views"):
+        resolve_readout_views(cfg, 2)
+    off = OFTConfig()
+    resolve_readout_views(off, 2)
+    assert off.readout_views == 0
 
 
 def test_a_batch_with_other_views_than_the_readout_reads_is_refused():
@@ -32,18 +55,67 @@ def test_a_batch_with_other_views_than_the_readout_reads_is_refused():
         SpatialReadout(4, 8, 2, 16)(torch.zeros(1, 8, 8))
 
 
-def test_the_readout_is_added_to_every_action_slot():
-    policy, proc = tiny_policy("oft", readout_views=2)
+# the policies whose untrained output reads their condition: CogACT's and MemoryVLA's DiT starts adaLN-zero (its
+# output ignores the condition until trained), so for those two the condition itself is compared, the one their
+# loss and their sampler both read
+UNCLIPPED = ["discrete", "oft", "pi0", "pi05"]
+
+
+def _readout_effect(name: str, run) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``run(policy, batch)`` with the readout as built (its output scaled up 50x), zeroed, and switched off."""
+    policy, proc = tiny_policy(name, readout_views=2, **({"fast_loss_weight": 0.0} if name == "pi05" else {}))
     policy.eval()
     b = batch(proc, n=2)
-    with_readout = policy.predict(b)
+    with torch.no_grad():  # big enough to move a bin decoder's argmax too
+        policy.readout.mlp[-1].weight.mul_(50.0)
+    out = [run(policy, b)]
     torch.nn.init.zeros_(policy.readout.mlp[-1].weight)
     torch.nn.init.zeros_(policy.readout.mlp[-1].bias)
+    out.append(run(policy, b))
     policy.cfg.readout_views = 0  # the same weights read without it
-    without = policy.predict(b)
-    policy.cfg.readout_views = 2
-    torch.testing.assert_close(policy.predict(b), without)
+    out.append(run(policy, b))
+    return out[0], out[1], out[2]
+
+
+def _seeded_loss(policy, b) -> torch.Tensor:
+    torch.manual_seed(4)
+    with torch.no_grad():
+        if policy.name == "cogact":
+            return policy.cognition(b)
+        if policy.name == "memvla":
+            return policy.tokens(b)[0]
+        return policy(b)[0]
+
+
+def _seeded_chunk(policy, b) -> torch.Tensor:
+    policy.reset()
+    return policy.predict(b, generator=torch.Generator().manual_seed(5))
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_the_readout_is_part_of_every_policys_loss(name):
+    """Zeroing the readout's output gives what the same weights give without one; with it the loss (CogACT's and
+    MemoryVLA's condition) moves."""
+    with_readout, zeroed, without = _readout_effect(name, _seeded_loss)
+    torch.testing.assert_close(zeroed, without)
     assert (with_readout - without).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("name", UNCLIPPED)
+def test_the_readout_is_part_of_every_policys_prediction(name):
+    with_readout, zeroed, without = _readout_effect(name, _seeded_chunk)
+    torch.testing.assert_close(zeroed, without)
+    assert (with_readout - without).abs().max() > 1e-3
+
+
+def test_under_knowledge_insulation_the_readout_does_not_train_the_tower():
+    """pi0.5's flow loss stops at the VLM: through the readout too."""
+    policy, proc = tiny_policy("pi05", readout_views=2)
+    b = batch(proc)
+    flow, _, _ = policy.losses(b)
+    flow.backward()
+    assert all(p.grad is None for p in policy.vlm.vision.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.readout.parameters())
 
 
 def _square(rng: np.random.Generator, size: int) -> tuple[np.ndarray, np.ndarray]:

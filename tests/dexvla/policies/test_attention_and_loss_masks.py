@@ -49,12 +49,12 @@ def test_pi0_prefix_is_bidirectional():
     policy, proc = tiny_policy("pi0")
     policy.eval()
     b = batch(proc, n=1)
-    kv, mask = policy._prefix(b)
+    kv, mask, _ = policy._prefix(b)
     last = int(mask[0].nonzero().max())
     ids = b["input_ids"].clone()
     words = proc.tokenizer("stack green blue", add_special_tokens=False)["input_ids"]
     ids[0, last] = next(w for w in words if w != int(ids[0, last]))
-    kv2, _ = policy._prefix({**b, "input_ids": ids})
+    kv2, _, _ = policy._prefix({**b, "input_ids": ids})
     first = int(mask[0].nonzero().min())
     k, k2 = kv[1][0], kv2[1][0]  # layer 1's keys, [B, heads, L, head_dim]
     assert not torch.allclose(k[0, :, first], k2[0, :, first], atol=1e-6), "the prefix is causal"

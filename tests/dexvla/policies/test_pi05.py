@@ -62,7 +62,7 @@ def test_the_prefix_does_not_see_the_fast_tokens_which_are_causal():
     policy, proc = tiny_policy("pi05")
     policy.eval()
     b = batch(proc, n=2)
-    embeds, mask = policy._prompt(b)
+    embeds, mask, _ = policy._prompt(b)
     alone, _ = policy._vlm(embeds, mask)
     targets = fast_targets(policy.fast, b, policy.cfg.fast.max_tokens)[:, :-1]
     tail = policy.vlm.embed_tokens(targets.clamp(min=0) + policy.fast_start)
@@ -85,12 +85,12 @@ def test_the_flow_time_reaches_the_expert_through_its_norms_only():
     policy, proc = tiny_policy("pi05")
     policy.eval()
     b = batch(proc, n=2)
-    kv, pmask = policy._prefix(b)
+    kv, pmask, _ = policy._prefix(b)
     mask, rope = policy._suffix_layout(pmask)
     x = torch.randn(2, policy.cfg.horizon, policy.cfg.action_dim)
 
     def v(t: float) -> torch.Tensor:
-        return policy._velocity(x, torch.full((2,), t), policy._state(b), kv, mask, rope)
+        return policy._velocity(x, torch.full((2,), t), policy._state(b), kv, mask, rope, None)
 
     torch.testing.assert_close(v(0.1), v(0.9))
     with_random_modulation(policy)
@@ -102,7 +102,7 @@ def test_the_state_reaches_the_vlm_as_tokens_of_its_real_dims():
     policy, proc = tiny_policy("pi05")
     policy = with_random_modulation(policy).eval()
     b = batch(proc, n=2)
-    embeds, mask = policy._prompt(b)
+    embeds, mask, _ = policy._prompt(b)
     assert embeds.shape[1] == b["input_ids"].shape[1] + policy.cfg.action_dim  # one token per (padded) state dim
     assert mask[:, -1].all()  # the <|action|> query still ends every row
 

@@ -15,6 +15,9 @@ NAMES = ["discrete", "cogact", "oft", "pi0", "memvla", "pi05"]
 # every policy, the discrete policy with FAST action tokens, OFT with a spatial readout: (name, config overrides)
 CASES = {**{n: (n, {}) for n in NAMES}, "discrete_fast": ("discrete", {"action_tokenizer": "fast"}),
          "oft_readout": ("oft", {"readout_views": 2})}
+# every policy with a spatial readout, for the tests of wiring (gradients, determinism); whether it learns with one:
+# tests/dexvla/models/test_readout.py
+WIRED = {**CASES, **{f"{n}_readout": (n, {"readout_views": 2}) for n in NAMES}}
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -27,9 +30,9 @@ def test_registry_knows_every_policy():
         policy_class("nope")
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("case", sorted(WIRED))
 def test_gradients_reach_every_trainable_parameter(case):
-    name, overrides = CASES[case]
+    name, overrides = WIRED[case]
     policy, proc = tiny_policy(name, **overrides, **({"use_film": True} if name == "oft" else {}))
     loss, _ = policy(batch(proc))
     assert torch.isfinite(loss)
@@ -38,9 +41,9 @@ def test_gradients_reach_every_trainable_parameter(case):
     assert not missing, missing
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("case", sorted(WIRED))
 def test_predict_shape_and_determinism(case):
-    name, overrides = CASES[case]
+    name, overrides = WIRED[case]
     policy, proc = tiny_policy(name, **overrides)
     policy.eval()
     b = batch(proc, n=2)

@@ -237,3 +237,31 @@ def test_settings_that_cannot_work_together_are_one_line_from_the_exp_script(twi
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1] == "error: trainer.batch_size (4) must be a multiple of model.group_size (8)"
     assert "Traceback" not in "\n".join(err) and not (out / "metrics.jsonl").exists()
+
+
+def test_a_readout_of_the_datas_views_is_resolved_saved_and_reloaded(twin_dataset, tmp_path):
+    """``model.readout_views=-1`` becomes the number of views the data gives the model when training starts; the
+    checkpoint records that number and reloads into a policy that reads its images through the readout."""
+    from dexvla.data.reader import DexdataReader
+
+    exp = make_exp(TinyCogACT, twin_dataset, tmp_path / "run", max_steps=2)
+    exp.model.readout_views = -1
+    final = exp.train()
+    reader = DexdataReader(twin_dataset)
+    views = len(reader.meta.cameras)
+    assert json.loads((final / "config.json").read_text())["model"]["readout_views"] == views
+    policy = Policy.from_checkpoint(final, device="cpu", seed=7)
+    assert policy.model.readout.tokens == views * policy.model.vlm.tokens_per_image
+    s = reader.sample(0, 5, image_keys=[c.key for c in reader.meta.cameras])
+    obs = Observation(images={c.name: s["images"][c.key] for c in reader.meta.cameras}, state=s["state"],
+                      prompt=s["prompt"])
+    assert policy.act(obs).actions.shape == (4, reader.meta.action_dim)
+
+
+def test_a_readout_of_other_views_than_the_data_gives_is_one_line_from_the_exp_script(twin_dataset, tmp_path, capsys):
+    out = tmp_path / "ro"
+    rc = TinyCogACT.main(["--set", f"data.dataset_path={twin_dataset}", "--set", f"trainer.output_dir={out}",
+                          "--set", "model.readout_views=5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("error: model.readout_views is 5, the training data gives the model 2 views")
+    assert "Traceback" not in "\n".join(err) and not (out / "metrics.jsonl").exists()

@@ -29,6 +29,10 @@ from .base import PolicyConfig, VLAPolicy, register_policy, with_readout
 from .loss import Batch, masked_action_loss
 
 
+# what the expert reads of the VLM's pass over the prefix: per-layer (k, v), the prefix's mask, the spatial readout
+Prefix = tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, "torch.Tensor | None"]
+
+
 @dataclass
 class Pi0Config(PolicyConfig):
     """pi0's head: a flow-matching action expert attending to every LLM layer's keys and values.
@@ -81,7 +85,7 @@ class FlowExpertPolicy(VLAPolicy):
         """The readout is added to the expert's action tokens: the expert's width."""
         return expert_shape(self.vlm.llm.config, self.cfg.expert_hidden, self.cfg.expert_intermediate).hidden
 
-    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor | None]:
+    def _prefix(self, batch: Batch) -> Prefix:
         """Run the VLM over the bidirectional prefix; returns per-layer (k, v), the prefix mask and the spatial
         readout (None without one)."""
         features, spatial = self.read_images(batch)

@@ -34,7 +34,7 @@ from .action_tokens import IGNORE, fast_loss, fast_targets, token_logits
 from .base import VLAPolicy, register_policy, with_readout
 from .discrete import encode_bins
 from .loss import Batch
-from .pi0 import FlowExpertPolicy, Pi0Config
+from .pi0 import FlowExpertPolicy, Pi0Config, Prefix
 
 
 @dataclass
@@ -127,7 +127,7 @@ class Pi05Policy(FlowExpertPolicy):
             hidden = self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))
         return [(k[:, :, :p], v[:, :, :p]) for k, v in rec.layers(self.expert.shape.head_dim)], hidden
 
-    def _prefix(self, batch: Batch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor | None]:
+    def _prefix(self, batch: Batch) -> Prefix:
         embeds, mask, spatial = self._prompt(batch)
         return self._vlm(embeds, mask)[0], mask, spatial
 

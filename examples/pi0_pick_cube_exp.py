@@ -9,7 +9,8 @@ inference reuse the prompt's keys and values. Actions are z-scored, as pi0 train
 
 The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md, "Every policy with a spatial
 readout"): a spatial readout of every view the data gives (``model.readout_views=-1``), added to each of the
-expert's action tokens (on 60 demos with the wrist view, 2000 steps: 15/20 with it, 1/20 without); 8-step chunks
+expert's action tokens (on 60 demos with the wrist view, 2000 steps: 15/20 with it, 1/20 without; 4000 steps, these
+defaults: 20/20); 8-step chunks
 relative to the current state (``action.mode=relative``, ``model.horizon=8``); no state token
 (``model.use_state=false``: the views show where the arm is); colour jitter without crop and an EMA of the weights,
 as OFT's recipe.
@@ -24,7 +25,7 @@ from dexvla.exp import DataConfig, OptimizerConfig, Pi0Config, Pi0Exp, TrainerCo
 @dataclass
 class PickCubePi0Exp(Pi0Exp):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        output_dir="runs/pi0_pick_cube", max_steps=2000, batch_size=16, save_every=500, log_every=20,
+        output_dir="runs/pi0_pick_cube", max_steps=4000, batch_size=16, save_every=1000, log_every=20,
         ema_decay=0.999))
     optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(
         lr=1e-3, betas=[0.9, 0.95], warmup_steps=100))

@@ -11,7 +11,8 @@ The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md
 readout"): a spatial readout of every view the data gives (``model.readout_views=-1``), added to the cognition
 feature the DiT is conditioned on; chunks relative to the current state (``action.mode=relative``); colour jitter
 without crop and an EMA of the weights, as OFT's recipe; 4000 steps (the DiT learns more slowly than OFT's head:
-on 60 demos with the wrist view 3/20 after 1000 steps, 9/20 after 2000, 18/20 after 4000).
+on 60 demos with the wrist view 3/20 after 1000 steps, 9/20 after 2000, 18/20 after 4000; without the readout 15/20
+after 4000, within what 20 episodes tell apart).
 
 Swap in real weights with ``--set model.vlm.llm=/path/to/Qwen2.5-0.5B --set model.vlm.vision=/path/to/siglip
 --set tokenizer.path=/path/to/Qwen2.5-0.5B`` (local folders) and a bigger head (``model.dit_size=B``).

@@ -188,41 +188,37 @@ class VLAPolicy(nn.Module):
         for p in self.unused_parameters():
             p.requires_grad_(False)
 
-    def read_images(self, batch: Batch, film: torch.Tensor | None = None, detach: bool = False
-                    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """(the vision tower's features [B, T, C], their spatial readout [B, W]) of the batch's images when the policy
-        has a readout (``model.readout_views``), else (None, None); the features go on to :meth:`prefix`, so the
-        tower runs once. ``detach``: the readout's gradient stops at the features (it does not train the tower)."""
-        if not self.cfg.readout_views:
-            return None, None
-        views = batch["pixels"].shape[1]
-        if views != self.cfg.readout_views:
-            raise ValueError(f"model.readout_views is {self.cfg.readout_views}, the batch holds {views} views")
-        features = self.vlm.vision(batch["pixels"].to(self.device), film=film)
-        return features, self.readout(features.detach() if detach else features)
-
-    def prefix(self, batch: Batch, film: torch.Tensor | None = None,
-               features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(embeddings [B, L, H], valid mask [B, L]) of the prompt with its images; ``features``: the vision
-        tower's output for the batch's images when the caller has it already (not computed again)."""
+    def prefix(self, batch: Batch, film: torch.Tensor | None = None, detach_readout: bool = False
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(embeddings [B, L, H], valid mask [B, L], spatial readout [B, W]) of the prompt with its images; the readout
+        is None when the policy has none (``model.readout_views``), else it reads the same tower features the
+        embeddings hold (the tower runs once). ``detach_readout``: the readout's gradient stops at those features (it
+        does not train the tower)."""
         ids = batch["input_ids"]
         if ids.device.type == "cpu":  # checked on the host, where it costs no wait for the device
             self.vlm.check_slots(ids, batch["pixels"].shape[1])
         ids = ids.to(self.device)
         mask = batch["attention_mask"].to(self.device)
-        images = None if features is not None else batch["pixels"].to(self.device)  # features: not read again
-        return self.vlm.embed(ids, images, film=film, features=features), mask
+        pixels = batch["pixels"].to(self.device)
+        if not self.cfg.readout_views:
+            return self.vlm.embed(ids, pixels, film=film), mask, None
+        views = pixels.shape[1]
+        if views != self.cfg.readout_views:
+            raise ValueError(f"model.readout_views is {self.cfg.readout_views}, the batch holds {views} views")
+        features = self.vlm.vision(pixels, film=film)
+        spatial = self.readout(features.detach() if detach_readout else features)
+        return self.vlm.embed(ids, None, film=film, features=features), mask, spatial
 
-    def encode(self, batch: Batch, features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(last hidden states [B, L, H], valid mask) of the causal prompt; row ends = ``<|action|>``; ``features``
-        as :meth:`prefix` takes them."""
-        embeds, mask = self.prefix(batch, features=features)
+    def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(last hidden states [B, L, H], valid mask, spatial readout or None) of the causal prompt; row ends =
+        ``<|action|>``."""
+        embeds, mask, spatial = self.prefix(batch)
         mask_4d = block_mask(mask, torch.ones_like(mask[0], dtype=torch.long)) if self.static_masks else None
-        return self.vlm(embeds, mask, mask_4d=mask_4d), mask
+        return self.vlm(embeds, mask, mask_4d=mask_4d), mask, spatial
 
 
 def with_readout(x: torch.Tensor, spatial: torch.Tensor | None) -> torch.Tensor:
-    """``x`` [B, ..., W] plus the spatial readout [B, W] (from :meth:`VLAPolicy.read_images`) at every position of
+    """``x`` [B, ..., W] plus the spatial readout [B, W] (from :meth:`VLAPolicy.prefix`) at every position of
     each row; ``x`` itself when there is none."""
     if spatial is None:
         return x

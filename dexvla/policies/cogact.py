@@ -100,8 +100,7 @@ class CogACTPolicy(VLAPolicy):
 
     def cognition(self, batch: Batch) -> torch.Tensor:
         """The ``<|action|>`` token's last hidden state [B, H], plus the spatial readout when the policy has one."""
-        features, spatial = self.read_images(batch)
-        hidden, _ = self.encode(batch, features=features)
+        hidden, _, spatial = self.encode(batch)
         return with_readout(hidden[:, -1], spatial)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:

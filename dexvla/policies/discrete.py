@@ -105,10 +105,6 @@ class DiscretePolicy(VLAPolicy):
     def num_tokens(self) -> int:
         return self.cfg.horizon * self.cfg.action_dim
 
-    def head_modules(self) -> list:
-        """The LLM's own head decodes: only the spatial readout, when there is one, is not the VLM."""
-        return [self.readout] if self.cfg.readout_views else []
-
     def _bin_logits(self, hidden: torch.Tensor, spatial: torch.Tensor | None) -> torch.Tensor:
         """Logits over the action tokens only: hidden [B, ..., H] -> [B, ..., n_tokens], the spatial readout [B, H]
         (None: none) added to every position first."""
@@ -122,8 +118,7 @@ class DiscretePolicy(VLAPolicy):
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         if self.fast is not None:
             return self._fast_forward(batch)
-        features, spatial = self.read_images(batch)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch)
         actions = batch["actions"].to(self.device)
         b, t, d = actions.shape
         bins = encode_bins(actions, self.n_bins)
@@ -143,8 +138,7 @@ class DiscretePolicy(VLAPolicy):
 
     def _fast_forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         """Next-token loss on the FAST sequence (and its end token) after the prompt."""
-        features, spatial = self.read_images(batch)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch)
         targets = fast_targets(self.fast, batch, self.cfg.fast.max_tokens).to(self.device)
         inputs = self.vlm.embed_tokens(targets[:, :-1].clamp(min=0) + self.token_start)
         # after a row's end its inputs are filler: causal attention keeps them out of every real target's context
@@ -159,8 +153,7 @@ class DiscretePolicy(VLAPolicy):
                 noise: torch.Tensor | None = None) -> torch.Tensor:
         if self.fast is not None:
             return self._fast_predict(batch)
-        features, spatial = self.read_images(batch)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch)
         cache = new_cache(self.vlm.llm.config)
         hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
         pos = positions(mask)[:, -1:]
@@ -181,8 +174,7 @@ class DiscretePolicy(VLAPolicy):
 
     def _fast_predict(self, batch: Batch) -> torch.Tensor:
         """Greedy FAST tokens with the KV cache until every row gave its end token (or fast.max_tokens), decoded."""
-        features, spatial = self.read_images(batch)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch)
         cache = new_cache(self.vlm.llm.config)
         hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
         pos = positions(mask)[:, -1:]

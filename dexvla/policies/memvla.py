@@ -99,8 +99,7 @@ class MemVLAPolicy(CogACTPolicy):
     def tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(cognitive [B, H] (with the spatial readout when the policy has one), perceptual [B, K, H]) of every frame
         of the batch."""
-        features, spatial = self.read_images(batch)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch)
         hidden = self.vlm(embeds, mask)
         slots = batch["input_ids"].to(self.device) == self.vlm.image_pad_id
         image = embeds[slots].view(embeds.shape[0], -1, embeds.shape[-1])

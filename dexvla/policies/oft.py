@@ -80,8 +80,7 @@ class OFTPolicy(VLAPolicy):
 
     def _actions(self, batch: Batch) -> torch.Tensor:
         film = self._film(batch)
-        features, spatial = self.read_images(batch, film)
-        embeds, mask = self.prefix(batch, film=film, features=features)
+        embeds, mask, spatial = self.prefix(batch, film=film)
         b, p = mask.shape
         extra = [self.slots[None].expand(b, -1, -1).to(embeds.dtype)]
         if self.cfg.use_proprio:

@@ -88,8 +88,7 @@ class FlowExpertPolicy(VLAPolicy):
     def _prefix(self, batch: Batch) -> Prefix:
         """Run the VLM over the bidirectional prefix; returns per-layer (k, v), the prefix mask and the spatial
         readout (None without one)."""
-        features, spatial = self.read_images(batch)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch)
         new_block = (torch.arange(mask.shape[1], device=self.device) == 0).long()  # no host copy: graph-safe
         with PrefixKV(self.vlm.decoder) as kv:
             self.vlm(embeds, mask, mask_4d=block_mask(mask, new_block))

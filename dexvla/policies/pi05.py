@@ -102,8 +102,7 @@ class Pi05Policy(FlowExpertPolicy):
         """The prefix's embeddings [B, P, H] and valid mask (images and prompt, the state tokens before the query), and
         the spatial readout (None without one; under knowledge insulation read from the tower's features detached, so
         the flow loss does not train the tower through it either)."""
-        features, spatial = self.read_images(batch, detach=self.fast is not None)
-        embeds, mask = self.prefix(batch, features=features)
+        embeds, mask, spatial = self.prefix(batch, detach_readout=self.fast is not None)
         if not self.cfg.use_state:
             return embeds, mask, spatial
         if "state" not in batch:

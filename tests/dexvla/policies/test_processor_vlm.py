@@ -71,7 +71,7 @@ def test_unmasked_causal_forward_equals_the_masked_one(monkeypatch):
     hidden states at every real token; SDPA then gets no mask and is_causal."""
     policy, proc = tiny_policy("cogact")
     policy.eval()
-    embeds, mask = policy.prefix(batch(proc, 4))
+    embeds, mask, _ = policy.prefix(batch(proc, 4))
     assert (~mask).any() and mask.all(1).any()  # padded rows and a row without padding
     calls = []
     sdpa = torch.nn.functional.scaled_dot_product_attention
@@ -93,7 +93,7 @@ def test_unmasked_causal_forward_equals_the_masked_one(monkeypatch):
 def test_prefix_kv_matches_the_llm_cache():
     policy, proc = tiny_policy("pi0")
     b = batch(proc, n=2)
-    embeds, mask = policy.prefix(b)
+    embeds, mask, _ = policy.prefix(b)
     cache = new_cache(policy.vlm.llm.config)
     with PrefixKV(policy.vlm.decoder) as kv:
         policy.vlm(embeds, mask, cache=cache)

@@ -49,7 +49,7 @@ def test_demo_runs_end_to_end_and_reports_its_verdict(tmp_path):
     subprocess.run([sys.executable, str(DEMO), "--out", str(tmp_path / "demo")], check=True, timeout=1800)
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
     assert summary["policy"]["successes"] > summary["mean_action"]["successes"], summary
-    assert summary["policy"]["successes"] >= 10, summary  # issue 18's CPU goal: >= 50% (measured: 19/20)
+    assert summary["policy"]["successes"] >= 10, summary  # issue 18's CPU goal: >= 50% (measured: 17/20 and 19/20)
     assert summary["verdict"] in ("policy is better", "not distinguishable"), summary
     assert summary["beats_baseline"] == (summary["verdict"] == "policy is better")
     assert summary["policy"]["episodes"] == summary["mean_action"]["episodes"] == 20

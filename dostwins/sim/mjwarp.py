@@ -34,7 +34,7 @@ NCONMAX = 128  # contacts per world (the shipped experts peak at 50 in MuJoCo C)
 NJMAX = 768  # constraint rows per world (peak 265)
 
 
-def differing_fields(worlds: Sequence[TwinEnv]) -> list[str]:
+def differing_fields(models: Sequence[mujoco.MjModel]) -> list[str]:
     """The model fields MJWarp can hold per world in which some world's host model differs from the first's
     (drive gains, damping, armature, friction of worlds built with their own calibration files)."""
     import dataclasses
@@ -42,12 +42,12 @@ def differing_fields(worlds: Sequence[TwinEnv]) -> list[str]:
     import mujoco_warp as mjw
 
     names = [f.name for f in dataclasses.fields(mjw.Model) if getattr(f.type, "shape", ())[:1] == ("*",)]
-    first = worlds[0].model
+    first = models[0]
     out = []
     for name in names:
         ref = getattr(first, name, None)
-        if isinstance(ref, np.ndarray) and any(w.model is not first and not np.array_equal(getattr(w.model, name), ref)
-                                               for w in worlds[1:]):
+        if isinstance(ref, np.ndarray) and any(m is not first and not np.array_equal(getattr(m, name), ref)
+                                               for m in models[1:]):
             out.append(name)
     return out
 
@@ -87,7 +87,8 @@ class WarpPhysics(Physics):
         first = self.worlds[0]
         n = self.nworld
         # per world: the layout fields, and every other field in which a world's model differs (its calibration)
-        self.batched = (*LAYOUT_FIELDS, *(f for f in differing_fields(self.worlds) if f not in LAYOUT_FIELDS))
+        differ = differing_fields([w.model for w in self.worlds])
+        self.batched = (*LAYOUT_FIELDS, *(f for f in differ if f not in LAYOUT_FIELDS))
         with wp.ScopedDevice(self.device):
             self.m = mjw.put_model(first.model, batch_sizes={f: n for f in self.batched})
             self.d = mjw.put_data(first.model, first.data, nworld=n, nconmax=nconmax, njmax=njmax)

@@ -52,7 +52,7 @@ def run(robot: str, worlds: int, repeats: int, host_rows: int, seed: int = 0) ->
 
     ik = RobotIK(get_robot(robot))
     q0, pos, quat = problem(ik, worlds, seed)
-    dev = DeviceIK([copy.deepcopy(ik) for _ in range(worlds)])
+    dev = DeviceIK([ik] * worlds)  # one robot model for every world: the device holds one copy
     # the host solve's time grows with its rows: timed on host_rows of them, scaled to all worlds
     rows = min(worlds, host_rows)
     host = BatchedIK([copy.deepcopy(ik) for _ in range(rows)])

@@ -12,6 +12,7 @@ world's object moved by a few centimetres so worlds differ):
 3. env: the whole control step on the device (:class:`dostwins.sim.device_step.DeviceStep`): the joint controller
    on a device array of actions, the drive, the physics steps, kinematics and collision at the final state, the
    task's success/progress kernel, the state and the episode clock, one graph (the issue's "env step vs raw");
+   then the same with the ``ee_abs`` controller (the IK's kernels, :mod:`dostwins.sim.device_ik`, in every step);
 4. ``--batch-worlds``: the whole :class:`dostwins.sim.TwinBatch` step (host sync of every world, the task's
    success and progress, the joint controller) at smaller counts, and a lone ``TwinEnv`` on MuJoCo C for scale.
 
@@ -94,10 +95,20 @@ def bench_physics(task: str, n: int, periods: int, nconmax: int, njmax: int) -> 
     env_step = DeviceStep(phys)
     actions = wp.array(np.tile(env.controller.state(env.data), (n, 1)), dtype=float, device=dev)
     env_s = _timed(lambda: env_step.step(actions), periods, sync)
+    env_step = phys = None  # freed before the next batch of worlds is put on the device
+    # the same with the ee_abs controller: the tool pose held, the IK's kernels in every step
+    ee = TwinEnv(task, render=False, controller="ee_abs")
+    ee.reset(seed=0)
+    phys = WarpPhysics([ee] * n, device=DEVICE, nconmax=nconmax, njmax=njmax, host_book=False)
+    _jitter(phys.d, ee, n, rng)
+    ee_step = DeviceStep(phys)
+    actions = wp.array(np.tile(ee.controller.state(ee.data), (n, 1)), dtype=float, device=dev)
+    ee_s = _timed(lambda: ee_step.step(actions), periods, sync)
     steps = n * S * periods
     return {"worlds": n, "physics_steps_per_period": S, "periods": periods, "raw_world_steps_per_s": steps / raw_s,
             "ours_world_steps_per_s": steps / ours_s, "ours_vs_raw": raw_s / ours_s,
-            "env_world_steps_per_s": steps / env_s, "env_vs_raw": raw_s / env_s, "contacts_last": ncon}
+            "env_world_steps_per_s": steps / env_s, "env_vs_raw": raw_s / env_s,
+            "env_ee_abs_world_steps_per_s": steps / ee_s, "env_ee_abs_vs_raw": raw_s / ee_s, "contacts_last": ncon}
 
 
 def bench_batch(task: str, n: int, periods: int) -> dict[str, Any]:
@@ -156,7 +167,8 @@ def main() -> None:
             args.out.write_text(json.dumps(res, indent=2))
         print(f"{n} worlds: raw mjwarp {r['raw_world_steps_per_s'] / 1e6:.2f}M world-steps/s, ours "
               f"{r['ours_world_steps_per_s'] / 1e6:.2f}M ({r['ours_vs_raw']:.3f}x raw), whole env step "
-              f"{r['env_world_steps_per_s'] / 1e6:.2f}M ({r['env_vs_raw']:.3f}x raw)", flush=True)
+              f"{r['env_world_steps_per_s'] / 1e6:.2f}M ({r['env_vs_raw']:.3f}x raw), with ee_abs "
+              f"{r['env_ee_abs_world_steps_per_s'] / 1e6:.2f}M ({r['env_ee_abs_vs_raw']:.3f}x raw)", flush=True)
     for n in args.batch_worlds:
         r = bench_batch(args.task, n, max(3, args.periods // 4))
         res["batch"].append(r)

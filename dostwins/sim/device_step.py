@@ -1,13 +1,14 @@
 """Whole control steps of a ``mjwarp`` batch on its device: actions in, state, success and progress out, nothing
 on the host.
 
-    phys = TwinBatch("pick_cube", 4096, backend="mjwarp", controller="joint", render=False).physics
+    phys = TwinBatch("pick_cube", 4096, backend="mjwarp", controller="ee_abs", render=False).physics
     step = DeviceStep(phys)
     step.reset({i: i for i in range(4096)})          # host resets, loaded into the device (TwinBatch.reset)
     out = step.step(actions)                         # (nworld, action_dim) on the device: a warp array or torch
     out.state, out.success, out.progress, out.steps, out.done   # warp arrays (nworld, ...), still on the device
 
-One step is the joint controller (clip to the action bounds, gripper commands to their actuators' controls), the
+One step is the controller (:mod:`dostwins.sim.device_controllers`: joint targets clipped to the action bounds, or
+the end-effector controllers' tool poses solved by the batched IK kernels; gripper commands to controls), the
 drive's delay schedule and every physics step of the control period (:mod:`dostwins.sim.kernels`), kinematics and
 collision at the final state (what the host's ``update_poses`` and ``mj_collision`` give the task), the task's
 check kernel (:mod:`dostwins.tasks.device_checks`), the controller's state and the episode clock: all of it one
@@ -17,8 +18,8 @@ applied (that world holds its last targets) and the world is flagged in ``invali
 What stays on the host: resets (an episode's layout is drawn and settled in MuJoCo C, then loaded with a reset
 mask), images (the renderers read host state: :meth:`dostwins.sim.mjwarp.WarpPhysics.sync` first) and tasks with no
 device check. A task that samples events within a control step (push_buttons) runs its sample kernel after each
-sampled chunk, as the host calls ``on_sample``. Only the joint controller runs here: the end-effector controllers'
-IK is host code.
+sampled chunk, as the host calls ``on_sample``. The end-effector controllers' IK is float32 on the device: their
+joint targets agree with the host solve's to ~1e-5 rad where it converges (tests/dostwins/sim/test_device_ik.py).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import numpy as np
 import warp as wp
 
 from ..tasks.device_checks import CheckInputs, DeviceCheck, contact_touch
+from .device_controllers import DeviceController
 from .replay import GraphReplay
 
 if TYPE_CHECKING:
@@ -39,80 +41,23 @@ if TYPE_CHECKING:
 
 
 @wp.kernel
-def joint_action_targets(
-    # Controller:
-    lo: wp.array[float],
-    hi: wp.array[float],
-    arm_slot: wp.array[int],
-    grip_dim: wp.array[int],
-    grip_closed: wp.array[float],
-    grip_open: wp.array[float],
-    # Data in:
-    action_in: wp.array2d[float],
-    # Data out:
-    targets_out: wp.array2d[float],
-    invalid_out: wp.array[int],
-) -> None:
-    # arm_slot: per action dim, its arm joint's target slot (-1: a gripper command); grip_dim: per gripper actuator
-    # (target slots after the arm joints), the action dim of its arm's command
-    w = wp.tid()
-    for i in range(action_in.shape[1]):
-        if not wp.isfinite(action_in[w, i]):
-            invalid_out[w] = 1
-            return
-    narm = targets_out.shape[1] - grip_dim.shape[0]
-    for i in range(action_in.shape[1]):
-        s = arm_slot[i]
-        if s >= 0:
-            targets_out[w, s] = wp.clamp(action_in[w, i], lo[i], hi[i])
-    for k in range(grip_dim.shape[0]):
-        i = grip_dim[k]
-        g = wp.clamp(wp.clamp(action_in[w, i], lo[i], hi[i]), 0.0, 1.0)
-        targets_out[w, narm + k] = grip_closed[k] + g * (grip_open[k] - grip_closed[k])
-
-
-@wp.kernel
-def joint_state(
-    # Controller:
-    state_qpos: wp.array[int],
-    finger_start: wp.array[int],
-    finger_qpos: wp.array[int],
-    finger_closed: wp.array[float],
-    finger_open: wp.array[float],
-    # Data in:
-    qpos_in: wp.array2d[float],
-    # Data out:
-    state_out: wp.array2d[float],
-) -> None:
-    # state_qpos: per state dim, the arm joint's qpos address, or -1 - k for arm k's gripper opening (the mean of
-    # its fingers' fractions between closed and open, clipped to [0, 1]); arm k's fingers are
-    # finger_start[k]..finger_start[k + 1]
-    w, i = wp.tid()
-    a = state_qpos[i]
-    if a >= 0:
-        state_out[w, i] = qpos_in[w, a]
-        return
-    k = -1 - a
-    total = float(0.0)
-    for f in range(finger_start[k], finger_start[k + 1]):
-        total += (qpos_in[w, finger_qpos[f]] - finger_closed[f]) / (finger_open[f] - finger_closed[f])
-    state_out[w, i] = wp.clamp(total / float(finger_start[k + 1] - finger_start[k]), 0.0, 1.0)
-
-
-@wp.kernel
 def episode_clock(
     # Task:
     horizon: int,
     # Data in:
     success_in: wp.array[int],
-    invalid_in: wp.array[int],
+    bad_in: wp.array[int],
     # Data out:
+    invalid_out: wp.array[int],
     steps_out: wp.array[int],
     done_out: wp.array[int],
 ) -> None:
+    # bad_in: this step's action held NaN or inf; invalid_out: some action did since the reset
     w = wp.tid()
+    if bad_in[w] != 0:
+        invalid_out[w] = 1
     steps_out[w] = steps_out[w] + 1
-    done_out[w] = int(success_in[w] != 0 or invalid_in[w] != 0 or steps_out[w] >= horizon)
+    done_out[w] = int(success_in[w] != 0 or invalid_out[w] != 0 or steps_out[w] >= horizon)
 
 
 def device_check_of(env: TwinEnv) -> DeviceCheck:
@@ -207,16 +152,13 @@ class DeviceStepResult:
 
 class DeviceStep:
     def __init__(self, physics: WarpPhysics, horizon: int | None = None, graph: bool | None = None):
-        """Control steps of every world of ``physics`` (a :class:`WarpPhysics` whose worlds run the joint controller
-        and a task with a device check). ``horizon``: control steps after which a world is done (default the
-        task's; an evaluation's cap on episode length). ``graph``: capture the step as one graph and replay it
-        (default: as the physics does; Warp captures on its CPU device too)."""
+        """Control steps of every world of ``physics`` (a :class:`WarpPhysics` whose worlds run the ``joint``,
+        ``ee_abs`` or ``ee_delta`` controller and a task with a device check). ``horizon``: control steps after which
+        a world is done (default the task's; an evaluation's cap on episode length). ``graph``: capture the step as
+        one graph and replay it (default: as the physics does; Warp captures on its CPU device too)."""
         env = physics.worlds[0]
-        ctl = env.controller
-        if ctl.name != "joint":
-            raise ValueError(f"DeviceStep runs the joint controller; these worlds run {ctl.name!r} (its IK is host "
-                             "code: step them with TwinBatch.step)")
         self.physics = physics
+        self.controller = DeviceController(physics)
         self.judge = DeviceJudge(physics)
         self.progress_names = self.judge.check.progress
         self.chunks = env.physics_chunks()  # the control period, split where the task samples events
@@ -224,43 +166,12 @@ class DeviceStep:
         if self.horizon < 1:
             raise ValueError(f"DeviceStep.horizon must be >= 1, got {self.horizon}")
         self.replay = GraphReplay(physics.device, physics.graph if graph is None else graph)  # one key: the step
-        b = env.scene.binding
-        lo, hi = ctl.action_bounds()
-        arm_slot, grip_dim, closed, opened = [], [], [], []
-        state_qpos, f_start, f_qpos, f_closed, f_open = [], [0], [], [], []
-        dim = slot = 0
-        for k, a in enumerate(b.arms):
-            arm_slot += list(range(slot, slot + a.n)) + [-1]
-            slot += a.n
-            grip = dim + a.n
-            gc, go = np.broadcast_arrays(np.atleast_1d(a.grip_closed), np.atleast_1d(a.grip_open))
-            grip_dim += [grip] * len(gc)
-            closed += gc.tolist()
-            opened += go.tolist()
-            state_qpos += [int(q) for q in np.atleast_1d(a.qpos)] + [-1 - k]
-            fq = np.atleast_1d(a.finger_qpos)
-            fc, fo = (np.broadcast_to(np.asarray(v, dtype=np.float64), fq.shape) for v in (a.finger_closed,
-                                                                                            a.finger_open))
-            f_qpos += fq.tolist()
-            f_closed += fc.tolist()
-            f_open += fo.tolist()
-            f_start.append(len(f_qpos))
-            dim += a.n + 1
-        if dim != ctl.action_dim or len(arm_slot) != dim:
-            raise ValueError(f"DeviceStep: the controller's {ctl.action_dim} action dims do not match the arms' {dim}")
         n = physics.nworld
         with wp.ScopedDevice(physics.device):
-            f32 = lambda v: wp.array(np.asarray(v, dtype=np.float32), dtype=float)  # noqa: E731
-            i32 = lambda v: wp.array(np.asarray(v, dtype=np.int32), dtype=int)  # noqa: E731
-            self.lo, self.hi = f32(lo), f32(hi)
-            self.arm_slot, self.grip_dim = i32(arm_slot), i32(grip_dim)
-            self.grip_closed, self.grip_open = f32(closed), f32(opened)
-            self.state_qpos, self.finger_start, self.finger_qpos = i32(state_qpos), i32(f_start), i32(f_qpos)
-            self.finger_closed, self.finger_open = f32(f_closed), f32(f_open)
-            self.actions = wp.zeros((n, dim), dtype=float)
+            self.actions = wp.zeros((n, self.controller.action_dim), dtype=float)
             self.targets = wp.array(np.tile(env.data.ctrl[env.drive.actuators].astype(np.float32), (n, 1)),
                                     dtype=float)
-            self.state = wp.zeros((n, len(state_qpos)), dtype=float)
+            self.state = wp.zeros((n, self.controller.state_dim), dtype=float)
             self.steps = wp.zeros(n, dtype=int)
             self.done = wp.zeros(n, dtype=int)
             self.invalid = wp.zeros(n, dtype=int)
@@ -285,6 +196,7 @@ class DeviceStep:
             p.worlds[i].reset(seed=seed)
         p.load(ids)
         self.judge.remember(ids)
+        self.controller.reset(ids)
         host = {a: v.numpy() for a, v in (("steps", self.steps), ("done", self.done), ("invalid", self.invalid),
                                           ("targets", self.targets))}
         for i in ids:
@@ -295,7 +207,7 @@ class DeviceStep:
             getattr(self, a).assign(v)
         with wp.ScopedDevice(p.device):
             self.judge.launch()
-            self._launch_state()
+            self.controller.launch_state(self.state)
         return self.result
 
     def step(self, actions: Any) -> DeviceStepResult:  # noqa: ANN401 - a warp array, torch tensor or numpy array
@@ -315,20 +227,12 @@ class DeviceStep:
 
     def _launch_step(self) -> None:
         p = self.physics
-        wp.launch(joint_action_targets, dim=p.nworld,
-                  inputs=[self.lo, self.hi, self.arm_slot, self.grip_dim, self.grip_closed, self.grip_open,
-                          self.actions], outputs=[self.targets, self.invalid], device=p.device)
+        self.controller.launch_targets(self.actions, self.targets)
         p.issue_device(self.targets)
         for n in self.chunks:
             p.launch_period(n)
             self.judge.launch_sample()  # launches nothing for a task with no sample kernel
         self.judge.launch()
-        self._launch_state()
-        wp.launch(episode_clock, dim=p.nworld, inputs=[self.horizon, self.judge.success, self.invalid],
-                  outputs=[self.steps, self.done], device=p.device)
-
-    def _launch_state(self) -> None:
-        p = self.physics
-        wp.launch(joint_state, dim=(p.nworld, self.state.shape[1]),
-                  inputs=[self.state_qpos, self.finger_start, self.finger_qpos, self.finger_closed, self.finger_open,
-                          p.d.qpos], outputs=[self.state], device=p.device)
+        self.controller.launch_state(self.state)
+        wp.launch(episode_clock, dim=p.nworld, inputs=[self.horizon, self.judge.success, self.controller.bad],
+                  outputs=[self.invalid, self.steps, self.done], device=p.device)

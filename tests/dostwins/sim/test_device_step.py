@@ -13,8 +13,8 @@ from dostwins.tasks.batched_expert import ExpertBatch
 pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
 
 
-def _batch(task: str, worlds: int = 2, device: str = "cpu", **kw) -> TwinBatch:
-    return TwinBatch(task, worlds, backend="mjwarp", device=device, render=False, controller="joint", **kw)
+def _batch(task: str, worlds: int = 2, device: str = "cpu", controller: str = "joint", **kw) -> TwinBatch:
+    return TwinBatch(task, worlds, backend="mjwarp", device=device, render=False, controller=controller, **kw)
 
 
 def _experts(batch: TwinBatch, seeds: list[int]) -> ExpertBatch:
@@ -86,35 +86,55 @@ def test_push_buttons_wrong_presses_on_the_device():
     assert success[0]  # the last history is the order asked
 
 
-@pytest.mark.parametrize("task", ["pick_cube", "push_buttons"])
-def test_device_step_matches_the_batch_step(task):
+@pytest.mark.parametrize(("task", "controller"), [("pick_cube", "joint"), ("push_buttons", "joint"),
+                                                  ("pick_cube", "ee_abs"), ("pick_cube", "ee_delta"),
+                                                  pytest.param("aloha_handover", "ee_abs", marks=pytest.mark.slow)])
+def test_device_step_matches_the_batch_step(task, controller):
     """The same expert actions through DeviceStep (all on the device) and TwinBatch.step (host controller, task and
     bookkeeping): the same states to float32 rounding, success and progress at every step, the episode clock and
-    done; push_buttons' presses counted by its sample kernel within the control steps."""
-    assert_step_matches(task)
+    done; push_buttons' presses counted by its sample kernel within the control steps; the end-effector controllers
+    with the IK in kernels (the host's BatchedIK: float64) within 1e-5, ALOHA's within 1e-4 but for a few steps
+    where the right arm's solve does not converge in its 20 iterations and the two part by up to 3e-3 rad for
+    a few steps (measured: 11 of 79 steps, 0.03 in a near-gimbal-lock roll) before they meet again."""
+    if task == "aloha_handover":
+        assert_step_matches(task, controller=controller, atol=1e-4, parted=(0.2, 0.05))
+    else:
+        assert_step_matches(task, controller=controller)
 
 
-def assert_step_matches(task: str = "pick_cube", device: str = "cpu") -> None:
+def assert_step_matches(task: str = "pick_cube", device: str = "cpu", controller: str = "joint",
+                        atol: float = 1e-5, parted: tuple[float, float] | None = None) -> None:
+    """``parted``: (the share of steps whose states may differ by more than ``atol``, the most they may differ)."""
     seeds = [5, 6]
-    ref = _batch(task, len(seeds), device)
+    ref = _batch(task, len(seeds), device, controller)
     ex = _experts(ref, seeds)
-    ds = DeviceStep(_batch(task, len(seeds), device).physics)
+    ds = DeviceStep(_batch(task, len(seeds), device, controller).physics)
     r = ds.reset(dict(enumerate(seeds)))
-    np.testing.assert_array_equal(r.state.numpy(), [w.controller.state(w.data) for w in ref.worlds])
+    np.testing.assert_allclose(r.state.numpy(), [w.controller.state(w.data) for w in ref.worlds], rtol=0,
+                               atol=0 if controller == "joint" else 1e-5)
     assert ds.progress_names == tuple(ref.worlds[0].task.progress(ref.worlds[0]))
+    apart = []
     for k in range(1, ref.worlds[0].task.horizon + 1):
         actions, _ = ex.act([0, 1])
         out = ref.step(actions)
         r = ds.step(np.stack([actions[0], actions[1]]))
-        np.testing.assert_allclose(r.state.numpy(), [out[i][0]["state"] for i in (0, 1)], atol=1e-5)
+        got, want = r.state.numpy(), np.array([out[i][0]["state"] for i in (0, 1)])
+        if parted is None:
+            np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=f"{controller} step {k}")
+        else:
+            apart.append(float(np.abs(got - want).max()))
         np.testing.assert_array_equal(r.success.numpy(), [out[i][4]["success"] for i in (0, 1)])
-        np.testing.assert_array_equal(r.progress.numpy(), np.float32([list(out[i][4]["progress"].values())
-                                                                      for i in (0, 1)]))
+        if parted is None:
+            np.testing.assert_array_equal(r.progress.numpy(), np.float32([list(out[i][4]["progress"].values())
+                                                                          for i in (0, 1)]))
         np.testing.assert_array_equal(r.steps.numpy(), [k, k])
         np.testing.assert_array_equal(r.done.numpy(), r.success.numpy())
         if r.success.numpy().all():
             break
     assert r.success.numpy().all() and 15 < k < ref.worlds[0].task.horizon
+    if parted is not None:
+        apart = np.array(apart)
+        assert (apart > atol).mean() <= parted[0] and apart.max() <= parted[1], apart
     assert ds.replay.graphs, "the step was never replayed from a graph"
 
 
@@ -142,10 +162,32 @@ def test_invalid_actions_resets_and_the_horizon():
     assert r.done.numpy().tolist() == [1, 0] and r.success.numpy().tolist() == [0, 0]
 
 
+def test_ee_delta_moves_its_commanded_pose_on_the_device():
+    """ee_delta's commanded tool poses live on the device: a reset reads the host controller's, a delta moves them
+    (as the host's ee_targets: the host controller stepped alike agrees), a NaN action leaves them and the targets
+    as they were."""
+    ds = DeviceStep(_batch("pick_cube", 2, controller="ee_delta").physics)
+    ref = _batch("pick_cube", 2, controller="ee_delta")
+    ref.reset({0: 1, 1: 2})
+    ds.reset({0: 1, 1: 2})
+    start = ds.controller.pos.numpy().copy()
+    np.testing.assert_allclose(start[:, 0], [w.controller.internal_state()[0][:3] for w in ref.worlds], atol=1e-6)
+    act = np.zeros((2, 7), np.float32)
+    act[:, 6] = 1.0
+    act[:, 0] = 0.02
+    act[1, 3] = np.nan
+    targets = ds.targets.numpy().copy()
+    r = ds.step(act)
+    ref.step({0: act[0]})
+    moved = ds.controller.pos.numpy()
+    np.testing.assert_allclose(moved[0, 0], ref.worlds[0].controller.internal_state()[0][:3], atol=1e-5)
+    assert abs(moved[0, 0, 0] - start[0, 0, 0] - 0.02) < 1e-6  # the measured pose sat within max_lag: no pull back
+    np.testing.assert_array_equal(moved[1], start[1])
+    np.testing.assert_array_equal(ds.targets.numpy()[1], targets[1])
+    assert r.invalid.numpy().tolist() == [0, 1]
+
+
 def test_what_device_steps_refuse():
-    with pytest.raises(ValueError, match="joint controller; these worlds run 'ee_abs'"):
-        DeviceStep(TwinBatch("pick_cube", 1, backend="mjwarp", device="cpu", render=False,
-                             controller="ee_abs").physics)
     ds = DeviceStep(_batch("pick_cube", 2).physics)
     with pytest.raises(ValueError, match=r"actions of shape \(2, 7\), expected \(2, 8\)"):
         ds.step(np.zeros((2, 7), np.float32))

@@ -31,6 +31,7 @@ def test_device_checks_on_the_gpu_agree_with_the_host_task(task):
     assert_checks_agree(task, device="cuda")
 
 
-@pytest.mark.parametrize("task", ["pick_cube", "push_buttons"])
-def test_device_step_on_the_gpu_matches_the_batch_step(task):
-    assert_step_matches(task, device="cuda")
+@pytest.mark.parametrize(("task", "controller"), [("pick_cube", "joint"), ("push_buttons", "joint"),
+                                                  ("pick_cube", "ee_abs"), ("pick_cube", "ee_delta")])
+def test_device_step_on_the_gpu_matches_the_batch_step(task, controller):
+    assert_step_matches(task, device="cuda", controller=controller)

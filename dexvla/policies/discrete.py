@@ -4,7 +4,12 @@ one after another after the prompt, in one of two ways (``action_tokenizer``):
 - ``bins``: every action dim of every step is one of ``n_bins`` tokens. Normalized actions (quantile statistics
   put q01..q99 at -1..1) are clipped to [-1, 1] and cut into ``n_bins`` equal bins; a token decodes to its bin's
   centre, so a round trip is exact to half a bin (1 / n_bins). The chunk is ``horizon * action_dim`` tokens,
-  step-major; padded dims and steps carry no loss.
+  step-major; padded dims and steps carry no loss. ``bins_order`` says which step comes first: ``forward`` (step 0,
+  as RT-2 and OpenVLA) or ``reverse`` (the chunk's last step, then back to step 0). Relative chunks start near 0
+  and spread out along the chunk, each step's action close to a multiple of the one before: in forward order the
+  first token says little and teacher forcing lets every later one copy its predecessor, so one early error grows
+  along the decoded chunk; in reverse order the first tokens carry the chunk's reach, and the steps back to the
+  current state shrink their errors.
 - ``fast``: the chunk's FAST tokens (:mod:`dexvla.models.fast`: DCT, rounding, a BPE vocabulary fitted on the
   training data) and an end token: a variable-length sequence of at most ``fast.max_tokens``, with the
   next-token loss on every token of it. Only real dims are encoded and padded steps hold the last real step, so
@@ -34,6 +39,7 @@ from .base import PolicyConfig, VLAPolicy, register_policy, with_readout
 from .loss import Batch, masked_action_loss
 
 ACTION_TOKENIZERS = ("bins", "fast")
+BINS_ORDERS = ("forward", "reverse")
 
 
 @dataclass
@@ -46,18 +52,23 @@ class DiscreteConfig(PolicyConfig):
             FAST sequence of at most fast.max_tokens and an end token; the vocabulary is fitted on the data once per
             training run and saved with the checkpoint as fast_tokenizer.json).
         fast: the FAST tokens' settings (dexvla.models.fast.FastConfig; used with action_tokenizer fast).
+        bins_order: the order of a chunk's steps among its bin tokens (action_tokenizer bins): forward (step 0
+            first) | reverse (the last step first, back to step 0).
     """
 
     horizon: int = 1
     n_bins: int = 256
     action_tokenizer: str = "bins"
     fast: FastConfig = field(default_factory=FastConfig)
+    bins_order: str = "forward"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.action_tokenizer not in ACTION_TOKENIZERS:
             raise ValueError(f"model.action_tokenizer must be one of {', '.join(ACTION_TOKENIZERS)}, "
                              f"got {self.action_tokenizer!r}")
+        if self.bins_order not in BINS_ORDERS:
+            raise ValueError(f"model.bins_order must be one of {', '.join(BINS_ORDERS)}, got {self.bins_order!r}")
         if self.n_bins < 2:
             raise ValueError(f"model.n_bins must be >= 2, got {self.n_bins}")
 
@@ -110,6 +121,10 @@ class DiscretePolicy(VLAPolicy):
         (None: none) added to every position first."""
         return token_logits(self.vlm, with_readout(hidden, spatial), self.token_start, self.n_tokens)
 
+    def _ordered(self, steps: torch.Tensor) -> torch.Tensor:
+        """[B, T, ...] per chunk step <-> in token order (``bins_order``; reversing twice is the identity)."""
+        return steps.flip(1) if self.cfg.bins_order == "reverse" else steps
+
     @property
     def zero_bin(self) -> int:
         """The bin of 0, what PadDims writes into padded dims."""
@@ -124,16 +139,16 @@ class DiscretePolicy(VLAPolicy):
         bins = encode_bins(actions, self.n_bins)
         if "action_dim_mask" in batch:  # padded dims read as 0, in training inputs as when decoding
             bins = torch.where(batch["action_dim_mask"].to(self.device)[:, None, :], bins, self.zero_bin)
-        bins = bins.reshape(b, t * d)
+        bins = self._ordered(bins).reshape(b, t * d)
         act_embeds = self.vlm.embed_tokens(bins + self.token_start)
         seq = torch.cat([embeds, act_embeds[:, :-1]], dim=1)
         full_mask = torch.cat([mask, torch.ones_like(bins[:, :-1], dtype=torch.bool)], dim=1)
         hidden = self.vlm(seq, full_mask)[:, mask.shape[1] - 1:]
         logits = self._bin_logits(hidden, spatial).float()
         ce = F.cross_entropy(logits.reshape(-1, self.n_bins), bins.reshape(-1), reduction="none")
-        loss = masked_action_loss(ce.reshape(b, t, d), batch)
+        loss = masked_action_loss(self._ordered(ce.reshape(b, t, d)), batch)
         with torch.no_grad():
-            acc = masked_action_loss((logits.argmax(-1) == bins).float().reshape(b, t, d), batch)
+            acc = masked_action_loss(self._ordered((logits.argmax(-1) == bins).float().reshape(b, t, d)), batch)
         return loss, {"token_acc": acc.detach()}
 
     def _fast_forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
@@ -170,7 +185,7 @@ class DiscretePolicy(VLAPolicy):
             pos = pos + 1
             hidden = self.vlm.decode_step(self.vlm.embed_tokens(tok + self.token_start)[:, None], mask, pos, cache)
         bins = torch.stack(out, dim=1).reshape(-1, self.cfg.horizon, self.cfg.action_dim)
-        return decode_bins(bins, self.n_bins)
+        return decode_bins(self._ordered(bins), self.n_bins)
 
     def _fast_predict(self, batch: Batch) -> torch.Tensor:
         """Greedy FAST tokens with the KV cache until every row gave its end token (or fast.max_tokens), decoded."""

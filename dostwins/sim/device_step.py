@@ -32,6 +32,7 @@ import numpy as np
 import warp as wp
 
 from ..tasks.device_checks import CheckInputs, DeviceCheck, contact_touch
+from .device_cameras import DeviceCameras
 from .device_controllers import DeviceController
 from .replay import GraphReplay
 
@@ -148,14 +149,18 @@ class DeviceStepResult:
     steps: Any  # (nworld,) int32: control steps since the world's reset
     done: Any  # (nworld,) int32: success, an invalid action, or the task's horizon reached
     invalid: Any  # (nworld,) int32: an action held NaN or inf since the reset (the world held its targets)
+    images: dict[str, Any] | None = None  # view -> (nworld, H, W, 3) uint8 with ``cameras`` (DeviceCameras)
 
 
 class DeviceStep:
-    def __init__(self, physics: WarpPhysics, horizon: int | None = None, graph: bool | None = None):
+    def __init__(self, physics: WarpPhysics, horizon: int | None = None, graph: bool | None = None,
+                 cameras: DeviceCameras | None = None):
         """Control steps of every world of ``physics`` (a :class:`WarpPhysics` whose worlds run the ``joint``,
         ``ee_abs`` or ``ee_delta`` controller and a task with a device check). ``horizon``: control steps after which
         a world is done (default the task's; an evaluation's cap on episode length). ``graph``: capture the step as
-        one graph and replay it (default: as the physics does; Warp captures on its CPU device too)."""
+        one graph and replay it (default: as the physics does; Warp captures on its CPU device too). ``cameras``:
+        the worlds' images rendered on the device after every reset and step (:class:`DeviceCameras`; launched
+        after the step's graph: the ray tracer's BVH refit is not captured)."""
         env = physics.worlds[0]
         self.physics = physics
         self.controller = DeviceController(physics)
@@ -175,6 +180,9 @@ class DeviceStep:
             self.steps = wp.zeros(n, dtype=int)
             self.done = wp.zeros(n, dtype=int)
             self.invalid = wp.zeros(n, dtype=int)
+        self.cameras = cameras
+        if cameras is not None and cameras.physics is not physics:
+            raise ValueError("DeviceStep: the cameras render another physics' worlds")
         self.result = DeviceStepResult(self.state, self.judge.success, self.judge.progress, self.steps, self.done,
                                        self.invalid)
 
@@ -208,6 +216,7 @@ class DeviceStep:
         with wp.ScopedDevice(p.device):
             self.judge.launch()
             self.controller.launch_state(self.state)
+        self._render()
         return self.result
 
     def step(self, actions: Any) -> DeviceStepResult:  # noqa: ANN401 - a warp array, torch tensor or numpy array
@@ -223,7 +232,12 @@ class DeviceStep:
         with wp.ScopedDevice(p.device):
             wp.copy(self.actions, src)
         self.replay.run("step", self._launch_step)
+        self._render()
         return self.result
+
+    def _render(self) -> None:
+        if self.cameras is not None:
+            self.result.images = self.cameras.render()
 
     def _launch_step(self) -> None:
         p = self.physics

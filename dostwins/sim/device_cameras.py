@@ -1,0 +1,107 @@
+"""The policy cameras of every world of a ``mjwarp`` batch, rendered on its device: images that never leave it.
+
+    cams = DeviceCameras(batch.physics)          # the worlds' views (TwinEnv.views), their sizes
+    cams.render()                                # launches: camera and light poses, BVH refit, ray tracing, unpack
+    cams.images["wrist"]                         # warp array (nworld, H, W, 3) uint8 on the device
+    cams.torch()                                 # the same as torch tensors (zero copy)
+
+The renderer is MuJoCo Warp's batch ray tracer (``create_render_context`` / ``refit_bvh`` / ``render``) on the
+batch's model, whose layout fields (colours, lights, cameras, fixtures) are per world, so each world's image shows
+its own episode. It draws what MuJoCo's OpenGL renderer draws for a ``mesh``-mode camera (the geom groups it shows,
+textures, lights; measured on pick_cube at 96x96: 43.7 dB PSNR for the front camera, 35.7 dB for the wrist's,
+tests/dostwins/sim/test_device_cameras.py). Cameras in ``splat`` or ``hybrid`` mode, with an appearance
+calibration's colour transform, or with a background photo are rendered on the host (refused here with one line).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import warp as wp
+
+if TYPE_CHECKING:
+    from .mjwarp import WarpPhysics
+
+GEOM_GROUPS = (0, 1, 2)  # the geom groups MuJoCo's renderer shows by default (the scenes' visual geoms)
+
+
+@wp.kernel
+def unpack_rgb8(
+    # Render:
+    packed_in: wp.array2d[wp.uint32],
+    adr: int,
+    # Out:
+    rgb_out: wp.array4d[wp.uint8],
+) -> None:
+    # the ray tracer's packed pixels (one uint32 per pixel: b in bits 0-7, g 8-15, r 16-23) of one camera as
+    # (world, row, column, channel) uint8
+    w, y, x = wp.tid()
+    v = packed_in[w, adr + y * rgb_out.shape[2] + x]
+    rgb_out[w, y, x, 0] = wp.uint8((v >> wp.uint32(16)) & wp.uint32(0xFF))
+    rgb_out[w, y, x, 1] = wp.uint8((v >> wp.uint32(8)) & wp.uint32(0xFF))
+    rgb_out[w, y, x, 2] = wp.uint8(v & wp.uint32(0xFF))
+
+
+class DeviceCameras:
+    def __init__(self, physics: WarpPhysics, views: tuple[str, ...] | None = None):
+        """The cameras of ``views`` (default: every view of the worlds, ``TwinEnv.views``) for every world of
+        ``physics``, at the views' sizes. A ValueError names a camera the device does not render."""
+        import mujoco_warp as mjw
+
+        self._mjw = mjw
+        self.physics = physics
+        env = physics.worlds[0]
+        scene = env.scene
+        names = tuple(env.views) if views is None else tuple(views)
+        unknown = [v for v in names if v not in env.views]
+        if unknown:
+            raise ValueError(f"DeviceCameras: no view {unknown[0]!r} in these worlds (views: {', '.join(env.views)})")
+        declared = {c.name: c for c in scene.spec.cameras}
+        calibrated = scene.appearance.cameras if scene.appearance is not None else {}
+        for v in names:
+            cam = env.views[v][0]
+            spec = declared.get(cam)
+            mode = spec.mode if spec is not None else "mesh"
+            if mode != "mesh":
+                raise ValueError(f"DeviceCameras: camera {cam!r} renders in {mode!r} mode; the device renders mesh "
+                                 "cameras (render it on the host: TwinBatch with render=True)")
+            if spec is not None and spec.background is not None:
+                raise ValueError(f"DeviceCameras: camera {cam!r} has a background photo (composited on the host)")
+            if cam in calibrated:
+                raise ValueError(f"DeviceCameras: camera {cam!r} has an appearance colour transform (applied on "
+                                 "the host)")
+        self.views = names
+        m = env.model
+        self.cameras = [m.camera(env.views[v][0]).id for v in names]
+        self.sizes = {v: env.views[v][1] for v in names}
+        n, dev = physics.nworld, physics.device
+        with wp.ScopedDevice(dev):
+            self.context = mjw.create_render_context(
+                m, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in names],
+                render_rgb=True, render_depth=False, cam_active=self.cameras, enabled_geom_groups=list(GEOM_GROUPS))
+            self.images = {v: wp.zeros((n, self.sizes[v].height, self.sizes[v].width, 3), dtype=wp.uint8)
+                           for v in names}
+        self._adr = [int(a) for a in self.context.rgb_adr.numpy()]
+
+    def render(self) -> dict[str, Any]:
+        """Every world's cameras at the device's current state into :attr:`images` (view -> (nworld, H, W, 3)
+        uint8 warp arrays, overwritten by the next call). Launches only."""
+        p, mjw, rc = self.physics, self._mjw, self.context
+        with wp.ScopedDevice(p.device):
+            mjw.kinematics(p.m, p.d)
+            mjw.camlight(p.m, p.d)
+            mjw.refit_bvh(p.m, p.d, rc)
+            mjw.render(p.m, p.d, rc)
+            for i, v in enumerate(self.views):
+                out = self.images[v]
+                wp.launch(unpack_rgb8, dim=out.shape[:3], inputs=[rc.rgb_data, self._adr[i]], outputs=[out])
+        return self.images
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        """:attr:`images` copied to the host (for checks and videos)."""
+        return {v: a.numpy() for v, a in self.images.items()}
+
+    def torch(self) -> dict[str, Any]:
+        """:attr:`images` as torch uint8 tensors on the device, sharing the memory (no copy)."""
+        return {v: wp.to_torch(a) for v, a in self.images.items()}

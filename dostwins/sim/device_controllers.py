@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import warp as wp
 
-from .device_ik import DeviceIK, _qmat, _qmul, _so3_log
+from .device_ik import DeviceIK, _conj, _qmat, _qmul, _so3_log
 
 if TYPE_CHECKING:
     from .mjwarp import WarpPhysics
@@ -75,6 +75,21 @@ def _opening(
 
 
 @wp.func
+def _arm_part(
+    lo: wp.array[float],
+    hi: wp.array[float],
+    action_in: wp.array2d[float],
+    w: int,
+    o: int,
+) -> wp.types.vector(length=6, dtype=float):
+    # an ee action's arm part (x, y, z and three angles from action dim o), clipped to the bounds
+    c = wp.vector(dtype=float, length=6)
+    for i in range(6):
+        c[i] = wp.clamp(action_in[w, o + i], lo[o + i], hi[o + i])
+    return c
+
+
+@wp.func
 def _axis_turn(axis: int, angle: float) -> wp.quat:
     s = wp.sin(0.5 * angle)
     if axis == 0:
@@ -107,11 +122,6 @@ def _rotvec_quat(v: wp.vec3) -> wp.quat:
         return wp.quat(1.0, 0.0, 0.0, 0.0)
     s = wp.sin(0.5 * a) / a
     return wp.quat(wp.cos(0.5 * a), v[0] * s, v[1] * s, v[2] * s)
-
-
-@wp.func
-def _conj(q: wp.quat) -> wp.quat:
-    return wp.quat(q[0], -q[1], -q[2], -q[3])
 
 
 @wp.func
@@ -179,10 +189,7 @@ def ee_abs_poses(
     if bad_out[w] != 0:
         return
     for a in range(arm_start.shape[0]):
-        o = arm_start[a]
-        c = wp.vector(dtype=float, length=6)
-        for i in range(6):
-            c[i] = wp.clamp(action_in[w, o + i], lo[o + i], hi[o + i])
+        c = _arm_part(lo, hi, action_in, w, arm_start[a])
         pos_out[w, a] = wp.vec3(c[0], c[1], c[2])
         quat_out[w, a] = _qmul(ref_quat[a], _euler_quat(c[3], c[4], c[5]))
     _grips(lo, hi, grip_dim, grip_closed, grip_open, action_in, targets_out, w)
@@ -230,10 +237,7 @@ def ee_delta_poses(
         t = wp.length(turn)
         if t > max_lag_turn:
             quat = _qmul(_rotvec_quat(turn * (max_lag_turn / t)), mq)
-        o = arm_start[a]
-        c = wp.vector(dtype=float, length=6)
-        for i in range(6):
-            c[i] = wp.clamp(action_in[w, o + i], lo[o + i], hi[o + i])
+        c = _arm_part(lo, hi, action_in, w, arm_start[a])
         ref = ref_quat[a]
         turn_base = _qmul(_qmul(ref, _rotvec_quat(wp.vec3(c[3], c[4], c[5]))), _conj(ref))
         cmd_pos_out[w, a] = pos + wp.vec3(c[0], c[1], c[2])

@@ -59,6 +59,11 @@ def _qmul(a: wp.quat, b: wp.quat) -> wp.quat:
 
 
 @wp.func
+def _conj(q: wp.quat) -> wp.quat:
+    return wp.quat(q[0], -q[1], -q[2], -q[3])
+
+
+@wp.func
 def _qmat(q: wp.quat) -> wp.mat33:
     # the rotation matrix of a unit quaternion (w, x, y, z)
     w = q[0]
@@ -333,8 +338,8 @@ def ik_iterate(
     for a in range(site.shape[0]):  # the frame tasks: weighted errors and Jacobians
         qf = site_xquat_in[w, site[a]]
         RfT = wp.transpose(_qmat(qf))
-        qc = wp.quat(qf[0], -qf[1], -qf[2], -qf[3])
-        lin, ang = _se3_log(_qmul(qc, target_quat_in[w, a]), RfT @ (target_pos_in[w, a] - site_xpos_in[w, site[a]]))
+        lin, ang = _se3_log(_qmul(_conj(qf), target_quat_in[w, a]),
+                            RfT @ (target_pos_in[w, a] - site_xpos_in[w, site[a]]))
         if wp.length(lin) >= tol_pos or wp.length(ang) >= tol_rot:
             near = 0
         J = wp.identity(3, dtype=float)

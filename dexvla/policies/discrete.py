@@ -17,8 +17,9 @@ one after another after the prompt, in one of two ways (``action_tokenizer``):
   came, which always gives a chunk.
 
 Logits are taken over the action tokens only, and decoding is greedy with a KV cache. With ``readout_views``
-(dexvla.policies.base) a spatial readout of the image tokens is added to the hidden state each action token's
-logits are read from.
+(dexvla.policies.base) a spatial readout of the image tokens is added to the input of every position an action
+token is predicted at (the prompt's last token and each action token fed back), so the LLM's layers carry it to
+each token as they do the tokens before, and to the hidden state the logits are read from.
 """
 
 from __future__ import annotations
@@ -121,6 +122,15 @@ class DiscretePolicy(VLAPolicy):
         (None: none) added to every position first."""
         return token_logits(self.vlm, with_readout(hidden, spatial), self.token_start, self.n_tokens)
 
+    @staticmethod
+    def _action_inputs(prompt: torch.Tensor, actions: torch.Tensor | None, spatial: torch.Tensor | None
+                       ) -> torch.Tensor:
+        """The input embeddings [B, L + A, H] of the prompt [B, L, H] then the action tokens fed back [B, A, H]
+        (None: none yet), the spatial readout (None: none) added to every position an action token is predicted
+        at: the prompt's last and every action token's."""
+        tail = prompt[:, -1:] if actions is None else torch.cat([prompt[:, -1:], actions], dim=1)
+        return torch.cat([prompt[:, :-1], with_readout(tail, spatial)], dim=1)
+
     def _ordered(self, steps: torch.Tensor) -> torch.Tensor:
         """[B, T, ...] per chunk step <-> in token order (``bins_order``; reversing twice is the identity)."""
         return steps.flip(1) if self.cfg.bins_order == "reverse" else steps
@@ -141,7 +151,7 @@ class DiscretePolicy(VLAPolicy):
             bins = torch.where(batch["action_dim_mask"].to(self.device)[:, None, :], bins, self.zero_bin)
         bins = self._ordered(bins).reshape(b, t * d)
         act_embeds = self.vlm.embed_tokens(bins + self.token_start)
-        seq = torch.cat([embeds, act_embeds[:, :-1]], dim=1)
+        seq = self._action_inputs(embeds, act_embeds[:, :-1], spatial)
         full_mask = torch.cat([mask, torch.ones_like(bins[:, :-1], dtype=torch.bool)], dim=1)
         hidden = self.vlm(seq, full_mask)[:, mask.shape[1] - 1:]
         logits = self._bin_logits(hidden, spatial).float()
@@ -157,7 +167,7 @@ class DiscretePolicy(VLAPolicy):
         targets = fast_targets(self.fast, batch, self.cfg.fast.max_tokens).to(self.device)
         inputs = self.vlm.embed_tokens(targets[:, :-1].clamp(min=0) + self.token_start)
         # after a row's end its inputs are filler: causal attention keeps them out of every real target's context
-        seq = torch.cat([embeds, inputs], dim=1)
+        seq = self._action_inputs(embeds, inputs, spatial)
         full_mask = torch.cat([mask, torch.ones(targets[:, :-1].shape, dtype=torch.bool, device=self.device)], dim=1)
         hidden = self.vlm(seq, full_mask)[:, mask.shape[1] - 1:]
         loss, acc = fast_loss(self._bin_logits(hidden, spatial), targets)
@@ -170,7 +180,7 @@ class DiscretePolicy(VLAPolicy):
             return self._fast_predict(batch)
         embeds, mask, spatial = self.prefix(batch)
         cache = new_cache(self.vlm.llm.config)
-        hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
+        hidden = self.vlm(self._action_inputs(embeds, None, spatial), mask, cache=cache)[:, -1:]
         pos = positions(mask)[:, -1:]
         out = []
         dims = batch["action_dim_mask"].to(self.device) if "action_dim_mask" in batch else None
@@ -183,7 +193,8 @@ class DiscretePolicy(VLAPolicy):
                 break
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
             pos = pos + 1
-            hidden = self.vlm.decode_step(self.vlm.embed_tokens(tok + self.token_start)[:, None], mask, pos, cache)
+            step = with_readout(self.vlm.embed_tokens(tok + self.token_start)[:, None], spatial)
+            hidden = self.vlm.decode_step(step, mask, pos, cache)
         bins = torch.stack(out, dim=1).reshape(-1, self.cfg.horizon, self.cfg.action_dim)
         return decode_bins(self._ordered(bins), self.n_bins)
 
@@ -191,7 +202,7 @@ class DiscretePolicy(VLAPolicy):
         """Greedy FAST tokens with the KV cache until every row gave its end token (or fast.max_tokens), decoded."""
         embeds, mask, spatial = self.prefix(batch)
         cache = new_cache(self.vlm.llm.config)
-        hidden = self.vlm(embeds, mask, cache=cache)[:, -1:]
+        hidden = self.vlm(self._action_inputs(embeds, None, spatial), mask, cache=cache)[:, -1:]
         pos = positions(mask)[:, -1:]
         end = self.fast.end_id
         done = torch.zeros(mask.shape[0], dtype=torch.bool, device=self.device)
@@ -204,6 +215,7 @@ class DiscretePolicy(VLAPolicy):
                 break
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
             pos = pos + 1
-            hidden = self.vlm.decode_step(self.vlm.embed_tokens(tok + self.token_start)[:, None], mask, pos, cache)
+            step = with_readout(self.vlm.embed_tokens(tok + self.token_start)[:, None], spatial)
+            hidden = self.vlm.decode_step(step, mask, pos, cache)
         dims = batch.get("action_dim_mask")
         return decode_fast(self.fast, torch.stack(out, dim=1), dims, self.cfg.action_dim).to(self.device)

@@ -369,6 +369,10 @@ def _add_backend_args(q: argparse.ArgumentParser, what: str) -> None:
                         f"hundreds to thousands)")
     q.add_argument("--sim-device", help="Warp device of the mjwarp backend: cuda, cuda:1 or cpu (default: cuda "
                                         "when Warp sees a GPU, else cpu)")
+    q.add_argument("--cameras-on-device", action="store_true",
+                   help="with mjwarp: render every world's views in one call on the simulation device (MuJoCo Warp's "
+                        "ray tracer; mesh cameras without colour calibration or background photo), copied to the host, "
+                        "instead of MuJoCo's OpenGL world by world")
 
 
 def _add_ray_args(q: argparse.ArgumentParser) -> None:
@@ -409,7 +413,8 @@ def _collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=_size(args.size) if args.size else None,
                         record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode,
-                        backend=args.backend, worlds=args.worlds, device=args.sim_device)
+                        backend=args.backend, worlds=args.worlds, device=args.sim_device,
+                        cameras_on_device=args.cameras_on_device)
     rrd = None if args.rrd is None else (Path(args.rrd) if args.rrd else args.out / "rrd")
     rep = collect(cfg, args.out, workers=args.workers, progress=True, rrd=rrd,  # a bar on a terminal, else log lines
                   ray=args.ray, ray_cpus=args.ray_cpus)
@@ -526,7 +531,7 @@ def _eval(args: argparse.Namespace) -> int:
                      connect_timeout=args.connect_timeout, video=not args.no_video, controller=args.controller,
                      max_steps=args.max_steps, token=args.token, render_mode=args.render_mode,
                      backend=args.backend, worlds=args.worlds, sim_device=args.sim_device,
-                     ray=args.ray, ray_cpus=args.ray_cpus)
+                     cameras_on_device=args.cameras_on_device, ray=args.ray, ray_cpus=args.ray_cpus)
     if len(targets) == 1:
         cfg.rrd = None if args.rrd is None else str(rrd or out / "rrd")
         return _eval_one(args, args.submission, out, cfg, n if pooled else 0, gpus)

@@ -67,6 +67,7 @@ class CollectConfig:
     backend: str = "mujoco"  # physics: mujoco (MuJoCo C, one twin per worker) | mjwarp (dostwins.sim, batched)
     worlds: int = 1  # twins stepped together in one batch (with backend mjwarp; mujoco runs a batch too)
     device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
+    cameras_on_device: bool = False  # mjwarp: every world's views ray traced on the device (mesh cameras)
 
     def __post_init__(self) -> None:
         from .sim.options import check_backend
@@ -74,6 +75,9 @@ class CollectConfig:
         as_image_size(self.image_size, "CollectConfig.image_size")
         controller_class(self.controller)
         check_backend(self.backend, self.worlds, "CollectConfig")
+        if self.cameras_on_device and self.backend != "mjwarp":
+            raise ValueError(f"CollectConfig.cameras_on_device renders the mjwarp backend's worlds, not "
+                             f"{self.backend!r}'s")
 
 
 @dataclass
@@ -128,7 +132,8 @@ def env_dataset_meta(env: Any, cfg: CollectConfig) -> DatasetMeta:
                            "seed": cfg.seed, "record_sim": cfg.record_sim,
                            **({"scene_file": cfg.scene} if cfg.scene else {}),
                            **({"render_mode": cfg.render_mode} if cfg.render_mode else {}),
-                           **({"backend": cfg.backend} if cfg.backend != "mujoco" else {})},
+                           **({"backend": cfg.backend} if cfg.backend != "mujoco" else {}),
+                           **({"cameras": "device"} if cfg.cameras_on_device else {})},
                "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 
@@ -263,7 +268,7 @@ def run_batched(cfg: CollectConfig, todo: list[int], workdir: str, rrd: str | No
 
     batch = TwinBatch(cfg.task, min(cfg.worlds, len(todo)), backend=cfg.backend, device=cfg.device,
                       robot=cfg.robot, controller=cfg.controller, views=cfg.views, image_size=cfg.image_size,
-                      scene=cfg.scene, render_mode=cfg.render_mode)
+                      scene=cfg.scene, render_mode=cfg.render_mode, cameras_on_device=cfg.cameras_on_device)
     experts = ExpertBatch(batch.worlds)
     queue, running = list(todo), {}
     try:

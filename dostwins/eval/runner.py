@@ -86,6 +86,7 @@ class EvalConfig:
     backend: str = "mujoco"  # physics: mujoco (MuJoCo C) | mjwarp (dostwins.sim: `worlds` twins in one batch)
     worlds: int = 1  # episodes stepped together per batch (> 1, or backend mjwarp: the batched path)
     sim_device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
+    cameras_on_device: bool = False  # mjwarp: every world's views ray traced on the device (mesh cameras)
     ray: str | None = None  # episodes as Ray tasks (dostwins.ray_fanout): "" a local Ray instance, else its address
     ray_cpus: int | None = None  # the local Ray instance's CPUs, i.e. episodes at a time (default: this machine's)
 
@@ -93,6 +94,9 @@ class EvalConfig:
         from ..sim.options import check_backend
 
         check_backend(self.backend, self.worlds, "EvalConfig")
+        if self.cameras_on_device and self.backend != "mjwarp":
+            raise ValueError(f"EvalConfig.cameras_on_device renders the mjwarp backend's worlds, not "
+                             f"{self.backend!r}'s")
         if self.ray is not None and (self.workers > 1 or self.worlds > 1 or self.backend != "mujoco"):
             raise ValueError(f"EvalConfig.ray with workers {self.workers}, worlds {self.worlds} on {self.backend}: "
                              f"on Ray every episode is a task with a twin of its own; use ray, workers or worlds")
@@ -368,7 +372,8 @@ def evaluate(submission: str | ServerProcess | ServerPool | InProcessPolicy, out
     meta = {"suite": suite.name, "episodes": [e.key for e in episodes], "policy": asdict(info),
             "twin": setup.to_json(), "scheme": cfg.scheme, "replan": cfg.replan, "max_steps": cfg.max_steps,
             "submission": server.identity if server else local.identity if local else str(submission),
-            "backend": {"name": cfg.backend, "worlds": cfg.worlds, **({"in_process": True} if local else {})}}
+            "backend": {"name": cfg.backend, "worlds": cfg.worlds, **({"in_process": True} if local else {}),
+                        **({"cameras": "device"} if cfg.cameras_on_device else {})}}
     out.mkdir(parents=True, exist_ok=True)
     _check_same_evaluation(out, meta)
     log.info("%s: %d episodes, %d to run (%d done)", suite.name, len(episodes), len(todo), len(episodes) - len(todo))
@@ -529,7 +534,8 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
     for (task, robot, scene), eps in groups.items():
         batch = TwinBatch(task, min(cfg.worlds, len(eps)), backend=cfg.backend, device=cfg.sim_device, robot=robot,
                           controller=setup.controller, views=setup.views, image_size=setup.size,
-                          scene=scene or None, render_mode=setup.render_mode)
+                          scene=scene or None, render_mode=setup.render_mode,
+                          cameras_on_device=cfg.cameras_on_device)
         queue, running, starting = list(eps), {}, {}
         try:
             with ThreadPoolExecutor(min(32, batch.nworld)) as pool:

@@ -45,12 +45,17 @@ def make_physics(backend: str, worlds: list[TwinEnv], device: str | None = None)
 
 class TwinBatch:
     def __init__(self, task: str, worlds: int, backend: str = DEFAULT_BACKEND, device: str | None = None,
-                 render: bool = True, **env_kwargs: Any):
+                 render: bool = True, cameras_on_device: bool = False, **env_kwargs: Any):
         """``worlds`` twins of ``task`` built with ``env_kwargs`` (those of :class:`TwinEnv`: robot, controller,
         views, image_size, calibration, depth, scene, render_mode, render_device). ``calibration`` may be a list
         of one controller calibration file per world: each world then has its own drive (gains, damping,
-        armature, friction, delay)."""
+        armature, friction, delay). ``cameras_on_device`` (mjwarp): every world's views rendered in one call on the
+        simulation device (:class:`~dostwins.sim.device_cameras.DeviceCameras`, MuJoCo Warp's ray tracer; mesh
+        cameras) and copied to the host for the observations, instead of MuJoCo's OpenGL world by world."""
         check_backend(backend, worlds, "TwinBatch")
+        if cameras_on_device and (backend != "mjwarp" or not render or env_kwargs.get("depth")):
+            raise ValueError(f"TwinBatch.cameras_on_device renders the mjwarp backend's worlds' images (not depth): "
+                             f"backend {backend!r}, render {render}, depth {bool(env_kwargs.get('depth'))}")
         cal = env_kwargs.get("calibration")
         if isinstance(cal, (list, tuple)):  # one calibration file per world (a drive per world)
             if len(cal) != worlds:
@@ -61,7 +66,7 @@ class TwinBatch:
             proto = TwinEnv(task, render=False, **env_kwargs)
             self.worlds: list[TwinEnv] = [proto] + [copy.deepcopy(proto) for _ in range(worlds - 1)]
         # one renderer for all worlds: each world's layout is copied into its model before drawing
-        self.viewer = TwinEnv(task, render=True, **env_kwargs) if render else None
+        self.viewer = TwinEnv(task, render=True, **env_kwargs) if render and not cameras_on_device else None
         if self.viewer is not None:
             for w in self.worlds:
                 w.depth = self.viewer.depth
@@ -74,6 +79,12 @@ class TwinBatch:
         if backend == "mjwarp" and worlds > 1 and hasattr(ctl, "ee_targets") and supports(ctl.ik):
             self.ik = BatchedIK([w.controller.ik for w in self.worlds])
         self.failed: dict[int, Exception] = {}  # world -> its exception in the last reset or step (isolate=True)
+        self.cameras = None
+        self._images: dict[str, np.ndarray] = {}  # view -> (worlds, H, W, 3): the device's last render, on the host
+        if cameras_on_device:
+            from .device_cameras import DeviceCameras
+
+            self.cameras = DeviceCameras(self.physics)
 
     @property
     def nworld(self) -> int:
@@ -81,6 +92,10 @@ class TwinBatch:
 
     def observation(self, i: int) -> dict[str, Any]:
         w = self.worlds[i]
+        if self.cameras is not None:
+            obs = w.observation()
+            obs["images"] = {v: a[i] for v, a in self._images.items()}
+            return obs
         if self.viewer is None:
             return w.observation()
         copy_layout(w.model, self.viewer.model)
@@ -97,6 +112,7 @@ class TwinBatch:
                 ok.append(i)
         if ok:
             self.physics.load(ok)
+            self._render()
         obs = {i: o for i in ok if (o := self._guard(i, self.observation, i)) is not None}
         self._raise_unless(isolate)
         return obs
@@ -117,6 +133,8 @@ class TwinBatch:
                 self.physics.sync(ids)
                 if first.task.sample_hz:
                     ids = [i for i in ids if self._guard(i, self.worlds[i].task.on_sample, self.worlds[i])]
+        if ids:
+            self._render()
         out = {}
         for i in ids:
             end = self._guard(i, self.worlds[i].end_step, observe=False)
@@ -126,6 +144,12 @@ class TwinBatch:
                 out[i] = (obs, reward, terminated, truncated, info)
         self._raise_unless(isolate)
         return out
+
+    def _render(self) -> None:
+        """With cameras on the device: every world's views at the device's state, one copy to the host."""
+        if self.cameras is not None:
+            self.cameras.render()
+            self._images = self.cameras.numpy()
 
     def _begin(self, actions: Mapping[int, np.ndarray]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Each world's (arm joint targets, gripper controls) for its action, kept as its ``last_targets``: each

@@ -101,6 +101,20 @@ def test_collect_cli_on_mjwarp_on_the_cpu(tmp_path, capsys):
     assert len(_episodes(out)) == 2
     assert dostwins_main(args) == 0  # resumed: nothing left to do
     assert "0 episodes written, 0 failed (dropped), 2 already done" in capsys.readouterr().out.splitlines()[-1]
+    # the views ray traced on the device: the same episodes, frames as the host's OpenGL drew them (mp4 both)
+    dev = tmp_path / "warp_cams"
+    assert dostwins_main([*args[:-1], str(dev), "--cameras-on-device"]) == 0
+    assert json.loads((dev / "meta.json").read_text())["collect"]["cameras"] == "device"
+    a, b = DexdataReader(out), DexdataReader(dev)
+    for i in range(2):
+        np.testing.assert_array_equal(a.table(i).action, b.table(i).action)
+        for key, img in a.images(i, 5).items():
+            mse = ((img.astype(np.float64) - b.images(i, 5)[key].astype(np.float64)) ** 2).mean()
+            assert 10 * np.log10(255 ** 2 / mse) > 24, (i, key)  # 32x32 frames through the video codec
+    assert dostwins_main(["collect", "--task", "pick_cube", "--cameras-on-device", "--out", str(tmp_path / "z")]) == 2
+    assert "cameras_on_device renders the mjwarp backend's worlds, not 'mujoco''s" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="EvalConfig.cameras_on_device renders the mjwarp backend's worlds"):
+        EvalConfig(cameras_on_device=True)
     with pytest.raises(SystemExit) as e:
         dostwins_main(["collect", "--task", "pick_cube", "--backend", "bullet", "--out", str(tmp_path / "x")])
     assert e.value.code == 2 and "invalid choice: 'bullet'" in capsys.readouterr().err

@@ -86,3 +86,32 @@ def test_device_step_renders_its_worlds_after_every_step():
     finally:
         ref.close()
         dev.close()
+
+
+def test_a_batch_observes_with_its_cameras_on_the_device():
+    """TwinBatch(cameras_on_device=True): the observations' images come from one device render of every world
+    (copied to the host), as the host renderer's of the same worlds; refused off mjwarp and for depth."""
+    ref = TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", controller="joint")
+    dev = TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", controller="joint", cameras_on_device=True)
+    try:
+        assert dev.viewer is None and dev.cameras is not None
+        want, got = ref.reset({0: 5, 1: 6}), dev.reset({0: 5, 1: 6})
+        ex = ExpertBatch(ref.worlds)
+        for w in (0, 1):
+            ex.begin(w)
+        for _ in range(3):
+            for w in (0, 1):
+                np.testing.assert_array_equal(got[w]["state"], want[w]["state"])
+                assert set(got[w]["images"]) == set(want[w]["images"])
+                for v, img in got[w]["images"].items():
+                    assert img.dtype == np.uint8 and _psnr(img, want[w]["images"][v]) > 30, (w, v)
+            actions, _ = ex.act([0, 1])
+            want = {w: o[0] for w, o in ref.step(actions).items()}
+            got = {w: o[0] for w, o in dev.step(actions).items()}
+    finally:
+        ref.close()
+        dev.close()
+    with pytest.raises(ValueError, match="cameras_on_device renders the mjwarp backend's worlds' images"):
+        TwinBatch("pick_cube", 2, backend="mujoco", cameras_on_device=True)
+    with pytest.raises(ValueError, match="depth True"):
+        TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", cameras_on_device=True, depth=True)

@@ -3,22 +3,39 @@
     dostwins collect --task pick_cube --controller ee_abs --episodes 50 --size 96 96 --workers 2 \\
         --out data/pick_cube_abs
     python examples/discrete_pick_cube_exp.py --task train
+    dostwins eval runs/discrete_pick_cube/checkpoint-00002000 --suite demo --workers 2
 
-Each of the 16 padded action dims of each of the 4 chunk steps is one of 256 reserved tokens.
+Each of the 16 padded action dims of each of the 8 chunk steps is one of 256 reserved tokens, decoded greedily one
+after another, the chunk's last step first (``model.bins_order=reverse``).
+
+The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md, "The discrete policy"): a
+spatial readout of every view the data gives (``model.readout_views=-1``), which the discrete policy adds to the
+input of every position an action token is predicted at; 8-step chunks relative to the current state
+(``action.mode=relative``, ``model.horizon=8``) decoded from their last step back
+(``model.bins_order=reverse``); colour jitter without crop and an EMA of the weights, as OFT's recipe. In step
+order (step 0 first, as RT-2 and OpenVLA) a relative chunk's first tokens are near 0 and teacher forcing lets every
+later token copy the one before, so the policy never learned where the cube is and one early error grew along the
+chunk: 0/20 after 2000 steps, 1/20 after 4000 (60 demos, wrist view), where these defaults gave 15/20 after 2000.
 """
 
 from dataclasses import dataclass, field
 
+from dexvla.config import ActionConfig, AugmentConfig
 from dexvla.exp import DataConfig, DiscreteConfig, DiscreteExp, OptimizerConfig, TrainerConfig, VLMConfig
 
 
 @dataclass
 class PickCubeDiscreteExp(DiscreteExp):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        output_dir="runs/discrete_pick_cube", max_steps=2000, batch_size=16, save_every=500, log_every=20))
+        output_dir="runs/discrete_pick_cube", max_steps=2000, batch_size=16, save_every=500, log_every=20,
+        ema_decay=0.999))
     optimizer: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=1e-3, warmup_steps=100))
     data: DataConfig = field(default_factory=lambda: DataConfig(dataset_path="data/pick_cube_abs"))
-    model: DiscreteConfig = field(default_factory=lambda: DiscreteConfig(vlm=VLMConfig(image_size=96), horizon=4))
+    action: ActionConfig = field(default_factory=lambda: ActionConfig(mode="relative"))
+    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(
+        brightness=0.2, contrast=0.2, saturation=0.2, hue=0.02))
+    model: DiscreteConfig = field(default_factory=lambda: DiscreteConfig(
+        vlm=VLMConfig(image_size=96), horizon=8, bins_order="reverse", readout_views=-1))
 
 
 if __name__ == "__main__":

@@ -51,16 +51,19 @@ def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | No
 
     batch = TwinBatch(task, worlds, backend="mjwarp", device=device, render=False, controller="joint",
                       image_size=ImageSize(height=size, width=size))
-    batch.reset({w: w for w in range(worlds)})
-    cams = DeviceCameras(batch.physics)
-    cams.render()  # compile
-    dev = batch.physics.device
-    wp.synchronize_device(dev)
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        cams.render()
-    wp.synchronize_device(dev)
-    s = (time.perf_counter() - t0) / repeats
+    try:
+        batch.reset({w: w for w in range(worlds)})
+        cams = DeviceCameras(batch.physics)
+        cams.render()  # compile
+        dev = batch.physics.device
+        wp.synchronize_device(dev)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            cams.render()
+        wp.synchronize_device(dev)
+        s = (time.perf_counter() - t0) / repeats
+    finally:
+        batch.close()
     return {"worlds": worlds, "views": list(cams.views), "device": str(dev), "ms_per_render": 1000 * s,
             "frames_per_s": worlds * len(cams.views) / s}
 

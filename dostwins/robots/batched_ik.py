@@ -72,7 +72,10 @@ class BatchedIK:
         """(n, joints) arm joint positions reaching the targets ``pos`` (n, A, 3), ``quat`` (n, A, 4) (base frame)
         from ``q_arms`` (n, joints), row i by the IK of world ``worlds[i]`` (default: row w by world w): what each
         world's :meth:`RobotIK.solve` returns."""
-        self._rows = [self.iks[w] for w in (range(len(q_arms)) if worlds is None else worlds)]
+        rows_of = list(range(len(q_arms)) if worlds is None else worlds)
+        if len(set(rows_of)) != len(rows_of):
+            raise ValueError(f"BatchedIK.solve: worlds {rows_of} name a world twice (one row per world)")
+        self._rows = [self.iks[w] for w in rows_of]
         q = np.tile(self.home, (len(q_arms), 1))
         q[:, self.arm_q] = q_arms
         target = np.concatenate([np.asarray(quat, np.float64), np.asarray(pos, np.float64)], axis=-1)  # (n, A, 7)

@@ -84,7 +84,7 @@ class TwinBatch:
         if cameras_on_device:
             from .device_cameras import DeviceCameras
 
-            self.cameras = DeviceCameras(self.physics)
+            self.cameras = DeviceCameras(self.physics, render_mode=env_kwargs.get("render_mode"))
 
     @property
     def nworld(self) -> int:
@@ -94,7 +94,7 @@ class TwinBatch:
         w = self.worlds[i]
         if self.cameras is not None:
             obs = w.observation()
-            obs["images"] = {v: a[i] for v, a in self._images.items()}
+            obs["images"] = {v: a[i].copy() for v, a in self._images.items()}  # each observation its own pixels
             return obs
         if self.viewer is None:
             return w.observation()

@@ -44,9 +44,11 @@ def unpack_rgb8(
 
 
 class DeviceCameras:
-    def __init__(self, physics: WarpPhysics, views: tuple[str, ...] | None = None):
+    def __init__(self, physics: WarpPhysics, views: tuple[str, ...] | None = None, render_mode: str | None = None):
         """The cameras of ``views`` (default: every view of the worlds, ``TwinEnv.views``) for every world of
-        ``physics``, at the views' sizes. A ValueError names a camera the device does not render."""
+        ``physics``, at the views' sizes. ``render_mode``: the mode the worlds were built with for every camera
+        (``TwinEnv(render_mode=)``; None: each camera's own). A ValueError names a camera the device does not
+        render."""
         import mujoco_warp as mjw
 
         self._mjw = mjw
@@ -62,7 +64,7 @@ class DeviceCameras:
         for v in names:
             cam = env.views[v][0]
             spec = declared.get(cam)
-            mode = spec.mode if spec is not None else "mesh"
+            mode = render_mode or (spec.mode if spec is not None else "mesh")
             if mode != "mesh":
                 raise ValueError(f"DeviceCameras: camera {cam!r} renders in {mode!r} mode; the device renders mesh "
                                  "cameras (render it on the host: TwinBatch with render=True)")
@@ -87,7 +89,7 @@ class DeviceCameras:
     def render(self) -> dict[str, Any]:
         """Every world's cameras at the device's current state into :attr:`images` (view -> (nworld, H, W, 3)
         uint8 warp arrays, overwritten by the next call). Launches only."""
-        p, mjw, rc = self.physics, self._mjw, self.context
+        p, mjw, rc = self.physics, self._mjw, self.context  # (the launches below run on the physics' device)
         with wp.ScopedDevice(p.device):
             mjw.kinematics(p.m, p.d)
             mjw.camlight(p.m, p.d)
@@ -99,8 +101,9 @@ class DeviceCameras:
         return self.images
 
     def numpy(self) -> dict[str, np.ndarray]:
-        """:attr:`images` copied to the host (for checks and videos)."""
-        return {v: a.numpy() for v, a in self.images.items()}
+        """:attr:`images` copied to the host (arrays of their own: on Warp's CPU device ``.numpy()`` is a view the
+        next render would overwrite)."""
+        return {v: np.array(a.numpy()) for v, a in self.images.items()}
 
     def torch(self) -> dict[str, Any]:
         """:attr:`images` as torch uint8 tensors on the device, sharing the memory (no copy)."""

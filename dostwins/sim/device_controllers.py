@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+import mujoco
 import numpy as np
 import warp as wp
 
@@ -107,10 +108,10 @@ def _euler_quat(r: float, p: float, y: float) -> wp.quat:
 
 @wp.func
 def _quat_euler(q: wp.quat) -> wp.vec3:
-    # geometry.quat_to_euler (roll, pitch, yaw); at gimbal lock all of it in yaw
+    # geometry.quat_to_euler (roll, pitch, yaw); at gimbal lock all of it in yaw (float32: within 1e-6 of it)
     m = _qmat(q)
     pitch = wp.asin(wp.clamp(-m[2, 0], -1.0, 1.0))
-    if wp.abs(m[2, 0]) < 1.0 - 1e-9:
+    if wp.abs(m[2, 0]) < 1.0 - 1e-6:  # the host's 1 - 1e-9 is 1 in float32
         return wp.vec3(wp.atan2(m[2, 1], m[2, 2]), pitch, wp.atan2(m[1, 0], m[0, 0]))
     return wp.vec3(0.0, pitch, wp.atan2(-m[0, 1], m[1, 1]))
 
@@ -401,6 +402,8 @@ class DeviceController:
         self.ik = ik
         if self.name != "joint" and ik is None:
             self.ik = DeviceIK([w.controller.ik for w in worlds], device=physics.device)
+        if self.name == "ee_delta":  # commanded poses from the start (before any reset: the worlds' current poses)
+            self.reset(range(nworld))
 
     def reset(self, ids: Sequence[int]) -> None:
         """The reset worlds ``ids``' controller state from their host controllers (``ee_delta``: commanded
@@ -411,7 +414,8 @@ class DeviceController:
         for i in ids:
             w = self.physics.worlds[i]
             c = w.controller
-            if not c.internal_state():
+            if not c.internal_state():  # never reset (a batch stepped before its first reset): its poses now
+                mujoco.mj_kinematics(w.model, w.data)
                 c.reset(w.data)
             poses = np.asarray(c.internal_state(), dtype=np.float32)  # per arm x, y, z, qw, qx, qy, qz
             pos[i], quat[i] = poses[:, :3], poses[:, 3:]
@@ -421,6 +425,10 @@ class DeviceController:
     def launch_targets(self, actions: Any, targets: Any) -> None:  # noqa: ANN401 - warp arrays
         """``targets`` (nworld, drive actuators) for ``actions`` (nworld, action_dim); :attr:`bad` flags the worlds
         whose action held NaN or inf (their targets untouched). Launches only."""
+        with wp.ScopedDevice(self.physics.device):  # MJWarp's launches follow the current device
+            self._launch_targets(actions, targets)
+
+    def _launch_targets(self, actions: Any, targets: Any) -> None:  # noqa: ANN401 - warp arrays
         p = self.physics
         n, dev = p.nworld, p.device
         grips = [self.grip_dim, self.grip_closed, self.grip_open]

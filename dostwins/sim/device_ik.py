@@ -49,6 +49,7 @@ def _half_cot(t2: float) -> float:
     return (1.0 - 0.5 * th * wp.cos(0.5 * th) / wp.sin(0.5 * th)) / t2
 
 
+# quaternion helpers of our own: MJWarp has the same (w, x, y, z) ones in its private _src.math module
 @wp.func
 def _qmul(a: wp.quat, b: wp.quat) -> wp.quat:
     # Hamilton product of quaternions in MuJoCo's order (w, x, y, z), as MJWarp holds them
@@ -470,6 +471,10 @@ class DeviceIK:
         """Solve the worlds with ``active`` (nworld,) int != 0 from ``q_in`` (nworld, joints) to the tool poses
         ``pos`` (nworld, arms) vec3 and ``quat`` (nworld, arms) quat (w, x, y, z; base frame) into ``q_out``
         (nworld, joints); inactive worlds get ``q_in``. Launches only (capturable)."""
+        with wp.ScopedDevice(self.device):  # MJWarp's launches follow the current device
+            self._launch(q_in, pos, quat, active, q_out)
+
+    def _launch(self, q_in: Any, pos: Any, quat: Any, active: Any, q_out: Any) -> None:  # noqa: ANN401
         mjw, m, d, dev, h = self._mjw, self.m, self.d, self.device, self.host
         n = self.nworld
         wp.launch(ik_begin, dim=n, inputs=[self.home, self.arm_q, q_in, active], outputs=[d.qpos, self.done],
@@ -497,6 +502,8 @@ class DeviceIK:
         :meth:`BatchedIK.solve` returns, on the device."""
         q_arms = np.asarray(q_arms, dtype=np.float32)
         rows = np.arange(len(q_arms)) if worlds is None else np.asarray(worlds, dtype=np.int64)
+        if len(set(rows.tolist())) != len(rows):
+            raise ValueError(f"DeviceIK.solve: worlds {rows.tolist()} name a world twice (one row per world)")
         n, A = self.nworld, len(self.host.sites)
         q = np.zeros((n, self.njoint), np.float32)
         p = np.zeros((n, A, 3), np.float32)

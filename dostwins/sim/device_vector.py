@@ -46,7 +46,7 @@ class DeviceVectorEnv(gymnasium.vector.VectorEnv):
             raise ValueError("DeviceVectorEnv renders on the device: pass images=True/False, not render")
         self.batch = TwinBatch(task, num_envs, backend="mjwarp", device=device, render=False, **env_kwargs)
         phys = self.batch.physics
-        self.cameras = DeviceCameras(phys) if images else None
+        self.cameras = DeviceCameras(phys, render_mode=env_kwargs.get("render_mode")) if images else None
         self.device_step = DeviceStep(phys, horizon=horizon, cameras=self.cameras)
         self.num_envs = num_envs
         single_action, single_obs = twin_spaces(self.batch.worlds[0])

@@ -18,6 +18,7 @@ from dostwins.cli import main as dostwins_main
 from dostwins.collect import CollectConfig, collect
 from dostwins.eval import EvalConfig, evaluate
 from dostwins.eval.results import read_records
+from dostwins.replay.metrics import psnr
 
 HOLD = {"state_dim": 7, "horizon": 8, "rate": 0.004, "gripper_dims": [6], "gripper": 1.0,
         "cameras": ["front", "wrist"], "camera_size": [32, 32], "controller": "ee_abs"}
@@ -109,8 +110,7 @@ def test_collect_cli_on_mjwarp_on_the_cpu(tmp_path, capsys):
     for i in range(2):
         np.testing.assert_array_equal(a.table(i).action, b.table(i).action)
         for key, img in a.images(i, 5).items():
-            mse = ((img.astype(np.float64) - b.images(i, 5)[key].astype(np.float64)) ** 2).mean()
-            assert 10 * np.log10(255 ** 2 / mse) > 24, (i, key)  # 32x32 frames through the video codec
+            assert psnr(img, b.images(i, 5)[key]) > 24, (i, key)  # 32x32 frames through the video codec
     assert dostwins_main(["collect", "--task", "pick_cube", "--cameras-on-device", "--out", str(tmp_path / "z")]) == 2
     assert "cameras_on_device renders the mjwarp backend's worlds, not 'mujoco''s" in capsys.readouterr().err
     with pytest.raises(ValueError, match="EvalConfig.cameras_on_device renders the mjwarp backend's worlds"):

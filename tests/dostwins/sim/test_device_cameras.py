@@ -7,16 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dostwins.replay.metrics import psnr as _psnr
 from dostwins.sim import TwinBatch
 from dostwins.sim.device_cameras import DeviceCameras
 from dostwins.tasks.batched_expert import ExpertBatch
 
 pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
-
-
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(((a.astype(np.float64) - b.astype(np.float64)) ** 2).mean())
-    return 10 * np.log10(255.0 ** 2 / max(mse, 1e-12))
 
 
 def test_device_cameras_render_each_world_as_the_host_does():
@@ -106,8 +102,11 @@ def test_a_batch_observes_with_its_cameras_on_the_device():
                 for v, img in got[w]["images"].items():
                     assert img.dtype == np.uint8 and _psnr(img, want[w]["images"][v]) > 30, (w, v)
             actions, _ = ex.act([0, 1])
+            kept = {v: (img, img.copy()) for v, img in got[0]["images"].items()}
             want = {w: o[0] for w, o in ref.step(actions).items()}
             got = {w: o[0] for w, o in dev.step(actions).items()}
+            for v, (img, snap) in kept.items():  # an observation's pixels are its own: the next render leaves them
+                np.testing.assert_array_equal(img, snap)
     finally:
         ref.close()
         dev.close()
@@ -115,3 +114,5 @@ def test_a_batch_observes_with_its_cameras_on_the_device():
         TwinBatch("pick_cube", 2, backend="mujoco", cameras_on_device=True)
     with pytest.raises(ValueError, match="depth True"):
         TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", cameras_on_device=True, depth=True)
+    with pytest.raises(ValueError, match="camera 'front' renders in 'splat' mode"):
+        TwinBatch("pick_cube", 1, backend="mjwarp", device="cpu", cameras_on_device=True, render_mode="splat")

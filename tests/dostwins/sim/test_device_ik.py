@@ -23,9 +23,13 @@ pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches
 WORLDS = 6
 
 
-def _problem(ik: RobotIK, rng: np.random.Generator, spread: float, reach: float):
+def _problem(ik: RobotIK, rng: np.random.Generator, spread: float, reach: float, past: float | None = None):
+    """Starts near home, targets near the tools there; ``past``: every world's second joint that far beyond its
+    upper limit (the targets near the tool there: the limit binds on the way)."""
     home = np.concatenate([a.home for a in ik.robot.arms])
     q0 = home + rng.normal(0, spread, (WORLDS, len(home)))
+    if past is not None:
+        q0[:, 1] = ik.model.jnt_range[ik.model.joint(ik.robot.arms[0].joints[1]).id][1] + past
     tools = [ik.forward(q) for q in q0]
     pos = np.array([[p + rng.normal(0, reach, 3) for p, _q in t] for t in tools])
     quat = np.array([[geometry.quat_mul(geometry.rotvec_to_quat(rng.normal(0, 0.1, 3)), q) for _p, q in t]
@@ -39,8 +43,10 @@ def test_device_ik_solves_as_the_host(robot):
     host = BatchedIK([copy.deepcopy(ik) for _ in range(WORLDS)])
     dev = DeviceIK([copy.deepcopy(ik) for _ in range(WORLDS)], device="cpu")
     rng = np.random.default_rng(3)
-    for spread, reach in ((0.05, 0.02), (0.3, 0.05)):  # near; starts beyond the limits (they bind)
-        q0, pos, quat = _problem(ik, rng, spread, reach)
+    for spread, reach, past in ((0.05, 0.02, None), (0.3, 0.05, None), (0.05, 0.02, 0.03)):
+        if past is not None:
+            solved = host.qp_solved
+        q0, pos, quat = _problem(ik, rng, spread, reach, past)  # near; wide starts; a start beyond a limit
         order = rng.permutation(WORLDS)[:WORLDS - 1]  # rows in another order, one world left out
         got = dev.solve(q0[order], pos[order], quat[order], worlds=order)
         want = host.solve(q0[order], pos[order], quat[order], worlds=order)
@@ -50,6 +56,7 @@ def test_device_ik_solves_as_the_host(robot):
             for (p, _q), (p2, _q2), t in zip(ik.forward(got[row]), ik.forward(want[row]), pos[order][row],
                                              strict=True):
                 assert np.linalg.norm(p - t) <= np.linalg.norm(p2 - t) + 1e-4
+    assert host.qp_solved > solved, "no limit bound in the starts beyond the limits"
     assert int(dev.unsettled.numpy()[0]) == 0
 
 
@@ -94,6 +101,8 @@ def test_device_ik_launches_replay_from_a_graph():
 
 def test_device_ik_refuses_bad_settings():
     ik = RobotIK(get_robot("panda"))
+    with pytest.raises(ValueError, match=r"DeviceIK.solve: worlds \[1, 1\] name a world twice"):
+        DeviceIK([ik, ik], device="cpu").solve(np.zeros((2, 7)), np.zeros((2, 1, 3)), np.zeros((2, 1, 4)), [1, 1])
     with pytest.raises(ValueError, match="iterations must be >= 1"):
         DeviceIK([ik], device="cpu", iterations=0)
     other = copy.deepcopy(ik)

@@ -93,9 +93,10 @@ def test_device_step_matches_the_batch_step(task, controller):
     """The same expert actions through DeviceStep (all on the device) and TwinBatch.step (host controller, task and
     bookkeeping): the same states to float32 rounding, success and progress at every step, the episode clock and
     done; push_buttons' presses counted by its sample kernel within the control steps; the end-effector controllers
-    with the IK in kernels (the host's BatchedIK: float64) within 1e-5, ALOHA's within 1e-4 but for a few steps
-    where the right arm's solve does not converge in its 20 iterations and the two part by up to 3e-3 rad for
-    a few steps (measured: 11 of 79 steps, 0.03 in a near-gimbal-lock roll) before they meet again."""
+    with the IK in kernels (the host's BatchedIK: float64) within 1e-5. ALOHA's ee_abs: success, clock and done at
+    every step, states within 1e-4 but for steps where the right arm's solve does not converge in its 20
+    iterations and the two part (measured: 11 of 79 steps, joints by up to 3e-3 rad, a near-gimbal-lock roll by
+    0.03) before they meet again; progress is not compared there (it follows the parted states)."""
     if task == "aloha_handover":
         assert_step_matches(task, controller=controller, atol=1e-4, parted=(0.2, 0.05))
     else:

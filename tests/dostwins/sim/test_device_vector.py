@@ -9,17 +9,13 @@ import pytest
 import torch
 
 from dexvla.data.imagesize import ImageSize
+from dostwins.replay.metrics import psnr as _psnr
 from dostwins.sim import DeviceVectorEnv, TwinBatch
 from dostwins.tasks.batched_expert import ExpertBatch
 
 pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
 
 SIZE = ImageSize(height=32, width=40)
-
-
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(((a.astype(np.float64) - b.astype(np.float64)) ** 2).mean())
-    return 10 * np.log10(255.0 ** 2 / max(mse, 1e-12))
 
 
 def test_device_vector_env_steps_as_the_host_batch_and_the_expert_succeeds():
@@ -40,11 +36,12 @@ def test_device_vector_env_steps_as_the_host_batch_and_the_expert_succeeds():
                 for v, img in obs["images"].items():
                     assert _psnr(img[w].numpy(), host[w]["images"][v]) > 24, (k, w, v)  # 32x40: lit edges weigh
             actions, _ = experts.act([0, 1])
-            kept = obs["state"].clone()
+            before, snap = obs, {"state": obs["state"].clone(), "wrist": obs["images"]["wrist"].clone()}
             obs, reward, term, trunc, info = env.step(torch.from_numpy(np.stack([actions[0], actions[1]])))
             out = ref.step(actions)
             host = {w: out[w][0] for w in (0, 1)}
-            assert torch.equal(kept, kept.clone())  # what a step returned stays as it was
+            # what a step returned stays as it was (copies, not the device step's arrays)
+            assert torch.equal(before["state"], snap["state"]) and torch.equal(before["images"]["wrist"], snap["wrist"])
             if term[0]:
                 break
         assert term[0] and reward[0] == 1.0 and info["success"][0] and not trunc[0], k

@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 import warp as wp
 
-from .device_ik import DeviceIK, _conj, _qmat, _qmul, _so3_log
+from .device_ik import DeviceIK, _conj, _qmat, _qmul, _so3_log, floats, ints
 
 if TYPE_CHECKING:
     from .mjwarp import WarpPhysics
@@ -380,8 +380,7 @@ class DeviceController:
         nworld = physics.nworld
         worlds = physics.worlds
         with wp.ScopedDevice(physics.device):
-            f32 = lambda v: wp.array(np.asarray(v, dtype=np.float32), dtype=float)  # noqa: E731
-            i32 = lambda v: wp.array(np.asarray(v, dtype=np.int32), dtype=int)  # noqa: E731
+            f32, i32 = floats, ints
             self.lo, self.hi = f32(lo), f32(hi)
             self.arm_slot, self.arm_start, self.grip_dim = i32(arm_slot), i32(arm_start), i32(grip_dim)
             self.grip_closed, self.grip_open = f32(closed), f32(opened)

@@ -420,6 +420,16 @@ def ik_end(
     q_out[w, j] = qpos_in[w, arm_q[j]]
 
 
+def floats(v: Any) -> wp.array:  # noqa: ANN401 - numbers
+    """A float32 warp array of ``v`` on the current device."""
+    return wp.array(np.asarray(v, dtype=np.float32), dtype=float)
+
+
+def ints(v: Any) -> wp.array:  # noqa: ANN401 - numbers
+    """An int32 warp array of ``v`` on the current device."""
+    return wp.array(np.asarray(v, dtype=np.int32), dtype=int)
+
+
 class DeviceIK:
     def __init__(self, iks: Sequence[RobotIK], device: Any = None, iterations: int = 20,  # noqa: ANN401
                  tol_pos: float = 5e-4, tol_rot: float = 5e-3):
@@ -450,8 +460,7 @@ class DeviceIK:
             batched = differing_fields([x.model for x in host.iks])
             self.m = mjw.put_model(m, batch_sizes={f: n for f in batched})
             self.d = mjw.put_data(m, mujoco.MjData(m), nworld=n, nconmax=1, njmax=1)  # kinematics only
-            f32 = lambda v: wp.array(np.asarray(v, dtype=np.float32), dtype=float)  # noqa: E731
-            i32 = lambda v: wp.array(np.asarray(v, dtype=np.int32), dtype=int)  # noqa: E731
+            f32, i32 = floats, ints
             self.site, self.arm_q = i32(host.sites), i32(host.arm_q)
             self.cost, self.gain, self.lm = f32(host.frame_cost), f32(host.frame_gain), f32(host.frame_lm)
             self.posture_cost, self.home = f32(host.posture_cost), f32(host.home)

@@ -6,16 +6,17 @@
     dostwins eval runs/discrete_pick_cube/checkpoint-00002000 --suite demo --workers 2
 
 Each of the 16 padded action dims of each of the 8 chunk steps is one of 256 reserved tokens, decoded greedily one
-after another, the chunk's last step first (``model.bins_order=reverse``).
+after another, step 0 first.
 
 The recipe, found by measurement on the end-to-end demo's data (bench/RESULTS.md, "The discrete policy"): a
 spatial readout of every view the data gives (``model.readout_views=-1``), which the discrete policy adds to the
-input of every position an action token is predicted at; 8-step chunks relative to the current state
-(``action.mode=relative``, ``model.horizon=8``) decoded from their last step back
-(``model.bins_order=reverse``); colour jitter without crop and an EMA of the weights, as OFT's recipe. In step
-order (step 0 first, as RT-2 and OpenVLA) a relative chunk's first tokens are near 0 and teacher forcing lets every
-later token copy the one before, so the policy never learned where the cube is and one early error grew along the
-chunk: 0/20 after 2000 steps, 1/20 after 4000 (60 demos, wrist view), where these defaults gave 15/20 after 2000.
+input of every position an action token is predicted at (and to the hidden state its logits are read from); 8-step
+chunks relative to the current state (``action.mode=relative``, ``model.horizon=8``); colour jitter without crop and
+an EMA of the weights, as OFT's recipe. On 60 demos with the wrist view, 2000 steps: 15/20 (10/20 after 1000); with
+the readout added to the logits' hidden state alone 3/20 (4-step chunks: 0/20, and 1/20 after 4000 steps): the
+policy predicted each token from the ones before and not from where the cube is. Decoding the chunk's last step
+first (``model.bins_order=reverse``) also gave 15/20; FAST tokens 5/20 (``model.action_tokenizer=fast``, measured
+with the readout on the logits' hidden state alone).
 """
 
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ class PickCubeDiscreteExp(DiscreteExp):
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(
         brightness=0.2, contrast=0.2, saturation=0.2, hue=0.02))
     model: DiscreteConfig = field(default_factory=lambda: DiscreteConfig(
-        vlm=VLMConfig(image_size=96), horizon=8, bins_order="reverse", readout_views=-1))
+        vlm=VLMConfig(image_size=96), horizon=8, readout_views=-1))
 
 
 if __name__ == "__main__":

@@ -5,11 +5,8 @@ one after another after the prompt, in one of two ways (``action_tokenizer``):
   put q01..q99 at -1..1) are clipped to [-1, 1] and cut into ``n_bins`` equal bins; a token decodes to its bin's
   centre, so a round trip is exact to half a bin (1 / n_bins). The chunk is ``horizon * action_dim`` tokens,
   step-major; padded dims and steps carry no loss. ``bins_order`` says which step comes first: ``forward`` (step 0,
-  as RT-2 and OpenVLA) or ``reverse`` (the chunk's last step, then back to step 0). Relative chunks start near 0
-  and spread out along the chunk, each step's action close to a multiple of the one before: in forward order the
-  first token says little and teacher forcing lets every later one copy its predecessor, so one early error grows
-  along the decoded chunk; in reverse order the first tokens carry the chunk's reach, and the steps back to the
-  current state shrink their errors.
+  as RT-2 and OpenVLA) or ``reverse`` (the chunk's last step, then back to step 0: the tokens that say how far a
+  relative chunk goes come first). On the pick_cube demo both orders did as well (bench/RESULTS.md).
 - ``fast``: the chunk's FAST tokens (:mod:`dexvla.models.fast`: DCT, rounding, a BPE vocabulary fitted on the
   training data) and an end token: a variable-length sequence of at most ``fast.max_tokens``, with the
   next-token loss on every token of it. Only real dims are encoded and padded steps hold the last real step, so
@@ -19,7 +16,9 @@ one after another after the prompt, in one of two ways (``action_tokenizer``):
 Logits are taken over the action tokens only, and decoding is greedy with a KV cache. With ``readout_views``
 (dexvla.policies.base) a spatial readout of the image tokens is added to the input of every position an action
 token is predicted at (the prompt's last token and each action token fed back), so the LLM's layers carry it to
-each token as they do the tokens before, and to the hidden state the logits are read from.
+each token as they do the tokens before, and to the hidden state the logits are read from. Added there alone it is
+one bias over the action tokens, the same for every dim and step: on the pick_cube demo the policy then learned
+each token from the ones before it and not where the cube is (bench/RESULTS.md, "The discrete policy").
 """
 
 from __future__ import annotations

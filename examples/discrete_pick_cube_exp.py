@@ -15,8 +15,8 @@ chunks relative to the current state (``action.mode=relative``, ``model.horizon=
 an EMA of the weights, as OFT's recipe. On 60 demos with the wrist view, 2000 steps: 15/20 (10/20 after 1000); with
 the readout added to the logits' hidden state alone 3/20 (4-step chunks: 0/20, and 1/20 after 4000 steps): the
 policy predicted each token from the ones before and not from where the cube is. Decoding the chunk's last step
-first (``model.bins_order=reverse``) also gave 15/20; FAST tokens 5/20 (``model.action_tokenizer=fast``, measured
-with the readout on the logits' hidden state alone).
+first (``model.bins_order=reverse``) also gave 15/20; FAST tokens (``model.action_tokenizer=fast``) 2/20 (5/20 with
+the readout at the logits alone).
 """
 
 from dataclasses import dataclass, field

@@ -29,9 +29,10 @@ from ..gym import twin_spaces
 from .batch import TwinBatch
 from .device_cameras import DeviceCameras
 from .device_step import DeviceStep
+from .vector import SeededVectorEnv
 
 
-class DeviceVectorEnv(gymnasium.vector.VectorEnv):
+class DeviceVectorEnv(SeededVectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
     def __init__(self, task: str = "pick_cube", num_envs: int = 2, device: str | None = None, images: bool = True,
@@ -70,21 +71,9 @@ class DeviceVectorEnv(gymnasium.vector.VectorEnv):
             obs["images"] = {v: self._tensor(a) for v, a in r.images.items()}
         return obs
 
-    def _draw_seeds(self, ids: list[int]) -> dict[int, int]:
-        seeds = {i: int(self.np_random.integers(2**31)) for i in ids}
-        for i, s in seeds.items():
-            self._seeds[i] = s
-        return seeds
-
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, Any], dict]:
         super().reset(seed=seed)
-        ids = list(range(self.num_envs))
-        if seed is not None:
-            seeds = {i: seed + i for i in ids}
-            self._seeds[:] = list(seeds.values())
-        else:
-            seeds = self._draw_seeds(ids)
-        self.device_step.reset(seeds)
+        self.device_step.reset(self._reset_seeds(seed))
         return self._observe(), {"seed": self._seeds.copy()}
 
     def step(self, actions: Any) -> tuple[dict[str, Any], Any, Any, Any, dict]:  # noqa: ANN401 - torch or numpy

@@ -24,7 +24,29 @@ from ..gym import twin_spaces
 from .batch import DEFAULT_BACKEND, TwinBatch
 
 
-class TwinVectorEnv(gymnasium.vector.VectorEnv):
+class SeededVectorEnv(gymnasium.vector.VectorEnv):
+    """The episode seeds of a vector env of twins: world i's first seed + i when a reset names one, else drawn
+    from the env's generator, as every later episode's (``_seeds``: each world's current episode seed)."""
+
+    num_envs: int
+    _seeds: np.ndarray
+
+    def _draw_seeds(self, ids: list[int]) -> dict[int, int]:
+        seeds = {i: int(self.np_random.integers(2**31)) for i in ids}
+        for i, s in seeds.items():
+            self._seeds[i] = s
+        return seeds
+
+    def _reset_seeds(self, seed: int | None) -> dict[int, int]:
+        """World -> episode seed for a reset of every world (after ``super().reset(seed=seed)``)."""
+        if seed is None:
+            return self._draw_seeds(list(range(self.num_envs)))
+        seeds = {i: seed + i for i in range(self.num_envs)}
+        self._seeds[:] = list(seeds.values())
+        return seeds
+
+
+class TwinVectorEnv(SeededVectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, task: str = "pick_cube", num_envs: int = 2, backend: str = DEFAULT_BACKEND,
@@ -43,21 +65,10 @@ class TwinVectorEnv(gymnasium.vector.VectorEnv):
                 "state": np.stack([o["state"] for o in obs]).astype(np.float32),
                 "prompt": tuple(o["prompt"] for o in obs)}
 
-    def _draw_seeds(self, ids: list[int]) -> dict[int, int]:
-        seeds = {i: int(self.np_random.integers(2**31)) for i in ids}
-        for i, s in seeds.items():
-            self._seeds[i] = s
-        return seeds
-
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, Any], dict]:
         super().reset(seed=seed)
         ids = list(range(self.num_envs))
-        if seed is not None:
-            seeds = {i: seed + i for i in ids}
-            self._seeds[:] = list(seeds.values())
-        else:
-            seeds = self._draw_seeds(ids)
-        obs = self.batch.reset(seeds)
+        obs = self.batch.reset(self._reset_seeds(seed))
         self._ended[:] = False
         return self._stack([obs[i] for i in ids]), {"seed": self._seeds.copy()}
 

@@ -63,8 +63,8 @@ def run(robot: str, worlds: int, repeats: int, host_rows: int, seed: int = 0) ->
     with wp.ScopedDevice(dev.device):
         q_in, out = wp.array(q0.astype(np.float32), dtype=float), wp.zeros(q0.shape, dtype=float)
         p, q = wp.array(pos.astype(np.float32), dtype=wp.vec3), wp.array(quat.astype(np.float32), dtype=wp.quat)
-        active = wp.ones(worlds, dtype=int)
-        launches = lambda: dev.launch(q_in, p, q, active, out)  # noqa: E731
+        skip = wp.zeros(worlds, dtype=int)
+        launches = lambda: dev.launch(q_in, p, q, skip, out)  # noqa: E731
         for _ in range(2):  # compile; capture
             replay.run("ik", launches)
         wp.synchronize_device(dev.device)

@@ -274,17 +274,6 @@ def solved_targets(
 
 
 @wp.kernel
-def valid_rows(
-    # Data in:
-    bad_in: wp.array[int],
-    # Out:
-    active_out: wp.array[int],
-) -> None:
-    w = wp.tid()
-    active_out[w] = int(bad_in[w] == 0)
-
-
-@wp.kernel
 def joint_state(
     # Controller:
     state_qpos: wp.array[int],
@@ -397,7 +386,6 @@ class DeviceController:
                 A, J = len(b.arms), len(self.arm_qpos)
                 self.pos, self.quat = wp.zeros((nworld, A), dtype=wp.vec3), wp.zeros((nworld, A), dtype=wp.quat)
                 self.q_arm, self.q_solved = wp.zeros((nworld, J), dtype=float), wp.zeros((nworld, J), dtype=float)
-                self.active = wp.zeros(nworld, dtype=int)
         self.ik = ik
         if self.name != "joint" and ik is None:
             self.ik = DeviceIK([w.controller.ik for w in worlds], device=physics.device)
@@ -447,8 +435,7 @@ class DeviceController:
                       outputs=[self.pos, self.quat, targets, self.bad], device=dev)
         wp.launch(arm_positions, dim=self.q_arm.shape, inputs=[self.arm_qpos, p.d.qpos], outputs=[self.q_arm],
                   device=dev)
-        wp.launch(valid_rows, dim=n, inputs=[self.bad], outputs=[self.active], device=dev)
-        self.ik.launch(self.q_arm, self.pos, self.quat, self.active, self.q_solved)
+        self.ik.launch(self.q_arm, self.pos, self.quat, self.bad, self.q_solved)  # bad actions: no solve
         wp.launch(solved_targets, dim=self.q_solved.shape, inputs=[self.q_solved, self.bad], outputs=[targets],
                   device=dev)
 

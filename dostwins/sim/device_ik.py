@@ -2,7 +2,7 @@
 
     ik = DeviceIK([w.controller.ik for w in batch.worlds])   # one RobotIK per world, one robot
     q = ik.solve(q_arms, pos, quat)                          # host arrays in and out, as BatchedIK.solve
-    ik.launch(q_in, pos, quat, active, q_out)                # warp arrays on the device: launches only
+    ik.launch(q_in, pos, quat, skip, q_out)                  # warp arrays on the device: launches only
 
 Each iteration is the one :class:`~dostwins.robots.batched_ik.BatchedIK` computes on the host, mink's QP: per arm a
 frame task (the tool's pose error ``log(T_frame^-1 T_target)`` and its Jacobian ``-jlog(T_target^-1 T_frame)
@@ -261,7 +261,7 @@ def ik_begin(
     arm_q: wp.array[int],
     # In:
     q_in: wp.array2d[float],
-    active_in: wp.array[int],
+    skip_in: wp.array[int],
     # Data out:
     qpos_out: wp.array2d[float],
     done_out: wp.array[int],
@@ -271,7 +271,7 @@ def ik_begin(
         qpos_out[w, i] = home[i]
     for j in range(arm_q.shape[0]):
         qpos_out[w, arm_q[j]] = q_in[w, j]
-    done_out[w] = int(active_in[w] == 0)
+    done_out[w] = int(skip_in[w] != 0)
 
 
 @wp.kernel
@@ -476,17 +476,17 @@ class DeviceIK:
             self.done = wp.zeros(n, dtype=int)
             self.unsettled = wp.zeros(1, dtype=int)  # row iterations whose active sets did not settle, summed
 
-    def launch(self, q_in: Any, pos: Any, quat: Any, active: Any, q_out: Any) -> None:  # noqa: ANN401 - warp arrays
-        """Solve the worlds with ``active`` (nworld,) int != 0 from ``q_in`` (nworld, joints) to the tool poses
+    def launch(self, q_in: Any, pos: Any, quat: Any, skip: Any, q_out: Any) -> None:  # noqa: ANN401 - warp arrays
+        """Solve the worlds but those with ``skip`` (nworld,) int != 0 from ``q_in`` (nworld, joints) to the tool poses
         ``pos`` (nworld, arms) vec3 and ``quat`` (nworld, arms) quat (w, x, y, z; base frame) into ``q_out``
-        (nworld, joints); inactive worlds get ``q_in``. Launches only (capturable)."""
+        (nworld, joints); skipped worlds get ``q_in``. Launches only (capturable)."""
         with wp.ScopedDevice(self.device):  # MJWarp's launches follow the current device
-            self._launch(q_in, pos, quat, active, q_out)
+            self._launch(q_in, pos, quat, skip, q_out)
 
-    def _launch(self, q_in: Any, pos: Any, quat: Any, active: Any, q_out: Any) -> None:  # noqa: ANN401
+    def _launch(self, q_in: Any, pos: Any, quat: Any, skip: Any, q_out: Any) -> None:  # noqa: ANN401
         mjw, m, d, dev, h = self._mjw, self.m, self.d, self.device, self.host
         n = self.nworld
-        wp.launch(ik_begin, dim=n, inputs=[self.home, self.arm_q, q_in, active], outputs=[d.qpos, self.done],
+        wp.launch(ik_begin, dim=n, inputs=[self.home, self.arm_q, q_in, skip], outputs=[d.qpos, self.done],
                   device=dev)
         for k in range(self.iterations):
             mjw.kinematics(m, d)
@@ -517,11 +517,11 @@ class DeviceIK:
         q = np.zeros((n, self.njoint), np.float32)
         p = np.zeros((n, A, 3), np.float32)
         wxyz = np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, A, 1))
-        active = np.zeros(n, np.int32)
-        q[rows], p[rows], active[rows] = q_arms, pos, 1
+        skip = np.ones(n, np.int32)
+        q[rows], p[rows], skip[rows] = q_arms, pos, 0
         wxyz[rows] = quat
         with wp.ScopedDevice(self.device):
             out = wp.zeros((n, self.njoint), dtype=float)
             self.launch(wp.array(q, dtype=float), wp.array(p, dtype=wp.vec3), wp.array(wxyz, dtype=wp.quat),
-                        wp.array(active, dtype=int), out)
+                        wp.array(skip, dtype=int), out)
             return out.numpy()[rows].astype(np.float64)

@@ -89,13 +89,13 @@ def test_device_ik_launches_replay_from_a_graph():
     with wp.ScopedDevice("cpu"):
         q_in, out = wp.array(q0.astype(np.float32), dtype=float), wp.zeros(q0.shape, dtype=float)
         p, q = wp.array(pos.astype(np.float32), dtype=wp.vec3), wp.array(quat.astype(np.float32), dtype=wp.quat)
-        active = wp.array(np.r_[np.ones(WORLDS - 1), 0].astype(np.int32), dtype=int)
+        skip = wp.array(np.r_[np.zeros(WORLDS - 1), 1].astype(np.int32), dtype=int)
         for _ in range(3):  # run, capture, replay
             out.zero_()
-            replay.run("ik", lambda: dev.launch(q_in, p, q, active, out))
+            replay.run("ik", lambda: dev.launch(q_in, p, q, skip, out))
             got = out.numpy()
             np.testing.assert_allclose(got[:-1], want[:-1], rtol=0, atol=1e-6)
-            np.testing.assert_array_equal(got[-1], q0[-1].astype(np.float32))  # the inactive world keeps its start
+            np.testing.assert_array_equal(got[-1], q0[-1].astype(np.float32))  # the skipped world keeps its start
     assert replay.graphs
 
 

@@ -86,12 +86,14 @@ class DeviceCameras:
                            for v in names}
         self._adr = [int(a) for a in self.context.rgb_adr.numpy()]
 
-    def render(self) -> dict[str, Any]:
+    def render(self, kinematics: bool = True) -> dict[str, Any]:
         """Every world's cameras at the device's current state into :attr:`images` (view -> (nworld, H, W, 3)
-        uint8 warp arrays, overwritten by the next call). Launches only."""
+        uint8 warp arrays, overwritten by the next call). ``kinematics`` False: the device's kinematics are current
+        already (``DeviceJudge.launch`` ran them), not run again. Launches only."""
         p, mjw, rc = self.physics, self._mjw, self.context  # (the launches below run on the physics' device)
         with wp.ScopedDevice(p.device):
-            mjw.kinematics(p.m, p.d)
+            if kinematics:
+                mjw.kinematics(p.m, p.d)
             mjw.camlight(p.m, p.d)
             mjw.refit_bvh(p.m, p.d, rc)
             mjw.render(p.m, p.d, rc)

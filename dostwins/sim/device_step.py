@@ -239,7 +239,7 @@ class DeviceStep:
 
     def _render(self) -> None:
         if self.cameras is not None:
-            self.result.images = self.cameras.render()
+            self.result.images = self.cameras.render(kinematics=False)  # the judge's launch ran them
 
     def _launch_step(self) -> None:
         p = self.physics

@@ -164,6 +164,14 @@ def mesh_splats(scene: Scene, bodies: list[int], spacing: float = DEFAULT_SPACIN
                       geom_materials(model, f.geom), f.texture, f.gouraud, f.vertex_geom.astype(np.int32))
 
 
+def recoloured(rgb: np.ndarray, made: np.ndarray, now: np.ndarray) -> np.ndarray:
+    """Lighting vertices' colours ``rgb`` (K, 3), made when their geoms' rgba were ``made`` (K, 4), for the rgba
+    ``now`` (K, 4): each channel scaled by now / made (kept where made is 0), clipped to [0, 1]."""
+    before = made[:, :3]
+    ratio = np.where(before > 1e-6, now[:, :3] / np.maximum(before, 1e-6), 1.0)
+    return np.clip(rgb * ratio, 0.0, 1.0)
+
+
 def camera_views(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int) -> Views:
     """The rasterizer's one view (OpenCV pose and pinhole intrinsics) of model camera ``camera`` at ``data``."""
     from .raster import Views
@@ -225,6 +233,8 @@ class TwinRenderer:
             splat_cams = {c: sz for c, sz in self.sizes.items() if self.modes[c] == "splat"}
             made = mesh_splats(self.scene, others, self._spacing, self._max, cameras=splat_cams)
             if len(made):  # the rasterizer reads their texture as their colour, lit by the Gouraud vertices
+                # the colours they were made with: later colours (a scene's randomization) scale these
+                self._rgba_made = self.model.geom_rgba[made.vertex_geom].astype(np.float32)
                 s = made.splats
                 parts.append(Splats.from_rgb(s.means, s.quats, s.scales, s.opacities, made.texture))
                 body, geom = body + [made.body], geom + [made.geom]
@@ -273,12 +283,8 @@ class TwinRenderer:
         now = self.model.geom_rgba[made.vertex_geom].astype(np.float32)
         if self._rgba_now is not None and np.array_equal(now, self._rgba_now):
             return
-        if self._rgba_now is None:
-            self._rgba_made = now
         self._rgba_now = now
-        before = self._rgba_made[:, :3]
-        ratio = np.where(before > 1e-6, now[:, :3] / np.maximum(before, 1e-6), 1.0)
-        self._raster.set_vertex_colors(np.clip(made.gouraud.rgb * ratio, 0.0, 1.0))
+        self._raster.set_vertex_colors(recoloured(made.gouraud.rgb, self._rgba_made, now))
 
     def _render_splats(self, data: mujoco.MjData, camera: str, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         depth = depth or self._with_depth

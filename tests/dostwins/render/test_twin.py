@@ -32,18 +32,22 @@ def _cube_pixel(env: TwinEnv) -> tuple[int, int]:
 
 
 def test_splat_mode_through_the_env_follows_colour_randomization():
-    env = TwinEnv("pick_cube", render_mode="splat", image_size=ImageSize(height=96, width=96))
-    seen = {}
-    for seed in range(6):
+    """Each episode's cube colour shows in splat mode as in mesh mode (the first episode's included: the splats'
+    colours scale from the rgba they were made with, not from the first one rendered)."""
+    size = ImageSize(height=96, width=96)
+    env = TwinEnv("pick_cube", render_mode="splat", image_size=size)
+    mesh = TwinEnv("pick_cube", render_mode="mesh", image_size=size)
+    seen = set()
+    for seed in (1, 0, 2, 3):
         obs = env.reset(seed=seed)
+        ref = mesh.reset(seed=seed)["images"]["front"].astype(np.float64)
         img = obs["images"]["front"]
         assert img.shape == (96, 96, 3) and img.dtype == np.uint8
-        rgba = tuple(np.round(env.model.geom_rgba[env.model.body("cube").geomadr[0]][:3], 2))
+        seen.add(tuple(np.round(env.model.geom_rgba[env.model.body("cube").geomadr[0]][:3], 2)))
         r, c = _cube_pixel(env)
-        seen[rgba] = img[r - 1:r + 2, c - 1:c + 2].reshape(-1, 3).mean(0)
+        got, want = (x[r - 1:r + 2, c - 1:c + 2].reshape(-1, 3).mean(0) for x in (img.astype(np.float64), ref))
+        assert np.abs(got - want).max() < 12.0, (seed, got, want)
     assert len(seen) >= 2  # several cube colours were drawn
-    for rgba, pixel in seen.items():  # the cube's pixels have its colour's dominant channel
-        assert int(np.argmax(pixel)) == int(np.argmax(rgba)), (rgba, pixel)
 
 
 def test_made_splats_are_lit_each_frame():

@@ -370,9 +370,9 @@ def _add_backend_args(q: argparse.ArgumentParser, what: str) -> None:
     q.add_argument("--sim-device", help="Warp device of the mjwarp backend: cuda, cuda:1 or cpu (default: cuda "
                                         "when Warp sees a GPU, else cpu)")
     q.add_argument("--cameras-on-device", action="store_true",
-                   help="with mjwarp: render every world's views in one call on the simulation device (MuJoCo Warp's "
-                        "ray tracer; mesh cameras without colour calibration or background photo), copied to the host, "
-                        "instead of MuJoCo's OpenGL world by world")
+                   help="with mjwarp: render every world's views in one call on the simulation device (mesh cameras by "
+                        "MuJoCo Warp's ray tracer, splat and hybrid ones by the splat rasterizer; cameras without "
+                        "colour calibration or background photo), copied to the host, instead of world by world")
 
 
 def _add_ray_args(q: argparse.ArgumentParser) -> None:

@@ -67,7 +67,7 @@ class CollectConfig:
     backend: str = "mujoco"  # physics: mujoco (MuJoCo C, one twin per worker) | mjwarp (dostwins.sim, batched)
     worlds: int = 1  # twins stepped together in one batch (with backend mjwarp; mujoco runs a batch too)
     device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
-    cameras_on_device: bool = False  # mjwarp: every world's views ray traced on the device (mesh cameras)
+    cameras_on_device: bool = False  # mjwarp: every world's views rendered on the device (DeviceCameras)
 
     def __post_init__(self) -> None:
         from .sim.options import check_backend

@@ -86,7 +86,7 @@ class EvalConfig:
     backend: str = "mujoco"  # physics: mujoco (MuJoCo C) | mjwarp (dostwins.sim: `worlds` twins in one batch)
     worlds: int = 1  # episodes stepped together per batch (> 1, or backend mjwarp: the batched path)
     sim_device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
-    cameras_on_device: bool = False  # mjwarp: every world's views ray traced on the device (mesh cameras)
+    cameras_on_device: bool = False  # mjwarp: every world's views rendered on the device (DeviceCameras)
     ray: str | None = None  # episodes as Ray tasks (dostwins.ray_fanout): "" a local Ray instance, else its address
     ray_cpus: int | None = None  # the local Ray instance's CPUs, i.e. episodes at a time (default: this machine's)
 

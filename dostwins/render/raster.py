@@ -111,15 +111,16 @@ def sh_color(sh: wp.array2d(dtype=wp.vec3), g: int, degree: int, d: wp.vec3) -> 
 
 @wp.func
 def surface_shade(col: wp.vec3, normal: wp.vec3, p: wp.vec3, eye: wp.vec3, forward: wp.vec3, material: wp.vec3,
-                  lights: wp.array(dtype=vec21), ambient: float) -> wp.vec3:
+                  lights: wp.array2d(dtype=vec21), lw: int, ambient: float) -> wp.vec3:
     """MuJoCo's (OpenGL's fixed-function) lighting of a surface point ``p`` with unit world ``normal`` and colour
     ``col`` seen from ``eye`` (looking along ``forward``, the headlight's direction): emission and global ambient,
     then per light ambient + diffuse + Blinn-Phong specular, attenuated and cut to its spot cone, clamped to
-    [0, 1]; ``lighting.shade`` is the same in NumPy. Splats without a normal (scans) are not lit."""
+    [0, 1]; ``lighting.shade`` is the same in NumPy. ``lw``: the row of ``lights`` (one set of lights per world,
+    or one for all) that lights this view's world. Splats without a normal (scans) are not lit."""
     view = wp.normalize(eye - p)
     out = col * (material[M_EMIT] + ambient)
-    for i in range(lights.shape[0]):
-        r = lights[i]
+    for i in range(lights.shape[1]):
+        r = lights[lw, i]
         kind = r[L_KIND]
         att = float(1.0)
         L = wp.vec3(0.0, 0.0, 0.0)
@@ -186,19 +187,20 @@ def light_vertices(
     vbody: wp.array(dtype=int),
     vpoints: wp.array(dtype=wp.vec3),
     vnormals: wp.array(dtype=wp.vec3),
-    vrgb: wp.array(dtype=wp.vec3),
+    vrgb: wp.array2d(dtype=wp.vec3),
     vmaterials: wp.array(dtype=wp.vec3),
     # Data in:
     poses: wp.array2d(dtype=wp.transform),
     cams: wp.array(dtype=vec17),
-    lights: wp.array(dtype=vec21),
+    lights: wp.array2d(dtype=vec21),
     ambient: float,
     needed: wp.array2d(dtype=int),
     # Data out:
     out: wp.array2d(dtype=wp.vec3),
 ) -> None:
     """Every (view, lighting vertex) pair a pixel needs: the vertex posed with its body and lit as MuJoCo lights
-    the vertices of the triangles it draws (Gouraud shading interpolates these colours across each triangle)."""
+    the vertices of the triangles it draws (Gouraud shading interpolates these colours across each triangle).
+    ``vrgb`` and ``lights`` hold one row per world, or one for all."""
     v, k = wp.tid()
     if needed[v, k] == 0:
         return
@@ -213,7 +215,8 @@ def light_vertices(
         nrm = wp.quat_rotate(wp.transform_get_rotation(tf), nrm)
     cam_world = wp.vec3(cv[V_POS + 0], cv[V_POS + 1], cv[V_POS + 2])
     forward = wp.vec3(cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])  # the camera's z axis in the world
-    out[v, k] = surface_shade(vrgb[k], nrm, p, cam_world, forward, vmaterials[k], lights, ambient)
+    out[v, k] = surface_shade(vrgb[wp.min(w, vrgb.shape[0] - 1), k], nrm, p, cam_world, forward, vmaterials[k],
+                              lights, wp.min(w, lights.shape[0] - 1), ambient)
 
 
 @wp.func
@@ -274,7 +277,7 @@ def project(
     height: int,
     tiles_x: int,
     tiles_y: int,
-    lights: wp.array(dtype=vec21),
+    lights: wp.array2d(dtype=vec21),
     ambient: float,
     # Data out:
     out: wp.array2d(dtype=vec12),
@@ -377,7 +380,7 @@ def project(
         if wp.length_sq(normal) > 0.0:  # lit surface colours saturate per splat, as a mesh renderer's vertices
             forward = wp.vec3(cv[V_ROT + 6], cv[V_ROT + 7], cv[V_ROT + 8])  # the camera's z axis in the world
             col = surface_shade(col, wp.quat_rotate(bq, normal), p_world, cam_world, forward, materials[g],
-                                lights, ambient)
+                                lights, wp.min(w, lights.shape[0] - 1), ambient)
     rec = vec12()
     rec[P_X] = mx
     rec[P_Y] = my
@@ -1198,16 +1201,25 @@ class SplatRasterizer:
         self.vpoints = wp.array(f32(vpts), dtype=wp.vec3, device=d)
         self.vnormals = wp.array(f32(vnrm), dtype=wp.vec3, device=d)
         self.vmaterials = wp.array(f32(vmat), dtype=wp.vec3, device=d)
-        self.vrgb = wp.array(f32(vrgb), dtype=wp.vec3, device=d)
+        self.vrgb = wp.array(f32(vrgb)[None], dtype=wp.vec3, device=d)  # one set for all worlds
         self.nvert = k
 
     def set_vertex_colors(self, rgb: np.ndarray) -> None:
         """Replace the Gouraud vertices' colour material (K, 3) in [0, 1] (a scene's colour randomization)."""
         rgb = np.asarray(rgb, np.float32)
-        if not self.gouraud or rgb.shape != (self.vrgb.shape[0], 3):
-            raise ValueError(f"vertex colours must be ({self.vrgb.shape[0] if self.gouraud else 0}, 3), "
-                             f"got {rgb.shape}")
-        self.vrgb.assign(np.ascontiguousarray(rgb))
+        k = self.vrgb.shape[1]
+        if not self.gouraud or rgb.shape != (k, 3):
+            raise ValueError(f"vertex colours must be ({k if self.gouraud else 0}, 3), got {rgb.shape}")
+        self.vrgb = wp.array(np.ascontiguousarray(rgb)[None], dtype=wp.vec3, device=self.device)
+
+    def set_world_vertex_colors(self, rgb: wp.array) -> None:
+        """Each world's Gouraud vertex colours: a Warp array (worlds, K) of vec3 on the render device (kept, not
+        copied: a kernel may refill it between renders)."""
+        k = self.vrgb.shape[1]
+        if not self.gouraud or rgb.ndim != 2 or rgb.shape[1] != k or rgb.dtype != wp.vec3:
+            raise ValueError(f"world vertex colours must be (worlds, {k if self.gouraud else 0}) vec3, got "
+                             f"{rgb.shape} {rgb.dtype.__name__}")
+        self.vrgb = rgb
 
     def set_colors(self, sh: np.ndarray) -> None:
         """Replace the SH coefficients (N, K, 3), in the order the splats were given."""
@@ -1240,7 +1252,15 @@ class SplatRasterizer:
             rows = np.zeros((1, LIGHT_FIELDS), np.float32)
             rows[0, L_KIND], rows[0, L_ATT], rows[0, L_COSCUT] = KIND_DIRECTIONAL, 1.0, -1.0
         self.ambient = float(ambient)
-        self.lights = wp.array(np.ascontiguousarray(rows, np.float32), dtype=vec21, device=self.device)
+        self.lights = wp.array(np.ascontiguousarray(rows, np.float32)[None], dtype=vec21, device=self.device)
+
+    def set_world_light_rows(self, rows: wp.array, ambient: float = 0.0) -> None:
+        """Each world's lights: a Warp array (worlds, L) of ``lighting.light_rows`` rows (vec21) on the render
+        device (kept, not copied: a kernel may refill it between renders), and the global ambient."""
+        if rows.ndim != 2 or rows.dtype != vec21 or rows.shape[1] < 1:
+            raise ValueError(f"world light rows must be (worlds, L >= 1) of {LIGHT_FIELDS} floats, got {rows.shape}")
+        self.ambient = float(ambient)
+        self.lights = rows
 
     def _buffer(self, name: str, shape: tuple, dtype: type) -> wp.array:
         a = self._buffers.get(name)
@@ -1281,15 +1301,38 @@ class SplatRasterizer:
         if views.world.max(initial=0) >= body_pos.shape[0]:
             raise ValueError(f"a view looks into world {int(views.world.max())} but poses are given for "
                              f"{body_pos.shape[0]} worlds")
-        tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
-        tpv = tiles_x * tiles_y
-        n = self.n
         # two uploads per call: body poses (p, q xyzw) and the views
         poses = wp.array(np.concatenate([body_pos, _xyzw(body_quat)], axis=-1), dtype=wp.transform, device=d)
         cams = wp.array(np.concatenate([np.asarray(views.rot, np.float32).reshape(V, 9),
                                         np.asarray(views.pos, np.float32).reshape(V, 3),
                                         np.asarray(views.intrinsics, np.float32).reshape(V, 4),
                                         views.world.reshape(V, 1).astype(np.float32)], axis=1), dtype=vec17, device=d)
+        md = mc = None
+        if mesh_depth is not None:
+            if mesh_rgb is None:
+                raise ValueError("mesh_depth needs mesh_rgb")
+            md = np.nan_to_num(np.asarray(mesh_depth, np.float32).reshape(V, height, width), nan=3e38, posinf=3e38)
+            md = wp.array(np.ascontiguousarray(md), dtype=float, device=d)
+            mc = wp.array(np.ascontiguousarray(np.asarray(mesh_rgb, np.float32).reshape(V, height, width, 3)),
+                          dtype=wp.vec3, device=d)
+        return self.render_arrays(poses, cams, width, height, background, md, mc, to_host, depth)
+
+    def render_arrays(self, poses: wp.array, cams: wp.array, width: int, height: int,
+                      background: tuple[float, float, float] = (0.0, 0.0, 0.0), mesh_depth: wp.array | None = None,
+                      mesh_rgb: wp.array | None = None, to_host: bool = True, depth: bool = True) -> Frames:
+        """:meth:`render` from arrays already on the render device: ``poses`` (W, nbody) ``wp.transform`` (the
+        bodies' positions and xyzw rotations per world), ``cams`` (V,) ``vec17`` views (``V_*`` fields: the
+        world-to-camera rotation in OpenCV axes, the centre, fx fy cx cy and the world), and for compositing
+        ``mesh_depth`` (V, H, W) float z depth (3e38 where empty) with ``mesh_rgb`` (V, H, W) vec3 in [0, 1].
+        Nothing is copied from the host; the one copy back is the count of (tile, splat) pairs (a sort's size)."""
+        d = self.device
+        V = cams.shape[0]
+        if poses.ndim != 2 or poses.shape[1] < self.nbody_min:
+            raise ValueError(f"body poses {poses.shape} do not cover the {self.nbody_min} bodies the splats are "
+                             "bound to")
+        tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
+        tpv = tiles_x * tiles_y
+        n = self.n
         proj = self._buffer("proj", (V, n), vec12)
         surf = self._buffer("surf", (V, n if self.has_surfels else 1), vecsurf)
         rect = self._buffer("rect", (V, n), wp.vec4i)
@@ -1327,12 +1370,10 @@ class SplatRasterizer:
                 wp.launch(gather, dim=count, device=d, inputs=[values, proj, recs])
         hybrid = mesh_depth is not None
         if hybrid:
-            if mesh_rgb is None:
-                raise ValueError("mesh_depth needs mesh_rgb")
-            md = np.nan_to_num(np.asarray(mesh_depth, np.float32).reshape(V, height, width), nan=3e38, posinf=3e38)
-            md = wp.array(np.ascontiguousarray(md), dtype=float, device=d)
-            mc = wp.array(np.ascontiguousarray(np.asarray(mesh_rgb, np.float32).reshape(V, height, width, 3)),
-                          dtype=wp.vec3, device=d)
+            if mesh_rgb is None or mesh_depth.shape != (V, height, width) or mesh_rgb.shape != (V, height, width):
+                raise ValueError(f"mesh_depth and mesh_rgb must both be ({V}, {height}, {width}), got "
+                                 f"{mesh_depth.shape} and {None if mesh_rgb is None else mesh_rgb.shape}")
+            md, mc = mesh_depth, mesh_rgb
         else:
             md = self._buffer("md0", (1, 1, 1), float)
             mc = self._buffer("mc0", (1, 1, 1), wp.vec3)

@@ -50,7 +50,7 @@ from .splats import SH_C0, Splats, read_ply
 
 if TYPE_CHECKING:
     from ..scene.build import Scene
-    from .raster import Views
+    from .raster import SplatRasterizer, Views
 
 DEFAULT_SPACING = 0.005  # metres between the splats made from meshes
 DEFAULT_MAX_SPLATS = 150_000
@@ -212,6 +212,7 @@ class TwinRenderer:
         self._raster = None
         self._backdrop, self._backdrop_hide = False, np.zeros(0, np.int32)
         self._splats: SceneSplats | None = None
+        self._made: MadeSplats | None = None
         self._hidden = np.zeros(0, np.int32)
         self._last: tuple | None = None
         if any(m != "mesh" for m in self.modes.values()):
@@ -354,6 +355,33 @@ class TwinRenderer:
 
     def render_all(self, data: mujoco.MjData, cameras: list[str] | None = None) -> dict[str, np.ndarray]:
         return {c: self.rgb(data, c) for c in (cameras or list(self.sizes))}
+
+    @property
+    def rasterizer(self) -> SplatRasterizer | None:
+        """The splat rasterizer of the cameras in splat or hybrid mode (None when every camera renders meshes)."""
+        return self._raster
+
+    @property
+    def made(self) -> MadeSplats | None:
+        """The splats made from meshes (splat mode), None without."""
+        return self._made if self._splats is not None else None
+
+    @property
+    def rgba_made(self) -> np.ndarray | None:
+        """(K, 4) the rgba of each lighting vertex's geom when the made splats were made (their colours scale from
+        it, :func:`recoloured`), None without made splats."""
+        return self._rgba_made if self.made is not None else None
+
+    def mesh_layer_hidden(self, camera: str) -> np.ndarray | None:
+        """The geoms left out of the mesh render a splat or hybrid camera's splats are composited onto (hybrid:
+        the scanned bodies'; splat: every geom but the planes), or None where no mesh render is composited (a splat
+        camera in a scene without planes)."""
+        mode = self.modes[camera]
+        if mode == "hybrid":
+            return self._hidden
+        if mode == "splat" and self._backdrop:
+            return self._backdrop_hide
+        return None
 
     @property
     def splat_count(self) -> int:

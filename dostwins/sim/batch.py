@@ -50,8 +50,9 @@ class TwinBatch:
         views, image_size, calibration, depth, scene, render_mode, render_device). ``calibration`` may be a list
         of one controller calibration file per world: each world then has its own drive (gains, damping,
         armature, friction, delay). ``cameras_on_device`` (mjwarp): every world's views rendered in one call on the
-        simulation device (:class:`~dostwins.sim.device_cameras.DeviceCameras`, MuJoCo Warp's ray tracer; mesh
-        cameras) and copied to the host for the observations, instead of MuJoCo's OpenGL world by world."""
+        simulation device (:class:`~dostwins.sim.device_cameras.DeviceCameras`: MuJoCo Warp's ray tracer for mesh
+        cameras, the splat rasterizer for splat and hybrid ones) and copied to the host for the observations,
+        instead of world by world."""
         check_backend(backend, worlds, "TwinBatch")
         if cameras_on_device and (backend != "mjwarp" or not render or env_kwargs.get("depth")):
             raise ValueError(f"TwinBatch.cameras_on_device renders the mjwarp backend's worlds' images (not depth): "

@@ -5,12 +5,14 @@
     cams.images["wrist"]                         # warp array (nworld, H, W, 3) uint8 on the device
     cams.torch()                                 # the same as torch tensors (zero copy)
 
-The renderer is MuJoCo Warp's batch ray tracer (``create_render_context`` / ``refit_bvh`` / ``render``) on the
-batch's model, whose layout fields (colours, lights, cameras, fixtures) are per world, so each world's image shows
-its own episode. It draws what MuJoCo's OpenGL renderer draws for a ``mesh``-mode camera (the geom groups it shows,
+A ``mesh``-mode camera is drawn by MuJoCo Warp's batch ray tracer (``create_render_context`` / ``refit_bvh`` /
+``render``) on the batch's model, whose layout fields (colours, lights, cameras, fixtures) are per world, so each
+world's image shows its own episode. It draws what MuJoCo's OpenGL renderer draws (the geom groups it shows,
 textures, lights; measured on pick_cube at 96x96: 43.7 dB PSNR for the front camera, 35.7 dB for the wrist's,
-tests/dostwins/sim/test_device_cameras.py). Cameras in ``splat`` or ``hybrid`` mode, with an appearance
-calibration's colour transform, or with a background photo are rendered on the host (refused here with one line).
+tests/dostwins/sim/test_device_cameras.py). A ``splat`` or ``hybrid`` camera is drawn by the splat rasterizer for
+all worlds at once, composited onto a ray-traced mesh layer (:mod:`dostwins.sim.device_splats`). Cameras with an
+appearance calibration's colour transform or a background photo are rendered on the host (refused here with one
+line).
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import warp as wp
+
+from .device_splats import DeviceSplats
 
 if TYPE_CHECKING:
     from .mjwarp import WarpPhysics
@@ -61,13 +65,11 @@ class DeviceCameras:
             raise ValueError(f"DeviceCameras: no view {unknown[0]!r} in these worlds (views: {', '.join(env.views)})")
         declared = {c.name: c for c in scene.spec.cameras}
         calibrated = scene.appearance.cameras if scene.appearance is not None else {}
+        modes = {}
         for v in names:
             cam = env.views[v][0]
             spec = declared.get(cam)
-            mode = render_mode or (spec.mode if spec is not None else "mesh")
-            if mode != "mesh":
-                raise ValueError(f"DeviceCameras: camera {cam!r} renders in {mode!r} mode; the device renders mesh "
-                                 "cameras (render it on the host: TwinBatch with render=True)")
+            modes[v] = render_mode or (spec.mode if spec is not None else "mesh")
             if spec is not None and spec.background is not None:
                 raise ValueError(f"DeviceCameras: camera {cam!r} has a background photo (composited on the host)")
             if cam in calibrated:
@@ -75,16 +77,34 @@ class DeviceCameras:
                                  "the host)")
         self.views = names
         m = env.model
-        self.cameras = [m.camera(env.views[v][0]).id for v in names]
         self.sizes = {v: env.views[v][1] for v in names}
         n, dev = physics.nworld, physics.device
+        self.splats: DeviceSplats | None = None
+        splatted = {v: env.views[v][0] for v in names if modes[v] != "mesh"}
+        if splatted:  # the host's renderer of these cameras, its splats on the device (a hybrid one without scans
+            from ..render.twin import TwinRenderer  # renders meshes)
+
+            renderer = TwinRenderer(scene, {cam: self.sizes[v] for v, cam in splatted.items()},
+                                    {cam: modes[v] for v, cam in splatted.items()}, device=str(dev))
+            splatted = {v: cam for v, cam in splatted.items() if renderer.modes[cam] != "mesh"}
+            if splatted:
+                self.splats = DeviceSplats(physics, renderer, splatted)
+        self.meshes = tuple(v for v in names if v not in splatted)
+        self.cameras = [m.camera(env.views[v][0]).id for v in self.meshes]
+        self.context = None
+        self._adr: list[int] = []
         with wp.ScopedDevice(dev):
-            self.context = mjw.create_render_context(
-                m, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in names],
-                render_rgb=True, render_depth=False, cam_active=self.cameras, enabled_geom_groups=list(GEOM_GROUPS))
+            if self.meshes:
+                self.context = mjw.create_render_context(
+                    m, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in self.meshes],
+                    render_rgb=True, render_depth=False, cam_active=self.cameras,
+                    enabled_geom_groups=list(GEOM_GROUPS))
+                self._adr = [int(a) for a in self.context.rgb_adr.numpy()]
             self.images = {v: wp.zeros((n, self.sizes[v].height, self.sizes[v].width, 3), dtype=wp.uint8)
-                           for v in names}
-        self._adr = [int(a) for a in self.context.rgb_adr.numpy()]
+                           for v in self.meshes}
+        if self.splats is not None:
+            self.images.update(self.splats.images)
+        self.images = {v: self.images[v] for v in names}  # the views' order
 
     def render(self, kinematics: bool = True) -> dict[str, Any]:
         """Every world's cameras at the device's current state into :attr:`images` (view -> (nworld, H, W, 3)
@@ -94,12 +114,16 @@ class DeviceCameras:
         with wp.ScopedDevice(p.device):
             if kinematics:
                 mjw.kinematics(p.m, p.d)
+            mjw.com_pos(p.m, p.d)  # lights and cameras that track a subtree's centre of mass read it
             mjw.camlight(p.m, p.d)
-            mjw.refit_bvh(p.m, p.d, rc)
-            mjw.render(p.m, p.d, rc)
-            for i, v in enumerate(self.views):
-                out = self.images[v]
-                wp.launch(unpack_rgb8, dim=out.shape[:3], inputs=[rc.rgb_data, self._adr[i]], outputs=[out])
+            if rc is not None:
+                mjw.refit_bvh(p.m, p.d, rc)
+                mjw.render(p.m, p.d, rc)
+                for i, v in enumerate(self.meshes):
+                    out = self.images[v]
+                    wp.launch(unpack_rgb8, dim=out.shape[:3], inputs=[rc.rgb_data, self._adr[i]], outputs=[out])
+        if self.splats is not None:
+            self.splats.render(kinematics=False, camlight=False)
         return self.images
 
     def numpy(self) -> dict[str, np.ndarray]:

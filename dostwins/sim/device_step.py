@@ -16,12 +16,12 @@ graph (a CUDA graph on a GPU), captured on the second step and replayed. A world
 applied (that world holds its last targets) and the world is flagged in ``invalid``, where the host path raises.
 
 What stays on the host: resets (an episode's layout is drawn and settled in MuJoCo C, then loaded with a reset
-mask), images of splat and hybrid cameras (the renderers read host state:
-:meth:`dostwins.sim.mjwarp.WarpPhysics.sync` first; mesh cameras render on the device with ``cameras=``) and tasks
-with no device check. A task that samples events within a control step (push_buttons) runs its sample kernel after
-each sampled chunk, as the host calls ``on_sample``. The end-effector controllers' IK is float32 on the device: their
-joint targets agree with the host solve's within 1e-4 rad where it converges (measured 1e-5,
-tests/dostwins/sim/test_device_ik.py).
+mask), images of cameras with a colour calibration or background photo (the host renderer reads host state:
+:meth:`dostwins.sim.mjwarp.WarpPhysics.sync` first; every other camera, mesh, splat or hybrid, renders on the device
+with ``cameras=``) and tasks with no device check. A task that samples events within a control step (push_buttons)
+runs its sample kernel after each sampled chunk, as the host calls ``on_sample``. The end-effector controllers' IK
+is float32 on the device: their joint targets agree with the host solve's within 1e-4 rad where it converges
+(measured 1e-5, tests/dostwins/sim/test_device_ik.py).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ there (reinforcement learning and throughput at GPU speed, images included).
     obs["images"]["wrist"]                        # torch uint8 (num_envs, H, W, 3) on the device
 
 Each step is :class:`~dostwins.sim.device_step.DeviceStep` (the controller, drive, physics, the task's check, one
-graph) and, unless ``images=False``, :class:`~dostwins.sim.device_cameras.DeviceCameras` (the mesh cameras ray traced
+graph) and, unless ``images=False``, :class:`~dostwins.sim.device_cameras.DeviceCameras` (the cameras rendered
 on the device). ``reward`` is the task's success (1.0 / 0.0), ``terminated`` success or an action that held NaN or
 inf (that world held its targets), ``truncated`` the horizon reached. Autoreset is Gymnasium's same-step mode: a
 world that ends is reset within that step (on the host, then loaded: the only host work of a step), ``obs`` holds

@@ -45,10 +45,7 @@ def test_device_cameras_refuse_what_the_host_composes():
     with pytest.raises(ValueError, match=r"no view 'top' in these worlds \(views: "):
         DeviceCameras(batch.physics, views=("top",))
     front = next(c for c in batch.worlds[0].scene.spec.cameras if c.name == "front")
-    front.mode = "splat"
-    with pytest.raises(ValueError, match="camera 'front' renders in 'splat' mode; the device renders mesh cameras"):
-        DeviceCameras(batch.physics, views=("front",))
-    front.mode, front.background = "mesh", "cell_front.png"
+    front.background = "cell_front.png"
     with pytest.raises(ValueError, match="camera 'front' has a background photo"):
         DeviceCameras(batch.physics, views=("front",))
     front.background = None
@@ -114,5 +111,3 @@ def test_a_batch_observes_with_its_cameras_on_the_device():
         TwinBatch("pick_cube", 2, backend="mujoco", cameras_on_device=True)
     with pytest.raises(ValueError, match="depth True"):
         TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", cameras_on_device=True, depth=True)
-    with pytest.raises(ValueError, match="camera 'front' renders in 'splat' mode"):
-        TwinBatch("pick_cube", 1, backend="mjwarp", device="cpu", cameras_on_device=True, render_mode="splat")

@@ -1,13 +1,17 @@
-"""Policy cameras of many worlds rendered on the device (DeviceCameras: MuJoCo Warp's ray tracer, images kept there)
-against the host's MuJoCo OpenGL renderer (one twin's cameras, as the CPU evaluator renders them), frames per second.
+"""Policy cameras of many worlds rendered on the device (DeviceCameras: MuJoCo Warp's ray tracer for mesh cameras, the
+splat rasterizer for splat ones, images kept there) against the host's renderer of one twin (as the CPU evaluator
+renders them), frames per second.
 
     python bench/device_cameras.py --worlds 256 1024 4096 --size 128 --out bench/results_device_cameras.json
+    python bench/device_cameras.py --mode splat --worlds 256 1024 --out bench/results_device_splats.json
 
 Each world holds its own episode's layout (seed = world). A frame = one camera's image of one world; every view of
 the task (pick_cube: front and wrist). The device time covers camera and light poses, the BVH refit, the ray tracing
 and the unpack into uint8 (nworld, H, W, 3) arrays, synchronised; no image is copied to the host. The host time is
 ``TwinRenderer.rgb`` of each view of one twin (MuJoCo's OpenGL through EGL or OSMesa, pixels read back), at the same
-size. Prints frames/s of each and the ratio (device / host).
+size. ``--mode splat``: every camera in splat mode, on the device the rasterizer composited on the ray-traced floor,
+on the host ``TwinRenderer``'s splat render (its rasterizer on Warp's CPU device, the floor by OpenGL). Prints
+frames/s of each and the ratio (device / host).
 """
 
 from __future__ import annotations
@@ -25,11 +29,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def host_fps(task: str, size: int, frames: int) -> float:
+def host_fps(task: str, size: int, frames: int, mode: str) -> float:
     from dexvla.data.imagesize import ImageSize
     from dostwins.env import TwinEnv
 
-    env = TwinEnv(task, controller="joint", image_size=ImageSize(height=size, width=size))
+    env = TwinEnv(task, controller="joint", image_size=ImageSize(height=size, width=size), render_mode=mode,
+                  render_device="cpu")
     env.reset(seed=0)
     cams = [cam for cam, _ in env.views.values()]
     for cam in cams:  # warm up the GL context
@@ -42,7 +47,7 @@ def host_fps(task: str, size: int, frames: int) -> float:
     return frames * len(cams) / (time.perf_counter() - t0)
 
 
-def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | None) -> dict[str, Any]:
+def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | None, mode: str) -> dict[str, Any]:
     import warp as wp
 
     from dexvla.data.imagesize import ImageSize
@@ -50,10 +55,10 @@ def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | No
     from dostwins.sim.device_cameras import DeviceCameras
 
     batch = TwinBatch(task, worlds, backend="mjwarp", device=device, render=False, controller="joint",
-                      image_size=ImageSize(height=size, width=size))
+                      image_size=ImageSize(height=size, width=size), render_mode=mode)
     try:
         batch.reset({w: w for w in range(worlds)})
-        cams = DeviceCameras(batch.physics)
+        cams = DeviceCameras(batch.physics, render_mode=mode)
         cams.render()  # compile
         dev = batch.physics.device
         wp.synchronize_device(dev)
@@ -73,18 +78,19 @@ def main() -> None:
     ap.add_argument("--task", default="pick_cube")
     ap.add_argument("--worlds", nargs="+", type=int, default=[256, 1024, 4096])
     ap.add_argument("--size", type=int, default=128, help="image height and width (pixels)")
+    ap.add_argument("--mode", choices=("mesh", "splat"), default="mesh", help="every camera's render mode")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--host-frames", type=int, default=50,
                     help="host renders timed per view (0: no host figure, for a machine without OpenGL)")
     ap.add_argument("--device", default=None, help="Warp device (default: cuda when there is one)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    host = host_fps(args.task, args.size, args.host_frames) if args.host_frames > 0 else None
+    host = host_fps(args.task, args.size, args.host_frames, args.mode) if args.host_frames > 0 else None
     if host:
-        print(f"host MuJoCo OpenGL, one twin: {host:.0f} frames/s at {args.size}x{args.size}", flush=True)
+        print(f"host {args.mode} render, one twin: {host:.0f} frames/s at {args.size}x{args.size}", flush=True)
     results = []
     for n in args.worlds:
-        r = device_fps(args.task, n, args.size, args.repeats, args.device)
+        r = device_fps(args.task, n, args.size, args.repeats, args.device, args.mode)
         r["vs_host"] = r["frames_per_s"] / host if host else None
         results.append(r)
         print(f"{n:6d} worlds on {r['device']}: {r['frames_per_s']:.0f} frames/s ({r['ms_per_render']:.2f} ms per "
@@ -92,7 +98,8 @@ def main() -> None:
         if args.out:
             args.out.write_text(json.dumps({"bench": "device_cameras", "date": time.strftime("%Y-%m-%d"),
                                             "machine": platform.node(), "cpus": os.cpu_count(), "task": args.task,
-                                            "size": args.size, "host_frames_per_s": host, "results": results},
+                                            "mode": args.mode, "size": args.size, "host_frames_per_s": host,
+                                            "results": results},
                                            indent=1) + "\n")
 
 

@@ -372,6 +372,13 @@ class TwinRenderer:
         it, :func:`recoloured`), None without made splats."""
         return self._rgba_made if self.made is not None else None
 
+    def forget_shading(self) -> None:
+        """The rasterizer's lights and vertex colours were replaced (per-world ones, ``DeviceSplats``): the next
+        render sets this renderer's own again."""
+        self._lights = None
+        self._rgba_now = None
+        self._last = None
+
     def mesh_layer_hidden(self, camera: str) -> np.ndarray | None:
         """The geoms left out of the mesh render a splat or hybrid camera's splats are composited onto (hybrid:
         the scanned bodies'; splat: every geom but the planes), or None where no mesh render is composited (a splat

@@ -1,7 +1,7 @@
 """The policy cameras of every world of a ``mjwarp`` batch, rendered on its device: images that never leave it.
 
     cams = DeviceCameras(batch.physics)          # the worlds' views (TwinEnv.views), their sizes
-    cams.render()                                # launches: camera and light poses, BVH refit, ray tracing, unpack
+    cams.render()                                # camera and light poses, BVH refit, ray tracing, the splats
     cams.images["wrist"]                         # warp array (nworld, H, W, 3) uint8 on the device
     cams.torch()                                 # the same as torch tensors (zero copy)
 
@@ -17,10 +17,14 @@ line).
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING, Any
 
+import mujoco
 import numpy as np
 import warp as wp
+
+from dexvla.data.imagesize import ImageSize
 
 from .device_splats import DeviceSplats
 
@@ -28,6 +32,27 @@ if TYPE_CHECKING:
     from .mjwarp import WarpPhysics
 
 GEOM_GROUPS = (0, 1, 2)  # the geom groups MuJoCo's renderer shows by default (the scenes' visual geoms)
+HIDDEN_GROUP = 5  # the group a ray-tracing context's model puts the geoms it leaves out in (MuJoCo's last)
+
+
+def ray_tracing_model(model: mujoco.MjModel, sizes: dict[int, ImageSize],
+                      hidden: np.ndarray | None = None) -> mujoco.MjModel:
+    """A copy of ``model`` for MJWarp's ``create_render_context`` (which reads which geoms it draws and each
+    camera's rays from it): the geoms ``hidden`` in :data:`HIDDEN_GROUP`, and every camera of ``sizes`` (camera id
+    -> rendered size) with intrinsics whose sensor has another aspect than its image given a sensor of the image's
+    aspect and the focal length and principal point that keep its pinhole (MJWarp crops such a sensor to the image;
+    MuJoCo's OpenGL renderer and :func:`dostwins.scene.cameras.intrinsics_matrix` scale each axis)."""
+    out = copy.deepcopy(model)
+    if hidden is not None and len(hidden):
+        out.geom_group[np.asarray(hidden, np.int64)] = HIDDEN_GROUP
+    for cam, size in sizes.items():
+        sx, sy = (float(v) for v in out.cam_sensorsize[cam])
+        if sx > 0 and sy > 0:
+            k = sx * size.height / size.width / sy  # the new sensor height over the old
+            out.cam_sensorsize[cam, 1] = sy * k
+            out.cam_intrinsic[cam, 1] *= k
+            out.cam_intrinsic[cam, 3] *= k
+    return out
 
 
 @wp.kernel
@@ -84,8 +109,12 @@ class DeviceCameras:
         if splatted:  # the host's renderer of these cameras, its splats on the device (a hybrid one without scans
             from ..render.twin import TwinRenderer  # renders meshes)
 
-            renderer = TwinRenderer(scene, {cam: self.sizes[v] for v, cam in splatted.items()},
-                                    {cam: modes[v] for v, cam in splatted.items()}, device=str(dev))
+            try:  # making the splats from the meshes reads MuJoCo's OpenGL render of each camera once
+                renderer = TwinRenderer(scene, {cam: self.sizes[v] for v, cam in splatted.items()},
+                                        {cam: modes[v] for v, cam in splatted.items()}, device=str(dev))
+            except Exception as e:  # noqa: BLE001 - said in one line with what it needs
+                raise RuntimeError(f"DeviceCameras: making the splats of {', '.join(splatted.values())} needs an "
+                                   f"OpenGL context once (MUJOCO_GL=egl or osmesa): {type(e).__name__}: {e}") from e
             splatted = {v: cam for v, cam in splatted.items() if renderer.modes[cam] != "mesh"}
             if splatted:
                 self.splats = DeviceSplats(physics, renderer, splatted)
@@ -95,8 +124,9 @@ class DeviceCameras:
         self._adr: list[int] = []
         with wp.ScopedDevice(dev):
             if self.meshes:
+                traced = ray_tracing_model(m, {c: self.sizes[v] for c, v in zip(self.cameras, self.meshes)})
                 self.context = mjw.create_render_context(
-                    m, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in self.meshes],
+                    traced, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in self.meshes],
                     render_rgb=True, render_depth=False, cam_active=self.cameras,
                     enabled_geom_groups=list(GEOM_GROUPS))
                 self._adr = [int(a) for a in self.context.rgb_adr.numpy()]
@@ -109,7 +139,8 @@ class DeviceCameras:
     def render(self, kinematics: bool = True) -> dict[str, Any]:
         """Every world's cameras at the device's current state into :attr:`images` (view -> (nworld, H, W, 3)
         uint8 warp arrays, overwritten by the next call). ``kinematics`` False: the device's kinematics are current
-        already (``DeviceJudge.launch`` ran them), not run again. Launches only."""
+        already (``DeviceJudge.launch`` ran them), not run again. Launches only, but for splat and hybrid cameras: one
+        count copied back per camera (the size of its sort)."""
         p, mjw, rc = self.physics, self._mjw, self.context  # (the launches below run on the physics' device)
         with wp.ScopedDevice(p.device):
             if kinematics:

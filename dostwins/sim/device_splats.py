@@ -19,7 +19,6 @@ Nothing is copied from the host after construction; each camera's render copies 
 
 from __future__ import annotations
 
-import copy
 from typing import TYPE_CHECKING, Any
 
 import mujoco
@@ -34,7 +33,6 @@ if TYPE_CHECKING:
     from ..render.twin import TwinRenderer
     from .mjwarp import WarpPhysics
 
-HIDDEN_GROUP = 5  # the geom group the mesh layer's context is built without (MuJoCo's last group)
 NO_MESH = 3e38  # the rasterizer's mesh depth where the mesh layer sees nothing
 LIGHT_DIRECTIONAL = int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
 LIGHT_SPOT = int(mujoco.mjtLightType.mjLIGHT_SPOT)
@@ -218,13 +216,16 @@ def to_rgb8(
 
 class DeviceSplats:
     def __init__(self, physics: WarpPhysics, renderer: TwinRenderer, views: dict[str, str]):
-        """The views ``views`` (view -> model camera, each in ``splat`` or ``hybrid`` mode in ``renderer``) of
-        every world of ``physics``, drawn as ``renderer`` (a :class:`~dostwins.render.twin.TwinRenderer` of the
-        worlds' scene, built on the physics' device) draws one world. Views whose renderer has no splats (a
-        hybrid camera in a scene without scans) are not drawn here."""
+        """The views ``views`` (view -> model camera, each in ``splat`` or ``hybrid`` mode in ``renderer``: a
+        hybrid camera of a scene without scans renders meshes, :class:`~dostwins.sim.device_cameras.DeviceCameras`
+        leaves it out) of every world of ``physics``, drawn as ``renderer`` (a
+        :class:`~dostwins.render.twin.TwinRenderer` of the worlds' scene, built on the physics' device) draws one
+        world. The made splats' colours scale from the colours the renderer made them with (its scene's model's
+        then); the headlight and the global ambient are the model's at construction, the lights' poses, colours and
+        on/off each world's at every render."""
         import mujoco_warp as mjw
 
-        from .device_cameras import GEOM_GROUPS
+        from .device_cameras import GEOM_GROUPS, ray_tracing_model
 
         self._mjw = mjw
         self.physics = physics
@@ -236,6 +237,10 @@ class DeviceSplats:
         m = renderer.model
         n = physics.nworld
         self.views = dict(views)
+        wrong = [cam for cam in self.views.values() if renderer.modes.get(cam) not in ("splat", "hybrid")]
+        if wrong:
+            raise ValueError(f"DeviceSplats: camera {wrong[0]!r} is not a splat or hybrid camera of the renderer "
+                             f"({renderer.modes.get(wrong[0], 'not rendered')})")
         self.cameras = {v: m.camera(cam).id for v, cam in self.views.items()}
         self.sizes = {v: renderer.sizes[cam] for v, cam in self.views.items()}
         with wp.ScopedDevice(physics.device):
@@ -267,8 +272,8 @@ class DeviceSplats:
                 if hidden is not None:
                     by_hidden.setdefault(np.asarray(hidden, np.int32).tobytes(), []).append(v)
             for key, group in by_hidden.items():
-                shown = copy.deepcopy(m)  # the context reads which geoms it draws from the model's groups
-                shown.geom_group[np.frombuffer(key, np.int32)] = HIDDEN_GROUP
+                shown = ray_tracing_model(m, {self.cameras[v]: self.sizes[v] for v in group},
+                                          hidden=np.frombuffer(key, np.int32))
                 rc = mjw.create_render_context(
                     shown, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in group],
                     render_rgb=True, render_depth=True, cam_active=[self.cameras[v] for v in group],
@@ -288,6 +293,10 @@ class DeviceSplats:
         p, mjw = self.physics, self._mjw
         m, d, n = p.m, p.d, p.nworld
         raster = self.renderer.rasterizer
+        # the worlds' lights and colours (a host render through the same renderer sets one set for all)
+        raster.set_world_light_rows(self.lights, self.ambient)
+        if self.vrgb is not None:
+            raster.set_world_vertex_colors(self.vrgb)
         with wp.ScopedDevice(p.device):
             if kinematics:
                 mjw.kinematics(m, d)
@@ -320,4 +329,5 @@ class DeviceSplats:
                 f = raster.render_arrays(self.poses, views, s.width, s.height, mesh_depth=md, mesh_rgb=mc,
                                          to_host=False, depth=False)
                 wp.launch(to_rgb8, dim=(n, s.height, s.width), inputs=[f.rgb], outputs=[self.images[v]])
+        self.renderer.forget_shading()  # its next host render sets its own lights and colours again
         return self.images

@@ -117,3 +117,48 @@ def test_a_batch_observes_its_splat_cameras_rendered_on_the_device():
     finally:
         dev.close()
         host.close()
+
+
+def test_a_calibrated_camera_keeps_its_pinhole_at_another_aspect(tmp_path):
+    """A front camera calibrated at 640x480 (fx, fy, cx, cy in pixels) rendered at 64x64: the host's OpenGL render
+    scales each axis of its sensor to the image; so must the device's ray tracing (MJWarp crops a sensor of another
+    aspect: before the fix the mesh camera was 19.6 dB from the host's, the splat camera's floor misplaced)."""
+    text = (REPO_ASSETS / "scenes" / "pick_cube.toml").read_text()
+    assert "size = [224, 224]\nfovy = 55" in text
+    text = text.replace("size = [224, 224]\nfovy = 55", "size = [640, 480]\nintrinsics = [560.0, 590.0, 335.0, 228.0]")
+    (tmp_path / "calibrated.toml").write_text(text)
+    for mode, floor in (("mesh", 30), ("splat", 45)):
+        batch = TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", controller="joint", render_mode=mode,
+                          image_size=SIZE, scene=str(tmp_path / "calibrated.toml"))
+        try:
+            obs = batch.reset({0: 1, 1: 2})
+            cams = DeviceCameras(batch.physics, render_mode=mode)
+            front = cams.render()["front"].numpy()
+            for w in (0, 1):
+                got = psnr(front[w], obs[w]["images"]["front"])
+                assert got > floor, (mode, w, got)
+        finally:
+            batch.close()
+
+
+def test_device_and_host_renders_through_one_renderer_keep_their_own_lights_and_colours():
+    """The renderer DeviceSplats draws every world with is also a host renderer of world 0: a host render between two
+    device renders (one set of lights and colours put on its rasterizer) leaves the next device render each world's
+    own (before the fix world 1 came out in world 0's lights and colours, 27 dB), and a host render after a device
+    render is the host's own."""
+    batch = TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", controller="joint", render_mode="splat",
+                      image_size=SIZE)
+    try:
+        obs = batch.reset({0: 1, 1: 2})
+        cams = DeviceCameras(batch.physics, render_mode="splat")
+        renderer = cams.splats.renderer
+        world0 = batch.worlds[0].data
+        for where in ("first", "after a host render"):
+            front = cams.render()["front"].numpy()
+            for w in (0, 1):
+                got = psnr(front[w], obs[w]["images"]["front"])
+                assert got > 45, (where, w, got)
+            got = psnr(renderer.render(world0, "front"), obs[0]["images"]["front"])
+            assert got > 55, (where, got)
+    finally:
+        batch.close()

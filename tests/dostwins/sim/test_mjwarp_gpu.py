@@ -1,13 +1,16 @@
 """The mjwarp backend on a CUDA GPU: every task's expert episode as world 0 against MuJoCo C, with CUDA graphs;
-the device checks and DeviceStep (tests/dostwins/sim/test_device_step.py) on the GPU."""
+the device checks and DeviceStep (tests/dostwins/sim/test_device_step.py) on the GPU; every world's mesh and splat
+cameras rendered there against the host's render of each world (tests/dostwins/sim/test_device_splats.py)."""
 
 from __future__ import annotations
 
 import pytest
 
 from dostwins.sim import TwinBatch
+from dostwins.sim.device_cameras import DeviceCameras
 
 from .parity import assert_parity, batch_episodes, cpu_episode
+from .test_device_splats import SIZE, _compare
 from .test_device_step import assert_checks_agree, assert_step_matches
 from .test_mjwarp import TASKS
 
@@ -35,3 +38,16 @@ def test_device_checks_on_the_gpu_agree_with_the_host_task(task):
                                                   ("pick_cube", "ee_abs"), ("pick_cube", "ee_delta")])
 def test_device_step_on_the_gpu_matches_the_batch_step(task, controller):
     assert_step_matches(task, device="cuda", controller=controller)
+
+
+@pytest.mark.parametrize(("mode", "floor"), [("mesh", 30), ("splat", 45)])
+def test_device_cameras_on_the_gpu_are_the_host_renders_of_each_world(mode, floor):
+    batch = TwinBatch("pick_cube", 3, backend="mjwarp", device="cuda", controller="joint", render_mode=mode,
+                      image_size=SIZE)
+    try:
+        obs = batch.reset({0: 1, 1: 2, 2: 0})
+        cams = DeviceCameras(batch.physics, render_mode=mode)
+        assert cams.physics.device.is_cuda
+        _compare(cams, obs, [0, 1, 2], floor, mode)
+    finally:
+        batch.close()

@@ -372,7 +372,9 @@ def _add_backend_args(q: argparse.ArgumentParser, what: str) -> None:
     q.add_argument("--cameras-on-device", action="store_true",
                    help="with mjwarp: render every world's views in one call on the simulation device (mesh cameras by "
                         "MuJoCo Warp's ray tracer, splat and hybrid ones by the splat rasterizer; cameras without "
-                        "colour calibration or background photo), copied to the host, instead of world by world")
+                        "colour calibration or background photo), instead of world by world; copied to the host"
+                        + (", except for an --in-process policy: it reads them on the device (a video's frames are "
+                           "copied)" if what.startswith("episodes (the policy") else ""))
 
 
 def _add_ray_args(q: argparse.ArgumentParser) -> None:

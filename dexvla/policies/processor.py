@@ -24,14 +24,17 @@ from ..models.tokenizer import ACTION_QUERY, IMAGE_PAD, IMAGE_TOKEN, token_id
 log = logging.getLogger(__name__)
 
 
-def resize_uint8(image: np.ndarray, size: int) -> np.ndarray:
-    """Resize an HxWx3 uint8 image to size x size (bilinear, antialiased); returns it unchanged if it fits."""
+def resize_uint8(image: np.ndarray | torch.Tensor, size: int) -> np.ndarray | torch.Tensor:
+    """Resize an HxWx3 uint8 image (numpy, or a torch tensor on any device: resized there) to size x size (bilinear,
+    antialiased); returns it unchanged if it fits."""
     if image.shape[0] == size and image.shape[1] == size:
         return image
-    x = torch.from_numpy(np.require(image, requirements=("C", "W")))  # (a copy if read-only)
+    on_device = isinstance(image, torch.Tensor)
+    x = image if on_device else torch.from_numpy(np.require(image, requirements=("C", "W")))  # (a copy if read-only)
     x = x.permute(2, 0, 1)[None].float()
     y = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+    y = y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8)
+    return y if on_device else y.numpy()
 
 
 class Processor:
@@ -75,26 +78,31 @@ class Processor:
             post = post[:max(room, 0)]
         return pre + [self.image_pad_id] * self.image_tokens + post + [self.query_id]
 
-    def images(self, images: dict[str, Any]) -> np.ndarray:
+    def images(self, images: dict[str, Any]) -> np.ndarray | torch.Tensor:
+        """The views of ``image_keys`` stacked, uint8 [V, S, S, 3]: a numpy array, or where the views are torch tensors
+        (an evaluator's device cameras) a tensor on their device, made there."""
         missing = [k for k in self.image_keys if k not in images]
         if missing:
             raise KeyError(f"the sample has no image {missing[0]!r} (has {sorted(images)}; the model reads "
                            f"{self.image_keys})")
+        on_device = [images[k] for k in self.image_keys if isinstance(images[k], torch.Tensor)]
         views = []
         for k in self.image_keys:
-            img = np.asarray(images[k])
-            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-                raise ValueError(f"image {k!r} must be uint8 HxWx3, got {img.dtype} {img.shape}")
+            img = images[k]
+            if on_device and not isinstance(img, torch.Tensor):
+                img = torch.as_tensor(np.asarray(img), device=on_device[0].device)
+            elif not on_device:
+                img = np.asarray(img)
+            if img.dtype not in (np.uint8, torch.uint8) or img.ndim != 3 or img.shape[2] != 3:
+                raise ValueError(f"image {k!r} must be uint8 HxWx3, got {img.dtype} {tuple(img.shape)}")
             views.append(resize_uint8(img, self.image_size))
-        return np.stack(views)
+        return torch.stack(views) if on_device else np.stack(views)
 
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
         """Add ``input_ids`` and the stacked ``pixels``; the rest of the sample passes through."""
         out = dict(sample)
-        images = sample["images"]
-        if images and isinstance(next(iter(images.values())), torch.Tensor):
-            images = {k: v.numpy() for k, v in images.items()}
-        out["pixels"] = torch.from_numpy(self.images(images))
+        pixels = self.images(sample["images"])
+        out["pixels"] = pixels if isinstance(pixels, torch.Tensor) else torch.from_numpy(pixels)
         out["input_ids"] = torch.tensor(self.tokenize(str(sample.get("prompt", ""))), dtype=torch.long)
         del out["images"]
         return out

@@ -86,7 +86,8 @@ class EvalConfig:
     backend: str = "mujoco"  # physics: mujoco (MuJoCo C) | mjwarp (dostwins.sim: `worlds` twins in one batch)
     worlds: int = 1  # episodes stepped together per batch (> 1, or backend mjwarp: the batched path)
     sim_device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
-    cameras_on_device: bool = False  # mjwarp: every world's views rendered on the device (DeviceCameras)
+    cameras_on_device: bool = False  # mjwarp: every world's views rendered on the device (DeviceCameras); an
+    # in-process policy reads them there (no host copy but a video's frames), a served one gets host copies
     ray: str | None = None  # episodes as Ray tasks (dostwins.ray_fanout): "" a local Ray instance, else its address
     ray_cpus: int | None = None  # the local Ray instance's CPUs, i.e. episodes at a time (default: this machine's)
 
@@ -230,7 +231,7 @@ class EpisodeRun:
         if self.step >= self.steps:
             return False
         if self.cfg.video:
-            self.frames.append(self.obs["images"][self.setup.views[0]])
+            self.frames.append(_host_frame(self.obs["images"][self.setup.views[0]]))
         return True
 
     def ask(self) -> np.ndarray | None:
@@ -314,6 +315,12 @@ def run_episode(ep: Episode, url: str, setup: TwinSetup, cfg: EvalConfig, out: s
         run.close()
         raise
     return run.finish()
+
+
+def _host_frame(image: Any) -> np.ndarray:  # noqa: ANN401 - a numpy array or a torch tensor
+    """A video frame of its own on the host: a device image (a torch view of a batch's device buffers, which the next
+    render overwrites) copied there; a host one as it is (an observation's own)."""
+    return image.cpu().numpy().copy() if hasattr(image, "cpu") else image
 
 
 def _write_video(out: Path, ep: Episode, frames: list[np.ndarray], fps: float) -> str:
@@ -531,11 +538,13 @@ def _run_batched(todo, server, url, setup, cfg, out, finished, stopped) -> list[
         else:
             finished(rec)
 
+    # an in-process policy reads the device's images where they are (a recording's images are host arrays)
+    device_images = cfg.cameras_on_device and local is not None and not cfg.rrd
     for (task, robot, scene), eps in groups.items():
         batch = TwinBatch(task, min(cfg.worlds, len(eps)), backend=cfg.backend, device=cfg.sim_device, robot=robot,
                           controller=setup.controller, views=setup.views, image_size=setup.size,
                           scene=scene or None, render_mode=setup.render_mode,
-                          cameras_on_device=cfg.cameras_on_device)
+                          cameras_on_device=cfg.cameras_on_device, device_images=device_images)
         queue, running, starting = list(eps), {}, {}
         try:
             with ThreadPoolExecutor(min(32, batch.nworld)) as pool:

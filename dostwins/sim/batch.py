@@ -45,15 +45,21 @@ def make_physics(backend: str, worlds: list[TwinEnv], device: str | None = None)
 
 class TwinBatch:
     def __init__(self, task: str, worlds: int, backend: str = DEFAULT_BACKEND, device: str | None = None,
-                 render: bool = True, cameras_on_device: bool = False, **env_kwargs: Any):
+                 render: bool = True, cameras_on_device: bool = False, device_images: bool = False,
+                 **env_kwargs: Any):
         """``worlds`` twins of ``task`` built with ``env_kwargs`` (those of :class:`TwinEnv`: robot, controller,
         views, image_size, calibration, depth, scene, render_mode, render_device). ``calibration`` may be a list
         of one controller calibration file per world: each world then has its own drive (gains, damping,
         armature, friction, delay). ``cameras_on_device`` (mjwarp): every world's views rendered in one call on the
         simulation device (:class:`~dostwins.sim.device_cameras.DeviceCameras`: MuJoCo Warp's ray tracer for mesh
         cameras, the splat rasterizer for splat and hybrid ones) and copied to the host for the observations,
-        instead of world by world."""
+        instead of world by world; with ``device_images`` as well, not copied: each observation's images are torch
+        uint8 (H, W, 3) views of the device's buffers (a GPU's memory on CUDA), which the next reset or step
+        overwrites (an in-process policy reads them on the device before that; copy what is kept)."""
         check_backend(backend, worlds, "TwinBatch")
+        if device_images and not cameras_on_device:
+            raise ValueError("TwinBatch.device_images leaves the images of cameras_on_device on the device: "
+                             "set cameras_on_device=True")
         if cameras_on_device and (backend != "mjwarp" or not render or env_kwargs.get("depth")):
             raise ValueError(f"TwinBatch.cameras_on_device renders the mjwarp backend's worlds' images (not depth): "
                              f"backend {backend!r}, render {render}, depth {bool(env_kwargs.get('depth'))}")
@@ -81,7 +87,9 @@ class TwinBatch:
             self.ik = BatchedIK([w.controller.ik for w in self.worlds])
         self.failed: dict[int, Exception] = {}  # world -> its exception in the last reset or step (isolate=True)
         self.cameras = None
-        self._images: dict[str, np.ndarray] = {}  # view -> (worlds, H, W, 3): the device's last render, on the host
+        self.device_images = device_images
+        self._images: dict[str, Any] = {}  # view -> (worlds, H, W, 3): the device's last render (on the host, or
+        # torch views of it on the device with device_images)
         if cameras_on_device:
             from .device_cameras import DeviceCameras
 
@@ -95,7 +103,10 @@ class TwinBatch:
         w = self.worlds[i]
         if self.cameras is not None:
             obs = w.observation()
-            obs["images"] = {v: a[i].copy() for v, a in self._images.items()}  # each observation its own pixels
+            if self.device_images:  # views of the device's buffers: no copy
+                obs["images"] = {v: a[i] for v, a in self._images.items()}
+            else:  # each observation its own pixels
+                obs["images"] = {v: a[i].copy() for v, a in self._images.items()}
             return obs
         if self.viewer is None:
             return w.observation()
@@ -147,10 +158,11 @@ class TwinBatch:
         return out
 
     def _render(self) -> None:
-        """With cameras on the device: every world's views at the device's state, one copy to the host."""
+        """With cameras on the device: every world's views at the device's state, one copy to the host (none with
+        ``device_images``)."""
         if self.cameras is not None:
             self.cameras.render()
-            self._images = self.cameras.numpy()
+            self._images = self.cameras.torch() if self.device_images else self.cameras.numpy()
 
     def _begin(self, actions: Mapping[int, np.ndarray]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Each world's (arm joint targets, gripper controls) for its action, kept as its ``last_targets``: each

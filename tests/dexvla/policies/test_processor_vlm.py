@@ -27,6 +27,21 @@ def test_processor_layout():
     assert proc.collate([proc(s) for s in samples(2)], pad_to=proc.max_length)["input_ids"].shape[1] == proc.max_length
 
 
+def test_processor_takes_torch_views_where_they_are():
+    """Views given as torch tensors (an evaluator's device cameras) are stacked and resized as tensors on their device,
+    to the pixels numpy views give; one numpy view among tensors joins them; a tensor of another dtype is refused."""
+    _, proc = tiny_policy("cogact")
+    s = samples(1)[0]
+    want = proc(s)["pixels"]
+    views = {k: torch.from_numpy(np.asarray(v)) for k, v in s["images"].items()}
+    assert torch.equal(proc({**s, "images": views})["pixels"], want)
+    first = next(iter(views))
+    mixed = {**views, first: np.asarray(s["images"][first])}
+    assert torch.equal(proc({**s, "images": mixed})["pixels"], want)
+    with pytest.raises(ValueError, match=f"image '{first}' must be uint8 HxWx3, got torch.float32"):
+        proc({**s, "images": {**views, first: views[first].float()}})
+
+
 def test_processor_errors_and_truncation(caplog):
     _, proc = tiny_policy("oft")
     s = samples(1)[0]

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from dexvla.data.video import VideoDecoder
 from dostwins.cli import main as dostwins_main
 from dostwins.eval import EvalConfig, ServerProcess, evaluate, for_checkpoint
 from dostwins.eval.results import read_records
@@ -164,3 +166,45 @@ def test_a_damaged_checkpoint_is_refused_in_process_as_served(tiny_checkpoint, t
                           "--out", str(tmp_path / "e4")]) == 2
     assert "an in-process policy runs in the evaluator's process, not in 2 worker processes" in \
         capsys.readouterr().err
+
+
+@pytest.mark.xdist_group("mjwarp")
+def test_a_checkpoint_in_process_reads_the_device_cameras_where_they_are(twin_checkpoint, tmp_path, actions,
+                                                                         monkeypatch):
+    """mjwarp worlds with their cameras rendered on the device: the in-process policy is given the device's images
+    (torch views of the batch's render buffers, no host copy) and acts as the served policy given host copies of
+    the same render; the video's frames are the episode's own (copied before the next render overwrites them)."""
+    cfg = {"episodes": 2, "max_steps": 8, "worlds": 2, "backend": "mjwarp", "sim_device": "cpu",
+           "cameras_on_device": True}
+    served, served_actions, _ = _served(checkpoint_args(twin_checkpoint, device="cpu"), tmp_path / "served", actions,
+                                        **cfg)
+    policy = in_process(checkpoint_args(twin_checkpoint, device="cpu"), checkpoint_identity(twin_checkpoint))
+    policy.load()
+    seen, buffers = [], []
+    act_batch, init = policy.policy.act_batch, TwinBatch.__init__
+
+    def keep(self, *a, **kw):
+        init(self, *a, **kw)
+        buffers.append(self)
+
+    def looking(obs):
+        cams = buffers[-1].cameras.torch()
+        for o in obs:
+            for v, img in o.images.items():
+                own = cams[v]
+                seen.append(isinstance(img, torch.Tensor) and img.untyped_storage().data_ptr()
+                            == own.untyped_storage().data_ptr())
+        return act_batch(obs)
+
+    monkeypatch.setattr(TwinBatch, "__init__", keep)
+    monkeypatch.setattr(policy.policy, "act_batch", looking)
+    local, local_actions, _ = _run(policy, tmp_path / "local", actions, video=True, **cfg)
+    assert seen and all(seen), seen  # every image the policy read was the device's own buffer
+    assert buffers[-1].device_images
+    assert local.keys() == served.keys()
+    for seed, a in served_actions.items():
+        np.testing.assert_allclose(local_actions[seed][:4], a[:4], rtol=0, atol=1e-5, err_msg=f"seed {seed}")
+    for k, r in local.items():
+        video = VideoDecoder(tmp_path / "local" / r["video"])
+        assert len(video) == r["steps"] and not np.array_equal(video.get(0), video.get(len(video) - 1)), k
+        video.close()  # (frames kept as views would all be the last render)

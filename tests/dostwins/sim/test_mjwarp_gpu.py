@@ -4,6 +4,7 @@ cameras rendered there against the host's render of each world (tests/dostwins/s
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from dostwins.sim import TwinBatch
@@ -51,3 +52,19 @@ def test_device_cameras_on_the_gpu_are_the_host_renders_of_each_world(mode, floo
         _compare(cams, obs, [0, 1, 2], floor, mode)
     finally:
         batch.close()
+
+
+def test_device_images_stay_on_the_gpu():
+    """TwinBatch(device_images=True): each observation's images are CUDA tensors, the device render the host copies of
+    a batch without it hold."""
+    kw = dict(controller="joint", image_size=SIZE, cameras_on_device=True)
+    dev = TwinBatch("pick_cube", 2, backend="mjwarp", device="cuda", device_images=True, **kw)
+    host = TwinBatch("pick_cube", 2, backend="mjwarp", device="cuda", **kw)
+    try:
+        a, b = dev.reset({0: 4, 1: 5}), host.reset({0: 4, 1: 5})
+        for w in (0, 1):
+            for v, img in a[w]["images"].items():
+                assert img.is_cuda and np.array_equal(img.cpu().numpy(), b[w]["images"][v]), (w, v)
+    finally:
+        dev.close()
+        host.close()

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,6 +27,9 @@ from ..robots.batched_ik import BatchedIK, supports
 from .layout import copy_layout
 from .options import DEFAULT_BACKEND, check_backend
 from .physics import MujocoPhysics, Physics
+
+if TYPE_CHECKING:
+    from .device_ik import DeviceIK
 
 StepResult = tuple[dict[str, Any], float, bool, bool, dict[str, Any]]
 
@@ -46,7 +49,7 @@ def make_physics(backend: str, worlds: list[TwinEnv], device: str | None = None)
 class TwinBatch:
     def __init__(self, task: str, worlds: int, backend: str = DEFAULT_BACKEND, device: str | None = None,
                  render: bool = True, cameras_on_device: bool = False, device_images: bool = False,
-                 **env_kwargs: Any):
+                 ik_on_device: bool | None = None, **env_kwargs: Any):
         """``worlds`` twins of ``task`` built with ``env_kwargs`` (those of :class:`TwinEnv`: robot, controller,
         views, image_size, calibration, depth, scene, render_mode, render_device). ``calibration`` may be a list
         of one controller calibration file per world: each world then has its own drive (gains, damping,
@@ -55,8 +58,14 @@ class TwinBatch:
         cameras, the splat rasterizer for splat and hybrid ones) and copied to the host for the observations,
         instead of world by world; with ``device_images`` as well, not copied: each observation's images are torch
         uint8 (H, W, 3) views of the device's buffers (a GPU's memory on CUDA), which the next reset or step
-        overwrites (an in-process policy reads them on the device before that; copy what is kept)."""
+        overwrites (an in-process policy reads them on the device before that; copy what is kept).
+        ``ik_on_device`` (mjwarp, end-effector controllers): the worlds' IK solved in one computation on the
+        simulation device (:class:`~dostwins.sim.device_ik.DeviceIK`, float32) instead of the host's
+        :class:`~dostwins.robots.batched_ik.BatchedIK` (float64, each world's own solve to rounding); default: on a
+        GPU."""
         check_backend(backend, worlds, "TwinBatch")
+        if ik_on_device and backend != "mjwarp":
+            raise ValueError(f"TwinBatch.ik_on_device solves on the mjwarp backend's device, not {backend!r}'s")
         if device_images and not cameras_on_device:
             raise ValueError("TwinBatch.device_images leaves the images of cameras_on_device on the device: "
                              "set cameras_on_device=True")
@@ -80,11 +89,17 @@ class TwinBatch:
         self.backend = backend
         self.physics = make_physics(backend, self.worlds, device)
         ctl = self.worlds[0].controller
-        # mjwarp: the worlds' IK in one computation (the host's share of a step); mujoco keeps each world's own solve,
-        # so that a world's episode is the lone twin's bit for bit
-        self.ik: BatchedIK | None = None
+        # mjwarp: the worlds' IK in one computation (on the host, or on a GPU the device's); mujoco keeps each world's
+        # own solve, so that a world's episode is the lone twin's bit for bit
+        self.ik: BatchedIK | DeviceIK | None = None
         if backend == "mjwarp" and worlds > 1 and hasattr(ctl, "ee_targets") and supports(ctl.ik):
-            self.ik = BatchedIK([w.controller.ik for w in self.worlds])
+            iks = [w.controller.ik for w in self.worlds]
+            if self.physics.device.is_cuda if ik_on_device is None else ik_on_device:
+                from .device_ik import DeviceIK
+
+                self.ik = DeviceIK(iks, device=self.physics.device)
+            else:
+                self.ik = BatchedIK(iks)
         self.failed: dict[int, Exception] = {}  # world -> its exception in the last reset or step (isolate=True)
         self.cameras = None
         self.device_images = device_images

@@ -109,3 +109,27 @@ def test_device_ik_refuses_bad_settings():
     other.model.jnt_range[0] = (-0.1, 0.1)
     with pytest.raises(ValueError, match="differ in home or joint limits"):
         DeviceIK([ik, other], device="cpu")
+
+
+@pytest.mark.parametrize("task", ["pick_cube", "aloha_handover"])
+def test_a_batch_solves_its_ik_on_the_device_as_on_the_host(task):
+    """TwinBatch(ik_on_device=True) (the default on a GPU): the ee_abs expert's first 30 steps of two worlds track the
+    host-IK batch's (float32 against float64 solves: within 2e-4 rad)."""
+    from dostwins.sim import TwinBatch
+
+    from .parity import batch_episodes
+
+    kw = dict(backend="mjwarp", device="cpu", render=False, controller="ee_abs")
+    dev, host = TwinBatch(task, 2, ik_on_device=True, **kw), TwinBatch(task, 2, **kw)
+    try:
+        assert isinstance(dev.ik, DeviceIK) and isinstance(host.ik, BatchedIK)
+        got, ref = batch_episodes(dev, [3, 4], steps=30), batch_episodes(host, [3, 4], steps=30)
+        for g, r in zip(got, ref, strict=True):
+            assert len(g.arm) == len(r.arm) == 30
+            gap = np.abs(g.arm - r.arm).max()
+            assert 0 < gap < 2e-4, gap  # (0: the device's solve is its own)
+    finally:
+        dev.close()
+        host.close()
+    with pytest.raises(ValueError, match="TwinBatch.ik_on_device solves on the mjwarp backend's device"):
+        TwinBatch("pick_cube", 2, backend="mujoco", render=False, controller="ee_abs", ik_on_device=True)

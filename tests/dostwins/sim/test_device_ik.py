@@ -111,7 +111,7 @@ def test_device_ik_refuses_bad_settings():
         DeviceIK([ik, other], device="cpu")
 
 
-@pytest.mark.parametrize("task", ["pick_cube", "aloha_handover"])
+@pytest.mark.parametrize("task", ["pick_cube", pytest.param("aloha_handover", marks=pytest.mark.slow)])
 def test_a_batch_solves_its_ik_on_the_device_as_on_the_host(task):
     """TwinBatch(ik_on_device=True) (the default on a GPU): the ee_abs expert's first 30 steps of two worlds track the
     host-IK batch's (float32 against float64 solves: within 2e-4 rad)."""

@@ -25,8 +25,10 @@ def _experts(batch: TwinBatch, seeds: list[int]) -> ExpertBatch:
     return ex
 
 
-# set_plates' 150-step episodes and fruits_in_basket's mesh kernels take tens of seconds on a CPU: slow here
-@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "aloha_handover", "push_buttons",
+# set_plates' 150-step episodes and fruits_in_basket's mesh kernels take tens of seconds on a CPU: slow here; so does
+# push_buttons' (~40 s), whose check kernel the default suite runs in test_device_step_matches_the_batch_step
+@pytest.mark.parametrize("task", ["pick_cube", "stack_cube", "aloha_handover",
+                                  pytest.param("push_buttons", marks=pytest.mark.slow),
                                   pytest.param("set_plates", marks=pytest.mark.slow),
                                   pytest.param("fruits_in_basket", marks=pytest.mark.slow)])
 def test_device_checks_agree_with_the_host_task(task):

@@ -13,12 +13,13 @@ import numpy as np
 
 from dexvla.data.imagesize import ImageSize, image_size
 
-HIDDEN_GROUP = 5  # geom group no camera draws (policy cameras show groups 0-2)
+GEOM_GROUPS = (0, 1, 2)  # the geom groups policy cameras show (the scenes' visual geoms)
+HIDDEN_GROUP = 5  # geom group no camera draws
 
 
 class MeshRenderer:
     def __init__(self, model: mujoco.MjModel, sizes: dict[str, ImageSize],
-                 geom_groups: tuple[int, ...] = (0, 1, 2)):
+                 geom_groups: tuple[int, ...] = GEOM_GROUPS):
         self.model = model
         self.sizes = {cam: image_size(size, f"camera {cam!r} size") for cam, size in sizes.items()}
         self._renderers: dict[ImageSize, mujoco.Renderer] = {}

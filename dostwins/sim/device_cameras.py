@@ -17,43 +17,16 @@ line).
 
 from __future__ import annotations
 
-import copy
 from typing import TYPE_CHECKING, Any
 
-import mujoco
 import numpy as np
 import warp as wp
 
-from dexvla.data.imagesize import ImageSize
-
 from .device_splats import DeviceSplats
+from .ray_tracing import packed_rgb, render_context
 
 if TYPE_CHECKING:
     from .mjwarp import WarpPhysics
-
-GEOM_GROUPS = (0, 1, 2)  # the geom groups MuJoCo's renderer shows by default (the scenes' visual geoms)
-HIDDEN_GROUP = 5  # the group a ray-tracing context's model puts the geoms it leaves out in (MuJoCo's last)
-
-
-def ray_tracing_model(model: mujoco.MjModel, sizes: dict[int, ImageSize],
-                      hidden: np.ndarray | None = None) -> mujoco.MjModel:
-    """A copy of ``model`` for MJWarp's ``create_render_context`` (which reads which geoms it draws and each
-    camera's rays from it): the geoms ``hidden`` in :data:`HIDDEN_GROUP`, and every camera of ``sizes`` (camera id
-    -> rendered size) with intrinsics whose sensor has another aspect than its image given a sensor of the image's
-    aspect and the focal length and principal point that keep its pinhole (MJWarp crops such a sensor to the image;
-    MuJoCo's OpenGL renderer and :func:`dostwins.scene.cameras.intrinsics_matrix` scale each axis)."""
-    out = copy.deepcopy(model)
-    if hidden is not None and len(hidden):
-        out.geom_group[np.asarray(hidden, np.int64)] = HIDDEN_GROUP
-    for cam, size in sizes.items():
-        sx, sy = (float(v) for v in out.cam_sensorsize[cam])
-        if sx > 0 and sy > 0:
-            k = sx * size.height / size.width / sy  # the new sensor height over the old
-            out.cam_sensorsize[cam, 1] = sy * k
-            out.cam_intrinsic[cam, 1] *= k
-            out.cam_intrinsic[cam, 3] *= k
-    return out
-
 
 @wp.kernel
 def unpack_rgb8(
@@ -63,13 +36,11 @@ def unpack_rgb8(
     # Out:
     rgb_out: wp.array4d[wp.uint8],
 ) -> None:
-    # the ray tracer's packed pixels (one uint32 per pixel: b in bits 0-7, g 8-15, r 16-23) of one camera as
-    # (world, row, column, channel) uint8
+    # the ray tracer's packed pixels of one camera as (world, row, column, channel) uint8
     w, y, x = wp.tid()
-    v = packed_in[w, adr + y * rgb_out.shape[2] + x]
-    rgb_out[w, y, x, 0] = wp.uint8((v >> wp.uint32(16)) & wp.uint32(0xFF))
-    rgb_out[w, y, x, 1] = wp.uint8((v >> wp.uint32(8)) & wp.uint32(0xFF))
-    rgb_out[w, y, x, 2] = wp.uint8(v & wp.uint32(0xFF))
+    c = packed_rgb(packed_in[w, adr + y * rgb_out.shape[2] + x])
+    for j in range(3):
+        rgb_out[w, y, x, j] = wp.uint8(int(c[j]))
 
 
 class DeviceCameras:
@@ -124,11 +95,7 @@ class DeviceCameras:
         self._adr: list[int] = []
         with wp.ScopedDevice(dev):
             if self.meshes:
-                traced = ray_tracing_model(m, {c: self.sizes[v] for c, v in zip(self.cameras, self.meshes)})
-                self.context = mjw.create_render_context(
-                    traced, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in self.meshes],
-                    render_rgb=True, render_depth=False, cam_active=self.cameras,
-                    enabled_geom_groups=list(GEOM_GROUPS))
+                self.context = render_context(m, n, {c: self.sizes[v] for c, v in zip(self.cameras, self.meshes)})
                 self._adr = [int(a) for a in self.context.rgb_adr.numpy()]
             self.images = {v: wp.zeros((n, self.sizes[v].height, self.sizes[v].width, 3), dtype=wp.uint8)
                            for v in self.meshes}

@@ -28,6 +28,7 @@ import warp as wp
 from ..render.lighting import (KIND_DIRECTIONAL, KIND_POSITIONAL, L_AMB, L_ATT, L_COSCUT, L_DIFF, L_DIR, L_EXP, L_KIND,
                                L_POS, L_SPEC, LIGHT_FIELDS, light_rows)
 from ..render.raster import V_CX, V_CY, V_FX, V_FY, V_POS, V_ROT, V_WORLD, vec17, vec21
+from .ray_tracing import packed_rgb, render_context
 
 if TYPE_CHECKING:
     from ..render.twin import TwinRenderer
@@ -190,10 +191,7 @@ def mesh_layer(
     # the ray met nothing)
     w, y, x = wp.tid()
     i = y * rgb_out.shape[2] + x
-    v = packed_in[w, rgb_adr + i]
-    rgb_out[w, y, x] = wp.vec3(float((v >> wp.uint32(16)) & wp.uint32(0xFF)),
-                               float((v >> wp.uint32(8)) & wp.uint32(0xFF)),
-                               float(v & wp.uint32(0xFF))) / 255.0
+    rgb_out[w, y, x] = packed_rgb(packed_in[w, rgb_adr + i]) / 255.0
     z = depth_in[w, depth_adr + i]
     if z <= 0.0:
         z = NO_MESH
@@ -225,8 +223,6 @@ class DeviceSplats:
         on/off each world's at every render."""
         import mujoco_warp as mjw
 
-        from .device_cameras import GEOM_GROUPS, ray_tracing_model
-
         self._mjw = mjw
         self.physics = physics
         self.renderer = renderer
@@ -255,7 +251,6 @@ class DeviceSplats:
             elif not m.nlight:  # no light at all: a row that adds nothing (Warp arrays are not empty)
                 first[:, 0, L_ATT], first[:, 0, L_COSCUT], first[:, 0, L_KIND] = 1.0, -1.0, KIND_DIRECTIONAL
             self.lights = wp.array(first, dtype=vec21)
-            raster.set_world_light_rows(self.lights, self.ambient)
             made = renderer.made
             self.vrgb = None
             if made is not None and raster.gouraud:
@@ -263,7 +258,6 @@ class DeviceSplats:
                 self._vrgb0 = wp.array(np.ascontiguousarray(made.gouraud.rgb, np.float32), dtype=wp.vec3)
                 self._made_rgba = wp.array(np.ascontiguousarray(renderer.rgba_made, np.float32), dtype=wp.vec4)
                 self.vrgb = wp.zeros((n, len(made.vertex_geom)), dtype=wp.vec3)
-                raster.set_world_vertex_colors(self.vrgb)
             # the mesh layer each view's splats are composited onto: one ray-tracing context per set of hidden geoms
             self._layers: dict[str, tuple[Any, int, int, wp.array, wp.array]] = {}
             by_hidden: dict[bytes, list[str]] = {}
@@ -272,12 +266,8 @@ class DeviceSplats:
                 if hidden is not None:
                     by_hidden.setdefault(np.asarray(hidden, np.int32).tobytes(), []).append(v)
             for key, group in by_hidden.items():
-                shown = ray_tracing_model(m, {self.cameras[v]: self.sizes[v] for v in group},
-                                          hidden=np.frombuffer(key, np.int32))
-                rc = mjw.create_render_context(
-                    shown, nworld=n, cam_res=[(self.sizes[v].width, self.sizes[v].height) for v in group],
-                    render_rgb=True, render_depth=True, cam_active=[self.cameras[v] for v in group],
-                    enabled_geom_groups=list(GEOM_GROUPS))
+                rc = render_context(m, n, {self.cameras[v]: self.sizes[v] for v in group}, depth=True,
+                                    hidden=np.frombuffer(key, np.int32))
                 rgb_adr, depth_adr = rc.rgb_adr.numpy(), rc.depth_adr.numpy()
                 for i, v in enumerate(group):
                     s = self.sizes[v]

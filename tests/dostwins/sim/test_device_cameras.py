@@ -111,3 +111,6 @@ def test_a_batch_observes_with_its_cameras_on_the_device():
         TwinBatch("pick_cube", 2, backend="mujoco", cameras_on_device=True)
     with pytest.raises(ValueError, match="depth True"):
         TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", cameras_on_device=True, depth=True)
+    with pytest.raises(ValueError, match="TwinBatch.device_images leaves the images of cameras_on_device on the "
+                                         "device: set cameras_on_device=True"):
+        TwinBatch("pick_cube", 2, backend="mjwarp", device="cpu", device_images=True)

@@ -16,6 +16,7 @@ from dostwins.render.twin import mesh_splats
 from dostwins.replay.metrics import psnr
 from dostwins.sim import TwinBatch
 from dostwins.sim.device_cameras import DeviceCameras
+from dostwins.sim.device_splats import DeviceSplats
 from dostwins.tasks.batched_expert import ExpertBatch
 
 pytestmark = pytest.mark.xdist_group("mjwarp")  # one worker compiles and caches the kernels
@@ -152,6 +153,9 @@ def test_device_and_host_renders_through_one_renderer_keep_their_own_lights_and_
         obs = batch.reset({0: 1, 1: 2})
         cams = DeviceCameras(batch.physics, render_mode="splat")
         renderer = cams.splats.renderer
+        with pytest.raises(ValueError, match="DeviceSplats: camera 'side' is not a splat or hybrid camera of the "
+                                             r"renderer \(not rendered\)"):  # a camera the renderer does not draw
+            DeviceSplats(batch.physics, renderer, {"front": "side"})
         world0 = batch.worlds[0].data
         for where in ("first", "after a host render"):
             front = cams.render()["front"].numpy()

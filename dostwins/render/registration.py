@@ -182,7 +182,7 @@ def _global_guess(scene: np.ndarray, sim: o3d.geometry.PointCloud, sim_features:
 def register(scene_points: np.ndarray, sim_points: np.ndarray, *, scale: float | None = None,
              scale_range: tuple[float, float] = (0.5, 2.0), with_scaling: bool = True, voxel: float | None = None,
              ransac_iterations: int = 100000, seed: int = 0, max_points: int = 40000,
-             max_icp_points: int = 60000) -> Registration:
+             max_icp_points: int = 60000, threads: int | None = 1) -> Registration:
     """The similarity taking ``scene_points`` (N, 3; a splat's centres in its own frame) onto
     ``sim_points`` (M, 3; sim-frame surface samples of what the scene must contain, e.g. the robot at
     the scanned joint configuration, metres).
@@ -195,17 +195,26 @@ def register(scene_points: np.ndarray, sim_points: np.ndarray, *, scale: float |
     3 -> 1.5 voxels, the last steps 1 -> 0.3 voxels on clouds at voxel / 4 with the scene cropped to the
     sim cloud's box. Coarse clouds keep at most ``max_points`` and fine ones ``max_icp_points`` (random
     subsets): crop a large scene to the robot's surroundings rather than rely on that.
-    Repeatable given ``seed``, which seeds Open3D's generator (to the last digits: Open3D's threads share
-    the generator and reduce in parallel)."""
+    Repeatable bit for bit given ``seed`` (Open3D's generator) with ``threads=1``, the default: Open3D's
+    thread pool steals work, so with more threads (``None``: all cores, ~1.6x faster) the answer moves with
+    the machine's load (by micrometres on a robot-sized scan). The process's Open3D thread limit is restored
+    on return."""
     scene = np.asarray(scene_points, np.float64).reshape(-1, 3)
     sim = np.asarray(sim_points, np.float64).reshape(-1, 3)
     if len(scene) < 10 or len(sim) < 10:
         raise ValueError(f"need at least 10 points on each side, got {len(scene)} scene and {len(sim)} sim")
     if voxel is None:
         voxel = float(np.linalg.norm(sim.max(0) - sim.min(0))) / 40
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # no "too few mutual pairs" notes
-        return _register(scene, sim, scale, scale_range, with_scaling, voxel, ransac_iterations, seed, max_points,
-                         max_icp_points)
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be >= 1 or None (all cores), got {threads}")
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(0 if threads is None else threads)
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # no "too few pairs" notes
+            return _register(scene, sim, scale, scale_range, with_scaling, voxel, ransac_iterations, seed,
+                             max_points, max_icp_points)
+    finally:
+        o3d.utility.set_max_threads(previous)
 
 
 def _register(scene: np.ndarray, sim: np.ndarray, scale: float | None, scale_range: tuple[float, float],

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -184,9 +185,19 @@ def test_recovers_a_rigid_transform(panda):
     r = _run(case, true, with_scaling=False)
     _check(r)
     assert r["reg"].scale == 1.0
-    # seeded: the same answer again (to rounding: Open3D's threads share its generator)
+    # seeded and on one Open3D thread (the default): the same answer again, bit for bit, however loaded the
+    # machine (with Open3D's work-stealing threads it moved by micrometres under a loaded CI run)
     again = register(true.inverse().apply(case.world).means, case.sim_points, with_scaling=False)
-    assert np.allclose(again.matrix, r["reg"].matrix, atol=1e-9)
+    np.testing.assert_array_equal(again.matrix, r["reg"].matrix)
+
+
+def test_thread_limit_is_checked_and_restored(panda):
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        register(np.zeros((20, 3)), np.ones((20, 3)), threads=0)
+    before = o3d.utility.get_max_threads()
+    case = _case(*panda, seed=1)
+    register(case.sim_points[::4] + 0.01, case.sim_points, with_scaling=False, ransac_iterations=2000, threads=1)
+    assert o3d.utility.get_max_threads() == before
 
 
 @pytest.mark.slow

@@ -14,7 +14,7 @@ from ..policies.oft import OFTConfig
 from ..policies.pi0 import Pi0Config
 from ..policies.pi05 import Pi05Config
 from ..train.dist import DistInfo, GroupedShardedSampler
-from .base import BaseExp, register_exp
+from .base import BaseExp, log, register_exp
 
 if TYPE_CHECKING:  # reading datasets needs PyAV
     from ..data.reader import DexdataReader
@@ -86,21 +86,31 @@ class MemVLAExp(BaseExp):
     model: MemVLAConfig = field(default_factory=MemVLAConfig)
 
     def build_sampler(self, reader: DexdataReader, info: DistInfo) -> GroupedShardedSampler:
-        """Whole groups of ``group_size`` consecutive frames, one episode each, in time order."""
-        g = self.model.group_size
+        """Groups of ``group_size`` frames of one episode, ``memory_stride`` apart, in time order. Consecutive
+        frames (stride 1) tile each episode, the last group ending at its end; strided groups start at every
+        frame that leaves room for the group, so every phase of the stride is trained. Episodes shorter
+        than a group's span are left out (logged)."""
+        g, s = self.model.group_size, self.model.stride
         if self.trainer.batch_size % g:
             raise ConfigError(f"trainer.batch_size ({self.trainer.batch_size}) must be a multiple of "
                               f"model.group_size ({g})")
+        span = (g - 1) * s + 1  # frames from a group's first to its last
         groups = []
-        start = 0
+        start = short = 0
         for ref in reader.episodes:
-            n = ref.frames
-            if n >= g:  # full windows; the last one ends at the episode's end
-                firsts = list(range(0, n - g + 1, g))
-                if firsts[-1] != n - g:
-                    firsts.append(n - g)
-                groups += [list(range(start + f, start + f + g)) for f in firsts]
-            start += n
+            step = 1 if s > 1 else g  # consecutive frames: windows side by side (the last ends at the end)
+            firsts = list(range(0, ref.frames - span + 1, step))
+            if firsts and firsts[-1] != ref.frames - span:
+                firsts.append(ref.frames - span)
+            groups += [[start + f + k * s for k in range(g)] for f in firsts]
+            short += not firsts
+            start += ref.frames
+        if short and groups:
+            log.warning("%d of %d episodes are shorter than the %d frames a group spans (model.group_size %d "
+                        "frames, model.memory_stride %d apart) and are left out", short, len(reader.episodes),
+                        span, g, s)
         if not groups:
-            raise ConfigError(f"no episode has {g} frames (model.group_size)")
+            longest = max((ref.frames for ref in reader.episodes), default=0)
+            raise ConfigError(f"no episode has the {span} frames a group spans (model.group_size {g} frames, "
+                              f"model.memory_stride {s} apart); the longest has {longest}")
         return GroupedShardedSampler(groups, info, seed=self.trainer.seed, shuffle=True, drop_last=True)

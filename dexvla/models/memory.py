@@ -124,9 +124,10 @@ class MemoryBank:
         self.timesteps = self.timesteps.masked_fill(mask[:, None], 0)
         self._lengths = self._lengths.masked_fill(mask, 0)
 
-    def add(self, cog: torch.Tensor, per: torch.Tensor, t: torch.Tensor) -> None:
+    def add(self, cog: torch.Tensor, per: torch.Tensor, t: torch.Tensor, store: torch.Tensor | None = None) -> None:
         """Append one entry per row (``cog`` [B, D], ``per`` [B, K, D], timestep ``t`` [B]), then
-        consolidate every row that went past ``mem_length`` entries.
+        consolidate every row that went past ``mem_length`` entries. ``store`` (bool [B], default all): the
+        rows that take their entry; the others are left as they were.
 
         Each add grows a row by one entry and rows never hold more than ``mem_length``, so one
         consolidation step (one merge or one drop) always brings a row back to ``mem_length``.
@@ -136,12 +137,16 @@ class MemoryBank:
             raise ValueError(f"expected cog ({b}, {d}), per ({b}, {k}, {d}) and t ({b},), got "
                              f"{tuple(cog.shape)}, {tuple(per.shape)} and {tuple(t.shape)}; "
                              f"reset the bank for this batch size first")
+        if store is not None and store.shape != (b,):
+            raise ValueError(f"store must have shape ({b},), got {tuple(store.shape)}")
+        store = torch.ones(b, dtype=torch.bool, device=self._lengths.device) if store is None else \
+            store.to(device=self._lengths.device, dtype=torch.bool)
         slot = torch.arange(self.capacity + 1, device=self._lengths.device)
-        here = slot[None] == self._lengths[:, None]  # [B, L+1]: the first free slot of each row
+        here = (slot[None] == self._lengths[:, None]) & store[:, None]  # [B, L+1]: the first free slot of each row
         self.cog = torch.where(here[:, :, None], cog[:, None], _with_empty_slot(self.cog))
         self.per = torch.where(here[:, :, None, None], per[:, None], _with_empty_slot(self.per))
         self.timesteps = torch.where(here, t.to(torch.float32)[:, None], _with_empty_slot(self.timesteps))
-        self._lengths = self._lengths + 1
+        self._lengths = self._lengths + store.long()
         if self.capacity > self.config.mem_length:
             self._consolidate()
 
@@ -340,9 +345,11 @@ class EpisodicMemory(nn.Module):
         """Cut the bank's autograd history (between training groups of frames)."""
         self.bank.detach()
 
-    def step(self, cog: torch.Tensor, per: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def step(self, cog: torch.Tensor, per: torch.Tensor, t: torch.Tensor,
+             store: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Retrieve for the current tokens (``cog`` [B, D], ``per`` [B, K, D], timestep ``t`` [B]), then
-        store them (un-fused) in the bank. Returns ``(fused_cog [B, D], fused_per [B, K, D])``."""
+        store them (un-fused) in the bank, in the rows ``store`` (bool [B], default all) names. Returns
+        ``(fused_cog [B, D], fused_per [B, K, D])``."""
         fused = self.retrieval(cog, per, t, self.bank)
-        self.bank.add(cog, per, t)
+        self.bank.add(cog, per, t, store)
         return fused

@@ -7,16 +7,20 @@ the DiT runs, :class:`~dexvla.models.memory.EpisodicMemory` retrieves from the e
 (consolidating the most similar adjacent entries past ``mem_length``). The DiT is conditioned on the
 fused cognitive token and cross-attends to the fused perceptual tokens.
 
-Training runs groups of ``group_size`` consecutive frames of one episode (a batch holds
+Training runs groups of ``group_size`` frames of one episode, ``memory_stride`` frames apart (a batch holds
 ``batch_size / group_size`` such groups, frames in time order); the memory is reset per group and the
-frames step through it in order. At inference the memory lives across calls and ``reset()`` (a new
-episode) clears it; a batch row whose ``episode_start`` is True is cleared before its step. Entries are
-stamped with the batch's ``frame`` (the episode step the observation belongs to, as in training) when
-given, else with a per-call counter.
+frames step through it in order, each stored after its retrieval. At inference the memory lives across
+calls and ``reset()`` (a new episode) clears it; a batch row whose ``episode_start`` is True is cleared
+before its step. A step's tokens are stored when at least ``memory_stride`` frames have passed since the
+row's last stored entry, so the memory holds entries as far apart as training showed it, however often the
+policy is called (every step under a temporal scheme, once a chunk under sync). Entries are stamped with
+the batch's ``frame`` (the episode step the observation belongs to, as in training) when given, else with
+a per-call counter.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +46,12 @@ class MemVLAConfig(CogACTConfig):
         use_timestep_pe: add a sinusoidal encoding of each memory entry's age before retrieval.
         fusion: gate (a learned sigmoid gate between current and retrieved tokens) | add (their sum).
         consolidate: tome (merge the most similar adjacent entries) | fifo (drop the oldest).
-        group_size: consecutive frames of one episode per training group (>= 1; divides trainer.batch_size).
+        group_size: frames of one episode per training group (>= 1; divides trainer.batch_size).
+        memory_stride: frames between the memory's entries (>= 1; None: ``horizon``, one entry per chunk
+            executed whole): a training group's frames are this far apart, and at inference a step is stored
+            once this many frames have passed since the last stored one. 1 with calls every step is the
+            consecutive-frame groups of the reference; with chunks executed whole those train on entries 1
+            frame apart and run on entries a chunk apart.
     """
 
     per_tokens: int = 4
@@ -53,11 +62,19 @@ class MemVLAConfig(CogACTConfig):
     fusion: str = "gate"
     consolidate: str = "tome"
     group_size: int = 16
+    memory_stride: int | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.group_size < 1:
             raise ValueError(f"model.group_size must be >= 1, got {self.group_size}")
+        if self.memory_stride is not None and self.memory_stride < 1:
+            raise ValueError(f"model.memory_stride must be >= 1 or None (the horizon), got {self.memory_stride}")
+
+    @property
+    def stride(self) -> int:
+        """Frames between memory entries (``memory_stride``, resolved)."""
+        return self.horizon if self.memory_stride is None else self.memory_stride
         if self.fusion not in FUSIONS or self.consolidate not in CONSOLIDATIONS:
             raise ValueError(f"model.fusion must be one of {FUSIONS} and model.consolidate one of {CONSOLIDATIONS}")
 
@@ -92,6 +109,7 @@ class MemVLAPolicy(CogACTPolicy):
             consolidate=cfg.consolidate))
         self._live_rows = 0
         self._t = torch.zeros(0)
+        self._stored = torch.zeros(0)  # [B]: frame of each row's last stored entry (-inf: none yet)
 
     def memory_dim(self) -> int:
         return self.vlm.hidden_size  # the DiT cross-attends to the fused perceptual tokens
@@ -134,10 +152,12 @@ class MemVLAPolicy(CogACTPolicy):
         self.memory.reset(0)
         self._live_rows = 0
         self._t = torch.zeros(0)
+        self._stored = torch.zeros(0)
 
     def session_state(self) -> dict[str, Any]:
         bank = self.memory.bank  # its tensors are replaced, never written in place: references suffice
-        return {"bank": (bank.cog, bank.per, bank.timesteps, bank._lengths), "rows": self._live_rows, "t": self._t}
+        return {"bank": (bank.cog, bank.per, bank.timesteps, bank._lengths), "rows": self._live_rows, "t": self._t,
+                "stored": self._stored}
 
     def load_session_state(self, state: dict[str, Any] | None) -> None:
         if state is None:
@@ -145,7 +165,7 @@ class MemVLAPolicy(CogACTPolicy):
             return
         bank = self.memory.bank
         bank.cog, bank.per, bank.timesteps, bank._lengths = state["bank"]
-        self._live_rows, self._t = state["rows"], state["t"]
+        self._live_rows, self._t, self._stored = state["rows"], state["t"], state["stored"]
 
     @torch.no_grad()
     def predict(self, batch: Batch, generator: torch.Generator | None = None,
@@ -157,11 +177,15 @@ class MemVLAPolicy(CogACTPolicy):
             self.memory.reset(b, device=self.device, dtype=cog.dtype)
             self._live_rows = b
             self._t = torch.zeros(b, device=self.device)
+            self._stored = torch.full((b,), -math.inf, device=self.device)
         elif "episode_start" in batch:
             start = batch["episode_start"].to(self.device, torch.bool)
             self.memory.reset_rows(start)
             self._t = torch.where(start, 0.0, self._t)
+            self._stored = torch.where(start, -math.inf, self._stored)
         times = batch["frame"].to(self.device).float() if "frame" in batch else self._t
-        c, p = self.memory.step(cog, per, times)
+        store = times - self._stored >= self.cfg.stride
+        c, p = self.memory.step(cog, per, times, store=store)
+        self._stored = torch.where(store, times, self._stored)
         self._t = times + 1
         return self.sample(c, memory=p, generator=generator, noise=noise)

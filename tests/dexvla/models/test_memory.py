@@ -122,6 +122,24 @@ def test_reset_rows_clears_only_those_rows() -> None:
     assert not bank.cog[1, 1:].any() and not bank.per[1, 1:].any()  # empty slots are zeros
 
 
+@pytest.mark.parametrize("consolidate", ["tome", "fifo"])
+def test_store_mask_adds_only_to_its_rows(consolidate: str) -> None:
+    """Row 0 stores every step, row 1 every other: row 1 holds just its stored steps, through consolidation."""
+    cogs, pers, ts = random_steps(7, 2)
+    bank = MemoryBank(small_config(mem_length=3, consolidate=consolidate), batch_size=2)
+    for i in range(7):
+        bank.add(cogs[i], pers[i], ts[i], store=torch.tensor([True, i % 2 == 0]))
+        assert not bank.cog[~bank.valid].any()  # what a row did not store is nowhere in it
+    assert bank.lengths().tolist() == [3, 3]
+    row1 = MemoryBank(small_config(mem_length=3, consolidate=consolidate), batch_size=1)
+    fill(row1, cogs[::2, 1:], pers[::2, 1:], ts[::2, 1:])  # the same row alone, given only its stored steps
+    torch.testing.assert_close(bank.cog[1], row1.cog[0])
+    torch.testing.assert_close(bank.per[1], row1.per[0])
+    assert bank.timesteps[1].tolist() == row1.timesteps[0].tolist()
+    with pytest.raises(ValueError, match=r"store must have shape \(2,\)"):
+        bank.add(cogs[0], pers[0], ts[0], store=torch.tensor([True]))
+
+
 def test_timesteps_stay_float32_for_low_precision_tokens() -> None:
     bank = MemoryBank(small_config(), batch_size=1, dtype=torch.bfloat16)
     bank.add(torch.zeros(1, D, dtype=torch.bfloat16), torch.zeros(1, K, D, dtype=torch.bfloat16),

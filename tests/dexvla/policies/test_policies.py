@@ -87,7 +87,10 @@ def test_memvla_session_state_parks_and_resumes_an_episode():
     """A server interleaving two episodes (park A, run B, resume A) gives A the chunks it gets alone."""
     policy, proc = tiny_policy("memvla")
     policy.eval()
+    policy.cfg.memory_stride = 1  # every frame is stored
     frames = [batch(proc, n=1, seed=s) for s in range(4)]
+    for i, f in enumerate(frames):  # A's frames 0 and 1, then B's
+        f["frame"] = torch.tensor([i % 2])
 
     def run(b):
         return policy.predict(b, generator=torch.Generator().manual_seed(0))

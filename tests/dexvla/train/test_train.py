@@ -13,6 +13,7 @@ import torch
 from safetensors.torch import load_file
 
 from dexvla.exp import CogACTConfig, CogACTExp, DataConfig, MemVLAConfig, MemVLAExp, TrainerConfig, VLMConfig
+from dexvla.config import ConfigError
 from dexvla.exp import load_exp
 from dexvla.policies.runtime import Observation, Policy
 from dexvla.train.checkpoint import list_checkpoints
@@ -165,12 +166,31 @@ def test_memvla_trains_on_frame_groups(twin_dataset, tmp_path):
 
     first = predict()
     assert len(policy.model.memory.bank) == 1
-    predict()  # the same frame again, now recalled from memory
+    predict()  # the same frame again: recalled from memory, not stored (a stride of frames has not passed)
+    assert len(policy.model.memory.bank) == 1
+    batch["frame"] = torch.tensor([3])
+    predict()
+    assert len(policy.model.memory.bank) == 1
+    batch["frame"] = torch.tensor([4])  # model.memory_stride None: the horizon, 4 frames
+    predict()
     assert len(policy.model.memory.bank) == 2
     policy.reset()
+    batch["frame"] = torch.tensor([0])
     assert len(policy.model.memory.bank) == 0
     torch.testing.assert_close(predict(), first, rtol=0, atol=0)
     assert policy.act(obs).actions.shape == (4, reader.meta.action_dim)
+    # the training groups: two frames one stride (the horizon) apart, from every start that leaves room
+    groups = exp.build_sampler(reader, None).groups
+    firsts = [ep.frames for ep in reader.episodes]
+    assert len(groups) == sum(n - 4 for n in firsts)
+    assert all(b - a == 4 for a, b in groups)
+    exp.model.memory_stride = 1  # consecutive frames tile each episode
+    groups = exp.build_sampler(reader, None).groups
+    assert all(b - a == 1 for a, b in groups) and len(groups) == sum((n + 1) // 2 for n in firsts)
+    exp.model.memory_stride = 1000
+    with pytest.raises(ConfigError, match="no episode has the 1001 frames a group spans"):
+        exp.build_sampler(reader, None)
+    exp.model.memory_stride = None
     exp.trainer.batch_size = 3
     with pytest.raises(ValueError, match="multiple of model.group_size"):
         exp.build_sampler(reader, None)

@@ -8,6 +8,12 @@ is projected to ``dim`` features, the [B, T * dim] concatenation (token order = 
 emits them) goes through a two-layer MLP to the LLM's width, and the policy adds the result to the hidden
 state of each of its action slots.
 
+With a ``query_width``, the per-token features are scaled and shifted (FiLM) by a query vector before they
+are flattened: the prompt's representation at its last position, so what is read can depend on the
+instruction. Which of three buttons is pressed first is in the words' order, and an order-blind summary of
+the words (their mean, as a FiLM-ed tower is given) cannot tell "red, then blue" from "blue, then red"; a
+causal LLM's last position can. The modulation starts at the identity (zero-initialised).
+
 Its weights grow with T (T x dim x width in the second projection), so it suits small towers and low
 resolutions: siglip-tiny at 96 px with two views (72 tokens, dim 16, width 128) adds 0.17M parameters.
 """
@@ -19,17 +25,29 @@ from torch import nn
 
 
 class SpatialReadout(nn.Module):
-    def __init__(self, tokens: int, channels: int, dim: int, width: int):
+    def __init__(self, tokens: int, channels: int, dim: int, width: int, query_width: int = 0):
         """``tokens`` T and ``channels`` C of the tower's output; ``dim`` features kept per token; ``width``
-        of the result (the LLM's hidden size)."""
+        of the result (the LLM's hidden size); ``query_width``: width of the query that modulates the
+        per-token features (0: none)."""
         super().__init__()
         self.tokens = tokens
         self.down = nn.Linear(channels, dim)
         self.mlp = nn.Sequential(nn.Linear(tokens * dim, width), nn.GELU(), nn.Linear(width, width))
+        self.film = nn.Linear(query_width, 2 * dim) if query_width else None
+        if self.film is not None:
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """[B, T, C] image features -> [B, width]."""
+    def forward(self, features: torch.Tensor, query: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, T, C] image features (and the [B, query_width] query, when built with one) -> [B, width]."""
         if features.shape[1] != self.tokens:
             raise ValueError(f"the readout was built for {self.tokens} image tokens a sample, got "
                              f"{features.shape[1]} (a different number of views or image size)")
-        return self.mlp(self.down(features).flatten(1))
+        if (query is None) != (self.film is None):
+            raise ValueError("the readout was built " + ("with a query and is given none" if query is None
+                                                         else "without a query and is given one"))
+        h = self.down(features)
+        if self.film is not None:
+            scale, shift = self.film(query.to(h.dtype)).chunk(2, dim=-1)
+            h = h * (1 + scale[:, None]) + shift[:, None]
+        return self.mlp(h.flatten(1))

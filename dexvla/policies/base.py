@@ -45,6 +45,9 @@ class PolicyConfig(Config):
             training data gives it (resolved when training starts, recorded so in the checkpoint); 0: none (the
             policy as published). What a small model trained from scratch needs to act on where things are.
         readout_dim: features the readout keeps of each image token (>= 1).
+        readout_query: the readout's per-token features are modulated (FiLM) by the prompt's last hidden state,
+            so what it reads can follow the instruction (which of several objects, in what order). Policies
+            conditioned on that hidden state only (CogACT, MemoryVLA); needs ``readout_views``.
     """
 
     vlm: VLMConfig = field(default_factory=VLMConfig)
@@ -54,6 +57,7 @@ class PolicyConfig(Config):
     gradient_checkpointing: bool = False
     readout_views: int = 0
     readout_dim: int = 16
+    readout_query: bool = False
 
     def __post_init__(self) -> None:
         if self.readout_views < AUTO_VIEWS:
@@ -61,6 +65,8 @@ class PolicyConfig(Config):
                              f"{self.readout_views}")
         if self.readout_dim < 1:
             raise ValueError(f"model.readout_dim must be >= 1, got {self.readout_dim}")
+        if self.readout_query and not self.readout_views:
+            raise ValueError("model.readout_query needs a readout (model.readout_views is 0)")
         if self.horizon < 1:
             raise ValueError(f"model.horizon must be >= 1, got {self.horizon}")
         if self.action_dim < 1:
@@ -90,6 +96,7 @@ class VLAPolicy(nn.Module):
 
     name: ClassVar[str] = ""
     config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+    readout_queries: ClassVar[bool] = False  # the head reads the prompt's last hidden state (model.readout_query)
 
     def __init__(self, cfg: PolicyConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
         super().__init__()
@@ -100,9 +107,13 @@ class VLAPolicy(nn.Module):
         if cfg.readout_views == AUTO_VIEWS:
             raise ValueError("model.readout_views is -1 (the training data's views): resolve it before the policy is "
                              "built (dexvla.policies.base.resolve_readout_views; training does)")
+        if cfg.readout_query and not self.readout_queries:
+            raise ValueError(f"model.readout_query: the {self.name} policy has no prompt query for its readout "
+                             f"(cogact and memvla have)")
         if cfg.readout_views:
             self.readout = SpatialReadout(cfg.readout_views * self.vlm.tokens_per_image, self.vlm.vision.hidden_size,
-                                          cfg.readout_dim, self.readout_width())
+                                          cfg.readout_dim, self.readout_width(),
+                                          query_width=self.vlm.hidden_size if cfg.readout_query else 0)
 
     def readout_width(self) -> int:
         """Width of the spatial readout's result: that of what the head adds it to (the LLM's, unless overridden)."""
@@ -193,7 +204,14 @@ class VLAPolicy(nn.Module):
         """(embeddings [B, L, H], valid mask [B, L], spatial readout [B, W]) of the prompt with its images; the readout
         is None when the policy has none (``model.readout_views``), else it reads the same tower features the
         embeddings hold (the tower runs once). ``detach_readout``: the readout's gradient stops at those features (it
-        does not train the tower)."""
+        does not train the tower). A readout with a query is read in :meth:`encode`, after the LLM."""
+        embeds, mask, features = self.prefix_features(batch, film=film)
+        return embeds, mask, self.read(features, detach=detach_readout)
+
+    def prefix_features(self, batch: Batch, film: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(embeddings [B, L, H], valid mask [B, L], the tower's features [B, T, C] for the readout, or None without
+        one) of the prompt with its images."""
         ids = batch["input_ids"]
         if ids.device.type == "cpu":  # checked on the host, where it costs no wait for the device
             self.vlm.check_slots(ids, batch["pixels"].shape[1])
@@ -206,15 +224,26 @@ class VLAPolicy(nn.Module):
         if views != self.cfg.readout_views:
             raise ValueError(f"model.readout_views is {self.cfg.readout_views}, the batch holds {views} views")
         features = self.vlm.vision(pixels, film=film)
-        spatial = self.readout(features.detach() if detach_readout else features)
-        return self.vlm.embed(ids, None, film=film, features=features), mask, spatial
+        return self.vlm.embed(ids, None, film=film, features=features), mask, features
+
+    def read(self, features: torch.Tensor | None, query: torch.Tensor | None = None,
+             detach: bool = False) -> torch.Tensor | None:
+        """The spatial readout [B, W] of the tower's ``features`` (None when the policy has none); ``query`` [B, H]:
+        the prompt's last hidden state, which a readout with a query (``model.readout_query``) needs."""
+        if features is None:
+            return None
+        if self.cfg.readout_query and query is None:
+            raise ValueError("model.readout_query: the readout needs the prompt's last hidden state (read it in "
+                             "encode, after the LLM)")
+        return self.readout(features.detach() if detach else features, query if self.cfg.readout_query else None)
 
     def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(last hidden states [B, L, H], valid mask, spatial readout or None) of the causal prompt; row ends =
         ``<|action|>``."""
-        embeds, mask, spatial = self.prefix(batch)
+        embeds, mask, features = self.prefix_features(batch)
         mask_4d = block_mask(mask, torch.ones_like(mask[0], dtype=torch.long)) if self.static_masks else None
-        return self.vlm(embeds, mask, mask_4d=mask_4d), mask, spatial
+        hidden = self.vlm(embeds, mask, mask_4d=mask_4d)
+        return hidden, mask, self.read(features, query=hidden[:, -1])
 
 
 def with_readout(x: torch.Tensor, spatial: torch.Tensor | None) -> torch.Tensor:

@@ -60,6 +60,7 @@ class CogACTConfig(PolicyConfig):
 class CogACTPolicy(VLAPolicy):
     name = "cogact"
     config_class = CogACTConfig
+    readout_queries = True
 
     def __init__(self, cfg: CogACTConfig, tokenizer: PreTrainedTokenizerBase, arch: dict | None = None):
         super().__init__(cfg, tokenizer, arch)

@@ -117,11 +117,11 @@ class MemVLAPolicy(CogACTPolicy):
     def tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(cognitive [B, H] (with the spatial readout when the policy has one), perceptual [B, K, H]) of every frame
         of the batch."""
-        embeds, mask, spatial = self.prefix(batch)
+        embeds, mask, features = self.prefix_features(batch)
         hidden = self.vlm(embeds, mask)
         slots = batch["input_ids"].to(self.device) == self.vlm.image_pad_id
         image = embeds[slots].view(embeds.shape[0], -1, embeds.shape[-1])
-        return with_readout(hidden[:, -1], spatial), self.pool(image)
+        return with_readout(hidden[:, -1], self.read(features, query=hidden[:, -1])), self.pool(image)
 
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:

@@ -17,7 +17,7 @@ from dexvla.policies.oft import OFTConfig
 from dexvla.policies.pi05 import Pi05Config
 from dexvla.policies.processor import Processor
 
-from ..policies.helpers import IMAGE, batch, tiny_policy
+from ..policies.helpers import IMAGE, batch, samples, tiny_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -172,3 +172,79 @@ def test_the_readout_trains_with_the_head_once():
     readout = {id(p) for p in policy.readout.parameters()}
     head = [id(p) for p in groups["head"]]
     assert readout <= set(head) and len(head) == len(set(head))
+
+
+# ---------------------------------------------------------------------------------------------- the readout's query
+def test_a_query_needs_a_readout_and_a_policy_that_has_one():
+    with pytest.raises(ValueError, match="model.readout_query needs a readout"):
+        CogACTConfig(readout_query=True)
+    with pytest.raises(ValueError, match="the oft policy has no prompt query for its readout"):
+        tiny_policy("oft", readout_views=1, readout_query=True)
+    with pytest.raises(ValueError, match="built with a query and is given none"):
+        SpatialReadout(4, 8, 2, 16, query_width=3)(torch.zeros(1, 4, 8))
+    with pytest.raises(ValueError, match="built without a query and is given one"):
+        SpatialReadout(4, 8, 2, 16)(torch.zeros(1, 4, 8), torch.zeros(1, 3))
+
+
+def _ordered_pick(query: bool, steps: int = 300) -> tuple[float, float]:
+    """(held-out error, mean-predictor error) of a readout taught to give the place of the first-named of two
+    coloured tokens among eight, the order given only as which of two query vectors comes with the sample."""
+    torch.manual_seed(0)
+    readout = SpatialReadout(8, 4, 4, 16, query_width=6 if query else 0)
+    head = torch.nn.Linear(16, 1)
+    orders = torch.randn(2, 6)
+
+    def samples(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        feats = 0.05 * torch.randn(n, 8, 4)
+        places = torch.stack([torch.randperm(8)[:2] for _ in range(n)])  # where colour 0 and colour 1 are
+        rows = torch.arange(n)
+        feats[rows, places[:, 0], 0] += 1.0
+        feats[rows, places[:, 1], 1] += 1.0
+        order = torch.randint(0, 2, (n,))
+        return feats, orders[order], places[rows, order].float() / 7
+
+    opt = torch.optim.Adam([*readout.parameters(), *head.parameters()], lr=3e-3)
+    for _ in range(steps):
+        f, q, target = samples(64)
+        loss = (head(readout(f, q if query else None))[:, 0] - target).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    f, q, target = samples(512)
+    with torch.no_grad():
+        pred = head(readout(f, q if query else None))[:, 0]
+    return float((pred - target).abs().mean()), float((target - target.mean()).abs().mean())
+
+
+def test_a_query_lets_the_readout_read_what_the_instruction_names(one_torch_thread):
+    """Which of two things to read is only in the query: with it the readout finds the named one, without it no
+    better than halfway between the two."""
+    with_query, blind = _ordered_pick(query=True)
+    without, _ = _ordered_pick(query=False)
+    assert with_query < 0.35 * without, (with_query, without, blind)
+
+
+@pytest.mark.parametrize("name", ["cogact", "memvla"])
+def test_a_policys_readout_is_queried_by_the_prompts_last_hidden_state(name):
+    """The condition changes with the prompt's word order through the readout's query (its FiLM starts at the
+    identity, so a fresh one reads as the plain readout), and the condition's gradient reaches the query's weights
+    (the DiT starts adaLN-zero: the loss reads the condition once it has trained)."""
+    policy, proc = tiny_policy(name, readout_views=2, readout_query=True)
+    film = policy.readout.film
+    assert film is not None and not film.weight.any()
+
+    def condition(prompt: str) -> torch.Tensor:
+        return _seeded_loss(policy, proc.collate([proc({**s, "prompt": prompt}) for s in samples(2)]))
+
+    policy.eval()
+    before = condition("press red then blue") - condition("press blue then red")
+    with torch.no_grad():
+        torch.nn.init.normal_(film.weight, std=0.5)
+    after = condition("press red then blue") - condition("press blue then red")
+    assert (after - before).abs().max() > 1e-3  # the word order reaches the readout through its query
+    policy.train()
+    torch.nn.init.zeros_(film.weight)
+    b = batch(proc, n=2)
+    cond = policy.cognition(b) if name == "cogact" else policy.tokens(b)[0]
+    cond.pow(2).sum().backward()
+    assert film.weight.grad is not None and film.weight.grad.abs().sum() > 0

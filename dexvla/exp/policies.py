@@ -86,10 +86,10 @@ class MemVLAExp(BaseExp):
     model: MemVLAConfig = field(default_factory=MemVLAConfig)
 
     def build_sampler(self, reader: DexdataReader, info: DistInfo) -> GroupedShardedSampler:
-        """Groups of ``group_size`` frames of one episode, ``memory_stride`` apart, in time order. Consecutive
-        frames (stride 1) tile each episode, the last group ending at its end; strided groups start at every
-        frame that leaves room for the group, so every phase of the stride is trained. Episodes shorter
-        than a group's span are left out (logged)."""
+        """Groups of ``group_size`` frames of one episode, ``memory_stride`` apart, in time order, starting where
+        ``group_start`` says: "episode", at each of the first stride's frames (every phase of the stride, the memory
+        holding the episode from its start); "any", at every frame that leaves room (consecutive frames: windows side
+        by side, the last ending at the episode's end). Episodes shorter than a group's span are left out (logged)."""
         g, s = self.model.group_size, self.model.stride
         if self.trainer.batch_size % g:
             raise ConfigError(f"trainer.batch_size ({self.trainer.batch_size}) must be a multiple of "
@@ -98,13 +98,21 @@ class MemVLAExp(BaseExp):
         groups = []
         start = short = 0
         for ref in reader.episodes:
-            step = 1 if s > 1 else g  # consecutive frames: windows side by side (the last ends at the end)
-            firsts = list(range(0, ref.frames - span + 1, step))
-            if firsts and firsts[-1] != ref.frames - span:
-                firsts.append(ref.frames - span)
+            room = ref.frames - span + 1  # starts that leave room for the group
+            if self.model.group_start == "episode":
+                firsts = list(range(min(s, room)))
+            else:
+                firsts = list(range(0, room, 1 if s > 1 else g))
+                if firsts and firsts[-1] != room - 1:
+                    firsts.append(room - 1)
             groups += [[start + f + k * s for k in range(g)] for f in firsts]
             short += not firsts
             start += ref.frames
+        covered = len({i for group in groups for i in group})
+        if groups and covered < 0.9 * start:
+            log.warning("training groups hold %d of the %d frames (%d frames %d apart from each start; the longest "
+                        "episode has %d): raise model.group_size to train on the rest", covered, start, g, s,
+                        max(ref.frames for ref in reader.episodes))
         if short and groups:
             log.warning("%d of %d episodes are shorter than the %d frames a group spans (model.group_size %d "
                         "frames, model.memory_stride %d apart) and are left out", short, len(reader.episodes),

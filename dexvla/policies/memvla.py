@@ -34,6 +34,9 @@ from .cogact import CogACTConfig, CogACTPolicy
 from .loss import Batch
 
 
+GROUP_STARTS = ("episode", "any")
+
+
 @dataclass
 class MemVLAConfig(CogACTConfig):
     """MemoryVLA: CogACT's head plus a per-episode memory of earlier steps.
@@ -52,6 +55,10 @@ class MemVLAConfig(CogACTConfig):
             once this many frames have passed since the last stored one. 1 with calls every step is the
             consecutive-frame groups of the reference; with chunks executed whole those train on entries 1
             frame apart and run on entries a chunk apart.
+        group_start: where training groups begin: "episode" (within the first stride of an episode, so the
+            memory holds the episode from its start, as at inference; frames past the group's span are not
+            trained on, so size ``group_size`` x ``memory_stride`` to the episodes) | "any" (every frame that
+            leaves room for the group: all frames trained on, the memory missing what came before the group).
     """
 
     per_tokens: int = 4
@@ -63,6 +70,7 @@ class MemVLAConfig(CogACTConfig):
     consolidate: str = "tome"
     group_size: int = 16
     memory_stride: int | None = None
+    group_start: str = "episode"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -70,6 +78,8 @@ class MemVLAConfig(CogACTConfig):
             raise ValueError(f"model.group_size must be >= 1, got {self.group_size}")
         if self.memory_stride is not None and self.memory_stride < 1:
             raise ValueError(f"model.memory_stride must be >= 1 or None (the horizon), got {self.memory_stride}")
+        if self.group_start not in GROUP_STARTS:
+            raise ValueError(f"model.group_start must be one of {GROUP_STARTS}, got {self.group_start!r}")
 
     @property
     def stride(self) -> int:

@@ -179,18 +179,24 @@ def test_memvla_trains_on_frame_groups(twin_dataset, tmp_path):
     assert len(policy.model.memory.bank) == 0
     torch.testing.assert_close(predict(), first, rtol=0, atol=0)
     assert policy.act(obs).actions.shape == (4, reader.meta.action_dim)
-    # the training groups: two frames one stride (the horizon) apart, from every start that leaves room
+    # the training groups: two frames one stride (the horizon) apart, from each of an episode's first 4 frames
     groups = exp.build_sampler(reader, None).groups
-    firsts = [ep.frames for ep in reader.episodes]
-    assert len(groups) == sum(n - 4 for n in firsts)
+    lengths = [ep.frames for ep in reader.episodes]
+    starts = np.cumsum([0, *lengths[:-1]])
+    assert sorted(a for a, _ in groups) == [s + f for s in starts for f in range(4)]
     assert all(b - a == 4 for a, b in groups)
+    exp.model.group_start = "any"  # from every start that leaves room
+    groups = exp.build_sampler(reader, None).groups
+    assert len(groups) == sum(n - 4 for n in lengths) and all(b - a == 4 for a, b in groups)
     exp.model.memory_stride = 1  # consecutive frames tile each episode
     groups = exp.build_sampler(reader, None).groups
-    assert all(b - a == 1 for a, b in groups) and len(groups) == sum((n + 1) // 2 for n in firsts)
+    assert all(b - a == 1 for a, b in groups) and len(groups) == sum((n + 1) // 2 for n in lengths)
     exp.model.memory_stride = 1000
     with pytest.raises(ConfigError, match="no episode has the 1001 frames a group spans"):
         exp.build_sampler(reader, None)
-    exp.model.memory_stride = None
+    exp.model.memory_stride, exp.model.group_start = None, "episode"
+    with pytest.raises(ValueError, match="model.group_start must be one of"):
+        MemVLAConfig(group_start="middle")
     exp.trainer.batch_size = 3
     with pytest.raises(ValueError, match="multiple of model.group_size"):
         exp.build_sampler(reader, None)

@@ -1,0 +1,89 @@
+"""Which button does a push_buttons checkpoint head for, before and after each press?
+
+Success on push_buttons needs three things at once: the order read from the prompt, each colour found in the
+image, and a memory of which buttons are done. This teases them apart. Along expert episodes of seeds no demo and
+no evaluation suite uses (7000 on), every ``--every`` steps the policy is asked for a chunk (its memory sees the
+episode as under the sync scheme); the button nearest the chunk's last xy target is its choice, the button the
+task asks next is the answer, scored by how many presses are done. The expert's own action ``--every - 1`` steps
+on is scored the same way: the metric's ceiling (below 1 where the expert is still leaving the last button).
+Chance is 1/3 before the first press; a policy that remembers nothing is at chance after it too.
+
+    python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dexvla.data.imagesize import ImageSize
+from dexvla.policies.runtime import Policy
+from dexvla_client.types import Observation
+from dostwins.env import TwinEnv
+from dostwins.tasks.expert import world_to_base
+
+FIRST_SEED = 7000  # the demos use 0.., the evaluation suites 100000..
+
+
+def nearest(buttons: dict[str, np.ndarray], xy: np.ndarray) -> str:
+    return min(buttons, key=lambda c: float(np.linalg.norm(xy - buttons[c])))
+
+
+def choices(policy: Policy, episodes: int, every: int, size: int) -> dict:
+    env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
+                  image_size=ImageSize(height=size, width=size))
+    tally = {done: {"asked": 0, "policy": 0, "expert": 0} for done in range(3)}
+    for seed in range(FIRST_SEED, FIRST_SEED + episodes):
+        obs = env.reset(seed=seed)
+        policy.reset()
+        expert, task = env.expert(), env.task
+        due: list[tuple[int, int, str, str]] = []  # (step scored at, presses done, answer, policy's choice)
+        for t in range(task.horizon):
+            done = len(task.presses)
+            if done >= 3:
+                break
+            buttons = {task.color_of[b]: world_to_base(env, env.data.xpos[env.scene.objects[b].body])[:2]
+                       for b in task.BUTTONS}
+            if t % every == 0:
+                chunk = policy.act(Observation(obs["images"], obs["state"], env.prompt, step=t)).actions
+                due.append((t + every - 1, done, task.order[done], nearest(buttons, chunk[-1, :2])))
+            action = expert.act(env)
+            for item in [d for d in due if d[0] == t]:
+                _, at, answer, pick = item
+                tally[at]["asked"] += 1
+                tally[at]["policy"] += pick == answer
+                tally[at]["expert"] += nearest(buttons, action[:2]) == answer
+                due.remove(item)
+            obs, *_ = env.step(action)
+        print(f"episode {seed - FIRST_SEED + 1}/{episodes}", file=sys.stderr, end="\r")
+    return {str(done): {"asked": v["asked"], "policy_right": v["policy"] / max(v["asked"], 1),
+                        "expert_right": v["expert"] / max(v["asked"], 1)} for done, v in tally.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", type=Path, help="a push_buttons checkpoint (its cameras are rendered)")
+    p.add_argument("--episodes", type=int, default=30, help="expert episodes (default: 30)")
+    p.add_argument("--every", type=int, default=8, help="steps between the policy's chunks (default: 8)")
+    p.add_argument("--size", type=int, default=96, help="image side in pixels, as trained (default: 96)")
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--json", type=Path, help="also write the result here")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.every < 1:
+        p.error(f"--episodes and --every must be >= 1, got {args.episodes} and {args.every}")
+    policy = Policy.from_checkpoint(args.checkpoint, device=args.device)
+    out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
+           "first_seed": FIRST_SEED, "by_presses_done": choices(policy, args.episodes, args.every, args.size)}
+    text = json.dumps(out, indent=1)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""bench/push_buttons_choices.py: a real (two-step) MemoryVLA checkpoint trained on push_buttons demos is asked
+along an expert episode; the expert's own actions, scored the same way, mostly name the button the task asks next
+(the metric's ceiling: what fails if the answer or the choice is read wrong), and bad arguments are refused."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import torch
+
+from dexvla.exp import DataConfig, MemVLAConfig, MemVLAExp, TrainerConfig, VLMConfig
+from tests.twins import collect_twin
+
+SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "push_buttons_choices.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("push_buttons_choices", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@dataclass
+class _TinyMem(MemVLAExp):
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
+        max_steps=2, batch_size=4, save_every=2, log_every=1, progress=False, tensorboard=False, device="cpu"))
+    data: DataConfig = field(default_factory=lambda: DataConfig(num_workers=0))
+    model: MemVLAConfig = field(default_factory=lambda: MemVLAConfig(
+        vlm=VLMConfig(image_size=32), dit_size="tiny", horizon=4, group_size=2, per_tokens=2))
+
+
+def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
+    data = collect_twin(tmp_path / "push", task="push_buttons", episodes=2, size=32)
+    exp = _TinyMem()
+    exp.data.dataset_path, exp.trainer.output_dir = str(data), str(tmp_path / "run")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        checkpoint = exp.train()
+        bench = _load()
+        out = tmp_path / "choices.json"
+        assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--json", str(out)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    result = json.loads(out.read_text())
+    assert capsys.readouterr().out.rstrip().endswith(out.read_text().rstrip())  # printed as written
+    stages = result["by_presses_done"]
+    asked = sum(s["asked"] for s in stages.values())
+    assert all(stages[k]["asked"] > 0 for k in "012"), stages  # the expert presses all three
+    expert = sum(s["expert_right"] * s["asked"] for s in stages.values())
+    assert expert >= 0.7 * asked, stages
+    assert all(0 <= s["policy_right"] <= 1 for s in stages.values())
+
+
+def test_bad_arguments_are_refused(capsys):
+    with pytest.raises(SystemExit) as e:
+        _load().main(["nowhere", "--episodes", "0"])
+    assert e.value.code == 2 and "--episodes and --every must be >= 1" in capsys.readouterr().err
+    assert sys.modules.get("push_buttons_choices") is None

@@ -80,13 +80,13 @@ class MemVLAConfig(CogACTConfig):
             raise ValueError(f"model.memory_stride must be >= 1 or None (the horizon), got {self.memory_stride}")
         if self.group_start not in GROUP_STARTS:
             raise ValueError(f"model.group_start must be one of {GROUP_STARTS}, got {self.group_start!r}")
+        if self.fusion not in FUSIONS or self.consolidate not in CONSOLIDATIONS:
+            raise ValueError(f"model.fusion must be one of {FUSIONS} and model.consolidate one of {CONSOLIDATIONS}")
 
     @property
     def stride(self) -> int:
         """Frames between memory entries (``memory_stride``, resolved)."""
         return self.horizon if self.memory_stride is None else self.memory_stride
-        if self.fusion not in FUSIONS or self.consolidate not in CONSOLIDATIONS:
-            raise ValueError(f"model.fusion must be one of {FUSIONS} and model.consolidate one of {CONSOLIDATIONS}")
 
 
 class PerceptualPool(nn.Module):

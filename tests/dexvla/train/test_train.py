@@ -195,8 +195,11 @@ def test_memvla_trains_on_frame_groups(twin_dataset, tmp_path):
     with pytest.raises(ConfigError, match="no episode has the 1001 frames a group spans"):
         exp.build_sampler(reader, None)
     exp.model.memory_stride, exp.model.group_start = None, "episode"
-    with pytest.raises(ValueError, match="model.group_start must be one of"):
-        MemVLAConfig(group_start="middle")
+    for field_name, value, message in [("group_start", "middle", "model.group_start must be one of"),
+                                       ("memory_stride", 0, "model.memory_stride must be >= 1 or None"),
+                                       ("fusion", "mean", "model.fusion must be one of")]:
+        with pytest.raises(ValueError, match=message):
+            MemVLAConfig(**{field_name: value})
     exp.trainer.batch_size = 3
     with pytest.raises(ValueError, match="multiple of model.group_size"):
         exp.build_sampler(reader, None)

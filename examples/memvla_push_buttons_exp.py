@@ -5,7 +5,10 @@
     python examples/memvla_push_buttons_exp.py --task train
 
 Pressing three buttons in a given order needs to remember which are done: the policy keeps a memory of
-the episode's earlier frames. Training batches hold groups of 8 consecutive frames of one episode.
+the episode's earlier frames, one entry per chunk of 8 (``model.memory_stride``, default the horizon). Training
+batches hold groups of 8 frames 8 apart from an episode's start (``model.group_start``), spanning the first 57
+of the demos' 63-80 frames, as the memory holds them when the policy runs a chunk at a time. No recipe tried so
+far succeeds on this task (bench/RESULTS.md, "MemoryVLA, the memory's training").
 """
 
 from dataclasses import dataclass, field

@@ -6,9 +6,10 @@ no evaluation suite uses (7000 on), every ``--every`` steps the policy is asked 
 episode as under the sync scheme); the button nearest the chunk's last xy target is its choice, the button the
 task asks next is the answer, scored by how many presses are done. The expert's own action ``--every - 1`` steps
 on is scored the same way: the metric's ceiling (below 1 where the expert is still leaving the last button).
-Chance is 1/3 before the first press; a policy that remembers nothing is at chance after it too.
+Chance is 1/3 before the first press; a policy that remembers nothing is at chance after it too. ``--forget``
+resets the policy before every chunk (a MemoryVLA without its memory): what the memory adds is the difference.
 
-    python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--json out.json]
+    python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--json out.json]
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def nearest(buttons: dict[str, np.ndarray], xy: np.ndarray) -> str:
     return min(buttons, key=lambda c: float(np.linalg.norm(xy - buttons[c])))
 
 
-def choices(policy: Policy, episodes: int, every: int, size: int) -> dict:
+def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool = False) -> dict:
     env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
                   image_size=ImageSize(height=size, width=size))
     tally = {done: {"asked": 0, "policy": 0, "expert": 0} for done in range(3)}
@@ -49,6 +50,8 @@ def choices(policy: Policy, episodes: int, every: int, size: int) -> dict:
             buttons = {task.color_of[b]: world_to_base(env, env.data.xpos[env.scene.objects[b].body])[:2]
                        for b in task.BUTTONS}
             if t % every == 0:
+                if forget:
+                    policy.reset()
                 chunk = policy.act(Observation(obs["images"], obs["state"], env.prompt, step=t)).actions
                 due.append((t + every - 1, done, task.order[done], nearest(buttons, chunk[-1, :2])))
             action = expert.act(env)
@@ -71,13 +74,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--every", type=int, default=8, help="steps between the policy's chunks (default: 8)")
     p.add_argument("--size", type=int, default=96, help="image side in pixels, as trained (default: 96)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--forget", action="store_true", help="reset the policy before every chunk (no memory)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.every < 1:
         p.error(f"--episodes and --every must be >= 1, got {args.episodes} and {args.every}")
     policy = Policy.from_checkpoint(args.checkpoint, device=args.device)
     out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
-           "first_seed": FIRST_SEED, "by_presses_done": choices(policy, args.episodes, args.every, args.size)}
+           "first_seed": FIRST_SEED, "forget": args.forget,
+           "by_presses_done": choices(policy, args.episodes, args.every, args.size, args.forget)}
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

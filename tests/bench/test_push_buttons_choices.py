@@ -46,16 +46,24 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
         bench = _load()
         out = tmp_path / "choices.json"
         assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--json", str(out)]) == 0
+        forgot = tmp_path / "forgot.json"
+        assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--forget",
+                           "--json", str(forgot)]) == 0
     finally:
         torch.set_num_threads(threads)
     result = json.loads(out.read_text())
-    assert capsys.readouterr().out.rstrip().endswith(out.read_text().rstrip())  # printed as written
+    printed = capsys.readouterr().out
+    assert out.read_text().rstrip() in printed and forgot.read_text().rstrip() in printed  # printed as written
     stages = result["by_presses_done"]
     asked = sum(s["asked"] for s in stages.values())
     assert all(stages[k]["asked"] > 0 for k in "012"), stages  # the expert presses all three
     expert = sum(s["expert_right"] * s["asked"] for s in stages.values())
     assert expert >= 0.7 * asked, stages
     assert all(0 <= s["policy_right"] <= 1 for s in stages.values())
+    without = json.loads(forgot.read_text())  # the same episodes, the policy's memory cleared before every chunk
+    assert without["forget"] and not result["forget"]
+    assert [(s["asked"], s["expert_right"]) for s in without["by_presses_done"].values()] == \
+        [(s["asked"], s["expert_right"]) for s in stages.values()]
 
 
 def test_bad_arguments_are_refused(capsys):

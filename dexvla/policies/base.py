@@ -229,12 +229,10 @@ class VLAPolicy(nn.Module):
     def read(self, features: torch.Tensor | None, query: torch.Tensor | None = None,
              detach: bool = False) -> torch.Tensor | None:
         """The spatial readout [B, W] of the tower's ``features`` (None when the policy has none); ``query`` [B, H]:
-        the prompt's last hidden state, which a readout with a query (``model.readout_query``) needs."""
+        the prompt's last hidden state, which a readout with a query (``model.readout_query``) needs (the readout
+        refuses to run without it) and any other ignores."""
         if features is None:
             return None
-        if self.cfg.readout_query and query is None:
-            raise ValueError("model.readout_query: the readout needs the prompt's last hidden state (read it in "
-                             "encode, after the LLM)")
         return self.readout(features.detach() if detach else features, query if self.cfg.readout_query else None)
 
     def encode(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:

@@ -12,17 +12,22 @@ from typing import Any
 from dexvla.checkpoint_files import write_manifest
 
 
-def train_tiny_checkpoint(root: Path, policy: str = "oft", steps: int = 1, overrides: tuple[str, ...] = ()) -> Path:
-    """Train ``steps`` steps of a tiny ``policy`` (oft, pi0, pi05 or discrete; ``overrides``: ``--set`` assignments)
-    and return the checkpoint folder (``root/run/checkpoint-<steps>``)."""
+def train_tiny_checkpoint(root: Path, policy: str = "oft", steps: int = 1, overrides: tuple[str, ...] = (),
+                          dataset: Path | None = None) -> Path:
+    """Train ``steps`` steps of a tiny ``policy`` (oft, pi0, pi05, discrete or memvla, whose DiT is the tiny one and
+    groups two frames; ``overrides``: ``--set`` assignments) on ``dataset`` (default: a small procedural one under
+    ``root``) and return the checkpoint folder (``root/run/checkpoint-<steps>``)."""
     import torch
 
     from dexvla.data.synthetic import write_synthetic
-    from dexvla.exp import DiscreteExp, OFTExp, Pi0Exp, Pi05Exp
+    from dexvla.exp import DiscreteExp, MemVLAExp, OFTExp, Pi0Exp, Pi05Exp
     from dexvla.fields import apply_override
 
-    dataset = write_synthetic(root / "dataset", episodes=2, length=8, size=(32, 32), progress=False)
-    exp = {"oft": OFTExp, "pi0": Pi0Exp, "pi05": Pi05Exp, "discrete": DiscreteExp}[policy]()
+    if dataset is None:
+        dataset = write_synthetic(root / "dataset", episodes=2, length=8, size=(32, 32), progress=False)
+    exp = {"oft": OFTExp, "pi0": Pi0Exp, "pi05": Pi05Exp, "discrete": DiscreteExp, "memvla": MemVLAExp}[policy]()
+    if policy == "memvla":
+        exp.model.dit_size, exp.model.group_size, exp.model.per_tokens = "tiny", 2, 2
     for assignment in overrides:
         apply_override(exp, assignment)
     exp.data.dataset_path, exp.data.num_workers = str(dataset), 0

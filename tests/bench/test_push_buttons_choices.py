@@ -7,13 +7,12 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 import torch
 
-from dexvla.exp import DataConfig, MemVLAConfig, MemVLAExp, TrainerConfig, VLMConfig
+from tests.checkpoints import train_tiny_checkpoint
 from tests.twins import collect_twin
 
 SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "push_buttons_choices.py"
@@ -26,23 +25,12 @@ def _load():
     return mod
 
 
-@dataclass
-class _TinyMem(MemVLAExp):
-    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(
-        max_steps=2, batch_size=4, save_every=2, log_every=1, progress=False, tensorboard=False, device="cpu"))
-    data: DataConfig = field(default_factory=lambda: DataConfig(num_workers=0))
-    model: MemVLAConfig = field(default_factory=lambda: MemVLAConfig(
-        vlm=VLMConfig(image_size=32), dit_size="tiny", horizon=4, group_size=2, per_tokens=2))
-
-
 def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
     data = collect_twin(tmp_path / "push", task="push_buttons", episodes=2, size=32)
-    exp = _TinyMem()
-    exp.data.dataset_path, exp.trainer.output_dir = str(data), str(tmp_path / "run")
+    checkpoint = train_tiny_checkpoint(tmp_path, policy="memvla", steps=2, dataset=data)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        checkpoint = exp.train()
         bench = _load()
         out = tmp_path / "choices.json"
         assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--json", str(out)]) == 0

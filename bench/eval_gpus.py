@@ -37,7 +37,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record_watch import run_watched  # noqa: E402
+from record_watch import run_watched, steady_rate  # noqa: E402
 
 # the scripted policy of --scripted: holds still (no model, no GPU), 80-step pick-cube episodes with two 96x96 views
 SCRIPTED = {"state_dim": 7, "horizon": 8, "rate": 0.0, "gripper_dims": [6], "gripper": 1.0,
@@ -56,8 +56,7 @@ def run(submission: list[str], pin: str, servers: int, workers: int, flags: list
     per = {}
     for name, rs in recs.items():
         t = times.get(name, [])
-        k = min(workers, len(rs))  # k episodes at a time: the first k records end the start-up
-        steady = (len(rs) - k) / (t[-1] - t[k - 1]) * 3600 if len(t) > k and t[-1] > t[k - 1] else None
+        steady = steady_rate(t, workers)  # workers episodes at a time: the first records end the start-up
         per[name] = {"episodes": len(rs), "first_record_s": t[0] if t else None, "steady_episodes_per_hour": steady,
                      "mean_episode_wall_s": sum(r["wall_s"] for r in rs) / max(1, len(rs)),
                      "episodes_per_server": _count(f"{r.get('server')} (gpu {r.get('gpu')})" for r in rs),

@@ -40,3 +40,10 @@ def run_watched(cmd: list[str], out: Path, every: float = 0.02) -> tuple[float, 
     recs = {path.parent.name: [json.loads(line) for line in path.read_text().splitlines()]
             for path in out.glob("**/episodes.jsonl")}
     return wall, times, recs
+
+
+def steady_rate(times: list[float], k: int) -> float | None:
+    """Episodes/hour once ``k`` episodes run at a time have got going: the records after the first ``k``, over the
+    time from the ``k``-th record to the last (None when no record came after the ``k``-th)."""
+    k = max(1, min(k, len(times)))
+    return (len(times) - k) / (times[-1] - times[k - 1]) * 3600 if len(times) > k and times[-1] > times[k - 1] else None

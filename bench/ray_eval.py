@@ -37,20 +37,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dexvla.serve.scripted import ScriptedPolicy, ScriptedSpec
 from dexvla.serve.server import PolicyServer, ServeConfig
-from record_watch import run_watched
+from record_watch import run_watched, steady_rate
 
 SPEC = ScriptedSpec(state_dim=7, horizon=8, rate=0.0, gripper_dims=[6], cameras=["front", "wrist"],
                     camera_size=[96, 96], controller="ee_abs")
 RUNS = {"workers 2": ["--workers", "2"], "ray 2": ["--ray", "--ray-cpus", "2"],
         "ray 1": ["--ray", "--ray-cpus", "1"], "workers 1": ["--workers", "1"]}
-
-
-def steady_rate(times: list[float], k: int) -> float | None:
-    """Episodes/hour after the start-up: the records after the first ``k`` (``k`` episodes at a time) over the time
-    from the k-th record to the last; None with no more than ``k`` records (no record after the start-up's)."""
-    if len(times) <= k or times[-1] <= times[k - 1]:
-        return None
-    return (len(times) - k) / (times[-1] - times[k - 1]) * 3600
 
 
 def run(url: str, flags: list[str], episodes: int) -> dict:

@@ -42,8 +42,10 @@ def run_watched(cmd: list[str], out: Path, every: float = 0.02) -> tuple[float, 
     return wall, times, recs
 
 
+
 def steady_rate(times: list[float], k: int) -> float | None:
-    """Episodes/hour once ``k`` episodes run at a time have got going: the records after the first ``k``, over the
-    time from the ``k``-th record to the last (None when no record came after the ``k``-th)."""
-    k = max(1, min(k, len(times)))
-    return (len(times) - k) / (times[-1] - times[k - 1]) * 3600 if len(times) > k and times[-1] > times[k - 1] else None
+    """Episodes/hour after the start-up: the records after the first ``k`` (``k`` episodes at a time) over the time
+    from the k-th record to the last; None with no more than ``k`` records (no record after the start-up's)."""
+    if k < 1 or len(times) <= k or times[-1] <= times[k - 1]:
+        return None
+    return (len(times) - k) / (times[-1] - times[k - 1]) * 3600

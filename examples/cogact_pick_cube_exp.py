@@ -12,7 +12,9 @@ readout"): a spatial readout of every view the data gives (``model.readout_views
 feature the DiT is conditioned on; chunks relative to the current state (``action.mode=relative``); colour jitter
 without crop and an EMA of the weights, as OFT's recipe; 4000 steps (the DiT learns more slowly than OFT's head:
 on 60 demos with the wrist view 3/20 after 1000 steps, 9/20 after 2000, 18/20 after 4000; without the readout 15/20
-after 4000, within what 20 episodes tell apart).
+after 4000, within what 20 episodes tell apart). Those figures are of the wrist view alone (``--set
+'data.image_keys=["wrist"]'``, what the end-to-end demo trains); with both of the demo data's views, this Exp's
+default, the same 4000 steps gave 11/20 (one seed each: the second view did not help this tiny model at 96 px).
 
 Swap in real weights with ``--set model.vlm.llm=/path/to/Qwen2.5-0.5B --set model.vlm.vision=/path/to/siglip
 --set tokenizer.path=/path/to/Qwen2.5-0.5B`` (local folders) and a bigger head (``model.dit_size=B``).

@@ -8,6 +8,9 @@ task asks next is the answer, scored by how many presses are done. The expert's 
 on is scored the same way: the metric's ceiling (below 1 where the expert is still leaving the last button).
 Chance is 1/3 before the first press; a policy that remembers nothing is at chance after it too. ``--forget``
 resets the policy before every chunk (a MemoryVLA without its memory): what the memory adds is the difference.
+How near: the median xy distance (m) of the chunk's last target, and of the expert's action, from the answer's
+centre, beside the median distance between an episode's two nearest buttons (a target nearer a neighbour than that
+half-spacing presses it instead).
 
     python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--json out.json]
 """
@@ -37,12 +40,13 @@ def nearest(buttons: dict[str, np.ndarray], xy: np.ndarray) -> str:
 def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool = False) -> dict:
     env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
                   image_size=ImageSize(height=size, width=size))
-    tally = {done: {"asked": 0, "policy": 0, "expert": 0} for done in range(3)}
+    tally = {done: {"asked": 0, "policy": 0, "expert": 0, "policy_m": [], "expert_m": []} for done in range(3)}
+    spacing: list[float] = []  # per episode, the distance between its two nearest buttons
     for seed in range(FIRST_SEED, FIRST_SEED + episodes):
         obs = env.reset(seed=seed)
         policy.reset()
         expert, task = env.expert(), env.task
-        due: list[tuple[int, int, str, str]] = []  # (step scored at, presses done, answer, policy's choice)
+        due: list[tuple[int, int, str, np.ndarray]] = []  # (step scored at, presses done, answer, policy's xy)
         for t in range(task.horizon):
             done = len(task.presses)
             if done >= 3:
@@ -53,18 +57,30 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
                 if forget:
                     policy.reset()
                 chunk = policy.act(Observation(obs["images"], obs["state"], env.prompt, step=t)).actions
-                due.append((t + every - 1, done, task.order[done], nearest(buttons, chunk[-1, :2])))
+                due.append((t + every - 1, done, task.order[done], np.asarray(chunk[-1, :2])))
+            if t == 0:
+                xy = list(buttons.values())
+                spacing.append(min(float(np.linalg.norm(a - b)) for i, a in enumerate(xy) for b in xy[i + 1:]))
             action = expert.act(env)
             for item in [d for d in due if d[0] == t]:
-                _, at, answer, pick = item
+                _, at, answer, target = item
                 tally[at]["asked"] += 1
-                tally[at]["policy"] += pick == answer
+                tally[at]["policy"] += nearest(buttons, target) == answer
                 tally[at]["expert"] += nearest(buttons, action[:2]) == answer
+                tally[at]["policy_m"].append(float(np.linalg.norm(target - buttons[answer])))
+                tally[at]["expert_m"].append(float(np.linalg.norm(action[:2] - buttons[answer])))
                 due.remove(item)
             obs, *_ = env.step(action)
         print(f"episode {seed - FIRST_SEED + 1}/{episodes}", file=sys.stderr, end="\r")
-    return {str(done): {"asked": v["asked"], "policy_right": v["policy"] / max(v["asked"], 1),
-                        "expert_right": v["expert"] / max(v["asked"], 1)} for done, v in tally.items()}
+    by = {str(done): {"asked": v["asked"], "policy_right": v["policy"] / max(v["asked"], 1),
+                      "expert_right": v["expert"] / max(v["asked"], 1),
+                      "policy_to_answer_m": _median(v["policy_m"]), "expert_to_answer_m": _median(v["expert_m"])}
+          for done, v in tally.items()}
+    return {"by_presses_done": by, "button_spacing_m": _median(spacing)}
+
+
+def _median(x: list[float]) -> float | None:
+    return float(np.median(x)) if x else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     policy = Policy.from_checkpoint(args.checkpoint, device=args.device)
     out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
            "first_seed": FIRST_SEED, "forget": args.forget,
-           "by_presses_done": choices(policy, args.episodes, args.every, args.size, args.forget)}
+           **choices(policy, args.episodes, args.every, args.size, args.forget)}
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

@@ -48,6 +48,10 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
     expert = sum(s["expert_right"] * s["asked"] for s in stages.values())
     assert expert >= 0.7 * asked, stages
     assert all(0 <= s["policy_right"] <= 1 for s in stages.values())
+    spacing = result["button_spacing_m"]
+    assert 0.02 < spacing < 0.3, spacing  # the buttons' centres, not a zero or a scene-sized distance
+    # the median expert action lies within one button spacing of the answer (it heads for it)
+    assert all(s["expert_to_answer_m"] < spacing for s in stages.values()), (stages, spacing)
     without = json.loads(forgot.read_text())  # the same episodes, the policy's memory cleared before every chunk
     assert without["forget"] and not result["forget"]
     assert [(s["asked"], s["expert_right"]) for s in without["by_presses_done"].values()] == \

@@ -66,7 +66,7 @@ def train(data: Path, out: Path, steps: int, tiny: bool, device: str) -> Path:
 def evaluate(ckpt: Path, way: str, episodes: int, at_once: int, device: str, sim_device: str | None,
              max_steps: int | None, video: bool) -> dict:
     """One ``dostwins eval`` run of ``ckpt`` the given ``way`` (cpu, served, in_process) with ``at_once`` workers
-    or worlds: wall time, steady episodes/hour, success and the per-episode records' mean wall time."""
+    or worlds: wall time, episodes/hour over the command and steady, mean steps per episode, success, not run."""
     flags = {"cpu": ["--workers", str(at_once)],
              "served": ["--backend", "mjwarp", "--worlds", str(at_once), "--cameras-on-device"],
              "in_process": ["--backend", "mjwarp", "--worlds", str(at_once), "--cameras-on-device", "--in-process"]}

@@ -42,7 +42,6 @@ def run_watched(cmd: list[str], out: Path, every: float = 0.02) -> tuple[float, 
     return wall, times, recs
 
 
-
 def steady_rate(times: list[float], k: int) -> float | None:
     """Episodes/hour after the start-up: the records after the first ``k`` (``k`` episodes at a time) over the time
     from the k-th record to the last; None with no more than ``k`` records (no record after the start-up's)."""

@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND", required=True)
 
     from .collect import CollectConfig
+    from .tasks.action_noise import NoiseSpec
     from .robots.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 
     q = sub.add_parser("robots", help="list the robot registry (one name per line; -v for details)")
@@ -74,6 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "OUT/rrd) (default: none)")
     q.add_argument("--render-mode", choices=RENDER_MODES,
                    help="render every camera as meshes, gaussian splats or both (default: each camera's own mode)")
+    n = NoiseSpec()
+    q.add_argument("--action-noise", type=float, default=n.sigma, metavar="SIGMA",
+                   help="execute the expert's actions with correlated noise of this standard deviation on the tool's "
+                        "position (metres; joint controller: radians) while recording the expert's actions, so the "
+                        "demos show the expert correcting from states off its path (noise injection, as in DART); "
+                        "the executed actions are in each line's sim key (default: 0, none)")
+    q.add_argument("--noise-steps", type=float, default=n.steps, metavar="K",
+                   help=f"correlation time of the noise in control steps (default: {n.steps:g})")
     _add_backend_args(q, "episodes")
     _add_ray_args(q)
     q.set_defaults(func=_collect)
@@ -405,6 +414,7 @@ def _ray_refusal(args: argparse.Namespace) -> str | None:
 
 def _collect(args: argparse.Namespace) -> int:
     from .collect import CollectConfig, collect
+    from .tasks.action_noise import NoiseSpec
 
     if args.episodes < 1 or args.workers < 1:
         print("error: --episodes and --workers must be >= 1", file=sys.stderr)
@@ -412,11 +422,16 @@ def _collect(args: argparse.Namespace) -> int:
     if refusal := _ray_refusal(args):
         print(f"error: {refusal}", file=sys.stderr)
         return 2
+    try:
+        noise = NoiseSpec(args.action_noise, args.noise_steps)
+    except ValueError as e:
+        print(f"error: --action-noise / --noise-steps: {e}", file=sys.stderr)
+        return 2
     cfg = CollectConfig(task=args.task, robot=args.robot, controller=args.controller, episodes=args.episodes,
                         seed=args.seed, image_size=_size(args.size) if args.size else None,
                         record_sim=not args.no_sim, scene=args.scene, render_mode=args.render_mode,
                         backend=args.backend, worlds=args.worlds, device=args.sim_device,
-                        cameras_on_device=args.cameras_on_device)
+                        cameras_on_device=args.cameras_on_device, noise=noise)
     rrd = None if args.rrd is None else (Path(args.rrd) if args.rrd else args.out / "rrd")
     rep = collect(cfg, args.out, workers=args.workers, progress=True, rrd=rrd,  # a bar on a terminal, else log lines
                   ray=args.ray, ray_cpus=args.ray_cpus)

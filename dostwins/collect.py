@@ -46,6 +46,7 @@ from dexvla.data.writer import DexdataWriter
 from dexvla.progress import Progress
 from .external import is_external
 from .robots.controllers import DEFAULT_CONTROLLER, controller_class
+from .tasks.action_noise import ActionNoise, NoiseSpec, perturbed_dims
 from .tied import exit_with_parent
 
 LOG_FILE = "collect_log.jsonl"
@@ -68,6 +69,7 @@ class CollectConfig:
     worlds: int = 1  # twins stepped together in one batch (with backend mjwarp; mujoco runs a batch too)
     device: str | None = None  # the mjwarp backend's Warp device (default cuda when present, else cpu)
     cameras_on_device: bool = False  # mjwarp: every world's views rendered on the device (DeviceCameras)
+    noise: NoiseSpec = NoiseSpec()  # executed actions perturbed, the expert's recorded (dostwins.tasks.action_noise)
 
     def __post_init__(self) -> None:
         from .sim.options import check_backend
@@ -75,6 +77,8 @@ class CollectConfig:
         as_image_size(self.image_size, "CollectConfig.image_size")
         controller_class(self.controller)
         check_backend(self.backend, self.worlds, "CollectConfig")
+        if not isinstance(self.noise, NoiseSpec):
+            raise ValueError(f"CollectConfig.noise must be a NoiseSpec, got {type(self.noise).__name__}")
         if self.cameras_on_device and self.backend != "mjwarp":
             raise ValueError(f"CollectConfig.cameras_on_device renders the mjwarp backend's worlds, not "
                              f"{self.backend!r}'s")
@@ -133,7 +137,9 @@ def env_dataset_meta(env: Any, cfg: CollectConfig) -> DatasetMeta:
                            **({"scene_file": cfg.scene} if cfg.scene else {}),
                            **({"render_mode": cfg.render_mode} if cfg.render_mode else {}),
                            **({"backend": cfg.backend} if cfg.backend != "mujoco" else {}),
-                           **({"cameras": "device"} if cfg.cameras_on_device else {})},
+                           **({"cameras": "device"} if cfg.cameras_on_device else {}),
+                           **({"action_noise": {"sigma": cfg.noise.sigma, "steps": cfg.noise.steps}}
+                              if cfg.noise.enabled else {})},
                "generator": "dostwins collect", "scene": env.scene.spec.name})
 
 
@@ -188,20 +194,29 @@ class _Attempt:
             name = f"ep_{index:06d}"
             self.recording = TwinEpisodeRecording(Path(rrd) / f"{name}.rrd", env, f"collect {cfg.task} {name}")
         self._pending: tuple[dict[str, Any], dict[str, Any] | None] | None = None
+        self.noise = None
+        if cfg.noise.enabled:
+            c = env.controller
+            self.noise = ActionNoise(cfg.noise, perturbed_dims(c.action_names(), c.name), self.seed)
 
     def act(self) -> np.ndarray:
         """The expert's next action, the current frame written and the state it is taken in kept."""
         return self.record(self.expert.act(self.env))
 
     def record(self, action: np.ndarray) -> np.ndarray:
-        """``action`` (the expert's for the current observation) taken: the current frame written and the state it
-        is taken in kept."""
+        """``action`` (the expert's for the current observation) recorded: the current frame written and the state
+        it is taken in kept; returns the action to execute (``action``, or with the run's noise added; then the
+        line's ``sim`` key holds it as ``executed``, what an exact replay steps by)."""
+        executed = action if self.noise is None else self.noise.apply(action)
         if self.recording is not None:
-            self.recording.step(len(self.lines), self.obs, action)
+            self.recording.step(len(self.lines), self.obs, executed)
         for v, enc in self.encoders.items():
             enc.write(self.obs["images"][v])
-        self._pending = step_line(self.env, self.obs, action, self.cfg.record_sim)
-        return action
+        line, sim = step_line(self.env, self.obs, action, self.cfg.record_sim)
+        if sim is not None and self.noise is not None:
+            sim["executed"] = np.asarray(executed, dtype=np.float32).tolist()
+        self._pending = line, sim
+        return executed
 
     def stepped(self, result: tuple[dict[str, Any], float, bool, bool, dict[str, Any]]) -> bool:
         """Take what the step returned; True when the episode is over."""

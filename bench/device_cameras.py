@@ -27,6 +27,9 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from splat_gpu import stage_times  # noqa: E402
 
 
 def host_fps(task: str, size: int, frames: int, mode: str) -> float:
@@ -47,7 +50,10 @@ def host_fps(task: str, size: int, frames: int, mode: str) -> float:
     return frames * len(cams) / (time.perf_counter() - t0)
 
 
-def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | None, mode: str) -> dict[str, Any]:
+def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | None, mode: str,
+               stages: bool = False) -> dict[str, Any]:
+    """Frames/s of every view of ``worlds`` worlds rendered in one call; ``stages``: also the median ms of each of the
+    splat rasterizer's kernels, sort and scan in one call (``stages_ms``; the GPU synchronised around each)."""
     import warp as wp
 
     from dexvla.data.imagesize import ImageSize
@@ -67,10 +73,14 @@ def device_fps(task: str, worlds: int, size: int, repeats: int, device: str | No
             cams.render()
         wp.synchronize_device(dev)
         s = (time.perf_counter() - t0) / repeats
+        by_stage = stage_times(cams.render, max(3, repeats // 2)) if stages else None
     finally:
         batch.close()
-    return {"worlds": worlds, "views": list(cams.views), "device": str(dev), "ms_per_render": 1000 * s,
-            "frames_per_s": worlds * len(cams.views) / s}
+    out = {"worlds": worlds, "views": list(cams.views), "device": str(dev), "ms_per_render": 1000 * s,
+           "frames_per_s": worlds * len(cams.views) / s}
+    if by_stage is not None:
+        out["stages_ms"] = by_stage
+    return out
 
 
 def main() -> None:
@@ -83,18 +93,24 @@ def main() -> None:
     ap.add_argument("--host-frames", type=int, default=50,
                     help="host renders timed per view (0: no host figure, for a machine without OpenGL)")
     ap.add_argument("--device", default=None, help="Warp device (default: cuda when there is one)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also time each kernel, sort and scan of the splat rasterizer in one render (splat mode)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    if args.stages and args.mode != "splat":
+        ap.error("--stages times the splat rasterizer's stages: use it with --mode splat")
     host = host_fps(args.task, args.size, args.host_frames, args.mode) if args.host_frames > 0 else None
     if host:
         print(f"host {args.mode} render, one twin: {host:.0f} frames/s at {args.size}x{args.size}", flush=True)
     results = []
     for n in args.worlds:
-        r = device_fps(args.task, n, args.size, args.repeats, args.device, args.mode)
+        r = device_fps(args.task, n, args.size, args.repeats, args.device, args.mode, args.stages)
         r["vs_host"] = r["frames_per_s"] / host if host else None
         results.append(r)
         print(f"{n:6d} worlds on {r['device']}: {r['frames_per_s']:.0f} frames/s ({r['ms_per_render']:.2f} ms per "
               "render of all)" + (f", {r['vs_host']:.1f}x the host" if host else ""), flush=True)
+        if "stages_ms" in r:
+            print("        stages (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in r["stages_ms"].items()), flush=True)
         if args.out:
             args.out.write_text(json.dumps({"bench": "device_cameras", "date": time.strftime("%Y-%m-%d"),
                                             "machine": platform.node(), "cpus": os.cpu_count(), "task": args.task,

@@ -12,7 +12,12 @@ How near: the median xy distance (m) of the chunk's last target, and of the expe
 centre, beside the median distance between an episode's two nearest buttons (a target nearer a neighbour than that
 half-spacing presses it instead).
 
-    python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--json out.json]
+``--closed-loop``: the policy's own chunks are executed (the sync scheme, as ``dostwins eval`` runs it) instead of
+the expert's actions, and every chunk is scored at once against the button the task asks next: where the choices go
+wrong in the states the policy's own motion reaches (no expert column then); ``first_press_right`` counts the
+episodes whose first press was the right button.
+
+    python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--closed-loop] [--json out.json]
 """
 
 from __future__ import annotations
@@ -37,16 +42,19 @@ def nearest(buttons: dict[str, np.ndarray], xy: np.ndarray) -> str:
     return min(buttons, key=lambda c: float(np.linalg.norm(xy - buttons[c])))
 
 
-def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool = False) -> dict:
+def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool = False,
+            closed_loop: bool = False) -> dict:
     env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
                   image_size=ImageSize(height=size, width=size))
     tally = {done: {"asked": 0, "policy": 0, "expert": 0, "policy_m": [], "expert_m": []} for done in range(3)}
     spacing: list[float] = []  # per episode, the distance between its two nearest buttons
+    first_right = 0
     for seed in range(FIRST_SEED, FIRST_SEED + episodes):
         obs = env.reset(seed=seed)
         policy.reset()
         expert, task = env.expert(), env.task
         due: list[tuple[int, int, str, np.ndarray]] = []  # (step scored at, presses done, answer, policy's xy)
+        chunk = None
         for t in range(task.horizon):
             done = len(task.presses)
             if done >= 3:
@@ -56,27 +64,30 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
             if t % every == 0:
                 if forget:
                     policy.reset()
-                chunk = policy.act(Observation(obs["images"], obs["state"], env.prompt, step=t)).actions
-                due.append((t + every - 1, done, task.order[done], np.asarray(chunk[-1, :2])))
+                chunk = np.asarray(policy.act(Observation(obs["images"], obs["state"], env.prompt, step=t)).actions)
+                # along the expert's path scored beside the expert's action every - 1 steps on; closed loop at once
+                due.append((t + (0 if closed_loop else every - 1), done, task.order[done], chunk[-1, :2]))
             if t == 0:
                 xy = list(buttons.values())
                 spacing.append(min(float(np.linalg.norm(a - b)) for i, a in enumerate(xy) for b in xy[i + 1:]))
-            action = expert.act(env)
+            action = chunk[min(t % every, len(chunk) - 1)] if closed_loop else expert.act(env)
             for item in [d for d in due if d[0] == t]:
                 _, at, answer, target = item
                 tally[at]["asked"] += 1
                 tally[at]["policy"] += nearest(buttons, target) == answer
-                tally[at]["expert"] += nearest(buttons, action[:2]) == answer
                 tally[at]["policy_m"].append(float(np.linalg.norm(target - buttons[answer])))
-                tally[at]["expert_m"].append(float(np.linalg.norm(action[:2] - buttons[answer])))
+                if not closed_loop:
+                    tally[at]["expert"] += nearest(buttons, action[:2]) == answer
+                    tally[at]["expert_m"].append(float(np.linalg.norm(action[:2] - buttons[answer])))
                 due.remove(item)
             obs, *_ = env.step(action)
+        first_right += bool(task.presses) and task.presses[0] == task.order[0]
         print(f"episode {seed - FIRST_SEED + 1}/{episodes}", file=sys.stderr, end="\r")
     by = {str(done): {"asked": v["asked"], "policy_right": v["policy"] / max(v["asked"], 1),
-                      "expert_right": v["expert"] / max(v["asked"], 1),
+                      "expert_right": None if closed_loop else v["expert"] / max(v["asked"], 1),
                       "policy_to_answer_m": _median(v["policy_m"]), "expert_to_answer_m": _median(v["expert_m"])}
           for done, v in tally.items()}
-    return {"by_presses_done": by, "button_spacing_m": _median(spacing)}
+    return {"by_presses_done": by, "button_spacing_m": _median(spacing), "first_press_right": first_right}
 
 
 def _median(x: list[float]) -> float | None:
@@ -91,14 +102,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=96, help="image side in pixels, as trained (default: 96)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--forget", action="store_true", help="reset the policy before every chunk (no memory)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="execute the policy's chunks instead of the expert's actions (choices in its own states)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.every < 1:
         p.error(f"--episodes and --every must be >= 1, got {args.episodes} and {args.every}")
     policy = Policy.from_checkpoint(args.checkpoint, device=args.device)
     out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
-           "first_seed": FIRST_SEED, "forget": args.forget,
-           **choices(policy, args.episodes, args.every, args.size, args.forget)}
+           "first_seed": FIRST_SEED, "forget": args.forget, "closed_loop": args.closed_loop,
+           **choices(policy, args.episodes, args.every, args.size, args.forget, args.closed_loop)}
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from dostwins.tasks.library import PushButtons
 from tests.checkpoints import train_tiny_checkpoint
 from tests.twins import collect_twin
 
@@ -37,6 +38,9 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
         forgot = tmp_path / "forgot.json"
         assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--forget",
                            "--json", str(forgot)]) == 0
+        closed = tmp_path / "closed.json"
+        assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--closed-loop",
+                           "--json", str(closed)]) == 0
     finally:
         torch.set_num_threads(threads)
     result = json.loads(out.read_text())
@@ -52,6 +56,13 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
     assert 0.02 < spacing < 0.3, spacing  # the buttons' centres, not a zero or a scene-sized distance
     # the median expert action lies within one button spacing of the answer (it heads for it)
     assert all(s["expert_to_answer_m"] < spacing for s in stages.values()), (stages, spacing)
+    assert result["first_press_right"] == 1 and not result["closed_loop"]  # the expert's first press is right
+    # closed loop the two-step policy drives: it does not finish the task, so it is asked every 4 steps of the
+    # horizon, where the expert's episode ends after its third press; no expert column
+    loop = json.loads(closed.read_text())
+    assert loop["closed_loop"] and 0 <= loop["first_press_right"] <= 1
+    assert sum(s["asked"] for s in loop["by_presses_done"].values()) == PushButtons.horizon // 4 > asked, loop
+    assert all(s["expert_right"] is None and s["expert_to_answer_m"] is None for s in loop["by_presses_done"].values())
     without = json.loads(forgot.read_text())  # the same episodes, the policy's memory cleared before every chunk
     assert without["forget"] and not result["forget"]
     assert [(s["asked"], s["expert_right"]) for s in without["by_presses_done"].values()] == \

@@ -14,8 +14,9 @@ half-spacing presses it instead).
 
 ``--closed-loop``: the policy's own chunks are executed (the sync scheme, as ``dostwins eval`` runs it) instead of
 the expert's actions, and every chunk is scored at once against the button the task asks next: where the choices go
-wrong in the states the policy's own motion reaches (no expert column then); ``first_press_right`` counts the
-episodes whose first press was the right button.
+wrong in the states the policy's own motion reaches (no expert column then). In both, ``first_chunk_right`` counts the
+episodes whose first chunk (asked at the start, before any motion, the same in both) heads for the right button, and
+``first_press_right`` those whose first press was the right button.
 
     python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--closed-loop] [--json out.json]
 """
@@ -48,7 +49,7 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
                   image_size=ImageSize(height=size, width=size))
     tally = {done: {"asked": 0, "policy": 0, "expert": 0, "policy_m": [], "expert_m": []} for done in range(3)}
     spacing: list[float] = []  # per episode, the distance between its two nearest buttons
-    first_right = 0
+    first_right = first_chunk = 0
     for seed in range(FIRST_SEED, FIRST_SEED + episodes):
         obs = env.reset(seed=seed)
         policy.reset()
@@ -65,6 +66,8 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
                 if forget:
                     policy.reset()
                 chunk = np.asarray(policy.act(Observation(obs["images"], obs["state"], env.prompt, step=t)).actions)
+                if t == 0:
+                    first_chunk += nearest(buttons, chunk[-1, :2]) == task.order[0]
                 # along the expert's path scored beside the expert's action every - 1 steps on; closed loop at once
                 due.append((t + (0 if closed_loop else every - 1), done, task.order[done], chunk[-1, :2]))
             if t == 0:
@@ -87,7 +90,8 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
                       "expert_right": None if closed_loop else v["expert"] / max(v["asked"], 1),
                       "policy_to_answer_m": _median(v["policy_m"]), "expert_to_answer_m": _median(v["expert_m"])}
           for done, v in tally.items()}
-    return {"by_presses_done": by, "button_spacing_m": _median(spacing), "first_press_right": first_right}
+    return {"by_presses_done": by, "button_spacing_m": _median(spacing), "first_chunk_right": first_chunk,
+            "first_press_right": first_right}
 
 
 def _median(x: list[float]) -> float | None:

@@ -61,6 +61,7 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
     # horizon, where the expert's episode ends after its third press; no expert column
     loop = json.loads(closed.read_text())
     assert loop["closed_loop"] and 0 <= loop["first_press_right"] <= 1
+    assert all(r["first_chunk_right"] in (0, 1) for r in (result, loop))
     assert sum(s["asked"] for s in loop["by_presses_done"].values()) == PushButtons.horizon // 4 > asked, loop
     assert all(s["expert_right"] is None and s["expert_to_answer_m"] is None for s in loop["by_presses_done"].values())
     without = json.loads(forgot.read_text())  # the same episodes, the policy's memory cleared before every chunk

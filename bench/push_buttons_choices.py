@@ -1,16 +1,16 @@
 """Which button does a push_buttons checkpoint head for, before and after each press?
 
-Success on push_buttons needs three things at once: the order read from the prompt, each colour found in the
-image, and a memory of which buttons are done. This teases them apart. Along expert episodes of seeds no demo and
-no evaluation suite uses (7000 on), every ``--every`` steps the policy is asked for a chunk (its memory sees the
-episode as under the sync scheme); the button nearest the chunk's last xy target is its choice, the button the
-task asks next is the answer, scored by how many presses are done. The expert's own action ``--every - 1`` steps
-on is scored the same way: the metric's ceiling (below 1 where the expert is still leaving the last button).
-Chance is 1/3 before the first press; a policy that remembers nothing is at chance after it too. ``--forget``
-resets the policy before every chunk (a MemoryVLA without its memory): what the memory adds is the difference.
-How near: the median xy distance (m) of the chunk's last target, and of the expert's action, from the answer's
-centre, beside the median distance between an episode's two nearest buttons (a target nearer a neighbour than that
-half-spacing presses it instead).
+Success on push_buttons needs three things at once: the order read from the prompt, each colour found in the image,
+and a memory of which buttons are done. This teases them apart. Along expert episodes of seeds no demo and no
+evaluation suite uses (7000 on; ``--first-seed 0``: the demos' own), every ``--every`` steps the policy is asked for
+a chunk (its memory sees the episode as under the sync scheme); the button nearest the chunk's last xy target is its
+choice, the button the task asks next is the answer, scored by how many presses are done. The expert's own action
+``--every - 1`` steps on is scored the same way: the metric's ceiling (below 1 where the expert is still leaving the
+last button). Chance is 1/3 before the first press; a policy that remembers nothing is at chance after it too.
+``--forget`` resets the policy before every chunk (a MemoryVLA without its memory): what the memory adds is the
+difference. How near: the median xy distance (m) of the chunk's last target, and of the expert's action, from the
+answer's centre, beside the median distance between an episode's two nearest buttons (a target nearer a neighbour
+than that half-spacing presses it instead).
 
 ``--closed-loop``: the policy's own chunks are executed (the sync scheme, as ``dostwins eval`` runs it) instead of
 the expert's actions, and every chunk is scored at once against the button the task asks next: where the choices go
@@ -44,13 +44,13 @@ def nearest(buttons: dict[str, np.ndarray], xy: np.ndarray) -> str:
 
 
 def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool = False,
-            closed_loop: bool = False) -> dict:
+            closed_loop: bool = False, first_seed: int = FIRST_SEED) -> dict:
     env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
                   image_size=ImageSize(height=size, width=size))
     tally = {done: {"asked": 0, "policy": 0, "expert": 0, "policy_m": [], "expert_m": []} for done in range(3)}
     spacing: list[float] = []  # per episode, the distance between its two nearest buttons
     first_right = first_chunk = 0
-    for seed in range(FIRST_SEED, FIRST_SEED + episodes):
+    for seed in range(first_seed, first_seed + episodes):
         obs = env.reset(seed=seed)
         policy.reset()
         expert, task = env.expert(), env.task
@@ -85,7 +85,7 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
                 due.remove(item)
             obs, *_ = env.step(action)
         first_right += bool(task.presses) and task.presses[0] == task.order[0]
-        print(f"episode {seed - FIRST_SEED + 1}/{episodes}", file=sys.stderr, end="\r")
+        print(f"episode {seed - first_seed + 1}/{episodes}", file=sys.stderr, end="\r")
     by = {str(done): {"asked": v["asked"], "policy_right": v["policy"] / max(v["asked"], 1),
                       "expert_right": None if closed_loop else v["expert"] / max(v["asked"], 1),
                       "policy_to_answer_m": _median(v["policy_m"]), "expert_to_answer_m": _median(v["expert_m"])}
@@ -108,14 +108,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--forget", action="store_true", help="reset the policy before every chunk (no memory)")
     p.add_argument("--closed-loop", action="store_true",
                    help="execute the policy's chunks instead of the expert's actions (choices in its own states)")
+    p.add_argument("--first-seed", type=int, default=FIRST_SEED,
+                   help=f"seed of the first episode (default: {FIRST_SEED}, used by no demo or suite; 0: the demos' "
+                        "own seeds, what the policy was trained on)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
+    if args.first_seed < 0:
+        p.error(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.episodes < 1 or args.every < 1:
         p.error(f"--episodes and --every must be >= 1, got {args.episodes} and {args.every}")
     policy = Policy.from_checkpoint(args.checkpoint, device=args.device)
     out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
-           "first_seed": FIRST_SEED, "forget": args.forget, "closed_loop": args.closed_loop,
-           **choices(policy, args.episodes, args.every, args.size, args.forget, args.closed_loop)}
+           "first_seed": args.first_seed, "forget": args.forget, "closed_loop": args.closed_loop,
+           **choices(policy, args.episodes, args.every, args.size, args.forget, args.closed_loop, args.first_seed)}
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

@@ -74,4 +74,7 @@ def test_bad_arguments_are_refused(capsys):
     with pytest.raises(SystemExit) as e:
         _load().main(["nowhere", "--episodes", "0"])
     assert e.value.code == 2 and "--episodes and --every must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        _load().main(["nowhere", "--first-seed", "-1"])
+    assert e.value.code == 2 and "--first-seed must be >= 0" in capsys.readouterr().err
     assert sys.modules.get("push_buttons_choices") is None

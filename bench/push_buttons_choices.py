@@ -18,7 +18,12 @@ wrong in the states the policy's own motion reaches (no expert column then). In 
 episodes whose first chunk (asked at the start, before any motion, the same in both) heads for the right button, and
 ``first_press_right`` those whose first press was the right button.
 
+``--probe N``: instead, linear probes (logistic regression) of the hidden state the policy's LLM hands on at an
+episode's first step, fitted on N demo seeds and scored on the ``--episodes`` held-out ones: whether it carries the
+first colour the prompt names, and which button has it.
+
     python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--closed-loop] [--json out.json]
+    python bench/push_buttons_choices.py CHECKPOINT --probe 240 --episodes 100
 """
 
 from __future__ import annotations
@@ -94,6 +99,63 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
             "first_press_right": first_right}
 
 
+def probe(policy: Policy, train: int, test_seeds: range, size: int) -> dict:
+    """Linear probes of what the policy's LLM hands on at an episode's first step (its last position's hidden state:
+    MemoryVLA's and CogACT's cognition token before the readout, OFT's last action slot): fitted on the demos' seeds
+    0..``train - 1``, scored there and on ``test_seeds``; targets the first colour the prompt names (the language)
+    and which of the scene's buttons has it (the colour found in the image). (train, test) accuracy each, chance 1/3.
+    """
+    import torch
+
+    env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
+                  image_size=ImageSize(height=size, width=size))
+    grab: dict[str, np.ndarray] = {}
+
+    def hook(_mod: object, _inp: object, out: object) -> None:
+        h = out[0] if isinstance(out, tuple) else out
+        grab["h"] = h[:, -1].detach().float().cpu().numpy()
+
+    handle = policy.model.vlm.register_forward_hook(hook)
+    try:
+        def features(seeds: range) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            x, colour, button = [], [], []
+            for seed in seeds:
+                obs = env.reset(seed=seed)
+                policy.reset()
+                task = env.task
+                policy.act(Observation(obs["images"], obs["state"], env.prompt, step=0))
+                x.append(grab["h"][0])
+                colour.append(sorted(task.color_of.values()).index(task.order[0]))
+                button.append(list(task.BUTTONS).index({c: b for b, c in task.color_of.items()}[task.order[0]]))
+            return np.stack(x), np.asarray(colour), np.asarray(button)
+
+        xa, ca, ba = features(range(train))
+        xb, cb, bb = features(test_seeds)
+    finally:
+        handle.remove()
+    mu, sd = xa.mean(0), xa.std(0) + 1e-6
+    xa_t, xb_t = (torch.tensor((x - mu) / sd, dtype=torch.float32) for x in (xa, xb))
+
+    def fit(ya: np.ndarray, yb: np.ndarray) -> list[float]:  # L2-regularised multinomial logistic regression
+        w = torch.zeros(xa_t.shape[1], 3, requires_grad=True)
+        b = torch.zeros(3, requires_grad=True)
+        opt = torch.optim.LBFGS([w, b], max_iter=500)
+        target = torch.as_tensor(ya)
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            loss = torch.nn.functional.cross_entropy(xa_t @ w + b, target) + 1e-3 * (w * w).sum()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        with torch.no_grad():
+            return [float(((x @ w + b).argmax(1).numpy() == y).mean()) for x, y in ((xa_t, ya), (xb_t, yb))]
+
+    return {"train_episodes": train, "test_episodes": len(test_seeds), "first_colour": fit(ca, cb),
+            "first_button": fit(ba, bb)}
+
+
 def _median(x: list[float]) -> float | None:
     return float(np.median(x)) if x else None
 
@@ -111,16 +173,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-seed", type=int, default=FIRST_SEED,
                    help=f"seed of the first episode (default: {FIRST_SEED}, used by no demo or suite; 0: the demos' "
                         "own seeds, what the policy was trained on)")
+    p.add_argument("--probe", type=int, default=0, metavar="N",
+                   help="instead of the choices: linear probes of the policy's LLM output at the first step, fitted on "
+                        "the demos' seeds 0..N-1 and scored on the --episodes seeds from --first-seed: does it know "
+                        "the first colour named, and the button that has it? (N >= 10; default: 0, no probe)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
+    if args.probe and args.probe < 10:
+        p.error(f"--probe N fits on N >= 10 demo seeds, got {args.probe}")
     if args.first_seed < 0:
         p.error(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.episodes < 1 or args.every < 1:
         p.error(f"--episodes and --every must be >= 1, got {args.episodes} and {args.every}")
     policy = Policy.from_checkpoint(args.checkpoint, device=args.device)
-    out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
-           "first_seed": args.first_seed, "forget": args.forget, "closed_loop": args.closed_loop,
-           **choices(policy, args.episodes, args.every, args.size, args.forget, args.closed_loop, args.first_seed)}
+    if args.probe:
+        seeds = range(args.first_seed, args.first_seed + args.episodes)
+        out = {"checkpoint": str(args.checkpoint), "probe": probe(policy, args.probe, seeds, args.size)}
+    else:
+        out = {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "every": args.every,
+               "first_seed": args.first_seed, "forget": args.forget, "closed_loop": args.closed_loop,
+               **choices(policy, args.episodes, args.every, args.size, args.forget, args.closed_loop,
+                         args.first_seed)}
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

@@ -38,6 +38,9 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
         forgot = tmp_path / "forgot.json"
         assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--forget",
                            "--json", str(forgot)]) == 0
+        probed = tmp_path / "probe.json"
+        assert bench.main([str(checkpoint), "--probe", "12", "--episodes", "3", "--size", "32",
+                           "--json", str(probed)]) == 0
         closed = tmp_path / "closed.json"
         assert bench.main([str(checkpoint), "--episodes", "1", "--every", "4", "--size", "32", "--closed-loop",
                            "--json", str(closed)]) == 0
@@ -64,6 +67,11 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
     assert all(r["first_chunk_right"] in (0, 1) for r in (result, loop))
     assert sum(s["asked"] for s in loop["by_presses_done"].values()) == PushButtons.horizon // 4 > asked, loop
     assert all(s["expert_right"] is None and s["expert_to_answer_m"] is None for s in loop["by_presses_done"].values())
+    # the probes read a hidden state that differs between episodes: 12 points in 128 dims are fitted exactly
+    pr = json.loads(probed.read_text())["probe"]
+    assert (pr["train_episodes"], pr["test_episodes"]) == (12, 3)
+    assert pr["first_colour"][0] == 1.0 and pr["first_button"][0] == 1.0, pr
+    assert all(0 <= a <= 1 for a in pr["first_colour"] + pr["first_button"])
     without = json.loads(forgot.read_text())  # the same episodes, the policy's memory cleared before every chunk
     assert without["forget"] and not result["forget"]
     assert [(s["asked"], s["expert_right"]) for s in without["by_presses_done"].values()] == \
@@ -77,4 +85,7 @@ def test_bad_arguments_are_refused(capsys):
     with pytest.raises(SystemExit) as e:
         _load().main(["nowhere", "--first-seed", "-1"])
     assert e.value.code == 2 and "--first-seed must be >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        _load().main(["nowhere", "--probe", "5"])
+    assert e.value.code == 2 and "--probe N fits on N >= 10" in capsys.readouterr().err
     assert sys.modules.get("push_buttons_choices") is None

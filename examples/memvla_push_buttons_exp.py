@@ -17,6 +17,9 @@ on 300 demos, 3/20 (Wilson [5%, 36%]). A spatial readout of both views queried b
 current tokens (``model.fusion=add``; the gate that starts near the current tokens gave 0/20), chunks relative to
 the state, colour jitter without hue, an EMA, 4000 steps. It heads for the right button 74% of the time before
 the first press and 46% / 39% after one / two (the expert: 86% / 61% / 63%); without its memory 4% after two.
+Those choices are read along the expert's path, whose motion gives the button away: the first chunk, asked before
+any motion, is at chance (``push_buttons_choices.py --closed-loop``, ``--probe``): the colour named first is not
+bound to the button of that colour, which is what a recipe for this task still has to solve.
 """
 
 from dataclasses import dataclass, field

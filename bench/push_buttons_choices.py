@@ -20,7 +20,7 @@ episodes whose first chunk (asked at the start, before any motion, the same in b
 
 ``--probe N``: instead, linear probes (logistic regression) of the hidden state the policy's LLM hands on at an
 episode's first step, fitted on N demo seeds and scored on the ``--episodes`` held-out ones: whether it carries the
-first colour the prompt names, and which button has it.
+first colour the prompt names, the scene's colours (the first button's), and which button has the first colour.
 
     python bench/push_buttons_choices.py CHECKPOINT [--episodes 30] [--forget] [--closed-loop] [--json out.json]
     python bench/push_buttons_choices.py CHECKPOINT --probe 240 --episodes 100
@@ -102,8 +102,9 @@ def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool =
 def probe(policy: Policy, train: int, test_seeds: range, size: int) -> dict:
     """Linear probes of what the policy's LLM hands on at an episode's first step (its last position's hidden state:
     MemoryVLA's and CogACT's cognition token before the readout, OFT's last action slot): fitted on the demos' seeds
-    0..``train - 1``, scored there and on ``test_seeds``; targets the first colour the prompt names (the language)
-    and which of the scene's buttons has it (the colour found in the image). (train, test) accuracy each, chance 1/3.
+    0..``train - 1``, scored there and on ``test_seeds``; targets the first colour the prompt names (the language),
+    the colour of the scene's first button (the layout, seen in the image) and which button has the first colour
+    named (the two bound). (train, test) accuracy each, chance 1/3.
     """
     import torch
 
@@ -118,7 +119,7 @@ def probe(policy: Policy, train: int, test_seeds: range, size: int) -> dict:
     handle = policy.model.vlm.register_forward_hook(hook)
     try:
         def features(seeds: range) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            x, colour, button = [], [], []
+            x, colour, button, layout = [], [], [], []
             for seed in seeds:
                 obs = env.reset(seed=seed)
                 policy.reset()
@@ -127,10 +128,11 @@ def probe(policy: Policy, train: int, test_seeds: range, size: int) -> dict:
                 x.append(grab["h"][0])
                 colour.append(sorted(task.color_of.values()).index(task.order[0]))
                 button.append(list(task.BUTTONS).index({c: b for b, c in task.color_of.items()}[task.order[0]]))
-            return np.stack(x), np.asarray(colour), np.asarray(button)
+                layout.append(sorted(task.color_of.values()).index(task.color_of[task.BUTTONS[0]]))
+            return np.stack(x), np.asarray(colour), np.asarray(button), np.asarray(layout)
 
-        xa, ca, ba = features(range(train))
-        xb, cb, bb = features(test_seeds)
+        xa, ca, ba, la = features(range(train))
+        xb, cb, bb, lb = features(test_seeds)
     finally:
         handle.remove()
     mu, sd = xa.mean(0), xa.std(0) + 1e-6
@@ -153,7 +155,7 @@ def probe(policy: Policy, train: int, test_seeds: range, size: int) -> dict:
             return [float(((x @ w + b).argmax(1).numpy() == y).mean()) for x, y in ((xa_t, ya), (xb_t, yb))]
 
     return {"train_episodes": train, "test_episodes": len(test_seeds), "first_colour": fit(ca, cb),
-            "first_button": fit(ba, bb)}
+            "layout": fit(la, lb), "first_button": fit(ba, bb)}
 
 
 def _median(x: list[float]) -> float | None:
@@ -176,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--probe", type=int, default=0, metavar="N",
                    help="instead of the choices: linear probes of the policy's LLM output at the first step, fitted on "
                         "the demos' seeds 0..N-1 and scored on the --episodes seeds from --first-seed: does it know "
-                        "the first colour named, and the button that has it? (N >= 10; default: 0, no probe)")
+                        "the first colour named, the colour of the first button, and the button that has the first "
+                        "colour? (N >= 10; default: 0, no probe)")
     p.add_argument("--json", type=Path, help="also write the result here")
     args = p.parse_args(argv)
     if args.probe and args.probe < 10:

@@ -70,8 +70,8 @@ def test_the_experts_choices_name_the_next_button(tmp_path, capsys):
     # the probes read a hidden state that differs between episodes: 12 points in 128 dims are fitted exactly
     pr = json.loads(probed.read_text())["probe"]
     assert (pr["train_episodes"], pr["test_episodes"]) == (12, 3)
-    assert pr["first_colour"][0] == 1.0 and pr["first_button"][0] == 1.0, pr
-    assert all(0 <= a <= 1 for a in pr["first_colour"] + pr["first_button"])
+    assert pr["first_colour"][0] == pr["layout"][0] == pr["first_button"][0] == 1.0, pr
+    assert all(0 <= a <= 1 for a in pr["first_colour"] + pr["layout"] + pr["first_button"])
     without = json.loads(forgot.read_text())  # the same episodes, the policy's memory cleared before every chunk
     assert without["forget"] and not result["forget"]
     assert [(s["asked"], s["expert_right"]) for s in without["by_presses_done"].values()] == \

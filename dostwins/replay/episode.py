@@ -52,6 +52,7 @@ class RecordedEpisode:
     action: np.ndarray
     action_stored: bool
     sim: list[dict[str, Any] | None]
+    executed: np.ndarray  # float32[N, Da]: the actions the twin executed (``action``, or a line's ``sim.executed``)
 
     @property
     def root(self) -> Path:
@@ -95,17 +96,31 @@ def load_episode(jsonl: str | Path, reader: DexdataReader | None = None) -> Reco
     index = reader.episode_index(name)
     table = reader.table(index)
     sims: list[dict[str, Any] | None] = []
+    executed = np.array(table.action, dtype=np.float32, copy=True)
     for t in range(len(table)):
         sim = table.line(t).get("sim")
         if sim is not None and not isinstance(sim, dict):
             raise DexdataError(jsonl, f"sim must be an object, got {type(sim).__name__}", t + 1)
+        if sim is not None and "executed" in sim:  # a noise-injected collection (dostwins collect --action-noise)
+            executed[t] = _executed(jsonl, sim["executed"], executed.shape[1], t + 1)
         sims.append(sim)
     present = [s is not None for s in sims]
     if any(present) and not all(present):
         raise DexdataError(jsonl, "has a 'sim' key on some lines only: all lines of an episode must agree",
                            present.index(False) + 1)
     return RecordedEpisode(reader=reader, index=index, name=name, jsonl=jsonl, state=table.state,
-                           action=table.action, action_stored=table.action_stored, sim=sims)
+                           action=table.action, action_stored=table.action_stored, sim=sims, executed=executed)
+
+
+def _executed(jsonl: Path, value: Any, dim: int, line: int) -> np.ndarray:
+    """A line's ``sim.executed``: ``dim`` numbers, as its action."""
+    try:
+        a = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (dim,):
+        raise DexdataError(jsonl, f"sim.executed must be {dim} numbers like the line's action", line)
+    return a
 
 
 def episode_files(root: str | Path) -> list[Path]:

@@ -34,7 +34,7 @@ from ..robots.spec import ROBOT_PREFIX
 from . import metrics
 from .episode import RecordedEpisode
 from .options import ReplayOptions
-from .setup import ReplayMismatch, Twin
+from .setup import Twin
 from .undistort import undistorters
 
 if TYPE_CHECKING:
@@ -279,7 +279,7 @@ def run(rec: RecordedEpisode, twin: Twin, opts: ReplayOptions, sinks: list[Sink]
             timing["sinks_s"] += time.perf_counter() - t1
             if opts.mode == "actions" or t == n - 1:  # states mode: the last action too, for the task's success
                 t0 = time.perf_counter()
-                obs, _r, _done, _trunc, info = env.step(executed_action(rec, t)[twin.action_order])
+                obs, _r, _done, _trunc, info = env.step(rec.executed[t][twin.action_order])
                 timing["step_s"] += time.perf_counter() - t0
                 if want is not None and "target" in want:
                     same = np.concatenate(env.last_targets).tolist() == want["target"]
@@ -295,22 +295,6 @@ def run(rec: RecordedEpisode, twin: Twin, opts: ReplayOptions, sinks: list[Sink]
     success = {"recorded": _recorded_success(rec), "replay": None if twin.task is None else success_at is not None,
                "replay_step": success_at}
     return Replayed(rec, twin, recorded, replayed, frames, sim, success, timing)
-
-
-def executed_action(rec: RecordedEpisode, t: int) -> np.ndarray:
-    """The action the twin executed at line ``t``: the recorded one, or where the collection perturbed what it
-    executed (``dostwins collect --action-noise``) the ``sim`` key's ``executed``."""
-    sim = rec.sim[t]
-    if sim is not None and "executed" in sim:
-        try:
-            a = np.asarray(sim["executed"], dtype=np.float32)
-        except (TypeError, ValueError):
-            a = None
-        if a is None or a.shape != rec.action[t].shape:
-            raise ReplayMismatch(f"{rec.jsonl}: line {t + 1}: sim.executed must be {rec.action[t].size} numbers like "
-                                 f"the line's action")
-        return a
-    return rec.action[t]
 
 
 def _recorded_success(rec: RecordedEpisode) -> bool | None:

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
+from dexvla.data.errors import DexdataError
 from dexvla.data.imagesize import ImageSize
 from dexvla.data.reader import DexdataReader
 from dostwins.collect import CollectConfig, collect
@@ -90,6 +92,18 @@ def test_a_noisy_episode_replays_bit_for_bit(noisy, tmp_path):
                          ReplayOptions(mode="actions", html=False))
     assert rep["sim"]["bit_exact"] and rep["sim"]["targets_exact"], rep["sim"]
     assert rep["success"]["replay"] is True
+
+
+def test_a_bad_executed_action_is_refused_naming_the_line(noisy, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(noisy["noisy"], bad)
+    (bad / "jsonl" / "index_cache.json").unlink(missing_ok=True)
+    f = bad / "jsonl" / "ep_000000.jsonl"
+    lines = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+    lines[4]["sim"]["executed"] = lines[4]["sim"]["executed"][:3]
+    f.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    with pytest.raises(DexdataError, match=r"ep_000000.jsonl:5: sim.executed must be 7 numbers"):
+        replay_episode(f, tmp_path / "out", ReplayOptions(mode="actions", html=False))
 
 
 def test_a_batch_of_twins_collects_with_noise_too(tmp_path):

@@ -48,10 +48,15 @@ def nearest(buttons: dict[str, np.ndarray], xy: np.ndarray) -> str:
     return min(buttons, key=lambda c: float(np.linalg.norm(xy - buttons[c])))
 
 
+def twin(policy: Policy, size: int) -> TwinEnv:
+    """The push_buttons twin rendering the policy's cameras at ``size`` x ``size`` (as trained), ee_abs control."""
+    return TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
+                   image_size=ImageSize(height=size, width=size))
+
+
 def choices(policy: Policy, episodes: int, every: int, size: int, forget: bool = False,
             closed_loop: bool = False, first_seed: int = FIRST_SEED) -> dict:
-    env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
-                  image_size=ImageSize(height=size, width=size))
+    env = twin(policy, size)
     tally = {done: {"asked": 0, "policy": 0, "expert": 0, "policy_m": [], "expert_m": []} for done in range(3)}
     spacing: list[float] = []  # per episode, the distance between its two nearest buttons
     first_right = first_chunk = 0
@@ -108,8 +113,7 @@ def probe(policy: Policy, train: int, test_seeds: range, size: int) -> dict:
     """
     import torch
 
-    env = TwinEnv("push_buttons", controller="ee_abs", views=tuple(policy.cameras),
-                  image_size=ImageSize(height=size, width=size))
+    env = twin(policy, size)
     grab: dict[str, np.ndarray] = {}
 
     def hook(_mod: object, _inp: object, out: object) -> None:
